@@ -1,0 +1,301 @@
+"""Loading, overriding, validating and saving experiment configs.
+
+A config is named by a spec ``PATH_OR_NAME[:ARG]``: a path to a python file with
+``get_config(arg)`` (e.g. ``configs/pretrain_r2r.py:map_scale=11,kappa=2``) or the bare name of
+one of the packaged configs (``synthetic``, ``tiny``...). Single fields are overridden with
+``--config.a.b=value`` strings. Configs come back locked: assigning or overriding a key that does
+not exist is an error that lists the valid keys.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import importlib.util
+import json
+import os
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import ml_collections
+
+PACKAGED_CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+
+class ConfigError(ValueError):
+    """A config that cannot be used; the message says what to change."""
+
+
+def resolve_config_path(name: str) -> Path:
+    """Returns the config file for a path or a packaged config name."""
+    p = Path(name)
+    if p.suffix == ".py" and p.is_file():
+        return p
+    for cand in (PACKAGED_CONFIG_DIR / name, PACKAGED_CONFIG_DIR / f"{name}.py",
+                 PACKAGED_CONFIG_DIR / p.name):
+        if cand.is_file() and cand.suffix == ".py" and not cand.name.startswith("_"):
+            return cand
+    available = sorted(f.stem for f in PACKAGED_CONFIG_DIR.glob("*.py")
+                       if not f.name.startswith("_") and f.stem != "common")
+    raise ConfigError(
+        f"config file {name!r} not found; give a path to a .py file with get_config(arg) or one "
+        f"of the packaged configs: {', '.join(available)}")
+
+
+def _import_file(path: Path):
+    mod_name = f"_bevbert_config_{path.stem}_{abs(hash(str(path.resolve())))}"
+    spec = importlib.util.spec_from_file_location(mod_name, path)
+    if spec is None or spec.loader is None:
+        raise ConfigError(f"cannot import config file {path}")
+    module = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(module)
+    except Exception as e:  # noqa: BLE001 - re-raised with the file named
+        raise ConfigError(f"config file {path} failed to import: {type(e).__name__}: {e}") from e
+    return module
+
+
+def load_module(spec: str):
+    """Imports the config file named by ``spec`` (``PATH[:ARG]``); returns (module, arg)."""
+    name, _, arg = spec.partition(":")
+    path = resolve_config_path(name)
+    module = _import_file(path)
+    if not hasattr(module, "get_config"):
+        raise ConfigError(f"config file {path} has no get_config(arg) function")
+    return module, (arg or None)
+
+
+def parse_value(text: str, current: Any) -> Any:
+    """Parses an override string into the type of the field it replaces."""
+    if isinstance(current, bool):
+        low = text.strip().lower()
+        if low in ("true", "1", "yes"):
+            return True
+        if low in ("false", "0", "no"):
+            return False
+        raise ConfigError(f"expected a boolean (true/false), got {text!r}")
+    if isinstance(current, int):
+        try:
+            return int(text)
+        except ValueError:
+            try:
+                f = float(text)
+            except ValueError:
+                raise ConfigError(f"expected an integer, got {text!r}") from None
+            if f != int(f):
+                raise ConfigError(f"expected an integer, got {text!r}") from None
+            return int(f)
+    if isinstance(current, float):
+        try:
+            return float(text)
+        except ValueError:
+            raise ConfigError(f"expected a number, got {text!r}") from None
+    if isinstance(current, str):
+        return text
+    if current is None or isinstance(current, (tuple, list, dict)):
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            if current is None:
+                return text
+            raise ConfigError(f"expected a python literal like {current!r}, got {text!r}") from None
+        if isinstance(current, tuple) and isinstance(value, list):
+            value = tuple(value)
+        return value
+    raise ConfigError(f"cannot override a field of type {type(current).__name__}")
+
+
+def _valid_keys(cfg: ml_collections.ConfigDict, prefix: str = "") -> list[str]:
+    out = []
+    for k, v in cfg.items():
+        full = f"{prefix}{k}"
+        if isinstance(v, ml_collections.ConfigDict):
+            out.extend(_valid_keys(v, full + "."))
+        else:
+            out.append(full)
+    return out
+
+
+def _parse_arg_string(arg: str | None) -> dict[str, str]:
+    """Parses ``a=1,b.c=x`` into a dict; a bare word ``w`` becomes ``{w: 'True'}``."""
+    if not arg:
+        return {}
+    out = {}
+    for part in arg.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        key, eq, value = part.partition("=")
+        out[key.strip()] = value.strip() if eq else "True"
+    return out
+
+
+def apply_override(cfg: ml_collections.ConfigDict, dotted: str, text: str) -> None:
+    """Sets ``cfg.<dotted>`` from a string, keeping the field's type; unknown keys fail."""
+    parts = dotted.split(".")
+    node = cfg
+    for i, p in enumerate(parts[:-1]):
+        if p not in node or not isinstance(node[p], ml_collections.ConfigDict):
+            raise ConfigError(
+                f"unknown config key {'.'.join(parts[:i + 1])!r} (in override {dotted}={text}); "
+                f"valid keys: {', '.join(_valid_keys(cfg))}")
+        node = node[p]
+    leaf = parts[-1]
+    if leaf not in node:
+        raise ConfigError(
+            f"unknown config key {dotted!r}; valid keys: {', '.join(_valid_keys(cfg))}")
+    if isinstance(node[leaf], ml_collections.ConfigDict):
+        raise ConfigError(f"{dotted!r} is a group, not a value; set one of its fields")
+    try:
+        value = parse_value(text, node[leaf])
+    except ConfigError as e:
+        raise ConfigError(f"--config.{dotted}: {e}") from None
+    with node.unlocked():
+        node[leaf] = value
+
+
+def load_config(spec: str, overrides: Iterable[str] | dict[str, Any] = (),
+                validate_config: bool = True) -> ml_collections.ConfigDict:
+    """Loads ``PATH[:ARG]``, applies ``key=value`` overrides, locks and validates it.
+
+    Args:
+      spec: config file path or packaged name, optionally ``:arg`` passed to get_config.
+      overrides: strings ``a.b=value`` (as from ``--config.a.b=value``) or a dict.
+      validate_config: run :func:`validate` (default True).
+
+    Returns:
+      The locked config.
+    """
+    module, arg = load_module(spec)
+    cfg = module.get_config(arg)
+    if not isinstance(cfg, ml_collections.ConfigDict):
+        raise ConfigError(f"get_config of {spec} must return an ml_collections.ConfigDict")
+    cfg.lock()
+    items = overrides.items() if isinstance(overrides, dict) else (
+        o.partition("=")[::2] for o in overrides)
+    for key, value in items:
+        if key.startswith("config."):
+            key = key[len("config."):]
+        apply_override(cfg, key, value if isinstance(value, str) else json.dumps(value))
+    if validate_config:
+        validate(cfg)
+    return cfg
+
+
+# ---------------------------------------------------------------------------------------------
+# validation: each consumer registers a check for its own group, next to the code that reads it.
+
+Validator = Callable[[ml_collections.ConfigDict], Iterable[str]]
+_VALIDATORS: dict[str, Validator] = {}
+
+
+def register_validator(name: str) -> Callable[[Validator], Validator]:
+    """Registers ``fn(config) -> iterable of error messages`` under a name."""
+
+    def deco(fn: Validator) -> Validator:
+        _VALIDATORS[name] = fn
+        return fn
+
+    return deco
+
+
+def validate(cfg: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """Runs every registered check; raises ConfigError listing all problems at once."""
+    _import_validators()
+    problems: list[str] = []
+    for name, fn in sorted(_VALIDATORS.items()):
+        try:
+            problems.extend(f"[{name}] {m}" for m in fn(cfg))
+        except (AttributeError, KeyError):
+            continue  # a config without that group: the check does not apply
+    if problems:
+        raise ConfigError("invalid config:\n  " + "\n  ".join(problems))
+    return cfg
+
+
+# modules that register validators; imported lazily so that config loading stays light.
+VALIDATOR_MODULES: list[str] = [
+    "bevbert_jax.config_checks",
+]
+
+
+def _import_validators() -> None:
+    for m in VALIDATOR_MODULES:
+        try:
+            importlib.import_module(m)
+        except ModuleNotFoundError as e:
+            if e.name != m:
+                raise
+
+
+def to_json_dict(cfg: ml_collections.ConfigDict) -> dict:
+    """The resolved config as plain JSON-able python values."""
+
+    def conv(v):
+        if isinstance(v, ml_collections.ConfigDict):
+            return {k: conv(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [conv(x) for x in v]
+        if dataclasses.is_dataclass(v):
+            return dataclasses.asdict(v)
+        return v
+
+    return conv(cfg)
+
+
+def write_config(cfg: ml_collections.ConfigDict, workdir: str | os.PathLike,
+                 name: str = "config.json") -> Path:
+    """Writes the resolved config to ``workdir/name`` atomically; returns the path."""
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    path = workdir / name
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(to_json_dict(cfg), indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def from_json_dict(d: dict) -> ml_collections.ConfigDict:
+    """Rebuilds a locked config from :func:`to_json_dict` output (e.g. an export's config)."""
+    cfg = ml_collections.ConfigDict(d)
+    cfg.lock()
+    return cfg
+
+
+def split_config_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """Separates ``--config.a.b=v`` / ``--config.a.b v`` overrides from the other arguments."""
+    rest, overrides = [], []
+    i = 0
+    argv = list(argv)
+    while i < len(argv):
+        a = argv[i]
+        if a.startswith("--config."):
+            key = a[2:]
+            if "=" in key:
+                overrides.append(key)
+            elif i + 1 < len(argv):
+                overrides.append(f"{key}={argv[i + 1]}")
+                i += 1
+            else:
+                raise ConfigError(f"{a} needs a value: {a}=VALUE")
+        else:
+            rest.append(a)
+        i += 1
+    return rest, overrides
+
+
+def arg_dict(arg: str | None) -> dict[str, str]:
+    """Public form of the ``:a=1,b=2`` variant parser, for get_config implementations."""
+    return _parse_arg_string(arg)
+
+
+def apply_arg(cfg: ml_collections.ConfigDict, arg: str | None,
+              aliases: dict[str, str] | None = None) -> ml_collections.ConfigDict:
+    """Applies a ``:key=value,...`` variant string to a config (keys may be short aliases)."""
+    aliases = aliases or {}
+    for k, v in _parse_arg_string(arg).items():
+        apply_override(cfg, aliases.get(k, k), v)
+    return cfg
+
+

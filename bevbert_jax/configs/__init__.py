@@ -1,0 +1,1 @@
+"""Packaged experiment configs (also reachable as the repository's ``configs/`` folder)."""

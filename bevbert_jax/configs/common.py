@@ -1,0 +1,142 @@
+"""Shared config groups; experiment files in this folder compose and override them.
+
+Groups are named after their consumer (big_vision style): ``model``, ``maps``, ``data``,
+``world``, ``tasks``, ``optim``, ``schedule``, ``mesh``, ``ckpt``, ``log``, ``eval``. Values that
+two groups must agree on are tied with FieldReferences here, once.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+# The paper's full-size numbers (BEVBert / LXMERT).
+FULL = dict(hidden_size=768, num_heads=12, intermediate_size=3072, text_layers=9,
+            pano_layers=2, topo_layers=4, metric_layers=4)
+
+
+def base_config() -> ml_collections.ConfigDict:
+    """Every key any stage reads, with the paper's defaults; experiment files override."""
+    c = ml_collections.ConfigDict()
+    c.seed = 0
+    c.batch_size = 8  # global batch, split over the data axis of the mesh
+
+    hidden = ml_collections.FieldReference(FULL["hidden_size"])
+    max_text_len = ml_collections.FieldReference(80)
+    map_scale = ml_collections.FieldReference(21)
+    view_feat_dim = ml_collections.FieldReference(768)
+    grid_feat_dim = ml_collections.FieldReference(768)
+    num_sem_classes = ml_collections.FieldReference(40)
+
+    # ---- model (models/) -------------------------------------------------------------------
+    m = c.model = ml_collections.ConfigDict()
+    m.hidden_size = hidden
+    m.num_heads = FULL["num_heads"]
+    m.intermediate_size = FULL["intermediate_size"]
+    m.text_layers = FULL["text_layers"]
+    m.pano_layers = FULL["pano_layers"]
+    m.topo_layers = FULL["topo_layers"]
+    m.metric_layers = FULL["metric_layers"]
+    m.vocab_size = 30522
+    m.type_vocab_size = 2
+    m.max_position_embeddings = 512
+    m.pad_token_id = 0
+    m.max_text_len = max_text_len
+    m.view_feat_dim = view_feat_dim
+    m.grid_feat_dim = grid_feat_dim
+    m.angle_feat_dim = 4
+    m.obj_feat_dim = 0  # REVERIE object features; 0 disables the object branch
+    m.max_action_steps = 100  # size of the step-embedding table
+    m.num_sem_classes = num_sem_classes
+    m.map_scale = map_scale
+    m.dropout = 0.1
+    m.attention_dropout = 0.1
+    m.feat_dropout = 0.0  # dropout on input view/grid features
+    m.map_variant = "hybrid"  # hybrid | topo | metric
+    m.dtype = "float32"  # compute dtype: float32 | bfloat16
+    m.remat = False  # rematerialise each transformer layer
+    m.layer_norm_eps = 1e-12
+
+    # ---- maps (maps/) ----------------------------------------------------------------------
+    p = c.maps = ml_collections.ConfigDict()
+    p.map_scale = map_scale  # cells per side, odd
+    p.cell_size = 0.5  # metres per cell
+    p.kappa = 1  # integrate visited nodes within kappa hops
+    p.height_threshold = 0.5  # drop points this far above the camera (metres)
+    p.max_nodes = 50  # topo nodes per sample incl. the stop node
+    p.max_views = 37  # pano tokens per step (36 views + stop/padding)
+    p.max_cands = 12  # navigable candidates per node
+    p.max_kappa_nodes = 8  # nodes integrated into one metric map (static)
+    p.gasa_distances = "full"  # full: agent-graph shortest paths; partial: walked edges only
+    p.view_angle_frame = "agent"  # agent: relative to current heading; world: absolute
+
+    # ---- data (world/, pretrain/, navigate/) -------------------------------------------------
+    d = c.data = ml_collections.ConfigDict()
+    d.dataset = "synthetic"  # synthetic | r2r | rxr | reverie
+    d.root = "workdirs/world"  # data root; the synthetic world is generated here
+    d.connectivity_dir = ""  # default: {root}/connectivity
+    d.annotations = ""  # default: per dataset under {root}
+    d.observations = ""  # default: {root}/observations
+    d.maps_dir = ""  # default: {root}/maps
+    d.vocab = ""  # default: the BERT-uncased vocab shipped in the package
+    d.max_instr_len = max_text_len
+    d.train_splits = ("train",)
+    d.val_splits = ("val_seen", "val_unseen")
+    d.augmentation = ""  # optional Prevalent-style augmentation file
+    d.view_feat_dim = view_feat_dim
+    d.grid_feat_dim = grid_feat_dim
+    d.num_sem_classes = num_sem_classes
+    d.num_workers = 0
+
+    # ---- pre-training tasks (pretrain/) ------------------------------------------------------
+    t = c.tasks = ml_collections.ConfigDict()
+    t.names = ("mlm", "hsap", "msi")
+    t.ratios = (5, 5, 1)
+    t.mlm_mask_prob = 0.15
+    t.msi_mask_prob = 0.15
+
+    # ---- optimiser / schedule ----------------------------------------------------------------
+    o = c.optim = ml_collections.ConfigDict()
+    o.name = "adamw"
+    o.lr = 5e-5
+    o.weight_decay = 0.01
+    o.b1 = 0.9
+    o.b2 = 0.999
+    o.eps = 1e-6
+    o.grad_clip = 1.0
+    s = c.schedule = ml_collections.ConfigDict()
+    s.total_steps = 100_000
+    s.warmup_steps = 10_000
+    s.decay = "linear"
+
+    # ---- mesh / checkpoints / logs / eval ----------------------------------------------------
+    c.mesh = ml_collections.ConfigDict(dict(data=-1, model=1))
+    c.ckpt = ml_collections.ConfigDict(dict(every=2000, max_to_keep=3, init="", async_save=True))
+    c.log = ml_collections.ConfigDict(dict(every=100, progress=True))
+    c.eval = ml_collections.ConfigDict(dict(every=2000, splits=("val_seen", "val_unseen"),
+                                            spl="shortest", max_steps=15))
+    return c
+
+
+def tiny_model(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """Shrinks a config to test size in place (hidden 32, one layer per encoder, small maps)."""
+    m = c.model
+    m.hidden_size = 32
+    m.num_heads = 2
+    m.intermediate_size = 64
+    m.text_layers = 1
+    m.pano_layers = 1
+    m.topo_layers = 1
+    m.metric_layers = 1
+    m.max_text_len = 24
+    m.view_feat_dim = 16
+    m.grid_feat_dim = 16
+    m.max_action_steps = 16
+    m.dropout = 0.0
+    m.attention_dropout = 0.0
+    c.maps.map_scale = 7
+    c.maps.cell_size = 1.0
+    c.maps.max_nodes = 12
+    c.maps.max_cands = 6
+    c.maps.max_kappa_nodes = 3
+    c.batch_size = 8
+    return c

@@ -1,0 +1,36 @@
+"""R2R pre-training at the paper's size: MLM, HSAP and MSI mixed 5:5:1, 21x21 maps of 0.5 m.
+
+Usage: ``--config configs/r2r_pretrain.py:map_scale=11,kappa=2``.
+"""
+
+from bevbert_jax import config_lib
+from bevbert_jax.configs import common
+
+ALIASES = {"kappa": "maps.kappa", "map_scale": "maps.map_scale", "cell_size": "maps.cell_size",
+           "variant": "model.map_variant"}
+
+
+def get_config(arg=None):
+    c = common.base_config()
+    c.data.dataset = "r2r"
+    c.data.root = "data/r2r"
+    c.batch_size = 64
+    c.optim.lr = 5e-5
+    c.schedule.total_steps = 100_000
+    c.schedule.warmup_steps = 10_000
+    c.maps.kappa = 1
+    return config_lib.apply_arg(c, arg, ALIASES)
+
+
+def sweep(add):
+    """The paper's ablations: map scale, cell size, kappa, map variants, proxy tasks."""
+    for scale in (11, 21, 31):
+        add(**{"maps.map_scale": scale})
+    for cell in (0.5, 1.0):
+        add(**{"maps.cell_size": cell})
+    for kappa in (0, 1, 2):
+        add(**{"maps.kappa": kappa})
+    for variant in ("topo", "metric", "hybrid"):
+        add(**{"model.map_variant": variant})
+    for names, ratios in ((("mlm", "hsap"), (1, 1)), (("mlm", "hsap", "msi"), (5, 5, 1))):
+        add(**{"tasks.names": names, "tasks.ratios": ratios})

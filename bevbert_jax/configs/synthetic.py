@@ -1,0 +1,51 @@
+"""The built-in synthetic world: a small model that visibly learns on a 2-core CPU.
+
+Usage: ``--config configs/synthetic.py`` or ``configs/synthetic.py:kappa=2,map_scale=11``.
+"""
+
+from bevbert_jax import config_lib
+from bevbert_jax.configs import common
+
+ALIASES = {"kappa": "maps.kappa", "map_scale": "maps.map_scale", "cell_size": "maps.cell_size",
+           "variant": "model.map_variant"}
+
+
+def get_config(arg=None):
+    c = common.base_config()
+    m = c.model
+    m.hidden_size = 128
+    m.num_heads = 4
+    m.intermediate_size = 256
+    m.text_layers = 2
+    m.pano_layers = 1
+    m.topo_layers = 2
+    m.metric_layers = 2
+    m.max_text_len = 48
+    m.view_feat_dim = 64
+    m.grid_feat_dim = 64
+    m.max_action_steps = 32
+    c.maps.map_scale = 11
+    c.maps.cell_size = 0.5
+    c.maps.max_nodes = 32
+    c.maps.max_cands = 8
+    c.maps.max_kappa_nodes = 6
+    c.data.dataset = "synthetic"
+    c.data.root = "workdirs/world"
+    c.batch_size = 16
+    c.optim.lr = 3e-4
+    c.schedule.total_steps = 2000
+    c.schedule.warmup_steps = 100
+    c.ckpt.every = 500
+    c.log.every = 50
+    c.eval.every = 500
+    return config_lib.apply_arg(c, arg, ALIASES)
+
+
+def sweep(add):
+    """Map-scale and kappa ablations (paper Tables 5-6) on the synthetic world."""
+    for kappa in (0, 1, 2):
+        add(**{"maps.kappa": kappa})
+    for scale in (7, 11, 15):
+        add(**{"maps.map_scale": scale})
+    for variant in ("topo", "metric"):
+        add(**{"model.map_variant": variant})

@@ -1,0 +1,22 @@
+"""Test-size config: the synthetic world at hidden 32, one layer per encoder, 7x7 maps.
+
+Usage: ``--config configs/tiny.py`` (variants: ``configs/tiny.py:kappa=2,map_scale=5``).
+"""
+
+from bevbert_jax import config_lib
+from bevbert_jax.configs import common
+
+ALIASES = {"kappa": "maps.kappa", "map_scale": "maps.map_scale", "cell_size": "maps.cell_size",
+           "variant": "model.map_variant"}
+
+
+def get_config(arg=None):
+    c = common.tiny_model(common.base_config())
+    c.data.dataset = "synthetic"
+    c.schedule.total_steps = 20
+    c.schedule.warmup_steps = 2
+    c.optim.lr = 1e-3
+    c.ckpt.every = 10
+    c.log.every = 5
+    c.eval.every = 10
+    return config_lib.apply_arg(c, arg, ALIASES)

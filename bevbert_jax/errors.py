@@ -1,0 +1,11 @@
+"""Error types shared by every stage.
+
+``DataError`` is bad input (a missing file, a malformed JSON, a viewpoint not in the graph): its
+message names the file or item and says what to do. The CLI prints it as one line and exits 2.
+"""
+
+from __future__ import annotations
+
+
+class DataError(ValueError):
+    """Bad input data; the message names the offending file/item and the fix."""

@@ -1,0 +1,157 @@
+"""The fixed geometric conventions, written once (numpy; see DESIGN.md "Fixed conventions").
+
+Matterport world: z up, metres. Heading is measured clockwise from +y, so a view with heading
+``h`` looks along ``(sin h, cos h, 0)``; elevation is positive upwards. A node's position is its
+camera position. The panorama has 36 views, ``index = 12 * row + col`` with rows at elevations
+-30, 0, +30 degrees and columns every 30 degrees of heading (column 0 looks along heading 0).
+The 12 horizon views are indices 12..23.
+
+Grid features are 14 x 14 per view (ViT-B/16 at 224 px, 90 degree field of view): focal length
+7 grid cells, principal point 7, cell centres at +0.5, laid out ``[row, col]`` with row 0 at the
+top of the image. Depth is planar (along the optical axis) in metres; camera axes are x right,
+y down, z forward.
+
+Egocentric metric maps put the agent in the centre cell, forward "up" (smaller row), right a
+larger column.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+NUM_VIEWS = 36
+NUM_HEADINGS = 12
+NUM_ELEVATIONS = 3
+HEADING_STEP = math.radians(30.0)
+ELEVATIONS = np.radians([-30.0, 0.0, 30.0])  # row 0, 1, 2
+HORIZON_ROW = 1
+HORIZON_VIEWS = np.arange(12, 24)  # the views the metric map uses
+GRID = 14  # grid cells per image side
+FOCAL = 7.0  # in grid cells: 14 / (2 tan(45 deg))
+PRINCIPAL = 7.0
+HFOV = math.radians(90.0)
+
+
+def wrap_angle(a):
+    """Wraps angles (radians) to [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def heading_of(vec) -> np.ndarray:
+    """Heading (radians, clockwise from +y, in [0, 2 pi)) of world-frame vectors [..., >=2]."""
+    v = np.asarray(vec, dtype=np.float64)
+    return np.mod(np.arctan2(v[..., 0], v[..., 1]), 2 * np.pi)
+
+
+def elevation_of(vec) -> np.ndarray:
+    """Elevation (radians, up positive) of world-frame vectors [..., 3]."""
+    v = np.asarray(vec, dtype=np.float64)
+    return np.arctan2(v[..., 2], np.hypot(v[..., 0], v[..., 1]))
+
+
+def direction(heading, elevation=0.0) -> np.ndarray:
+    """Unit world vector looking along (heading, elevation) [..., 3]."""
+    h = np.asarray(heading, dtype=np.float64)
+    e = np.asarray(elevation, dtype=np.float64)
+    return np.stack(np.broadcast_arrays(np.sin(h) * np.cos(e), np.cos(h) * np.cos(e),
+                                        np.sin(e)), axis=-1)
+
+
+def view_heading(index) -> np.ndarray:
+    """Absolute heading (radians) of panorama view ``index`` (0..35)."""
+    return (np.asarray(index) % NUM_HEADINGS) * HEADING_STEP
+
+
+def view_elevation(index) -> np.ndarray:
+    """Elevation (radians) of panorama view ``index`` (0..35)."""
+    return ELEVATIONS[np.asarray(index) // NUM_HEADINGS]
+
+
+def view_index(heading, elevation=0.0) -> np.ndarray:
+    """Index (0..35) of the panorama view whose centre is nearest to (heading, elevation).
+
+    Column = heading rounded to the nearest 30 degrees; row = the nearest of the three
+    elevations (-30, 0, +30 degrees; ties at +-15 degrees go to the horizon row).
+    """
+    h = np.mod(np.asarray(heading, dtype=np.float64), 2 * np.pi)
+    col = np.mod(np.floor(h / HEADING_STEP + 0.5), NUM_HEADINGS).astype(np.int64)
+    e = np.asarray(elevation, dtype=np.float64)
+    row = np.where(e < -np.radians(15.0) - 1e-9, 0, np.where(e > np.radians(15.0) + 1e-9, 2, 1))
+    return (NUM_HEADINGS * row + col).astype(np.int64)
+
+
+def angle_features(heading, elevation, dim: int = 4) -> np.ndarray:
+    """The VLN angle feature: [sin h, cos h, sin e, cos e] repeated to ``dim`` (a multiple of 4)."""
+    h = np.asarray(heading, dtype=np.float32)
+    e = np.asarray(elevation, dtype=np.float32)
+    base = np.stack(np.broadcast_arrays(np.sin(h), np.cos(h), np.sin(e), np.cos(e)), axis=-1)
+    if dim % 4:
+        raise ValueError(f"angle feature dim {dim} must be a multiple of 4")
+    return np.tile(base, dim // 4).astype(np.float32)
+
+
+def grid_rays(grid: int = GRID) -> np.ndarray:
+    """Camera-frame ray (x right, y down, z forward) with z = 1 for each grid cell [grid, grid, 3].
+
+    Multiplying by planar depth gives the camera-frame point.
+    """
+    focal = grid / (2.0 * math.tan(HFOV / 2))
+    centre = grid / 2.0
+    c = (np.arange(grid) + 0.5 - centre) / focal
+    x = np.broadcast_to(c[None, :], (grid, grid))
+    y = np.broadcast_to(c[:, None], (grid, grid))
+    return np.stack([x, y, np.ones((grid, grid))], axis=-1)
+
+
+def camera_axes(heading, elevation=0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World-frame (right, down, forward) unit axes of a camera at (heading, elevation)."""
+    h = np.asarray(heading, dtype=np.float64)
+    e = np.asarray(elevation, dtype=np.float64)
+    fwd = direction(h, e)
+    right = np.stack(np.broadcast_arrays(np.cos(h), -np.sin(h), np.zeros_like(h)), axis=-1)
+    down = np.cross(fwd, right)  # fwd x right points down for a camera with x right, z forward
+    return right, down, fwd
+
+
+def position_from_pose(pose) -> np.ndarray:
+    """Camera position (x, y, z) from a row-major 4x4 camera-to-world pose (16 numbers)."""
+    p = np.asarray(pose, dtype=np.float64).reshape(-1)
+    if p.size != 16:
+        raise ValueError(f"a pose must have 16 numbers, got {p.size}")
+    return p[[3, 7, 11]]
+
+
+def relative_location(src_pos, src_heading, dst_pos):
+    """Heading (relative to ``src_heading``, wrapped), elevation and distance from src to dst.
+
+    Returns (rel_heading [...], elevation [...], distance [...]) in radians / metres.
+    """
+    d = np.asarray(dst_pos, dtype=np.float64) - np.asarray(src_pos, dtype=np.float64)
+    dist = np.linalg.norm(d, axis=-1)
+    rel = wrap_angle(heading_of(d) - np.asarray(src_heading))
+    rel = np.where(dist > 0, rel, 0.0)
+    elev = np.where(dist > 0, elevation_of(d), 0.0)
+    return rel, elev, dist
+
+
+def cell_of(rel_forward, rel_right, map_scale: int, cell_size: float):
+    """Egocentric cell (row, col) nearest to a point ``rel_forward`` m ahead, ``rel_right`` m right.
+
+    Row ``c - round(forward / cell)``, column ``c + round(right / cell)`` with ``c`` the centre.
+    Returned unclamped; callers decide whether to drop or clamp points outside the map.
+    """
+    c = map_scale // 2
+    row = c - np.floor(np.asarray(rel_forward) / cell_size + 0.5).astype(np.int64)
+    col = c + np.floor(np.asarray(rel_right) / cell_size + 0.5).astype(np.int64)
+    return row, col
+
+
+def egocentric(points, agent_position, agent_heading):
+    """World points [..., 3] -> (forward, right, up) metres relative to the agent."""
+    d = np.asarray(points, dtype=np.float64) - np.asarray(agent_position, dtype=np.float64)
+    h = float(agent_heading)
+    fwd = d[..., 0] * math.sin(h) + d[..., 1] * math.cos(h)
+    right = d[..., 0] * math.cos(h) - d[..., 1] * math.sin(h)
+    return fwd, right, d[..., 2]

@@ -1,0 +1,66 @@
+"""The ``bevbert-jax`` command line: one subcommand per stage.
+
+Every subcommand lives in its own module exposing ``add_arguments(parser)`` and
+``run(args) -> int``; this file only maps names to modules, so importing it is cheap and a
+subcommand's heavy imports (jax, flax) happen only when it runs. ``--config.a.b=value`` overrides
+are collected here and handed to the subcommand as ``args.config_overrides``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+# name -> (module, one-line help). A subcommand is listed here once it works end to end.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "config": ("bevbert_jax.cli_config", "print the resolved config"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="bevbert-jax",
+        description="BEVBert in JAX: hybrid topo-metric maps for vision-and-language navigation.",
+        epilog="Config fields are overridden with --config.GROUP.KEY=VALUE after the subcommand.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module)
+        importlib.import_module(module).add_arguments(p)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from bevbert_jax import config_lib
+    from bevbert_jax.errors import DataError
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        rest, overrides = config_lib.split_config_args(argv)
+    except config_lib.ConfigError as e:
+        print(f"bevbert-jax: error: {e}", file=sys.stderr)
+        return 2
+    parser = build_parser()
+    args = parser.parse_args(rest)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    args.config_overrides = overrides
+    module = importlib.import_module(args._module)
+    try:
+        return int(module.run(args) or 0)
+    except config_lib.ConfigError as e:
+        print(f"bevbert-jax {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except DataError as e:
+        print(f"bevbert-jax {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"bevbert-jax {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

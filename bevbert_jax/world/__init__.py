@@ -1,0 +1,1 @@
+"""bevbert_jax.world."""
