@@ -1,0 +1,232 @@
+"""Instruction tokenizers: BERT-uncased WordPiece (R2R, REVERIE) and sentencepiece (RxR).
+
+Both tokenizers share one small interface: ``tokenize(text) -> list[str]``,
+``encode(text, max_len) -> list[int]`` (``[CLS] ... [SEP]`` or ``<s> ... </s>``, truncated to
+``max_len`` with the closing token kept last), ``encode_batch(texts, max_len)``, ``decode(ids)``,
+and the ids ``cls_id``, ``sep_id``, ``pad_id``, ``mask_id``, ``unk_id`` plus ``vocab_size``.
+
+:class:`BertTokenizer` wraps the fast ``tokenizers.BertWordPieceTokenizer``; its default
+vocabulary is the BERT-uncased ``vocab.txt`` shipped in the package (30,522 tokens,
+``[PAD]=0, [UNK]=100, [CLS]=101, [SEP]=102, [MASK]=103``), so synthetic and real runs share it and
+LXMERT's word embeddings line up.
+
+:class:`SentencePieceTokenizer` loads a user-supplied sentencepiece model (XLM-R's
+``sentencepiece.bpe.model`` for RxR; no package ships it). With ``xlmr_ids=True`` (default) ids
+follow the fairseq/XLM-R dictionary: ``<s>=0, <pad>=1, </s>=2, <unk>=3``, every other piece is its
+sentencepiece id + 1 (the "fairseq offset"), and ``<mask>`` is ``num_pieces + 1``; this is what
+HuggingFace's ``XLMRobertaTokenizer`` produces and what the authors' ``*_enc_xlmr.jsonl`` files
+hold. With ``xlmr_ids=False`` the model's own ids are used unchanged.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from importlib import resources
+from pathlib import Path
+from typing import Protocol
+
+from bevbert_jax.errors import DataError
+
+BERT_SPECIAL_TOKENS = ("[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]")
+
+
+class Tokenizer(Protocol):
+    """What the instruction readers and example builders need from a tokenizer."""
+
+    cls_id: int
+    sep_id: int
+    pad_id: int
+    mask_id: int
+    unk_id: int
+    vocab_size: int
+
+    def tokenize(self, text: str) -> list[str]: ...
+    def encode(self, text: str, max_len: int | None = None) -> list[int]: ...
+    def encode_batch(self, texts: Sequence[str],
+                     max_len: int | None = None) -> list[list[int]]: ...
+    def decode(self, ids: Sequence[int]) -> str: ...
+
+
+def truncate(ids: Sequence[int], max_len: int | None) -> list[int]:
+    """Truncates an encoding to ``max_len`` ids, keeping its last id (``[SEP]`` / ``</s>``).
+
+    The authors cut encodings with ``ids[:max_len]``, which drops ``[SEP]`` from long
+    instructions; here the closing token always stays last.
+    """
+    ids = list(ids)
+    if max_len is None or len(ids) <= max_len:
+        return ids
+    if max_len < 2:
+        raise ValueError(f"max_len must be at least 2 to hold the start and end tokens, "
+                         f"got {max_len}")
+    return ids[:max_len - 1] + ids[-1:]
+
+
+def default_vocab_path() -> Path:
+    """The packaged BERT-uncased vocabulary (``bevbert_jax/assets/bert_uncased_vocab.txt``)."""
+    return Path(str(resources.files("bevbert_jax").joinpath("assets/bert_uncased_vocab.txt")))
+
+
+class BertTokenizer:
+    """BERT WordPiece tokenizer (uncased by default) built on ``tokenizers``.
+
+    Args:
+      vocab_path: a BERT ``vocab.txt`` (one token per line, id = line number - 1); ``None`` or
+        ``""`` uses the packaged BERT-uncased vocabulary.
+      lowercase: lowercase and strip accents before WordPiece (BERT-uncased behaviour).
+
+    Raises:
+      DataError: the vocabulary file is missing or lacks one of ``[PAD] [UNK] [CLS] [SEP]
+        [MASK]``.
+    """
+
+    def __init__(self, vocab_path: str | os.PathLike | None = None, lowercase: bool = True):
+        from tokenizers import BertWordPieceTokenizer
+
+        path = Path(vocab_path) if vocab_path else default_vocab_path()
+        if not path.is_file():
+            raise DataError(f"vocabulary {path} does not exist; pass a BERT vocab.txt or leave "
+                            "the vocab empty to use the packaged BERT-uncased vocabulary")
+        try:
+            tokens = path.read_text(encoding="utf-8").splitlines()
+        except UnicodeDecodeError:
+            raise DataError(f"vocabulary {path} is not UTF-8 text; pass a BERT vocab.txt "
+                            "(one token per line)") from None
+        index = {}
+        for i, tok in enumerate(tokens):
+            index.setdefault(tok.strip(), i)
+        missing = [t for t in BERT_SPECIAL_TOKENS if t not in index]
+        if missing:
+            raise DataError(f"vocabulary {path} lacks {' '.join(missing)}; use a BERT vocab.txt "
+                            "(e.g. the packaged bert_uncased_vocab.txt) that defines "
+                            f"{' '.join(BERT_SPECIAL_TOKENS)}")
+        self.vocab_path = path
+        self.lowercase = lowercase
+        self.pad_id = index["[PAD]"]
+        self.unk_id = index["[UNK]"]
+        self.cls_id = index["[CLS]"]
+        self.sep_id = index["[SEP]"]
+        self.mask_id = index["[MASK]"]
+        self.vocab_size = len(tokens)
+        self._tok = BertWordPieceTokenizer(str(path), lowercase=lowercase)
+
+    def __repr__(self) -> str:
+        return f"BertTokenizer({str(self.vocab_path)!r}, lowercase={self.lowercase})"
+
+    def tokenize(self, text: str) -> list[str]:
+        """WordPiece tokens of ``text`` without ``[CLS]``/``[SEP]``."""
+        return self._tok.encode(text, add_special_tokens=False).tokens
+
+    def encode(self, text: str, max_len: int | None = None) -> list[int]:
+        """``[CLS] tokens [SEP]`` ids, at most ``max_len`` long (``[SEP]`` kept last)."""
+        ids = self._tok.encode(text, add_special_tokens=False).ids
+        return truncate([self.cls_id, *ids, self.sep_id], max_len)
+
+    def encode_batch(self, texts: Sequence[str], max_len: int | None = None) -> list[list[int]]:
+        """:meth:`encode` for many texts at once (parallel in the Rust tokenizer)."""
+        encs = self._tok.encode_batch(list(texts), add_special_tokens=False)
+        return [truncate([self.cls_id, *e.ids, self.sep_id], max_len) for e in encs]
+
+    def decode(self, ids: Sequence[int]) -> str:
+        """Text of ``ids`` with special tokens dropped and ``##`` pieces joined."""
+        return self._tok.decode([int(i) for i in ids], skip_special_tokens=True)
+
+    def id_to_token(self, i: int) -> str | None:
+        return self._tok.id_to_token(int(i))
+
+    def token_to_id(self, token: str) -> int | None:
+        return self._tok.token_to_id(token)
+
+
+class SentencePieceTokenizer:
+    """A user-supplied sentencepiece model (XLM-R's for RxR), optionally with XLM-R ids.
+
+    Args:
+      model_path: a sentencepiece ``.model`` file.
+      xlmr_ids: map ids to the fairseq/XLM-R dictionary (``<s>=0 <pad>=1 </s>=2 <unk>=3``,
+        pieces = sentencepiece id + 1, ``<mask>`` = number of pieces + 1). ``False`` keeps the
+        model's own ids (its bos/eos/pad/unk; ``mask_id`` is then ``vocab_size``, one past the
+        model's pieces, for a model without a mask piece).
+
+    Raises:
+      DataError: the model file is missing or is not a sentencepiece model.
+    """
+
+    def __init__(self, model_path: str | os.PathLike, xlmr_ids: bool = True):
+        try:
+            import sentencepiece as spm
+        except ImportError:  # pragma: no cover - sentencepiece is a [rxr]/[dev] extra
+            raise DataError("the sentencepiece tokenizer needs the sentencepiece package: "
+                            "pip install 'bevbert-jax[rxr]'") from None
+        path = Path(model_path)
+        if not path.is_file():
+            raise DataError(f"sentencepiece model {path} does not exist; pass the model file "
+                            "(for RxR, XLM-R's sentencepiece.bpe.model)")
+        sp = spm.SentencePieceProcessor()
+        try:
+            sp.Load(str(path))
+        except (OSError, RuntimeError) as e:
+            why = (str(e).strip().splitlines() or ["unreadable"])[0]
+            raise DataError(f"{path} is not a sentencepiece model ({why}); pass a .model file "
+                            "(for RxR, XLM-R's sentencepiece.bpe.model)") from None
+        self.model_path = path
+        self.xlmr_ids = xlmr_ids
+        self._sp = sp
+        n = sp.GetPieceSize()
+        self.num_pieces = n
+        if xlmr_ids:
+            self.cls_id, self.pad_id, self.sep_id, self.unk_id = 0, 1, 2, 3
+            self.mask_id = n + 1
+            self.vocab_size = n + 2
+        else:
+            self.cls_id, self.sep_id = sp.bos_id(), sp.eos_id()
+            self.pad_id, self.unk_id = sp.pad_id(), sp.unk_id()
+            if min(self.cls_id, self.sep_id, self.pad_id) < 0:
+                raise DataError(f"sentencepiece model {path} lacks a bos, eos or pad piece; "
+                                "train it with bos_id/eos_id/pad_id set, or use xlmr_ids=True")
+            mask = sp.PieceToId("<mask>")
+            has_mask = sp.IdToPiece(mask) == "<mask>"
+            self.mask_id = mask if has_mask else n
+            self.vocab_size = n if has_mask else n + 1
+
+    def __repr__(self) -> str:
+        return f"SentencePieceTokenizer({str(self.model_path)!r}, xlmr_ids={self.xlmr_ids})"
+
+    def _map(self, sp_ids: Sequence[int]) -> list[int]:
+        if not self.xlmr_ids:
+            return list(sp_ids)
+        unk = self._sp.unk_id()
+        return [self.unk_id if i == unk else i + 1 for i in sp_ids]
+
+    def tokenize(self, text: str) -> list[str]:
+        """Sentencepiece pieces of ``text`` (no ``<s>``/``</s>``)."""
+        return list(self._sp.EncodeAsPieces(text))
+
+    def encode(self, text: str, max_len: int | None = None) -> list[int]:
+        """``<s> pieces </s>`` ids, at most ``max_len`` long (``</s>`` kept last)."""
+        ids = self._map(self._sp.EncodeAsIds(text))
+        return truncate([self.cls_id, *ids, self.sep_id], max_len)
+
+    def encode_batch(self, texts: Sequence[str], max_len: int | None = None) -> list[list[int]]:
+        """:meth:`encode` for many texts."""
+        return [self.encode(t, max_len) for t in texts]
+
+    def decode(self, ids: Sequence[int]) -> str:
+        """Text of ``ids``; start, end, padding and mask ids are dropped."""
+        special = {self.cls_id, self.sep_id, self.pad_id, self.mask_id}
+        keep = [int(i) for i in ids if int(i) not in special]
+        if self.xlmr_ids:
+            keep = [self._sp.unk_id() if i == self.unk_id else i - 1 for i in keep]
+        return self._sp.DecodeIds(keep)
+
+
+def load_tokenizer(spec: str | os.PathLike | None = None) -> BertTokenizer | SentencePieceTokenizer:
+    """Tokenizer from a config value: ``""``/``None`` -> packaged BERT-uncased vocabulary,
+    a ``*.model`` file -> :class:`SentencePieceTokenizer` (XLM-R ids), anything else -> a BERT
+    ``vocab.txt`` for :class:`BertTokenizer`."""
+    if not spec:
+        return BertTokenizer()
+    if str(spec).endswith(".model"):
+        return SentencePieceTokenizer(spec)
+    return BertTokenizer(spec)
