@@ -16,6 +16,7 @@ from collections.abc import Sequence
 # name -> (module, one-line help). A subcommand is listed here once it works end to end.
 COMMANDS: dict[str, tuple[str, str]] = {
     "config": ("bevbert_jax.cli_config", "print the resolved config"),
+    "evaluate": ("bevbert_jax.evaluation.cli", "score a predictions file (SR, SPL, nDTW, RGS...)"),
 }
 
 

@@ -1,1 +1,2 @@
-"""bevbert_jax.evaluation."""
+"""Scoring: VLN metrics (metrics), submission files (submission), the scorer (evaluate) and the
+``bevbert-jax evaluate`` command (cli)."""

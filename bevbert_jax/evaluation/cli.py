@@ -1,0 +1,210 @@
+"""``bevbert-jax evaluate``: score a predictions file, write ``scores.json``, print a table.
+
+::
+
+    bevbert-jax evaluate --predictions preds.json --dataset r2r --split val_unseen \\
+        [--annotations R2R_val_unseen.json] [--connectivity DIR] [--bboxes BBoxes.json.gz] \\
+        [--out scores.json] [--lenient] [--spl shortest|expert] [--config synthetic]
+
+Data flags default to the config's data root (``data.root``; ``data.connectivity_dir``
+defaults to ``{root}/connectivity``, the split's annotation file is found under ``{root}``
+by the datasets' own file names, e.g. ``{root}/R2R/R2R_val_unseen.json``; ``data.annotations``,
+when set, is that file or a folder to look in instead of the root). ``--out`` defaults to
+``<predictions>.scores.json``. The output holds the aggregate metrics (rates as fractions), the
+problems found (lenient mode) and one record per reference item; it is written atomically.
+``--rgs at_stop`` (REVERIE) also requires the target to be visible from the stop viewpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+from bevbert_jax.errors import DataError
+
+CHOICES = ("r2r", "rxr", "reverie", "synthetic")
+_READER = {"r2r": "r2r", "synthetic": "r2r", "rxr": "rxr", "reverie": "reverie"}
+# other splits' files, for "the ids match val_seen" hints: (dataset, glob under root)
+_ALT_GLOBS = (("r2r", "R2R/R2R_*.json"), ("reverie", "REVERIE/REVERIE_*.json"),
+              ("rxr", "RxR/rxr_*_guide.jsonl*"))
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--predictions", required=True, help="submission JSON (or JSONL) file")
+    p.add_argument("--dataset", choices=CHOICES, default=None,
+                   help="default: the config's data.dataset")
+    p.add_argument("--split", default=None,
+                   help="split name, e.g. val_unseen (picks the annotation file under the root)")
+    p.add_argument("--annotations", default=None, help="annotation file (overrides --split)")
+    p.add_argument("--connectivity", default=None,
+                   help="folder of {scan}_connectivity.json (default: from the config)")
+    p.add_argument("--bboxes", default=None,
+                   help="REVERIE BBoxes.json[.gz] (default: {root}/REVERIE/BBoxes.json[.gz])")
+    p.add_argument("--out", default=None, help="scores file (default: <predictions>.scores.json)")
+    p.add_argument("--lenient", action="store_true",
+                   help="score the valid entries, count the rest as failures and list them")
+    p.add_argument("--spl", choices=("shortest", "expert"), default=None,
+                   help="SPL's L: shortest start-goal distance or the expert path length "
+                        "(default: the config's eval.spl)")
+    p.add_argument("--rgs", choices=("any", "at_stop"), default="any",
+                   help="REVERIE RGS: object id right (any, DUET's scorer) or also visible "
+                        "from the stop viewpoint (at_stop)")
+    p.add_argument("--config", default="synthetic", help="config file[:variant] for data paths")
+
+
+class _IdsOnly:
+    """A tokenizer stand-in: the scorer needs ids and paths, never the token ids."""
+
+    def encode_batch(self, texts, max_len=None):
+        return [[] for _ in texts]
+
+
+def load_references(path, dataset: str):
+    """Reference items of an annotation file, without tokenizing (ids and paths only)."""
+    from bevbert_jax.world import instructions
+
+    fmt = _READER[dataset]
+    return instructions.load_annotations(path, fmt, tokenizer=_IdsOnly(), max_len=None)
+
+
+def _alternatives(root: Path, current: Path):
+    """Callable -> ``{"R2R val_seen": ids, ...}`` for the other annotation files under root
+    and beside the current one (read only when a file does not match its references)."""
+    from bevbert_jax.evaluation.evaluate import split_label
+
+    def load():
+        out = {}
+        seen = {current.resolve()}
+        for ds, pattern in _ALT_GLOBS:
+            files = sorted(root.glob(pattern)) + sorted(current.parent.glob(Path(pattern).name))
+            for f in files:
+                if f.resolve() in seen or "_enc" in f.name:
+                    continue
+                seen.add(f.resolve())
+                try:
+                    ids = [it.instr_id for it in load_references(f, ds)]
+                except DataError:
+                    continue
+                out[f"{ds.upper() if ds != 'rxr' else 'RxR'} {split_label(f)} ({f.name})"] = ids
+        return out
+
+    return load
+
+
+def _resolve(args, cfg) -> dict:
+    from bevbert_jax.world import instructions
+
+    dataset = args.dataset or cfg.data.dataset
+    if dataset not in CHOICES:
+        raise DataError(f"dataset {dataset!r} cannot be scored; use --dataset r2r, rxr or reverie")
+    root = Path(cfg.data.root)
+    conn = Path(args.connectivity or cfg.data.connectivity_dir or root / "connectivity")
+    if args.annotations:
+        ann = Path(args.annotations)
+    elif cfg.data.annotations and Path(cfg.data.annotations).is_file():
+        ann = Path(cfg.data.annotations)
+    elif args.split:
+        ann_root = (Path(cfg.data.annotations) if cfg.data.annotations
+                    and Path(cfg.data.annotations).is_dir() else root)
+        ann = instructions.annotation_path(ann_root, _READER[dataset], args.split)
+    else:
+        raise DataError("say which references to score against: --split NAME (a file under the "
+                        f"data root {root}) or --annotations FILE")
+    bboxes = None
+    if dataset == "reverie":
+        if args.bboxes:
+            bboxes = Path(args.bboxes)
+        else:
+            cands = [root / "REVERIE" / n for n in ("BBoxes.json.gz", "BBoxes.json")]
+            cands += [ann.parent / n for n in ("BBoxes.json.gz", "BBoxes.json")]
+            bboxes = next((c for c in cands if c.is_file()), None)
+            if bboxes is None:
+                raise DataError("REVERIE scoring needs BBoxes.json[.gz]; pass --bboxes FILE "
+                                f"(not found at {', '.join(map(str, cands))})")
+    spl = args.spl or cfg.eval.spl
+    split = args.split or _split_of(ann)
+    out = Path(args.out) if args.out else Path(str(args.predictions) + ".scores.json")
+    return dict(dataset=dataset, root=root, connectivity=conn, annotations=ann, bboxes=bboxes,
+                spl=spl, split=split, out=out)
+
+
+def _split_of(path: Path) -> str:
+    from bevbert_jax.evaluation.evaluate import split_label
+
+    return split_label(path)
+
+
+def format_table(aggregate: dict, title: str = "") -> str:
+    """A two-column table: rates in percent, distances in metres."""
+    from bevbert_jax.evaluation.metrics import RATE_METRICS
+
+    rows = []
+    for k, v in aggregate.items():
+        if k in RATE_METRICS:
+            rows.append((k.upper(), "n/a" if math.isnan(v) else f"{100 * v:6.2f} %"))
+        else:
+            rows.append((k.upper(), "n/a" if math.isnan(v) else f"{v:6.2f} m"))
+    w = max([len(r[0]) for r in rows] + [6])
+    lines = [title] if title else []
+    lines += [f"{'metric':<{w}}  value", f"{'-' * w}  {'-' * 9}"]
+    lines += [f"{k:<{w}}  {v}" for k, v in rows]
+    return "\n".join(lines)
+
+
+def _json_safe(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_json_safe(v) for v in x]
+    return x
+
+
+def write_scores(path: Path, payload: dict) -> None:
+    """Writes JSON atomically (temp file + rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(_json_safe(payload), indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def run(args) -> int:
+    from bevbert_jax import config_lib
+    from bevbert_jax.evaluation import evaluate as E
+    from bevbert_jax.evaluation import submission
+    from bevbert_jax.world import instructions, scenes
+
+    cfg = config_lib.load_config(args.config, args.config_overrides)
+    r = _resolve(args, cfg)
+    preds, parse_problems = submission.read_predictions(args.predictions)
+    refs = load_references(r["annotations"], r["dataset"])
+    bboxes = instructions.load_bboxes(r["bboxes"]) if r["bboxes"] else None
+    graphs = scenes.Scenes(r["connectivity"])
+    report: list = []
+    agg, items = E.evaluate(preds, refs, graphs, r["dataset"], lenient=args.lenient,
+                            spl=r["spl"], rgs=args.rgs, bboxes=bboxes,
+                            source=str(args.predictions), split=r["split"],
+                            parse_problems=parse_problems, report=report,
+                            alternatives=_alternatives(r["root"], r["annotations"]))
+    groups = E.problems_by_kind(report)
+    payload = {
+        "dataset": r["dataset"], "split": r["split"], "predictions": str(args.predictions),
+        "annotations": str(r["annotations"]), "connectivity": str(r["connectivity"]),
+        "spl": r["spl"], "rgs": args.rgs if r["dataset"] == "reverie" else None,
+        "lenient": bool(args.lenient), "aggregate": agg,
+        "num_items": len(items), "num_valid": sum(i["valid"] for i in items),
+        "problems": {k: [i for i, _ in v] for k, v in groups.items()},
+        "items": items,
+    }
+    write_scores(r["out"], payload)
+    title = (f"{r['dataset']} {r['split']}: {payload['num_valid']} of {len(items)} "
+             f"trajectories valid (SPL: {r['spl']})")
+    print(format_table(agg, title))
+    for k, v in groups.items():
+        shown = ", ".join(i for i, _ in v)
+        print(f"counted as failures / ignored - {E.PROBLEMS[k]} [{len(v)}]: {shown}")
+    print(f"wrote {r['out']}")
+    return 0
