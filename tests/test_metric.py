@@ -1,0 +1,407 @@
+"""Metric map (maps/metric.py): hand-computed cases, a brute-force loop, numpy == jax."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from bevbert_jax import geometry as g
+from bevbert_jax.errors import DataError
+from bevbert_jax.maps import metric
+
+G = 14
+V = 12
+RAY = 0.5 / 7  # camera-frame x (and y) of grid cell 7: (7 + 0.5 - 7) / 7
+# One jitted single-sample builder shared by the tests (one compile per shape, not op by op).
+map_jax = jax.jit(metric.build_metric_map_jax,
+                  static_argnames=("map_scale", "cell_size", "height_threshold"))
+
+
+def one_node(agent_pos, view_heading, pixels, d=3, feat_fn=None):
+    """K=1 inputs whose only non-zero depths are ``pixels``: {(view, row, col): depth}."""
+    feats = np.zeros((1, V, G, G, d), np.float32)
+    depth = np.zeros((1, V, G, G))
+    for n, ((view, r, c), z) in enumerate(pixels.items()):
+        depth[0, view, r, c] = z
+        feats[0, view, r, c] = feat_fn(n) if feat_fn else n + 1.0
+    headings = np.full((1, V), float(view_heading))
+    return feats, depth, headings, np.asarray(agent_pos, float)[None]
+
+
+# ---- hand-computed splats -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("scale,cell,expect", [(21, 0.5, (8, 10)), (7, 1.0, (2, 3)),
+                                               (11, 0.25, (1, 5))])
+def test_point_one_metre_ahead(scale, cell, expect):
+    # Camera looking along the agent's heading; pixel (7, 7) at planar depth 1 m lands 1 m ahead
+    # and 1/14 m right, 1/14 m down: two cells up at 0.5 m cells, one at 1 m, four at 0.25 m.
+    agent, h = [2.0, -3.0, 1.5], 0.7
+    feats, depth, hd, pos = one_node(agent, h, {(4, 7, 7): 1.0})
+    f, c = metric.build_metric_map(feats, depth, hd, pos, agent, h, map_scale=scale,
+                                   cell_size=cell)
+    assert f.shape == (scale, scale, 3) and f.dtype == np.float32 and c.dtype == np.int32
+    assert c.sum() == 1 and c[expect] == 1
+    np.testing.assert_array_equal(f[expect], [1.0, 1.0, 1.0])
+    assert np.count_nonzero(f) == 3  # empty cells stay zero
+
+
+def test_point_to_the_right_and_from_another_node():
+    agent, h = np.array([0.0, 0.0, 1.2]), 0.0
+    # A view looking right (heading +90 deg): 2 m right, the camera's +x (1/7 m) is backwards.
+    feats, depth, hd, pos = one_node(agent, math.pi / 2, {(0, 7, 7): 2.0})
+    _, c = metric.build_metric_map(feats, depth, hd, pos, agent, h)
+    assert c[10, 14] == 1
+    # A node 1.5 m behind the agent looking forward, depth 2.5: the point is 1 m ahead.
+    feats, depth, hd, pos = one_node(agent + [0.0, -1.5, 0.0], 0.0, {(0, 7, 7): 2.5})
+    _, c = metric.build_metric_map(feats, depth, hd, pos, agent, h)
+    assert c[8, 10] == 1
+
+
+def test_height_threshold_is_relative_to_the_agent_camera():
+    agent, h = [0.0, 0.0, 1.5], 0.0
+    up = 6.5 / 7  # top pixel row looks up by y = -6.5 / 7 per metre of depth
+    pix = {(0, 0, 7): 0.6 / up, (3, 0, 7): 0.4 / up}  # 0.6 m and 0.4 m above the camera
+    feats, depth, hd, pos = one_node(agent, 0.0, pix)
+    hd[0] = np.arange(V) * g.HEADING_STEP
+    _, c = metric.build_metric_map(feats, depth, hd, pos, agent, h)
+    assert c.sum() == 1  # the 0.6 m point is dropped, the 0.4 m one kept
+    # view 3 looks along +x (east = right of an agent facing north), ~0.43 m away: cell (10, 11)
+    assert c[10, 11] == 1
+    _, c = metric.build_metric_map(feats, depth, hd, pos, agent, h, height_threshold=0.7)
+    assert c.sum() == 2
+    # From a node 0.3 m below the agent the 0.6 m point is only 0.3 m above the agent: kept.
+    low = np.array([[0.0, 0.0, 1.2]])
+    _, c = metric.build_metric_map(feats, depth, hd, low, agent, h)
+    assert c.sum() == 2
+
+
+def test_two_points_in_one_cell_are_averaged():
+    # Pixels (7, 7) and (7, 8) at 1 m: 1/14 m and 3/14 m right, both in cell (8, 10).
+    agent, h = [1.0, 1.0, 1.0], 2.0
+    feats, depth, hd, pos = one_node(agent, h, {(0, 7, 7): 1.0, (0, 7, 8): 1.0},
+                                     feat_fn=lambda n: [1.0, -2.0, 4.0] if n == 0 else [3.0, 0.0,
+                                                                                      5.0])
+    f, c = metric.build_metric_map(feats, depth, hd, pos, agent, h)
+    assert c[8, 10] == 2 and c.sum() == 2
+    np.testing.assert_allclose(f[8, 10], [2.0, -1.0, 4.5])
+    fj, cj = map_jax(feats, depth, hd, pos, agent, h)
+    np.testing.assert_allclose(np.asarray(fj)[8, 10], [2.0, -1.0, 4.5])
+    assert int(cj[8, 10]) == 2
+
+
+def test_zero_depth_and_points_outside_the_map_are_dropped():
+    agent = [0.0, 0.0, 1.0]
+    # 5 m ahead (and 5/14 m right) fits a 21 x 0.5 m map (edge at 5.25 m); 5.5 m does not.
+    feats, depth, hd, pos = one_node(agent, 0.0, {(0, 7, 7): 5.0, (0, 7, 6): 5.5})
+    _, c = metric.build_metric_map(feats, depth, hd, pos, agent, 0.0)
+    assert c.sum() == 1 and c[0, 11] == 1
+
+
+def test_lift_hand_values():
+    depth = np.zeros((1, V, G, G))
+    depth[0, 0, 7, 7] = 2.0
+    depth[0, 3, 0, 0] = 1.0
+    hd = (np.arange(V) * g.HEADING_STEP)[None]
+    pts = metric.lift(depth, hd, [[1.0, 2.0, 3.0]])
+    np.testing.assert_allclose(pts[0, 0, 7, 7], [1 + 2 * RAY, 2 + 2.0, 3 - 2 * RAY])
+    # view 3 looks east: camera right is south (-y), up is +z; cell (0, 0) is top-left
+    np.testing.assert_allclose(pts[0, 3, 0, 0], [1 + 1.0, 2 + 6.5 / 7, 3 + 6.5 / 7])
+    ptsj = metric.lift_jax(depth, hd, [[1.0, 2.0, 3.0]])
+    np.testing.assert_allclose(np.asarray(ptsj), pts, atol=1e-5)
+
+
+def test_rotating_the_agent_rotates_the_map():
+    rng = np.random.default_rng(3)
+    k, d = 2, 5
+    feats = rng.standard_normal((k, V, G, G, d)).astype(np.float32)
+    depth = rng.uniform(0.2, 4.0, (k, V, G, G))
+    hd = rng.uniform(0, 2 * np.pi, (k, 1)) + np.arange(V) * g.HEADING_STEP
+    pos = np.array([[0.3, -0.2, 1.5], [1.4, 0.9, 1.6]])
+    h = 0.4
+    f0, c0 = metric.build_metric_map(feats, depth, hd, pos, pos[0], h, map_scale=11)
+    f1, c1 = metric.build_metric_map(feats, depth, hd, pos, pos[0], h + math.pi / 2,
+                                     map_scale=11)
+    assert c0.sum() > 100
+    # Turning right by 90 degrees: what was ahead is now on the left (counter-clockwise rot90).
+    np.testing.assert_array_equal(c1, np.rot90(c0, 1))
+    np.testing.assert_allclose(f1, np.rot90(f0, 1, axes=(0, 1)), atol=1e-6)
+
+
+def test_matches_a_brute_force_loop():
+    """Independent per-point loop (geometry.direction, np.add.at) against the vectorised map."""
+    rng = np.random.default_rng(7)
+    k, d, s, cell = 2, 4, 11, 0.5
+    feats = rng.standard_normal((k, V, G, G, d)).astype(np.float32)
+    depth = rng.uniform(0.0, 3.5, (k, V, G, G))
+    depth[rng.random(depth.shape) < 0.1] = 0.0
+    hd = rng.uniform(0, 2 * np.pi, (k, V))
+    pos = np.array([[0.0, 0.0, 1.5], [0.8, -0.6, 1.3]])
+    agent, h = pos[0], 1.1
+    sums = np.zeros((s, s, d))
+    cnt = np.zeros((s, s), int)
+    for n in range(k):
+        for v in range(V):
+            fwd_dir = g.direction(hd[n, v])
+            right_dir = g.direction(hd[n, v] + math.pi / 2)
+            for r in range(G):
+                for c in range(G):
+                    z = depth[n, v, r, c]
+                    if z == 0:
+                        continue
+                    x, y = (c + 0.5 - 7) / 7 * z, (r + 0.5 - 7) / 7 * z
+                    p = pos[n] + z * fwd_dir + x * right_dir - [0, 0, y]
+                    rel = p - agent
+                    if rel[2] > 0.5:
+                        continue
+                    ahead = rel @ g.direction(h)
+                    right = rel @ g.direction(h + math.pi / 2)
+                    row = s // 2 - int(math.floor(ahead / cell + 0.5))
+                    col = s // 2 + int(math.floor(right / cell + 0.5))
+                    if 0 <= row < s and 0 <= col < s:
+                        sums[row, col] += feats[n, v, r, c]
+                        cnt[row, col] += 1
+    f, c = metric.build_metric_map(feats, depth, hd, pos, agent, h, map_scale=s, cell_size=cell)
+    np.testing.assert_array_equal(c, cnt)
+    np.testing.assert_allclose(f, sums / np.maximum(cnt, 1)[..., None], atol=1e-5)
+
+
+# ---- semantics -----------------------------------------------------------------------------
+
+
+def test_semantic_labels_multi_hot():
+    agent = [0.0, 0.0, 1.0]
+    pix = {(0, 7, 7): 1.0, (0, 7, 8): 1.0, (0, 8, 7): 1.0, (0, 8, 8): 1.0, (0, 7, 6): 1.0}
+    feats, depth, hd, pos = one_node(agent, 0.0, pix)
+    sem = np.zeros((1, V, G, G), np.int64)
+    sem[0, 0, 7, 7], sem[0, 0, 7, 8], sem[0, 0, 8, 7], sem[0, 0, 8, 8] = 5, 40, 0, 41
+    sem[0, 0, 7, 6] = 5  # x = -1/14 m: the same cell, a repeated class
+    sem[0, 1, 3, 3] = 7  # zero depth: no label
+    f, c, lab = metric.build_metric_map(feats, depth, hd, pos, agent, 0.0, semantics=sem)
+    assert lab.shape == (21, 21, 40) and lab.dtype == bool
+    assert c[8, 10] == 5
+    assert np.flatnonzero(lab[8, 10]).tolist() == [4, 39]  # classes 5 and 40; void/unlabeled none
+    assert lab.sum() == 2
+    *_, labj = map_jax(feats, depth, hd, pos, agent, 0.0, semantics=sem)
+    np.testing.assert_array_equal(np.asarray(labj), lab)
+
+
+# ---- numpy == jax --------------------------------------------------------------------------
+
+
+def _random_batch(rng, b, k, d, s, cell, dtype=np.float32):
+    """Random maps whose points keep away from cell borders and the height threshold, so float32
+    (jax) and float64 (numpy) rounding cannot disagree."""
+    feats = rng.standard_normal((b, k, V, G, G, d)).astype(dtype)
+    depth = rng.uniform(0.0, 4.0, (b, k, V, G, G))
+    depth[rng.random(depth.shape) < 0.05] = 0.0
+    hd = rng.uniform(0, 2 * np.pi, (b, k, 1)) + np.arange(V) * g.HEADING_STEP
+    pos = np.concatenate([rng.uniform(-1.5, 1.5, (b, k, 2)) + [30.0, -20.0],
+                          rng.uniform(1.2, 1.8, (b, k, 1))], axis=-1)
+    heading = rng.uniform(0, 2 * np.pi, b)
+    sem = rng.integers(0, 42, (b, k, V, G, G))
+    mask = np.ones((b, k), bool)
+    mask[0, -1] = False
+    depth[0, -1, 0, 0, 0] = np.nan  # garbage in a masked node is ignored by both
+    for i in range(b):
+        pts = metric.lift(np.nan_to_num(depth[i]), hd[i], pos[i])
+        fwd, right, up = g.egocentric(pts, pos[i, 0], heading[i])
+        near = lambda x: np.abs((x / cell + 0.5) % 1.0 - 0.5) > 0.5 - 1e-4
+        bad = near(fwd) | near(right) | (np.abs(up - 0.5) < 1e-4)
+        depth[i][bad] = 0.0
+    return feats, depth, hd, pos, heading, sem, mask
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float16])
+def test_numpy_and_batched_jax_agree(dtype):
+    rng = np.random.default_rng(11)
+    b, k, d, s, cell = 3, 3, 16, 11, 0.5
+    feats, depth, hd, pos, heading, sem, mask = _random_batch(rng, b, k, d, s, cell, dtype)
+    fj, cj, lj = jax.device_get(metric.build_metric_maps_jax(
+        feats, depth, hd, pos, pos[:, 0], heading, mask, map_scale=s, cell_size=cell,
+        semantics=sem))
+    assert fj.shape == (b, s, s, d) and cj.shape == (b, s, s) and lj.shape == (b, s, s, 40)
+    for i in range(b):
+        f, c, lab = metric.build_metric_map(feats[i], depth[i], hd[i], pos[i], pos[i, 0],
+                                            heading[i], map_scale=s, cell_size=cell,
+                                            semantics=sem[i], node_mask=mask[i])
+        assert c.sum() > 1000
+        np.testing.assert_array_equal(cj[i], c)
+        np.testing.assert_array_equal(lj[i], lab)
+        np.testing.assert_allclose(fj[i], f, atol=2e-6)
+    # Masking a node equals leaving it out.
+    f2, c2 = metric.build_metric_map(feats[0, :-1], depth[0, :-1], hd[0, :-1], pos[0, :-1],
+                                     pos[0, 0], heading[0], map_scale=s, cell_size=cell)
+    np.testing.assert_array_equal(c2, cj[0])
+    np.testing.assert_allclose(f2, fj[0], atol=2e-6)
+
+
+def test_chunked_cpu_scatter_agrees(monkeypatch):
+    # Small chunks (100 rows, not a divisor of the 2 x 2 x 2352 points) exercise the CPU loop
+    # and its remainder; the tests' small D otherwise fits one chunk.
+    monkeypatch.setattr(metric, "_CPU_CHUNK_FLOATS", 1600)
+    rng = np.random.default_rng(13)
+    b, k, d, s, cell = 2, 2, 16, 11, 0.5
+    feats, depth, hd, pos, heading, _, mask = _random_batch(rng, b, k, d, s, cell)
+    fn = jax.jit(lambda *a, **kw: metric.build_metric_map_jax(*a, **kw),
+                 static_argnames=("map_scale", "cell_size"))  # its own cache: traced anew
+    for i in range(b):
+        fj, cj = jax.device_get(fn(feats[i], depth[i], hd[i], pos[i], pos[i, 0], heading[i],
+                                   mask[i], map_scale=s, cell_size=cell))
+        f, c = metric.build_metric_map(feats[i], depth[i], hd[i], pos[i], pos[i, 0], heading[i],
+                                       map_scale=s, cell_size=cell, node_mask=mask[i])
+        np.testing.assert_array_equal(cj, c)
+        np.testing.assert_allclose(fj, f, atol=2e-6)
+
+
+def test_batched_jax_compiles_once_per_shape():
+    rng = np.random.default_rng(5)
+    feats, depth, hd, pos, heading, _, mask = _random_batch(rng, 2, 2, 4, 7, 1.0)
+    before = metric.build_metric_maps_jax._cache_size()
+    for h in (0.1, 2.0):
+        metric.build_metric_maps_jax(feats, depth, hd, pos, pos[:, 0], heading + h, mask,
+                                     map_scale=7, cell_size=1.0)
+    assert metric.build_metric_maps_jax._cache_size() - before == 1
+
+
+# ---- kappa-order integration ---------------------------------------------------------------
+
+
+def test_kappa_nodes_and_static_mask():
+    hops = np.array([1, 0, 2, np.inf, 1, -1])
+    assert metric.kappa_nodes(hops, 0).tolist() == [1]
+    assert metric.kappa_nodes(hops, 1).tolist() == [1, 0, 4]
+    assert metric.kappa_nodes(hops, 2).tolist() == [1, 0, 4, 2]
+    visited = np.array([1, 1, 1, 1, 0, 1], bool)
+    assert metric.kappa_nodes(hops, 1, visited=visited).tolist() == [1, 0]
+    idx, mask = metric.kappa_node_mask(hops, 1, 5)
+    assert idx.tolist() == [1, 0, 4, 1, 1] and mask.tolist() == [True] * 3 + [False] * 2
+    idx, mask = metric.kappa_node_mask(hops, 2, 2)  # truncated to the nearest
+    assert idx.tolist() == [1, 0] and mask.all()
+    kappa_jax = jax.jit(metric.kappa_node_mask_jax, static_argnames="max_kappa_nodes")
+    for kappa, kmax in ((0, 3), (1, 5), (2, 2), (2, 8)):
+        ij, mj = kappa_jax(hops, kappa, kmax)  # kappa traced
+        i, m = metric.kappa_node_mask(hops, kappa, kmax)
+        np.testing.assert_array_equal(np.asarray(ij), i)
+        np.testing.assert_array_equal(np.asarray(mj), m)
+    with pytest.raises(DataError, match="hop 0"):
+        metric.kappa_nodes([1, 2], 1)
+
+
+def test_kappa_zero_uses_only_the_current_node():
+    rng = np.random.default_rng(2)
+    n, d = 4, 3
+    feats = rng.standard_normal((n, V, G, G, d)).astype(np.float32)
+    depth = rng.uniform(0.3, 3.0, (n, V, G, G))
+    hd = np.tile(np.arange(V) * g.HEADING_STEP, (n, 1))
+    pos = np.array([[0, 0, 1.5], [1.0, 0, 1.5], [2.0, 0, 1.5], [9.0, 9.0, 1.5]])
+    hops = np.array([1, 0, 1, 2])  # node 1 is current
+    cur = metric.kappa_nodes(hops, 0)
+    f0, c0 = metric.build_metric_map(feats[cur], depth[cur], hd[cur], pos[cur], pos[1], 0.0)
+    fa, ca = metric.build_metric_map(feats[1:2], depth[1:2], hd[1:2], pos[1:2], pos[1], 0.0)
+    np.testing.assert_array_equal(c0, ca)
+    np.testing.assert_array_equal(f0, fa)
+    idx, mask = metric.kappa_node_mask(hops, 1, 4)
+    f1, c1 = metric.build_metric_map(feats[idx], depth[idx], hd[idx], pos[idx], pos[1], 0.0,
+                                     node_mask=mask)
+    assert c1.sum() > c0.sum()  # kappa = 1 adds nodes 0 and 2
+    fj, cj = map_jax(feats[idx], depth[idx], hd[idx], pos[idx], pos[1], 0.0,
+                                         mask)
+    np.testing.assert_array_equal(np.asarray(cj), c1)
+
+
+# ---- node -> cell, polar, navigability -----------------------------------------------------
+
+
+def test_node_cells_clamped_and_flat_index():
+    agent, h = np.array([5.0, 5.0, 1.5]), math.pi / 2  # facing east (+x)
+    cands = np.array([
+        [6.0, 5.0, 1.5],    # 1 m ahead -> (8, 10) -> flat 178
+        [6.1, 5.0, 1.4],    # 1.1 m ahead: the same cell
+        [105.0, 5.0, 1.5],  # 100 m ahead: clamped to row 0
+        [2.0, 105.0, 1.5],  # 3 m behind, 100 m left: row 16, col clamped to 0
+        [5.0, -95.0, 1.5],  # 100 m right: col 20
+    ])
+    rows, cols = metric.node_cells(cands, agent, h, map_scale=21, cell_size=0.5)
+    assert rows.tolist() == [8, 8, 0, 16, 10] and cols.tolist() == [10, 10, 10, 0, 20]
+    flat = metric.node_cell_index(cands, agent, h, map_scale=21, cell_size=0.5)
+    assert flat.tolist() == [178, 178, 10, 336, 230]
+    assert metric.centre_index(21) == 220 and metric.centre_index(11) == 60
+    fj = jax.jit(metric.node_cell_index_jax, static_argnames=("map_scale", "cell_size"))(
+        cands, agent, h, map_scale=21, cell_size=0.5)
+    assert np.asarray(fj).tolist() == flat.tolist()
+
+
+def test_polar_embedding_hand_values():
+    p = metric.polar_embedding(21)
+    assert p.shape == (21, 21, 3) and p.dtype == np.float32
+    r2 = math.sqrt(0.5)
+    np.testing.assert_allclose(p[10, 10], [0, 0, 0])
+    np.testing.assert_allclose(p[0, 10], [1, 0, r2], atol=1e-6)   # straight ahead, 10 cells
+    np.testing.assert_allclose(p[10, 20], [0, 1, r2], atol=1e-6)  # right: theta = +90 deg
+    np.testing.assert_allclose(p[20, 10], [-1, 0, r2], atol=1e-6)  # behind
+    np.testing.assert_allclose(p[10, 0], [0, -1, r2], atol=1e-6)  # left: theta = -90 deg
+    np.testing.assert_allclose(p[0, 0], [r2, -r2, 1], atol=1e-6)  # corner: r_max
+    # cell (9, 12): 1 cell ahead, 2 right: theta = atan2(2, 1), r = sqrt(5) / (10 sqrt 2)
+    np.testing.assert_allclose(p[9, 12], [1 / math.sqrt(5), 2 / math.sqrt(5),
+                                          math.sqrt(5) / (10 * math.sqrt(2))], atol=1e-6)
+    q = metric.polar_embedding(21, convention="reference")
+    np.testing.assert_allclose(q[0, 10], [0, 1, 10 / 10.5], atol=1e-6)
+    np.testing.assert_allclose(q[10, 20], [1, 0, 10 / 10.5], atol=1e-6)
+    np.testing.assert_allclose(metric.polar_embedding(1), [[[0, 0, 0]]])
+
+
+def test_navigability():
+    nav = metric.navigability([178, 10, 178, 5], 21, cand_mask=[True, True, True, False])
+    assert nav.shape == (21, 21) and nav.dtype == np.float32
+    assert set(np.flatnonzero(nav).tolist()) == {178, 10, 220}
+    navj = jax.jit(metric.navigability_jax, static_argnames="map_scale")(
+        np.array([178, 10, 178, 5]), 21, np.array([True, True, True, False]))
+    np.testing.assert_array_equal(np.asarray(navj), nav)
+
+
+# ---- bad input -----------------------------------------------------------------------------
+
+
+def test_bad_input_raises_data_error_naming_the_field():
+    agent = [0.0, 0.0, 1.0]
+    feats, depth, hd, pos = one_node(agent, 0.0, {(0, 7, 7): 1.0})
+    call = lambda **kw: metric.build_metric_map(
+        kw.get("feats", feats), kw.get("depth", depth), kw.get("hd", hd), kw.get("pos", pos),
+        kw.get("agent", agent), kw.get("h", 0.0), where="scanA/vp1",
+        semantics=kw.get("sem"))
+    bad = depth.copy()
+    bad[0, 2, 3, 4] = np.nan
+    with pytest.raises(DataError, match=r"scanA/vp1: depth has 1 non-finite.*view 2"):
+        call(depth=bad)
+    with pytest.raises(DataError, match="depth has 1 negative"):
+        call(depth=-np.abs(depth) * (depth > 0))
+    with pytest.raises(DataError, match=r"view_headings has shape \(1, 36\)"):
+        call(hd=np.zeros((1, 36)))
+    with pytest.raises(DataError, match="grid_feats has shape"):
+        call(feats=np.zeros((1, 36, G, G, 3), np.float32))
+    with pytest.raises(DataError, match="positions has non-finite"):
+        call(pos=np.array([[0.0, np.inf, 1.0]]))
+    with pytest.raises(DataError, match="agent_position has shape"):
+        call(agent=[0.0, 1.0])
+    with pytest.raises(DataError, match="agent_heading has non-finite"):
+        call(h=float("nan"))
+    nan_feats = feats.copy()
+    nan_feats[0, 0, 7, 7, 1] = np.nan
+    with pytest.raises(DataError, match="grid_feats has non-finite"):
+        call(feats=nan_feats)
+    with pytest.raises(DataError, match="semantics has 1 values outside"):
+        call(sem=np.pad(np.full((1, 1, 1, 1), 42), ((0, 0), (0, V - 1), (0, G - 1),
+                                                    (0, G - 1))))
+    with pytest.raises(ValueError, match="odd"):
+        metric.build_metric_map(feats, depth, hd, pos, agent, 0.0, map_scale=20)
+    with pytest.raises(ValueError, match="cell_size"):
+        metric.build_metric_map(feats, depth, hd, pos, agent, 0.0, cell_size=0.0)
+    with pytest.raises(DataError, match="scanA/vp1: node positions"):
+        metric.node_cells([[np.nan, 0.0, 0.0]], agent, 0.0, map_scale=21, cell_size=0.5,
+                          where="scanA/vp1")
+    with pytest.raises(DataError, match="node_positions"):
+        metric.node_cells([0.0, 0.0], agent, 0.0, map_scale=21, cell_size=0.5)
