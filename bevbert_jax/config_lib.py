@@ -217,6 +217,7 @@ def validate(cfg: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
 # modules that register validators; imported lazily so that config loading stays light.
 VALIDATOR_MODULES: list[str] = [
     "bevbert_jax.config_checks",
+    "bevbert_jax.world.synthetic",
 ]
 
 

@@ -16,11 +16,16 @@ from collections.abc import Sequence
 # name -> (module, one-line help). A subcommand is listed here once it works end to end.
 COMMANDS: dict[str, tuple[str, str]] = {
     "config": ("bevbert_jax.cli_config", "print the resolved config"),
+    "make-world": ("bevbert_jax.world.cli_world", "generate the synthetic world"),
+    "show-world": ("bevbert_jax.world.cli_show_world", "draw a synthetic house (PNG)"),
+    "build-maps": ("bevbert_jax.maps.build_cli", "precompute topo + metric maps into shards"),
+    "show-map": ("bevbert_jax.maps.show", "render a built sample's metric and topo map (PNG)"),
     "evaluate": ("bevbert_jax.evaluation.cli", "score a predictions file (SR, SPL, nDTW, RGS...)"),
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser; with ``only``, imports just that subcommand's module (fast start)."""
     parser = argparse.ArgumentParser(
         prog="bevbert-jax",
         description="BEVBert in JAX: hybrid topo-metric maps for vision-and-language navigation.",
@@ -29,7 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.set_defaults(_module=module)
-        importlib.import_module(module).add_arguments(p)
+        if only is None or name == only:
+            importlib.import_module(module).add_arguments(p)
     return parser
 
 
@@ -43,7 +49,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except config_lib.ConfigError as e:
         print(f"bevbert-jax: error: {e}", file=sys.stderr)
         return 2
-    parser = build_parser()
+    first = next((a for a in rest if not a.startswith("-")), None)
+    parser = build_parser(first if first in COMMANDS else None)
     args = parser.parse_args(rest)
     if args.command is None:
         parser.print_help()

@@ -55,6 +55,15 @@ def base_config() -> ml_collections.ConfigDict:
     m.dtype = "float32"  # compute dtype: float32 | bfloat16
     m.remat = False  # rematerialise each transformer layer
     m.layer_norm_eps = 1e-12
+    m.max_objects = 20  # REVERIE object tokens per step (used only when obj_feat_dim > 0)
+    m.obj_prob_size = 1000  # MRC target classes (REVERIE)
+    m.max_mlm_predictions = 20  # masked text positions per sample (MLM targets)
+    m.gasa = True  # graph-aware self-attention distance bias in the topo encoder
+    m.gasa_max_dist = 30.0  # metres; GASA distances are divided by this (reference: 30)
+    m.fusion = "dynamic"  # HSAP gate: dynamic (sigmoid FFN) | fixed (0.5)
+    m.hsap_fusion_rule = "paper"  # paper: Eq. 4 | reference: authors' code (back-off logits)
+    m.mask_unobserved_cells = False  # False (reference): cells attend to all map cells
+    m.text_position_offset = 0  # 2 for XLM-R/RoBERTa position ids (padding_idx + 1)
 
     # ---- maps (maps/) ----------------------------------------------------------------------
     p = c.maps = ml_collections.ConfigDict()
@@ -64,9 +73,10 @@ def base_config() -> ml_collections.ConfigDict:
     p.height_threshold = 0.5  # drop points this far above the camera (metres)
     p.max_nodes = 50  # topo nodes per sample incl. the stop node
     p.max_views = 37  # pano tokens per step (36 views + stop/padding)
-    p.max_cands = 12  # navigable candidates per node
+    p.max_steps = 16  # walked panoramas per sample (T, static); longer paths are an error
+    p.max_cands = 16  # navigable candidates per node (real Matterport max degree: 13)
     p.max_kappa_nodes = 8  # nodes integrated into one metric map (static)
-    p.gasa_distances = "full"  # full: agent-graph shortest paths; partial: walked edges only
+    p.gasa_distances = "full"  # full: scan-graph shortest paths (reference pre-training); partial: agent's observed graph (fine-tuning, online)
     p.view_angle_frame = "agent"  # agent: relative to current heading; world: absolute
 
     # ---- data (world/, pretrain/, navigate/) -------------------------------------------------
@@ -86,6 +96,32 @@ def base_config() -> ml_collections.ConfigDict:
     d.grid_feat_dim = grid_feat_dim
     d.num_sem_classes = num_sem_classes
     d.num_workers = 0
+
+    # ---- synthetic world (world/synthetic.py; `bevbert-jax make-world`) ----------------------
+    w = c.world = ml_collections.ConfigDict()
+    w.seed = 0  # house i depends only on (seed, i)
+    w.train_houses = 24
+    w.val_seen_houses = 6  # training houses that also get val_seen paths (new start/goal)
+    w.val_unseen_houses = 6  # new houses
+    w.rooms_min = 5  # rooms per house besides the hallway
+    w.rooms_max = 8
+    w.room_min_size = 2.6  # metres, room width / depth
+    w.room_max_size = 5.0
+    w.house_max_length = 24.0  # metres along the hallway
+    w.viewpoint_spacing = 1.4  # minimum distance between viewpoints (metres)
+    w.max_edge_length = 4.0  # longest navigation edge (metres)
+    w.max_viewpoints = 80  # per house
+    w.grid_feat_dim = grid_feat_dim  # one source of truth with model/data
+    w.view_feat_dim = view_feat_dim
+    w.feature_noise = 0.1  # per-dimension noise std (signal ~1 per dimension)
+    w.feature_dtype = "float16"
+    w.paths_per_house = 40  # train R2R paths per house
+    w.val_paths_per_house = 12  # val_seen / val_unseen R2R paths per house
+    w.path_min_edges = 3
+    w.path_max_edges = 7
+    w.instructions_per_path = 3
+    w.reverie_paths_per_house = 12  # train REVERIE targets per house
+    w.reverie_val_paths_per_house = 6
 
     # ---- pre-training tasks (pretrain/) ------------------------------------------------------
     t = c.tasks = ml_collections.ConfigDict()
@@ -133,7 +169,10 @@ def tiny_model(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     m.max_action_steps = 16
     m.dropout = 0.0
     m.attention_dropout = 0.0
+    m.max_objects = 3
+    m.max_mlm_predictions = 6
     c.maps.map_scale = 7
+    c.maps.max_steps = 4
     c.maps.cell_size = 1.0
     c.maps.max_nodes = 12
     c.maps.max_cands = 6

@@ -20,4 +20,5 @@ def get_config(arg=None):
     c.schedule.warmup_steps = 0
     c.tasks.names = ("hsap",)
     c.tasks.ratios = (1,)
+    c.maps.gasa_distances = "partial"  # online, the agent knows only the edges it observed
     return config_lib.apply_arg(c, arg, ALIASES)

@@ -1,0 +1,63 @@
+"""``bevbert-jax show-world DIR --scan S --out house.png``: draw one house of a synthetic world.
+
+The picture shows the floor plan (rooms, walls, doors, furniture coloured by mpcat40 class), the
+navigation graph and one expert path with its instruction (the first R2R path of the scan in
+the first split that has one, or ``--path-id``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from bevbert_jax.errors import DataError
+
+SPLITS = ("train", "val_seen", "val_unseen")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("world", help="a folder written by make-world")
+    p.add_argument("--scan", required=True, help="scan id, e.g. syn0000")
+    p.add_argument("--out", default="house.png", help="PNG to write (default house.png)")
+    p.add_argument("--path-id", type=int, default=None, help="R2R path_id to draw")
+    p.add_argument("--dpi", type=int, default=110)
+
+
+def find_path(world: Path, scan: str, path_id: int | None = None) -> dict | None:
+    """The R2R record to draw: ``path_id`` if given, else the scan's first path."""
+    for split in SPLITS:
+        f = world / "R2R" / f"R2R_{split}.json"
+        if not f.is_file():
+            continue
+        for rec in json.loads(f.read_text()):
+            if rec["scan"] == scan and (path_id is None or rec["path_id"] == path_id):
+                return {**rec, "split": split}
+    if path_id is not None:
+        raise DataError(f"no R2R path {path_id} of scan {scan} under {world}/R2R; pick a "
+                        "path_id of that scan or leave --path-id out")
+    return None
+
+
+def run(args) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from bevbert_jax.world import synthetic, synthetic_plot
+
+    world = Path(args.world)
+    house = synthetic.load_floorplan(world, args.scan)
+    rec = find_path(world, args.scan, args.path_id)
+    title = f"{args.scan}: {len(house.rooms)} rooms, {len(house.vp_ids)} viewpoints, " \
+            f"{len(house.edges)} edges"
+    if rec:
+        title += f" | {rec['split']} path {rec['path_id']} ({len(rec['path']) - 1} edges, " \
+                 f"{rec['distance']:.1f} m)"
+    fig = synthetic_plot.draw_house(house, path=rec["path"] if rec else None, title=title,
+                                    instruction=rec["instructions"][0] if rec else "")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".partial.png")
+    fig.savefig(tmp, dpi=args.dpi, bbox_inches="tight")
+    tmp.replace(out)
+    print(f"wrote {out}")
+    return 0

@@ -1,0 +1,498 @@
+"""The synthetic world: procedurally generated houses written in the real datasets' formats.
+
+``make_world(cfg, out)`` builds, deterministically from ``cfg.world.seed``:
+
+- houses of typed rooms joined by doors and furnished with mpcat40 objects
+  (:mod:`~bevbert_jax.world.synthetic_layout`), viewpoints on walkable floor and a navigation
+  graph (:mod:`~bevbert_jax.world.synthetic_graph`);
+- observations rendered from the floor plan by ray casting, with grid and pano features from a
+  fixed seeded encoder (:mod:`~bevbert_jax.world.synthetic_render`);
+- expert paths (shortest paths of ``path_min_edges``..``path_max_edges`` edges) with R2R-style
+  instructions and REVERIE-style goal instructions with a target object
+  (:mod:`~bevbert_jax.world.synthetic_language`).
+
+House ``i`` depends only on ``(seed, i)``: adding houses never changes the existing ones. The
+``val_seen`` split puts new paths in the first ``val_seen_houses`` training houses;
+``val_unseen`` houses are new. Everything is written in the real formats, so the real-data code
+paths read it::
+
+  DIR/world.json                          manifest: seed, config, counts, files
+  DIR/connectivity/{scan}_connectivity.json, scans.txt
+  DIR/floorplans/{scan}.json              rooms, doors, walls, objects, viewpoints, edges
+  DIR/observations/                       ArrayStore: view_feats, grid_feats, depth, semantics
+  DIR/R2R/R2R_{split}.json, R2R_{split}_enc.json, R2R_{split}_enc.jsonl (pre-training)
+  DIR/REVERIE/REVERIE_{split}.json, REVERIE_{split}_enc.jsonl, BBoxes.json
+
+The world is written to a temporary sibling folder and renamed into place, so an interrupted
+run leaves no half world.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from types import SimpleNamespace
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from bevbert_jax.config_lib import ConfigError, register_validator, to_json_dict
+
+if TYPE_CHECKING:
+    from bevbert_jax.world.scenes import NavGraph
+    from bevbert_jax.world.synthetic_layout import House
+
+FORMAT = "bevbert-jax synthetic world"
+VERSION = 1
+SPLITS = ("train", "val_seen", "val_unseen")
+SPLIT_CODE = {"train": 11, "val_seen": 12, "val_unseen": 13}
+REVERIE_CODE = 100
+REVERIE_MAX_DIST = 3.0  # a REVERIE target is within this distance of its goal viewpoint (m)
+
+
+def scan_id(index: int) -> str:
+    """Scan id of house ``index`` (no underscore: keys are ``{scan}_{vp}``)."""
+    return f"syn{index:04d}"
+
+
+# ---- config checks -----------------------------------------------------------------------------
+
+@register_validator("world")
+def check_world(c):
+    """Impossible world configs, with what to change."""
+    w = c.world
+    if w.train_houses < 1:
+        yield f"world.train_houses={w.train_houses} must be >= 1"
+    if w.val_unseen_houses < 0 or w.val_seen_houses < 0:
+        yield "world.val_seen_houses and world.val_unseen_houses must be >= 0"
+    if w.val_seen_houses > w.train_houses:
+        yield (f"world.val_seen_houses={w.val_seen_houses} exceeds world.train_houses="
+               f"{w.train_houses}: val_seen reuses training houses; lower it or add houses")
+    if w.rooms_min < 2 or w.rooms_max < w.rooms_min:
+        yield (f"world.rooms_min={w.rooms_min}, rooms_max={w.rooms_max}: need 2 <= rooms_min "
+               "<= rooms_max (rooms besides the hallway)")
+    if not 1.5 <= w.room_min_size <= w.room_max_size:
+        yield (f"world.room_min_size={w.room_min_size}, room_max_size={w.room_max_size}: need "
+               "1.5 <= room_min_size <= room_max_size (metres)")
+    side = math.ceil(w.rooms_max / 2)
+    if side * w.room_min_size > w.house_max_length:
+        yield (f"world.rooms_max={w.rooms_max} rooms do not fit: {side} rooms of at least "
+               f"world.room_min_size={w.room_min_size} m on one hallway side need "
+               f"{side * w.room_min_size:.1f} m > world.house_max_length="
+               f"{w.house_max_length} m; lower rooms_max or room_min_size, or raise "
+               "house_max_length")
+    if w.max_viewpoints < 2:
+        yield (f"world.max_viewpoints={w.max_viewpoints}: a house needs at least 2 viewpoints "
+               "(zero viewpoints make no graph); use e.g. 80")
+    if w.viewpoint_spacing <= 0:
+        yield f"world.viewpoint_spacing={w.viewpoint_spacing} must be > 0 metres (e.g. 1.4)"
+    elif w.viewpoint_spacing > w.room_max_size - 0.8:
+        yield (f"world.viewpoint_spacing={w.viewpoint_spacing} m leaves no viewpoints in rooms of "
+               f"at most {w.room_max_size} m; use about 1.0-2.0")
+    if w.max_edge_length <= w.viewpoint_spacing:
+        yield (f"world.max_edge_length={w.max_edge_length} must exceed world.viewpoint_spacing="
+               f"{w.viewpoint_spacing}, or no two viewpoints can be joined")
+    if w.path_min_edges < 1 or w.path_max_edges < w.path_min_edges:
+        yield (f"world.path_min_edges={w.path_min_edges}, path_max_edges={w.path_max_edges}: "
+               "need 1 <= path_min_edges <= path_max_edges")
+    # a shortest path of k edges walks at least k * spacing metres (viewpoints are that far
+    # apart); the longest walk in a house is under twice its bounding box's half perimeter.
+    extent = 2.0 * (w.house_max_length + 2 * w.room_max_size + 1.0 + 2 * w.room_max_size + 2.2)
+    if w.path_min_edges * w.viewpoint_spacing > extent:
+        yield (f"world.path_min_edges={w.path_min_edges} edges of >= {w.viewpoint_spacing} m is "
+               f"longer than any walk in a house of at most {extent:.0f} m; lower "
+               "path_min_edges or raise house_max_length")
+    if w.path_max_edges + 1 > w.max_viewpoints:
+        yield (f"world.path_max_edges={w.path_max_edges} needs more viewpoints than "
+               f"world.max_viewpoints={w.max_viewpoints}; lower it")
+    for k in ("paths_per_house", "instructions_per_path"):
+        if getattr(w, k) < 1:
+            yield f"world.{k}={getattr(w, k)} must be >= 1"
+    for k in ("val_paths_per_house", "reverie_paths_per_house", "reverie_val_paths_per_house"):
+        if getattr(w, k) < 0:
+            yield f"world.{k}={getattr(w, k)} must be >= 0"
+    if w.grid_feat_dim < 1 or w.view_feat_dim < 1:
+        yield (f"world.grid_feat_dim={w.grid_feat_dim} and view_feat_dim={w.view_feat_dim} "
+               "must be >= 1 (they follow model.grid_feat_dim / model.view_feat_dim)")
+    if w.feature_noise < 0:
+        yield f"world.feature_noise={w.feature_noise} must be >= 0"
+    if w.feature_dtype not in ("float16", "float32"):
+        yield f"world.feature_dtype={w.feature_dtype!r}; use float16 or float32"
+
+
+# ---- one house ---------------------------------------------------------------------------------
+
+def house_tasks(wc) -> list[tuple[int, tuple[str, ...]]]:
+    """(house index, splits it serves) for every house of the world, in order."""
+    out = []
+    for i in range(wc.train_houses):
+        out.append((i, ("train", "val_seen") if i < wc.val_seen_houses else ("train",)))
+    for i in range(wc.val_unseen_houses):
+        out.append((wc.train_houses + i, ("val_unseen",)))
+    return out
+
+
+def build_house(wc, index: int) -> House:
+    """The floor plan, viewpoints and graph of house ``index`` (no rendering)."""
+    from bevbert_jax.world import synthetic_graph, synthetic_layout
+
+    rng = np.random.default_rng([int(wc.seed), int(index), 1])
+    house = synthetic_layout.generate_floorplan(rng, wc, scan_id(index))
+    synthetic_graph.make_graph(rng, house, wc)
+    if len(house.vp_ids) < 2:
+        raise ConfigError(f"house {house.scan} got {len(house.vp_ids)} viewpoints; lower "
+                          "world.viewpoint_spacing or raise world.room_min_size")
+    return house
+
+
+def nav_graph(house: House) -> NavGraph:
+    """The house's :class:`~bevbert_jax.world.scenes.NavGraph`."""
+    from bevbert_jax.world.scenes import NavGraph
+
+    e = house.edges
+    w = np.linalg.norm(house.vp_pos[e[:, 0]] - house.vp_pos[e[:, 1]], axis=-1)
+    return NavGraph(scan=house.scan, ids=list(house.vp_ids), positions=house.vp_pos,
+                    heights=np.full(len(house.vp_ids), house.camera_height), edges=e, weights=w)
+
+
+def eligible_paths(graph: NavGraph, lo: int, hi: int) -> list[list[int]]:
+    """Shortest paths (by length) with ``lo``..``hi`` edges, for every ordered node pair."""
+    n = graph.num_nodes
+    hops = graph.hops
+    out = []
+    for i in range(n):
+        for j in range(n):
+            if i != j and lo <= hops[i, j] <= hi:
+                p = graph.shortest_path_indices(i, j)
+                if lo <= len(p) - 1 <= hi:
+                    out.append(p)
+    return out
+
+
+def _sample_r2r(graph, wc, rng, n: int, exclude: set) -> list[tuple[list[int], float]]:
+    paths = [p for p in eligible_paths(graph, wc.path_min_edges, wc.path_max_edges)
+             if (p[0], p[-1]) not in exclude]
+    if not paths:
+        raise ConfigError(
+            f"house {graph.scan}: no shortest path has {wc.path_min_edges}..{wc.path_max_edges} "
+            f"edges (the graph has {graph.num_nodes} viewpoints, diameter "
+            f"{int(np.max(graph.hops[np.isfinite(graph.hops)]))} edges); lower "
+            "world.path_min_edges or raise world.rooms_min / world.room_min_size")
+    pick = rng.permutation(len(paths))[:n]
+    return [(paths[k], float(rng.uniform(0, 2 * math.pi))) for k in pick]
+
+
+def _sample_reverie(graph, describer, wc, rng, n: int, exclude: set):
+    """(path, heading, target object id, goal viewpoints) for up to n targets."""
+    targets = describer.target_candidates(REVERIE_MAX_DIST)
+    out = []
+    hops = graph.hops
+    for oid in rng.permutation(sorted(targets)):
+        if len(out) >= n:
+            break
+        oid = int(oid)
+        if oid in exclude:
+            continue
+        goal = int(targets[oid][int(rng.integers(len(targets[oid])))])
+        starts = np.flatnonzero((hops[:, goal] >= wc.path_min_edges)
+                                & (hops[:, goal] <= wc.path_max_edges))
+        rng.shuffle(starts)
+        for s in starts:
+            p = graph.shortest_path_indices(int(s), goal)
+            if wc.path_min_edges <= len(p) - 1 <= wc.path_max_edges:
+                out.append((p, float(rng.uniform(0, 2 * math.pi)), oid, targets[oid]))
+                break
+    return out
+
+
+def process_house(wc, index: int, splits: tuple[str, ...]) -> dict[str, Any]:
+    """Builds, renders and annotates one house (runs in a worker process).
+
+    Returns:
+      dict with the floor plan, connectivity, per-viewpoint arrays, REVERIE boxes and, per
+      split, R2R items ``(path, heading, metres, [instructions])`` and REVERIE items
+      ``(path, heading, obj_id, pos_vps, [instructions])``.
+    """
+    from bevbert_jax import geometry
+    from bevbert_jax.world import scenes, synthetic_language, synthetic_render
+
+    wc = _ns(wc)
+    house = build_house(wc, index)
+    prims = synthetic_render.Primitives(house)
+    enc = synthetic_render.VisualEncoder(wc.seed, wc.grid_feat_dim, wc.view_feat_dim,
+                                         wc.feature_noise)
+    fdt = np.dtype(wc.feature_dtype)
+    arrays, bboxes, visible = [], {}, []
+    horizon = geometry.HORIZON_VIEWS
+    for k, vp in enumerate(house.vp_ids):
+        obs = synthetic_render.render_viewpoint(prims, house.vp_pos[k])
+        rng = np.random.default_rng([int(wc.seed), int(index), 2, k])
+        grid, view = enc.encode(obs, index, prims.room_type, rng)
+        arrays.append(dict(view_feats=view.astype(fdt), grid_feats=grid.astype(fdt),
+                           depth=obs["depth"][horizon].astype(np.float32),
+                           semantics=obs["semantics"][horizon].astype(np.uint8)))
+        vis = synthetic_render.visible_objects(obs, house)
+        visible.append({int(o) for o in vis})
+        if vis:
+            bboxes[f"{house.scan}_{vp}"] = vis
+    describer = synthetic_language.Describer(house, visible)
+    graph = nav_graph(house)
+    out_r2r: dict[str, list] = {}
+    out_rev: dict[str, list] = {}
+    used_pairs: set = set()
+    used_targets: set = set()
+    for split in splits:
+        code = SPLIT_CODE[split]
+        rng = np.random.default_rng([int(wc.seed), int(index), code])
+        n = wc.paths_per_house if split == "train" else wc.val_paths_per_house
+        items = []
+        for path, heading in _sample_r2r(graph, wc, rng, n, used_pairs) if n else []:
+            used_pairs.update({(path[0], path[-1]), (path[-1], path[0])})
+            texts = [describer.describe(path, heading, rng)
+                     for _ in range(wc.instructions_per_path)]
+            items.append(([house.vp_ids[i] for i in path], heading,
+                          graph.path_length([house.vp_ids[i] for i in path]), texts))
+        out_r2r[split] = items
+        rng = np.random.default_rng([int(wc.seed), int(index), code + REVERIE_CODE])
+        n = (wc.reverie_paths_per_house if split == "train"
+             else wc.reverie_val_paths_per_house)
+        items = []
+        for path, heading, oid, goals in (_sample_reverie(graph, describer, wc, rng, n,
+                                                          used_targets) if n else []):
+            used_targets.add(oid)
+            texts = [describer.describe_goal(oid, path[-1], rng)
+                     for _ in range(wc.instructions_per_path)]
+            items.append(([house.vp_ids[i] for i in path], heading, oid,
+                          [house.vp_ids[g] for g in goals], texts))
+        out_rev[split] = items
+    conn = scenes.to_connectivity(house.vp_ids, house.vp_pos, [tuple(e) for e in house.edges],
+                                  heights=[house.camera_height] * len(house.vp_ids))
+    stats = dict(viewpoints=len(house.vp_ids), edges=int(len(house.edges)),
+                 rooms=len(house.rooms), objects=len(house.objects), doors=len(house.doors))
+    return dict(index=index, scan=house.scan, splits=splits, floorplan=house.to_dict(),
+                connectivity=conn, arrays=arrays, bboxes=bboxes, r2r=out_r2r, reverie=out_rev,
+                stats=stats)
+
+
+def _ns(wc):
+    """A picklable attribute view of the world config group (dict or ConfigDict)."""
+    if isinstance(wc, SimpleNamespace):
+        return wc
+    d = to_json_dict(wc) if not isinstance(wc, dict) else wc
+    return SimpleNamespace(**d)
+
+
+# ---- the whole world ---------------------------------------------------------------------------
+
+def observation_fields(wc) -> dict[str, tuple[tuple[int, ...], str]]:
+    """The observation store's fields for a world config."""
+    return {"view_feats": ((36, wc.view_feat_dim), wc.feature_dtype),
+            "grid_feats": ((12, 14, 14, wc.grid_feat_dim), wc.feature_dtype),
+            "depth": ((12, 14, 14), "float32"), "semantics": ((12, 14, 14), "uint8")}
+
+
+def _write_json(path: Path, data, indent=None) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(data, f, indent=indent)
+
+
+def _write_jsonl(path: Path, rows) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        for r in rows:
+            f.write(json.dumps(r) + "\n")
+
+
+def make_world(cfg, out: str | os.PathLike, *, workers: int = 1, overwrite: bool = False,
+               progress: bool = True, log: Callable[[str], None] | None = print) -> dict:
+    """Generates the synthetic world of ``cfg.world`` into ``out``.
+
+    Args:
+      cfg: a full config (its ``world`` group is used) or the world group itself.
+      out: destination folder; must not exist unless ``overwrite``.
+      workers: processes rendering houses in parallel (1: in this process). Workers are
+        spawned, so with more than one the calling script must be an importable file
+        (the ``bevbert-jax`` command is); the world does not depend on ``workers``.
+      overwrite: replace an existing world at ``out``.
+      progress: show a progress bar.
+      log: where to print a summary (None: silent).
+
+    Returns:
+      The ``world.json`` manifest.
+
+    Raises:
+      ConfigError: the config cannot make a world (what to change is in the message).
+      DataError: ``out`` exists and ``overwrite`` is False.
+    """
+    from bevbert_jax.errors import DataError
+    from bevbert_jax.world.instructions import BertTokenizer
+    from bevbert_jax.world.observations import ArrayStoreWriter
+
+    t0 = time.perf_counter()
+    wc_cfg = cfg.world if hasattr(cfg, "world") else cfg
+    wc = _ns(wc_cfg)
+    problems = list(check_world(SimpleNamespace(world=wc)))
+    if problems:
+        raise ConfigError("invalid config:\n  " + "\n  ".join(f"[world] {m}" for m in problems))
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise DataError(f"{out} already exists; pass --overwrite to replace it or choose "
+                        "another --out folder")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    tasks = house_tasks(wc)
+    try:
+        manifest = _generate_into(tmp, wc, tasks, workers, progress, BertTokenizer(),
+                                  ArrayStoreWriter)
+        manifest["generation_seconds"] = round(time.perf_counter() - t0, 2)
+        _write_json(tmp / "world.json", manifest, indent=2)
+        if out.exists():
+            trash = out.parent / f".{out.name}.old-{os.getpid()}"
+            os.replace(out, trash)
+            os.replace(tmp, out)
+            shutil.rmtree(trash, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if log:
+        c = manifest["counts"]
+        log(f"wrote {out}: {c['houses']} houses, {c['viewpoints']} viewpoints, "
+            f"{c['r2r_instructions']} R2R and {c['reverie_instructions']} REVERIE instructions "
+            f"in {manifest['generation_seconds']:.1f} s")
+    return manifest
+
+
+def _results(wc, tasks, workers):
+    d = vars(wc)
+    if workers <= 1:
+        for index, splits in tasks:
+            yield process_house(d, index, splits)
+        return
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")  # no forked copies of a caller's threads
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+    try:
+        futures = [pool.submit(process_house, d, index, splits) for index, splits in tasks]
+        for f in futures:
+            yield f.result()
+    finally:  # on an error or interrupt, drop the houses not started yet
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _generate_into(root: Path, wc, tasks, workers, progress, tokenizer, writer_cls) -> dict:
+    from tqdm import tqdm
+
+    writer = writer_cls(root / "observations", observation_fields(wc),
+                        attrs={"source": FORMAT, "seed": wc.seed})
+    r2r = {s: [] for s in SPLITS}
+    rev = {s: [] for s in SPLITS}
+    bboxes: dict[str, dict] = {}
+    split_scans: dict[str, list[str]] = {s: [] for s in SPLITS}
+    stats = []
+    bar = tqdm(total=len(tasks), desc="houses", unit="house", disable=not progress)
+    with writer:
+        for res in _results(wc, tasks, workers):
+            scan = res["scan"]
+            for vp, arr in zip((v["id"] for v in res["floorplan"]["viewpoints"]), res["arrays"]):
+                writer.add(scan, vp, **arr)
+            _write_json(root / "connectivity" / f"{scan}_connectivity.json", res["connectivity"])
+            _write_json(root / "floorplans" / f"{scan}.json", res["floorplan"])
+            bboxes.update(res["bboxes"])
+            for s in res["splits"]:
+                split_scans[s].append(scan)
+                r2r[s].extend((scan, *it) for it in res["r2r"][s])
+                rev[s].extend((scan, *it) for it in res["reverie"][s])
+            stats.append(res["stats"])
+            bar.update(1)
+    bar.close()
+    all_scans = sorted({s for v in split_scans.values() for s in v})
+    (root / "connectivity" / "scans.txt").write_text("\n".join(all_scans) + "\n")
+    counts = _write_annotations(root, r2r, rev, tokenizer)
+    _write_json(root / "REVERIE" / "BBoxes.json", bboxes)
+    counts.update(houses=len(stats), viewpoints=sum(s["viewpoints"] for s in stats),
+                  edges=sum(s["edges"] for s in stats), objects=sum(s["objects"] for s in stats),
+                  rooms=sum(s["rooms"] for s in stats))
+    return dict(format=FORMAT, version=VERSION, seed=wc.seed, config=vars(wc),
+                splits=split_scans, counts=counts,
+                observation_fields={k: [list(s), d] for k, (s, d) in
+                                    observation_fields(wc).items()},
+                bbox_image_size=[224, 224],
+                files=sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file()
+                             and "observations" not in p.parts and "connectivity" not in p.parts
+                             and "floorplans" not in p.parts)
+                + ["connectivity/", "floorplans/", "observations/"])
+
+
+def _write_annotations(root: Path, r2r, rev, tokenizer) -> dict:
+    """R2R / REVERIE JSON, their ``_enc`` versions and pre-training JSONL; returns counts."""
+    counts: dict[str, Any] = {"r2r_paths": {}, "reverie_paths": {}}
+    path_id = 0
+    n_r2r = n_rev = 0
+    for split in SPLITS:
+        recs, enc_recs, lines = [], [], []
+        texts = [t for it in r2r[split] for t in it[4]]
+        encs = iter(tokenizer.encode_batch(texts) if texts else [])
+        for scan, path, heading, dist, instrs in r2r[split]:
+            e = [next(encs) for _ in instrs]
+            rec = dict(distance=round(dist, 2), scan=scan,
+                       path_id=path_id, path=path, heading=round(heading, 4),
+                       instructions=instrs)
+            recs.append(rec)
+            enc_recs.append({**rec, "instr_encodings": e})
+            for k, (t, ids) in enumerate(zip(instrs, e)):
+                lines.append(dict(instr_id=f"{path_id}_{k}", path_id=path_id, scan=scan,
+                                  path=path, heading=round(heading, 4), instruction=t,
+                                  instr_encoding=ids))
+            path_id += 1
+        _write_json(root / "R2R" / f"R2R_{split}.json", recs)
+        _write_json(root / "R2R" / f"R2R_{split}_enc.json", enc_recs)
+        _write_jsonl(root / "R2R" / f"R2R_{split}_enc.jsonl", lines)
+        counts["r2r_paths"][split] = len(recs)
+        n_r2r += len(lines)
+    for split in SPLITS:
+        recs, lines = [], []
+        texts = [t for it in rev[split] for t in it[5]]
+        encs = iter(tokenizer.encode_batch(texts) if texts else [])
+        for scan, path, heading, oid, goals, instrs in rev[split]:
+            e = [next(encs) for _ in instrs]
+            recs.append(dict(id=f"{path_id}_{oid}", path_id=path_id, scan=scan, path=path,
+                             heading=round(heading, 4), instructions=instrs, objId=oid))
+            for k, (t, ids) in enumerate(zip(instrs, e)):
+                lines.append(dict(instr_id=f"{path_id}_{oid}_{k}", path_id=path_id, scan=scan,
+                                  path=path, heading=round(heading, 4), instruction=t,
+                                  instr_encoding=ids, objId=oid, pos_vps=goals))
+            path_id += 1
+        _write_json(root / "REVERIE" / f"REVERIE_{split}.json", recs)
+        _write_jsonl(root / "REVERIE" / f"REVERIE_{split}_enc.jsonl", lines)
+        counts["reverie_paths"][split] = len(recs)
+        n_rev += len(lines)
+    counts["r2r_instructions"] = n_r2r
+    counts["reverie_instructions"] = n_rev
+    return counts
+
+
+def load_floorplan(world_dir: str | os.PathLike, scan: str) -> House:
+    """The :class:`~bevbert_jax.world.synthetic_layout.House` of ``scan`` in a written world."""
+    from bevbert_jax.errors import DataError
+    from bevbert_jax.world.synthetic_layout import House
+
+    p = Path(world_dir) / "floorplans" / f"{scan}.json"
+    if not p.is_file():
+        known = sorted(q.stem for q in (Path(world_dir) / "floorplans").glob("*.json"))
+        raise DataError(f"{p} does not exist: {world_dir} is not a synthetic world or has no "
+                        f"scan {scan!r} (scans: {', '.join(known[:8])}"
+                        f"{'...' if len(known) > 8 else ''})")
+    return House.from_dict(json.loads(p.read_text()))
