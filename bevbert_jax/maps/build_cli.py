@@ -1,0 +1,49 @@
+"""``bevbert-jax build-maps``: precompute every training sample's maps into sharded arrays.
+
+::
+
+    bevbert-jax build-maps --config configs/synthetic.py [--out DIR] [--split train ...]
+        [--shard-size 512] [--overwrite] [--config.maps.kappa=2]
+
+Each split goes to ``DIR/{split}`` (default ``DIR`` = ``data.maps_dir`` or ``{root}/maps``;
+splits default to ``data.train_splits`` + ``data.val_splits``). Rerunning after an
+interruption continues where it stopped (see :mod:`bevbert_jax.maps.build`).
+"""
+
+from __future__ import annotations
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--config", required=True, help="config file[:variant], e.g. configs/tiny.py")
+    p.add_argument("--out", default=None,
+                   help="maps folder (one subfolder per split; default: data.maps_dir or "
+                        "{data.root}/maps)")
+    p.add_argument("--split", action="append", default=None,
+                   help="split to build (repeatable; default: data.train_splits + val_splits)")
+    p.add_argument("--shard-size", type=int, default=None, help="records per shard (512)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace maps built with another config instead of refusing")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from bevbert_jax import config_lib
+    from bevbert_jax.errors import DataError
+    from bevbert_jax.maps import build
+
+    cfg = config_lib.load_config(args.config, args.config_overrides)
+    out = Path(args.out) if args.out else build.data_paths(cfg)["maps"]
+    splits = args.split or list(cfg.data.train_splits) + list(cfg.data.val_splits)
+    size = args.shard_size or build.DEFAULT_SHARD_SIZE
+    if size < 1:
+        raise DataError(f"--shard-size {size} must be >= 1")
+    for split in splits:
+        m = build.build_maps(cfg, out / split, split=split, shard_size=size,
+                             overwrite=args.overwrite, progress=not args.no_progress)
+        mb = m.get("total_bytes", 0) / 2 ** 20
+        print(f"{split}: {m['num_samples']} samples, {m['num_records']} records of "
+              f"{m['num_paths']} paths in {m['num_shards']} shards, {mb:.1f} MiB -> "
+              f"{out / split}")
+    return 0

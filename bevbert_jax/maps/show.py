@@ -1,0 +1,149 @@
+"""``bevbert-jax show-map``: a built sample's metric map beside its topo map, as a PNG.
+
+::
+
+    bevbert-jax show-map --maps DIR [--split train] [--index 0] [--out map.png]
+
+Left: the egocentric metric map, each observed cell coloured by the most frequent mpcat40
+class of the points that fell into it (light grey: observed but unlabelled; white: empty), the
+agent as a red triangle in the centre cell pointing forward (up), and the current node's
+navigable candidates as circles in their cells, labelled with their node slots. Right: the topo
+map in the same egocentric frame (forward up): visited nodes blue, the current node red, ghosts
+hollow, the edges the agent has observed, the metric map's extent as a dashed square.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--maps", required=True,
+                   help="maps folder written by build-maps (the split's folder, or its parent "
+                        "with --split)")
+    p.add_argument("--split", default=None, help="split subfolder of --maps, e.g. train")
+    p.add_argument("--index", type=int, default=0, help="sample index")
+    p.add_argument("--out", default=None, help="PNG path (default: map_{index}.png)")
+    p.add_argument("--observations", default=None,
+                   help="observation store (default: the one the maps were built from)")
+
+
+def semantic_argmax(rec: dict, store, map_scale: int):
+    """Most frequent mpcat40 class (1..40) per cell [S, S]; 0 where no labelled point fell."""
+    import numpy as np
+
+    from bevbert_jax.world import classes
+
+    m = map_scale * map_scale
+    cells = np.asarray(rec["point_cells"]).reshape(-1).astype(np.int64)
+    if "semantics" not in store.fields:
+        return np.zeros((map_scale, map_scale), np.int64)
+    sem = np.concatenate([np.asarray(store.get(rec["scan"], vp, fields=("semantics",))
+                                     ["semantics"]).reshape(-1) for vp in rec["kappa_vps"]])
+    ok = (cells < m) & (sem >= 1) & (sem <= classes.NUM_CLASSES)
+    hist = np.zeros((m, classes.NUM_CLASSES + 1), np.int64)
+    np.add.at(hist, (cells[ok], sem[ok].astype(np.int64)), 1)
+    best = hist.argmax(axis=1)
+    return np.where(hist.sum(axis=1) > 0, best, 0).reshape(map_scale, map_scale)
+
+
+def render(ds, index: int, path: str | os.PathLike, dpi: int = 120) -> Path:
+    """Draws sample ``index`` of a :class:`bevbert_jax.maps.build.MapsDataset` to ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from matplotlib.patches import Patch, Polygon, Rectangle
+
+    from bevbert_jax import geometry
+    from bevbert_jax.world import classes
+
+    x, meta = ds[index], ds.meta(index)
+    rec = ds.record(meta["record"])
+    S = int(ds.sizes["S"])
+    cell = float(ds.manifest["maps"]["cell_size"])
+    sem = semantic_argmax(rec, ds.store, S)
+    palette = plt.get_cmap("tab20")(np.arange(20))
+    palette = np.concatenate([palette, plt.get_cmap("tab20b")(np.arange(20))])  # [40, 4]
+    img = np.ones((S, S, 3))
+    img[x["map_mask"]] = 0.85
+    labelled = sem > 0
+    img[labelled] = palette[sem[labelled] - 1, :3]
+
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(12, 6))
+    ax0.imshow(img, interpolation="nearest", extent=(-0.5, S - 0.5, S - 0.5, -0.5))
+    ax0.set_xticks(np.arange(-0.5, S, 1), minor=True)
+    ax0.set_yticks(np.arange(-0.5, S, 1), minor=True)
+    ax0.grid(which="minor", color="0.7", lw=0.3)
+    ax0.tick_params(which="both", length=0, labelbottom=False, labelleft=False)
+    c = S // 2
+    ax0.add_patch(Polygon([(c, c - 0.45), (c - 0.35, c + 0.35), (c + 0.35, c + 0.35)],
+                          color="red", zorder=3))
+    node_cell = x["node_cell"]
+    for s in np.flatnonzero(node_cell >= 0):
+        if s == 0:
+            continue
+        r, q = divmod(int(node_cell[s]), S)
+        ax0.scatter([q], [r], s=160, facecolors="none", edgecolors="black", lw=1.5, zorder=4)
+        ax0.annotate(str(s), (q, r), ha="center", va="center", fontsize=7, zorder=5)
+    present = sorted(set(sem[labelled].tolist()))
+    names = classes.mpcat40()
+    ax0.legend(handles=[Patch(color=palette[k - 1], label=names[k]) for k in present],
+               loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=7, frameon=False)
+    ax0.set_title(f"metric map {S}x{S} x {cell:g} m (kappa nodes: {len(rec['kappa_vps'])})")
+
+    pos = np.asarray(meta["node_positions"], np.float64)  # [n, 3], row 0 = stop
+    cur = int(np.flatnonzero(x["node_step_ids"] == x["node_step_ids"].max())[0])
+    fwd, right, _ = geometry.egocentric(pos, pos[cur], meta["heading"])
+    for a, b in np.asarray(meta["edges"], np.int64):
+        ax1.plot([right[a], right[b]], [fwd[a], fwd[b]], color="0.6", lw=1, zorder=1)
+    n = int(x["node_mask"].sum())
+    visited = x["node_visited"]
+    for s in range(1, n):
+        if s == cur:
+            style = dict(s=140, color="red", edgecolors="black")
+        elif visited[s]:
+            style = dict(s=110, color="tab:blue", edgecolors="black")
+        else:
+            style = dict(s=110, facecolors="white", edgecolors="0.3")
+        ax1.scatter([right[s]], [fwd[s]], zorder=3, **style)
+        ax1.annotate(str(s), (right[s], fwd[s]), ha="center", va="center", fontsize=7,
+                     zorder=4, color="white" if visited[s] else "black")
+    half = S * cell / 2
+    ax1.add_patch(Rectangle((-half, -half), 2 * half, 2 * half, fill=False, ls="--",
+                            color="0.4"))
+    ax1.arrow(0, 0, 0, 0.6 * cell * max(1, S // 7), width=0.03 * half, color="red",
+              zorder=5, length_includes_head=True)
+    ax1.set_aspect("equal")
+    ax1.set_xlabel("right (m)")
+    ax1.set_ylabel("forward (m)")
+    ax1.set_title("topo map: current red, visited blue, ghosts hollow")
+    fig.suptitle(f"{meta['instr_id']}  scan {meta['scan']}  step {meta['t'] + 1}/"
+                 f"{meta['path_len']}  at {meta['vps'][-1]}", fontsize=10)
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp.png")
+    fig.savefig(tmp, dpi=dpi)
+    plt.close(fig)
+    os.replace(tmp, out)
+    return out
+
+
+def run(args) -> int:
+    from bevbert_jax.errors import DataError
+    from bevbert_jax.maps import build
+
+    store = None
+    if args.observations:
+        from bevbert_jax.world import observations
+
+        store = observations.open_store(args.observations)
+    ds = build.open_maps(args.maps, store, split=args.split)
+    if not 0 <= args.index < len(ds):
+        raise DataError(f"--index {args.index} is outside the {len(ds)} samples of {ds.directory}")
+    out = render(ds, args.index, args.out or f"map_{args.index}.png")
+    print(f"wrote {out}")
+    return 0
