@@ -14,6 +14,11 @@ FULL = dict(hidden_size=768, num_heads=12, intermediate_size=3072, text_layers=9
             pano_layers=2, topo_layers=4, metric_layers=4)
 
 
+# Short names accepted in ``file.py:key=value`` variants, e.g. ``configs/r2r_pretrain.py:kappa=2``.
+ALIASES = {"kappa": "maps.kappa", "map_scale": "maps.map_scale", "cell_size": "maps.cell_size",
+           "variant": "model.map_variant"}
+
+
 def base_config() -> ml_collections.ConfigDict:
     """Every key any stage reads, with the paper's defaults; experiment files override."""
     c = ml_collections.ConfigDict()

@@ -6,9 +6,6 @@ Usage: ``--config configs/r2r_finetune.py --config.ckpt.init=PRETRAINED_EXPORT``
 from bevbert_jax import config_lib
 from bevbert_jax.configs import common
 
-ALIASES = {"kappa": "maps.kappa", "map_scale": "maps.map_scale", "cell_size": "maps.cell_size",
-           "variant": "model.map_variant"}
-
 
 def get_config(arg=None):
     c = common.base_config()
@@ -21,4 +18,4 @@ def get_config(arg=None):
     c.tasks.names = ("hsap",)
     c.tasks.ratios = (1,)
     c.maps.gasa_distances = "partial"  # online, the agent knows only the edges it observed
-    return config_lib.apply_arg(c, arg, ALIASES)
+    return config_lib.apply_arg(c, arg, common.ALIASES)

@@ -6,9 +6,6 @@ Usage: ``--config configs/r2r_pretrain.py:map_scale=11,kappa=2``.
 from bevbert_jax import config_lib
 from bevbert_jax.configs import common
 
-ALIASES = {"kappa": "maps.kappa", "map_scale": "maps.map_scale", "cell_size": "maps.cell_size",
-           "variant": "model.map_variant"}
-
 
 def get_config(arg=None):
     c = common.base_config()
@@ -19,7 +16,7 @@ def get_config(arg=None):
     c.schedule.total_steps = 100_000
     c.schedule.warmup_steps = 10_000
     c.maps.kappa = 1
-    return config_lib.apply_arg(c, arg, ALIASES)
+    return config_lib.apply_arg(c, arg, common.ALIASES)
 
 
 def sweep(add):

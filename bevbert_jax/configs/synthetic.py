@@ -6,9 +6,6 @@ Usage: ``--config configs/synthetic.py`` or ``configs/synthetic.py:kappa=2,map_s
 from bevbert_jax import config_lib
 from bevbert_jax.configs import common
 
-ALIASES = {"kappa": "maps.kappa", "map_scale": "maps.map_scale", "cell_size": "maps.cell_size",
-           "variant": "model.map_variant"}
-
 
 def get_config(arg=None):
     c = common.base_config()
@@ -38,7 +35,7 @@ def get_config(arg=None):
     c.ckpt.every = 500
     c.log.every = 50
     c.eval.every = 500
-    return config_lib.apply_arg(c, arg, ALIASES)
+    return config_lib.apply_arg(c, arg, common.ALIASES)
 
 
 def sweep(add):

@@ -6,9 +6,6 @@ Usage: ``--config configs/tiny.py`` (variants: ``configs/tiny.py:kappa=2,map_sca
 from bevbert_jax import config_lib
 from bevbert_jax.configs import common
 
-ALIASES = {"kappa": "maps.kappa", "map_scale": "maps.map_scale", "cell_size": "maps.cell_size",
-           "variant": "model.map_variant"}
-
 
 def get_config(arg=None):
     c = common.tiny_model(common.base_config())
@@ -19,4 +16,4 @@ def get_config(arg=None):
     c.ckpt.every = 10
     c.log.every = 5
     c.eval.every = 10
-    return config_lib.apply_arg(c, arg, ALIASES)
+    return config_lib.apply_arg(c, arg, common.ALIASES)
