@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "show-world": ("bevbert_jax.world.cli_show_world", "draw a synthetic house (PNG)"),
     "build-maps": ("bevbert_jax.maps.build_cli", "precompute topo + metric maps into shards"),
     "show-map": ("bevbert_jax.maps.show", "render a built sample's metric and topo map (PNG)"),
+    "model-info": ("bevbert_jax.cli_model_info", "parameter count and FLOPs of a config's model"),
     "evaluate": ("bevbert_jax.evaluation.cli", "score a predictions file (SR, SPL, nDTW, RGS...)"),
 }
 

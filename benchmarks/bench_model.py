@@ -1,0 +1,197 @@
+"""Training-step speed of the BEVBert model: samples/s and model-FLOP utilisation (MFU).
+
+One step = forward + backward + global-norm clip + AdamW, on random valid batches
+(:func:`bevbert_jax.batch.dummy_batch`), per pre-training task and compute dtype. MFU = XLA
+cost-analysis FLOPs of the compiled step / step time / the measured peak matmul rate of this
+machine for the same dtype (a large square jitted matmul). The 'weighted' row mixes the
+tasks 5:5:1 (MLM:HSAP:MSI) like the paper's pre-training.
+
+The default ``anchor`` shapes are those of the PyTorch speed anchors in DESIGN.md (text 80
+tokens, 5 panoramas x 37 views, 21 topo nodes, 21 x 21 map, batch 8, dropout 0.1).
+
+Usage (a few steps; the full config is slow on 2 shared cores)::
+
+    python benchmarks/bench_model.py --configs tiny,full --dtypes float32,bfloat16 --steps 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from bevbert_jax import batch as batch_lib
+from bevbert_jax import config_lib
+from bevbert_jax.models import bevbert as M
+from bevbert_jax.models.layers import dropout_key
+
+WEIGHTS = {"mlm": 5, "hsap": 5, "msi": 1}
+
+
+def peak_matmul_flops(dtype, sizes=(1024, 2048, 3072), reps: int = 5) -> float:
+    """Best sustained FLOP/s of square jitted matmuls (chains of 4, so none can be skipped).
+
+    The best over a few sizes and repetitions: on a shared machine a single measurement
+    under-reads the peak (and so over-reads the MFU).
+    """
+    best_rate = 0.0
+    for n in sizes:
+        a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32).astype(dtype)
+        b = (jax.random.normal(jax.random.key(1), (n, n), jnp.float32) / np.sqrt(n)).astype(
+            dtype)
+
+        @jax.jit
+        def f(x, b=b):
+            for _ in range(4):
+                x = jnp.dot(x, b, preferred_element_type=jnp.float32).astype(dtype)
+            return x
+
+        f(a).block_until_ready()
+        for _ in range(reps):
+            t = time.perf_counter()
+            f(a).block_until_ready()
+            best_rate = max(best_rate, 4 * 2.0 * n ** 3 / (time.perf_counter() - t))
+    return best_rate
+
+
+def _xent(logits, target, valid):
+    lp = jax.nn.log_softmax(logits.astype(jnp.float32), -1)
+    t = jnp.clip(target, 0, logits.shape[-1] - 1)
+    nll = -jnp.take_along_axis(lp, t[..., None], -1)[..., 0]
+    return jnp.sum(jnp.where(valid, nll, 0.0)) / jnp.maximum(jnp.sum(valid), 1)
+
+
+def task_loss(out: dict, batch: dict, task: str) -> jax.Array:
+    """A representative loss per task (the benchmark's own, shaped like the reference's)."""
+    if task == "hsap":
+        ok = batch["hsap_target"] >= 0
+        lok = batch["hsap_local_target"] >= 0
+        return (_xent(out["fused_logits"], batch["hsap_target"], ok)
+                + _xent(out["global_logits"], batch["hsap_target"], ok)
+                + _xent(out["local_logits"], batch["hsap_local_target"], lok))
+    if task == "mlm":
+        w = batch["mlm_weights"]
+        lp = jax.nn.log_softmax(out["mlm_logits"], -1)
+        nll = -jnp.take_along_axis(lp, batch["mlm_labels"][..., None], -1)[..., 0]
+        return jnp.sum(nll * w) / jnp.maximum(jnp.sum(w), 1.0)
+    if task == "msi":
+        cells = (batch["msi_cells"] & batch["map_mask"])[..., None]
+        bce = optax.sigmoid_binary_cross_entropy(out["msi_logits"], batch["msi_labels"])
+        return jnp.sum(jnp.where(cells, bce, 0.0)) / jnp.maximum(jnp.sum(cells) * 40, 1)
+    raise ValueError(task)
+
+
+def make_config(name: str, batch_size: int, shapes: str, remat: bool, dtype: str):
+    if name == "tiny":
+        cfg = config_lib.load_config("tiny")
+    elif name == "full":
+        cfg = config_lib.load_config("configs/r2r_pretrain.py")
+    else:
+        cfg = config_lib.load_config(name)
+    over = {"model.dtype": dtype, "model.remat": str(remat), "batch_size": str(batch_size)}
+    if shapes == "anchor" and name == "full":
+        over.update({"maps.max_steps": "5", "maps.max_nodes": "21", "model.max_text_len": "80"})
+    for k, v in over.items():
+        config_lib.apply_override(cfg, k, v)
+    return cfg
+
+
+def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0,
+              dropout_rng: str = "rbg"):
+    model = M.from_config(cfg)
+    params = jax.jit(lambda k: M.init_params(model, cfg, k))(jax.random.key(seed))
+    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(1e-4, weight_decay=0.01))
+    opt_state = opt.init(params)
+    b = {k: jnp.asarray(v) for k, v in
+         batch_lib.dummy_batch(cfg, int(cfg.batch_size), seed).items()}
+
+    def step(params, opt_state, batch, key):
+        def loss_fn(p):
+            out = model.apply({"params": p}, batch, task, False, rngs={"dropout": key})
+            return task_loss(out, batch, task)
+
+        loss, grads = jax.value_and_grad(loss_fn)(params)
+        upd, opt_state = opt.update(grads, opt_state, params)
+        return optax.apply_updates(params, upd), opt_state, loss
+
+    jstep = jax.jit(step, donate_argnums=(0, 1))
+    t0 = time.perf_counter()
+    compiled = jstep.lower(params, opt_state, b, dropout_key(1, dropout_rng)).compile()
+    compile_s = time.perf_counter() - t0
+    cost = compiled.cost_analysis()
+    if isinstance(cost, (list, tuple)):
+        cost = cost[0]
+    flops = float(cost.get("flops", 0.0)) if cost else 0.0
+    times = []
+    key = dropout_key(2, dropout_rng)
+    for i in range(warmup + steps):
+        key, sub = jax.random.split(key)
+        t = time.perf_counter()
+        params, opt_state, loss = compiled(params, opt_state, b, sub)
+        loss.block_until_ready()
+        if i >= warmup:
+            times.append(time.perf_counter() - t)
+    if not np.isfinite(float(loss)):
+        raise RuntimeError(f"non-finite loss in {task}")
+    return dict(step_s=float(np.median(times)), flops=flops, compile_s=compile_s,
+                params=M.count_params(params))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--configs", default="tiny,full", help="tiny, full (= r2r_pretrain) or a "
+                    "config path, comma separated")
+    ap.add_argument("--dtypes", default="float32,bfloat16")
+    ap.add_argument("--tasks", default="hsap,mlm,msi")
+    ap.add_argument("--batch-size", type=int, default=8)
+    ap.add_argument("--steps", type=int, default=3, help="timed steps (median reported)")
+    ap.add_argument("--warmup", type=int, default=1)
+    ap.add_argument("--shapes", default="anchor", choices=("anchor", "config"),
+                    help="anchor: DESIGN.md's PyTorch speed-anchor shapes for the full config")
+    ap.add_argument("--remat", action="store_true")
+    ap.add_argument("--dropout-rng", default="rbg", choices=("rbg", "unsafe_rbg", "threefry2x32"),
+                    help="PRNG kind of the dropout key (threefry: JAX's default, slow on CPU)")
+    args = ap.parse_args(argv)
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform} ({jax.device_count()} device),"
+          f" {os.cpu_count()} CPUs; batch {args.batch_size}; forward+backward+clip+AdamW; "
+          f"dropout rng {args.dropout_rng}")
+    peaks = {}
+    for dt in args.dtypes.split(","):
+        peaks[dt] = peak_matmul_flops(jnp.bfloat16 if dt == "bfloat16" else jnp.float32)
+        print(f"measured peak matmul ({dt}): {peaks[dt] / 1e9:.1f} GFLOP/s")
+    hdr = (f"{'config':8s} {'dtype':9s} {'task':9s} {'params':>8s} {'GFLOP/step':>11s} "
+           f"{'compile s':>9s} {'step s':>8s} {'samples/s':>9s} {'MFU':>6s}")
+    print(hdr)
+    print("-" * len(hdr))
+    for name in args.configs.split(","):
+        for dt in args.dtypes.split(","):
+            cfg = make_config(name, args.batch_size, args.shapes, args.remat, dt)
+            peaks[dt] = max(peaks[dt], peak_matmul_flops(
+                jnp.bfloat16 if dt == "bfloat16" else jnp.float32))
+            rows = {}
+            for task in args.tasks.split(","):
+                r = bench_one(cfg, task, args.steps, args.warmup, dropout_rng=args.dropout_rng)
+                rows[task] = r
+                mfu = r["flops"] / r["step_s"] / peaks[dt]
+                print(f"{name:8s} {dt:9s} {task:9s} {r['params'] / 1e6:7.1f}M "
+                      f"{r['flops'] / 1e9:11.1f} {r['compile_s']:9.1f} {r['step_s']:8.3f} "
+                      f"{args.batch_size / r['step_s']:9.2f} {100 * mfu:5.1f}%", flush=True)
+            print(f"{'':8s} {dt:9s} peak matmul so far {peaks[dt] / 1e9:.1f} GFLOP/s (MFU above "
+                  "uses the peak known when its row was printed)")
+            if all(t in rows for t in WEIGHTS):
+                w = sum(WEIGHTS.values())
+                step = sum(WEIGHTS[t] * rows[t]["step_s"] for t in WEIGHTS) / w
+                flops = sum(WEIGHTS[t] * rows[t]["flops"] for t in WEIGHTS) / w
+                print(f"{name:8s} {dt:9s} {'weighted':9s} {'':8s} {flops / 1e9:11.1f} "
+                      f"{'':9s} {step:8.3f} {args.batch_size / step:9.2f} "
+                      f"{100 * flops / step / peaks[dt]:5.1f}%", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

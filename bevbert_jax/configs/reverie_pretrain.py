@@ -1,0 +1,38 @@
+"""REVERIE pre-training at the paper's size: MLM, MRC, HSAP and OG mixed 1:1:1:1 (the
+authors' ``mlm.1.mrc.1.sap.1.og.1``), with up to 20 object tokens (768-d ViT features, 1000
+MRC classes) per panorama.
+
+Usage: ``--config configs/reverie_pretrain.py:map_scale=11``.
+"""
+
+from bevbert_jax import config_lib
+from bevbert_jax.configs import common
+
+
+def get_config(arg=None):
+    c = common.base_config()
+    c.data.dataset = "reverie"
+    c.data.root = "data/reverie"
+    c.model.obj_feat_dim = 768  # = view_feat_dim: objects share the view projection
+    c.model.obj_prob_size = 1000
+    c.model.max_objects = 20
+    c.model.max_text_len = 100  # REVERIE instructions are short (the reference pads to 200)
+    c.batch_size = 64
+    c.optim.lr = 5e-5
+    c.optim.b2 = 0.98
+    c.schedule.total_steps = 60_000
+    c.schedule.warmup_steps = 10_000
+    c.tasks.names = ("mlm", "mrc", "hsap", "og")
+    c.tasks.ratios = (1, 1, 1, 1)
+    c.maps.kappa = 1
+    return config_lib.apply_arg(c, arg, common.ALIASES)
+
+
+def sweep(add):
+    """Proxy-task and map-variant ablations on REVERIE."""
+    for names, ratios in ((("mlm", "hsap", "og"), (1, 1, 1)),
+                          (("mlm", "mrc", "hsap", "og"), (1, 1, 1, 1)),
+                          (("mlm", "mrc", "hsap", "og", "msi"), (1, 1, 1, 1, 1))):
+        add(**{"tasks.names": names, "tasks.ratios": ratios})
+    for variant in ("topo", "hybrid"):
+        add(**{"model.map_variant": variant})

@@ -1,0 +1,31 @@
+"""RxR online fine-tuning at the paper's size (XLM-R text encoder, up to 20 actions, nDTW
+expert; the authors' batch is 2 per GPU on 4 GPUs).
+
+Usage: ``--config configs/rxr_finetune.py --config.ckpt.init=PRETRAINED_EXPORT``. See
+``rxr_pretrain.py`` for the text-encoder settings (vocabulary, positions, padding).
+"""
+
+from bevbert_jax import config_lib
+from bevbert_jax.configs import common
+
+
+def get_config(arg=None):
+    c = common.base_config()
+    c.data.dataset = "rxr"
+    c.data.root = "data/rxr"
+    c.model.vocab_size = 250002
+    c.model.max_position_embeddings = 514
+    c.model.pad_token_id = 1
+    c.model.text_position_offset = 2
+    c.model.max_text_len = 200
+    c.model.feat_dropout = 0.4  # the reference's fine-tuning feature dropout
+    c.maps.max_steps = 20  # one panorama per decision, max_action_len 20
+    c.maps.max_nodes = 100
+    c.eval.max_steps = 20
+    c.batch_size = 8
+    c.optim.lr = 1e-5
+    c.schedule.total_steps = 100_000
+    c.schedule.warmup_steps = 0
+    c.tasks.names = ("hsap",)
+    c.tasks.ratios = (1,)
+    return config_lib.apply_arg(c, arg, common.ALIASES)

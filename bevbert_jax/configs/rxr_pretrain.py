@@ -1,0 +1,47 @@
+"""RxR pre-training at the paper's size: MLM, HSAP and MSI mixed 5:5:1 on a multilingual
+(XLM-R base) text encoder, 21x21 maps of 0.5 m.
+
+Text: XLM-R's 250,002-token sentencepiece vocabulary (``data.vocab`` = the user's
+``sentencepiece.bpe.model``), 514 positions, pad id 1. The text encoder is initialised from
+Hugging Face XLM-R weights (``bevbert_jax.convert``, source ``xlmr``); XLM-R's positions start
+at padding_idx + 1 = 2, hence ``text_position_offset=2`` (the authors used 0: set
+``--config.model.text_position_offset=0`` to load their official RxR checkpoints).
+
+Usage: ``--config configs/rxr_pretrain.py:map_scale=11,kappa=2``.
+"""
+
+from bevbert_jax import config_lib
+from bevbert_jax.configs import common
+
+
+def get_config(arg=None):
+    c = common.base_config()
+    c.data.dataset = "rxr"
+    c.data.root = "data/rxr"
+    c.model.vocab_size = 250002
+    c.model.max_position_embeddings = 514
+    c.model.pad_token_id = 1
+    c.model.text_position_offset = 2
+    c.model.max_text_len = 200  # the reference's max_txt_len / max_instr_len for RxR
+    c.model.max_mlm_predictions = 40
+    c.maps.max_steps = 21  # the reference truncates pre-training paths to 20 steps + the end
+    c.maps.max_nodes = 100  # long RxR paths see many ghost nodes
+    c.batch_size = 64
+    c.optim.lr = 5e-5
+    c.optim.b2 = 0.98  # the reference's betas (0.9, 0.98)
+    c.schedule.total_steps = 200_000
+    c.schedule.warmup_steps = 10_000
+    c.tasks.names = ("mlm", "hsap", "msi")
+    c.tasks.ratios = (5, 5, 1)
+    c.maps.kappa = 1
+    return config_lib.apply_arg(c, arg, common.ALIASES)
+
+
+def sweep(add):
+    """Map scale, kappa and map-variant ablations (paper Tables 5-6) on RxR."""
+    for scale in (11, 21, 31):
+        add(**{"maps.map_scale": scale})
+    for kappa in (0, 1, 2):
+        add(**{"maps.kappa": kappa})
+    for variant in ("topo", "metric", "hybrid"):
+        add(**{"model.map_variant": variant})

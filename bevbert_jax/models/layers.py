@@ -1,0 +1,357 @@
+"""Transformer building blocks shared by every encoder (Flax linen).
+
+BERT/LXMERT conventions: post-LN sub-layers (``LN(x + Dropout(Sublayer(x)))``) with exact
+(erf) GELU, separate query/key/value projections, additive attention biases. The panorama
+encoder uses pre-LN layers instead (:class:`PreLNLayer`). Parameters are kept in float32; the
+compute dtype (``dtype``) is float32 or bfloat16, with softmax and LayerNorm statistics in
+float32. Parameter names are stable: the PyTorch converters depend on them.
+
+Attention biases are float32 arrays broadcastable to ``[B, H, Lq, Lk]``; masked keys get
+:data:`NEG_INF`, a large finite negative (a fully padded query row then gives a harmless
+uniform average instead of NaN).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+NEG_INF = -1e9  # additive bias of masked keys / masked logits (finite: no NaN rows)
+Dtype = Any
+
+
+def dense_init(stddev: float = 0.02):
+    """BERT's initialiser: truncated-free normal with the given std (biases zero)."""
+    return nn.initializers.normal(stddev)
+
+
+def gelu(x: jax.Array) -> jax.Array:
+    """Exact (erf) GELU, as BERT/LXMERT."""
+    return jax.nn.gelu(x, approximate=False)
+
+
+def key_bias(mask: jax.Array) -> jax.Array:
+    """Additive attention bias from a key mask: ``[B, Lk] bool -> [B, 1, 1, Lk] float32``."""
+    return jnp.where(mask, 0.0, NEG_INF).astype(jnp.float32)[:, None, None, :]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def mixed_einsum(spec: str, a: jax.Array, b: jax.Array) -> jax.Array:
+    """``einsum(spec, a, b)`` accumulated and returned in float32, also in the backward pass.
+
+    For bfloat16 operands. XLA's CPU backend runs a bf16 x bf16 product on its fast matrix
+    units (AMX / oneDNN) only when the product accumulates in float32
+    (``preferred_element_type``); a plain bf16 einsum, and the transposed products autodiff
+    derives from one, take a path about 3x slower (benchmarks/bench_model.py). The backward
+    pass here is written out so that its two products are bf16 x bf16 -> f32 as well.
+    ``spec`` is a two-operand spec without ellipsis in which every index appears in at least
+    two of the three terms (true for dense layers and attention). Keep batch axes leading in
+    every term: XLA:CPU has no bf16 x bf16 -> f32 kernel for some interleaved-batch products
+    (e.g. ``'bqhd,bhqk->bkhd'`` fails at run time; ``'bhqk,bhqd->bhkd'`` runs fast).
+    """
+    return jnp.einsum(spec, a, b, preferred_element_type=jnp.float32)
+
+
+def _mixed_einsum_fwd(spec, a, b):
+    return mixed_einsum(spec, a, b), (a, b)
+
+
+def _mixed_einsum_bwd(spec, res, g):
+    a, b = res
+    ins, out = spec.split("->")
+    sa, sb = ins.split(",")
+    g = g.astype(a.dtype)
+    da = jnp.einsum(f"{out},{sb}->{sa}", g, b, preferred_element_type=jnp.float32)
+    db = jnp.einsum(f"{out},{sa}->{sb}", g, a, preferred_element_type=jnp.float32)
+    return da.astype(a.dtype), db.astype(b.dtype)
+
+
+mixed_einsum.defvjp(_mixed_einsum_fwd, _mixed_einsum_bwd)
+
+
+def contract(spec: str, a: jax.Array, b: jax.Array, out_dtype: Dtype | None = None) -> jax.Array:
+    """``einsum`` for the compute dtype: :func:`mixed_einsum` for bf16 operands, else plain.
+
+    Float32 operands give exactly ``jnp.einsum``. The result is cast to ``out_dtype``
+    (default: ``a``'s dtype), so bf16 attention logits can stay float32.
+    """
+    out_dtype = a.dtype if out_dtype is None else out_dtype
+    if a.dtype == jnp.bfloat16 and b.dtype == jnp.bfloat16:
+        return mixed_einsum(spec, a, b).astype(out_dtype)
+    return jnp.einsum(spec, a, b).astype(out_dtype)
+
+
+def dense_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+    """The ``dot_general`` our Dense layers use: :func:`contract` over the last input axis.
+
+    Same signature as ``lax.dot_general``; anything but the dense pattern (contract the last
+    axis of ``lhs`` with axis 0 of a 2-D ``rhs``, no batch axes) goes to ``lax.dot_general``.
+    """
+    dense = (((lhs.ndim - 1,), (0,)), ((), ()))
+    if (rhs.ndim != 2 or tuple(map(tuple, dimension_numbers[0])) != dense[0]
+            or tuple(map(tuple, dimension_numbers[1])) != dense[1]
+            or preferred_element_type is not None):
+        return jax.lax.dot_general(lhs, rhs, dimension_numbers, precision=precision,
+                                   preferred_element_type=preferred_element_type)
+    y = contract("md,df->mf", lhs.reshape(-1, lhs.shape[-1]), rhs)
+    return y.reshape(lhs.shape[:-1] + (rhs.shape[1],))
+
+
+def Dense(features: int, dtype: Dtype = jnp.float32, name: str | None = None,
+          use_bias: bool = True) -> nn.Dense:  # noqa: N802 - reads like the module it builds
+    """nn.Dense with BERT init (normal 0.02, zero bias), float32 params and a compute dtype.
+
+    Products go through :func:`dense_dot_general` (fast bf16 on CPU; unchanged in float32).
+    """
+    return nn.Dense(features, use_bias=use_bias, dtype=dtype, param_dtype=jnp.float32,
+                    kernel_init=dense_init(), dot_general=dense_dot_general, name=name)
+
+
+def dropout_key(seed: int, impl: str = "rbg") -> jax.Array:
+    """A typed PRNG key for the 'dropout' stream, by default of the fast ``rbg`` kind.
+
+    Dropout draws one random number per activation (tens of millions per full-size step); with
+    JAX's default threefry keys that alone costs about a quarter of a CPU training step, with
+    ``rbg`` (XLA's RngBitGenerator) next to nothing (``benchmarks/bench_model.py
+    --dropout-rng``). ``rbg`` streams are deterministic for a given key, program and backend,
+    which exact resume needs; use ``impl="threefry2x32"`` for masks that are bit-identical
+    across backends and shardings.
+    """
+    return jax.random.key(seed, impl=impl)
+
+
+def layer_norm(eps: float, dtype: Dtype, name: str) -> nn.LayerNorm:
+    """A LayerNorm with float32 params and statistics."""
+    return nn.LayerNorm(epsilon=eps, dtype=dtype, param_dtype=jnp.float32, name=name)
+
+
+def attention(q: jax.Array, k: jax.Array, v: jax.Array, bias: jax.Array | None,
+              num_heads: int, dropout_rate: float, deterministic: bool,
+              module: nn.Module) -> jax.Array:
+    """Scaled dot-product attention over projected q [B, Lq, D], k/v [B, Lk, D] -> [B, Lq, D].
+
+    ``bias`` (float32, broadcastable to [B, H, Lq, Lk]) is added to the logits before the
+    softmax, which runs in float32. Dropout on the probabilities (as BERT) uses ``module``'s
+    'dropout' RNG stream.
+    """
+    b, lq, d = q.shape
+    lk = k.shape[1]
+    dh = d // num_heads
+    # heads-major [B, H, L, dh]: batch axes leading in every product, forward and backward
+    # (XLA:CPU lacks a bf16 x bf16 -> f32 kernel for some interleaved-batch products)
+    q = q.reshape(b, lq, num_heads, dh).transpose(0, 2, 1, 3)
+    k = k.reshape(b, lk, num_heads, dh).transpose(0, 2, 1, 3)
+    v = v.reshape(b, lk, num_heads, dh).transpose(0, 2, 1, 3)
+    logits = contract("bhqd,bhkd->bhqk", q, k, jnp.float32)
+    logits = logits * (1.0 / math.sqrt(dh))  # [B, H, Lq, Lk]
+    if bias is not None:
+        logits = logits + bias
+    probs = jax.nn.softmax(logits, axis=-1)
+    if dropout_rate > 0.0 and not deterministic:
+        keep = jax.random.bernoulli(module.make_rng("dropout"), 1.0 - dropout_rate, probs.shape)
+        probs = jnp.where(keep, probs / (1.0 - dropout_rate), 0.0)
+    out = contract("bhqk,bhkd->bhqd", probs.astype(v.dtype), v)
+    return out.transpose(0, 2, 1, 3).reshape(b, lq, d)
+
+
+class AttentionBlock(nn.Module):
+    """Post-LN (cross-)attention sub-layer: ``LN(x + Dropout(W_o Attn(x, ctx)))``.
+
+    Params: ``query``, ``key``, ``value``, ``out`` (Dense), ``ln`` (LayerNorm).
+    """
+
+    hidden: int
+    num_heads: int
+    dropout: float = 0.1
+    attention_dropout: float = 0.1
+    eps: float = 1e-12
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, ctx: jax.Array | None = None,
+                 bias: jax.Array | None = None, deterministic: bool = True) -> jax.Array:
+        ctx = x if ctx is None else ctx
+        q = Dense(self.hidden, self.dtype, name="query")(x)
+        k = Dense(self.hidden, self.dtype, name="key")(ctx)
+        v = Dense(self.hidden, self.dtype, name="value")(ctx)
+        h = attention(q, k, v, bias, self.num_heads, self.attention_dropout, deterministic, self)
+        h = Dense(self.hidden, self.dtype, name="out")(h)
+        h = nn.Dropout(self.dropout)(h, deterministic=deterministic)
+        return layer_norm(self.eps, self.dtype, "ln")(h + x.astype(h.dtype))
+
+
+class FFNBlock(nn.Module):
+    """Post-LN feed-forward sub-layer: ``LN(x + Dropout(W_2 GELU(W_1 x)))``.
+
+    Params: ``inter``, ``out`` (Dense), ``ln`` (LayerNorm).
+    """
+
+    hidden: int
+    intermediate: int
+    dropout: float = 0.1
+    eps: float = 1e-12
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, deterministic: bool = True) -> jax.Array:
+        h = gelu(Dense(self.intermediate, self.dtype, name="inter")(x))
+        h = Dense(self.hidden, self.dtype, name="out")(h)
+        h = nn.Dropout(self.dropout)(h, deterministic=deterministic)
+        return layer_norm(self.eps, self.dtype, "ln")(h + x.astype(h.dtype))
+
+
+class TransformerLayer(nn.Module):
+    """A BERT layer: post-LN self-attention then FFN. Params: ``attn``, ``ffn``."""
+
+    hidden: int
+    num_heads: int
+    intermediate: int
+    dropout: float = 0.1
+    attention_dropout: float = 0.1
+    eps: float = 1e-12
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, bias: jax.Array, deterministic: bool = True) -> jax.Array:
+        x = AttentionBlock(self.hidden, self.num_heads, self.dropout, self.attention_dropout,
+                           self.eps, self.dtype, name="attn")(x, None, bias, deterministic)
+        return FFNBlock(self.hidden, self.intermediate, self.dropout, self.eps, self.dtype,
+                        name="ffn")(x, deterministic)
+
+
+class PreLNLayer(nn.Module):
+    """A pre-LN transformer layer (the panorama encoder's, DETR/PyTorch style).
+
+    ``x + Drop(MHA(LN1(x)))`` then ``x + Drop(W_2 Drop(GELU(W_1 LN2(x))))``. Params:
+    ``ln1``, ``query``, ``key``, ``value``, ``out``, ``ln2``, ``inter``, ``ffn_out``.
+    Its LayerNorms use ``ln_eps`` (PyTorch's default 1e-5 in the reference).
+    """
+
+    hidden: int
+    num_heads: int
+    intermediate: int
+    dropout: float = 0.1
+    ln_eps: float = 1e-5
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, bias: jax.Array, deterministic: bool = True) -> jax.Array:
+        h = layer_norm(self.ln_eps, self.dtype, "ln1")(x)
+        q = Dense(self.hidden, self.dtype, name="query")(h)
+        k = Dense(self.hidden, self.dtype, name="key")(h)
+        v = Dense(self.hidden, self.dtype, name="value")(h)
+        # torch's nn.MultiheadAttention applies its dropout to the attention probabilities
+        h = attention(q, k, v, bias, self.num_heads, self.dropout, deterministic, self)
+        h = Dense(self.hidden, self.dtype, name="out")(h)
+        x = x + nn.Dropout(self.dropout)(h, deterministic=deterministic)
+        h = layer_norm(self.ln_eps, self.dtype, "ln2")(x)
+        h = gelu(Dense(self.intermediate, self.dtype, name="inter")(h))
+        h = nn.Dropout(self.dropout)(h, deterministic=deterministic)
+        h = Dense(self.hidden, self.dtype, name="ffn_out")(h)
+        return x + nn.Dropout(self.dropout)(h, deterministic=deterministic)
+
+
+class CrossModalLayer(nn.Module):
+    """An LXMERT-style cross-modal layer as BEVBert uses it (the reference's GraphLXRTXLayer).
+
+    Visual direction (:meth:`visn`, every map encoder layer): cross-attention from the map
+    tokens to the words, then self-attention over the map tokens (with an optional extra bias:
+    GASA), then FFN. Language direction (:meth:`lang`, MLM only): cross-attention from the words
+    to the map tokens (the same ``cross`` weights), word self-attention, FFN. Params:
+    ``cross``, ``visn_attn``, ``visn_ffn`` and, with ``lang_side``, ``lang_attn``,
+    ``lang_ffn``.
+    """
+
+    hidden: int
+    num_heads: int
+    intermediate: int
+    dropout: float = 0.1
+    attention_dropout: float = 0.1
+    eps: float = 1e-12
+    dtype: Dtype = jnp.float32
+    lang_side: bool = False
+
+    def setup(self):
+        att = dict(hidden=self.hidden, num_heads=self.num_heads, dropout=self.dropout,
+                   attention_dropout=self.attention_dropout, eps=self.eps, dtype=self.dtype)
+        ffn = dict(hidden=self.hidden, intermediate=self.intermediate, dropout=self.dropout,
+                   eps=self.eps, dtype=self.dtype)
+        self.cross = AttentionBlock(**att)
+        self.visn_attn = AttentionBlock(**att)
+        self.visn_ffn = FFNBlock(**ffn)
+        if self.lang_side:
+            self.lang_attn = AttentionBlock(**att)
+            self.lang_ffn = FFNBlock(**ffn)
+
+    def __call__(self, lang, lang_bias, visn, visn_bias, deterministic: bool = True):
+        """Same as :meth:`visn` (the direction every map encoder layer runs)."""
+        return self.visn(lang, lang_bias, visn, visn_bias, deterministic)
+
+    def visn(self, lang: jax.Array, lang_bias: jax.Array, visn: jax.Array,
+             visn_bias: jax.Array, deterministic: bool = True) -> jax.Array:
+        """Map tokens [B, M, D] attend to words [B, L, D], then to each other; -> [B, M, D].
+
+        ``lang_bias`` [B, 1, 1, L] masks padded words; ``visn_bias`` (broadcastable to
+        [B, H, M, M]) masks padded map tokens and carries GASA when used.
+        """
+        x = self.cross(visn, lang, lang_bias, deterministic)
+        x = self.visn_attn(x, None, visn_bias, deterministic)
+        return self.visn_ffn(x, deterministic)
+
+    def lang(self, lang: jax.Array, lang_bias: jax.Array, visn: jax.Array,
+             visn_bias: jax.Array, deterministic: bool = True) -> jax.Array:
+        """Words [B, L, D] attend to map tokens [B, M, D], then to each other; -> [B, L, D].
+
+        ``visn_bias`` [B, 1, 1, M] masks padded map tokens (no GASA on this side).
+        """
+        x = self.cross(lang, visn, visn_bias, deterministic)
+        x = self.lang_attn(x, None, lang_bias, deterministic)
+        return self.lang_ffn(x, deterministic)
+
+
+class ClsHead(nn.Module):
+    """The reference's prediction FFN: Dense(D) -> ReLU -> LN -> Dense(out).
+
+    Params: ``dense``, ``ln``, ``out``.
+    """
+
+    hidden: int
+    out_features: int = 1
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        h = nn.relu(Dense(self.hidden, self.dtype, name="dense")(x))
+        h = layer_norm(1e-12, self.dtype, "ln")(h)
+        return Dense(self.out_features, self.dtype, name="out")(h).astype(jnp.float32)
+
+
+class EmbedLN(nn.Module):
+    """Dense projection followed by LayerNorm (the reference's ``Sequential(Linear, LN)``).
+
+    Params: ``dense``, ``ln``.
+    """
+
+    hidden: int
+    eps: float = 1e-12
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        return layer_norm(self.eps, self.dtype, "ln")(Dense(self.hidden, self.dtype,
+                                                            name="dense")(x))
+
+
+def maybe_remat(cls, remat: bool, deterministic_argnum: int, methods=None):
+    """``nn.remat(cls)`` when ``remat`` (else ``cls``), with the ``deterministic`` flag static.
+
+    ``deterministic_argnum`` is the flag's position in the call signature, ``self`` being 0.
+    """
+    if not remat:
+        return cls
+    return nn.remat(cls, static_argnums=(deterministic_argnum,), methods=methods)

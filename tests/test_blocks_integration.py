@@ -1,0 +1,102 @@
+"""The blocks fit together: synthetic world -> offline maps -> model forward -> a learning step.
+
+This is the path pre-training will take: every field the builder writes must be what the model
+reads, every expert action must be choosable by the model's HSAP head, and a few optimiser steps
+on one batch must lower the HSAP loss.
+"""
+
+import numpy as np
+import pytest
+
+jax = pytest.importorskip("jax")
+import jax.numpy as jnp  # noqa: E402
+import optax  # noqa: E402
+
+from bevbert_jax import batch as batch_lib  # noqa: E402
+from bevbert_jax import config_lib  # noqa: E402
+from bevbert_jax.maps import build  # noqa: E402
+from bevbert_jax.models import bevbert  # noqa: E402
+from bevbert_jax.world import synthetic  # noqa: E402
+
+WORLD = ["world.train_houses=2", "world.val_seen_houses=1", "world.val_unseen_houses=1",
+         "world.rooms_min=3", "world.rooms_max=5", "world.paths_per_house=4",
+         "world.val_paths_per_house=2", "world.reverie_paths_per_house=1",
+         "world.reverie_val_paths_per_house=1", "world.instructions_per_path=2",
+         "model.grid_feat_dim=16", "model.view_feat_dim=8", "maps.max_cands=16",
+         "maps.max_nodes=48", "maps.max_steps=8", "maps.map_scale=7", "maps.cell_size=1.0"]
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    root = tmp_path_factory.mktemp("blocks")
+    cfg = config_lib.load_config("tiny", [*WORLD, f"data.root={root / 'world'}",
+                                          "tasks.names=('hsap','msi')", "tasks.ratios=(1,1)"])
+    synthetic.make_world(cfg, root / "world", progress=False, log=None)
+    build.build_maps(cfg, root / "maps" / "train", split="train", progress=False)
+    return cfg, build.open_maps(root / "maps", split="train")
+
+
+def _stack(ds, idx, spec):
+    xs = [ds[int(i)] for i in idx]
+    out = {k: np.stack([x[k] for x in xs]) for k in xs[0]}
+    b = len(idx)
+    for k, v in spec.items():  # fields the task builders add (random masks)
+        if k not in out:
+            out[k] = np.zeros((b,) + v.shape, v.dtype)
+    return out
+
+
+def test_builder_output_feeds_the_model_and_it_learns(built):
+    cfg, ds = built
+    spec = batch_lib.batch_spec(cfg, tasks=("hsap", "msi"))
+    rng = np.random.default_rng(0)
+    idx = rng.choice(len(ds), size=8, replace=False)
+    x = _stack(ds, idx, spec)
+    for k, v in spec.items():
+        assert x[k].shape[1:] == v.shape and x[k].dtype == v.dtype, k
+    model = bevbert.from_config(cfg)
+    params = jax.jit(lambda k: bevbert.init_params(model, cfg, k))(jax.random.key(0))
+    out = jax.jit(lambda p, b: model.apply({"params": p}, b, "hsap"))(params, x)
+    fused = np.asarray(out["fused_logits"])
+    tgt = x["hsap_target"]
+    # the expert's next node is always choosable, visited nodes never are
+    assert np.all(fused[np.arange(8), tgt] > -1e8)
+    assert np.all(fused[x["node_visited"]] < -1e8)
+    gate = np.asarray(out["gate"])
+    assert np.all((gate > 0) & (gate < 1))
+
+    opt = optax.adam(3e-3)
+    state = opt.init(params)
+
+    def loss_fn(p):
+        logits = model.apply({"params": p}, x, "hsap")["fused_logits"]
+        return optax.softmax_cross_entropy_with_integer_labels(logits, x["hsap_target"]).mean()
+
+    @jax.jit
+    def step(p, s):
+        loss, g = jax.value_and_grad(loss_fn)(p)
+        u, s = opt.update(g, s, p)
+        return optax.apply_updates(p, u), s, loss
+
+    losses = []
+    for _ in range(12):
+        params, state, loss = step(params, state)
+        losses.append(float(loss))
+    assert np.isfinite(losses).all()
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
+def test_msi_labels_and_logits_line_up(built):
+    cfg, ds = built
+    spec = batch_lib.batch_spec(cfg, tasks=("hsap", "msi"))
+    x = _stack(ds, np.arange(4), spec)
+    s = cfg.maps.map_scale
+    # labels exist only where the map saw something
+    assert np.all(x["msi_labels"][~x["map_mask"]] == 0)
+    assert x["msi_labels"][x["map_mask"]].sum() > 0
+    x["msi_cells"] = x["map_mask"].copy()
+    model = bevbert.from_config(cfg)
+    params = jax.jit(lambda k: bevbert.init_params(model, cfg, k))(jax.random.key(1))
+    logits = jax.jit(lambda p, b: model.apply({"params": p}, b, "msi"))(params, x)["msi_logits"]
+    assert logits.shape == (4, s, s, cfg.model.num_sem_classes)
+    assert jnp.isfinite(logits).all()

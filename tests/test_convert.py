@@ -1,0 +1,237 @@
+"""PyTorch state dicts <-> our params: exact round trip, the authors' key names, reports."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+from flax import traverse_util
+
+from bevbert_jax import config_lib, convert
+from bevbert_jax.errors import DataError
+from bevbert_jax.models import bevbert as M
+
+TASKS = ("mlm", "hsap", "msi")
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = config_lib.load_config("tiny")
+    model = M.from_config(cfg, tasks=TASKS)
+    params = jax.device_get(jax.jit(lambda k: M.init_params(model, cfg, k))(jax.random.key(1)))
+    return cfg, params
+
+
+def _flat(p):
+    return {k: np.asarray(v) for k, v in traverse_util.flatten_dict(p).items()}
+
+
+def _assert_same(a, b):
+    fa, fb = _flat(a), _flat(b)
+    assert set(fa) == set(fb)
+    for k in fa:
+        np.testing.assert_array_equal(fa[k], fb[k], err_msg="/".join(k))
+
+
+def test_round_trip_is_exact_in_both_layouts(tiny):
+    cfg, params = tiny
+    for layout in ("pretrain", "finetune", "canonical"):
+        sd = convert.to_torch(params, layout)
+        back, report = convert.from_torch(sd, cfg, source="bevbert")
+        assert report.ok, str(report)
+        _assert_same(params, back)
+
+
+def test_export_uses_the_authors_names_and_layouts(tiny):
+    cfg, params = tiny
+    d = 32
+    sd = convert.to_torch(params, "pretrain")
+    want = {  # names and shapes as in the reference's GlocalTextPathCMTPreTraining
+        "bert.embeddings.word_embeddings.weight": (30522, d),
+        "bert.embeddings.LayerNorm.weight": (d,),
+        "bert.lang_encoder.layer.0.attention.self.query.weight": (d, d),
+        "bert.lang_encoder.layer.0.attention.output.LayerNorm.bias": (d,),
+        "bert.lang_encoder.layer.0.intermediate.dense.weight": (64, d),
+        "bert.img_embeddings.img_linear.weight": (d, 16),
+        "bert.img_embeddings.loc_linear.weight": (d, 4 + 3),
+        "bert.img_embeddings.nav_type_embedding.weight": (3, d),
+        "bert.img_embeddings.pano_encoder.layers.0.self_attn.in_proj_weight": (3 * d, d),
+        "bert.img_embeddings.pano_encoder.layers.0.self_attn.out_proj.weight": (d, d),
+        "bert.img_embeddings.pano_encoder.layers.0.linear1.weight": (64, d),
+        "bert.img_embeddings.pano_encoder.norm.weight": (d,),
+        "bert.global_encoder.gmap_pos_embeddings.0.weight": (d, 7),
+        "bert.global_encoder.gmap_step_embeddings.weight": (16, d),
+        "bert.global_encoder.sprel_linear.weight": (1, 1),
+        "bert.global_encoder.encoder.x_layers.0.visual_attention.att.key.weight": (d, d),
+        "bert.global_encoder.encoder.x_layers.0.visn_self_att.self.value.bias": (d,),
+        "bert.global_encoder.encoder.x_layers.0.lang_output.LayerNorm.weight": (d,),
+        "bert.local_encoder.bev_fts_embeddings.0.weight": (d, 16),
+        "bert.local_encoder.bev_pos_embeddings.0.weight": (d, 3 + 7),
+        "bert.local_encoder.nav_type_embedding.weight": (2, d),
+        "bert.local_encoder.encoder.x_layers.0.visn_inter.dense.weight": (64, d),
+        "global_sap_head.net.3.weight": (1, d),
+        "sap_fuse_linear.net.0.weight": (d, 2 * d),
+        "local_sem_head.net.3.weight": (40, d),
+        "mlm_head.predictions.transform.dense.weight": (d, d),
+        "mlm_head.predictions.bias": (30522,),
+        "mlm_head.predictions.decoder.weight": (30522, d),
+    }
+    for name, shape in want.items():
+        assert name in sd, name
+        assert sd[name].shape == shape, (name, sd[name].shape)
+    # linear layers are stored [out, in]; the packed in_proj holds q, k, v row blocks
+    p = params["pano"]["layer_0"]
+    ip = sd["bert.img_embeddings.pano_encoder.layers.0.self_attn.in_proj_weight"]
+    np.testing.assert_array_equal(ip[d:2 * d], np.asarray(p["key"]["kernel"]).T)
+    np.testing.assert_array_equal(sd["bert.img_embeddings.img_linear.weight"],
+                                  np.asarray(params["pano"]["img_embed"]["dense"]["kernel"]).T)
+    ft = convert.to_torch(params, "finetune")
+    assert "vln_bert.global_sap_head.net.0.weight" in ft
+    assert "vln_bert.lang_encoder.layer.0.output.dense.bias" in ft
+
+
+def test_official_finetune_checkpoint_layout(tiny):
+    """{'vln_bert': {'state_dict': {'module.vln_bert.*'}}, 'critic': ...} as the agent saves."""
+    cfg, params = tiny
+    sd = {f"module.{k}": v for k, v in convert.to_torch(params, "finetune").items()}
+    nested = {"vln_bert": {"epoch": 3, "state_dict": sd, "optimizer": {}},
+              "critic": {"state_dict": {"state2value.0.weight": np.zeros((512, 768))}}}
+    notes: list[str] = []
+    inner = convert._tensor_dict(nested, "ckpt.pt", notes)
+    back, report = convert.from_torch(inner, cfg)
+    assert report.source == "bevbert" and report.ok
+    assert any("critic" in n for n in notes)
+    _assert_same(params, back)
+
+
+def test_a_finetune_model_reports_the_pretraining_extras_as_unused(tiny):
+    cfg, params = tiny
+    sd = convert.to_torch(params, "pretrain")
+    back, report = convert.from_torch(sd, cfg, tasks=("hsap",))
+    unused = set(report.unused)
+    assert "bert.global_encoder.encoder.x_layers.0.lang_self_att.self.query.weight" in unused
+    assert "local_sem_head.net.0.weight" in unused and "mlm_head.predictions.bias" in unused
+    assert not report.missing and not report.mismatched
+    assert "mlm_head" not in back and "lang_attn" not in back["topo"]["layer_0"]
+
+
+def _lxmert_state(params, d=32, extra_x_layers=1):
+    """A fake model_LXRT.pth with the LXMERT key names (built from our params)."""
+    canon = convert.to_torch(params, "canonical")
+    sd = {}
+    for k, v in canon.items():
+        if k.startswith("embeddings."):
+            sd[f"module.bert.{k}"] = v
+        elif k.startswith("lang_encoder.layer."):
+            sd["module.bert.encoder.layer." + k[len("lang_encoder.layer."):]] = v
+        elif k.startswith("global_encoder.encoder.x_layers."):
+            sd["module.bert.encoder.x_layers." + k[len("global_encoder.encoder.x_layers."):]] = v
+        elif k.startswith("mlm_head.predictions."):
+            sd["module.cls.predictions." + k[len("mlm_head.predictions."):]] = v
+    for i in range(1, 1 + extra_x_layers):  # LXMERT has 5 cross layers; we use the first ones
+        sd[f"module.bert.encoder.x_layers.{i}.visn_inter.dense.weight"] = np.zeros((64, d))
+    sd["module.bert.encoder.r_layers.0.attention.self.query.weight"] = np.zeros((d, d))
+    sd["module.bert.encoder.visn_fc.visn_fc.weight"] = np.zeros((d, 2048))
+    sd["module.bert.pooler.dense.weight"] = np.zeros((d, d))
+    sd["module.cls.seq_relationship.weight"] = np.zeros((2, d))
+    sd["module.answer_head.logit_fc.0.weight"] = np.zeros((2 * d, d))
+    return sd
+
+
+def test_lxmert_init_fills_text_and_both_map_encoders(tiny):
+    cfg, params = tiny
+    fresh = jax.device_get(jax.jit(
+        lambda k: M.init_params(M.from_config(cfg, tasks=TASKS), cfg, k))(jax.random.key(7)))
+    sd = _lxmert_state(params)
+    with pytest.raises(DataError, match="missing"):
+        convert.from_torch(sd, cfg, source="lxmert")  # the pano encoder etc. are not in LXMERT
+    out, report = convert.from_torch(sd, cfg, source="auto", init_params=fresh)
+    assert report.source == "lxmert"
+    # x_layers.0 -> layer 0 of BOTH map encoders (topo from the topo copy, metric equal to it)
+    for enc in ("topo", "metric"):
+        _assert_same(out[enc]["layer_0"], params["topo"]["layer_0"])
+    _assert_same(out["text"], params["text"])
+    _assert_same({"h": out["mlm_head"]}, {"h": params["mlm_head"]})
+    # what LXMERT lacks stays at init and is named
+    _assert_same(out["pano"], fresh["pano"])
+    missing = " ".join(report.missing)
+    for name in ("pano/layer_0/query/kernel", "topo/gasa/kernel", "metric/pos_embed/dense/kernel",
+                 "global_sap/out/kernel", "msi_head/dense/kernel"):
+        assert name in missing, name
+    unused = " ".join(report.unused)
+    for name in ("module.bert.encoder.r_layers.0", "visn_fc", "module.bert.pooler",
+                 "seq_relationship", "answer_head", "module.bert.encoder.x_layers.1."):
+        assert name in unused, name
+    assert any("tied" in n for n in report.notes)
+
+
+def test_mis_shaped_and_unknown_keys_are_reported_by_name(tiny):
+    cfg, params = tiny
+    sd = convert.to_torch(params, "pretrain")
+    sd["bert.local_encoder.bev_pos_embeddings.0.weight"] = np.zeros((32, 9), np.float32)
+    sd["bert.some_new_module.weight"] = np.zeros(3, np.float32)
+    with pytest.raises(DataError) as e:
+        convert.from_torch(sd, cfg)
+    msg = str(e.value)
+    assert "bert.local_encoder.bev_pos_embeddings.0.weight: checkpoint (32, 9) vs expected " \
+           "(32, 10)" in msg
+    assert "bert.some_new_module.weight" in msg
+    out, report = convert.from_torch(sd, cfg, init_params=params, strict=False)
+    assert len(report.mismatched) == 1 and report.unused == ["bert.some_new_module.weight"]
+    del sd["bert.global_encoder.sprel_linear.bias"]
+    with pytest.raises(DataError, match=r"topo/gasa/bias \(PyTorch name "
+                                        r"global_encoder.sprel_linear.bias\)"):
+        convert.from_torch(sd, cfg, init_params=None)
+
+
+def test_xlmr_text_encoder_import(tiny):
+    cfg, params = tiny
+    canon = convert.to_torch(params, "canonical")
+    d = 32
+    sd = {}
+    for k, v in canon.items():  # Hugging Face XLMRobertaForMaskedLM names
+        if k.startswith("embeddings."):
+            sd["roberta." + k] = v
+        elif k.startswith("lang_encoder.layer."):
+            sd["roberta.encoder.layer." + k[len("lang_encoder.layer."):]] = v
+    sd["roberta.embeddings.token_type_embeddings.weight"] = canon[
+        "embeddings.token_type_embeddings.weight"][:1]
+    sd["roberta.embeddings.position_ids"] = np.arange(512)[None]
+    sd["roberta.encoder.layer.1.attention.self.query.weight"] = np.zeros((d, d))  # 12 > 1 layer
+    sd["lm_head.dense.weight"] = canon["mlm_head.predictions.transform.dense.weight"]
+    sd["lm_head.dense.bias"] = canon["mlm_head.predictions.transform.dense.bias"]
+    sd["lm_head.layer_norm.weight"] = canon["mlm_head.predictions.transform.LayerNorm.weight"]
+    sd["lm_head.layer_norm.bias"] = canon["mlm_head.predictions.transform.LayerNorm.bias"]
+    sd["lm_head.bias"] = canon["mlm_head.predictions.bias"]
+    sd["lm_head.decoder.weight"] = canon["embeddings.word_embeddings.weight"]
+    sd["lm_head.decoder.bias"] = canon["mlm_head.predictions.bias"]
+    out, report = convert.from_torch(sd, cfg, source="xlmr", init_params=params)
+    tt = out["text"]["embeddings"]["token_type_embeddings"]["embedding"]
+    np.testing.assert_array_equal(tt[0], tt[1])  # one row tiled to two
+    np.testing.assert_array_equal(tt[0], canon["embeddings.token_type_embeddings.weight"][0])
+    np.testing.assert_array_equal(out["text"]["layer_0"]["attn"]["query"]["kernel"],
+                                  params["text"]["layer_0"]["attn"]["query"]["kernel"])
+    _assert_same({"h": out["mlm_head"]}, {"h": params["mlm_head"]})
+    assert "roberta.encoder.layer.1.attention.self.query.weight" in report.unused
+    assert "roberta.embeddings.position_ids" in report.unused
+    notes = " ".join(report.notes)
+    assert "tiled" in notes and "text_position_offset=0" in notes  # tiny config uses 0
+
+
+def test_unreadable_file_is_a_data_error(tmp_path):
+    with pytest.raises(DataError, match="not found"):
+        convert.load_torch_file(tmp_path / "nope.pth")
+
+
+@pytest.mark.torch
+def test_load_torch_file_reads_a_saved_state_dict(tiny, tmp_path):
+    torch = pytest.importorskip("torch")
+    cfg, params = tiny
+    sd = {k: torch.from_numpy(np.ascontiguousarray(v))
+          for k, v in convert.to_torch(params, "pretrain").items()}
+    path = tmp_path / "model_step_1.pt"
+    torch.save(sd, path)
+    loaded, _ = convert.load_torch_file(path)
+    back, report = convert.from_torch(loaded, cfg)
+    assert report.ok
+    _assert_same(params, back)

@@ -1,0 +1,440 @@
+"""BEVBert model behaviour on hand-checkable cases (tiny config); full-size shapes by eval_shape."""
+
+from __future__ import annotations
+
+import math
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bevbert_jax import batch as batch_lib
+from bevbert_jax import config_lib
+from bevbert_jax.models import bevbert as M
+from bevbert_jax.models import heads, layers, metric_encoder, topo_encoder
+
+TASKS = ("mlm", "hsap", "msi")
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    """One tiny model, its params and jitted forwards shared by every test here."""
+    cfg = config_lib.load_config("tiny")
+    model = M.from_config(cfg, tasks=TASKS)
+    params = jax.jit(lambda k: M.init_params(model, cfg, k))(jax.random.key(0))
+    fwd = {t: jax.jit(lambda p, b, t=t: model.apply({"params": p}, b, t)) for t in TASKS}
+    batch = batch_lib.dummy_batch(cfg, 3, 0, tasks=TASKS)
+    return dict(cfg=cfg, model=model, params=params, fwd=fwd, batch=batch)
+
+
+# ---- the batch layout ---------------------------------------------------------------------
+
+
+def test_batch_spec_and_dummy_batch_agree(tiny):
+    cfg, b = tiny["cfg"], tiny["batch"]
+    spec = batch_lib.batch_spec(cfg, tasks=TASKS)
+    assert set(spec) == set(b)
+    for k, s in spec.items():
+        assert b[k].shape == (3,) + s.shape and b[k].dtype == s.dtype, k
+    # every field documented; masks consistent
+    assert all(len(batch_lib.FIELD_BY_NAME[k].doc) > 20 for k in spec)
+    w = b["node_view_w"]
+    real = b["node_mask"] & (np.arange(w.shape[1]) > 0)
+    np.testing.assert_allclose(w.sum(-1)[real], 1.0, rtol=1e-6)
+    assert np.all(w[:, 0] == 0)  # stop node: all-zero weights
+    assert np.all(b["node_cell"][:, 0] == (7 * 7 - 1) // 2)  # stop -> centre cell
+    assert not np.any(b["node_visited"][:, 0])
+
+
+def test_polar_cell_features_by_hand():
+    p = metric_encoder.polar_cell_features(3).reshape(3, 3, 3)
+    np.testing.assert_allclose(p[1, 1], [0, 0, 0])  # the agent's cell
+    np.testing.assert_allclose(p[0, 1], [0, 1, 1 / 1.5], atol=1e-7)  # straight ahead (up)
+    np.testing.assert_allclose(p[1, 2], [1, 0, 1 / 1.5], atol=1e-7)  # to the right
+    r = math.sqrt(2)
+    np.testing.assert_allclose(p[2, 0], [-1 / r, -1 / r, r / 1.5], atol=1e-6)  # behind-left
+
+
+def test_polar_cells_match_the_map_builders_reference_convention():
+    from bevbert_jax.maps import metric
+
+    for s in (5, 21):
+        np.testing.assert_allclose(metric_encoder.polar_cell_features(s).reshape(s, s, 3),
+                                   metric.polar_embedding(s, convention="reference"), atol=1e-6)
+
+
+def test_location_feature_stop_and_values():
+    f = batch_lib.location_feature(0.0, 0.0, 0.0, 0.0, 0)
+    np.testing.assert_allclose(f, [0, 1, 0, 1, 0, 0, 0])
+    f = batch_lib.location_feature(math.pi / 2, 0.0, 3.0, 6.0, 2)
+    np.testing.assert_allclose(f, [1, 0, 0, 1, 0.1, 0.2, 0.2], atol=1e-6)
+
+
+# ---- masks ----------------------------------------------------------------------------------
+
+
+def test_padded_tokens_change_nothing(tiny):
+    b, fwd, p = tiny["batch"], tiny["fwd"], tiny["params"]
+    rng = np.random.default_rng(5)
+    pert = {k: v.copy() for k, v in b.items()}
+    pad_txt = ~b["txt_mask"]
+    pert["txt_ids"][pad_txt] = rng.integers(1, 999, pad_txt.sum())
+    pad_v = ~b["pano_mask"]
+    pert["pano_feats"][pad_v] = rng.standard_normal((pad_v.sum(), b["pano_feats"].shape[-1]))
+    pert["pano_angles"][pad_v] = rng.standard_normal((pad_v.sum(), b["pano_angles"].shape[-1]))
+    pad_n = ~b["node_mask"]
+    pert["node_loc_fts"][pad_n] = rng.standard_normal((pad_n.sum(), 7))
+    pert["node_step_ids"][pad_n] = 3
+    pert["node_dists"] += rng.uniform(0, 9, b["node_dists"].shape) * pad_n[:, None, :]
+    ref, out = fwd["hsap"](p, b), fwd["hsap"](p, pert)
+    real = b["node_mask"]
+    for k in ("fused_logits", "global_logits", "local_logits"):
+        np.testing.assert_allclose(np.asarray(out[k])[real], np.asarray(ref[k])[real],
+                                   rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(out["gate"], ref["gate"], rtol=1e-5)
+    np.testing.assert_allclose(fwd["mlm"](p, pert)["mlm_logits"],
+                               fwd["mlm"](p, b)["mlm_logits"], rtol=1e-4, atol=1e-4)
+
+
+def test_gasa_bias_changes_attention_as_the_formula_says():
+    """softmax(q k / sqrt(d) + w d_ij / 30 + b) over unmasked keys, against numpy by hand."""
+    rng = np.random.default_rng(0)
+    n, d = 4, 8
+    q = rng.standard_normal((1, n, d)).astype(np.float32)
+    k = rng.standard_normal((1, n, d)).astype(np.float32)
+    v = rng.standard_normal((1, n, d)).astype(np.float32)
+    dists = np.array([[0, 0, 0, 0], [0, 0, 3, 9], [0, 3, 0, 6], [0, 9, 6, 0]], np.float32)[None]
+    mask = np.array([[True, True, True, False]])
+    w, b = -2.5, 0.7
+    bias = topo_encoder.gasa_bias(jnp.asarray(dists), jnp.asarray(mask),
+                                  lambda x: w * x + b, 30.0)
+    out = layers.attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v), bias, 1, 0.0, True,
+                           None)
+    logits = q[0] @ k[0].T / math.sqrt(d) + w * dists[0] / 30.0 + b
+    logits[:, ~mask[0]] = -np.inf
+    probs = np.exp(logits - logits.max(-1, keepdims=True))
+    probs /= probs.sum(-1, keepdims=True)
+    np.testing.assert_allclose(np.asarray(out)[0], probs @ v[0], rtol=1e-5, atol=1e-6)
+    # without GASA the same attention differs (the bias matters)
+    plain = layers.attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v),
+                             topo_encoder.gasa_bias(jnp.asarray(dists), jnp.asarray(mask)), 1,
+                             0.0, True, None)
+    assert not np.allclose(np.asarray(plain), np.asarray(out), atol=1e-3)
+
+
+def test_topo_encoder_uses_its_gasa_params(tiny):
+    model, p, b = tiny["model"], tiny["params"], tiny["batch"]
+    enc = topo_encoder.TopoEncoder(model.hidden, model.num_heads, model.intermediate, 1)
+    g = {"gasa": {"kernel": jnp.array([[-3.0]]), "bias": jnp.array([0.5])}}
+    bias = enc.apply({"params": {**p["topo"], **g}}, jnp.asarray(b["node_mask"]),
+                     jnp.asarray(b["node_dists"]), method=enc.self_bias)
+    m = b["node_mask"]
+    want = -3.0 * b["node_dists"] / 30.0 + 0.5
+    got = np.asarray(bias)[:, 0]
+    keys = np.broadcast_to(m[:, None, :], got.shape)
+    np.testing.assert_allclose(got[keys], want[keys], rtol=1e-6, atol=1e-6)
+    assert np.all(got[~keys] < -1e8)
+
+
+# ---- HSAP -----------------------------------------------------------------------------------
+
+
+def test_hsap_fusion_hand_built_case():
+    # nodes: 0 stop, 1 visited-current, 2 visited & adjacent, 3 ghost adjacent, 4 ghost far,
+    # 5 padding. Nodes 2 and 3 share a cell; node 0 is the centre cell.
+    sg = jnp.array([[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]])
+    sm = jnp.array([[10.0, 0.0, 20.0, 30.0, 0.0, 0.0]])
+    gate = jnp.array([0.25])
+    mask = jnp.array([[True] * 5 + [False]])
+    visited = jnp.array([[False, True, True, False, False, False]])
+    local = jnp.array([[True, False, True, True, False, False]])
+    neg = layers.NEG_INF
+    out = heads.fuse_scores(sg, sm, gate, mask, visited, local, "paper")
+    np.testing.assert_allclose(out["fused_logits"][0], [0.25 * 1 + 0.75 * 10, neg, neg,
+                                                        0.25 * 4 + 0.75 * 30, 5.0, neg])
+    np.testing.assert_allclose(out["global_logits"][0], [1, neg, neg, 4, 5, neg])
+    np.testing.assert_allclose(out["local_logits"][0], [10, neg, 20, 30, neg, neg])
+    ref = heads.fuse_scores(sg, sm, gate, mask, visited, local, "reference")
+    back = 0.75 * 20  # the visited adjacent node's local score backs off to far ghosts
+    np.testing.assert_allclose(ref["fused_logits"][0], [0.25 + 7.5, neg, neg, 1 + 22.5,
+                                                        1.25 + back, neg])
+    np.testing.assert_allclose(ref["global_logits"][0], [0.25, neg, neg, 1.0, 1.25, neg])
+
+
+def test_gate_in_open_interval_and_visited_never_chosen(tiny):
+    b = tiny["batch"]
+    out = tiny["fwd"]["hsap"](tiny["params"], b)
+    gate = np.asarray(out["gate"])
+    assert np.all((gate > 0) & (gate < 1))
+    fused = np.asarray(out["fused_logits"])
+    blocked = b["node_visited"] | ~b["node_mask"]
+    assert np.all(fused[blocked] <= layers.NEG_INF / 2)
+    assert not np.any(blocked[np.arange(len(fused)), fused.argmax(-1)])
+    # even when visited nodes would score highest
+    s = np.where(b["node_visited"], 1e6, 0.0).astype(np.float32)
+    f = heads.fuse_scores(jnp.asarray(s), jnp.asarray(s), jnp.asarray(gate),
+                          jnp.asarray(b["node_mask"]), jnp.asarray(b["node_visited"]),
+                          jnp.asarray(b["node_cell"] >= 0))["fused_logits"]
+    assert not np.any(blocked[np.arange(len(f)), np.asarray(f).argmax(-1)])
+
+
+def test_stages_compose_to_the_full_forward(tiny):
+    model, p, b = tiny["model"], tiny["params"], tiny["batch"]
+    from bevbert_jax.models.pano import gather_nodes
+
+    @jax.jit
+    def staged(p, b):
+        v = {"params": p}
+        txt = model.apply(v, b["txt_ids"], b["txt_mask"], method=M.BEVBert.encode_text)
+        tokens, _ = model.apply(v, b["pano_feats"], b["pano_angles"], b["pano_nav_types"],
+                                b["pano_mask"], method=M.BEVBert.encode_pano)
+        nodes = gather_nodes(tokens, b["node_view_idx"], b["node_view_w"])
+        out = model.apply(v, txt, b["txt_mask"], nodes, b["node_step_ids"], b["node_loc_fts"],
+                          b["node_mask"], b["node_visited"], b["node_dists"], b["map_feats"],
+                          b["map_nav"], b["map_mask"], b["map_start_loc_fts"], b["node_cell"],
+                          method=M.BEVBert.navigate)
+        return tokens, nodes, out
+
+    tokens, nodes, out = staged(p, b)
+    # the hand-made gather: node 1 of sample 0 = mean of its step's real tokens
+    i = b["node_view_idx"][0, 1][b["node_view_w"][0, 1] > 0]
+    flat = np.asarray(tokens[0]).reshape(-1, tokens.shape[-1])
+    np.testing.assert_allclose(nodes[0, 1], flat[i].mean(0), rtol=1e-5, atol=1e-5)
+    full = tiny["fwd"]["hsap"](p, b)
+    for k in ("global_logits", "local_logits", "fused_logits", "gate"):
+        np.testing.assert_allclose(out[k], full[k], rtol=1e-5, atol=1e-5)
+
+
+# ---- MLM / MSI --------------------------------------------------------------------------------
+
+
+def test_mlm_decoder_is_tied_to_word_embeddings(tiny):
+    p = tiny["params"]
+    assert set(p["mlm_head"]) == {"transform", "ln", "bias"}  # no decoder matrix of its own
+    head = heads.MLMHead(tiny["model"].hidden, tiny["model"].vocab_size)
+    h = np.random.default_rng(1).standard_normal((2, 32)).astype(np.float32)
+    emb = np.asarray(p["text"]["embeddings"]["word_embeddings"]["embedding"])
+    got = head.apply({"params": p["mlm_head"]}, jnp.asarray(h), lambda x: x @ emb.T)
+    hp = p["mlm_head"]
+    x = h @ np.asarray(hp["transform"]["kernel"]) + np.asarray(hp["transform"]["bias"])
+    x = 0.5 * x * (1 + np.vectorize(math.erf)(x / math.sqrt(2)))
+    x = (x - x.mean(-1, keepdims=True)) / np.sqrt(x.var(-1, keepdims=True) + 1e-12)
+    x = x * np.asarray(hp["ln"]["scale"]) + np.asarray(hp["ln"]["bias"])
+    np.testing.assert_allclose(got, x @ emb.T + np.asarray(hp["bias"]), rtol=1e-4, atol=1e-4)
+    # and inside the model: changing the embedding table changes the MLM logits
+    b = tiny["batch"]
+    p2 = jax.tree_util.tree_map(lambda a: a, p)
+    p2["text"]["embeddings"]["word_embeddings"]["embedding"] = jnp.asarray(emb) * 2.0
+    a1 = np.asarray(tiny["fwd"]["mlm"](p, b)["mlm_logits"])
+    a2 = np.asarray(tiny["fwd"]["mlm"](p2, b)["mlm_logits"])
+    assert a1.shape == (3, 6, 30522) and not np.allclose(a1, a2)
+
+
+def test_msi_masks_cells_and_predicts_40_classes(tiny):
+    b, p = tiny["batch"], tiny["params"]
+    out = np.asarray(tiny["fwd"]["msi"](p, b)["msi_logits"])
+    assert out.shape == (3, 7, 7, 40)
+    # features of masked cells are not seen: changing them changes nothing
+    pert = dict(b)
+    pert["map_feats"] = np.where(b["msi_cells"][..., None], 123.0, b["map_feats"]).astype(
+        np.float32)
+    np.testing.assert_allclose(tiny["fwd"]["msi"](p, pert)["msi_logits"], out, rtol=1e-5,
+                               atol=1e-5)
+
+
+# ---- variants, dtypes, remat, dropout -----------------------------------------------------------
+
+
+def test_map_variants(tiny):
+    p, b = tiny["params"], tiny["batch"]
+    topo = tiny["model"].clone(map_variant="topo")
+    pt = {k: v for k, v in p.items() if k not in ("metric", "local_sap", "sap_fuse", "msi_head")}
+    out = jax.jit(lambda p, x: topo.apply({"params": p}, x, "hsap"))(pt, b)
+    np.testing.assert_allclose(out["gate"], 1.0)
+    assert np.all(np.asarray(out["local_logits"]) <= layers.NEG_INF / 2)
+    metric = tiny["model"].clone(map_variant="metric")
+    pm = {k: v for k, v in p.items() if k not in ("topo", "pano", "global_sap", "sap_fuse")}
+    out = jax.jit(lambda p, x: metric.apply({"params": p}, x, "hsap"))(pm, b)
+    fused = np.asarray(out["fused_logits"])
+    np.testing.assert_allclose(out["gate"], 0.0)
+    assert np.all(fused[b["node_cell"] < 0] <= layers.NEG_INF / 2)  # local action space only
+    assert np.all(fused[(b["node_cell"] >= 0) & ~b["node_visited"]] > -1e3)
+
+
+def test_bf16_close_to_fp32(tiny):
+    b, p = tiny["batch"], tiny["params"]
+    ref = np.asarray(tiny["fwd"]["hsap"](p, b)["fused_logits"])
+    m16 = M.from_config(tiny["cfg"], tasks=TASKS, dtype="bfloat16")
+    out16 = jax.jit(lambda p, x: m16.apply({"params": p}, x, "hsap"))(p, b)["fused_logits"]
+    real = ref > layers.NEG_INF / 2
+    assert out16.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(out16)[real], ref[real], atol=0.1)
+
+
+def test_bf16_training_step_runs_and_tracks_fp32_gradients(tiny):
+    """bf16 forward + backward (the fast mixed-precision products) against float32 grads."""
+    b, p = tiny["batch"], tiny["params"]
+    m16 = M.from_config(tiny["cfg"], tasks=TASKS, dtype="bfloat16")
+
+    def grads(model):
+        def loss(q):
+            out = model.apply({"params": q}, b, "hsap")
+            return jnp.sum(jnp.where(out["fused_logits"] > layers.NEG_INF / 2,
+                                     out["fused_logits"], 0.0))
+        return jax.jit(jax.grad(loss))(p)
+
+    g32, g16 = grads(tiny["model"]), grads(m16)
+    for path in (("global_sap", "out", "kernel"), ("topo", "layer_0", "visn_ffn", "inter",
+                                                   "kernel")):
+        a32, a16 = g32, g16
+        for k in path:
+            a32, a16 = a32[k], a16[k]
+        a32, a16 = np.asarray(a32), np.asarray(a16)
+        assert a16.dtype == np.float32 and np.all(np.isfinite(a16))
+        cos = float(np.sum(a32 * a16) / (np.linalg.norm(a32) * np.linalg.norm(a16) + 1e-30))
+        assert cos > 0.98, (path, cos)
+
+
+@pytest.mark.parametrize("spec,sa,sb", [
+    ("md,df->mf", (6, 5), (5, 7)),
+    ("bhqd,bhkd->bhqk", (2, 3, 4, 5), (2, 3, 6, 5)),
+    ("bhqk,bhkd->bhqd", (2, 3, 4, 6), (2, 3, 6, 5)),
+])
+def test_mixed_einsum_matches_float32_einsum_and_its_gradients(spec, sa, sb):
+    rng = np.random.default_rng(1)
+    a = jnp.asarray(rng.normal(size=sa), jnp.bfloat16)
+    b = jnp.asarray(rng.normal(size=sb), jnp.bfloat16)
+    w = jnp.asarray(rng.normal(size=jnp.einsum(spec, a, b).shape), jnp.float32)
+    a32, b32 = a.astype(jnp.float32), b.astype(jnp.float32)
+    out = layers.mixed_einsum(spec, a, b)
+    assert out.dtype == jnp.float32  # bf16 x bf16 products are exact in f32
+    np.testing.assert_allclose(out, jnp.einsum(spec, a32, b32), rtol=1e-5, atol=1e-5)
+    da, db = jax.grad(lambda x, y: jnp.sum(layers.mixed_einsum(spec, x, y) * w),
+                      argnums=(0, 1))(a, b)
+    ra, rb = jax.grad(lambda x, y: jnp.sum(jnp.einsum(spec, x, y) * w), argnums=(0, 1))(a32, b32)
+    assert da.dtype == jnp.bfloat16 and db.dtype == jnp.bfloat16
+    np.testing.assert_allclose(da.astype(jnp.float32), ra, rtol=2e-2, atol=2e-2)
+    np.testing.assert_allclose(db.astype(jnp.float32), rb, rtol=2e-2, atol=2e-2)
+
+
+def test_dropout_with_the_fast_rbg_key_is_reproducible(tiny):
+    b, p = tiny["batch"], tiny["params"]
+    model = tiny["model"].clone(dropout=0.3, attention_dropout=0.1, feat_dropout=0.2)
+    f = jax.jit(lambda q, k: model.apply({"params": q}, b, "hsap", False,
+                                         rngs={"dropout": k})["fused_logits"])
+    one, same = f(p, layers.dropout_key(3)), f(p, layers.dropout_key(3))
+    other = f(p, layers.dropout_key(4))
+    np.testing.assert_array_equal(one, same)
+    assert not np.allclose(one, other)
+
+
+def test_remat_gives_identical_gradients():
+    """Both directions of a rematerialised cross-modal stack (the MLM side included)."""
+    rng = np.random.default_rng(0)
+    txt = jnp.asarray(rng.standard_normal((2, 5, 16)), jnp.float32)
+    cells = jnp.asarray(rng.standard_normal((2, 9, 16)), jnp.float32)
+    tb = layers.key_bias(jnp.array([[True] * 5, [True] * 3 + [False] * 2]))
+    mask = jnp.ones((2, 9), bool)
+
+    def make(remat):
+        return metric_encoder.MetricEncoder(16, 2, 32, 1, map_scale=3, lang_side=True,
+                                            dropout=0.0, attention_dropout=0.0, remat=remat)
+
+    def loss(enc, v):
+        a = enc.apply(v, txt, tb, cells, mask)
+        c = enc.apply(v, txt, tb, cells, mask, method=enc.lang)
+        return jnp.sum(a ** 2) + jnp.sum(jnp.sin(c))
+
+    plain, rem = make(False), make(True)
+    both = lambda m: (m(txt, tb, cells, mask), m.lang(txt, tb, cells, mask))  # noqa: E731
+    v = nn.init(both, plain)(jax.random.key(0))
+    g0 = jax.jit(jax.grad(lambda v: loss(plain, v)))(v)
+    g1 = jax.jit(jax.grad(lambda v: loss(rem, v)))(v)
+    for a, c in zip(jax.tree_util.tree_leaves(g0), jax.tree_util.tree_leaves(g1)):
+        np.testing.assert_allclose(a, c, rtol=1e-5, atol=1e-5)
+
+
+def test_dropout_only_in_training(tiny):
+    p, b = tiny["params"], tiny["batch"]
+    e1, e2 = tiny["fwd"]["hsap"](p, b), tiny["fwd"]["hsap"](p, b)
+    np.testing.assert_array_equal(e1["fused_logits"], e2["fused_logits"])
+    model = tiny["model"].clone(dropout=0.3, attention_dropout=0.1, feat_dropout=0.2)
+    train = jax.jit(lambda p, x, k: model.apply({"params": p}, x, "hsap", False,
+                                                rngs={"dropout": k})["fused_logits"])
+    t1, t2 = train(p, b, jax.random.key(1)), train(p, b, jax.random.key(2))
+    assert not np.allclose(t1, t2)
+
+
+def test_reverie_objects_og_and_mrc():
+    tasks = ("mrc", "hsap", "og")
+    cfg = config_lib.load_config("tiny", {"model.obj_feat_dim": 8, "model.obj_prob_size": 5})
+    model = M.from_config(cfg, tasks=tasks)
+    params = jax.jit(lambda k: M.init_params(model, cfg, k))(jax.random.key(0))
+    b = batch_lib.dummy_batch(cfg, 2, 0, tasks=tasks)
+    assert "obj_embed" in params["pano"]  # 8 != view dim 16: own projection
+
+    @jax.jit
+    def run(p, x):
+        return {t: model.apply({"params": p}, x, t) for t in tasks}
+
+    out = run(params, b)
+    og = np.asarray(out["og"]["og_logits"])
+    cur = b["node_step_ids"].max(1) - 1
+    cur_mask = b["obj_mask"][np.arange(2), cur]
+    assert og.shape == (2, 3)
+    assert np.all(og[~cur_mask] <= layers.NEG_INF / 2) and np.all(og[cur_mask] > -1e3)
+    assert out["mrc"]["mrc_logits"].shape == (2, 3, 5)
+    assert out["hsap"]["og_logits"].shape == (2, 3)
+
+
+# ---- full size, no FLOPs ----------------------------------------------------------------------
+
+
+def _bert_layer(d, i):
+    return 4 * (d * d + d) + 2 * d + (d * i + i) + (i * d + d) + 2 * d
+
+
+def test_full_size_param_counts_and_shapes():
+    d, i, v = 768, 3072, 30522
+    head = (d * d + d) + 2 * d + (d + 1)
+    text = v * d + 512 * d + 2 * d + 2 * d + 9 * _bert_layer(d, i)
+    pre_ln = 4 * (d * d + d) + 4 * d + (d * i + i) + (i * d + d)
+    pano = (768 * d + d + 2 * d) + (7 * d + d + 2 * d) + 3 * d + 2 * d + 2 * pre_ln + 2 * d
+    attn = 4 * (d * d + d) + 2 * d
+    ffn = (d * i + i) + (i * d + d) + 2 * d
+    visn_layer = 2 * attn + ffn
+    topo = (7 * d + d + 2 * d) + 100 * d + 2 + 4 * visn_layer
+    metric = (768 * d + d + 2 * d) + (10 * d + d + 2 * d) + 2 * d + 4 * visn_layer
+    fuse = (2 * d * d + d) + 2 * d + (d + 1)
+    finetune = text + pano + topo + metric + 2 * head + fuse
+    lang = 8 * (attn + ffn)
+    mlm = (d * d + d) + 2 * d + v
+    msi = (d * d + d) + 2 * d + (d * 40 + 40)
+    for spec, want in (("configs/r2r_finetune.py", finetune),
+                       ("configs/r2r_pretrain.py", finetune + lang + mlm + msi)):
+        cfg = config_lib.load_config(spec)
+        model = M.from_config(cfg)
+        assert M.count_params(M.param_shapes(model, cfg)) == want, spec
+    assert abs(finetune / 1e6 - 181) < 0.5 and abs((finetune + lang + mlm + msi) / 1e6 - 239) < 0.5
+    cfg = config_lib.load_config("configs/r2r_pretrain.py")
+    model = M.from_config(cfg)
+    shapes = M.param_shapes(model, cfg)
+    example = jax.eval_shape(lambda: M.init_batch(cfg, 2))
+    outs = {t: jax.eval_shape(lambda p, x, t=t: model.apply({"params": p}, x, t), shapes,
+                              example) for t in TASKS}
+    assert outs["hsap"]["fused_logits"].shape == (2, 50)
+    assert outs["hsap"]["cell_embeds"].shape == (2, 441, 768)
+    assert outs["mlm"]["mlm_logits"].shape == (2, 20, 30522)
+    assert outs["msi"]["msi_logits"].shape == (2, 21, 21, 40)
+
+
+def test_model_info_cli(capsys):
+    from bevbert_jax import main
+
+    assert main.main(["model-info", "--config", "configs/r2r_finetune.py", "--no-flops"]) == 0
+    out = capsys.readouterr().out
+    assert out.splitlines()[0] == "181079813 params (181.08M)"
+    assert main.main(["model-info", "--config", "configs/r2r_finetune.py", "--no-flops",
+                      "--config.model.fusion=average"]) == 2
