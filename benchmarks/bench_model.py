@@ -6,6 +6,9 @@ cost-analysis FLOPs of the compiled step / step time / the measured peak matmul 
 machine for the same dtype (a large square jitted matmul). The 'weighted' row mixes the
 tasks 5:5:1 (MLM:HSAP:MSI) like the paper's pre-training.
 
+It first prints the cost of one full-size dropout keep-mask per generator (JAX's bernoulli with
+threefry or rbg keys against :func:`bevbert_jax.models.layers.keep_mask`, which the model uses).
+
 The default ``anchor`` shapes are those of the PyTorch speed anchors in DESIGN.md (text 80
 tokens, 5 panoramas x 37 views, 21 topo nodes, 21 x 21 map, batch 8, dropout 0.1).
 
@@ -28,7 +31,7 @@ import optax
 from bevbert_jax import batch as batch_lib
 from bevbert_jax import config_lib
 from bevbert_jax.models import bevbert as M
-from bevbert_jax.models.layers import dropout_key
+from bevbert_jax.models.layers import keep_mask
 
 WEIGHTS = {"mlm": 5, "hsap": 5, "msi": 1}
 
@@ -57,6 +60,31 @@ def peak_matmul_flops(dtype, sizes=(1024, 2048, 3072), reps: int = 5) -> float:
             f(a).block_until_ready()
             best_rate = max(best_rate, 4 * 2.0 * n ** 3 / (time.perf_counter() - t))
     return best_rate
+
+
+def dropout_mask_table(shape=(8, 12, 441, 441), reps: int = 5) -> None:
+    """Keep-mask cost for one full-size attention-probability dropout, per generator."""
+    gens = {
+        "jax.random.bernoulli, threefry2x32": (jax.random.key(0, impl="threefry2x32"),
+                                               lambda k: jax.random.bernoulli(k, 0.9, shape)),
+        "jax.random.bernoulli, rbg": (jax.random.key(0, impl="rbg"),
+                                      lambda k: jax.random.bernoulli(k, 0.9, shape)),
+        "layers.keep_mask (counter hash, ours)": (jax.random.key(0),
+                                                  lambda k: keep_mask(k, shape, 0.9)),
+    }
+    rows = []
+    for name, (key, fn) in gens.items():
+        f = jax.jit(lambda k, fn=fn: jnp.sum(fn(k)))
+        f(key).block_until_ready()
+        best = float("inf")
+        for _ in range(reps):
+            t = time.perf_counter()
+            f(key).block_until_ready()
+            best = min(best, time.perf_counter() - t)
+        rows.append((name, best))
+    print(f"dropout keep-mask over {shape} ({np.prod(shape) / 1e6:.1f}M elements):")
+    for name, s in rows:
+        print(f"  {name:40s} {1e3 * s:8.1f} ms  ({s / rows[-1][1]:5.1f}x ours)")
 
 
 def _xent(logits, target, valid):
@@ -101,8 +129,7 @@ def make_config(name: str, batch_size: int, shapes: str, remat: bool, dtype: str
     return cfg
 
 
-def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0,
-              dropout_rng: str = "rbg"):
+def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0):
     model = M.from_config(cfg)
     params = jax.jit(lambda k: M.init_params(model, cfg, k))(jax.random.key(seed))
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(1e-4, weight_decay=0.01))
@@ -121,14 +148,14 @@ def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0,
 
     jstep = jax.jit(step, donate_argnums=(0, 1))
     t0 = time.perf_counter()
-    compiled = jstep.lower(params, opt_state, b, dropout_key(1, dropout_rng)).compile()
+    compiled = jstep.lower(params, opt_state, b, jax.random.key(1)).compile()
     compile_s = time.perf_counter() - t0
     cost = compiled.cost_analysis()
     if isinstance(cost, (list, tuple)):
         cost = cost[0]
     flops = float(cost.get("flops", 0.0)) if cost else 0.0
     times = []
-    key = dropout_key(2, dropout_rng)
+    key = jax.random.key(2)
     for i in range(warmup + steps):
         key, sub = jax.random.split(key)
         t = time.perf_counter()
@@ -138,7 +165,8 @@ def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0,
             times.append(time.perf_counter() - t)
     if not np.isfinite(float(loss)):
         raise RuntimeError(f"non-finite loss in {task}")
-    return dict(step_s=float(np.median(times)), flops=flops, compile_s=compile_s,
+    # best of the timed steps: on a shared machine the minimum is the least noisy estimate
+    return dict(step_s=float(np.min(times)), flops=flops, compile_s=compile_s,
                 params=M.count_params(params))
 
 
@@ -149,17 +177,15 @@ def main(argv=None) -> int:
     ap.add_argument("--dtypes", default="float32,bfloat16")
     ap.add_argument("--tasks", default="hsap,mlm,msi")
     ap.add_argument("--batch-size", type=int, default=8)
-    ap.add_argument("--steps", type=int, default=3, help="timed steps (median reported)")
+    ap.add_argument("--steps", type=int, default=3, help="timed steps (the fastest is reported)")
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--shapes", default="anchor", choices=("anchor", "config"),
                     help="anchor: DESIGN.md's PyTorch speed-anchor shapes for the full config")
     ap.add_argument("--remat", action="store_true")
-    ap.add_argument("--dropout-rng", default="rbg", choices=("rbg", "unsafe_rbg", "threefry2x32"),
-                    help="PRNG kind of the dropout key (threefry: JAX's default, slow on CPU)")
     args = ap.parse_args(argv)
     print(f"jax {jax.__version__} on {jax.devices()[0].platform} ({jax.device_count()} device),"
-          f" {os.cpu_count()} CPUs; batch {args.batch_size}; forward+backward+clip+AdamW; "
-          f"dropout rng {args.dropout_rng}")
+          f" {os.cpu_count()} CPUs; batch {args.batch_size}; forward+backward+clip+AdamW")
+    dropout_mask_table()
     peaks = {}
     for dt in args.dtypes.split(","):
         peaks[dt] = peak_matmul_flops(jnp.bfloat16 if dt == "bfloat16" else jnp.float32)
@@ -175,8 +201,12 @@ def main(argv=None) -> int:
                 jnp.bfloat16 if dt == "bfloat16" else jnp.float32))
             rows = {}
             for task in args.tasks.split(","):
-                r = bench_one(cfg, task, args.steps, args.warmup, dropout_rng=args.dropout_rng)
+                r = bench_one(cfg, task, args.steps, args.warmup)
                 rows[task] = r
+                # the box's speed drifts: re-measure the peak right after each row and keep the
+                # highest seen, so that a slow moment never inflates an MFU
+                peaks[dt] = max(peaks[dt], peak_matmul_flops(
+                    jnp.bfloat16 if dt == "bfloat16" else jnp.float32))
                 mfu = r["flops"] / r["step_s"] / peaks[dt]
                 print(f"{name:8s} {dt:9s} {task:9s} {r['params'] / 1e6:7.1f}M "
                       f"{r['flops'] / 1e9:11.1f} {r['compile_s']:9.1f} {r['step_s']:8.3f} "

@@ -42,6 +42,22 @@ def test_round_trip_is_exact_in_both_layouts(tiny):
         _assert_same(params, back)
 
 
+def test_msi_head_rows_follow_each_sides_label_order(tiny):
+    """Their row j is mpcat40 class j (misc = 40 stored as 0); our row l is class l + 1."""
+    cfg, params = tiny
+    sd = convert.to_torch(params, "pretrain")
+    sd["local_sem_head.net.3.bias"] = np.arange(40, dtype=np.float32)  # row j holds j
+    back, report = convert.from_torch(sd, cfg, source="bevbert")
+    bias = np.asarray(back["msi_head"]["out"]["bias"])
+    assert bias[0] == 1.0 and bias[38] == 39.0  # wall (class 1), class 39
+    assert bias[39] == 0.0  # misc: their row 0
+    assert any("local_sem_head" in n for n in report.notes)
+    kernel = np.asarray(params["msi_head"]["out"]["kernel"])  # ours [D, 40]
+    theirs = convert.to_torch(params, "pretrain")["local_sem_head.net.3.weight"]  # [40, D]
+    np.testing.assert_array_equal(theirs[0], kernel[:, 39])  # misc
+    np.testing.assert_array_equal(theirs[1], kernel[:, 0])  # wall
+
+
 def test_export_uses_the_authors_names_and_layouts(tiny):
     cfg, params = tiny
     d = 32

@@ -319,13 +319,35 @@ def test_mixed_einsum_matches_float32_einsum_and_its_gradients(spec, sa, sb):
     np.testing.assert_allclose(db.astype(jnp.float32), rb, rtol=2e-2, atol=2e-2)
 
 
-def test_dropout_with_the_fast_rbg_key_is_reproducible(tiny):
+def test_keep_mask_rates_and_independence():
+    shape = (16, 256, 257)  # odd last axis: strides are not powers of two
+    key = jax.random.key(7)
+    for p in (0.1, 0.5, 0.9):
+        m = np.asarray(layers.keep_mask(key, shape, p))
+        assert abs(m.mean() - p) < 2e-3, (p, m.mean())
+    m = np.asarray(layers.keep_mask(key, shape, 0.9)).reshape(-1)
+    # neighbours (consecutive counters) and rows are independent: pair rates are p * p
+    assert abs(np.mean(m[1:] & m[:-1]) - 0.81) < 3e-3
+    assert abs(np.mean(m[257:] & m[:-257]) - 0.81) < 3e-3
+    other = np.asarray(layers.keep_mask(jax.random.key(8), shape, 0.9)).reshape(-1)
+    assert abs(np.mean(m & other) - 0.81) < 3e-3  # another key: an independent mask
+    # any key kind works, the same key gives the same mask, and jit changes nothing
+    again = jax.jit(lambda k: layers.keep_mask(k, shape, 0.9))(key)
+    np.testing.assert_array_equal(np.asarray(again).reshape(-1), m)
+    rbg = np.asarray(layers.keep_mask(jax.random.key(7, impl="rbg"), shape, 0.9))
+    assert abs(rbg.mean() - 0.9) < 2e-3
+
+
+def test_dropout_scales_kept_values_and_is_reproducible(tiny):
+    x = jnp.ones((64, 128), jnp.float32)
+    y = np.asarray(layers.dropout(x, 0.25, jax.random.key(0)))
+    assert set(np.unique(y).tolist()) <= {0.0, float(np.float32(1.0 / 0.75))}
+    assert abs(y.mean() - 1.0) < 0.03  # inverted dropout keeps the expectation
     b, p = tiny["batch"], tiny["params"]
     model = tiny["model"].clone(dropout=0.3, attention_dropout=0.1, feat_dropout=0.2)
     f = jax.jit(lambda q, k: model.apply({"params": q}, b, "hsap", False,
                                          rngs={"dropout": k})["fused_logits"])
-    one, same = f(p, layers.dropout_key(3)), f(p, layers.dropout_key(3))
-    other = f(p, layers.dropout_key(4))
+    one, same, other = f(p, jax.random.key(3)), f(p, jax.random.key(3)), f(p, jax.random.key(4))
     np.testing.assert_array_equal(one, same)
     assert not np.allclose(one, other)
 

@@ -158,6 +158,20 @@ def base_config() -> ml_collections.ConfigDict:
     return c
 
 
+def rxr_text(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """RxR's multilingual text side in place: the RxR data root and XLM-R base's vocabulary
+    (250,002 sentencepiece tokens), 514 positions starting at padding_idx + 1 = 2, pad id 1,
+    and 200-token instructions (see ``rxr_pretrain.py``)."""
+    c.data.dataset = "rxr"
+    c.data.root = "data/rxr"
+    c.model.vocab_size = 250002
+    c.model.max_position_embeddings = 514
+    c.model.pad_token_id = 1
+    c.model.text_position_offset = 2
+    c.model.max_text_len = 200  # the reference's max_txt_len / max_instr_len for RxR
+    return c
+
+
 def tiny_model(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     """Shrinks a config to test size in place (hidden 32, one layer per encoder, small maps)."""
     m = c.model

@@ -11,13 +11,7 @@ from bevbert_jax.configs import common
 
 def get_config(arg=None):
     c = common.base_config()
-    c.data.dataset = "rxr"
-    c.data.root = "data/rxr"
-    c.model.vocab_size = 250002
-    c.model.max_position_embeddings = 514
-    c.model.pad_token_id = 1
-    c.model.text_position_offset = 2
-    c.model.max_text_len = 200
+    common.rxr_text(c)
     c.model.feat_dropout = 0.4  # the reference's fine-tuning feature dropout
     c.maps.max_steps = 20  # one panorama per decision, max_action_len 20
     c.maps.max_nodes = 100

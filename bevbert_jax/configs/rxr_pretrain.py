@@ -16,13 +16,7 @@ from bevbert_jax.configs import common
 
 def get_config(arg=None):
     c = common.base_config()
-    c.data.dataset = "rxr"
-    c.data.root = "data/rxr"
-    c.model.vocab_size = 250002
-    c.model.max_position_embeddings = 514
-    c.model.pad_token_id = 1
-    c.model.text_position_offset = 2
-    c.model.max_text_len = 200  # the reference's max_txt_len / max_instr_len for RxR
+    common.rxr_text(c)
     c.model.max_mlm_predictions = 40
     c.maps.max_steps = 21  # the reference truncates pre-training paths to 20 steps + the end
     c.maps.max_nodes = 100  # long RxR paths see many ghost nodes

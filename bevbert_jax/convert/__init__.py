@@ -20,6 +20,11 @@ Sources:
   ``type_vocab_size`` rows (as the authors do); its position ids start at ``padding_idx + 1 = 2``,
   so set ``model.text_position_offset=2`` (checked, reported) and ``model.pad_token_id=1``.
 
+The MSI head's 40 output rows are permuted on the way in and out: the authors' semantic files
+store ``mpcat40 index % 40`` (misc -> 0), so their row ``j`` is mpcat40 class ``j`` (``j`` >= 1)
+or misc (``j = 0``), while our label ``l`` is mpcat40 class ``l + 1`` (misc = 39,
+:mod:`bevbert_jax.world.classes`): our row ``l`` = their row ``(l + 1) % 40``.
+
 ``to_torch(params, layout=...)`` writes the reference's names back (``pretrain``: ``bert.*`` +
 heads, ``finetune``: ``vln_bert.*``, ``canonical``: no prefix). ``load_torch_file(path)`` is the
 only place torch is imported (lazily).
@@ -287,6 +292,7 @@ def from_torch(state_dict: Mapping[str, Any], config, source: str = "auto",
         used.add(e.torch_name)
         report.loaded.append(pname)
     _check_tied(canon, out, used, report)
+    _msi_rows(out, report, to_ours=True)
     copies: dict[str, int] = {}
     for name in canon:
         copies[origin[name]] = copies.get(origin[name], 0) + 1
@@ -306,6 +312,26 @@ def from_torch(state_dict: Mapping[str, Any], config, source: str = "auto",
         raise DataError(f"parameters left unfilled: {['/'.join(p) for p in missing][:10]}; "
                         "pass init_params")
     return traverse_util.unflatten_dict(out), report
+
+
+MSI_OUT = (("msi_head", "out", "kernel"), ("msi_head", "out", "bias"))
+
+
+def _msi_rows(flat, report, to_ours: bool) -> None:
+    """Permutes the MSI head's output rows between the authors' label order and ours (in place).
+
+    Theirs: row ``j`` = mpcat40 class ``j`` for ``j`` >= 1 and misc (40) for ``j = 0``. Ours:
+    row ``l`` = class ``l + 1``. So ours[l] = theirs[(l + 1) % C] and back.
+    """
+    for path in MSI_OUT:
+        if path not in flat:
+            continue
+        c = flat[path].shape[-1]
+        shift = 1 if to_ours else -1
+        flat[path] = np.ascontiguousarray(flat[path][..., (np.arange(c) + shift) % c])
+    if report is not None and MSI_OUT[1] in flat and "msi_head/out/bias" in report.loaded:
+        report.notes.append("local_sem_head: output rows permuted from the authors' label order "
+                            "(mpcat40 % 40, misc first) to ours (mpcat40 - 1, misc last)")
 
 
 def _xlmr_fixups(canon, config, report):
@@ -357,6 +383,7 @@ def to_torch(params, layout: str = "pretrain") -> dict[str, np.ndarray]:
     if layout not in ("pretrain", "finetune", "canonical"):
         raise ValueError(f"unknown layout {layout!r}; use pretrain, finetune or canonical")
     flat = {k: np.asarray(v, np.float32) for k, v in traverse_util.flatten_dict(params).items()}
+    _msi_rows(flat, None, to_ours=False)
     canon: dict[str, np.ndarray] = {}
     inproj: dict[str, dict[int, np.ndarray]] = {}
     for e in mapping.entries(flat):

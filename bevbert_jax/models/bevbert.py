@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from bevbert_jax.models.heads import MLMHead, fuse_scores, gather_cells
-from bevbert_jax.models.layers import NEG_INF, ClsHead, key_bias
+from bevbert_jax.models.layers import NEG_INF, ClsHead, Dropout, key_bias
 from bevbert_jax.models.metric_encoder import MetricEncoder
 from bevbert_jax.models.pano import PanoEncoder, gather_nodes
 from bevbert_jax.models.text import TextEncoder
@@ -142,7 +142,7 @@ class BEVBert(nn.Module):
             self.sap_fuse = ClsHead(self.hidden, 1, self.dtype)
         if lang_side:
             self.mlm_head = MLMHead(self.hidden, self.vocab_size, self.eps, self.dtype)
-        self.feat_drop = nn.Dropout(self.feat_dropout)
+        self.feat_drop = Dropout(self.feat_dropout)
 
     # ---- stages ------------------------------------------------------------------------------
     def encode_text(self, txt_ids: jax.Array, txt_mask: jax.Array,

@@ -112,17 +112,65 @@ def Dense(features: int, dtype: Dtype = jnp.float32, name: str | None = None,
                     kernel_init=dense_init(), dot_general=dense_dot_general, name=name)
 
 
-def dropout_key(seed: int, impl: str = "rbg") -> jax.Array:
-    """A typed PRNG key for the 'dropout' stream, by default of the fast ``rbg`` kind.
+def _fmix32(h: jax.Array) -> jax.Array:
+    """MurmurHash3's 32-bit finaliser (a bijection with full avalanche) on uint32 arrays."""
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x85EBCA6B)
+    h = h ^ (h >> 13)
+    h = h * jnp.uint32(0xC2B2AE35)
+    return h ^ (h >> 16)
 
-    Dropout draws one random number per activation (tens of millions per full-size step); with
-    JAX's default threefry keys that alone costs about a quarter of a CPU training step, with
-    ``rbg`` (XLA's RngBitGenerator) next to nothing (``benchmarks/bench_model.py
-    --dropout-rng``). ``rbg`` streams are deterministic for a given key, program and backend,
-    which exact resume needs; use ``impl="threefry2x32"`` for masks that are bit-identical
-    across backends and shardings.
+
+def keep_mask(key: jax.Array, shape: tuple[int, ...], keep_prob: float) -> jax.Array:
+    """Dropout keep-mask ``[shape] bool``, True with probability ``keep_prob``, from ``key``.
+
+    A counter-based hash: element ``i`` (row-major index) keeps when
+    ``fmix32(fmix32(i * 0x9E3779B1 + s0) ^ s1) < keep_prob * 2**32``, where ``s0``/``s1``
+    fold the key's words. XLA fuses this into a dozen integer ops per element, ~10x cheaper on
+    CPU than ``jax.random.bernoulli`` (threefry or RngBitGenerator), which cost about a fifth
+    of a full-size training step (``benchmarks/bench_model.py`` prints the comparison). Masks
+    are a pure function of (key, shape): bit-identical on every backend and under any sharding
+    (the counter is the global index), so resumed runs repeat them exactly. Statistical quality
+    is ample for dropout (tests check rates, pair independence and key independence); it is not
+    a general-purpose RNG.
     """
-    return jax.random.key(seed, impl=impl)
+    n = math.prod(shape)
+    if n >= 2 ** 32:
+        raise ValueError(f"dropout over {n} elements; at most 2**32 - 1 per call")
+    words = jax.random.key_data(key).reshape(-1).astype(jnp.uint32)
+    s0 = functools.reduce(jnp.bitwise_xor, [words[i] for i in range(0, words.shape[0], 2)])
+    s1 = functools.reduce(jnp.bitwise_xor, [words[i] for i in range(1, words.shape[0], 2)],
+                          jnp.uint32(0x27D4EB2F))
+    idx = jnp.zeros(shape, jnp.uint32)
+    stride = 1
+    for axis in range(len(shape) - 1, -1, -1):
+        idx = idx + jax.lax.broadcasted_iota(jnp.uint32, shape, axis) * jnp.uint32(stride)
+        stride *= shape[axis]
+    h = _fmix32(_fmix32(idx * jnp.uint32(0x9E3779B1) + s0) ^ s1)
+    threshold = min(int(round(keep_prob * 2.0 ** 32)), 2 ** 32 - 1)
+    return h < jnp.uint32(threshold)
+
+
+def dropout(x: jax.Array, rate: float, key: jax.Array) -> jax.Array:
+    """Inverted dropout of ``x`` with :func:`keep_mask` (training only; callers decide)."""
+    if rate <= 0.0:
+        return x
+    if rate >= 1.0:
+        return jnp.zeros_like(x)
+    keep = keep_mask(key, x.shape, 1.0 - rate)
+    return jnp.where(keep, x * (1.0 / (1.0 - rate)), 0.0).astype(x.dtype)
+
+
+class Dropout(nn.Module):
+    """``nn.Dropout`` with the fast counter-hash mask (:func:`keep_mask`); 'dropout' RNG."""
+
+    rate: float
+
+    @nn.compact
+    def __call__(self, x: jax.Array, deterministic: bool = True) -> jax.Array:
+        if deterministic or self.rate <= 0.0:
+            return x
+        return dropout(x, self.rate, self.make_rng("dropout"))
 
 
 def layer_norm(eps: float, dtype: Dtype, name: str) -> nn.LayerNorm:
@@ -153,8 +201,7 @@ def attention(q: jax.Array, k: jax.Array, v: jax.Array, bias: jax.Array | None,
         logits = logits + bias
     probs = jax.nn.softmax(logits, axis=-1)
     if dropout_rate > 0.0 and not deterministic:
-        keep = jax.random.bernoulli(module.make_rng("dropout"), 1.0 - dropout_rate, probs.shape)
-        probs = jnp.where(keep, probs / (1.0 - dropout_rate), 0.0)
+        probs = dropout(probs, dropout_rate, module.make_rng("dropout"))
     out = contract("bhqk,bhkd->bhqd", probs.astype(v.dtype), v)
     return out.transpose(0, 2, 1, 3).reshape(b, lq, d)
 
@@ -181,7 +228,7 @@ class AttentionBlock(nn.Module):
         v = Dense(self.hidden, self.dtype, name="value")(ctx)
         h = attention(q, k, v, bias, self.num_heads, self.attention_dropout, deterministic, self)
         h = Dense(self.hidden, self.dtype, name="out")(h)
-        h = nn.Dropout(self.dropout)(h, deterministic=deterministic)
+        h = Dropout(self.dropout)(h, deterministic=deterministic)
         return layer_norm(self.eps, self.dtype, "ln")(h + x.astype(h.dtype))
 
 
@@ -201,7 +248,7 @@ class FFNBlock(nn.Module):
     def __call__(self, x: jax.Array, deterministic: bool = True) -> jax.Array:
         h = gelu(Dense(self.intermediate, self.dtype, name="inter")(x))
         h = Dense(self.hidden, self.dtype, name="out")(h)
-        h = nn.Dropout(self.dropout)(h, deterministic=deterministic)
+        h = Dropout(self.dropout)(h, deterministic=deterministic)
         return layer_norm(self.eps, self.dtype, "ln")(h + x.astype(h.dtype))
 
 
@@ -248,12 +295,12 @@ class PreLNLayer(nn.Module):
         # torch's nn.MultiheadAttention applies its dropout to the attention probabilities
         h = attention(q, k, v, bias, self.num_heads, self.dropout, deterministic, self)
         h = Dense(self.hidden, self.dtype, name="out")(h)
-        x = x + nn.Dropout(self.dropout)(h, deterministic=deterministic)
+        x = x + Dropout(self.dropout)(h, deterministic=deterministic)
         h = layer_norm(self.ln_eps, self.dtype, "ln2")(x)
         h = gelu(Dense(self.intermediate, self.dtype, name="inter")(h))
-        h = nn.Dropout(self.dropout)(h, deterministic=deterministic)
+        h = Dropout(self.dropout)(h, deterministic=deterministic)
         h = Dense(self.hidden, self.dtype, name="ffn_out")(h)
-        return x + nn.Dropout(self.dropout)(h, deterministic=deterministic)
+        return x + Dropout(self.dropout)(h, deterministic=deterministic)
 
 
 class CrossModalLayer(nn.Module):

@@ -13,7 +13,15 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from bevbert_jax.models.layers import Dtype, EmbedLN, PreLNLayer, key_bias, layer_norm, maybe_remat
+from bevbert_jax.models.layers import (
+    Dropout,
+    Dtype,
+    EmbedLN,
+    PreLNLayer,
+    key_bias,
+    layer_norm,
+    maybe_remat,
+)
 from bevbert_jax.models.text import embed
 
 NAV_OTHER, NAV_CANDIDATE, NAV_OBJECT = 0, 1, 2
@@ -42,7 +50,7 @@ class PanoEncoder(nn.Module):
         self.loc_embed = EmbedLN(self.hidden, self.eps, self.dtype)
         self.nav_type_embeddings = embed(3, self.hidden, self.dtype, "nav_type_embeddings")
         self.ln = layer_norm(self.eps, self.dtype, "ln")
-        self.drop = nn.Dropout(self.dropout)
+        self.drop = Dropout(self.dropout)
         layer = maybe_remat(PreLNLayer, self.remat, 3)
         self.layers = [layer(self.hidden, self.num_heads, self.intermediate, self.dropout,
                              dtype=self.dtype, name=f"layer_{i}") for i in range(self.num_layers)]

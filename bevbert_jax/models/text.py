@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from bevbert_jax.models.layers import (
+    Dropout,
     Dtype,
     TransformerLayer,
     dense_init,
@@ -51,7 +52,7 @@ class TextEmbeddings(nn.Module):
         self.token_type_embeddings = embed(self.type_vocab_size, self.hidden, self.dtype,
                                            "token_type_embeddings")
         self.ln = layer_norm(self.eps, self.dtype, "ln")
-        self.drop = nn.Dropout(self.dropout)
+        self.drop = Dropout(self.dropout)
 
     def __call__(self, ids: jax.Array, deterministic: bool = True) -> jax.Array:
         """Token ids [B, L] int32 -> embeddings [B, L, D] (token type 0, positions from 0)."""
