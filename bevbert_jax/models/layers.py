@@ -361,6 +361,32 @@ class CrossModalLayer(nn.Module):
         return self.lang_ffn(x, deterministic)
 
 
+def cross_modal_stack(enc: nn.Module) -> list[CrossModalLayer]:
+    """``enc.num_layers`` cross-modal layers ``layer_{i}`` from a map encoder's fields (for its
+    ``setup``), rematerialised per layer when ``enc.remat``."""
+    layer = maybe_remat(CrossModalLayer, enc.remat, 5, methods=["visn", "lang"])
+    return [layer(enc.hidden, enc.num_heads, enc.intermediate, enc.dropout,
+                  enc.attention_dropout, enc.eps, enc.dtype, enc.lang_side, name=f"layer_{i}")
+            for i in range(enc.num_layers)]
+
+
+def run_visn(layers, txt, txt_bias, x, bias, deterministic: bool) -> jax.Array:
+    """Map tokens ``x`` [B, M, D] through every layer's visual direction -> [B, M, D]."""
+    for layer in layers:
+        x = layer.visn(txt, txt_bias, x, bias, deterministic)
+    return x
+
+
+def run_lang(layers, txt, txt_bias, tokens, token_mask, deterministic: bool) -> jax.Array:
+    """MLM side: words [B, L, D] through every layer's language direction, attending to the
+    (unencoded) map ``tokens`` [B, M, D] with ``token_mask`` [B, M] -> [B, L, D]."""
+    bias = key_bias(token_mask)
+    x = txt
+    for layer in layers:
+        x = layer.lang(x, txt_bias, tokens, bias, deterministic)
+    return x
+
+
 class ClsHead(nn.Module):
     """The reference's prediction FFN: Dense(D) -> ReLU -> LN -> Dense(out).
 

@@ -16,7 +16,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bevbert_jax.models.layers import CrossModalLayer, Dtype, EmbedLN, key_bias, maybe_remat
+from bevbert_jax.models.layers import (
+    Dtype,
+    EmbedLN,
+    cross_modal_stack,
+    key_bias,
+    run_lang,
+    run_visn,
+)
 from bevbert_jax.models.text import embed
 
 
@@ -64,10 +71,7 @@ class MetricEncoder(nn.Module):
         self.fts_embed = EmbedLN(self.hidden, self.eps, self.dtype)
         self.pos_embed = EmbedLN(self.hidden, self.eps, self.dtype)
         self.nav_embeddings = embed(2, self.hidden, self.dtype, "nav_embeddings")
-        layer = maybe_remat(CrossModalLayer, self.remat, 5, methods=["visn", "lang"])
-        self.layers = [layer(self.hidden, self.num_heads, self.intermediate, self.dropout,
-                             self.attention_dropout, self.eps, self.dtype, self.lang_side,
-                             name=f"layer_{i}") for i in range(self.num_layers)]
+        self.layers = cross_modal_stack(self)
 
     def embed(self, map_feats: jax.Array, map_nav: jax.Array,
               start_loc_fts: jax.Array) -> jax.Array:
@@ -84,16 +88,9 @@ class MetricEncoder(nn.Module):
                  token_mask: jax.Array, deterministic: bool = True) -> jax.Array:
         """Encodes cell (+ object) tokens [B, M, D] with the words [B, L, D] -> [B, M, D]."""
         bias = key_bias(token_mask)
-        x = tokens
-        for layer in self.layers:
-            x = layer.visn(txt, txt_bias, x, bias, deterministic)
-        return x
+        return run_visn(self.layers, txt, txt_bias, tokens, bias, deterministic)
 
     def lang(self, txt: jax.Array, txt_bias: jax.Array, tokens: jax.Array,
              token_mask: jax.Array, deterministic: bool = True) -> jax.Array:
         """MLM side: words [B, L, D] attend to the (unencoded) cell tokens -> [B, L, D]."""
-        bias = key_bias(token_mask)
-        x = txt
-        for layer in self.layers:
-            x = layer.lang(x, txt_bias, tokens, bias, deterministic)
-        return x
+        return run_lang(self.layers, txt, txt_bias, tokens, token_mask, deterministic)

@@ -12,7 +12,14 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from bevbert_jax.models.layers import CrossModalLayer, Dtype, EmbedLN, key_bias, maybe_remat
+from bevbert_jax.models.layers import (
+    Dtype,
+    EmbedLN,
+    cross_modal_stack,
+    key_bias,
+    run_lang,
+    run_visn,
+)
 from bevbert_jax.models.text import embed
 
 
@@ -62,10 +69,7 @@ class TopoEncoder(nn.Module):
         if self.use_gasa:
             self.gasa = nn.Dense(1, param_dtype=jnp.float32,
                                  kernel_init=nn.initializers.normal(0.02))
-        layer = maybe_remat(CrossModalLayer, self.remat, 5, methods=["visn", "lang"])
-        self.layers = [layer(self.hidden, self.num_heads, self.intermediate, self.dropout,
-                             self.attention_dropout, self.eps, self.dtype, self.lang_side,
-                             name=f"layer_{i}") for i in range(self.num_layers)]
+        self.layers = cross_modal_stack(self)
 
     def embed(self, node_feats: jax.Array, node_step_ids: jax.Array,
               node_loc_fts: jax.Array) -> jax.Array:
@@ -83,16 +87,9 @@ class TopoEncoder(nn.Module):
                  deterministic: bool = True) -> jax.Array:
         """Encodes node inputs [B, N, D] with the words [B, L, D] -> [B, N, D]."""
         bias = self.self_bias(node_mask, node_dists)
-        x = node_inputs
-        for layer in self.layers:
-            x = layer.visn(txt, txt_bias, x, bias, deterministic)
-        return x
+        return run_visn(self.layers, txt, txt_bias, node_inputs, bias, deterministic)
 
     def lang(self, txt: jax.Array, txt_bias: jax.Array, node_inputs: jax.Array,
              node_mask: jax.Array, deterministic: bool = True) -> jax.Array:
         """MLM side: words [B, L, D] attend to the (unencoded) node inputs -> [B, L, D]."""
-        bias = key_bias(node_mask)
-        x = txt
-        for layer in self.layers:
-            x = layer.lang(x, txt_bias, node_inputs, bias, deterministic)
-        return x
+        return run_lang(self.layers, txt, txt_bias, node_inputs, node_mask, deterministic)
