@@ -97,3 +97,13 @@ def test_sweep_expands_one_command_per_run():
     assert len(out) == len(runs)
     assert all("--config.seed=3" in line and "--workdir runs/x/" in line for line in out)
     assert len({line.split("--workdir ")[1].split()[0] for line in out}) == len(out)
+
+
+@pytest.mark.parametrize("name", ["r2r_finetune", "rxr_finetune", "reverie_finetune"])
+def test_every_finetune_config_has_the_references_finetuning_settings(name):
+    """map_nav_src/scripts/run_*.sh: lr 1e-5, feat_dropout 0.4; online GASA on the seen graph."""
+    c = config_lib.load_config(f"configs/{name}.py")
+    assert c.optim.lr == 1e-5 and c.schedule.warmup_steps == 0
+    assert c.model.feat_dropout == 0.4
+    assert c.maps.gasa_distances == "partial"
+    assert "hsap" in c.tasks.names

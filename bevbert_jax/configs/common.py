@@ -158,6 +158,19 @@ def base_config() -> ml_collections.ConfigDict:
     return c
 
 
+def finetune(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """The settings every online fine-tuning config shares, in place (the reference's
+    ``map_nav_src/scripts/run_*.sh``): lr 1e-5 without warm-up, feature dropout 0.4, HSAP as the
+    task, and GASA over the agent's observed graph (online it knows only the edges it saw)."""
+    c.optim.lr = 1e-5
+    c.schedule.warmup_steps = 0
+    c.model.feat_dropout = 0.4
+    c.maps.gasa_distances = "partial"
+    c.tasks.names = ("hsap",)
+    c.tasks.ratios = (1,)
+    return c
+
+
 def rxr_text(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     """RxR's multilingual text side in place: the RxR data root and XLM-R base's vocabulary
     (250,002 sentencepiece tokens), 514 positions starting at padding_idx + 1 = 2, pad id 1,

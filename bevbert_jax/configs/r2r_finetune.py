@@ -8,14 +8,9 @@ from bevbert_jax.configs import common
 
 
 def get_config(arg=None):
-    c = common.base_config()
+    c = common.finetune(common.base_config())
     c.data.dataset = "r2r"
     c.data.root = "data/r2r"
     c.batch_size = 16
-    c.optim.lr = 1e-5
     c.schedule.total_steps = 40_000
-    c.schedule.warmup_steps = 0
-    c.tasks.names = ("hsap",)
-    c.tasks.ratios = (1,)
-    c.maps.gasa_distances = "partial"  # online, the agent knows only the edges it observed
     return config_lib.apply_arg(c, arg, common.ALIASES)

@@ -9,17 +9,14 @@ from bevbert_jax.configs import common
 
 
 def get_config(arg=None):
-    c = common.base_config()
+    c = common.finetune(common.base_config())
     c.data.dataset = "reverie"
     c.data.root = "data/reverie"
     c.model.obj_feat_dim = 768
     c.model.max_objects = 20
     c.model.max_text_len = 100
-    c.model.feat_dropout = 0.4
     c.batch_size = 16
-    c.optim.lr = 1e-5
     c.schedule.total_steps = 40_000
-    c.schedule.warmup_steps = 0
     c.tasks.names = ("hsap", "og")
     c.tasks.ratios = (1, 1)
     return config_lib.apply_arg(c, arg, common.ALIASES)

@@ -10,16 +10,11 @@ from bevbert_jax.configs import common
 
 
 def get_config(arg=None):
-    c = common.base_config()
+    c = common.finetune(common.base_config())
     common.rxr_text(c)
-    c.model.feat_dropout = 0.4  # the reference's fine-tuning feature dropout
     c.maps.max_steps = 20  # one panorama per decision, max_action_len 20
     c.maps.max_nodes = 100
     c.eval.max_steps = 20
     c.batch_size = 8
-    c.optim.lr = 1e-5
     c.schedule.total_steps = 100_000
-    c.schedule.warmup_steps = 0
-    c.tasks.names = ("hsap",)
-    c.tasks.ratios = (1,)
     return config_lib.apply_arg(c, arg, common.ALIASES)
