@@ -22,8 +22,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from bevbert_jax.evaluation.cli import load_references  # noqa: E402
-from bevbert_jax.evaluation.evaluate import evaluate  # noqa: E402
+from bevbert_jax.evaluation.evaluate import evaluate, load_references  # noqa: E402
 from bevbert_jax.world import scenes  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]

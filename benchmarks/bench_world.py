@@ -30,7 +30,7 @@ sys.path.insert(0, str(REPO))
 from bevbert_jax import config_lib  # noqa: E402
 from bevbert_jax.world import scenes, synthetic  # noqa: E402
 from bevbert_jax.world.instructions import BertTokenizer  # noqa: E402
-from bevbert_jax.world.synthetic_language import has_numerical, has_spatial  # noqa: E402
+from bevbert_jax.world.synthetic.language import has_numerical, has_spatial  # noqa: E402
 
 SHARED = (REPO / ".." / "shared" / "data").resolve()
 

@@ -1,9 +1,10 @@
 """The ``bevbert-jax`` command line: one subcommand per stage.
 
-Every subcommand lives in its own module exposing ``add_arguments(parser)`` and
-``run(args) -> int``; this file only maps names to modules, so importing it is cheap and a
-subcommand's heavy imports (jax, flax) happen only when it runs. ``--config.a.b=value`` overrides
-are collected here and handed to the subcommand as ``args.config_overrides``.
+Every subcommand lives in its own module ``bevbert_jax/cli/<name>.py`` exposing
+``add_arguments(parser)`` and ``run(args) -> int``; this file only maps names to modules, so
+importing it is cheap and a subcommand's heavy imports (jax, flax) happen only when it runs.
+``--config.a.b=value`` overrides are collected here and handed to the subcommand as
+``args.config_overrides``.
 """
 
 from __future__ import annotations
@@ -15,13 +16,13 @@ from collections.abc import Sequence
 
 # name -> (module, one-line help). A subcommand is listed here once it works end to end.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "config": ("bevbert_jax.cli_config", "print the resolved config"),
-    "make-world": ("bevbert_jax.world.cli_world", "generate the synthetic world"),
-    "show-world": ("bevbert_jax.world.cli_show_world", "draw a synthetic house (PNG)"),
-    "build-maps": ("bevbert_jax.maps.build_cli", "precompute topo + metric maps into shards"),
-    "show-map": ("bevbert_jax.maps.show", "render a built sample's metric and topo map (PNG)"),
-    "model-info": ("bevbert_jax.cli_model_info", "parameter count and FLOPs of a config's model"),
-    "evaluate": ("bevbert_jax.evaluation.cli", "score a predictions file (SR, SPL, nDTW, RGS...)"),
+    "config": ("bevbert_jax.cli.config", "print the resolved config"),
+    "make-world": ("bevbert_jax.cli.make_world", "generate the synthetic world"),
+    "show-world": ("bevbert_jax.cli.show_world", "draw a synthetic house (PNG)"),
+    "build-maps": ("bevbert_jax.cli.build_maps", "precompute topo + metric maps into shards"),
+    "show-map": ("bevbert_jax.cli.show_map", "render a built sample's metric and topo map (PNG)"),
+    "model-info": ("bevbert_jax.cli.model_info", "parameter count and FLOPs of a config's model"),
+    "evaluate": ("bevbert_jax.cli.evaluate", "score a predictions file (SR, SPL, nDTW, RGS...)"),
 }
 
 

@@ -7,8 +7,7 @@ import math
 import pytest
 
 from bevbert_jax.errors import DataError
-from bevbert_jax.evaluation.cli import load_references
-from bevbert_jax.evaluation.evaluate import evaluate
+from bevbert_jax.evaluation.evaluate import evaluate, load_references
 from bevbert_jax.world import instructions, scenes
 
 # val_unseen paths that are not shortest paths on today's graphs (3 instructions each)

@@ -154,7 +154,7 @@ def test_interrupted_world_leaves_nothing(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(wc, index, splits)
 
-    monkeypatch.setattr(synthetic, "process_house", flaky)
+    monkeypatch.setattr(synthetic.generate, "process_house", flaky)
     out = tmp_path / "w"
     with pytest.raises(KeyboardInterrupt):
         synthetic.make_world(tiny_cfg(), out, progress=False, log=None)

@@ -5,9 +5,10 @@ import pytest
 
 from bevbert_jax import config_lib
 from bevbert_jax.world import synthetic
-from bevbert_jax.world import synthetic_language as S
-from bevbert_jax.world import synthetic_layout as L
 from bevbert_jax.world.instructions import BertTokenizer
+from bevbert_jax.world.synthetic import house as L
+from bevbert_jax.world.synthetic import language as S
+from bevbert_jax.world.synthetic import layout
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +50,7 @@ def hallway_house():
              L.Door(4, (0, 5), "y", (4.5, 0.0), 0.9, "door")]
     pos = np.array([(1.5, -0.7), (1.5, 0.7), (3.3, 1.0), (5.0, 1.3), (5.0, 2.7)])
     house = L.House(scan="hand", ceiling=2.6, camera_height=1.5, rooms=rooms, doors=doors,
-                    walls=L.build_walls(rooms, doors, 2.6), objects=[],
+                    walls=layout.build_walls(rooms, doors, 2.6), objects=[],
                     vp_ids=[f"v{k}" for k in range(5)],
                     vp_pos=np.concatenate([pos, np.full((5, 1), 1.5)], 1),
                     vp_room=np.array([1, 0, 0, 0, 3]),
@@ -83,7 +84,7 @@ def test_reverie_target_on_top_of_its_support():
     stand = L.Obj(0, "nightstand", 0, boxes=[(0.05, 0.05, 0.0, 0.55, 0.45, 0.6)])
     lamp = L.Obj(1, "table lamp", 0, cyl=(0.3, 0.25, 0.12, 0.6, 1.05), support=0)
     house = L.House(scan="hand", ceiling=2.6, camera_height=1.5, rooms=rooms, doors=[],
-                    walls=L.build_walls(rooms, [], 2.6), objects=[stand, lamp], vp_ids=["v0"],
+                    walls=layout.build_walls(rooms, [], 2.6), objects=[stand, lamp], vp_ids=["v0"],
                     vp_pos=np.array([[1.5, 1.5, 1.5]]), vp_room=np.array([0]))
     d = S.Describer(house, [{0, 1}])
     assert d.target_candidates() == {0: [0], 1: [0]}

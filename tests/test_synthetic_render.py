@@ -7,8 +7,9 @@ import pytest
 
 from bevbert_jax import config_lib, geometry
 from bevbert_jax.world import classes, synthetic
-from bevbert_jax.world import synthetic_layout as L
-from bevbert_jax.world import synthetic_render as R
+from bevbert_jax.world.synthetic import house as L
+from bevbert_jax.world.synthetic import layout
+from bevbert_jax.world.synthetic import render as R
 
 CEIL = 2.5
 CAM = 1.5
@@ -25,7 +26,7 @@ def tiny_house():
 def square_room():
     """A 4 m square room centred on the origin, a cabinet ahead and a plant to the east."""
     rooms = [L.Room(0, "bedroom", (-2.0, -2.0, 2.0, 2.0))]
-    walls = L.build_walls(rooms, [], CEIL)
+    walls = layout.build_walls(rooms, [], CEIL)
     cabinet = L.Obj(0, "cabinet", 0, boxes=[(-0.5, 1.0, 0.0, 0.5, 1.4, 1.0)])
     plant = L.Obj(1, "plant", 0, cyl=(1.0, 0.0, 0.25, 0.0, 1.2))
     house = L.House(scan="hand", ceiling=CEIL, camera_height=CAM, rooms=rooms, doors=[],

@@ -12,6 +12,7 @@ Metric definitions are in :mod:`bevbert_jax.evaluation.metrics`.
 
 from __future__ import annotations
 
+import math
 import os
 import re
 from collections import Counter, defaultdict
@@ -376,3 +377,38 @@ def split_label(path: str | os.PathLike) -> str:
     name = re.sub(r"(\.json|\.jsonl)(\.gz)?$", "", name)
     name = re.sub(r"^(R2R|REVERIE|RxR|rxr|synthetic)_", "", name)
     return re.sub(r"(_enc|_guide)$", "", name)
+
+
+READER = {"r2r": "r2r", "synthetic": "r2r", "rxr": "rxr", "reverie": "reverie"}
+
+
+class _IdsOnly:
+    """A tokenizer stand-in: the scorer needs ids and paths, never the token ids."""
+
+    def encode_batch(self, texts, max_len=None):
+        return [[] for _ in texts]
+
+
+def load_references(path, dataset: str):
+    """Reference items of an annotation file, without tokenizing (ids and paths only)."""
+    from bevbert_jax.world import instructions
+
+    fmt = READER[dataset]
+    return instructions.load_annotations(path, fmt, tokenizer=_IdsOnly(), max_len=None)
+
+
+def format_table(aggregate: dict, title: str = "") -> str:
+    """A two-column table: rates in percent, distances in metres."""
+    from bevbert_jax.evaluation.metrics import RATE_METRICS
+
+    rows = []
+    for k, v in aggregate.items():
+        if k in RATE_METRICS:
+            rows.append((k.upper(), "n/a" if math.isnan(v) else f"{100 * v:6.2f} %"))
+        else:
+            rows.append((k.upper(), "n/a" if math.isnan(v) else f"{v:6.2f} m"))
+    w = max([len(r[0]) for r in rows] + [6])
+    lines = [title] if title else []
+    lines += [f"{'metric':<{w}}  value", f"{'-' * w}  {'-' * 9}"]
+    lines += [f"{k:<{w}}  {v}" for k, v in rows]
+    return "\n".join(lines)

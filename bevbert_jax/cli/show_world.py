@@ -42,7 +42,8 @@ def run(args) -> int:
     import matplotlib
 
     matplotlib.use("Agg")
-    from bevbert_jax.world import synthetic, synthetic_plot
+    from bevbert_jax.world import synthetic
+    from bevbert_jax.world.synthetic import plot as synthetic_plot
 
     world = Path(args.world)
     house = synthetic.load_floorplan(world, args.scan)

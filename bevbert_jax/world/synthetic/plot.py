@@ -10,7 +10,7 @@ from importlib import resources
 
 import numpy as np
 
-from bevbert_jax.world.synthetic_layout import House
+from bevbert_jax.world.synthetic.house import House
 
 ROOM_COLOURS = {
     "hallway": "#eeeeee", "living room": "#fde9c9", "kitchen": "#d9f0d3", "bedroom": "#dbe5f7",

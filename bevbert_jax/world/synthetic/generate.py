@@ -3,13 +3,13 @@
 ``make_world(cfg, out)`` builds, deterministically from ``cfg.world.seed``:
 
 - houses of typed rooms joined by doors and furnished with mpcat40 objects
-  (:mod:`~bevbert_jax.world.synthetic_layout`), viewpoints on walkable floor and a navigation
-  graph (:mod:`~bevbert_jax.world.synthetic_graph`);
+  (:mod:`~bevbert_jax.world.synthetic.layout`), viewpoints on walkable floor and a navigation
+  graph (:mod:`~bevbert_jax.world.synthetic.graph`);
 - observations rendered from the floor plan by ray casting, with grid and pano features from a
-  fixed seeded encoder (:mod:`~bevbert_jax.world.synthetic_render`);
+  fixed seeded encoder (:mod:`~bevbert_jax.world.synthetic.render`);
 - expert paths (shortest paths of ``path_min_edges``..``path_max_edges`` edges) with R2R-style
   instructions and REVERIE-style goal instructions with a target object
-  (:mod:`~bevbert_jax.world.synthetic_language`).
+  (:mod:`~bevbert_jax.world.synthetic.language`).
 
 House ``i`` depends only on ``(seed, i)``: adding houses never changes the existing ones. The
 ``val_seen`` split puts new paths in the first ``val_seen_houses`` training houses;
@@ -46,7 +46,7 @@ from bevbert_jax.config_lib import ConfigError, register_validator, to_json_dict
 
 if TYPE_CHECKING:
     from bevbert_jax.world.scenes import NavGraph
-    from bevbert_jax.world.synthetic_layout import House
+    from bevbert_jax.world.synthetic.house import House
 
 FORMAT = "bevbert-jax synthetic world"
 VERSION = 1
@@ -140,11 +140,12 @@ def house_tasks(wc) -> list[tuple[int, tuple[str, ...]]]:
 
 def build_house(wc, index: int) -> House:
     """The floor plan, viewpoints and graph of house ``index`` (no rendering)."""
-    from bevbert_jax.world import synthetic_graph, synthetic_layout
+    from bevbert_jax.world.synthetic import graph as graph_gen
+    from bevbert_jax.world.synthetic import layout
 
     rng = np.random.default_rng([int(wc.seed), int(index), 1])
-    house = synthetic_layout.generate_floorplan(rng, wc, scan_id(index))
-    synthetic_graph.make_graph(rng, house, wc)
+    house = layout.generate_floorplan(rng, wc, scan_id(index))
+    graph_gen.make_graph(rng, house, wc)
     if len(house.vp_ids) < 2:
         raise ConfigError(f"house {house.scan} got {len(house.vp_ids)} viewpoints; lower "
                           "world.viewpoint_spacing or raise world.room_min_size")
@@ -220,28 +221,29 @@ def process_house(wc, index: int, splits: tuple[str, ...]) -> dict[str, Any]:
       ``(path, heading, obj_id, pos_vps, [instructions])``.
     """
     from bevbert_jax import geometry
-    from bevbert_jax.world import scenes, synthetic_language, synthetic_render
+    from bevbert_jax.world import scenes
+    from bevbert_jax.world.synthetic import language, render
 
     wc = _ns(wc)
     house = build_house(wc, index)
-    prims = synthetic_render.Primitives(house)
-    enc = synthetic_render.VisualEncoder(wc.seed, wc.grid_feat_dim, wc.view_feat_dim,
+    prims = render.Primitives(house)
+    enc = render.VisualEncoder(wc.seed, wc.grid_feat_dim, wc.view_feat_dim,
                                          wc.feature_noise)
     fdt = np.dtype(wc.feature_dtype)
     arrays, bboxes, visible = [], {}, []
     horizon = geometry.HORIZON_VIEWS
     for k, vp in enumerate(house.vp_ids):
-        obs = synthetic_render.render_viewpoint(prims, house.vp_pos[k])
+        obs = render.render_viewpoint(prims, house.vp_pos[k])
         rng = np.random.default_rng([int(wc.seed), int(index), 2, k])
         grid, view = enc.encode(obs, index, prims.room_type, rng)
         arrays.append(dict(view_feats=view.astype(fdt), grid_feats=grid.astype(fdt),
                            depth=obs["depth"][horizon].astype(np.float32),
                            semantics=obs["semantics"][horizon].astype(np.uint8)))
-        vis = synthetic_render.visible_objects(obs, house)
+        vis = render.visible_objects(obs, house)
         visible.append({int(o) for o in vis})
         if vis:
             bboxes[f"{house.scan}_{vp}"] = vis
-    describer = synthetic_language.Describer(house, visible)
+    describer = language.Describer(house, visible)
     graph = nav_graph(house)
     out_r2r: dict[str, list] = {}
     out_rev: dict[str, list] = {}
@@ -485,9 +487,9 @@ def _write_annotations(root: Path, r2r, rev, tokenizer) -> dict:
 
 
 def load_floorplan(world_dir: str | os.PathLike, scan: str) -> House:
-    """The :class:`~bevbert_jax.world.synthetic_layout.House` of ``scan`` in a written world."""
+    """The :class:`~bevbert_jax.world.synthetic.house.House` of ``scan`` in a written world."""
     from bevbert_jax.errors import DataError
-    from bevbert_jax.world.synthetic_layout import House
+    from bevbert_jax.world.synthetic.house import House
 
     p = Path(world_dir) / "floorplans" / f"{scan}.json"
     if not p.is_file():

@@ -23,9 +23,9 @@ import os
 from pathlib import Path
 
 from bevbert_jax.errors import DataError
+from bevbert_jax.evaluation.evaluate import READER, format_table, load_references
 
 CHOICES = ("r2r", "rxr", "reverie", "synthetic")
-_READER = {"r2r": "r2r", "synthetic": "r2r", "rxr": "rxr", "reverie": "reverie"}
 # other splits' files, for "the ids match val_seen" hints: (dataset, glob under root)
 _ALT_GLOBS = (("r2r", "R2R/R2R_*.json"), ("reverie", "REVERIE/REVERIE_*.json"),
               ("rxr", "RxR/rxr_*_guide.jsonl*"))
@@ -52,21 +52,6 @@ def add_arguments(p) -> None:
                    help="REVERIE RGS: object id right (any, DUET's scorer) or also visible "
                         "from the stop viewpoint (at_stop)")
     p.add_argument("--config", default="synthetic", help="config file[:variant] for data paths")
-
-
-class _IdsOnly:
-    """A tokenizer stand-in: the scorer needs ids and paths, never the token ids."""
-
-    def encode_batch(self, texts, max_len=None):
-        return [[] for _ in texts]
-
-
-def load_references(path, dataset: str):
-    """Reference items of an annotation file, without tokenizing (ids and paths only)."""
-    from bevbert_jax.world import instructions
-
-    fmt = _READER[dataset]
-    return instructions.load_annotations(path, fmt, tokenizer=_IdsOnly(), max_len=None)
 
 
 def _alternatives(root: Path, current: Path):
@@ -108,7 +93,7 @@ def _resolve(args, cfg) -> dict:
     elif args.split:
         ann_root = (Path(cfg.data.annotations) if cfg.data.annotations
                     and Path(cfg.data.annotations).is_dir() else root)
-        ann = instructions.annotation_path(ann_root, _READER[dataset], args.split)
+        ann = instructions.annotation_path(ann_root, READER[dataset], args.split)
     else:
         raise DataError("say which references to score against: --split NAME (a file under the "
                         f"data root {root}) or --annotations FILE")
@@ -134,23 +119,6 @@ def _split_of(path: Path) -> str:
     from bevbert_jax.evaluation.evaluate import split_label
 
     return split_label(path)
-
-
-def format_table(aggregate: dict, title: str = "") -> str:
-    """A two-column table: rates in percent, distances in metres."""
-    from bevbert_jax.evaluation.metrics import RATE_METRICS
-
-    rows = []
-    for k, v in aggregate.items():
-        if k in RATE_METRICS:
-            rows.append((k.upper(), "n/a" if math.isnan(v) else f"{100 * v:6.2f} %"))
-        else:
-            rows.append((k.upper(), "n/a" if math.isnan(v) else f"{v:6.2f} m"))
-    w = max([len(r[0]) for r in rows] + [6])
-    lines = [title] if title else []
-    lines += [f"{'metric':<{w}}  value", f"{'-' * w}  {'-' * 9}"]
-    lines += [f"{k:<{w}}  {v}" for k, v in rows]
-    return "\n".join(lines)
 
 
 def _json_safe(x):

@@ -1,8 +1,4 @@
-"""``bevbert-jax show-map``: a built sample's metric map beside its topo map, as a PNG.
-
-::
-
-    bevbert-jax show-map --maps DIR [--split train] [--index 0] [--out map.png]
+"""A built sample's metric map beside its topo map, as a PNG (``bevbert-jax show-map``).
 
 Left: the egocentric metric map, each observed cell coloured by the most frequent mpcat40
 class of the points that fell into it (light grey: observed but unlabelled; white: empty), the
@@ -16,17 +12,6 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-
-
-def add_arguments(p) -> None:
-    p.add_argument("--maps", required=True,
-                   help="maps folder written by build-maps (the split's folder, or its parent "
-                        "with --split)")
-    p.add_argument("--split", default=None, help="split subfolder of --maps, e.g. train")
-    p.add_argument("--index", type=int, default=0, help="sample index")
-    p.add_argument("--out", default=None, help="PNG path (default: map_{index}.png)")
-    p.add_argument("--observations", default=None,
-                   help="observation store (default: the one the maps were built from)")
 
 
 def semantic_argmax(rec: dict, store, map_scale: int):
@@ -132,18 +117,3 @@ def render(ds, index: int, path: str | os.PathLike, dpi: int = 120) -> Path:
     return out
 
 
-def run(args) -> int:
-    from bevbert_jax.errors import DataError
-    from bevbert_jax.maps import build
-
-    store = None
-    if args.observations:
-        from bevbert_jax.world import observations
-
-        store = observations.open_store(args.observations)
-    ds = build.open_maps(args.maps, store, split=args.split)
-    if not 0 <= args.index < len(ds):
-        raise DataError(f"--index {args.index} is outside the {len(ds)} samples of {ds.directory}")
-    out = render(ds, args.index, args.out or f"map_{args.index}.png")
-    print(f"wrote {out}")
-    return 0
