@@ -29,7 +29,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bevbert_jax import config_lib  # noqa: E402
-from bevbert_jax.maps import build  # noqa: E402
+from bevbert_jax.maps import build, dataset  # noqa: E402
 from bevbert_jax.world import observations, scenes  # noqa: E402
 from bevbert_jax.world.instructions import InstrItem  # noqa: E402
 
@@ -105,7 +105,7 @@ def main() -> None:
             t0 = time.perf_counter()
             m = build.build_maps(cfg, out, inputs=inputs, progress=False)
             t_build = time.perf_counter() - t0
-            ds = build.open_maps(out, store)
+            ds = dataset.open_maps(out, store)
             payload = sum(s["payload_bytes"] for s in m["shards"]) / m["num_records"]
             knodes = np.mean([len(ds.record(r)["kappa_vps"]) for r in range(m["num_records"])])
             s = int(cfg.maps.map_scale)

@@ -14,7 +14,7 @@ import optax  # noqa: E402
 
 from bevbert_jax import batch as batch_lib  # noqa: E402
 from bevbert_jax import config_lib  # noqa: E402
-from bevbert_jax.maps import build  # noqa: E402
+from bevbert_jax.maps import build, dataset  # noqa: E402
 from bevbert_jax.models import bevbert  # noqa: E402
 from bevbert_jax.world import synthetic  # noqa: E402
 
@@ -33,7 +33,7 @@ def built(tmp_path_factory):
                                           "tasks.names=('hsap','msi')", "tasks.ratios=(1,1)"])
     synthetic.make_world(cfg, root / "world", progress=False, log=None)
     build.build_maps(cfg, root / "maps" / "train", split="train", progress=False)
-    return cfg, build.open_maps(root / "maps", split="train")
+    return cfg, dataset.open_maps(root / "maps", split="train")
 
 
 def _stack(ds, idx, spec):

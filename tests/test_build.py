@@ -14,7 +14,7 @@ import pytest
 
 from bevbert_jax import batch, config_lib, geometry
 from bevbert_jax.errors import DataError
-from bevbert_jax.maps import build, metric
+from bevbert_jax.maps import build, dataset, metric
 from bevbert_jax.maps.topo import TopoMap
 from bevbert_jax.world import observations, scenes
 from bevbert_jax.world.instructions import InstrItem
@@ -104,7 +104,7 @@ def test_manifest_and_layout(built):
 
 def test_samples_match_the_batch_spec(built):
     cfg, out, _ = built
-    ds = build.open_maps(out)
+    ds = dataset.open_maps(out)
     assert len(ds) == 8
     spec = batch.batch_spec(cfg, tasks=("hsap", "msi"))
     for i in range(len(ds)):
@@ -120,7 +120,7 @@ def test_samples_match_the_batch_spec(built):
 
 def test_topo_fields_round_trip(built, world):
     cfg, out, _ = built
-    ds = build.open_maps(out)
+    ds = dataset.open_maps(out)
     graph = scenes.load_graph(world["conn"], "toy")
     x = ds[2]  # 1_0 at C
     ref = TopoMap.from_path(graph, ["A", "B", "C"], 2, 0.0, **build._topo_kwargs(cfg))
@@ -143,7 +143,7 @@ def test_metric_map_by_hand(built):
     # more than 0.5 m above the camera and dropped. Feature = c, so the cell means are 1.5,
     # 6.5 and 11.5; chairs (class 3 -> label 2) are in columns 0..6 -> cells 2 and 3.
     cfg, out, _ = built
-    x = build.open_maps(out)[0]
+    x = dataset.open_maps(out)[0]
     mask = np.zeros((7, 7), bool)
     mask[2, 2:5] = True
     np.testing.assert_array_equal(x["map_mask"], mask)
@@ -164,7 +164,7 @@ def test_metric_map_matches_direct_build(built, world):
     # Sample 2: at C (facing east) with kappa = 1 -> nodes C and B: the loader's map (stored
     # cells + mean per cell) equals metric.build_metric_map on the raw observations.
     cfg, out, _ = built
-    ds = build.open_maps(out)
+    ds = dataset.open_maps(out)
     x, meta = ds[2], ds.meta(2)
     assert meta["kappa_vps"] == ["C", "B"]
     obs = world["obs"]
@@ -200,7 +200,7 @@ def test_interrupt_and_resume_gives_identical_shards(built, world, tmp_path):
     assert not m["complete"] and [s["index"] for s in m["shards"]] == [0]
     assert sorted(p.name for p in out.glob("records-*")) == ["records-00000.array_record"]
     with pytest.raises(DataError, match="not complete"):
-        build.open_maps(out)
+        dataset.open_maps(out)
     first = (out / "records-00000.array_record").stat()
     seen = []
     build.build_maps(cfg, out, inputs=_inputs(world), shard_size=2, progress=False,
@@ -220,7 +220,7 @@ def test_interrupt_and_resume_gives_identical_shards(built, world, tmp_path):
     with pytest.raises(DataError, match="another config"):
         build.build_maps(other, out, inputs=_inputs(world), progress=False)
     build.build_maps(other, out, inputs=_inputs(world), progress=False, overwrite=True)
-    assert build.open_maps(out).meta(2)["kappa_vps"] == ["C"]
+    assert dataset.open_maps(out).meta(2)["kappa_vps"] == ["C"]
 
 
 def _expect_clean_failure(cfg, out, inputs, match):
@@ -273,7 +273,7 @@ def test_grain_source_and_pickle(built):
     import grain.python as gp
 
     _, out, _ = built
-    ds = build.open_maps(out)
+    ds = dataset.open_maps(out)
     src = gp.MapDataset.source(ds.grain_source())
     np.testing.assert_array_equal(src[3]["node_dists"], ds[3]["node_dists"])
     clone = pickle.loads(pickle.dumps(ds))
@@ -304,7 +304,7 @@ def test_build_maps_cli_from_config_paths(world, tmp_path):
             f"--config.data.observations={world['root'] / 'observations'}",
             "--config.data.dataset=r2r"]
     assert main.main(args) == 0
-    ds = build.open_maps(root / "maps", split="train")
+    ds = dataset.open_maps(root / "maps", split="train")
     assert len(ds) == 4 and ds.num_records == 2
     assert ds.meta(3)["instr_id"] == "7_1" and ds[3]["txt_ids"][0] == 101
     assert main.main(args) == 0  # finished: a no-op
@@ -325,7 +325,7 @@ def test_synthetic_world_end_to_end(tmp_path):
     m = build.build_maps(cfg, tmp_path / "maps" / "train", split="train", progress=False,
                          shard_size=16)
     assert m["complete"] and m["num_samples"] > m["num_records"] > 0
-    ds = build.open_maps(tmp_path / "maps", split="train")
+    ds = dataset.open_maps(tmp_path / "maps", split="train")
     store = ds.store
     graph_dir = tmp_path / "world" / "connectivity"
     spec = batch.batch_spec(cfg, tasks=("hsap", "msi"))

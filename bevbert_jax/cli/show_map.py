@@ -23,7 +23,7 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     from bevbert_jax.errors import DataError
-    from bevbert_jax.maps import build
+    from bevbert_jax.maps import dataset
     from bevbert_jax.maps.plot import render
 
     store = None
@@ -31,7 +31,7 @@ def run(args) -> int:
         from bevbert_jax.world import observations
 
         store = observations.open_store(args.observations)
-    ds = build.open_maps(args.maps, store, split=args.split)
+    ds = dataset.open_maps(args.maps, store, split=args.split)
     if not 0 <= args.index < len(ds):
         raise DataError(f"--index {args.index} is outside the {len(ds)} samples of {ds.directory}")
     out = render(ds, args.index, args.out or f"map_{args.index}.png")

@@ -34,7 +34,7 @@ def semantic_argmax(rec: dict, store, map_scale: int):
 
 
 def render(ds, index: int, path: str | os.PathLike, dpi: int = 120) -> Path:
-    """Draws sample ``index`` of a :class:`bevbert_jax.maps.build.MapsDataset` to ``path``."""
+    """Draws sample ``index`` of a :class:`bevbert_jax.maps.dataset.MapsDataset` to ``path``."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)

@@ -1,0 +1,221 @@
+"""Reading a built maps folder: :class:`MapsDataset`, a random-access source of finished samples.
+
+``ds[i]`` reads sample ``i``'s record (see :mod:`bevbert_jax.maps.records`), finishes its metric
+map from the observation store (per-cell means of the kappa-order nodes' grid features and
+semantics) and pads everything to the batch layout of :mod:`bevbert_jax.batch`. It is also a
+grain ``RandomAccessDataSource``. The writer is :mod:`bevbert_jax.maps.build`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bevbert_jax import batch, geometry
+from bevbert_jax.errors import DataError
+from bevbert_jax.maps import metric
+from bevbert_jax.maps.records import FORMAT, MANIFEST, VERSION, decode_record
+from bevbert_jax.maps.topo import pano_fields
+
+
+# ---- reading ----------------------------------------------------------------------------------
+class MapsDataset:
+    """Random access to a built maps folder; ``ds[i]`` is one finished sample (numpy).
+
+    Also a grain ``RandomAccessDataSource`` (``len`` and ``__getitem__``; picklable: files are
+    reopened lazily in each worker process).
+
+    Args:
+      directory: the split's maps folder (with ``manifest.json``).
+      store: the observation store (default: ``open_store`` of the manifest's path).
+      allow_incomplete: read the finished shards of an interrupted build (samples whose
+        records are not built yet raise IndexError).
+    """
+
+    def __init__(self, directory: str | os.PathLike, store=None, *,
+                 allow_incomplete: bool = False):
+        self.directory = Path(directory)
+        path = self.directory / MANIFEST
+        if not path.is_file():
+            raise DataError(f"{self.directory} is not a maps folder (no {MANIFEST}); run "
+                            "bevbert-jax build-maps --out DIR first")
+        self.manifest = json.loads(path.read_text())
+        if self.manifest.get("format") != FORMAT or self.manifest.get("version") != VERSION:
+            raise DataError(f"{path}: format {self.manifest.get('format')} v"
+                            f"{self.manifest.get('version')}, expected {FORMAT} v{VERSION}; "
+                            "rebuild it")
+        if not self.manifest.get("complete") and not allow_incomplete:
+            raise DataError(f"{self.directory}: the build is not complete "
+                            f"({len(self.manifest['shards'])}/{self.manifest['num_shards']} "
+                            "shards); rerun build-maps with the same arguments to finish it")
+        self.sizes = self.manifest["sizes"]
+        self._load_index()
+        self._store = store
+        self._readers: dict[int, Any] = {}
+        self._shards = {int(s["index"]): s for s in self.manifest["shards"]}
+        self._instr_ids: list[str] | None = None
+
+    def __getstate__(self):
+        # Open files do not travel to worker processes: readers and the store are reopened
+        # lazily there (the store from the manifest's observation path).
+        state = dict(self.__dict__)
+        state["_readers"] = {}
+        state["_store"] = None
+        for k in ("samples", "text", "text_len"):
+            state.pop(k)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._load_index()
+
+    def _load_index(self) -> None:
+        self.samples = np.load(self.directory / "samples.npy", mmap_mode="r")
+        self.text = np.load(self.directory / "text.npy", mmap_mode="r")
+        self.text_len = np.load(self.directory / "text_len.npy", mmap_mode="r")
+
+    @property
+    def store(self):
+        if self._store is None:
+            from bevbert_jax.world import observations
+
+            path = self.manifest["inputs"].get("observations")
+            if not path or not Path(path).exists():
+                raise DataError(f"{self.directory}: observation store {path!r} not found; pass "
+                                "open_maps(DIR, store=...)")
+            self._store = observations.open_store(path)
+        return self._store
+
+    def __len__(self) -> int:
+        return int(self.samples.shape[0])
+
+    @property
+    def num_records(self) -> int:
+        return int(self.manifest["num_records"])
+
+    def record(self, r: int) -> dict[str, Any]:
+        """The raw (compact, unpadded) record ``r``."""
+        from array_record.python.array_record_module import ArrayRecordReader
+
+        size = int(self.manifest["shard_size"])
+        k, off = divmod(int(r), size)
+        if k not in self._shards:
+            raise IndexError(f"record {r} is in shard {k}, which is not built yet")
+        reader = self._readers.get(k)
+        if reader is None:
+            reader = self._readers[k] = ArrayRecordReader(
+                str(self.directory / self._shards[k]["file"]))
+        return decode_record(reader.read([off])[0])
+
+    def meta(self, i: int) -> dict[str, Any]:
+        """Ids of sample ``i``: instruction id, scan, walked viewpoints, t, path length."""
+        if self._instr_ids is None:
+            self._instr_ids = json.loads((self.directory / "instr_ids.json").read_text())
+        instr, r, t, n = (int(x) for x in self.samples[i])
+        rec = self.record(r)
+        return dict(instr_id=self._instr_ids[instr], scan=rec["scan"], vps=list(rec["vps"]),
+                    t=t, path_len=n, record=r, kappa_vps=list(rec["kappa_vps"]),
+                    node_vps=list(rec["node_vps"]), node_positions=rec["node_positions"],
+                    edges=rec["edges"], heading=float(rec["step_headings"][-1]))
+
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        i = int(i)
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"sample {i} out of range ({len(self)})")
+        instr, r, _, _ = (int(x) for x in self.samples[i])
+        out = self.finish(self.record(r))
+        L = self.sizes["L"]
+        out["txt_ids"] = np.asarray(self.text[instr], np.int32)
+        out["txt_mask"] = np.arange(L) < int(self.text_len[instr])
+        return out
+
+    def finish(self, rec: dict[str, Any]) -> dict[str, np.ndarray]:
+        """Pads a record to the batch layout and finishes its metric map from the store."""
+        s = self.sizes
+        T, V, N, S, F, Dg = s["T"], s["V"], s["N"], s["S"], s["F"], s["Dg"]
+        scan, store = rec["scan"], self.store
+        out: dict[str, np.ndarray] = {}
+        feats = np.zeros((T, V, F), np.float32)  # [T, V, F]
+        for k, vp in enumerate(rec["vps"]):
+            vf = store.get(scan, vp, fields=("view_feats",))["view_feats"]
+            if vf.shape != (geometry.NUM_VIEWS, F):
+                raise DataError(f"scan {scan} viewpoint {vp}: view_feats has shape {vf.shape}, "
+                                f"the config expects {(geometry.NUM_VIEWS, F)} "
+                                "(model.view_feat_dim)")
+            feats[k, :geometry.NUM_VIEWS] = vf
+        out["pano_feats"] = feats
+        out.update(pano_fields(rec["pano_heading"], rec["pano_elevation"], rec["pano_nav"],
+                               rec["step_headings"], T, V, s["view_angle_frame"], s["A"]))
+        n = len(rec["node_cell"])
+        cnt = rec["node_view_count"].astype(np.int64)
+        idx = np.zeros((N, s["K"]), np.int32)
+        w = np.zeros((N, s["K"]), np.float32)
+        width = rec["node_view_idx"].shape[1]
+        idx[:n, :width] = rec["node_view_idx"]
+        cols = np.arange(s["K"])[None, :]
+        w[:n] = np.where(cols < cnt[:, None], 1.0 / np.maximum(cnt, 1)[:, None], 0.0)
+        out["node_view_idx"], out["node_view_w"] = idx, w
+        out["node_step_ids"] = _pad(rec["node_step_ids"], (N,), np.int32)
+        out["node_loc_fts"] = _pad(rec["node_loc_fts"], (N, batch.LOC_DIM), np.float32)
+        out["node_mask"] = np.arange(N) < n
+        out["node_visited"] = _pad(rec["node_visited"], (N,), bool)
+        out["node_dists"] = _pad(rec["node_dists"], (N, N), np.float32)
+        cell = np.full(N, -1, np.int32)
+        cell[:n] = rec["node_cell"]
+        out["node_cell"] = cell
+        nav = np.zeros(S * S, bool)
+        nav[cell[cell >= 0]] = True
+        out["map_nav"] = nav.reshape(S, S)
+        out["map_start_loc_fts"] = np.asarray(rec["map_start_loc_fts"], np.float32)
+        grids, sems = [], []
+        for vp in rec["kappa_vps"]:
+            obs = store.get(scan, vp, fields=tuple(f for f in ("grid_feats", "semantics")
+                                                  if f in store.fields))
+            g = obs["grid_feats"]
+            if g.shape[-1] != Dg:
+                raise DataError(f"scan {scan} viewpoint {vp}: grid_feats has {g.shape[-1]} "
+                                f"channels, the config expects {Dg} (model.grid_feat_dim)")
+            grids.append(g.reshape(-1, Dg))
+            if "semantics" in obs:
+                sems.append(np.asarray(obs["semantics"]).reshape(-1))
+        cells = np.asarray(rec["point_cells"]).reshape(-1).astype(np.int64)
+        means, counts = metric.mean_by_cell(np.concatenate(grids), cells, S * S)
+        out["map_feats"] = means.reshape(S, S, Dg)
+        out["map_mask"] = (counts > 0).reshape(S, S)
+        labels = np.zeros((S, S, s["C"]), np.float32)
+        if len(sems) == len(grids):
+            lab = metric.semantic_labels(np.concatenate(sems), cells, S * S)
+            labels[..., :lab.shape[-1]] = lab.reshape(S, S, -1)[..., :s["C"]]
+        out["msi_labels"] = labels
+        out["hsap_target"] = np.int32(rec["hsap_target"])
+        out["hsap_local_target"] = np.int32(rec["hsap_local_target"])
+        return out
+
+    def grain_source(self) -> MapsDataset:
+        """This dataset as a grain data source (it already implements the protocol)."""
+        return self
+
+    def __repr__(self) -> str:
+        m = self.manifest
+        return (f"MapsDataset({str(self.directory)!r}, split={m['split']!r}, samples={len(self)},"
+                f" records={m['num_records']}, complete={m['complete']})")
+
+
+def _pad(arr, shape, dtype) -> np.ndarray:
+    out = np.zeros(shape, dtype)
+    a = np.asarray(arr)
+    out[tuple(slice(0, d) for d in a.shape)] = a
+    return out
+
+
+def open_maps(directory: str | os.PathLike, store=None, *, split: str | None = None,
+              allow_incomplete: bool = False) -> MapsDataset:
+    """Opens a built maps folder (``directory`` or ``directory/split``) for reading."""
+    d = Path(directory)
+    if split is not None and not (d / MANIFEST).is_file():
+        d = d / split
+    return MapsDataset(d, store, allow_incomplete=allow_incomplete)
