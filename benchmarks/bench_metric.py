@@ -58,7 +58,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 from bevbert_jax import geometry  # noqa: E402
-from bevbert_jax.maps import metric  # noqa: E402
+from bevbert_jax.maps import metric, metric_jax  # noqa: E402
 
 V, G = metric.NUM_MAP_VIEWS, geometry.GRID
 
@@ -176,7 +176,7 @@ def main() -> int:
 
                 def run_jax(i, dev=dev, kw=kw):
                     b = dev[i % len(dev)]
-                    return jax.block_until_ready(metric.build_metric_maps_jax(
+                    return jax.block_until_ready(metric_jax.build_metric_maps_jax(
                         b["grid_feats"], b["depth"], b["view_headings"], b["positions"],
                         b["agent_position"], b["agent_heading"], b["node_mask"], **kw,
                         semantics=b.get("semantics")))

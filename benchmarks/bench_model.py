@@ -1,7 +1,7 @@
 """Training-step speed of the BEVBert model: samples/s and model-FLOP utilisation (MFU).
 
 One step = forward + backward + global-norm clip + AdamW, on random valid batches
-(:func:`bevbert_jax.batch.dummy_batch`), per pre-training task and compute dtype. MFU = XLA
+(:func:`bevbert_jax.testing.dummy_batch`), per pre-training task and compute dtype. MFU = XLA
 cost-analysis FLOPs of the compiled step / step time / the measured peak matmul rate of this
 machine for the same dtype (a large square jitted matmul). The 'weighted' row mixes the
 tasks 5:5:1 (MLM:HSAP:MSI) like the paper's pre-training.
@@ -28,8 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from bevbert_jax import batch as batch_lib
-from bevbert_jax import config_lib
+from bevbert_jax import config_lib, testing
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.models.layers import keep_mask
 
@@ -135,7 +134,7 @@ def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0):
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(1e-4, weight_decay=0.01))
     opt_state = opt.init(params)
     b = {k: jnp.asarray(v) for k, v in
-         batch_lib.dummy_batch(cfg, int(cfg.batch_size), seed).items()}
+         testing.dummy_batch(cfg, int(cfg.batch_size), seed).items()}
 
     def step(params, opt_state, batch, key):
         def loss_fn(p):

@@ -23,7 +23,7 @@ positive; the angle feature of a direction (h, e) is ``geometry.angle_features(h
 ``[sin h, cos h, sin e, cos e]`` tiled to ``A``. The metric map puts the agent in the centre
 cell, forward up (smaller row), right a larger column; flat cell index = ``row * S + col``,
 centre = ``(S * S - 1) // 2``. The polar cell embedding is a static function of ``S`` computed
-by the model (:func:`bevbert_jax.models.metric_encoder.polar_cell_features`), not a field.
+by the model (:func:`bevbert_jax.geometry.polar_cell_features`), not a field.
 
 The 7-d location feature (``node_loc_fts``, ``map_start_loc_fts``) of a node ``n`` seen from
 the current node ``c`` with the agent heading ``h_c`` (elevation 0), as in the reference:
@@ -38,8 +38,8 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import Any
 
-import jax
 import numpy as np
 
 MAX_DIST = 30.0  # metres: distance normaliser of the 7-d location feature (reference)
@@ -206,7 +206,7 @@ def field_names(config, tasks=None, targets: bool = True) -> list[str]:
     return out
 
 
-def batch_spec(config, tasks=None, targets: bool = True) -> dict[str, jax.ShapeDtypeStruct]:
+def batch_spec(config, tasks=None, targets: bool = True) -> dict[str, Any]:
     """Shape and dtype of every field of ONE sample (no batch axis).
 
     Args:
@@ -217,6 +217,8 @@ def batch_spec(config, tasks=None, targets: bool = True) -> dict[str, jax.ShapeD
     Returns:
       ``{name: jax.ShapeDtypeStruct(shape, dtype)}``; field meanings in ``FIELDS``.
     """
+    import jax  # here, so that the numpy stages (maps, the builder, grain workers) need no jax
+
     s = sizes(config)
     return {n: jax.ShapeDtypeStruct(FIELD_BY_NAME[n].shape(s), FIELD_BY_NAME[n].dtype)
             for n in field_names(config, tasks, targets)}
@@ -247,167 +249,3 @@ def location_feature(rel_heading, rel_elevation, euclid, shortest, hops) -> np.n
 # random but valid batches (tests, benchmarks, eval_shape-free smoke runs)
 
 
-def _dummy_sample(s: dict, rng: np.random.Generator, names: set[str], vocab: int,
-                  max_step_id: int) -> dict[str, np.ndarray]:
-    L, T, V, K, N, S = s["L"], s["T"], s["V"], s["K"], s["N"], s["S"]
-    O = s["O"]  # noqa: E741 - the layout's axis letter
-    out: dict[str, np.ndarray] = {}
-    # text: [CLS] w ... w [SEP] pad
-    n_txt = int(rng.integers(min(3, L), L + 1))
-    ids = np.zeros(L, np.int32)
-    ids[:n_txt] = rng.integers(1000, vocab, n_txt) if vocab > 1000 else rng.integers(
-        1, vocab, n_txt)
-    ids[0] = 101 if vocab > 101 else 1
-    out["txt_ids"], out["txt_mask"] = ids, np.arange(L) < n_txt
-    # walked steps and panoramas: 36 real views (or all V if fewer)
-    t_walk = int(rng.integers(1, min(T, max_step_id - 1, N - 2) + 1))
-    nv = min(36, V)
-    pano_mask = np.zeros((T, V), bool)
-    pano_mask[:t_walk, :nv] = True
-    out["pano_feats"] = (rng.standard_normal((T, V, s["F"])) * pano_mask[..., None]).astype(
-        np.float32)
-    heads = rng.uniform(0, 2 * np.pi, (T, V))
-    elevs = rng.choice([-np.pi / 6, 0.0, np.pi / 6], (T, V))
-    ang = np.stack([np.sin(heads), np.cos(heads), np.sin(elevs), np.cos(elevs)], -1)
-    out["pano_angles"] = (np.tile(ang, (1, 1, s["A"] // 4)) * pano_mask[..., None]).astype(
-        np.float32)
-    out["pano_mask"] = pano_mask
-    tok = V + O
-    # topo map: stop, t_walk visited nodes (the last is current), some ghosts
-    n_vis = t_walk
-    n_ghost = int(rng.integers(1, max(2, N - 1 - n_vis)))
-    n_real = min(N, 1 + n_vis + n_ghost)
-    n_ghost = n_real - 1 - n_vis
-    node_mask = np.arange(N) < n_real
-    visited = np.zeros(N, bool)
-    visited[1:1 + n_vis] = True
-    step_ids = np.zeros(N, np.int32)
-    step_ids[1:1 + n_vis] = np.arange(1, n_vis + 1)
-    nav = np.zeros((T, V), np.int32)
-    idx = np.zeros((N, K), np.int32)
-    w = np.zeros((N, K), np.float32)
-    has_obj = O > 0
-    obj_mask = np.zeros((T, O), bool)
-    if has_obj:
-        n_obj = rng.integers(0, O + 1, T)
-        obj_mask = (np.arange(O)[None] < n_obj[:, None]) & (np.arange(T) < t_walk)[:, None]
-    for i in range(n_vis):  # visited node i + 1 <- all real tokens of step i
-        toks = [i * tok + j for j in range(nv)] + [i * tok + V + j for j in range(O)
-                                                    if obj_mask[i, j]]
-        idx[1 + i, :len(toks)] = toks
-        w[1 + i, :len(toks)] = 1.0 / len(toks)
-    for g in range(n_ghost):  # ghost <- the candidate views that saw it (1 or 2 steps)
-        node = 1 + n_vis + g
-        seen = rng.choice(t_walk, size=min(t_walk, int(rng.integers(1, 3))), replace=False)
-        for k, t in enumerate(seen):
-            view = int(rng.integers(0, nv))
-            nav[t, view] = 1
-            idx[node, k] = t * tok + view
-            w[node, k] = 1.0 / len(seen)
-    out["pano_nav_types"] = nav
-    out["node_view_idx"], out["node_view_w"] = idx, w
-    out["node_step_ids"], out["node_mask"], out["node_visited"] = step_ids, node_mask, visited
-    pos = rng.uniform(-8, 8, (N, 3)) * np.array([1, 1, 0.1])
-    cur = n_vis  # index of the current node
-    d = pos[:, None] - pos[None]
-    eu = np.linalg.norm(d, axis=-1)
-    dists = (eu * 1.2).astype(np.float32)
-    dists[0, :] = dists[:, 0] = 0.0
-    dists *= node_mask[:, None] & node_mask[None]
-    out["node_dists"] = dists
-    rel = pos - pos[cur]
-    h = np.arctan2(rel[:, 0], rel[:, 1]) - rng.uniform(0, 2 * np.pi)
-    e = np.arctan2(rel[:, 2], np.hypot(rel[:, 0], rel[:, 1]))
-    loc = location_feature(h, e, eu[cur], dists[cur], np.ceil(dists[cur] / 2.0))
-    loc[0] = loc[cur] = [0, 1, 0, 1, 0, 0, 0]
-    out["node_loc_fts"] = loc * node_mask[:, None]
-    # metric map: observed cells, candidate cells
-    map_mask = rng.random((S, S)) < 0.6
-    c = (S * S - 1) // 2
-    out["map_feats"] = (rng.standard_normal((S, S, s["Dg"])) * map_mask[..., None]).astype(
-        np.float32)
-    out["map_mask"] = map_mask
-    node_cell = np.full(N, -1, np.int32)
-    node_cell[0] = c
-    cands = [cur - 1] if cur > 1 else []  # the previous node is adjacent (backtrack)
-    cands += list(range(1 + n_vis, n_real))[: max(1, s.get("max_cands", 4) - 1)]
-    for n in cands:
-        node_cell[n] = int(rng.integers(0, S * S))
-    if len(cands) > 2:  # two candidates sharing one cell
-        node_cell[cands[-1]] = node_cell[cands[-2]]
-    map_nav = np.zeros(S * S, bool)
-    map_nav[node_cell[node_cell >= 0]] = True
-    out["map_nav"] = map_nav.reshape(S, S)
-    out["node_cell"] = node_cell
-    out["map_start_loc_fts"] = loc[1].copy()
-    if has_obj:
-        out["obj_feats"] = (rng.standard_normal((T, O, s["Fo"])) * obj_mask[..., None]).astype(
-            np.float32)
-        oh = rng.uniform(0, 2 * np.pi, (T, O))
-        oa = np.stack([np.sin(oh), np.cos(oh), np.zeros_like(oh), np.ones_like(oh)], -1)
-        out["obj_angles"] = (np.tile(oa, (1, 1, s["A"] // 4)) * obj_mask[..., None]).astype(
-            np.float32)
-        hw = rng.uniform(0.05, 1.0, (T, O, 2))
-        out["obj_boxes"] = (np.concatenate([hw, hw[..., :1] * hw[..., 1:]], -1)
-                            * obj_mask[..., None]).astype(np.float32)
-        out["obj_mask"] = obj_mask
-    # targets
-    unvisited = [n for n in range(n_real) if not visited[n]]
-    out["hsap_target"] = np.int32(rng.choice(unvisited))
-    local = [n for n in range(n_real) if node_cell[n] >= 0]
-    out["hsap_local_target"] = np.int32(rng.choice(local))
-    P = s["P"]
-    n_mask = int(min(P, max(1, round(0.15 * n_txt))))
-    positions = np.zeros(P, np.int32)
-    positions[:n_mask] = rng.choice(np.arange(1, n_txt), n_mask, replace=False) if n_txt > 1 \
-        else 0
-    out["mlm_positions"] = positions
-    out["mlm_labels"] = np.where(np.arange(P) < n_mask, ids[positions], 0).astype(np.int32)
-    out["mlm_weights"] = (np.arange(P) < n_mask).astype(np.float32)
-    out["msi_cells"] = (rng.random((S, S)) < 0.15) & map_mask
-    out["msi_labels"] = ((rng.random((S, S, s["C"])) < 0.1) & map_mask[..., None]).astype(
-        np.float32)
-    if has_obj:
-        cur_objs = obj_mask[t_walk - 1]
-        out["mrc_mask"] = cur_objs & (rng.random(O) < 0.3)
-        logits = rng.standard_normal((O, s["Cobj"]))
-        probs = np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)
-        out["mrc_probs"] = (probs * cur_objs[:, None]).astype(np.float32)
-        out["og_target"] = np.int32(rng.choice(np.flatnonzero(cur_objs)) if cur_objs.any()
-                                    else -1)
-    return {k: v for k, v in out.items() if k in names}
-
-
-def dummy_batch(config, batch_size: int, rng: np.random.Generator | int = 0, tasks=None,
-                targets: bool = True) -> dict[str, np.ndarray]:
-    """Random but valid inputs with consistent masks, ``[batch_size, ...]`` per field.
-
-    Each sample walks 1..T steps (36 real views each), has a stop node, the visited nodes of
-    its path (the last one current), ghost nodes seen from 1-2 steps, symmetric distances,
-    an adjacent visited node and ghosts in the local action space (two of them sharing a
-    cell when there are enough), random observed cells, and targets for the requested tasks.
-
-    Args:
-      config: the experiment config.
-      batch_size: leading axis size.
-      rng: numpy Generator or seed.
-      tasks: task names whose targets to include (default ``config.tasks.names``).
-      targets: include target fields.
-
-    Returns:
-      ``{name: np.ndarray}`` matching :func:`batch_spec` with a leading batch axis.
-    """
-    if not isinstance(rng, np.random.Generator):
-        rng = np.random.default_rng(rng)
-    s = sizes(config)
-    s["max_cands"] = int(config.maps.max_cands)
-    spec = batch_spec(config, tasks, targets)
-    names = set(spec)
-    vocab = int(config.model.vocab_size)
-    samples = [_dummy_sample(s, rng, names, vocab, int(config.model.max_action_steps))
-               for _ in range(batch_size)]
-    out = {}
-    for n, sd in spec.items():
-        out[n] = np.stack([x[n] for x in samples]).astype(sd.dtype)
-        assert out[n].shape[1:] == sd.shape, (n, out[n].shape, sd.shape)
-    return out

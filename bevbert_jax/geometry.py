@@ -17,6 +17,7 @@ larger column.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -155,3 +156,27 @@ def egocentric(points, agent_position, agent_heading):
     fwd = d[..., 0] * math.sin(h) + d[..., 1] * math.cos(h)
     right = d[..., 0] * math.cos(h) - d[..., 1] * math.sin(h)
     return fwd, right, d[..., 2]
+
+
+@functools.lru_cache(maxsize=16)
+def polar_cell_features(map_scale: int) -> np.ndarray:
+    """Egocentric polar position of every cell centre, ``[S * S, 3]`` float32, row-major.
+
+    For the cell (row, col) with centre offsets ``fwd = S/2 - (row + 0.5)`` (forward = up =
+    smaller row) and ``right = (col + 0.5) - S/2`` in cells, ``d = hypot(fwd, right)``:
+    ``[right / d, fwd / d, d / (S / 2)]``, and ``[0, 0, 0]`` for the centre cell. In terms of
+    the paper's ``[cos theta, sin theta, dis]``, theta is measured counter-clockwise from the
+    agent's right; equivalently the first two entries are ``[sin h, cos h]`` of the cell's
+    heading ``h`` clockwise from forward (Matterport convention, like the angle features).
+    This is exactly the reference's ``bevpos_polar``, so official checkpoints see the inputs
+    they were trained with.
+    """
+    s = int(map_scale)
+    c = (np.arange(s, dtype=np.float64) + 0.5) - s / 2.0
+    fwd = -c[:, None] * np.ones((1, s))
+    right = np.ones((s, 1)) * c[None, :]
+    d = np.hypot(fwd, right)
+    safe = np.where(d > 0, d, 1.0)
+    out = np.stack([np.where(d > 0, right / safe, 0.0), np.where(d > 0, fwd / safe, 0.0),
+                    d / (s / 2.0)], axis=-1)
+    return out.reshape(s * s, 3).astype(np.float32)

@@ -10,13 +10,13 @@ import pytest
 
 from bevbert_jax import geometry as g
 from bevbert_jax.errors import DataError
-from bevbert_jax.maps import metric
+from bevbert_jax.maps import metric, metric_jax
 
 G = 14
 V = 12
 RAY = 0.5 / 7  # camera-frame x (and y) of grid cell 7: (7 + 0.5 - 7) / 7
 # One jitted single-sample builder shared by the tests (one compile per shape, not op by op).
-map_jax = jax.jit(metric.build_metric_map_jax,
+map_jax = jax.jit(metric_jax.build_metric_map_jax,
                   static_argnames=("map_scale", "cell_size", "height_threshold"))
 
 
@@ -110,7 +110,7 @@ def test_lift_hand_values():
     np.testing.assert_allclose(pts[0, 0, 7, 7], [1 + 2 * RAY, 2 + 2.0, 3 - 2 * RAY])
     # view 3 looks east: camera right is south (-y), up is +z; cell (0, 0) is top-left
     np.testing.assert_allclose(pts[0, 3, 0, 0], [1 + 1.0, 2 + 6.5 / 7, 3 + 6.5 / 7])
-    ptsj = metric.lift_jax(depth, hd, [[1.0, 2.0, 3.0]])
+    ptsj = metric_jax.lift_jax(depth, hd, [[1.0, 2.0, 3.0]])
     np.testing.assert_allclose(np.asarray(ptsj), pts, atol=1e-5)
 
 
@@ -220,7 +220,7 @@ def test_numpy_and_batched_jax_agree(dtype):
     rng = np.random.default_rng(11)
     b, k, d, s, cell = 3, 3, 16, 11, 0.5
     feats, depth, hd, pos, heading, sem, mask = _random_batch(rng, b, k, d, s, cell, dtype)
-    fj, cj, lj = jax.device_get(metric.build_metric_maps_jax(
+    fj, cj, lj = jax.device_get(metric_jax.build_metric_maps_jax(
         feats, depth, hd, pos, pos[:, 0], heading, mask, map_scale=s, cell_size=cell,
         semantics=sem))
     assert fj.shape == (b, s, s, d) and cj.shape == (b, s, s) and lj.shape == (b, s, s, 40)
@@ -242,11 +242,11 @@ def test_numpy_and_batched_jax_agree(dtype):
 def test_chunked_cpu_scatter_agrees(monkeypatch):
     # Small chunks (100 rows, not a divisor of the 2 x 2 x 2352 points) exercise the CPU loop
     # and its remainder; the tests' small D otherwise fits one chunk.
-    monkeypatch.setattr(metric, "_CPU_CHUNK_FLOATS", 1600)
+    monkeypatch.setattr(metric_jax, "_CPU_CHUNK_FLOATS", 1600)
     rng = np.random.default_rng(13)
     b, k, d, s, cell = 2, 2, 16, 11, 0.5
     feats, depth, hd, pos, heading, _, mask = _random_batch(rng, b, k, d, s, cell)
-    fn = jax.jit(lambda *a, **kw: metric.build_metric_map_jax(*a, **kw),
+    fn = jax.jit(lambda *a, **kw: metric_jax.build_metric_map_jax(*a, **kw),
                  static_argnames=("map_scale", "cell_size"))  # its own cache: traced anew
     for i in range(b):
         fj, cj = jax.device_get(fn(feats[i], depth[i], hd[i], pos[i], pos[i, 0], heading[i],
@@ -260,11 +260,11 @@ def test_chunked_cpu_scatter_agrees(monkeypatch):
 def test_batched_jax_compiles_once_per_shape():
     rng = np.random.default_rng(5)
     feats, depth, hd, pos, heading, _, mask = _random_batch(rng, 2, 2, 4, 7, 1.0)
-    before = metric.build_metric_maps_jax._cache_size()
+    before = metric_jax.build_metric_maps_jax._cache_size()
     for h in (0.1, 2.0):
-        metric.build_metric_maps_jax(feats, depth, hd, pos, pos[:, 0], heading + h, mask,
+        metric_jax.build_metric_maps_jax(feats, depth, hd, pos, pos[:, 0], heading + h, mask,
                                      map_scale=7, cell_size=1.0)
-    assert metric.build_metric_maps_jax._cache_size() - before == 1
+    assert metric_jax.build_metric_maps_jax._cache_size() - before == 1
 
 
 # ---- kappa-order integration ---------------------------------------------------------------
@@ -281,7 +281,7 @@ def test_kappa_nodes_and_static_mask():
     assert idx.tolist() == [1, 0, 4, 1, 1] and mask.tolist() == [True] * 3 + [False] * 2
     idx, mask = metric.kappa_node_mask(hops, 2, 2)  # truncated to the nearest
     assert idx.tolist() == [1, 0] and mask.all()
-    kappa_jax = jax.jit(metric.kappa_node_mask_jax, static_argnames="max_kappa_nodes")
+    kappa_jax = jax.jit(metric_jax.kappa_node_mask_jax, static_argnames="max_kappa_nodes")
     for kappa, kmax in ((0, 3), (1, 5), (2, 2), (2, 8)):
         ij, mj = kappa_jax(hops, kappa, kmax)  # kappa traced
         i, m = metric.kappa_node_mask(hops, kappa, kmax)
@@ -330,35 +330,36 @@ def test_node_cells_clamped_and_flat_index():
     flat = metric.node_cell_index(cands, agent, h, map_scale=21, cell_size=0.5)
     assert flat.tolist() == [178, 178, 10, 336, 230]
     assert metric.centre_index(21) == 220 and metric.centre_index(11) == 60
-    fj = jax.jit(metric.node_cell_index_jax, static_argnames=("map_scale", "cell_size"))(
+    fj = jax.jit(metric_jax.node_cell_index_jax, static_argnames=("map_scale", "cell_size"))(
         cands, agent, h, map_scale=21, cell_size=0.5)
     assert np.asarray(fj).tolist() == flat.tolist()
 
 
-def test_polar_embedding_hand_values():
-    p = metric.polar_embedding(21)
-    assert p.shape == (21, 21, 3) and p.dtype == np.float32
-    r2 = math.sqrt(0.5)
+def test_polar_cell_features_hand_values():
+    # the authors' form [right / r, forward / r, r / (S / 2)] in cells, zeros at the centre cell
+    p = g.polar_cell_features(21).reshape(21, 21, 3)
+    assert p.dtype == np.float32
     np.testing.assert_allclose(p[10, 10], [0, 0, 0])
-    np.testing.assert_allclose(p[0, 10], [1, 0, r2], atol=1e-6)   # straight ahead, 10 cells
-    np.testing.assert_allclose(p[10, 20], [0, 1, r2], atol=1e-6)  # right: theta = +90 deg
-    np.testing.assert_allclose(p[20, 10], [-1, 0, r2], atol=1e-6)  # behind
-    np.testing.assert_allclose(p[10, 0], [0, -1, r2], atol=1e-6)  # left: theta = -90 deg
-    np.testing.assert_allclose(p[0, 0], [r2, -r2, 1], atol=1e-6)  # corner: r_max
-    # cell (9, 12): 1 cell ahead, 2 right: theta = atan2(2, 1), r = sqrt(5) / (10 sqrt 2)
-    np.testing.assert_allclose(p[9, 12], [1 / math.sqrt(5), 2 / math.sqrt(5),
-                                          math.sqrt(5) / (10 * math.sqrt(2))], atol=1e-6)
-    q = metric.polar_embedding(21, convention="reference")
-    np.testing.assert_allclose(q[0, 10], [0, 1, 10 / 10.5], atol=1e-6)
-    np.testing.assert_allclose(q[10, 20], [1, 0, 10 / 10.5], atol=1e-6)
-    np.testing.assert_allclose(metric.polar_embedding(1), [[[0, 0, 0]]])
+    np.testing.assert_allclose(p[0, 10], [0, 1, 10 / 10.5], atol=1e-6)  # 10 cells straight ahead
+    np.testing.assert_allclose(p[10, 20], [1, 0, 10 / 10.5], atol=1e-6)  # 10 cells to the right
+    np.testing.assert_allclose(p[20, 10], [0, -1, 10 / 10.5], atol=1e-6)  # behind
+    np.testing.assert_allclose(p[10, 0], [-1, 0, 10 / 10.5], atol=1e-6)  # left
+    r2 = math.sqrt(0.5)
+    np.testing.assert_allclose(p[0, 0], [-r2, r2, 10 * math.sqrt(2) / 10.5], atol=1e-6)
+    # cell (9, 12): 1 cell ahead, 2 right: r = sqrt(5)
+    np.testing.assert_allclose(p[9, 12], [2 / math.sqrt(5), 1 / math.sqrt(5),
+                                          math.sqrt(5) / 10.5], atol=1e-6)
+    q = g.polar_cell_features(3).reshape(3, 3, 3)
+    np.testing.assert_allclose(q[2, 0], [-math.sqrt(0.5), -math.sqrt(0.5), math.sqrt(2) / 1.5],
+                               atol=1e-6)  # behind-left
+    np.testing.assert_allclose(g.polar_cell_features(1), [[0, 0, 0]])
 
 
 def test_navigability():
     nav = metric.navigability([178, 10, 178, 5], 21, cand_mask=[True, True, True, False])
     assert nav.shape == (21, 21) and nav.dtype == np.float32
     assert set(np.flatnonzero(nav).tolist()) == {178, 10, 220}
-    navj = jax.jit(metric.navigability_jax, static_argnames="map_scale")(
+    navj = jax.jit(metric_jax.navigability_jax, static_argnames="map_scale")(
         np.array([178, 10, 178, 5]), 21, np.array([True, True, True, False]))
     np.testing.assert_array_equal(np.asarray(navj), nav)
 

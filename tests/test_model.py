@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from bevbert_jax import batch as batch_lib
-from bevbert_jax import config_lib
+from bevbert_jax import config_lib, testing
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.models import heads, layers, metric_encoder, topo_encoder
 
@@ -25,7 +25,7 @@ def tiny():
     model = M.from_config(cfg, tasks=TASKS)
     params = jax.jit(lambda k: M.init_params(model, cfg, k))(jax.random.key(0))
     fwd = {t: jax.jit(lambda p, b, t=t: model.apply({"params": p}, b, t)) for t in TASKS}
-    batch = batch_lib.dummy_batch(cfg, 3, 0, tasks=TASKS)
+    batch = testing.dummy_batch(cfg, 3, 0, tasks=TASKS)
     return dict(cfg=cfg, model=model, params=params, fwd=fwd, batch=batch)
 
 
@@ -46,23 +46,6 @@ def test_batch_spec_and_dummy_batch_agree(tiny):
     assert np.all(w[:, 0] == 0)  # stop node: all-zero weights
     assert np.all(b["node_cell"][:, 0] == (7 * 7 - 1) // 2)  # stop -> centre cell
     assert not np.any(b["node_visited"][:, 0])
-
-
-def test_polar_cell_features_by_hand():
-    p = metric_encoder.polar_cell_features(3).reshape(3, 3, 3)
-    np.testing.assert_allclose(p[1, 1], [0, 0, 0])  # the agent's cell
-    np.testing.assert_allclose(p[0, 1], [0, 1, 1 / 1.5], atol=1e-7)  # straight ahead (up)
-    np.testing.assert_allclose(p[1, 2], [1, 0, 1 / 1.5], atol=1e-7)  # to the right
-    r = math.sqrt(2)
-    np.testing.assert_allclose(p[2, 0], [-1 / r, -1 / r, r / 1.5], atol=1e-6)  # behind-left
-
-
-def test_polar_cells_match_the_map_builders_reference_convention():
-    from bevbert_jax.maps import metric
-
-    for s in (5, 21):
-        np.testing.assert_allclose(metric_encoder.polar_cell_features(s).reshape(s, s, 3),
-                                   metric.polar_embedding(s, convention="reference"), atol=1e-6)
 
 
 def test_location_feature_stop_and_values():
@@ -394,7 +377,7 @@ def test_reverie_objects_og_and_mrc():
     cfg = config_lib.load_config("tiny", {"model.obj_feat_dim": 8, "model.obj_prob_size": 5})
     model = M.from_config(cfg, tasks=tasks)
     params = jax.jit(lambda k: M.init_params(model, cfg, k))(jax.random.key(0))
-    b = batch_lib.dummy_batch(cfg, 2, 0, tasks=tasks)
+    b = testing.dummy_batch(cfg, 2, 0, tasks=tasks)
     assert "obj_embed" in params["pano"]  # 8 != view dim 16: own projection
 
     @jax.jit

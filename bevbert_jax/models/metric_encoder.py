@@ -1,21 +1,19 @@
 """The metric map encoder (paper Sec. 3.2 'Metric Map Encoder', the reference's LocalBEVEncoder).
 
 Cell embedding = LN(W_f m_uv) + LN(W_p [start_loc7 ; p_uv]) + E_nav[navigable], with the polar
-position p_uv of each cell centre (:func:`polar_cell_features`) and, as in the reference, the
-7-d location of the episode start node concatenated to it. Then ``num_layers`` cross-modal
-layers with plain self-attention (no GASA). REVERIE objects of the current step are appended
-after the S * S cells.
+position p_uv of each cell centre (:func:`bevbert_jax.geometry.polar_cell_features`) and, as in
+the reference, the 7-d location of the episode start node concatenated to it. Then
+``num_layers`` cross-modal layers with plain self-attention (no GASA). REVERIE objects of the
+current step are appended after the S * S cells.
 """
 
 from __future__ import annotations
 
-import functools
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 
+from bevbert_jax import geometry
 from bevbert_jax.models.layers import (
     Dtype,
     EmbedLN,
@@ -25,30 +23,6 @@ from bevbert_jax.models.layers import (
     run_visn,
 )
 from bevbert_jax.models.text import embed
-
-
-@functools.lru_cache(maxsize=16)
-def polar_cell_features(map_scale: int) -> np.ndarray:
-    """Egocentric polar position of every cell centre, ``[S * S, 3]`` float32, row-major.
-
-    For the cell (row, col) with centre offsets ``fwd = S/2 - (row + 0.5)`` (forward = up =
-    smaller row) and ``right = (col + 0.5) - S/2`` in cells, ``d = hypot(fwd, right)``:
-    ``[right / d, fwd / d, d / (S / 2)]``, and ``[0, 0, 0]`` for the centre cell. In terms of
-    the paper's ``[cos theta, sin theta, dis]``, theta is measured counter-clockwise from the
-    agent's right; equivalently the first two entries are ``[sin h, cos h]`` of the cell's
-    heading ``h`` clockwise from forward (Matterport convention, like the angle features).
-    This is exactly the reference's ``bevpos_polar``, so official checkpoints see the inputs
-    they were trained with.
-    """
-    s = int(map_scale)
-    c = (np.arange(s, dtype=np.float64) + 0.5) - s / 2.0
-    fwd = -c[:, None] * np.ones((1, s))
-    right = np.ones((s, 1)) * c[None, :]
-    d = np.hypot(fwd, right)
-    safe = np.where(d > 0, d, 1.0)
-    out = np.stack([np.where(d > 0, right / safe, 0.0), np.where(d > 0, fwd / safe, 0.0),
-                    d / (s / 2.0)], axis=-1)
-    return out.reshape(s * s, 3).astype(np.float32)
 
 
 class MetricEncoder(nn.Module):
@@ -78,7 +52,7 @@ class MetricEncoder(nn.Module):
         """Cell inputs: features [B, S, S, Dg], navigability [B, S, S], start loc [B, 7]
         -> [B, S * S, D]."""
         b, s = map_feats.shape[:2]
-        polar = jnp.asarray(polar_cell_features(s))  # [S*S, 3]
+        polar = jnp.asarray(geometry.polar_cell_features(s))  # [S*S, 3]
         pos = jnp.concatenate([jnp.broadcast_to(start_loc_fts[:, None, :], (b, s * s, 7)),
                                jnp.broadcast_to(polar[None], (b, s * s, 3))], -1)
         return (self.fts_embed(map_feats.reshape(b, s * s, -1)) + self.pos_embed(pos)
