@@ -1,0 +1,295 @@
+"""Our sharded observation store: memory-mapped per-field ``.npy`` shards and a manifest."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bevbert_jax.errors import DataError
+from bevbert_jax.world.observations.base import (
+    FORMAT,
+    MANIFEST,
+    VERSION,
+    FieldSpec,
+    Key,
+    ObservationStore,
+    _cast,
+    _describe,
+    _normalise_fields,
+)
+
+
+def _shard_file(directory: Path, index: int, field: str) -> Path:
+    return directory / f"shard-{index:05d}.{field}.npy"
+
+
+def _write_json_atomic(path: Path, data: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(data, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _read_manifest(directory: Path) -> dict:
+    mpath = directory / MANIFEST
+    try:
+        m = json.loads(mpath.read_text())
+    except json.JSONDecodeError as e:
+        raise DataError(f"{mpath} is not valid JSON ({e.msg}); rebuild the store") from None
+    if not isinstance(m, dict) or m.get("format") != FORMAT:
+        raise DataError(f"{mpath} is not a bevbert-jax array store manifest (format "
+                        f"{m.get('format') if isinstance(m, dict) else None!r}); open the "
+                        "folder of a store written by ArrayStoreWriter")
+    if m.get("version") != VERSION:
+        raise DataError(f"{mpath}: array store version {m.get('version')} is not supported "
+                        f"(this code reads version {VERSION}); rebuild the store")
+    return m
+
+
+class ArrayStoreWriter:
+    """Writes a sharded, memory-mapped array store.
+
+    Args:
+      out_dir: the store folder (created).
+      fields: ``{name: (shape, dtype)}`` or ``{name: shape}`` (dtype then defaults to float16
+        for ``view_feats``/``grid_feats``, float32 for ``depth``, uint8 for ``semantics`` and
+        float32 otherwise).
+      shard_size: viewpoints per shard.
+      mode: ``"w"`` new store (DataError if one exists unless ``overwrite``); ``"a"`` append to
+        an existing store with the same fields (resuming an interrupted build).
+      overwrite: with ``mode="w"``, replace an existing store.
+      attrs: JSON-serialisable metadata kept in the manifest.
+
+    Use as a context manager, or call :meth:`close`; only a closed store is marked complete.
+    """
+
+    def __init__(self, out_dir: str | os.PathLike, fields: Mapping[str, Any],
+                 shard_size: int = 1024, mode: str = "w", overwrite: bool = False,
+                 attrs: Mapping[str, Any] | None = None):
+        if shard_size < 1:
+            raise DataError(f"shard_size must be positive, got {shard_size}")
+        if mode not in ("w", "a"):
+            raise DataError(f"mode must be 'w' (new store) or 'a' (append), got {mode!r}")
+        self.directory = Path(out_dir)
+        self.fields = _normalise_fields(fields)
+        self.shard_size = int(shard_size)
+        mpath = self.directory / MANIFEST
+        if mode == "a" and mpath.is_file():
+            m = _read_manifest(self.directory)
+            have = {f: (tuple(v["shape"]), np.dtype(v["dtype"])) for f, v in m["fields"].items()}
+            if have != self.fields:
+                raise DataError(f"{mpath}: the store holds fields {_describe(have)}, the writer "
+                                f"was given {_describe(self.fields)}; append with the same "
+                                "fields or write a new store")
+            self._shards = list(m["shards"])
+            self.attrs = {**m.get("attrs", {}), **(attrs or {})}
+        else:
+            if mpath.is_file() and not overwrite:
+                raise DataError(f"{self.directory} already holds an array store; pass "
+                                "mode='a' to append, overwrite=True to replace it, or another "
+                                "folder")
+            self.directory.mkdir(parents=True, exist_ok=True)
+            if mpath.is_file():
+                for p in self.directory.glob("shard-*.npy"):
+                    p.unlink()
+            self._shards = []
+            self.attrs = dict(attrs or {})
+        for p in self.directory.glob("*.partial"):  # leftovers of a crashed writer
+            p.unlink()
+        self._known = {(s, v) for shard in self._shards for s, v in shard["keys"]}
+        self._buf: dict[str, np.ndarray] | None = None
+        self._buf_keys: list[Key] = []
+        self._closed = False
+        self._write_manifest(complete=False)
+
+    # -- manifest / shards
+    def _write_manifest(self, complete: bool) -> None:
+        _write_json_atomic(self.directory / MANIFEST, {
+            "format": FORMAT, "version": VERSION, "complete": complete,
+            "shard_size": self.shard_size,
+            "fields": {f: {"shape": list(s), "dtype": d.str} for f, (s, d) in self.fields.items()},
+            "num_keys": sum(s["count"] for s in self._shards),
+            "shards": self._shards, "attrs": self.attrs})
+
+    def _partial(self, field: str) -> Path:
+        return _shard_file(self.directory, len(self._shards), field).with_suffix(".npy.partial")
+
+    def _open_buffer(self) -> None:
+        self._buf = {f: np.lib.format.open_memmap(self._partial(f), mode="w+", dtype=d,
+                                                  shape=(self.shard_size, *s))
+                     for f, (s, d) in self.fields.items()}
+        self._buf_keys = []
+
+    def _commit_shard(self) -> None:
+        n = len(self._buf_keys)
+        if self._buf is None or n == 0:
+            return
+        index = len(self._shards)
+        for f, (s, d) in self.fields.items():
+            big = self._buf[f]
+            src = self._partial(f)
+            if n < self.shard_size:  # the last shard: copy into an exactly sized file
+                exact_tmp = src.with_suffix(".exact.partial")
+                exact = np.lib.format.open_memmap(exact_tmp, mode="w+", dtype=d, shape=(n, *s))
+                exact[:] = big[:n]
+                exact.flush()
+                del exact, big
+                self._buf[f] = None
+                src.unlink()
+                src = exact_tmp
+            else:
+                big.flush()
+                del big
+                self._buf[f] = None
+            os.replace(src, _shard_file(self.directory, index, f))
+        self._shards.append({"index": index, "count": n,
+                             "keys": [[s, v] for s, v in self._buf_keys]})
+        self._buf = None
+        self._buf_keys = []
+        self._write_manifest(complete=False)
+
+    # -- public
+    def __contains__(self, key: object) -> bool:
+        return key in self._known
+
+    def __len__(self) -> int:
+        return len(self._known)
+
+    def add(self, scan: str, vp: str, **arrays: np.ndarray) -> None:
+        """Adds one viewpoint; every field must be given with its shape.
+
+        Raises:
+          DataError: a missing/unknown field, a wrong shape, a value the dtype cannot hold
+            (non-finite or out of range), or a duplicated viewpoint.
+        """
+        if self._closed:
+            raise DataError(f"array store writer for {self.directory} is closed")
+        if (scan, vp) in self._known:
+            raise DataError(f"{self.directory}: viewpoint {vp} of scan {scan} was already "
+                            "added; skip keys that are `in` the writer when resuming")
+        missing = [f for f in self.fields if f not in arrays]
+        extra = [f for f in arrays if f not in self.fields]
+        if missing or extra:
+            raise DataError(f"{self.directory}: add({scan}, {vp}) got fields "
+                            f"{sorted(arrays)}, the store holds {sorted(self.fields)}"
+                            + (f" (missing {', '.join(missing)})" if missing else "")
+                            + (f" (unknown {', '.join(extra)})" if extra else ""))
+        rows = {}
+        for f, (shape, dtype) in self.fields.items():
+            a = np.asarray(arrays[f])
+            if a.shape != shape:
+                raise DataError(f"{self.directory}: field {f} of {scan}/{vp} has shape "
+                                f"{a.shape}, the store holds {shape}")
+            rows[f] = _cast(a, dtype, f"{self.directory}: field {f} of {scan}/{vp}")
+        if self._buf is None:
+            self._open_buffer()
+        i = len(self._buf_keys)
+        for f, row in rows.items():
+            self._buf[f][i] = row
+        self._buf_keys.append((scan, vp))
+        self._known.add((scan, vp))
+        if len(self._buf_keys) == self.shard_size:
+            self._commit_shard()
+
+    def close(self) -> None:
+        """Writes the last shard and marks the store complete."""
+        if self._closed:
+            return
+        self._commit_shard()
+        self._write_manifest(complete=True)
+        self._closed = True
+
+    def __enter__(self) -> ArrayStoreWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:  # keep what was fully written (resumable with mode="a"), never mark complete
+            self._closed = True
+            try:
+                self._commit_shard()
+            except Exception:  # noqa: BLE001 - the original error matters more
+                pass
+
+
+class ArrayStore(ObservationStore):
+    """Reads a store written by :class:`ArrayStoreWriter` (memory-mapped, lazily).
+
+    Args:
+      directory: the store folder.
+      allow_incomplete: open a store whose writer did not close (a build still running or
+        interrupted).
+    """
+
+    def __init__(self, directory: str | os.PathLike, allow_incomplete: bool = False):
+        self.directory = Path(directory)
+        self.path = str(self.directory)
+        if not (self.directory / MANIFEST).is_file():
+            raise DataError(f"{self.directory} has no {MANIFEST}: not an array store (write "
+                            "one with ArrayStoreWriter, or pass an HDF5 file)")
+        m = _read_manifest(self.directory)
+        if not m.get("complete") and not allow_incomplete:
+            raise DataError(f"array store {self.directory} is incomplete (its writer did not "
+                            "close); finish it with ArrayStoreWriter(..., mode='a') or pass "
+                            "allow_incomplete=True")
+        self.manifest = m
+        self._fields = {f: (tuple(v["shape"]), np.dtype(v["dtype"]))
+                        for f, v in m["fields"].items()}
+        self._index: dict[Key, tuple[int, int]] = {}
+        for shard in m["shards"]:
+            for row, (scan, vp) in enumerate(shard["keys"]):
+                self._index[(scan, vp)] = (int(shard["index"]), row)
+        self._maps: dict[tuple[int, str], np.ndarray] = {}
+
+    @property
+    def fields(self) -> dict[str, FieldSpec]:
+        return dict(self._fields)
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        return dict(self.manifest.get("attrs", {}))
+
+    def keys(self) -> list[Key]:
+        return list(self._index)
+
+    def __contains__(self, key: object) -> bool:
+        return key in self._index
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def _map(self, shard: int, field: str) -> np.ndarray:
+        mm = self._maps.get((shard, field))
+        if mm is None:
+            p = _shard_file(self.directory, shard, field)
+            try:
+                mm = np.load(p, mmap_mode="r")
+            except FileNotFoundError:
+                raise DataError(f"array store {self.directory}: shard file {p.name} is "
+                                "missing; the store was moved partially: copy it whole or "
+                                "rebuild it") from None
+            shape, dtype = self._fields[field]
+            if mm.shape[1:] != shape or mm.dtype != dtype:
+                raise DataError(f"array store {self.directory}: {p.name} holds {mm.shape} "
+                                f"{mm.dtype}, the manifest says [n, {shape}] {dtype}; "
+                                "rebuild the store")
+            self._maps[(shard, field)] = mm
+        return mm
+
+    def _get(self, scan, vp, fields):
+        loc = self._index.get((scan, vp))
+        if loc is None:
+            raise self._missing(scan, vp)
+        shard, row = loc
+        return {f: np.array(self._map(shard, f)[row]) for f in fields}
+
+    def close(self) -> None:
+        self._maps = {}
