@@ -248,13 +248,9 @@ def to_json_dict(cfg: ml_collections.ConfigDict) -> dict:
 def write_config(cfg: ml_collections.ConfigDict, workdir: str | os.PathLike,
                  name: str = "config.json") -> Path:
     """Writes the resolved config to ``workdir/name`` atomically; returns the path."""
-    workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
-    path = workdir / name
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(to_json_dict(cfg), indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
-    return path
+    from bevbert_jax import fileio
+
+    return fileio.write_json(Path(workdir) / name, to_json_dict(cfg), indent=2, sort_keys=True)
 
 
 def from_json_dict(d: dict) -> ml_collections.ConfigDict:

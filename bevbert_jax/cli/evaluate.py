@@ -17,9 +17,7 @@ problems found (lenient mode) and one record per reference item; it is written a
 
 from __future__ import annotations
 
-import json
 import math
-import os
 from pathlib import Path
 
 from bevbert_jax.errors import DataError
@@ -133,10 +131,9 @@ def _json_safe(x):
 
 def write_scores(path: Path, payload: dict) -> None:
     """Writes JSON atomically (temp file + rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(_json_safe(payload), indent=1) + "\n")
-    os.replace(tmp, path)
+    from bevbert_jax import fileio
+
+    fileio.write_json(path, _json_safe(payload), indent=1)
 
 
 def run(args) -> int:

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bevbert_jax import geometry
+from bevbert_jax import fileio, geometry
 from bevbert_jax.errors import DataError
 
 OBJ_KEYS = ("predObjId", "pred_objid", "pred_obj_id")
@@ -123,12 +123,7 @@ def write_predictions(path: str | os.PathLike, predictions: Iterable[Prediction]
     """Writes a submission file atomically (REVERIE adds ``predObjId``); returns the path."""
     with_obj = dataset == "reverie"
     data = [p.to_json(with_obj) for p in predictions]
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data) + "\n")
-    os.replace(tmp, path)
-    return path
+    return fileio.write_json(path, data)
 
 
 # ---- reading -------------------------------------------------------------------------------

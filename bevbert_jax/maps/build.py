@@ -66,7 +66,7 @@ from typing import Any
 
 import numpy as np
 
-from bevbert_jax import batch, geometry
+from bevbert_jax import batch, fileio, geometry
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import metric
 from bevbert_jax.maps.records import FORMAT, MANIFEST, SHARD_PATTERN, VERSION, encode_record
@@ -340,41 +340,8 @@ def config_hash(config, describe: dict[str, Any] | None = None) -> str:
     return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:16]
 
 
-# ---- atomic files -----------------------------------------------------------------------------
-def _fsync_dir(directory: Path) -> None:
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
-
-
-def _atomic_npy(path: Path, arr: np.ndarray) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.save(f, arr)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _write_manifest(out: Path, manifest: dict) -> None:
-    _atomic_bytes(out / MANIFEST, (json.dumps(manifest, indent=1) + "\n").encode())
+    fileio.write_bytes(out / MANIFEST, (json.dumps(manifest, indent=1) + "\n").encode())
 
 
 def _owned(out: Path) -> list[Path]:
@@ -447,10 +414,10 @@ def build_maps(config, out_dir: str | os.PathLike, *, split: str = "train",
             enc = enc[: L - 1] + enc[-1:]
         text[i, :len(enc)] = enc
     lengths = np.minimum(lengths, L)
-    _atomic_npy(out / "samples.npy", plan.samples)
-    _atomic_npy(out / "text.npy", text)
-    _atomic_npy(out / "text_len.npy", lengths)
-    _atomic_bytes(out / "instr_ids.json", json.dumps([it.instr_id for it in items]).encode())
+    fileio.write_npy(out / "samples.npy", plan.samples)
+    fileio.write_npy(out / "text.npy", text)
+    fileio.write_npy(out / "text_len.npy", lengths)
+    fileio.write_bytes(out / "instr_ids.json", json.dumps([it.instr_id for it in items]).encode())
 
     done = {int(s["index"]): s for s in (old or {}).get("shards", [])
             if (out / s["file"]).is_file() and (out / s["file"]).stat().st_size == s["bytes"]}
@@ -494,8 +461,7 @@ def build_maps(config, out_dir: str | os.PathLike, *, split: str = "train",
                 writer = None
                 with open(tmp, "rb+") as f:
                     os.fsync(f.fileno())
-                os.replace(tmp, final)
-                _fsync_dir(out)
+                fileio.commit(tmp, final)
             finally:
                 if writer is not None:
                     writer.close()

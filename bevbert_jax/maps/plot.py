@@ -13,6 +13,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from bevbert_jax import fileio
+
 
 def semantic_argmax(rec: dict, store, map_scale: int):
     """Most frequent mpcat40 class (1..40) per cell [S, S]; 0 where no labelled point fell."""
@@ -110,10 +112,10 @@ def render(ds, index: int, path: str | os.PathLike, dpi: int = 120) -> Path:
     fig.tight_layout()
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp.png")
+    tmp = fileio.tmp_path(out, ".png")
     fig.savefig(tmp, dpi=dpi)
     plt.close(fig)
-    os.replace(tmp, out)
+    fileio.commit(tmp, out)
     return out
 
 

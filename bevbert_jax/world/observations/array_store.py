@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from bevbert_jax import fileio
 from bevbert_jax.errors import DataError
 from bevbert_jax.world.observations.base import (
     FORMAT,
@@ -28,13 +29,6 @@ def _shard_file(directory: Path, index: int, field: str) -> Path:
     return directory / f"shard-{index:05d}.{field}.npy"
 
 
-def _write_json_atomic(path: Path, data: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(data, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _read_manifest(directory: Path) -> dict:
@@ -111,7 +105,7 @@ class ArrayStoreWriter:
 
     # -- manifest / shards
     def _write_manifest(self, complete: bool) -> None:
-        _write_json_atomic(self.directory / MANIFEST, {
+        fileio.write_json(self.directory / MANIFEST, {
             "format": FORMAT, "version": VERSION, "complete": complete,
             "shard_size": self.shard_size,
             "fields": {f: {"shape": list(s), "dtype": d.str} for f, (s, d) in self.fields.items()},

@@ -42,6 +42,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from bevbert_jax import fileio
 from bevbert_jax.config_lib import ConfigError, register_validator, to_json_dict
 
 if TYPE_CHECKING:
@@ -299,19 +300,6 @@ def observation_fields(wc) -> dict[str, tuple[tuple[int, ...], str]]:
             "depth": ((12, 14, 14), "float32"), "semantics": ((12, 14, 14), "uint8")}
 
 
-def _write_json(path: Path, data, indent=None) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(data, f, indent=indent)
-
-
-def _write_jsonl(path: Path, rows) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as f:
-        for r in rows:
-            f.write(json.dumps(r) + "\n")
-
-
 def make_world(cfg, out: str | os.PathLike, *, workers: int = 1, overwrite: bool = False,
                progress: bool = True, log: Callable[[str], None] | None = print) -> dict:
     """Generates the synthetic world of ``cfg.world`` into ``out``.
@@ -357,7 +345,7 @@ def make_world(cfg, out: str | os.PathLike, *, workers: int = 1, overwrite: bool
         manifest = _generate_into(tmp, wc, tasks, workers, progress, BertTokenizer(),
                                   ArrayStoreWriter)
         manifest["generation_seconds"] = round(time.perf_counter() - t0, 2)
-        _write_json(tmp / "world.json", manifest, indent=2)
+        fileio.write_json(tmp / "world.json", manifest, indent=2)
         if out.exists():
             trash = out.parent / f".{out.name}.old-{os.getpid()}"
             os.replace(out, trash)
@@ -410,8 +398,9 @@ def _generate_into(root: Path, wc, tasks, workers, progress, tokenizer, writer_c
             scan = res["scan"]
             for vp, arr in zip((v["id"] for v in res["floorplan"]["viewpoints"]), res["arrays"]):
                 writer.add(scan, vp, **arr)
-            _write_json(root / "connectivity" / f"{scan}_connectivity.json", res["connectivity"])
-            _write_json(root / "floorplans" / f"{scan}.json", res["floorplan"])
+            fileio.write_json(root / "connectivity" / f"{scan}_connectivity.json",
+                              res["connectivity"])
+            fileio.write_json(root / "floorplans" / f"{scan}.json", res["floorplan"])
             bboxes.update(res["bboxes"])
             for s in res["splits"]:
                 split_scans[s].append(scan)
@@ -423,7 +412,7 @@ def _generate_into(root: Path, wc, tasks, workers, progress, tokenizer, writer_c
     all_scans = sorted({s for v in split_scans.values() for s in v})
     (root / "connectivity" / "scans.txt").write_text("\n".join(all_scans) + "\n")
     counts = _write_annotations(root, r2r, rev, tokenizer)
-    _write_json(root / "REVERIE" / "BBoxes.json", bboxes)
+    fileio.write_json(root / "REVERIE" / "BBoxes.json", bboxes)
     counts.update(houses=len(stats), viewpoints=sum(s["viewpoints"] for s in stats),
                   edges=sum(s["edges"] for s in stats), objects=sum(s["objects"] for s in stats),
                   rooms=sum(s["rooms"] for s in stats))
@@ -459,9 +448,9 @@ def _write_annotations(root: Path, r2r, rev, tokenizer) -> dict:
                                   path=path, heading=round(heading, 4), instruction=t,
                                   instr_encoding=ids))
             path_id += 1
-        _write_json(root / "R2R" / f"R2R_{split}.json", recs)
-        _write_json(root / "R2R" / f"R2R_{split}_enc.json", enc_recs)
-        _write_jsonl(root / "R2R" / f"R2R_{split}_enc.jsonl", lines)
+        fileio.write_json(root / "R2R" / f"R2R_{split}.json", recs)
+        fileio.write_json(root / "R2R" / f"R2R_{split}_enc.json", enc_recs)
+        fileio.write_jsonl(root / "R2R" / f"R2R_{split}_enc.jsonl", lines)
         counts["r2r_paths"][split] = len(recs)
         n_r2r += len(lines)
     for split in SPLITS:
@@ -477,8 +466,8 @@ def _write_annotations(root: Path, r2r, rev, tokenizer) -> dict:
                                   path=path, heading=round(heading, 4), instruction=t,
                                   instr_encoding=ids, objId=oid, pos_vps=goals))
             path_id += 1
-        _write_json(root / "REVERIE" / f"REVERIE_{split}.json", recs)
-        _write_jsonl(root / "REVERIE" / f"REVERIE_{split}_enc.jsonl", lines)
+        fileio.write_json(root / "REVERIE" / f"REVERIE_{split}.json", recs)
+        fileio.write_jsonl(root / "REVERIE" / f"REVERIE_{split}_enc.jsonl", lines)
         counts["reverie_paths"][split] = len(recs)
         n_rev += len(lines)
     counts["r2r_instructions"] = n_r2r

@@ -1,0 +1,91 @@
+"""Atomic file writes: a file is either its old self or complete, never half-written.
+
+Every writer of a file that another command reads (configs, manifests, scores, submissions,
+pictures, shards) goes through this module: write a sibling ``NAME.tmp``, flush and fsync it,
+rename it over ``NAME``, then fsync the folder so the rename itself survives a crash.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+
+def fsync_dir(directory: str | os.PathLike) -> None:
+    """Makes a rename inside ``directory`` durable (a no-op where folders cannot be fsynced)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def tmp_path(path: str | os.PathLike, suffix: str = "") -> Path:
+    """The temporary sibling a write of ``path`` goes to (``NAME.tmp``, or ``NAME.tmp<suffix>``
+    where the writer picks the format from the name, e.g. matplotlib)."""
+    path = Path(path)
+    return path.with_name(path.name + ".tmp" + suffix)
+
+
+def commit(tmp: str | os.PathLike, path: str | os.PathLike) -> Path:
+    """Renames a fully written ``tmp`` over ``path`` and makes the rename durable."""
+    path = Path(path)
+    os.replace(tmp, path)
+    fsync_dir(path.parent)
+    return path
+
+
+def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], Any]) -> Path:
+    """Calls ``write(f)`` on a temporary binary file, fsyncs it and renames it over ``path``.
+
+    The parent folder is created. If ``write`` raises, ``path`` is untouched and the temporary
+    file is removed.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_path(path)
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return commit(tmp, path)
+
+
+def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Writes ``data`` to ``path`` atomically."""
+    return atomic_write(path, lambda f: f.write(data))
+
+
+def write_text(path: str | os.PathLike, text: str) -> Path:
+    """Writes UTF-8 ``text`` to ``path`` atomically."""
+    return write_bytes(path, text.encode("utf-8"))
+
+
+def write_json(path: str | os.PathLike, data: Any, *, indent: int | None = None,
+               sort_keys: bool = False) -> Path:
+    """Writes ``data`` as JSON (one trailing newline) to ``path`` atomically."""
+    return write_text(path, json.dumps(data, indent=indent, sort_keys=sort_keys) + "\n")
+
+
+def write_jsonl(path: str | os.PathLike, rows) -> Path:
+    """Writes one JSON object per line to ``path`` atomically."""
+    return write_text(path, "".join(json.dumps(r) + "\n" for r in rows))
+
+
+def write_npy(path: str | os.PathLike, array: np.ndarray) -> Path:
+    """Writes ``array`` in ``.npy`` format to ``path`` atomically."""
+    return atomic_write(path, lambda f: np.save(f, array))
