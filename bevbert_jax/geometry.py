@@ -180,3 +180,13 @@ def polar_cell_features(map_scale: int) -> np.ndarray:
     out = np.stack([np.where(d > 0, right / safe, 0.0), np.where(d > 0, fwd / safe, 0.0),
                     d / (s / 2.0)], axis=-1)
     return out.reshape(s * s, 3).astype(np.float32)
+
+
+def centre_index(map_scale: int) -> int:
+    """Flat index of the agent's (centre) cell, ``(S * S) // 2`` (220 for ``S = 21``)."""
+    return (map_scale * map_scale) // 2
+
+
+def flat_index(rows, cols, map_scale: int):
+    """Flat cell index ``row * S + col`` (works on numpy and jax arrays)."""
+    return rows * map_scale + cols

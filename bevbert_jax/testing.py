@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from bevbert_jax import geometry
 from bevbert_jax.batch import batch_spec, location_feature, sizes
+from bevbert_jax.maps import metric
 
 
 def _dummy_sample(s: dict, rng: np.random.Generator, names: set[str], vocab: int,
@@ -87,7 +89,7 @@ def _dummy_sample(s: dict, rng: np.random.Generator, names: set[str], vocab: int
     out["node_loc_fts"] = loc * node_mask[:, None]
     # metric map: observed cells, candidate cells
     map_mask = rng.random((S, S)) < 0.6
-    c = (S * S - 1) // 2
+    c = geometry.centre_index(S)
     out["map_feats"] = (rng.standard_normal((S, S, s["Dg"])) * map_mask[..., None]).astype(
         np.float32)
     out["map_mask"] = map_mask
@@ -99,9 +101,7 @@ def _dummy_sample(s: dict, rng: np.random.Generator, names: set[str], vocab: int
         node_cell[n] = int(rng.integers(0, S * S))
     if len(cands) > 2:  # two candidates sharing one cell
         node_cell[cands[-1]] = node_cell[cands[-2]]
-    map_nav = np.zeros(S * S, bool)
-    map_nav[node_cell[node_cell >= 0]] = True
-    out["map_nav"] = map_nav.reshape(S, S)
+    out["map_nav"] = metric.navigability(node_cell[node_cell >= 0], S) > 0
     out["node_cell"] = node_cell
     out["map_start_loc_fts"] = loc[1].copy()
     if has_obj:

@@ -238,7 +238,7 @@ def test_bad_inputs_name_scan_and_viewpoint(world, tmp_path):
     obs[("toy", "C")]["depth"] = obs[("toy", "C")]["depth"].copy()
     obs[("toy", "C")]["depth"][2, 5, 5] = np.nan
     _expect_clean_failure(cfg, tmp_path / "nan", _inputs(world, observations.MemoryStore(obs)),
-                          r"scan toy viewpoint C: depth has 1 NaN.*view 14")
+                          r"scan toy viewpoint C: depth has 1 non-finite.*pano view 14")
     del obs[("toy", "C")]
     _expect_clean_failure(cfg, tmp_path / "missing",
                           _inputs(world, observations.MemoryStore(obs)),

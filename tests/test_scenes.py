@@ -112,3 +112,18 @@ def test_real_matterport_graphs(shared_data):
     i, j = 0, g.num_nodes - 1
     p = g.shortest_path(g.ids[i], g.ids[j])
     assert math.isclose(g.path_length(p), g.distances[i, j], rel_tol=1e-9)
+
+
+def test_all_pairs_shortest_paths_by_hand():
+    # a square 0-1-2-3-0 with side 1 and a long diagonal 0-2 of length 5, plus isolated node 4
+    from bevbert_jax.world.scenes import all_pairs_shortest_paths
+
+    edges = [[0, 1], [1, 2], [2, 3], [3, 0], [2, 0]]
+    dist, pred = all_pairs_shortest_paths(5, edges, [1.0, 1.0, 1.0, 1.0, 5.0])
+    assert dist[0, 2] == 2.0 and dist[1, 3] == 2.0 and dist[0, 1] == 1.0
+    assert np.isinf(dist[0, 4]) and pred[0, 4] < 0
+    assert pred[0, 2] in (1, 3)  # through a side, not the diagonal
+    hops, _ = all_pairs_shortest_paths(5, edges)
+    assert hops[0, 2] == 1.0 and hops[1, 3] == 2.0  # hop counts take the diagonal
+    zero, _ = all_pairs_shortest_paths(2, [[0, 1]], [0.0])
+    assert 0 < zero[0, 1] < 1e-6  # a zero-length edge still connects

@@ -193,15 +193,7 @@ class RecordBuilder:
                 or depth.shape[1] != depth.shape[2]:
             raise DataError(f"scan {scan} viewpoint {vp}: depth has shape {depth.shape}, "
                             "expected [12, G, G] (the horizon views)")
-        bad = ~np.isfinite(depth)
-        if bad.any():
-            view = int(np.nonzero(bad)[0][0]) + int(geometry.HORIZON_VIEWS[0])
-            raise DataError(f"scan {scan} viewpoint {vp}: depth has {int(bad.sum())} NaN/inf "
-                            f"values (first in view {view}); re-render it (missing depth must "
-                            "be 0)")
-        if (depth < 0).any():
-            raise DataError(f"scan {scan} viewpoint {vp}: depth has negative values; depth "
-                            "must be planar metres >= 0")
+        metric.check_depth(depth[None], f"scan {scan} viewpoint {vp}")
         valid = depth > 0
         pts = metric.lift(depth[None], MAP_VIEW_HEADINGS[None], np.asarray(position)[None])[0]
         self._points[key] = (pts, valid)

@@ -167,9 +167,7 @@ class MapsDataset:
         cell = np.full(N, -1, np.int32)
         cell[:n] = rec["node_cell"]
         out["node_cell"] = cell
-        nav = np.zeros(S * S, bool)
-        nav[cell[cell >= 0]] = True
-        out["map_nav"] = nav.reshape(S, S)
+        out["map_nav"] = metric.navigability(cell[cell >= 0], S) > 0  # stop -> centre cell
         out["map_start_loc_fts"] = np.asarray(rec["map_start_loc_fts"], np.float32)
         grids, sems = [], []
         for vp in rec["kappa_vps"]:

@@ -70,6 +70,7 @@ import scipy.sparse
 
 from bevbert_jax import geometry
 from bevbert_jax.errors import DataError
+from bevbert_jax.geometry import centre_index, flat_index  # noqa: F401 - part of this API
 
 NUM_CLASSES = 40  # MSI labels: mpcat40 classes 1..40 -> label 0..39
 UNLABELED_CLASS = 41  # mpcat40 "unlabeled"; 0 is "void"
@@ -78,16 +79,6 @@ NUM_MAP_VIEWS = geometry.NUM_HEADINGS  # the 12 horizon views
 
 # ---------------------------------------------------------------------------------------------
 # Conventions shared by both implementations.
-
-
-def centre_index(map_scale: int) -> int:
-    """Flat index of the agent's (centre) cell, ``(S * S) // 2`` (220 for ``S = 21``)."""
-    return (map_scale * map_scale) // 2
-
-
-def flat_index(rows, cols, map_scale: int):
-    """Flat cell index ``row * S + col`` (works on numpy and jax arrays)."""
-    return rows * map_scale + cols
 
 
 def check_map_params(map_scale: int, cell_size: float, height_threshold: float = 0.5) -> None:
@@ -219,6 +210,32 @@ def semantic_labels(semantics, cells, num_cells: int) -> np.ndarray:
     return flat.reshape(num_cells, NUM_CLASSES)
 
 
+def check_depth(depth, where: str | None = None, *, node_mask=None) -> None:
+    """Raises DataError unless the depth ``[K, 12, G, G]`` is finite and >= 0 (0 = no depth).
+
+    Args:
+      depth: planar depth in metres of the 12 horizon views of ``K`` nodes.
+      where: prefix of the message (e.g. ``"scan S viewpoint V"``).
+      node_mask: ``[K]`` bool; only these nodes are checked (default: all).
+    """
+    p = _prefix(where)
+    depth = np.asarray(depth)
+    live = np.ones(depth.shape[0], bool) if node_mask is None else np.asarray(node_mask, bool)
+    live = live.reshape((-1,) + (1,) * (depth.ndim - 1))
+    bad = ~np.isfinite(depth) & live
+    if bad.any():
+        node, view, r, c = (int(i[0]) for i in np.nonzero(bad))
+        raise DataError(f"{p}depth has {int(bad.sum())} non-finite values (first at node {node}, "
+                        f"horizon view {view} = pano view {view + int(geometry.HORIZON_VIEWS[0])}, "
+                        f"grid cell ({r}, {c})); "
+                        "fix or re-render the depth (missing depth must be 0, which is dropped)")
+    neg = (depth < 0) & live
+    if neg.any():
+        node = int(np.nonzero(neg)[0][0])
+        raise DataError(f"{p}depth has {int(neg.sum())} negative values (first at node {node}); "
+                        "depth must be planar metres >= 0")
+
+
 def _check_inputs(grid_feats, depth, view_headings, positions, agent_position, agent_heading,
                   semantics, node_mask, where):
     """Shape and value checks of build_metric_map's inputs; returns them as arrays."""
@@ -256,18 +273,8 @@ def _check_inputs(grid_feats, depth, view_headings, positions, agent_position, a
         node_mask = np.asarray(node_mask, bool)
         if node_mask.shape != (k,):
             raise DataError(f"{p}node_mask has shape {node_mask.shape}, expected {(k,)}")
+    check_depth(depth, where, node_mask=node_mask)
     live = node_mask[:, None, None, None]
-    bad = ~np.isfinite(depth) & live
-    if bad.any():
-        node, view, r, c = (int(i[0]) for i in np.nonzero(bad))
-        raise DataError(f"{p}depth has {int(bad.sum())} non-finite values (first at node {node}, "
-                        f"view {view}, grid cell ({r}, {c})); fix or re-render the depth "
-                        "(missing depth must be 0, which is dropped)")
-    neg = (depth < 0) & live
-    if neg.any():
-        node = int(np.nonzero(neg)[0][0])
-        raise DataError(f"{p}depth has {int(neg.sum())} negative values (first at node {node}); "
-                        "depth must be planar metres >= 0")
     for name, arr in (("view_headings", headings[node_mask]), ("positions", positions[node_mask]),
                       ("agent_position", agent_position), ("agent_heading", heading)):
         if not np.isfinite(arr).all():

@@ -63,13 +63,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import shortest_path
 
 from bevbert_jax import batch, geometry
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import metric
-from bevbert_jax.world.scenes import Candidate, NavGraph
+from bevbert_jax.world.scenes import Candidate, NavGraph, all_pairs_shortest_paths
 
 STOP = 0  # slot of the stop node
 GASA_MODES = ("full", "partial")
@@ -313,16 +311,9 @@ class TopoMap:
 
     def _agent_apsp(self) -> tuple[np.ndarray, np.ndarray]:
         if "agent_dist" not in self._cache:
-            n = self.num_nodes - 1  # real nodes, slot s -> row s - 1
-            if self.edges:
-                e = np.array(list(self.edges), dtype=np.int64) - 1
-                w = np.maximum(np.array(list(self.edges.values())), 1e-9)
-                mat = csr_matrix((np.concatenate([w, w]), (np.concatenate([e[:, 0], e[:, 1]]),
-                                                           np.concatenate([e[:, 1], e[:, 0]]))),
-                                 shape=(n, n))
-            else:
-                mat = csr_matrix((n, n))
-            d, p = shortest_path(mat, method="D", directed=False, return_predecessors=True)
+            e = np.array(list(self.edges), dtype=np.int64).reshape(-1, 2) - 1  # slot s -> row s-1
+            w = np.array(list(self.edges.values()), dtype=np.float64)
+            d, p = all_pairs_shortest_paths(self.num_nodes - 1, e, w)
             self._cache["agent_dist"], self._cache["agent_pred"] = d, p
         return self._cache["agent_dist"], self._cache["agent_pred"]
 

@@ -29,6 +29,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from bevbert_jax import geometry
 from bevbert_jax.models.heads import MLMHead, fuse_scores, gather_cells
 from bevbert_jax.models.layers import NEG_INF, ClsHead, Dropout, key_bias
 from bevbert_jax.models.metric_encoder import MetricEncoder
@@ -223,7 +224,7 @@ class BEVBert(nn.Module):
                 out["obj_embeds"] = enc[:, m:]
         if self.has_topo and self.has_metric:
             if self.fusion == "dynamic":
-                centre = (map_feats.shape[1] * map_feats.shape[2] - 1) // 2
+                centre = geometry.centre_index(map_feats.shape[1])
                 state = jnp.concatenate([out["node_embeds"][:, 0], out["cell_embeds"][:, centre]],
                                         -1)
                 gate = jax.nn.sigmoid(self.sap_fuse(state)[..., 0])

@@ -40,6 +40,30 @@ class Candidate:
     view_index: int  # 0..35, the panorama view that looks at it
 
 
+def all_pairs_shortest_paths(num_nodes: int, edges, weights=None) -> tuple[np.ndarray, np.ndarray]:
+    """All-pairs shortest paths of an undirected graph (Dijkstra, scipy.sparse.csgraph).
+
+    Args:
+      num_nodes: ``n``; nodes are ``0 .. n - 1``.
+      edges: ``[E, 2]`` node index pairs (either direction; each is used both ways).
+      weights: ``[E]`` edge lengths; ``None`` counts hops (every edge 1). A zero-length edge
+        still connects (it is given 1e-9).
+
+    Returns:
+      ``(dist [n, n], pred [n, n])``: distances (``inf`` where disconnected) and predecessors
+      (``pred[i, j]`` is the node before ``j`` on a shortest path from ``i``; -9999 where none).
+    """
+    e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    if len(e):
+        w = np.ones(len(e)) if weights is None else np.maximum(np.asarray(weights, float), 1e-9)
+        mat = csr_matrix((np.concatenate([w, w]), (np.concatenate([e[:, 0], e[:, 1]]),
+                                                   np.concatenate([e[:, 1], e[:, 0]]))),
+                         shape=(num_nodes, num_nodes))
+    else:
+        mat = csr_matrix((num_nodes, num_nodes))
+    return shortest_path(mat, method="D", directed=False, return_predecessors=True)
+
+
 @dataclass
 class NavGraph:
     """The navigation graph of one scan (included nodes only).
@@ -108,16 +132,7 @@ class NavGraph:
     # ---- shortest paths -------------------------------------------------------------------
     @functools.cached_property
     def _apsp(self) -> tuple[np.ndarray, np.ndarray]:
-        n = self.num_nodes
-        if len(self.edges):
-            a, b = self.edges[:, 0], self.edges[:, 1]
-            w = np.maximum(self.weights, 1e-9)  # a zero-length edge still connects
-            mat = csr_matrix((np.concatenate([w, w]), (np.concatenate([a, b]),
-                                                       np.concatenate([b, a]))), shape=(n, n))
-        else:
-            mat = csr_matrix((n, n))
-        dist, pred = shortest_path(mat, method="D", directed=False, return_predecessors=True)
-        return dist, pred
+        return all_pairs_shortest_paths(self.num_nodes, self.edges, self.weights)
 
     @property
     def distances(self) -> np.ndarray:
@@ -152,15 +167,7 @@ class NavGraph:
     @functools.cached_property
     def hops(self) -> np.ndarray:
         """All-pairs hop counts [N, N] (number of edges on the fewest-edge path)."""
-        n = self.num_nodes
-        if len(self.edges):
-            a, b = self.edges[:, 0], self.edges[:, 1]
-            ones = np.ones(2 * len(a))
-            mat = csr_matrix((ones, (np.concatenate([a, b]), np.concatenate([b, a]))),
-                             shape=(n, n))
-        else:
-            mat = csr_matrix((n, n))
-        return shortest_path(mat, method="D", directed=False, unweighted=True)
+        return all_pairs_shortest_paths(self.num_nodes, self.edges)[0]
 
     def path_length(self, path: Sequence[str]) -> float:
         """Sum of edge lengths along ``path``; DataError if a step is not a graph edge."""
