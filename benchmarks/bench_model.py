@@ -1,6 +1,7 @@
 """Training-step speed of the BEVBert model: samples/s and model-FLOP utilisation (MFU).
 
-One step = forward + backward + global-norm clip + AdamW, on random valid batches
+One step = forward + the task's pre-training loss (:func:`bevbert_jax.pretrain.losses.task_losses`)
++ backward + global-norm clip + AdamW, on random valid batches
 (:func:`bevbert_jax.batch.dummy_batch`), per pre-training task and compute dtype. MFU = XLA
 cost-analysis FLOPs of the compiled step / step time / the measured peak matmul rate of this
 machine for the same dtype (a large square jitted matmul). The 'weighted' row mixes the
@@ -32,6 +33,7 @@ from bevbert_jax import batch as batch_lib
 from bevbert_jax import config_lib
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.models.layers import keep_mask
+from bevbert_jax.pretrain.losses import reduce_loss, task_losses
 
 WEIGHTS = {"mlm": 5, "hsap": 5, "msi": 1}
 
@@ -87,33 +89,6 @@ def dropout_mask_table(shape=(8, 12, 441, 441), reps: int = 5) -> None:
         print(f"  {name:40s} {1e3 * s:8.1f} ms  ({s / rows[-1][1]:5.1f}x ours)")
 
 
-def _xent(logits, target, valid):
-    lp = jax.nn.log_softmax(logits.astype(jnp.float32), -1)
-    t = jnp.clip(target, 0, logits.shape[-1] - 1)
-    nll = -jnp.take_along_axis(lp, t[..., None], -1)[..., 0]
-    return jnp.sum(jnp.where(valid, nll, 0.0)) / jnp.maximum(jnp.sum(valid), 1)
-
-
-def task_loss(out: dict, batch: dict, task: str) -> jax.Array:
-    """A representative loss per task (the benchmark's own, shaped like the reference's)."""
-    if task == "hsap":
-        ok = batch["hsap_target"] >= 0
-        lok = batch["hsap_local_target"] >= 0
-        return (_xent(out["fused_logits"], batch["hsap_target"], ok)
-                + _xent(out["global_logits"], batch["hsap_target"], ok)
-                + _xent(out["local_logits"], batch["hsap_local_target"], lok))
-    if task == "mlm":
-        w = batch["mlm_weights"]
-        lp = jax.nn.log_softmax(out["mlm_logits"], -1)
-        nll = -jnp.take_along_axis(lp, batch["mlm_labels"][..., None], -1)[..., 0]
-        return jnp.sum(nll * w) / jnp.maximum(jnp.sum(w), 1.0)
-    if task == "msi":
-        cells = (batch["msi_cells"] & batch["map_mask"])[..., None]
-        bce = optax.sigmoid_binary_cross_entropy(out["msi_logits"], batch["msi_labels"])
-        return jnp.sum(jnp.where(cells, bce, 0.0)) / jnp.maximum(jnp.sum(cells) * 40, 1)
-    raise ValueError(task)
-
-
 def make_config(name: str, batch_size: int, shapes: str, remat: bool, dtype: str):
     if name == "tiny":
         cfg = config_lib.load_config("tiny")
@@ -140,7 +115,7 @@ def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0):
     def step(params, opt_state, batch, key):
         def loss_fn(p):
             out = model.apply({"params": p}, batch, task, False, rngs={"dropout": key})
-            return task_loss(out, batch, task)
+            return reduce_loss(*task_losses(task, out, batch))
 
         loss, grads = jax.value_and_grad(loss_fn)(params)
         upd, opt_state = opt.update(grads, opt_state, params)

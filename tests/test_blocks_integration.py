@@ -16,6 +16,7 @@ from bevbert_jax import batch as batch_lib  # noqa: E402
 from bevbert_jax import config_lib  # noqa: E402
 from bevbert_jax.maps import build  # noqa: E402
 from bevbert_jax.models import bevbert  # noqa: E402
+from bevbert_jax.pretrain.losses import reduce_loss, task_losses  # noqa: E402
 from bevbert_jax.world import synthetic  # noqa: E402
 
 WORLD = ["world.train_houses=2", "world.val_seen_houses=1", "world.val_unseen_houses=1",
@@ -68,9 +69,8 @@ def test_builder_output_feeds_the_model_and_it_learns(built):
     opt = optax.adam(3e-3)
     state = opt.init(params)
 
-    def loss_fn(p):
-        logits = model.apply({"params": p}, x, "hsap")["fused_logits"]
-        return optax.softmax_cross_entropy_with_integer_labels(logits, x["hsap_target"]).mean()
+    def loss_fn(p):  # the pre-training HSAP loss: global + local + fused cross-entropy
+        return reduce_loss(*task_losses("hsap", model.apply({"params": p}, x, "hsap"), x))
 
     @jax.jit
     def step(p, s):
