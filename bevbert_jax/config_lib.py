@@ -282,11 +282,6 @@ def split_config_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
     return rest, overrides
 
 
-def arg_dict(arg: str | None) -> dict[str, str]:
-    """Public form of the ``:a=1,b=2`` variant parser, for get_config implementations."""
-    return _parse_arg_string(arg)
-
-
 def apply_arg(cfg: ml_collections.ConfigDict, arg: str | None,
               aliases: dict[str, str] | None = None) -> ml_collections.ConfigDict:
     """Applies a ``:key=value,...`` variant string to a config (keys may be short aliases)."""

@@ -15,7 +15,7 @@ import pytest
 from bevbert_jax import batch, config_lib, geometry
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import build, dataset, metric
-from bevbert_jax.maps.topo import TopoMap
+from bevbert_jax.maps.topo import TopoMap, topo_kwargs
 from bevbert_jax.world import observations, scenes
 from bevbert_jax.world.instructions import InstrItem
 
@@ -123,7 +123,7 @@ def test_topo_fields_round_trip(built, world):
     ds = dataset.open_maps(out)
     graph = scenes.load_graph(world["conn"], "toy")
     x = ds[2]  # 1_0 at C
-    ref = TopoMap.from_path(graph, ["A", "B", "C"], 2, 0.0, **build._topo_kwargs(cfg))
+    ref = TopoMap.from_path(graph, ["A", "B", "C"], 2, 0.0, **topo_kwargs(cfg))
     for k, v in ref.arrays().items():
         np.testing.assert_allclose(x[k], v, atol=1e-6, err_msg=k)
     for k, v in ref.pano_arrays(cfg.maps.view_angle_frame, cfg.model.angle_feat_dim).items():

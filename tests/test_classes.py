@@ -3,8 +3,6 @@
 import hashlib
 from importlib import resources
 
-import numpy as np
-
 from bevbert_jax.world import classes
 
 
@@ -14,13 +12,6 @@ def test_mpcat40_names_and_indices(shared_data):
     assert classes.class_index("wall") == 1 and classes.class_index("misc") == 40
     src = shared_data("matterport", "mpcat40.tsv").read_bytes()
     assert resources.files("bevbert_jax").joinpath("assets/mpcat40.tsv").read_bytes() == src
-
-
-def test_msi_labels_skip_void_and_unlabeled():
-    lab = classes.msi_labels(np.array([[0, 1, 41], [40, 3, 3]]))
-    expect = np.zeros(40, np.float32)
-    expect[[0, 39, 2]] = 1
-    np.testing.assert_array_equal(lab, expect)
 
 
 def test_packaged_vocab_checksum():

@@ -70,7 +70,7 @@ from bevbert_jax import batch, fileio, geometry
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import metric
 from bevbert_jax.maps.records import FORMAT, MANIFEST, SHARD_PATTERN, VERSION, encode_record
-from bevbert_jax.maps.topo import TopoMap
+from bevbert_jax.maps.topo import TopoMap, topo_kwargs
 from bevbert_jax.world import scenes as scenes_lib
 
 DEFAULT_SHARD_SIZE = 512
@@ -211,7 +211,7 @@ class RecordBuilder:
         if key.scan not in self.scenes:
             raise DataError(f"unknown scan {key.scan!r}: no connectivity file for it")
         graph = self.scenes[key.scan]
-        topo = TopoMap.from_path(graph, key.path, t, key.heading, **_topo_kwargs(self.config))
+        topo = TopoMap.from_path(graph, key.path, t, key.heading, **topo_kwargs(self.config))
         a = topo.arrays()
         n = topo.num_nodes
         walked = [st.viewpoint for st in topo.steps]
@@ -250,15 +250,6 @@ class RecordBuilder:
             "point_cells": cells.astype(np.int16),
             "hsap_target": int(target), "hsap_local_target": int(local),
         }
-
-
-def _topo_kwargs(config) -> dict[str, Any]:
-    p, m = config.maps, config.model
-    objs = int(m.max_objects) if int(m.obj_feat_dim) > 0 else 0
-    return dict(max_nodes=int(p.max_nodes), max_cands=int(p.max_cands),
-                max_steps=int(p.max_steps), max_views=int(p.max_views), max_objects=objs,
-                map_scale=int(p.map_scale), cell_size=float(p.cell_size),
-                gasa_distances=str(p.gasa_distances))
 
 
 # ---- inputs from a config ---------------------------------------------------------------------

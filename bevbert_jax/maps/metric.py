@@ -71,9 +71,8 @@ import scipy.sparse
 from bevbert_jax import geometry
 from bevbert_jax.errors import DataError
 from bevbert_jax.geometry import centre_index, flat_index  # noqa: F401 - part of this API
+from bevbert_jax.world.classes import NUM_CLASSES, UNLABELED
 
-NUM_CLASSES = 40  # MSI labels: mpcat40 classes 1..40 -> label 0..39
-UNLABELED_CLASS = 41  # mpcat40 "unlabeled"; 0 is "void"
 NUM_MAP_VIEWS = geometry.NUM_HEADINGS  # the 12 horizon views
 
 
@@ -285,7 +284,7 @@ def _check_inputs(grid_feats, depth, view_headings, positions, agent_position, a
             raise DataError(f"{p}semantics has shape {semantics.shape} and dtype "
                             f"{semantics.dtype}, expected integer class ids of shape "
                             f"{(k, v, g, g)}")
-        out = ((semantics < 0) | (semantics > UNLABELED_CLASS)) & live
+        out = ((semantics < 0) | (semantics > UNLABELED)) & live
         if out.any():
             raise DataError(f"{p}semantics has {int(out.sum())} values outside 0..41 (mpcat40 "
                             f"index expected; e.g. {int(semantics[out][0])})")

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 from bevbert_jax import geometry
 from bevbert_jax.geometry import centre_index, flat_index
-from bevbert_jax.maps.metric import NUM_CLASSES
+from bevbert_jax.world.classes import NUM_CLASSES
 
 # float32 elements per scatter step on CPU, over the whole batch (~2.4 MB): XLA's CPU scatter
 # reads its update rows slowly from DRAM (~1.5 ns per element, 4-9x the copy-bandwidth floor),

@@ -539,3 +539,13 @@ def pano_fields(headings, elevations, nav, step_headings, max_steps: int, max_vi
     mask = np.zeros((max_steps, max_views), bool)
     mask[:n, :geometry.NUM_VIEWS] = True
     return dict(pano_angles=ang, pano_nav_types=types, pano_mask=mask)
+
+
+def topo_kwargs(config) -> dict:
+    """The :class:`TopoMap` size and convention arguments of a config (the batch layout's sizes,
+    :func:`bevbert_jax.batch.sizes`, plus the map's cell size and GASA distances)."""
+    s = batch.sizes(config)
+    return dict(max_nodes=s["N"], max_cands=int(config.maps.max_cands), max_steps=s["T"],
+                max_views=s["V"], max_objects=s["O"], map_scale=s["S"],
+                cell_size=float(config.maps.cell_size),
+                gasa_distances=str(config.maps.gasa_distances))

@@ -2,7 +2,8 @@
 
 Semantic maps store the mpcat40 index per grid cell (uint8): 1..40 are the 40 classes (wall,
 floor, chair, ... misc), 0 is void and 41 unlabeled. MSI predicts 40 labels: class index ``k``
-(1..40) is label ``k - 1``; void and unlabeled give no label.
+(1..40) is label ``k - 1``; void and unlabeled give no label
+(:func:`bevbert_jax.maps.metric.semantic_labels` builds them).
 """
 
 from __future__ import annotations
@@ -10,8 +11,6 @@ from __future__ import annotations
 import csv
 import functools
 from importlib import resources
-
-import numpy as np
 
 NUM_CLASSES = 40
 VOID = 0
@@ -35,12 +34,3 @@ def class_index(name: str) -> int:
         return mpcat40().index(name)
     except ValueError:
         raise KeyError(f"unknown mpcat40 class {name!r}; known: {', '.join(mpcat40())}") from None
-
-
-def msi_labels(semantic_indices) -> np.ndarray:
-    """Multi-hot [NUM_CLASSES] float32 labels of the classes present in ``semantic_indices``."""
-    s = np.asarray(semantic_indices).reshape(-1).astype(np.int64)
-    s = s[(s >= 1) & (s <= NUM_CLASSES)]
-    out = np.zeros(NUM_CLASSES, np.float32)
-    out[s - 1] = 1.0
-    return out

@@ -41,7 +41,7 @@ The authors' HDF5 layouts (MarSaKi/VLN-BEVBert ``precompute_features/*.py`` writ
   ``grid_sem.py``): ``[12, 14, 14]`` uint8 (gzip) sampled at 14x14, value = mpcat40 index
   ``% 40`` after mapping every index outside 1..40 to 40 (misc), so 0 means misc (or void /
   unlabeled) and 1..39 are the classes; their MSI uses ``one_hot(value, 40)``. We map 0 back to
-  40 (misc, ``semantic_zero_as=40``) so :func:`bevbert_jax.world.classes.msi_labels` gives the
+  40 (misc, ``semantic_zero_as=40``) so :func:`bevbert_jax.maps.metric.semantic_labels` gives the
   same 40-class targets up to the order of the labels (misc is our label 39, their label 0).
 """
 
