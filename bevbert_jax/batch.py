@@ -42,6 +42,8 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
+from bevbert_jax import registry
+
 MAX_DIST = 30.0  # metres: distance normaliser of the 7-d location feature (reference)
 MAX_HOPS = 10.0  # hop-count normaliser of the 7-d location feature (reference)
 LOC_DIM = 7  # the location feature size
@@ -164,7 +166,6 @@ FIELDS: tuple[Field, ...] = (
 )
 
 FIELD_BY_NAME = {f.name: f for f in FIELDS}
-TASK_ALIASES = {"sap": "hsap"}
 
 
 def sizes(config) -> dict[str, int]:
@@ -191,7 +192,7 @@ def field_names(config, tasks=None, targets: bool = True) -> list[str]:
     """
     has_obj = int(config.model.obj_feat_dim) > 0
     tasks = tuple(config.tasks.names if tasks is None else tasks)
-    tasks = {TASK_ALIASES.get(t, t) for t in tasks}
+    tasks = set(registry.canonical_tasks(tasks))
     out = []
     for f in FIELDS:
         if f.group == "object" and not has_obj:

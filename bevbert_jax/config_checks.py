@@ -1,86 +1,178 @@
-"""Checks on the shared config groups, with messages that say what to change.
+"""Every config check, in one place, with messages that say what to change.
 
-Stage-specific checks live next to the code that reads the values and register themselves with
-:func:`bevbert_jax.config_lib.register_validator`.
+:func:`problems` runs them all: first the structure (every group and key of
+:func:`bevbert_jax.configs.common.base_config` must be present; a missing group is one message),
+then one check per group (:data:`CHECKS`). A check that raises is a bug in the check and is not
+caught. :func:`bevbert_jax.config_lib.validate` raises them as one ConfigError;
+:func:`model_problems` is the subset :func:`bevbert_jax.models.bevbert.from_config` needs, so
+``bevbert-jax config`` rejects everything ``model-info`` rejects.
+
+Enumerated values (tasks, variants, GASA modes, ...) come from :mod:`bevbert_jax.registry`.
 """
 
 from __future__ import annotations
 
-from bevbert_jax.config_lib import register_validator
+import math
+from collections.abc import Callable, Iterable, Iterator, Sequence
 
-KNOWN_TASKS = ("mlm", "hsap", "msi", "mrc", "og", "sap")
-KNOWN_DATASETS = ("synthetic", "r2r", "rxr", "reverie")
+from bevbert_jax import registry
+
+Check = Callable[[object], Iterable[str]]
 
 
-@register_validator("model")
-def check_model(c):
-    m = c.model
-    if m.hidden_size % m.num_heads:
+def _one_of(key: str, value, choices: Sequence[str]) -> Iterator[str]:
+    if value not in choices:
+        yield f"{key}={value!r}; use one of {', '.join(choices)}"
+
+
+def _positive(group, prefix: str, keys: Sequence[str], low: int = 1) -> Iterator[str]:
+    for k in keys:
+        if group[k] < low:
+            yield f"{prefix}.{k}={group[k]} must be >= {low}"
+
+
+# ---- structure ----------------------------------------------------------------------------------
+def _keys(cfg, prefix: str = "") -> dict[str, object]:
+    import ml_collections  # noqa: PLC0415
+
+    out = {}
+    for k, v in cfg.items():
+        if isinstance(v, ml_collections.ConfigDict):
+            out.update(_keys(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def check_structure(c) -> Iterator[str]:
+    """Groups and keys of the base config that ``c`` lacks (a renamed key is reported here,
+    instead of making a check fail or be skipped)."""
+    from bevbert_jax.configs import common  # noqa: PLC0415
+
+    base = common.base_config()
+    for group, value in base.items():
+        if group not in c:
+            kind = "group" if hasattr(value, "items") else "key"
+            yield (f"the config has no {group!r} {kind}; build configs from "
+                   "bevbert_jax.configs.common.base_config() (it defines every group)")
+            continue
+        if not hasattr(value, "items"):
+            continue
+        if not hasattr(c[group], "items"):
+            yield f"{group!r} must be a group of keys, not {c[group]!r}"
+            continue
+        have = _keys(c[group])
+        missing = [k for k in _keys(value) if k not in have]
+        if missing:
+            yield (f"group {group!r} lacks {', '.join(f'{group}.{k}' for k in missing)}; "
+                   "every key of configs.common.base_config() must be present")
+
+
+# ---- model --------------------------------------------------------------------------------------
+def check_model(c) -> Iterator[str]:
+    """The model group and what it must agree on with maps (needs ``model`` and ``maps``)."""
+    m, p = c.model, c.maps
+    yield from _positive(m, "model", ("hidden_size", "num_heads", "intermediate_size",
+                                      "vocab_size", "type_vocab_size",
+                                      "max_position_embeddings", "max_text_len",
+                                      "view_feat_dim", "grid_feat_dim", "max_action_steps",
+                                      "num_sem_classes", "max_mlm_predictions"))
+    if m.num_heads >= 1 and m.hidden_size % m.num_heads:
         yield (f"model.hidden_size={m.hidden_size} is not divisible by model.num_heads="
                f"{m.num_heads}; pick heads that divide the hidden size")
+    if m.vocab_size >= 1 and not 0 <= m.pad_token_id < m.vocab_size:
+        yield (f"model.pad_token_id={m.pad_token_id} must be a token id (0 <= id < "
+               f"model.vocab_size={m.vocab_size})")
     for k in ("text_layers", "topo_layers", "metric_layers", "pano_layers"):
         if m[k] < 0:
             yield f"model.{k}={m[k]} must be >= 0"
-    if m.map_variant not in ("hybrid", "topo", "metric"):
-        yield f"model.map_variant={m.map_variant!r}; use one of hybrid, topo, metric"
-    if m.dtype not in ("float32", "bfloat16"):
-        yield f"model.dtype={m.dtype!r}; use float32 or bfloat16"
+    yield from _one_of("model.map_variant", m.map_variant, registry.MAP_VARIANTS)
+    yield from _one_of("model.dtype", m.dtype, registry.DTYPES)
+    yield from _one_of("model.fusion", m.fusion, registry.FUSIONS)
+    yield from _one_of("model.hsap_fusion_rule", m.hsap_fusion_rule, registry.FUSION_RULES)
     for k in ("dropout", "attention_dropout", "feat_dropout"):
         if not 0.0 <= m[k] < 1.0:
             yield f"model.{k}={m[k]} must be in [0, 1)"
-    if m.max_text_len > m.max_position_embeddings:
-        yield (f"model.max_text_len={m.max_text_len} exceeds model.max_position_embeddings="
+    if m.angle_feat_dim < 4 or m.angle_feat_dim % 4:
+        yield f"model.angle_feat_dim={m.angle_feat_dim} must be a positive multiple of 4"
+    if m.text_position_offset < 0:
+        yield f"model.text_position_offset={m.text_position_offset} must be >= 0"
+    elif m.max_text_len + m.text_position_offset > m.max_position_embeddings:
+        yield (f"model.max_text_len={m.max_text_len} + model.text_position_offset="
+               f"{m.text_position_offset} exceeds model.max_position_embeddings="
                f"{m.max_position_embeddings}")
+    if m.obj_feat_dim < 0:
+        yield f"model.obj_feat_dim={m.obj_feat_dim} must be >= 0 (0: no objects)"
+    elif m.obj_feat_dim > 0:
+        yield from _positive(m, "model", ("max_objects", "obj_prob_size"))
+    if m.gasa_max_dist <= 0:
+        yield f"model.gasa_max_dist={m.gasa_max_dist} must be > 0 metres"
+    if m.map_scale != p.map_scale:
+        yield (f"model.map_scale={m.map_scale} != maps.map_scale={p.map_scale}; they must "
+               "agree (set maps.map_scale)")
+    if p.max_steps >= m.max_action_steps:
+        yield (f"maps.max_steps={p.max_steps} must be < model.max_action_steps="
+               f"{m.max_action_steps} (the step-id table size); raise model.max_action_steps")
 
 
-@register_validator("maps")
-def check_maps(c):
+# ---- maps ---------------------------------------------------------------------------------------
+def check_maps(c) -> Iterator[str]:
     p = c.maps
     if p.map_scale < 1 or p.map_scale % 2 == 0:
-        yield f"maps.map_scale={p.map_scale} must be a positive odd number (the agent sits in " \
-              "the centre cell), e.g. 11, 21 or 31"
+        yield (f"maps.map_scale={p.map_scale} must be a positive odd number (the agent sits in "
+               "the centre cell), e.g. 11, 21 or 31")
     if p.cell_size <= 0:
         yield f"maps.cell_size={p.cell_size} must be > 0 metres, e.g. 0.5"
     if p.kappa < 0:
         yield f"maps.kappa={p.kappa} must be >= 0 (0: current node only)"
     if p.max_nodes < 2:
         yield f"maps.max_nodes={p.max_nodes} must be >= 2 (stop node + current node)"
-    if p.max_cands < 1:
-        yield f"maps.max_cands={p.max_cands} must be >= 1"
-    if p.max_kappa_nodes < 1:
-        yield f"maps.max_kappa_nodes={p.max_kappa_nodes} must be >= 1"
-    if p.gasa_distances not in ("full", "partial"):
-        yield f"maps.gasa_distances={p.gasa_distances!r}; use full or partial"
-    if p.view_angle_frame not in ("agent", "world"):
-        yield f"maps.view_angle_frame={p.view_angle_frame!r}; use agent or world"
+    yield from _positive(p, "maps", ("max_steps", "max_cands", "max_kappa_nodes"))
+    if p.max_views < 36:
+        yield f"maps.max_views={p.max_views} must be >= 36 (the panorama's views)"
+    yield from _one_of("maps.gasa_distances", p.gasa_distances, registry.GASA_DISTANCES)
+    yield from _one_of("maps.view_angle_frame", p.view_angle_frame, registry.VIEW_ANGLE_FRAMES)
 
 
-@register_validator("tasks")
-def check_tasks(c):
-    t = c.tasks
-    unknown = [n for n in t.names if n not in KNOWN_TASKS]
+# ---- tasks --------------------------------------------------------------------------------------
+def check_tasks(c, names: Sequence[str] | None = None) -> Iterator[str]:
+    """Task names, ratios, and whether the model's variant can run each task (needs ``tasks``
+    and ``model``); ``names`` replaces ``tasks.names`` (the model's own task list)."""
+    t, m = c.tasks, c.model
+    own = names is None
+    names = tuple(t.names if own else names)
+    where = "tasks.names" if own else "the model's tasks"
+    unknown = [n for n in names if n not in registry.KNOWN_TASK_NAMES]
     if unknown:
-        yield f"tasks.names has unknown tasks {unknown}; known: {', '.join(KNOWN_TASKS)}"
+        yield (f"{where} has unknown tasks {unknown}; known: {', '.join(registry.TASKS)} "
+               f"(aliases {', '.join(f'{a}={b}' for a, b in registry.TASK_ALIASES.items())})")
+    lacking = registry.unrunnable(names, str(m.map_variant), m.obj_feat_dim > 0)
+    for n, needs in lacking.items():
+        why = " and ".join({"metric": "the metric map (model.map_variant hybrid or metric)",
+                            "objects": "objects (model.obj_feat_dim > 0)"}[k] for k in needs)
+        yield (f"{where} has {n}, which needs {why}, but model.map_variant={m.map_variant!r}, "
+               f"model.obj_feat_dim={m.obj_feat_dim}; drop {n} (this variant runs "
+               f"{', '.join(registry.runnable_tasks(str(m.map_variant), m.obj_feat_dim > 0))})")
+    if not own:
+        return
     if len(t.ratios) != len(t.names):
         yield (f"tasks.ratios {tuple(t.ratios)} must have one entry per task in tasks.names "
                f"{tuple(t.names)}")
     if any(r < 0 for r in t.ratios) or (t.ratios and sum(t.ratios) <= 0):
         yield f"tasks.ratios {tuple(t.ratios)} must be >= 0 with a positive sum"
+    if not t.names:
+        yield "tasks.names is empty; name at least one task, e.g. ('hsap',)"
     for k in ("mlm_mask_prob", "msi_mask_prob"):
         if not 0.0 < t[k] < 1.0:
             yield f"tasks.{k}={t[k]} must be in (0, 1)"
-    if c.model.map_variant == "topo" and "msi" in t.names:
-        yield "tasks.names has msi but model.map_variant='topo' has no metric map; drop msi"
 
 
-@register_validator("data")
-def check_data(c):
-    if c.data.dataset not in KNOWN_DATASETS:
-        yield f"data.dataset={c.data.dataset!r}; use one of {', '.join(KNOWN_DATASETS)}"
+# ---- data, optimiser ----------------------------------------------------------------------------
+def check_data(c) -> Iterator[str]:
+    yield from _one_of("data.dataset", c.data.dataset, registry.DATASETS)
 
 
-@register_validator("optim")
-def check_optim(c):
+def check_optim(c) -> Iterator[str]:
     if c.batch_size < 1:
         yield f"batch_size={c.batch_size} must be >= 1"
     if c.optim.lr <= 0:
@@ -88,3 +180,96 @@ def check_optim(c):
     if c.schedule.warmup_steps > c.schedule.total_steps:
         yield (f"schedule.warmup_steps={c.schedule.warmup_steps} exceeds schedule.total_steps="
                f"{c.schedule.total_steps}")
+
+
+# ---- the synthetic world (world/synthetic.py; also run by make_world on a bare world group) ----
+def check_world(c):
+    """Impossible world configs, with what to change."""
+    w = c.world
+    if w.train_houses < 1:
+        yield f"world.train_houses={w.train_houses} must be >= 1"
+    if w.val_unseen_houses < 0 or w.val_seen_houses < 0:
+        yield "world.val_seen_houses and world.val_unseen_houses must be >= 0"
+    if w.val_seen_houses > w.train_houses:
+        yield (f"world.val_seen_houses={w.val_seen_houses} exceeds world.train_houses="
+               f"{w.train_houses}: val_seen reuses training houses; lower it or add houses")
+    if w.rooms_min < 2 or w.rooms_max < w.rooms_min:
+        yield (f"world.rooms_min={w.rooms_min}, rooms_max={w.rooms_max}: need 2 <= rooms_min "
+               "<= rooms_max (rooms besides the hallway)")
+    if not 1.5 <= w.room_min_size <= w.room_max_size:
+        yield (f"world.room_min_size={w.room_min_size}, room_max_size={w.room_max_size}: need "
+               "1.5 <= room_min_size <= room_max_size (metres)")
+    side = math.ceil(w.rooms_max / 2)
+    if side * w.room_min_size > w.house_max_length:
+        yield (f"world.rooms_max={w.rooms_max} rooms do not fit: {side} rooms of at least "
+               f"world.room_min_size={w.room_min_size} m on one hallway side need "
+               f"{side * w.room_min_size:.1f} m > world.house_max_length="
+               f"{w.house_max_length} m; lower rooms_max or room_min_size, or raise "
+               "house_max_length")
+    if w.max_viewpoints < 2:
+        yield (f"world.max_viewpoints={w.max_viewpoints}: a house needs at least 2 viewpoints "
+               "(zero viewpoints make no graph); use e.g. 80")
+    if w.viewpoint_spacing <= 0:
+        yield f"world.viewpoint_spacing={w.viewpoint_spacing} must be > 0 metres (e.g. 1.4)"
+    elif w.viewpoint_spacing > w.room_max_size - 0.8:
+        yield (f"world.viewpoint_spacing={w.viewpoint_spacing} m leaves no viewpoints in rooms of "
+               f"at most {w.room_max_size} m; use about 1.0-2.0")
+    if w.max_edge_length <= w.viewpoint_spacing:
+        yield (f"world.max_edge_length={w.max_edge_length} must exceed world.viewpoint_spacing="
+               f"{w.viewpoint_spacing}, or no two viewpoints can be joined")
+    if w.path_min_edges < 1 or w.path_max_edges < w.path_min_edges:
+        yield (f"world.path_min_edges={w.path_min_edges}, path_max_edges={w.path_max_edges}: "
+               "need 1 <= path_min_edges <= path_max_edges")
+    # a shortest path of k edges walks at least k * spacing metres (viewpoints are that far
+    # apart); the longest walk in a house is under twice its bounding box's half perimeter.
+    extent = 2.0 * (w.house_max_length + 2 * w.room_max_size + 1.0 + 2 * w.room_max_size + 2.2)
+    if w.path_min_edges * w.viewpoint_spacing > extent:
+        yield (f"world.path_min_edges={w.path_min_edges} edges of >= {w.viewpoint_spacing} m is "
+               f"longer than any walk in a house of at most {extent:.0f} m; lower "
+               "path_min_edges or raise house_max_length")
+    if w.path_max_edges + 1 > w.max_viewpoints:
+        yield (f"world.path_max_edges={w.path_max_edges} needs more viewpoints than "
+               f"world.max_viewpoints={w.max_viewpoints}; lower it")
+    for k in ("paths_per_house", "instructions_per_path"):
+        if getattr(w, k) < 1:
+            yield f"world.{k}={getattr(w, k)} must be >= 1"
+    for k in ("val_paths_per_house", "reverie_paths_per_house", "reverie_val_paths_per_house"):
+        if getattr(w, k) < 0:
+            yield f"world.{k}={getattr(w, k)} must be >= 0"
+    if w.grid_feat_dim < 1 or w.view_feat_dim < 1:
+        yield (f"world.grid_feat_dim={w.grid_feat_dim} and view_feat_dim={w.view_feat_dim} "
+               "must be >= 1 (they follow model.grid_feat_dim / model.view_feat_dim)")
+    if w.feature_noise < 0:
+        yield f"world.feature_noise={w.feature_noise} must be >= 0"
+    if w.feature_dtype not in ("float16", "float32"):
+        yield f"world.feature_dtype={w.feature_dtype!r}; use float16 or float32"
+
+
+# name -> check; each reads only the groups it is named after (plus ``model``/``maps`` where
+# two groups must agree), all of which check_structure has confirmed exist.
+CHECKS: dict[str, Check] = {
+    "model": check_model,
+    "maps": check_maps,
+    "tasks": check_tasks,
+    "data": check_data,
+    "optim": check_optim,
+    "world": check_world,
+}
+
+
+def problems(c) -> list[str]:
+    """Every problem of a config, as ``[check] message`` lines (empty: valid)."""
+    structure = list(check_structure(c))
+    if structure:  # the checks below would read the missing keys
+        return [f"[structure] {m}" for m in structure]
+    return [f"[{name}] {m}" for name, fn in CHECKS.items() for m in fn(c)]
+
+
+def model_problems(c, tasks: Sequence[str] | None = None) -> list[str]:
+    """The problems that stop a model being built from ``c`` with ``tasks`` (default
+    ``tasks.names``): the model and maps checks and whether the variant runs the tasks."""
+    found = [f"[structure] {m}" for m in check_structure(c)]
+    if found:
+        return found
+    found = [f"[model] {m}" for m in check_model(c)] + [f"[maps] {m}" for m in check_maps(c)]
+    return found + [f"[tasks] {m}" for m in check_tasks(c, tasks)]

@@ -14,7 +14,7 @@ import dataclasses
 import importlib.util
 import json
 import os
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -155,6 +155,33 @@ def apply_override(cfg: ml_collections.ConfigDict, dotted: str, text: str) -> No
         node[leaf] = value
 
 
+def _get(cfg: ml_collections.ConfigDict, dotted: str) -> Any:
+    node = cfg
+    for p in dotted.split("."):
+        node = node[p]
+    return node
+
+
+def apply_overrides(cfg: ml_collections.ConfigDict, overrides: Sequence[tuple[str, str]]) -> None:
+    """Applies ``(dotted key, text)`` overrides in order; fails on contradictory ones.
+
+    Keys tied by a FieldReference (e.g. ``model.map_scale`` and ``maps.map_scale``) are one
+    value: overriding both with different values is an error naming both (not last-wins);
+    the same value twice is fine. The same key given twice keeps the later value.
+    """
+    done: list[tuple[str, str, Any]] = []
+    for key, text in overrides:
+        apply_override(cfg, key, text)
+        done = [d for d in done if d[0] != key]  # the same key twice: the later one wins
+        for k, t, v in done:
+            if _get(cfg, k) != v:
+                raise ConfigError(
+                    f"contradictory overrides: {k}={t} and {key}={text} set one tied value "
+                    f"({k} and {key} share a FieldReference in the config); give one of them, "
+                    "or the same value to both")
+        done.append((key, text, _get(cfg, key)))
+
+
 def load_config(spec: str, overrides: Iterable[str] | dict[str, Any] = (),
                 validate_config: bool = True) -> ml_collections.ConfigDict:
     """Loads ``PATH[:ARG]``, applies ``key=value`` overrides, locks and validates it.
@@ -174,60 +201,29 @@ def load_config(spec: str, overrides: Iterable[str] | dict[str, Any] = (),
     cfg.lock()
     items = overrides.items() if isinstance(overrides, dict) else (
         o.partition("=")[::2] for o in overrides)
-    for key, value in items:
-        if key.startswith("config."):
-            key = key[len("config."):]
-        apply_override(cfg, key, value if isinstance(value, str) else json.dumps(value))
+    apply_overrides(cfg, [(k[len("config."):] if k.startswith("config.") else k,
+                           v if isinstance(v, str) else json.dumps(v)) for k, v in items])
     if validate_config:
         validate(cfg)
     return cfg
 
 
 # ---------------------------------------------------------------------------------------------
-# validation: each consumer registers a check for its own group, next to the code that reads it.
-
-Validator = Callable[[ml_collections.ConfigDict], Iterable[str]]
-_VALIDATORS: dict[str, Validator] = {}
-
-
-def register_validator(name: str) -> Callable[[Validator], Validator]:
-    """Registers ``fn(config) -> iterable of error messages`` under a name."""
-
-    def deco(fn: Validator) -> Validator:
-        _VALIDATORS[name] = fn
-        return fn
-
-    return deco
+# validation: every check lives in bevbert_jax.config_checks.
 
 
 def validate(cfg: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-    """Runs every registered check; raises ConfigError listing all problems at once."""
-    _import_validators()
-    problems: list[str] = []
-    for name, fn in sorted(_VALIDATORS.items()):
-        try:
-            problems.extend(f"[{name}] {m}" for m in fn(cfg))
-        except (AttributeError, KeyError):
-            continue  # a config without that group: the check does not apply
+    """Runs every config check; raises ConfigError listing all problems at once.
+
+    Nothing is skipped: a config that lacks a group or key is reported as such, and a check
+    that raises (a bug in the check) propagates.
+    """
+    from bevbert_jax import config_checks  # noqa: PLC0415 - config_checks imports no config_lib
+
+    problems = config_checks.problems(cfg)
     if problems:
         raise ConfigError("invalid config:\n  " + "\n  ".join(problems))
     return cfg
-
-
-# modules that register validators; imported lazily so that config loading stays light.
-VALIDATOR_MODULES: list[str] = [
-    "bevbert_jax.config_checks",
-    "bevbert_jax.world.synthetic",
-]
-
-
-def _import_validators() -> None:
-    for m in VALIDATOR_MODULES:
-        try:
-            importlib.import_module(m)
-        except ModuleNotFoundError as e:
-            if e.name != m:
-                raise
 
 
 def to_json_dict(cfg: ml_collections.ConfigDict) -> dict:

@@ -66,13 +66,12 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
-from bevbert_jax import batch, geometry
+from bevbert_jax import batch, geometry, registry
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import metric
 from bevbert_jax.world.scenes import Candidate, NavGraph
 
 STOP = 0  # slot of the stop node
-GASA_MODES = ("full", "partial")
 
 
 @dataclass(frozen=True)
@@ -109,7 +108,7 @@ class TopoMap:
                  gasa_distances: str = "partial", graph: NavGraph | None = None):
         if max_views < geometry.NUM_VIEWS:
             raise ValueError(f"maps.max_views={max_views} must be >= {geometry.NUM_VIEWS}")
-        if gasa_distances not in GASA_MODES:
+        if gasa_distances not in registry.GASA_DISTANCES:
             raise ValueError(f"maps.gasa_distances={gasa_distances!r}; use full or partial")
         if gasa_distances == "full" and graph is None:
             raise ValueError("maps.gasa_distances='full' needs the scan's NavGraph (graph=...)")
@@ -534,7 +533,7 @@ def pano_fields(headings, elevations, nav, step_headings, max_steps: int, max_vi
       ``pano_angles`` float32 [T, V, A], ``pano_nav_types`` int32 [T, V], ``pano_mask`` bool
       [T, V].
     """
-    if view_angle_frame not in ("agent", "world"):
+    if view_angle_frame not in registry.VIEW_ANGLE_FRAMES:
         raise ValueError(f"maps.view_angle_frame={view_angle_frame!r}; use agent or world")
     h = np.asarray(headings, np.float64)
     n = h.shape[0]

@@ -29,20 +29,13 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from bevbert_jax import registry
 from bevbert_jax.models.heads import MLMHead, fuse_scores, gather_cells
 from bevbert_jax.models.layers import NEG_INF, ClsHead, Dropout, key_bias
 from bevbert_jax.models.metric_encoder import MetricEncoder
 from bevbert_jax.models.pano import PanoEncoder, gather_nodes
 from bevbert_jax.models.text import TextEncoder
 from bevbert_jax.models.topo_encoder import TopoEncoder
-
-TASKS = ("mlm", "hsap", "msi", "mrc", "og")
-VARIANTS = ("hybrid", "topo", "metric")
-
-
-def canonical_task(name: str) -> str:
-    """Task name with aliases resolved (the reference calls HSAP 'sap', MSI 'masksem')."""
-    return {"sap": "hsap", "masksem": "msi", "nav": "hsap"}.get(name, name)
 
 
 class BEVBert(nn.Module):
@@ -88,11 +81,11 @@ class BEVBert(nn.Module):
     # ---- structure ---------------------------------------------------------------------------
     @property
     def has_topo(self) -> bool:
-        return self.map_variant in ("hybrid", "topo")
+        return self.map_variant in registry.HAS_TOPO
 
     @property
     def has_metric(self) -> bool:
-        return self.map_variant in ("hybrid", "metric")
+        return self.map_variant in registry.HAS_METRIC
 
     @property
     def has_objects(self) -> bool:
@@ -100,11 +93,12 @@ class BEVBert(nn.Module):
 
     @property
     def task_set(self) -> frozenset:
-        return frozenset(canonical_task(t) for t in self.tasks)
+        return frozenset(registry.canonical_task(t) for t in self.tasks)
 
     def setup(self):
-        if self.map_variant not in VARIANTS:
-            raise ValueError(f"map_variant={self.map_variant!r}; use one of {VARIANTS}")
+        if self.map_variant not in registry.MAP_VARIANTS:
+            raise ValueError(f"map_variant={self.map_variant!r}; use one of "
+                             f"{registry.MAP_VARIANTS}")
         tasks = self.task_set
         lang_side = "mlm" in tasks
         common = dict(hidden=self.hidden, num_heads=self.num_heads,
@@ -305,7 +299,7 @@ class BEVBert(nn.Module):
           ``msi_logits`` [B, S, S, C]; mrc: ``mrc_logits`` [B, O, C_obj]; og: ``og_logits``
           [B, O] — all float32.
         """
-        task = canonical_task(task)
+        task = registry.canonical_task(task)
         if task == "hsap":
             return self._forward_hsap(batch, deterministic)
         if task == "mlm":
@@ -314,7 +308,7 @@ class BEVBert(nn.Module):
             return self._forward_msi(batch, deterministic)
         if task in ("mrc", "og"):
             return self._forward_objects(batch, task, deterministic)
-        raise ValueError(f"unknown task {task!r}; use one of {TASKS}")
+        raise ValueError(f"unknown task {task!r}; use one of {registry.TASKS}")
 
     def _forward_hsap(self, batch, deterministic):
         txt = self.encode_text(batch["txt_ids"], batch["txt_mask"], deterministic)
@@ -389,30 +383,12 @@ def from_config(config, tasks: Sequence[str] | None = None, dtype: str | None = 
       tasks: override ``config.tasks.names`` (decides the language side and heads).
       dtype: override ``config.model.dtype``.
     """
+    from bevbert_jax import config_checks  # noqa: PLC0415
     from bevbert_jax.config_lib import ConfigError  # noqa: PLC0415
 
     m = config.model
     tasks = tuple(config.tasks.names if tasks is None else tasks)
-    problems = []
-    if int(config.maps.map_scale) != int(m.map_scale):
-        problems.append(f"model.map_scale={m.map_scale} != maps.map_scale="
-                        f"{config.maps.map_scale}; they must agree")
-    if int(config.maps.max_steps) >= int(m.max_action_steps):
-        problems.append(f"maps.max_steps={config.maps.max_steps} must be < "
-                        f"model.max_action_steps={m.max_action_steps} (step-id table size)")
-    if m.fusion not in ("dynamic", "fixed"):
-        problems.append(f"model.fusion={m.fusion!r}; use dynamic or fixed")
-    if m.hsap_fusion_rule not in ("paper", "reference"):
-        problems.append(f"model.hsap_fusion_rule={m.hsap_fusion_rule!r}; use paper or reference")
-    if int(m.angle_feat_dim) % 4:
-        problems.append(f"model.angle_feat_dim={m.angle_feat_dim} must be a multiple of 4")
-    if int(m.max_text_len) + int(m.text_position_offset) > int(m.max_position_embeddings):
-        problems.append(f"model.max_text_len={m.max_text_len} + text_position_offset="
-                        f"{m.text_position_offset} exceeds max_position_embeddings="
-                        f"{m.max_position_embeddings}")
-    unknown = [t for t in tasks if canonical_task(t) not in TASKS]
-    if unknown:
-        problems.append(f"tasks {unknown} unknown to the model; use {TASKS}")
+    problems = config_checks.model_problems(config, tasks)
     if problems:
         raise ConfigError("invalid model config:\n  " + "\n  ".join(problems))
     return BEVBert(
@@ -456,7 +432,7 @@ def init_params(model: BEVBert, config, rng: jax.Array, tasks: Sequence[str] | N
 
 
 def _batch_tasks(tasks):
-    return tuple({canonical_task(t) for t in tasks} | {"hsap"})
+    return tuple({registry.canonical_task(t) for t in tasks} | {"hsap"})
 
 
 def _init_tasks(module: BEVBert) -> list[str]:

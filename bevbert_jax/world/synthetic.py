@@ -42,7 +42,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from bevbert_jax.config_lib import ConfigError, register_validator, to_json_dict
+from bevbert_jax.config_checks import check_world
+from bevbert_jax.config_lib import ConfigError, to_json_dict
 
 if TYPE_CHECKING:
     from bevbert_jax.world.scenes import NavGraph
@@ -59,71 +60,6 @@ REVERIE_MAX_DIST = 3.0  # a REVERIE target is within this distance of its goal v
 def scan_id(index: int) -> str:
     """Scan id of house ``index`` (no underscore: keys are ``{scan}_{vp}``)."""
     return f"syn{index:04d}"
-
-
-# ---- config checks -----------------------------------------------------------------------------
-
-@register_validator("world")
-def check_world(c):
-    """Impossible world configs, with what to change."""
-    w = c.world
-    if w.train_houses < 1:
-        yield f"world.train_houses={w.train_houses} must be >= 1"
-    if w.val_unseen_houses < 0 or w.val_seen_houses < 0:
-        yield "world.val_seen_houses and world.val_unseen_houses must be >= 0"
-    if w.val_seen_houses > w.train_houses:
-        yield (f"world.val_seen_houses={w.val_seen_houses} exceeds world.train_houses="
-               f"{w.train_houses}: val_seen reuses training houses; lower it or add houses")
-    if w.rooms_min < 2 or w.rooms_max < w.rooms_min:
-        yield (f"world.rooms_min={w.rooms_min}, rooms_max={w.rooms_max}: need 2 <= rooms_min "
-               "<= rooms_max (rooms besides the hallway)")
-    if not 1.5 <= w.room_min_size <= w.room_max_size:
-        yield (f"world.room_min_size={w.room_min_size}, room_max_size={w.room_max_size}: need "
-               "1.5 <= room_min_size <= room_max_size (metres)")
-    side = math.ceil(w.rooms_max / 2)
-    if side * w.room_min_size > w.house_max_length:
-        yield (f"world.rooms_max={w.rooms_max} rooms do not fit: {side} rooms of at least "
-               f"world.room_min_size={w.room_min_size} m on one hallway side need "
-               f"{side * w.room_min_size:.1f} m > world.house_max_length="
-               f"{w.house_max_length} m; lower rooms_max or room_min_size, or raise "
-               "house_max_length")
-    if w.max_viewpoints < 2:
-        yield (f"world.max_viewpoints={w.max_viewpoints}: a house needs at least 2 viewpoints "
-               "(zero viewpoints make no graph); use e.g. 80")
-    if w.viewpoint_spacing <= 0:
-        yield f"world.viewpoint_spacing={w.viewpoint_spacing} must be > 0 metres (e.g. 1.4)"
-    elif w.viewpoint_spacing > w.room_max_size - 0.8:
-        yield (f"world.viewpoint_spacing={w.viewpoint_spacing} m leaves no viewpoints in rooms of "
-               f"at most {w.room_max_size} m; use about 1.0-2.0")
-    if w.max_edge_length <= w.viewpoint_spacing:
-        yield (f"world.max_edge_length={w.max_edge_length} must exceed world.viewpoint_spacing="
-               f"{w.viewpoint_spacing}, or no two viewpoints can be joined")
-    if w.path_min_edges < 1 or w.path_max_edges < w.path_min_edges:
-        yield (f"world.path_min_edges={w.path_min_edges}, path_max_edges={w.path_max_edges}: "
-               "need 1 <= path_min_edges <= path_max_edges")
-    # a shortest path of k edges walks at least k * spacing metres (viewpoints are that far
-    # apart); the longest walk in a house is under twice its bounding box's half perimeter.
-    extent = 2.0 * (w.house_max_length + 2 * w.room_max_size + 1.0 + 2 * w.room_max_size + 2.2)
-    if w.path_min_edges * w.viewpoint_spacing > extent:
-        yield (f"world.path_min_edges={w.path_min_edges} edges of >= {w.viewpoint_spacing} m is "
-               f"longer than any walk in a house of at most {extent:.0f} m; lower "
-               "path_min_edges or raise house_max_length")
-    if w.path_max_edges + 1 > w.max_viewpoints:
-        yield (f"world.path_max_edges={w.path_max_edges} needs more viewpoints than "
-               f"world.max_viewpoints={w.max_viewpoints}; lower it")
-    for k in ("paths_per_house", "instructions_per_path"):
-        if getattr(w, k) < 1:
-            yield f"world.{k}={getattr(w, k)} must be >= 1"
-    for k in ("val_paths_per_house", "reverie_paths_per_house", "reverie_val_paths_per_house"):
-        if getattr(w, k) < 0:
-            yield f"world.{k}={getattr(w, k)} must be >= 0"
-    if w.grid_feat_dim < 1 or w.view_feat_dim < 1:
-        yield (f"world.grid_feat_dim={w.grid_feat_dim} and view_feat_dim={w.view_feat_dim} "
-               "must be >= 1 (they follow model.grid_feat_dim / model.view_feat_dim)")
-    if w.feature_noise < 0:
-        yield f"world.feature_noise={w.feature_noise} must be >= 0"
-    if w.feature_dtype not in ("float16", "float32"):
-        yield f"world.feature_dtype={w.feature_dtype!r}; use float16 or float32"
 
 
 # ---- one house ---------------------------------------------------------------------------------
