@@ -21,29 +21,52 @@ from pathlib import Path
 
 
 def expand(config: str, command: str, workdir: str, extra: list[str]) -> list[list[str]]:
-    """Returns one argv per run of the config file's sweep."""
+    """Returns one argv per run of the config file's sweep.
+
+    Every run's full config (the file, the run's overrides, then ``extra``) is loaded and
+    validated here, before anything runs; a ConfigError names each run that fails.
+    """
     from bevbert_jax import config_lib
 
-    module, arg = config_lib.load_module(config)
+    module, _ = config_lib.load_module(config)
     if not hasattr(module, "sweep"):
         raise config_lib.ConfigError(f"{config} has no sweep(add) function")
     runs: list[dict] = []
     module.sweep(lambda **kw: runs.append(kw))
-    base = config_lib.load_config(config, extra)  # fails early on bad extra overrides
-    cmds = []
+    config_lib.load_config(config, extra)  # a bad extra override is one error, not one per run
+    extra_keys = {e.partition("=")[0].removeprefix("config.") for e in extra}
+    cmds, failed = [], []
     seen = set()
-    for kw in runs:
-        for k, v in kw.items():  # every key must exist and parse
-            config_lib.apply_override(base.copy_and_resolve_references(), k, _text(v))
-        name = "_".join(f"{k.split('.')[-1]}={_text(v)}" for k, v in kw.items()) or "base"
-        name = re.sub(r"[^A-Za-z0-9_.=,-]+", "", name.replace(" ", ""))
+    for i, kw in enumerate(runs):
+        name = run_name(kw)
         while name in seen:
             name += "_"
         seen.add(name)
+        overrides = [f"{k}={_text(v)}" for k, v in kw.items()]
+        try:
+            clash = sorted(set(kw) & extra_keys)
+            if clash:
+                raise config_lib.ConfigError(f"the extra overrides set {', '.join(clash)}, which "
+                                             "this run sweeps; drop them or the run")
+            config_lib.load_config(config, overrides + list(extra))
+        except config_lib.ConfigError as e:
+            failed.append(f"run {i + 1}/{len(runs)} {name} ({' '.join(overrides)}): "
+                          + str(e).replace("\n", "\n    "))
+            continue
         cmd = ["bevbert-jax", command, "--config", config, "--workdir", f"{workdir}/{name}"]
-        cmd += [f"--config.{k}={_text(v)}" for k, v in kw.items()] + [f"--{e}" for e in extra]
+        cmd += [f"--config.{o}" for o in overrides] + [f"--{e}" for e in extra]
         cmds.append(cmd)
+    if failed:
+        raise config_lib.ConfigError(f"{len(failed)} of {len(runs)} runs of the sweep of {config} "
+                                     "have invalid configs (nothing was run):\n  "
+                                     + "\n  ".join(failed))
     return cmds
+
+
+def run_name(kw: dict) -> str:
+    """Workdir name of one run, made from its overrides."""
+    name = "_".join(f"{k.split('.')[-1]}={_text(v)}" for k, v in kw.items()) or "base"
+    return re.sub(r"[^A-Za-z0-9_.=,-]+", "", name.replace(" ", ""))
 
 
 def _text(v) -> str:

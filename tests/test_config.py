@@ -1,13 +1,17 @@
 """Config loading: variants, overrides, locking, validation, JSON round trip, sweeps."""
 
 import json
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 from bevbert_jax import config_lib
 from bevbert_jax.main import main
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_variant_and_override_and_references():
@@ -90,7 +94,8 @@ def test_cli_config_command(tmp_path, capsys):
 def test_sweep_expands_one_command_per_run():
     out = subprocess.run([sys.executable, "launch/sweep.py", "--config", "configs/synthetic.py",
                           "--workdir", "runs/x", "--config.seed=3"],
-                         capture_output=True, text=True, check=True).stdout.splitlines()
+                         capture_output=True, text=True, check=True,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)}).stdout.splitlines()
     module, _ = config_lib.load_module("configs/synthetic.py")
     runs = []
     module.sweep(lambda **kw: runs.append(kw))

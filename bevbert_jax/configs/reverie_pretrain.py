@@ -34,5 +34,7 @@ def sweep(add):
                           (("mlm", "mrc", "hsap", "og"), (1, 1, 1, 1)),
                           (("mlm", "mrc", "hsap", "og", "msi"), (1, 1, 1, 1, 1))):
         add(**{"tasks.names": names, "tasks.ratios": ratios})
-    for variant in ("topo", "hybrid"):
-        add(**{"model.map_variant": variant})
+    # a variant carries the tasks it can run: MRC and OG read the objects through the metric
+    # encoder (models/bevbert.py _forward_objects), so topo-only runs MLM and HSAP
+    add(**{"model.map_variant": "topo", "tasks.names": ("mlm", "hsap"), "tasks.ratios": (1, 1)})
+    add(**{"model.map_variant": "hybrid"})

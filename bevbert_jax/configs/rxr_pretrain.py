@@ -37,5 +37,7 @@ def sweep(add):
         add(**{"maps.map_scale": scale})
     for kappa in (0, 1, 2):
         add(**{"maps.kappa": kappa})
-    for variant in ("topo", "metric", "hybrid"):
+    # a variant carries the tasks it can run: topo-only has no metric map, hence no MSI
+    add(**{"model.map_variant": "topo", "tasks.names": ("mlm", "hsap"), "tasks.ratios": (5, 5)})
+    for variant in ("metric", "hybrid"):
         add(**{"model.map_variant": variant})

@@ -44,5 +44,6 @@ def sweep(add):
         add(**{"maps.kappa": kappa})
     for scale in (7, 11, 15):
         add(**{"maps.map_scale": scale})
-    for variant in ("topo", "metric"):
-        add(**{"model.map_variant": variant})
+    # a variant carries the tasks it can run: topo-only has no metric map, hence no MSI
+    add(**{"model.map_variant": "topo", "tasks.names": ("mlm", "hsap"), "tasks.ratios": (5, 5)})
+    add(**{"model.map_variant": "metric"})
