@@ -335,11 +335,12 @@ def annotation_file(config, split: str) -> tuple[Path, str]:
 
 def load_inputs(config, split: str) -> Inputs:
     """Annotations of ``split``, the navigation graphs and the observation store of a config."""
-    from bevbert_jax.world import instructions, observations
+    from bevbert_jax.world import instructions, observations, tokenizers
 
     paths = data_paths(config)
     ann, dataset = annotation_file(config, split)
     items = instructions.load_annotations(ann, dataset=dataset,
+                                          tokenizer=tokenizers.tokenizer_from_config(config),
                                           max_len=int(config.model.max_text_len))
     scenes = scenes_lib.Scenes(paths["connectivity"])
     if not paths["observations"].exists():
@@ -363,11 +364,14 @@ def build_sizes(config) -> dict[str, Any]:
 
 
 def config_hash(config, describe: dict[str, Any] | None = None) -> str:
-    """Hash of everything that changes the records: the maps group, sizes, inputs."""
+    """Hash of everything that changes the records and texts: the maps group, sizes, inputs
+    and the tokenizer file's checksum (``data.vocab``)."""
     from bevbert_jax import config_lib
+    from bevbert_jax.world import tokenizers
 
     blob = dict(maps=config_lib.to_json_dict(config.maps), sizes=build_sizes(config),
-                inputs=describe or {}, version=VERSION)
+                inputs=describe or {}, tokenizer=tokenizers.tokenizer_fingerprint(config),
+                version=VERSION)
     return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:16]
 
 

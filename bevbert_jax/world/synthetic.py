@@ -268,8 +268,8 @@ def make_world(cfg, out: str | os.PathLike, *, workers: int = 1, overwrite: bool
       DataError: ``out`` exists and ``overwrite`` is False.
     """
     from bevbert_jax.errors import DataError
-    from bevbert_jax.world.instructions import BertTokenizer
     from bevbert_jax.world.observations import ArrayStoreWriter
+    from bevbert_jax.world.tokenizers import BertTokenizer, tokenizer_from_config
 
     t0 = time.perf_counter()
     wc_cfg = cfg.world if hasattr(cfg, "world") else cfg
@@ -288,7 +288,8 @@ def make_world(cfg, out: str | os.PathLike, *, workers: int = 1, overwrite: bool
     tmp.mkdir()
     tasks = house_tasks(wc)
     try:
-        manifest = _generate_into(tmp, wc, tasks, workers, progress, BertTokenizer(),
+        tokenizer = tokenizer_from_config(cfg) if hasattr(cfg, "data") else BertTokenizer()
+        manifest = _generate_into(tmp, wc, tasks, workers, progress, tokenizer,
                                   ArrayStoreWriter)
         manifest["generation_seconds"] = round(time.perf_counter() - t0, 2)
         _write_json(tmp / "world.json", manifest, indent=2)

@@ -230,3 +230,62 @@ def load_tokenizer(spec: str | os.PathLike | None = None) -> BertTokenizer | Sen
     if str(spec).endswith(".model"):
         return SentencePieceTokenizer(spec)
     return BertTokenizer(spec)
+
+
+def tokenizer_file(cfg) -> Path:
+    """The tokenizer file a config names: ``data.vocab`` or the packaged BERT-uncased vocab.
+
+    Raises:
+      DataError: ``data.vocab`` names a file that does not exist or is neither a BERT
+        ``vocab.txt`` (``*.txt``) nor a sentencepiece model (``*.model``).
+    """
+    spec = str(cfg.data.vocab or "")
+    if not spec:
+        return default_vocab_path()
+    path = Path(spec).expanduser()
+    if path.suffix not in (".txt", ".model"):
+        raise DataError(f"data.vocab={spec!r}: unknown tokenizer file type {path.suffix!r}; "
+                        "give a BERT vocab.txt (*.txt), a sentencepiece model (*.model, e.g. "
+                        "XLM-R's sentencepiece.bpe.model for RxR), or '' for BERT-uncased")
+    if not path.is_file():
+        raise DataError(f"data.vocab={spec!r}: no such file; give the path of a BERT vocab.txt "
+                        "or a sentencepiece .model, or '' for the packaged BERT-uncased vocab")
+    return path
+
+
+def tokenizer_fingerprint(cfg) -> dict[str, str]:
+    """What identifies a config's tokenizer: its kind, file name and the file's sha256 (the
+    map builder puts it in its config hash, so maps built with another vocabulary are stale)."""
+    import hashlib
+
+    path = tokenizer_file(cfg)
+    return dict(kind="sentencepiece" if path.suffix == ".model" else "wordpiece",
+                file=path.name, sha256=hashlib.sha256(path.read_bytes()).hexdigest())
+
+
+def tokenizer_from_config(cfg) -> BertTokenizer | SentencePieceTokenizer:
+    """The instruction tokenizer of a config (``data.vocab``; see :func:`tokenizer_file`).
+
+    ``''`` loads the packaged BERT-uncased vocabulary, ``*.txt`` a BERT vocab.txt, ``*.model``
+    a sentencepiece model with XLM-R ids (RxR). The tokenizer must fit the model's text side.
+
+    Raises:
+      DataError: a missing or unknown file (see :func:`tokenizer_file`).
+      ConfigError: the tokenizer has more ids than ``model.vocab_size`` or another pad id than
+        ``model.pad_token_id``.
+    """
+    from bevbert_jax.config_lib import ConfigError
+
+    path = tokenizer_file(cfg)
+    tok = SentencePieceTokenizer(path) if path.suffix == ".model" else BertTokenizer(path)
+    m = cfg.model
+    problems = []
+    if tok.vocab_size > int(m.vocab_size):
+        problems.append(f"{tok.vocab_size} ids but model.vocab_size={m.vocab_size}")
+    if tok.pad_id != int(m.pad_token_id):
+        problems.append(f"pad id {tok.pad_id} but model.pad_token_id={m.pad_token_id}")
+    if problems:
+        raise ConfigError(f"the tokenizer of data.vocab={str(cfg.data.vocab)!r} ({path}) has "
+                          f"{' and '.join(problems)}; set data.vocab to the model's vocabulary "
+                          "(RxR: XLM-R's sentencepiece.bpe.model) or change the model group")
+    return tok
