@@ -11,10 +11,14 @@ threefry or rbg keys against :func:`bevbert_jax.models.layers.keep_mask`, which 
 
 The default ``anchor`` shapes are those of the PyTorch speed anchors in DESIGN.md (text 80
 tokens, 5 panoramas x 37 views, 21 topo nodes, 21 x 21 map, batch 8, dropout 0.1).
+``--shipped`` adds one row per task of every shipped dataset config at its own static sizes
+(T = maps.max_steps, N = maps.max_nodes, L = model.max_text_len, sized from the data), for the
+tasks that config trains; ``--flops-only`` prints the FLOPs without compiling or timing.
 
 Usage (a few steps; the full config is slow on 2 shared cores)::
 
     python benchmarks/bench_model.py --configs tiny,full --dtypes float32,bfloat16 --steps 2
+    python benchmarks/bench_model.py --configs full --shipped --flops-only --dtypes float32
 """
 
 from __future__ import annotations
@@ -29,11 +33,14 @@ import numpy as np
 import optax
 
 from bevbert_jax import batch as batch_lib
-from bevbert_jax import config_lib
+from bevbert_jax import config_lib, registry
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.models.layers import keep_mask
 
 WEIGHTS = {"mlm": 5, "hsap": 5, "msi": 1}
+# the dataset configs whose own shapes --shipped measures
+SHIPPED = ("r2r_pretrain", "r2r_finetune", "reverie_pretrain", "reverie_finetune",
+           "rxr_pretrain", "rxr_finetune", "synthetic")
 
 
 def peak_matmul_flops(dtype, sizes=(1024, 2048, 3072), reps: int = 5) -> float:
@@ -129,7 +136,8 @@ def make_config(name: str, batch_size: int, shapes: str, remat: bool, dtype: str
     return cfg
 
 
-def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0):
+def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0,
+              flops_only: bool = False):
     model = M.from_config(cfg)
     params = jax.jit(lambda k: M.init_params(model, cfg, k))(jax.random.key(seed))
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(1e-4, weight_decay=0.01))
@@ -147,6 +155,12 @@ def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0):
         return optax.apply_updates(params, upd), opt_state, loss
 
     jstep = jax.jit(step, donate_argnums=(0, 1))
+    if flops_only:
+        cost = jstep.lower(params, opt_state, b, jax.random.key(1)).cost_analysis()
+        if isinstance(cost, (list, tuple)):
+            cost = cost[0]
+        return dict(step_s=float("nan"), compile_s=float("nan"), params=M.count_params(params),
+                    flops=float(cost.get("flops", 0.0)) if cost else 0.0)
     t0 = time.perf_counter()
     compiled = jstep.lower(params, opt_state, b, jax.random.key(1)).compile()
     compile_s = time.perf_counter() - t0
@@ -182,42 +196,60 @@ def main(argv=None) -> int:
     ap.add_argument("--shapes", default="anchor", choices=("anchor", "config"),
                     help="anchor: DESIGN.md's PyTorch speed-anchor shapes for the full config")
     ap.add_argument("--remat", action="store_true")
+    ap.add_argument("--shipped", action="store_true",
+                    help=f"also measure {', '.join(SHIPPED)} at their own shapes")
+    ap.add_argument("--flops-only", action="store_true",
+                    help="FLOPs per step only (no compile, no timing)")
     args = ap.parse_args(argv)
     print(f"jax {jax.__version__} on {jax.devices()[0].platform} ({jax.device_count()} device),"
           f" {os.cpu_count()} CPUs; batch {args.batch_size}; forward+backward+clip+AdamW")
-    dropout_mask_table()
+    def peak(dt):
+        if args.flops_only:
+            return float("nan")
+        return peak_matmul_flops(jnp.bfloat16 if dt == "bfloat16" else jnp.float32)
+
+    if not args.flops_only:
+        dropout_mask_table()
     peaks = {}
     for dt in args.dtypes.split(","):
-        peaks[dt] = peak_matmul_flops(jnp.bfloat16 if dt == "bfloat16" else jnp.float32)
+        peaks[dt] = peak(dt)
         print(f"measured peak matmul ({dt}): {peaks[dt] / 1e9:.1f} GFLOP/s")
-    hdr = (f"{'config':8s} {'dtype':9s} {'task':9s} {'params':>8s} {'GFLOP/step':>11s} "
+    hdr = (f"{'config':16s} {'dtype':9s} {'task':9s} {'params':>8s} {'GFLOP/step':>11s} "
            f"{'compile s':>9s} {'step s':>8s} {'samples/s':>9s} {'MFU':>6s}")
     print(hdr)
     print("-" * len(hdr))
-    for name in args.configs.split(","):
+    runs = [(n, args.shapes) for n in args.configs.split(",")]
+    if args.shipped:
+        runs += [(n, "config") for n in SHIPPED]
+    for name, shapes in runs:
         for dt in args.dtypes.split(","):
-            cfg = make_config(name, args.batch_size, args.shapes, args.remat, dt)
-            peaks[dt] = max(peaks[dt], peak_matmul_flops(
-                jnp.bfloat16 if dt == "bfloat16" else jnp.float32))
+            cfg = make_config(name, args.batch_size, shapes, args.remat, dt)
+            peaks[dt] = max(peaks[dt], peak(dt))
             rows = {}
-            for task in args.tasks.split(","):
-                r = bench_one(cfg, task, args.steps, args.warmup)
+            tasks = args.tasks.split(",")
+            if shapes == "config" and name in SHIPPED:  # the tasks this config trains
+                tasks = [t for t in tasks if t in registry.canonical_tasks(cfg.tasks.names)]
+            s = cfg.maps
+            if name in SHIPPED:
+                print(f"{name}: T={s.max_steps} N={s.max_nodes} S={s.map_scale} "
+                      f"L={cfg.model.max_text_len}", flush=True)
+            for task in tasks:
+                r = bench_one(cfg, task, args.steps, args.warmup, flops_only=args.flops_only)
                 rows[task] = r
                 # the box's speed drifts: re-measure the peak right after each row and keep the
                 # highest seen, so that a slow moment never inflates an MFU
-                peaks[dt] = max(peaks[dt], peak_matmul_flops(
-                    jnp.bfloat16 if dt == "bfloat16" else jnp.float32))
+                peaks[dt] = max(peaks[dt], peak(dt))
                 mfu = r["flops"] / r["step_s"] / peaks[dt]
-                print(f"{name:8s} {dt:9s} {task:9s} {r['params'] / 1e6:7.1f}M "
+                print(f"{name:16s} {dt:9s} {task:9s} {r['params'] / 1e6:7.1f}M "
                       f"{r['flops'] / 1e9:11.1f} {r['compile_s']:9.1f} {r['step_s']:8.3f} "
                       f"{args.batch_size / r['step_s']:9.2f} {100 * mfu:5.1f}%", flush=True)
-            print(f"{'':8s} {dt:9s} peak matmul so far {peaks[dt] / 1e9:.1f} GFLOP/s (MFU above "
+            print(f"{'':16s} {dt:9s} peak matmul so far {peaks[dt] / 1e9:.1f} GFLOP/s (MFU above "
                   "uses the peak known when its row was printed)")
             if all(t in rows for t in WEIGHTS):
                 w = sum(WEIGHTS.values())
                 step = sum(WEIGHTS[t] * rows[t]["step_s"] for t in WEIGHTS) / w
                 flops = sum(WEIGHTS[t] * rows[t]["flops"] for t in WEIGHTS) / w
-                print(f"{name:8s} {dt:9s} {'weighted':9s} {'':8s} {flops / 1e9:11.1f} "
+                print(f"{name:16s} {dt:9s} {'weighted':9s} {'':8s} {flops / 1e9:11.1f} "
                       f"{'':9s} {step:8.3f} {args.batch_size / step:9.2f} "
                       f"{100 * flops / step / peaks[dt]:5.1f}%", flush=True)
     return 0

@@ -446,7 +446,7 @@ def test_full_size_param_counts_and_shapes():
     example = jax.eval_shape(lambda: M.init_batch(cfg, 2))
     outs = {t: jax.eval_shape(lambda p, x, t=t: model.apply({"params": p}, x, t), shapes,
                               example) for t in TASKS}
-    assert outs["hsap"]["fused_logits"].shape == (2, 50)
+    assert outs["hsap"]["fused_logits"].shape == (2, 44)
     assert outs["hsap"]["cell_embeds"].shape == (2, 441, 768)
     assert outs["mlm"]["mlm_logits"].shape == (2, 20, 30522)
     assert outs["msi"]["msi_logits"].shape == (2, 21, 21, 40)

@@ -16,6 +16,12 @@ def get_config(arg=None):
     c.schedule.total_steps = 100_000
     c.schedule.warmup_steps = 10_000
     c.maps.kappa = 1
+    # Static sizes from the data (tests/test_data_config.py; Matterport connectivity): R2R
+    # paths have at most 7 viewpoints (train, val_seen, val_unseen all 7), and a full path's
+    # topo map has at most 44 nodes incl. stop (train 44, val_seen 35, val_unseen 36); the
+    # most candidates of a walked node is 13 (maps.max_cands stays 16).
+    c.maps.max_steps = 7
+    c.maps.max_nodes = 44
     return config_lib.apply_arg(c, arg, common.ALIASES)
 
 

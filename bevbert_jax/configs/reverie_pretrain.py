@@ -25,6 +25,11 @@ def get_config(arg=None):
     c.tasks.names = ("mlm", "mrc", "hsap", "og")
     c.tasks.ratios = (1, 1, 1, 1)
     c.maps.kappa = 1
+    # Static sizes from the data (tests/test_data_config.py): REVERIE paths have at most 10
+    # viewpoints (train 10, val_seen 8, val_unseen 8); a full path's topo map has at most 37
+    # nodes incl. stop (train 37, val_seen 35, val_unseen 35); at most 13 candidates.
+    c.maps.max_steps = 10
+    c.maps.max_nodes = 37
     return config_lib.apply_arg(c, arg, common.ALIASES)
 
 

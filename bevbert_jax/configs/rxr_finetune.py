@@ -12,6 +12,7 @@ from bevbert_jax.configs import common
 def get_config(arg=None):
     c = common.finetune(common.base_config())
     common.rxr_text(c)
+    # Not measured (no RxR data under ../shared/data).
     c.maps.max_steps = 20  # one panorama per decision, max_action_len 20
     c.maps.max_nodes = 100
     c.eval.max_steps = 20

@@ -18,6 +18,8 @@ def get_config(arg=None):
     c = common.base_config()
     common.rxr_text(c)
     c.model.max_mlm_predictions = 40
+    # Not measured (no RxR annotations under ../shared/data); build-maps reports the longest
+    # path and the most nodes it sees and refuses data that does not fit.
     c.maps.max_steps = 21  # the reference truncates pre-training paths to 20 steps + the end
     c.maps.max_nodes = 100  # long RxR paths see many ghost nodes
     c.batch_size = 64

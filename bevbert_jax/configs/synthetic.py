@@ -23,6 +23,11 @@ def get_config(arg=None):
     m.max_action_steps = 32
     c.maps.map_scale = 11
     c.maps.cell_size = 0.5
+    # Static sizes from the data: world.path_max_edges = 7 gives paths of at most 8 viewpoints
+    # (T); the default world (seed 0, 30 houses) measures at most 31 topo nodes incl. stop on a
+    # full path (R2R train 31, val_seen 28, val_unseen 30; REVERIE 30 / 25 / 29) and 11
+    # candidates of a node. build-maps refuses a world that does not fit, naming the key.
+    c.maps.max_steps = 8
     c.maps.max_nodes = 32
     c.maps.max_cands = 12
     c.maps.max_kappa_nodes = 6

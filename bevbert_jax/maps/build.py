@@ -30,7 +30,8 @@ What is materialised (the choice, and its sizes)
   the memory-mapped store), far above what a training step consumes.
 
 Layout of a maps folder (one folder per split)
-  ``manifest.json`` (format, version, config hash, plan hash, sizes, counts, finished shards,
+  ``manifest.json`` (format, version, config hash, plan hash, sizes, the sizes the data needs
+  (``data_sizes``: longest path, most nodes, most candidates), counts, finished shards,
   ``complete``), ``records-00000.array_record`` ... (ArrayRecord, one msgpack-encoded dict of
   numpy arrays per record, ``shard_size`` records per shard), ``samples.npy`` ``int32 [M, 4]``
   = (instruction, record, t, L), ``text.npy`` ``int32 [I, L]`` + ``text_len.npy`` ``[I]``,
@@ -291,6 +292,50 @@ class RecordBuilder:
         }
 
 
+def data_sizes(plan: Plan, scenes) -> dict[str, Any]:
+    """The static sizes the plan's paths need: the longest path (viewpoints = walked
+    panoramas, ``maps.max_steps``), the most topo nodes of a full path incl. the stop node
+    (``maps.max_nodes``) and the most candidates of a walked node (``maps.max_cands``), each
+    with where it was seen. Paths on unknown scans or with bad steps are left to the record
+    builder, which names them."""
+    best = {k: (0, "") for k in ("longest_path", "most_nodes", "most_cands")}
+    for key in plan.paths:
+        if key.scan not in scenes:
+            continue
+        graph = scenes[key.scan]
+        if graph.bad_steps(key.path):
+            continue
+        nodes = set(key.path)
+        most_cands = 0
+        for vp in dict.fromkeys(key.path):
+            cands = graph.candidates(vp)
+            most_cands = max(most_cands, len(cands))
+            nodes.update(c.viewpoint for c in cands)
+        where = f"scan {key.scan}, path from {key.path[0]}"
+        for k, v in (("longest_path", len(key.path)), ("most_nodes", len(nodes) + 1),
+                     ("most_cands", most_cands)):
+            if v > best[k][0]:
+                best[k] = (v, where)
+    out: dict[str, Any] = {k: v for k, (v, _) in best.items()}
+    out.update({f"{k}_at": w for k, (_, w) in best.items()})
+    return out
+
+
+def check_data_sizes(config, sizes: dict[str, Any], split: str) -> None:
+    """Refuses data that does not fit the config's static sizes, naming the key to raise."""
+    p = config.maps
+    limits = (("longest_path", "maps.max_steps", int(p.max_steps), "a path of {v} viewpoints"),
+              ("most_nodes", "maps.max_nodes", int(p.max_nodes),
+               "a topo map of {v} nodes (incl. stop)"),
+              ("most_cands", "maps.max_cands", int(p.max_cands), "a node with {v} candidates"))
+    problems = [f"{what.format(v=sizes[k])} ({sizes[k + '_at']}) does not fit {key}={limit}; "
+                f"raise {key} to at least {sizes[k]}"
+                for k, key, limit, what in limits if sizes[k] > limit]
+    if problems:
+        raise DataError(f"split {split}: the data does not fit the config:\n  "
+                        + "\n  ".join(problems))
+
+
 def _topo_kwargs(config) -> dict[str, Any]:
     p, m = config.maps, config.model
     objs = int(m.max_objects) if int(m.obj_feat_dim) > 0 else 0
@@ -448,6 +493,8 @@ def build_maps(config, out_dir: str | os.PathLike, *, split: str = "train",
     out = Path(out_dir)
     inputs = inputs if inputs is not None else load_inputs(config, split)
     plan = make_plan(inputs.items)
+    seen = data_sizes(plan, inputs.scenes)
+    check_data_sizes(config, seen, split)  # before anything is written
     chash, phash = config_hash(config, inputs.describe), plan.digest()
     out.mkdir(parents=True, exist_ok=True)
     old = None
@@ -490,7 +537,7 @@ def build_maps(config, out_dir: str | os.PathLike, *, split: str = "train",
     done = {int(s["index"]): s for s in (old or {}).get("shards", [])
             if (out / s["file"]).is_file() and (out / s["file"]).stat().st_size == s["bytes"]}
     manifest = dict(format=FORMAT, version=VERSION, split=split, config_hash=chash,
-                    plan_hash=phash, sizes=build_sizes(config),
+                    plan_hash=phash, sizes=build_sizes(config), data_sizes=seen,
                     maps=_maps_dict(config),
                     inputs=inputs.describe, shard_size=shard_size, num_shards=num_shards,
                     num_records=len(plan.records), num_samples=int(len(plan.samples)),

@@ -46,4 +46,10 @@ def run(args) -> int:
         print(f"{split}: {m['num_samples']} samples, {m['num_records']} records of "
               f"{m['num_paths']} paths in {m['num_shards']} shards, {mb:.1f} MiB -> "
               f"{out / split}")
+        d = m.get("data_sizes")
+        if d:
+            print(f"{split}: longest path {d['longest_path']} viewpoints (maps.max_steps="
+                  f"{cfg.maps.max_steps}), most nodes {d['most_nodes']} incl. stop (maps.max_nodes="
+                  f"{cfg.maps.max_nodes}), most candidates {d['most_cands']} (maps.max_cands="
+                  f"{cfg.maps.max_cands})")
     return 0
