@@ -16,6 +16,12 @@ def get_config(arg=None):
     c.schedule.total_steps = 100_000
     c.schedule.warmup_steps = 10_000
     c.maps.kappa = 1
+    # Static sizes from the data (tests/test_data_config.py; Matterport connectivity): R2R
+    # paths have at most 7 viewpoints (train, val_seen, val_unseen all 7), and a full path's
+    # topo map has at most 44 nodes incl. stop (train 44, val_seen 35, val_unseen 36); the
+    # most candidates of a walked node is 13 (maps.max_cands stays 16).
+    c.maps.max_steps = 7
+    c.maps.max_nodes = 44
     return config_lib.apply_arg(c, arg, common.ALIASES)
 
 
@@ -27,7 +33,9 @@ def sweep(add):
         add(**{"maps.cell_size": cell})
     for kappa in (0, 1, 2):
         add(**{"maps.kappa": kappa})
-    for variant in ("topo", "metric", "hybrid"):
+    # a variant carries the tasks it can run: topo-only has no metric map, hence no MSI
+    add(**{"model.map_variant": "topo", "tasks.names": ("mlm", "hsap"), "tasks.ratios": (5, 5)})
+    for variant in ("metric", "hybrid"):
         add(**{"model.map_variant": variant})
     for names, ratios in ((("mlm", "hsap"), (1, 1)), (("mlm", "hsap", "msi"), (5, 5, 1))):
         add(**{"tasks.names": names, "tasks.ratios": ratios})

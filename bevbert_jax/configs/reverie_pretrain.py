@@ -25,6 +25,11 @@ def get_config(arg=None):
     c.tasks.names = ("mlm", "mrc", "hsap", "og")
     c.tasks.ratios = (1, 1, 1, 1)
     c.maps.kappa = 1
+    # Static sizes from the data (tests/test_data_config.py): REVERIE paths have at most 10
+    # viewpoints (train 10, val_seen 8, val_unseen 8); a full path's topo map has at most 37
+    # nodes incl. stop (train 37, val_seen 35, val_unseen 35); at most 13 candidates.
+    c.maps.max_steps = 10
+    c.maps.max_nodes = 37
     return config_lib.apply_arg(c, arg, common.ALIASES)
 
 
@@ -34,5 +39,7 @@ def sweep(add):
                           (("mlm", "mrc", "hsap", "og"), (1, 1, 1, 1)),
                           (("mlm", "mrc", "hsap", "og", "msi"), (1, 1, 1, 1, 1))):
         add(**{"tasks.names": names, "tasks.ratios": ratios})
-    for variant in ("topo", "hybrid"):
-        add(**{"model.map_variant": variant})
+    # a variant carries the tasks it can run: MRC and OG read the objects through the metric
+    # encoder (models/bevbert.py _forward_objects), so topo-only runs MLM and HSAP
+    add(**{"model.map_variant": "topo", "tasks.names": ("mlm", "hsap"), "tasks.ratios": (1, 1)})
+    add(**{"model.map_variant": "hybrid"})

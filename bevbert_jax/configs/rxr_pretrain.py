@@ -18,6 +18,8 @@ def get_config(arg=None):
     c = common.base_config()
     common.rxr_text(c)
     c.model.max_mlm_predictions = 40
+    # Not measured (no RxR annotations under ../shared/data); build-maps reports the longest
+    # path and the most nodes it sees and refuses data that does not fit.
     c.maps.max_steps = 21  # the reference truncates pre-training paths to 20 steps + the end
     c.maps.max_nodes = 100  # long RxR paths see many ghost nodes
     c.batch_size = 64
@@ -37,5 +39,7 @@ def sweep(add):
         add(**{"maps.map_scale": scale})
     for kappa in (0, 1, 2):
         add(**{"maps.kappa": kappa})
-    for variant in ("topo", "metric", "hybrid"):
+    # a variant carries the tasks it can run: topo-only has no metric map, hence no MSI
+    add(**{"model.map_variant": "topo", "tasks.names": ("mlm", "hsap"), "tasks.ratios": (5, 5)})
+    for variant in ("metric", "hybrid"):
         add(**{"model.map_variant": variant})

@@ -23,6 +23,11 @@ def get_config(arg=None):
     m.max_action_steps = 32
     c.maps.map_scale = 11
     c.maps.cell_size = 0.5
+    # Static sizes from the data: world.path_max_edges = 7 gives paths of at most 8 viewpoints
+    # (T); the default world (seed 0, 30 houses) measures at most 31 topo nodes incl. stop on a
+    # full path (R2R train 31, val_seen 28, val_unseen 30; REVERIE 30 / 25 / 29) and 11
+    # candidates of a node. build-maps refuses a world that does not fit, naming the key.
+    c.maps.max_steps = 8
     c.maps.max_nodes = 32
     c.maps.max_cands = 12
     c.maps.max_kappa_nodes = 6
@@ -44,5 +49,6 @@ def sweep(add):
         add(**{"maps.kappa": kappa})
     for scale in (7, 11, 15):
         add(**{"maps.map_scale": scale})
-    for variant in ("topo", "metric"):
-        add(**{"model.map_variant": variant})
+    # a variant carries the tasks it can run: topo-only has no metric map, hence no MSI
+    add(**{"model.map_variant": "topo", "tasks.names": ("mlm", "hsap"), "tasks.ratios": (5, 5)})
+    add(**{"model.map_variant": "metric"})
