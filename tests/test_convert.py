@@ -8,6 +8,7 @@ import pytest
 from flax import traverse_util
 
 from bevbert_jax import config_lib, convert
+from bevbert_jax.convert import torch_io
 from bevbert_jax.errors import DataError
 from bevbert_jax.models import bevbert as M
 
@@ -113,7 +114,7 @@ def test_official_finetune_checkpoint_layout(tiny):
     nested = {"vln_bert": {"epoch": 3, "state_dict": sd, "optimizer": {}},
               "critic": {"state_dict": {"state2value.0.weight": np.zeros((512, 768))}}}
     notes: list[str] = []
-    inner = convert._tensor_dict(nested, "ckpt.pt", notes)
+    inner = torch_io.tensor_dict(nested, "ckpt.pt", notes)
     back, report = convert.from_torch(inner, cfg)
     assert report.source == "bevbert" and report.ok
     assert any("critic" in n for n in notes)

@@ -171,3 +171,20 @@ def torch_shape(entry: Entry, ours_shape: tuple[int, ...], hidden: int) -> tuple
     if entry.kind == "inproj_b":
         return (3 * hidden,)
     return tuple(ours_shape)
+
+
+MSI_OUT = (("msi_head", "out", "kernel"), ("msi_head", "out", "bias"))
+
+
+def permute_msi_rows(flat: dict[tuple, np.ndarray], to_ours: bool) -> None:
+    """Permutes the MSI head's output rows between the authors' label order and ours (in place).
+
+    Theirs: row ``j`` = mpcat40 class ``j`` for ``j`` >= 1 and misc (40) for ``j = 0``. Ours:
+    row ``l`` = class ``l + 1`` (misc last). So ``ours[l] = theirs[(l + 1) % C]`` and back.
+    """
+    for path in MSI_OUT:
+        if path not in flat:
+            continue
+        c = flat[path].shape[-1]
+        shift = 1 if to_ours else -1
+        flat[path] = np.ascontiguousarray(flat[path][..., (np.arange(c) + shift) % c])

@@ -1,0 +1,165 @@
+"""A PyTorch state dict -> our Flax params, with a report of every key (:func:`from_torch`).
+
+The checkpoint is renamed onto canonical names (:mod:`~bevbert_jax.convert.sources`), each of
+our parameter leaves is looked up through the name table (:mod:`~bevbert_jax.convert.mapping`)
+and reshaped, and what is left over on either side is reported.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from flax import traverse_util
+
+from bevbert_jax.convert import mapping
+from bevbert_jax.convert.sources import SOURCES, canonicalise, detect_source
+from bevbert_jax.errors import DataError
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class ConversionReport:
+    """What a conversion did, key by key."""
+
+    source: str
+    loaded: list[str] = dataclasses.field(default_factory=list)  # our param paths filled
+    missing: list[str] = dataclasses.field(default_factory=list)  # ours not in the checkpoint
+    unused: list[str] = dataclasses.field(default_factory=list)  # checkpoint keys not used
+    mismatched: list[str] = dataclasses.field(default_factory=list)  # 'name: theirs vs ours'
+    notes: list[str] = dataclasses.field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        """No mismatch and nothing missing or unused."""
+        return not (self.missing or self.unused or self.mismatched)
+
+    def __str__(self) -> str:
+        lines = [f"conversion from {self.source}: {len(self.loaded)} params loaded, "
+                 f"{len(self.missing)} missing, {len(self.unused)} unused checkpoint keys, "
+                 f"{len(self.mismatched)} shape mismatches"]
+        for title, items in (("shape mismatch", self.mismatched), ("missing (kept at init)",
+                             self.missing), ("unused", self.unused), ("note", self.notes)):
+            lines.extend(f"  {title}: {x}" for x in items)
+        return "\n".join(lines)
+
+
+def _param_shapes(config, tasks):
+    from bevbert_jax.models import bevbert  # noqa: PLC0415 - keep convert import light
+
+    model = bevbert.from_config(config, tasks=tasks)
+    return model, bevbert.param_shapes(model, config)
+
+
+def from_torch(state_dict: Mapping[str, Any], config, source: str = "auto",
+               init_params=None, tasks=None, strict: bool = True):
+    """Maps a PyTorch state dict onto our parameters.
+
+    Args:
+      state_dict: ``{name: numpy array or torch tensor}`` (e.g. from :func:`load_torch_file`).
+      config: the experiment config the params are for (layer counts, heads, sizes).
+      source: ``lxmert``, ``bevbert``, ``xlmr`` or ``auto`` (guessed from the key names).
+      init_params: params to take every parameter the checkpoint lacks from (e.g. a fresh
+        init); without them a missing parameter is an error.
+      tasks: override ``config.tasks.names`` (decides which heads exist).
+      strict: raise DataError on shape mismatches and (without init_params) missing params.
+
+    Returns:
+      (params: nested dict of float32 numpy arrays, report: ConversionReport).
+    """
+    if source not in SOURCES:
+        raise ValueError(f"unknown source {source!r}; use one of {SOURCES}")
+    if source == "auto":
+        source = detect_source(state_dict.keys())
+    report = ConversionReport(source=source)
+    canon, origin, unused = canonicalise(state_dict, source, report.notes)
+    model, shapes = _param_shapes(config, tasks)
+    flat_shapes = traverse_util.flatten_dict(shapes)
+    flat_init = traverse_util.flatten_dict(init_params) if init_params is not None else None
+    used: set[str] = set()
+    out: dict[tuple, np.ndarray] = {}
+    if source == "xlmr":
+        _xlmr_fixups(canon, config, report)
+    for e in mapping.entries(flat_shapes):
+        ours = tuple(flat_shapes[e.path].shape)
+        pname = "/".join(e.path)
+        hidden = ours[-1]
+        if e.torch_name not in canon:
+            report.missing.append(f"{pname} (PyTorch name {e.torch_name})")
+            if flat_init is not None:
+                out[e.path] = np.asarray(flat_init[e.path], np.float32)
+            continue
+        theirs = canon[e.torch_name]
+        want = mapping.torch_shape(e, ours, hidden)
+        if tuple(theirs.shape) != want:
+            report.mismatched.append(f"{origin[e.torch_name]}: checkpoint {tuple(theirs.shape)}"
+                                     f" vs expected {want} for {pname}")
+            if flat_init is not None:
+                out[e.path] = np.asarray(flat_init[e.path], np.float32)
+            used.add(e.torch_name)
+            continue
+        out[e.path] = np.ascontiguousarray(mapping.to_ours(e, theirs, hidden), np.float32)
+        used.add(e.torch_name)
+        report.loaded.append(pname)
+    _check_tied(canon, out, used, report)
+    mapping.permute_msi_rows(out, to_ours=True)
+    if mapping.MSI_OUT[1] in out and "msi_head/out/bias" in report.loaded:
+        report.notes.append("local_sem_head: output rows permuted from the authors' label order "
+                            "(mpcat40 % 40, misc first) to ours (mpcat40 - 1, misc last)")
+    copies: dict[str, int] = {}
+    for name in canon:
+        copies[origin[name]] = copies.get(origin[name], 0) + 1
+    for name in sorted(set(canon) - used):  # a key copied to several places names its copy
+        report.unused.append(origin[name] if copies[origin[name]] == 1
+                             else f"{origin[name]} (as {name})")
+    report.unused = sorted(set(report.unused) | set(unused))
+    _position_note(source, config, report)
+    if strict and (report.mismatched or (report.missing and flat_init is None)):
+        raise DataError(f"cannot load the {source} checkpoint into this config (pass "
+                        "init_params to keep missing params at init, or fix the config):\n"
+                        + str(report))
+    if not report.ok:
+        log.warning("%s", report)
+    if len(out) != len(flat_shapes):
+        missing = [p for p in flat_shapes if p not in out]
+        raise DataError(f"parameters left unfilled: {['/'.join(p) for p in missing][:10]}; "
+                        "pass init_params")
+    return traverse_util.unflatten_dict(out), report
+
+
+def _xlmr_fixups(canon, config, report):
+    name = "embeddings.token_type_embeddings.weight"
+    want = int(config.model.type_vocab_size)
+    if name in canon and canon[name].shape[0] == 1 and want > 1:
+        canon[name] = np.repeat(canon[name], want, axis=0)
+        report.notes.append(f"{name}: XLM-R has 1 token type; tiled to {want} rows (text uses "
+                            "row 0, panorama tokens row 1)")
+
+
+def _check_tied(canon, out, used, report):
+    if mapping.TIED_DECODER not in canon:
+        return
+    word = out.get(("text", "embeddings", "word_embeddings", "embedding"))
+    if ("mlm_head", "bias") not in out:  # no MLM head here: the decoder is simply unused
+        return
+    dec = canon[mapping.TIED_DECODER]
+    if word is not None and dec.shape == word.shape and np.array_equal(dec, word):
+        used.add(mapping.TIED_DECODER)
+        report.notes.append(f"{mapping.TIED_DECODER}: tied to the word embeddings (equal)")
+    elif word is not None:
+        report.notes.append(f"{mapping.TIED_DECODER}: differs from the word embeddings; our "
+                            "decoder is tied, so it is not used")
+
+
+def _position_note(source, config, report):
+    off = int(config.model.text_position_offset)
+    if source == "xlmr" and off != 2:
+        report.notes.append(f"model.text_position_offset={off}: XLM-R/RoBERTa were trained "
+                            "with positions starting at padding_idx + 1 = 2; set "
+                            "--config.model.text_position_offset=2 unless reproducing the "
+                            "authors (who used 0)")
+
