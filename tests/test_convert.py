@@ -17,7 +17,8 @@ TASKS = ("mlm", "hsap", "msi")
 
 @pytest.fixture(scope="module")
 def tiny():
-    cfg = config_lib.load_config("tiny")
+    """The tiny model with the fusion rule the official weights were trained with."""
+    cfg = config_lib.load_config("tiny", ["model.hsap_fusion_rule=reference"])
     model = M.from_config(cfg, tasks=TASKS)
     params = jax.device_get(jax.jit(lambda k: M.init_params(model, cfg, k))(jax.random.key(1)))
     return cfg, params
@@ -41,6 +42,36 @@ def test_round_trip_is_exact_in_both_layouts(tiny):
         back, report = convert.from_torch(sd, cfg, source="bevbert")
         assert report.ok, str(report)
         _assert_same(params, back)
+
+
+def test_official_weights_are_refused_under_the_paper_fusion_rule(tiny):
+    """The authors' HSAP heads were trained with their code's fusion, not paper Eq. 4."""
+    _, params = tiny
+    paper = config_lib.load_config("tiny", ["model.hsap_fusion_rule=paper"])
+    sd = convert.to_torch(params, "pretrain")
+    for source in ("bevbert", "auto"):
+        with pytest.raises(DataError, match=r"--config\.model\.hsap_fusion_rule=reference"):
+            convert.from_torch(sd, paper, source=source)
+    # weights trained here under the paper rule say so, and then need the paper rule
+    back, report = convert.from_torch(sd, paper, checkpoint_fusion_rule="paper")
+    assert report.ok
+    _assert_same(params, back)
+    with pytest.raises(DataError, match=r"--config\.model\.hsap_fusion_rule=paper"):
+        convert.from_torch(sd, tiny[0], checkpoint_fusion_rule="paper")
+    with pytest.raises(ValueError, match="checkpoint_fusion_rule"):
+        convert.from_torch(sd, paper, checkpoint_fusion_rule="eq4")
+
+
+def test_fusion_rule_only_matters_when_the_checkpoint_fills_the_hsap_heads(tiny):
+    _, params = tiny
+    paper = config_lib.load_config("tiny", ["model.hsap_fusion_rule=paper"])
+    sd = convert.to_torch(params, "pretrain")
+    no_heads = {k: v for k, v in sd.items() if not k.startswith(("global_sap_head.",
+                                                                "local_sap_head.",
+                                                                "sap_fuse_linear."))}
+    _, report = convert.from_torch(no_heads, paper, init_params=params)  # heads kept at init
+    assert any(m.startswith("sap_fuse/") for m in report.missing)
+    assert not any(p.startswith(("global_sap/", "local_sap/")) for p in report.loaded)
 
 
 def test_msi_head_rows_follow_each_sides_label_order(tiny):

@@ -25,6 +25,11 @@ store ``mpcat40 index % 40`` (misc -> 0), so their row ``j`` is mpcat40 class ``
 or misc (``j = 0``), while our label ``l`` is mpcat40 class ``l + 1`` (misc = 39,
 :mod:`bevbert_jax.world.classes`): our row ``l`` = their row ``(l + 1) % 40``.
 
+The official BEVBert weights were trained with the authors' HSAP fusion (``reference``), not
+paper Eq. 4: ``from_torch(source='bevbert')`` refuses a config whose
+``model.hsap_fusion_rule`` is not ``reference`` (the error names the switch), unless
+``checkpoint_fusion_rule='paper'`` says the weights were trained here with the paper rule.
+
 ``to_torch(params, layout=...)`` writes the reference's names back (``pretrain``: ``bert.*`` +
 heads, ``finetune``: ``vln_bert.*``, ``canonical``: no prefix). ``load_torch_file(path)`` is the
 only place torch is imported (lazily).
@@ -34,9 +39,9 @@ Modules: ``torch_io`` (reading files), ``sources`` (per-source renaming, detecti
 """
 
 from bevbert_jax.convert.exporter import to_torch
-from bevbert_jax.convert.importer import ConversionReport, from_torch
+from bevbert_jax.convert.importer import CHECKPOINT_FUSION_RULE, ConversionReport, from_torch
 from bevbert_jax.convert.sources import SOURCES, canonicalise, detect_source
 from bevbert_jax.convert.torch_io import load_torch_file
 
-__all__ = ["SOURCES", "ConversionReport", "canonicalise",
+__all__ = ["CHECKPOINT_FUSION_RULE", "SOURCES", "ConversionReport", "canonicalise",
            "detect_source", "from_torch", "load_torch_file", "to_torch"]

@@ -2,7 +2,9 @@
 
 The checkpoint is renamed onto canonical names (:mod:`~bevbert_jax.convert.sources`), each of
 our parameter leaves is looked up through the name table (:mod:`~bevbert_jax.convert.mapping`)
-and reshaped, and what is left over on either side is reported.
+and reshaped, and what is left over on either side is reported. The official BEVBert weights
+are refused unless the config fuses HSAP scores the way they were trained
+(:data:`CHECKPOINT_FUSION_RULE`).
 """
 
 from __future__ import annotations
@@ -20,6 +22,13 @@ from bevbert_jax.convert.sources import SOURCES, canonicalise, detect_source
 from bevbert_jax.errors import DataError
 
 log = logging.getLogger(__name__)
+
+FUSION_RULES = ("paper", "reference")
+# The HSAP fusion rule each source's released weights were trained with: the authors' code adds
+# the gated local scores onto gated global ones, with back-off logits for non-local nodes
+# (``reference``), not paper Eq. 4 (``paper``). Sources without HSAP heads are absent.
+CHECKPOINT_FUSION_RULE = {"bevbert": "reference"}
+HSAP_HEADS = ("global_sap", "local_sap", "sap_fuse")  # our param roots of the HSAP scorers/gate
 
 
 @dataclasses.dataclass
@@ -56,7 +65,8 @@ def _param_shapes(config, tasks):
 
 
 def from_torch(state_dict: Mapping[str, Any], config, source: str = "auto",
-               init_params=None, tasks=None, strict: bool = True):
+               init_params=None, tasks=None, strict: bool = True,
+               checkpoint_fusion_rule: str | None = None):
     """Maps a PyTorch state dict onto our parameters.
 
     Args:
@@ -67,12 +77,25 @@ def from_torch(state_dict: Mapping[str, Any], config, source: str = "auto",
         init); without them a missing parameter is an error.
       tasks: override ``config.tasks.names`` (decides which heads exist).
       strict: raise DataError on shape mismatches and (without init_params) missing params.
+      checkpoint_fusion_rule: the HSAP fusion rule (``paper`` | ``reference``) the checkpoint's
+        HSAP heads were trained with; default: the source's (``bevbert``: ``reference``, the
+        authors' code). When the checkpoint fills our HSAP heads and
+        ``config.model.hsap_fusion_rule`` differs, a DataError names the switch to set (the
+        fused logits would not be the ones the weights were trained for). Pass ``paper`` for
+        weights trained here with the paper rule and exported with :func:`to_torch`.
 
     Returns:
       (params: nested dict of float32 numpy arrays, report: ConversionReport).
+
+    Raises:
+      DataError: shape mismatches or missing params (see ``strict``), or an HSAP fusion rule
+        in the config other than the checkpoint's.
     """
     if source not in SOURCES:
         raise ValueError(f"unknown source {source!r}; use one of {SOURCES}")
+    if checkpoint_fusion_rule not in (None,) + FUSION_RULES:
+        raise ValueError(f"unknown checkpoint_fusion_rule {checkpoint_fusion_rule!r}; use one "
+                         f"of {FUSION_RULES} or None")
     if source == "auto":
         source = detect_source(state_dict.keys())
     report = ConversionReport(source=source)
@@ -118,6 +141,7 @@ def from_torch(state_dict: Mapping[str, Any], config, source: str = "auto",
                              else f"{origin[name]} (as {name})")
     report.unused = sorted(set(report.unused) | set(unused))
     _position_note(source, config, report)
+    _check_fusion_rule(source, config, report, checkpoint_fusion_rule)
     if strict and (report.mismatched or (report.missing and flat_init is None)):
         raise DataError(f"cannot load the {source} checkpoint into this config (pass "
                         "init_params to keep missing params at init, or fix the config):\n"
@@ -163,3 +187,22 @@ def _position_note(source, config, report):
                             "--config.model.text_position_offset=2 unless reproducing the "
                             "authors (who used 0)")
 
+
+def _check_fusion_rule(source, config, report, checkpoint_rule):
+    """Refuses HSAP heads trained under one fusion rule for a config that fuses by the other."""
+    trained = checkpoint_rule or CHECKPOINT_FUSION_RULE.get(source)
+    if trained is None or not any(p.split("/")[0] in HSAP_HEADS for p in report.loaded):
+        return
+    ours = str(config.model.hsap_fusion_rule)
+    if ours != trained:
+        default = checkpoint_rule is None
+        raise DataError(
+            f"the {source} checkpoint's HSAP heads were trained with the '{trained}' fusion "
+            + ("rule (the authors' code: gated global plus gated local scores, back-off logits "
+               "for nodes outside the local action space)" if trained == "reference" else "rule")
+            + f", but the config has model.hsap_fusion_rule='{ours}', so the fused logits "
+            f"would not be the ones these weights were trained for. Set "
+            f"--config.model.hsap_fusion_rule={trained}"
+            + (" (or pass checkpoint_fusion_rule='paper' for weights trained here with the "
+               "paper rule)" if default and trained == "reference" else ""))
+    report.notes.append(f"HSAP heads: trained with fusion rule '{trained}', the config's")
