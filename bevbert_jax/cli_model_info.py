@@ -8,8 +8,6 @@ on the first line, then a per-module breakdown and what separates a pre-training
 
 from __future__ import annotations
 
-import math
-
 from bevbert_jax import config_lib
 
 
@@ -20,19 +18,15 @@ def add_arguments(p) -> None:
     p.add_argument("--batch-size", type=int, default=1, help="samples per forward for FLOPs")
 
 
-def _size(tree) -> int:
-    import jax  # noqa: PLC0415
-
-    return int(sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(tree)))
-
-
 def lang_side_params(shapes) -> int:
     """Parameters of the cross-modal layers' language side (present only with MLM)."""
+    from bevbert_jax.models.bevbert import count_params  # noqa: PLC0415 - jax only when run
+
     total = 0
     for enc in ("topo", "metric"):
         for name, layer in shapes.get(enc, {}).items():
             if name.startswith("layer_"):
-                total += _size({k: v for k, v in layer.items() if k.startswith("lang_")})
+                total += count_params({k: v for k, v in layer.items() if k.startswith("lang_")})
     return total
 
 
@@ -65,14 +59,15 @@ def run(args) -> int:
           f"{model.text_layers}/{model.pano_layers}/{model.topo_layers}/{model.metric_layers}, "
           f"vocab={model.vocab_size}")
     for k in sorted(shapes):
-        print(f"  {k:12s} {_size(shapes[k]) / 1e6:9.2f}M")
+        print(f"  {k:12s} {bevbert.count_params(shapes[k]) / 1e6:9.2f}M")
     lang = lang_side_params(shapes)
-    heads = sum(_size(shapes[k]) for k in ("mlm_head", "msi_head", "mrc_head") if k in shapes)
+    heads = sum(bevbert.count_params(shapes[k]) for k in ("mlm_head", "msi_head", "mrc_head")
+                if k in shapes)
     if lang or heads:
         print(f"pre-training extras: language side of the cross-modal layers {lang / 1e6:.2f}M"
               f" + MLM/MSI/MRC heads {heads / 1e6:.2f}M = {(lang + heads) / 1e6:.2f}M; the "
               f"fine-tuning model without them has {(n - lang - heads) / 1e6:.2f}M")
-    emb = _size(shapes["text"]["embeddings"])
+    emb = bevbert.count_params(shapes["text"]["embeddings"])
     print(f"text embeddings {emb / 1e6:.2f}M (vocab {model.vocab_size} x {model.hidden} + "
           "positions + types)")
     if not args.no_flops:
