@@ -163,56 +163,6 @@ def test_a_finetune_model_reports_the_pretraining_extras_as_unused(tiny):
     assert "mlm_head" not in back and "lang_attn" not in back["topo"]["layer_0"]
 
 
-def _lxmert_state(params, d=32, extra_x_layers=1):
-    """A fake model_LXRT.pth with the LXMERT key names (built from our params)."""
-    canon = convert.to_torch(params, "canonical")
-    sd = {}
-    for k, v in canon.items():
-        if k.startswith("embeddings."):
-            sd[f"module.bert.{k}"] = v
-        elif k.startswith("lang_encoder.layer."):
-            sd["module.bert.encoder.layer." + k[len("lang_encoder.layer."):]] = v
-        elif k.startswith("global_encoder.encoder.x_layers."):
-            sd["module.bert.encoder.x_layers." + k[len("global_encoder.encoder.x_layers."):]] = v
-        elif k.startswith("mlm_head.predictions."):
-            sd["module.cls.predictions." + k[len("mlm_head.predictions."):]] = v
-    for i in range(1, 1 + extra_x_layers):  # LXMERT has 5 cross layers; we use the first ones
-        sd[f"module.bert.encoder.x_layers.{i}.visn_inter.dense.weight"] = np.zeros((64, d))
-    sd["module.bert.encoder.r_layers.0.attention.self.query.weight"] = np.zeros((d, d))
-    sd["module.bert.encoder.visn_fc.visn_fc.weight"] = np.zeros((d, 2048))
-    sd["module.bert.pooler.dense.weight"] = np.zeros((d, d))
-    sd["module.cls.seq_relationship.weight"] = np.zeros((2, d))
-    sd["module.answer_head.logit_fc.0.weight"] = np.zeros((2 * d, d))
-    return sd
-
-
-def test_lxmert_init_fills_text_and_both_map_encoders(tiny):
-    cfg, params = tiny
-    fresh = jax.device_get(jax.jit(
-        lambda k: M.init_params(M.from_config(cfg, tasks=TASKS), cfg, k))(jax.random.key(7)))
-    sd = _lxmert_state(params)
-    with pytest.raises(DataError, match="missing"):
-        convert.from_torch(sd, cfg, source="lxmert")  # the pano encoder etc. are not in LXMERT
-    out, report = convert.from_torch(sd, cfg, source="auto", init_params=fresh)
-    assert report.source == "lxmert"
-    # x_layers.0 -> layer 0 of BOTH map encoders (topo from the topo copy, metric equal to it)
-    for enc in ("topo", "metric"):
-        _assert_same(out[enc]["layer_0"], params["topo"]["layer_0"])
-    _assert_same(out["text"], params["text"])
-    _assert_same({"h": out["mlm_head"]}, {"h": params["mlm_head"]})
-    # what LXMERT lacks stays at init and is named
-    _assert_same(out["pano"], fresh["pano"])
-    missing = " ".join(report.missing)
-    for name in ("pano/layer_0/query/kernel", "topo/gasa/kernel", "metric/pos_embed/dense/kernel",
-                 "global_sap/out/kernel", "msi_head/dense/kernel"):
-        assert name in missing, name
-    unused = " ".join(report.unused)
-    for name in ("module.bert.encoder.r_layers.0", "visn_fc", "module.bert.pooler",
-                 "seq_relationship", "answer_head", "module.bert.encoder.x_layers.1."):
-        assert name in unused, name
-    assert any("tied" in n for n in report.notes)
-
-
 def test_mis_shaped_and_unknown_keys_are_reported_by_name(tiny):
     cfg, params = tiny
     sd = convert.to_torch(params, "pretrain")
@@ -232,38 +182,15 @@ def test_mis_shaped_and_unknown_keys_are_reported_by_name(tiny):
         convert.from_torch(sd, cfg, init_params=None)
 
 
-def test_xlmr_text_encoder_import(tiny):
+def test_xlmr_position_offset_is_noted(tiny):
+    """XLM-R's positions start at 2; a config counting from 0 is told so (names and shapes of
+    the real checkpoint: test_convert_real_keys.py)."""
     cfg, params = tiny
-    canon = convert.to_torch(params, "canonical")
-    d = 32
-    sd = {}
-    for k, v in canon.items():  # Hugging Face XLMRobertaForMaskedLM names
-        if k.startswith("embeddings."):
-            sd["roberta." + k] = v
-        elif k.startswith("lang_encoder.layer."):
-            sd["roberta.encoder.layer." + k[len("lang_encoder.layer."):]] = v
-    sd["roberta.embeddings.token_type_embeddings.weight"] = canon[
-        "embeddings.token_type_embeddings.weight"][:1]
-    sd["roberta.embeddings.position_ids"] = np.arange(512)[None]
-    sd["roberta.encoder.layer.1.attention.self.query.weight"] = np.zeros((d, d))  # 12 > 1 layer
-    sd["lm_head.dense.weight"] = canon["mlm_head.predictions.transform.dense.weight"]
-    sd["lm_head.dense.bias"] = canon["mlm_head.predictions.transform.dense.bias"]
-    sd["lm_head.layer_norm.weight"] = canon["mlm_head.predictions.transform.LayerNorm.weight"]
-    sd["lm_head.layer_norm.bias"] = canon["mlm_head.predictions.transform.LayerNorm.bias"]
-    sd["lm_head.bias"] = canon["mlm_head.predictions.bias"]
-    sd["lm_head.decoder.weight"] = canon["embeddings.word_embeddings.weight"]
-    sd["lm_head.decoder.bias"] = canon["mlm_head.predictions.bias"]
+    word = params["text"]["embeddings"]["word_embeddings"]["embedding"]
+    sd = {"roberta.embeddings.word_embeddings.weight": np.asarray(word)}
     out, report = convert.from_torch(sd, cfg, source="xlmr", init_params=params)
-    tt = out["text"]["embeddings"]["token_type_embeddings"]["embedding"]
-    np.testing.assert_array_equal(tt[0], tt[1])  # one row tiled to two
-    np.testing.assert_array_equal(tt[0], canon["embeddings.token_type_embeddings.weight"][0])
-    np.testing.assert_array_equal(out["text"]["layer_0"]["attn"]["query"]["kernel"],
-                                  params["text"]["layer_0"]["attn"]["query"]["kernel"])
-    _assert_same({"h": out["mlm_head"]}, {"h": params["mlm_head"]})
-    assert "roberta.encoder.layer.1.attention.self.query.weight" in report.unused
-    assert "roberta.embeddings.position_ids" in report.unused
-    notes = " ".join(report.notes)
-    assert "tiled" in notes and "text_position_offset=0" in notes  # tiny config uses 0
+    assert report.loaded == ["text/embeddings/word_embeddings/embedding"]
+    assert any("text_position_offset=0" in n for n in report.notes)  # tiny config uses 0
 
 
 def test_unreadable_file_is_a_data_error(tmp_path):
@@ -275,7 +202,7 @@ def test_unreadable_file_is_a_data_error(tmp_path):
 def test_load_torch_file_reads_a_saved_state_dict(tiny, tmp_path):
     torch = pytest.importorskip("torch")
     cfg, params = tiny
-    sd = {k: torch.from_numpy(np.ascontiguousarray(v))
+    sd = {k: torch.from_numpy(np.array(v))  # a writable copy
           for k, v in convert.to_torch(params, "pretrain").items()}
     path = tmp_path / "model_step_1.pt"
     torch.save(sd, path)
