@@ -29,8 +29,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from bevbert_jax import geometry, registry
-from bevbert_jax.models.heads import MLMHead, fuse_scores, gather_cells
+from bevbert_jax import registry
+from bevbert_jax.models.heads import MLMHead, hsap_scores
 from bevbert_jax.models.layers import NEG_INF, ClsHead, Dropout, key_bias
 from bevbert_jax.models.metric_encoder import MetricEncoder
 from bevbert_jax.models.pano import PanoEncoder, gather_nodes
@@ -187,21 +187,18 @@ class BEVBert(nn.Module):
 
         Returns:
           dict with ``global_logits``, ``local_logits``, ``fused_logits`` [B, N] float32
-          (NEG_INF where not choosable; see :func:`fuse_scores`), ``gate`` [B], plus
+          (NEG_INF where not choosable; see :func:`~bevbert_jax.models.heads.hsap_scores`),
+          ``gate`` [B], plus
           ``node_embeds`` [B, N, D] / ``cell_embeds`` [B, S*S, D] where computed and
           ``og_logits`` [B, O] with objects.
         """
         txt_bias = key_bias(txt_mask)
-        b, n = node_mask.shape
         out = {}
-        s_global = jnp.zeros((b, n), jnp.float32)
-        s_local = jnp.zeros((b, n), jnp.float32)
-        in_local = node_cell >= 0
+        nodes = cells = None
         if self.has_topo:
             x = self.topo.embed(node_feats, node_step_ids, node_loc_fts)
             nodes = self.topo(txt_embeds, txt_bias, x, node_mask, node_dists, deterministic)
             out["node_embeds"] = nodes
-            s_global = self.global_sap(nodes)[..., 0]
         if self.has_metric:
             tokens, tok_mask = self._cell_tokens(map_feats, map_nav, map_mask, map_start_loc_fts,
                                                  obj_embeds, obj_mask)
@@ -209,32 +206,17 @@ class BEVBert(nn.Module):
             m = map_feats.shape[1] * map_feats.shape[2]
             cells = enc[:, :m]
             out["cell_embeds"] = cells
-            s_cells = self.local_sap(cells)[..., 0]  # [B, S*S]
-            s_local, _ = gather_cells(s_cells, node_cell)
             if obj_embeds is not None:
                 og = self.og_head(enc[:, m:])[..., 0]
                 out["og_logits"] = jnp.where(obj_mask, og, NEG_INF)
                 out["obj_embeds"] = enc[:, m:]
-        if self.has_topo and self.has_metric:
-            if self.fusion == "dynamic":
-                centre = geometry.centre_index(map_feats.shape[1])
-                state = jnp.concatenate([out["node_embeds"][:, 0], out["cell_embeds"][:, centre]],
-                                        -1)
-                gate = jax.nn.sigmoid(self.sap_fuse(state)[..., 0])
-            else:
-                gate = jnp.full((b,), 0.5, jnp.float32)
-        elif self.has_topo:
-            gate = jnp.ones((b,), jnp.float32)
-            in_local = jnp.zeros_like(in_local)
-        else:
-            gate = jnp.zeros((b,), jnp.float32)
-        scores = fuse_scores(s_global, s_local, gate, node_mask, node_visited, in_local,
-                             self.fusion_rule)
-        if not self.has_topo:  # metric only: nothing outside the local action space
-            scores["fused_logits"] = jnp.where(in_local, scores["fused_logits"], NEG_INF)
-            scores["global_logits"] = jnp.full_like(scores["global_logits"], NEG_INF)
-        out.update(scores)
-        out["gate"] = gate
+        out.update(hsap_scores(
+            nodes, cells, node_cell, node_mask, node_visited,
+            global_head=self.global_sap if self.has_topo else None,
+            local_head=self.local_sap if self.has_metric else None,
+            fuse_head=self.sap_fuse if self.has_topo and self.has_metric
+            and self.fusion == "dynamic" else None,
+            rule=self.fusion_rule))
         return out
 
     # ---- helpers over a full batch --------------------------------------------------------

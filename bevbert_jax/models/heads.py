@@ -1,17 +1,25 @@
-"""Prediction heads: MLM (tied to the word embeddings), HSAP scoring and fusion (paper
-Eq. 3-4), MSI (multi-label cell semantics), and for REVERIE MRC and OG.
+"""Prediction heads: MLM (tied to the word embeddings) and HSAP (paper Eq. 3-4: the global and
+local scorers, the gate and the fusion, for every map variant).
 
-The HSAP fusion is a pure function (:func:`fuse_scores`) so it can be checked by hand. Nodes
-are the topo map's (index 0 = stop); the local action space is given per node by
-``node_cell`` (>= 0: the node's cell on the metric map; stop -> the centre cell).
+HSAP lives here whole: :func:`hsap_scores` applies the two scorers, computes the gate
+(dynamic: sigmoid FFN of [stop node ; centre cell]; fixed: 0.5; 1 for the topo-only and 0 for the
+metric-only variant) and fuses with :func:`fuse_scores`, a pure function that can be checked by
+hand. The scorer and gate modules are declared by :class:`~bevbert_jax.models.bevbert.BEVBert`
+(as ``global_sap``, ``local_sap``, ``sap_fuse``) so their parameter names stay those the
+checkpoint converters know. MSI, MRC and OG are plain ``ClsHead`` classifiers. Nodes are the topo
+map's (index 0 = stop); the local action space is given per node by ``node_cell`` (>= 0: the
+node's cell on the metric map; stop -> the centre cell).
 """
 
 from __future__ import annotations
+
+import math
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from bevbert_jax import geometry
 from bevbert_jax.models.layers import NEG_INF, Dense, Dtype, gelu, layer_norm
 
 
@@ -86,3 +94,49 @@ def fuse_scores(s_global: jax.Array, s_local: jax.Array, gate: jax.Array, node_m
     return dict(global_logits=jnp.where(choosable, g, NEG_INF),
                 local_logits=jnp.where(local_ok, l_, NEG_INF),
                 fused_logits=jnp.where(choosable, fused, NEG_INF))
+
+
+def hsap_scores(node_embeds, cell_embeds, node_cell, node_mask, node_visited, *, global_head,
+                local_head, fuse_head, rule: str = "paper") -> dict:
+    """Hybrid action scores of a map variant (paper Eq. 3-4).
+
+    Args:
+      node_embeds: [B, N, D] topo-encoder outputs, or None (metric-only variant).
+      cell_embeds: [B, S*S, D] metric-encoder cell outputs, or None (topo-only variant).
+      node_cell: [B, N] each node's cell (-1 outside the local action space).
+      node_mask, node_visited: [B, N] real and visited nodes.
+      global_head, local_head: the scorers (``[.., D] -> [.., 1]``); None where the map is absent.
+      fuse_head: the dynamic gate's FFN (``[B, 2D] -> [B, 1]``), or None for the fixed 0.5 gate
+        (hybrid) / the variant's constant gate.
+      rule: the fusion rule of :func:`fuse_scores`.
+
+    Returns:
+      dict(global_logits, local_logits, fused_logits [B, N] float32, gate [B]). The metric-only
+      variant can choose only the local action space (global logits all NEG_INF).
+    """
+    b, n = node_mask.shape
+    in_local = node_cell >= 0
+    s_global = jnp.zeros((b, n), jnp.float32)
+    s_local = jnp.zeros((b, n), jnp.float32)
+    if node_embeds is not None:
+        s_global = global_head(node_embeds)[..., 0]
+    if cell_embeds is not None:
+        s_local, _ = gather_cells(local_head(cell_embeds)[..., 0], node_cell)
+    if node_embeds is not None and cell_embeds is not None:
+        if fuse_head is not None:
+            centre = geometry.centre_index(math.isqrt(cell_embeds.shape[1]))
+            state = jnp.concatenate([node_embeds[:, 0], cell_embeds[:, centre]], -1)
+            gate = jax.nn.sigmoid(fuse_head(state)[..., 0])
+        else:
+            gate = jnp.full((b,), 0.5, jnp.float32)
+    elif node_embeds is not None:  # topo only
+        gate = jnp.ones((b,), jnp.float32)
+        in_local = jnp.zeros_like(in_local)
+    else:  # metric only
+        gate = jnp.zeros((b,), jnp.float32)
+    out = fuse_scores(s_global, s_local, gate, node_mask, node_visited, in_local, rule)
+    if node_embeds is None:
+        out["fused_logits"] = jnp.where(in_local, out["fused_logits"], NEG_INF)
+        out["global_logits"] = jnp.full_like(out["global_logits"], NEG_INF)
+    out["gate"] = gate
+    return out
