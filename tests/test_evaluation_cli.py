@@ -121,3 +121,29 @@ def test_missing_split_and_annotations(root, tmp_path, capsys):
     assert "--split" in capsys.readouterr().err
     assert _run(root, "--predictions", preds, "--dataset", "r2r", "--split", "test") == 2
     assert "no r2r file for split 'test'" in capsys.readouterr().err
+
+
+def test_out_that_is_an_input_is_refused(root, tmp_path, capsys):
+    # issue 10.1: --out equal to --predictions / --annotations (also through a link) used to
+    # overwrite the input with the scores and exit 0
+    entries = [_entry("1_0", "abcd"), _entry("1_1", "abc"), _entry("2_0", "abdbc")]
+    preds = _write(tmp_path / "p.json", entries)
+    before = (tmp_path / "p.json").read_bytes()
+    ann = root / "R2R" / "R2R_val_seen.json"
+    ann_before = ann.read_bytes()
+    link = tmp_path / "link.json"
+    link.symlink_to(tmp_path / "p.json")
+    for out, flag in ((preds, "--predictions"), (str(link), "--predictions"),
+                      (str(ann), "--annotations")):
+        assert _run(root, "--predictions", preds, "--dataset", "r2r", "--split", "val_seen",
+                    "--out", out) == 2
+        err = capsys.readouterr().err
+        assert f"is the {flag} file" in err and "pass another --out" in err
+        assert len(err.strip().splitlines()) == 1
+    assert _run(root, "--predictions", preds, "--dataset", "r2r", "--annotations", str(ann),
+                "--out", str(ann)) == 2
+    assert "is the --annotations file" in capsys.readouterr().err
+    assert (tmp_path / "p.json").read_bytes() == before and ann.read_bytes() == ann_before
+    assert _run(root, "--predictions", preds, "--dataset", "r2r", "--split", "val_seen",
+                "--out", str(tmp_path)) == 2
+    assert "is a folder" in capsys.readouterr().err

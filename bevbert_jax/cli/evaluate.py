@@ -109,8 +109,21 @@ def _resolve(args, cfg) -> dict:
     spl = args.spl or cfg.eval.spl
     split = args.split or _split_of(ann)
     out = Path(args.out) if args.out else Path(str(args.predictions) + ".scores.json")
+    _refuse_input_as_output(out, {"--predictions": Path(args.predictions), "--annotations": ann,
+                                  "--bboxes": bboxes})
     return dict(dataset=dataset, root=root, connectivity=conn, annotations=ann, bboxes=bboxes,
                 spl=spl, split=split, out=out)
+
+
+def _refuse_input_as_output(out: Path, inputs: dict) -> None:
+    """DataError if the scores file would replace one of the inputs (links resolved)."""
+    target = out.resolve()
+    for flag, p in inputs.items():
+        if p is not None and p.resolve() == target:
+            raise DataError(f"--out {out} is the {flag} file {p}: the scores would overwrite "
+                            "it; pass another --out (default: <predictions>.scores.json)")
+    if out.is_dir():
+        raise DataError(f"--out {out} is a folder; pass a file name, e.g. --out scores.json")
 
 
 def _split_of(path: Path) -> str:
