@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from collections.abc import Mapping
@@ -10,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from bevbert_jax import fileio
+from bevbert_jax import checksum, fileio
 from bevbert_jax.errors import DataError
 from bevbert_jax.world.observations.base import (
     FORMAT,
@@ -29,14 +30,64 @@ def _shard_file(directory: Path, index: int, field: str) -> Path:
     return directory / f"shard-{index:05d}.{field}.npy"
 
 
+def _row_bytes(shape: tuple[int, ...], dtype: np.dtype) -> int:
+    return int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+
+
+def _npy_header(shape: tuple[int, ...], dtype: np.dtype) -> bytes:
+    """The ``.npy`` (version 1.0) header of a C-ordered array (what ``np.save`` writes)."""
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": np.lib.format.dtype_to_descr(
+        np.dtype(dtype)), "fortran_order": False, "shape": tuple(int(x) for x in shape)})
+    return buf.getvalue()
+
+
+def _rewrite_rows(fh, old_header: bytes, header: bytes, nbytes: int) -> None:
+    """Moves ``nbytes`` of rows behind a header of another length."""
+    fh.seek(len(old_header))
+    data = fh.read(nbytes)
+    fh.seek(0)
+    fh.write(header)
+    fh.write(data)
+    fh.truncate(len(header) + nbytes)
+
+
+def fix_hint(directory: Path) -> str:
+    """How to repair a damaged store: a synthetic world's is regenerated with make-world."""
+    world = Path(directory).parent
+    if (world / "world.json").is_file():
+        return (f"regenerate the world: bevbert-jax make-world --out {world} --overwrite "
+                "(with the config it was made with)")
+    return "the store is damaged: copy it again or rebuild it"
+
+
+def verify_store(directory: str | os.PathLike, manifest: dict | None = None,
+                 full: bool = True) -> list[tuple[str, str]]:
+    """``[(file name, problem)]`` of an array store folder (see :meth:`ArrayStore.verify`)."""
+    directory = Path(directory)
+    if manifest is None:
+        try:
+            manifest = _read_manifest(directory)
+        except DataError as e:
+            return [(MANIFEST, str(e))]
+    out = []
+    for s in manifest.get("shards", []):
+        for f in manifest.get("fields", {}):
+            p = _shard_file(directory, int(s["index"]), f)
+            problem = checksum.check_file(p, s.get("bytes", {}).get(f),
+                                          s.get("sha256", {}).get(f), full=full)
+            if problem:
+                out.append((p.name, problem))
+    return out
 
 
 def _read_manifest(directory: Path) -> dict:
     mpath = directory / MANIFEST
     try:
         m = json.loads(mpath.read_text())
-    except json.JSONDecodeError as e:
-        raise DataError(f"{mpath} is not valid JSON ({e.msg}); rebuild the store") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DataError(f"{mpath} is corrupt (not valid JSON: {e}); "
+                        f"{fix_hint(directory)}") from None
     if not isinstance(m, dict) or m.get("format") != FORMAT:
         raise DataError(f"{mpath} is not a bevbert-jax array store manifest (format "
                         f"{m.get('format') if isinstance(m, dict) else None!r}); open the "
@@ -98,7 +149,7 @@ class ArrayStoreWriter:
         for p in self.directory.glob("*.partial"):  # leftovers of a crashed writer
             p.unlink()
         self._known = {(s, v) for shard in self._shards for s, v in shard["keys"]}
-        self._buf: dict[str, np.ndarray] | None = None
+        self._buf: dict[str, Any] | None = None  # field -> open .partial file
         self._buf_keys: list[Key] = []
         self._closed = False
         self._write_manifest(complete=False)
@@ -116,36 +167,65 @@ class ArrayStoreWriter:
         return _shard_file(self.directory, len(self._shards), field).with_suffix(".npy.partial")
 
     def _open_buffer(self) -> None:
-        self._buf = {f: np.lib.format.open_memmap(self._partial(f), mode="w+", dtype=d,
-                                                  shape=(self.shard_size, *s))
-                     for f, (s, d) in self.fields.items()}
+        """Creates the shard in progress: one sparse ``.npy.partial`` per field, sized for
+        ``shard_size`` rows. Rows are written with ordinary ``pwrite`` calls (not through a
+        memory map), so a full disk is an ``OSError`` (ENOSPC), never a SIGBUS."""
+        self._buf = {}
+        for f, (s, d) in self.fields.items():
+            path = self._partial(f)
+            header = _npy_header((self.shard_size, *s), d)
+            fh = open(path, "w+b")
+            try:
+                fh.write(header)
+                fh.truncate(len(header) + self.shard_size * _row_bytes(s, d))
+            except BaseException:
+                fh.close()
+                raise
+            self._buf[f] = fh
         self._buf_keys = []
+
+    def _write_row(self, field: str, i: int, row: np.ndarray) -> None:
+        shape, dtype = self.fields[field]
+        data = np.ascontiguousarray(row, dtype=dtype).tobytes()
+        fh = self._buf[field]
+        offset = len(_npy_header((self.shard_size, *shape), dtype)) + i * len(data)
+        view = memoryview(data)
+        while view:
+            n = os.pwrite(fh.fileno(), view, offset)
+            view, offset = view[n:], offset + n
+
+    def _close_buffer(self) -> None:
+        for fh in (self._buf or {}).values():
+            fh.close()
+        self._buf = None
 
     def _commit_shard(self) -> None:
         n = len(self._buf_keys)
         if self._buf is None or n == 0:
             return
         index = len(self._shards)
+        sums, sizes = {}, {}
         for f, (s, d) in self.fields.items():
-            big = self._buf[f]
+            fh = self._buf[f]
+            if n < self.shard_size:  # the last shard: n rows, the header says so
+                header = _npy_header((n, *s), d)
+                old = _npy_header((self.shard_size, *s), d)
+                if len(header) == len(old):
+                    os.pwrite(fh.fileno(), header, 0)
+                    fh.truncate(len(header) + n * _row_bytes(s, d))
+                else:  # pragma: no cover - numpy pads headers so their length does not change
+                    _rewrite_rows(fh, old, header, n * _row_bytes(s, d))
+            fh.flush()
+            os.fsync(fh.fileno())
+            fh.close()
             src = self._partial(f)
-            if n < self.shard_size:  # the last shard: copy into an exactly sized file
-                exact_tmp = src.with_suffix(".exact.partial")
-                exact = np.lib.format.open_memmap(exact_tmp, mode="w+", dtype=d, shape=(n, *s))
-                exact[:] = big[:n]
-                exact.flush()
-                del exact, big
-                self._buf[f] = None
-                src.unlink()
-                src = exact_tmp
-            else:
-                big.flush()
-                del big
-                self._buf[f] = None
+            sums[f], sizes[f] = checksum.file_sha256(src)
             os.replace(src, _shard_file(self.directory, index, f))
-        self._shards.append({"index": index, "count": n,
-                             "keys": [[s, v] for s, v in self._buf_keys]})
+        fileio.fsync_dir(self.directory)
         self._buf = None
+        self._shards.append({"index": index, "count": n,
+                             "keys": [[s, v] for s, v in self._buf_keys],
+                             "bytes": sizes, "sha256": sums})
         self._buf_keys = []
         self._write_manifest(complete=False)
 
@@ -186,7 +266,7 @@ class ArrayStoreWriter:
             self._open_buffer()
         i = len(self._buf_keys)
         for f, row in rows.items():
-            self._buf[f][i] = row
+            self._write_row(f, i, row)
         self._buf_keys.append((scan, vp))
         self._known.add((scan, vp))
         if len(self._buf_keys) == self.shard_size:
@@ -211,7 +291,7 @@ class ArrayStoreWriter:
             try:
                 self._commit_shard()
             except Exception:  # noqa: BLE001 - the original error matters more
-                pass
+                self._close_buffer()
 
 
 class ArrayStore(ObservationStore):
@@ -242,10 +322,31 @@ class ArrayStore(ObservationStore):
             for row, (scan, vp) in enumerate(shard["keys"]):
                 self._index[(scan, vp)] = (int(shard["index"]), row)
         self._maps: dict[tuple[int, str], np.ndarray] = {}
+        self._shard_meta = {int(s["index"]): s for s in m["shards"]}
+
+    @property
+    def fix(self) -> str:
+        """How to repair this store (for messages)."""
+        return fix_hint(self.directory)
 
     @property
     def fields(self) -> dict[str, FieldSpec]:
         return dict(self._fields)
+
+    def fingerprint(self) -> str:
+        """A hash of the store's content: fields, keys, attrs and every shard's checksum (or
+        size, for stores written before checksums were recorded). Cheap: read from the
+        manifest, not the shards; a regenerated world has another fingerprint."""
+        m = self.manifest
+        blob = dict(fields=m["fields"], attrs=m.get("attrs", {}),
+                    shards=[[s["index"], s["count"], s["keys"], s.get("sha256"),
+                             s.get("bytes")] for s in m["shards"]])
+        return checksum.bytes_sha256(json.dumps(blob, sort_keys=True).encode())[:16]
+
+    def verify(self, full: bool = True) -> list[tuple[str, str]]:
+        """``[(file name, problem)]`` for every shard file that is missing, truncated or
+        corrupt (``full=False``: sizes only). Empty when the store is intact."""
+        return verify_store(self.directory, self.manifest, full=full)
 
     @property
     def attrs(self) -> dict[str, Any]:
@@ -264,12 +365,16 @@ class ArrayStore(ObservationStore):
         mm = self._maps.get((shard, field))
         if mm is None:
             p = _shard_file(self.directory, shard, field)
+            rec = self._shard_meta.get(shard, {})
+            problem = checksum.check_file(p, rec.get("bytes", {}).get(field), None, full=False)
+            if problem:
+                raise DataError(f"array store {self.directory}: shard file {p.name} is "
+                                f"{problem}; {self.fix}")
             try:
                 mm = np.load(p, mmap_mode="r")
-            except FileNotFoundError:
-                raise DataError(f"array store {self.directory}: shard file {p.name} is "
-                                "missing; the store was moved partially: copy it whole or "
-                                "rebuild it") from None
+            except (ValueError, OSError, EOFError) as e:
+                raise DataError(f"array store {self.directory}: shard file {p.name} cannot be "
+                                f"read ({e}); {self.fix}") from None
             shape, dtype = self._fields[field]
             if mm.shape[1:] != shape or mm.dtype != dtype:
                 raise DataError(f"array store {self.directory}: {p.name} holds {mm.shape} "

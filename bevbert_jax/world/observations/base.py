@@ -116,6 +116,11 @@ class ObservationStore(abc.ABC):
         """Releases open files (they are re-opened on the next access)."""
         return None
 
+    def fingerprint(self) -> str | None:
+        """A cheap hash of the store's content, or None where the backend has none (then
+        maps built from it cannot be checked against it)."""
+        return None
+
     def __enter__(self):
         return self
 

@@ -72,6 +72,14 @@ class CompositeStore(ObservationStore):
         for s in self._members:
             s.close()
 
+    def fingerprint(self) -> str | None:
+        parts = [(f, s.fingerprint()) for f, s in self._by_field.items()]
+        if any(fp is None for _, fp in parts):
+            return None
+        import hashlib
+
+        return hashlib.sha256(repr(parts).encode()).hexdigest()[:16]
+
 
 def open_store(path: str | os.PathLike | ObservationStore | Mapping[str, Any],
                **kw: Any) -> ObservationStore:
