@@ -18,7 +18,9 @@ def add_arguments(p) -> None:
                    help="world folder to create (default: the config's data.root)")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                    help="processes rendering houses in parallel (default: up to 2)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing world")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing world (only a folder make-world wrote: one "
+                        "with world.json and nothing else)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 

@@ -23,16 +23,24 @@ paths read it::
   DIR/R2R/R2R_{split}.json, R2R_{split}_enc.json, R2R_{split}_enc.jsonl (pre-training)
   DIR/REVERIE/REVERIE_{split}.json, REVERIE_{split}_enc.jsonl, BBoxes.json
 
-The world is written to a temporary sibling folder and renamed into place, so an interrupted
-run leaves no half world.
+The world is written to a temporary sibling folder ``.NAME.partial-PID`` and renamed into
+place, so an interrupted run leaves no half world; the partial folder of a killed run is
+removed by the next run (see :func:`clean_stale_partials`). ``--overwrite`` replaces only a
+world folder make-world wrote (:func:`check_world_out`). The disk space a world needs is
+estimated from its config first (:func:`estimate_bytes`; the default world is about 0.3 GB,
+``r2r_pretrain``'s 768-d features about 3.5 GB); a disk that fills up anyway ends in a one-line
+DataError, not a crash: observation shards are written with ordinary writes, never through a
+memory map.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
 import shutil
+import socket
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -310,7 +318,8 @@ def make_world(cfg, out: str | os.PathLike, *, workers: int = 1, overwrite: bool
       workers: processes rendering houses in parallel (1: in this process). Workers are
         spawned, so with more than one the calling script must be an importable file
         (the ``bevbert-jax`` command is); the world does not depend on ``workers``.
-      overwrite: replace an existing world at ``out``.
+      overwrite: replace an existing world at ``out`` (only a world folder make-world wrote;
+        anything else is refused, see :func:`check_world_out`).
       progress: show a progress bar.
       log: where to print a summary (None: silent).
 
@@ -319,7 +328,9 @@ def make_world(cfg, out: str | os.PathLike, *, workers: int = 1, overwrite: bool
 
     Raises:
       ConfigError: the config cannot make a world (what to change is in the message).
-      DataError: ``out`` exists and ``overwrite`` is False.
+      DataError: ``out`` exists (and is not empty) and ``overwrite`` is False; ``out`` is not
+        a world folder; the disk is too small for the world (estimated from the config and
+        checked before starting; a disk that fills up on the way is the same one-line error).
     """
     from bevbert_jax.errors import DataError
     from bevbert_jax.world.instructions import BertTokenizer
@@ -332,29 +343,49 @@ def make_world(cfg, out: str | os.PathLike, *, workers: int = 1, overwrite: bool
     if problems:
         raise ConfigError("invalid config:\n  " + "\n  ".join(f"[world] {m}" for m in problems))
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise DataError(f"{out} already exists; pass --overwrite to replace it or choose "
-                        "another --out folder")
+    check_world_out(out, overwrite)
     out.parent.mkdir(parents=True, exist_ok=True)
+    clean_stale_partials(out, log)
+    need = estimate_bytes(wc)
+    free = shutil.disk_usage(out.parent).free
+    if free < need:
+        raise DataError(f"not enough disk space for the world in {out.parent}: it needs about "
+                        f"{human_bytes(need)}, {human_bytes(free)} is free; free some space, "
+                        "choose another --out or make a smaller world "
+                        "(--config.world.train_houses=N)")
+    if need > LARGE_WORLD and log:
+        log(f"note: this world needs about {human_bytes(need)} of disk "
+            f"({human_bytes(free)} free in {out.parent})")
     tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
+    marker = tmp / OWNER_FILE
+    fileio.write_json(marker, dict(pid=os.getpid(), host=socket.gethostname(),
+                                   started=time.time()))
     tasks = house_tasks(wc)
     try:
         manifest = _generate_into(tmp, wc, tasks, workers, progress, BertTokenizer(),
                                   ArrayStoreWriter)
         manifest["generation_seconds"] = round(time.perf_counter() - t0, 2)
         fileio.write_json(tmp / "world.json", manifest, indent=2)
-        if out.exists():
+        marker.unlink()
+        if out.exists() and any(out.iterdir()):
             trash = out.parent / f".{out.name}.old-{os.getpid()}"
             os.replace(out, trash)
             os.replace(tmp, out)
             shutil.rmtree(trash, ignore_errors=True)
         else:
-            os.replace(tmp, out)
-    except BaseException:
+            os.replace(tmp, out)  # an empty folder is replaced by the rename itself
+        fileio.fsync_dir(out.parent)
+    except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(e, OSError) and e.errno == errno.ENOSPC:
+            free = shutil.disk_usage(out.parent).free
+            raise DataError(f"disk full while writing the world to {out}: it needs about "
+                            f"{human_bytes(need)} and {human_bytes(free)} is free (the partial "
+                            "world was removed); free some space or choose another --out, "
+                            "then run make-world again") from None
         raise
     if log:
         c = manifest["counts"]
@@ -362,6 +393,147 @@ def make_world(cfg, out: str | os.PathLike, *, workers: int = 1, overwrite: bool
             f"{c['r2r_instructions']} R2R and {c['reverie_instructions']} REVERIE instructions "
             f"in {manifest['generation_seconds']:.1f} s")
     return manifest
+
+
+# ---- where a world may be written ------------------------------------------------------------
+
+WORLD_ENTRIES = frozenset({"world.json", "connectivity", "floorplans", "observations", "R2R",
+                           "REVERIE"})
+OWNER_FILE = ".owner.json"  # pid and host of the make-world writing a partial folder
+LARGE_WORLD = 1_000_000_000  # bytes: say how much disk a world takes before making it
+
+
+def _shown(names: list[str], n: int = 3) -> str:
+    return ", ".join(names[:n]) + (f" and {len(names) - n} more" if len(names) > n else "")
+
+
+def _is_maps_tree(d: Path) -> bool:
+    """A folder of split folders written by build-maps (the maps of this world)."""
+    from bevbert_jax.maps import check
+
+    if not d.is_dir() or d.is_symlink():
+        return False
+    for split in d.iterdir():
+        if not split.is_dir() or not (split / "manifest.json").is_file():
+            return False
+        if any(not check.is_owned(p.name) for p in split.iterdir()):
+            return False
+    return True
+
+
+def check_world_out(out: Path, overwrite: bool) -> None:
+    """Refuses an ``--out`` make-world must not replace.
+
+    Accepted: a path that does not exist, an empty folder, and (with ``overwrite``) a world
+    folder that make-world wrote (``world.json`` of this format, only the world's own entries
+    and maybe its ``maps/``). Refused with a one-line DataError: the file system root, the home
+    folder, the working directory or a folder above it, a file, and any folder holding
+    something else.
+    """
+    from bevbert_jax.errors import DataError
+
+    r = out.resolve()
+    cwd = Path.cwd().resolve()
+    special = ("the file system root" if r == Path(r.anchor) else
+               "your home folder" if r == Path.home().resolve() else
+               "the working directory" if r == cwd else
+               "a folder above the working directory" if cwd.is_relative_to(r) else None)
+    if special:
+        raise DataError(f"--out {out} is {special}; make-world writes a world folder of its "
+                        "own: pass a new folder, e.g. --out workdirs/world")
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise DataError(f"--out {out} is a file, not a folder; choose another --out")
+    entries = sorted(p.name for p in out.iterdir())
+    if not entries:
+        return
+    if not overwrite:
+        raise DataError(f"{out} already exists; pass --overwrite to replace it or choose "
+                        "another --out folder")
+    manifest = out / "world.json"
+    if not manifest.is_file():
+        raise DataError(f"{out} is not a world made by make-world (no world.json; it holds "
+                        f"{_shown(entries)}); --overwrite replaces only a world: choose another "
+                        "--out")
+    try:
+        fmt = json.loads(manifest.read_text()).get("format")
+    except (ValueError, AttributeError):
+        fmt = FORMAT  # a damaged manifest of ours: the entries below decide
+    if fmt != FORMAT:
+        raise DataError(f"{manifest} is not a bevbert-jax world manifest (format {fmt!r}); "
+                        "--overwrite replaces only a world made by make-world: choose another "
+                        "--out")
+    foreign = [n for n in entries if n not in WORLD_ENTRIES
+               and not (n == "maps" and _is_maps_tree(out / n))]
+    if foreign:
+        raise DataError(f"{out} holds files make-world did not write ({_shown(foreign)}); "
+                        "--overwrite replaces only what make-world wrote: move them out of "
+                        "the folder or choose another --out")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def clean_stale_partials(out: Path, log: Callable[[str], None] | None) -> list[Path]:
+    """Removes the hidden ``.NAME.partial-PID`` / ``.NAME.old-PID`` folders that a killed
+    make-world left beside ``out`` (its process is gone); names the ones still in use.
+
+    Returns:
+      The folders removed.
+    """
+    removed, busy = [], []
+    for p in sorted(out.parent.glob(f".{out.name}.*-*")):
+        kind, _, pid = p.name[len(out.name) + 2:].rpartition("-")
+        if kind not in ("partial", "old") or not pid.isdigit() or not p.is_dir():
+            continue
+        host = socket.gethostname()
+        try:
+            owner = json.loads((p / OWNER_FILE).read_text())
+            host = owner.get("host", host)
+        except (OSError, ValueError, AttributeError):
+            pass
+        if int(pid) == os.getpid() or host != socket.gethostname() or _alive(int(pid)):
+            busy.append(p)
+            continue
+        shutil.rmtree(p, ignore_errors=True)
+        removed.append(p)
+    if log and removed:
+        log(f"removed {len(removed)} folder(s) left by an interrupted make-world: "
+            + ", ".join(str(p) for p in removed))
+    if log and busy:
+        log("note: " + ", ".join(str(p) for p in busy) + " belong(s) to a make-world that is "
+            "still running (or runs on another host); not touched: delete them yourself if "
+            "no make-world is running")
+    return removed
+
+
+def estimate_bytes(wc, sample: int = 8) -> int:
+    """Disk space a world takes, from its config: houses x viewpoints x observation bytes.
+
+    The viewpoint count is the mean of up to ``sample`` houses' floor plans (no rendering);
+    annotations and floor plans add a few percent.
+    """
+    wc = _ns(wc)
+    idx = [i for i, _ in house_tasks(wc)]
+    picked = idx[:: max(1, len(idx) // sample)][:sample]
+    vps = float(np.mean([len(build_house(wc, i).vp_ids) for i in picked]))
+    per_vp = sum(int(np.prod(shape)) * np.dtype(dt).itemsize
+                 for shape, dt in observation_fields(wc).values())
+    return int(len(idx) * vps * per_vp * 1.05)
+
+
+def human_bytes(n: float) -> str:
+    from bevbert_jax.checksum import human_bytes as hb
+
+    return hb(n)
 
 
 def _results(wc, tasks, workers):
@@ -422,8 +594,8 @@ def _generate_into(root: Path, wc, tasks, workers, progress, tokenizer, writer_c
                                     observation_fields(wc).items()},
                 bbox_image_size=[224, 224],
                 files=sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file()
-                             and "observations" not in p.parts and "connectivity" not in p.parts
-                             and "floorplans" not in p.parts)
+                             and p.name != OWNER_FILE and "observations" not in p.parts
+                             and "connectivity" not in p.parts and "floorplans" not in p.parts)
                 + ["connectivity/", "floorplans/", "observations/"])
 
 
