@@ -41,7 +41,8 @@ def run(args) -> int:
         raise DataError(f"--shard-size {size} must be >= 1")
     for split in splits:
         m = build.build_maps(cfg, out / split, split=split, shard_size=size,
-                             overwrite=args.overwrite, progress=not args.no_progress)
+                             overwrite=args.overwrite, progress=not args.no_progress,
+                             log=print)
         mb = m.get("total_bytes", 0) / 2 ** 20
         print(f"{split}: {m['num_samples']} samples, {m['num_records']} records of "
               f"{m['num_paths']} paths in {m['num_shards']} shards, {mb:.1f} MiB -> "

@@ -30,18 +30,22 @@ What is materialised (the choice, and its sizes)
   the memory-mapped store), far above what a training step consumes.
 
 Layout of a maps folder (one folder per split)
-  ``manifest.json`` (format, version, config hash, plan hash, sizes, counts, finished shards,
-  ``complete``), ``records-00000.array_record`` ... (ArrayRecord, one msgpack-encoded dict of
-  numpy arrays per record, ``shard_size`` records per shard), ``samples.npy`` ``int32 [M, 4]``
-  = (instruction, record, t, L), ``text.npy`` ``int32 [I, L]`` + ``text_len.npy`` ``[I]``,
-  ``instr_ids.json``.
+  ``manifest.json`` (format, version, config hash, plan hash, sizes, counts, finished shards
+  with their size and SHA-256, the side files' sizes and SHA-256, the observation store's
+  fingerprint, ``complete``), ``records-00000.array_record`` ... (ArrayRecord, one
+  msgpack-encoded dict of numpy arrays per record, ``shard_size`` records per shard),
+  ``samples.npy`` ``int32 [M, 4]`` = (instruction, record, t, L), ``text.npy``
+  ``int32 [I, L]`` + ``text_len.npy`` ``[I]``, ``instr_ids.json``.
 
 Resumable and never half-written
   The plan (records and their order) is a pure function of the inputs, so shard ``k`` always
   holds the same records. Each shard is written to ``*.tmp``, fsynced and renamed; the manifest
   is rewritten (atomically) after each finished shard, and ``complete`` is set last. A rerun
-  with the same config and inputs skips the finished shards; a different config is refused
-  (use another ``--out`` or ``--overwrite``). Bad input (a viewpoint without depth, NaN depth,
+  with the same config and inputs skips the finished shards that are intact and rebuilds
+  exactly the ones that are missing, truncated or corrupt (checked against the recorded
+  checksums); a different config or observation store is refused (use another ``--out`` or
+  ``--overwrite``, which deletes only the files build-maps wrote; a folder holding other files
+  is refused). Bad input (a viewpoint without depth, NaN depth,
   a camera pose that is not rigid, a path step that is not a graph edge) raises DataError
   naming scan and viewpoint before the shard being written is renamed, so no corrupt shard
   is left behind.
@@ -66,9 +70,9 @@ from typing import Any
 
 import numpy as np
 
-from bevbert_jax import batch, fileio, geometry
+from bevbert_jax import batch, checksum, fileio, geometry
 from bevbert_jax.errors import DataError
-from bevbert_jax.maps import metric
+from bevbert_jax.maps import check, metric
 from bevbert_jax.maps.records import FORMAT, MANIFEST, SHARD_PATTERN, VERSION, encode_record
 from bevbert_jax.maps.topo import TopoMap, topo_kwargs
 from bevbert_jax.world import scenes as scenes_lib
@@ -328,9 +332,26 @@ def _write_manifest(out: Path, manifest: dict) -> None:
 
 
 def _owned(out: Path) -> list[Path]:
-    pats = ("records-*.array_record", "records-*.array_record.tmp", "*.npy", "*.npy.tmp",
-            "instr_ids.json", "instr_ids.json.tmp", MANIFEST, MANIFEST + ".tmp")
-    return [p for pat in pats for p in out.glob(pat)]
+    return check.owned_files(out)
+
+
+def _store_fingerprint(store) -> str | None:
+    fp = getattr(store, "fingerprint", None)
+    return fp() if callable(fp) else None
+
+
+def _check_out_folder(out: Path) -> None:
+    """Refuses to build into a folder build-maps did not make (it never deletes those)."""
+    if out.exists() and not out.is_dir():
+        raise DataError(f"{out} is a file, not a maps folder; choose another --out")
+    if out.is_dir() and not (out / MANIFEST).exists():
+        foreign = sorted(p.name for p in out.iterdir() if not check.is_owned(p.name))
+        if foreign:
+            shown = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more"
+                                              if len(foreign) > 3 else "")
+            raise DataError(f"{out} is not a maps folder (no {MANIFEST}) and holds other files "
+                            f"({shown}); build-maps only writes into an empty folder or one it "
+                            "built: choose another --out")
 
 
 # ---- the build --------------------------------------------------------------------------------
@@ -340,7 +361,8 @@ Hook = Callable[[str, int, int], None]
 def build_maps(config, out_dir: str | os.PathLike, *, split: str = "train",
                inputs: Inputs | None = None, shard_size: int = DEFAULT_SHARD_SIZE,
                overwrite: bool = False, progress: bool = True,
-               hook: Hook | None = None) -> dict[str, Any]:
+               hook: Hook | None = None,
+               log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Builds (or resumes building) the maps folder of one split.
 
     Args:
@@ -354,6 +376,7 @@ def build_maps(config, out_dir: str | os.PathLike, *, split: str = "train",
       hook: called as ``hook('record', shard, record)`` after each record is written and
         ``hook('shard', shard, -1)`` after each shard is committed (tests use it to
         interrupt a build).
+      log: where to say which damaged or missing shards are rebuilt (None: silent).
 
     Returns:
       The final manifest.
@@ -364,21 +387,53 @@ def build_maps(config, out_dir: str | os.PathLike, *, split: str = "train",
     inputs = inputs if inputs is not None else load_inputs(config, split)
     plan = make_plan(inputs.items)
     chash, phash = config_hash(config, inputs.describe), plan.digest()
+    store_fp = _store_fingerprint(inputs.store)
+    _check_out_folder(out)
     out.mkdir(parents=True, exist_ok=True)
     old = None
     if (out / MANIFEST).is_file():
-        old = json.loads((out / MANIFEST).read_text())
-        if old.get("config_hash") != chash or old.get("plan_hash") != phash:
+        try:
+            old = check.read_manifest(out)
+        except DataError:
+            if not overwrite:
+                raise
+            old = {}
+        old_fp = old.get("store_fingerprint")
+        other_store = bool(old_fp and store_fp and old_fp != store_fp)
+        if old.get("config_hash") != chash or old.get("plan_hash") != phash or other_store:
             if not overwrite and (old.get("complete") or old.get("shards")):
-                raise DataError(f"{out} holds maps built with another config or inputs (config "
-                                f"hash {old.get('config_hash')} / plan {old.get('plan_hash')}, "
-                                f"now {chash} / {phash}); use another --out or --overwrite")
+                what = ("from another observation store (fingerprint "
+                        f"{old_fp}, now {store_fp}: was the world regenerated?)" if other_store
+                        else f"with another config or inputs (config hash "
+                        f"{old.get('config_hash')} / plan {old.get('plan_hash')}, now {chash} / "
+                        f"{phash})")
+                raise DataError(f"{out} holds maps built {what}; use another --out or "
+                                "--overwrite")
             old = None
     if old is None:
         for f in _owned(out):
             f.unlink()
-    elif old.get("complete"):
-        return old
+    # finished shards that are still intact (size and checksum); the others are rebuilt
+    done, damaged = {}, {}
+    for sh in (old or {}).get("shards", []):
+        problem = check.shard_problem(out, sh)
+        if problem:
+            damaged[sh["file"]] = problem
+        else:
+            done[int(sh["index"])] = sh
+    if old is not None and old.get("complete"):
+        side = {n: checksum.check_file(out / n, r.get("bytes"), r.get("sha256"))
+                for n, r in ((n, old.get("files", {}).get(n, {})) for n in check.SIDE_FILES)}
+        side = {n: p for n, p in side.items() if p}
+        if not damaged and not side:
+            return old
+        if log is not None:
+            bad = {**damaged, **side}
+            log(f"{out}: repairing {len(bad)} damaged or missing file(s): "
+                + "; ".join(f"{n} {p}" for n, p in sorted(bad.items())))
+    elif damaged and log is not None:
+        log(f"{out}: rebuilding {len(damaged)} damaged shard(s): "
+            + "; ".join(f"{n} {p}" for n, p in sorted(damaged.items())))
     for f in out.glob("*.tmp"):  # left by a killed build: never part of the result
         f.unlink()
 
@@ -397,16 +452,16 @@ def build_maps(config, out_dir: str | os.PathLike, *, split: str = "train",
             enc = enc[: L - 1] + enc[-1:]
         text[i, :len(enc)] = enc
     lengths = np.minimum(lengths, L)
-    fileio.write_npy(out / "samples.npy", plan.samples)
-    fileio.write_npy(out / "text.npy", text)
-    fileio.write_npy(out / "text_len.npy", lengths)
-    fileio.write_bytes(out / "instr_ids.json", json.dumps([it.instr_id for it in items]).encode())
+    files = {}
+    for name, arr in (("samples.npy", plan.samples), ("text.npy", text),
+                      ("text_len.npy", lengths)):
+        files[name] = checksum.file_record(fileio.write_npy(out / name, arr))
+    files["instr_ids.json"] = checksum.file_record(fileio.write_bytes(
+        out / "instr_ids.json", json.dumps([it.instr_id for it in items]).encode()))
 
-    done = {int(s["index"]): s for s in (old or {}).get("shards", [])
-            if (out / s["file"]).is_file() and (out / s["file"]).stat().st_size == s["bytes"]}
     manifest = dict(format=FORMAT, version=VERSION, split=split, config_hash=chash,
                     plan_hash=phash, sizes=build_sizes(config),
-                    maps=_maps_dict(config),
+                    maps=_maps_dict(config), files=files, store_fingerprint=store_fp,
                     inputs=inputs.describe, shard_size=shard_size, num_shards=num_shards,
                     num_records=len(plan.records), num_samples=int(len(plan.samples)),
                     num_instructions=len(items), num_paths=len(plan.paths),
@@ -444,6 +499,7 @@ def build_maps(config, out_dir: str | os.PathLike, *, split: str = "train",
                 writer = None
                 with open(tmp, "rb+") as f:
                     os.fsync(f.fileno())
+                digest, size = checksum.file_sha256(tmp)
                 fileio.commit(tmp, final)
             finally:
                 if writer is not None:
@@ -451,7 +507,7 @@ def build_maps(config, out_dir: str | os.PathLike, *, split: str = "train",
                 if tmp.exists():
                     tmp.unlink()
             done[k] = dict(index=k, file=name, num_records=hi - lo,
-                           bytes=final.stat().st_size, payload_bytes=nbytes)
+                           bytes=size, sha256=digest, payload_bytes=nbytes)
             manifest["shards"] = [done[j] for j in sorted(done)]
             _write_manifest(out, manifest)
             if hook is not None:

@@ -13,12 +13,13 @@ import os
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 
-from bevbert_jax import batch, geometry
+from bevbert_jax import batch, checksum, geometry
 from bevbert_jax.errors import DataError
-from bevbert_jax.maps import metric
-from bevbert_jax.maps.records import FORMAT, MANIFEST, VERSION, decode_record
+from bevbert_jax.maps import check, metric
+from bevbert_jax.maps.records import MANIFEST, decode_record
 from bevbert_jax.maps.topo import pano_fields
 
 
@@ -43,11 +44,7 @@ class MapsDataset:
         if not path.is_file():
             raise DataError(f"{self.directory} is not a maps folder (no {MANIFEST}); run "
                             "bevbert-jax build-maps --out DIR first")
-        self.manifest = json.loads(path.read_text())
-        if self.manifest.get("format") != FORMAT or self.manifest.get("version") != VERSION:
-            raise DataError(f"{path}: format {self.manifest.get('format')} v"
-                            f"{self.manifest.get('version')}, expected {FORMAT} v{VERSION}; "
-                            "rebuild it")
+        self.manifest = check.read_manifest(self.directory)
         if not self.manifest.get("complete") and not allow_incomplete:
             raise DataError(f"{self.directory}: the build is not complete "
                             f"({len(self.manifest['shards'])}/{self.manifest['num_shards']} "
@@ -55,6 +52,7 @@ class MapsDataset:
         self.sizes = self.manifest["sizes"]
         self._load_index()
         self._store = store
+        self._store_checked = False
         self._readers: dict[int, Any] = {}
         self._shards = {int(s["index"]): s for s in self.manifest["shards"]}
         self._instr_ids: list[str] | None = None
@@ -65,6 +63,7 @@ class MapsDataset:
         state = dict(self.__dict__)
         state["_readers"] = {}
         state["_store"] = None
+        state["_store_checked"] = False
         for k in ("samples", "text", "text_len"):
             state.pop(k)
         return state
@@ -73,13 +72,29 @@ class MapsDataset:
         self.__dict__.update(state)
         self._load_index()
 
+    def _damaged(self, name: str, problem: str) -> DataError:
+        return DataError(f"{self.directory / name} is {problem}; "
+                         f"{check.rebuild_hint(self.directory)}")
+
+    def _check_side_file(self, name: str) -> None:
+        rec = self.manifest.get("files", {}).get(name, {})
+        problem = checksum.check_file(self.directory / name, rec.get("bytes"), None, full=False)
+        if problem:
+            raise self._damaged(name, problem)
+
     def _load_index(self) -> None:
-        self.samples = np.load(self.directory / "samples.npy", mmap_mode="r")
-        self.text = np.load(self.directory / "text.npy", mmap_mode="r")
-        self.text_len = np.load(self.directory / "text_len.npy", mmap_mode="r")
+        for name in ("samples", "text", "text_len"):
+            self._check_side_file(f"{name}.npy")
+            try:
+                arr = np.load(self.directory / f"{name}.npy", mmap_mode="r")
+            except (ValueError, OSError, EOFError) as e:
+                raise self._damaged(f"{name}.npy", f"unreadable ({e})") from None
+            setattr(self, name, arr)
 
     @property
     def store(self):
+        """The observation store, checked against the fingerprint recorded at build time (maps
+        of a regenerated world are refused, not drawn over the new observations)."""
         if self._store is None:
             from bevbert_jax.world import observations
 
@@ -88,6 +103,11 @@ class MapsDataset:
                 raise DataError(f"{self.directory}: observation store {path!r} not found; pass "
                                 "open_maps(DIR, store=...)")
             self._store = observations.open_store(path)
+        if not self._store_checked:
+            problem = check.store_problem(self.manifest, self._store)
+            if problem:
+                raise DataError(f"{self.directory}: {problem}")
+            self._store_checked = True
         return self._store
 
     def __len__(self) -> int:
@@ -105,16 +125,31 @@ class MapsDataset:
         k, off = divmod(int(r), size)
         if k not in self._shards:
             raise IndexError(f"record {r} is in shard {k}, which is not built yet")
+        shard = self._shards[k]
         reader = self._readers.get(k)
         if reader is None:
-            reader = self._readers[k] = ArrayRecordReader(
-                str(self.directory / self._shards[k]["file"]))
-        return decode_record(reader.read([off])[0])
+            problem = check.shard_problem(self.directory, shard, full=False)
+            if problem:
+                raise self._damaged(shard["file"], problem)
+            try:
+                reader = ArrayRecordReader(str(self.directory / shard["file"]))
+            except RuntimeError as e:
+                raise self._damaged(shard["file"], f"corrupt ({_first_line(e)})") from None
+            self._readers[k] = reader
+        try:
+            return decode_record(reader.read([off])[0])
+        except (RuntimeError, ValueError, TypeError, msgpack.UnpackException) as e:
+            raise self._damaged(shard["file"],
+                                f"corrupt at record {r} ({_first_line(e)})") from None
 
     def meta(self, i: int) -> dict[str, Any]:
         """Ids of sample ``i``: instruction id, scan, walked viewpoints, t, path length."""
         if self._instr_ids is None:
-            self._instr_ids = json.loads((self.directory / "instr_ids.json").read_text())
+            self._check_side_file("instr_ids.json")
+            try:
+                self._instr_ids = json.loads((self.directory / "instr_ids.json").read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
+                raise self._damaged("instr_ids.json", f"corrupt ({e})") from None
         instr, r, t, n = (int(x) for x in self.samples[i])
         rec = self.record(r)
         return dict(instr_id=self._instr_ids[instr], scan=rec["scan"], vps=list(rec["vps"]),
@@ -201,6 +236,11 @@ class MapsDataset:
         m = self.manifest
         return (f"MapsDataset({str(self.directory)!r}, split={m['split']!r}, samples={len(self)},"
                 f" records={m['num_records']}, complete={m['complete']})")
+
+
+def _first_line(e: Exception) -> str:
+    text = str(e).strip().splitlines()
+    return text[0][:200] if text else type(e).__name__
 
 
 def _pad(arr, shape, dtype) -> np.ndarray:
