@@ -10,6 +10,7 @@ importing it is cheap and a subcommand's heavy imports (jax, flax) happen only w
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import sys
 from collections.abc import Sequence
@@ -23,6 +24,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "show-map": ("bevbert_jax.cli.show_map", "render a built sample's metric and topo map (PNG)"),
     "model-info": ("bevbert_jax.cli.model_info", "parameter count and FLOPs of a config's model"),
     "evaluate": ("bevbert_jax.cli.evaluate", "score a predictions file (SR, SPL, nDTW, RGS...)"),
+    "verify": ("bevbert_jax.cli.verify",
+               "check every shard of maps folders, observation stores and worlds"),
 }
 
 
@@ -66,6 +69,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except DataError as e:
         print(f"bevbert-jax {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        if e.errno != errno.ENOSPC:
+            raise
+        where = f" writing {e.filename}" if e.filename else ""
+        print(f"bevbert-jax {args.command}: error: no space left on the device{where}; free "
+              "some space or write elsewhere (--out), then run the command again",
+              file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"bevbert-jax {args.command}: interrupted", file=sys.stderr)

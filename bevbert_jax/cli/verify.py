@@ -1,0 +1,113 @@
+"""``bevbert-jax verify``: check every shard and file of maps folders, array stores and worlds.
+
+::
+
+    bevbert-jax verify PATH [PATH ...] [--quick]
+
+``PATH`` is a split's maps folder, a folder of them (``build-maps --out``), an observation
+array store, or a synthetic world (its observation store and any ``maps/`` inside it). Every
+file is compared with the size and SHA-256 its manifest recorded when it was written
+(``--quick``: sizes only), and maps are checked against the observation store they were built
+from. Prints one line per damaged file and how to repair it; exits 1 if anything is damaged,
+0 if all is intact.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from bevbert_jax.errors import DataError
+
+
+def add_arguments(p) -> None:
+    p.add_argument("paths", nargs="+", metavar="PATH",
+                   help="maps folder (a split's, or build-maps --out), array store or world")
+    p.add_argument("--quick", action="store_true",
+                   help="check sizes only, not checksums (fast on large stores)")
+
+
+def _kind(d: Path) -> str | None:
+    from bevbert_jax.maps.records import FORMAT as MAPS_FORMAT
+    from bevbert_jax.world.observations.base import FORMAT as STORE_FORMAT
+
+    if (d / "world.json").is_file():
+        return "world"
+    m = d / "manifest.json"
+    if m.is_file():
+        try:
+            fmt = json.loads(m.read_text()).get("format")
+        except (ValueError, AttributeError):
+            return "maps" if (d / "samples.npy").exists() or any(d.glob("records-*")) \
+                else "store" if any(d.glob("shard-*.npy")) else "maps"
+        return {MAPS_FORMAT: "maps", STORE_FORMAT: "store"}.get(fmt)
+    if d.is_dir() and any((s / "manifest.json").is_file() for s in d.iterdir() if s.is_dir()):
+        return "maps-parent"
+    return None
+
+
+def _targets(path: Path) -> list[tuple[str, Path]]:
+    """(kind, folder) of everything to check under ``path``."""
+    kind = _kind(path) if path.is_dir() else None
+    if kind is None:
+        raise DataError(f"{path} is not a maps folder, an array store or a world (no "
+                        "manifest.json or world.json); pass a folder build-maps or make-world "
+                        "wrote")
+    if kind == "world":
+        out = [("store", path / "observations")]
+        if (path / "maps").is_dir() and _kind(path / "maps") == "maps-parent":
+            out += _targets(path / "maps")
+        return out
+    if kind == "maps-parent":
+        return [("maps", s) for s in sorted(path.iterdir())
+                if s.is_dir() and (s / "manifest.json").is_file()]
+    return [(kind, path)]
+
+
+def _check(kind: str, d: Path, full: bool) -> tuple[list[tuple[str, str]], str, int]:
+    """(problems, fix, number of files checked)."""
+    from bevbert_jax.maps import check
+    from bevbert_jax.world.observations import array_store
+
+    if kind == "maps":
+        problems = check.verify_maps(d, full=full)
+        try:
+            m = check.read_manifest(d)
+            n = len(m.get("shards", [])) + len(check.SIDE_FILES)
+        except (DataError, FileNotFoundError):
+            n = 0
+        fix = check.rebuild_hint(d)
+        if any(name == "manifest.json" for name, _ in problems):
+            fix = (f"run bevbert-jax build-maps --config CONFIG --out {d.parent} --split "
+                   f"{d.name} --overwrite to rebuild the folder")
+        elif any(name == "observations" for name, _ in problems):
+            fix = (f"run bevbert-jax build-maps --config CONFIG --out {d.parent} --split "
+                   f"{d.name} --overwrite to rebuild the maps from the current store")
+        return problems, fix, n
+    problems = array_store.verify_store(d, full=full)
+    try:
+        m = array_store._read_manifest(d)
+        n = len(m.get("shards", [])) * len(m.get("fields", {}))
+    except DataError:
+        n = 0
+    return problems, array_store.fix_hint(d), n
+
+
+def run(args) -> int:
+    bad = 0
+    for raw in args.paths:
+        for kind, d in _targets(Path(raw)):
+            problems, fix, n = _check(kind, d, full=not args.quick)
+            label = "maps" if kind == "maps" else "array store"
+            if not problems:
+                how = "sizes" if args.quick else "sizes and checksums"
+                print(f"ok   {label} {d}: {n} files, {how} match the manifest")
+                continue
+            bad += len(problems)
+            for name, problem in problems:
+                print(f"BAD  {label} {d / name}: {problem}")
+            print(f"     fix: {fix}")
+    if bad:
+        print(f"{bad} damaged or missing file(s)")
+        return 1
+    return 0
