@@ -256,6 +256,33 @@ def test_stale_partial_folders_are_cleaned_busy_ones_named(tmp_path):
     assert (tmp_path / "w" / "world.json").is_file()
 
 
+def test_kill_9_leaves_a_partial_folder_the_next_run_removes(tmp_path):
+    import signal
+    import time
+
+    repo = Path(__file__).resolve().parents[1]
+    out = tmp_path / "w"
+    many = [o for o in ONE if not o.startswith("world.train_houses")] + ["world.train_houses=40"]
+    proc = subprocess.Popen([sys.executable, "-m", "bevbert_jax.main", "make-world", "--out",
+                             str(out), "--workers", "1", "--no-progress",
+                             *(f"--config.{o}" for o in many)], cwd=repo,
+                            env={**os.environ, "PYTHONPATH": str(repo)},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline and not list(tmp_path.glob(".w.partial-*/observations")):
+            time.sleep(0.05)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    partial = list(tmp_path.glob(".w.partial-*"))
+    assert len(partial) == 1 and not out.exists()
+    lines = []
+    synthetic.make_world(cfg_for(out), out, progress=False, log=lines.append)
+    assert not partial[0].exists() and str(partial[0]) in lines[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["w"]
+
+
 # ---- 4. rebuild repairs exactly the missing / truncated / corrupt shards ----------------------
 def _built_shards(world, maps, capsys=None):
     seen = []
