@@ -105,7 +105,8 @@ def run(args) -> int:
                 continue
             bad += len(problems)
             for name, problem in problems:
-                print(f"BAD  {label} {d / name}: {problem}")
+                where = d if name == "observations" else d / name  # the store check
+                print(f"BAD  {label} {where}: {problem}")
             print(f"     fix: {fix}")
     if bad:
         print(f"{bad} damaged or missing file(s)")

@@ -170,10 +170,11 @@ class ArrayStoreWriter:
         """Creates the shard in progress: one sparse ``.npy.partial`` per field, sized for
         ``shard_size`` rows. Rows are written with ordinary ``pwrite`` calls (not through a
         memory map), so a full disk is an ``OSError`` (ENOSPC), never a SIGBUS."""
-        self._buf = {}
+        self._buf, self._header_len = {}, {}
         for f, (s, d) in self.fields.items():
             path = self._partial(f)
             header = _npy_header((self.shard_size, *s), d)
+            self._header_len[f] = len(header)
             fh = open(path, "w+b")
             try:
                 fh.write(header)
@@ -188,7 +189,7 @@ class ArrayStoreWriter:
         shape, dtype = self.fields[field]
         data = np.ascontiguousarray(row, dtype=dtype).tobytes()
         fh = self._buf[field]
-        offset = len(_npy_header((self.shard_size, *shape), dtype)) + i * len(data)
+        offset = self._header_len[field] + i * len(data)
         view = memoryview(data)
         while view:
             n = os.pwrite(fh.fileno(), view, offset)
