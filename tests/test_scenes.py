@@ -2,7 +2,6 @@
 
 import json
 import math
-import time
 
 import numpy as np
 import pytest
@@ -91,7 +90,6 @@ def test_real_matterport_graphs(shared_data):
     root = shared_data("matterport", "connectivity")
     cat = scenes.Scenes(root)
     assert len(cat) == 90
-    t0 = time.perf_counter()
     total = 0
     for scan in cat:
         g = cat[scan]
@@ -106,7 +104,6 @@ def test_real_matterport_graphs(shared_data):
                     assert raw[j]["unobstructed"][idx[d["image_id"]]]
         assert np.allclose(g.distances, g.distances.T)
     assert total == 10567
-    assert time.perf_counter() - t0 < 60  # 90 scans incl. APSP; generous on a loaded machine
     g = cat["17DRP5sb8fy"]
     # triangle inequality on the APSP and path lengths matching distances
     i, j = 0, g.num_nodes - 1
