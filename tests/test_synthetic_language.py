@@ -99,10 +99,9 @@ def test_reverie_target_on_top_of_its_support():
     ("Pass 2 doors and wait.", False, True),
     ("Go to the kitchen.", False, False),
     ("Stop at the end of the hallway.", True, False),
-    ("Someone left the kitchen.", False, True),  # "one" inside "someone" does not count...
+    ("Someone left the kitchen.", False, False),  # "one" inside "someone" does not count
+    ("Go through one door.", False, True),  # a whole word "one" does
 ])
 def test_token_detection(text, spatial, numerical):
-    if text.startswith("Someone"):  # ...but a word boundary does: "someone" has none
-        numerical = False
     assert S.has_spatial(text) == spatial
     assert S.has_numerical(text) == numerical
