@@ -131,16 +131,9 @@ def test_rotating_the_agent_rotates_the_map():
     np.testing.assert_allclose(f1, np.rot90(f0, 1, axes=(0, 1)), atol=1e-6)
 
 
-def test_matches_a_brute_force_loop():
-    """Independent per-point loop (geometry.direction, np.add.at) against the vectorised map."""
-    rng = np.random.default_rng(7)
-    k, d, s, cell = 2, 4, 11, 0.5
-    feats = rng.standard_normal((k, V, G, G, d)).astype(np.float32)
-    depth = rng.uniform(0.0, 3.5, (k, V, G, G))
-    depth[rng.random(depth.shape) < 0.1] = 0.0
-    hd = rng.uniform(0, 2 * np.pi, (k, V))
-    pos = np.array([[0.0, 0.0, 1.5], [0.8, -0.6, 1.3]])
-    agent, h = pos[0], 1.1
+def brute_force_map(feats, depth, hd, pos, agent, h, s=21, cell=0.5, threshold=0.5):
+    """Independent per-point loop (geometry.direction, cell by floor) -> (mean feats, counts)."""
+    k, d = feats.shape[0], feats.shape[-1]
     sums = np.zeros((s, s, d))
     cnt = np.zeros((s, s), int)
     for n in range(k):
@@ -155,7 +148,7 @@ def test_matches_a_brute_force_loop():
                     x, y = (c + 0.5 - 7) / 7 * z, (r + 0.5 - 7) / 7 * z
                     p = pos[n] + z * fwd_dir + x * right_dir - [0, 0, y]
                     rel = p - agent
-                    if rel[2] > 0.5:
+                    if rel[2] > threshold:
                         continue
                     ahead = rel @ g.direction(h)
                     right = rel @ g.direction(h + math.pi / 2)
@@ -164,9 +157,23 @@ def test_matches_a_brute_force_loop():
                     if 0 <= row < s and 0 <= col < s:
                         sums[row, col] += feats[n, v, r, c]
                         cnt[row, col] += 1
+    return sums / np.maximum(cnt, 1)[..., None], cnt
+
+
+def test_matches_a_brute_force_loop():
+    """The independent per-point loop against the vectorised map."""
+    rng = np.random.default_rng(7)
+    k, d, s, cell = 2, 4, 11, 0.5
+    feats = rng.standard_normal((k, V, G, G, d)).astype(np.float32)
+    depth = rng.uniform(0.0, 3.5, (k, V, G, G))
+    depth[rng.random(depth.shape) < 0.1] = 0.0
+    hd = rng.uniform(0, 2 * np.pi, (k, V))
+    pos = np.array([[0.0, 0.0, 1.5], [0.8, -0.6, 1.3]])
+    agent, h = pos[0], 1.1
+    want_f, want_c = brute_force_map(feats, depth, hd, pos, agent, h, s, cell)
     f, c = metric.build_metric_map(feats, depth, hd, pos, agent, h, map_scale=s, cell_size=cell)
-    np.testing.assert_array_equal(c, cnt)
-    np.testing.assert_allclose(f, sums / np.maximum(cnt, 1)[..., None], atol=1e-5)
+    np.testing.assert_array_equal(c, want_c)
+    np.testing.assert_allclose(f, want_f, atol=1e-5)
 
 
 # ---- semantics -----------------------------------------------------------------------------
@@ -300,17 +307,23 @@ def test_kappa_zero_uses_only_the_current_node():
     pos = np.array([[0, 0, 1.5], [1.0, 0, 1.5], [2.0, 0, 1.5], [9.0, 9.0, 1.5]])
     hops = np.array([1, 0, 1, 2])  # node 1 is current
     cur = metric.kappa_nodes(hops, 0)
+    assert cur.tolist() == [1]
     f0, c0 = metric.build_metric_map(feats[cur], depth[cur], hd[cur], pos[cur], pos[1], 0.0)
-    fa, ca = metric.build_metric_map(feats[1:2], depth[1:2], hd[1:2], pos[1:2], pos[1], 0.0)
+    # reference: the per-point loop over node 1's observations only
+    fa, ca = brute_force_map(feats[1:2], depth[1:2], hd[1:2], pos[1:2], pos[1], 0.0)
     np.testing.assert_array_equal(c0, ca)
-    np.testing.assert_array_equal(f0, fa)
+    np.testing.assert_allclose(f0, fa, atol=1e-5)
     idx, mask = metric.kappa_node_mask(hops, 1, 4)
     f1, c1 = metric.build_metric_map(feats[idx], depth[idx], hd[idx], pos[idx], pos[1], 0.0,
                                      node_mask=mask)
-    assert c1.sum() > c0.sum()  # kappa = 1 adds nodes 0 and 2
-    fj, cj = map_jax(feats[idx], depth[idx], hd[idx], pos[idx], pos[1], 0.0,
-                                         mask)
-    np.testing.assert_array_equal(np.asarray(cj), c1)
+    # kappa = 1 adds nodes 0 and 2 (one hop), not node 3 (two hops): the loop over 0, 1, 2
+    fb, cb = brute_force_map(feats[:3], depth[:3], hd[:3], pos[:3], pos[1], 0.0)
+    np.testing.assert_array_equal(c1, cb)
+    np.testing.assert_allclose(f1, fb, atol=1e-5)
+    assert c1.sum() > c0.sum()
+    fj, cj = map_jax(feats[idx], depth[idx], hd[idx], pos[idx], pos[1], 0.0, mask)
+    np.testing.assert_array_equal(np.asarray(cj), cb)
+    np.testing.assert_allclose(np.asarray(fj), fb, atol=1e-5)
 
 
 # ---- node -> cell, polar, navigability -----------------------------------------------------
