@@ -87,16 +87,52 @@ def test_builder_output_feeds_the_model_and_it_learns(built):
 
 
 def test_msi_labels_and_logits_line_up(built):
+    """Cell (r, c), class k of the labels is cell (r, c), class k of what the model predicts.
+
+    Builder side: the synthetic world's grid feature of a point is its class's prototype row
+    (``VisualEncoder.cls[k + 1]``, label k = mpcat40 index k + 1) plus other terms, so a cell's
+    averaged feature projects onto the prototypes of the classes present there; that is known
+    without the builder's code. Model side: with the attention outputs zeroed, cells do not
+    mix, so changing one cell's features changes the MSI logits of that cell only.
+    """
+    from bevbert_jax.world import synthetic_render
+
     cfg, ds = built
     spec = batch_lib.batch_spec(cfg, tasks=("hsap", "msi"))
-    x = _stack(ds, np.arange(4), spec)
-    s = cfg.maps.map_scale
-    # labels exist only where the map saw something
-    assert np.all(x["msi_labels"][~x["map_mask"]] == 0)
-    assert x["msi_labels"][x["map_mask"]].sum() > 0
-    x["msi_cells"] = x["map_mask"].copy()
+    x = _stack(ds, np.arange(len(ds)), spec)
+    s, c = cfg.maps.map_scale, cfg.model.num_sem_classes
+    assert np.all(x["msi_labels"][~x["map_mask"]] == 0)  # labels only where points fell
+    w = cfg.world
+    proto = synthetic_render.VisualEncoder(w.seed, w.grid_feat_dim, w.view_feat_dim,
+                                           w.feature_noise).cls[1:c + 1]  # [C, D]
+    obs = x["map_mask"]
+    feats, labels = x["map_feats"][obs], x["msi_labels"][obs] > 0  # [cells, D], [cells, C]
+    assert labels.sum() > 50
+    top = np.argmax(feats @ proto.T / np.sum(proto ** 2, axis=1), axis=1)  # best prototype
+    hit = lambda lab: float(np.mean(lab[np.arange(len(lab)), top]))  # noqa: E731
+    # cells hold ~2 of 40 classes; the best-fitting prototype is one of them in most cells,
+    # but not when the labels are read one class off or from the transposed map
+    lab_t = np.swapaxes(x["msi_labels"], 1, 2)[obs] > 0
+    rates = hit(labels), hit(np.roll(labels, 1, axis=1)), hit(lab_t)
+    assert rates[0] > 0.7 and rates[1] < 0.15 and rates[2] < 0.6, rates
+
     model = bevbert.from_config(cfg)
     params = jax.jit(lambda k: bevbert.init_params(model, cfg, k))(jax.random.key(1))
-    logits = jax.jit(lambda p, b: model.apply({"params": p}, b, "msi"))(params, x)["msi_logits"]
-    assert logits.shape == (4, s, s, cfg.model.num_sem_classes)
-    assert jnp.isfinite(logits).all()
+    layer = params["metric"]["layer_0"]
+    for block in ("cross", "visn_attn"):
+        layer[block]["out"] = jax.tree_util.tree_map(jnp.zeros_like, layer[block]["out"])
+    f = jax.jit(lambda p, b: model.apply({"params": p}, b, "msi")["msi_logits"])
+    x = {k: v[:4] for k, v in x.items()}
+    x["msi_cells"] = np.zeros_like(x["map_mask"])
+    x["msi_cells"][:, 0, 0] = True  # a masked cell: its own features are not read
+    ref = np.asarray(f(params, x))
+    assert ref.shape == (4, s, s, c)
+    for r, col in ((1, 5), (5, 1), (3, 3), (0, 0)):
+        pert = dict(x)
+        pert["map_feats"] = x["map_feats"].copy()
+        pert["map_feats"][:, r, col] += 2.0
+        changed = np.abs(np.asarray(f(params, pert)) - ref).max(-1) > 1e-5  # [B, S, S]
+        want = np.zeros((4, s, s), bool)
+        if (r, col) != (0, 0):
+            want[:, r, col] = True
+        np.testing.assert_array_equal(changed, want, err_msg=str((r, col)))
