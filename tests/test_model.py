@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import chex
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -13,7 +14,7 @@ import pytest
 from bevbert_jax import batch as batch_lib
 from bevbert_jax import config_lib
 from bevbert_jax.models import bevbert as M
-from bevbert_jax.models import heads, layers, metric_encoder, topo_encoder
+from bevbert_jax.models import heads, layers, metric_encoder, pano, text, topo_encoder
 
 TASKS = ("mlm", "hsap", "msi")
 
@@ -263,14 +264,40 @@ def test_map_variants(tiny):
     assert np.all(fused[(b["node_cell"] >= 0) & ~b["node_visited"]] > -1e3)
 
 
-def test_bf16_close_to_fp32(tiny):
+def assert_bf16_close(out16, ref):
+    """bf16 compute against float32 with a tolerance from bf16's precision.
+
+    bf16 keeps 8 significant bits: each rounding is off by up to 2**-9 (0.2%) relative. The
+    tiny model runs ~10 bf16 products and LayerNorms per path and the errors partly cancel;
+    measured, the RMS error is 0.6-1.2% of the logits' spread and the worst error 1-3% of their
+    largest magnitude. The bounds leave ~3x margin; a wrong operation (a product or statistic
+    in the wrong precision, a missed cast, a dropped term) is off by tens of percent.
+    """
+    out16, ref = np.asarray(out16, np.float64), np.asarray(ref, np.float64)
+    err = out16 - ref
+    assert np.sqrt(np.mean(err ** 2)) <= 0.03 * ref.std(), (np.sqrt(np.mean(err ** 2)),
+                                                            ref.std())
+    assert np.abs(err).max() <= 0.06 * np.abs(ref).max(), (np.abs(err).max(),
+                                                           np.abs(ref).max())
+    assert np.corrcoef(out16.ravel(), ref.ravel())[0, 1] > 0.999
+
+
+@pytest.mark.parametrize("task,key", [("hsap", "fused_logits"), ("mlm", "mlm_logits"),
+                                      ("msi", "msi_logits")])
+def test_bf16_close_to_fp32(tiny, task, key):
     b, p = tiny["batch"], tiny["params"]
-    ref = np.asarray(tiny["fwd"]["hsap"](p, b)["fused_logits"])
+    ref = np.asarray(tiny["fwd"][task](p, b)[key])
     m16 = M.from_config(tiny["cfg"], tasks=TASKS, dtype="bfloat16")
-    out16 = jax.jit(lambda p, x: m16.apply({"params": p}, x, "hsap"))(p, b)["fused_logits"]
+    out16 = jax.jit(lambda p, x: m16.apply({"params": p}, x, task))(p, b)[key]
+    assert out16.dtype == jnp.float32 and out16.shape == ref.shape
     real = ref > layers.NEG_INF / 2
-    assert out16.dtype == jnp.float32
-    np.testing.assert_allclose(np.asarray(out16)[real], ref[real], atol=0.1)
+    if task == "hsap":  # the same nodes masked, the rest close
+        np.testing.assert_array_equal(np.asarray(out16) > layers.NEG_INF / 2, real)
+    assert real.sum() > 10
+    assert_bf16_close(np.asarray(out16)[real], ref[real])
+    # the bound rejects an error of a few percent (here the float32 logits scaled by 1.08)
+    with pytest.raises(AssertionError):
+        assert_bf16_close(1.08 * ref[real], ref[real])
 
 
 def test_bf16_training_step_runs_and_tracks_fp32_gradients(tiny):
@@ -352,30 +379,59 @@ def test_dropout_scales_kept_values_and_is_reproducible(tiny):
     assert not np.allclose(one, other)
 
 
-def test_remat_gives_identical_gradients():
-    """Both directions of a rematerialised cross-modal stack (the MLM side included)."""
+class _Stacks(nn.Module):
+    """The three rematerialisable stacks (text, pano, cross-modal both directions), small."""
+
+    remat: bool
+
+    @nn.compact
+    def __call__(self, ids, txt_mask, views, angles, nav, view_mask, cells, cell_mask,
+                 deterministic):
+        d = dict(hidden=16, num_heads=2, intermediate=32, remat=self.remat, dropout=0.3)
+        txt = text.TextEncoder(50, num_layers=1, attention_dropout=0.2, name="text",
+                               **d)(ids, txt_mask, deterministic)
+        tokens, _ = pano.PanoEncoder(num_layers=1, name="pano", **d)(
+            views, angles, nav, view_mask, jnp.zeros(16), deterministic=deterministic)
+        enc = metric_encoder.MetricEncoder(num_layers=1, map_scale=3, lang_side=True,
+                                           attention_dropout=0.2, name="metric", **d)
+        tb = layers.key_bias(txt_mask)
+        return (txt, tokens, enc(txt, tb, cells, cell_mask, deterministic),
+                enc.lang(txt, tb, cells, cell_mask, deterministic))
+
+
+def test_remat_with_dropout_gives_identical_outputs_and_gradients():
+    """Every rematerialised stack, dropout live, the same rng: the recomputed forward draws the
+    same masks, so outputs and gradients equal the plain ones (the MLM side included)."""
     rng = np.random.default_rng(0)
-    txt = jnp.asarray(rng.standard_normal((2, 5, 16)), jnp.float32)
+    ids = jnp.asarray(rng.integers(1, 50, (2, 5)), jnp.int32)
+    tmask = jnp.array([[True] * 5, [True] * 3 + [False] * 2])
+    views = jnp.asarray(rng.standard_normal((2, 2, 4, 8)), jnp.float32)
+    angles = jnp.asarray(rng.standard_normal((2, 2, 4, 4)), jnp.float32)
+    nav = jnp.asarray(rng.integers(0, 2, (2, 2, 4)), jnp.int32)
+    vmask = jnp.ones((2, 2, 4), bool)
     cells = jnp.asarray(rng.standard_normal((2, 9, 16)), jnp.float32)
-    tb = layers.key_bias(jnp.array([[True] * 5, [True] * 3 + [False] * 2]))
-    mask = jnp.ones((2, 9), bool)
+    cmask = jnp.ones((2, 9), bool)
+    args = (ids, tmask, views, angles, nav, vmask, cells, cmask)
+    plain, rem = _Stacks(False), _Stacks(True)
+    v = jax.jit(lambda k: plain.init(k, *args, True))(jax.random.key(0))
 
-    def make(remat):
-        return metric_encoder.MetricEncoder(16, 2, 32, 1, map_scale=3, lang_side=True,
-                                            dropout=0.0, attention_dropout=0.0, remat=remat)
+    def run(m):
+        def loss(v, k):
+            outs = m.apply(v, *args, False, rngs={"dropout": k})
+            return sum(jnp.sum(jnp.sin(2.0 * o)) for o in outs), outs
+        return jax.jit(jax.value_and_grad(loss, has_aux=True))(v, jax.random.key(5))
 
-    def loss(enc, v):
-        a = enc.apply(v, txt, tb, cells, mask)
-        c = enc.apply(v, txt, tb, cells, mask, method=enc.lang)
-        return jnp.sum(a ** 2) + jnp.sum(jnp.sin(c))
-
-    plain, rem = make(False), make(True)
-    both = lambda m: (m(txt, tb, cells, mask), m.lang(txt, tb, cells, mask))  # noqa: E731
-    v = nn.init(both, plain)(jax.random.key(0))
-    g0 = jax.jit(jax.grad(lambda v: loss(plain, v)))(v)
-    g1 = jax.jit(jax.grad(lambda v: loss(rem, v)))(v)
-    for a, c in zip(jax.tree_util.tree_leaves(g0), jax.tree_util.tree_leaves(g1)):
-        np.testing.assert_allclose(a, c, rtol=1e-5, atol=1e-5)
+    (_, o0), g0 = run(plain)
+    (_, o1), g1 = run(rem)
+    chex.assert_trees_all_close(o1, o0, rtol=1e-5, atol=1e-6)
+    chex.assert_trees_all_close(g1, g0, rtol=1e-4, atol=1e-5)
+    # dropout was live (eval outputs differ) and every stack gets gradients
+    ev = jax.jit(lambda v: plain.apply(v, *args, True))(v)
+    for a, b in zip(ev, o0):
+        assert not np.allclose(a, b, atol=1e-3)
+    for part in ("text", "pano", "metric"):
+        assert all(float(jnp.abs(x).sum()) > 0
+                   for x in jax.tree_util.tree_leaves(g0["params"][part]["layer_0"]))
 
 
 def test_dropout_only_in_training(tiny):
@@ -460,3 +516,28 @@ def test_model_info_cli(capsys):
     assert out.splitlines()[0] == "181079813 params (181.08M)"
     assert main.main(["model-info", "--config", "configs/r2r_finetune.py", "--no-flops",
                       "--config.model.fusion=average"]) == 2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("spec", ["r2r_pretrain", "r2r_finetune", "reverie_pretrain",
+                                  "reverie_finetune", "rxr_pretrain", "rxr_finetune"])
+def test_every_shipped_config_traces_its_tasks_at_full_size(spec):
+    """Full-size params and every task forward of each shipped config by eval_shape (no FLOPs,
+    but every path traced), output shapes from the batch layout's sizes."""
+    cfg = config_lib.load_config(f"configs/{spec}.py")
+    model = M.from_config(cfg)
+    shapes = M.param_shapes(model, cfg)
+    s = batch_lib.sizes(cfg)
+    if s["Fo"]:  # REVERIE: 768-d objects go through the view projection
+        assert s["Fo"] == s["F"] and "obj_embed" not in shapes["pano"]
+    example = jax.eval_shape(lambda: M.init_batch(cfg, 2))
+    want = dict(hsap=("fused_logits", (2, s["N"])), mlm=("mlm_logits", (2, s["P"],
+                                                                     cfg.model.vocab_size)),
+                msi=("msi_logits", (2, s["S"], s["S"], s["C"])),
+                mrc=("mrc_logits", (2, s["O"], s["Cobj"])), og=("og_logits", (2, s["O"])))
+    tasks = {M.canonical_task(t) for t in cfg.tasks.names}
+    assert tasks
+    for t in sorted(tasks):
+        out = jax.eval_shape(lambda p, x, t=t: model.apply({"params": p}, x, t), shapes, example)
+        key, shape = want[t]
+        assert out[key].shape == shape and out[key].dtype == jnp.float32, (spec, t)
