@@ -541,3 +541,21 @@ def test_every_shipped_config_traces_its_tasks_at_full_size(spec):
         out = jax.eval_shape(lambda p, x, t=t: model.apply({"params": p}, x, t), shapes, example)
         key, shape = want[t]
         assert out[key].shape == shape and out[key].dtype == jnp.float32, (spec, t)
+
+
+@pytest.mark.slow
+def test_full_size_bf16_close_to_fp32():
+    """The bf16 fast path at full depth (9 text layers, 4 + 4 map layers, 768 wide; ~50 s on
+    two cores): the same precision bounds as the tiny model (measured: RMS error 1-1.8% of the
+    spread, worst error 1-1.3% of the largest logit)."""
+    cfg = config_lib.load_config("configs/r2r_pretrain.py")
+    model = M.from_config(cfg, tasks=TASKS)
+    m16 = M.from_config(cfg, tasks=TASKS, dtype="bfloat16")
+    p = jax.jit(lambda k: M.init_params(model, cfg, k))(jax.random.key(0))
+    b = batch_lib.dummy_batch(cfg, 1, 0, tasks=TASKS)
+    for task, key in (("hsap", "fused_logits"), ("mlm", "mlm_logits"), ("msi", "msi_logits")):
+        ref = np.asarray(jax.jit(lambda q, x, t=task: model.apply({"params": q}, x, t))(p, b)[key])
+        out = np.asarray(jax.jit(lambda q, x, t=task: m16.apply({"params": q}, x, t))(p, b)[key])
+        real = ref > layers.NEG_INF / 2
+        np.testing.assert_array_equal(out > layers.NEG_INF / 2, real)
+        assert_bf16_close(out[real], ref[real])
