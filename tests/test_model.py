@@ -415,19 +415,20 @@ def test_remat_with_dropout_gives_identical_outputs_and_gradients():
     plain, rem = _Stacks(False), _Stacks(True)
     v = jax.jit(lambda k: plain.init(k, *args, True))(jax.random.key(0))
 
-    def run(m):
+    def grad_fn(m):
         def loss(v, k):
             outs = m.apply(v, *args, False, rngs={"dropout": k})
             return sum(jnp.sum(jnp.sin(2.0 * o)) for o in outs), outs
-        return jax.jit(jax.value_and_grad(loss, has_aux=True))(v, jax.random.key(5))
+        return jax.jit(jax.value_and_grad(loss, has_aux=True))
 
-    (_, o0), g0 = run(plain)
-    (_, o1), g1 = run(rem)
+    with_remat = grad_fn(rem)
+    (_, o0), g0 = grad_fn(plain)(v, jax.random.key(5))
+    (_, o1), g1 = with_remat(v, jax.random.key(5))
     chex.assert_trees_all_close(o1, o0, rtol=1e-5, atol=1e-6)
     chex.assert_trees_all_close(g1, g0, rtol=1e-4, atol=1e-5)
-    # dropout was live (eval outputs differ) and every stack gets gradients
-    ev = jax.jit(lambda v: plain.apply(v, *args, True))(v)
-    for a, b in zip(ev, o0):
+    # dropout was live (another key, other outputs) and every stack gets gradients
+    (_, o2), _ = with_remat(v, jax.random.key(6))
+    for a, b in zip(o2, o0):
         assert not np.allclose(a, b, atol=1e-3)
     for part in ("text", "pano", "metric"):
         assert all(float(jnp.abs(x).sum()) > 0
