@@ -95,7 +95,7 @@ def test_msi_labels_and_logits_line_up(built):
     without the builder's code. Model side: with the attention outputs zeroed, cells do not
     mix, so changing one cell's features changes the MSI logits of that cell only.
     """
-    from bevbert_jax.world import synthetic_render
+    from bevbert_jax.world.synthetic import render as synthetic_render
 
     cfg, ds = built
     spec = batch_lib.batch_spec(cfg, tasks=("hsap", "msi"))

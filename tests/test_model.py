@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from bevbert_jax import batch as batch_lib
-from bevbert_jax import config_lib, testing
+from bevbert_jax import config_lib, registry, testing
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.models import heads, layers, metric_encoder, pano, text, topo_encoder
 
@@ -519,7 +519,7 @@ def test_every_shipped_config_traces_its_tasks_at_full_size(spec):
                                                                      cfg.model.vocab_size)),
                 msi=("msi_logits", (2, s["S"], s["S"], s["C"])),
                 mrc=("mrc_logits", (2, s["O"], s["Cobj"])), og=("og_logits", (2, s["O"])))
-    tasks = {M.canonical_task(t) for t in cfg.tasks.names}
+    tasks = {registry.canonical_task(t) for t in cfg.tasks.names}
     assert tasks
     for t in sorted(tasks):
         out = jax.eval_shape(lambda p, x, t=t: model.apply({"params": p}, x, t), shapes, example)
@@ -536,7 +536,7 @@ def test_full_size_bf16_close_to_fp32():
     model = M.from_config(cfg, tasks=TASKS)
     m16 = M.from_config(cfg, tasks=TASKS, dtype="bfloat16")
     p = jax.jit(lambda k: M.init_params(model, cfg, k))(jax.random.key(0))
-    b = batch_lib.dummy_batch(cfg, 1, 0, tasks=TASKS)
+    b = testing.dummy_batch(cfg, 1, 0, tasks=TASKS)
     for task, key in (("hsap", "fused_logits"), ("mlm", "mlm_logits"), ("msi", "msi_logits")):
         ref = np.asarray(jax.jit(lambda q, x, t=task: model.apply({"params": q}, x, t))(p, b)[key])
         out = np.asarray(jax.jit(lambda q, x, t=task: m16.apply({"params": q}, x, t))(p, b)[key])

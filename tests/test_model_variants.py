@@ -10,8 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bevbert_jax import batch as batch_lib
-from bevbert_jax import config_lib
+from bevbert_jax import config_lib, testing
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.models import layers
 
@@ -24,7 +23,7 @@ def tiny():
     cfg = config_lib.load_config("tiny")
     model = M.from_config(cfg, tasks=TASKS)
     params = jax.jit(lambda k: M.init_params(model, cfg, k))(jax.random.key(0))
-    batch = batch_lib.dummy_batch(cfg, 3, 0, tasks=TASKS)
+    batch = testing.dummy_batch(cfg, 3, 0, tasks=TASKS)
     return dict(cfg=cfg, model=model, params=params, batch=batch)
 
 
@@ -113,7 +112,7 @@ def test_objects_of_view_dimension_share_the_view_projection():
     model = M.from_config(cfg, tasks=tasks)
     params = jax.jit(lambda k: M.init_params(model, cfg, k))(jax.random.key(0))
     assert "obj_embed" not in params["pano"]
-    b = batch_lib.dummy_batch(cfg, 2, 1, tasks=tasks)
+    b = testing.dummy_batch(cfg, 2, 1, tasks=tasks)
     v = b["pano_feats"].shape[2]
     # object 0 of step 0 gets exactly view 0's inputs (feature, direction, box [1, 1, 1]),
     # and the object row of the type table is made equal to that view's row: with one shared
@@ -196,7 +195,7 @@ def test_full_model_remat_with_dropout_gives_the_same_outputs_and_gradients():
     plain = M.from_config(cfg, tasks=TASKS).clone(**drop)
     remat = plain.clone(remat=True)
     p = jax.jit(lambda k: M.init_params(plain, cfg, k))(jax.random.key(0))
-    b = batch_lib.dummy_batch(cfg, 2, 0, tasks=TASKS)
+    b = testing.dummy_batch(cfg, 2, 0, tasks=TASKS)
 
     def outputs(model, q, k, deterministic=False):
         k1, k2 = jax.random.split(k)

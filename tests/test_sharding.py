@@ -12,8 +12,7 @@ import pytest
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from bevbert_jax import batch as batch_lib
-from bevbert_jax import config_lib
+from bevbert_jax import config_lib, testing
 from bevbert_jax.models import bevbert as M
 
 TASKS = ("mlm", "hsap", "msi")
@@ -28,7 +27,7 @@ def setup():
     cfg = config_lib.load_config("tiny", {"model.vocab_size": 300})
     model = M.from_config(cfg, tasks=TASKS)
     params = jax.jit(lambda k: M.init_params(model, cfg, k))(jax.random.key(0))
-    batch = batch_lib.dummy_batch(cfg, 8, 3, tasks=TASKS)
+    batch = testing.dummy_batch(cfg, 8, 3, tasks=TASKS)
     one = devices[0]
     single = dict(params=jax.device_put(params, one), batch=jax.device_put(batch, one))
     sharded = dict(params=jax.device_put(params, NamedSharding(mesh, P())),
@@ -89,7 +88,7 @@ def test_sharded_training_step_equals_single_device_and_compiles_once(setup):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-5 * np.abs(b).max() + 1e-7 * scale,
                                    err_msg=jax.tree_util.keystr(path))
     # a second batch (new values, same layout): no retrace
-    other = jax.device_put(batch_lib.dummy_batch(setup["cfg"], 8, 9, tasks=TASKS),
+    other = jax.device_put(testing.dummy_batch(setup["cfg"], 8, 9, tasks=TASKS),
                            NamedSharding(setup["mesh"], P("data")))
     v2, _ = counted(setup["sharded"]["params"], other, jax.random.key(5))
     assert np.isfinite(float(v2)) and float(v2) != float(v1)
