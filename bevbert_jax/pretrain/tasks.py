@@ -311,7 +311,7 @@ class ExampleBuilder:
             raise ValueError(f"unknown task {task!r}; use one of {registry.TASKS}")
         if name in ("mrc", "og") and not self.has_objects:
             raise DataError(f"{name} needs object tokens: set model.obj_feat_dim > 0 (REVERIE)")
-        return self._conform(name, fn(dict(sample), rng))
+        return self._conform(name, fn(self._conform(name, sample, partial=True), rng))
 
     def example(self, ds, index: int, task: str, seed: int, epoch: int = 0) -> Sample:
         """Dataset sample ``index`` as a ``task`` example, with :func:`example_rng`."""
@@ -371,9 +371,15 @@ class ExampleBuilder:
         return x
 
     # ---- layout -----------------------------------------------------------------------------
-    def _conform(self, task: str, x: Sample) -> Sample:
-        out = {}
+    def _conform(self, task: str, x: Sample, partial: bool = False) -> Sample:
+        """The task's fields of ``x`` in the layout's dtypes, shapes checked (DataError).
+
+        ``partial``: the builder's input: fields it adds may be absent, others pass through.
+        """
+        out = dict(x) if partial else {}
         for name in batch_lib.field_names(self.config, tasks=(task,)):
+            if partial and name not in x:
+                continue
             f = batch_lib.FIELD_BY_NAME[name]
             a = np.asarray(_need(x, name, task)).astype(f.dtype, copy=False)
             if a.shape != f.shape(self.sizes):
