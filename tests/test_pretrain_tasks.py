@@ -88,9 +88,38 @@ def test_mlm_rate_comes_from_the_config(tok):
     ids, m = _text(20)
     sample.update(txt_ids=ids, txt_mask=m)
     rng = np.random.default_rng(2)
-    counts = np.array([b("mlm", sample, rng)["mlm_weights"].sum() for _ in range(1500)])
+    counts, n_mask = [], 0
+    for _ in range(1500):
+        e = b("mlm", sample, rng)
+        k = int(e["mlm_weights"].sum())
+        pos = e["mlm_positions"][:k]
+        counts.append(k)
+        n_mask += int(np.sum(e["txt_ids"][pos] == tok.mask_id))
+        rest = np.setdiff1d(np.arange(24), pos)
+        assert np.array_equal(e["txt_ids"][rest], ids[rest])
     se = math.sqrt(20 * 0.3 * 0.7 / 1500)
-    assert abs(counts.mean() - 6.0) < 5 * se  # 20 * 0.3 (+ 0.7**20, negligible)
+    assert abs(np.mean(counts) - 6.0) < 5 * se  # 20 * 0.3 (+ 0.7**20, negligible)
+    assert abs(n_mask / np.sum(counts) - 0.8) < 0.02  # the example carries the masked ids
+
+
+def test_examples_have_the_layout_of_the_batch_spec(tok):
+    cfg = _cfg(**OBJ)
+    b = T.ExampleBuilder(cfg, tok)
+    x = _object_sample(cfg)
+    x.update(  # loosely typed stored fields
+        {k: x[k].astype(np.float64) for k in ("map_feats", "pano_feats", "msi_labels")},
+        txt_ids=x["txt_ids"].astype(np.int64), txt_mask=x["txt_mask"].astype(np.int64),
+        hsap_target=int(x["hsap_target"]), og_target=2)
+    for task in ("mlm", "hsap", "msi", "mrc", "og"):
+        e = b(task, x, T.example_rng(0, 0, 0, task))
+        spec = batch_lib.batch_spec(cfg, tasks=(task,))
+        assert list(e) == list(spec), task
+        for k, v in spec.items():
+            assert e[k].shape == v.shape and e[k].dtype == v.dtype, (task, k)
+    with pytest.raises(DataError, match="map_feats has shape"):
+        b("msi", {**x, "map_feats": x["map_feats"][:-1]}, np.random.default_rng(0))
+    with pytest.raises(DataError, match="'pano_mask'"):
+        b("hsap", {k: v for k, v in x.items() if k != "pano_mask"}, None)
 
 
 def test_mlm_80_10_10():
@@ -289,13 +318,16 @@ OBJ = {"model.obj_feat_dim": 8, "model.obj_prob_size": 5}
 
 
 def _object_sample(cfg):
-    """Current step 2 (node_step_ids max 3) with objects 0 and 2; step 0 has object 1."""
-    x = _sample(cfg, ("hsap", "mrc", "og"))
+    """Current step 2 (node_step_ids max 3) with objects 0 and 2; step 0 has object 1, step 1
+    objects 0 and 2 (other steps' objects must keep their features)."""
+    x = _sample(cfg, ("hsap", "msi", "mrc", "og"))
+    x.pop("msi_cells")
     t, o = cfg.maps.max_steps, cfg.model.max_objects
     x["node_step_ids"] = np.array([0, 1, 2, 3] + [0] * (len(x["node_step_ids"]) - 4), np.int32)
     om = np.zeros((t, o), bool)
     om[2, [0, 2]] = True
     om[0, 1] = True
+    om[1, [0, 2]] = True
     x["obj_mask"] = om
     x["obj_feats"] = np.where(om[..., None], 1.0, 0.0).astype(np.float32) * np.arange(1, 9)
     probs = np.zeros((o, 5), np.float32)
