@@ -398,6 +398,9 @@ def _write_store(path, rng, semantics=True):
     return observations.open_store(path)
 
 
+_TOY_ITEMS: list = []  # the toy_maps instructions, for tests that build a second maps folder
+
+
 @pytest.fixture(scope="module")
 def toy_maps(tmp_path_factory, tok):
     from bevbert_jax.maps import build, dataset
@@ -415,6 +418,7 @@ def toy_maps(tmp_path_factory, tok):
     paths = [["A", "B", "C"], ["D", "A", "G", "C"], ["A", "B", "E", "F"]]
     items = [InstrItem(f"{k}_0", str(k), "toy", p, 0.3 * k, t, tok.encode(t, 24))
              for k, (p, t) in enumerate(zip(paths, texts))]
+    _TOY_ITEMS[:] = items
     cfg = _cfg()
     inputs = build.Inputs(items, scenes.Scenes(root / "conn"), store,
                           dict(observations=str(root / "obs")))
@@ -423,7 +427,8 @@ def toy_maps(tmp_path_factory, tok):
 
 
 def test_eligible_indices_on_built_maps(toy_maps):
-    from bevbert_jax.maps import dataset
+    from bevbert_jax.maps import build, dataset
+    from bevbert_jax.world import scenes
 
     cfg, root, ds = toy_maps
     full = T.eligible_indices(ds, "mlm")
@@ -433,8 +438,11 @@ def test_eligible_indices_on_built_maps(toy_maps):
         assert meta["t"] == meta["path_len"] - 1 and len(meta["vps"]) == meta["path_len"]
     assert T.eligible_indices(ds, "msi").tolist() == list(range(len(ds)))
     bare = _write_store(root / "obs_nosem", np.random.default_rng(0), semantics=False)
+    inputs = build.Inputs(_TOY_ITEMS, scenes.Scenes(root / "conn"), bare,
+                          dict(observations=str(root / "obs_nosem")))
+    build.build_maps(cfg, root / "maps_nosem", inputs=inputs, shard_size=4, progress=False)
     with pytest.raises(DataError, match="semantics"):
-        T.eligible_indices(dataset.open_maps(root / "maps", store=bare), "msi")
+        T.eligible_indices(dataset.open_maps(root / "maps_nosem", store=bare), "msi")
 
 
 def test_round_trip_through_the_tiny_model_and_losses(toy_maps, tok):
