@@ -10,7 +10,9 @@ importing it is cheap and a subcommand's heavy imports (jax, flax) happen only w
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 
@@ -26,9 +28,46 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+# OSErrors that are the user's input or machine (a path that cannot be written, a full disk),
+# printed as one line; any other OSError is a bug and keeps its traceback. BEVBERT_JAX_TRACEBACK=1
+# shows the traceback of these too.
+USER_ERRNOS = frozenset(getattr(errno, n) for n in (
+    "EACCES", "EPERM", "EROFS", "ENOSPC", "EDQUOT", "ENOENT", "ENOTDIR", "EISDIR", "EEXIST",
+    "ENAMETOOLONG", "EFBIG", "ELOOP", "EXDEV") if hasattr(errno, n))
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``bevbert-jax CMD: error: ...`` and where to get help."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def describe_os_error(e: OSError) -> str:
+    """One line naming the path(s) and the errno text of an OSError."""
+    what = e.strerror or str(e)
+    if e.filename2 is not None:
+        return f"cannot move {e.filename} to {e.filename2}: {what}"
+    return f"{e.filename}: {what}"
+
+
+def _quiet_broken_pipe() -> int:
+    """stdout's reader went away (``bevbert-jax config ... | head``): stop quietly.
+
+    The standard recipe (Python docs, "Note on SIGPIPE"): point stdout at devnull so that the
+    interpreter's final flush does not raise again.
+    """
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # stdout without a file descriptor (captured in tests)
+        pass
+    return 1
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The argument parser; with ``only``, imports just that subcommand's module (fast start)."""
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="bevbert-jax",
         description="BEVBert in JAX: hybrid topo-metric maps for vision-and-language navigation.",
         epilog="Config fields are overridden with --config.GROUP.KEY=VALUE after the subcommand.")
@@ -53,19 +92,33 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     first = next((a for a in rest if not a.startswith("-")), None)
     parser = build_parser(first if first in COMMANDS else None)
-    args = parser.parse_args(rest)
+    try:
+        args = parser.parse_args(rest)
+    except SystemExit as e:  # --help (0) or a bad argument (2, already printed)
+        return e.code if isinstance(e.code, int) else 2
     if args.command is None:
         parser.print_help()
         return 2
     args.config_overrides = overrides
     module = importlib.import_module(args._module)
+    name = f"bevbert-jax {args.command}"
     try:
-        return int(module.run(args) or 0)
+        code = int(module.run(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
+        return code
+    except BrokenPipeError:
+        return _quiet_broken_pipe()
     except config_lib.ConfigError as e:
         print(f"bevbert-jax {args.command}: error: {e}", file=sys.stderr)
         return 2
     except DataError as e:
         print(f"bevbert-jax {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        if (e.errno not in USER_ERRNOS or e.filename is None
+                or os.environ.get("BEVBERT_JAX_TRACEBACK")):
+            raise
+        print(f"{name}: error: {describe_os_error(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"bevbert-jax {args.command}: interrupted", file=sys.stderr)

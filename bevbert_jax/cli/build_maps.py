@@ -12,6 +12,8 @@ interruption continues where it stopped (see :mod:`bevbert_jax.maps.build`).
 
 from __future__ import annotations
 
+from bevbert_jax.cli.common import check_data_root, positive_int, writable_dir
+
 
 def add_arguments(p) -> None:
     p.add_argument("--config", required=True, help="config file[:variant], e.g. configs/tiny.py")
@@ -20,7 +22,7 @@ def add_arguments(p) -> None:
                         "{data.root}/maps)")
     p.add_argument("--split", action="append", default=None,
                    help="split to build (repeatable; default: data.train_splits + val_splits)")
-    p.add_argument("--shard-size", type=int, default=None, help="records per shard (512)")
+    p.add_argument("--shard-size", type=positive_int, default=None, help="records per shard (512)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace maps built with another config instead of refusing")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -30,15 +32,15 @@ def run(args) -> int:
     from pathlib import Path
 
     from bevbert_jax import config_lib
-    from bevbert_jax.errors import DataError
     from bevbert_jax.maps import build
 
     cfg = config_lib.load_config(args.config, args.config_overrides)
-    out = Path(args.out) if args.out else build.data_paths(cfg)["maps"]
+    d = cfg.data
+    if not (d.annotations and d.connectivity_dir and d.observations):  # some come from the root
+        check_data_root(d.root)
+    out = writable_dir("--out", Path(args.out) if args.out else build.data_paths(cfg)["maps"])
     splits = args.split or list(cfg.data.train_splits) + list(cfg.data.val_splits)
     size = args.shard_size or build.DEFAULT_SHARD_SIZE
-    if size < 1:
-        raise DataError(f"--shard-size {size} must be >= 1")
     for split in splits:
         m = build.build_maps(cfg, out / split, split=split, shard_size=size,
                              overwrite=args.overwrite, progress=not args.no_progress)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 from bevbert_jax import config_lib
+from bevbert_jax.cli.common import writable_dir
 
 
 def add_arguments(p) -> None:
@@ -14,6 +15,8 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     cfg = config_lib.load_config(args.config, args.config_overrides)
+    if args.workdir:
+        writable_dir("--workdir", args.workdir)
     print(json.dumps(config_lib.to_json_dict(cfg), indent=2, sort_keys=True))
     if args.workdir:
         path = config_lib.write_config(cfg, args.workdir)

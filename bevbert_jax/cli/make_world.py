@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 
 from bevbert_jax import config_lib
+from bevbert_jax.cli.common import positive_int, writable_dir
 
 
 def add_arguments(p) -> None:
@@ -16,7 +17,7 @@ def add_arguments(p) -> None:
                    help="config file[:variant] with a world group (default: synthetic)")
     p.add_argument("--out", default=None,
                    help="world folder to create (default: the config's data.root)")
-    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+    p.add_argument("--workers", type=positive_int, default=min(2, os.cpu_count() or 1),
                    help="processes rendering houses in parallel (default: up to 2)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing world")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -26,7 +27,7 @@ def run(args) -> int:
     from bevbert_jax.world import synthetic
 
     cfg = config_lib.load_config(args.config, args.config_overrides)
-    out = args.out or cfg.data.root
-    synthetic.make_world(cfg, out, workers=max(1, args.workers), overwrite=args.overwrite,
+    out = writable_dir("--out", args.out or cfg.data.root)
+    synthetic.make_world(cfg, out, workers=args.workers, overwrite=args.overwrite,
                          progress=not args.no_progress)
     return 0

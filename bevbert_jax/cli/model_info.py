@@ -9,13 +9,15 @@ on the first line, then a per-module breakdown and what separates a pre-training
 from __future__ import annotations
 
 from bevbert_jax import config_lib
+from bevbert_jax.cli.common import positive_int
 
 
 def add_arguments(p) -> None:
     p.add_argument("--config", required=True, help="config file[:variant], e.g. "
                    "configs/r2r_finetune.py")
     p.add_argument("--no-flops", action="store_true", help="skip the FLOP count (faster)")
-    p.add_argument("--batch-size", type=int, default=1, help="samples per forward for FLOPs")
+    p.add_argument("--batch-size", type=positive_int, default=1,
+                   help="samples per forward for FLOPs (default 1)")
 
 
 def lang_side_params(shapes) -> int:

@@ -10,6 +10,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from bevbert_jax import fileio
+from bevbert_jax.cli.common import image_out, nonnegative_int, positive_int
 from bevbert_jax.errors import DataError
 
 SPLITS = ("train", "val_seen", "val_unseen")
@@ -18,9 +20,10 @@ SPLITS = ("train", "val_seen", "val_unseen")
 def add_arguments(p) -> None:
     p.add_argument("world", help="a folder written by make-world")
     p.add_argument("--scan", required=True, help="scan id, e.g. syn0000")
-    p.add_argument("--out", default="house.png", help="PNG to write (default house.png)")
-    p.add_argument("--path-id", type=int, default=None, help="R2R path_id to draw")
-    p.add_argument("--dpi", type=int, default=110)
+    p.add_argument("--out", default="house.png",
+                   help="image to write, .png/.pdf/.svg/.jpg by its suffix (default house.png)")
+    p.add_argument("--path-id", type=nonnegative_int, default=None, help="R2R path_id to draw")
+    p.add_argument("--dpi", type=positive_int, default=110, help="dots per inch (default 110)")
 
 
 def find_path(world: Path, scan: str, path_id: int | None = None) -> dict | None:
@@ -45,7 +48,11 @@ def run(args) -> int:
     from bevbert_jax.world import synthetic
     from bevbert_jax.world.synthetic import plot as synthetic_plot
 
+    out, fmt = image_out("--out", args.out)
     world = Path(args.world)
+    if not world.is_dir():
+        raise DataError(f"world folder {world} does not exist; make one with bevbert-jax "
+                        f"make-world --out {world}")
     house = synthetic.load_floorplan(world, args.scan)
     rec = find_path(world, args.scan, args.path_id)
     title = f"{args.scan}: {len(house.rooms)} rooms, {len(house.vp_ids)} viewpoints, " \
@@ -55,10 +62,9 @@ def run(args) -> int:
                  f"{rec['distance']:.1f} m)"
     fig = synthetic_plot.draw_house(house, path=rec["path"] if rec else None, title=title,
                                     instruction=rec["instructions"][0] if rec else "")
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".partial.png")
-    fig.savefig(tmp, dpi=args.dpi, bbox_inches="tight")
-    tmp.replace(out)
+    tmp = fileio.tmp_path(out)
+    fig.savefig(tmp, dpi=args.dpi, bbox_inches="tight", format=fmt)
+    fileio.commit(tmp, out)
     print(f"wrote {out}")
     return 0

@@ -1,11 +1,13 @@
-"""A built sample's metric map beside its topo map, as a PNG (``bevbert-jax show-map``).
+"""A built sample's metric map beside its topo map, as an image (``bevbert-jax show-map``).
 
 Left: the egocentric metric map, each observed cell coloured by the most frequent mpcat40
 class of the points that fell into it (light grey: observed but unlabelled; white: empty), the
 agent as a red triangle in the centre cell pointing forward (up), and the current node's
-navigable candidates as circles in their cells, labelled with their node slots. Right: the topo
-map in the same egocentric frame (forward up): visited nodes blue, the current node red, ghosts
-hollow, the edges the agent has observed, the metric map's extent as a dashed square.
+navigable candidates as circles in their cells, labelled with their node slots; a candidate
+beyond the map's window sits in the edge cell the model sees it in (a dashed orange circle) and
+is drawn where it really is, outside the window, joined to that cell by a dotted line. Right:
+the topo map in the same egocentric frame (forward up): visited nodes blue, the current node
+red, ghosts hollow, the edges the agent has observed, the metric map's extent as a dashed square.
 """
 
 from __future__ import annotations
@@ -35,8 +37,31 @@ def semantic_argmax(rec: dict, store, map_scale: int):
     return np.where(hist.sum(axis=1) > 0, best, 0).reshape(map_scale, map_scale)
 
 
-def render(ds, index: int, path: str | os.PathLike, dpi: int = 120) -> Path:
-    """Draws sample ``index`` of a :class:`bevbert_jax.maps.dataset.MapsDataset` to ``path``."""
+def clipped_candidates(node_cell, positions, current: int, heading: float, map_scale: int,
+                       cell_size: float):
+    """The local-action-space nodes (``node_cell >= 0``, not stop) that lie beyond the map's
+    window, as ``{slot: (row, col)}`` of their true (unclamped, fractional) cell coordinates."""
+    import numpy as np
+
+    from bevbert_jax import geometry
+
+    pos = np.asarray(positions, np.float64)
+    fwd, right, _ = geometry.egocentric(pos, pos[current], heading)
+    c = map_scale // 2
+    out = {}
+    for s in np.flatnonzero(np.asarray(node_cell) >= 0):
+        if s == 0 or s >= len(pos):
+            continue
+        row, col = c - fwd[s] / cell_size, c + right[s] / cell_size
+        if not (-0.5 <= row < map_scale - 0.5 and -0.5 <= col < map_scale - 0.5):
+            out[int(s)] = (float(row), float(col))
+    return out
+
+
+def render(ds, index: int, path: str | os.PathLike, dpi: int = 120,
+           fmt: str | None = None) -> Path:
+    """Draws sample ``index`` of a :class:`bevbert_jax.maps.dataset.MapsDataset` to ``path``
+    in ``fmt`` (default: the format ``path``'s suffix names, e.g. png, pdf, svg, jpg)."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -69,20 +94,41 @@ def render(ds, index: int, path: str | os.PathLike, dpi: int = 120) -> Path:
     ax0.add_patch(Polygon([(c, c - 0.45), (c - 0.35, c + 0.35), (c + 0.35, c + 0.35)],
                           color="red", zorder=3))
     node_cell = x["node_cell"]
+    pos = np.asarray(meta["node_positions"], np.float64)  # [n, 3], row 0 = stop
+    cur = int(np.flatnonzero(x["node_step_ids"] == x["node_step_ids"].max())[0])
+    clipped = clipped_candidates(node_cell, pos, cur, meta["heading"], S, cell)
     for s in np.flatnonzero(node_cell >= 0):
         if s == 0:
             continue
         r, q = divmod(int(node_cell[s]), S)
+        if s in clipped:  # in the edge cell the model sees it in, and where it really is
+            tr, tq = clipped[s]
+            ax0.scatter([q], [r], s=160, facecolors="none", edgecolors="tab:orange", lw=1.5,
+                        ls="--", zorder=4)
+            ax0.plot([q, tq], [r, tr], ls=":", color="tab:orange", lw=1, zorder=3,
+                     clip_on=False)
+            ax0.scatter([tq], [tr], s=160, facecolors="none", edgecolors="tab:orange", lw=1.5,
+                        zorder=4, clip_on=False)
+            ax0.annotate(str(s), (tq, tr), ha="center", va="center", fontsize=7, zorder=5,
+                         annotation_clip=False)
+            continue
         ax0.scatter([q], [r], s=160, facecolors="none", edgecolors="black", lw=1.5, zorder=4)
         ax0.annotate(str(s), (q, r), ha="center", va="center", fontsize=7, zorder=5)
+    if clipped:
+        rows = [r for r, _ in clipped.values()] + [-0.5, S - 0.5]
+        cols = [q for _, q in clipped.values()] + [-0.5, S - 0.5]
+        ax0.set_xlim(min(cols) - 0.7, max(cols) + 0.7)
+        ax0.set_ylim(max(rows) + 0.7, min(rows) - 0.7)
+        ax0.add_patch(Rectangle((-0.5, -0.5), S, S, fill=False, color="0.3", lw=1))
     present = sorted(set(sem[labelled].tolist()))
     names = classes.mpcat40()
     ax0.legend(handles=[Patch(color=palette[k - 1], label=names[k]) for k in present],
                loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=7, frameon=False)
-    ax0.set_title(f"metric map {S}x{S} x {cell:g} m (kappa nodes: {len(rec['kappa_vps'])})")
-
-    pos = np.asarray(meta["node_positions"], np.float64)  # [n, 3], row 0 = stop
-    cur = int(np.flatnonzero(x["node_step_ids"] == x["node_step_ids"].max())[0])
+    title = f"metric map {S}x{S} x {cell:g} m (kappa nodes: {len(rec['kappa_vps'])})"
+    if clipped:
+        title += (f"\norange: {len(clipped)} candidate(s) beyond the window "
+                  f"({', '.join(map(str, clipped))}), seen in the edge cell")
+    ax0.set_title(title)
     fwd, right, _ = geometry.egocentric(pos, pos[cur], meta["heading"])
     for a, b in np.asarray(meta["edges"], np.int64):
         ax1.plot([right[a], right[b]], [fwd[a], fwd[b]], color="0.6", lw=1, zorder=1)
@@ -112,8 +158,8 @@ def render(ds, index: int, path: str | os.PathLike, dpi: int = 120) -> Path:
     fig.tight_layout()
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = fileio.tmp_path(out, ".png")
-    fig.savefig(tmp, dpi=dpi)
+    tmp = fileio.tmp_path(out)
+    fig.savefig(tmp, dpi=dpi, format=fmt or out.suffix.lstrip(".").lower() or "png")
     plt.close(fig)
     fileio.commit(tmp, out)
     return out

@@ -1,0 +1,125 @@
+"""Helpers shared by the subcommands: argparse types for numbers and checks of output paths.
+
+Every check raises :class:`bevbert_jax.errors.DataError` (or ``argparse.ArgumentTypeError``) with
+a message that names the flag and the path, so :mod:`bevbert_jax.main` prints it as one line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from pathlib import Path
+
+from bevbert_jax.errors import DataError
+
+# image formats matplotlib writes without extra packages; JPEG needs Pillow (checked lazily).
+IMAGE_FORMATS = ("png", "pdf", "svg")
+JPEG_SUFFIXES = ("jpg", "jpeg")
+
+
+def _number(kind, low, strict: bool, what: str):
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if (value <= low) if strict else (value < low):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text}")
+        return value
+
+    parse.__name__ = what.replace(" ", "_")  # argparse names the type in some messages
+    return parse
+
+
+positive_int = _number(int, 0, True, "a positive integer")
+nonnegative_int = _number(int, 0, False, "an integer >= 0")
+positive_float = _number(float, 0.0, True, "a positive number")
+
+
+def _nearest_existing(path: Path) -> Path:
+    p = path.absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def _probe(folder: Path) -> str | None:
+    """None if a file can be created in ``folder``, else the reason (errno text)."""
+    try:
+        fd, name = tempfile.mkstemp(prefix=".bevbert-write-test-", dir=folder)
+    except OSError as e:
+        return e.strerror or str(e)
+    os.close(fd)
+    os.unlink(name)
+    return None
+
+
+def _check_parents(flag: str, path: Path, target: Path) -> None:
+    """``target`` (``path`` or its parent) must be a folder that exists or can be made."""
+    base = _nearest_existing(target)
+    if not base.is_dir():
+        raise DataError(f"{flag} {path}: {base} is a file, not a folder; choose another {flag}")
+    why = _probe(base)
+    if why is not None:
+        raise DataError(f"{flag} {path}: cannot write in {base} ({why}); choose another {flag}")
+
+
+def writable_dir(flag: str, path: str | os.PathLike) -> Path:
+    """An output folder: a folder (existing or not) under a writable existing folder."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise DataError(f"{flag} {p} is a file, not a folder; choose another {flag}")
+    _check_parents(flag, p, p)
+    return p
+
+
+def writable_file(flag: str, path: str | os.PathLike, example: str = "out.png") -> Path:
+    """An output file: not a folder, its parent a folder that exists or can be made."""
+    p = Path(path)
+    if p.is_dir():
+        raise DataError(f"{flag} {p} is a folder; give a file name, e.g. {p / example}")
+    _check_parents(flag, p, p.parent)
+    return p
+
+
+def image_format(flag: str, path: str | os.PathLike) -> str:
+    """The image format that ``path``'s suffix names (png, pdf, svg; jpg/jpeg with Pillow)."""
+    suffix = Path(path).suffix.lower().lstrip(".")
+    if suffix in IMAGE_FORMATS:
+        return suffix
+    if suffix in JPEG_SUFFIXES:
+        try:
+            import PIL  # noqa: F401, PLC0415 - matplotlib writes JPEG through Pillow
+        except ImportError:
+            raise DataError(f"{flag} {path}: writing JPEG needs Pillow (pip install pillow); "
+                            f"or use .{', .'.join(IMAGE_FORMATS)}") from None
+        return "jpg"
+    shown = f"the suffix '.{suffix}'" if suffix else "no suffix"
+    raise DataError(f"{flag} {path} has {shown}; name the image .{', .'.join(IMAGE_FORMATS)} "
+                    "or .jpg (the suffix picks the format)")
+
+
+def image_out(flag: str, path: str | os.PathLike) -> tuple[Path, str]:
+    """An output image path, checked for its format and writability: ``(path, format)``."""
+    if Path(path).is_dir():
+        writable_file(flag, path)  # the "is a folder" message
+    fmt = image_format(flag, path)
+    return writable_file(flag, path), fmt
+
+
+def data_root_hint(root: str | os.PathLike) -> str:
+    """What to do about a data root that does not exist (for error messages)."""
+    root = Path(root)
+    where = "" if root.is_absolute() else f" (relative to the current folder {Path.cwd()})"
+    state = "is a file, not a folder" if root.exists() else "does not exist"
+    return (f"data root {root}{where} {state}; point at one with "
+            "--config.data.root=DIR, or make the synthetic world there with "
+            f"bevbert-jax make-world --out {root}")
+
+
+def check_data_root(root: str | os.PathLike) -> Path:
+    root = Path(root)
+    if not root.is_dir():
+        raise DataError(data_root_hint(root))
+    return root
