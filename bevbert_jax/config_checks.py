@@ -50,11 +50,18 @@ def check_structure(c) -> Iterator[str]:
     from bevbert_jax.configs import common  # noqa: PLC0415
 
     base = common.base_config()
+    absent = {"group": [], "key": []}
     for group, value in base.items():
         if group not in c:
-            kind = "group" if hasattr(value, "items") else "key"
-            yield (f"the config has no {group!r} {kind}; build configs from "
-                   "bevbert_jax.configs.common.base_config() (it defines every group)")
+            absent["group" if hasattr(value, "items") else "key"].append(repr(group))
+    if absent["group"] or absent["key"]:  # one message for all (a config of another program)
+        what = " and ".join(f"{names[0]} {kind}" if len(names) == 1
+                            else f"{kind}s {', '.join(names)}"
+                            for kind, names in absent.items() if names)
+        yield (f"the config has no {what}; build configs from "
+               "bevbert_jax.configs.common.base_config() (it defines every group)")
+    for group, value in base.items():
+        if group not in c:
             continue
         if not hasattr(value, "items"):
             continue
@@ -128,6 +135,16 @@ def check_maps(c) -> Iterator[str]:
     if p.max_nodes < 2:
         yield f"maps.max_nodes={p.max_nodes} must be >= 2 (stop node + current node)"
     yield from _positive(p, "maps", ("max_steps", "max_cands", "max_kappa_nodes"))
+    # a walk of max_steps viewpoints has min(kappa + 1, max_steps) visited nodes within kappa
+    # hops of its last one (its own last kappa steps, at least); more than max_kappa_nodes of
+    # them would be dropped silently, so kappa would not mean what it says.
+    reach = min(p.kappa + 1, p.max_steps)
+    if p.kappa >= 0 and p.max_kappa_nodes >= 1 and reach > p.max_kappa_nodes:
+        yield (f"maps.kappa={p.kappa} integrates the visited nodes within {p.kappa} hops "
+               f"({reach} on a walk of maps.max_steps={p.max_steps}), but maps.max_kappa_nodes="
+               f"{p.max_kappa_nodes} keeps only the nearest {p.max_kappa_nodes}; raise "
+               f"maps.max_kappa_nodes to {reach} or lower maps.kappa to "
+               f"{p.max_kappa_nodes - 1}")
     if p.max_views < 36:
         yield f"maps.max_views={p.max_views} must be >= 36 (the panorama's views)"
     yield from _one_of("maps.gasa_distances", p.gasa_distances, registry.GASA_DISTANCES)

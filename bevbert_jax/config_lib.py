@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import difflib
 import importlib.util
 import json
 import os
@@ -117,6 +118,49 @@ def _valid_keys(cfg: ml_collections.ConfigDict, prefix: str = "") -> list[str]:
     return out
 
 
+def _variant_aliases() -> dict[str, str]:
+    from bevbert_jax.configs import common  # noqa: PLC0415 - imports only ml_collections
+
+    return dict(common.ALIASES)
+
+
+def close_keys(dotted: str, keys: Sequence[str], aliases: dict[str, str] | None = None,
+               n: int = 3) -> list[str]:
+    """The valid keys nearest to a misspelt ``dotted`` key (whole key, then its last part)."""
+    names = list(keys) + list(aliases or {})
+    found = difflib.get_close_matches(dotted, names, n=n, cutoff=0.6)
+    leaf = dotted.rsplit(".", 1)[-1]
+    by_leaf: dict[str, list[str]] = {}
+    for k in names:
+        by_leaf.setdefault(k.rsplit(".", 1)[-1], []).append(k)
+    for m in difflib.get_close_matches(leaf, list(by_leaf), n=n, cutoff=0.7):
+        found += [k for k in by_leaf[m] if k not in found]
+    return found[:n + 2]
+
+
+def unknown_key_message(cfg: ml_collections.ConfigDict, dotted: str, what: str = "",
+                        aliases: dict[str, str] | None = None) -> str:
+    """``unknown config key ...``: the nearest valid keys and how to list them all.
+
+    ``aliases`` are the short names a ``CONFIG:key=value`` variant accepts (``kappa``, ...);
+    given, they are suggested too; otherwise the message says where they work.
+    """
+    keys = _valid_keys(cfg)
+    variant = aliases is not None
+    close = close_keys(dotted, keys, aliases if variant else None)
+    msg = f"unknown config key {what or repr(dotted)}"
+    if close:
+        msg += f"; did you mean {' or '.join(close)}?"
+    msg += f" ({len(keys)} keys: bevbert-jax config --config CONFIG lists them"
+    names = aliases if variant else _variant_aliases()
+    if variant:
+        msg += f"; short names: {', '.join(f'{a}={b}' for a, b in names.items())})"
+    else:
+        msg += (f"; the short names {', '.join(names)} work only after the config file, as in "
+                "CONFIG:kappa=2)")
+    return msg
+
+
 def _parse_arg_string(arg: str | None) -> dict[str, str]:
     """Parses ``a=1,b.c=x`` into a dict; a bare word ``w`` becomes ``{w: 'True'}``."""
     if not arg:
@@ -131,20 +175,20 @@ def _parse_arg_string(arg: str | None) -> dict[str, str]:
     return out
 
 
-def apply_override(cfg: ml_collections.ConfigDict, dotted: str, text: str) -> None:
-    """Sets ``cfg.<dotted>`` from a string, keeping the field's type; unknown keys fail."""
+def apply_override(cfg: ml_collections.ConfigDict, dotted: str, text: str,
+                   aliases: dict[str, str] | None = None) -> None:
+    """Sets ``cfg.<dotted>`` from a string, keeping the field's type; unknown keys fail (the
+    message suggests the nearest keys, and ``aliases``, the variant's short names, if given)."""
     parts = dotted.split(".")
     node = cfg
     for i, p in enumerate(parts[:-1]):
         if p not in node or not isinstance(node[p], ml_collections.ConfigDict):
-            raise ConfigError(
-                f"unknown config key {'.'.join(parts[:i + 1])!r} (in override {dotted}={text}); "
-                f"valid keys: {', '.join(_valid_keys(cfg))}")
+            raise ConfigError(unknown_key_message(
+                cfg, dotted, f"{'.'.join(parts[:i + 1])!r} (in {dotted}={text})", aliases))
         node = node[p]
     leaf = parts[-1]
     if leaf not in node:
-        raise ConfigError(
-            f"unknown config key {dotted!r}; valid keys: {', '.join(_valid_keys(cfg))}")
+        raise ConfigError(unknown_key_message(cfg, dotted, aliases=aliases))
     if isinstance(node[leaf], ml_collections.ConfigDict):
         raise ConfigError(f"{dotted!r} is a group, not a value; set one of its fields")
     try:
@@ -213,7 +257,8 @@ def load_config(spec: str, overrides: Iterable[str] | dict[str, Any] = (),
 
 
 def validate(cfg: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-    """Runs every config check; raises ConfigError listing all problems at once.
+    """Runs every config check; raises ConfigError listing all problems at once (one problem:
+    one line ``invalid config: [group] message``; more: one indented line each).
 
     Nothing is skipped: a config that lacks a group or key is reported as such, and a check
     that raises (a bug in the check) propagates.
@@ -221,6 +266,8 @@ def validate(cfg: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     from bevbert_jax import config_checks  # noqa: PLC0415 - config_checks imports no config_lib
 
     problems = config_checks.problems(cfg)
+    if len(problems) == 1:
+        raise ConfigError(f"invalid config: {problems[0]}")
     if problems:
         raise ConfigError("invalid config:\n  " + "\n  ".join(problems))
     return cfg
@@ -283,7 +330,7 @@ def apply_arg(cfg: ml_collections.ConfigDict, arg: str | None,
     """Applies a ``:key=value,...`` variant string to a config (keys may be short aliases)."""
     aliases = aliases or {}
     for k, v in _parse_arg_string(arg).items():
-        apply_override(cfg, aliases.get(k, k), v)
+        apply_override(cfg, aliases.get(k, k), v, aliases)
     return cfg
 
 

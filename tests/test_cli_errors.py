@@ -285,3 +285,55 @@ def test_candidates_beyond_the_window_are_drawn_there_not_on_its_edge(tmp_path, 
     y0, y1 = sorted(ax0.get_ylim())
     assert x0 <= q <= x1 and y0 <= r <= y1  # the node is inside the drawn area...
     assert not (-0.5 <= r <= S - 0.5 and -0.5 <= q <= S - 0.5)  # ...and outside the map
+
+
+# ---- configs ------------------------------------------------------------------------------------
+def test_an_unknown_key_suggests_the_nearest_and_does_not_list_all(capsys):
+    line = fails(capsys, ["config", "--config", "tiny", "--config.maps.kapa=3"],
+                 "'maps.kapa'", "did you mean maps.kappa", "kappa, map_scale, cell_size, variant")
+    assert len(line) < 600 and "world.viewpoint_spacing" not in line
+    fails(capsys, ["config", "--config", "tiny", "--config.mapz.kappa=3"], "'mapz'",
+          "maps.kappa")
+    fails(capsys, ["config", "--config", "tiny", "--config.kappa=3"], "maps.kappa",
+          "only after the config file")
+    line = fails(capsys, ["config", "--config", "tiny:kapa=3"], "'kapa'", "kappa",
+                 "kappa=maps.kappa")
+    assert len(line) < 600
+
+
+def test_close_keys():
+    keys = ["maps.kappa", "maps.map_scale", "optim.lr", "model.hidden_size"]
+    assert config_lib.close_keys("maps.kapa", keys)[0] == "maps.kappa"
+    assert config_lib.close_keys("lr", keys) == ["optim.lr"]
+    assert config_lib.close_keys("hiden_size", keys) == ["model.hidden_size"]
+    assert config_lib.close_keys("zzz", keys) == []
+
+
+def test_a_user_config_without_groups_is_one_line(tmp_path, capsys):
+    bare = tmp_path / "bare.py"
+    bare.write_text("import ml_collections\n\ndef get_config(arg=None):\n"
+                    "    c = ml_collections.ConfigDict()\n    c.batch_size = 2\n    return c\n")
+    fails(capsys, ["config", "--config", str(bare)], "no groups", "'data'", "'model'",
+          "base_config()")
+    nodata = tmp_path / "nodata.py"
+    nodata.write_text("from bevbert_jax.configs import common\n\ndef get_config(arg=None):\n"
+                      "    c = common.base_config()\n    del c['data']\n    return c\n")
+    for cmd in (["config"], ["model-info", "--no-flops"], ["make-world"]):
+        fails(capsys, [*cmd, "--config", str(nodata)], "no 'data' group")
+
+
+def test_model_vocab_size_zero_is_one_line(capsys):
+    fails(capsys, ["model-info", "--config", "tiny", "--config.model.vocab_size=0", "--no-flops"],
+          "model.vocab_size=0 must be >= 1")
+
+
+def test_kappa_beyond_max_kappa_nodes_is_refused(capsys):
+    fails(capsys, ["config", "--config", "synthetic", "--config.maps.kappa=100"],
+          "maps.kappa=100", "maps.max_kappa_nodes=6", "raise maps.max_kappa_nodes to 8",
+          "lower maps.kappa to 5")
+    with pytest.raises(config_lib.ConfigError, match="max_kappa_nodes=3"):
+        config_lib.load_config("tiny", ["maps.kappa=3"])  # 4 nodes on a 4-step walk
+    assert config_lib.load_config("tiny", ["maps.kappa=2"]).maps.kappa == 2
+    # a walk shorter than kappa never reaches more nodes than it has
+    assert config_lib.load_config("tiny", ["maps.kappa=9", "maps.max_steps=3"]).maps.kappa == 9
+

@@ -84,9 +84,9 @@ def test_write_config_json(tmp_path):
 
 
 def test_cli_config_command(tmp_path, capsys):
-    assert main(["config", "--config", "configs/tiny.py", "--config.maps.kappa=3",
+    assert main(["config", "--config", "configs/tiny.py", "--config.maps.kappa=2",
                  "--workdir", str(tmp_path)]) == 0
-    assert json.loads((tmp_path / "config.json").read_text())["maps"]["kappa"] == 3
+    assert json.loads((tmp_path / "config.json").read_text())["maps"]["kappa"] == 2
     assert main(["config", "--config", "tiny", "--config.maps.bogus=1"]) == 2
     assert "unknown config key" in capsys.readouterr().err
 

@@ -92,8 +92,7 @@ def test_a_missing_group_is_one_clear_message():
     del cfg["world"]
     with pytest.raises(config_lib.ConfigError) as e:
         config_lib.validate(cfg)
-    lines = str(e.value).splitlines()[1:]
-    assert len(lines) == 1 and "no 'world' group" in lines[0]
+    assert str(e.value).count("\n") == 0 and "no 'world' group" in str(e.value)
 
 
 def test_a_bug_in_a_check_raises(monkeypatch):
@@ -123,8 +122,8 @@ def test_a_bug_in_a_check_raises(monkeypatch):
 def test_config_command_rejects_what_the_model_rejects(override, needle, capsys):
     with pytest.raises(config_lib.ConfigError) as e:
         config_lib.load_config("tiny", [override])
-    problems = str(e.value).splitlines()[1:]
-    assert len(problems) == 1 and needle in problems[0], problems  # one line, no crash
+    msg = str(e.value)
+    assert "\n" not in msg and needle in msg, msg  # one line, no crash
     assert main(["config", "--config", "tiny", f"--config.{override}"]) == 2
     assert needle in capsys.readouterr().err
 
