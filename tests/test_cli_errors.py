@@ -337,3 +337,80 @@ def test_kappa_beyond_max_kappa_nodes_is_refused(capsys):
     # a walk shorter than kappa never reaches more nodes than it has
     assert config_lib.load_config("tiny", ["maps.kappa=9", "maps.max_steps=3"]).maps.kappa == 9
 
+
+# ---- evaluate -----------------------------------------------------------------------------------
+def test_evaluate_says_which_files_the_defaults_picked(world, tmp_path, capsys):
+    root, _ = world
+    preds = tmp_path / "p.json"
+    preds.write_text(json.dumps(expert_predictions(root)))
+    assert cli.main(["evaluate", "--predictions", str(preds), "--split", "val_seen",
+                     f"--config.data.root={root}"]) == 0
+    out = capsys.readouterr().out
+    assert f"using references: {root}/R2R/R2R_val_seen.json (--split val_seen" in out
+    assert "a synthetic world" in out and "--annotations FILE" in out
+    assert f"using connectivity: {root}/connectivity" in out
+    assert "SR      100.00 %" in out
+    # explicit flags: nothing to announce
+    assert cli.main(["evaluate", "--predictions", str(preds), "--annotations",
+                     str(root / "R2R" / "R2R_val_seen.json"), "--connectivity",
+                     str(root / "connectivity"), f"--config.data.root={root}"]) == 0
+    assert "using" not in capsys.readouterr().out
+    # REVERIE: the BBoxes default is named (before the scoring fails on R2R ids)
+    assert cli.main(["evaluate", "--predictions", str(preds), "--dataset", "reverie",
+                     "--split", "val_seen", f"--config.data.root={root}"]) == 2
+    cap = capsys.readouterr()
+    assert f"using bboxes: {root}/REVERIE/BBoxes.json" in cap.out
+    assert "--lenient" in cap.err and "lenient=True" not in cap.err
+
+
+def test_evaluate_without_a_data_root_says_how_to_get_one(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    preds = tmp_path / "p.json"
+    preds.write_text("[]")
+    for argv in (["evaluate", "--predictions", str(preds), "--split", "val_seen"],
+                 ["build-maps", "--config", "synthetic"]):
+        fails(capsys, argv, "data root workdirs/world", str(tmp_path),
+              "--config.data.root=DIR", "make-world")
+
+
+def test_evaluate_input_files_by_flag(world, tmp_path, capsys):
+    root, _ = world
+    preds = tmp_path / "p.json"
+    preds.write_text("[]")
+    r = f"--config.data.root={root}"
+    fails(capsys, ["evaluate", "--predictions", str(tmp_path), "--split", "val_seen", r],
+          "--predictions", "is a folder")
+    fails(capsys, ["evaluate", "--predictions", str(tmp_path / "no.json"), "--split",
+                   "val_seen", r], "--predictions", "does not exist")
+    line = fails(capsys, ["evaluate", "--predictions", str(preds), "--annotations",
+                          str(tmp_path / "no.json"), r], "--annotations", "does not exist")
+    assert "load_annotations" not in line and "split=" not in line
+    fails(capsys, ["evaluate", "--predictions", str(preds), "--annotations", str(root), r],
+          "--annotations", "is a folder")
+    fails(capsys, ["evaluate", "--predictions", str(preds), "--dataset", "reverie",
+                   "--split", "val_seen", "--bboxes", str(tmp_path / "b.json"), r],
+          "--bboxes", "does not exist")
+    fails(capsys, ["evaluate", "--predictions", str(preds), "--split", "val_seen", r,
+                   "--out", str(tmp_path)], "--out", "is a folder", "scores.json")
+    fails(capsys, ["evaluate", "--predictions", str(preds), "--split", "val_seen", r,
+                   "--out", str(UNWRITABLE / "s.json")], "--out", "cannot write")
+
+
+def test_evaluate_long_id_lists_are_cut(world, tmp_path, capsys):
+    """A submission of another split: thousands of ids, a message of a few lines."""
+    root, _ = world
+    preds = tmp_path / "p.json"
+    preds.write_text(json.dumps([{"instr_id": f"{9000 + k}_0", "trajectory": [["x", 0, 0]]}
+                                 for k in range(3000)]))
+    r = f"--config.data.root={root}"
+    assert cli.main(["evaluate", "--predictions", str(preds), "--split", "val_seen", r]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err) < 2000, len(err)
+    assert "unknown instr_id (not in the references) [3000]" in err
+    assert "9009_0; ... and 2990 more" in err and "9010_0" not in err
+    assert cli.main(["evaluate", "--predictions", str(preds), "--split", "val_seen", r,
+                     "--lenient", "--out", str(tmp_path / "s.json")]) == 0
+    out = capsys.readouterr().out
+    assert len(out) < 3000 and f"... and 2990 more (all in {tmp_path / 's.json'})" in out
+    scores = json.loads((tmp_path / "s.json").read_text())
+    assert len(scores["problems"]["unknown_id"]) == 3000

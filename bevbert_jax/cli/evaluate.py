@@ -76,29 +76,55 @@ def _alternatives(root: Path, current: Path):
     return load
 
 
+def _input_file(flag: str, value: str) -> Path:
+    p = Path(value)
+    if p.is_dir():
+        raise DataError(f"{flag} {p} is a folder; give the file itself")
+    if not p.is_file():
+        raise DataError(f"{flag} {p} does not exist; check the path")
+    return p
+
+
 def _resolve(args, cfg) -> dict:
+    """The files to score with; ``notes`` says which of them came from defaults."""
+    from bevbert_jax.cli.common import check_data_root, writable_file
     from bevbert_jax.world import instructions
 
     dataset = args.dataset or cfg.data.dataset
     if dataset not in CHOICES:
         raise DataError(f"dataset {dataset!r} cannot be scored; use --dataset r2r, rxr or reverie")
+    _input_file("--predictions", args.predictions)
     root = Path(cfg.data.root)
-    conn = Path(args.connectivity or cfg.data.connectivity_dir or root / "connectivity")
+    notes = []
+    world = ", which is a synthetic world" if (root / "world.json").is_file() else ""
+    from_root = f"default under data.root={root}{world}"
     if args.annotations:
-        ann = Path(args.annotations)
+        ann = _input_file("--annotations", args.annotations)
     elif cfg.data.annotations and Path(cfg.data.annotations).is_file():
         ann = Path(cfg.data.annotations)
+        notes.append(f"references: {ann} (data.annotations; --annotations FILE picks another)")
     elif args.split:
-        ann_root = (Path(cfg.data.annotations) if cfg.data.annotations
-                    and Path(cfg.data.annotations).is_dir() else root)
+        if cfg.data.annotations and Path(cfg.data.annotations).is_dir():
+            ann_root = Path(cfg.data.annotations)
+            where = f"under data.annotations={ann_root}"
+        else:
+            ann_root, where = check_data_root(root), from_root
         ann = instructions.annotation_path(ann_root, READER[dataset], args.split)
+        notes.append(f"references: {ann} (--split {args.split}, {where}; --annotations FILE "
+                     "picks another)")
     else:
         raise DataError("say which references to score against: --split NAME (a file under the "
                         f"data root {root}) or --annotations FILE")
+    if args.connectivity:
+        conn = Path(args.connectivity)
+    else:
+        conn = Path(cfg.data.connectivity_dir or root / "connectivity")
+        where = "data.connectivity_dir" if cfg.data.connectivity_dir else from_root
+        notes.append(f"connectivity: {conn} ({where}; --connectivity DIR picks another)")
     bboxes = None
     if dataset == "reverie":
         if args.bboxes:
-            bboxes = Path(args.bboxes)
+            bboxes = _input_file("--bboxes", args.bboxes)
         else:
             cands = [root / "REVERIE" / n for n in ("BBoxes.json.gz", "BBoxes.json")]
             cands += [ann.parent / n for n in ("BBoxes.json.gz", "BBoxes.json")]
@@ -106,11 +132,14 @@ def _resolve(args, cfg) -> dict:
             if bboxes is None:
                 raise DataError("REVERIE scoring needs BBoxes.json[.gz]; pass --bboxes FILE "
                                 f"(not found at {', '.join(map(str, cands))})")
+            where = from_root if bboxes.parent == root / "REVERIE" else "beside the references"
+            notes.append(f"bboxes: {bboxes} ({where}; --bboxes FILE picks another)")
     spl = args.spl or cfg.eval.spl
     split = args.split or _split_of(ann)
-    out = Path(args.out) if args.out else Path(str(args.predictions) + ".scores.json")
+    out = writable_file("--out", Path(args.out) if args.out
+                        else Path(str(args.predictions) + ".scores.json"), "scores.json")
     return dict(dataset=dataset, root=root, connectivity=conn, annotations=ann, bboxes=bboxes,
-                spl=spl, split=split, out=out)
+                spl=spl, split=split, out=out, notes=notes)
 
 
 def _split_of(path: Path) -> str:
@@ -144,6 +173,8 @@ def run(args) -> int:
 
     cfg = config_lib.load_config(args.config, args.config_overrides)
     r = _resolve(args, cfg)
+    for note in r["notes"]:  # before anything can fail: the files the defaults picked
+        print(f"using {note}", flush=True)
     preds, parse_problems = submission.read_predictions(args.predictions)
     refs = load_references(r["annotations"], r["dataset"])
     bboxes = instructions.load_bboxes(r["bboxes"]) if r["bboxes"] else None
@@ -169,7 +200,9 @@ def run(args) -> int:
              f"trajectories valid (SPL: {r['spl']})")
     print(format_table(agg, title))
     for k, v in groups.items():
-        shown = ", ".join(i for i, _ in v)
-        print(f"counted as failures / ignored - {E.PROBLEMS[k]} [{len(v)}]: {shown}")
+        shown = ", ".join(i for i, _ in v[:E.SHOWN_IDS])
+        more = f" ... and {len(v) - E.SHOWN_IDS} more (all in {r['out']})" \
+            if len(v) > E.SHOWN_IDS else ""
+        print(f"counted as failures / ignored - {E.PROBLEMS[k]} [{len(v)}]: {shown}{more}")
     print(f"wrote {r['out']}")
     return 0

@@ -85,8 +85,21 @@ def goal_viewpoints(bboxes: Mapping[str, Mapping[str, Any]]) -> dict[str, list[s
     return object_viewpoints(bboxes)
 
 
-def _fmt_ids(entries: Sequence[tuple[str, str]]) -> str:
-    return "; ".join(f"{i} ({d})" if d else i for i, d in entries)
+SHOWN_IDS = 10  # ids listed per kind of problem in a message; the rest are counted
+
+
+def _fmt_ids(entries: Sequence[tuple[str, str]], limit: int | None = SHOWN_IDS) -> str:
+    """``id (detail); ...``: the first ``limit`` entries and how many more there are."""
+    shown = entries if limit is None else entries[:limit]
+    text = "; ".join(f"{i} ({d})" if d else i for i, d in shown)
+    if len(entries) > len(shown):
+        text += f"; ... and {len(entries) - len(shown)} more"
+    return text
+
+
+def _first(ids: Sequence[str], limit: int = SHOWN_IDS) -> str:
+    more = f" ... and {len(ids) - limit} more" if len(ids) > limit else ""
+    return ", ".join(ids[:limit]) + more
 
 
 def _id_shape(ids: Iterable[str]) -> str:
@@ -205,7 +218,7 @@ def evaluate(predictions: Sequence[Prediction] | Sequence[Mapping] | Any,
         raise DataError(f"no reference items to score {source} against")
     dup_refs = [i for i, c in Counter(r.instr_id for r in refs).items() if c > 1]
     if dup_refs:
-        raise DataError(f"the references repeat instr_ids {', '.join(dup_refs[:10])}; "
+        raise DataError(f"the references repeat instr_ids {_first(dup_refs)}; "
                         "check the annotation file")
     if all(len(r.path) < 2 for r in refs) and not reverie:
         raise DataError(f"the references of {split or 'this split'} have no goal (every path "
@@ -217,12 +230,14 @@ def evaluate(predictions: Sequence[Prediction] | Sequence[Mapping] | Any,
     try:
         graph_of = {s: graphs[s] for s in scans}
     except KeyError as e:
-        raise DataError(f"no navigation graph for scan {e.args[0]} of the references; pass the "
-                        "connectivity folder holding it") from None
+        where = getattr(graphs, "directory", None)
+        raise DataError(f"no navigation graph for scan {e.args[0]} of the references"
+                        f"{f' in {where}' if where else ''}; pass the connectivity folder "
+                        "holding it (--connectivity DIR)") from None
     bad_refs = [r.instr_id for r in refs
                 if not r.path or any(v not in graph_of[r.scan] for v in r.path)]
     if bad_refs:
-        raise DataError(f"reference paths of {', '.join(bad_refs[:10])} name viewpoints not in "
+        raise DataError(f"reference paths of {_first(bad_refs)} name viewpoints not in "
                         "their scan's graph (or are empty): annotations and connectivity "
                         "folder do not match")
     goal_nodes: list[list[int]] = []
@@ -239,8 +254,8 @@ def evaluate(predictions: Sequence[Prediction] | Sequence[Mapping] | Any,
             if not goal_nodes[-1]:
                 no_goal.append(f"{r.instr_id} (object {r.obj_id})")
         if no_goal:
-            raise DataError(f"no viewpoint sees the target object of {', '.join(no_goal[:10])}"
-                            f"{' ...' if len(no_goal) > 10 else ''}: is the BBoxes file the one "
+            raise DataError(f"no viewpoint sees the target object of {_first(no_goal)}"
+                            ": is the BBoxes file the one "
                             "for these annotations?")
 
     # ---- match and check predictions -----------------------------------------------------
@@ -280,7 +295,7 @@ def evaluate(predictions: Sequence[Prediction] | Sequence[Mapping] | Any,
         unknown = sorted({v for v in vps if v not in g.index})
         if unknown:
             item_problems.append((r.instr_id, "unknown_viewpoint",
-                                  f"{', '.join(unknown)} not in scan {r.scan}"))
+                                  f"{_first(unknown, 3)} not in scan {r.scan}"))
         if vps and vps[0] != r.path[0]:
             item_problems.append((r.instr_id, "wrong_start",
                                   f"starts at {vps[0]}, not {r.path[0]}"))
@@ -362,7 +377,7 @@ def _problem_message(problems, preds, refs, dataset, split, source, alternatives
     bad = len({i for i, _, _ in problems})
     lines = [f"{source}: {bad} instr_id(s) cannot be scored against {len(refs)} reference "
              f"items{' of ' + split if split else ''} ({dataset}); fix them or pass --lenient "
-             "(lenient=True) to score the rest and count these as failures:"]
+             "to score the rest and count these as failures:"]
     for h in _hints(preds, refs, dataset, split, alternatives):  # first: they explain the rest
         lines.append(f"  hint: {h}")
     for key, entries in groups.items():

@@ -219,6 +219,8 @@ def parse_predictions(data: Any, source: str = "predictions"
 def load_json_or_jsonl(path: str | os.PathLike) -> Any:
     """Reads ``.json`` / ``.jsonl`` (optionally ``.gz``); DataError names the file and line."""
     path = Path(path)
+    if path.is_dir():
+        raise DataError(f"predictions file {path} is a folder; give the JSON file of predictions")
     if not path.is_file():
         raise DataError(f"predictions file {path} does not exist")
     opener = gzip.open if path.suffix == ".gz" else open

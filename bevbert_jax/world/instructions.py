@@ -117,11 +117,11 @@ def _open_text(path: Path):
 def _check_file(path: str | os.PathLike) -> Path:
     p = Path(path)
     if not p.exists():
-        raise DataError(f"annotation file {p} does not exist; check the path, or pass the data "
-                        "root with split=... (e.g. load_annotations(root, 'r2r', split='train'))")
+        raise DataError(f"annotation file {p} does not exist; check the path, or give the data "
+                        "root and a split name instead")
     if p.is_dir():
-        raise DataError(f"{p} is a folder; pass an annotation file, or the data root with "
-                        "split=... (e.g. load_annotations(root, 'r2r', split='train'))")
+        raise DataError(f"{p} is a folder; give an annotation file, or the data root and a "
+                        "split name instead")
     return p
 
 
