@@ -414,3 +414,14 @@ def test_evaluate_long_id_lists_are_cut(world, tmp_path, capsys):
     assert len(out) < 3000 and f"... and 2990 more (all in {tmp_path / 's.json'})" in out
     scores = json.loads((tmp_path / "s.json").read_text())
     assert len(scores["problems"]["unknown_id"]) == 3000
+
+
+# ---- the repository -----------------------------------------------------------------------------
+def test_files_the_readme_commands_write_are_ignored_by_git():
+    if not (REPO / ".git").exists():
+        pytest.skip("not a git checkout")
+    names = ["house.png", "map.png", "map_40.png", "runs/ablations/config.json",
+             "workdirs/world/world.json", "preds.json.scores.json"]
+    out = subprocess.run(["git", "check-ignore", "--no-index", *names], cwd=REPO,
+                         capture_output=True, text=True)
+    assert sorted(out.stdout.split()) == sorted(names), out
