@@ -120,14 +120,14 @@ def render(ds, index: int, path: str | os.PathLike, dpi: int = 120,
         ax0.set_xlim(min(cols) - 0.7, max(cols) + 0.7)
         ax0.set_ylim(max(rows) + 0.7, min(rows) - 0.7)
         ax0.add_patch(Rectangle((-0.5, -0.5), S, S, fill=False, color="0.3", lw=1))
+        ax0.set_facecolor("0.93")  # outside the window
     present = sorted(set(sem[labelled].tolist()))
     names = classes.mpcat40()
     ax0.legend(handles=[Patch(color=palette[k - 1], label=names[k]) for k in present],
                loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=7, frameon=False)
     title = f"metric map {S}x{S} x {cell:g} m (kappa nodes: {len(rec['kappa_vps'])})"
     if clipped:
-        title += (f"\norange: {len(clipped)} candidate(s) beyond the window "
-                  f"({', '.join(map(str, clipped))}), seen in the edge cell")
+        title += f"\norange: beyond the window ({', '.join(map(str, clipped))})"
     ax0.set_title(title)
     fwd, right, _ = geometry.egocentric(pos, pos[cur], meta["heading"])
     for a, b in np.asarray(meta["edges"], np.int64):
