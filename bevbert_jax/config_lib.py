@@ -100,7 +100,13 @@ def parse_value(text: str, current: Any) -> Any:
         except (ValueError, SyntaxError):
             if current is None:
                 return text
-            raise ConfigError(f"expected a python literal like {current!r}, got {text!r}") from None
+            if isinstance(current, (tuple, list)) and all(isinstance(x, str) for x in current):
+                # a list of names: a,b,c (what a shell user types) is ('a', 'b', 'c')
+                value = [w.strip() for w in text.split(",") if w.strip()]
+                return tuple(value) if isinstance(current, tuple) else value
+            example = ",".join(map(str, current)) if isinstance(current, (tuple, list)) else ""
+            raise ConfigError(f"expected a value like {current!r}"
+                              f"{f' (or {example})' if example else ''}, got {text!r}") from None
         if isinstance(current, tuple) and isinstance(value, list):
             value = tuple(value)
         return value
@@ -182,7 +188,10 @@ def apply_override(cfg: ml_collections.ConfigDict, dotted: str, text: str,
     parts = dotted.split(".")
     node = cfg
     for i, p in enumerate(parts[:-1]):
-        if p not in node or not isinstance(node[p], ml_collections.ConfigDict):
+        if p in node and not isinstance(node[p], ml_collections.ConfigDict):
+            raise ConfigError(f"{'.'.join(parts[:i + 1])!r} is a value, not a group (in "
+                              f"{dotted}={text}); set --config.{'.'.join(parts[:i + 1])}=VALUE")
+        if p not in node:
             raise ConfigError(unknown_key_message(
                 cfg, dotted, f"{'.'.join(parts[:i + 1])!r} (in {dotted}={text})", aliases))
         node = node[p]

@@ -184,6 +184,23 @@ def test_an_output_folder_that_is_a_file(world, tmp_path, capsys):
           "--out", "is a folder; give a file name")
 
 
+def test_an_output_file_that_is_a_pipe_or_device_is_refused(world, tmp_path, capsys):
+    """Writing --out goes through a temp file renamed over it: over a device (/dev/full, as
+    root) that would replace the device node. A FIFO stands in for it here."""
+    import os
+
+    root, maps = world
+    fifo = tmp_path / "fifo.png"
+    os.mkfifo(fifo)
+    fails(capsys, ["show-map", "--maps", str(maps / "train"), "--out", str(fifo)],
+          "--out", "not a regular file")
+    preds = tmp_path / "p.json"
+    preds.write_text("[]")
+    fails(capsys, ["evaluate", "--predictions", str(preds), "--split", "val_seen",
+                   f"--config.data.root={root}", "--out", str(fifo)], "not a regular file")
+    assert fifo.is_fifo()
+
+
 # ---- images -------------------------------------------------------------------------------------
 MAGIC = {".png": b"\x89PNG", ".jpg": b"\xff\xd8\xff", ".jpeg": b"\xff\xd8\xff", ".pdf": b"%PDF",
          ".svg": b"<?xml"}
@@ -299,6 +316,21 @@ def test_an_unknown_key_suggests_the_nearest_and_does_not_list_all(capsys):
     line = fails(capsys, ["config", "--config", "tiny:kapa=3"], "'kapa'", "kappa",
                  "kappa=maps.kappa")
     assert len(line) < 600
+
+
+def test_override_mistakes_are_one_line(capsys):
+    fails(capsys, ["config", "--config", "tiny", "--config.maps.kappa.x=1"],
+          "'maps.kappa' is a value, not a group", "--config.maps.kappa=VALUE")
+    line = fails(capsys, ["config", "--config", "tiny", "--config.tasks.ratios=a,b"],
+                 "--config.tasks.ratios", "(or 5,5,1)")
+    assert "python" not in line.lower()
+
+
+def test_a_list_of_names_can_be_given_with_commas():
+    c = config_lib.load_config("tiny", ["tasks.names=hsap,mlm", "tasks.ratios=1,1"])
+    assert c.tasks.names == ("hsap", "mlm") and c.tasks.ratios == (1, 1)
+    c = config_lib.load_config("tiny", ["tasks.names=('hsap', 'mlm')", "tasks.ratios=(1, 1)"])
+    assert c.tasks.names == ("hsap", "mlm")
 
 
 def test_close_keys():

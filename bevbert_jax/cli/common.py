@@ -79,6 +79,8 @@ def writable_file(flag: str, path: str | os.PathLike, example: str = "out.png") 
     p = Path(path)
     if p.is_dir():
         raise DataError(f"{flag} {p} is a folder; give a file name, e.g. {p / example}")
+    if p.exists() and not p.is_file():  # a device or a pipe: renaming over it would replace it
+        raise DataError(f"{flag} {p} is not a regular file (a device or pipe); give a file name")
     _check_parents(flag, p, p.parent)
     return p
 
