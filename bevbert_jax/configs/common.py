@@ -141,9 +141,9 @@ def base_config() -> ml_collections.ConfigDict:
     o.lr = 5e-5
     o.weight_decay = 0.01
     o.b1 = 0.9
-    o.b2 = 0.999
+    o.b2 = 0.98  # the reference's betas (0.9, 0.98)
     o.eps = 1e-6
-    o.grad_clip = 1.0
+    o.grad_clip = 5.0  # global-norm clip, as the reference's grad_norm
     s = c.schedule = ml_collections.ConfigDict()
     s.total_steps = 100_000
     s.warmup_steps = 10_000
