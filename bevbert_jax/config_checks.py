@@ -177,9 +177,98 @@ def check_optim(c) -> Iterator[str]:
         yield f"batch_size={c.batch_size} must be >= 1"
     if c.optim.lr <= 0:
         yield f"optim.lr={c.optim.lr} must be > 0"
+    yield from _one_of("optim.name", c.optim.name, ("adamw",))
+    yield from _one_of("schedule.decay", c.schedule.decay, ("linear", "cosine"))
+    if c.optim.grad_clip < 0:
+        yield f"optim.grad_clip={c.optim.grad_clip} must be >= 0 (0: no clipping)"
     if c.schedule.warmup_steps > c.schedule.total_steps:
         yield (f"schedule.warmup_steps={c.schedule.warmup_steps} exceeds schedule.total_steps="
                f"{c.schedule.total_steps}")
+
+
+# ---- mesh ---------------------------------------------------------------------------------------
+MESH_AXES = ("data", "model")
+
+
+def _mesh_sizes(c) -> Iterator[str]:
+    for k in MESH_AXES:
+        v = c.mesh[k]
+        if isinstance(v, bool) or not isinstance(v, int) or (v < 1 and v != -1):
+            yield f"mesh.{k}={v!r} must be a positive device count or -1 (the rest)"
+    if c.mesh.data == -1 and c.mesh.model == -1:
+        yield "mesh.data=-1 and mesh.model=-1: at most one axis may be -1 (the rest)"
+
+
+def check_mesh(c) -> Iterator[str]:
+    """What the mesh group says on its own (the device count is checked by
+    :func:`mesh_problems` when the devices are known): axis sizes, the global batch against a
+    fixed data axis, and the parameter sharding rules."""
+    import re  # noqa: PLC0415
+
+    sizes = list(_mesh_sizes(c))
+    yield from sizes
+    if not sizes and c.mesh.data > 0 and c.batch_size % c.mesh.data:
+        yield (f"batch_size={c.batch_size} is not divisible by mesh.data={c.mesh.data}; the "
+               "global batch is split evenly over the data axis")
+    rules = c.mesh.param_rules
+    if not isinstance(rules, (tuple, list)) or not rules:
+        yield (f"mesh.param_rules={rules!r} must be a non-empty list of (regex, spec) pairs, "
+               "e.g. ((\".*\", ()),) to replicate every parameter")
+        return
+    for i, rule in enumerate(rules):
+        if not isinstance(rule, (tuple, list)) or len(rule) != 2:
+            yield f"mesh.param_rules[{i}]={rule!r} must be a (regex, spec) pair"
+            continue
+        regex, spec = rule
+        try:
+            re.compile(regex)
+        except (re.error, TypeError) as e:
+            yield f"mesh.param_rules[{i}] regex {regex!r} does not compile ({e})"
+        if not isinstance(spec, (tuple, list)):
+            yield (f"mesh.param_rules[{i}] spec {spec!r} must be a tuple of mesh axis names or "
+                   "None per array dimension, e.g. (None, 'model')")
+            continue
+        named = []
+        for entry in spec:
+            axes = entry if isinstance(entry, (tuple, list)) else (entry,)
+            for a in axes:
+                if a is not None and a not in MESH_AXES:
+                    yield (f"mesh.param_rules[{i}] spec {tuple(spec)!r} names axis {a!r}; use "
+                           f"{' or '.join(MESH_AXES)} (or None)")
+                elif a is not None:
+                    named.append(a)
+        if len(named) != len(set(named)):
+            yield f"mesh.param_rules[{i}] spec {tuple(spec)!r} uses a mesh axis twice"
+
+
+def mesh_shape(c, n_devices: int) -> tuple[int, int]:
+    """``(data, model)`` sizes of the mesh over ``n_devices``, -1 resolved (may not fit: see
+    :func:`mesh_problems`)."""
+    data, model = int(c.mesh.data), int(c.mesh.model)
+    if data == -1:
+        data = max(n_devices // max(model, 1), 1)
+    if model == -1:
+        model = max(n_devices // max(data, 1), 1)
+    return data, model
+
+
+def mesh_problems(c, n_devices: int) -> list[str]:
+    """The mesh against the devices there are: the product of the axes must be the device
+    count and the global batch must split evenly over the data axis."""
+    found = [f"[mesh] {m}" for m in _mesh_sizes(c)]
+    if found:
+        return found
+    data, model = mesh_shape(c, n_devices)
+    if data * model != n_devices:
+        found.append(
+            f"[mesh] mesh.data={c.mesh.data} x mesh.model={c.mesh.model} (= {data} x {model}) "
+            f"does not match the {n_devices} devices of all processes; set mesh.data and "
+            "mesh.model so their product is the device count (-1 takes the rest)")
+    elif c.batch_size % data:
+        found.append(
+            f"[mesh] batch_size={c.batch_size} is not divisible by the data axis (mesh.data="
+            f"{c.mesh.data} -> {data} of {n_devices} devices); use a multiple of {data}")
+    return found
 
 
 # ---- the synthetic world (world/synthetic.py; also run by make_world on a bare world group) ----
@@ -253,6 +342,7 @@ CHECKS: dict[str, Check] = {
     "tasks": check_tasks,
     "data": check_data,
     "optim": check_optim,
+    "mesh": check_mesh,
     "world": check_world,
 }
 

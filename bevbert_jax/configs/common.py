@@ -150,7 +150,10 @@ def base_config() -> ml_collections.ConfigDict:
     s.decay = "linear"
 
     # ---- mesh / checkpoints / logs / eval ----------------------------------------------------
-    c.mesh = ml_collections.ConfigDict(dict(data=-1, model=1))
+    # mesh axes over ALL devices of all processes (-1: the rest); param_rules: (regex,
+    # PartitionSpec-like tuple) pairs, the first regex that fully matches a '/'-joined param path
+    # wins, e.g. ((".*/kernel", (None, "model")), (".*", ())) shards kernels' outputs over 'model'
+    c.mesh = ml_collections.ConfigDict(dict(data=-1, model=1, param_rules=((".*", ()),)))
     c.ckpt = ml_collections.ConfigDict(dict(every=2000, max_to_keep=3, init="", async_save=True))
     c.log = ml_collections.ConfigDict(dict(every=100, progress=True))
     c.eval = ml_collections.ConfigDict(dict(every=2000, splits=("val_seen", "val_unseen"),
