@@ -166,7 +166,14 @@ def test_mesh_or_batch_mismatch_is_a_config_error_naming_the_keys():
     assert not config_checks.mesh_problems(_cfg("mesh.data=4", "mesh.model=2"), 8)
 
 
-def test_param_rules_shard_a_matching_param_over_model():
+def run8_ref_loss(run8):
+    """The first hsap loss of the fixture's init on the 8 x 1 mesh (rng key 3)."""
+    state = _place(run8, run8["init"])
+    b = jax.device_put(run8["batch"], parallel.batch_sharding(run8["mesh"]))
+    return float(run8["steps"]("hsap", state, b, jax.random.key(3))[1]["loss"])
+
+
+def test_param_rules_shard_a_matching_param_over_model(run8):
     rule = r"text/layer_\d+/ffn/inter/kernel"
     cfg = _cfg("mesh.data=4", "mesh.model=2",
                f"mesh.param_rules=((r'{rule}', (None, 'model')), ('.*', ()))")
@@ -187,6 +194,14 @@ def test_param_rules_shard_a_matching_param_over_model():
     shape = tuple(shapes["text"]["layer_0"]["ffn"]["inter"]["kernel"].shape)  # (32, 64)
     x = jax.device_put(np.zeros(shape, np.float32), flat[name])
     assert {s.data.shape for s in x.addressable_shards} == {(shape[0], shape[1] // 2)}
+    # a real step keeps the param sharded and gives the replicated 8 x 1 result
+    steps = S.TrainSteps(cfg, model, mesh)
+    state = steps.init(jax.random.key(0))
+    b = jax.device_put(testing.dummy_batch(cfg, 8, 0), parallel.batch_sharding(mesh))
+    state, m = steps("hsap", state, b, jax.random.key(3))
+    kernel = state.params["text"]["layer_0"]["ffn"]["inter"]["kernel"]
+    assert kernel.sharding.spec == P(None, "model") and not kernel.sharding.is_fully_replicated
+    np.testing.assert_allclose(float(m["loss"]), run8_ref_loss(run8), rtol=2e-5)
     with pytest.raises(config_lib.ConfigError, match="does not divide"):
         parallel.param_shardings(mesh, {"w": jax.ShapeDtypeStruct((3, 5), np.float32)},
                                  ((".*", (None, "model")),))
