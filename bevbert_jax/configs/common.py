@@ -141,16 +141,19 @@ def base_config() -> ml_collections.ConfigDict:
     o.lr = 5e-5
     o.weight_decay = 0.01
     o.b1 = 0.9
-    o.b2 = 0.999
+    o.b2 = 0.98  # the reference's betas (0.9, 0.98)
     o.eps = 1e-6
-    o.grad_clip = 1.0
+    o.grad_clip = 5.0  # global-norm clip, as the reference's grad_norm
     s = c.schedule = ml_collections.ConfigDict()
     s.total_steps = 100_000
     s.warmup_steps = 10_000
     s.decay = "linear"
 
     # ---- mesh / checkpoints / logs / eval ----------------------------------------------------
-    c.mesh = ml_collections.ConfigDict(dict(data=-1, model=1))
+    # mesh axes over ALL devices of all processes (-1: the rest); param_rules: (regex,
+    # PartitionSpec-like tuple) pairs, the first regex that fully matches a '/'-joined param path
+    # wins, e.g. ((".*/kernel", (None, "model")), (".*", ())) shards kernels' outputs over 'model'
+    c.mesh = ml_collections.ConfigDict(dict(data=-1, model=1, param_rules=((".*", ()),)))
     c.ckpt = ml_collections.ConfigDict(dict(every=2000, max_to_keep=3, init="", async_save=True))
     c.log = ml_collections.ConfigDict(dict(every=100, progress=True))
     c.eval = ml_collections.ConfigDict(dict(every=2000, splits=("val_seen", "val_unseen"),
