@@ -283,9 +283,6 @@ def test_ckpt_init_converts_an_lxmert_state_dict(run8, lxmert_init):
         "kernel"]
 
 
-@pytest.mark.xfail(strict=True, reason="convert.from_torch permutes the MSI head's output rows "
-                   "(authors' label order -> ours) after filling them from init_params, so a "
-                   "checkpoint without that head (LXMERT) gets the fresh head's rows rotated")
 def test_ckpt_init_keeps_the_fresh_msi_head(run8, lxmert_init):
     got, fresh = _flat(jax.device_get(lxmert_init[0].params)), _flat(run8["init"].params)
     for k in ("msi_head/out/kernel", "msi_head/out/bias"):

@@ -129,7 +129,12 @@ def from_torch(state_dict: Mapping[str, Any], config, source: str = "auto",
         used.add(e.torch_name)
         report.loaded.append(pname)
     _check_tied(canon, out, used, report)
-    mapping.permute_msi_rows(out, to_ours=True)
+    loaded = set(report.loaded)  # only rows that came from the checkpoint are in its order
+    for path in mapping.MSI_OUT:
+        if path in out and "/".join(path) in loaded:
+            one = {path: out[path]}
+            mapping.permute_msi_rows(one, to_ours=True)
+            out[path] = one[path]
     if mapping.MSI_OUT[1] in out and "msi_head/out/bias" in report.loaded:
         report.notes.append("local_sem_head: output rows permuted from the authors' label order "
                             "(mpcat40 % 40, misc first) to ours (mpcat40 - 1, misc last)")
