@@ -18,11 +18,13 @@ returns the rows in file order). Non-finite values are written as the strings ``
 
 Event files are written with the TF-free writer of the ``tensorboard`` package
 (``EventFileWriter`` + ``Summary.Value.simple_value``); every writer opens a new event file in
-``W/tensorboard/``, which TensorBoard merges by step.
+``W/tensorboard/``. A resumed run passes ``start_step`` (the restored checkpoint's step): its
+event file then starts with a ``SessionLog.START`` at ``start_step + 1``, on which TensorBoard
+drops the earlier run's points from that step on, so the curves show each step once.
 
 Typical use in a training loop::
 
-    writer = MetricsWriter(workdir)
+    writer = MetricsWriter(workdir, start_step=step)
     compile_log = CompileLog(writer)
     progress = Progress(total_steps, start_step=step, enabled=cfg.log.progress)
     for step in range(step + 1, total_steps + 1):
@@ -96,6 +98,13 @@ class _EventWriter:
                                                      summary=summary))
         self._writer.flush()
 
+    def restart(self, step: int, wall_time: float) -> None:
+        # TensorBoard purges every earlier point with step >= `step` when it reads this.
+        start = self._event_pb2.SessionLog(status=self._event_pb2.SessionLog.START)
+        self._writer.add_event(self._event_pb2.Event(wall_time=wall_time, step=step,
+                                                     session_log=start))
+        self._writer.flush()
+
     def close(self) -> None:
         self._writer.close()
 
@@ -109,12 +118,15 @@ class MetricsWriter:
         (``jax.process_index() == 0``, asked when the writer is made). A disabled writer
         creates no file or folder and ignores every call.
       tensorboard: also write TensorBoard event files.
+      start_step: the step this run resumes from (0 for a fresh run), or ``None``. When given,
+        TensorBoard is told that steps after it restart here (a ``SessionLog.START`` event),
+        which hides what an earlier run logged after its last checkpoint.
 
     The writer is a context manager; ``close()`` flushes and closes both outputs.
     """
 
     def __init__(self, workdir: str | os.PathLike, *, enabled: bool | None = None,
-                 tensorboard: bool = True):
+                 tensorboard: bool = True, start_step: int | None = None):
         self.workdir = Path(workdir)
         self.enabled = _is_process_zero() if enabled is None else bool(enabled)
         self.path = self.workdir / METRICS_FILE
@@ -131,6 +143,8 @@ class MetricsWriter:
             self._file.flush()
         if tensorboard:
             self._events = _EventWriter(self.tensorboard_dir)
+            if start_step is not None:
+                self._events.restart(int(start_step) + 1, wall_time=time.time())
 
     def write(self, step: int, metrics: Mapping[str, Any]) -> None:
         """Writes one row: ``{"step": step, **metrics}``, flushed to the OS before returning.

@@ -9,6 +9,7 @@ import logging
 import math
 import re
 import time
+import types
 
 import jax
 import jax.numpy as jnp
@@ -125,6 +126,28 @@ def test_event_files_read_back(tmp_path):
         for e, (_, v) in zip(got, points):
             assert e.value == pytest.approx(v, rel=2**-23)  # stored as float32
             assert abs(e.wall_time - time.time()) < 600
+
+
+def test_resumed_event_file_replaces_steps_after_the_checkpoint(tmp_path, monkeypatch):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from tensorboard.summary.writer import event_file_writer
+
+    # Event files are read in name order, and names start with the creation second: give the
+    # resumed run a later one, as a real restart has.
+    for run, (start, steps) in enumerate([(0, {1: 1.0, 2: 2.0, 3: 3.0, 4: 4.0}),
+                                          (2, {3: 30.0, 5: 50.0})]):
+        fake_now = 1_700_000_000 + 100 * run
+        clock = types.SimpleNamespace(time=lambda now=fake_now: now)
+        monkeypatch.setattr(event_file_writer, "time", clock)
+        with logs.MetricsWriter(tmp_path, enabled=True, start_step=start) as w:
+            for step, loss in steps.items():
+                w.write(step, {"train/mlm/loss": loss})
+    acc = EventAccumulator(str(tmp_path / "tensorboard"))
+    acc.Reload()
+    assert [(e.step, e.value) for e in acc.Scalars("train/mlm/loss")] == [
+        (1, 1.0), (2, 2.0), (3, 30.0), (5, 50.0)]
+    # metrics.jsonl keeps everything (append-only).
+    assert [r["step"] for r in logs.read_metrics(tmp_path)] == [1, 2, 3, 4, 3, 5]
 
 
 def test_check_finite_passes_finite_values():
