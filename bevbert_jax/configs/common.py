@@ -153,6 +153,11 @@ def base_config() -> ml_collections.ConfigDict:
     c.mesh = ml_collections.ConfigDict(dict(data=-1, model=1))
     c.ckpt = ml_collections.ConfigDict(dict(every=2000, max_to_keep=3, init="", async_save=True))
     c.log = ml_collections.ConfigDict(dict(every=100, progress=True))
+    # ckpt.resume: a full checkpoint to start from when the workdir has none (another run's
+    # workdir, its checkpoints folder or one step folder): params, optimiser state and step.
+    # ckpt.init is params-only (an export folder or an LXMERT state dict); resume order in
+    # bevbert_jax/checkpoint.py. ckpt.max_to_keep <= 0 keeps every checkpoint.
+    c.ckpt.resume = ""
     c.eval = ml_collections.ConfigDict(dict(every=2000, splits=("val_seen", "val_unseen"),
                                             spl="shortest", max_steps=15))
     return c
