@@ -26,6 +26,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("bevbert_jax.cli.evaluate", "score a predictions file (SR, SPL, nDTW, RGS...)"),
     "verify": ("bevbert_jax.cli.verify",
                "check every shard of maps folders, observation stores and worlds"),
+    "export": ("bevbert_jax.cli.export",
+               "write a workdir's latest checkpoint as params + config + manifest"),
 }
 
 

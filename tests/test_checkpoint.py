@@ -16,6 +16,7 @@ from jax.sharding import PartitionSpec as P
 
 from bevbert_jax import checkpoint as ck
 from bevbert_jax import config_lib
+from bevbert_jax import main as cli
 from bevbert_jax.errors import DataError
 
 # hand-counted: dense kernel 4*3 + bias 3 + emb 16*2
@@ -317,3 +318,18 @@ def test_load_export_errors_name_the_file(tmp_path, mesh):
     with pytest.raises(DataError, match=f"{m} is missing"):
         ck.load_export(out)
 
+
+def test_cli_export(tmp_path, mesh, capsys):
+    rc = cli.main(["export", "--workdir", str(tmp_path / "empty"), "--out", str(tmp_path / "e")])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.count("\n") == 1 and "no checkpoint to export" in err, err
+    assert not (tmp_path / "e").exists()
+
+    save(tmp_path / "w", make_cfg(), make_state(mesh, step=4), [4])
+    rc = cli.main(["export", "--workdir", str(tmp_path / "w"), "--out", str(tmp_path / "e"),
+                   "--bf16"])
+    assert rc == 0, capsys.readouterr().err
+    assert "exported step 4" in capsys.readouterr().out
+    params, _, manifest = ck.load_export(tmp_path / "e")
+    assert manifest["dtype"] == "bfloat16" and params["emb"].dtype == ml_dtypes.bfloat16
