@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "show-world": ("bevbert_jax.cli.show_world", "draw a synthetic house (PNG)"),
     "build-maps": ("bevbert_jax.cli.build_maps", "precompute topo + metric maps into shards"),
     "show-map": ("bevbert_jax.cli.show_map", "render a built sample's metric and topo map (PNG)"),
+    "pretrain": ("bevbert_jax.cli.pretrain", "pre-train (MLM, HSAP, MSI [, MRC, OG]) in a workdir"),
     "model-info": ("bevbert_jax.cli.model_info", "parameter count and FLOPs of a config's model"),
     "evaluate": ("bevbert_jax.cli.evaluate", "score a predictions file (SR, SPL, nDTW, RGS...)"),
     "verify": ("bevbert_jax.cli.verify",

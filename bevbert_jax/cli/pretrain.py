@@ -1,0 +1,32 @@
+"""``bevbert-jax pretrain``: pre-train with MLM, HSAP and MSI (+ MRC, OG) in a workdir.
+
+::
+
+    bevbert-jax pretrain --config configs/synthetic.py --workdir W [--config.schedule.total_steps=300]
+
+Makes the synthetic world and its maps first when they are absent, then trains (or resumes the
+run in ``W``: rerun with a larger ``schedule.total_steps`` to continue). ``W`` gets
+``config.json``, ``metrics.jsonl``, ``tensorboard/``, ``checkpoints/`` and ``best/`` (the best
+parameters by ``eval.best_metric``, an export). See :mod:`bevbert_jax.pretrain.train`.
+"""
+
+from __future__ import annotations
+
+from bevbert_jax.cli.common import writable_dir
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--config", required=True, help="config file[:variant], e.g. configs/synthetic.py")
+    p.add_argument("--workdir", required=True, help="run folder (resumed when it holds a run)")
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from bevbert_jax import config_lib
+    from bevbert_jax.pretrain import train
+
+    cfg = config_lib.load_config(args.config, args.config_overrides)
+    workdir = writable_dir("--workdir", Path(args.workdir))
+    train.train(cfg, workdir)
+    return 0
