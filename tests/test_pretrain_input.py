@@ -131,12 +131,16 @@ def test_each_epoch_reads_every_eligible_sample_once_then_reshuffles(world):
     for o in orders:
         assert sorted(o.tolist()) == eligible.tolist()
     assert not np.array_equal(orders[0], orders[1]) and not np.array_equal(orders[1], orders[2])
-    # the row of epoch 1 is built with that epoch's masks
-    b = batches[1]  # rows 4..7 of the stream: row 7 opens epoch 1
-    assert b.epochs.tolist() == [0, 0, 0, 1]
-    want = builder.example(ds, int(b.indices[3]), "mlm", 0, 1)
-    for k, v in want.items():
-        assert np.array_equal(b.arrays[k][3], v), k
+    assert batches[1].epochs.tolist() == [0, 0, 0, 1]  # row 7 opens epoch 1
+    # each row is built with its own epoch's masks (MLM masks differ between epochs)
+    differs = 0
+    for b in batches:
+        for r, (i, e) in enumerate(zip(b.indices, b.epochs)):
+            want = builder.example(ds, int(i), "mlm", 0, int(e))
+            assert all(np.array_equal(b.arrays[k][r], v) for k, v in want.items()), (i, e)
+            other = builder.example(ds, int(i), "mlm", 0, int(e) + 1)
+            differs += not np.array_equal(other["txt_ids"], want["txt_ids"])
+    assert differs >= 12
 
 
 # ---- state --------------------------------------------------------------------------------------
@@ -197,6 +201,9 @@ def test_to_global_shards_the_batch_over_the_data_axis(world):
     if len(jax.devices()) < 8:
         pytest.skip("needs the 8 fake CPU devices of conftest.py")
     mesh = Mesh(np.array(jax.devices()[:8]).reshape(4, 2), ("data", "model"))
+    cfg, ds, builder = world
+    default = I.TrainPipeline(cfg, ds, builder=builder, num_workers=0)  # jax's process 0 of 1
+    assert default.rows.tolist() == [0, 1, 2, 3]
     b = _take(_pipe(world, batch_size=8), 1)[0]  # one process holds all 8 rows
     g = I.to_global(b, mesh)
     assert g.keys() == b.arrays.keys()
@@ -221,6 +228,11 @@ def test_workers_give_the_batches_of_the_in_process_pipeline(world):
         st = state.get_state()
     more = _take(_pipe(world, num_workers=1, state=st), 3)  # restart in a worker
     assert all(_same(x, y) for x, y in zip(more, ref[4:]))
+    cfg, ds, builder = world
+    ev = [list(I.EvalPipeline(cfg, ds, builder=builder, tasks=("mlm",), num_workers=w,
+                              process_index=0, process_count=1)) for w in (0, 1)]
+    assert len(ev[0]) == 2 and all(_same(x, y) and np.array_equal(x.valid, y.valid)
+                                   for x, y in zip(*ev))
 
 
 class _SlowBuilder:

@@ -34,7 +34,11 @@ spawned processes, each building whole local batches of the steps ``start + w, s
 count. grain's own iterator state is not used: restoring rebuilds the grain dataset from the
 restored cursors (the worker processes restart, ~1-2 s each). On top, a background thread keeps
 ``prefetch`` finished batches queued, and :attr:`TrainPipeline.wait_seconds` is the time the
-consumer spent blocked on that queue (the benchmark's data-wait share).
+consumer spent blocked on that queue (the benchmark's data-wait share). Seen on the shared 2-core
+CPU (Dec 2026): a 2,730-sample synthetic world gives ~1,000-1,200 examples/s in-process with the
+tiny config and ~800/s with the synthetic one; 1 or 2 workers are no faster there (~730-980/s:
+two cores, and each batch crosses a process boundary), so 0 is the right default on small CPUs.
+With a consumer that computes for 50 ms per step, the data wait is ~0.1% of the time.
 
 Evaluation (:class:`EvalPipeline`): per task, one fixed pass over a split's eligible samples in
 ascending order (no shuffle; masks from ``example_rng(seed, 0, index, task)``, the same every
