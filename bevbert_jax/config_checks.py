@@ -351,6 +351,69 @@ def check_world(c):
         yield f"world.feature_dtype={w.feature_dtype!r}; use float16 or float32"
 
 
+# ---- eval: the metric that picks the best checkpoint ---------------------------------------
+# The validation metrics of each task (bevbert_jax/pretrain/metrics.py reports exactly these as
+# eval/<split>/<task>/<metric>); hsap global_acc needs the topo map, local_acc the metric map.
+EVAL_METRICS: dict[str, tuple[str, ...]] = {
+    "mlm": ("acc", "loss"),
+    "hsap": ("global_acc", "local_acc", "fused_acc", "loss"),
+    "msi": ("acc", "auc", "loss"),
+    "mrc": ("acc", "loss"),
+    "og": ("acc", "loss"),
+}
+BEST_MODES = ("max", "min")
+
+
+def parse_metric_name(name: str) -> tuple[str, str, str] | None:
+    """``eval/<split>/<task>/<metric>`` -> ``(split, task, metric)``; None for any other form."""
+    parts = str(name).split("/")
+    if len(parts) != 4 or parts[0] != "eval" or not all(parts[1:]):
+        return None
+    return parts[1], parts[2], parts[3]
+
+
+def check_eval(c) -> Iterator[str]:
+    """eval.every / splits, and eval.best_metric against eval.splits, tasks.names and the map
+    variant (reads ``eval``, ``tasks`` and ``model``)."""
+    e = c.eval
+    if e.every < 1:
+        yield f"eval.every={e.every} must be >= 1 (steps between validations)"
+    if not tuple(e.splits):
+        yield "eval.splits is empty; name at least one split, e.g. ('val_unseen',)"
+    yield from _one_of("eval.best_mode", e.best_mode, BEST_MODES)
+    parsed = parse_metric_name(e.best_metric)
+    if parsed is None:
+        yield (f"eval.best_metric={e.best_metric!r} must read eval/<split>/<task>/<metric>, "
+               "e.g. 'eval/val_unseen/hsap/fused_acc'")
+        return
+    split, task, metric = parsed
+    if split not in tuple(e.splits):
+        yield (f"eval.best_metric={e.best_metric!r}: split {split!r} is not validated; use one "
+               f"of eval.splits {tuple(e.splits)}")
+    names = registry.canonical_tasks(c.tasks.names)
+    if task != registry.canonical_task(task):
+        yield (f"eval.best_metric={e.best_metric!r}: write the task as "
+               f"{registry.canonical_task(task)!r} (metrics use the canonical task names)")
+        return
+    if task not in names:
+        yield (f"eval.best_metric={e.best_metric!r}: task {task!r} is not trained; use one of "
+               f"tasks.names {names}")
+        return
+    if metric not in EVAL_METRICS[task]:
+        yield (f"eval.best_metric={e.best_metric!r}: {task} has no metric {metric!r}; use one "
+               f"of {', '.join(EVAL_METRICS[task])}")
+        return
+    variant = str(c.model.map_variant)
+    need = {"global_acc": ("topo", registry.HAS_TOPO), "local_acc": ("metric", registry.HAS_METRIC)}
+    if task == "hsap" and metric in need and variant not in need[metric][1]:
+        yield (f"eval.best_metric={e.best_metric!r}: model.map_variant={variant!r} has no "
+               f"{need[metric][0]} map, so no {metric}; use eval/{split}/hsap/fused_acc")
+    want = "min" if metric == "loss" else "max"
+    if e.best_mode in BEST_MODES and e.best_mode != want:
+        yield (f"eval.best_mode={e.best_mode!r} would keep the worst checkpoint by {metric}; "
+               f"use eval.best_mode={want!r}")
+
+
 # name -> check; each reads only the groups it is named after (plus ``model``/``maps`` where
 # two groups must agree), all of which check_structure has confirmed exist.
 CHECKS: dict[str, Check] = {
@@ -361,6 +424,7 @@ CHECKS: dict[str, Check] = {
     "optim": check_optim,
     "mesh": check_mesh,
     "world": check_world,
+    "eval": check_eval,  # also reads tasks.names and model.map_variant
 }
 
 

@@ -158,6 +158,12 @@ def base_config() -> ml_collections.ConfigDict:
     c.log = ml_collections.ConfigDict(dict(every=100, progress=True))
     c.eval = ml_collections.ConfigDict(dict(every=2000, splits=("val_seen", "val_unseen"),
                                             spl="shortest", max_steps=15))
+    # the checkpoint kept as 'best' (pretrain/metrics.py): a name eval/<split>/<task>/<metric>
+    # with <split> in eval.splits and <task> in tasks.names (metrics: mlm acc; hsap global_acc,
+    # local_acc, fused_acc; msi acc, auc; mrc acc; og acc; every task's loss), and whether a
+    # larger ("max": accuracies, AUC) or a smaller ("min": losses) value is better
+    c.eval.best_metric = "eval/val_unseen/hsap/fused_acc"
+    c.eval.best_mode = "max"
     return c
 
 
