@@ -2,7 +2,8 @@
 
 ::
 
-    bevbert-jax pretrain --config configs/synthetic.py --workdir W [--config.schedule.total_steps=300]
+    bevbert-jax pretrain --config configs/synthetic.py --workdir W \\
+        [--config.schedule.total_steps=300]
 
 Makes the synthetic world and its maps first when they are absent, then trains (or resumes the
 run in ``W``: rerun with a larger ``schedule.total_steps`` to continue). ``W`` gets
@@ -16,7 +17,8 @@ from bevbert_jax.cli.common import writable_dir
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--config", required=True, help="config file[:variant], e.g. configs/synthetic.py")
+    p.add_argument("--config", required=True,
+                   help="config file[:variant], e.g. configs/synthetic.py")
     p.add_argument("--workdir", required=True, help="run folder (resumed when it holds a run)")
 
 

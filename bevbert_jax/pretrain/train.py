@@ -47,7 +47,7 @@ def prepare_data(cfg, *, progress: bool = True, say: Callable[[str], None] = pri
     """The maps datasets of every train and validation split, made first where absent.
 
     Returns:
-      ``{split: MapsDataset}`` for ``data.train_splits + data.val_splits``.
+      ``{split: MapsDataset}`` for ``data.train_splits + eval.splits``.
     """
     from bevbert_jax.maps import build, dataset
 
@@ -66,7 +66,7 @@ def prepare_data(cfg, *, progress: bool = True, say: Callable[[str], None] = pri
         raise DataError(f"data.root={str(root)!r} does not exist; point --config.data.root at "
                         "the dataset's folder (see README: where real data goes)")
     out = {}
-    splits = list(dict.fromkeys(list(cfg.data.train_splits) + list(cfg.data.val_splits)))
+    splits = list(dict.fromkeys(list(cfg.data.train_splits) + list(cfg.eval.splits)))
     for split in splits:
         folder = paths["maps"] / split
         done = _complete(folder)
@@ -157,7 +157,7 @@ def train(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) -> di
         config_lib.write_config(cfg, workdir)
     train_ds = datasets[str(cfg.data.train_splits[0])]
     pipe = input_lib.TrainPipeline(cfg, train_ds, state=data_state)
-    evals = {s: input_lib.EvalPipeline(cfg, datasets[s]) for s in cfg.data.val_splits}
+    evals = {s: input_lib.EvalPipeline(cfg, datasets[s]) for s in cfg.eval.splits}
     eval_fns: dict[str, Callable] = {}
     best_name, best_mode = metrics_lib.best_metric(cfg)
     best = _best_so_far(workdir, best_name)
@@ -166,6 +166,7 @@ def train(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) -> di
     compiles = logs.CompileLog(writer)
     bar = logs.Progress(total, start_step=start, enabled=bool(cfg.log.progress) and lead)
     pending: list[tuple[int, str, Any, np.ndarray]] = []
+    compiled: set[str] = set()
     last: dict[str, float] = {}
     t_log, n_log, wait0 = time.perf_counter(), 0, pipe.wait_seconds
     try:
@@ -173,8 +174,13 @@ def train(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) -> di
             batch = next(pipe)
             if batch.step != s:
                 raise RuntimeError(f"input pipeline at step {batch.step}, the loop at {s}")
+            first = batch.task not in compiled
+            t_call = time.perf_counter()
             state, m = compiles.timed_call(batch.task, steps.get(batch.task), state,
                                            input_lib.to_global(batch, mesh), rng, step=s + 1)
+            if first:  # compile time is logged on its own, not counted in examples/s
+                compiled.add(batch.task)
+                t_log += time.perf_counter() - t_call
             pending.append((s + 1, batch.task, m, batch.indices))
             n_log += int(cfg.batch_size)
             done = s + 1
@@ -186,7 +192,10 @@ def train(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) -> di
             else:
                 bar.update(done)
             if int(cfg.eval.every) > 0 and (done % int(cfg.eval.every) == 0 or done == total):
+                t_eval = time.perf_counter()
                 scores = evaluate(cfg, model, mesh, state.params, evals, eval_fns, steps)
+                scores["perf/eval_seconds"] = time.perf_counter() - t_eval
+                t_log += scores["perf/eval_seconds"]  # not training time
                 writer.write(done, scores)
                 last.update(scores)
                 say(_summary(done, scores))

@@ -1,0 +1,114 @@
+"""The pre-training entry point end to end on a tiny world: it makes its data, trains, logs,
+checkpoints, resumes exactly where it stopped, refuses another config, and exports."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from bevbert_jax import config_lib, logs
+from bevbert_jax.main import main
+
+WORLD = ["world.train_houses=2", "world.val_seen_houses=1", "world.val_unseen_houses=1",
+         "world.rooms_min=3", "world.rooms_max=5", "world.paths_per_house=4",
+         "world.val_paths_per_house=2", "world.reverie_paths_per_house=1",
+         "world.reverie_val_paths_per_house=1", "world.instructions_per_path=2",
+         "model.grid_feat_dim=16", "model.view_feat_dim=8", "maps.max_cands=16",
+         "maps.max_nodes=48", "maps.max_steps=8", "maps.map_scale=7", "maps.cell_size=1.0",
+         "maps.max_kappa_nodes=8", "batch_size=8", "schedule.warmup_steps=1", "log.every=1",
+         "log.progress=False", "ckpt.every=3", "eval.every=100", "optim.lr=1e-3"]
+
+
+def _args(root, workdir, total, *extra):
+    return ["pretrain", "--config", "tiny", "--workdir", str(workdir),
+            *[f"--config.{o}" for o in WORLD], f"--config.data.root={root / 'world'}",
+            f"--config.schedule.total_steps={total}", *extra]
+
+
+def _losses(workdir) -> dict[int, tuple[str, float]]:
+    out = {}
+    for row in logs.read_metrics(workdir):
+        for k, v in row.items():
+            if k.startswith("train/") and k.endswith("/loss"):
+                out[row["step"]] = (k, float(v))
+    return out
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pretrain")
+    assert main(_args(root, root / "whole", 6)) == 0  # makes the world and its maps first
+    # the same run killed during step 5 (after the checkpoint of step 3), then started again
+    from bevbert_jax.pretrain import input as input_lib
+
+    real = input_lib.TrainPipeline.__next__
+
+    def interrupted(self):
+        batch = real(self)
+        if batch.step == 4:  # 0-based: the 5th step
+            raise KeyboardInterrupt
+        return batch
+
+    input_lib.TrainPipeline.__next__ = interrupted
+    try:
+        assert main(_args(root, root / "split", 6)) == 130
+    finally:
+        input_lib.TrainPipeline.__next__ = real
+    assert main(_args(root, root / "split", 6)) == 0  # resumes at step 3
+    return root
+
+
+def test_the_run_makes_its_data_and_leaves_logs_and_checkpoints(runs):
+    root = runs
+    assert (root / "world" / "world.json").is_file()
+    for split in ("train", "val_seen", "val_unseen"):
+        manifest = json.loads((root / "world" / "maps" / split / "manifest.json").read_text())
+        assert manifest["complete"]
+    w = root / "whole"
+    steps = sorted(int(p.name) for p in (w / "checkpoints").iterdir() if p.name.isdigit())
+    assert steps[-1] == 6 and set(steps) <= {3, 6}
+    rows = logs.read_metrics(w)
+    assert [r["step"] for r in rows if any(k.startswith("train/") for k in r)] == [1, 2, 3, 4,
+                                                                                  5, 6]
+    assert any(k.startswith("eval/val_unseen/") for r in rows for k in r)  # eval at the end
+    assert list((w / "tensorboard").iterdir())
+    saved = json.loads((w / "config.json").read_text())
+    assert saved["schedule"]["total_steps"] == 6
+
+
+def test_a_resumed_run_continues_with_the_same_losses(runs):
+    whole, split = _losses(runs / "whole"), _losses(runs / "split")
+    assert sorted(whole) == sorted(split) == [1, 2, 3, 4, 5, 6]
+    for step in range(1, 7):
+        (task_a, a), (task_b, b) = whole[step], split[step]
+        assert task_a == task_b, step  # the task follows from (seed, step) alone
+        np.testing.assert_allclose(b, a, rtol=2e-5, err_msg=f"step {step}")
+    # the steps differ from one another, so equal losses are not a constant
+    assert len({round(v, 4) for _, v in whole.values()}) > 3
+
+
+def test_a_larger_total_steps_continues_the_run(runs, capsys):
+    assert main(_args(runs, runs / "extended", 3)) == 0
+    capsys.readouterr()
+    assert main(_args(runs, runs / "extended", 5)) == 0
+    out = capsys.readouterr().out
+    assert "step 3" in out and "total_steps: 3 -> 5" in out
+    assert sorted(_losses(runs / "extended")) == [1, 2, 3, 4, 5]
+
+
+def test_a_restart_with_another_config_is_refused_naming_the_difference(runs, capsys):
+    rc = main(_args(runs, runs / "whole", 8, "--config.optim.lr=5e-4"))
+    err = capsys.readouterr().err
+    assert rc == 2 and "optim.lr" in err and "0.001" in err and "0.0005" in err
+    assert "Traceback" not in err
+
+
+def test_export_writes_params_only(runs, tmp_path):
+    out = tmp_path / "export"
+    assert main(["export", "--workdir", str(runs / "whole"), "--out", str(out)]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["step"] == 6
+    cfg = config_lib.from_json_dict(json.loads((out / "config.json").read_text()))
+    assert int(cfg.schedule.total_steps) == 6
