@@ -22,6 +22,8 @@ paths read it::
   DIR/observations/                       ArrayStore: view_feats, grid_feats, depth, semantics
   DIR/R2R/R2R_{split}.json, R2R_{split}_enc.json, R2R_{split}_enc.jsonl (pre-training)
   DIR/REVERIE/REVERIE_{split}.json, REVERIE_{split}_enc.jsonl, BBoxes.json
+  DIR/REVERIE/objects.hdf5                object features in the authors' layout
+                                          (:mod:`bevbert_jax.world.objects`)
 
 The world is written to a temporary sibling folder ``.NAME.partial-PID`` and renamed into
 place, so an interrupted run leaves no half world; the partial folder of a killed run is
@@ -175,7 +177,7 @@ def process_house(wc, index: int, splits: tuple[str, ...]) -> dict[str, Any]:
     enc = render.VisualEncoder(wc.seed, wc.grid_feat_dim, wc.view_feat_dim,
                                          wc.feature_noise)
     fdt = np.dtype(wc.feature_dtype)
-    arrays, bboxes, visible = [], {}, []
+    arrays, bboxes, visible, objects = [], {}, [], []
     horizon = geometry.HORIZON_VIEWS
     for k, vp in enumerate(house.vp_ids):
         obs = render.render_viewpoint(prims, house.vp_pos[k])
@@ -186,6 +188,9 @@ def process_house(wc, index: int, splits: tuple[str, ...]) -> dict[str, Any]:
                            semantics=obs["semantics"][horizon].astype(np.uint8)))
         vis = render.visible_objects(obs, house)
         visible.append({int(o) for o in vis})
+        objects.append(render.object_observations(  # its own stream: the fields above stay
+            obs, house, enc, index, prims.room_type,
+            np.random.default_rng([int(wc.seed), int(index), 3, k])))
         if vis:
             bboxes[f"{house.scan}_{vp}"] = vis
     describer = language.Describer(house, visible)
@@ -223,8 +228,8 @@ def process_house(wc, index: int, splits: tuple[str, ...]) -> dict[str, Any]:
     stats = dict(viewpoints=len(house.vp_ids), edges=int(len(house.edges)),
                  rooms=len(house.rooms), objects=len(house.objects), doors=len(house.doors))
     return dict(index=index, scan=house.scan, splits=splits, floorplan=house.to_dict(),
-                connectivity=conn, arrays=arrays, bboxes=bboxes, r2r=out_r2r, reverie=out_rev,
-                stats=stats)
+                connectivity=conn, arrays=arrays, bboxes=bboxes, objects=objects, r2r=out_r2r,
+                reverie=out_rev, stats=stats)
 
 
 def _ns(wc):
@@ -492,7 +497,11 @@ def _results(wc, tasks, workers):
 
 
 def _generate_into(root: Path, wc, tasks, workers, progress, tokenizer, writer_cls) -> dict:
+    import h5py
     from tqdm import tqdm
+
+    from bevbert_jax.world import objects as objects_lib
+    from bevbert_jax.world.synthetic import render
 
     writer = writer_cls(root / "observations", observation_fields(wc),
                         attrs={"source": FORMAT, "seed": wc.seed})
@@ -502,11 +511,16 @@ def _generate_into(root: Path, wc, tasks, workers, progress, tokenizer, writer_c
     split_scans: dict[str, list[str]] = {s: [] for s in SPLITS}
     stats = []
     bar = tqdm(total=len(tasks), desc="houses", unit="house", disable=not progress)
-    with writer:
+    (root / "REVERIE").mkdir(exist_ok=True)
+    with writer, h5py.File(root / objects_lib.SYNTHETIC_FILE, "w") as obj_file:
         for res in _results(wc, tasks, workers):
             scan = res["scan"]
-            for vp, arr in zip((v["id"] for v in res["floorplan"]["viewpoints"]), res["arrays"]):
+            vps = [v["id"] for v in res["floorplan"]["viewpoints"]]
+            for vp, arr in zip(vps, res["arrays"]):
                 writer.add(scan, vp, **arr)
+            objects_lib.write_h5_objects(None, ((scan, vp, o) for vp, o in
+                                                zip(vps, res["objects"])),
+                                         image_size=(224, 224), h5file=obj_file)
             fileio.write_json(root / "connectivity" / f"{scan}_connectivity.json",
                               res["connectivity"])
             fileio.write_json(root / "floorplans" / f"{scan}.json", res["floorplan"])
@@ -530,6 +544,7 @@ def _generate_into(root: Path, wc, tasks, workers, progress, tokenizer, writer_c
                 observation_fields={k: [list(s), d] for k, (s, d) in
                                     observation_fields(wc).items()},
                 bbox_image_size=[224, 224],
+                object_classes=list(render.OBJECT_CLASSES),  # objects.hdf5 logit columns
                 files=sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file()
                              and p.name != OWNER_FILE and "observations" not in p.parts
                              and "connectivity" not in p.parts and "floorplans" not in p.parts)

@@ -312,3 +312,83 @@ def visible_objects(obs: dict[str, np.ndarray], house: House) -> dict[str, dict]
         e["bbox2d"].append([int(cmin[k]) * cell, int(rmin[k]) * cell,
                             int(cmax[k] - cmin[k] + 1) * cell, int(rmax[k] - rmin[k] + 1) * cell])
     return out
+
+
+# ---- REVERIE object observations --------------------------------------------------------------
+OBJECT_CLASSES = KIND_NAMES  # the synthetic MRC classes: furniture kinds (model.obj_prob_size)
+OBJECT_TOP_VIEWS = 3  # an object's feature and direction average its 3 best views' cells
+OBJECT_LOGIT_PEAK = 5.0  # logit of the true kind (about 0.75 of the mass with 51 classes)
+OBJECT_LOGIT_NOISE = 0.5  # std of the seeded noise on every class logit
+
+
+def object_observations(obs: dict[str, np.ndarray], house: House, enc: VisualEncoder,
+                        house_index: int, room_types: np.ndarray,
+                        rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """The objects one rendered viewpoint sees, in the authors' object-feature terms.
+
+    Per object with at least one cell in any of the 36 views: its ``OBJECT_TOP_VIEWS`` views
+    with the most cells (ties: lower view index) give the feature (the mean of those cells'
+    encoder features, projected like a view feature, plus noise: the authors' 'avg.top3' ViT
+    feature) and the direction (heading and elevation of the mean unit ray of those cells); the
+    view with the most cells gives the box ``(w, h)`` in pixels of a 224 x 224 image (16 per
+    cell, as :func:`visible_objects`). The class logits peak at the object's kind
+    (:data:`OBJECT_CLASSES`) with seeded noise. Objects are ordered largest box (``w * h``)
+    first, equal areas by object id (the order :func:`bevbert_jax.world.objects.select` keeps).
+
+    Returns:
+      ``ids`` int64 [n], ``feats`` float32 [n, view_dim], ``logits`` float32 [n, 51],
+      ``headings``, ``elevations`` float32 [n] (absolute radians), ``sizes`` float32 [n, 2]
+      (w, h) and ``bboxes`` float32 [n, 4] (x, y, w, h in the best view).
+    """
+    inst = obs["inst"]
+    v, r, c = np.nonzero(inst >= 0)
+    n_cls = len(OBJECT_CLASSES)
+    if len(v) == 0:
+        z = np.zeros(0, np.float32)
+        return dict(ids=np.zeros(0, np.int64), feats=np.zeros((0, enc.view_dim), np.float32),
+                    logits=np.zeros((0, n_cls), np.float32), headings=z, elevations=z,
+                    sizes=np.zeros((0, 2), np.float32), bboxes=np.zeros((0, 4), np.float32))
+    uniq, slot = np.unique(inst[v, r, c], return_inverse=True)  # object of each seen cell
+    n = len(uniq)
+    counts = np.zeros((n, geometry.NUM_VIEWS), np.int64)
+    np.add.at(counts, (slot, v), 1)
+    ranked = np.argsort(-counts, axis=1, kind="stable")  # views by cells, ties lower index
+    top = np.zeros_like(counts, bool)
+    top[np.arange(n)[:, None], ranked[:, :OBJECT_TOP_VIEWS]] = True
+    use = top[slot, v] & (counts[slot, v] > 0)
+    sub = {k: obs[k][v[use], r[use], c[use]]
+           for k in ("semantics", "kind", "inst", "room", "depth", "points")}
+    f = enc.cell_features(sub, house_index, room_types, rng)  # [M, D]
+    k_use = slot[use]
+    sums = np.zeros((n, enc.grid_dim), np.float64)
+    np.add.at(sums, k_use, f)
+    cnt = np.bincount(k_use, minlength=n).astype(np.float64)[:, None]
+    feats = ((sums / cnt).astype(np.float32) @ enc.proj).astype(np.float32)
+    if enc.noise > 0:
+        feats += enc.noise * rng.standard_normal(feats.shape, dtype=np.float32)
+    rays = view_rays()[v[use], r[use], c[use]]
+    rays = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+    mean_ray = np.zeros((n, 3), np.float64)
+    np.add.at(mean_ray, k_use, rays)
+    headings = geometry.heading_of(mean_ray).astype(np.float32)
+    elevations = geometry.elevation_of(mean_ray).astype(np.float32)
+    best = ranked[:, 0]
+    inb = v == best[slot]
+    rmin = np.full(n, 99)
+    rmax = np.full(n, -1)
+    cmin = np.full(n, 99)
+    cmax = np.full(n, -1)
+    np.minimum.at(rmin, slot[inb], r[inb])
+    np.maximum.at(rmax, slot[inb], r[inb])
+    np.minimum.at(cmin, slot[inb], c[inb])
+    np.maximum.at(cmax, slot[inb], c[inb])
+    px = IMAGE_SIZE // geometry.GRID
+    sizes = np.stack([(cmax - cmin + 1) * px, (rmax - rmin + 1) * px], 1).astype(np.float32)
+    bboxes = np.concatenate([np.stack([cmin * px, rmin * px], 1), sizes], 1).astype(np.float32)
+    kinds = np.array([OBJECT_CLASSES.index(house.objects[int(o)].kind) for o in uniq])
+    logits = OBJECT_LOGIT_NOISE * rng.standard_normal((n, n_cls)).astype(np.float32)
+    logits[np.arange(n), kinds] += OBJECT_LOGIT_PEAK
+    order = np.lexsort((uniq, -(sizes[:, 0] * sizes[:, 1])))  # largest first, then id
+    return dict(ids=uniq[order].astype(np.int64), feats=feats[order], logits=logits[order],
+                headings=headings[order], elevations=elevations[order], sizes=sizes[order],
+                bboxes=bboxes[order])
