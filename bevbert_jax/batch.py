@@ -88,7 +88,8 @@ FIELDS: tuple[Field, ...] = (
        """True for real view tokens; a step that was not walked has no real tokens."""),
     # ---- REVERIE objects (present only when model.obj_feat_dim > 0) ---------------------------
     _f("obj_feats", lambda s: (s["T"], s["O"], s["Fo"]), np.float32, "object",
-       """Object features of each walked step's panorama (zeros where padded)."""),
+       """Object features of each walked step's panorama (zeros where padded); slots in the
+       builder's order, largest 2-D box first (bevbert_jax.world.objects.select)."""),
     _f("obj_angles", lambda s: (s["T"], s["O"], s["A"]), np.float32, "object",
        """Angle feature of each object's direction, in the same frame as pano_angles."""),
     _f("obj_boxes", lambda s: (s["T"], s["O"], 3), np.float32, "object",

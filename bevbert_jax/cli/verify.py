@@ -73,7 +73,7 @@ def _check(kind: str, d: Path, full: bool) -> tuple[list[tuple[str, str]], str, 
         problems = check.verify_maps(d, full=full)
         try:
             m = check.read_manifest(d)
-            n = len(m.get("shards", [])) + len(check.SIDE_FILES)
+            n = len(m.get("shards", [])) + len(check.side_files(m))
         except (DataError, FileNotFoundError):
             n = 0
         fix = check.rebuild_hint(d)

@@ -92,6 +92,7 @@ def base_config() -> ml_collections.ConfigDict:
     d.annotations = ""  # default: per dataset under {root}
     d.observations = ""  # default: {root}/observations
     d.maps_dir = ""  # default: {root}/maps
+    d.objects = ""  # REVERIE object features (HDF5, the authors' layout); default: under {root}
     d.vocab = ""  # default: the BERT-uncased vocab shipped in the package
     d.max_instr_len = max_text_len
     d.train_splits = ("train",)
@@ -185,6 +186,41 @@ def rxr_text(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     c.model.pad_token_id = 1
     c.model.text_position_offset = 2
     c.model.max_text_len = 200  # the reference's max_txt_len / max_instr_len for RxR
+    return c
+
+
+def split_dataset_variant(arg: str | None) -> tuple[str, str]:
+    """``(dataset, rest)`` of a ``file.py:dataset=NAME,...`` variant string (``''`` without a
+    ``dataset=`` item); the rest goes to ``config_lib.apply_arg``."""
+    dataset, rest = "", []
+    for part in (arg or "").split(","):
+        key, eq, value = part.strip().partition("=")
+        if key.strip() == "dataset" and eq:
+            dataset = value.strip()
+        elif part.strip():
+            rest.append(part.strip())
+    return dataset, ",".join(rest)
+
+
+def synthetic_reverie(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """REVERIE on the synthetic world in place (``configs/synthetic.py:dataset=reverie``).
+
+    The world is written in the real formats, so ``data.dataset = 'reverie'`` reads its
+    ``REVERIE/REVERIE_{split}.json`` and its object file ``REVERIE/objects.hdf5``
+    (:mod:`bevbert_jax.world.objects`): object features of the view size (tied to
+    ``model.view_feat_dim``: objects share the view projection, as the authors' 768-d object
+    and view features do), class logits over the world's 51 furniture kinds
+    (``model.obj_prob_size``), up to 20 objects per panorama (the default world's viewpoints see
+    at most 24, the median 13: the smallest are dropped). Tasks MLM, MRC, HSAP and OG 1:1:1:1
+    as the authors' REVERIE pre-training.
+    """
+    from bevbert_jax.world.synthetic.house import KIND_NAMES
+
+    c.data.dataset = "reverie"
+    c.model.obj_feat_dim = c.model.get_ref("view_feat_dim")
+    c.model.obj_prob_size = len(KIND_NAMES)
+    c.tasks.names = ("mlm", "mrc", "hsap", "og")
+    c.tasks.ratios = (1, 1, 1, 1)
     return c
 
 

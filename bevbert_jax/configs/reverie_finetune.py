@@ -13,6 +13,7 @@ def get_config(arg=None):
     c.data.dataset = "reverie"
     c.data.root = "data/reverie"
     c.model.obj_feat_dim = 768
+    c.model.obj_prob_size = 1000  # the object file's 1000 class-logit columns
     c.model.max_objects = 20
     c.model.max_text_len = 100
     c.batch_size = 16

@@ -1,6 +1,8 @@
 """The built-in synthetic world: a small model that visibly learns on a 2-core CPU.
 
-Usage: ``--config configs/synthetic.py`` or ``configs/synthetic.py:kappa=2,map_scale=11``.
+Usage: ``--config configs/synthetic.py`` or ``configs/synthetic.py:kappa=2,map_scale=11``;
+``configs/synthetic.py:dataset=reverie`` pre-trains on the world's REVERIE instructions and
+objects with MLM, MRC, HSAP and OG (:func:`bevbert_jax.configs.common.synthetic_reverie`).
 """
 
 from bevbert_jax import config_lib
@@ -8,6 +10,7 @@ from bevbert_jax.configs import common
 
 
 def get_config(arg=None):
+    dataset, arg = common.split_dataset_variant(arg)
     c = common.base_config()
     m = c.model
     m.hidden_size = 128
@@ -40,6 +43,12 @@ def get_config(arg=None):
     c.ckpt.every = 500
     c.log.every = 50
     c.eval.every = 500
+    if dataset == "reverie":
+        common.synthetic_reverie(c)
+        c.model.max_objects = 20
+    elif dataset not in ("", "synthetic"):
+        raise config_lib.ConfigError(f"configs/synthetic.py:dataset={dataset}: use "
+                                     "dataset=reverie (or leave it out: R2R-style)")
     return config_lib.apply_arg(c, arg, common.ALIASES)
 
 

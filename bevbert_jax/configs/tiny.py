@@ -1,6 +1,7 @@
 """Test-size config: the synthetic world at hidden 32, one layer per encoder, 7x7 maps.
 
-Usage: ``--config configs/tiny.py`` (variants: ``configs/tiny.py:kappa=2,map_scale=5``).
+Usage: ``--config configs/tiny.py`` (variants: ``configs/tiny.py:kappa=2,map_scale=5``;
+``configs/tiny.py:dataset=reverie``: the synthetic world's REVERIE objects, 3 per panorama).
 """
 
 from bevbert_jax import config_lib
@@ -8,6 +9,7 @@ from bevbert_jax.configs import common
 
 
 def get_config(arg=None):
+    dataset, arg = common.split_dataset_variant(arg)
     c = common.tiny_model(common.base_config())
     c.data.dataset = "synthetic"
     c.schedule.total_steps = 20
@@ -16,4 +18,9 @@ def get_config(arg=None):
     c.ckpt.every = 10
     c.log.every = 5
     c.eval.every = 10
+    if dataset == "reverie":
+        common.synthetic_reverie(c)
+    elif dataset not in ("", "synthetic"):
+        raise config_lib.ConfigError(f"configs/tiny.py:dataset={dataset}: use dataset=reverie "
+                                     "(or leave it out)")
     return config_lib.apply_arg(c, arg, common.ALIASES)

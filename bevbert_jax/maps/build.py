@@ -53,9 +53,20 @@ Resumable and never half-written
 
 Reading is :mod:`bevbert_jax.maps.dataset` (:func:`~bevbert_jax.maps.dataset.open_maps`: a
 random-access dataset, ``ds[i]`` -> dict of numpy arrays matching
-:func:`bevbert_jax.batch.batch_spec` minus the random MLM / MSI masks, also a grain
-``RandomAccessDataSource``). Not built yet: the REVERIE object fields (``obj_*``, MRC / OG
-targets) for configs with ``model.obj_feat_dim > 0``.
+:func:`bevbert_jax.batch.batch_spec` minus the random MLM / MSI / MRC masks, also a grain
+``RandomAccessDataSource``).
+
+REVERIE objects (configs with ``model.obj_feat_dim > 0``)
+  An object store (:mod:`bevbert_jax.world.objects`; ``data.objects``, the authors' HDF5
+  layout) gives the objects seen from each viewpoint. A record keeps, per walked step, up to
+  ``model.max_objects`` of them chosen by :func:`bevbert_jax.world.objects.select` (largest box
+  first): ``obj_count`` ``[t + 1]``, and for the kept objects in step order their positions in
+  the store's list (``obj_rows``) and ids (``obj_ids``); the topo map counts them into the
+  visited nodes' token means. Features, class distributions, directions and boxes stay in the
+  store; the loader reads them. The instructions' target object ids (``-1``: none) are the side
+  file ``obj_targets.npy`` (records are shared by the instructions of a path, whose targets may
+  differ); the OG target is the target's slot among the current (last) step's objects, -1
+  where it is not kept there.
 """
 
 from __future__ import annotations
@@ -148,8 +159,11 @@ def _check_pose(scan: str, vp: str, pose) -> None:
 class RecordBuilder:
     """Builds records of one config from graphs and an observation store (numpy)."""
 
-    def __init__(self, config, scenes, store, store_name: str = "the observation store"):
+    def __init__(self, config, scenes, store, store_name: str = "the observation store",
+                 objects=None):
         self.config = config
+        self.max_objects = batch.sizes(config)["O"]
+        self.objects = objects
         p = config.maps
         self.map_scale, self.cell_size = int(p.map_scale), float(p.cell_size)
         self.height = float(p.height_threshold)
@@ -211,12 +225,33 @@ class RecordBuilder:
             self._get(scan, vp, "view_feats")
             self._views_ok.add((scan, vp))
 
+    def _objects(self, scan: str, walked: Sequence[str]) -> dict[str, np.ndarray]:
+        """The objects kept at each walked step (module doc); {} without objects."""
+        if not self.max_objects:
+            return {}
+        if self.objects is None:
+            raise DataError("the config has objects (model.obj_feat_dim > 0) but no object "
+                            "store was given; set --config.data.objects")
+        from bevbert_jax.world import objects as objects_lib
+
+        counts, rows, ids = [], [], []
+        for vp in walked:
+            objs = self.objects.get(scan, vp)
+            keep = objects_lib.select(objs, self.max_objects)
+            counts.append(len(keep))
+            rows.extend(keep.tolist())
+            ids.extend(objs.ids[keep].tolist())
+        return {"obj_count": np.array(counts, np.int16), "obj_rows": np.array(rows, np.int16),
+                "obj_ids": np.array(ids, np.int64)}
+
     def record(self, key: PathKey, t: int) -> dict[str, Any]:
         """The record of prefix ``t`` of a path (see the module doc)."""
         if key.scan not in self.scenes:
             raise DataError(f"unknown scan {key.scan!r}: no connectivity file for it")
         graph = self.scenes[key.scan]
-        topo = TopoMap.from_path(graph, key.path, t, key.heading, **topo_kwargs(self.config))
+        obj = self._objects(key.scan, key.path[:t + 1])
+        topo = TopoMap.from_path(graph, key.path, t, key.heading, **topo_kwargs(self.config),
+                                 num_objects=obj["obj_count"] if obj else None)
         a = topo.arrays()
         n = topo.num_nodes
         walked = [st.viewpoint for st in topo.steps]
@@ -237,6 +272,7 @@ class RecordBuilder:
         w = a["node_view_w"][:n]
         counts = np.where(w[:, 0] > 0, np.rint(1.0 / np.maximum(w[:, 0], 1e-9)), 0)
         return {
+            **obj,
             "scan": key.scan, "vps": walked, "kappa_vps": kvps, "node_vps": topo.vps[1:],
             "t": int(t), "path_len": len(key.path),
             "step_headings": np.array([st.heading for st in topo.steps], np.float32),
@@ -310,6 +346,7 @@ class Inputs:
     scenes: Any
     store: Any
     describe: dict[str, Any]
+    objects: Any = None  # the object store (configs with objects)
 
 
 def data_paths(config) -> dict[str, Path]:
@@ -349,10 +386,16 @@ def load_inputs(config, split: str) -> Inputs:
                         "--config.data.observations or build the world first")
     store = observations.open_store(paths["observations"])
     ann_stat = ann.stat()
-    return Inputs(items, scenes, store, dict(
-        annotations=str(ann.resolve()), annotations_bytes=ann_stat.st_size,
-        connectivity=str(paths["connectivity"].resolve()),
-        observations=str(paths["observations"].resolve())))
+    describe = dict(annotations=str(ann.resolve()), annotations_bytes=ann_stat.st_size,
+                    connectivity=str(paths["connectivity"].resolve()),
+                    observations=str(paths["observations"].resolve()))
+    objs = None
+    if batch.sizes(config)["O"]:
+        from bevbert_jax.world import objects as objects_lib
+
+        objs = objects_lib.open_objects(config)
+        describe.update(objs.describe(), objects=str(Path(objs.path).resolve()))
+    return Inputs(items, scenes, store, describe, objs)
 
 
 # ---- fingerprint ------------------------------------------------------------------------------
@@ -474,7 +517,8 @@ def build_maps(config, out_dir: str | os.PathLike, *, split: str = "train",
             done[int(sh["index"])] = sh
     if old is not None and old.get("complete"):
         side = {n: checksum.check_file(out / n, r.get("bytes"), r.get("sha256"))
-                for n, r in ((n, old.get("files", {}).get(n, {})) for n in check.SIDE_FILES)}
+                for n, r in ((n, old.get("files", {}).get(n, {}))
+                             for n in check.side_files(old))}
         side = {n: p for n, p in side.items() if p}
         if not damaged and not side:
             return old
@@ -509,6 +553,11 @@ def build_maps(config, out_dir: str | os.PathLike, *, split: str = "train",
         files[name] = checksum.file_record(fileio.write_npy(out / name, arr))
     files["instr_ids.json"] = checksum.file_record(fileio.write_bytes(
         out / "instr_ids.json", json.dumps([it.instr_id for it in items]).encode()))
+    if batch.sizes(config)["O"]:
+        targets = np.array([-1 if getattr(it, "obj_id", None) is None else int(it.obj_id)
+                            for it in items], np.int64)
+        files[check.OBJ_TARGETS] = checksum.file_record(
+            fileio.write_npy(out / check.OBJ_TARGETS, targets))
 
     manifest = dict(format=FORMAT, version=VERSION, split=split, config_hash=chash,
                     plan_hash=phash, sizes=build_sizes(config), data_sizes=seen,
@@ -520,7 +569,8 @@ def build_maps(config, out_dir: str | os.PathLike, *, split: str = "train",
     _write_manifest(out, manifest)
 
     builder = RecordBuilder(config, inputs.scenes, inputs.store,
-                            inputs.describe.get("observations", "the observation store"))
+                            inputs.describe.get("observations", "the observation store"),
+                            objects=inputs.objects)
     bar = None
     if progress:
         from tqdm import tqdm

@@ -20,8 +20,16 @@ from bevbert_jax.errors import DataError
 from bevbert_jax.maps.records import FORMAT, MANIFEST, VERSION
 
 SIDE_FILES = ("samples.npy", "text.npy", "text_len.npy", "instr_ids.json")
+OBJ_TARGETS = "obj_targets.npy"  # REVERIE builds only: each instruction's target object id
 _OWNED = re.compile(r"^(records-\d{5}\.array_record|samples\.npy|text\.npy|text_len\.npy|"
-                    r"instr_ids\.json|manifest\.json)(\.tmp)?$")
+                    r"instr_ids\.json|obj_targets\.npy|manifest\.json)(\.tmp)?$")
+
+
+def side_files(manifest: dict[str, Any]) -> tuple[str, ...]:
+    """The side files a maps folder must hold: :data:`SIDE_FILES`, plus :data:`OBJ_TARGETS`
+    where the manifest records one (builds with objects)."""
+    extra = (OBJ_TARGETS,) if OBJ_TARGETS in manifest.get("files", {}) else ()
+    return SIDE_FILES + extra
 
 
 def rebuild_hint(directory: str | Path) -> str:
@@ -93,7 +101,7 @@ def verify_maps(directory: str | Path, *, full: bool = True,
         if problem:
             out.append((s["file"], problem))
     recorded = m.get("files", {})
-    for name in SIDE_FILES:
+    for name in side_files(m):
         rec = recorded.get(name, {})
         problem = checksum.check_file(d / name, rec.get("bytes"), rec.get("sha256"), full=full)
         if problem:

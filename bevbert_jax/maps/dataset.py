@@ -4,6 +4,14 @@
 map from the observation store (per-cell means of the kappa-order nodes' grid features and
 semantics) and pads everything to the batch layout of :mod:`bevbert_jax.batch`. It is also a
 grain ``RandomAccessDataSource``. The writer is :mod:`bevbert_jax.maps.build`.
+
+With objects (``model.obj_feat_dim > 0``) it also fills ``obj_feats``, ``obj_angles`` (the
+object's direction in ``maps.view_angle_frame``, as ``pano_angles``), ``obj_boxes``,
+``obj_mask`` for every walked step in the record's slot order, ``mrc_probs`` (the stored class
+distributions of the current = last step's objects) and ``og_target`` (the slot of the
+instruction's target object among the current step's objects, -1 if it is not there), reading
+the object store (:mod:`bevbert_jax.world.objects`). ``mrc_mask`` is the MRC example
+builder's (:mod:`bevbert_jax.pretrain.tasks`).
 """
 
 from __future__ import annotations
@@ -33,11 +41,12 @@ class MapsDataset:
     Args:
       directory: the split's maps folder (with ``manifest.json``).
       store: the observation store (default: ``open_store`` of the manifest's path).
+      objects: the object store of a build with objects (default: the manifest's file).
       allow_incomplete: read the finished shards of an interrupted build (samples whose
         records are not built yet raise IndexError).
     """
 
-    def __init__(self, directory: str | os.PathLike, store=None, *,
+    def __init__(self, directory: str | os.PathLike, store=None, *, objects=None,
                  allow_incomplete: bool = False):
         self.directory = Path(directory)
         path = self.directory / MANIFEST
@@ -53,6 +62,7 @@ class MapsDataset:
         self._load_index()
         self._store = store
         self._store_checked = False
+        self._objects = objects
         self._readers: dict[int, Any] = {}
         self._shards = {int(s["index"]): s for s in self.manifest["shards"]}
         self._instr_ids: list[str] | None = None
@@ -64,8 +74,8 @@ class MapsDataset:
         state["_readers"] = {}
         state["_store"] = None
         state["_store_checked"] = False
-        for k in ("samples", "text", "text_len"):
-            state.pop(k)
+        for k in ("samples", "text", "text_len", "obj_targets"):
+            state.pop(k, None)
         return state
 
     def __setstate__(self, state):
@@ -90,6 +100,13 @@ class MapsDataset:
             except (ValueError, OSError, EOFError) as e:
                 raise self._damaged(f"{name}.npy", f"unreadable ({e})") from None
             setattr(self, name, arr)
+        self.obj_targets = None  # int64 [I] target object id per instruction (-1: none)
+        if check.OBJ_TARGETS in self.manifest.get("files", {}):
+            self._check_side_file(check.OBJ_TARGETS)
+            try:
+                self.obj_targets = np.load(self.directory / check.OBJ_TARGETS)
+            except (ValueError, OSError, EOFError) as e:
+                raise self._damaged(check.OBJ_TARGETS, f"unreadable ({e})") from None
 
     @property
     def store(self):
@@ -109,6 +126,21 @@ class MapsDataset:
                 raise DataError(f"{self.directory}: {problem}")
             self._store_checked = True
         return self._store
+
+    @property
+    def objects(self):
+        """The object store of a build with objects (the manifest's file unless given)."""
+        if self._objects is None:
+            from bevbert_jax.world import objects as objects_lib
+
+            inputs = self.manifest["inputs"]
+            path = inputs.get("objects")
+            if not path or not Path(path).exists():
+                raise DataError(f"{self.directory}: object store {path!r} not found; pass "
+                                "open_maps(DIR, objects=...)")
+            self._objects = objects_lib.H5ObjectStore(path, self.sizes["Fo"],
+                                                      self.sizes["Cobj"])
+        return self._objects
 
     def __len__(self) -> int:
         return int(self.samples.shape[0])
@@ -143,7 +175,8 @@ class MapsDataset:
                                 f"corrupt at record {r} ({_first_line(e)})") from None
 
     def meta(self, i: int) -> dict[str, Any]:
-        """Ids of sample ``i``: instruction id, scan, walked viewpoints, t, path length."""
+        """Ids of sample ``i``: instruction id, scan, walked viewpoints, t, path length (and
+        with objects the kept object ids per step and the instruction's target object)."""
         if self._instr_ids is None:
             self._check_side_file("instr_ids.json")
             try:
@@ -155,21 +188,30 @@ class MapsDataset:
         return dict(instr_id=self._instr_ids[instr], scan=rec["scan"], vps=list(rec["vps"]),
                     t=t, path_len=n, record=r, kappa_vps=list(rec["kappa_vps"]),
                     node_vps=list(rec["node_vps"]), node_positions=rec["node_positions"],
-                    edges=rec["edges"], heading=float(rec["step_headings"][-1]))
+                    edges=rec["edges"], heading=float(rec["step_headings"][-1]),
+                    obj_ids=[a.tolist() for a in np.split(np.asarray(rec["obj_ids"]), np.cumsum(
+                        rec["obj_count"])[:-1])] if "obj_count" in rec else [],
+                    target_obj=None if self.obj_targets is None
+                    else int(self.obj_targets[instr]))
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
         i = int(i)
         if not -len(self) <= i < len(self):
             raise IndexError(f"sample {i} out of range ({len(self)})")
         instr, r, _, _ = (int(x) for x in self.samples[i])
-        out = self.finish(self.record(r))
+        target = None if self.obj_targets is None else int(self.obj_targets[instr])
+        out = self.finish(self.record(r), target_obj=target)
         L = self.sizes["L"]
         out["txt_ids"] = np.asarray(self.text[instr], np.int32)
         out["txt_mask"] = np.arange(L) < int(self.text_len[instr])
         return out
 
-    def finish(self, rec: dict[str, Any]) -> dict[str, np.ndarray]:
-        """Pads a record to the batch layout and finishes its metric map from the store."""
+    def finish(self, rec: dict[str, Any], target_obj: int | None = None) -> dict[str, np.ndarray]:
+        """Pads a record to the batch layout and finishes its metric map from the store.
+
+        ``target_obj``: the instruction's target object id (builds with objects; None or -1:
+        none), for ``og_target``.
+        """
         s = self.sizes
         T, V, N, S, F, Dg = s["T"], s["V"], s["N"], s["S"], s["F"], s["Dg"]
         scan, store = rec["scan"], self.store
@@ -226,7 +268,55 @@ class MapsDataset:
         out["msi_labels"] = labels
         out["hsap_target"] = np.int32(rec["hsap_target"])
         out["hsap_local_target"] = np.int32(rec["hsap_local_target"])
+        if s.get("O", 0):
+            out.update(self._object_fields(rec, target_obj))
         return out
+
+    def _object_fields(self, rec: dict[str, Any], target_obj: int | None) -> dict[str, Any]:
+        """The object fields of a record (module doc), from the object store."""
+        s = self.sizes
+        T, O, Fo, A, C = s["T"], s["O"], s["Fo"], s["A"], s["Cobj"]  # noqa: N806, E741
+        if "obj_count" not in rec:
+            raise DataError(f"{self.directory}: the records hold no objects but the build "
+                            f"expects {O} per step; {check.rebuild_hint(self.directory)}")
+        feats = np.zeros((T, O, Fo), np.float32)
+        angles = np.zeros((T, O, A), np.float32)
+        boxes = np.zeros((T, O, 3), np.float32)
+        mask = np.zeros((T, O), bool)
+        probs = np.zeros((O, C), np.float32)
+        counts = np.asarray(rec["obj_count"], np.int64)
+        ends = np.cumsum(counts)
+        rows, ids = np.asarray(rec["obj_rows"], np.int64), np.asarray(rec["obj_ids"], np.int64)
+        cur_ids = np.zeros(0, np.int64)
+        last = len(rec["vps"]) - 1
+        for k, vp in enumerate(rec["vps"]):
+            n = int(counts[k])
+            if n == 0:
+                continue
+            sel = slice(int(ends[k]) - n, int(ends[k]))
+            objs = self.objects.get(rec["scan"], vp)
+            if len(objs) <= int(rows[sel].max()) or not np.array_equal(
+                    objs.ids[rows[sel]], ids[sel]):
+                raise DataError(f"scan {rec['scan']} viewpoint {vp}: the object store "
+                                f"{self.objects.path} no longer holds the objects these maps "
+                                f"were built with; {check.rebuild_hint(self.directory)}")
+            objs = objs.take(rows[sel])
+            h = objs.headings.astype(np.float64)
+            if s["view_angle_frame"] == "agent":
+                h = h - float(rec["step_headings"][k])
+            angles[k, :n] = geometry.angle_features(geometry.wrap_angle(h), objs.elevations, A)
+            feats[k, :n] = objs.feats
+            boxes[k, :n] = objs.boxes()
+            mask[k, :n] = True
+            if k == last:
+                probs[:n] = objs.probs
+                cur_ids = ids[sel]
+        og = -1
+        if target_obj is not None and target_obj >= 0:
+            hit = np.flatnonzero(cur_ids == int(target_obj))
+            og = int(hit[0]) if hit.size else -1
+        return dict(obj_feats=feats, obj_angles=angles, obj_boxes=boxes, obj_mask=mask,
+                    mrc_probs=probs, og_target=np.int32(og))
 
     def grain_source(self) -> MapsDataset:
         """This dataset as a grain data source (it already implements the protocol)."""
@@ -251,9 +341,9 @@ def _pad(arr, shape, dtype) -> np.ndarray:
 
 
 def open_maps(directory: str | os.PathLike, store=None, *, split: str | None = None,
-              allow_incomplete: bool = False) -> MapsDataset:
+              objects=None, allow_incomplete: bool = False) -> MapsDataset:
     """Opens a built maps folder (``directory`` or ``directory/split``) for reading."""
     d = Path(directory)
     if split is not None and not (d / MANIFEST).is_file():
         d = d / split
-    return MapsDataset(d, store, allow_incomplete=allow_incomplete)
+    return MapsDataset(d, store, objects=objects, allow_incomplete=allow_incomplete)
