@@ -91,7 +91,8 @@ def base_config() -> ml_collections.ConfigDict:
     d.connectivity_dir = ""  # default: {root}/connectivity
     d.annotations = ""  # default: per dataset under {root}
     d.observations = ""  # default: {root}/observations
-    d.maps_dir = ""  # default: {root}/maps
+    d.maps_dir = ""  # default: {root}/maps ({root}/maps_reverie etc. for the other datasets)
+    d.make_world = False  # pretrain makes the synthetic world at data.root when it is absent
     d.objects = ""  # REVERIE object features (HDF5, the authors' layout); default: under {root}
     d.vocab = ""  # default: the BERT-uncased vocab shipped in the package
     d.max_instr_len = max_text_len

@@ -357,7 +357,14 @@ def data_paths(config) -> dict[str, Path]:
                 connectivity=Path(d.connectivity_dir) if d.connectivity_dir
                 else root / "connectivity",
                 observations=Path(d.observations) if d.observations else root / "observations",
-                maps=Path(d.maps_dir) if d.maps_dir else root / "maps")
+                maps=Path(d.maps_dir) if d.maps_dir else root / default_maps_name(d.dataset))
+
+
+def default_maps_name(dataset: str) -> str:
+    """The maps folder's name under the data root: ``maps`` for R2R-style instructions (the
+    synthetic world's default, R2R), ``maps_<dataset>`` for the others, so that one world's
+    REVERIE and R2R maps do not collide."""
+    return "maps" if str(dataset) in ("synthetic", "r2r") else f"maps_{dataset}"
 
 
 def annotation_file(config, split: str) -> tuple[Path, str]:

@@ -53,7 +53,7 @@ def prepare_data(cfg, *, progress: bool = True, say: Callable[[str], None] = pri
 
     paths = build.data_paths(cfg)
     root = paths["root"]
-    if str(cfg.data.dataset) == "synthetic" and not (root / "world.json").is_file():
+    if bool(cfg.data.make_world) and not (root / "world.json").is_file():
         from bevbert_jax.world.synthetic import make_world
 
         if root.exists() and any(root.iterdir()):
