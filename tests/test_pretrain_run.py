@@ -112,3 +112,21 @@ def test_export_writes_params_only(runs, tmp_path):
     assert manifest["step"] == 6
     cfg = config_lib.from_json_dict(json.loads((out / "config.json").read_text()))
     assert int(cfg.schedule.total_steps) == 6
+
+
+def test_an_export_converts_to_the_authors_layout_and_back(runs, tmp_path):
+    from flax import traverse_util
+
+    from bevbert_jax import checkpoint, convert
+
+    out = tmp_path / "export"
+    assert main(["export", "--workdir", str(runs / "whole"), "--out", str(out)]) == 0
+    params, cfg, _ = checkpoint.load_export(out)
+    sd = convert.to_torch(params, layout="pretrain")
+    assert "bert.embeddings.word_embeddings.weight" in sd and "global_sap_head.net.0.weight" in sd
+    back, report = convert.from_torch(sd, cfg, source="bevbert", checkpoint_fusion_rule="paper")
+    assert not report.missing and not report.mismatched
+    a, b = traverse_util.flatten_dict(params), traverse_util.flatten_dict(back)
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(np.asarray(b[k]), np.asarray(a[k]), err_msg="/".join(k))
