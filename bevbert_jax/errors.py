@@ -9,3 +9,8 @@ from __future__ import annotations
 
 class DataError(ValueError):
     """Bad input data; the message names the offending file/item and the fix."""
+
+
+class LaunchError(RuntimeError):
+    """A multi-process run that cannot start (bad ``BEVBERT_*`` launch variables, an
+    unreachable coordinator); the CLI prints it as one line and exits 2."""

@@ -87,7 +87,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     from bevbert_jax import config_lib
-    from bevbert_jax.errors import DataError
+    from bevbert_jax.errors import DataError, LaunchError
 
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
@@ -116,7 +116,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except config_lib.ConfigError as e:
         print(f"bevbert-jax {args.command}: error: {e}", file=sys.stderr)
         return 2
-    except DataError as e:
+    except (DataError, LaunchError) as e:
         print(f"bevbert-jax {args.command}: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:

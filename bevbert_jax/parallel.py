@@ -9,12 +9,17 @@ PartitionSpec-like tuple (``()`` = replicated, ``(None, 'model')`` = the last of
 over ``model``); the default ``((".*", ()),)`` replicates everything (plain data parallelism).
 Optimiser state takes the sharding of the parameter it mirrors (:func:`tree_shardings` reads
 the parameter path out of the state's key path), so rules written for params cover it too.
+
+Multi-host runs start every process with :func:`initialize_distributed` before anything touches
+a device (``bevbert-jax pretrain`` does); after it ``jax.devices()`` lists the devices of every
+process and the same mesh code spans them all.
 """
 
 from __future__ import annotations
 
+import os
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import jax
 import numpy as np
@@ -23,6 +28,101 @@ from jax.sharding import PartitionSpec as P
 
 from bevbert_jax import config_checks
 from bevbert_jax.config_lib import ConfigError
+from bevbert_jax.errors import LaunchError
+
+# ---- multi-host start ------------------------------------------------------------------------
+
+COORDINATOR_ENV = "BEVBERT_COORDINATOR"  # host:port of process 0's coordinator service
+NUM_PROCESSES_ENV = "BEVBERT_NUM_PROCESSES"
+PROCESS_ID_ENV = "BEVBERT_PROCESS_ID"
+DISTRIBUTED_ENV = "BEVBERT_DISTRIBUTED"  # 1: jax.distributed.initialize() auto-detects; 0: never
+
+
+def _int_env(env: Mapping[str, str], name: str) -> int:
+    value = env.get(name)
+    if value is None or not value.strip():
+        raise LaunchError(f"{COORDINATOR_ENV} is set but {name} is not; set {NUM_PROCESSES_ENV} "
+                          f"(the number of processes) and {PROCESS_ID_ENV} (0 .. n-1) too")
+    try:
+        return int(value)
+    except ValueError:
+        raise LaunchError(f"{name}={value!r} is not an integer") from None
+
+
+def distributed_request(environ: Mapping[str, str] | None = None) -> dict | None:
+    """What the environment asks :func:`initialize_distributed` for, without starting anything.
+
+    Returns:
+      ``None`` for a single-process run, else the keyword arguments for
+      ``jax.distributed.initialize`` (``{}`` = let jax detect the cluster), in this order:
+
+      1. ``BEVBERT_DISTRIBUTED=0``: ``None`` (never initialise, whatever else is set).
+      2. ``BEVBERT_COORDINATOR=host:port`` with ``BEVBERT_NUM_PROCESSES`` and
+         ``BEVBERT_PROCESS_ID``: those, explicitly (any cluster, or processes on one machine).
+      3. ``BEVBERT_DISTRIBUTED=1``: ``{}`` (jax's detection: SLURM, Open MPI, Cloud TPU, ...).
+      4. SLURM with ``SLURM_NTASKS`` > 1 (one task per host, ``srun``): ``{}``.
+      5. Otherwise ``None``. A TPU pod slice needs nothing: every worker runs the same command
+         and the TPU runtime connects them (``jax.process_count()`` is then the worker count).
+
+    Raises:
+      LaunchError: incomplete or malformed variables.
+    """
+    env = os.environ if environ is None else environ
+    flag = env.get(DISTRIBUTED_ENV, "").strip().lower()
+    if flag not in ("", "0", "1", "false", "true", "no", "yes"):
+        raise LaunchError(f"{DISTRIBUTED_ENV}={env[DISTRIBUTED_ENV]!r}: use 1 (initialise, "
+                          "auto-detecting the cluster) or 0 (single process)")
+    if flag in ("0", "false", "no"):
+        return None
+    coordinator = env.get(COORDINATOR_ENV, "").strip()
+    if coordinator:
+        host, _, port = coordinator.rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise LaunchError(f"{COORDINATOR_ENV}={coordinator!r} is not host:port "
+                              "(e.g. 10.0.0.1:12345, the address of process 0)")
+        n = _int_env(env, NUM_PROCESSES_ENV)
+        pid = _int_env(env, PROCESS_ID_ENV)
+        if n < 1 or not 0 <= pid < n:
+            raise LaunchError(f"{PROCESS_ID_ENV}={pid} with {NUM_PROCESSES_ENV}={n}: the id "
+                              "must be in 0 .. n-1 and n at least 1")
+        return dict(coordinator_address=coordinator, num_processes=n, process_id=pid)
+    for name in (NUM_PROCESSES_ENV, PROCESS_ID_ENV):
+        if env.get(name, "").strip():
+            raise LaunchError(f"{name} is set but {COORDINATOR_ENV} is not; set it to host:port "
+                              "of process 0 (or unset both for a single-process run)")
+    if flag in ("1", "true", "yes"):
+        return {}
+    tasks = env.get("SLURM_NTASKS", "").strip()
+    if tasks.isdigit() and int(tasks) > 1:
+        return {}
+    return None
+
+
+def initialize_distributed(environ: Mapping[str, str] | None = None) -> bool:
+    """Starts ``jax.distributed`` when the environment asks for it (:func:`distributed_request`);
+    a no-op on a single host and when it is already initialised. Call it before anything uses
+    a jax device. Returns whether this process is part of a multi-process run it started.
+
+    Raises:
+      LaunchError: malformed variables, or ``jax.distributed.initialize`` failed (coordinator
+        unreachable, another process missing past the timeout); one line naming the settings.
+    """
+    request = distributed_request(environ)
+    if request is None:
+        return False
+    if jax.distributed.is_initialized():
+        return True
+    try:
+        jax.distributed.initialize(**request)
+    except Exception as e:  # noqa: BLE001 - jax raises RuntimeError / XlaRuntimeError / ValueError
+        what = ", ".join(f"{k}={v}" for k, v in request.items())
+        call = f"jax.distributed.initialize({what})" + ("" if what else " (cluster detection)")
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise LaunchError(f"{call} failed: {first}") from None
+    return True
+
+
+# ---- meshes and shardings -----------------------------------------------------------------------
 
 AXES = config_checks.MESH_AXES  # ('data', 'model')
 REPLICATED_RULES = ((".*", ()),)

@@ -9,6 +9,13 @@ Makes the synthetic world and its maps first when they are absent, then trains (
 run in ``W``: rerun with a larger ``schedule.total_steps`` to continue). ``W`` gets
 ``config.json``, ``metrics.jsonl``, ``tensorboard/``, ``checkpoints/`` and ``best/`` (the best
 parameters by ``eval.best_metric``, an export). See :mod:`bevbert_jax.pretrain.train`.
+
+Multi-host: every process runs this same command; :func:`bevbert_jax.parallel.
+initialize_distributed` starts ``jax.distributed`` first when the environment asks for it
+(``BEVBERT_COORDINATOR=host:port`` + ``BEVBERT_NUM_PROCESSES`` + ``BEVBERT_PROCESS_ID``, or
+SLURM with more than one task, or ``BEVBERT_DISTRIBUTED=1``; a TPU pod slice needs nothing).
+All processes must see the same ``--workdir`` and data (a shared filesystem); process 0 writes
+the logs, the config and the exports. Examples: ``launch/``.
 """
 
 from __future__ import annotations
@@ -25,6 +32,9 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from pathlib import Path
 
+    from bevbert_jax import parallel
+
+    parallel.initialize_distributed()  # before anything touches a device
     from bevbert_jax import config_lib
     from bevbert_jax.pretrain import train
 
