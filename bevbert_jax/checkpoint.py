@@ -346,6 +346,23 @@ def params_of(state: Any) -> Any:
                     "state with .params or a dict with 'params'")
 
 
+def gather_params(state: Any) -> Any:
+    """The parameters of a train state as host numpy arrays, whole on every process.
+
+    In a multi-host run every process must call it (parameters sharded over devices of several
+    processes are gathered with a collective); replicated ones are read locally. Then one
+    process can :func:`export` the result (``{"params": gathered}`` with ``step``).
+    """
+    from jax.experimental import multihost_utils
+
+    def one(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable and not x.is_fully_replicated:
+            return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+        return np.asarray(jax.device_get(x))
+
+    return jax.tree.map(one, params_of(state))
+
+
 def _state_step(state: Any) -> int:
     step = state.step if hasattr(state, "step") else (
         state.get("step") if isinstance(state, Mapping) else None)
@@ -459,7 +476,12 @@ def export(source: Any, out_dir: str | os.PathLike, cfg=None, *, dtype: Any = No
     for stale in (tmp, old):  # left by an interrupted export: names only export uses
         shutil.rmtree(stale, ignore_errors=True)
     tmp.mkdir(parents=True)
-    with ocp.StandardCheckpointer() as ckptr:
+    # an export is written by the one process that calls it (in a multi-host run, process 0 with
+    # gather_params' host copy): orbax must not wait at barriers for the others
+    me = jax.process_index()
+    alone = ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me},
+                                               barrier_sync_key_prefix=f"export{me}")
+    with ocp.StandardCheckpointer(multiprocessing_options=alone) as ckptr:
         ckptr.save(tmp / PARAMS_DIR, params)
         ckptr.wait_until_finished()
     fileio.write_json(tmp / CONFIG_FILE, _json_roundtrip(config, "the config"), indent=2,

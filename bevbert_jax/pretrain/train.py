@@ -20,7 +20,10 @@
    (:mod:`bevbert_jax.pretrain.metrics`) and the best parameters by ``eval.best_metric`` are
    exported to ``W/best``. Checkpoints every ``ckpt.every`` steps and at the end (orbax, async).
 
-Process 0 writes the logs, the config and the exports; every process runs every step.
+Process 0 writes the logs, the config and the exports (the best parameters are gathered by
+every process, then exported by process 0); every process runs every step and calls every
+checkpoint save (orbax coordinates them). With several processes, process 0 makes the data
+first and the others wait for it (one writer on a shared filesystem).
 """
 
 from __future__ import annotations
@@ -76,6 +79,22 @@ def prepare_data(cfg, *, progress: bool = True, say: Callable[[str], None] = pri
                          log=say if not done else None)
         out[split] = dataset.open_maps(folder)
     return out
+
+
+def _prepare_data_once(cfg, lead: bool, say: Callable[[str], None]) -> dict:
+    """:func:`prepare_data` by process 0 first, the others after it (a barrier), so that
+    processes sharing a filesystem do not write the same world and maps at once; on a host
+    without process 0's files the others then make their own (the same, deterministic)."""
+    if jax.process_count() == 1:
+        return prepare_data(cfg, progress=bool(cfg.log.progress), say=say)
+    from jax.experimental import multihost_utils
+
+    if lead:
+        datasets = prepare_data(cfg, progress=bool(cfg.log.progress), say=say)
+    multihost_utils.sync_global_devices("bevbert_jax.prepare_data")
+    if not lead:
+        datasets = prepare_data(cfg, progress=False, say=say)
+    return datasets
 
 
 def _complete(folder: Path) -> bool:
@@ -145,7 +164,7 @@ def train(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) -> di
         raise config_lib.ConfigError(f"data.train_splits={tuple(cfg.data.train_splits)}: "
                                      "pre-training reads one training split; give one")
     mesh = parallel.make_mesh(cfg)
-    datasets = prepare_data(cfg, progress=bool(cfg.log.progress) and lead, say=say)
+    datasets = _prepare_data_once(cfg, lead, say)
     model = bevbert.from_config(cfg)
     steps = TrainSteps(cfg, model, mesh)
     rng = jax.random.key(int(cfg.seed))
@@ -202,9 +221,10 @@ def train(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) -> di
                 value = scores.get(best_name)
                 if value is not None and metrics_lib.is_better(value, best, best_mode):
                     best = value
+                    params = checkpoint.gather_params(state)  # every process takes part
                     if lead:
-                        checkpoint.export(state, workdir / "best", cfg, step=done,
-                                          overwrite=True)
+                        checkpoint.export({"params": params}, workdir / "best", cfg,
+                                          step=done, overwrite=True)
                         _write_best(workdir, best_name, value, done)
             ckpts.save(done, state, pipe.get_state())
         if ckpts.latest_step() != total:
