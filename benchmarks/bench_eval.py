@@ -62,12 +62,15 @@ def main() -> None:
     for mult in (1, 3):
         n = args.walk_steps * mult
         cases[f"random walks 1..{n}"] = [
-            random_walk(cat[r.scan], r.path[0], int(rng.integers(1, n + 1)), rng) for r in refs]
+            random_walk(cat[r.scan], r.path[0], int(rng.integers(1, n + 1)), rng) for r in refs
+        ]
 
     rows = []
     for name, paths in cases.items():
-        preds = [{"instr_id": r.instr_id, "trajectory": [[v, 0.0, 0.0] for v in p]}
-                 for r, p in zip(refs, paths)]
+        preds = [
+            {"instr_id": r.instr_id, "trajectory": [[v, 0.0, 0.0] for v in p]}
+            for r, p in zip(refs, paths)
+        ]
         best = float("inf")
         for _ in range(args.repeats):
             t = time.perf_counter()
@@ -76,15 +79,21 @@ def main() -> None:
         steps = np.mean([len(p) for p in paths])
         rows.append((name, len(items), steps, t_load, best, agg))
 
-    print(f"R2R val_unseen scoring, one core ({len(refs)} trajectories, {len(cases)} cases); "
-          f"target < 5 s per evaluate() call")
-    head = (f"{'case':<22} {'items':>5} {'mean len':>8} {'load s':>7} {'score s':>8} "
-            f"{'items/s':>8} {'SR':>6} {'SPL':>6} {'nDTW':>6} {'CLS':>6}")
+    print(
+        f"R2R val_unseen scoring, one core ({len(refs)} trajectories, {len(cases)} cases); "
+        f"target < 5 s per evaluate() call"
+    )
+    head = (
+        f"{'case':<22} {'items':>5} {'mean len':>8} {'load s':>7} {'score s':>8} "
+        f"{'items/s':>8} {'SR':>6} {'SPL':>6} {'nDTW':>6} {'CLS':>6}"
+    )
     print(head)
     print("-" * len(head))
     for name, n, steps, tl, best, agg in rows:
-        print(f"{name:<22} {n:>5} {steps:>8.1f} {tl:>7.2f} {best:>8.3f} {n / best:>8.0f} "
-              f"{agg['sr']:>6.3f} {agg['spl']:>6.3f} {agg['ndtw']:>6.3f} {agg['cls']:>6.3f}")
+        print(
+            f"{name:<22} {n:>5} {steps:>8.1f} {tl:>7.2f} {best:>8.3f} {n / best:>8.0f} "
+            f"{agg['sr']:>6.3f} {agg['spl']:>6.3f} {agg['ndtw']:>6.3f} {agg['cls']:>6.3f}"
+        )
 
 
 if __name__ == "__main__":

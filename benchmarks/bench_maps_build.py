@@ -49,22 +49,32 @@ def make_world(root: Path, side: int, num_paths: int, rng: np.random.Generator):
     conn = root / "connectivity"
     conn.mkdir(parents=True)
     (conn / "lattice_connectivity.json").write_text(
-        json.dumps(scenes.to_connectivity(ids, pos, edges)))
+        json.dumps(scenes.to_connectivity(ids, pos, edges))
+    )
     graph = scenes.load_graph(conn, "lattice")
     # depth of a 3 m box room around each camera (planar: distance / cos of the ray angle)
     g = 14
     c = (np.arange(g) + 0.5 - 7) / 7
     planar = np.minimum(3.0 / np.maximum(np.abs(c)[None, :], 1e-6), 3.0)  # walls at 3 m
-    depth = np.broadcast_to(np.minimum(planar, 1.5 / np.maximum(np.abs(c)[:, None], 1e-6)),
-                            (12, g, g)).astype(np.float32)
-    fields = dict(view_feats=((36, 768), np.float16), grid_feats=((12, g, g, 768), np.float16),
-                  depth=((12, g, g), np.float32), semantics=((12, g, g), np.uint8))
+    depth = np.broadcast_to(
+        np.minimum(planar, 1.5 / np.maximum(np.abs(c)[:, None], 1e-6)), (12, g, g)
+    ).astype(np.float32)
+    fields = dict(
+        view_feats=((36, 768), np.float16),
+        grid_feats=((12, g, g, 768), np.float16),
+        depth=((12, g, g), np.float32),
+        semantics=((12, g, g), np.uint8),
+    )
     with observations.ArrayStoreWriter(root / "observations", fields, shard_size=64) as w:
         for vp in ids:
-            w.add("lattice", vp,
-                  view_feats=rng.standard_normal((36, 768)).astype(np.float16),
-                  grid_feats=rng.standard_normal((12, g, g, 768)).astype(np.float16),
-                  depth=depth, semantics=rng.integers(0, 42, (12, g, g)).astype(np.uint8))
+            w.add(
+                "lattice",
+                vp,
+                view_feats=rng.standard_normal((36, 768)).astype(np.float16),
+                grid_feats=rng.standard_normal((12, g, g, 768)).astype(np.float16),
+                depth=depth,
+                semantics=rng.integers(0, 42, (12, g, g)).astype(np.uint8),
+            )
     items = []
     while len(items) < 3 * num_paths:
         a, b = rng.choice(len(ids), 2, replace=False)
@@ -92,10 +102,14 @@ def main() -> None:
         root = Path(tmp)
         t0 = time.perf_counter()
         items, sc, store = make_world(root, args.side, args.paths, rng)
-        print(f"world: {args.side ** 2} viewpoints, {len(items)} instructions "
-              f"({time.perf_counter() - t0:.1f} s to write the store)\n")
-        head = (f"{'kappa':>5} {'records':>7} {'B/record':>9} {'f16 map B':>10} "
-                f"{'kappa nodes':>11} {'rec/s':>7} {'samples/s':>9} {'disk MiB':>8}")
+        print(
+            f"world: {args.side**2} viewpoints, {len(items)} instructions "
+            f"({time.perf_counter() - t0:.1f} s to write the store)\n"
+        )
+        head = (
+            f"{'kappa':>5} {'records':>7} {'B/record':>9} {'f16 map B':>10} "
+            f"{'kappa nodes':>11} {'rec/s':>7} {'samples/s':>9} {'disk MiB':>8}"
+        )
         print(head)
         print("-" * len(head))
         for kappa in args.kappa:
@@ -116,9 +130,11 @@ def main() -> None:
             for i in idx:
                 ds[int(i)]
             t_load = (time.perf_counter() - t0) / len(idx)
-            print(f"{kappa:>5} {m['num_records']:>7} {payload:>9.0f} {f16:>10} {knodes:>11.2f} "
-                  f"{m['num_records'] / t_build:>7.1f} {1 / t_load:>9.1f} "
-                  f"{m['total_bytes'] / 2 ** 20:>8.2f}")
+            print(
+                f"{kappa:>5} {m['num_records']:>7} {payload:>9.0f} {f16:>10} {knodes:>11.2f} "
+                f"{m['num_records'] / t_build:>7.1f} {1 / t_load:>9.1f} "
+                f"{m['total_bytes'] / 2**20:>8.2f}"
+            )
 
 
 if __name__ == "__main__":

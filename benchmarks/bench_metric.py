@@ -39,8 +39,12 @@ def _parse():
     ap.add_argument("--dtype", default="float32", choices=["float32", "float16"])
     ap.add_argument("--batch", type=int, default=8, help="maps per jax call")
     ap.add_argument("--devices", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--pool-mb", type=float, default=400.0,
-                    help="distinct input bytes cycled through (> last-level cache)")
+    ap.add_argument(
+        "--pool-mb",
+        type=float,
+        default=400.0,
+        help="distinct input bytes cycled through (> last-level cache)",
+    )
     ap.add_argument("--seconds", type=float, default=1.0, help="minimum time per measurement")
     ap.add_argument("--semantics", action="store_true", help="also build MSI labels")
     return ap.parse_args()
@@ -48,8 +52,9 @@ def _parse():
 
 ARGS = _parse() if __name__ == "__main__" else None
 if ARGS is not None and ARGS.devices > 1:
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + f" --xla_force_host_platform_device_count={ARGS.devices}")
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={ARGS.devices}"
+    )
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
@@ -100,9 +105,15 @@ def room_sample(rng, k: int, dim: int, dtype):
     depth = np.nanmin(np.where(t > 0, t, np.inf), axis=-1).astype(np.float32)  # [K, V, G, G]
     feats = rng.standard_normal((k, V, G, G, dim), np.float32).astype(dtype)
     sem = rng.integers(0, 42, (k, V, G, G)).astype(np.int32)
-    return dict(grid_feats=feats, depth=depth, view_headings=hd.astype(np.float32),
-                positions=pos.astype(np.float32), agent_position=pos[k // 2].astype(np.float32),
-                agent_heading=np.float32(rng.uniform(0, 2 * np.pi)), semantics=sem)
+    return dict(
+        grid_feats=feats,
+        depth=depth,
+        view_headings=hd.astype(np.float32),
+        positions=pos.astype(np.float32),
+        agent_position=pos[k // 2].astype(np.float32),
+        agent_heading=np.float32(rng.uniform(0, 2 * np.pi)),
+        semantics=sem,
+    )
 
 
 def timed(fn, n_items: int, seconds: float) -> float:
@@ -126,11 +137,15 @@ def main() -> int:
     dtype = np.dtype(a.dtype)
     devices = jax.devices()
     mesh = Mesh(np.array(devices), ("b",)) if len(devices) > 1 else None
-    print(f"D={a.dim}, {a.dtype}, cell {a.cell_size} m, jax batch {a.batch}, "
-          f"{len(devices)} CPU device(s), semantics={a.semantics}; rates in maps/s")
-    head = (f"{'scale':>5} {'kappa':>5} {'K':>2} {'MB/map':>7} {'kept':>5} {'GB/s':>5} "
-            f"{'floor/s':>8} "
-            f"{'numpy/s':>8} {'xfloor':>6} {'jax/s':>8} {'xfloor':>6}")
+    print(
+        f"D={a.dim}, {a.dtype}, cell {a.cell_size} m, jax batch {a.batch}, "
+        f"{len(devices)} CPU device(s), semantics={a.semantics}; rates in maps/s"
+    )
+    head = (
+        f"{'scale':>5} {'kappa':>5} {'K':>2} {'MB/map':>7} {'kept':>5} {'GB/s':>5} "
+        f"{'floor/s':>8} "
+        f"{'numpy/s':>8} {'xfloor':>6} {'jax/s':>8} {'xfloor':>6}"
+    )
     if mesh is not None:
         head += f" {'jax x' + str(len(devices)) + '/s':>9} {'xfloor':>6}"
     print(head)
@@ -148,8 +163,15 @@ def main() -> int:
             def run_np(i, pool=pool, kw=kw, sem_kw=sem_kw):
                 s = pool[i % len(pool)]
                 return metric.build_metric_map(
-                    s["grid_feats"], s["depth"], s["view_headings"], s["positions"],
-                    s["agent_position"], float(s["agent_heading"]), **kw, **sem_kw(s))
+                    s["grid_feats"],
+                    s["depth"],
+                    s["view_headings"],
+                    s["positions"],
+                    s["agent_position"],
+                    float(s["agent_heading"]),
+                    **kw,
+                    **sem_kw(s),
+                )
 
             kept = run_np(0)[1].sum() / (k * V * G * G)
             np_rate = timed(run_np, 1, a.seconds)
@@ -171,27 +193,42 @@ def main() -> int:
                 if sharding is not None and a.batch % len(devices):
                     rates.append(float("nan"))
                     continue
-                dev = [jax.device_put(b, sharding if sharding is not None else devices[0])
-                       for b in stacked]
+                dev = [
+                    jax.device_put(b, sharding if sharding is not None else devices[0])
+                    for b in stacked
+                ]
 
                 def run_jax(i, dev=dev, kw=kw):
                     b = dev[i % len(dev)]
-                    return jax.block_until_ready(metric_jax.build_metric_maps_jax(
-                        b["grid_feats"], b["depth"], b["view_headings"], b["positions"],
-                        b["agent_position"], b["agent_heading"], b["node_mask"], **kw,
-                        semantics=b.get("semantics")))
+                    return jax.block_until_ready(
+                        metric_jax.build_metric_maps_jax(
+                            b["grid_feats"],
+                            b["depth"],
+                            b["view_headings"],
+                            b["positions"],
+                            b["agent_position"],
+                            b["agent_heading"],
+                            b["node_mask"],
+                            **kw,
+                            semantics=b.get("semantics"),
+                        )
+                    )
 
                 rates.append(timed(run_jax, a.batch, a.seconds))
                 del dev
             floor = bw / map_bytes
-            row = (f"{scale:>5} {kappa:>5} {k:>2} {map_bytes / 1e6:>7.1f} {kept:>5.2f} "
-                   f"{bw / 1e9:>5.1f} {floor:>8.1f} {np_rate:>8.1f} {floor / np_rate:>6.2f} "
-                   f"{rates[0]:>8.1f} {floor / rates[0]:>6.2f}")
+            row = (
+                f"{scale:>5} {kappa:>5} {k:>2} {map_bytes / 1e6:>7.1f} {kept:>5.2f} "
+                f"{bw / 1e9:>5.1f} {floor:>8.1f} {np_rate:>8.1f} {floor / np_rate:>6.2f} "
+                f"{rates[0]:>8.1f} {floor / rates[0]:>6.2f}"
+            )
             if mesh is not None:
                 row += f" {rates[1]:>9.1f} {floor / rates[1]:>6.2f}"
             print(row, flush=True)
-    print("xfloor = floor rate / measured rate (1.0 = at the bandwidth floor; < 1 beats it, "
-          "e.g. by not reading the features of dropped points)")
+    print(
+        "xfloor = floor rate / measured rate (1.0 = at the bandwidth floor; < 1 beats it, "
+        "e.g. by not reading the features of dropped points)"
+    )
     return 0
 
 

@@ -40,8 +40,15 @@ from bevbert_jax.pretrain.losses import reduce_loss, task_losses
 
 WEIGHTS = {"mlm": 5, "hsap": 5, "msi": 1}
 # the dataset configs whose own shapes --shipped measures
-SHIPPED = ("r2r_pretrain", "r2r_finetune", "reverie_pretrain", "reverie_finetune",
-           "rxr_pretrain", "rxr_finetune", "synthetic")
+SHIPPED = (
+    "r2r_pretrain",
+    "r2r_finetune",
+    "reverie_pretrain",
+    "reverie_finetune",
+    "rxr_pretrain",
+    "rxr_finetune",
+    "synthetic",
+)
 
 
 def peak_matmul_flops(dtype, sizes=(1024, 2048, 3072), reps: int = 5) -> float:
@@ -53,8 +60,7 @@ def peak_matmul_flops(dtype, sizes=(1024, 2048, 3072), reps: int = 5) -> float:
     best_rate = 0.0
     for n in sizes:
         a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32).astype(dtype)
-        b = (jax.random.normal(jax.random.key(1), (n, n), jnp.float32) / np.sqrt(n)).astype(
-            dtype)
+        b = (jax.random.normal(jax.random.key(1), (n, n), jnp.float32) / np.sqrt(n)).astype(dtype)
 
         @jax.jit
         def f(x, b=b):
@@ -66,19 +72,25 @@ def peak_matmul_flops(dtype, sizes=(1024, 2048, 3072), reps: int = 5) -> float:
         for _ in range(reps):
             t = time.perf_counter()
             f(a).block_until_ready()
-            best_rate = max(best_rate, 4 * 2.0 * n ** 3 / (time.perf_counter() - t))
+            best_rate = max(best_rate, 4 * 2.0 * n**3 / (time.perf_counter() - t))
     return best_rate
 
 
 def dropout_mask_table(shape=(8, 12, 441, 441), reps: int = 5) -> None:
     """Keep-mask cost for one full-size attention-probability dropout, per generator."""
     gens = {
-        "jax.random.bernoulli, threefry2x32": (jax.random.key(0, impl="threefry2x32"),
-                                               lambda k: jax.random.bernoulli(k, 0.9, shape)),
-        "jax.random.bernoulli, rbg": (jax.random.key(0, impl="rbg"),
-                                      lambda k: jax.random.bernoulli(k, 0.9, shape)),
-        "layers.keep_mask (counter hash, ours)": (jax.random.key(0),
-                                                  lambda k: keep_mask(k, shape, 0.9)),
+        "jax.random.bernoulli, threefry2x32": (
+            jax.random.key(0, impl="threefry2x32"),
+            lambda k: jax.random.bernoulli(k, 0.9, shape),
+        ),
+        "jax.random.bernoulli, rbg": (
+            jax.random.key(0, impl="rbg"),
+            lambda k: jax.random.bernoulli(k, 0.9, shape),
+        ),
+        "layers.keep_mask (counter hash, ours)": (
+            jax.random.key(0),
+            lambda k: keep_mask(k, shape, 0.9),
+        ),
     }
     rows = []
     for name, (key, fn) in gens.items():
@@ -110,14 +122,12 @@ def make_config(name: str, batch_size: int, shapes: str, remat: bool, dtype: str
     return cfg
 
 
-def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0,
-              flops_only: bool = False):
+def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0, flops_only: bool = False):
     model = M.from_config(cfg)
     params = jax.jit(lambda k: M.init_params(model, cfg, k))(jax.random.key(seed))
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(1e-4, weight_decay=0.01))
     opt_state = opt.init(params)
-    b = {k: jnp.asarray(v) for k, v in
-         testing.dummy_batch(cfg, int(cfg.batch_size), seed).items()}
+    b = {k: jnp.asarray(v) for k, v in testing.dummy_batch(cfg, int(cfg.batch_size), seed).items()}
 
     def step(params, opt_state, batch, key):
         def loss_fn(p):
@@ -133,8 +143,12 @@ def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0,
         cost = jstep.lower(params, opt_state, b, jax.random.key(1)).cost_analysis()
         if isinstance(cost, (list, tuple)):
             cost = cost[0]
-        return dict(step_s=float("nan"), compile_s=float("nan"), params=M.count_params(params),
-                    flops=float(cost.get("flops", 0.0)) if cost else 0.0)
+        return dict(
+            step_s=float("nan"),
+            compile_s=float("nan"),
+            params=M.count_params(params),
+            flops=float(cost.get("flops", 0.0)) if cost else 0.0,
+        )
     t0 = time.perf_counter()
     compiled = jstep.lower(params, opt_state, b, jax.random.key(1)).compile()
     compile_s = time.perf_counter() - t0
@@ -154,29 +168,44 @@ def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0,
     if not np.isfinite(float(loss)):
         raise RuntimeError(f"non-finite loss in {task}")
     # best of the timed steps: on a shared machine the minimum is the least noisy estimate
-    return dict(step_s=float(np.min(times)), flops=flops, compile_s=compile_s,
-                params=M.count_params(params))
+    return dict(
+        step_s=float(np.min(times)), flops=flops, compile_s=compile_s, params=M.count_params(params)
+    )
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--configs", default="tiny,full", help="tiny, full (= r2r_pretrain) or a "
-                    "config path, comma separated")
+    ap.add_argument(
+        "--configs",
+        default="tiny,full",
+        help="tiny, full (= r2r_pretrain) or a config path, comma separated",
+    )
     ap.add_argument("--dtypes", default="float32,bfloat16")
     ap.add_argument("--tasks", default="hsap,mlm,msi")
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--steps", type=int, default=3, help="timed steps (the fastest is reported)")
     ap.add_argument("--warmup", type=int, default=1)
-    ap.add_argument("--shapes", default="anchor", choices=("anchor", "config"),
-                    help="anchor: DESIGN.md's PyTorch speed-anchor shapes for the full config")
+    ap.add_argument(
+        "--shapes",
+        default="anchor",
+        choices=("anchor", "config"),
+        help="anchor: DESIGN.md's PyTorch speed-anchor shapes for the full config",
+    )
     ap.add_argument("--remat", action="store_true")
-    ap.add_argument("--shipped", action="store_true",
-                    help=f"also measure {', '.join(SHIPPED)} at their own shapes")
-    ap.add_argument("--flops-only", action="store_true",
-                    help="FLOPs per step only (no compile, no timing)")
+    ap.add_argument(
+        "--shipped",
+        action="store_true",
+        help=f"also measure {', '.join(SHIPPED)} at their own shapes",
+    )
+    ap.add_argument(
+        "--flops-only", action="store_true", help="FLOPs per step only (no compile, no timing)"
+    )
     args = ap.parse_args(argv)
-    print(f"jax {jax.__version__} on {jax.devices()[0].platform} ({jax.device_count()} device),"
-          f" {os.cpu_count()} CPUs; batch {args.batch_size}; forward+backward+clip+AdamW")
+    print(
+        f"jax {jax.__version__} on {jax.devices()[0].platform} ({jax.device_count()} device),"
+        f" {os.cpu_count()} CPUs; batch {args.batch_size}; forward+backward+clip+AdamW"
+    )
+
     def peak(dt):
         if args.flops_only:
             return float("nan")
@@ -188,8 +217,10 @@ def main(argv=None) -> int:
     for dt in args.dtypes.split(","):
         peaks[dt] = peak(dt)
         print(f"measured peak matmul ({dt}): {peaks[dt] / 1e9:.1f} GFLOP/s")
-    hdr = (f"{'config':16s} {'dtype':9s} {'task':9s} {'params':>8s} {'GFLOP/step':>11s} "
-           f"{'compile s':>9s} {'step s':>8s} {'samples/s':>9s} {'MFU':>6s}")
+    hdr = (
+        f"{'config':16s} {'dtype':9s} {'task':9s} {'params':>8s} {'GFLOP/step':>11s} "
+        f"{'compile s':>9s} {'step s':>8s} {'samples/s':>9s} {'MFU':>6s}"
+    )
     print(hdr)
     print("-" * len(hdr))
     runs = [(n, args.shapes) for n in args.configs.split(",")]
@@ -205,8 +236,11 @@ def main(argv=None) -> int:
                 tasks = [t for t in tasks if t in registry.canonical_tasks(cfg.tasks.names)]
             s = cfg.maps
             if name in SHIPPED:
-                print(f"{name}: T={s.max_steps} N={s.max_nodes} S={s.map_scale} "
-                      f"L={cfg.model.max_text_len}", flush=True)
+                print(
+                    f"{name}: T={s.max_steps} N={s.max_nodes} S={s.map_scale} "
+                    f"L={cfg.model.max_text_len}",
+                    flush=True,
+                )
             for task in tasks:
                 r = bench_one(cfg, task, args.steps, args.warmup, flops_only=args.flops_only)
                 rows[task] = r
@@ -214,18 +248,26 @@ def main(argv=None) -> int:
                 # highest seen, so that a slow moment never inflates an MFU
                 peaks[dt] = max(peaks[dt], peak(dt))
                 mfu = r["flops"] / r["step_s"] / peaks[dt]
-                print(f"{name:16s} {dt:9s} {task:9s} {r['params'] / 1e6:7.1f}M "
-                      f"{r['flops'] / 1e9:11.1f} {r['compile_s']:9.1f} {r['step_s']:8.3f} "
-                      f"{args.batch_size / r['step_s']:9.2f} {100 * mfu:5.1f}%", flush=True)
-            print(f"{'':16s} {dt:9s} peak matmul so far {peaks[dt] / 1e9:.1f} GFLOP/s (MFU above "
-                  "uses the peak known when its row was printed)")
+                print(
+                    f"{name:16s} {dt:9s} {task:9s} {r['params'] / 1e6:7.1f}M "
+                    f"{r['flops'] / 1e9:11.1f} {r['compile_s']:9.1f} {r['step_s']:8.3f} "
+                    f"{args.batch_size / r['step_s']:9.2f} {100 * mfu:5.1f}%",
+                    flush=True,
+                )
+            print(
+                f"{'':16s} {dt:9s} peak matmul so far {peaks[dt] / 1e9:.1f} GFLOP/s (MFU above "
+                "uses the peak known when its row was printed)"
+            )
             if all(t in rows for t in WEIGHTS):
                 w = sum(WEIGHTS.values())
                 step = sum(WEIGHTS[t] * rows[t]["step_s"] for t in WEIGHTS) / w
                 flops = sum(WEIGHTS[t] * rows[t]["flops"] for t in WEIGHTS) / w
-                print(f"{name:16s} {dt:9s} {'weighted':9s} {'':8s} {flops / 1e9:11.1f} "
-                      f"{'':9s} {step:8.3f} {args.batch_size / step:9.2f} "
-                      f"{100 * flops / step / peaks[dt]:5.1f}%", flush=True)
+                print(
+                    f"{name:16s} {dt:9s} {'weighted':9s} {'':8s} {flops / 1e9:11.1f} "
+                    f"{'':9s} {step:8.3f} {args.batch_size / step:9.2f} "
+                    f"{100 * flops / step / peaks[dt]:5.1f}%",
+                    flush=True,
+                )
     return 0
 
 

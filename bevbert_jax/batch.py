@@ -66,104 +66,264 @@ def _f(name, shape, dtype, group, doc):
 
 FIELDS: tuple[Field, ...] = (
     # ---- text -----------------------------------------------------------------------------
-    _f("txt_ids", lambda s: (s["L"],), np.int32, "text",
-       """Instruction token ids, starting with [CLS] (BERT) / <s> (XLM-R), padded with the
+    _f(
+        "txt_ids",
+        lambda s: (s["L"],),
+        np.int32,
+        "text",
+        """Instruction token ids, starting with [CLS] (BERT) / <s> (XLM-R), padded with the
        tokenizer's pad id. For MLM the masked tokens are already replaced ([MASK] / random /
-       kept) by the example builder."""),
-    _f("txt_mask", lambda s: (s["L"],), np.bool_, "text",
-       """True for real tokens (a prefix); padded positions change nothing in the model."""),
+       kept) by the example builder.""",
+    ),
+    _f(
+        "txt_mask",
+        lambda s: (s["L"],),
+        np.bool_,
+        "text",
+        """True for real tokens (a prefix); padded positions change nothing in the model.""",
+    ),
     # ---- panoramas of the walked steps ------------------------------------------------------
-    _f("pano_feats", lambda s: (s["T"], s["V"], s["F"]), np.float32, "pano",
-       """Per-view image features of the panorama observed at each walked step (views in any
-       order; zeros where padded)."""),
-    _f("pano_angles", lambda s: (s["T"], s["V"], s["A"]), np.float32, "pano",
-       """Angle feature of each view direction, relative to the agent heading at that step
+    _f(
+        "pano_feats",
+        lambda s: (s["T"], s["V"], s["F"]),
+        np.float32,
+        "pano",
+        """Per-view image features of the panorama observed at each walked step (views in any
+       order; zeros where padded).""",
+    ),
+    _f(
+        "pano_angles",
+        lambda s: (s["T"], s["V"], s["A"]),
+        np.float32,
+        "pano",
+        """Angle feature of each view direction, relative to the agent heading at that step
        (maps.view_angle_frame='agent') or absolute (='world'); for a navigable-candidate view
        the direction is that of the candidate node rather than the view centre. The model
-       appends the reference's box feature [1, 1, 1] for views."""),
-    _f("pano_nav_types", lambda s: (s["T"], s["V"]), np.int32, "pano",
-       """0 = non-candidate view (and padding), 1 = the view of a navigable candidate. (Type
-       2 = object is implied for the object tokens.) Same rows as the reference's table."""),
-    _f("pano_mask", lambda s: (s["T"], s["V"]), np.bool_, "pano",
-       """True for real view tokens; a step that was not walked has no real tokens."""),
+       appends the reference's box feature [1, 1, 1] for views.""",
+    ),
+    _f(
+        "pano_nav_types",
+        lambda s: (s["T"], s["V"]),
+        np.int32,
+        "pano",
+        """0 = non-candidate view (and padding), 1 = the view of a navigable candidate. (Type
+       2 = object is implied for the object tokens.) Same rows as the reference's table.""",
+    ),
+    _f(
+        "pano_mask",
+        lambda s: (s["T"], s["V"]),
+        np.bool_,
+        "pano",
+        """True for real view tokens; a step that was not walked has no real tokens.""",
+    ),
     # ---- REVERIE objects (present only when model.obj_feat_dim > 0) ---------------------------
-    _f("obj_feats", lambda s: (s["T"], s["O"], s["Fo"]), np.float32, "object",
-       """Object features of each walked step's panorama (zeros where padded); slots in the
-       builder's order, largest 2-D box first (bevbert_jax.world.objects.select)."""),
-    _f("obj_angles", lambda s: (s["T"], s["O"], s["A"]), np.float32, "object",
-       """Angle feature of each object's direction, in the same frame as pano_angles."""),
-    _f("obj_boxes", lambda s: (s["T"], s["O"], 3), np.float32, "object",
-       """[h / H, w / W, h * w / (H * W)] of the object's 2-D box in its view image."""),
-    _f("obj_mask", lambda s: (s["T"], s["O"]), np.bool_, "object",
-       """True for real object tokens. The current step's objects are grounded (OG)."""),
+    _f(
+        "obj_feats",
+        lambda s: (s["T"], s["O"], s["Fo"]),
+        np.float32,
+        "object",
+        """Object features of each walked step's panorama (zeros where padded); slots in the
+       builder's order, largest 2-D box first (bevbert_jax.world.objects.select).""",
+    ),
+    _f(
+        "obj_angles",
+        lambda s: (s["T"], s["O"], s["A"]),
+        np.float32,
+        "object",
+        """Angle feature of each object's direction, in the same frame as pano_angles.""",
+    ),
+    _f(
+        "obj_boxes",
+        lambda s: (s["T"], s["O"], 3),
+        np.float32,
+        "object",
+        """[h / H, w / W, h * w / (H * W)] of the object's 2-D box in its view image.""",
+    ),
+    _f(
+        "obj_mask",
+        lambda s: (s["T"], s["O"]),
+        np.bool_,
+        "object",
+        """True for real object tokens. The current step's objects are grounded (OG).""",
+    ),
     # ---- topo map ---------------------------------------------------------------------------
-    _f("node_view_idx", lambda s: (s["N"], s["K"]), np.int32, "topo",
-       """Indices into the flattened T * (V + O) contextual pano tokens (token j of step t is
+    _f(
+        "node_view_idx",
+        lambda s: (s["N"], s["K"]),
+        np.int32,
+        "topo",
+        """Indices into the flattened T * (V + O) contextual pano tokens (token j of step t is
        t * (V + O) + j; views first, then objects) whose weighted sum is the node's feature:
        a visited or current node = the mean of all real tokens of its latest visit's
        panorama; a ghost node = the mean of the candidate views (over steps) that saw it;
-       stop and padded nodes: any index with weight 0."""),
-    _f("node_view_w", lambda s: (s["N"], s["K"]), np.float32, "topo",
-       """Weights of node_view_idx (1 / count for the tokens used, 0 elsewhere; rows sum to 1
-       for real nodes other than stop, to 0 for the stop node and padding)."""),
-    _f("node_step_ids", lambda s: (s["N"],), np.int32, "topo",
-       """1-based step of the node's latest visit (the current node has the largest value,
+       stop and padded nodes: any index with weight 0.""",
+    ),
+    _f(
+        "node_view_w",
+        lambda s: (s["N"], s["K"]),
+        np.float32,
+        "topo",
+        """Weights of node_view_idx (1 / count for the tokens used, 0 elsewhere; rows sum to 1
+       for real nodes other than stop, to 0 for the stop node and padding).""",
+    ),
+    _f(
+        "node_step_ids",
+        lambda s: (s["N"],),
+        np.int32,
+        "topo",
+        """1-based step of the node's latest visit (the current node has the largest value,
        = number of walked steps); 0 for ghost nodes, the stop node and padding. Must be
-       < model.max_action_steps."""),
-    _f("node_loc_fts", lambda s: (s["N"], LOC_DIM), np.float32, "topo",
-       """The 7-d location feature of each node relative to the current node (module doc);
-       stop node [0, 1, 0, 1, 0, 0, 0]; zeros for padding."""),
-    _f("node_mask", lambda s: (s["N"],), np.bool_, "topo",
-       """True for the stop node (index 0) and the real nodes (a prefix)."""),
-    _f("node_visited", lambda s: (s["N"],), np.bool_, "topo",
-       """True for visited nodes including the current one: their HSAP scores are masked
-       (never chosen). False for stop, ghosts and padding."""),
-    _f("node_dists", lambda s: (s["N"], s["N"]), np.float32, "topo",
-       """Shortest-path distance in metres between nodes on the agent's graph
+       < model.max_action_steps.""",
+    ),
+    _f(
+        "node_loc_fts",
+        lambda s: (s["N"], LOC_DIM),
+        np.float32,
+        "topo",
+        """The 7-d location feature of each node relative to the current node (module doc);
+       stop node [0, 1, 0, 1, 0, 0, 0]; zeros for padding.""",
+    ),
+    _f(
+        "node_mask",
+        lambda s: (s["N"],),
+        np.bool_,
+        "topo",
+        """True for the stop node (index 0) and the real nodes (a prefix).""",
+    ),
+    _f(
+        "node_visited",
+        lambda s: (s["N"],),
+        np.bool_,
+        "topo",
+        """True for visited nodes including the current one: their HSAP scores are masked
+       (never chosen). False for stop, ghosts and padding.""",
+    ),
+    _f(
+        "node_dists",
+        lambda s: (s["N"], s["N"]),
+        np.float32,
+        "topo",
+        """Shortest-path distance in metres between nodes on the agent's graph
        (maps.gasa_distances), for the GASA bias; the stop row and column are 0 (linked to
-       all), the diagonal is 0, padding 0."""),
+       all), the diagonal is 0, padding 0.""",
+    ),
     # ---- metric map ---------------------------------------------------------------------------
-    _f("map_feats", lambda s: (s["S"], s["S"], s["Dg"]), np.float32, "metric",
-       """Grid features averaged per egocentric cell (kappa-order integration); zeros in
-       empty cells."""),
-    _f("map_mask", lambda s: (s["S"], s["S"]), np.bool_, "metric",
-       """True for observed cells (at least one point). The model attends to all cells unless
-       model.mask_unobserved_cells; MSI computes its loss at msi_cells & map_mask."""),
-    _f("map_nav", lambda s: (s["S"], s["S"]), np.bool_, "metric",
-       """Navigability: True for the centre cell (stop) and every cell holding a navigable
-       candidate of the current node."""),
-    _f("map_start_loc_fts", lambda s: (LOC_DIM,), np.float32, "metric",
-       """The 7-d location feature of the episode's start node relative to the current node;
-       the reference concatenates it to every cell's polar position feature."""),
-    _f("node_cell", lambda s: (s["N"],), np.int32, "metric",
-       """Flat cell index (row * S + col) of each node of the local action space: the stop
+    _f(
+        "map_feats",
+        lambda s: (s["S"], s["S"], s["Dg"]),
+        np.float32,
+        "metric",
+        """Grid features averaged per egocentric cell (kappa-order integration); zeros in
+       empty cells.""",
+    ),
+    _f(
+        "map_mask",
+        lambda s: (s["S"], s["S"]),
+        np.bool_,
+        "metric",
+        """True for observed cells (at least one point). The model attends to all cells unless
+       model.mask_unobserved_cells; MSI computes its loss at msi_cells & map_mask.""",
+    ),
+    _f(
+        "map_nav",
+        lambda s: (s["S"], s["S"]),
+        np.bool_,
+        "metric",
+        """Navigability: True for the centre cell (stop) and every cell holding a navigable
+       candidate of the current node.""",
+    ),
+    _f(
+        "map_start_loc_fts",
+        lambda s: (LOC_DIM,),
+        np.float32,
+        "metric",
+        """The 7-d location feature of the episode's start node relative to the current node;
+       the reference concatenates it to every cell's polar position feature.""",
+    ),
+    _f(
+        "node_cell",
+        lambda s: (s["N"],),
+        np.int32,
+        "metric",
+        """Flat cell index (row * S + col) of each node of the local action space: the stop
        node 0 -> the centre cell, each navigable candidate of the current node (visited or
        not) -> its cell (clamped into the map; several nodes may share a cell); -1 for every
-       other node. This is 'cell -> node' with static shapes."""),
+       other node. This is 'cell -> node' with static shapes.""",
+    ),
     # ---- targets ------------------------------------------------------------------------------
-    _f("hsap_target", lambda s: (), np.int32, "target:hsap",
-       """Teacher action as a node index (0 = stop); -1 = no target (sample ignored)."""),
-    _f("hsap_local_target", lambda s: (), np.int32, "target:hsap",
-       """Teacher action restricted to the local action space, as a node index with
+    _f(
+        "hsap_target",
+        lambda s: (),
+        np.int32,
+        "target:hsap",
+        """Teacher action as a node index (0 = stop); -1 = no target (sample ignored).""",
+    ),
+    _f(
+        "hsap_local_target",
+        lambda s: (),
+        np.int32,
+        "target:hsap",
+        """Teacher action restricted to the local action space, as a node index with
        node_cell >= 0 (0 = stop): the candidate on the way to the goal (reference's local
-       label); -1 = none."""),
-    _f("mlm_positions", lambda s: (s["P"],), np.int32, "target:mlm",
-       """Text positions of the masked tokens (padding: 0 with weight 0)."""),
-    _f("mlm_labels", lambda s: (s["P"],), np.int32, "target:mlm",
-       """Original token ids at mlm_positions."""),
-    _f("mlm_weights", lambda s: (s["P"],), np.float32, "target:mlm",
-       """1 for real predictions, 0 for padding."""),
-    _f("msi_cells", lambda s: (s["S"], s["S"]), np.bool_, "target:msi",
-       """Masked cells: the model zeroes their features and predicts their semantics."""),
-    _f("msi_labels", lambda s: (s["S"], s["S"], s["C"]), np.float32, "target:msi",
-       """Multi-hot semantic classes (mpcat40) present in each cell."""),
-    _f("mrc_mask", lambda s: (s["O"],), np.bool_, "target:mrc",
-       """Masked objects of the current step: the model zeroes their features and predicts
-       their class distribution."""),
-    _f("mrc_probs", lambda s: (s["O"], s["Cobj"]), np.float32, "target:mrc",
-       """Target class distribution of each current-step object (rows sum to 1)."""),
-    _f("og_target", lambda s: (), np.int32, "target:og",
-       """Index of the target object among the current step's objects; -1 = none."""),
+       label); -1 = none.""",
+    ),
+    _f(
+        "mlm_positions",
+        lambda s: (s["P"],),
+        np.int32,
+        "target:mlm",
+        """Text positions of the masked tokens (padding: 0 with weight 0).""",
+    ),
+    _f(
+        "mlm_labels",
+        lambda s: (s["P"],),
+        np.int32,
+        "target:mlm",
+        """Original token ids at mlm_positions.""",
+    ),
+    _f(
+        "mlm_weights",
+        lambda s: (s["P"],),
+        np.float32,
+        "target:mlm",
+        """1 for real predictions, 0 for padding.""",
+    ),
+    _f(
+        "msi_cells",
+        lambda s: (s["S"], s["S"]),
+        np.bool_,
+        "target:msi",
+        """Masked cells: the model zeroes their features and predicts their semantics.""",
+    ),
+    _f(
+        "msi_labels",
+        lambda s: (s["S"], s["S"], s["C"]),
+        np.float32,
+        "target:msi",
+        """Multi-hot semantic classes (mpcat40) present in each cell.""",
+    ),
+    _f(
+        "mrc_mask",
+        lambda s: (s["O"],),
+        np.bool_,
+        "target:mrc",
+        """Masked objects of the current step: the model zeroes their features and predicts
+       their class distribution.""",
+    ),
+    _f(
+        "mrc_probs",
+        lambda s: (s["O"], s["Cobj"]),
+        np.float32,
+        "target:mrc",
+        """Target class distribution of each current-step object (rows sum to 1).""",
+    ),
+    _f(
+        "og_target",
+        lambda s: (),
+        np.int32,
+        "target:og",
+        """Index of the target object among the current step's objects; -1 = none.""",
+    ),
 )
 
 FIELD_BY_NAME = {f.name: f for f in FIELDS}
@@ -173,11 +333,22 @@ def sizes(config) -> dict[str, int]:
     """The axis sizes of the batch layout for a config (see the module doc)."""
     m, p = config.model, config.maps
     o = int(m.max_objects) if int(m.obj_feat_dim) > 0 else 0
-    return dict(L=int(m.max_text_len), P=int(m.max_mlm_predictions), T=int(p.max_steps),
-                V=int(p.max_views), O=o, K=int(p.max_views) + o, N=int(p.max_nodes),
-                S=int(p.map_scale), F=int(m.view_feat_dim), Dg=int(m.grid_feat_dim),
-                A=int(m.angle_feat_dim), Fo=int(m.obj_feat_dim), C=int(m.num_sem_classes),
-                Cobj=int(m.obj_prob_size))
+    return dict(
+        L=int(m.max_text_len),
+        P=int(m.max_mlm_predictions),
+        T=int(p.max_steps),
+        V=int(p.max_views),
+        O=o,
+        K=int(p.max_views) + o,
+        N=int(p.max_nodes),
+        S=int(p.map_scale),
+        F=int(m.view_feat_dim),
+        Dg=int(m.grid_feat_dim),
+        A=int(m.angle_feat_dim),
+        Fo=int(m.obj_feat_dim),
+        C=int(m.num_sem_classes),
+        Cobj=int(m.obj_prob_size),
+    )
 
 
 def field_names(config, tasks=None, targets: bool = True) -> list[str]:
@@ -222,8 +393,10 @@ def batch_spec(config, tasks=None, targets: bool = True) -> dict[str, Any]:
     import jax  # here, so that the numpy stages (maps, the builder, grain workers) need no jax
 
     s = sizes(config)
-    return {n: jax.ShapeDtypeStruct(FIELD_BY_NAME[n].shape(s), FIELD_BY_NAME[n].dtype)
-            for n in field_names(config, tasks, targets)}
+    return {
+        n: jax.ShapeDtypeStruct(FIELD_BY_NAME[n].shape(s), FIELD_BY_NAME[n].dtype)
+        for n in field_names(config, tasks, targets)
+    }
 
 
 def describe(config=None) -> str:
@@ -240,14 +413,17 @@ def location_feature(rel_heading, rel_elevation, euclid, shortest, hops) -> np.n
     """The 7-d location feature [..., 7] (module doc) from angles (radians) and distances."""
     h = np.asarray(rel_heading, np.float32)
     e = np.asarray(rel_elevation, np.float32)
-    parts = np.broadcast_arrays(np.sin(h), np.cos(h), np.sin(e), np.cos(e),
-                                np.asarray(euclid, np.float32) / MAX_DIST,
-                                np.asarray(shortest, np.float32) / MAX_DIST,
-                                np.asarray(hops, np.float32) / MAX_HOPS)
+    parts = np.broadcast_arrays(
+        np.sin(h),
+        np.cos(h),
+        np.sin(e),
+        np.cos(e),
+        np.asarray(euclid, np.float32) / MAX_DIST,
+        np.asarray(shortest, np.float32) / MAX_DIST,
+        np.asarray(hops, np.float32) / MAX_HOPS,
+    )
     return np.stack(parts, axis=-1).astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------------------
 # random but valid batches (tests, benchmarks, eval_shape-free smoke runs)
-
-

@@ -58,8 +58,17 @@ ITEMS = ("state", "data", "config")
 # data.num_workers is recorded in grain's iterator state), model.dtype, eval.splits / metrics.
 # The workdir itself is not part of the config, so a moved workdir resumes.
 RESUMABLE_KEYS: tuple[str, ...] = (
-    "schedule.total_steps", "ckpt.every", "ckpt.max_to_keep", "ckpt.async_save", "ckpt.init",
-    "ckpt.resume", "log.*", "eval.every", "mesh.*", "model.remat")
+    "schedule.total_steps",
+    "ckpt.every",
+    "ckpt.max_to_keep",
+    "ckpt.async_save",
+    "ckpt.init",
+    "ckpt.resume",
+    "log.*",
+    "eval.every",
+    "mesh.*",
+    "model.remat",
+)
 
 EXPORT_FORMAT = "bevbert-jax-export"
 EXPORT_VERSION = 1
@@ -112,11 +121,18 @@ class Checkpoints:
             # should_save is ours: orbax's would also save the first step whatever it is
             options = ocp.CheckpointManagerOptions(
                 max_to_keep=keep if keep > 0 else None,
-                enable_async_checkpointing=bool(cfg.ckpt.async_save))
+                enable_async_checkpointing=bool(cfg.ckpt.async_save),
+            )
         # handlers named up front so that metadata can be read before anything is restored
-        self._mgr = ocp.CheckpointManager(self.directory, options=options, item_handlers=dict(
-            state=ocp.StandardCheckpointHandler(), data=ocp.JsonCheckpointHandler(),
-            config=ocp.JsonCheckpointHandler()))
+        self._mgr = ocp.CheckpointManager(
+            self.directory,
+            options=options,
+            item_handlers=dict(
+                state=ocp.StandardCheckpointHandler(),
+                data=ocp.JsonCheckpointHandler(),
+                config=ocp.JsonCheckpointHandler(),
+            ),
+        )
 
     def __enter__(self) -> Checkpoints:
         return self
@@ -136,22 +152,31 @@ class Checkpoints:
         latest = self.latest_step()
         return step % self._every == 0 and (latest is None or step > latest)
 
-    def save(self, step: int, state: Any, data_state: Mapping[str, Any], *,
-             force: bool = False) -> bool:
+    def save(
+        self, step: int, state: Any, data_state: Mapping[str, Any], *, force: bool = False
+    ) -> bool:
         """Saves ``state`` and ``data_state`` (and the config) as checkpoint ``step``.
 
         Without ``force`` only steps that :meth:`should_save` are written; returns whether a
         save started. Every process of a multi-host run must call it with the same step.
         """
         if self._config is None:
-            raise ValueError(f"{self.directory} was opened read-only (no cfg); pass the run's "
-                             "config to Checkpoints to save")
+            raise ValueError(
+                f"{self.directory} was opened read-only (no cfg); pass the run's "
+                "config to Checkpoints to save"
+            )
         data_state = _json_roundtrip(dict(data_state), "the data iterator state")
         if not (force or self.should_save(step)):
             return False
-        return self._mgr.save(int(step), force=True, args=ocp.args.Composite(
-            state=ocp.args.StandardSave(state), data=ocp.args.JsonSave(data_state),
-            config=ocp.args.JsonSave(self._config)))
+        return self._mgr.save(
+            int(step),
+            force=True,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state),
+                data=ocp.args.JsonSave(data_state),
+                config=ocp.args.JsonSave(self._config),
+            ),
+        )
 
     def _step(self, step: int | None) -> int:
         steps = self.all_steps()
@@ -172,15 +197,21 @@ class Checkpoints:
           step: which checkpoint; default the latest.
         """
         step = self._step(step)
-        r = self._mgr.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract_state), data=ocp.args.JsonRestore(),
-            config=ocp.args.JsonRestore()))
+        r = self._mgr.restore(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract_state),
+                data=ocp.args.JsonRestore(),
+                config=ocp.args.JsonRestore(),
+            ),
+        )
         return Restored(state=r.state, data_state=r.data, config=r.config, step=step)
 
     def restore_config(self, step: int | None = None) -> dict:
         """The config saved with checkpoint ``step`` (default: the latest), a JSON dict."""
-        return self._mgr.restore(self._step(step), args=ocp.args.Composite(
-            config=ocp.args.JsonRestore())).config
+        return self._mgr.restore(
+            self._step(step), args=ocp.args.Composite(config=ocp.args.JsonRestore())
+        ).config
 
     def restore_params(self, step: int | None = None) -> tuple[Any, int]:
         """The ``params`` subtree of checkpoint ``step``'s state as numpy arrays, read alone
@@ -190,13 +221,20 @@ class Checkpoints:
         tree = self._mgr.item_metadata(step).state
         tree = getattr(tree, "tree", tree)
         if not isinstance(tree, Mapping) or "params" not in tree:
-            raise DataError(f"{path}: the state has no 'params' entry (it has "
-                            f"{sorted(tree) if isinstance(tree, Mapping) else type(tree)})")
+            raise DataError(
+                f"{path}: the state has no 'params' entry (it has "
+                f"{sorted(tree) if isinstance(tree, Mapping) else type(tree)})"
+            )
         to_np = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), tree["params"])
         with ocp.PyTreeCheckpointer() as ckptr:
-            r = ckptr.restore(path, args=ocp.args.PyTreeRestore(
-                item={"params": tree["params"]}, restore_args={"params": to_np},
-                partial_restore=True))
+            r = ckptr.restore(
+                path,
+                args=ocp.args.PyTreeRestore(
+                    item={"params": tree["params"]},
+                    restore_args={"params": to_np},
+                    partial_restore=True,
+                ),
+            )
         return r["params"], step
 
     def wait_until_finished(self) -> None:
@@ -222,8 +260,9 @@ def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix[:-1]: d}
 
 
-def check_same_config(saved, current, allowed: Sequence[str] = RESUMABLE_KEYS
-                      ) -> list[tuple[str, Any, Any]]:
+def check_same_config(
+    saved, current, allowed: Sequence[str] = RESUMABLE_KEYS
+) -> list[tuple[str, Any, Any]]:
     """Refuses to resume a run whose config differs from the one its checkpoint was saved with.
 
     Args:
@@ -237,14 +276,19 @@ def check_same_config(saved, current, allowed: Sequence[str] = RESUMABLE_KEYS
     Raises:
       ConfigError: listing every other differing key as ``key: saved -> current``.
     """
+
     def as_json(c):
-        return _json_roundtrip(config_lib.to_json_dict(c) if not isinstance(c, Mapping) else c,
-                               "a config")
+        return _json_roundtrip(
+            config_lib.to_json_dict(c) if not isinstance(c, Mapping) else c, "a config"
+        )
 
     old, new = _flatten(as_json(saved)), _flatten(as_json(current))
     missing = object()
-    diffs = [(k, old.get(k, missing), new.get(k, missing)) for k in sorted(set(old) | set(new))
-             if old.get(k, missing) != new.get(k, missing)]
+    diffs = [
+        (k, old.get(k, missing), new.get(k, missing))
+        for k in sorted(set(old) | set(new))
+        if old.get(k, missing) != new.get(k, missing)
+    ]
     ok = [d for d in diffs if any(fnmatch.fnmatchcase(d[0], p) for p in allowed)]
     bad = [d for d in diffs if d not in ok]
     if bad:
@@ -253,7 +297,8 @@ def check_same_config(saved, current, allowed: Sequence[str] = RESUMABLE_KEYS
         raise ConfigError(
             f"the config differs from the one the checkpoint was saved with (saved -> now):\n  "
             f"{lines}\nresume with the saved values or start a new --workdir; keys that may "
-            f"change on resume: {', '.join(allowed)}")
+            f"change on resume: {', '.join(allowed)}"
+        )
     return [(k, None if a is missing else a, None if b is missing else b) for k, a, b in ok]
 
 
@@ -305,8 +350,10 @@ def locate_checkpoint(path: str | os.PathLike) -> tuple[Path, int]:
             return directory, steps[-1]
     if p.name.isdigit() and int(p.name) in _finished_steps(p.parent):
         return p.parent, int(p.name)
-    raise DataError(f"ckpt.resume={str(path)!r}: no finished checkpoint there; give a workdir, "
-                    "its checkpoints folder or one of its step folders, or '' for none")
+    raise DataError(
+        f"ckpt.resume={str(path)!r}: no finished checkpoint there; give a workdir, "
+        "its checkpoints folder or one of its step folders, or '' for none"
+    )
 
 
 def resume_source(workdir: str | os.PathLike, cfg) -> ResumeSource:
@@ -322,12 +369,16 @@ def resume_source(workdir: str | os.PathLike, cfg) -> ResumeSource:
         p = Path(init)
         if p.is_dir():
             if not (p / MANIFEST_FILE).is_file():
-                raise DataError(f"ckpt.init={init!r} is a folder without {MANIFEST_FILE}: not an "
-                                "export; give a bevbert-jax export folder or a state-dict file")
+                raise DataError(
+                    f"ckpt.init={init!r} is a folder without {MANIFEST_FILE}: not an "
+                    "export; give a bevbert-jax export folder or a state-dict file"
+                )
             return ResumeSource("init", p.absolute(), None, "export")
         if not p.is_file():
-            raise DataError(f"ckpt.init={init!r}: not found; give an export folder, a .pth/.pt/"
-                            ".npz state dict, or '' to start from scratch")
+            raise DataError(
+                f"ckpt.init={init!r}: not found; give an export folder, a .pth/.pt/"
+                ".npz state dict, or '' to start from scratch"
+            )
         return ResumeSource("init", p.absolute(), None, "state_dict")
     return ResumeSource("scratch")
 
@@ -342,8 +393,10 @@ def params_of(state: Any) -> Any:
         return state.params
     if isinstance(state, Mapping) and "params" in state:
         return state["params"]
-    raise TypeError(f"cannot find the params of a {type(state).__name__}: expected a train "
-                    "state with .params or a dict with 'params'")
+    raise TypeError(
+        f"cannot find the params of a {type(state).__name__}: expected a train "
+        "state with .params or a dict with 'params'"
+    )
 
 
 def gather_params(state: Any) -> Any:
@@ -364,8 +417,11 @@ def gather_params(state: Any) -> Any:
 
 
 def _state_step(state: Any) -> int:
-    step = state.step if hasattr(state, "step") else (
-        state.get("step") if isinstance(state, Mapping) else None)
+    step = (
+        state.step
+        if hasattr(state, "step")
+        else (state.get("step") if isinstance(state, Mapping) else None)
+    )
     if step is None:
         raise ValueError("the train state has no step; pass step= to export")
     return int(jax.device_get(step))
@@ -376,8 +432,11 @@ def count_params(tree: Any) -> int:
 
 
 def _float_dtype(tree: Any) -> str:
-    kinds = {str(np.dtype(x.dtype)) for x in jax.tree.leaves(tree)
-             if jnp.issubdtype(x.dtype, jnp.floating)}
+    kinds = {
+        str(np.dtype(x.dtype))
+        for x in jax.tree.leaves(tree)
+        if jnp.issubdtype(x.dtype, jnp.floating)
+    }
     return kinds.pop() if len(kinds) == 1 else ("mixed" if kinds else "none")
 
 
@@ -410,20 +469,33 @@ def _check_export_out(out: Path, overwrite: bool) -> None:
     manifest = _read_manifest(out)
     ours = manifest is not None and manifest.get("format") == EXPORT_FORMAT
     if not ours:
-        raise DataError(f"--out {out} is not empty ({', '.join(entries[:5])}"
-                        f"{'...' if len(entries) > 5 else ''}) and was not written by bevbert-jax "
-                        "export; choose another --out")
+        raise DataError(
+            f"--out {out} is not empty ({', '.join(entries[:5])}"
+            f"{'...' if len(entries) > 5 else ''}) and was not written by bevbert-jax "
+            "export; choose another --out"
+        )
     if set(entries) - _EXPORT_ENTRIES:
-        raise DataError(f"--out {out} is an export but also holds "
-                        f"{', '.join(sorted(set(entries) - _EXPORT_ENTRIES))}; move them out "
-                        "or choose another --out")
+        raise DataError(
+            f"--out {out} is an export but also holds "
+            f"{', '.join(sorted(set(entries) - _EXPORT_ENTRIES))}; move them out "
+            "or choose another --out"
+        )
     if not overwrite:
-        raise DataError(f"--out {out} holds an export already (step {manifest.get('step')}); "
-                        "pass --overwrite to replace it or choose another --out")
+        raise DataError(
+            f"--out {out} holds an export already (step {manifest.get('step')}); "
+            "pass --overwrite to replace it or choose another --out"
+        )
 
 
-def export(source: Any, out_dir: str | os.PathLike, cfg=None, *, dtype: Any = None,
-           step: int | None = None, overwrite: bool = False) -> Path:
+def export(
+    source: Any,
+    out_dir: str | os.PathLike,
+    cfg=None,
+    *,
+    dtype: Any = None,
+    step: int | None = None,
+    overwrite: bool = False,
+) -> Path:
     """Writes the parameters of ``source`` (no optimiser state) as an export folder.
 
     Args:
@@ -447,9 +519,11 @@ def export(source: Any, out_dir: str | os.PathLike, cfg=None, *, dtype: Any = No
     if isinstance(source, (str, os.PathLike)):
         directory = checkpoint_dir(source)
         if not _finished_steps(directory):
-            raise DataError(f"{source}: no checkpoint to export ({directory} is absent or holds "
-                            "no finished step); train first with bevbert-jax pretrain --workdir "
-                            f"{source}")
+            raise DataError(
+                f"{source}: no checkpoint to export ({directory} is absent or holds "
+                "no finished step); train first with bevbert-jax pretrain --workdir "
+                f"{source}"
+            )
         with Checkpoints(directory) as ckpts:
             params, step = ckpts.restore_params(step)
             config = ckpts.restore_config(step) if cfg is None else config_lib.to_json_dict(cfg)
@@ -465,11 +539,19 @@ def export(source: Any, out_dir: str | os.PathLike, cfg=None, *, dtype: Any = No
     if dtype is not None:
         dt = np.dtype(jnp.dtype(dtype))
         params = jax.tree.map(
-            lambda x: x.astype(dt) if jnp.issubdtype(x.dtype, jnp.floating) else x, params)
-    manifest = dict(format=EXPORT_FORMAT, format_version=EXPORT_VERSION, step=int(step),
-                    param_count=count_params(params), dtype=_float_dtype(params),
-                    params=PARAMS_DIR, params_format="orbax StandardSave", source=origin,
-                    versions=_versions())
+            lambda x: x.astype(dt) if jnp.issubdtype(x.dtype, jnp.floating) else x, params
+        )
+    manifest = dict(
+        format=EXPORT_FORMAT,
+        format_version=EXPORT_VERSION,
+        step=int(step),
+        param_count=count_params(params),
+        dtype=_float_dtype(params),
+        params=PARAMS_DIR,
+        params_format="orbax StandardSave",
+        source=origin,
+        versions=_versions(),
+    )
 
     tmp = out.with_name(f".{out.name}.export-tmp")
     old = out.with_name(f".{out.name}.export-old")
@@ -479,13 +561,15 @@ def export(source: Any, out_dir: str | os.PathLike, cfg=None, *, dtype: Any = No
     # an export is written by the one process that calls it (in a multi-host run, process 0 with
     # gather_params' host copy): orbax must not wait at barriers for the others
     me = jax.process_index()
-    alone = ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me},
-                                               barrier_sync_key_prefix=f"export{me}")
+    alone = ocp.options.MultiprocessingOptions(
+        primary_host=me, active_processes={me}, barrier_sync_key_prefix=f"export{me}"
+    )
     with ocp.StandardCheckpointer(multiprocessing_options=alone) as ckptr:
         ckptr.save(tmp / PARAMS_DIR, params)
         ckptr.wait_until_finished()
-    fileio.write_json(tmp / CONFIG_FILE, _json_roundtrip(config, "the config"), indent=2,
-                      sort_keys=True)
+    fileio.write_json(
+        tmp / CONFIG_FILE, _json_roundtrip(config, "the config"), indent=2, sort_keys=True
+    )
     fileio.write_json(tmp / MANIFEST_FILE, manifest, indent=2)  # last: marks it complete
     if out.exists():
         if any(out.iterdir()):
@@ -517,22 +601,29 @@ def load_export(path: str | os.PathLike, target: Any = None):
         raise DataError(f"export {p} not found; give a folder written by bevbert-jax export")
     mfile, cfile, pdir = p / MANIFEST_FILE, p / CONFIG_FILE, p / PARAMS_DIR
     if not mfile.is_file():
-        raise DataError(f"{mfile} is missing: {p} is not an export or its export was "
-                        "interrupted; run bevbert-jax export again")
+        raise DataError(
+            f"{mfile} is missing: {p} is not an export or its export was "
+            "interrupted; run bevbert-jax export again"
+        )
     manifest = _read_manifest(p)
     if manifest is None:
         raise DataError(f"{mfile} is corrupt (not a JSON object); run bevbert-jax export again")
     if manifest.get("format") != EXPORT_FORMAT:
-        raise DataError(f"{mfile}: format {manifest.get('format')!r} is not {EXPORT_FORMAT!r}; "
-                        f"{p} is not a bevbert-jax export")
+        raise DataError(
+            f"{mfile}: format {manifest.get('format')!r} is not {EXPORT_FORMAT!r}; "
+            f"{p} is not a bevbert-jax export"
+        )
     if int(manifest.get("format_version", 0)) > EXPORT_VERSION:
-        raise DataError(f"{mfile}: export format version {manifest['format_version']} is newer "
-                        f"than this bevbert-jax reads ({EXPORT_VERSION}); upgrade bevbert-jax")
+        raise DataError(
+            f"{mfile}: export format version {manifest['format_version']} is newer "
+            f"than this bevbert-jax reads ({EXPORT_VERSION}); upgrade bevbert-jax"
+        )
     try:
         config = json.loads(cfile.read_text())
     except (OSError, ValueError) as e:
-        raise DataError(f"{cfile} is missing or corrupt ({type(e).__name__}); run bevbert-jax "
-                        "export again") from None
+        raise DataError(
+            f"{cfile} is missing or corrupt ({type(e).__name__}); run bevbert-jax export again"
+        ) from None
     if not pdir.is_dir():
         raise DataError(f"{pdir} is missing; run bevbert-jax export again")
     try:
@@ -541,14 +632,17 @@ def load_export(path: str | os.PathLike, target: Any = None):
                 tree = ckptr.metadata(pdir).item_metadata.tree
                 to_np = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), tree)
                 with ocp.PyTreeCheckpointer() as reader:
-                    params = reader.restore(pdir, args=ocp.args.PyTreeRestore(
-                        restore_args=to_np))
+                    params = reader.restore(pdir, args=ocp.args.PyTreeRestore(restore_args=to_np))
             else:
                 params = ckptr.restore(pdir, target)
     except Exception as e:  # noqa: BLE001 - orbax/tensorstore raise many types
-        raise DataError(f"{pdir} cannot be read ({type(e).__name__}: {str(e)[:200]}); run "
-                        "bevbert-jax export again") from None
+        raise DataError(
+            f"{pdir} cannot be read ({type(e).__name__}: {str(e)[:200]}); run "
+            "bevbert-jax export again"
+        ) from None
     if count_params(params) != manifest.get("param_count"):
-        raise DataError(f"{pdir} holds {count_params(params)} parameters but {mfile} says "
-                        f"{manifest.get('param_count')}; run bevbert-jax export again")
+        raise DataError(
+            f"{pdir} holds {count_params(params)} parameters but {mfile} says "
+            f"{manifest.get('param_count')}; run bevbert-jax export again"
+        )
     return params, config_lib.from_json_dict(config), manifest

@@ -38,8 +38,9 @@ def file_record(path: str | os.PathLike) -> dict:
     return {"bytes": size, "sha256": digest}
 
 
-def check_file(path: str | os.PathLike, size: int | None, sha256: str | None,
-               full: bool = True) -> str | None:
+def check_file(
+    path: str | os.PathLike, size: int | None, sha256: str | None, full: bool = True
+) -> str | None:
     """What is wrong with ``path`` against its recorded size / checksum, or None if nothing.
 
     Args:

@@ -55,11 +55,15 @@ def check_structure(c) -> Iterator[str]:
         if group not in c:
             absent["group" if hasattr(value, "items") else "key"].append(repr(group))
     if absent["group"] or absent["key"]:  # one message for all (a config of another program)
-        what = " and ".join(f"{names[0]} {kind}" if len(names) == 1
-                            else f"{kind}s {', '.join(names)}"
-                            for kind, names in absent.items() if names)
-        yield (f"the config has no {what}; build configs from "
-               "bevbert_jax.configs.common.base_config() (it defines every group)")
+        what = " and ".join(
+            f"{names[0]} {kind}" if len(names) == 1 else f"{kind}s {', '.join(names)}"
+            for kind, names in absent.items()
+            if names
+        )
+        yield (
+            f"the config has no {what}; build configs from "
+            "bevbert_jax.configs.common.base_config() (it defines every group)"
+        )
     for group, value in base.items():
         if group not in c:
             continue
@@ -71,25 +75,44 @@ def check_structure(c) -> Iterator[str]:
         have = _keys(c[group])
         missing = [k for k in _keys(value) if k not in have]
         if missing:
-            yield (f"group {group!r} lacks {', '.join(f'{group}.{k}' for k in missing)}; "
-                   "every key of configs.common.base_config() must be present")
+            yield (
+                f"group {group!r} lacks {', '.join(f'{group}.{k}' for k in missing)}; "
+                "every key of configs.common.base_config() must be present"
+            )
 
 
 # ---- model --------------------------------------------------------------------------------------
 def check_model(c) -> Iterator[str]:
     """The model group and what it must agree on with maps (needs ``model`` and ``maps``)."""
     m, p = c.model, c.maps
-    yield from _positive(m, "model", ("hidden_size", "num_heads", "intermediate_size",
-                                      "vocab_size", "type_vocab_size",
-                                      "max_position_embeddings", "max_text_len",
-                                      "view_feat_dim", "grid_feat_dim", "max_action_steps",
-                                      "num_sem_classes", "max_mlm_predictions"))
+    yield from _positive(
+        m,
+        "model",
+        (
+            "hidden_size",
+            "num_heads",
+            "intermediate_size",
+            "vocab_size",
+            "type_vocab_size",
+            "max_position_embeddings",
+            "max_text_len",
+            "view_feat_dim",
+            "grid_feat_dim",
+            "max_action_steps",
+            "num_sem_classes",
+            "max_mlm_predictions",
+        ),
+    )
     if m.num_heads >= 1 and m.hidden_size % m.num_heads:
-        yield (f"model.hidden_size={m.hidden_size} is not divisible by model.num_heads="
-               f"{m.num_heads}; pick heads that divide the hidden size")
+        yield (
+            f"model.hidden_size={m.hidden_size} is not divisible by model.num_heads="
+            f"{m.num_heads}; pick heads that divide the hidden size"
+        )
     if m.vocab_size >= 1 and not 0 <= m.pad_token_id < m.vocab_size:
-        yield (f"model.pad_token_id={m.pad_token_id} must be a token id (0 <= id < "
-               f"model.vocab_size={m.vocab_size})")
+        yield (
+            f"model.pad_token_id={m.pad_token_id} must be a token id (0 <= id < "
+            f"model.vocab_size={m.vocab_size})"
+        )
     for k in ("text_layers", "topo_layers", "metric_layers", "pano_layers"):
         if m[k] < 0:
             yield f"model.{k}={m[k]} must be >= 0"
@@ -105,9 +128,11 @@ def check_model(c) -> Iterator[str]:
     if m.text_position_offset < 0:
         yield f"model.text_position_offset={m.text_position_offset} must be >= 0"
     elif m.max_text_len + m.text_position_offset > m.max_position_embeddings:
-        yield (f"model.max_text_len={m.max_text_len} + model.text_position_offset="
-               f"{m.text_position_offset} exceeds model.max_position_embeddings="
-               f"{m.max_position_embeddings}")
+        yield (
+            f"model.max_text_len={m.max_text_len} + model.text_position_offset="
+            f"{m.text_position_offset} exceeds model.max_position_embeddings="
+            f"{m.max_position_embeddings}"
+        )
     if m.obj_feat_dim < 0:
         yield f"model.obj_feat_dim={m.obj_feat_dim} must be >= 0 (0: no objects)"
     elif m.obj_feat_dim > 0:
@@ -115,19 +140,25 @@ def check_model(c) -> Iterator[str]:
     if m.gasa_max_dist <= 0:
         yield f"model.gasa_max_dist={m.gasa_max_dist} must be > 0 metres"
     if m.map_scale != p.map_scale:
-        yield (f"model.map_scale={m.map_scale} != maps.map_scale={p.map_scale}; they must "
-               "agree (set maps.map_scale)")
+        yield (
+            f"model.map_scale={m.map_scale} != maps.map_scale={p.map_scale}; they must "
+            "agree (set maps.map_scale)"
+        )
     if p.max_steps >= m.max_action_steps:
-        yield (f"maps.max_steps={p.max_steps} must be < model.max_action_steps="
-               f"{m.max_action_steps} (the step-id table size); raise model.max_action_steps")
+        yield (
+            f"maps.max_steps={p.max_steps} must be < model.max_action_steps="
+            f"{m.max_action_steps} (the step-id table size); raise model.max_action_steps"
+        )
 
 
 # ---- maps ---------------------------------------------------------------------------------------
 def check_maps(c) -> Iterator[str]:
     p = c.maps
     if p.map_scale < 1 or p.map_scale % 2 == 0:
-        yield (f"maps.map_scale={p.map_scale} must be a positive odd number (the agent sits in "
-               "the centre cell), e.g. 11, 21 or 31")
+        yield (
+            f"maps.map_scale={p.map_scale} must be a positive odd number (the agent sits in "
+            "the centre cell), e.g. 11, 21 or 31"
+        )
     if p.cell_size <= 0:
         yield f"maps.cell_size={p.cell_size} must be > 0 metres, e.g. 0.5"
     if p.kappa < 0:
@@ -140,11 +171,13 @@ def check_maps(c) -> Iterator[str]:
     # them would be dropped silently, so kappa would not mean what it says.
     reach = min(p.kappa + 1, p.max_steps)
     if p.kappa >= 0 and p.max_kappa_nodes >= 1 and reach > p.max_kappa_nodes:
-        yield (f"maps.kappa={p.kappa} integrates the visited nodes within {p.kappa} hops "
-               f"({reach} on a walk of maps.max_steps={p.max_steps}), but maps.max_kappa_nodes="
-               f"{p.max_kappa_nodes} keeps only the nearest {p.max_kappa_nodes}; raise "
-               f"maps.max_kappa_nodes to {reach} or lower maps.kappa to "
-               f"{p.max_kappa_nodes - 1}")
+        yield (
+            f"maps.kappa={p.kappa} integrates the visited nodes within {p.kappa} hops "
+            f"({reach} on a walk of maps.max_steps={p.max_steps}), but maps.max_kappa_nodes="
+            f"{p.max_kappa_nodes} keeps only the nearest {p.max_kappa_nodes}; raise "
+            f"maps.max_kappa_nodes to {reach} or lower maps.kappa to "
+            f"{p.max_kappa_nodes - 1}"
+        )
     if p.max_views < 36:
         yield f"maps.max_views={p.max_views} must be >= 36 (the panorama's views)"
     yield from _one_of("maps.gasa_distances", p.gasa_distances, registry.GASA_DISTANCES)
@@ -161,20 +194,31 @@ def check_tasks(c, names: Sequence[str] | None = None) -> Iterator[str]:
     where = "tasks.names" if own else "the model's tasks"
     unknown = [n for n in names if n not in registry.KNOWN_TASK_NAMES]
     if unknown:
-        yield (f"{where} has unknown tasks {unknown}; known: {', '.join(registry.TASKS)} "
-               f"(aliases {', '.join(f'{a}={b}' for a, b in registry.TASK_ALIASES.items())})")
+        yield (
+            f"{where} has unknown tasks {unknown}; known: {', '.join(registry.TASKS)} "
+            f"(aliases {', '.join(f'{a}={b}' for a, b in registry.TASK_ALIASES.items())})"
+        )
     lacking = registry.unrunnable(names, str(m.map_variant), m.obj_feat_dim > 0)
     for n, needs in lacking.items():
-        why = " and ".join({"metric": "the metric map (model.map_variant hybrid or metric)",
-                            "objects": "objects (model.obj_feat_dim > 0)"}[k] for k in needs)
-        yield (f"{where} has {n}, which needs {why}, but model.map_variant={m.map_variant!r}, "
-               f"model.obj_feat_dim={m.obj_feat_dim}; drop {n} (this variant runs "
-               f"{', '.join(registry.runnable_tasks(str(m.map_variant), m.obj_feat_dim > 0))})")
+        why = " and ".join(
+            {
+                "metric": "the metric map (model.map_variant hybrid or metric)",
+                "objects": "objects (model.obj_feat_dim > 0)",
+            }[k]
+            for k in needs
+        )
+        yield (
+            f"{where} has {n}, which needs {why}, but model.map_variant={m.map_variant!r}, "
+            f"model.obj_feat_dim={m.obj_feat_dim}; drop {n} (this variant runs "
+            f"{', '.join(registry.runnable_tasks(str(m.map_variant), m.obj_feat_dim > 0))})"
+        )
     if not own:
         return
     if len(t.ratios) != len(t.names):
-        yield (f"tasks.ratios {tuple(t.ratios)} must have one entry per task in tasks.names "
-               f"{tuple(t.names)}")
+        yield (
+            f"tasks.ratios {tuple(t.ratios)} must have one entry per task in tasks.names "
+            f"{tuple(t.names)}"
+        )
     if any(r < 0 for r in t.ratios) or (t.ratios and sum(t.ratios) <= 0):
         yield f"tasks.ratios {tuple(t.ratios)} must be >= 0 with a positive sum"
     if not t.names:
@@ -199,8 +243,10 @@ def check_optim(c) -> Iterator[str]:
     if c.optim.grad_clip < 0:
         yield f"optim.grad_clip={c.optim.grad_clip} must be >= 0 (0: no clipping)"
     if c.schedule.warmup_steps > c.schedule.total_steps:
-        yield (f"schedule.warmup_steps={c.schedule.warmup_steps} exceeds schedule.total_steps="
-               f"{c.schedule.total_steps}")
+        yield (
+            f"schedule.warmup_steps={c.schedule.warmup_steps} exceeds schedule.total_steps="
+            f"{c.schedule.total_steps}"
+        )
 
 
 # ---- mesh ---------------------------------------------------------------------------------------
@@ -225,12 +271,16 @@ def check_mesh(c) -> Iterator[str]:
     sizes = list(_mesh_sizes(c))
     yield from sizes
     if not sizes and c.mesh.data > 0 and c.batch_size % c.mesh.data:
-        yield (f"batch_size={c.batch_size} is not divisible by mesh.data={c.mesh.data}; the "
-               "global batch is split evenly over the data axis")
+        yield (
+            f"batch_size={c.batch_size} is not divisible by mesh.data={c.mesh.data}; the "
+            "global batch is split evenly over the data axis"
+        )
     rules = c.mesh.param_rules
     if not isinstance(rules, (tuple, list)) or not rules:
-        yield (f"mesh.param_rules={rules!r} must be a non-empty list of (regex, spec) pairs, "
-               "e.g. ((\".*\", ()),) to replicate every parameter")
+        yield (
+            f"mesh.param_rules={rules!r} must be a non-empty list of (regex, spec) pairs, "
+            'e.g. ((".*", ()),) to replicate every parameter'
+        )
         return
     for i, rule in enumerate(rules):
         if not isinstance(rule, (tuple, list)) or len(rule) != 2:
@@ -242,16 +292,20 @@ def check_mesh(c) -> Iterator[str]:
         except (re.error, TypeError) as e:
             yield f"mesh.param_rules[{i}] regex {regex!r} does not compile ({e})"
         if not isinstance(spec, (tuple, list)):
-            yield (f"mesh.param_rules[{i}] spec {spec!r} must be a tuple of mesh axis names or "
-                   "None per array dimension, e.g. (None, 'model')")
+            yield (
+                f"mesh.param_rules[{i}] spec {spec!r} must be a tuple of mesh axis names or "
+                "None per array dimension, e.g. (None, 'model')"
+            )
             continue
         named = []
         for entry in spec:
             axes = entry if isinstance(entry, (tuple, list)) else (entry,)
             for a in axes:
                 if a is not None and a not in MESH_AXES:
-                    yield (f"mesh.param_rules[{i}] spec {tuple(spec)!r} names axis {a!r}; use "
-                           f"{' or '.join(MESH_AXES)} (or None)")
+                    yield (
+                        f"mesh.param_rules[{i}] spec {tuple(spec)!r} names axis {a!r}; use "
+                        f"{' or '.join(MESH_AXES)} (or None)"
+                    )
                 elif a is not None:
                     named.append(a)
         if len(named) != len(set(named)):
@@ -280,11 +334,13 @@ def mesh_problems(c, n_devices: int) -> list[str]:
         found.append(
             f"[mesh] mesh.data={c.mesh.data} x mesh.model={c.mesh.model} (= {data} x {model}) "
             f"does not match the {n_devices} devices of all processes; set mesh.data and "
-            "mesh.model so their product is the device count (-1 takes the rest)")
+            "mesh.model so their product is the device count (-1 takes the rest)"
+        )
     elif c.batch_size % data:
         found.append(
             f"[mesh] batch_size={c.batch_size} is not divisible by the data axis (mesh.data="
-            f"{c.mesh.data} -> {data} of {n_devices} devices); use a multiple of {data}")
+            f"{c.mesh.data} -> {data} of {n_devices} devices); use a multiple of {data}"
+        )
     return found
 
 
@@ -297,45 +353,65 @@ def check_world(c):
     if w.val_unseen_houses < 0 or w.val_seen_houses < 0:
         yield "world.val_seen_houses and world.val_unseen_houses must be >= 0"
     if w.val_seen_houses > w.train_houses:
-        yield (f"world.val_seen_houses={w.val_seen_houses} exceeds world.train_houses="
-               f"{w.train_houses}: val_seen reuses training houses; lower it or add houses")
+        yield (
+            f"world.val_seen_houses={w.val_seen_houses} exceeds world.train_houses="
+            f"{w.train_houses}: val_seen reuses training houses; lower it or add houses"
+        )
     if w.rooms_min < 2 or w.rooms_max < w.rooms_min:
-        yield (f"world.rooms_min={w.rooms_min}, rooms_max={w.rooms_max}: need 2 <= rooms_min "
-               "<= rooms_max (rooms besides the hallway)")
+        yield (
+            f"world.rooms_min={w.rooms_min}, rooms_max={w.rooms_max}: need 2 <= rooms_min "
+            "<= rooms_max (rooms besides the hallway)"
+        )
     if not 1.5 <= w.room_min_size <= w.room_max_size:
-        yield (f"world.room_min_size={w.room_min_size}, room_max_size={w.room_max_size}: need "
-               "1.5 <= room_min_size <= room_max_size (metres)")
+        yield (
+            f"world.room_min_size={w.room_min_size}, room_max_size={w.room_max_size}: need "
+            "1.5 <= room_min_size <= room_max_size (metres)"
+        )
     side = math.ceil(w.rooms_max / 2)
     if side * w.room_min_size > w.house_max_length:
-        yield (f"world.rooms_max={w.rooms_max} rooms do not fit: {side} rooms of at least "
-               f"world.room_min_size={w.room_min_size} m on one hallway side need "
-               f"{side * w.room_min_size:.1f} m > world.house_max_length="
-               f"{w.house_max_length} m; lower rooms_max or room_min_size, or raise "
-               "house_max_length")
+        yield (
+            f"world.rooms_max={w.rooms_max} rooms do not fit: {side} rooms of at least "
+            f"world.room_min_size={w.room_min_size} m on one hallway side need "
+            f"{side * w.room_min_size:.1f} m > world.house_max_length="
+            f"{w.house_max_length} m; lower rooms_max or room_min_size, or raise "
+            "house_max_length"
+        )
     if w.max_viewpoints < 2:
-        yield (f"world.max_viewpoints={w.max_viewpoints}: a house needs at least 2 viewpoints "
-               "(zero viewpoints make no graph); use e.g. 80")
+        yield (
+            f"world.max_viewpoints={w.max_viewpoints}: a house needs at least 2 viewpoints "
+            "(zero viewpoints make no graph); use e.g. 80"
+        )
     if w.viewpoint_spacing <= 0:
         yield f"world.viewpoint_spacing={w.viewpoint_spacing} must be > 0 metres (e.g. 1.4)"
     elif w.viewpoint_spacing > w.room_max_size - 0.8:
-        yield (f"world.viewpoint_spacing={w.viewpoint_spacing} m leaves no viewpoints in rooms of "
-               f"at most {w.room_max_size} m; use about 1.0-2.0")
+        yield (
+            f"world.viewpoint_spacing={w.viewpoint_spacing} m leaves no viewpoints in rooms of "
+            f"at most {w.room_max_size} m; use about 1.0-2.0"
+        )
     if w.max_edge_length <= w.viewpoint_spacing:
-        yield (f"world.max_edge_length={w.max_edge_length} must exceed world.viewpoint_spacing="
-               f"{w.viewpoint_spacing}, or no two viewpoints can be joined")
+        yield (
+            f"world.max_edge_length={w.max_edge_length} must exceed world.viewpoint_spacing="
+            f"{w.viewpoint_spacing}, or no two viewpoints can be joined"
+        )
     if w.path_min_edges < 1 or w.path_max_edges < w.path_min_edges:
-        yield (f"world.path_min_edges={w.path_min_edges}, path_max_edges={w.path_max_edges}: "
-               "need 1 <= path_min_edges <= path_max_edges")
+        yield (
+            f"world.path_min_edges={w.path_min_edges}, path_max_edges={w.path_max_edges}: "
+            "need 1 <= path_min_edges <= path_max_edges"
+        )
     # a shortest path of k edges walks at least k * spacing metres (viewpoints are that far
     # apart); the longest walk in a house is under twice its bounding box's half perimeter.
     extent = 2.0 * (w.house_max_length + 2 * w.room_max_size + 1.0 + 2 * w.room_max_size + 2.2)
     if w.path_min_edges * w.viewpoint_spacing > extent:
-        yield (f"world.path_min_edges={w.path_min_edges} edges of >= {w.viewpoint_spacing} m is "
-               f"longer than any walk in a house of at most {extent:.0f} m; lower "
-               "path_min_edges or raise house_max_length")
+        yield (
+            f"world.path_min_edges={w.path_min_edges} edges of >= {w.viewpoint_spacing} m is "
+            f"longer than any walk in a house of at most {extent:.0f} m; lower "
+            "path_min_edges or raise house_max_length"
+        )
     if w.path_max_edges + 1 > w.max_viewpoints:
-        yield (f"world.path_max_edges={w.path_max_edges} needs more viewpoints than "
-               f"world.max_viewpoints={w.max_viewpoints}; lower it")
+        yield (
+            f"world.path_max_edges={w.path_max_edges} needs more viewpoints than "
+            f"world.max_viewpoints={w.max_viewpoints}; lower it"
+        )
     for k in ("paths_per_house", "instructions_per_path"):
         if getattr(w, k) < 1:
             yield f"world.{k}={getattr(w, k)} must be >= 1"
@@ -343,8 +419,10 @@ def check_world(c):
         if getattr(w, k) < 0:
             yield f"world.{k}={getattr(w, k)} must be >= 0"
     if w.grid_feat_dim < 1 or w.view_feat_dim < 1:
-        yield (f"world.grid_feat_dim={w.grid_feat_dim} and view_feat_dim={w.view_feat_dim} "
-               "must be >= 1 (they follow model.grid_feat_dim / model.view_feat_dim)")
+        yield (
+            f"world.grid_feat_dim={w.grid_feat_dim} and view_feat_dim={w.view_feat_dim} "
+            "must be >= 1 (they follow model.grid_feat_dim / model.view_feat_dim)"
+        )
     if w.feature_noise < 0:
         yield f"world.feature_noise={w.feature_noise} must be >= 0"
     if w.feature_dtype not in ("float16", "float32"):
@@ -383,35 +461,49 @@ def check_eval(c) -> Iterator[str]:
     yield from _one_of("eval.best_mode", e.best_mode, BEST_MODES)
     parsed = parse_metric_name(e.best_metric)
     if parsed is None:
-        yield (f"eval.best_metric={e.best_metric!r} must read eval/<split>/<task>/<metric>, "
-               "e.g. 'eval/val_unseen/hsap/fused_acc'")
+        yield (
+            f"eval.best_metric={e.best_metric!r} must read eval/<split>/<task>/<metric>, "
+            "e.g. 'eval/val_unseen/hsap/fused_acc'"
+        )
         return
     split, task, metric = parsed
     if split not in tuple(e.splits):
-        yield (f"eval.best_metric={e.best_metric!r}: split {split!r} is not validated; use one "
-               f"of eval.splits {tuple(e.splits)}")
+        yield (
+            f"eval.best_metric={e.best_metric!r}: split {split!r} is not validated; use one "
+            f"of eval.splits {tuple(e.splits)}"
+        )
     names = registry.canonical_tasks(c.tasks.names)
     if task != registry.canonical_task(task):
-        yield (f"eval.best_metric={e.best_metric!r}: write the task as "
-               f"{registry.canonical_task(task)!r} (metrics use the canonical task names)")
+        yield (
+            f"eval.best_metric={e.best_metric!r}: write the task as "
+            f"{registry.canonical_task(task)!r} (metrics use the canonical task names)"
+        )
         return
     if task not in names:
-        yield (f"eval.best_metric={e.best_metric!r}: task {task!r} is not trained; use one of "
-               f"tasks.names {names}")
+        yield (
+            f"eval.best_metric={e.best_metric!r}: task {task!r} is not trained; use one of "
+            f"tasks.names {names}"
+        )
         return
     if metric not in EVAL_METRICS[task]:
-        yield (f"eval.best_metric={e.best_metric!r}: {task} has no metric {metric!r}; use one "
-               f"of {', '.join(EVAL_METRICS[task])}")
+        yield (
+            f"eval.best_metric={e.best_metric!r}: {task} has no metric {metric!r}; use one "
+            f"of {', '.join(EVAL_METRICS[task])}"
+        )
         return
     variant = str(c.model.map_variant)
     need = {"global_acc": ("topo", registry.HAS_TOPO), "local_acc": ("metric", registry.HAS_METRIC)}
     if task == "hsap" and metric in need and variant not in need[metric][1]:
-        yield (f"eval.best_metric={e.best_metric!r}: model.map_variant={variant!r} has no "
-               f"{need[metric][0]} map, so no {metric}; use eval/{split}/hsap/fused_acc")
+        yield (
+            f"eval.best_metric={e.best_metric!r}: model.map_variant={variant!r} has no "
+            f"{need[metric][0]} map, so no {metric}; use eval/{split}/hsap/fused_acc"
+        )
     want = "min" if metric == "loss" else "max"
     if e.best_mode in BEST_MODES and e.best_mode != want:
-        yield (f"eval.best_mode={e.best_mode!r} would keep the worst checkpoint by {metric}; "
-               f"use eval.best_mode={want!r}")
+        yield (
+            f"eval.best_mode={e.best_mode!r} would keep the worst checkpoint by {metric}; "
+            f"use eval.best_mode={want!r}"
+        )
 
 
 # name -> check; each reads only the groups it is named after (plus ``model``/``maps`` where

@@ -33,15 +33,22 @@ def resolve_config_path(name: str) -> Path:
     p = Path(name)
     if p.suffix == ".py" and p.is_file():
         return p
-    for cand in (PACKAGED_CONFIG_DIR / name, PACKAGED_CONFIG_DIR / f"{name}.py",
-                 PACKAGED_CONFIG_DIR / p.name):
+    for cand in (
+        PACKAGED_CONFIG_DIR / name,
+        PACKAGED_CONFIG_DIR / f"{name}.py",
+        PACKAGED_CONFIG_DIR / p.name,
+    ):
         if cand.is_file() and cand.suffix == ".py" and not cand.name.startswith("_"):
             return cand
-    available = sorted(f.stem for f in PACKAGED_CONFIG_DIR.glob("*.py")
-                       if not f.name.startswith("_") and f.stem != "common")
+    available = sorted(
+        f.stem
+        for f in PACKAGED_CONFIG_DIR.glob("*.py")
+        if not f.name.startswith("_") and f.stem != "common"
+    )
     raise ConfigError(
         f"config file {name!r} not found; give a path to a .py file with get_config(arg) or one "
-        f"of the packaged configs: {', '.join(available)}")
+        f"of the packaged configs: {', '.join(available)}"
+    )
 
 
 def _import_file(path: Path):
@@ -105,8 +112,10 @@ def parse_value(text: str, current: Any) -> Any:
                 value = [w.strip() for w in text.split(",") if w.strip()]
                 return tuple(value) if isinstance(current, tuple) else value
             example = ",".join(map(str, current)) if isinstance(current, (tuple, list)) else ""
-            raise ConfigError(f"expected a value like {current!r}"
-                              f"{f' (or {example})' if example else ''}, got {text!r}") from None
+            raise ConfigError(
+                f"expected a value like {current!r}"
+                f"{f' (or {example})' if example else ''}, got {text!r}"
+            ) from None
         if isinstance(current, tuple) and isinstance(value, list):
             value = tuple(value)
         return value
@@ -130,8 +139,9 @@ def _variant_aliases() -> dict[str, str]:
     return dict(common.ALIASES)
 
 
-def close_keys(dotted: str, keys: Sequence[str], aliases: dict[str, str] | None = None,
-               n: int = 3) -> list[str]:
+def close_keys(
+    dotted: str, keys: Sequence[str], aliases: dict[str, str] | None = None, n: int = 3
+) -> list[str]:
     """The valid keys nearest to a misspelt ``dotted`` key (whole key, then its last part)."""
     names = list(keys) + list(aliases or {})
     found = difflib.get_close_matches(dotted, names, n=n, cutoff=0.6)
@@ -141,11 +151,15 @@ def close_keys(dotted: str, keys: Sequence[str], aliases: dict[str, str] | None 
         by_leaf.setdefault(k.rsplit(".", 1)[-1], []).append(k)
     for m in difflib.get_close_matches(leaf, list(by_leaf), n=n, cutoff=0.7):
         found += [k for k in by_leaf[m] if k not in found]
-    return found[:n + 2]
+    return found[: n + 2]
 
 
-def unknown_key_message(cfg: ml_collections.ConfigDict, dotted: str, what: str = "",
-                        aliases: dict[str, str] | None = None) -> str:
+def unknown_key_message(
+    cfg: ml_collections.ConfigDict,
+    dotted: str,
+    what: str = "",
+    aliases: dict[str, str] | None = None,
+) -> str:
     """``unknown config key ...``: the nearest valid keys and how to list them all.
 
     ``aliases`` are the short names a ``CONFIG:key=value`` variant accepts (``kappa``, ...);
@@ -162,8 +176,10 @@ def unknown_key_message(cfg: ml_collections.ConfigDict, dotted: str, what: str =
     if variant:
         msg += f"; short names: {', '.join(f'{a}={b}' for a, b in names.items())})"
     else:
-        msg += (f"; the short names {', '.join(names)} work only after the config file, as in "
-                "CONFIG:kappa=2)")
+        msg += (
+            f"; the short names {', '.join(names)} work only after the config file, as in "
+            "CONFIG:kappa=2)"
+        )
     return msg
 
 
@@ -181,19 +197,25 @@ def _parse_arg_string(arg: str | None) -> dict[str, str]:
     return out
 
 
-def apply_override(cfg: ml_collections.ConfigDict, dotted: str, text: str,
-                   aliases: dict[str, str] | None = None) -> None:
+def apply_override(
+    cfg: ml_collections.ConfigDict, dotted: str, text: str, aliases: dict[str, str] | None = None
+) -> None:
     """Sets ``cfg.<dotted>`` from a string, keeping the field's type; unknown keys fail (the
     message suggests the nearest keys, and ``aliases``, the variant's short names, if given)."""
     parts = dotted.split(".")
     node = cfg
     for i, p in enumerate(parts[:-1]):
         if p in node and not isinstance(node[p], ml_collections.ConfigDict):
-            raise ConfigError(f"{'.'.join(parts[:i + 1])!r} is a value, not a group (in "
-                              f"{dotted}={text}); set --config.{'.'.join(parts[:i + 1])}=VALUE")
+            raise ConfigError(
+                f"{'.'.join(parts[: i + 1])!r} is a value, not a group (in "
+                f"{dotted}={text}); set --config.{'.'.join(parts[: i + 1])}=VALUE"
+            )
         if p not in node:
-            raise ConfigError(unknown_key_message(
-                cfg, dotted, f"{'.'.join(parts[:i + 1])!r} (in {dotted}={text})", aliases))
+            raise ConfigError(
+                unknown_key_message(
+                    cfg, dotted, f"{'.'.join(parts[: i + 1])!r} (in {dotted}={text})", aliases
+                )
+            )
         node = node[p]
     leaf = parts[-1]
     if leaf not in node:
@@ -231,12 +253,14 @@ def apply_overrides(cfg: ml_collections.ConfigDict, overrides: Sequence[tuple[st
                 raise ConfigError(
                     f"contradictory overrides: {k}={t} and {key}={text} set one tied value "
                     f"({k} and {key} share a FieldReference in the config); give one of them, "
-                    "or the same value to both")
+                    "or the same value to both"
+                )
         done.append((key, text, _get(cfg, key)))
 
 
-def load_config(spec: str, overrides: Iterable[str] | dict[str, Any] = (),
-                validate_config: bool = True) -> ml_collections.ConfigDict:
+def load_config(
+    spec: str, overrides: Iterable[str] | dict[str, Any] = (), validate_config: bool = True
+) -> ml_collections.ConfigDict:
     """Loads ``PATH[:ARG]``, applies ``key=value`` overrides, locks and validates it.
 
     Args:
@@ -252,10 +276,21 @@ def load_config(spec: str, overrides: Iterable[str] | dict[str, Any] = (),
     if not isinstance(cfg, ml_collections.ConfigDict):
         raise ConfigError(f"get_config of {spec} must return an ml_collections.ConfigDict")
     cfg.lock()
-    items = overrides.items() if isinstance(overrides, dict) else (
-        o.partition("=")[::2] for o in overrides)
-    apply_overrides(cfg, [(k[len("config."):] if k.startswith("config.") else k,
-                           v if isinstance(v, str) else json.dumps(v)) for k, v in items])
+    items = (
+        overrides.items()
+        if isinstance(overrides, dict)
+        else (o.partition("=")[::2] for o in overrides)
+    )
+    apply_overrides(
+        cfg,
+        [
+            (
+                k[len("config.") :] if k.startswith("config.") else k,
+                v if isinstance(v, str) else json.dumps(v),
+            )
+            for k, v in items
+        ],
+    )
     if validate_config:
         validate(cfg)
     return cfg
@@ -297,8 +332,9 @@ def to_json_dict(cfg: ml_collections.ConfigDict) -> dict:
     return conv(cfg)
 
 
-def write_config(cfg: ml_collections.ConfigDict, workdir: str | os.PathLike,
-                 name: str = "config.json") -> Path:
+def write_config(
+    cfg: ml_collections.ConfigDict, workdir: str | os.PathLike, name: str = "config.json"
+) -> Path:
     """Writes the resolved config to ``workdir/name`` atomically; returns the path."""
     from bevbert_jax import fileio
 
@@ -334,12 +370,11 @@ def split_config_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
     return rest, overrides
 
 
-def apply_arg(cfg: ml_collections.ConfigDict, arg: str | None,
-              aliases: dict[str, str] | None = None) -> ml_collections.ConfigDict:
+def apply_arg(
+    cfg: ml_collections.ConfigDict, arg: str | None, aliases: dict[str, str] | None = None
+) -> ml_collections.ConfigDict:
     """Applies a ``:key=value,...`` variant string to a config (keys may be short aliases)."""
     aliases = aliases or {}
     for k, v in _parse_arg_string(arg).items():
         apply_override(cfg, aliases.get(k, k), v, aliases)
     return cfg
-
-

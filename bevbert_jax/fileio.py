@@ -75,8 +75,9 @@ def write_text(path: str | os.PathLike, text: str) -> Path:
     return write_bytes(path, text.encode("utf-8"))
 
 
-def write_json(path: str | os.PathLike, data: Any, *, indent: int | None = None,
-               sort_keys: bool = False) -> Path:
+def write_json(
+    path: str | os.PathLike, data: Any, *, indent: int | None = None, sort_keys: bool = False
+) -> Path:
     """Writes ``data`` as JSON (one trailing newline) to ``path`` atomically."""
     return write_text(path, json.dumps(data, indent=indent, sort_keys=sort_keys) + "\n")
 

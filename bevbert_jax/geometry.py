@@ -56,8 +56,9 @@ def direction(heading, elevation=0.0) -> np.ndarray:
     """Unit world vector looking along (heading, elevation) [..., 3]."""
     h = np.asarray(heading, dtype=np.float64)
     e = np.asarray(elevation, dtype=np.float64)
-    return np.stack(np.broadcast_arrays(np.sin(h) * np.cos(e), np.cos(h) * np.cos(e),
-                                        np.sin(e)), axis=-1)
+    return np.stack(
+        np.broadcast_arrays(np.sin(h) * np.cos(e), np.cos(h) * np.cos(e), np.sin(e)), axis=-1
+    )
 
 
 def view_heading(index) -> np.ndarray:
@@ -177,8 +178,10 @@ def polar_cell_features(map_scale: int) -> np.ndarray:
     right = np.ones((s, 1)) * c[None, :]
     d = np.hypot(fwd, right)
     safe = np.where(d > 0, d, 1.0)
-    out = np.stack([np.where(d > 0, right / safe, 0.0), np.where(d > 0, fwd / safe, 0.0),
-                    d / (s / 2.0)], axis=-1)
+    out = np.stack(
+        [np.where(d > 0, right / safe, 0.0), np.where(d > 0, fwd / safe, 0.0), d / (s / 2.0)],
+        axis=-1,
+    )
     return out.reshape(s * s, 3).astype(np.float32)
 
 

@@ -90,19 +90,23 @@ class _EventWriter:
         self._writer = EventFileWriter(str(logdir))
 
     def write(self, step: int, scalars: Mapping[str, float], wall_time: float) -> None:
-        summary = self._summary_pb2.Summary(value=[
-            self._summary_pb2.Summary.Value(tag=tag, simple_value=value)
-            for tag, value in scalars.items()
-        ])
-        self._writer.add_event(self._event_pb2.Event(wall_time=wall_time, step=step,
-                                                     summary=summary))
+        summary = self._summary_pb2.Summary(
+            value=[
+                self._summary_pb2.Summary.Value(tag=tag, simple_value=value)
+                for tag, value in scalars.items()
+            ]
+        )
+        self._writer.add_event(
+            self._event_pb2.Event(wall_time=wall_time, step=step, summary=summary)
+        )
         self._writer.flush()
 
     def restart(self, step: int, wall_time: float) -> None:
         # TensorBoard purges every earlier point with step >= `step` when it reads this.
         start = self._event_pb2.SessionLog(status=self._event_pb2.SessionLog.START)
-        self._writer.add_event(self._event_pb2.Event(wall_time=wall_time, step=step,
-                                                     session_log=start))
+        self._writer.add_event(
+            self._event_pb2.Event(wall_time=wall_time, step=step, session_log=start)
+        )
         self._writer.flush()
 
     def close(self) -> None:
@@ -125,8 +129,14 @@ class MetricsWriter:
     The writer is a context manager; ``close()`` flushes and closes both outputs.
     """
 
-    def __init__(self, workdir: str | os.PathLike, *, enabled: bool | None = None,
-                 tensorboard: bool = True, start_step: int | None = None):
+    def __init__(
+        self,
+        workdir: str | os.PathLike,
+        *,
+        enabled: bool | None = None,
+        tensorboard: bool = True,
+        start_step: int | None = None,
+    ):
         self.workdir = Path(workdir)
         self.enabled = _is_process_zero() if enabled is None else bool(enabled)
         self.path = self.workdir / METRICS_FILE
@@ -231,12 +241,14 @@ class NonFiniteLoss(RuntimeError):
         more = len(sample_ids) - len(shown)
         ids = ", ".join(str(i) for i in shown) + (f", ... ({more} more)" if more > 0 else "")
         what = ", ".join(f"{k}={v}" for k, v in bad.items())
-        super().__init__(f"non-finite {what} at step {step}, task {task!r}; "
-                         f"sample ids of the batch: [{ids}]")
+        super().__init__(
+            f"non-finite {what} at step {step}, task {task!r}; sample ids of the batch: [{ids}]"
+        )
 
 
-def check_finite(metrics: Mapping[str, Any], step: int, task: str,
-                 sample_ids: Iterable[Any]) -> None:
+def check_finite(
+    metrics: Mapping[str, Any], step: int, task: str, sample_ids: Iterable[Any]
+) -> None:
     """Raises :class:`NonFiniteLoss` if any value in ``metrics`` is NaN or +-inf.
 
     Args:
@@ -283,8 +295,16 @@ class Progress:
       desc: the bar's label.
     """
 
-    def __init__(self, total_steps: int, *, start_step: int = 0, enabled: bool | None = None,
-                 force: bool = False, file: IO | None = None, desc: str = "train"):
+    def __init__(
+        self,
+        total_steps: int,
+        *,
+        start_step: int = 0,
+        enabled: bool | None = None,
+        force: bool = False,
+        file: IO | None = None,
+        desc: str = "train",
+    ):
         from tqdm import tqdm
 
         if not 0 <= start_step <= total_steps:
@@ -292,15 +312,24 @@ class Progress:
         self.total = int(total_steps)
         self.n = int(start_step)
         draw = force or progress_enabled(enabled is not False, file)
-        self._bar = tqdm(total=self.total, initial=self.n, disable=not draw, file=file,
-                         desc=desc, unit="step", dynamic_ncols=True, smoothing=0.1)
+        self._bar = tqdm(
+            total=self.total,
+            initial=self.n,
+            disable=not draw,
+            file=file,
+            desc=desc,
+            unit="step",
+            dynamic_ncols=True,
+            smoothing=0.1,
+        )
 
     @property
     def drawing(self) -> bool:
         return not self._bar.disable
 
-    def update(self, step: int, *, examples_per_sec: float | None = None,
-               loss: float | None = None) -> None:
+    def update(
+        self, step: int, *, examples_per_sec: float | None = None, loss: float | None = None
+    ) -> None:
         """Moves the bar to ``step`` (absolute) and shows the latest rate and loss."""
         step = int(step)
         if step < self.n:
@@ -341,8 +370,9 @@ class CompileLog:
       logger: the python logger (default this module's).
     """
 
-    def __init__(self, writer: MetricsWriter | None = None, *,
-                 logger: logging.Logger | None = None):
+    def __init__(
+        self, writer: MetricsWriter | None = None, *, logger: logging.Logger | None = None
+    ):
         self.writer = writer
         self.logger = logger or log
         self.seconds: dict[str, float] = {}

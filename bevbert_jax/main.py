@@ -26,19 +26,39 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "pretrain": ("bevbert_jax.cli.pretrain", "pre-train (MLM, HSAP, MSI [, MRC, OG]) in a workdir"),
     "model-info": ("bevbert_jax.cli.model_info", "parameter count and FLOPs of a config's model"),
     "evaluate": ("bevbert_jax.cli.evaluate", "score a predictions file (SR, SPL, nDTW, RGS...)"),
-    "verify": ("bevbert_jax.cli.verify",
-               "check every shard of maps folders, observation stores and worlds"),
-    "export": ("bevbert_jax.cli.export",
-               "write a workdir's latest checkpoint as params + config + manifest"),
+    "verify": (
+        "bevbert_jax.cli.verify",
+        "check every shard of maps folders, observation stores and worlds",
+    ),
+    "export": (
+        "bevbert_jax.cli.export",
+        "write a workdir's latest checkpoint as params + config + manifest",
+    ),
 }
 
 
 # OSErrors that are the user's input or machine (a path that cannot be written, a full disk),
 # printed as one line; any other OSError is a bug and keeps its traceback. BEVBERT_JAX_TRACEBACK=1
 # shows the traceback of these too.
-USER_ERRNOS = frozenset(getattr(errno, n) for n in (
-    "EACCES", "EPERM", "EROFS", "ENOSPC", "EDQUOT", "ENOENT", "ENOTDIR", "EISDIR", "EEXIST",
-    "ENAMETOOLONG", "EFBIG", "ELOOP", "EXDEV") if hasattr(errno, n))
+USER_ERRNOS = frozenset(
+    getattr(errno, n)
+    for n in (
+        "EACCES",
+        "EPERM",
+        "EROFS",
+        "ENOSPC",
+        "EDQUOT",
+        "ENOENT",
+        "ENOTDIR",
+        "EISDIR",
+        "EEXIST",
+        "ENAMETOOLONG",
+        "EFBIG",
+        "ELOOP",
+        "EXDEV",
+    )
+    if hasattr(errno, n)
+)
 
 
 class Parser(argparse.ArgumentParser):
@@ -75,7 +95,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser = Parser(
         prog="bevbert-jax",
         description="BEVBert in JAX: hybrid topo-metric maps for vision-and-language navigation.",
-        epilog="Config fields are overridden with --config.GROUP.KEY=VALUE after the subcommand.")
+        epilog="Config fields are overridden with --config.GROUP.KEY=VALUE after the subcommand.",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
@@ -124,8 +145,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         if e.errno == errno.ENOSPC:  # a full disk, with or without a file name
             what = describe_os_error(e) if e.filename else "No space left on device"
-            print(f"{name}: error: {what}; free some space or write elsewhere (--out), then run "
-                  "the command again", file=sys.stderr)
+            print(
+                f"{name}: error: {what}; free some space or write elsewhere (--out), then run "
+                "the command again",
+                file=sys.stderr,
+            )
             return 2
         if e.errno not in USER_ERRNOS or e.filename is None:
             raise

@@ -41,8 +41,10 @@ DISTRIBUTED_ENV = "BEVBERT_DISTRIBUTED"  # 1: jax.distributed.initialize() auto-
 def _int_env(env: Mapping[str, str], name: str) -> int:
     value = env.get(name)
     if value is None or not value.strip():
-        raise LaunchError(f"{COORDINATOR_ENV} is set but {name} is not; set {NUM_PROCESSES_ENV} "
-                          f"(the number of processes) and {PROCESS_ID_ENV} (0 .. n-1) too")
+        raise LaunchError(
+            f"{COORDINATOR_ENV} is set but {name} is not; set {NUM_PROCESSES_ENV} "
+            f"(the number of processes) and {PROCESS_ID_ENV} (0 .. n-1) too"
+        )
     try:
         return int(value)
     except ValueError:
@@ -70,26 +72,34 @@ def distributed_request(environ: Mapping[str, str] | None = None) -> dict | None
     env = os.environ if environ is None else environ
     flag = env.get(DISTRIBUTED_ENV, "").strip().lower()
     if flag not in ("", "0", "1", "false", "true", "no", "yes"):
-        raise LaunchError(f"{DISTRIBUTED_ENV}={env[DISTRIBUTED_ENV]!r}: use 1 (initialise, "
-                          "auto-detecting the cluster) or 0 (single process)")
+        raise LaunchError(
+            f"{DISTRIBUTED_ENV}={env[DISTRIBUTED_ENV]!r}: use 1 (initialise, "
+            "auto-detecting the cluster) or 0 (single process)"
+        )
     if flag in ("0", "false", "no"):
         return None
     coordinator = env.get(COORDINATOR_ENV, "").strip()
     if coordinator:
         host, _, port = coordinator.rpartition(":")
         if not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise LaunchError(f"{COORDINATOR_ENV}={coordinator!r} is not host:port "
-                              "(e.g. 10.0.0.1:12345, the address of process 0)")
+            raise LaunchError(
+                f"{COORDINATOR_ENV}={coordinator!r} is not host:port "
+                "(e.g. 10.0.0.1:12345, the address of process 0)"
+            )
         n = _int_env(env, NUM_PROCESSES_ENV)
         pid = _int_env(env, PROCESS_ID_ENV)
         if n < 1 or not 0 <= pid < n:
-            raise LaunchError(f"{PROCESS_ID_ENV}={pid} with {NUM_PROCESSES_ENV}={n}: the id "
-                              "must be in 0 .. n-1 and n at least 1")
+            raise LaunchError(
+                f"{PROCESS_ID_ENV}={pid} with {NUM_PROCESSES_ENV}={n}: the id "
+                "must be in 0 .. n-1 and n at least 1"
+            )
         return dict(coordinator_address=coordinator, num_processes=n, process_id=pid)
     for name in (NUM_PROCESSES_ENV, PROCESS_ID_ENV):
         if env.get(name, "").strip():
-            raise LaunchError(f"{name} is set but {COORDINATOR_ENV} is not; set it to host:port "
-                              "of process 0 (or unset both for a single-process run)")
+            raise LaunchError(
+                f"{name} is set but {COORDINATOR_ENV} is not; set it to host:port "
+                "of process 0 (or unset both for a single-process run)"
+            )
     if flag in ("1", "true", "yes"):
         return {}
     tasks = env.get("SLURM_NTASKS", "").strip()
@@ -163,18 +173,24 @@ def _spec_for(name: str, shape: tuple[int, ...], rules, mesh: Mesh) -> P:
         if re.fullmatch(regex, name):
             spec = tuple(tuple(s) if isinstance(s, list) else s for s in spec)
             if len(spec) > len(shape):
-                raise ConfigError(f"mesh.param_rules: {regex!r} -> {spec} has more entries than "
-                                  f"{name} has dimensions {shape}")
+                raise ConfigError(
+                    f"mesh.param_rules: {regex!r} -> {spec} has more entries than "
+                    f"{name} has dimensions {shape}"
+                )
             for dim, entry in zip(shape, spec):
                 axes = entry if isinstance(entry, tuple) else (entry,)
                 size = int(np.prod([mesh.shape[a] for a in axes if a is not None]))
                 if dim % size:
-                    raise ConfigError(f"mesh.param_rules: {regex!r} -> {spec} splits {name} "
-                                      f"{shape} over {size} devices, which does not divide "
-                                      f"{dim}; change the rule or the mesh")
+                    raise ConfigError(
+                        f"mesh.param_rules: {regex!r} -> {spec} splits {name} "
+                        f"{shape} over {size} devices, which does not divide "
+                        f"{dim}; change the rule or the mesh"
+                    )
             return P(*spec)
-    raise ConfigError(f"mesh.param_rules match no rule for {name}; end the list with "
-                      "('.*', ()) to replicate the rest")
+    raise ConfigError(
+        f"mesh.param_rules match no rule for {name}; end the list with "
+        "('.*', ()) to replicate the rest"
+    )
 
 
 def tree_shardings(mesh: Mesh, shapes, rules=REPLICATED_RULES):

@@ -58,8 +58,7 @@ def canonical_tasks(names: Iterable[str]) -> tuple[str, ...]:
 
 def variant_has(variant: str) -> frozenset[str]:
     """The maps a variant has: a subset of ``{"topo", "metric"}``."""
-    return frozenset(k for k, s in (("topo", HAS_TOPO), ("metric", HAS_METRIC))
-                     if variant in s)
+    return frozenset(k for k, s in (("topo", HAS_TOPO), ("metric", HAS_METRIC)) if variant in s)
 
 
 def runnable_tasks(variant: str, objects: bool) -> tuple[str, ...]:

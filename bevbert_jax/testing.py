@@ -13,16 +13,18 @@ from bevbert_jax.batch import batch_spec, location_feature, sizes
 from bevbert_jax.maps import metric
 
 
-def _dummy_sample(s: dict, rng: np.random.Generator, names: set[str], vocab: int,
-                  max_step_id: int) -> dict[str, np.ndarray]:
+def _dummy_sample(
+    s: dict, rng: np.random.Generator, names: set[str], vocab: int, max_step_id: int
+) -> dict[str, np.ndarray]:
     L, T, V, K, N, S = s["L"], s["T"], s["V"], s["K"], s["N"], s["S"]
     O = s["O"]  # noqa: E741 - the layout's axis letter
     out: dict[str, np.ndarray] = {}
     # text: [CLS] w ... w [SEP] pad
     n_txt = int(rng.integers(min(3, L), L + 1))
     ids = np.zeros(L, np.int32)
-    ids[:n_txt] = rng.integers(1000, vocab, n_txt) if vocab > 1000 else rng.integers(
-        1, vocab, n_txt)
+    ids[:n_txt] = (
+        rng.integers(1000, vocab, n_txt) if vocab > 1000 else rng.integers(1, vocab, n_txt)
+    )
     ids[0] = 101 if vocab > 101 else 1
     out["txt_ids"], out["txt_mask"] = ids, np.arange(L) < n_txt
     # walked steps and panoramas: 36 real views (or all V if fewer)
@@ -31,12 +33,14 @@ def _dummy_sample(s: dict, rng: np.random.Generator, names: set[str], vocab: int
     pano_mask = np.zeros((T, V), bool)
     pano_mask[:t_walk, :nv] = True
     out["pano_feats"] = (rng.standard_normal((T, V, s["F"])) * pano_mask[..., None]).astype(
-        np.float32)
+        np.float32
+    )
     heads = rng.uniform(0, 2 * np.pi, (T, V))
     elevs = rng.choice([-np.pi / 6, 0.0, np.pi / 6], (T, V))
     ang = np.stack([np.sin(heads), np.cos(heads), np.sin(elevs), np.cos(elevs)], -1)
     out["pano_angles"] = (np.tile(ang, (1, 1, s["A"] // 4)) * pano_mask[..., None]).astype(
-        np.float32)
+        np.float32
+    )
     out["pano_mask"] = pano_mask
     tok = V + O
     # topo map: stop, t_walk visited nodes (the last is current), some ghosts
@@ -46,9 +50,9 @@ def _dummy_sample(s: dict, rng: np.random.Generator, names: set[str], vocab: int
     n_ghost = n_real - 1 - n_vis
     node_mask = np.arange(N) < n_real
     visited = np.zeros(N, bool)
-    visited[1:1 + n_vis] = True
+    visited[1 : 1 + n_vis] = True
     step_ids = np.zeros(N, np.int32)
-    step_ids[1:1 + n_vis] = np.arange(1, n_vis + 1)
+    step_ids[1 : 1 + n_vis] = np.arange(1, n_vis + 1)
     nav = np.zeros((T, V), np.int32)
     idx = np.zeros((N, K), np.int32)
     w = np.zeros((N, K), np.float32)
@@ -58,10 +62,11 @@ def _dummy_sample(s: dict, rng: np.random.Generator, names: set[str], vocab: int
         n_obj = rng.integers(0, O + 1, T)
         obj_mask = (np.arange(O)[None] < n_obj[:, None]) & (np.arange(T) < t_walk)[:, None]
     for i in range(n_vis):  # visited node i + 1 <- all real tokens of step i
-        toks = [i * tok + j for j in range(nv)] + [i * tok + V + j for j in range(O)
-                                                    if obj_mask[i, j]]
-        idx[1 + i, :len(toks)] = toks
-        w[1 + i, :len(toks)] = 1.0 / len(toks)
+        toks = [i * tok + j for j in range(nv)] + [
+            i * tok + V + j for j in range(O) if obj_mask[i, j]
+        ]
+        idx[1 + i, : len(toks)] = toks
+        w[1 + i, : len(toks)] = 1.0 / len(toks)
     for g in range(n_ghost):  # ghost <- the candidate views that saw it (1 or 2 steps)
         node = 1 + n_vis + g
         seen = rng.choice(t_walk, size=min(t_walk, int(rng.integers(1, 3))), replace=False)
@@ -91,7 +96,8 @@ def _dummy_sample(s: dict, rng: np.random.Generator, names: set[str], vocab: int
     map_mask = rng.random((S, S)) < 0.6
     c = geometry.centre_index(S)
     out["map_feats"] = (rng.standard_normal((S, S, s["Dg"])) * map_mask[..., None]).astype(
-        np.float32)
+        np.float32
+    )
     out["map_mask"] = map_mask
     node_cell = np.full(N, -1, np.int32)
     node_cell[0] = c
@@ -106,14 +112,17 @@ def _dummy_sample(s: dict, rng: np.random.Generator, names: set[str], vocab: int
     out["map_start_loc_fts"] = loc[1].copy()
     if has_obj:
         out["obj_feats"] = (rng.standard_normal((T, O, s["Fo"])) * obj_mask[..., None]).astype(
-            np.float32)
+            np.float32
+        )
         oh = rng.uniform(0, 2 * np.pi, (T, O))
         oa = np.stack([np.sin(oh), np.cos(oh), np.zeros_like(oh), np.ones_like(oh)], -1)
         out["obj_angles"] = (np.tile(oa, (1, 1, s["A"] // 4)) * obj_mask[..., None]).astype(
-            np.float32)
+            np.float32
+        )
         hw = rng.uniform(0.05, 1.0, (T, O, 2))
-        out["obj_boxes"] = (np.concatenate([hw, hw[..., :1] * hw[..., 1:]], -1)
-                            * obj_mask[..., None]).astype(np.float32)
+        out["obj_boxes"] = (
+            np.concatenate([hw, hw[..., :1] * hw[..., 1:]], -1) * obj_mask[..., None]
+        ).astype(np.float32)
         out["obj_mask"] = obj_mask
     # targets
     unvisited = [n for n in range(n_real) if not visited[n]]
@@ -123,27 +132,27 @@ def _dummy_sample(s: dict, rng: np.random.Generator, names: set[str], vocab: int
     P = s["P"]
     n_mask = int(min(P, max(1, round(0.15 * n_txt))))
     positions = np.zeros(P, np.int32)
-    positions[:n_mask] = rng.choice(np.arange(1, n_txt), n_mask, replace=False) if n_txt > 1 \
-        else 0
+    positions[:n_mask] = rng.choice(np.arange(1, n_txt), n_mask, replace=False) if n_txt > 1 else 0
     out["mlm_positions"] = positions
     out["mlm_labels"] = np.where(np.arange(P) < n_mask, ids[positions], 0).astype(np.int32)
     out["mlm_weights"] = (np.arange(P) < n_mask).astype(np.float32)
     out["msi_cells"] = (rng.random((S, S)) < 0.15) & map_mask
     out["msi_labels"] = ((rng.random((S, S, s["C"])) < 0.1) & map_mask[..., None]).astype(
-        np.float32)
+        np.float32
+    )
     if has_obj:
         cur_objs = obj_mask[t_walk - 1]
         out["mrc_mask"] = cur_objs & (rng.random(O) < 0.3)
         logits = rng.standard_normal((O, s["Cobj"]))
         probs = np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)
         out["mrc_probs"] = (probs * cur_objs[:, None]).astype(np.float32)
-        out["og_target"] = np.int32(rng.choice(np.flatnonzero(cur_objs)) if cur_objs.any()
-                                    else -1)
+        out["og_target"] = np.int32(rng.choice(np.flatnonzero(cur_objs)) if cur_objs.any() else -1)
     return {k: v for k, v in out.items() if k in names}
 
 
-def dummy_batch(config, batch_size: int, rng: np.random.Generator | int = 0, tasks=None,
-                targets: bool = True) -> dict[str, np.ndarray]:
+def dummy_batch(
+    config, batch_size: int, rng: np.random.Generator | int = 0, tasks=None, targets: bool = True
+) -> dict[str, np.ndarray]:
     """Random but valid inputs with consistent masks, ``[batch_size, ...]`` per field.
 
     Each sample walks 1..T steps (36 real views each), has a stop node, the visited nodes of
@@ -168,8 +177,10 @@ def dummy_batch(config, batch_size: int, rng: np.random.Generator | int = 0, tas
     spec = batch_spec(config, tasks, targets)
     names = set(spec)
     vocab = int(config.model.vocab_size)
-    samples = [_dummy_sample(s, rng, names, vocab, int(config.model.max_action_steps))
-               for _ in range(batch_size)]
+    samples = [
+        _dummy_sample(s, rng, names, vocab, int(config.model.max_action_steps))
+        for _ in range(batch_size)
+    ]
     out = {}
     for n, sd in spec.items():
         out[n] = np.stack([x[n] for x in samples]).astype(sd.dtype)

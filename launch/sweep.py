@@ -46,20 +46,25 @@ def expand(config: str, command: str, workdir: str, extra: list[str]) -> list[li
         try:
             clash = sorted(set(kw) & extra_keys)
             if clash:
-                raise config_lib.ConfigError(f"the extra overrides set {', '.join(clash)}, which "
-                                             "this run sweeps; drop them or the run")
+                raise config_lib.ConfigError(
+                    f"the extra overrides set {', '.join(clash)}, which "
+                    "this run sweeps; drop them or the run"
+                )
             config_lib.load_config(config, overrides + list(extra))
         except config_lib.ConfigError as e:
-            failed.append(f"run {i + 1}/{len(runs)} {name} ({' '.join(overrides)}): "
-                          + str(e).replace("\n", "\n    "))
+            failed.append(
+                f"run {i + 1}/{len(runs)} {name} ({' '.join(overrides)}): "
+                + str(e).replace("\n", "\n    ")
+            )
             continue
         cmd = ["bevbert-jax", command, "--config", config, "--workdir", f"{workdir}/{name}"]
         cmd += [f"--config.{o}" for o in overrides] + [f"--{e}" for e in extra]
         cmds.append(cmd)
     if failed:
-        raise config_lib.ConfigError(f"{len(failed)} of {len(runs)} runs of the sweep of {config} "
-                                     "have invalid configs (nothing was run):\n  "
-                                     + "\n  ".join(failed))
+        raise config_lib.ConfigError(
+            f"{len(failed)} of {len(runs)} runs of the sweep of {config} "
+            "have invalid configs (nothing was run):\n  " + "\n  ".join(failed)
+        )
     return cmds
 
 

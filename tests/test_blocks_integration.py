@@ -19,19 +19,34 @@ from bevbert_jax.models import bevbert  # noqa: E402
 from bevbert_jax.pretrain.losses import reduce_loss, task_losses  # noqa: E402
 from bevbert_jax.world import synthetic  # noqa: E402
 
-WORLD = ["world.train_houses=2", "world.val_seen_houses=1", "world.val_unseen_houses=1",
-         "world.rooms_min=3", "world.rooms_max=5", "world.paths_per_house=4",
-         "world.val_paths_per_house=2", "world.reverie_paths_per_house=1",
-         "world.reverie_val_paths_per_house=1", "world.instructions_per_path=2",
-         "model.grid_feat_dim=16", "model.view_feat_dim=8", "maps.max_cands=16",
-         "maps.max_nodes=48", "maps.max_steps=8", "maps.map_scale=7", "maps.cell_size=1.0"]
+WORLD = [
+    "world.train_houses=2",
+    "world.val_seen_houses=1",
+    "world.val_unseen_houses=1",
+    "world.rooms_min=3",
+    "world.rooms_max=5",
+    "world.paths_per_house=4",
+    "world.val_paths_per_house=2",
+    "world.reverie_paths_per_house=1",
+    "world.reverie_val_paths_per_house=1",
+    "world.instructions_per_path=2",
+    "model.grid_feat_dim=16",
+    "model.view_feat_dim=8",
+    "maps.max_cands=16",
+    "maps.max_nodes=48",
+    "maps.max_steps=8",
+    "maps.map_scale=7",
+    "maps.cell_size=1.0",
+]
 
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     root = tmp_path_factory.mktemp("blocks")
-    cfg = config_lib.load_config("tiny", [*WORLD, f"data.root={root / 'world'}",
-                                          "tasks.names=('hsap','msi')", "tasks.ratios=(1,1)"])
+    cfg = config_lib.load_config(
+        "tiny",
+        [*WORLD, f"data.root={root / 'world'}", "tasks.names=('hsap','msi')", "tasks.ratios=(1,1)"],
+    )
     synthetic.make_world(cfg, root / "world", progress=False, log=None)
     build.build_maps(cfg, root / "maps" / "train", split="train", progress=False)
     return cfg, dataset.open_maps(root / "maps", split="train")
@@ -103,12 +118,13 @@ def test_msi_labels_and_logits_line_up(built):
     s, c = cfg.maps.map_scale, cfg.model.num_sem_classes
     assert np.all(x["msi_labels"][~x["map_mask"]] == 0)  # labels only where points fell
     w = cfg.world
-    proto = synthetic_render.VisualEncoder(w.seed, w.grid_feat_dim, w.view_feat_dim,
-                                           w.feature_noise).cls[1:c + 1]  # [C, D]
+    proto = synthetic_render.VisualEncoder(
+        w.seed, w.grid_feat_dim, w.view_feat_dim, w.feature_noise
+    ).cls[1 : c + 1]  # [C, D]
     obs = x["map_mask"]
     feats, labels = x["map_feats"][obs], x["msi_labels"][obs] > 0  # [cells, D], [cells, C]
     assert labels.sum() > 50
-    top = np.argmax(feats @ proto.T / np.sum(proto ** 2, axis=1), axis=1)  # best prototype
+    top = np.argmax(feats @ proto.T / np.sum(proto**2, axis=1), axis=1)  # best prototype
     hit = lambda lab: float(np.mean(lab[np.arange(len(lab)), top]))  # noqa: E731
     # cells hold ~2 of 40 classes; the best-fitting prototype is one of them in most cells,
     # but not when the labels are read one class off or from the transposed map

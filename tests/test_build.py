@@ -20,8 +20,7 @@ from bevbert_jax.world import observations, scenes
 from bevbert_jax.world.instructions import InstrItem
 
 IDS = ["A", "B", "C", "D", "E", "F", "G"]
-POS = [[0, 0, 1.5], [0, 2, 1.5], [3, 2, 1.5], [-1, 0, 1.5], [0, 5.5, 1.5], [3, 5, 2.5],
-       [2, 0, 1.5]]
+POS = [[0, 0, 1.5], [0, 2, 1.5], [3, 2, 1.5], [-1, 0, 1.5], [0, 5.5, 1.5], [3, 5, 2.5], [2, 0, 1.5]]
 EDGES = [(0, 1), (0, 3), (0, 6), (1, 2), (1, 4), (2, 5), (2, 6), (4, 5)]
 D = 16  # tiny config: view_feat_dim = grid_feat_dim = 16
 CHAIR = 3  # mpcat40 index of 'chair' -> MSI label 2
@@ -66,14 +65,22 @@ def world(tmp_path_factory):
         InstrItem("2_0", "2", "toy", ["D", "A"], math.pi / 2, "", [101, 3000, 102]),
         InstrItem("1_1", "1", "toy", ["A", "B", "C"], 0.0, "", [101, 2002, 102]),
     ]
-    return dict(root=root, conn=conn, obs=obs, items=items,
-                store=observations.open_store(root / "observations"))
+    return dict(
+        root=root,
+        conn=conn,
+        obs=obs,
+        items=items,
+        store=observations.open_store(root / "observations"),
+    )
 
 
 def _inputs(world, store=None, items=None, conn=None):
-    return build.Inputs(items or world["items"], scenes.Scenes(conn or world["conn"]),
-                        store if store is not None else world["store"],
-                        dict(observations=str(world["root"] / "observations")))
+    return build.Inputs(
+        items or world["items"],
+        scenes.Scenes(conn or world["conn"]),
+        store if store is not None else world["store"],
+        dict(observations=str(world["root"] / "observations")),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -88,9 +95,16 @@ def test_plan_shares_records_between_instructions(world):
     plan = build.make_plan(world["items"])
     assert len(plan.paths) == 2 and len(plan.records) == 5
     # (instruction, record, t, L): 1_1 reuses the records of 1_0
-    assert plan.samples.tolist() == [[0, 0, 0, 3], [0, 1, 1, 3], [0, 2, 2, 3],
-                                     [1, 3, 0, 2], [1, 4, 1, 2],
-                                     [2, 0, 0, 3], [2, 1, 1, 3], [2, 2, 2, 3]]
+    assert plan.samples.tolist() == [
+        [0, 0, 0, 3],
+        [0, 1, 1, 3],
+        [0, 2, 2, 3],
+        [1, 3, 0, 2],
+        [1, 4, 1, 2],
+        [2, 0, 0, 3],
+        [2, 1, 1, 3],
+        [2, 2, 2, 3],
+    ]
 
 
 def test_manifest_and_layout(built):
@@ -98,7 +112,10 @@ def test_manifest_and_layout(built):
     assert m["complete"] and m["num_records"] == 5 and m["num_samples"] == 8
     assert m["num_shards"] == 3 and [s["num_records"] for s in m["shards"]] == [2, 2, 1]
     assert sorted(p.name for p in out.glob("records-*")) == [
-        "records-00000.array_record", "records-00001.array_record", "records-00002.array_record"]
+        "records-00000.array_record",
+        "records-00001.array_record",
+        "records-00002.array_record",
+    ]
     assert not list(out.glob("*.tmp"))
 
 
@@ -173,9 +190,15 @@ def test_metric_map_matches_direct_build(built, world):
     feats, counts, labels = metric.build_metric_map(
         np.stack([obs[("toy", v)]["grid_feats"] for v in nodes]),
         np.stack([obs[("toy", v)]["depth"] for v in nodes]),
-        np.tile(geometry.view_heading(geometry.HORIZON_VIEWS), (2, 1)), pos, pos[0],
-        math.pi / 2, map_scale=7, cell_size=1.0, height_threshold=0.5,
-        semantics=np.stack([obs[("toy", v)]["semantics"] for v in nodes]))
+        np.tile(geometry.view_heading(geometry.HORIZON_VIEWS), (2, 1)),
+        pos,
+        pos[0],
+        math.pi / 2,
+        map_scale=7,
+        cell_size=1.0,
+        height_threshold=0.5,
+        semantics=np.stack([obs[("toy", v)]["semantics"] for v in nodes]),
+    )
     np.testing.assert_allclose(x["map_feats"], feats, atol=1e-5)
     np.testing.assert_array_equal(x["map_mask"], counts > 0)
     np.testing.assert_array_equal(x["msi_labels"], labels.astype(np.float32))
@@ -194,8 +217,7 @@ def test_interrupt_and_resume_gives_identical_shards(built, world, tmp_path):
             raise Interrupt
 
     with pytest.raises(Interrupt):
-        build.build_maps(cfg, out, inputs=_inputs(world), shard_size=2, progress=False,
-                         hook=hook)
+        build.build_maps(cfg, out, inputs=_inputs(world), shard_size=2, progress=False, hook=hook)
     m = json.loads((out / "manifest.json").read_text())
     assert not m["complete"] and [s["index"] for s in m["shards"]] == [0]
     assert sorted(p.name for p in out.glob("records-*")) == ["records-00000.array_record"]
@@ -203,8 +225,14 @@ def test_interrupt_and_resume_gives_identical_shards(built, world, tmp_path):
         dataset.open_maps(out)
     first = (out / "records-00000.array_record").stat()
     seen = []
-    build.build_maps(cfg, out, inputs=_inputs(world), shard_size=2, progress=False,
-                     hook=lambda e, s, r: seen.append((e, s, r)))
+    build.build_maps(
+        cfg,
+        out,
+        inputs=_inputs(world),
+        shard_size=2,
+        progress=False,
+        hook=lambda e, s, r: seen.append((e, s, r)),
+    )
     assert ("record", 0, 0) not in seen and ("shard", 1, -1) in seen  # shard 0 skipped
     assert (out / "records-00000.array_record").stat().st_mtime_ns == first.st_mtime_ns
     for k in range(3):
@@ -213,8 +241,14 @@ def test_interrupt_and_resume_gives_identical_shards(built, world, tmp_path):
     for name in ("samples.npy", "text.npy", "text_len.npy", "instr_ids.json"):
         assert (out / name).read_bytes() == (clean / name).read_bytes(), name
     # a finished build is a no-op; another config is refused unless overwritten
-    again = build.build_maps(cfg, out, inputs=_inputs(world), shard_size=2, progress=False,
-                             hook=lambda *a: pytest.fail("rebuilt a finished build"))
+    again = build.build_maps(
+        cfg,
+        out,
+        inputs=_inputs(world),
+        shard_size=2,
+        progress=False,
+        hook=lambda *a: pytest.fail("rebuilt a finished build"),
+    )
     assert again["complete"]
     other = _config(**{"maps.kappa": "0"})
     with pytest.raises(DataError, match="another config"):
@@ -237,36 +271,61 @@ def test_bad_inputs_name_scan_and_viewpoint(world, tmp_path):
     obs = {k: dict(v) for k, v in world["obs"].items()}
     obs[("toy", "C")]["depth"] = obs[("toy", "C")]["depth"].copy()
     obs[("toy", "C")]["depth"][2, 5, 5] = np.nan
-    _expect_clean_failure(cfg, tmp_path / "nan", _inputs(world, observations.MemoryStore(obs)),
-                          r"scan toy viewpoint C: depth has 1 non-finite.*pano view 14")
+    _expect_clean_failure(
+        cfg,
+        tmp_path / "nan",
+        _inputs(world, observations.MemoryStore(obs)),
+        r"scan toy viewpoint C: depth has 1 non-finite.*pano view 14",
+    )
     del obs[("toy", "C")]
-    _expect_clean_failure(cfg, tmp_path / "missing",
-                          _inputs(world, observations.MemoryStore(obs)),
-                          r"scan toy viewpoint C: not in .*no depth")
-    no_depth = {k: {f: a for f, a in v.items() if f != "depth"}
-                for k, v in world["obs"].items()}
-    _expect_clean_failure(cfg, tmp_path / "nodepth",
-                          _inputs(world, observations.MemoryStore(no_depth)),
-                          r"scan toy viewpoint A: .*no depth")
+    _expect_clean_failure(
+        cfg,
+        tmp_path / "missing",
+        _inputs(world, observations.MemoryStore(obs)),
+        r"scan toy viewpoint C: not in .*no depth",
+    )
+    no_depth = {k: {f: a for f, a in v.items() if f != "depth"} for k, v in world["obs"].items()}
+    _expect_clean_failure(
+        cfg,
+        tmp_path / "nodepth",
+        _inputs(world, observations.MemoryStore(no_depth)),
+        r"scan toy viewpoint A: .*no depth",
+    )
     bad = [InstrItem("9_0", "9", "toy", ["A", "C"], 0.0, "", [101, 102])]
-    _expect_clean_failure(cfg, tmp_path / "path", _inputs(world, items=bad),
-                          r"scan toy: path step 0 A -> C is not an edge")
+    _expect_clean_failure(
+        cfg,
+        tmp_path / "path",
+        _inputs(world, items=bad),
+        r"scan toy: path step 0 A -> C is not an edge",
+    )
     conn = tmp_path / "conn"
     conn.mkdir()
     data = scenes.to_connectivity(IDS, np.array(POS, float), EDGES)
     data[1]["pose"] = [2.0 * v if k in (0, 5, 10) else v for k, v in enumerate(data[1]["pose"])]
     (conn / "toy_connectivity.json").write_text(json.dumps(data))
-    _expect_clean_failure(cfg, tmp_path / "pose", _inputs(world, conn=conn),
-                          r"scan toy viewpoint B: the camera pose is not rigid")
+    _expect_clean_failure(
+        cfg,
+        tmp_path / "pose",
+        _inputs(world, conn=conn),
+        r"scan toy viewpoint B: the camera pose is not rigid",
+    )
 
 
 def test_limits_name_the_config_key(world, tmp_path):
     with pytest.raises(DataError, match="maps.max_nodes"):
-        build.build_maps(_config(**{"maps.max_nodes": "6"}), tmp_path / "n",
-                         inputs=_inputs(world), progress=False)
+        build.build_maps(
+            _config(**{"maps.max_nodes": "6"}),
+            tmp_path / "n",
+            inputs=_inputs(world),
+            progress=False,
+        )
     with pytest.raises(DataError, match="maps.max_steps"):
-        build.build_maps(_config(**{"maps.max_steps": "2"}), tmp_path / "s",
-                         inputs=_inputs(world), progress=False)
+        build.build_maps(
+            _config(**{"maps.max_steps": "2"}),
+            tmp_path / "s",
+            inputs=_inputs(world),
+            progress=False,
+        )
 
 
 def test_grain_source_and_pickle(built):
@@ -285,8 +344,22 @@ def test_show_map_writes_a_png(built, tmp_path):
 
     _, out, _ = built
     png = tmp_path / "m.png"
-    assert main.main(["show-map", "--maps", str(out.parent), "--split", "train", "--index", "2",
-                      "--out", str(png)]) == 0
+    assert (
+        main.main(
+            [
+                "show-map",
+                "--maps",
+                str(out.parent),
+                "--split",
+                "train",
+                "--index",
+                "2",
+                "--out",
+                str(png),
+            ]
+        )
+        == 0
+    )
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
     assert main.main(["show-map", "--maps", str(out), "--index", "99"]) == 2  # DataError
 
@@ -296,13 +369,28 @@ def test_build_maps_cli_from_config_paths(world, tmp_path):
 
     root = tmp_path / "data"
     (root / "R2R").mkdir(parents=True)
-    ann = [dict(scan="toy", path_id=7, path=["A", "B"], heading=0.0,
-                instructions=["walk to the bedroom", "go north"])]
+    ann = [
+        dict(
+            scan="toy",
+            path_id=7,
+            path=["A", "B"],
+            heading=0.0,
+            instructions=["walk to the bedroom", "go north"],
+        )
+    ]
     (root / "R2R" / "R2R_train.json").write_text(json.dumps(ann))
-    args = ["build-maps", "--config", "tiny", "--split", "train", "--no-progress",
-            f"--config.data.root={root}", f"--config.data.connectivity_dir={world['conn']}",
-            f"--config.data.observations={world['root'] / 'observations'}",
-            "--config.data.dataset=r2r"]
+    args = [
+        "build-maps",
+        "--config",
+        "tiny",
+        "--split",
+        "train",
+        "--no-progress",
+        f"--config.data.root={root}",
+        f"--config.data.connectivity_dir={world['conn']}",
+        f"--config.data.observations={world['root'] / 'observations'}",
+        "--config.data.dataset=r2r",
+    ]
     assert main.main(args) == 0
     ds = dataset.open_maps(root / "maps", split="train")
     assert len(ds) == 4 and ds.num_records == 2
@@ -310,11 +398,21 @@ def test_build_maps_cli_from_config_paths(world, tmp_path):
     assert main.main(args) == 0  # finished: a no-op
 
 
-SYN = ["world.train_houses=2", "world.val_seen_houses=1", "world.val_unseen_houses=1",
-       "world.rooms_min=3", "world.rooms_max=5", "world.paths_per_house=4",
-       "world.val_paths_per_house=2", "world.reverie_paths_per_house=1",
-       "world.reverie_val_paths_per_house=1", "world.instructions_per_path=2",
-       "model.grid_feat_dim=16", "model.view_feat_dim=8", "maps.max_cands=16"]
+SYN = [
+    "world.train_houses=2",
+    "world.val_seen_houses=1",
+    "world.val_unseen_houses=1",
+    "world.rooms_min=3",
+    "world.rooms_max=5",
+    "world.paths_per_house=4",
+    "world.val_paths_per_house=2",
+    "world.reverie_paths_per_house=1",
+    "world.reverie_val_paths_per_house=1",
+    "world.instructions_per_path=2",
+    "model.grid_feat_dim=16",
+    "model.view_feat_dim=8",
+    "maps.max_cands=16",
+]
 
 
 def test_synthetic_world_end_to_end(tmp_path):
@@ -322,8 +420,9 @@ def test_synthetic_world_end_to_end(tmp_path):
 
     cfg = config_lib.load_config("synthetic", [*SYN, f"data.root={tmp_path / 'world'}"])
     synthetic.make_world(cfg, tmp_path / "world", progress=False, log=None)
-    m = build.build_maps(cfg, tmp_path / "maps" / "train", split="train", progress=False,
-                         shard_size=16)
+    m = build.build_maps(
+        cfg, tmp_path / "maps" / "train", split="train", progress=False, shard_size=16
+    )
     assert m["complete"] and m["num_samples"] > m["num_records"] > 0
     ds = dataset.open_maps(tmp_path / "maps", split="train")
     store = ds.store
@@ -347,10 +446,15 @@ def test_synthetic_world_end_to_end(tmp_path):
         obs = store.get_many([(meta["scan"], v) for v in nodes])
         pos = np.stack([g.position(v) for v in nodes])
         feats, counts = metric.build_metric_map(
-            obs["grid_feats"], obs["depth"],
-            np.tile(geometry.view_heading(geometry.HORIZON_VIEWS), (len(nodes), 1)), pos,
-            pos[0], meta["heading"], map_scale=cfg.maps.map_scale,
-            cell_size=cfg.maps.cell_size)
+            obs["grid_feats"],
+            obs["depth"],
+            np.tile(geometry.view_heading(geometry.HORIZON_VIEWS), (len(nodes), 1)),
+            pos,
+            pos[0],
+            meta["heading"],
+            map_scale=cfg.maps.map_scale,
+            cell_size=cfg.maps.cell_size,
+        )
         np.testing.assert_allclose(x["map_feats"], feats, atol=1e-4)
         np.testing.assert_array_equal(x["map_mask"], counts > 0)
         assert x["map_mask"].sum() > 10  # a rendered room fills part of the map

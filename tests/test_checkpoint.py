@@ -35,30 +35,41 @@ def mesh():
 
 def specs():
     """The partition spec of every state leaf: all replicated except ``emb`` (over 'data')."""
-    return {"params": {"dense": {"kernel": P(), "bias": P()}, "emb": P("data")},
-            "opt_state": {"mu": {"dense": {"kernel": P(), "bias": P()}, "emb": P("data")},
-                          "count": P()},
-            "step": P()}
+    return {
+        "params": {"dense": {"kernel": P(), "bias": P()}, "emb": P("data")},
+        "opt_state": {
+            "mu": {"dense": {"kernel": P(), "bias": P()}, "emb": P("data")},
+            "count": P(),
+        },
+        "step": P(),
+    }
 
 
 def make_state(mesh, seed=0, step=5):
     rng = np.random.default_rng(seed)
-    params = {"dense": {"kernel": rng.normal(size=(4, 3)).astype(np.float32),
-                        "bias": rng.normal(size=(3,)).astype(np.float32)},
-              "emb": rng.normal(size=(16, 2)).astype(np.float32)}
-    host = {"params": params,
-            "opt_state": {"mu": jax.tree.map(lambda x: x * 0.5 + 1.0, params),
-                          "count": np.int32(step)},
-            "step": np.int32(step)}
+    params = {
+        "dense": {
+            "kernel": rng.normal(size=(4, 3)).astype(np.float32),
+            "bias": rng.normal(size=(3,)).astype(np.float32),
+        },
+        "emb": rng.normal(size=(16, 2)).astype(np.float32),
+    }
+    host = {
+        "params": params,
+        "opt_state": {"mu": jax.tree.map(lambda x: x * 0.5 + 1.0, params), "count": np.int32(step)},
+        "step": np.int32(step),
+    }
     return jax.tree.map(lambda x, s: jax.device_put(x, NamedSharding(mesh, s)), host, specs())
 
 
 def abstract_of(mesh, state, spec_tree=None):
     """``jax.eval_shape`` of the state with the shardings of ``spec_tree`` attached."""
     shapes = jax.eval_shape(lambda s: s, state)
-    return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype,
-                                                          sharding=NamedSharding(mesh, s)),
-                        shapes, spec_tree or specs())
+    return jax.tree.map(
+        lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=NamedSharding(mesh, s)),
+        shapes,
+        spec_tree or specs(),
+    )
 
 
 def save(workdir, cfg, state, steps, data=None):
@@ -92,8 +103,9 @@ def test_save_restore_sharded_values_and_shardings(tmp_path, mesh):
     assert r.state["params"]["emb"].sharding == NamedSharding(mesh, P())
     assert r.state["params"]["emb"].addressable_shards[0].data.shape == (16, 2)
     assert r.state["opt_state"]["mu"]["emb"].addressable_shards[0].data.shape == (2, 2)
-    np.testing.assert_array_equal(np.asarray(r.state["params"]["emb"]),
-                                  np.asarray(state["params"]["emb"]))
+    np.testing.assert_array_equal(
+        np.asarray(r.state["params"]["emb"]), np.asarray(state["params"]["emb"])
+    )
 
 
 def test_max_to_keep_keeps_the_newest(tmp_path, mesh):
@@ -152,8 +164,7 @@ def test_different_config_is_refused_naming_the_key(tmp_path, mesh):
     # allowed keys: accepted and reported
     allowed = make_cfg(**{"schedule.total_steps": 40, "log.every": 1, "eval.every": 3})
     diffs = ck.check_same_config(saved, allowed)
-    assert diffs == [("eval.every", 10, 3), ("log.every", 5, 1),
-                     ("schedule.total_steps", 20, 40)]
+    assert diffs == [("eval.every", 10, 3), ("log.every", 5, 1), ("schedule.total_steps", 20, 40)]
     assert ck.check_same_config(saved, make_cfg()) == []
     # a key the saved config lacks is a difference too
     saved_less = json.loads(json.dumps(saved))
@@ -166,8 +177,9 @@ def test_resumable_keys_name_real_config_keys():
     flat = ck._flatten(config_lib.to_json_dict(make_cfg()))
     for pattern in ck.RESUMABLE_KEYS:
         prefix = pattern[:-2] + "." if pattern.endswith(".*") else None
-        assert (pattern in flat) if prefix is None else any(k.startswith(prefix) for k in flat), \
+        assert (pattern in flat) if prefix is None else any(k.startswith(prefix) for k in flat), (
             pattern
+        )
 
 
 def test_resume_order(tmp_path, mesh):
@@ -221,8 +233,7 @@ def test_export_params_only_fp32_round_trip(tmp_path, mesh):
     assert manifest["format"] == ck.EXPORT_FORMAT
     assert (manifest["step"], manifest["dtype"]) == (9, "float32")
     assert manifest["param_count"] == STATE_PARAM_COUNT
-    assert set(manifest["versions"]) >= {"jax", "flax", "orbax-checkpoint", "numpy",
-                                         "bevbert-jax"}
+    assert set(manifest["versions"]) >= {"jax", "flax", "orbax-checkpoint", "numpy", "bevbert-jax"}
     assert config_lib.to_json_dict(cfg2) == json.loads(json.dumps(config_lib.to_json_dict(cfg)))
 
     # restored straight into a sharded target
@@ -242,7 +253,7 @@ def test_export_bf16_within_rounding(tmp_path, mesh):
         b = np.asarray(b)
         # round to nearest with an 8-bit significand: relative error at most 2**-8
         err = np.abs(a.astype(np.float32) - b)
-        assert np.all(err <= 2.0 ** -8 * np.abs(b)), err.max()
+        assert np.all(err <= 2.0**-8 * np.abs(b)), err.max()
         assert np.any(err > 0)  # it was really cast
 
 
@@ -256,9 +267,14 @@ def test_export_from_workdir_tiny_model_params_only(tmp_path, mesh):
     rng = np.random.default_rng(1)
     params = jax.tree.map(lambda s: rng.normal(size=s.shape).astype(s.dtype), shapes)
     rep = NamedSharding(mesh, P())
-    state = jax.device_put({"params": params,
-                            "opt_state": ({"mu": params, "nu": params}, {"count": np.int32(3)}),
-                            "step": np.int32(3)}, rep)
+    state = jax.device_put(
+        {
+            "params": params,
+            "opt_state": ({"mu": params, "nu": params}, {"count": np.int32(3)}),
+            "step": np.int32(3),
+        },
+        rep,
+    )
     save(tmp_path / "w", cfg, state, [3])
     out = ck.export(str(tmp_path / "w"), tmp_path / "e")
     loaded, _, manifest = ck.load_export(out)
@@ -293,8 +309,9 @@ def test_export_refuses_a_folder_it_did_not_write(tmp_path, mesh):
     ck.export(make_state(mesh, seed=3, step=2), tmp_path / "e2", make_cfg(), overwrite=True)
     params, _, manifest = ck.load_export(tmp_path / "e2")
     assert manifest["step"] == 2
-    np.testing.assert_array_equal(params["emb"], np.asarray(make_state(mesh, seed=3)["params"]
-                                                            ["emb"]))
+    np.testing.assert_array_equal(
+        params["emb"], np.asarray(make_state(mesh, seed=3)["params"]["emb"])
+    )
     assert sorted(os.listdir(tmp_path)) == ["e", "e2"]  # no temporary folders left
 
 
@@ -327,8 +344,9 @@ def test_cli_export(tmp_path, mesh, capsys):
     assert not (tmp_path / "e").exists()
 
     save(tmp_path / "w", make_cfg(), make_state(mesh, step=4), [4])
-    rc = cli.main(["export", "--workdir", str(tmp_path / "w"), "--out", str(tmp_path / "e"),
-                   "--bf16"])
+    rc = cli.main(
+        ["export", "--workdir", str(tmp_path / "w"), "--out", str(tmp_path / "e"), "--bf16"]
+    )
     assert rc == 0, capsys.readouterr().err
     assert "exported step 4" in capsys.readouterr().out
     params, _, manifest = ck.load_export(tmp_path / "e")

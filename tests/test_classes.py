@@ -17,7 +17,8 @@ def test_mpcat40_names_and_indices(shared_data):
 def test_packaged_vocab_checksum():
     data = resources.files("bevbert_jax").joinpath("assets/bert_uncased_vocab.txt").read_bytes()
     assert hashlib.sha256(data).hexdigest() == (
-        "07eced375cec144d27c900241f3e339478dec958f92fddbc551f295c992038a3")
+        "07eced375cec144d27c900241f3e339478dec958f92fddbc551f295c992038a3"
+    )
     lines = data.decode().splitlines()
     assert len(lines) == 30522
     assert lines[101] == "[CLS]" and lines[102] == "[SEP]" and lines[103] == "[MASK]"

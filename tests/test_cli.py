@@ -25,7 +25,10 @@ def test_no_command_prints_help_and_fails(capsys):
 
 
 def test_console_script_runs():
-    out = subprocess.run([sys.executable, "-m", "bevbert_jax.main", "config", "--config", "tiny"],
-                         capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "bevbert_jax.main", "config", "--config", "tiny"],
+        capture_output=True,
+        text=True,
+    )
     assert out.returncode == 0, out.stderr
     assert '"map_scale": 7' in out.stdout

@@ -15,8 +15,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_variant_and_override_and_references():
-    c = config_lib.load_config("configs/tiny.py:kappa=2", ["model.hidden_size=64",
-                                                          "maps.map_scale=9"])
+    c = config_lib.load_config(
+        "configs/tiny.py:kappa=2", ["model.hidden_size=64", "maps.map_scale=9"]
+    )
     assert c.maps.kappa == 2
     assert c.model.hidden_size == 64
     # map scale is one fact: the model sees the maps' value
@@ -43,8 +44,15 @@ def test_locked_against_new_attributes():
 
 
 def test_types_are_kept():
-    c = config_lib.load_config("tiny", ["maps.cell_size=1", "model.remat=true",
-                                        "tasks.names=('mlm','hsap')", "tasks.ratios=(1,1)"])
+    c = config_lib.load_config(
+        "tiny",
+        [
+            "maps.cell_size=1",
+            "model.remat=true",
+            "tasks.names=('mlm','hsap')",
+            "tasks.ratios=(1,1)",
+        ],
+    )
     assert isinstance(c.maps.cell_size, float) and c.maps.cell_size == 1.0
     assert c.model.remat is True
     assert tuple(c.tasks.names) == ("mlm", "hsap")
@@ -52,13 +60,16 @@ def test_types_are_kept():
         config_lib.load_config("tiny", ["maps.kappa=one"])
 
 
-@pytest.mark.parametrize("override,needle", [
-    ("maps.map_scale=8", "odd"),
-    ("model.num_heads=3", "divisible"),
-    ("tasks.ratios=(1,)", "one entry per task"),
-    ("tasks.names=('mlm','bogus','hsap')", "unknown tasks"),
-    ("model.map_variant=grid", "map_variant"),
-])
+@pytest.mark.parametrize(
+    "override,needle",
+    [
+        ("maps.map_scale=8", "odd"),
+        ("model.num_heads=3", "divisible"),
+        ("tasks.ratios=(1,)", "one entry per task"),
+        ("tasks.names=('mlm','bogus','hsap')", "unknown tasks"),
+        ("model.map_variant=grid", "map_variant"),
+    ],
+)
 def test_validation_messages(override, needle):
     with pytest.raises(config_lib.ConfigError, match=needle):
         config_lib.load_config("tiny", [override])
@@ -84,18 +95,40 @@ def test_write_config_json(tmp_path):
 
 
 def test_cli_config_command(tmp_path, capsys):
-    assert main(["config", "--config", "configs/tiny.py", "--config.maps.kappa=2",
-                 "--workdir", str(tmp_path)]) == 0
+    assert (
+        main(
+            [
+                "config",
+                "--config",
+                "configs/tiny.py",
+                "--config.maps.kappa=2",
+                "--workdir",
+                str(tmp_path),
+            ]
+        )
+        == 0
+    )
     assert json.loads((tmp_path / "config.json").read_text())["maps"]["kappa"] == 2
     assert main(["config", "--config", "tiny", "--config.maps.bogus=1"]) == 2
     assert "unknown config key" in capsys.readouterr().err
 
 
 def test_sweep_expands_one_command_per_run():
-    out = subprocess.run([sys.executable, "launch/sweep.py", "--config", "configs/synthetic.py",
-                          "--workdir", "runs/x", "--config.seed=3"],
-                         capture_output=True, text=True, check=True,
-                         env={**os.environ, "PYTHONPATH": str(ROOT)}).stdout.splitlines()
+    out = subprocess.run(
+        [
+            sys.executable,
+            "launch/sweep.py",
+            "--config",
+            "configs/synthetic.py",
+            "--workdir",
+            "runs/x",
+            "--config.seed=3",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    ).stdout.splitlines()
     module, _ = config_lib.load_module("configs/synthetic.py")
     runs = []
     module.sweep(lambda **kw: runs.append(kw))

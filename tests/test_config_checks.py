@@ -14,8 +14,11 @@ from bevbert_jax import config_checks, config_lib, registry
 from bevbert_jax.main import main
 
 ROOT = Path(__file__).resolve().parents[1]
-SHIPPED = sorted(p for p in (ROOT / "bevbert_jax" / "configs").glob("*.py")
-                 if not p.name.startswith("_") and p.stem != "common")
+SHIPPED = sorted(
+    p
+    for p in (ROOT / "bevbert_jax" / "configs").glob("*.py")
+    if not p.name.startswith("_") and p.stem != "common"
+)
 
 
 def _sweep_module():
@@ -26,8 +29,9 @@ def _sweep_module():
 
 
 # ---- 1. every run of every shipped sweep ------------------------------------------------------
-@pytest.mark.parametrize("path", [p for p in SHIPPED if "def sweep(" in p.read_text()],
-                         ids=lambda p: p.stem)
+@pytest.mark.parametrize(
+    "path", [p for p in SHIPPED if "def sweep(" in p.read_text()], ids=lambda p: p.stem
+)
 def test_every_sweep_run_loads_validates_and_builds_its_model(path):
     from bevbert_jax.models import bevbert
 
@@ -51,23 +55,29 @@ def test_sweep_fails_before_running_and_names_the_run(tmp_path):
         "def get_config(arg=None):\n    return tiny.get_config(arg)\n"
         "def sweep(add):\n"
         "    add(**{'maps.kappa': 2})\n"
-        "    add(**{'model.map_variant': 'topo'})\n")  # tiny's tasks have msi
+        "    add(**{'model.map_variant': 'topo'})\n"
+    )  # tiny's tasks have msi
     sweep = _sweep_module()
     with pytest.raises(config_lib.ConfigError) as e:
         sweep.expand(str(cfg), "pretrain", "runs/x", [])
     msg = str(e.value)
     assert "run 2/2 map_variant=topo" in msg and "msi" in msg and "run 1/2" not in msg
     # the extra overrides are part of each run's full config: without msi both runs are valid
-    cmds = sweep.expand(str(cfg), "pretrain", "runs/x",
-                        ["config.tasks.names=('mlm','hsap')", "config.tasks.ratios=(1,1)"])
+    cmds = sweep.expand(
+        str(cfg),
+        "pretrain",
+        "runs/x",
+        ["config.tasks.names=('mlm','hsap')", "config.tasks.ratios=(1,1)"],
+    )
     assert len(cmds) == 2 and all("--config.tasks.ratios=(1,1)" in c for c in cmds)
     with pytest.raises(config_lib.ConfigError, match="max_kappa_nodes=0"):
         sweep.expand(str(cfg), "pretrain", "runs/x", ["config.maps.max_kappa_nodes=0"])
     with pytest.raises(config_lib.ConfigError, match="set maps.kappa, which this run sweeps"):
         sweep.expand(str(cfg), "pretrain", "runs/x", ["config.maps.kappa=1"])
     with pytest.raises(config_lib.ConfigError, match="contradictory"):
-        sweep.expand(str(cfg), "pretrain", "runs/x",
-                     ["config.model.map_scale=5", "config.maps.map_scale=9"])
+        sweep.expand(
+            str(cfg), "pretrain", "runs/x", ["config.model.map_scale=5", "config.maps.map_scale=9"]
+        )
     assert sweep.main(["--config", str(cfg), "--workdir", str(tmp_path / "w"), "--run"]) == 2
     assert not (tmp_path / "w").exists()  # nothing ran
 
@@ -105,20 +115,23 @@ def test_a_bug_in_a_check_raises(monkeypatch):
         config_lib.validate(config_lib.load_config("tiny", validate_config=False))
 
 
-@pytest.mark.parametrize("override,needle", [
-    ("model.num_heads=0", "model.num_heads=0 must be >= 1"),
-    ("model.vocab_size=0", "model.vocab_size=0 must be >= 1"),
-    ("model.pad_token_id=40000", "pad_token_id"),
-    ("model.fusion=mean", "model.fusion='mean'"),
-    ("model.hsap_fusion_rule=x", "hsap_fusion_rule"),
-    ("model.angle_feat_dim=6", "multiple of 4"),
-    ("model.text_position_offset=500", "text_position_offset"),
-    ("maps.max_steps=16", "model.max_action_steps=16"),
-    ("maps.gasa_distances=bogus", "gasa_distances"),
-    ("maps.view_angle_frame=cam", "view_angle_frame"),
-    ("world.rooms_min=1", "world.rooms_min=1"),
-    ("tasks.names=('nav','masksem','sapp')", "['sapp']"),
-])
+@pytest.mark.parametrize(
+    "override,needle",
+    [
+        ("model.num_heads=0", "model.num_heads=0 must be >= 1"),
+        ("model.vocab_size=0", "model.vocab_size=0 must be >= 1"),
+        ("model.pad_token_id=40000", "pad_token_id"),
+        ("model.fusion=mean", "model.fusion='mean'"),
+        ("model.hsap_fusion_rule=x", "hsap_fusion_rule"),
+        ("model.angle_feat_dim=6", "multiple of 4"),
+        ("model.text_position_offset=500", "text_position_offset"),
+        ("maps.max_steps=16", "model.max_action_steps=16"),
+        ("maps.gasa_distances=bogus", "gasa_distances"),
+        ("maps.view_angle_frame=cam", "view_angle_frame"),
+        ("world.rooms_min=1", "world.rooms_min=1"),
+        ("tasks.names=('nav','masksem','sapp')", "['sapp']"),
+    ],
+)
 def test_config_command_rejects_what_the_model_rejects(override, needle, capsys):
     with pytest.raises(config_lib.ConfigError) as e:
         config_lib.load_config("tiny", [override])
@@ -141,8 +154,9 @@ def test_model_checks_live_in_config_checks():
     with pytest.raises(config_lib.ConfigError, match="model.map_scale=9 != maps.map_scale=7"):
         bevbert.from_config(cfg)
     with pytest.raises(config_lib.ConfigError, match="has og, which needs .*objects"):
-        bevbert.from_config(config_lib.load_config("tiny", ["model.map_variant=metric"]),
-                            tasks=("hsap", "og"))
+        bevbert.from_config(
+            config_lib.load_config("tiny", ["model.map_variant=metric"]), tasks=("hsap", "og")
+        )
 
 
 def test_tied_overrides_conflict_unless_equal():
@@ -154,8 +168,9 @@ def test_tied_overrides_conflict_unless_equal():
     with pytest.raises(config_lib.ConfigError, match="model.max_text_len=20.*data.max_instr"):
         config_lib.load_config("tiny", ["model.max_text_len=20", "data.max_instr_len=22"])
     # the same key twice: the later value wins, and a later unrelated key does not trip
-    c = config_lib.load_config("tiny", ["maps.map_scale=9", "maps.map_scale=11",
-                                        "maps.cell_size=1"])
+    c = config_lib.load_config(
+        "tiny", ["maps.map_scale=9", "maps.map_scale=11", "maps.cell_size=1"]
+    )
     assert c.model.map_scale == 11
 
 

@@ -66,9 +66,11 @@ def test_fusion_rule_only_matters_when_the_checkpoint_fills_the_hsap_heads(tiny)
     _, params = tiny
     paper = config_lib.load_config("tiny", ["model.hsap_fusion_rule=paper"])
     sd = convert.to_torch(params, "pretrain")
-    no_heads = {k: v for k, v in sd.items() if not k.startswith(("global_sap_head.",
-                                                                "local_sap_head.",
-                                                                "sap_fuse_linear."))}
+    no_heads = {
+        k: v
+        for k, v in sd.items()
+        if not k.startswith(("global_sap_head.", "local_sap_head.", "sap_fuse_linear."))
+    }
     _, report = convert.from_torch(no_heads, paper, init_params=params)  # heads kept at init
     assert any(m.startswith("sap_fuse/") for m in report.missing)
     assert not any(p.startswith(("global_sap/", "local_sap/")) for p in report.loaded)
@@ -130,9 +132,11 @@ def test_export_uses_the_authors_names_and_layouts(tiny):
     # linear layers are stored [out, in]; the packed in_proj holds q, k, v row blocks
     p = params["pano"]["layer_0"]
     ip = sd["bert.img_embeddings.pano_encoder.layers.0.self_attn.in_proj_weight"]
-    np.testing.assert_array_equal(ip[d:2 * d], np.asarray(p["key"]["kernel"]).T)
-    np.testing.assert_array_equal(sd["bert.img_embeddings.img_linear.weight"],
-                                  np.asarray(params["pano"]["img_embed"]["dense"]["kernel"]).T)
+    np.testing.assert_array_equal(ip[d : 2 * d], np.asarray(p["key"]["kernel"]).T)
+    np.testing.assert_array_equal(
+        sd["bert.img_embeddings.img_linear.weight"],
+        np.asarray(params["pano"]["img_embed"]["dense"]["kernel"]).T,
+    )
     ft = convert.to_torch(params, "finetune")
     assert "vln_bert.global_sap_head.net.0.weight" in ft
     assert "vln_bert.lang_encoder.layer.0.output.dense.bias" in ft
@@ -142,8 +146,10 @@ def test_official_finetune_checkpoint_layout(tiny):
     """{'vln_bert': {'state_dict': {'module.vln_bert.*'}}, 'critic': ...} as the agent saves."""
     cfg, params = tiny
     sd = {f"module.{k}": v for k, v in convert.to_torch(params, "finetune").items()}
-    nested = {"vln_bert": {"epoch": 3, "state_dict": sd, "optimizer": {}},
-              "critic": {"state_dict": {"state2value.0.weight": np.zeros((512, 768))}}}
+    nested = {
+        "vln_bert": {"epoch": 3, "state_dict": sd, "optimizer": {}},
+        "critic": {"state_dict": {"state2value.0.weight": np.zeros((512, 768))}},
+    }
     notes: list[str] = []
     inner = torch_io.tensor_dict(nested, "ckpt.pt", notes)
     back, report = convert.from_torch(inner, cfg)
@@ -171,14 +177,19 @@ def test_mis_shaped_and_unknown_keys_are_reported_by_name(tiny):
     with pytest.raises(DataError) as e:
         convert.from_torch(sd, cfg)
     msg = str(e.value)
-    assert "bert.local_encoder.bev_pos_embeddings.0.weight: checkpoint (32, 9) vs expected " \
-           "(32, 10)" in msg
+    assert (
+        "bert.local_encoder.bev_pos_embeddings.0.weight: checkpoint (32, 9) vs expected "
+        "(32, 10)" in msg
+    )
     assert "bert.some_new_module.weight" in msg
     out, report = convert.from_torch(sd, cfg, init_params=params, strict=False)
     assert len(report.mismatched) == 1 and report.unused == ["bert.some_new_module.weight"]
     del sd["bert.global_encoder.sprel_linear.bias"]
-    with pytest.raises(DataError, match=r"topo/gasa/bias \(PyTorch name "
-                                        r"global_encoder.sprel_linear.bias\)"):
+    with pytest.raises(
+        DataError,
+        match=r"topo/gasa/bias \(PyTorch name "
+        r"global_encoder.sprel_linear.bias\)",
+    ):
         convert.from_torch(sd, cfg, init_params=None)
 
 
@@ -202,8 +213,10 @@ def test_unreadable_file_is_a_data_error(tmp_path):
 def test_load_torch_file_reads_a_saved_state_dict(tiny, tmp_path):
     torch = pytest.importorskip("torch")
     cfg, params = tiny
-    sd = {k: torch.from_numpy(np.array(v))  # a writable copy
-          for k, v in convert.to_torch(params, "pretrain").items()}
+    sd = {
+        k: torch.from_numpy(np.array(v))  # a writable copy
+        for k, v in convert.to_torch(params, "pretrain").items()
+    }
     path = tmp_path / "model_step_1.pt"
     torch.save(sd, path)
     loaded, _ = convert.load_torch_file(path)

@@ -40,8 +40,9 @@ def _fake(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
     mult = [7 ** (len(shape) - 1 - i) for i in range(len(shape))]
     n = 1 + sum((s - 1) * m for s, m in zip(shape, mult))
     buf = rng.standard_normal(n).astype(np.float32)
-    return np.lib.stride_tricks.as_strided(buf, shape, [m * buf.itemsize for m in mult],
-                                           writeable=False)
+    return np.lib.stride_tricks.as_strided(
+        buf, shape, [m * buf.itemsize for m in mult], writeable=False
+    )
 
 
 def _state(fname: str, seed: int, tied: dict[str, str]) -> dict[str, np.ndarray]:
@@ -68,8 +69,10 @@ def _flat(p):
 def _zeros_like_shapes(config, tasks):
     """init_params for the parameters a checkpoint lacks, without allocating them."""
     shapes = M.param_shapes(M.from_config(config, tasks=tasks), config)
-    return {k: np.broadcast_to(np.float32(0), v.shape) for k, v in
-            traverse_util.flatten_dict(shapes).items()}, shapes
+    return {
+        k: np.broadcast_to(np.float32(0), v.shape)
+        for k, v in traverse_util.flatten_dict(shapes).items()
+    }, shapes
 
 
 def _unflatten(flat):
@@ -77,12 +80,19 @@ def _unflatten(flat):
 
 
 # The reference's BERT naming, written from the real key lists: our module -> theirs.
-_ATTN = {"query": "{p}.query", "key": "{p}.key", "value": "{p}.value",
-         "out": "{o}.dense", "ln": "{o}.LayerNorm"}
+_ATTN = {
+    "query": "{p}.query",
+    "key": "{p}.key",
+    "value": "{p}.value",
+    "out": "{o}.dense",
+    "ln": "{o}.LayerNorm",
+}
 _LEAF = {"kernel": "weight", "scale": "weight", "bias": "bias", "embedding": "weight"}
-_CROSS = {"cross": ("visual_attention.att", "visual_attention.output"),
-          "lang_attn": ("lang_self_att.self", "lang_self_att.output"),
-          "visn_attn": ("visn_self_att.self", "visn_self_att.output")}
+_CROSS = {
+    "cross": ("visual_attention.att", "visual_attention.output"),
+    "lang_attn": ("lang_self_att.self", "lang_self_att.output"),
+    "visn_attn": ("visn_self_att.self", "visn_self_att.output"),
+}
 _CROSS_FFN = {"lang_ffn": ("lang_inter", "lang_output"), "visn_ffn": ("visn_inter", "visn_output")}
 
 
@@ -105,8 +115,9 @@ def _bert_name(path: str, text: str, cross: str | None, emb: str, mlm: dict[str,
         if blk == "attn":
             name = _ATTN[mod].format(p="attention.self", o="attention.output")
         else:
-            name = {"inter": "intermediate.dense", "out": "output.dense",
-                    "ln": "output.LayerNorm"}[mod]
+            name = {"inter": "intermediate.dense", "out": "output.dense", "ln": "output.LayerNorm"}[
+                mod
+            ]
         return f"{text}.{i}.{name}.{leaf}"
     if parts[0] in ("topo", "metric") and parts[1].startswith("layer_") and cross:
         i = int(parts[1].split("_")[1])
@@ -116,8 +127,7 @@ def _bert_name(path: str, text: str, cross: str | None, emb: str, mlm: dict[str,
             name = _ATTN[mod].format(p=p, o=o)
         else:
             inter, out = _CROSS_FFN[blk]
-            name = {"inter": f"{inter}.dense", "out": f"{out}.dense",
-                    "ln": f"{out}.LayerNorm"}[mod]
+            name = {"inter": f"{inter}.dense", "out": f"{out}.dense", "ln": f"{out}.LayerNorm"}[mod]
         return f"{cross}.{i}.{name}.{leaf}"
     if parts[0] == "mlm_head":
         return mlm[parts[1]] if len(parts) == 2 else f"{mlm[parts[1]]}.{leaf}"
@@ -149,15 +159,24 @@ def _check_filled(out, sd, name_of, report, text_rows=None):
 @pytest.fixture(scope="module")
 def lxmert_cfg():
     """Real sizes (BERT-base, 30522 tokens), fewer layers than LXMERT's 9 + 5 to stay small."""
-    return config_lib.load_config("configs/r2r_pretrain.py", [
-        "model.text_layers=2", "model.topo_layers=2", "model.metric_layers=2",
-        "model.pano_layers=1"])
+    return config_lib.load_config(
+        "configs/r2r_pretrain.py",
+        [
+            "model.text_layers=2",
+            "model.topo_layers=2",
+            "model.metric_layers=2",
+            "model.pano_layers=1",
+        ],
+    )
 
 
 def test_lxmert_real_keys(lxmert_cfg):
     cfg = lxmert_cfg
-    sd = _state("lxmert_keys.txt", 0, {"module.cls.predictions.decoder.weight":
-                                       "module.bert.embeddings.word_embeddings.weight"})
+    sd = _state(
+        "lxmert_keys.txt",
+        0,
+        {"module.cls.predictions.decoder.weight": "module.bert.embeddings.word_embeddings.weight"},
+    )
     assert len(sd) == 473 and sum(math.prod(v.shape) for v in sd.values()) == 251_492_648
     with pytest.raises(DataError, match="missing"):  # no panorama encoder etc. in LXMERT
         convert.from_torch(sd, cfg, source="lxmert")
@@ -165,13 +184,25 @@ def test_lxmert_real_keys(lxmert_cfg):
     out, report = convert.from_torch(sd, cfg, source="auto", init_params=_unflatten(init))
     assert report.source == "lxmert" and not report.mismatched
     n_text, n_x = 2, 2
-    unused = {k for k in sd if re.match(
-        r"module\.(bert\.encoder\.(r_layers|visn_fc)\.|bert\.pooler\.|cls\.seq_relationship\.|"
-        r"obj_predict_head\.|answer_head\.)", k)}
-    unused |= {k for k in sd if (m := re.match(r"module\.bert\.encoder\.layer\.(\d+)\.", k))
-               and int(m[1]) >= n_text}
-    unused |= {k for k in sd if (m := re.match(r"module\.bert\.encoder\.x_layers\.(\d+)\.", k))
-               and int(m[1]) >= n_x}
+    unused = {
+        k
+        for k in sd
+        if re.match(
+            r"module\.(bert\.encoder\.(r_layers|visn_fc)\.|bert\.pooler\.|cls\.seq_relationship\.|"
+            r"obj_predict_head\.|answer_head\.)",
+            k,
+        )
+    }
+    unused |= {
+        k
+        for k in sd
+        if (m := re.match(r"module\.bert\.encoder\.layer\.(\d+)\.", k)) and int(m[1]) >= n_text
+    }
+    unused |= {
+        k
+        for k in sd
+        if (m := re.match(r"module\.bert\.encoder\.x_layers\.(\d+)\.", k)) and int(m[1]) >= n_x
+    }
     assert len(unused) == 473 - 5 - 2 * 16 - 2 * 42 - 6  # embeddings, layers, MLM head (+ tied)
     # a cross-modal key feeds both map encoders, so an unused one is named once per copy
     assert {u.split(" (as ")[0] for u in report.unused} == unused
@@ -179,14 +210,27 @@ def test_lxmert_real_keys(lxmert_cfg):
     assert len(report.unused) == len(unused) + len(x_unused)
     for k in x_unused:
         for enc in ("global", "local"):
-            assert f"{k} (as {enc}_encoder.encoder.x_layers.{k.split('x_layers.')[1]})" \
+            assert (
+                f"{k} (as {enc}_encoder.encoder.x_layers.{k.split('x_layers.')[1]})"
                 in report.unused
-    mlm = {"transform": "module.cls.predictions.transform.dense",
-           "ln": "module.cls.predictions.transform.LayerNorm",
-           "bias": "module.cls.predictions.bias"}
-    _check_filled(out, sd, lambda p: _bert_name(p, "module.bert.encoder.layer",
-                                                "module.bert.encoder.x_layers",
-                                                "module.bert.embeddings", mlm), report)
+            )
+    mlm = {
+        "transform": "module.cls.predictions.transform.dense",
+        "ln": "module.cls.predictions.transform.LayerNorm",
+        "bias": "module.cls.predictions.bias",
+    }
+    _check_filled(
+        out,
+        sd,
+        lambda p: _bert_name(
+            p,
+            "module.bert.encoder.layer",
+            "module.bert.encoder.x_layers",
+            "module.bert.embeddings",
+            mlm,
+        ),
+        report,
+    )
     assert any("tied to the word embeddings" in n for n in report.notes)
 
 
@@ -195,13 +239,20 @@ def test_lxmert_real_keys(lxmert_cfg):
 
 
 def test_xlmr_base_real_keys():
-    cfg = config_lib.load_config("configs/rxr_pretrain.py", [
-        "model.topo_layers=1", "model.metric_layers=1", "model.pano_layers=1"])
+    cfg = config_lib.load_config(
+        "configs/rxr_pretrain.py",
+        ["model.topo_layers=1", "model.metric_layers=1", "model.pano_layers=1"],
+    )
     n_text = int(cfg.model.text_layers)
     assert n_text < 12
-    sd = _state("xlmr_base_keys.txt", 1, {"lm_head.decoder.weight":
-                                          "roberta.embeddings.word_embeddings.weight",
-                                          "lm_head.decoder.bias": "lm_head.bias"})
+    sd = _state(
+        "xlmr_base_keys.txt",
+        1,
+        {
+            "lm_head.decoder.weight": "roberta.embeddings.word_embeddings.weight",
+            "lm_head.decoder.bias": "lm_head.bias",
+        },
+    )
     assert len(sd) == 204
     # XLMRobertaModel's well-known size: 278,043,648 with its pooler (768 x 768 + 768)
     body = sum(math.prod(v.shape) for k, v in sd.items() if k.startswith("roberta."))
@@ -209,13 +260,20 @@ def test_xlmr_base_real_keys():
     init, _ = _zeros_like_shapes(cfg, None)
     out, report = convert.from_torch(sd, cfg, source="auto", init_params=_unflatten(init))
     assert report.source == "xlmr" and not report.mismatched
-    unused = {k for k in sd if (m := re.match(r"roberta\.encoder\.layer\.(\d+)\.", k))
-              and int(m[1]) >= n_text}
+    unused = {
+        k
+        for k in sd
+        if (m := re.match(r"roberta\.encoder\.layer\.(\d+)\.", k)) and int(m[1]) >= n_text
+    }
     assert set(report.unused) == unused and len(unused) == (12 - n_text) * 16
     mlm = {"transform": "lm_head.dense", "ln": "lm_head.layer_norm", "bias": "lm_head.bias"}
-    _check_filled(out, sd, lambda p: _bert_name(p, "roberta.encoder.layer", None,
-                                                "roberta.embeddings", mlm), report,
-                  text_rows=int(cfg.model.type_vocab_size))
+    _check_filled(
+        out,
+        sd,
+        lambda p: _bert_name(p, "roberta.encoder.layer", None, "roberta.embeddings", mlm),
+        report,
+        text_rows=int(cfg.model.type_vocab_size),
+    )
     notes = " ".join(report.notes)
     assert "lm_head.decoder.bias" in notes and "tiled to 2 rows" in notes
     assert "text_position_offset" not in notes  # the rxr config already starts at 2
@@ -227,10 +285,14 @@ def test_xlmr_base_real_keys():
 
 def test_official_bevbert_r2r_pretrain_real_keys():
     """Every key of the authors' checkpoint fills one of ours and nothing is left over."""
-    cfg = config_lib.load_config("configs/r2r_pretrain.py", [
-        "model.view_feat_dim=512", "model.hsap_fusion_rule=reference"])
-    sd = _state("bevbert_r2r_pretrain_keys.txt", 2, {
-        "mlm_head.predictions.decoder.weight": "bert.embeddings.word_embeddings.weight"})
+    cfg = config_lib.load_config(
+        "configs/r2r_pretrain.py", ["model.view_feat_dim=512", "model.hsap_fusion_rule=reference"]
+    )
+    sd = _state(
+        "bevbert_r2r_pretrain_keys.txt",
+        2,
+        {"mlm_head.predictions.decoder.weight": "bert.embeddings.word_embeddings.weight"},
+    )
     _, shapes = _zeros_like_shapes(cfg, None)
     # the same size our model-info reports, counted from the frozen list (decoder tied)
     n = sum(math.prod(v.shape) for k, v in sd.items() if k != "mlm_head.predictions.decoder.weight")
@@ -238,26 +300,40 @@ def test_official_bevbert_r2r_pretrain_real_keys():
     out, report = convert.from_torch(sd, cfg, source="auto")
     assert report.source == "bevbert" and report.ok, str(report)
     flat = _flat(out)
-    mlm = {"transform": "mlm_head.predictions.transform.dense",
-           "ln": "mlm_head.predictions.transform.LayerNorm", "bias": "mlm_head.predictions.bias"}
+    mlm = {
+        "transform": "mlm_head.predictions.transform.dense",
+        "ln": "mlm_head.predictions.transform.LayerNorm",
+        "bias": "mlm_head.predictions.bias",
+    }
     for path, leaf in flat.items():  # text side and both cross-modal stacks, by the BERT names
         enc = {"topo": "global", "metric": "local"}.get(path.split("/")[0])
-        name = _bert_name(path, "bert.lang_encoder.layer",
-                          enc and f"bert.{enc}_encoder.encoder.x_layers", "bert.embeddings", mlm)
+        name = _bert_name(
+            path,
+            "bert.lang_encoder.layer",
+            enc and f"bert.{enc}_encoder.encoder.x_layers",
+            "bert.embeddings",
+            mlm,
+        )
         if name is not None:
             _same(leaf, sd[name].T if path.endswith("/kernel") else sd[name], path)
     d = 768
     ip = sd["bert.img_embeddings.pano_encoder.layers.1.self_attn.in_proj_weight"]
     for k, part in enumerate(("query", "key", "value")):
-        np.testing.assert_array_equal(flat[f"pano/layer_1/{part}/kernel"],
-                                      ip[k * d:(k + 1) * d].T)
-    np.testing.assert_array_equal(flat["pano/img_embed/dense/kernel"],
-                                  sd["bert.img_embeddings.img_linear.weight"].T)
-    np.testing.assert_array_equal(flat["topo/gasa/kernel"],
-                                  sd["bert.global_encoder.sprel_linear.weight"].T)
-    np.testing.assert_array_equal(flat["sap_fuse/dense/kernel"],
-                                  sd["sap_fuse_linear.net.0.weight"].T)
-    np.testing.assert_array_equal(flat["metric/pos_embed/dense/kernel"],
-                                  sd["bert.local_encoder.bev_pos_embeddings.0.weight"].T)
+        np.testing.assert_array_equal(
+            flat[f"pano/layer_1/{part}/kernel"], ip[k * d : (k + 1) * d].T
+        )
+    np.testing.assert_array_equal(
+        flat["pano/img_embed/dense/kernel"], sd["bert.img_embeddings.img_linear.weight"].T
+    )
+    np.testing.assert_array_equal(
+        flat["topo/gasa/kernel"], sd["bert.global_encoder.sprel_linear.weight"].T
+    )
+    np.testing.assert_array_equal(
+        flat["sap_fuse/dense/kernel"], sd["sap_fuse_linear.net.0.weight"].T
+    )
+    np.testing.assert_array_equal(
+        flat["metric/pos_embed/dense/kernel"],
+        sd["bert.local_encoder.bev_pos_embeddings.0.weight"].T,
+    )
     theirs = sd["local_sem_head.net.3.bias"]  # their row 0 is misc, our last row
     np.testing.assert_array_equal(flat["msi_head/out/bias"], np.roll(theirs, -1))

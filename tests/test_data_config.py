@@ -17,11 +17,21 @@ from bevbert_jax.maps import build
 from bevbert_jax.world import instructions, observations, scenes, tokenizers
 
 IDS = ["A", "B", "C", "D", "E", "F", "G"]
-POS = [[0, 0, 1.5], [0, 2, 1.5], [3, 2, 1.5], [-1, 0, 1.5], [0, 5.5, 1.5], [3, 5, 2.5],
-       [2, 0, 1.5]]
+POS = [[0, 0, 1.5], [0, 2, 1.5], [3, 2, 1.5], [-1, 0, 1.5], [0, 5.5, 1.5], [3, 5, 2.5], [2, 0, 1.5]]
 EDGES = [(0, 1), (0, 3), (0, 6), (1, 2), (1, 4), (2, 5), (2, 6), (4, 5)]
-TINY_VOCAB = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", "walk", "to", "the", "bedroom",
-              "go", "north"]
+TINY_VOCAB = [
+    "[PAD]",
+    "[UNK]",
+    "[CLS]",
+    "[SEP]",
+    "[MASK]",
+    "walk",
+    "to",
+    "the",
+    "bedroom",
+    "go",
+    "north",
+]
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
@@ -32,19 +42,35 @@ def data_root(tmp_path_factory):
     conn = root / "connectivity"
     conn.mkdir()
     (conn / "toy_connectivity.json").write_text(
-        json.dumps(scenes.to_connectivity(IDS, np.array(POS, float), EDGES)))
+        json.dumps(scenes.to_connectivity(IDS, np.array(POS, float), EDGES))
+    )
     rng = np.random.default_rng(0)
-    fields = dict(view_feats=((36, 16), np.float16), grid_feats=((12, 14, 14, 16), np.float16),
-                  depth=((12, 14, 14), np.float32), semantics=((12, 14, 14), np.uint8))
+    fields = dict(
+        view_feats=((36, 16), np.float16),
+        grid_feats=((12, 14, 14, 16), np.float16),
+        depth=((12, 14, 14), np.float32),
+        semantics=((12, 14, 14), np.uint8),
+    )
     with observations.ArrayStoreWriter(root / "observations", fields, shard_size=4) as w:
         for vp in IDS:
-            w.add("toy", vp, view_feats=rng.standard_normal((36, 16)).astype(np.float16),
-                  grid_feats=rng.standard_normal((12, 14, 14, 16)).astype(np.float16),
-                  depth=rng.uniform(0.3, 4.0, (12, 14, 14)).astype(np.float32),
-                  semantics=rng.integers(0, 41, (12, 14, 14)).astype(np.uint8))
+            w.add(
+                "toy",
+                vp,
+                view_feats=rng.standard_normal((36, 16)).astype(np.float16),
+                grid_feats=rng.standard_normal((12, 14, 14, 16)).astype(np.float16),
+                depth=rng.uniform(0.3, 4.0, (12, 14, 14)).astype(np.float32),
+                semantics=rng.integers(0, 41, (12, 14, 14)).astype(np.uint8),
+            )
     (root / "R2R").mkdir()
-    ann = [dict(scan="toy", path_id=7, path=["A", "B", "C"], heading=0.0,
-                instructions=["walk to the bedroom", "go north"])]
+    ann = [
+        dict(
+            scan="toy",
+            path_id=7,
+            path=["A", "B", "C"],
+            heading=0.0,
+            instructions=["walk to the bedroom", "go north"],
+        )
+    ]
     (root / "R2R" / "R2R_train.json").write_text(json.dumps(ann))
     return root
 
@@ -72,8 +98,9 @@ def test_tokenizer_from_config_default_file_and_errors(tmp_path, data_root):
     with pytest.raises(DataError, match="x.model': no such file"):
         tokenizers.tokenizer_from_config(_cfg(data_root, f"data.vocab={tmp_path / 'x.model'}"))
     with pytest.raises(ConfigError, match="11 ids but model.vocab_size=8"):
-        tokenizers.tokenizer_from_config(_cfg(data_root, f"data.vocab={vocab}",
-                                              "model.vocab_size=8"))
+        tokenizers.tokenizer_from_config(
+            _cfg(data_root, f"data.vocab={vocab}", "model.vocab_size=8")
+        )
     with pytest.raises(ConfigError, match="pad id 0 but model.pad_token_id=1"):
         tokenizers.tokenizer_from_config(_cfg(data_root, "model.pad_token_id=1"))
 
@@ -107,21 +134,35 @@ def test_build_maps_reports_and_refuses_sizes(tmp_path, data_root, capsys):
     assert (d["longest_path"], d["most_nodes"], d["most_cands"]) == (3, 8, 3)
     assert "scan toy" in d["most_nodes_at"]
     with pytest.raises(DataError) as e:
-        build.build_maps(_cfg(data_root, "maps.max_steps=2", "maps.max_nodes=7"),
-                         tmp_path / "small", split="train", progress=False)
+        build.build_maps(
+            _cfg(data_root, "maps.max_steps=2", "maps.max_nodes=7"),
+            tmp_path / "small",
+            split="train",
+            progress=False,
+        )
     assert "raise maps.max_steps to at least 3" in str(e.value)
     assert "raise maps.max_nodes to at least 8" in str(e.value)
     assert not (tmp_path / "small").exists()  # refused before anything was written
-    args = ["build-maps", "--config", "tiny", "--split", "train", "--no-progress",
-            f"--out={tmp_path / 'cli'}", f"--config.data.root={data_root}",
-            "--config.data.dataset=r2r"]
+    args = [
+        "build-maps",
+        "--config",
+        "tiny",
+        "--split",
+        "train",
+        "--no-progress",
+        f"--out={tmp_path / 'cli'}",
+        f"--config.data.root={data_root}",
+        "--config.data.dataset=r2r",
+    ]
     assert main.main(args) == 0
     assert "longest path 3 viewpoints (maps.max_steps=4), most nodes 8" in capsys.readouterr().out
 
 
 @pytest.mark.skipif(not REAL.is_dir(), reason="no ../shared/data (real R2R / REVERIE)")
-@pytest.mark.parametrize("name,dataset,folder", [
-    ("r2r_pretrain", "r2r", "R2R"), ("reverie_pretrain", "reverie", "REVERIE")])
+@pytest.mark.parametrize(
+    "name,dataset,folder",
+    [("r2r_pretrain", "r2r", "R2R"), ("reverie_pretrain", "reverie", "REVERIE")],
+)
 def test_pretraining_configs_are_sized_by_the_real_data(name, dataset, folder):
     """T and N of the pre-training configs are the real maxima over train + val (prefixes of
     the expert paths), not a guess: every path fits and the longest needs all of T."""
@@ -129,8 +170,9 @@ def test_pretraining_configs_are_sized_by_the_real_data(name, dataset, folder):
     sc = scenes.Scenes(REAL / "matterport" / "connectivity")
     seen = {"longest_path": 0, "most_nodes": 0, "most_cands": 0}
     for split in ("train", "val_seen", "val_unseen"):
-        items = instructions.load_annotations(REAL / folder / f"{folder}_{split}.json", dataset,
-                                              tokenizer=_NoText(), max_len=None)
+        items = instructions.load_annotations(
+            REAL / folder / f"{folder}_{split}.json", dataset, tokenizer=_NoText(), max_len=None
+        )
         d = build.data_sizes(build.make_plan(items), sc)
         build.check_data_sizes(cfg, d, split)
         seen = {k: max(v, d[k]) for k, v in seen.items()}

@@ -25,11 +25,21 @@ from bevbert_jax.world import observations, synthetic
 from bevbert_jax.world.observations import array_store
 from bevbert_jax.world.synthetic import generate
 
-ONE = ["world.train_houses=1", "world.val_seen_houses=0", "world.val_unseen_houses=0",
-       "world.rooms_min=3", "world.rooms_max=5", "world.paths_per_house=3",
-       "world.val_paths_per_house=1", "world.reverie_paths_per_house=1",
-       "world.reverie_val_paths_per_house=0", "world.instructions_per_path=1",
-       "model.grid_feat_dim=16", "model.view_feat_dim=8", "maps.max_cands=16"]
+ONE = [
+    "world.train_houses=1",
+    "world.val_seen_houses=0",
+    "world.val_unseen_houses=0",
+    "world.rooms_min=3",
+    "world.rooms_max=5",
+    "world.paths_per_house=3",
+    "world.val_paths_per_house=1",
+    "world.reverie_paths_per_house=1",
+    "world.reverie_val_paths_per_house=0",
+    "world.instructions_per_path=1",
+    "model.grid_feat_dim=16",
+    "model.view_feat_dim=8",
+    "maps.max_cands=16",
+]
 
 
 def cfg_for(root, *extra):
@@ -41,8 +51,9 @@ def make(root, *extra, **kw):
 
 
 def build_train(root, maps, *extra, **kw):
-    return build.build_maps(cfg_for(root, *extra), maps / "train", split="train",
-                            progress=False, shard_size=4, **kw)
+    return build.build_maps(
+        cfg_for(root, *extra), maps / "train", split="train", progress=False, shard_size=4, **kw
+    )
 
 
 def one_line_error(capsys, *args) -> str:
@@ -68,8 +79,9 @@ def maps(world, tmp_path):
 
 
 def snapshot(folder: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
-            if p.is_file()}
+    return {
+        str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()
+    }
 
 
 # ---- 2. nothing is lost: --overwrite replaces only what the tool wrote ------------------------
@@ -83,8 +95,15 @@ def _user_folder(path: Path) -> Path:
 def test_make_world_overwrite_refuses_a_folder_it_did_not_write(tmp_path, capsys):
     user = _user_folder(tmp_path / "mine")
     before = snapshot(user)
-    err = one_line_error(capsys, "make-world", "--out", str(user), "--overwrite",
-                         "--no-progress", *(f"--config.{o}" for o in ONE))
+    err = one_line_error(
+        capsys,
+        "make-world",
+        "--out",
+        str(user),
+        "--overwrite",
+        "--no-progress",
+        *(f"--config.{o}" for o in ONE),
+    )
     assert "not a world made by make-world" in err and "notes.txt" in err
     assert snapshot(user) == before
     # a world.json of something else is not ours either
@@ -164,10 +183,15 @@ def test_disk_estimate_follows_the_config():
 
 def test_too_small_disk_is_refused_before_starting(tmp_path, monkeypatch, capsys):
     usage = shutil.disk_usage(tmp_path)
-    monkeypatch.setattr(generate.shutil, "disk_usage",
-                        lambda p: usage._replace(free=1000))
-    err = one_line_error(capsys, "make-world", "--out", str(tmp_path / "w"), "--no-progress",
-                         *(f"--config.{o}" for o in ONE))
+    monkeypatch.setattr(generate.shutil, "disk_usage", lambda p: usage._replace(free=1000))
+    err = one_line_error(
+        capsys,
+        "make-world",
+        "--out",
+        str(tmp_path / "w"),
+        "--no-progress",
+        *(f"--config.{o}" for o in ONE),
+    )
     assert "not enough disk space" in err and "needs about" in err and "1.0 KB is free" in err
     assert list(tmp_path.iterdir()) == []
 
@@ -175,8 +199,7 @@ def test_too_small_disk_is_refused_before_starting(tmp_path, monkeypatch, capsys
 def test_large_world_says_its_size_first(tmp_path, monkeypatch):
     monkeypatch.setattr(generate, "LARGE_WORLD", 0)
     lines = []
-    synthetic.make_world(cfg_for(tmp_path / "w"), tmp_path / "w", progress=False,
-                         log=lines.append)
+    synthetic.make_world(cfg_for(tmp_path / "w"), tmp_path / "w", progress=False, log=lines.append)
     assert lines[0].startswith("note: this world needs about") and " MB of disk" in lines[0]
 
 
@@ -191,8 +214,16 @@ def test_disk_full_while_writing_is_one_line_and_leaves_nothing(tmp_path, monkey
         return os.pwrite(fd, data, offset)
 
     monkeypatch.setattr(array_store, "os", _OsWith(pwrite=full))
-    err = one_line_error(capsys, "make-world", "--out", str(tmp_path / "w"), "--no-progress",
-                         "--workers", "1", *(f"--config.{o}" for o in ONE))
+    err = one_line_error(
+        capsys,
+        "make-world",
+        "--out",
+        str(tmp_path / "w"),
+        "--no-progress",
+        "--workers",
+        "1",
+        *(f"--config.{o}" for o in ONE),
+    )
     assert "disk full while writing the world" in err and "needs about" in err
     assert "partial world was removed" in err
     assert list(tmp_path.iterdir()) == []
@@ -214,8 +245,7 @@ def test_store_shards_are_not_written_through_a_memory_map(tmp_path, monkeypatch
 
     monkeypatch.setattr(np.lib.format, "open_memmap", no_memmap)
     monkeypatch.setattr(np, "memmap", no_memmap)
-    with observations.ArrayStoreWriter(tmp_path / "s", {"depth": (12, 14, 14)},
-                                       shard_size=3) as w:
+    with observations.ArrayStoreWriter(tmp_path / "s", {"depth": (12, 14, 14)}, shard_size=3) as w:
         for i in range(4):
             w.add("s", f"v{i}", depth=np.full((12, 14, 14), i, np.float32))
     monkeypatch.undo()
@@ -243,8 +273,9 @@ def test_stale_partial_folders_are_cleaned_busy_ones_named(tmp_path):
         other = tmp_path / f".other.partial-{dead}"  # another world's: not ours to touch
         other.mkdir()
         lines = []
-        synthetic.make_world(cfg_for(tmp_path / "w"), tmp_path / "w", progress=False,
-                             log=lines.append)
+        synthetic.make_world(
+            cfg_for(tmp_path / "w"), tmp_path / "w", progress=False, log=lines.append
+        )
     finally:
         sleeper.kill()
         sleeper.wait()
@@ -263,11 +294,24 @@ def test_kill_9_leaves_a_partial_folder_the_next_run_removes(tmp_path):
     repo = Path(__file__).resolve().parents[1]
     out = tmp_path / "w"
     many = [o for o in ONE if not o.startswith("world.train_houses")] + ["world.train_houses=40"]
-    proc = subprocess.Popen([sys.executable, "-m", "bevbert_jax.main", "make-world", "--out",
-                             str(out), "--workers", "1", "--no-progress",
-                             *(f"--config.{o}" for o in many)], cwd=repo,
-                            env={**os.environ, "PYTHONPATH": str(repo)},
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "bevbert_jax.main",
+            "make-world",
+            "--out",
+            str(out),
+            "--workers",
+            "1",
+            "--no-progress",
+            *(f"--config.{o}" for o in many),
+        ],
+        cwd=repo,
+        env={**os.environ, "PYTHONPATH": str(repo)},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         deadline = time.time() + 60
         while time.time() < deadline and not list(tmp_path.glob(".w.partial-*/observations")):
@@ -286,8 +330,9 @@ def test_kill_9_leaves_a_partial_folder_the_next_run_removes(tmp_path):
 # ---- 4. rebuild repairs exactly the missing / truncated / corrupt shards ----------------------
 def _built_shards(world, maps, capsys=None):
     seen = []
-    build_train(world, maps, hook=lambda e, s, r: seen.append(s) if e == "shard" else None,
-                log=print)
+    build_train(
+        world, maps, hook=lambda e, s, r: seen.append(s) if e == "shard" else None, log=print
+    )
     return seen
 
 
@@ -316,8 +361,12 @@ def test_rebuild_repairs_exactly_the_bad_shards(world, maps, damage, capsys):
     assert rebuilt == ([] if damage == "side" else [2])
     assert "repairing 1 damaged or missing file(s)" in out
     assert ("samples.npy" if damage == "side" else "records-00002.array_record") in out
-    assert {"delete": "missing", "truncate": "truncated", "corrupt": "corrupt",
-            "side": "truncated"}[damage] in out
+    assert {
+        "delete": "missing",
+        "truncate": "truncated",
+        "corrupt": "corrupt",
+        "side": "truncated",
+    }[damage] in out
     now = snapshot(train)
     assert now.keys() == good.keys()
     assert all(now[k] == good[k] for k in now if k != "manifest.json")  # byte-identical
@@ -326,9 +375,25 @@ def test_rebuild_repairs_exactly_the_bad_shards(world, maps, damage, capsys):
 
 def test_build_maps_cli_says_what_it_repaired(world, maps, capsys):
     (maps / "train" / "records-00001.array_record").unlink()
-    assert main(["build-maps", "--config", "configs/synthetic.py", "--out", str(maps),
-                 "--split", "train", "--shard-size", "4", "--no-progress",
-                 *(f"--config.{o}" for o in ONE), f"--config.data.root={world}"]) == 0
+    assert (
+        main(
+            [
+                "build-maps",
+                "--config",
+                "configs/synthetic.py",
+                "--out",
+                str(maps),
+                "--split",
+                "train",
+                "--shard-size",
+                "4",
+                "--no-progress",
+                *(f"--config.{o}" for o in ONE),
+                f"--config.data.root={world}",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "records-00001.array_record missing" in out and "train: " in out
     assert (maps / "train" / "records-00001.array_record").is_file()
@@ -363,8 +428,11 @@ def test_reader_errors_name_the_file_and_the_fix(world, maps):
     shard.write_bytes(bytes(data))
     ds = dataset.open_maps(train)
     ds.record(0)  # shard 0 is fine
-    with pytest.raises(DataError, match=r"records-00001.array_record is corrupt .*Riegeli.*"
-                                        r"run bevbert-jax build-maps .* again"):
+    with pytest.raises(
+        DataError,
+        match=r"records-00001.array_record is corrupt .*Riegeli.*"
+        r"run bevbert-jax build-maps .* again",
+    ):
         ds.record(4)  # shard 1 (4 records a shard)
     shard.write_bytes(bytes(data[:-1000]))
     with pytest.raises(DataError, match=r"records-00001.array_record is truncated"):
@@ -387,12 +455,24 @@ def test_reader_errors_name_the_file_and_the_fix(world, maps):
 def test_corrupt_manifest_from_every_command_and_the_way_out(world, maps, capsys):
     (maps / "train" / "manifest.json").write_text("{ not json")
     png = maps.parent / "m.png"
-    err = one_line_error(capsys, "show-map", "--maps", str(maps), "--split", "train",
-                         "--out", str(png))
+    err = one_line_error(
+        capsys, "show-map", "--maps", str(maps), "--split", "train", "--out", str(png)
+    )
     assert "manifest.json is corrupt" in err and "--overwrite" in err
-    args = ["build-maps", "--config", "configs/synthetic.py", "--out", str(maps), "--split",
-            "train", "--shard-size", "4", "--no-progress", *(f"--config.{o}" for o in ONE),
-            f"--config.data.root={world}"]
+    args = [
+        "build-maps",
+        "--config",
+        "configs/synthetic.py",
+        "--out",
+        str(maps),
+        "--split",
+        "train",
+        "--shard-size",
+        "4",
+        "--no-progress",
+        *(f"--config.{o}" for o in ONE),
+        f"--config.data.root={world}",
+    ]
     err = one_line_error(capsys, *args)
     assert "manifest.json is corrupt" in err and "--overwrite" in err
     assert main([*args, "--overwrite"]) == 0
@@ -408,8 +488,11 @@ def test_store_reader_names_a_damaged_shard(world):
     key = tuple(rec["keys"][0])
     shard.write_bytes(shard.read_bytes()[:-1000])
     store = observations.open_store(world / "observations")
-    with pytest.raises(DataError, match=r"shard-00000.grid_feats.npy is truncated .*make-world "
-                                        r"--out .* --overwrite"):
+    with pytest.raises(
+        DataError,
+        match=r"shard-00000.grid_feats.npy is truncated .*make-world "
+        r"--out .* --overwrite",
+    ):
         store.get(*key)
     del rec["bytes"]  # an older manifest: numpy's mmap ValueError becomes a DataError
     (world / "observations" / "manifest.json").write_text(json.dumps(m))
@@ -426,8 +509,9 @@ def test_show_map_refuses_maps_of_a_regenerated_world(world, maps, capsys):
     assert main(["show-map", "--maps", str(maps), "--split", "train", "--out", str(png)]) == 0
     make(world, "world.seed=7", overwrite=True)
     capsys.readouterr()
-    err = one_line_error(capsys, "show-map", "--maps", str(maps), "--split", "train",
-                         "--out", str(png))
+    err = one_line_error(
+        capsys, "show-map", "--maps", str(maps), "--split", "train", "--out", str(png)
+    )
     assert "built from another observation store" in err and "--overwrite" in err
     with pytest.raises(DataError, match="another observation store"):
         dataset.open_maps(maps / "train")[0]

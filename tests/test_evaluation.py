@@ -29,19 +29,31 @@ R2 = math.sqrt(2.0)
 def make_graph(scan, nodes, edges):
     ids = list(nodes)
     pos = np.array([[*nodes[v], 0.0] for v in ids], dtype=np.float64)
-    e = np.array(sorted((min(ids.index(a), ids.index(b)), max(ids.index(a), ids.index(b)))
-                        for a, b in edges), dtype=np.int64).reshape(-1, 2)
+    e = np.array(
+        sorted(
+            (min(ids.index(a), ids.index(b)), max(ids.index(a), ids.index(b))) for a, b in edges
+        ),
+        dtype=np.int64,
+    ).reshape(-1, 2)
     w = np.linalg.norm(pos[e[:, 0]] - pos[e[:, 1]], axis=-1)
-    return NavGraph(scan=scan, ids=ids, positions=pos, heights=np.full(len(ids), 1.5), edges=e,
-                    weights=w)
+    return NavGraph(
+        scan=scan, ids=ids, positions=pos, heights=np.full(len(ids), 1.5), edges=e, weights=w
+    )
 
 
-LINE = make_graph("line", dict(a=(0, 0), b=(2, 0), c=(4, 0), d=(6, 0), e=(8, 0)),
-                  [("a", "b"), ("b", "c"), ("c", "d"), ("d", "e")])
-SQUARE = make_graph("square", dict(p=(0, 0), q=(3, 0), r=(3, 3), s=(0, 3)),
-                    [("p", "q"), ("q", "r"), ("r", "s"), ("s", "p"), ("p", "r")])
-DEAD = make_graph("dead", dict(a=(0, 0), b=(2, 0), c=(4, 0), d=(2, 2)),
-                  [("a", "b"), ("b", "c"), ("b", "d")])
+LINE = make_graph(
+    "line",
+    dict(a=(0, 0), b=(2, 0), c=(4, 0), d=(6, 0), e=(8, 0)),
+    [("a", "b"), ("b", "c"), ("c", "d"), ("d", "e")],
+)
+SQUARE = make_graph(
+    "square",
+    dict(p=(0, 0), q=(3, 0), r=(3, 3), s=(0, 3)),
+    [("p", "q"), ("q", "r"), ("r", "s"), ("s", "p"), ("p", "r")],
+)
+DEAD = make_graph(
+    "dead", dict(a=(0, 0), b=(2, 0), c=(4, 0), d=(2, 2)), [("a", "b"), ("b", "c"), ("b", "d")]
+)
 GRAPHS = {"line": LINE, "square": SQUARE, "dead": DEAD}
 
 
@@ -67,6 +79,7 @@ def cls_value(pc, pl_ref, pl_pred):
 
 
 # ---- the straight line, reference a-b-c-d (|R| = 4, goal d at x=6, L = 6) --------------------
+
 
 def test_line_stops_one_node_short():
     # P = a-b-c: TL 4, NE d(c,d) = 2 < 3 -> SR 1, OSR 1, SPL = 6 / max(4, 6) = 1.
@@ -118,6 +131,7 @@ def test_line_exact_expert():
 
 # ---- the square with a diagonal, reference p-q-r (|R| = 3, PL(R) = 6, d(p,r) = 3 sqrt2) ----
 
+
 def test_square_diagonal_shortcut():
     # P = p-r: TL 3 sqrt2, NE 0 -> SR 1; SPL shortest = 3sqrt2 / 3sqrt2 = 1; expert: L = 6 >= TL
     # -> 1. cost rows p = [0 3 3sqrt2], r = [3sqrt2 3 0]: D[1] = 0 3 7.24, D[2] = 4.24 3 3
@@ -166,6 +180,7 @@ def test_square_passes_the_goal_oracle_success():
 
 # ---- the dead end, reference a-b-c (|R| = 3, L = 4) ------------------------------------------
 
+
 def test_dead_end_detour():
     # P = a-b-d-b-c: TL 8, NE 0 -> SR 1, SPL = 4/8. d(d,a) = d(d,c) = 4, d(d,b) = 2.
     # cost rows a [0 2 4], b [2 0 2], d [4 2 4], b [2 0 2], c [4 2 0];
@@ -199,13 +214,16 @@ def test_turns_in_place_are_collapsed():
 
 # ---- REVERIE on the square: object 7 is visible from r and s; reference p-q-r ----------------
 
+
 def test_reverie_metrics():
     refs = [ref(f"1_7_{k}", "square", "pqr", 7) for k in range(4)]
-    preds = [pred("1_7_0", "ps", 7),    # stops at s (sees 7): SR 1; TL 3 <= L -> SPL 1, RGSPL 1
-             pred("1_7_1", "pqrs", 8),  # SR 1, TL 9: SPL 3sqrt2/9; wrong object -> RGS 0
-             pred("1_7_2", "prq", 7),   # stops at q: SR 0, OSR 1 (r); RGS 1 (object right
-                                        # regardless of the stop): RGSPL = 3sqrt2/(3sqrt2+3)
-             pred("1_7_3", "p", 7)]     # never moves: SR 0, OSR 0; RGS 1, RGSPL = L/max(0,L) = 1
+    preds = [
+        pred("1_7_0", "ps", 7),  # stops at s (sees 7): SR 1; TL 3 <= L -> SPL 1, RGSPL 1
+        pred("1_7_1", "pqrs", 8),  # SR 1, TL 9: SPL 3sqrt2/9; wrong object -> RGS 0
+        pred("1_7_2", "prq", 7),  # stops at q: SR 0, OSR 1 (r); RGS 1 (object right
+        # regardless of the stop): RGSPL = 3sqrt2/(3sqrt2+3)
+        pred("1_7_3", "p", 7),
+    ]  # never moves: SR 0, OSR 0; RGS 1, RGSPL = L/max(0,L) = 1
     goals = {"square_7": ["r", "s"]}
     agg, items = evaluate(preds, refs, GRAPHS, "reverie", goals=goals)
     sr = [i["sr"] for i in items]
@@ -216,9 +234,17 @@ def test_reverie_metrics():
     assert [i["spl"] for i in items] == pytest.approx([1.0, 3 * R2 / 9, 0.0, 0.0])
     assert [i["rgspl"] for i in items] == pytest.approx([1.0, 0.0, 2 - R2, 1.0])
     # TL 3, 9, 3sqrt2 + 3, 0; NE to r: 3, 3, 3, 3sqrt2
-    assert agg == pytest.approx(dict(tl=(15 + 3 * R2) / 4, ne=(9 + 3 * R2) / 4, sr=0.5,
-                                     osr=0.75, spl=(1 + 3 * R2 / 9) / 4, rgs=0.75,
-                                     rgspl=(1 + 2 - R2 + 1) / 4))
+    assert agg == pytest.approx(
+        dict(
+            tl=(15 + 3 * R2) / 4,
+            ne=(9 + 3 * R2) / 4,
+            sr=0.5,
+            osr=0.75,
+            spl=(1 + 3 * R2 / 9) / 4,
+            rgs=0.75,
+            rgspl=(1 + 2 - R2 + 1) / 4,
+        )
+    )
     assert set(agg) == {"tl", "ne", "sr", "osr", "spl", "rgs", "rgspl"}
     # expert-length SPL: L = 6 -> item 1: 6/9; item 2: RGSPL 6 / (3sqrt2 + 3) = 2 (sqrt2 - 1)
     _, items = evaluate(preds, refs, GRAPHS, "reverie", goals=goals, spl="expert")
@@ -232,8 +258,10 @@ def test_reverie_metrics():
 
 def test_reverie_goals_from_bboxes_need_visible_pos():
     # an object listed with an empty visible_pos does not count as visible from there
-    bboxes = {"square_s": {"7": {"name": "lamp", "visible_pos": [3], "bbox2d": [[0, 0, 1, 1]]}},
-              "square_q": {"7": {"name": "lamp", "visible_pos": [], "bbox2d": []}}}
+    bboxes = {
+        "square_s": {"7": {"name": "lamp", "visible_pos": [3], "bbox2d": [[0, 0, 1, 1]]}},
+        "square_q": {"7": {"name": "lamp", "visible_pos": [], "bbox2d": []}},
+    }
     refs = [ref("1_7_0", "square", "pqr", 7), ref("1_7_1", "square", "pqr", 7)]
     preds = [pred("1_7_0", "ps", 7), pred("1_7_1", "pq", 7)]
     _, items = evaluate(preds, refs, GRAPHS, "reverie", bboxes=bboxes)
@@ -241,6 +269,7 @@ def test_reverie_goals_from_bboxes_need_visible_pos():
 
 
 # ---- aggregates and the lenient mode ---------------------------------------------------------
+
 
 def test_aggregate_names_and_means():
     refs = [ref("1_0", "line", "abcd"), ref("2_0", "dead", "abc")]
@@ -270,15 +299,18 @@ def test_lenient_counts_bad_entries_as_failures():
 
 def test_every_problem_listed_in_one_error():
     refs = [ref(f"{k}_0", "dead", "abc") for k in range(9)]
-    preds = [pred("0_0", "abc"),
-             pred("1_0", "abc"), pred("1_0", "abc"),  # duplicated
-             pred("2_0", "abzc"),                     # unknown viewpoint z
-             pred("3_0", "bc"),                       # wrong start
-             pred("4_0", "ac"),                       # jump a -> c (not adjacent)
-             pred("5_0", ""),                         # empty trajectory
-             pred("99_0", "abc"),                     # unknown id
-             {"instr_id": "6_0", "trajectory": [[1, 2, 3]]},  # malformed
-             pred("7_0", "abc")]                      # 8_0 missing
+    preds = [
+        pred("0_0", "abc"),
+        pred("1_0", "abc"),
+        pred("1_0", "abc"),  # duplicated
+        pred("2_0", "abzc"),  # unknown viewpoint z
+        pred("3_0", "bc"),  # wrong start
+        pred("4_0", "ac"),  # jump a -> c (not adjacent)
+        pred("5_0", ""),  # empty trajectory
+        pred("99_0", "abc"),  # unknown id
+        {"instr_id": "6_0", "trajectory": [[1, 2, 3]]},  # malformed
+        pred("7_0", "abc"),
+    ]  # 8_0 missing
     with pytest.raises(DataError) as e:
         evaluate(preds, refs, GRAPHS, source="preds.json")
     msg = str(e.value)
@@ -301,34 +333,53 @@ def test_every_problem_listed_in_one_error():
 def test_reverie_missing_pred_obj_and_dataset_hints():
     refs = [ref("1_7_0", "square", "pqr", 7), ref("1_7_1", "square", "pqr", 7)]
     with pytest.raises(DataError, match=r"no predObjId.*\[1\]: 1_7_1"):
-        evaluate([pred("1_7_0", "ps", 7), pred("1_7_1", "ps")], refs, GRAPHS, "reverie",
-                 goals={"square_7": ["s"]})
+        evaluate(
+            [pred("1_7_0", "ps", 7), pred("1_7_1", "ps")],
+            refs,
+            GRAPHS,
+            "reverie",
+            goals={"square_7": ["s"]},
+        )
     # an R2R file scored as REVERIE, and a REVERIE file scored as R2R
     with pytest.raises(DataError, match=r"no entry has predObjId and ids look like .*R2R"):
-        evaluate([pred("1_0", "ps"), pred("1_1", "ps")], refs, GRAPHS, "reverie",
-                 goals={"square_7": ["s"]})
+        evaluate(
+            [pred("1_0", "ps"), pred("1_1", "ps")],
+            refs,
+            GRAPHS,
+            "reverie",
+            goals={"square_7": ["s"]},
+        )
     with pytest.raises(DataError, match=r"have predObjId .*REVERIE.*dataset reverie"):
-        evaluate([pred("1_7_0", "ps", 7), pred("1_7_1", "ps", 7)],
-                 [ref("1_0", "square", "pqr")], GRAPHS, "r2r")
+        evaluate(
+            [pred("1_7_0", "ps", 7), pred("1_7_1", "ps", 7)],
+            [ref("1_0", "square", "pqr")],
+            GRAPHS,
+            "r2r",
+        )
 
 
 def test_wrong_split_hint():
     refs = [ref("1_0", "line", "abcd"), ref("1_1", "line", "abcd")]
     other = {"R2R val_seen": ["5_0", "5_1", "6_0"]}
     with pytest.raises(DataError, match=r"ids match R2R val_seen \(2 of 2\), not R2R val_unseen"):
-        evaluate([pred("5_0", "ab"), pred("5_1", "ab")], refs, GRAPHS, split="val_unseen",
-                 alternatives=lambda: other)
+        evaluate(
+            [pred("5_0", "ab"), pred("5_1", "ab")],
+            refs,
+            GRAPHS,
+            split="val_unseen",
+            alternatives=lambda: other,
+        )
 
 
 def test_references_without_ground_truth_are_refused():
     with pytest.raises(DataError, match="no goal"):
         evaluate([pred("1_0", "a")], [ref("1_0", "line", "a")], GRAPHS)
     with pytest.raises(DataError, match="objId"):
-        evaluate([pred("1_0", "a", 3)], [ref("1_0", "line", "ab")], GRAPHS, "reverie",
-                 goals={})
+        evaluate([pred("1_0", "a", 3)], [ref("1_0", "line", "ab")], GRAPHS, "reverie", goals={})
 
 
 # ---- DTW against an independent plain-python DP; padding and batching -------------------------
+
 
 def _dtw_reference(dist, p, r):
     d = [[math.inf] * (len(r) + 1) for _ in range(len(p) + 1)]
@@ -368,6 +419,7 @@ def test_batched_dtw_matches_plain_dp_on_random_walks():
 
 # ---- submission files ------------------------------------------------------------------------
 
+
 def test_expand_path_and_headings():
     # choosing d then c from a walks a-b-d-b-c along shortest paths
     assert S.expand_path(DEAD, ["a", "d", "c", "c"]) == ["a", "b", "d", "b", "c"]
@@ -385,20 +437,27 @@ def test_write_read_roundtrip(tmp_path):
     assert preds[0].viewpoints == ["p", "r", "s"]
     assert not list(tmp_path.glob("*.tmp"))
     with pytest.raises(DataError, match="predObjId"):
-        S.write_predictions(tmp_path / "bad.json", [S.Prediction("1_0", [("p", 0, 0)])],
-                            dataset="reverie")
+        S.write_predictions(
+            tmp_path / "bad.json", [S.Prediction("1_0", [("p", 0, 0)])], dataset="reverie"
+        )
 
 
 def test_parse_accepts_variants_and_reports_malformed():
-    data = [{"instr_id": "1_0", "trajectory": ["p", ["q", "r"], ["s", 0.1, 0.2]]},
-            {"instr_id": "1_1", "trajectory": [["p", 0, 0]], "predObjId": "66"},
-            {"instr_id": "1_2", "trajectory": [["p", 0, 0]], "predObjId": True},
-            {"trajectory": []}, "junk"]
+    data = [
+        {"instr_id": "1_0", "trajectory": ["p", ["q", "r"], ["s", 0.1, 0.2]]},
+        {"instr_id": "1_1", "trajectory": [["p", 0, 0]], "predObjId": "66"},
+        {"instr_id": "1_2", "trajectory": [["p", 0, 0]], "predObjId": True},
+        {"trajectory": []},
+        "junk",
+    ]
     preds, problems = S.parse_predictions(data)
     assert preds[0].viewpoints == ["p", "q", "r", "s"] and preds[0].trajectory[3][2] == 0.2
     assert preds[1].pred_obj_id == 66
-    assert [(i, k) for i, k, _ in problems] == [("1_2", "malformed"), ("entry 3", "malformed"),
-                                                 ("entry 4", "malformed")]
+    assert [(i, k) for i, k, _ in problems] == [
+        ("1_2", "malformed"),
+        ("entry 3", "malformed"),
+        ("entry 4", "malformed"),
+    ]
 
 
 def test_training_style_predictions_and_rxr_ids():

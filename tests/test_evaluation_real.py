@@ -20,8 +20,10 @@ def r2r():
 
     conn = shared_path("matterport", "connectivity")
     cat = scenes.Scenes(conn)
-    refs = {s: load_references(shared_path("R2R", f"R2R_{s}.json"), "r2r")
-            for s in ("val_seen", "val_unseen")}
+    refs = {
+        s: load_references(shared_path("R2R", f"R2R_{s}.json"), "r2r")
+        for s in ("val_seen", "val_unseen")
+    }
     return cat, refs
 
 
@@ -35,8 +37,9 @@ def _plain_ndtw(g, pred, ref):
     d[0][0] = 0.0
     for i in range(1, len(pred) + 1):
         for j in range(1, len(ref) + 1):
-            d[i][j] = g.distance(pred[i - 1], ref[j - 1]) + min(d[i - 1][j], d[i][j - 1],
-                                                                 d[i - 1][j - 1])
+            d[i][j] = g.distance(pred[i - 1], ref[j - 1]) + min(
+                d[i - 1][j], d[i][j - 1], d[i - 1][j - 1]
+            )
     return math.exp(-d[-1][-1] / (3.0 * len(ref)))
 
 
@@ -70,8 +73,13 @@ def test_following_the_expert_path(r2r, split):
 def test_shortest_path_agent_ndtw(r2r):
     cat, refs = r2r
     rs = refs["val_unseen"]
-    preds = [{"instr_id": r.instr_id,
-              "trajectory": _traj(cat[r.scan].shortest_path(r.path[0], r.path[-1]))} for r in rs]
+    preds = [
+        {
+            "instr_id": r.instr_id,
+            "trajectory": _traj(cat[r.scan].shortest_path(r.path[0], r.path[-1])),
+        }
+        for r in rs
+    ]
     agg, items = evaluate(preds, rs, cat)
     assert agg["sr"] == 1.0 and agg["ne"] == 0.0 and agg["spl"] == 1.0
     below = [(r, it) for r, it in zip(rs, items) if it["ndtw"] < 1.0]
@@ -91,16 +99,18 @@ def test_val_seen_file_scored_as_val_unseen_names_the_split(r2r):
     with pytest.raises(DataError) as e:
         evaluate(preds, refs["val_unseen"], cat, split="val_unseen", alternatives=alts)
     hint = str(e.value).splitlines()[1]
-    assert hint == ("  hint: the ids match R2R val_seen (1021 of 1021), not R2R val_unseen "
-                    "(0 of 1021)")
+    assert hint == (
+        "  hint: the ids match R2R val_seen (1021 of 1021), not R2R val_unseen (0 of 1021)"
+    )
 
 
 def test_reverie_val_seen(shared_data):
     cat = scenes.Scenes(shared_data("matterport", "connectivity"))
     refs = load_references(shared_data("REVERIE", "REVERIE_val_seen.json"), "reverie")
     bboxes = instructions.load_bboxes(shared_data("REVERIE", "BBoxes.json.gz"))
-    expert = [{"instr_id": r.instr_id, "trajectory": _traj(r.path), "predObjId": r.obj_id}
-              for r in refs]
+    expert = [
+        {"instr_id": r.instr_id, "trajectory": _traj(r.path), "predObjId": r.obj_id} for r in refs
+    ]
     agg, items = evaluate(expert, refs, cat, "reverie", bboxes=bboxes)
     assert len(refs) == 1384
     # the annotated goal viewpoint sees its target object except in 3 records (7 instructions),
@@ -108,8 +118,10 @@ def test_reverie_val_seen(shared_data):
     failed = {r.extra["id"] for r, it in zip(refs, items) if it["sr"] == 0.0}
     assert failed == {"1333_363", "4784_794", "4780_237"}
     assert agg["sr"] == pytest.approx(1377 / 1384) and agg["osr"] == 1.0 and agg["rgs"] == 1.0
-    stay = [{"instr_id": r.instr_id, "trajectory": _traj(r.path[:1]), "predObjId": r.obj_id}
-            for r in refs]
+    stay = [
+        {"instr_id": r.instr_id, "trajectory": _traj(r.path[:1]), "predObjId": r.obj_id}
+        for r in refs
+    ]
     agg, _ = evaluate(stay, refs, cat, "reverie", bboxes=bboxes)
     # no start sees its target; DUET's RGS counts the right id anyway, at_stop does not
     assert agg["sr"] == 0.0 and agg["osr"] == 0.0 and agg["rgs"] == 1.0

@@ -34,10 +34,21 @@ def _write_jsonl(path, rows):
 
 
 R2R = [
-    {"distance": 7.5, "scan": "sA", "path_id": 12, "path": ["a", "b", "c"], "heading": 1.5,
-     "instructions": ["Walk past the sofa.", "stop"]},
-    {"scan": "sB", "path_id": 40, "path": ["x"], "heading": 0,
-     "instructions": ["walk past the sofa"]},
+    {
+        "distance": 7.5,
+        "scan": "sA",
+        "path_id": 12,
+        "path": ["a", "b", "c"],
+        "heading": 1.5,
+        "instructions": ["Walk past the sofa.", "stop"],
+    },
+    {
+        "scan": "sB",
+        "path_id": 40,
+        "path": ["x"],
+        "heading": 0,
+        "instructions": ["walk past the sofa"],
+    },
 ]
 
 
@@ -68,18 +79,37 @@ def test_r2r_enc_and_prevalent(tmp_path):
     p2 = _write_json(tmp_path / "aug.json", [dict(R2R[1], path_id="aug_7")])
     aug = ins.load_annotations(p2, "prevalent")
     assert aug[0].instr_id == "aug_7_0" and aug[0].instr_encoding == WALK
-    with pytest.raises(DataError, match=r"aug\.json: record 0 \(path_id=aug_7\) lacks "
-                                         r"'instr_encodings'"):
+    with pytest.raises(
+        DataError,
+        match=r"aug\.json: record 0 \(path_id=aug_7\) lacks "
+        r"'instr_encodings'",
+    ):
         ins.load_annotations(p2, "r2r_enc")
 
 
 def test_pretrain_jsonl(tmp_path):
-    rows = [{"instr_id": "6250_2", "scan": "sA", "path": ["a", "b"], "heading": 3.0,
-             "instr_encoding": [101, 11, 12, 13, 102]},
-            {"instr_id": "77_5_0", "path_id": 77, "objId": 5, "scan": "sA", "path": ["a"],
-             "heading": 0.5, "instr_encoding": [101, 102], "pos_vps": ["a"]}]
-    items = ins.load_annotations(_write_jsonl(tmp_path / "pt.jsonl", rows), "pretrain_jsonl",
-                                 max_len=3)
+    rows = [
+        {
+            "instr_id": "6250_2",
+            "scan": "sA",
+            "path": ["a", "b"],
+            "heading": 3.0,
+            "instr_encoding": [101, 11, 12, 13, 102],
+        },
+        {
+            "instr_id": "77_5_0",
+            "path_id": 77,
+            "objId": 5,
+            "scan": "sA",
+            "path": ["a"],
+            "heading": 0.5,
+            "instr_encoding": [101, 102],
+            "pos_vps": ["a"],
+        },
+    ]
+    items = ins.load_annotations(
+        _write_jsonl(tmp_path / "pt.jsonl", rows), "pretrain_jsonl", max_len=3
+    )
     assert items[0].instr_id == "6250_2" and items[0].path_id == "6250"
     assert items[0].instr_encoding == [101, 11, 102] and items[0].instruction == ""
     assert items[1].path_id == "77" and items[1].obj_id == 5
@@ -87,13 +117,36 @@ def test_pretrain_jsonl(tmp_path):
 
 
 def test_rxr_ids_languages_and_tokenizer(tmp_path):
-    rows = [{"instruction_id": 3, "path_id": 9, "scan": "sA", "path": ["a", "b"], "heading": 1.0,
-             "instruction": "walk past the sofa", "language": "en-US", "annotator_id": 4,
-             "timed_instruction": [{"word": "walk"}]},
-            {"instruction_id": 8, "path_id": 9, "scan": "sA", "path": ["a", "b"], "heading": 1.0,
-             "instruction": "\u0906\u0917\u0947", "language": "hi-IN"},
-            {"instruction_id": 11, "scan": "sB", "path": ["x"], "heading": 2.0,
-             "instruction": "stop", "language": "en-IN"}]
+    rows = [
+        {
+            "instruction_id": 3,
+            "path_id": 9,
+            "scan": "sA",
+            "path": ["a", "b"],
+            "heading": 1.0,
+            "instruction": "walk past the sofa",
+            "language": "en-US",
+            "annotator_id": 4,
+            "timed_instruction": [{"word": "walk"}],
+        },
+        {
+            "instruction_id": 8,
+            "path_id": 9,
+            "scan": "sA",
+            "path": ["a", "b"],
+            "heading": 1.0,
+            "instruction": "\u0906\u0917\u0947",
+            "language": "hi-IN",
+        },
+        {
+            "instruction_id": 11,
+            "scan": "sB",
+            "path": ["x"],
+            "heading": 2.0,
+            "instruction": "stop",
+            "language": "en-IN",
+        },
+    ]
     p = _write_jsonl(tmp_path / "rxr_val_seen_guide.jsonl", rows)
     with pytest.raises(DataError, match="need a tokenizer"):
         ins.load_annotations(p, "rxr")
@@ -112,10 +165,24 @@ def test_rxr_ids_languages_and_tokenizer(tmp_path):
 
 
 REVERIE = [
-    {"id": "1357_66", "path_id": 1357, "objId": 66, "scan": "sA", "path": ["a", "b"],
-     "heading": 4.59, "instructions": ["walk past the sofa", "stop"]},
-    {"id": "1357_70", "path_id": 1357, "objId": 70, "scan": "sA", "path": ["a", "c"],
-     "heading": 4.59, "instructions": ["stop"]},
+    {
+        "id": "1357_66",
+        "path_id": 1357,
+        "objId": 66,
+        "scan": "sA",
+        "path": ["a", "b"],
+        "heading": 4.59,
+        "instructions": ["walk past the sofa", "stop"],
+    },
+    {
+        "id": "1357_70",
+        "path_id": 1357,
+        "objId": 70,
+        "scan": "sA",
+        "path": ["a", "c"],
+        "heading": 4.59,
+        "instructions": ["stop"],
+    },
 ]
 
 
@@ -124,11 +191,20 @@ def test_reverie_ids_and_objects(tmp_path):
     assert [it.instr_id for it in items] == ["1357_66_0", "1357_66_1", "1357_70_0"]
     assert [it.obj_id for it in items] == [66, 66, 70]
     assert items[0].path_id == "1357" and items[0].instr_encoding == WALK
-    test = [{"id": "2021", "scan": "sB", "path": ["x"], "heading": 0.6,
-             "instructions": ["stop", "walk past the sofa"]}]
+    test = [
+        {
+            "id": "2021",
+            "scan": "sB",
+            "path": ["x"],
+            "heading": 0.6,
+            "instructions": ["stop", "walk past the sofa"],
+        }
+    ]
     t = ins.load_annotations(_write_json(tmp_path / "REVERIE_test.json", test), "reverie")
-    assert [(it.instr_id, it.path_id, it.obj_id) for it in t] == [("2021_0", "2021", None),
-                                                                   ("2021_1", "2021", None)]
+    assert [(it.instr_id, it.path_id, it.obj_id) for it in t] == [
+        ("2021_0", "2021", None),
+        ("2021_1", "2021", None),
+    ]
 
 
 def test_split_names(tmp_path):
@@ -157,8 +233,10 @@ def test_bad_files_give_one_line_errors(tmp_path):
     r2r = _write_json(tmp_path / "r2r.json", R2R)
     err(r2r, "reverie", "lacks 'id'; looks like a r2r file, use dataset=r2r")
     err(r2r, "pretrain_jsonl", "is a JSON list, not JSON lines")
-    jl = _write_jsonl(tmp_path / "pt.jsonl", [{"instr_id": "1_0", "scan": "s", "path": ["a"],
-                                              "heading": 0, "instr_encoding": [1]}] * 2)
+    jl = _write_jsonl(
+        tmp_path / "pt.jsonl",
+        [{"instr_id": "1_0", "scan": "s", "path": ["a"], "heading": 0, "instr_encoding": [1]}] * 2,
+    )
     err(jl, "r2r", "is a JSON-lines file, not a JSON list; use dataset=pretrain_jsonl")
     broken = tmp_path / "broken.json"
     broken.write_text('[{"scan": "s", "path_id": 1,')
@@ -181,6 +259,7 @@ def test_bad_files_give_one_line_errors(tmp_path):
 
 # ---- path checks -----------------------------------------------------------------------------
 
+
 @pytest.fixture
 def line_graph(tmp_path):
     """Scan 'sA': a - b - c - d on a line, 1 m apart; 'e' excluded."""
@@ -199,28 +278,48 @@ def _item(iid, path, scan="sA"):
 
 
 def test_check_paths_reports_every_bad_step(line_graph):
-    items = [_item("1_0", ["a", "b", "c", "d"]), _item("2_0", ["a", "c", "d"]),
-             _item("2_1", ["a", "c", "d"]), _item("3_0", ["a", "b", "e"]),
-             _item("4_0", ["a"], scan="zzz"), _item("5_0", ["d", "c", "a", "b"])]
+    items = [
+        _item("1_0", ["a", "b", "c", "d"]),
+        _item("2_0", ["a", "c", "d"]),
+        _item("2_1", ["a", "c", "d"]),
+        _item("3_0", ["a", "b", "e"]),
+        _item("4_0", ["a"], scan="zzz"),
+        _item("5_0", ["d", "c", "a", "b"]),
+    ]
     bad = ins.check_paths(items, line_graph)
-    assert bad == [("2_0", 0, "a", "c"), ("2_1", 0, "a", "c"), ("3_0", 2, "e", "e"),
-                   ("4_0", -1, "zzz", ""), ("5_0", 1, "c", "a")]
+    assert bad == [
+        ("2_0", 0, "a", "c"),
+        ("2_1", 0, "a", "c"),
+        ("3_0", 2, "e", "e"),
+        ("4_0", -1, "zzz", ""),
+        ("5_0", 1, "c", "a"),
+    ]
     assert bad[0].instr_id == "2_0" and bad[0].step == 0
     assert ins.check_paths(items[:1], line_graph, strict=True) == []
-    with pytest.raises(DataError, match=r"5 path steps are not graph edges: 2_0 step 0: a -> c;"
-                                        r".*3_0 step 2: e not a node.*unknown scan zzz"):
+    with pytest.raises(
+        DataError,
+        match=r"5 path steps are not graph edges: 2_0 step 0: a -> c;"
+        r".*3_0 step 2: e not a node.*unknown scan zzz",
+    ):
         ins.check_paths(items, line_graph, strict=True)
 
 
 # ---- REVERIE boxes ---------------------------------------------------------------------------
 
+
 def test_load_bboxes_and_object_viewpoints(tmp_path):
-    boxes = {"sA_a": {"66": {"name": "coffee table", "visible_pos": [3, 4],
-                             "bbox2d": [[1, 2, 3, 4], [5, 6, 7, 8]]},
-                      "70": {"name": "lamp", "visible_pos": [], "bbox2d": []}},
-             "sA_b": {"66": {"name": "coffee table", "visible_pos": [15],
-                             "bbox2d": [[0, 0, 9, 9]]}},
-             "sB_x": {}}
+    boxes = {
+        "sA_a": {
+            "66": {
+                "name": "coffee table",
+                "visible_pos": [3, 4],
+                "bbox2d": [[1, 2, 3, 4], [5, 6, 7, 8]],
+            },
+            "70": {"name": "lamp", "visible_pos": [], "bbox2d": []},
+        },
+        "sA_b": {"66": {"name": "coffee table", "visible_pos": [15], "bbox2d": [[0, 0, 9, 9]]}},
+        "sB_x": {},
+    }
     for gz in (False, True):
         p = _write_json(tmp_path / ("BBoxes.json" + (".gz" if gz else "")), boxes, gz=gz)
         assert ins.load_bboxes(p) == boxes
@@ -253,11 +352,16 @@ def test_real_r2r_counts_ids_and_paths(r2r_real):
         items = splits[split]
         assert len(items) == n, split
         assert len({it.instr_id for it in items}) == n, split
-        assert all(it.instr_encoding[0] == 101 and it.instr_encoding[-1] == 102
-                   and len(it.instr_encoding) <= 80 for it in items)
+        assert all(
+            it.instr_encoding[0] == 101
+            and it.instr_encoding[-1] == 102
+            and len(it.instr_encoding) <= 80
+            for it in items
+        )
     cat = scenes.Scenes(shared_path("matterport", "connectivity"))
-    bad = ins.check_paths([it for s in ("train", "val_seen", "val_unseen") for it in splits[s]],
-                          cat)
+    bad = ins.check_paths(
+        [it for s in ("train", "val_seen", "val_unseen") for it in splits[s]], cat
+    )
     assert bad == [], f"{len(bad)} bad steps, e.g. {bad[:5]}"
     # the test split holds start viewpoints only; they must be graph nodes
     assert ins.check_paths(splits["test"], cat) == []

@@ -102,9 +102,11 @@ def test_other_processes_write_nothing(tmp_path, monkeypatch):
 def test_event_files_read_back(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    values = {1: {"train/mlm/loss": 2.123456789, "perf/examples_per_sec": 100.5},
-              2: {"train/mlm/loss": 1.987654321},
-              5: {"eval/val_unseen/hsap_acc": 0.3333333333}}
+    values = {
+        1: {"train/mlm/loss": 2.123456789, "perf/examples_per_sec": 100.5},
+        2: {"train/mlm/loss": 1.987654321},
+        5: {"eval/val_unseen/hsap_acc": 0.3333333333},
+    }
     with logs.MetricsWriter(tmp_path, enabled=True) as w:
         for step in (1, 2):
             w.write(step, values[step])
@@ -115,7 +117,8 @@ def test_event_files_read_back(tmp_path):
     acc = EventAccumulator(str(tmp_path / "tensorboard"))
     acc.Reload()
     assert sorted(acc.Tags()["scalars"]) == sorted(
-        ["train/mlm/loss", "perf/examples_per_sec", "eval/val_unseen/hsap_acc"])
+        ["train/mlm/loss", "perf/examples_per_sec", "eval/val_unseen/hsap_acc"]
+    )
     expected: dict[str, list[tuple[int, float]]] = {}
     for step, row in values.items():
         for tag, v in row.items():
@@ -134,8 +137,9 @@ def test_resumed_event_file_replaces_steps_after_the_checkpoint(tmp_path, monkey
 
     # Event files are read in name order, and names start with the creation second: give the
     # resumed run a later one, as a real restart has.
-    for run, (start, steps) in enumerate([(0, {1: 1.0, 2: 2.0, 3: 3.0, 4: 4.0}),
-                                          (2, {3: 30.0, 5: 50.0})]):
+    for run, (start, steps) in enumerate(
+        [(0, {1: 1.0, 2: 2.0, 3: 3.0, 4: 4.0}), (2, {3: 30.0, 5: 50.0})]
+    ):
         fake_now = 1_700_000_000 + 100 * run
         clock = types.SimpleNamespace(time=lambda now=fake_now: now)
         monkeypatch.setattr(event_file_writer, "time", clock)
@@ -145,15 +149,28 @@ def test_resumed_event_file_replaces_steps_after_the_checkpoint(tmp_path, monkey
     acc = EventAccumulator(str(tmp_path / "tensorboard"))
     acc.Reload()
     assert [(e.step, e.value) for e in acc.Scalars("train/mlm/loss")] == [
-        (1, 1.0), (2, 2.0), (3, 30.0), (5, 50.0)]
+        (1, 1.0),
+        (2, 2.0),
+        (3, 30.0),
+        (5, 50.0),
+    ]
     # metrics.jsonl keeps everything (append-only).
     assert [r["step"] for r in logs.read_metrics(tmp_path)] == [1, 2, 3, 4, 3, 5]
 
 
 def test_check_finite_passes_finite_values():
-    logs.check_finite({"loss": 1.5, "acc": np.float32(0.25), "per_token": np.ones((2, 3)),
-                       "count": np.int32(7), "jax": jnp.asarray([0.0, -1e30])},
-                      step=3, task="mlm", sample_ids=["a", "b"])
+    logs.check_finite(
+        {
+            "loss": 1.5,
+            "acc": np.float32(0.25),
+            "per_token": np.ones((2, 3)),
+            "count": np.int32(7),
+            "jax": jnp.asarray([0.0, -1e30]),
+        },
+        step=3,
+        task="mlm",
+        sample_ids=["a", "b"],
+    )
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
@@ -161,8 +178,12 @@ def test_check_finite_raises_naming_step_task_and_ids(bad):
     per_token = np.ones((2, 3), np.float32)
     per_token[1, 2] = bad
     with pytest.raises(logs.NonFiniteLoss) as info:
-        logs.check_finite({"loss": 1.0, "per_token": per_token}, step=1234, task="hsap",
-                          sample_ids=np.array(["r2r_17_0", "r2r_99_2"]))
+        logs.check_finite(
+            {"loss": 1.0, "per_token": per_token},
+            step=1234,
+            task="hsap",
+            sample_ids=np.array(["r2r_17_0", "r2r_99_2"]),
+        )
     err = info.value
     assert isinstance(err, RuntimeError)
     msg = str(err)

@@ -50,14 +50,12 @@ def test_mlm_by_hand():
     logits = RNG.standard_normal((b, p, v)).astype(np.float32) * 2
     labels = np.array([[1, 4, 0], [3, 0, 0]], np.int32)
     w = np.array([[1, 1, 0], [1, 0, 0]], np.float32)  # padding has weight 0
-    values, weights = run("mlm", {"mlm_logits": logits},
-                          {"mlm_labels": labels, "mlm_weights": w})
+    values, weights = run("mlm", {"mlm_logits": logits}, {"mlm_labels": labels, "mlm_weights": w})
     assert values.shape == (b, p)
     np.testing.assert_array_equal(weights, w)
     for i in range(b):
         for j in range(p):
-            np.testing.assert_allclose(values[i, j], np_ce(logits[i, j], labels[i, j]),
-                                       rtol=1e-5)
+            np.testing.assert_allclose(values[i, j], np_ce(logits[i, j], labels[i, j]), rtol=1e-5)
     want = (np_ce(logits[0, 0], 1) + np_ce(logits[0, 1], 4) + np_ce(logits[1, 0], 3)) / 3
     np.testing.assert_allclose(float(reduce_loss(values, weights)), want, rtol=1e-5)
 
@@ -70,11 +68,17 @@ def _hsap_case():
     g[:, 1] = NEG_INF  # a visited node
     loc[:, 3:] = NEG_INF  # nodes outside the local action space
     f[:, 1] = NEG_INF
-    out = {"global_logits": g, "local_logits": loc, "fused_logits": f,
-           "node_embeds": np.zeros((4, n, 2), np.float32),
-           "cell_embeds": np.zeros((4, 9, 2), np.float32)}
-    batch = {"hsap_target": np.array([4, -1, 0, -1], np.int32),
-             "hsap_local_target": np.array([2, 2, 0, -1], np.int32)}
+    out = {
+        "global_logits": g,
+        "local_logits": loc,
+        "fused_logits": f,
+        "node_embeds": np.zeros((4, n, 2), np.float32),
+        "cell_embeds": np.zeros((4, 9, 2), np.float32),
+    }
+    batch = {
+        "hsap_target": np.array([4, -1, 0, -1], np.int32),
+        "hsap_local_target": np.array([2, 2, 0, -1], np.int32),
+    }
     return out, batch
 
 
@@ -83,10 +87,12 @@ def test_hsap_sums_global_local_fused_per_sample():
     g, loc, f = out["global_logits"], out["local_logits"], out["fused_logits"]
     values, weights = run("hsap", out, batch)
     assert values.shape == (4,)
-    want = [np_ce(g[0], 4) + np_ce(loc[0], 2) + np_ce(f[0], 4),
-            np_ce(loc[1], 2),  # no global target: only the local term (reference ignore_index)
-            np_ce(g[2], 0) + np_ce(loc[2], 0) + np_ce(f[2], 0),
-            0.0]  # no target at all
+    want = [
+        np_ce(g[0], 4) + np_ce(loc[0], 2) + np_ce(f[0], 4),
+        np_ce(loc[1], 2),  # no global target: only the local term (reference ignore_index)
+        np_ce(g[2], 0) + np_ce(loc[2], 0) + np_ce(f[2], 0),
+        0.0,
+    ]  # no target at all
     np.testing.assert_allclose(values, want, rtol=1e-5)
     np.testing.assert_array_equal(weights, [1, 1, 1, 0])
     np.testing.assert_allclose(float(reduce_loss(values, weights)), sum(want) / 3, rtol=1e-5)
@@ -106,8 +112,9 @@ def test_hsap_map_variants_drop_the_missing_branch():
     np.testing.assert_array_equal(weights, [1, 0, 1, 0])  # sample 1 had only a local target
     metric = {k: v for k, v in out.items() if k != "node_embeds"}
     values, weights = run("hsap", metric, batch)
-    np.testing.assert_allclose(values[:3], [np_ce(loc[i], t) + np_ce(f[i], t)
-                                            for i, t in enumerate([2, 2, 0])], rtol=1e-5)
+    np.testing.assert_allclose(
+        values[:3], [np_ce(loc[i], t) + np_ce(f[i], t) for i, t in enumerate([2, 2, 0])], rtol=1e-5
+    )
     np.testing.assert_array_equal(weights, [1, 1, 1, 0])
 
 
@@ -119,24 +126,34 @@ def test_msi_by_hand():
     cells[0, 0, 0] = cells[0, 1, 2] = cells[1, 2, 2] = cells[1, 0, 1] = True
     seen = np.ones((b, s, s), bool)
     seen[1, 0, 1] = False  # masked but unobserved: no loss
-    values, weights = run("msi", {"msi_logits": x},
-                          {"msi_labels": z, "msi_cells": cells, "map_mask": seen})
+    values, weights = run(
+        "msi", {"msi_logits": x}, {"msi_labels": z, "msi_cells": cells, "map_mask": seen}
+    )
     assert values.shape == (b, s, s, c)
     for idx in np.ndindex(b, s, s, c):
         np.testing.assert_allclose(values[idx], np_bce(x[idx], z[idx]), rtol=1e-5, atol=1e-6)
     want_w = np.broadcast_to((cells & seen)[..., None], (b, s, s, c)).astype(np.float32)
     np.testing.assert_array_equal(weights, want_w)
-    picked = [np_bce(x[i + (k,)], z[i + (k,)]) for i in [(0, 0, 0), (0, 1, 2), (1, 2, 2)]
-              for k in range(c)]
+    picked = [
+        np_bce(x[i + (k,)], z[i + (k,)])
+        for i in [(0, 0, 0), (0, 1, 2), (1, 2, 2)]
+        for k in range(c)
+    ]
     np.testing.assert_allclose(float(reduce_loss(values, weights)), np.mean(picked), rtol=1e-5)
 
 
 def test_msi_large_logits_stay_finite():
     x = np.array([[[[80.0, -80.0]]]], np.float32)
     z = np.array([[[[0.0, 1.0]]]], np.float32)
-    values, _ = run("masksem", {"msi_logits": x}, {"msi_labels": z,
-                                                   "msi_cells": np.ones((1, 1, 1), bool),
-                                                   "map_mask": np.ones((1, 1, 1), bool)})
+    values, _ = run(
+        "masksem",
+        {"msi_logits": x},
+        {
+            "msi_labels": z,
+            "msi_cells": np.ones((1, 1, 1), bool),
+            "map_mask": np.ones((1, 1, 1), bool),
+        },
+    )
     np.testing.assert_allclose(values, [[[[80.0, 80.0]]]], rtol=1e-5)
 
 
@@ -151,12 +168,12 @@ def test_mrc_kl_by_hand():
     values, weights = run("mrc", {"mrc_logits": logits}, {"mrc_probs": p, "mrc_mask": mask})
     assert values.shape == (b, o)
     for i, j in np.ndindex(b, o):
-        np.testing.assert_allclose(values[i, j], np_kl(p[i, j], logits[i, j]), rtol=1e-5,
-                                   atol=1e-6)
+        np.testing.assert_allclose(values[i, j], np_kl(p[i, j], logits[i, j]), rtol=1e-5, atol=1e-6)
     assert values[1, 2] == 0.0
     np.testing.assert_array_equal(weights, mask.astype(np.float32))
-    want = (np_kl(p[0, 0], logits[0, 0]) + np_kl(p[0, 1], logits[0, 1])
-            + np_kl(p[1, 1], logits[1, 1])) / 3
+    want = (
+        np_kl(p[0, 0], logits[0, 0]) + np_kl(p[0, 1], logits[0, 1]) + np_kl(p[1, 1], logits[1, 1])
+    ) / 3
     np.testing.assert_allclose(float(reduce_loss(values, weights)), want, rtol=1e-5)
 
 
@@ -165,8 +182,7 @@ def test_og_by_hand():
     logits[0, 3] = logits[1, 2:] = NEG_INF  # padded objects
     tgt = np.array([2, 1, -1], np.int32)
     values, weights = run("og", {"og_logits": logits}, {"og_target": tgt})
-    np.testing.assert_allclose(values, [np_ce(logits[0], 2), np_ce(logits[1], 1), 0.0],
-                               rtol=1e-5)
+    np.testing.assert_allclose(values, [np_ce(logits[0], 2), np_ce(logits[1], 1), 0.0], rtol=1e-5)
     np.testing.assert_array_equal(weights, [1, 1, 0])
 
 
@@ -201,8 +217,13 @@ def test_unknown_task_raises():
 
 # ---- on the real tiny model ---------------------------------------------------------------------
 
-HEADS = {"mlm": "mlm_head", "hsap": "local_sap", "msi": "msi_head", "mrc": "mrc_head",
-         "og": "og_head"}
+HEADS = {
+    "mlm": "mlm_head",
+    "hsap": "local_sap",
+    "msi": "msi_head",
+    "mrc": "mrc_head",
+    "og": "og_head",
+}
 
 
 def _model_case(tasks, overrides=None, batch_size=3):
@@ -221,21 +242,27 @@ def test_task_losses_on_the_tiny_model_forward_and_gradients(case):
     else:
         tasks = ("mrc", "og")
         cfg, model, params, batch = _model_case(
-            ("mrc", "hsap", "og"), {"model.obj_feat_dim": 8, "model.obj_prob_size": 5}, 4)
+            ("mrc", "hsap", "og"), {"model.obj_feat_dim": 8, "model.obj_prob_size": 5}, 4
+        )
         cur = batch["node_step_ids"].max(1) - 1
         batch["mrc_mask"] = batch["obj_mask"][np.arange(4), cur]  # every current object
     b, s, c = batch["txt_ids"].shape[0], cfg.maps.map_scale, cfg.model.num_sem_classes
-    shapes = {"mlm": (b, cfg.model.max_mlm_predictions), "hsap": (b,), "msi": (b, s, s, c),
-              "mrc": (b, cfg.model.max_objects), "og": (b,)}
+    shapes = {
+        "mlm": (b, cfg.model.max_mlm_predictions),
+        "hsap": (b,),
+        "msi": (b, s, s, c),
+        "mrc": (b, cfg.model.max_objects),
+        "og": (b,),
+    }
     x = {k: jnp.asarray(v) for k, v in batch.items()}
     for task in tasks:
+
         def loss(p, task=task):
             out = model.apply({"params": p}, x, task)
             values, weights = task_losses(task, out, x)
             return reduce_loss(values, weights), (values, weights)
 
-        (value, (values, weights)), grads = jax.jit(jax.value_and_grad(loss, has_aux=True))(
-            params)
+        (value, (values, weights)), grads = jax.jit(jax.value_and_grad(loss, has_aux=True))(params)
         assert values.shape == weights.shape == shapes[task], task
         assert np.all(np.isfinite(values)) and float(np.sum(weights)) > 0, task
         assert np.isfinite(float(value)) and float(value) > 0, task

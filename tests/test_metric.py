@@ -16,8 +16,9 @@ G = 14
 V = 12
 RAY = 0.5 / 7  # camera-frame x (and y) of grid cell 7: (7 + 0.5 - 7) / 7
 # One jitted single-sample builder shared by the tests (one compile per shape, not op by op).
-map_jax = jax.jit(metric_jax.build_metric_map_jax,
-                  static_argnames=("map_scale", "cell_size", "height_threshold"))
+map_jax = jax.jit(
+    metric_jax.build_metric_map_jax, static_argnames=("map_scale", "cell_size", "height_threshold")
+)
 
 
 def one_node(agent_pos, view_heading, pixels, d=3, feat_fn=None):
@@ -34,15 +35,15 @@ def one_node(agent_pos, view_heading, pixels, d=3, feat_fn=None):
 # ---- hand-computed splats -----------------------------------------------------------------
 
 
-@pytest.mark.parametrize("scale,cell,expect", [(21, 0.5, (8, 10)), (7, 1.0, (2, 3)),
-                                               (11, 0.25, (1, 5))])
+@pytest.mark.parametrize(
+    "scale,cell,expect", [(21, 0.5, (8, 10)), (7, 1.0, (2, 3)), (11, 0.25, (1, 5))]
+)
 def test_point_one_metre_ahead(scale, cell, expect):
     # Camera looking along the agent's heading; pixel (7, 7) at planar depth 1 m lands 1 m ahead
     # and 1/14 m right, 1/14 m down: two cells up at 0.5 m cells, one at 1 m, four at 0.25 m.
     agent, h = [2.0, -3.0, 1.5], 0.7
     feats, depth, hd, pos = one_node(agent, h, {(4, 7, 7): 1.0})
-    f, c = metric.build_metric_map(feats, depth, hd, pos, agent, h, map_scale=scale,
-                                   cell_size=cell)
+    f, c = metric.build_metric_map(feats, depth, hd, pos, agent, h, map_scale=scale, cell_size=cell)
     assert f.shape == (scale, scale, 3) and f.dtype == np.float32 and c.dtype == np.int32
     assert c.sum() == 1 and c[expect] == 1
     np.testing.assert_array_equal(f[expect], [1.0, 1.0, 1.0])
@@ -82,9 +83,12 @@ def test_height_threshold_is_relative_to_the_agent_camera():
 def test_two_points_in_one_cell_are_averaged():
     # Pixels (7, 7) and (7, 8) at 1 m: 1/14 m and 3/14 m right, both in cell (8, 10).
     agent, h = [1.0, 1.0, 1.0], 2.0
-    feats, depth, hd, pos = one_node(agent, h, {(0, 7, 7): 1.0, (0, 7, 8): 1.0},
-                                     feat_fn=lambda n: [1.0, -2.0, 4.0] if n == 0 else [3.0, 0.0,
-                                                                                      5.0])
+    feats, depth, hd, pos = one_node(
+        agent,
+        h,
+        {(0, 7, 7): 1.0, (0, 7, 8): 1.0},
+        feat_fn=lambda n: [1.0, -2.0, 4.0] if n == 0 else [3.0, 0.0, 5.0],
+    )
     f, c = metric.build_metric_map(feats, depth, hd, pos, agent, h)
     assert c[8, 10] == 2 and c.sum() == 2
     np.testing.assert_allclose(f[8, 10], [2.0, -1.0, 4.5])
@@ -123,8 +127,7 @@ def test_rotating_the_agent_rotates_the_map():
     pos = np.array([[0.3, -0.2, 1.5], [1.4, 0.9, 1.6]])
     h = 0.4
     f0, c0 = metric.build_metric_map(feats, depth, hd, pos, pos[0], h, map_scale=11)
-    f1, c1 = metric.build_metric_map(feats, depth, hd, pos, pos[0], h + math.pi / 2,
-                                     map_scale=11)
+    f1, c1 = metric.build_metric_map(feats, depth, hd, pos, pos[0], h + math.pi / 2, map_scale=11)
     assert c0.sum() > 100
     # Turning right by 90 degrees: what was ahead is now on the left (counter-clockwise rot90).
     np.testing.assert_array_equal(c1, np.rot90(c0, 1))
@@ -206,8 +209,10 @@ def _random_batch(rng, b, k, d, s, cell, dtype=np.float32):
     depth = rng.uniform(0.0, 4.0, (b, k, V, G, G))
     depth[rng.random(depth.shape) < 0.05] = 0.0
     hd = rng.uniform(0, 2 * np.pi, (b, k, 1)) + np.arange(V) * g.HEADING_STEP
-    pos = np.concatenate([rng.uniform(-1.5, 1.5, (b, k, 2)) + [30.0, -20.0],
-                          rng.uniform(1.2, 1.8, (b, k, 1))], axis=-1)
+    pos = np.concatenate(
+        [rng.uniform(-1.5, 1.5, (b, k, 2)) + [30.0, -20.0], rng.uniform(1.2, 1.8, (b, k, 1))],
+        axis=-1,
+    )
     heading = rng.uniform(0, 2 * np.pi, b)
     sem = rng.integers(0, 42, (b, k, V, G, G))
     mask = np.ones((b, k), bool)
@@ -227,21 +232,49 @@ def test_numpy_and_batched_jax_agree(dtype):
     rng = np.random.default_rng(11)
     b, k, d, s, cell = 3, 3, 16, 11, 0.5
     feats, depth, hd, pos, heading, sem, mask = _random_batch(rng, b, k, d, s, cell, dtype)
-    fj, cj, lj = jax.device_get(metric_jax.build_metric_maps_jax(
-        feats, depth, hd, pos, pos[:, 0], heading, mask, map_scale=s, cell_size=cell,
-        semantics=sem))
+    fj, cj, lj = jax.device_get(
+        metric_jax.build_metric_maps_jax(
+            feats,
+            depth,
+            hd,
+            pos,
+            pos[:, 0],
+            heading,
+            mask,
+            map_scale=s,
+            cell_size=cell,
+            semantics=sem,
+        )
+    )
     assert fj.shape == (b, s, s, d) and cj.shape == (b, s, s) and lj.shape == (b, s, s, 40)
     for i in range(b):
-        f, c, lab = metric.build_metric_map(feats[i], depth[i], hd[i], pos[i], pos[i, 0],
-                                            heading[i], map_scale=s, cell_size=cell,
-                                            semantics=sem[i], node_mask=mask[i])
+        f, c, lab = metric.build_metric_map(
+            feats[i],
+            depth[i],
+            hd[i],
+            pos[i],
+            pos[i, 0],
+            heading[i],
+            map_scale=s,
+            cell_size=cell,
+            semantics=sem[i],
+            node_mask=mask[i],
+        )
         assert c.sum() > 1000
         np.testing.assert_array_equal(cj[i], c)
         np.testing.assert_array_equal(lj[i], lab)
         np.testing.assert_allclose(fj[i], f, atol=2e-6)
     # Masking a node equals leaving it out.
-    f2, c2 = metric.build_metric_map(feats[0, :-1], depth[0, :-1], hd[0, :-1], pos[0, :-1],
-                                     pos[0, 0], heading[0], map_scale=s, cell_size=cell)
+    f2, c2 = metric.build_metric_map(
+        feats[0, :-1],
+        depth[0, :-1],
+        hd[0, :-1],
+        pos[0, :-1],
+        pos[0, 0],
+        heading[0],
+        map_scale=s,
+        cell_size=cell,
+    )
     np.testing.assert_array_equal(c2, cj[0])
     np.testing.assert_allclose(f2, fj[0], atol=2e-6)
 
@@ -253,13 +286,35 @@ def test_chunked_cpu_scatter_agrees(monkeypatch):
     rng = np.random.default_rng(13)
     b, k, d, s, cell = 2, 2, 16, 11, 0.5
     feats, depth, hd, pos, heading, _, mask = _random_batch(rng, b, k, d, s, cell)
-    fn = jax.jit(lambda *a, **kw: metric_jax.build_metric_map_jax(*a, **kw),
-                 static_argnames=("map_scale", "cell_size"))  # its own cache: traced anew
+    fn = jax.jit(
+        lambda *a, **kw: metric_jax.build_metric_map_jax(*a, **kw),
+        static_argnames=("map_scale", "cell_size"),
+    )  # its own cache: traced anew
     for i in range(b):
-        fj, cj = jax.device_get(fn(feats[i], depth[i], hd[i], pos[i], pos[i, 0], heading[i],
-                                   mask[i], map_scale=s, cell_size=cell))
-        f, c = metric.build_metric_map(feats[i], depth[i], hd[i], pos[i], pos[i, 0], heading[i],
-                                       map_scale=s, cell_size=cell, node_mask=mask[i])
+        fj, cj = jax.device_get(
+            fn(
+                feats[i],
+                depth[i],
+                hd[i],
+                pos[i],
+                pos[i, 0],
+                heading[i],
+                mask[i],
+                map_scale=s,
+                cell_size=cell,
+            )
+        )
+        f, c = metric.build_metric_map(
+            feats[i],
+            depth[i],
+            hd[i],
+            pos[i],
+            pos[i, 0],
+            heading[i],
+            map_scale=s,
+            cell_size=cell,
+            node_mask=mask[i],
+        )
         np.testing.assert_array_equal(cj, c)
         np.testing.assert_allclose(fj, f, atol=2e-6)
 
@@ -269,8 +324,9 @@ def test_batched_jax_compiles_once_per_shape():
     feats, depth, hd, pos, heading, _, mask = _random_batch(rng, 2, 2, 4, 7, 1.0)
     before = metric_jax.build_metric_maps_jax._cache_size()
     for h in (0.1, 2.0):
-        metric_jax.build_metric_maps_jax(feats, depth, hd, pos, pos[:, 0], heading + h, mask,
-                                     map_scale=7, cell_size=1.0)
+        metric_jax.build_metric_maps_jax(
+            feats, depth, hd, pos, pos[:, 0], heading + h, mask, map_scale=7, cell_size=1.0
+        )
     assert metric_jax.build_metric_maps_jax._cache_size() - before == 1
 
 
@@ -314,8 +370,9 @@ def test_kappa_zero_uses_only_the_current_node():
     np.testing.assert_array_equal(c0, ca)
     np.testing.assert_allclose(f0, fa, atol=1e-5)
     idx, mask = metric.kappa_node_mask(hops, 1, 4)
-    f1, c1 = metric.build_metric_map(feats[idx], depth[idx], hd[idx], pos[idx], pos[1], 0.0,
-                                     node_mask=mask)
+    f1, c1 = metric.build_metric_map(
+        feats[idx], depth[idx], hd[idx], pos[idx], pos[1], 0.0, node_mask=mask
+    )
     # kappa = 1 adds nodes 0 and 2 (one hop), not node 3 (two hops): the loop over 0, 1, 2
     fb, cb = brute_force_map(feats[:3], depth[:3], hd[:3], pos[:3], pos[1], 0.0)
     np.testing.assert_array_equal(c1, cb)
@@ -331,20 +388,23 @@ def test_kappa_zero_uses_only_the_current_node():
 
 def test_node_cells_clamped_and_flat_index():
     agent, h = np.array([5.0, 5.0, 1.5]), math.pi / 2  # facing east (+x)
-    cands = np.array([
-        [6.0, 5.0, 1.5],    # 1 m ahead -> (8, 10) -> flat 178
-        [6.1, 5.0, 1.4],    # 1.1 m ahead: the same cell
-        [105.0, 5.0, 1.5],  # 100 m ahead: clamped to row 0
-        [2.0, 105.0, 1.5],  # 3 m behind, 100 m left: row 16, col clamped to 0
-        [5.0, -95.0, 1.5],  # 100 m right: col 20
-    ])
+    cands = np.array(
+        [
+            [6.0, 5.0, 1.5],  # 1 m ahead -> (8, 10) -> flat 178
+            [6.1, 5.0, 1.4],  # 1.1 m ahead: the same cell
+            [105.0, 5.0, 1.5],  # 100 m ahead: clamped to row 0
+            [2.0, 105.0, 1.5],  # 3 m behind, 100 m left: row 16, col clamped to 0
+            [5.0, -95.0, 1.5],  # 100 m right: col 20
+        ]
+    )
     rows, cols = metric.node_cells(cands, agent, h, map_scale=21, cell_size=0.5)
     assert rows.tolist() == [8, 8, 0, 16, 10] and cols.tolist() == [10, 10, 10, 0, 20]
     flat = metric.node_cell_index(cands, agent, h, map_scale=21, cell_size=0.5)
     assert flat.tolist() == [178, 178, 10, 336, 230]
     assert metric.centre_index(21) == 220 and metric.centre_index(11) == 60
     fj = jax.jit(metric_jax.node_cell_index_jax, static_argnames=("map_scale", "cell_size"))(
-        cands, agent, h, map_scale=21, cell_size=0.5)
+        cands, agent, h, map_scale=21, cell_size=0.5
+    )
     assert np.asarray(fj).tolist() == flat.tolist()
 
 
@@ -360,11 +420,13 @@ def test_polar_cell_features_hand_values():
     r2 = math.sqrt(0.5)
     np.testing.assert_allclose(p[0, 0], [-r2, r2, 10 * math.sqrt(2) / 10.5], atol=1e-6)
     # cell (9, 12): 1 cell ahead, 2 right: r = sqrt(5)
-    np.testing.assert_allclose(p[9, 12], [2 / math.sqrt(5), 1 / math.sqrt(5),
-                                          math.sqrt(5) / 10.5], atol=1e-6)
+    np.testing.assert_allclose(
+        p[9, 12], [2 / math.sqrt(5), 1 / math.sqrt(5), math.sqrt(5) / 10.5], atol=1e-6
+    )
     q = g.polar_cell_features(3).reshape(3, 3, 3)
-    np.testing.assert_allclose(q[2, 0], [-math.sqrt(0.5), -math.sqrt(0.5), math.sqrt(2) / 1.5],
-                               atol=1e-6)  # behind-left
+    np.testing.assert_allclose(
+        q[2, 0], [-math.sqrt(0.5), -math.sqrt(0.5), math.sqrt(2) / 1.5], atol=1e-6
+    )  # behind-left
     np.testing.assert_allclose(g.polar_cell_features(1), [[0, 0, 0]])
 
 
@@ -373,7 +435,8 @@ def test_navigability():
     assert nav.shape == (21, 21) and nav.dtype == np.float32
     assert set(np.flatnonzero(nav).tolist()) == {178, 10, 220}
     navj = jax.jit(metric_jax.navigability_jax, static_argnames="map_scale")(
-        np.array([178, 10, 178, 5]), 21, np.array([True, True, True, False]))
+        np.array([178, 10, 178, 5]), 21, np.array([True, True, True, False])
+    )
     np.testing.assert_array_equal(np.asarray(navj), nav)
 
 
@@ -384,9 +447,15 @@ def test_bad_input_raises_data_error_naming_the_field():
     agent = [0.0, 0.0, 1.0]
     feats, depth, hd, pos = one_node(agent, 0.0, {(0, 7, 7): 1.0})
     call = lambda **kw: metric.build_metric_map(
-        kw.get("feats", feats), kw.get("depth", depth), kw.get("hd", hd), kw.get("pos", pos),
-        kw.get("agent", agent), kw.get("h", 0.0), where="scanA/vp1",
-        semantics=kw.get("sem"))
+        kw.get("feats", feats),
+        kw.get("depth", depth),
+        kw.get("hd", hd),
+        kw.get("pos", pos),
+        kw.get("agent", agent),
+        kw.get("h", 0.0),
+        where="scanA/vp1",
+        semantics=kw.get("sem"),
+    )
     bad = depth.copy()
     bad[0, 2, 3, 4] = np.nan
     with pytest.raises(DataError, match=r"scanA/vp1: depth has 1 non-finite.*view 2"):
@@ -408,14 +477,14 @@ def test_bad_input_raises_data_error_naming_the_field():
     with pytest.raises(DataError, match="grid_feats has non-finite"):
         call(feats=nan_feats)
     with pytest.raises(DataError, match="semantics has 1 values outside"):
-        call(sem=np.pad(np.full((1, 1, 1, 1), 42), ((0, 0), (0, V - 1), (0, G - 1),
-                                                    (0, G - 1))))
+        call(sem=np.pad(np.full((1, 1, 1, 1), 42), ((0, 0), (0, V - 1), (0, G - 1), (0, G - 1))))
     with pytest.raises(ValueError, match="odd"):
         metric.build_metric_map(feats, depth, hd, pos, agent, 0.0, map_scale=20)
     with pytest.raises(ValueError, match="cell_size"):
         metric.build_metric_map(feats, depth, hd, pos, agent, 0.0, cell_size=0.0)
     with pytest.raises(DataError, match="scanA/vp1: node positions"):
-        metric.node_cells([[np.nan, 0.0, 0.0]], agent, 0.0, map_scale=21, cell_size=0.5,
-                          where="scanA/vp1")
+        metric.node_cells(
+            [[np.nan, 0.0, 0.0]], agent, 0.0, map_scale=21, cell_size=0.5, where="scanA/vp1"
+        )
     with pytest.raises(DataError, match="node_positions"):
         metric.node_cells([0.0, 0.0], agent, 0.0, map_scale=21, cell_size=0.5)

@@ -75,11 +75,13 @@ def test_padded_tokens_change_nothing(tiny):
     ref, out = fwd["hsap"](p, b), fwd["hsap"](p, pert)
     real = b["node_mask"]
     for k in ("fused_logits", "global_logits", "local_logits"):
-        np.testing.assert_allclose(np.asarray(out[k])[real], np.asarray(ref[k])[real],
-                                   rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(
+            np.asarray(out[k])[real], np.asarray(ref[k])[real], rtol=1e-5, atol=1e-5
+        )
     np.testing.assert_allclose(out["gate"], ref["gate"], rtol=1e-5)
-    np.testing.assert_allclose(fwd["mlm"](p, pert)["mlm_logits"],
-                               fwd["mlm"](p, b)["mlm_logits"], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(
+        fwd["mlm"](p, pert)["mlm_logits"], fwd["mlm"](p, b)["mlm_logits"], rtol=1e-4, atol=1e-4
+    )
 
 
 def test_gasa_bias_changes_attention_as_the_formula_says():
@@ -92,19 +94,24 @@ def test_gasa_bias_changes_attention_as_the_formula_says():
     dists = np.array([[0, 0, 0, 0], [0, 0, 3, 9], [0, 3, 0, 6], [0, 9, 6, 0]], np.float32)[None]
     mask = np.array([[True, True, True, False]])
     w, b = -2.5, 0.7
-    bias = topo_encoder.gasa_bias(jnp.asarray(dists), jnp.asarray(mask),
-                                  lambda x: w * x + b, 30.0)
-    out = layers.attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v), bias, 1, 0.0, True,
-                           None)
+    bias = topo_encoder.gasa_bias(jnp.asarray(dists), jnp.asarray(mask), lambda x: w * x + b, 30.0)
+    out = layers.attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v), bias, 1, 0.0, True, None)
     logits = q[0] @ k[0].T / math.sqrt(d) + w * dists[0] / 30.0 + b
     logits[:, ~mask[0]] = -np.inf
     probs = np.exp(logits - logits.max(-1, keepdims=True))
     probs /= probs.sum(-1, keepdims=True)
     np.testing.assert_allclose(np.asarray(out)[0], probs @ v[0], rtol=1e-5, atol=1e-6)
     # without GASA the same attention differs (the bias matters)
-    plain = layers.attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v),
-                             topo_encoder.gasa_bias(jnp.asarray(dists), jnp.asarray(mask)), 1,
-                             0.0, True, None)
+    plain = layers.attention(
+        jnp.asarray(q),
+        jnp.asarray(k),
+        jnp.asarray(v),
+        topo_encoder.gasa_bias(jnp.asarray(dists), jnp.asarray(mask)),
+        1,
+        0.0,
+        True,
+        None,
+    )
     assert not np.allclose(np.asarray(plain), np.asarray(out), atol=1e-3)
 
 
@@ -112,8 +119,12 @@ def test_topo_encoder_uses_its_gasa_params(tiny):
     model, p, b = tiny["model"], tiny["params"], tiny["batch"]
     enc = topo_encoder.TopoEncoder(model.hidden, model.num_heads, model.intermediate, 1)
     g = {"gasa": {"kernel": jnp.array([[-3.0]]), "bias": jnp.array([0.5])}}
-    bias = enc.apply({"params": {**p["topo"], **g}}, jnp.asarray(b["node_mask"]),
-                     jnp.asarray(b["node_dists"]), method=enc.self_bias)
+    bias = enc.apply(
+        {"params": {**p["topo"], **g}},
+        jnp.asarray(b["node_mask"]),
+        jnp.asarray(b["node_dists"]),
+        method=enc.self_bias,
+    )
     m = b["node_mask"]
     want = -3.0 * b["node_dists"] / 30.0 + 0.5
     got = np.asarray(bias)[:, 0]
@@ -136,14 +147,16 @@ def test_hsap_fusion_hand_built_case():
     local = jnp.array([[True, False, True, True, False, False]])
     neg = layers.NEG_INF
     out = heads.fuse_scores(sg, sm, gate, mask, visited, local, "paper")
-    np.testing.assert_allclose(out["fused_logits"][0], [0.25 * 1 + 0.75 * 10, neg, neg,
-                                                        0.25 * 4 + 0.75 * 30, 5.0, neg])
+    np.testing.assert_allclose(
+        out["fused_logits"][0], [0.25 * 1 + 0.75 * 10, neg, neg, 0.25 * 4 + 0.75 * 30, 5.0, neg]
+    )
     np.testing.assert_allclose(out["global_logits"][0], [1, neg, neg, 4, 5, neg])
     np.testing.assert_allclose(out["local_logits"][0], [10, neg, 20, 30, neg, neg])
     ref = heads.fuse_scores(sg, sm, gate, mask, visited, local, "reference")
     back = 0.75 * 20  # the visited adjacent node's local score backs off to far ghosts
-    np.testing.assert_allclose(ref["fused_logits"][0], [0.25 + 7.5, neg, neg, 1 + 22.5,
-                                                        1.25 + back, neg])
+    np.testing.assert_allclose(
+        ref["fused_logits"][0], [0.25 + 7.5, neg, neg, 1 + 22.5, 1.25 + back, neg]
+    )
     np.testing.assert_allclose(ref["global_logits"][0], [0.25, neg, neg, 1.0, 1.25, neg])
 
 
@@ -158,9 +171,14 @@ def test_gate_in_open_interval_and_visited_never_chosen(tiny):
     assert not np.any(blocked[np.arange(len(fused)), fused.argmax(-1)])
     # even when visited nodes would score highest
     s = np.where(b["node_visited"], 1e6, 0.0).astype(np.float32)
-    f = heads.fuse_scores(jnp.asarray(s), jnp.asarray(s), jnp.asarray(gate),
-                          jnp.asarray(b["node_mask"]), jnp.asarray(b["node_visited"]),
-                          jnp.asarray(b["node_cell"] >= 0))["fused_logits"]
+    f = heads.fuse_scores(
+        jnp.asarray(s),
+        jnp.asarray(s),
+        jnp.asarray(gate),
+        jnp.asarray(b["node_mask"]),
+        jnp.asarray(b["node_visited"]),
+        jnp.asarray(b["node_cell"] >= 0),
+    )["fused_logits"]
     assert not np.any(blocked[np.arange(len(f)), np.asarray(f).argmax(-1)])
 
 
@@ -172,13 +190,32 @@ def test_stages_compose_to_the_full_forward(tiny):
     def staged(p, b):
         v = {"params": p}
         txt = model.apply(v, b["txt_ids"], b["txt_mask"], method=M.BEVBert.encode_text)
-        tokens, _ = model.apply(v, b["pano_feats"], b["pano_angles"], b["pano_nav_types"],
-                                b["pano_mask"], method=M.BEVBert.encode_pano)
+        tokens, _ = model.apply(
+            v,
+            b["pano_feats"],
+            b["pano_angles"],
+            b["pano_nav_types"],
+            b["pano_mask"],
+            method=M.BEVBert.encode_pano,
+        )
         nodes = gather_nodes(tokens, b["node_view_idx"], b["node_view_w"])
-        out = model.apply(v, txt, b["txt_mask"], nodes, b["node_step_ids"], b["node_loc_fts"],
-                          b["node_mask"], b["node_visited"], b["node_dists"], b["map_feats"],
-                          b["map_nav"], b["map_mask"], b["map_start_loc_fts"], b["node_cell"],
-                          method=M.BEVBert.navigate)
+        out = model.apply(
+            v,
+            txt,
+            b["txt_mask"],
+            nodes,
+            b["node_step_ids"],
+            b["node_loc_fts"],
+            b["node_mask"],
+            b["node_visited"],
+            b["node_dists"],
+            b["map_feats"],
+            b["map_nav"],
+            b["map_mask"],
+            b["map_start_loc_fts"],
+            b["node_cell"],
+            method=M.BEVBert.navigate,
+        )
         return tokens, nodes, out
 
     tokens, nodes, out = staged(p, b)
@@ -223,9 +260,9 @@ def test_msi_masks_cells_and_predicts_40_classes(tiny):
     # features of masked cells are not seen: changing them changes nothing
     pert = dict(b)
     pert["map_feats"] = np.where(b["msi_cells"][..., None], 123.0, b["map_feats"]).astype(
-        np.float32)
-    np.testing.assert_allclose(tiny["fwd"]["msi"](p, pert)["msi_logits"], out, rtol=1e-5,
-                               atol=1e-5)
+        np.float32
+    )
+    np.testing.assert_allclose(tiny["fwd"]["msi"](p, pert)["msi_logits"], out, rtol=1e-5, atol=1e-5)
 
 
 # ---- variants, dtypes, remat, dropout -----------------------------------------------------------
@@ -258,15 +295,14 @@ def assert_bf16_close(out16, ref):
     """
     out16, ref = np.asarray(out16, np.float64), np.asarray(ref, np.float64)
     err = out16 - ref
-    assert np.sqrt(np.mean(err ** 2)) <= 0.03 * ref.std(), (np.sqrt(np.mean(err ** 2)),
-                                                            ref.std())
-    assert np.abs(err).max() <= 0.06 * np.abs(ref).max(), (np.abs(err).max(),
-                                                           np.abs(ref).max())
+    assert np.sqrt(np.mean(err**2)) <= 0.03 * ref.std(), (np.sqrt(np.mean(err**2)), ref.std())
+    assert np.abs(err).max() <= 0.06 * np.abs(ref).max(), (np.abs(err).max(), np.abs(ref).max())
     assert np.corrcoef(out16.ravel(), ref.ravel())[0, 1] > 0.999
 
 
-@pytest.mark.parametrize("task,key", [("hsap", "fused_logits"), ("mlm", "mlm_logits"),
-                                      ("msi", "msi_logits")])
+@pytest.mark.parametrize(
+    "task,key", [("hsap", "fused_logits"), ("mlm", "mlm_logits"), ("msi", "msi_logits")]
+)
 def test_bf16_close_to_fp32(tiny, task, key):
     b, p = tiny["batch"], tiny["params"]
     ref = np.asarray(tiny["fwd"][task](p, b)[key])
@@ -291,13 +327,17 @@ def test_bf16_training_step_runs_and_tracks_fp32_gradients(tiny):
     def grads(model):
         def loss(q):
             out = model.apply({"params": q}, b, "hsap")
-            return jnp.sum(jnp.where(out["fused_logits"] > layers.NEG_INF / 2,
-                                     out["fused_logits"], 0.0))
+            return jnp.sum(
+                jnp.where(out["fused_logits"] > layers.NEG_INF / 2, out["fused_logits"], 0.0)
+            )
+
         return jax.jit(jax.grad(loss))(p)
 
     g32, g16 = grads(tiny["model"]), grads(m16)
-    for path in (("global_sap", "out", "kernel"), ("topo", "layer_0", "visn_ffn", "inter",
-                                                   "kernel")):
+    for path in (
+        ("global_sap", "out", "kernel"),
+        ("topo", "layer_0", "visn_ffn", "inter", "kernel"),
+    ):
         a32, a16 = g32, g16
         for k in path:
             a32, a16 = a32[k], a16[k]
@@ -307,11 +347,14 @@ def test_bf16_training_step_runs_and_tracks_fp32_gradients(tiny):
         assert cos > 0.98, (path, cos)
 
 
-@pytest.mark.parametrize("spec,sa,sb", [
-    ("md,df->mf", (6, 5), (5, 7)),
-    ("bhqd,bhkd->bhqk", (2, 3, 4, 5), (2, 3, 6, 5)),
-    ("bhqk,bhkd->bhqd", (2, 3, 4, 6), (2, 3, 6, 5)),
-])
+@pytest.mark.parametrize(
+    "spec,sa,sb",
+    [
+        ("md,df->mf", (6, 5), (5, 7)),
+        ("bhqd,bhkd->bhqk", (2, 3, 4, 5), (2, 3, 6, 5)),
+        ("bhqk,bhkd->bhqd", (2, 3, 4, 6), (2, 3, 6, 5)),
+    ],
+)
 def test_mixed_einsum_matches_float32_einsum_and_its_gradients(spec, sa, sb):
     rng = np.random.default_rng(1)
     a = jnp.asarray(rng.normal(size=sa), jnp.bfloat16)
@@ -321,8 +364,9 @@ def test_mixed_einsum_matches_float32_einsum_and_its_gradients(spec, sa, sb):
     out = layers.mixed_einsum(spec, a, b)
     assert out.dtype == jnp.float32  # bf16 x bf16 products are exact in f32
     np.testing.assert_allclose(out, jnp.einsum(spec, a32, b32), rtol=1e-5, atol=1e-5)
-    da, db = jax.grad(lambda x, y: jnp.sum(layers.mixed_einsum(spec, x, y) * w),
-                      argnums=(0, 1))(a, b)
+    da, db = jax.grad(lambda x, y: jnp.sum(layers.mixed_einsum(spec, x, y) * w), argnums=(0, 1))(
+        a, b
+    )
     ra, rb = jax.grad(lambda x, y: jnp.sum(jnp.einsum(spec, x, y) * w), argnums=(0, 1))(a32, b32)
     assert da.dtype == jnp.bfloat16 and db.dtype == jnp.bfloat16
     np.testing.assert_allclose(da.astype(jnp.float32), ra, rtol=2e-2, atol=2e-2)
@@ -355,8 +399,11 @@ def test_dropout_scales_kept_values_and_is_reproducible(tiny):
     assert abs(y.mean() - 1.0) < 0.03  # inverted dropout keeps the expectation
     b, p = tiny["batch"], tiny["params"]
     model = tiny["model"].clone(dropout=0.3, attention_dropout=0.1, feat_dropout=0.2)
-    f = jax.jit(lambda q, k: model.apply({"params": q}, b, "hsap", False,
-                                         rngs={"dropout": k})["fused_logits"])
+    f = jax.jit(
+        lambda q, k: model.apply({"params": q}, b, "hsap", False, rngs={"dropout": k})[
+            "fused_logits"
+        ]
+    )
     one, same, other = f(p, jax.random.key(3)), f(p, jax.random.key(3)), f(p, jax.random.key(4))
     np.testing.assert_array_equal(one, same)
     assert not np.allclose(one, other)
@@ -368,18 +415,26 @@ class _Stacks(nn.Module):
     remat: bool
 
     @nn.compact
-    def __call__(self, ids, txt_mask, views, angles, nav, view_mask, cells, cell_mask,
-                 deterministic):
+    def __call__(
+        self, ids, txt_mask, views, angles, nav, view_mask, cells, cell_mask, deterministic
+    ):
         d = dict(hidden=16, num_heads=2, intermediate=32, remat=self.remat, dropout=0.3)
-        txt = text.TextEncoder(50, num_layers=1, attention_dropout=0.2, name="text",
-                               **d)(ids, txt_mask, deterministic)
+        txt = text.TextEncoder(50, num_layers=1, attention_dropout=0.2, name="text", **d)(
+            ids, txt_mask, deterministic
+        )
         tokens, _ = pano.PanoEncoder(num_layers=1, name="pano", **d)(
-            views, angles, nav, view_mask, jnp.zeros(16), deterministic=deterministic)
-        enc = metric_encoder.MetricEncoder(num_layers=1, map_scale=3, lang_side=True,
-                                           attention_dropout=0.2, name="metric", **d)
+            views, angles, nav, view_mask, jnp.zeros(16), deterministic=deterministic
+        )
+        enc = metric_encoder.MetricEncoder(
+            num_layers=1, map_scale=3, lang_side=True, attention_dropout=0.2, name="metric", **d
+        )
         tb = layers.key_bias(txt_mask)
-        return (txt, tokens, enc(txt, tb, cells, cell_mask, deterministic),
-                enc.lang(txt, tb, cells, cell_mask, deterministic))
+        return (
+            txt,
+            tokens,
+            enc(txt, tb, cells, cell_mask, deterministic),
+            enc.lang(txt, tb, cells, cell_mask, deterministic),
+        )
 
 
 def test_remat_with_dropout_gives_identical_outputs_and_gradients():
@@ -402,6 +457,7 @@ def test_remat_with_dropout_gives_identical_outputs_and_gradients():
         def loss(v, k):
             outs = m.apply(v, *args, False, rngs={"dropout": k})
             return sum(jnp.sum(jnp.sin(2.0 * o)) for o in outs), outs
+
         return jax.jit(jax.value_and_grad(loss, has_aux=True))
 
     with_remat = grad_fn(rem)
@@ -414,8 +470,10 @@ def test_remat_with_dropout_gives_identical_outputs_and_gradients():
     for a, b in zip(o2, o0):
         assert not np.allclose(a, b, atol=1e-3)
     for part in ("text", "pano", "metric"):
-        assert all(float(jnp.abs(x).sum()) > 0
-                   for x in jax.tree_util.tree_leaves(g0["params"][part]["layer_0"]))
+        assert all(
+            float(jnp.abs(x).sum()) > 0
+            for x in jax.tree_util.tree_leaves(g0["params"][part]["layer_0"])
+        )
 
 
 def test_dropout_only_in_training(tiny):
@@ -423,8 +481,11 @@ def test_dropout_only_in_training(tiny):
     e1, e2 = tiny["fwd"]["hsap"](p, b), tiny["fwd"]["hsap"](p, b)
     np.testing.assert_array_equal(e1["fused_logits"], e2["fused_logits"])
     model = tiny["model"].clone(dropout=0.3, attention_dropout=0.1, feat_dropout=0.2)
-    train = jax.jit(lambda p, x, k: model.apply({"params": p}, x, "hsap", False,
-                                                rngs={"dropout": k})["fused_logits"])
+    train = jax.jit(
+        lambda p, x, k: model.apply({"params": p}, x, "hsap", False, rngs={"dropout": k})[
+            "fused_logits"
+        ]
+    )
     t1, t2 = train(p, b, jax.random.key(1)), train(p, b, jax.random.key(2))
     assert not np.allclose(t1, t2)
 
@@ -474,8 +535,10 @@ def test_full_size_param_counts_and_shapes():
     lang = 8 * (attn + ffn)
     mlm = (d * d + d) + 2 * d + v
     msi = (d * d + d) + 2 * d + (d * 40 + 40)
-    for spec, want in (("configs/r2r_finetune.py", finetune),
-                       ("configs/r2r_pretrain.py", finetune + lang + mlm + msi)):
+    for spec, want in (
+        ("configs/r2r_finetune.py", finetune),
+        ("configs/r2r_pretrain.py", finetune + lang + mlm + msi),
+    ):
         cfg = config_lib.load_config(spec)
         model = M.from_config(cfg)
         assert M.count_params(M.param_shapes(model, cfg)) == want, spec
@@ -484,8 +547,10 @@ def test_full_size_param_counts_and_shapes():
     model = M.from_config(cfg)
     shapes = M.param_shapes(model, cfg)
     example = jax.eval_shape(lambda: M.init_batch(cfg, 2))
-    outs = {t: jax.eval_shape(lambda p, x, t=t: model.apply({"params": p}, x, t), shapes,
-                              example) for t in TASKS}
+    outs = {
+        t: jax.eval_shape(lambda p, x, t=t: model.apply({"params": p}, x, t), shapes, example)
+        for t in TASKS
+    }
     assert outs["hsap"]["fused_logits"].shape == (2, 44)
     assert outs["hsap"]["cell_embeds"].shape == (2, 441, 768)
     assert outs["mlm"]["mlm_logits"].shape == (2, 20, 30522)
@@ -498,13 +563,32 @@ def test_model_info_cli(capsys):
     assert main.main(["model-info", "--config", "configs/r2r_finetune.py", "--no-flops"]) == 0
     out = capsys.readouterr().out
     assert out.splitlines()[0] == "181079813 params (181.08M)"
-    assert main.main(["model-info", "--config", "configs/r2r_finetune.py", "--no-flops",
-                      "--config.model.fusion=average"]) == 2
+    assert (
+        main.main(
+            [
+                "model-info",
+                "--config",
+                "configs/r2r_finetune.py",
+                "--no-flops",
+                "--config.model.fusion=average",
+            ]
+        )
+        == 2
+    )
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("spec", ["r2r_pretrain", "r2r_finetune", "reverie_pretrain",
-                                  "reverie_finetune", "rxr_pretrain", "rxr_finetune"])
+@pytest.mark.parametrize(
+    "spec",
+    [
+        "r2r_pretrain",
+        "r2r_finetune",
+        "reverie_pretrain",
+        "reverie_finetune",
+        "rxr_pretrain",
+        "rxr_finetune",
+    ],
+)
 def test_every_shipped_config_traces_its_tasks_at_full_size(spec):
     """Full-size params and every task forward of each shipped config by eval_shape (no FLOPs,
     but every path traced), output shapes from the batch layout's sizes."""
@@ -515,10 +599,13 @@ def test_every_shipped_config_traces_its_tasks_at_full_size(spec):
     if s["Fo"]:  # REVERIE: 768-d objects go through the view projection
         assert s["Fo"] == s["F"] and "obj_embed" not in shapes["pano"]
     example = jax.eval_shape(lambda: M.init_batch(cfg, 2))
-    want = dict(hsap=("fused_logits", (2, s["N"])), mlm=("mlm_logits", (2, s["P"],
-                                                                     cfg.model.vocab_size)),
-                msi=("msi_logits", (2, s["S"], s["S"], s["C"])),
-                mrc=("mrc_logits", (2, s["O"], s["Cobj"])), og=("og_logits", (2, s["O"])))
+    want = dict(
+        hsap=("fused_logits", (2, s["N"])),
+        mlm=("mlm_logits", (2, s["P"], cfg.model.vocab_size)),
+        msi=("msi_logits", (2, s["S"], s["S"], s["C"])),
+        mrc=("mrc_logits", (2, s["O"], s["Cobj"])),
+        og=("og_logits", (2, s["O"])),
+    )
     tasks = {registry.canonical_task(t) for t in cfg.tasks.names}
     assert tasks
     for t in sorted(tasks):

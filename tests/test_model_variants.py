@@ -36,8 +36,7 @@ def _apply(model, task, **kw):
 
 @pytest.mark.parametrize("rule", ["paper", "reference"])
 def test_fixed_fusion_is_the_half_half_mix_of_the_dynamic_models_scores(tiny, rule):
-    cfg = config_lib.load_config("tiny", {"model.fusion": "fixed",
-                                          "model.hsap_fusion_rule": rule})
+    cfg = config_lib.load_config("tiny", {"model.fusion": "fixed", "model.hsap_fusion_rule": rule})
     fixed = M.from_config(cfg, tasks=TASKS)
     assert "sap_fuse" not in M.param_shapes(fixed, cfg)  # no gate network to learn
     p = {k: v for k, v in tiny["params"].items() if k != "sap_fuse"}
@@ -55,12 +54,14 @@ def test_fixed_fusion_is_the_half_half_mix_of_the_dynamic_models_scores(tiny, ru
     if rule == "paper":
         want = np.where(local, 0.5 * sg + 0.5 * sm, sg)
     else:  # delta s^G everywhere; local nodes add (1 - delta) s^M, others the visited back-off
-        back = np.sum(np.where(local & b["node_visited"] & b["node_mask"], 0.5 * sm, 0.0), 1,
-                      keepdims=True)
+        back = np.sum(
+            np.where(local & b["node_visited"] & b["node_mask"], 0.5 * sm, 0.0), 1, keepdims=True
+        )
         assert np.any(back != 0)  # the back-off term is exercised
         want = 0.5 * sg + np.where(local, 0.5 * sm, back)
-    np.testing.assert_allclose(out["fused_logits"][choosable], want[choosable], rtol=1e-5,
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        out["fused_logits"][choosable], want[choosable], rtol=1e-5, atol=1e-6
+    )
     assert np.all(out["fused_logits"][~choosable] < NEG)
 
 
@@ -82,17 +83,18 @@ def test_unobserved_cells_get_no_attention(tiny):
         if task == "hsap":
             for k in ("fused_logits", "global_logits", "local_logits", "gate"):
                 np.testing.assert_allclose(out[k], ref[k], rtol=1e-5, atol=1e-5, err_msg=k)
-            np.testing.assert_allclose(out["cell_embeds"][seen], ref["cell_embeds"][seen],
-                                       rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(
+                out["cell_embeds"][seen], ref["cell_embeds"][seen], rtol=1e-5, atol=1e-5
+            )
             # the changed cells' own embeddings do change: their features were read
             assert not np.allclose(out["cell_embeds"][~seen], ref["cell_embeds"][~seen])
         elif task == "msi":
             keep = ~hidden
-            np.testing.assert_allclose(out["msi_logits"][keep], ref["msi_logits"][keep],
-                                       rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(
+                out["msi_logits"][keep], ref["msi_logits"][keep], rtol=1e-5, atol=1e-5
+            )
         else:
-            np.testing.assert_allclose(out["mlm_logits"], ref["mlm_logits"], rtol=1e-5,
-                                       atol=1e-5)
+            np.testing.assert_allclose(out["mlm_logits"], ref["mlm_logits"], rtol=1e-5, atol=1e-5)
     # the default (the reference: every cell is a key) does see them
     f = _apply(tiny["model"], "hsap")
     a, c = jax.device_get(f(p, b)), jax.device_get(f(p, pert))
@@ -127,10 +129,20 @@ def test_objects_of_view_dimension_share_the_view_projection():
         nav = b["pano_nav_types"][i, 0, 0]
         table[2] = table[nav]
         pi = {**p, "pano": {**p["pano"], "nav_type_embeddings": {"embedding": table}}}
-        tokens, _ = jax.jit(lambda q, x: model.apply(
-            {"params": q}, x["pano_feats"], x["pano_angles"], x["pano_nav_types"],
-            x["pano_mask"], x["obj_feats"], x["obj_angles"], x["obj_boxes"], x["obj_mask"],
-            method=M.BEVBert.encode_pano))(pi, b)
+        tokens, _ = jax.jit(
+            lambda q, x: model.apply(
+                {"params": q},
+                x["pano_feats"],
+                x["pano_angles"],
+                x["pano_nav_types"],
+                x["pano_mask"],
+                x["obj_feats"],
+                x["obj_angles"],
+                x["obj_boxes"],
+                x["obj_mask"],
+                method=M.BEVBert.encode_pano,
+            )
+        )(pi, b)
         tokens = np.asarray(tokens)
         np.testing.assert_allclose(tokens[i, 0, v], tokens[i, 0, 0], rtol=1e-5, atol=1e-5)
         assert not np.allclose(tokens[i, 0, v + 1], tokens[i, 0, 0], atol=1e-3)
@@ -151,13 +163,19 @@ def test_objects_of_view_dimension_share_the_view_projection():
     pert = {k: v.copy() for k, v in b.items()}
     pert["obj_feats"][np.arange(2), cur, 0] += 3.0
     f = _apply(model, "mrc")
-    np.testing.assert_allclose(np.asarray(f(params, pert)["mrc_logits"])[real],
-                               np.asarray(f(params, b)["mrc_logits"])[real], rtol=1e-5,
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(f(params, pert)["mrc_logits"])[real],
+        np.asarray(f(params, b)["mrc_logits"])[real],
+        rtol=1e-5,
+        atol=1e-5,
+    )
     b["mrc_mask"][:] = False  # unmasked, the same change is seen
     pert["mrc_mask"][:] = False
-    assert not np.allclose(np.asarray(f(params, pert)["mrc_logits"])[real],
-                           np.asarray(f(params, b)["mrc_logits"])[real], atol=1e-4)
+    assert not np.allclose(
+        np.asarray(f(params, pert)["mrc_logits"])[real],
+        np.asarray(f(params, b)["mrc_logits"])[real],
+        atol=1e-4,
+    )
 
 
 # ---- model.text_position_offset (XLM-R / RoBERTa position ids start at 2) -------------------
@@ -171,11 +189,14 @@ def test_text_position_offset_reads_the_table_from_row_offset(tiny):
     table = np.asarray(p["text"]["embeddings"]["position_embeddings"]["embedding"])
     moved = jax.tree_util.tree_map(lambda a: a, p)
     moved["text"]["embeddings"]["position_embeddings"]["embedding"] = jnp.asarray(
-        np.roll(table, -2, axis=0))
-    enc = lambda m, q: jax.jit(lambda q, x: m.apply(  # noqa: E731
-        {"params": q}, x["txt_ids"], x["txt_mask"], method=M.BEVBert.encode_text))(q, b)
-    np.testing.assert_allclose(enc(shifted, p), enc(tiny["model"], moved), rtol=1e-5,
-                               atol=1e-5)
+        np.roll(table, -2, axis=0)
+    )
+    enc = lambda m, q: jax.jit(
+        lambda q, x: m.apply(  # noqa: E731
+            {"params": q}, x["txt_ids"], x["txt_mask"], method=M.BEVBert.encode_text
+        )
+    )(q, b)
+    np.testing.assert_allclose(enc(shifted, p), enc(tiny["model"], moved), rtol=1e-5, atol=1e-5)
     assert not np.allclose(enc(shifted, p), enc(tiny["model"], p), atol=1e-3)
     got = _apply(shifted, "mlm")(p, b)["mlm_logits"]
     want = _apply(tiny["model"], "mlm")(moved, b)["mlm_logits"]
@@ -208,6 +229,7 @@ def test_full_model_remat_with_dropout_gives_the_same_outputs_and_gradients():
         def loss(q, k):
             h, m = outputs(model, q, k)
             return jnp.sum(jnp.sin(3.0 * h)) + jnp.sum(jnp.sin(3.0 * m)), (h, m)
+
         return jax.jit(jax.value_and_grad(loss, has_aux=True))(p, jax.random.key(11))
 
     (l0, o0), g0 = value_and_grad(plain)

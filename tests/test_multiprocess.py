@@ -23,9 +23,16 @@ TIMEOUT_S = 240  # the whole two-process test: data + three runs
 STEPS = 3
 # one task (compiles dominate) and an eval at the end (scored over both processes' shares, the
 # best parameters exported from the multi-process state); one validation split keeps it short
-RUN = [*WORLD, "tasks.names=('mlm',)", "tasks.ratios=(1,)", "eval.splits=('val_unseen',)",
-       "eval.best_metric=eval/val_unseen/mlm/loss", "eval.best_mode=min",
-       f"schedule.total_steps={STEPS}", "ckpt.every=100"]
+RUN = [
+    *WORLD,
+    "tasks.names=('mlm',)",
+    "tasks.ratios=(1,)",
+    "eval.splits=('val_unseen',)",
+    "eval.best_metric=eval/val_unseen/mlm/loss",
+    "eval.best_mode=min",
+    f"schedule.total_steps={STEPS}",
+    "ckpt.every=100",
+]
 
 
 def _free_port() -> int:
@@ -35,12 +42,20 @@ def _free_port() -> int:
 
 
 def _env(devices: int, **extra: str) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items()
-           if not k.startswith(("BEVBERT_", "SLURM_", "XLA_FLAGS", "PYTEST_"))}
-    env.update(XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
-               JAX_PLATFORMS="cpu", PYTHONPATH=str(REPO), **extra)
-    cache = os.environ.get("BEVBERT_TEST_JAX_CACHE",
-                           str(Path.home() / ".cache" / "bevbert-jax-tests" / "jax"))
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith(("BEVBERT_", "SLURM_", "XLA_FLAGS", "PYTEST_"))
+    }
+    env.update(
+        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+        JAX_PLATFORMS="cpu",
+        PYTHONPATH=str(REPO),
+        **extra,
+    )
+    cache = os.environ.get(
+        "BEVBERT_TEST_JAX_CACHE", str(Path.home() / ".cache" / "bevbert-jax-tests" / "jax")
+    )
     env.update(JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5")
     return env
 
@@ -48,9 +63,18 @@ def _env(devices: int, **extra: str) -> dict[str, str]:
 def _start(name: str, root: Path, workdir: Path, env: dict[str, str]):
     out = open(root / f"{name}.out", "w")
     err = open(root / f"{name}.err", "w")
-    argv = [sys.executable, "-m", "bevbert_jax.main", "pretrain", "--config", "tiny",
-            "--workdir", str(workdir), f"--config.data.root={root / 'world'}",
-            *[f"--config.{o}" for o in RUN]]
+    argv = [
+        sys.executable,
+        "-m",
+        "bevbert_jax.main",
+        "pretrain",
+        "--config",
+        "tiny",
+        "--workdir",
+        str(workdir),
+        f"--config.data.root={root / 'world'}",
+        *[f"--config.{o}" for o in RUN],
+    ]
     proc = subprocess.Popen(argv, cwd=REPO, env=env, stdout=out, stderr=err)
     out.close()
     err.close()
@@ -58,8 +82,12 @@ def _start(name: str, root: Path, workdir: Path, env: dict[str, str]):
 
 
 def _train_rows(workdir: Path) -> list[tuple[int, str, float]]:
-    return [(r["step"], k, v) for r in logs.read_metrics(workdir) for k, v in r.items()
-            if k.startswith("train/") and k.endswith("/loss")]
+    return [
+        (r["step"], k, v)
+        for r in logs.read_metrics(workdir)
+        for k, v in r.items()
+        if k.startswith("train/") and k.endswith("/loss")
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -74,9 +102,18 @@ def runs(tmp_path_factory):
     t_data = time.perf_counter()
     port = _free_port()
     coordinator = dict(BEVBERT_COORDINATOR=f"127.0.0.1:{port}", BEVBERT_NUM_PROCESSES="2")
-    procs = [_start("single", root, root / "single", _env(4)),
-             *[_start(f"process{i}", root, root / "multi",
-                      _env(2, **coordinator, BEVBERT_PROCESS_ID=str(i))) for i in range(2)]]
+    procs = [
+        _start("single", root, root / "single", _env(4)),
+        *[
+            _start(
+                f"process{i}",
+                root,
+                root / "multi",
+                _env(2, **coordinator, BEVBERT_PROCESS_ID=str(i)),
+            )
+            for i in range(2)
+        ],
+    ]
     deadline = t0 + TIMEOUT_S
     try:
         for name, proc in procs:
@@ -95,8 +132,10 @@ def runs(tmp_path_factory):
             tail = (root / f"{name}.err").read_text()[-3000:]
             print(f"---- {name} stderr (tail) ----\n{tail}", file=sys.stderr)
         raise
-    print(f"two-process test: {time.perf_counter() - t0:.1f} s (data {t_data - t0:.1f} s)",
-          file=sys.stderr)
+    print(
+        f"two-process test: {time.perf_counter() - t0:.1f} s (data {t_data - t0:.1f} s)",
+        file=sys.stderr,
+    )
     return root
 
 
@@ -104,14 +143,23 @@ def test_two_processes_train_like_one_with_the_same_global_batch(runs):
     single, multi = _train_rows(runs / "single"), _train_rows(runs / "multi")
     assert [s for s, _, _ in single] == list(range(1, STEPS + 1))
     assert [(s, k) for s, k, _ in multi] == [(s, k) for s, k, _ in single]
-    np.testing.assert_allclose([v for *_, v in multi], [v for *_, v in single], rtol=1e-5,
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        [v for *_, v in multi], [v for *_, v in single], rtol=1e-5, atol=1e-6
+    )
     assert len({round(v, 4) for *_, v in single}) == STEPS  # the steps differ: not a constant
     # the evaluation at the end saw every validation sample once over both processes
-    ev = {k: v for r in logs.read_metrics(runs / "multi") for k, v in r.items()
-          if k.startswith("eval/")}
-    ev1 = {k: v for r in logs.read_metrics(runs / "single") for k, v in r.items()
-           if k.startswith("eval/")}
+    ev = {
+        k: v
+        for r in logs.read_metrics(runs / "multi")
+        for k, v in r.items()
+        if k.startswith("eval/")
+    }
+    ev1 = {
+        k: v
+        for r in logs.read_metrics(runs / "single")
+        for k, v in r.items()
+        if k.startswith("eval/")
+    }
     assert ev and sorted(ev) == sorted(ev1)
     for k in ev:
         np.testing.assert_allclose(ev[k], ev1[k], rtol=1e-4, atol=1e-5, err_msg=k)
@@ -143,25 +191,34 @@ def test_a_single_host_asks_for_nothing():
 
 
 def test_explicit_variables_and_slurm_are_read():
-    env = dict(BEVBERT_COORDINATOR="10.0.0.1:1234", BEVBERT_NUM_PROCESSES="4",
-               BEVBERT_PROCESS_ID="3")
-    assert parallel.distributed_request(env) == dict(coordinator_address="10.0.0.1:1234",
-                                                     num_processes=4, process_id=3)
+    env = dict(
+        BEVBERT_COORDINATOR="10.0.0.1:1234", BEVBERT_NUM_PROCESSES="4", BEVBERT_PROCESS_ID="3"
+    )
+    assert parallel.distributed_request(env) == dict(
+        coordinator_address="10.0.0.1:1234", num_processes=4, process_id=3
+    )
     assert parallel.distributed_request({"SLURM_NTASKS": "2"}) == {}
     assert parallel.distributed_request({"BEVBERT_DISTRIBUTED": "1"}) == {}
     assert parallel.distributed_request({"SLURM_NTASKS": "8", "BEVBERT_DISTRIBUTED": "0"}) is None
 
 
-@pytest.mark.parametrize("env, words", [
-    (dict(BEVBERT_COORDINATOR="10.0.0.1"), "host:port"),
-    (dict(BEVBERT_COORDINATOR="h:1", BEVBERT_NUM_PROCESSES="2"), "BEVBERT_PROCESS_ID"),
-    (dict(BEVBERT_COORDINATOR="h:1", BEVBERT_NUM_PROCESSES="two", BEVBERT_PROCESS_ID="0"),
-     "not an integer"),
-    (dict(BEVBERT_COORDINATOR="h:1", BEVBERT_NUM_PROCESSES="2", BEVBERT_PROCESS_ID="2"),
-     "0 .. n-1"),
-    (dict(BEVBERT_PROCESS_ID="0"), "BEVBERT_COORDINATOR is not"),
-    (dict(BEVBERT_DISTRIBUTED="maybe"), "use 1"),
-])
+@pytest.mark.parametrize(
+    "env, words",
+    [
+        (dict(BEVBERT_COORDINATOR="10.0.0.1"), "host:port"),
+        (dict(BEVBERT_COORDINATOR="h:1", BEVBERT_NUM_PROCESSES="2"), "BEVBERT_PROCESS_ID"),
+        (
+            dict(BEVBERT_COORDINATOR="h:1", BEVBERT_NUM_PROCESSES="two", BEVBERT_PROCESS_ID="0"),
+            "not an integer",
+        ),
+        (
+            dict(BEVBERT_COORDINATOR="h:1", BEVBERT_NUM_PROCESSES="2", BEVBERT_PROCESS_ID="2"),
+            "0 .. n-1",
+        ),
+        (dict(BEVBERT_PROCESS_ID="0"), "BEVBERT_COORDINATOR is not"),
+        (dict(BEVBERT_DISTRIBUTED="maybe"), "use 1"),
+    ],
+)
 def test_bad_variables_are_one_line_errors(env, words):
     with pytest.raises(LaunchError, match=words) as e:
         parallel.distributed_request(env)
@@ -169,13 +226,29 @@ def test_bad_variables_are_one_line_errors(env, words):
 
 
 def test_the_cli_reports_a_bad_launch_variable_in_one_line(tmp_path):
-    env = _env(1, BEVBERT_COORDINATOR="127.0.0.1:1", BEVBERT_NUM_PROCESSES="2",
-               BEVBERT_PROCESS_ID="5")
-    r = subprocess.run([sys.executable, "-m", "bevbert_jax.main", "pretrain", "--config", "tiny",
-                        "--workdir", str(tmp_path / "w")], cwd=REPO, env=env,
-                       capture_output=True, text=True, timeout=120)
+    env = _env(
+        1, BEVBERT_COORDINATOR="127.0.0.1:1", BEVBERT_NUM_PROCESSES="2", BEVBERT_PROCESS_ID="5"
+    )
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "bevbert_jax.main",
+            "pretrain",
+            "--config",
+            "tiny",
+            "--workdir",
+            str(tmp_path / "w"),
+        ],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2
     assert r.stderr.strip().splitlines() == [
         "bevbert-jax pretrain: error: BEVBERT_PROCESS_ID=5 with BEVBERT_NUM_PROCESSES=2: the id "
-        "must be in 0 .. n-1 and n at least 1"]
+        "must be in 0 .. n-1 and n at least 1"
+    ]
     assert not (tmp_path / "w").exists()

@@ -26,15 +26,20 @@ from bevbert_jax.world.instructions import InstrItem
 h5py = pytest.importorskip("h5py")
 
 IDS = ["A", "B", "C", "D", "E", "F", "G"]
-POS = [[0, 0, 1.5], [0, 2, 1.5], [3, 2, 1.5], [-1, 0, 1.5], [0, 5.5, 1.5], [3, 5, 2.5],
-       [2, 0, 1.5]]
+POS = [[0, 0, 1.5], [0, 2, 1.5], [3, 2, 1.5], [-1, 0, 1.5], [0, 5.5, 1.5], [3, 5, 2.5], [2, 0, 1.5]]
 EDGES = [(0, 1), (0, 3), (0, 6), (1, 2), (1, 4), (2, 5), (2, 6), (4, 5)]
 D, C = 16, 5  # tiny config: view_feat_dim = obj_feat_dim = 16; 5 object classes
 # viewpoint -> [(id, heading, elevation, w, h)] in store order
-SEEN = {"A": [(10, 0.5, -0.1, 20, 10), (11, math.pi, 0.2, 40, 40)],
-        "B": [(20, 1.0, 0.0, 10, 10), (21, -2.0, 0.1, 50, 10), (22, 0.3, 0.0, 5, 5),
-              (23, 2.5, -0.3, 30, 30)],
-        "C": [(30, math.pi / 2, 0.3, 64, 48)]}
+SEEN = {
+    "A": [(10, 0.5, -0.1, 20, 10), (11, math.pi, 0.2, 40, 40)],
+    "B": [
+        (20, 1.0, 0.0, 10, 10),
+        (21, -2.0, 0.1, 50, 10),
+        (22, 0.3, 0.0, 5, 5),
+        (23, 2.5, -0.3, 30, 30),
+    ],
+    "C": [(30, math.pi / 2, 0.3, 64, 48)],
+}
 
 
 # ---- the authors' HDF5 layout -----------------------------------------------------------------
@@ -43,8 +48,10 @@ SEEN = {"A": [(10, 0.5, -0.1, 20, 10), (11, math.pi, 0.2, 40, 40)],
 def _write_authors_file(path, feat_dim=4, n_cls=3):
     """Two viewpoints as the authors' file holds them: [n, Fo + Cobj] rows, attrs per object."""
     with h5py.File(path, "w") as f:
-        ds = f.create_dataset("scanA_vp1", data=np.array(
-            [[1, 2, 3, 4, 0.0, 1.0, 2.0], [5, 6, 7, 8, 3.0, 0.0, 0.0]], np.float32))
+        ds = f.create_dataset(
+            "scanA_vp1",
+            data=np.array([[1, 2, 3, 4, 0.0, 1.0, 2.0], [5, 6, 7, 8, 3.0, 0.0, 0.0]], np.float32),
+        )
         ds.attrs["directions"] = np.array([[0.5, -0.2], [3.0, 0.1]], np.float32)
         ds.attrs["sizes"] = np.array([[64, 48], [320, 240]], np.float32)  # (w, h)
         ds.attrs["bboxes"] = np.array([[0, 0, 63, 47], [10, 10, 329, 249]], np.float32)
@@ -64,8 +71,9 @@ def test_h5_reader_reads_the_authors_layout(tmp_path):
     # MRC targets: softmax of the stored class logits (the reference's vp_obj_probs)
     e = np.exp([0.0, 1.0, 2.0])
     np.testing.assert_allclose(o.probs[0], e / e.sum(), rtol=1e-6)
-    np.testing.assert_allclose(o.probs[1], np.exp([3.0, 0, 0]) / np.exp([3.0, 0, 0]).sum(),
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        o.probs[1], np.exp([3.0, 0, 0]) / np.exp([3.0, 0, 0]).sum(), rtol=1e-6
+    )
     np.testing.assert_allclose(o.headings, [0.5, 3.0])
     np.testing.assert_allclose(o.elevations, [-0.2, 0.1])
     # box feature [h / 480, w / 640, h * w / (640 * 480)] of a 640 x 480 image
@@ -88,13 +96,20 @@ def test_h5_reader_refuses_another_layout(tmp_path):
 
 
 def test_writer_round_trips_through_the_reader(tmp_path):
-    arrays = dict(ids=np.array([5, 9]), feats=np.arange(8, dtype=np.float32).reshape(2, 4),
-                  logits=np.log(np.array([[0.7, 0.2, 0.1], [0.1, 0.1, 0.8]], np.float32)),
-                  headings=np.array([1.0, 2.0], np.float32),
-                  elevations=np.array([0.0, -0.5], np.float32),
-                  sizes=np.array([[16, 32], [224, 224]], np.float32))
-    n = O.write_h5_objects(tmp_path / "o.hdf5", [("s", "v", arrays), ("s", "empty", {
-        k: v[:0] for k, v in arrays.items()})], image_size=(224, 224), dtype="float32")
+    arrays = dict(
+        ids=np.array([5, 9]),
+        feats=np.arange(8, dtype=np.float32).reshape(2, 4),
+        logits=np.log(np.array([[0.7, 0.2, 0.1], [0.1, 0.1, 0.8]], np.float32)),
+        headings=np.array([1.0, 2.0], np.float32),
+        elevations=np.array([0.0, -0.5], np.float32),
+        sizes=np.array([[16, 32], [224, 224]], np.float32),
+    )
+    n = O.write_h5_objects(
+        tmp_path / "o.hdf5",
+        [("s", "v", arrays), ("s", "empty", {k: v[:0] for k, v in arrays.items()})],
+        image_size=(224, 224),
+        dtype="float32",
+    )
     assert n == 1
     o = O.H5ObjectStore(tmp_path / "o.hdf5", 4, 3).get("s", "v")
     assert o.image_size == (224, 224) and o.ids.tolist() == [5, 9]
@@ -104,8 +119,7 @@ def test_writer_round_trips_through_the_reader(tmp_path):
 
 def test_select_keeps_the_largest_boxes_first():
     sizes = np.array([[10, 10], [20, 5], [30, 30], [10, 10], [1, 1]], np.float32)
-    o = O.Objects(np.arange(5), np.zeros((5, 1)), np.zeros((5, 1)), np.zeros(5), np.zeros(5),
-                  sizes)
+    o = O.Objects(np.arange(5), np.zeros((5, 1)), np.zeros((5, 1)), np.zeros(5), np.zeros(5), sizes)
     assert O.select(o, 10).tolist() == [2, 0, 1, 3, 4]  # equal areas keep the store's order
     assert O.select(o, 2).tolist() == [2, 0]
 
@@ -121,8 +135,15 @@ def test_synthetic_objects_of_a_hand_made_room():
     rooms = [L.Room(0, "bedroom", (-2.0, -2.0, 2.0, 2.0))]
     cabinet = L.Obj(0, "cabinet", 0, boxes=[(-0.5, 1.0, 0.0, 0.5, 1.4, 1.0)])  # ahead, low
     plant = L.Obj(1, "plant", 0, cyl=(1.0, 0.0, 0.25, 0.0, 1.2))  # east
-    house = L.House(scan="hand", ceiling=2.5, camera_height=1.5, rooms=rooms, doors=[],
-                    walls=layout.build_walls(rooms, [], 2.5), objects=[cabinet, plant])
+    house = L.House(
+        scan="hand",
+        ceiling=2.5,
+        camera_height=1.5,
+        rooms=rooms,
+        doors=[],
+        walls=layout.build_walls(rooms, [], 2.5),
+        objects=[cabinet, plant],
+    )
     prims = R.Primitives(house)
     obs = R.render_viewpoint(prims, (0.0, 0.0, 1.5))
     enc = R.VisualEncoder(0, 16, 8, 0.1)
@@ -140,8 +161,7 @@ def test_synthetic_objects_of_a_hand_made_room():
     assert o["feats"].shape == (2, 8) and o["logits"].shape == (2, len(R.OBJECT_CLASSES))
     # 1 m wide cabinet front 1 m ahead: 1 / tan(45 deg) of the 14-cell image width, 112 px
     assert 96 <= o["sizes"][cab, 0] <= 128
-    again = R.object_observations(obs, house, enc, 0, prims.room_type,
-                                  np.random.default_rng(0))
+    again = R.object_observations(obs, house, enc, 0, prims.room_type, np.random.default_rng(0))
     np.testing.assert_array_equal(again["feats"], o["feats"])
 
 
@@ -151,12 +171,16 @@ def test_synthetic_objects_of_a_hand_made_room():
 def _objects(vp, image_size=(640, 480)):
     rows = SEEN[vp]
     ids = np.array([r[0] for r in rows])
-    probs = np.stack([np.roll(np.array([0.6, 0.1, 0.1, 0.1, 0.1], np.float32), i % C)
-                      for i in ids])
-    return O.Objects(ids, np.stack([np.full(D, i, np.float32) for i in ids]), probs,
-                     np.array([r[1] for r in rows], np.float32),
-                     np.array([r[2] for r in rows], np.float32),
-                     np.array([r[3:] for r in rows], np.float32), image_size)
+    probs = np.stack([np.roll(np.array([0.6, 0.1, 0.1, 0.1, 0.1], np.float32), i % C) for i in ids])
+    return O.Objects(
+        ids,
+        np.stack([np.full(D, i, np.float32) for i in ids]),
+        probs,
+        np.array([r[1] for r in rows], np.float32),
+        np.array([r[2] for r in rows], np.float32),
+        np.array([r[3:] for r in rows], np.float32),
+        image_size,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -164,28 +188,42 @@ def hand_world(tmp_path_factory):
     root = tmp_path_factory.mktemp("objworld")
     conn = root / "connectivity"
     conn.mkdir()
-    (conn / "toy_connectivity.json").write_text(json.dumps(
-        scenes.to_connectivity(IDS, np.array(POS, float), EDGES)))
+    (conn / "toy_connectivity.json").write_text(
+        json.dumps(scenes.to_connectivity(IDS, np.array(POS, float), EDGES))
+    )
     rng = np.random.default_rng(0)
-    obs = {("toy", vp): dict(view_feats=rng.standard_normal((36, D)).astype(np.float16),
-                             grid_feats=rng.standard_normal((12, 14, 14, D)).astype(np.float16),
-                             depth=rng.uniform(0.3, 4.0, (12, 14, 14)).astype(np.float32),
-                             semantics=rng.integers(0, 42, (12, 14, 14)).astype(np.uint8))
-           for vp in IDS}
+    obs = {
+        ("toy", vp): dict(
+            view_feats=rng.standard_normal((36, D)).astype(np.float16),
+            grid_feats=rng.standard_normal((12, 14, 14, D)).astype(np.float16),
+            depth=rng.uniform(0.3, 4.0, (12, 14, 14)).astype(np.float32),
+            semantics=rng.integers(0, 42, (12, 14, 14)).astype(np.uint8),
+        )
+        for vp in IDS
+    }
     store = observations.MemoryStore(obs)
     objs = O.MemoryObjectStore({("toy", vp): _objects(vp) for vp in SEEN}, D, C)
     path = ["A", "B", "C"]
-    items = [InstrItem("1_30_0", "1", "toy", path, 0.0, "", [101, 2000, 102], obj_id=30),
-             InstrItem("1_22_0", "1", "toy", path, 0.0, "", [101, 2001, 102], obj_id=22),
-             InstrItem("1_21_0", "1", "toy", path, 0.0, "", [101, 2002, 102], obj_id=21)]
+    items = [
+        InstrItem("1_30_0", "1", "toy", path, 0.0, "", [101, 2000, 102], obj_id=30),
+        InstrItem("1_22_0", "1", "toy", path, 0.0, "", [101, 2001, 102], obj_id=22),
+        InstrItem("1_21_0", "1", "toy", path, 0.0, "", [101, 2002, 102], obj_id=21),
+    ]
     return dict(root=root, conn=conn, store=store, objects=objs, items=items)
 
 
 def _build(world, out, **over):
-    cfg = config_lib.load_config("tiny", {"maps.kappa": "1", "model.obj_feat_dim": str(D),
-                                          "model.obj_prob_size": str(C), **over})
-    inputs = build.Inputs(world["items"], scenes.Scenes(world["conn"]), world["store"],
-                          dict(observations="memory"), world["objects"])
+    cfg = config_lib.load_config(
+        "tiny",
+        {"maps.kappa": "1", "model.obj_feat_dim": str(D), "model.obj_prob_size": str(C), **over},
+    )
+    inputs = build.Inputs(
+        world["items"],
+        scenes.Scenes(world["conn"]),
+        world["store"],
+        dict(observations="memory"),
+        world["objects"],
+    )
     build.build_maps(cfg, out, inputs=inputs, shard_size=2, progress=False)
     return cfg, dataset.open_maps(out, store=world["store"], objects=world["objects"])
 
@@ -209,10 +247,12 @@ def test_object_fields_by_hand(hand_world, tmp_path):
     # angles relative to the agent heading at each step: 0 at A and B, pi / 2 at C
     a = x["obj_angles"]
     np.testing.assert_allclose(a[0, 0], [0.0, -1.0, math.sin(0.2), math.cos(0.2)], atol=1e-6)
-    np.testing.assert_allclose(a[0, 1], [math.sin(0.5), math.cos(0.5), math.sin(-0.1),
-                                         math.cos(-0.1)], atol=1e-6)
-    np.testing.assert_allclose(a[1, 1], [math.sin(-2.0), math.cos(-2.0), math.sin(0.1),
-                                         math.cos(0.1)], atol=1e-6)
+    np.testing.assert_allclose(
+        a[0, 1], [math.sin(0.5), math.cos(0.5), math.sin(-0.1), math.cos(-0.1)], atol=1e-6
+    )
+    np.testing.assert_allclose(
+        a[1, 1], [math.sin(-2.0), math.cos(-2.0), math.sin(0.1), math.cos(0.1)], atol=1e-6
+    )
     np.testing.assert_allclose(a[2, 0], [0.0, 1.0, math.sin(0.3), math.cos(0.3)], atol=1e-6)
     # boxes [h / 480, w / 640, area share]
     np.testing.assert_allclose(x["obj_boxes"][1, 0], [30 / 480, 30 / 640, 900 / 307200])
@@ -228,16 +268,18 @@ def test_object_fields_by_hand(hand_world, tmp_path):
         node = int(np.flatnonzero(x["node_step_ids"] == step + 1)[0])
         assert w[node, 0] == pytest.approx(1 / (36 + n_obj))
         k = 37 + 3  # tokens per step: V + O
-        assert sorted(x["node_view_idx"][node, 36:36 + n_obj]) == [
-            step * k + 37 + o for o in range(n_obj)]
+        assert sorted(x["node_view_idx"][node, 36 : 36 + n_obj]) == [
+            step * k + 37 + o for o in range(n_obj)
+        ]
     # target 22 is seen at B but dropped (smallest); nowhere at C
     assert int(_sample(ds, 1, 1)[0]["og_target"]) == -1
     assert int(_sample(ds, 1, 2)[0]["og_target"]) == -1
     # target 21 is slot 1 at B (prefix t = 1), absent at C
     xb, mb = _sample(ds, 2, 1)
     assert mb["target_obj"] == 21 and int(xb["og_target"]) == 1
-    np.testing.assert_allclose(xb["mrc_probs"][:3, 0], [_objects("B").probs[k, 0]
-                                                        for k in (3, 1, 0)])
+    np.testing.assert_allclose(
+        xb["mrc_probs"][:3, 0], [_objects("B").probs[k, 0] for k in (3, 1, 0)]
+    )
     assert int(_sample(ds, 2, 2)[0]["og_target"]) == -1
     # the example builders agree: MRC masks and zeroes only current-step objects
     ex = T.ExampleBuilder(cfg)("mrc", x, np.random.default_rng(0))
@@ -247,34 +289,56 @@ def test_object_fields_by_hand(hand_world, tmp_path):
 
 
 def test_world_frame_and_more_objects(hand_world, tmp_path):
-    cfg, ds = _build(hand_world, tmp_path / "maps", **{"maps.view_angle_frame": "world",
-                                                        "model.max_objects": "4"})
+    cfg, ds = _build(
+        hand_world,
+        tmp_path / "maps",
+        **{"maps.view_angle_frame": "world", "model.max_objects": "4"},
+    )
     x, meta = _sample(ds, 0, 2)
     assert meta["obj_ids"][1] == [23, 21, 20, 22]
     # absolute: the object at C keeps its heading pi / 2
-    np.testing.assert_allclose(x["obj_angles"][2, 0], [1.0, 0.0, math.sin(0.3),
-                                                        math.cos(0.3)], atol=1e-6)
+    np.testing.assert_allclose(
+        x["obj_angles"][2, 0], [1.0, 0.0, math.sin(0.3), math.cos(0.3)], atol=1e-6
+    )
     assert int(_sample(ds, 1, 1)[0]["og_target"]) == 3  # 22 is kept now, in the last slot
 
 
 def test_builder_without_an_object_store_names_the_key(hand_world, tmp_path):
-    cfg = config_lib.load_config("tiny", {"model.obj_feat_dim": str(D),
-                                          "model.obj_prob_size": str(C)})
-    inputs = build.Inputs(hand_world["items"], scenes.Scenes(hand_world["conn"]),
-                          hand_world["store"], dict(observations="memory"))
+    cfg = config_lib.load_config(
+        "tiny", {"model.obj_feat_dim": str(D), "model.obj_prob_size": str(C)}
+    )
+    inputs = build.Inputs(
+        hand_world["items"],
+        scenes.Scenes(hand_world["conn"]),
+        hand_world["store"],
+        dict(observations="memory"),
+    )
     with pytest.raises(DataError, match="data.objects"):
         build.build_maps(cfg, tmp_path / "m", inputs=inputs, progress=False)
 
 
 # ---- the round trip on a tiny synthetic REVERIE world -----------------------------------------
 
-WORLD = ["world.train_houses=2", "world.val_seen_houses=1", "world.val_unseen_houses=1",
-         "world.rooms_min=3", "world.rooms_max=5", "world.paths_per_house=2",
-         "world.val_paths_per_house=1", "world.reverie_paths_per_house=3",
-         "world.reverie_val_paths_per_house=1", "world.instructions_per_path=2",
-         "model.grid_feat_dim=16", "model.view_feat_dim=8", "model.max_objects=24",
-         "maps.max_cands=16", "maps.max_nodes=48", "maps.max_steps=8", "maps.map_scale=7",
-         "maps.cell_size=1.0"]
+WORLD = [
+    "world.train_houses=2",
+    "world.val_seen_houses=1",
+    "world.val_unseen_houses=1",
+    "world.rooms_min=3",
+    "world.rooms_max=5",
+    "world.paths_per_house=2",
+    "world.val_paths_per_house=1",
+    "world.reverie_paths_per_house=3",
+    "world.reverie_val_paths_per_house=1",
+    "world.instructions_per_path=2",
+    "model.grid_feat_dim=16",
+    "model.view_feat_dim=8",
+    "model.max_objects=24",
+    "maps.max_cands=16",
+    "maps.max_nodes=48",
+    "maps.max_steps=8",
+    "maps.map_scale=7",
+    "maps.cell_size=1.0",
+]
 
 
 def test_synthetic_reverie_round_trip(tmp_path):
@@ -283,8 +347,9 @@ def test_synthetic_reverie_round_trip(tmp_path):
     from bevbert_jax.pretrain.losses import reduce_loss, task_losses
     from bevbert_jax.world import synthetic
 
-    cfg = config_lib.load_config("tiny:dataset=reverie",
-                                 [*WORLD, f"data.root={tmp_path / 'world'}"])
+    cfg = config_lib.load_config(
+        "tiny:dataset=reverie", [*WORLD, f"data.root={tmp_path / 'world'}"]
+    )
     assert cfg.model.obj_feat_dim == cfg.model.view_feat_dim == 8
     synthetic.make_world(cfg, tmp_path / "world", progress=False, log=None)
     # the object file agrees with BBoxes.json: the same objects seen from each viewpoint

@@ -13,16 +13,21 @@ import pytest
 from bevbert_jax.errors import DataError
 from bevbert_jax.world import observations as obs
 
-FIELDS = {"view_feats": (36, 8), "grid_feats": (12, 14, 14, 4), "depth": (12, 14, 14),
-          "semantics": (12, 14, 14)}
+FIELDS = {
+    "view_feats": (36, 8),
+    "grid_feats": (12, 14, 14, 4),
+    "depth": (12, 14, 14),
+    "semantics": (12, 14, 14),
+}
 
 
 def _sample(rng, i):
-    return {"view_feats": rng.normal(size=(36, 8)),
-            "grid_feats": rng.normal(size=(12, 14, 14, 4)),
-            "depth": rng.uniform(0, 10, size=(12, 14, 14)),
-            "semantics": rng.integers(0, 42, size=(12, 14, 14)) if i else
-            np.full((12, 14, 14), 41)}
+    return {
+        "view_feats": rng.normal(size=(36, 8)),
+        "grid_feats": rng.normal(size=(12, 14, 14, 4)),
+        "depth": rng.uniform(0, 10, size=(12, 14, 14)),
+        "semantics": rng.integers(0, 42, size=(12, 14, 14)) if i else np.full((12, 14, 14), 41),
+    }
 
 
 KEYS = [("scanA", f"vp{i}") for i in range(5)] + [("scanB", "vpX"), ("scanB", "vpY")]
@@ -153,15 +158,19 @@ def test_crash_leaves_only_whole_shards_and_resume(tmp_path):
 
 # ---- the authors' HDF5 layouts ---------------------------------------------------------------
 
+
 @pytest.fixture
 def authors_files(tmp_path):
     """Small files in the layouts of MarSaKi/VLN-BEVBert's precompute_features scripts."""
     rng = np.random.default_rng(1)
     keys = [("17DRP5sb8fy", "00ebbf37"), ("17DRP5sb8fy", "0a2b5c9d"), ("2azQ1b91cZZ", "ffe0")]
     raw = {"grid": {}, "depth": {}, "sem": {}, "view": {}}
-    paths = {"grid": tmp_path / "vit_b16_224_clip_patch.hdf5",
-             "depth": tmp_path / "depth_14x14.hdf5", "sem": tmp_path / "semantic_14x14.hdf5",
-             "view": tmp_path / "pth_vit_base_patch16_224_clip.hdf5"}
+    paths = {
+        "grid": tmp_path / "vit_b16_224_clip_patch.hdf5",
+        "depth": tmp_path / "depth_14x14.hdf5",
+        "sem": tmp_path / "semantic_14x14.hdf5",
+        "view": tmp_path / "pth_vit_base_patch16_224_clip.hdf5",
+    }
     for scan, vp in keys:
         k = f"{scan}_{vp}"
         raw["grid"][k] = rng.normal(size=(12, 196, 5)).astype(np.float16)
@@ -171,8 +180,7 @@ def authors_files(tmp_path):
     for name, p in paths.items():
         with h5py.File(p, "w") as f:
             for k, a in raw[name].items():
-                f.create_dataset(k, data=a, compression="gzip" if name in ("grid", "sem")
-                                 else None)
+                f.create_dataset(k, data=a, compression="gzip" if name in ("grid", "sem") else None)
     return keys, raw, paths
 
 
@@ -182,8 +190,12 @@ def test_h5_authors_layouts(authors_files):
     depth = obs.open_store(paths["depth"])
     sem = obs.open_store(paths["sem"])
     view = obs.open_store(paths["view"], feat_dim=6)
-    assert [s.field for s in (grid, depth, sem, view)] == ["grid_feats", "depth", "semantics",
-                                                          "view_feats"]
+    assert [s.field for s in (grid, depth, sem, view)] == [
+        "grid_feats",
+        "depth",
+        "semantics",
+        "view_feats",
+    ]
     assert grid._handle is None  # nothing opened until first use
     assert grid.fields == {"grid_feats": ((12, 14, 14, 5), np.dtype(np.float16))}
     assert sorted(grid.keys()) == sorted(keys) and keys[2] in grid and ("x", "y") not in grid
@@ -213,8 +225,11 @@ def test_h5_authors_layouts(authors_files):
 def test_h5_errors(authors_files, tmp_path):
     keys, raw, paths = authors_files
     depth = obs.open_store(paths["depth"])
-    with pytest.raises(DataError, match=r"depth_14x14\.hdf5 has no viewpoint nope of scan "
-                                        r"17DRP5sb8fy"):
+    with pytest.raises(
+        DataError,
+        match=r"depth_14x14\.hdf5 has no viewpoint nope of scan "
+        r"17DRP5sb8fy",
+    ):
         depth.get("17DRP5sb8fy", "nope")
     with pytest.raises(DataError, match="does not exist; download the authors'"):
         obs.open_store(tmp_path / "semantic_14x14_missing.hdf5")
@@ -247,8 +262,9 @@ def test_composite_and_copy(authors_files, tmp_path):
     with obs.ArrayStoreWriter(tmp_path / "sem", {"semantics": (12, 14, 14)}) as w:
         for scan, vp in keys[:2]:
             w.add(scan, vp, semantics=np.full((12, 14, 14), 7))
-    comp = obs.open_store({"grid_feats": paths["grid"], "depth": paths["depth"],
-                           "semantics": tmp_path / "sem"})
+    comp = obs.open_store(
+        {"grid_feats": paths["grid"], "depth": paths["depth"], "semantics": tmp_path / "sem"}
+    )
     assert isinstance(comp, obs.CompositeStore)
     assert set(comp.fields) == {"grid_feats", "depth", "semantics"}
     assert comp.keys() == [k for k in obs.open_store(paths["grid"]).keys() if k in keys[:2]]

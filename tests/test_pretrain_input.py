@@ -18,22 +18,34 @@ from bevbert_jax.pretrain import tasks as T
 from bevbert_jax.world.tokenizers import BertTokenizer
 
 IDS = ["A", "B", "C", "D", "E", "F", "G"]
-POS = [[0, 0, 1.5], [0, 2, 1.5], [3, 2, 1.5], [-1, 0, 1.5], [0, 5.5, 1.5], [3, 5, 2.5],
-       [2, 0, 1.5]]
+POS = [[0, 0, 1.5], [0, 2, 1.5], [3, 2, 1.5], [-1, 0, 1.5], [0, 5.5, 1.5], [3, 5, 2.5], [2, 0, 1.5]]
 EDGES = [(0, 1), (0, 3), (0, 6), (1, 2), (1, 4), (2, 5), (2, 6), (4, 5)]
-PATHS = [["A", "B", "C"], ["D", "A", "G", "C"], ["A", "B", "E", "F"], ["G", "A", "B"],
-         ["C", "F"], ["E", "B", "A", "D"], ["F", "C", "G"]]
-TEXTS = ["walk past the sofa and turn left", "go straight then stop at the door",
-         "exit the bedroom and wait by the stairs", "turn around and go up the hall",
-         "stop next to the plant", "walk down the corridor to the end",
-         "go back into the kitchen and wait"]
+PATHS = [
+    ["A", "B", "C"],
+    ["D", "A", "G", "C"],
+    ["A", "B", "E", "F"],
+    ["G", "A", "B"],
+    ["C", "F"],
+    ["E", "B", "A", "D"],
+    ["F", "C", "G"],
+]
+TEXTS = [
+    "walk past the sofa and turn left",
+    "go straight then stop at the door",
+    "exit the bedroom and wait by the stairs",
+    "turn around and go up the hall",
+    "stop next to the plant",
+    "walk down the corridor to the end",
+    "go back into the kitchen and wait",
+]
 D = 16  # the tiny config's view and grid feature size
 NAMES, RATIOS = ("mlm", "hsap", "msi"), (5, 5, 1)
 
 
 def _cfg(**kw):
-    return config_lib.load_config("tiny", {"tasks.names": NAMES, "tasks.ratios": RATIOS,
-                                           "batch_size": 4, **kw})
+    return config_lib.load_config(
+        "tiny", {"tasks.names": NAMES, "tasks.ratios": RATIOS, "batch_size": 4, **kw}
+    )
 
 
 @pytest.fixture(scope="module")
@@ -47,21 +59,32 @@ def world(tmp_path_factory):
     data = scenes.to_connectivity(IDS, np.array(POS, float), EDGES)
     (root / "conn" / "toy_connectivity.json").write_text(json.dumps(data))
     rng = np.random.default_rng(0)
-    shapes = dict(view_feats=((36, D), np.float16), grid_feats=((12, 14, 14, D), np.float16),
-                  depth=((12, 14, 14), np.float32), semantics=((12, 14, 14), np.uint8))
+    shapes = dict(
+        view_feats=((36, D), np.float16),
+        grid_feats=((12, 14, 14, D), np.float16),
+        depth=((12, 14, 14), np.float32),
+        semantics=((12, 14, 14), np.uint8),
+    )
     with observations.ArrayStoreWriter(root / "obs", shapes, shard_size=4) as w:
         for i, vp in enumerate(IDS):
-            w.add("toy", vp, view_feats=(rng.standard_normal((36, D)) + i).astype(np.float16),
-                  grid_feats=rng.standard_normal((12, 14, 14, D)).astype(np.float16),
-                  depth=rng.uniform(0.3, 4.0, (12, 14, 14)).astype(np.float32),
-                  semantics=rng.integers(0, 42, (12, 14, 14)).astype(np.uint8))
+            w.add(
+                "toy",
+                vp,
+                view_feats=(rng.standard_normal((36, D)) + i).astype(np.float16),
+                grid_feats=rng.standard_normal((12, 14, 14, D)).astype(np.float16),
+                depth=rng.uniform(0.3, 4.0, (12, 14, 14)).astype(np.float32),
+                semantics=rng.integers(0, 42, (12, 14, 14)).astype(np.uint8),
+            )
     store = observations.open_store(root / "obs")
     tok = BertTokenizer()
-    items = [InstrItem(f"{k}_0", str(k), "toy", p, 0.3 * k, t, tok.encode(t, 24))
-             for k, (p, t) in enumerate(zip(PATHS, TEXTS))]
+    items = [
+        InstrItem(f"{k}_0", str(k), "toy", p, 0.3 * k, t, tok.encode(t, 24))
+        for k, (p, t) in enumerate(zip(PATHS, TEXTS))
+    ]
     cfg = _cfg()
-    inputs = build.Inputs(items, scenes.Scenes(root / "conn"), store,
-                          dict(observations=str(root / "obs")))
+    inputs = build.Inputs(
+        items, scenes.Scenes(root / "conn"), store, dict(observations=str(root / "obs"))
+    )
     build.build_maps(cfg, root / "maps", inputs=inputs, shard_size=4, progress=False)
     ds = dataset.open_maps(root / "maps", store=store)
     assert len(ds) == sum(map(len, PATHS)) and len(T.eligible_indices(ds, "mlm")) == len(PATHS)
@@ -82,9 +105,14 @@ def _take(pipe, n):
 
 
 def _same(a: I.Batch, b: I.Batch) -> bool:
-    return (a.step == b.step and a.task == b.task and np.array_equal(a.indices, b.indices)
-            and np.array_equal(a.epochs, b.epochs) and a.arrays.keys() == b.arrays.keys()
-            and all(np.array_equal(a.arrays[k], b.arrays[k]) for k in a.arrays))
+    return (
+        a.step == b.step
+        and a.task == b.task
+        and np.array_equal(a.indices, b.indices)
+        and np.array_equal(a.epochs, b.epochs)
+        and a.arrays.keys() == b.arrays.keys()
+        and all(np.array_equal(a.arrays[k], b.arrays[k]) for k in a.arrays)
+    )
 
 
 def _stream(batches, task):
@@ -118,7 +146,8 @@ def test_same_seed_same_batches_and_another_seed_another_order(world):
     assert all(_same(x, y) for x, y in zip(a, b))
     c = _take(_pipe(world, seed=1), 8)
     assert [x.task for x in a] != [x.task for x in c] or not all(
-        np.array_equal(x.indices, y.indices) for x, y in zip(a, c))
+        np.array_equal(x.indices, y.indices) for x, y in zip(a, c)
+    )
 
 
 def test_each_epoch_reads_every_eligible_sample_once_then_reshuffles(world):
@@ -229,10 +258,23 @@ def test_workers_give_the_batches_of_the_in_process_pipeline(world):
     more = _take(_pipe(world, num_workers=1, state=st), 3)  # restart in a worker
     assert all(_same(x, y) for x, y in zip(more, ref[4:]))
     cfg, ds, builder = world
-    ev = [list(I.EvalPipeline(cfg, ds, builder=builder, tasks=("mlm",), num_workers=w,
-                              process_index=0, process_count=1)) for w in (0, 1)]
-    assert len(ev[0]) == 2 and all(_same(x, y) and np.array_equal(x.valid, y.valid)
-                                   for x, y in zip(*ev))
+    ev = [
+        list(
+            I.EvalPipeline(
+                cfg,
+                ds,
+                builder=builder,
+                tasks=("mlm",),
+                num_workers=w,
+                process_index=0,
+                process_count=1,
+            )
+        )
+        for w in (0, 1)
+    ]
+    assert len(ev[0]) == 2 and all(
+        _same(x, y) and np.array_equal(x.valid, y.valid) for x, y in zip(*ev)
+    )
 
 
 class _SlowBuilder:
@@ -248,8 +290,15 @@ class _SlowBuilder:
 
 def test_prefetch_hides_the_data_time_and_the_wait_is_measured(world):
     cfg, ds, builder = world
-    p = I.TrainPipeline(cfg, ds, builder=_SlowBuilder(builder), num_workers=0, prefetch=2,
-                        process_index=0, process_count=1)
+    p = I.TrainPipeline(
+        cfg,
+        ds,
+        builder=_SlowBuilder(builder),
+        num_workers=0,
+        prefetch=2,
+        process_index=0,
+        process_count=1,
+    )
     with p:
         next(p)
         first = p.wait_seconds
@@ -267,8 +316,9 @@ def test_prefetch_hides_the_data_time_and_the_wait_is_measured(world):
 
 def test_eval_covers_each_sample_once_with_the_padding_masked(world):
     cfg, ds, builder = world
-    ev = I.EvalPipeline(cfg, ds, builder=builder, batch_size=4, num_workers=0,
-                        process_index=0, process_count=1)
+    ev = I.EvalPipeline(
+        cfg, ds, builder=builder, batch_size=4, num_workers=0, process_index=0, process_count=1
+    )
     batches = list(ev)
     for t in NAMES:
         e = T.eligible_indices(ds, t)
@@ -281,17 +331,31 @@ def test_eval_covers_each_sample_once_with_the_padding_masked(world):
         spec = batch_lib.batch_spec(cfg, tasks=(t,))
         for b in bs:
             assert {k: (v.shape[1:], v.dtype) for k, v in b.arrays.items()} == {
-                k: (s.shape, s.dtype) for k, s in spec.items()}
+                k: (s.shape, s.dtype) for k, s in spec.items()
+            }
     # a valid-weighted metric over the padded batches = the metric over the split's samples
     hs = [b for b in batches if b.task == "hsap"]
     got = sum(float((b.arrays["hsap_target"] * b.valid).sum()) for b in hs) / sum(
-        int(b.valid.sum()) for b in hs)
+        int(b.valid.sum()) for b in hs
+    )
     want = np.mean([int(ds[i]["hsap_target"]) for i in T.eligible_indices(ds, "hsap")])
     assert got == pytest.approx(want)
     # the pass is fixed: again, and split over two processes, the same rows and masks
     again = list(ev)
-    halves = [list(I.EvalPipeline(cfg, ds, builder=builder, batch_size=4, num_workers=0,
-                                  process_index=p, process_count=2)) for p in (0, 1)]
+    halves = [
+        list(
+            I.EvalPipeline(
+                cfg,
+                ds,
+                builder=builder,
+                batch_size=4,
+                num_workers=0,
+                process_index=p,
+                process_count=2,
+            )
+        )
+        for p in (0, 1)
+    ]
     for b, c, h0, h1 in zip(batches, again, *halves):
         assert _same(b, c) and np.array_equal(b.valid, c.valid)
         assert np.array_equal(np.concatenate([h0.valid, h1.valid]), b.valid)

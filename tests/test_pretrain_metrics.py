@@ -37,8 +37,10 @@ def _mlm_case():
     logits[0, 2, 0] = 5.0  # padded prediction slot, weight 0
     # sample 1: label 3, predicted 3 (right)
     logits[1, 0, 3] = 3.0
-    batch = {"mlm_labels": np.array([[1, 2, 0], [3, 0, 0]], np.int32),
-             "mlm_weights": np.array([[1, 1, 0], [1, 0, 0]], np.float32)}
+    batch = {
+        "mlm_labels": np.array([[1, 2, 0], [3, 0, 0]], np.int32),
+        "mlm_weights": np.array([[1, 1, 0], [1, 0, 0]], np.float32),
+    }
     return {"mlm_logits": logits}, batch
 
 
@@ -57,10 +59,17 @@ def _hsap_case():
     g = np.array([[0, 1, 5, 2], [0, 4, 1, 1], [9, 0, 0, 0]], np.float32)  # argmax 2, 1, 0
     loc = np.array([[3, 1, NEG, NEG], [1, 0, NEG, NEG], [0, NEG, NEG, 2]], np.float32)  # 0, 0, 3
     f = np.array([[0, 0, 2, 1], [3, 1, 0, 0], [0, 0, 0, 1]], np.float32)  # argmax 2, 0, 3
-    out = {"global_logits": g, "local_logits": loc, "fused_logits": f,
-           "node_embeds": np.zeros((3, 4, 1)), "cell_embeds": np.zeros((3, 9, 1))}
-    batch = {"hsap_target": np.array([2, 0, -1], np.int32),
-             "hsap_local_target": np.array([1, -1, 3], np.int32)}
+    out = {
+        "global_logits": g,
+        "local_logits": loc,
+        "fused_logits": f,
+        "node_embeds": np.zeros((3, 4, 1)),
+        "cell_embeds": np.zeros((3, 9, 1)),
+    }
+    batch = {
+        "hsap_target": np.array([2, 0, -1], np.int32),
+        "hsap_local_target": np.array([1, -1, 3], np.int32),
+    }
     return out, batch
 
 
@@ -71,8 +80,11 @@ def test_count_hsap_by_hand():
     assert (s["local_acc/num"], s["local_acc/den"]) == (1.0, 2.0)  # wrong, none, right
     assert (s["fused_acc/num"], s["fused_acc/den"]) == (2.0, 2.0)  # vs the global target
     g, loc, f = out["global_logits"], out["local_logits"], out["fused_logits"]
-    want = (_ce(g[0], 2) + _ce(loc[0], 1) + _ce(f[0], 2)) + (_ce(g[1], 0) + _ce(f[1], 0)) \
+    want = (
+        (_ce(g[0], 2) + _ce(loc[0], 1) + _ce(f[0], 2))
+        + (_ce(g[1], 0) + _ce(f[1], 0))
         + _ce(loc[2], 3)
+    )
     assert s["loss/den"] == 3.0  # every sample has some target
     np.testing.assert_allclose(s["loss/num"], want, rtol=1e-5)
 
@@ -93,9 +105,11 @@ def _msi_case():
     # one sample, 2x2 cells, 2 classes; cells (0,0) and (1,1) are masked, (1,1) unobserved
     logits = np.array([[[[2.0, -1.0], [5.0, 5.0]], [[0.0, 5.0], [-3.0, 3.0]]]], np.float32)
     labels = np.array([[[[1, 1], [0, 0]], [[0, 0], [1, 0]]]], np.float32)
-    batch = {"msi_labels": labels,
-             "msi_cells": np.array([[[True, False], [True, True]]]),
-             "map_mask": np.array([[[True, True], [True, False]]])}
+    batch = {
+        "msi_labels": labels,
+        "msi_cells": np.array([[[True, False], [True, True]]]),
+        "map_mask": np.array([[[True, True], [True, False]]]),
+    }
     return {"msi_logits": logits}, batch
 
 
@@ -110,8 +124,12 @@ def test_count_msi_by_hand():
     # positives score 2, -1; negatives 0, 5: of the 4 pairs only (2, 0) is ordered right
     assert E.roc_auc(s["auc/scores"], s["auc/labels"], w) == 0.25
     x, z = out["msi_logits"][0], batch["msi_labels"][0]
-    bce = lambda a, y: -(y * math.log(1 / (1 + math.exp(-a)))  # noqa: E731
-                         + (1 - y) * math.log(1 / (1 + math.exp(a))))
+    bce = lambda a, y: (
+        -(
+            y * math.log(1 / (1 + math.exp(-a)))  # noqa: E731
+            + (1 - y) * math.log(1 / (1 + math.exp(a)))
+        )
+    )
     want = sum(bce(x[r, c, k], z[r, c, k]) for r, c in ((0, 0), (1, 0)) for k in range(2))
     assert s["loss/den"] == 4.0
     np.testing.assert_allclose(s["loss/num"], want, rtol=1e-5)
@@ -119,7 +137,9 @@ def test_count_msi_by_hand():
 
 def _mrc_case():
     logits = np.array([[[0, 2, 1], [5, 0, 0], [0, 0, 1]]], np.float32)  # argmax 1, 0, 2
-    probs = np.array([[[.1, .8, .1], [.2, .2, .6], [.1, .1, .8]]], np.float32)  # argmax 1, 2, 2
+    probs = np.array(
+        [[[0.1, 0.8, 0.1], [0.2, 0.2, 0.6], [0.1, 0.1, 0.8]]], np.float32
+    )  # argmax 1, 2, 2
     batch = {"mrc_probs": probs, "mrc_mask": np.array([[True, True, False]])}
     return {"mrc_logits": logits}, batch
 
@@ -149,14 +169,14 @@ def test_count_og_by_hand():
     np.testing.assert_allclose(s["loss/num"], _ce(lg[0], 1) + _ce(lg[1], 2), rtol=1e-5)
 
 
-CASES = {"mlm": _mlm_case, "hsap": _hsap_case, "msi": _msi_case, "mrc": _mrc_case,
-         "og": _og_case}
+CASES = {"mlm": _mlm_case, "hsap": _hsap_case, "msi": _msi_case, "mrc": _mrc_case, "og": _og_case}
 
 
 # ---- padding rows -------------------------------------------------------------------------------
 def _with_garbage_row(out, batch):
     """Appends a row of NaN logits and targets that would count (weights and masks 1, target
     index 0), marked valid=False."""
+
     def grow(x, fill):
         x = np.asarray(x)
         return np.concatenate([x, np.full((1,) + x.shape[1:], fill, x.dtype)], 0)
@@ -191,22 +211,31 @@ def _random_case(task, rng, b):
     s, c, n, o, p, v = 3, 4, 5, 3, 4, 6
     if task == "mlm":
         out = {"mlm_logits": rng.standard_normal((b, p, v)).astype(np.float32)}
-        batch = {"mlm_labels": rng.integers(0, v, (b, p)).astype(np.int32),
-                 "mlm_weights": (rng.random((b, p)) < 0.6).astype(np.float32)}
+        batch = {
+            "mlm_labels": rng.integers(0, v, (b, p)).astype(np.int32),
+            "mlm_weights": (rng.random((b, p)) < 0.6).astype(np.float32),
+        }
     elif task == "hsap":
-        out = {k: rng.standard_normal((b, n)).astype(np.float32)
-               for k in ("global_logits", "local_logits", "fused_logits")}
+        out = {
+            k: rng.standard_normal((b, n)).astype(np.float32)
+            for k in ("global_logits", "local_logits", "fused_logits")
+        }
         out.update(node_embeds=np.zeros((b, n, 1)), cell_embeds=np.zeros((b, 9, 1)))
-        batch = {"hsap_target": rng.integers(-1, n, b).astype(np.int32),
-                 "hsap_local_target": rng.integers(-1, n, b).astype(np.int32)}
+        batch = {
+            "hsap_target": rng.integers(-1, n, b).astype(np.int32),
+            "hsap_local_target": rng.integers(-1, n, b).astype(np.int32),
+        }
     elif task == "msi":
         out = {"msi_logits": np.round(rng.standard_normal((b, s, s, c)), 1).astype(np.float32)}
-        batch = {"msi_labels": (rng.random((b, s, s, c)) < 0.3).astype(np.float32),
-                 "msi_cells": rng.random((b, s, s)) < 0.5, "map_mask": rng.random((b, s, s)) < 0.8}
+        batch = {
+            "msi_labels": (rng.random((b, s, s, c)) < 0.3).astype(np.float32),
+            "msi_cells": rng.random((b, s, s)) < 0.5,
+            "map_mask": rng.random((b, s, s)) < 0.8,
+        }
     elif task == "mrc":
         out = {"mrc_logits": rng.standard_normal((b, o, c)).astype(np.float32)}
         pr = rng.random((b, o, c)).astype(np.float32)
-        batch = {"mrc_probs": pr / pr.sum(-1, keepdims=True), "mrc_mask": rng.random((b, o)) < .7}
+        batch = {"mrc_probs": pr / pr.sum(-1, keepdims=True), "mrc_mask": rng.random((b, o)) < 0.7}
     else:
         out = {"og_logits": rng.standard_normal((b, o)).astype(np.float32)}
         batch = {"og_target": rng.integers(-1, o, b).astype(np.int32)}
@@ -280,12 +309,14 @@ def test_auc_by_hand_and_against_the_pairwise_count():
 
 # ---- chance levels ------------------------------------------------------------------------------
 def test_chance_levels():
-    batch = {"node_mask": np.array([[1, 1, 1, 1, 0], [1, 1, 1, 0, 0], [1, 1, 0, 0, 0]], bool),
-             "node_visited": np.array([[0, 1, 0, 0, 0], [0, 0, 0, 0, 0], [0, 1, 0, 0, 0]], bool),
-             "node_cell": np.array([[4, 2, -1, -1, -1], [4, 1, 3, -1, -1], [4, -1, -1, -1, -1]]),
-             "hsap_target": np.array([2, 1, -1], np.int32),
-             "hsap_local_target": np.array([0, 2, 0], np.int32),
-             "valid": np.array([True, True, True])}
+    batch = {
+        "node_mask": np.array([[1, 1, 1, 1, 0], [1, 1, 1, 0, 0], [1, 1, 0, 0, 0]], bool),
+        "node_visited": np.array([[0, 1, 0, 0, 0], [0, 0, 0, 0, 0], [0, 1, 0, 0, 0]], bool),
+        "node_cell": np.array([[4, 2, -1, -1, -1], [4, 1, 3, -1, -1], [4, -1, -1, -1, -1]]),
+        "hsap_target": np.array([2, 1, -1], np.int32),
+        "hsap_local_target": np.array([0, 2, 0], np.int32),
+        "valid": np.array([True, True, True]),
+    }
     # choosable: 3 and 3 nodes (sample 2 has no target); local: 2, 3, 1 nodes
     c = E.chance("hsap", batch)
     assert c["global_acc"] == c["fused_acc"] == pytest.approx(1 / 3)
@@ -301,10 +332,13 @@ def test_chance_levels():
     assert E.chance("msi", msi) == {"acc": pytest.approx(2 / 4), "auc": 0.5}
     _, mrc = _mrc_case()
     assert E.chance("mrc", mrc) == {"acc": pytest.approx(1 / 3)}
-    og = {"og_target": np.array([0, 1, -1], np.int32),
-          "node_step_ids": np.array([[0, 1, 2], [0, 1, 0], [0, 1, 0]]),
-          "obj_mask": np.array([[[1, 0, 0], [1, 1, 0]], [[1, 1, 1], [0, 0, 0]],
-                                [[1, 0, 0], [0, 0, 0]]], bool)}
+    og = {
+        "og_target": np.array([0, 1, -1], np.int32),
+        "node_step_ids": np.array([[0, 1, 2], [0, 1, 0], [0, 1, 0]]),
+        "obj_mask": np.array(
+            [[[1, 0, 0], [1, 1, 0]], [[1, 1, 1], [0, 0, 0]], [[1, 0, 0], [0, 0, 0]]], bool
+        ),
+    }
     # current steps 1, 0 (, 0 without target): 2 and 3 objects
     assert E.chance("og", og) == {"acc": pytest.approx((1 / 2 + 1 / 3) / 2)}
 
@@ -327,23 +361,29 @@ def test_best_metric_config_default_and_check():
     assert not [p for p in config_checks.problems(cfg) if p.startswith("[eval]")]
     ok = config_lib.load_config("tiny", ["eval.best_metric=eval/val_seen/msi/auc"])
     assert E.best_metric(ok)[0] == "eval/val_seen/msi/auc"
-    config_lib.load_config("tiny", ["eval.best_metric=eval/val_unseen/mlm/loss",
-                                    "eval.best_mode=min"])
+    config_lib.load_config(
+        "tiny", ["eval.best_metric=eval/val_unseen/mlm/loss", "eval.best_mode=min"]
+    )
 
 
-@pytest.mark.parametrize("overrides, words", [
-    (["eval.best_metric=val_unseen/hsap/fused_acc"], "eval/<split>/<task>/<metric>"),
-    (["eval.best_metric=eval/val_unseen/hsap"], "eval/<split>/<task>/<metric>"),
-    (["eval.best_metric=eval//hsap/fused_acc"], "eval/<split>/<task>/<metric>"),
-    (["eval.best_metric=eval/test/hsap/fused_acc"], "eval.splits"),
-    (["eval.best_metric=eval/val_unseen/og/acc"], "tasks.names"),
-    (["eval.best_metric=eval/val_unseen/sap/fused_acc"], "'hsap'"),
-    (["eval.best_metric=eval/val_unseen/hsap/auc"], "no metric 'auc'"),
-    (["eval.best_mode=up"], "eval.best_mode"),
-    (["eval.best_metric=eval/val_unseen/hsap/loss"], "eval.best_mode='min'"),
-    (["eval.best_metric=eval/val_unseen/hsap/global_acc", "model.map_variant=metric"],
-     "no topo map"),
-])
+@pytest.mark.parametrize(
+    "overrides, words",
+    [
+        (["eval.best_metric=val_unseen/hsap/fused_acc"], "eval/<split>/<task>/<metric>"),
+        (["eval.best_metric=eval/val_unseen/hsap"], "eval/<split>/<task>/<metric>"),
+        (["eval.best_metric=eval//hsap/fused_acc"], "eval/<split>/<task>/<metric>"),
+        (["eval.best_metric=eval/test/hsap/fused_acc"], "eval.splits"),
+        (["eval.best_metric=eval/val_unseen/og/acc"], "tasks.names"),
+        (["eval.best_metric=eval/val_unseen/sap/fused_acc"], "'hsap'"),
+        (["eval.best_metric=eval/val_unseen/hsap/auc"], "no metric 'auc'"),
+        (["eval.best_mode=up"], "eval.best_mode"),
+        (["eval.best_metric=eval/val_unseen/hsap/loss"], "eval.best_mode='min'"),
+        (
+            ["eval.best_metric=eval/val_unseen/hsap/global_acc", "model.map_variant=metric"],
+            "no topo map",
+        ),
+    ],
+)
 def test_config_check_rejects_a_malformed_best_metric(overrides, words):
     with pytest.raises(ConfigError) as e:
         config_lib.load_config("tiny", overrides)
@@ -383,7 +423,7 @@ def test_eval_step_end_to_end_on_the_mesh(tiny8):
             np.testing.assert_allclose(v, ref[k], rtol=2e-4, atol=1e-5, err_msg=f"{task} {k}")
         acc.add(task, sums)
         if task == "mlm":  # only the 6 valid rows' masked tokens count
-            assert float(sums["acc/den"]) == batch["mlm_weights"][:b - 2].sum()
+            assert float(sums["acc/den"]) == batch["mlm_weights"][: b - 2].sum()
     assert sorted(traces) == sorted(cfg.tasks.names)  # one trace per task for two calls
     r = acc.result()
     want = {f"eval/val_unseen/{t}/{m}" for t in cfg.tasks.names for m in E.EVAL_METRICS[t]}

@@ -26,11 +26,21 @@ def test_base_config_has_the_reference_values():
 
 
 def test_linear_schedule_at_hand_computed_steps():
-    sched = optim.lr_schedule(_cfg("optim.lr=0.001", "schedule.warmup_steps=4",
-                                   "schedule.total_steps=10"))
+    sched = optim.lr_schedule(
+        _cfg("optim.lr=0.001", "schedule.warmup_steps=4", "schedule.total_steps=10")
+    )
     # update k uses the reference's global_step s = k + 1: s / 4 up to s = 4, then (10 - s) / 6
-    want = {0: 0.25e-3, 1: 0.5e-3, 2: 0.75e-3, 3: 1e-3, 4: 1e-3 * 5 / 6, 6: 0.5e-3,
-            8: 1e-3 / 6, 9: 0.0, 15: 0.0}
+    want = {
+        0: 0.25e-3,
+        1: 0.5e-3,
+        2: 0.75e-3,
+        3: 1e-3,
+        4: 1e-3 * 5 / 6,
+        6: 0.5e-3,
+        8: 1e-3 / 6,
+        9: 0.0,
+        15: 0.0,
+    }
     for k, lr in want.items():
         assert float(sched(k)) == pytest.approx(lr, abs=1e-9), k
     jitted = jax.jit(sched)(jnp.asarray(6, jnp.int32))  # traceable with an array step
@@ -38,20 +48,28 @@ def test_linear_schedule_at_hand_computed_steps():
 
 
 def test_cosine_and_no_warmup():
-    sched = optim.lr_schedule(_cfg("optim.lr=0.001", "schedule.warmup_steps=4",
-                                   "schedule.total_steps=10", "schedule.decay=cosine"))
+    sched = optim.lr_schedule(
+        _cfg(
+            "optim.lr=0.001",
+            "schedule.warmup_steps=4",
+            "schedule.total_steps=10",
+            "schedule.decay=cosine",
+        )
+    )
     assert float(sched(4)) == pytest.approx(1e-3 * 0.5 * (1 + np.cos(np.pi / 6)))
-    flat = optim.lr_schedule(_cfg("optim.lr=0.001", "schedule.warmup_steps=0",
-                                  "schedule.total_steps=10"))
+    flat = optim.lr_schedule(
+        _cfg("optim.lr=0.001", "schedule.warmup_steps=0", "schedule.total_steps=10")
+    )
     assert float(flat(0)) == pytest.approx(0.9e-3) and float(flat(4)) == pytest.approx(0.5e-3)
 
 
 def _toy():
-    params = {"dense": {"kernel": jnp.array([[1.0, -2.0], [3.0, 0.5]]),
-                        "bias": jnp.array([0.5, -0.5])},
-              "attn": {"ln": {"scale": jnp.array([1.0, 2.0]), "bias": jnp.array([0.1, 0.2])}},
-              "pano": {"final_ln": {"scale": jnp.array([1.5, -1.0])}},
-              "emb": {"embedding": jnp.array([[2.0, 1.0]])}}
+    params = {
+        "dense": {"kernel": jnp.array([[1.0, -2.0], [3.0, 0.5]]), "bias": jnp.array([0.5, -0.5])},
+        "attn": {"ln": {"scale": jnp.array([1.0, 2.0]), "bias": jnp.array([0.1, 0.2])}},
+        "pano": {"final_ln": {"scale": jnp.array([1.5, -1.0])}},
+        "emb": {"embedding": jnp.array([[2.0, 1.0]])},
+    }
     return params
 
 
@@ -64,16 +82,21 @@ def _adamw_by_hand(p, grads_seq, lr_seq, b1, b2, eps, wd, decays):
         g = np.asarray(g, np.float64)
         m = b1 * m + (1 - b1) * g
         v = b2 * v + (1 - b2) * g * g
-        step = (m / (1 - b1 ** t)) / (np.sqrt(v / (1 - b2 ** t)) + eps)
+        step = (m / (1 - b1**t)) / (np.sqrt(v / (1 - b2**t)) + eps)
         p = p - lr * (step + (wd * p if decays else 0.0))
     return p
 
 
 def test_decay_mask_by_param_path():
     mask = traverse_util.flatten_dict(optim.decay_mask(_toy()), sep="/")
-    assert mask == {"dense/kernel": True, "dense/bias": False, "attn/ln/scale": False,
-                    "attn/ln/bias": False, "pano/final_ln/scale": False,
-                    "emb/embedding": True}
+    assert mask == {
+        "dense/kernel": True,
+        "dense/bias": False,
+        "attn/ln/scale": False,
+        "attn/ln/bias": False,
+        "pano/final_ln/scale": False,
+        "emb/embedding": True,
+    }
     cfg = _cfg()
     shapes = M.param_shapes(M.from_config(cfg), cfg)
     flat = traverse_util.flatten_dict(optim.decay_mask(shapes), sep="/")
@@ -82,19 +105,33 @@ def test_decay_mask_by_param_path():
     assert all(flat[k] for k in flat if k.endswith(("/kernel", "/embedding")))
     # every LayerNorm scale of the real model (ln, ln1, ln2, final_ln modules) is excluded
     assert {k.split("/")[-2] for k in no_decay if k.endswith("/scale")} == {
-        "ln", "ln1", "ln2", "final_ln"}
+        "ln",
+        "ln1",
+        "ln2",
+        "final_ln",
+    }
     assert len(no_decay) == sum(k.endswith(("/bias", "/scale")) for k in flat)
 
 
 def test_two_adamw_steps_match_the_hand_computed_update():
     """Weight decay on the kernel and embedding, none on biases and LayerNorm scales; the
     second step makes b2 (0.98) and the bias corrections count."""
-    cfg = _cfg("optim.lr=0.01", "schedule.warmup_steps=0", "schedule.total_steps=10",
-               "optim.weight_decay=0.1")
+    cfg = _cfg(
+        "optim.lr=0.01",
+        "schedule.warmup_steps=0",
+        "schedule.total_steps=10",
+        "optim.weight_decay=0.1",
+    )
     tx = optim.make_optimizer(cfg)
     params = _toy()
-    g1 = jax.tree.map(lambda x: 0.1 * jnp.arange(1, x.size + 1, dtype=jnp.float32)
-                      .reshape(x.shape) * (-1) ** jnp.arange(x.size).reshape(x.shape), params)
+    g1 = jax.tree.map(
+        lambda x: (
+            0.1
+            * jnp.arange(1, x.size + 1, dtype=jnp.float32).reshape(x.shape)
+            * (-1) ** jnp.arange(x.size).reshape(x.shape)
+        ),
+        params,
+    )
     g2 = jax.tree.map(lambda x: 0.05 * jnp.ones_like(x) - 0.02 * x, params)
     assert float(optax.tree.norm(g1)) < 5.0 and float(optax.tree.norm(g2)) < 5.0
     state = tx.init(params)
@@ -109,17 +146,21 @@ def test_two_adamw_steps_match_the_hand_computed_update():
     got = traverse_util.flatten_dict(p, sep="/")
     decays = {"dense/kernel", "emb/embedding"}
     for k, p0 in flat_p0.items():
-        want = _adamw_by_hand(p0, [flat_g1[k], flat_g2[k]], lrs, 0.9, 0.98, 1e-6, 0.1,
-                              k in decays)
+        want = _adamw_by_hand(p0, [flat_g1[k], flat_g2[k]], lrs, 0.9, 0.98, 1e-6, 0.1, k in decays)
         np.testing.assert_allclose(np.asarray(got[k]), want, rtol=1e-6, atol=1e-7, err_msg=k)
-        without = _adamw_by_hand(p0, [flat_g1[k], flat_g2[k]], lrs, 0.9, 0.98, 1e-6, 0.1,
-                                 k not in decays)
+        without = _adamw_by_hand(
+            p0, [flat_g1[k], flat_g2[k]], lrs, 0.9, 0.98, 1e-6, 0.1, k not in decays
+        )
         assert not np.allclose(want, without, rtol=1e-6, atol=1e-7), k  # the mask matters
 
 
 def test_gradients_clipped_to_global_norm_5():
-    cfg = _cfg("optim.lr=0.01", "schedule.warmup_steps=0", "schedule.total_steps=10",
-               "optim.weight_decay=0.0")
+    cfg = _cfg(
+        "optim.lr=0.01",
+        "schedule.warmup_steps=0",
+        "schedule.total_steps=10",
+        "optim.weight_decay=0.0",
+    )
     tx = optim.make_optimizer(cfg)
     params = {"w": jnp.zeros(2), "u": {"kernel": jnp.zeros((1, 1))}}
     big = {"w": jnp.array([6.0, 0.0]), "u": {"kernel": jnp.array([[8.0]])}}  # norm 10
@@ -132,5 +173,4 @@ def test_gradients_clipped_to_global_norm_5():
     small = {"w": jnp.array([0.6, 0.0]), "u": {"kernel": jnp.array([[0.8]])}}  # norm 1: as is
     state = tx.init(params)
     _, state = tx.update(small, state, params)
-    np.testing.assert_allclose(optax.tree_utils.tree_get(state, "mu")["w"], [0.06, 0.0],
-                               rtol=1e-6)
+    np.testing.assert_allclose(optax.tree_utils.tree_get(state, "mu")["w"], [0.06, 0.0], rtol=1e-6)

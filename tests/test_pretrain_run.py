@@ -11,20 +11,47 @@ import pytest
 from bevbert_jax import config_lib, logs
 from bevbert_jax.main import main
 
-WORLD = ["world.train_houses=2", "world.val_seen_houses=1", "world.val_unseen_houses=1",
-         "world.rooms_min=3", "world.rooms_max=5", "world.paths_per_house=4",
-         "world.val_paths_per_house=2", "world.reverie_paths_per_house=1",
-         "world.reverie_val_paths_per_house=1", "world.instructions_per_path=2",
-         "model.grid_feat_dim=16", "model.view_feat_dim=8", "maps.max_cands=16",
-         "maps.max_nodes=48", "maps.max_steps=8", "maps.map_scale=7", "maps.cell_size=1.0",
-         "maps.max_kappa_nodes=8", "batch_size=8", "schedule.warmup_steps=1", "log.every=1",
-         "log.progress=False", "ckpt.every=3", "eval.every=100", "optim.lr=1e-3"]
+WORLD = [
+    "world.train_houses=2",
+    "world.val_seen_houses=1",
+    "world.val_unseen_houses=1",
+    "world.rooms_min=3",
+    "world.rooms_max=5",
+    "world.paths_per_house=4",
+    "world.val_paths_per_house=2",
+    "world.reverie_paths_per_house=1",
+    "world.reverie_val_paths_per_house=1",
+    "world.instructions_per_path=2",
+    "model.grid_feat_dim=16",
+    "model.view_feat_dim=8",
+    "maps.max_cands=16",
+    "maps.max_nodes=48",
+    "maps.max_steps=8",
+    "maps.map_scale=7",
+    "maps.cell_size=1.0",
+    "maps.max_kappa_nodes=8",
+    "batch_size=8",
+    "schedule.warmup_steps=1",
+    "log.every=1",
+    "log.progress=False",
+    "ckpt.every=3",
+    "eval.every=100",
+    "optim.lr=1e-3",
+]
 
 
 def _args(root, workdir, total, *extra):
-    return ["pretrain", "--config", "tiny", "--workdir", str(workdir),
-            *[f"--config.{o}" for o in WORLD], f"--config.data.root={root / 'world'}",
-            f"--config.schedule.total_steps={total}", *extra]
+    return [
+        "pretrain",
+        "--config",
+        "tiny",
+        "--workdir",
+        str(workdir),
+        *[f"--config.{o}" for o in WORLD],
+        f"--config.data.root={root / 'world'}",
+        f"--config.schedule.total_steps={total}",
+        *extra,
+    ]
 
 
 def _losses(workdir) -> dict[int, tuple[str, float]]:
@@ -70,8 +97,7 @@ def test_the_run_makes_its_data_and_leaves_logs_and_checkpoints(runs):
     steps = sorted(int(p.name) for p in (w / "checkpoints").iterdir() if p.name.isdigit())
     assert steps[-1] == 6 and set(steps) <= {3, 6}
     rows = logs.read_metrics(w)
-    assert [r["step"] for r in rows if any(k.startswith("train/") for k in r)] == [1, 2, 3, 4,
-                                                                                  5, 6]
+    assert [r["step"] for r in rows if any(k.startswith("train/") for k in r)] == [1, 2, 3, 4, 5, 6]
     assert any(k.startswith("eval/val_unseen/") for r in rows for k in r)  # eval at the end
     assert list((w / "tensorboard").iterdir())
     saved = json.loads((w / "config.json").read_text())

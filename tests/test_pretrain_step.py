@@ -25,9 +25,16 @@ DATA = Path(__file__).parent / "data"
 def _cfg(*overrides):
     # dropout on, so that the step's rng handling is exercised; a rate that stays high for the
     # 20 steps of the learning test (tiny's 1e-3 over 20 steps moves MLM only ~8%)
-    return config_lib.load_config("tiny", ["model.dropout=0.1", "model.attention_dropout=0.1",
-                                           "optim.lr=0.003", "schedule.total_steps=40",
-                                           *overrides])
+    return config_lib.load_config(
+        "tiny",
+        [
+            "model.dropout=0.1",
+            "model.attention_dropout=0.1",
+            "optim.lr=0.003",
+            "schedule.total_steps=40",
+            *overrides,
+        ],
+    )
 
 
 @pytest.fixture(scope="module")
@@ -39,8 +46,9 @@ def run8():
     steps = S.TrainSteps(cfg, model, mesh)
     state = steps.init(jax.random.key(0))
     batch = testing.dummy_batch(cfg, int(cfg.batch_size), 0)
-    return dict(cfg=cfg, model=model, mesh=mesh, steps=steps, init=jax.device_get(state),
-                batch=batch)
+    return dict(
+        cfg=cfg, model=model, mesh=mesh, steps=steps, init=jax.device_get(state), batch=batch
+    )
 
 
 def _place(run, state_host):
@@ -156,8 +164,11 @@ def test_mesh_or_batch_mismatch_is_a_config_error_naming_the_keys():
     with pytest.raises(config_lib.ConfigError, match="mesh.model=3"):
         parallel.make_mesh(cfg)
     # a fixed data axis that does not divide the batch is caught before any device is known
-    with pytest.raises(config_lib.ConfigError, match=r"batch_size=8 is not divisible by "
-                                                     r"mesh\.data=3"):
+    with pytest.raises(
+        config_lib.ConfigError,
+        match=r"batch_size=8 is not divisible by "
+        r"mesh\.data=3",
+    ):
         _cfg("mesh.data=3")
     with pytest.raises(config_lib.ConfigError, match="at most one axis may be -1"):
         _cfg("mesh.model=-1")
@@ -175,8 +186,11 @@ def run8_ref_loss(run8):
 
 def test_param_rules_shard_a_matching_param_over_model(run8):
     rule = r"text/layer_\d+/ffn/inter/kernel"
-    cfg = _cfg("mesh.data=4", "mesh.model=2",
-               f"mesh.param_rules=((r'{rule}', (None, 'model')), ('.*', ()))")
+    cfg = _cfg(
+        "mesh.data=4",
+        "mesh.model=2",
+        f"mesh.param_rules=((r'{rule}', (None, 'model')), ('.*', ()))",
+    )
     model = M.from_config(cfg)
     mesh = parallel.make_mesh(cfg)
     assert dict(mesh.shape) == {"data": 4, "model": 2}
@@ -186,8 +200,11 @@ def test_param_rules_shard_a_matching_param_over_model(run8):
     assert flat[name].spec == P(None, "model")
     assert all(v.spec == P() for k, v in flat.items() if k != name)
     # the optimiser's moments of that param follow it; step counters stay replicated
-    mom = [s for p, s in jax.tree_util.tree_leaves_with_path(sh.opt_state)
-           if parallel._path_name(p) == name]
+    mom = [
+        s
+        for p, s in jax.tree_util.tree_leaves_with_path(sh.opt_state)
+        if parallel._path_name(p) == name
+    ]
     assert len(mom) == 2 and all(s.spec == P(None, "model") for s in mom)
     assert sh.step.spec == P()
     shapes = M.param_shapes(model, cfg)
@@ -203,18 +220,20 @@ def test_param_rules_shard_a_matching_param_over_model(run8):
     assert kernel.sharding.spec == P(None, "model") and not kernel.sharding.is_fully_replicated
     np.testing.assert_allclose(float(m["loss"]), run8_ref_loss(run8), rtol=2e-5)
     with pytest.raises(config_lib.ConfigError, match="does not divide"):
-        parallel.param_shardings(mesh, {"w": jax.ShapeDtypeStruct((3, 5), np.float32)},
-                                 ((".*", (None, "model")),))
+        parallel.param_shardings(
+            mesh, {"w": jax.ShapeDtypeStruct((3, 5), np.float32)}, ((".*", (None, "model")),)
+        )
     with pytest.raises(config_lib.ConfigError, match="match no rule for w"):
-        parallel.param_shardings(mesh, {"w": jax.ShapeDtypeStruct((4,), np.float32)},
-                                 (("v", ()),))
+        parallel.param_shardings(mesh, {"w": jax.ShapeDtypeStruct((4,), np.float32)}, (("v", ()),))
 
 
 # ---- ckpt.init: a state dict with the real LXMERT key names and the tiny config's shapes ----
-_TO_LXMERT = (("embeddings.", "module.bert.embeddings."),
-              ("lang_encoder.layer.", "module.bert.encoder.layer."),
-              ("global_encoder.encoder.x_layers.", "module.bert.encoder.x_layers."),
-              ("mlm_head.predictions.", "module.cls.predictions."))
+_TO_LXMERT = (
+    ("embeddings.", "module.bert.embeddings."),
+    ("lang_encoder.layer.", "module.bert.encoder.layer."),
+    ("global_encoder.encoder.x_layers.", "module.bert.encoder.x_layers."),
+    ("mlm_head.predictions.", "module.cls.predictions."),
+)
 
 
 def _lxmert_like(cfg, model, seed):
@@ -223,16 +242,20 @@ def _lxmert_like(cfg, model, seed):
     rng = np.random.default_rng(seed)
     shapes = traverse_util.flatten_dict(M.param_shapes(model, cfg))
     donor = traverse_util.unflatten_dict(
-        {k: rng.standard_normal(v.shape).astype(np.float32) for k, v in shapes.items()})
+        {k: rng.standard_normal(v.shape).astype(np.float32) for k, v in shapes.items()}
+    )
     sd = {}
     for name, value in convert.to_torch(donor, layout="canonical").items():
         for ours, theirs in _TO_LXMERT:
             if name.startswith(ours):
-                sd[theirs + name[len(ours):]] = value
+                sd[theirs + name[len(ours) :]] = value
     sd["module.bert.pooler.dense.weight"] = rng.standard_normal((32, 32)).astype(np.float32)
     sd["module.answer_head.logit_fc.0.bias"] = np.zeros(64, np.float32)
-    real = {line.split()[0] for line in (DATA / "lxmert_keys.txt").read_text().splitlines()
-            if line.strip() and not line.startswith("#")}
+    real = {
+        line.split()[0]
+        for line in (DATA / "lxmert_keys.txt").read_text().splitlines()
+        if line.strip() and not line.startswith("#")
+    }
     assert set(sd) <= real, sorted(set(sd) - real)[:5]
     assert any(".x_layers.0.visual_attention.att.query.weight" in k for k in sd)
     return donor, sd
@@ -248,8 +271,14 @@ def lxmert_init(run8, tmp_path_factory):
     with cfg.unlocked():
         cfg.ckpt.init = str(path)
     try:
-        state = S.init_train_state(cfg, run8["model"], run8["mesh"], jax.random.key(0),
-                                   run8["steps"].tx, run8["steps"].shardings)
+        state = S.init_train_state(
+            cfg,
+            run8["model"],
+            run8["mesh"],
+            jax.random.key(0),
+            run8["steps"].tx,
+            run8["steps"].shardings,
+        )
     finally:
         with cfg.unlocked():
             cfg.ckpt.init = ""
@@ -266,12 +295,15 @@ def test_ckpt_init_converts_an_lxmert_state_dict(run8, lxmert_init):
     crossed = 0
     for k in got:  # LXMERT's cross-modal layers fill the layers of BOTH map encoders
         if re.match(r"(topo|metric)/layer_0/(cross|lang_attn|visn_attn|lang_ffn|visn_ffn)/", k):
-            np.testing.assert_array_equal(got[k], want["topo/" + k.split("/", 1)[1]],
-                                          err_msg=k)
+            np.testing.assert_array_equal(got[k], want["topo/" + k.split("/", 1)[1]], err_msg=k)
             crossed += 1
     assert crossed == 2 * 42  # 42 tensors per cross-modal layer, as LXMERT's x_layers
-    kept = [k for k in got if (k.startswith(("pano/", "global_sap/", "msi_head/", "sap_fuse/"))
-                               or "/pos_embed/" in k) and not k.startswith("msi_head/out/")]
+    kept = [
+        k
+        for k in got
+        if (k.startswith(("pano/", "global_sap/", "msi_head/", "sap_fuse/")) or "/pos_embed/" in k)
+        and not k.startswith("msi_head/out/")
+    ]
     assert len(kept) > 20
     for k in kept:  # what LXMERT lacks stays at the fresh init
         np.testing.assert_array_equal(got[k], fresh[k], err_msg=k)
@@ -279,8 +311,10 @@ def test_ckpt_init_converts_an_lxmert_state_dict(run8, lxmert_init):
     moments = jax.tree.leaves(jax.tree.map(np.asarray, state.opt_state))
     assert all(not np.any(x) for x in moments if x.ndim)  # a fresh optimiser state
     leaf = state.params["text"]["layer_0"]["attn"]["query"]["kernel"]
-    assert leaf.sharding == run8["steps"].shardings.params["text"]["layer_0"]["attn"]["query"][
-        "kernel"]
+    assert (
+        leaf.sharding
+        == run8["steps"].shardings.params["text"]["layer_0"]["attn"]["query"]["kernel"]
+    )
 
 
 def test_ckpt_init_keeps_the_fresh_msi_head(run8, lxmert_init):
@@ -292,5 +326,11 @@ def test_ckpt_init_keeps_the_fresh_msi_head(run8, lxmert_init):
 def test_ckpt_init_missing_file_fails_first(run8, tmp_path):
     cfg = _cfg(f"ckpt.init={tmp_path / 'absent.npz'}")
     with pytest.raises(DataError, match="ckpt.init=.*absent.npz.*not found"):
-        S.init_train_state(cfg, run8["model"], run8["mesh"], jax.random.key(0),
-                           run8["steps"].tx, run8["steps"].shardings)
+        S.init_train_state(
+            cfg,
+            run8["model"],
+            run8["mesh"],
+            jax.random.key(0),
+            run8["steps"].tx,
+            run8["steps"].shardings,
+        )

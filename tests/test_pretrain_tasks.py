@@ -34,13 +34,21 @@ def _cfg(**kw):
 def _text(n_words, L=24, first=2000):
     """[CLS] w1..wn [SEP] [PAD]...: ids, mask."""
     ids = np.zeros(L, np.int32)
-    ids[0], ids[1:1 + n_words], ids[1 + n_words] = CLS, first + np.arange(n_words), SEP
+    ids[0], ids[1 : 1 + n_words], ids[1 + n_words] = CLS, first + np.arange(n_words), SEP
     return ids, np.arange(L) < n_words + 2
 
 
 def _mask(ids, m, rng, prob=0.15, P=24):
-    return T.mask_tokens(ids, m, rng, prob=prob, mask_id=MASK, word_range=BERT_WORDS,
-                         special_ids=(CLS, SEP, PAD), max_predictions=P)
+    return T.mask_tokens(
+        ids,
+        m,
+        rng,
+        prob=prob,
+        mask_id=MASK,
+        word_range=BERT_WORDS,
+        special_ids=(CLS, SEP, PAD),
+        max_predictions=P,
+    )
 
 
 # ---- the tokenizer's word range ---------------------------------------------------------------
@@ -54,8 +62,27 @@ def test_word_range_of_bert_uncased(tok):
 
 def test_word_range_of_a_small_vocab_and_of_sentencepiece(tmp_path):
     v = tmp_path / "vocab.txt"
-    v.write_text("\n".join(["[PAD]", "[unused0]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", "a", "!",
-                            "go", "left", "##s", "right", "##a", "##!"]) + "\n")
+    v.write_text(
+        "\n".join(
+            [
+                "[PAD]",
+                "[unused0]",
+                "[UNK]",
+                "[CLS]",
+                "[SEP]",
+                "[MASK]",
+                "a",
+                "!",
+                "go",
+                "left",
+                "##s",
+                "right",
+                "##a",
+                "##!",
+            ]
+        )
+        + "\n"
+    )
     assert T.word_id_range(BertTokenizer(v)) == (8, 12)
     # XLM-R ids: <s>=0 <pad>=1 </s>=2 <unk>=3, pieces 4..n, <mask> = n + 1 (here n = 10)
     sp = SimpleNamespace(cls_id=0, pad_id=1, sep_id=2, unk_id=3, mask_id=11, vocab_size=12)
@@ -108,8 +135,11 @@ def test_examples_have_the_layout_of_the_batch_spec(tok):
     x = _object_sample(cfg)
     x.update(  # loosely typed stored fields
         {k: x[k].astype(np.float64) for k in ("map_feats", "pano_feats", "msi_labels")},
-        txt_ids=x["txt_ids"].astype(np.int64), txt_mask=x["txt_mask"].astype(np.int64),
-        hsap_target=int(x["hsap_target"]), og_target=2)
+        txt_ids=x["txt_ids"].astype(np.int64),
+        txt_mask=x["txt_mask"].astype(np.int64),
+        hsap_target=int(x["hsap_target"]),
+        og_target=2,
+    )
     for task in ("mlm", "hsap", "msi", "mrc", "og"):
         e = b(task, x, T.example_rng(0, 0, 0, task))
         spec = batch_lib.batch_spec(cfg, tasks=(task,))
@@ -216,8 +246,10 @@ def test_builder_is_deterministic_per_example(tok):
         again = b(task, sample, T.example_rng(0, 0, 5, task))
         assert a.keys() == again.keys()
         assert all(np.array_equal(a[k], again[k]) for k in a)
-        others = [b(task, sample, T.example_rng(s, e, i, task))[key]
-                  for s, e, i in ((1, 0, 5), (0, 1, 5), (0, 0, 6))]
+        others = [
+            b(task, sample, T.example_rng(s, e, i, task))[key]
+            for s, e, i in ((1, 0, 5), (0, 1, 5), (0, 0, 6))
+        ]
         assert all(not np.array_equal(a[key], o) for o in others), task
 
 
@@ -232,9 +264,10 @@ def test_task_sampler_frequencies_and_determinism():
     assert draws[:50] != [T.task_for_step(1, s, names, ratios) for s in range(50)]
     # consecutive steps are not correlated: P(same task twice in a row) = sum p^2
     same = np.mean([a == b for a, b in zip(draws, draws[1:])])
-    assert abs(same - np.sum(p ** 2)) < 0.02
-    reverie = [T.task_for_step(3, s, ("mlm", "hsap", "mrc", "og"), (1, 1, 1, 1))
-               for s in range(4000)]
+    assert abs(same - np.sum(p**2)) < 0.02
+    reverie = [
+        T.task_for_step(3, s, ("mlm", "hsap", "mrc", "og"), (1, 1, 1, 1)) for s in range(4000)
+    ]
     assert all(abs(reverie.count(t) / 4000 - 0.25) < 0.035 for t in ("mlm", "hsap", "mrc", "og"))
     zero = {T.task_for_step(0, s, ("mlm", "hsap", "msi"), (1, 0, 1)) for s in range(500)}
     assert zero == {"mlm", "msi"}
@@ -272,8 +305,9 @@ def test_msi_masks_observed_cells_and_zeroes_exactly_their_features(tok):
     obs = np.zeros((s, s), bool)
     obs[1:5, 2:6] = True  # 16 observed cells
     x["map_mask"] = obs
-    x["map_feats"] = np.where(obs[..., None], 1.0 + np.arange(s * s * 16).reshape(s, s, 16),
-                              0.0).astype(np.float32)
+    x["map_feats"] = np.where(
+        obs[..., None], 1.0 + np.arange(s * s * 16).reshape(s, s, 16), 0.0
+    ).astype(np.float32)
     x.pop("msi_cells")
     before = {k: np.copy(v) for k, v in x.items()}
     rng = np.random.default_rng(7)
@@ -287,7 +321,7 @@ def test_msi_masks_observed_cells_and_zeroes_exactly_their_features(tok):
         assert np.array_equal(e["msi_labels"], x["msi_labels"])
         counts.append(c.sum())
     assert all(np.array_equal(before[k], x[k]) for k in x)  # the sample is not modified
-    mean = 16 * 0.3 + 0.7 ** 16
+    mean = 16 * 0.3 + 0.7**16
     assert abs(np.mean(counts) - mean) < 5 * math.sqrt(16 * 0.21 / 1500)
     x["map_mask"] = np.zeros((s, s), bool)  # nothing observed: nothing to mask
     assert not b("msi", x, rng)["msi_cells"].any()
@@ -307,8 +341,7 @@ def test_hsap_passes_the_targets_and_refuses_unchoosable_ones(tok):
     visited = int(np.flatnonzero(x["node_visited"])[0])
     with pytest.raises(DataError, match="hsap_target"):
         b("hsap", {**x, "hsap_target": np.int32(visited)}, None)
-    off_local = int(np.flatnonzero(x["node_mask"] & (x["node_cell"] < 0)
-                                   & ~x["node_visited"])[0])
+    off_local = int(np.flatnonzero(x["node_mask"] & (x["node_cell"] < 0) & ~x["node_visited"])[0])
     with pytest.raises(DataError, match="hsap_local_target"):
         b("hsap", {**x, "hsap_local_target": np.int32(off_local)}, None)
     assert b("hsap", {**x, "hsap_target": np.int32(-1)}, None)["hsap_target"] == -1
@@ -374,8 +407,7 @@ def test_og_passes_a_current_object_and_refuses_others(tok):
 # ---- the round trip: hand-made world -> maps -> builders -> tiny model -> losses --------------
 
 IDS = ["A", "B", "C", "D", "E", "F", "G"]
-POS = [[0, 0, 1.5], [0, 2, 1.5], [3, 2, 1.5], [-1, 0, 1.5], [0, 5.5, 1.5], [3, 5, 2.5],
-       [2, 0, 1.5]]
+POS = [[0, 0, 1.5], [0, 2, 1.5], [3, 2, 1.5], [-1, 0, 1.5], [0, 5.5, 1.5], [3, 5, 2.5], [2, 0, 1.5]]
 EDGES = [(0, 1), (0, 3), (0, 6), (1, 2), (1, 4), (2, 5), (2, 6), (4, 5)]
 D = 16  # tiny config: view and grid features
 
@@ -385,9 +417,11 @@ def _write_store(path, rng, semantics=True):
 
     obs = {}
     for i, vp in enumerate(IDS):
-        o = dict(view_feats=(rng.standard_normal((36, D)) + i).astype(np.float16),
-                 grid_feats=rng.standard_normal((12, 14, 14, D)).astype(np.float16),
-                 depth=rng.uniform(0.3, 4.0, (12, 14, 14)).astype(np.float32))
+        o = dict(
+            view_feats=(rng.standard_normal((36, D)) + i).astype(np.float16),
+            grid_feats=rng.standard_normal((12, 14, 14, D)).astype(np.float16),
+            depth=rng.uniform(0.3, 4.0, (12, 14, 14)).astype(np.float32),
+        )
         if semantics:
             o["semantics"] = rng.integers(0, 42, (12, 14, 14)).astype(np.uint8)
         obs[vp] = o
@@ -412,16 +446,21 @@ def toy_maps(tmp_path_factory, tok):
     data = scenes.to_connectivity(IDS, np.array(POS, float), EDGES)
     (root / "conn" / "toy_connectivity.json").write_text(json.dumps(data))
     store = _write_store(root / "obs", np.random.default_rng(0))
-    texts = ["walk past the sofa and turn left into the kitchen",
-             "go straight then stop at the door",
-             "exit the bedroom and wait by the stairs on your right"]
+    texts = [
+        "walk past the sofa and turn left into the kitchen",
+        "go straight then stop at the door",
+        "exit the bedroom and wait by the stairs on your right",
+    ]
     paths = [["A", "B", "C"], ["D", "A", "G", "C"], ["A", "B", "E", "F"]]
-    items = [InstrItem(f"{k}_0", str(k), "toy", p, 0.3 * k, t, tok.encode(t, 24))
-             for k, (p, t) in enumerate(zip(paths, texts))]
+    items = [
+        InstrItem(f"{k}_0", str(k), "toy", p, 0.3 * k, t, tok.encode(t, 24))
+        for k, (p, t) in enumerate(zip(paths, texts))
+    ]
     _TOY_ITEMS[:] = items
     cfg = _cfg()
-    inputs = build.Inputs(items, scenes.Scenes(root / "conn"), store,
-                          dict(observations=str(root / "obs")))
+    inputs = build.Inputs(
+        items, scenes.Scenes(root / "conn"), store, dict(observations=str(root / "obs"))
+    )
     build.build_maps(cfg, root / "maps", inputs=inputs, shard_size=4, progress=False)
     return cfg, root, dataset.open_maps(root / "maps", store=store)
 
@@ -438,8 +477,9 @@ def test_eligible_indices_on_built_maps(toy_maps):
         assert meta["t"] == meta["path_len"] - 1 and len(meta["vps"]) == meta["path_len"]
     assert T.eligible_indices(ds, "msi").tolist() == list(range(len(ds)))
     bare = _write_store(root / "obs_nosem", np.random.default_rng(0), semantics=False)
-    inputs = build.Inputs(_TOY_ITEMS, scenes.Scenes(root / "conn"), bare,
-                          dict(observations=str(root / "obs_nosem")))
+    inputs = build.Inputs(
+        _TOY_ITEMS, scenes.Scenes(root / "conn"), bare, dict(observations=str(root / "obs_nosem"))
+    )
     build.build_maps(cfg, root / "maps_nosem", inputs=inputs, shard_size=4, progress=False)
     with pytest.raises(DataError, match="semantics"):
         T.eligible_indices(dataset.open_maps(root / "maps_nosem", store=bare), "msi")

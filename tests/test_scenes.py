@@ -25,8 +25,14 @@ def plus_graph(tmp_path):
     # excluded node 'x' connected to c that must vanish.
     ids = ["c", "n", "e", "s", "x"]
     pos = [[0, 0, 1.5], [0, 2, 1.5], [1, 0, 1.5], [0, -3, 4.5], [5, 5, 1.5]]
-    _write(tmp_path, "plus", ids, pos, [(0, 1), (0, 2), (0, 3), (0, 4)],
-           included=[True, True, True, True, False])
+    _write(
+        tmp_path,
+        "plus",
+        ids,
+        pos,
+        [(0, 1), (0, 2), (0, 3), (0, 4)],
+        included=[True, True, True, True, False],
+    )
     return scenes.load_graph(tmp_path, "plus")
 
 

@@ -30,8 +30,10 @@ def setup():
     batch = testing.dummy_batch(cfg, 8, 3, tasks=TASKS)
     one = devices[0]
     single = dict(params=jax.device_put(params, one), batch=jax.device_put(batch, one))
-    sharded = dict(params=jax.device_put(params, NamedSharding(mesh, P())),
-                   batch=jax.device_put(batch, NamedSharding(mesh, P("data"))))
+    sharded = dict(
+        params=jax.device_put(params, NamedSharding(mesh, P())),
+        batch=jax.device_put(batch, NamedSharding(mesh, P("data"))),
+    )
     return dict(cfg=cfg, model=model, mesh=mesh, single=single, sharded=sharded, raw=batch)
 
 
@@ -61,17 +63,19 @@ def test_sharded_training_step_equals_single_device_and_compiles_once(setup):
     """Dropout masks are a function of (key, global index), so sharding cannot change them;
     the gradient all-reduce over the data axis gives the single-device gradients."""
     model = setup["model"].clone(dropout=0.2, attention_dropout=0.1, feat_dropout=0.1)
+
     def step(p, b, k):
         def loss(q):
             h = model.apply({"params": q}, b, "hsap", False, rngs={"dropout": k})
-            return optax.softmax_cross_entropy_with_integer_labels(h["fused_logits"],
-                                                                   b["hsap_target"]).mean()
+            return optax.softmax_cross_entropy_with_integer_labels(
+                h["fused_logits"], b["hsap_target"]
+            ).mean()
+
         return jax.value_and_grad(loss)(p)
 
     counted = jax.jit(chex.assert_max_traces(step, n=1))
     key = jax.random.key(4)
-    v0, g0 = jax.device_get(jax.jit(step)(setup["single"]["params"], setup["single"]["batch"],
-                                          key))
+    v0, g0 = jax.device_get(jax.jit(step)(setup["single"]["params"], setup["single"]["batch"], key))
     v1, g1 = counted(setup["sharded"]["params"], setup["sharded"]["batch"], key)
     leaf = jax.tree_util.tree_leaves(g1)[0]
     assert len(leaf.sharding.device_set) == 8 and leaf.sharding.is_fully_replicated
@@ -85,11 +89,18 @@ def test_sharded_training_step_equals_single_device_and_compiles_once(setup):
         b = g0
         for k in path:
             b = b[k.key]
-        np.testing.assert_allclose(a, b, rtol=0, atol=1e-5 * np.abs(b).max() + 1e-7 * scale,
-                                   err_msg=jax.tree_util.keystr(path))
+        np.testing.assert_allclose(
+            a,
+            b,
+            rtol=0,
+            atol=1e-5 * np.abs(b).max() + 1e-7 * scale,
+            err_msg=jax.tree_util.keystr(path),
+        )
     # a second batch (new values, same layout): no retrace
-    other = jax.device_put(testing.dummy_batch(setup["cfg"], 8, 9, tasks=TASKS),
-                           NamedSharding(setup["mesh"], P("data")))
+    other = jax.device_put(
+        testing.dummy_batch(setup["cfg"], 8, 9, tasks=TASKS),
+        NamedSharding(setup["mesh"], P("data")),
+    )
     v2, _ = counted(setup["sharded"]["params"], other, jax.random.key(5))
     assert np.isfinite(float(v2)) and float(v2) != float(v1)
     chex.clear_trace_counter()

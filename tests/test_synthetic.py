@@ -13,11 +13,20 @@ from bevbert_jax.errors import DataError
 from bevbert_jax.main import main
 from bevbert_jax.world import instructions, observations, scenes, synthetic
 
-TINY = ["world.train_houses=2", "world.val_seen_houses=1", "world.val_unseen_houses=1",
-        "world.rooms_min=3", "world.rooms_max=5", "world.paths_per_house=6",
-        "world.val_paths_per_house=3", "world.reverie_paths_per_house=3",
-        "world.reverie_val_paths_per_house=2", "world.instructions_per_path=2",
-        "model.grid_feat_dim=16", "model.view_feat_dim=8"]
+TINY = [
+    "world.train_houses=2",
+    "world.val_seen_houses=1",
+    "world.val_unseen_houses=1",
+    "world.rooms_min=3",
+    "world.rooms_max=5",
+    "world.paths_per_house=6",
+    "world.val_paths_per_house=3",
+    "world.reverie_paths_per_house=3",
+    "world.reverie_val_paths_per_house=2",
+    "world.instructions_per_path=2",
+    "model.grid_feat_dim=16",
+    "model.view_feat_dim=8",
+]
 
 
 def tiny_cfg(*extra):
@@ -77,8 +86,12 @@ def test_graphs_connected_edges_in_range(world):
         for (a, b), w in zip(g.edges, g.weights):
             t = np.linspace(0, 1, max(2, int(w / 0.02)))[:, None]
             p = g.positions[a, :2] * (1 - t) + g.positions[b, :2] * t
-            inside = ((p[:, None, 0] > walls[None, :, 0]) & (p[:, None, 0] < walls[None, :, 3])
-                      & (p[:, None, 1] > walls[None, :, 1]) & (p[:, None, 1] < walls[None, :, 4]))
+            inside = (
+                (p[:, None, 0] > walls[None, :, 0])
+                & (p[:, None, 0] < walls[None, :, 3])
+                & (p[:, None, 1] > walls[None, :, 1])
+                & (p[:, None, 1] < walls[None, :, 4])
+            )
             assert not inside.any(), f"{scan}: edge {a}-{b} crosses a wall"
         # viewpoints stand inside their rooms
         for pos, room in zip(house.vp_pos, house.vp_room):
@@ -126,13 +139,16 @@ def test_files_in_the_real_formats(world):
     assert obs["semantics"].max() <= 40
 
 
-@pytest.mark.parametrize("override,needle", [
-    (["world.rooms_max=12", "world.house_max_length=12"], "do not fit"),
-    (["world.max_viewpoints=0"], "zero viewpoints"),
-    (["world.path_min_edges=90"], "path_min_edges"),
-    (["world.val_seen_houses=5", "world.train_houses=2"], "val_seen reuses"),
-    (["world.max_edge_length=1.0"], "max_edge_length"),
-])
+@pytest.mark.parametrize(
+    "override,needle",
+    [
+        (["world.rooms_max=12", "world.house_max_length=12"], "do not fit"),
+        (["world.max_viewpoints=0"], "zero viewpoints"),
+        (["world.path_min_edges=90"], "path_min_edges"),
+        (["world.val_seen_houses=5", "world.train_houses=2"], "val_seen reuses"),
+        (["world.max_edge_length=1.0"], "max_edge_length"),
+    ],
+)
 def test_impossible_configs_fail_validation(override, needle):
     with pytest.raises(config_lib.ConfigError, match=needle):
         config_lib.load_config("synthetic", override)
@@ -169,10 +185,20 @@ def test_existing_world_needs_overwrite(world):
 
 def test_cli_make_and_show_world(tmp_path):
     out = tmp_path / "w"
-    args = ["make-world", "--config", "configs/synthetic.py", "--out", str(out), "--workers",
-            "1", "--no-progress", *(f"--config.{o}" for o in TINY),
-            "--config.world.train_houses=1", "--config.world.val_seen_houses=0",
-            "--config.world.val_unseen_houses=0"]
+    args = [
+        "make-world",
+        "--config",
+        "configs/synthetic.py",
+        "--out",
+        str(out),
+        "--workers",
+        "1",
+        "--no-progress",
+        *(f"--config.{o}" for o in TINY),
+        "--config.world.train_houses=1",
+        "--config.world.val_seen_houses=0",
+        "--config.world.val_unseen_houses=0",
+    ]
     assert main(args) == 0
     manifest = json.loads((out / "world.json").read_text())
     assert manifest["counts"]["houses"] == 1 and manifest["seed"] == 0
@@ -180,6 +206,7 @@ def test_cli_make_and_show_world(tmp_path):
     assert main(["show-world", str(out), "--scan", "syn0000", "--out", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["show-world", str(out), "--scan", "nope", "--out", str(png)]) == 2
-    assert main(["make-world", "--out", str(tmp_path / "x"),
-                 "--config.world.max_viewpoints=0"]) == 2
+    assert (
+        main(["make-world", "--out", str(tmp_path / "x"), "--config.world.max_viewpoints=0"]) == 2
+    )
     assert not Path(tmp_path / "x").exists()

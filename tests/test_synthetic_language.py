@@ -37,24 +37,35 @@ def test_generated_instructions_have_no_unk(tok):
 
 def hallway_house():
     """A hallway along +x (y 0..2) with one room south and four rooms off it."""
-    rooms = [L.Room(0, "hallway", (0.0, 0.0, 10.0, 2.0)),
-             L.Room(1, "bedroom", (0.0, -4.0, 3.0, 0.0)),
-             L.Room(2, "office", (0.0, 2.0, 3.5, 6.0)),
-             L.Room(3, "kitchen", (3.5, 2.0, 6.5, 6.0)),
-             L.Room(4, "bathroom", (6.5, 2.0, 10.0, 6.0)),
-             L.Room(5, "gym", (3.0, -4.0, 6.5, 0.0))]
-    doors = [L.Door(0, (0, 1), "y", (1.5, 0.0), 0.9, "door"),
-             L.Door(1, (0, 2), "y", (2.0, 2.0), 0.9, "door"),
-             L.Door(2, (0, 3), "y", (5.0, 2.0), 0.9, "door"),
-             L.Door(3, (0, 4), "y", (8.0, 2.0), 0.9, "door"),
-             L.Door(4, (0, 5), "y", (4.5, 0.0), 0.9, "door")]
+    rooms = [
+        L.Room(0, "hallway", (0.0, 0.0, 10.0, 2.0)),
+        L.Room(1, "bedroom", (0.0, -4.0, 3.0, 0.0)),
+        L.Room(2, "office", (0.0, 2.0, 3.5, 6.0)),
+        L.Room(3, "kitchen", (3.5, 2.0, 6.5, 6.0)),
+        L.Room(4, "bathroom", (6.5, 2.0, 10.0, 6.0)),
+        L.Room(5, "gym", (3.0, -4.0, 6.5, 0.0)),
+    ]
+    doors = [
+        L.Door(0, (0, 1), "y", (1.5, 0.0), 0.9, "door"),
+        L.Door(1, (0, 2), "y", (2.0, 2.0), 0.9, "door"),
+        L.Door(2, (0, 3), "y", (5.0, 2.0), 0.9, "door"),
+        L.Door(3, (0, 4), "y", (8.0, 2.0), 0.9, "door"),
+        L.Door(4, (0, 5), "y", (4.5, 0.0), 0.9, "door"),
+    ]
     pos = np.array([(1.5, -0.7), (1.5, 0.7), (3.3, 1.0), (5.0, 1.3), (5.0, 2.7)])
-    house = L.House(scan="hand", ceiling=2.6, camera_height=1.5, rooms=rooms, doors=doors,
-                    walls=layout.build_walls(rooms, doors, 2.6), objects=[],
-                    vp_ids=[f"v{k}" for k in range(5)],
-                    vp_pos=np.concatenate([pos, np.full((5, 1), 1.5)], 1),
-                    vp_room=np.array([1, 0, 0, 0, 3]),
-                    edges=np.array([[0, 1], [1, 2], [2, 3], [3, 4]]))
+    house = L.House(
+        scan="hand",
+        ceiling=2.6,
+        camera_height=1.5,
+        rooms=rooms,
+        doors=doors,
+        walls=layout.build_walls(rooms, doors, 2.6),
+        objects=[],
+        vp_ids=[f"v{k}" for k in range(5)],
+        vp_pos=np.concatenate([pos, np.full((5, 1), 1.5)], 1),
+        vp_room=np.array([1, 0, 0, 0, 3]),
+        edges=np.array([[0, 1], [1, 2], [2, 3], [3, 4]]),
+    )
     return house
 
 
@@ -83,9 +94,18 @@ def test_reverie_target_on_top_of_its_support():
     rooms = [L.Room(0, "bedroom", (0.0, 0.0, 4.0, 4.0))]
     stand = L.Obj(0, "nightstand", 0, boxes=[(0.05, 0.05, 0.0, 0.55, 0.45, 0.6)])
     lamp = L.Obj(1, "table lamp", 0, cyl=(0.3, 0.25, 0.12, 0.6, 1.05), support=0)
-    house = L.House(scan="hand", ceiling=2.6, camera_height=1.5, rooms=rooms, doors=[],
-                    walls=layout.build_walls(rooms, [], 2.6), objects=[stand, lamp], vp_ids=["v0"],
-                    vp_pos=np.array([[1.5, 1.5, 1.5]]), vp_room=np.array([0]))
+    house = L.House(
+        scan="hand",
+        ceiling=2.6,
+        camera_height=1.5,
+        rooms=rooms,
+        doors=[],
+        walls=layout.build_walls(rooms, [], 2.6),
+        objects=[stand, lamp],
+        vp_ids=["v0"],
+        vp_pos=np.array([[1.5, 1.5, 1.5]]),
+        vp_room=np.array([0]),
+    )
     d = S.Describer(house, [{0, 1}])
     assert d.target_candidates() == {0: [0], 1: [0]}
     texts = [d.describe_goal(1, 0, np.random.default_rng(s)) for s in range(30)]
@@ -94,15 +114,18 @@ def test_reverie_target_on_top_of_its_support():
     assert any(S.has_spatial(t) for t in texts)
 
 
-@pytest.mark.parametrize("text,spatial,numerical", [
-    ("Take the second door on your left.", True, True),
-    ("Walk behind the sofa and stop.", True, False),
-    ("Pass 2 doors and wait.", False, True),
-    ("Go to the kitchen.", False, False),
-    ("Stop at the end of the hallway.", True, False),
-    ("Someone left the kitchen.", False, False),  # "one" inside "someone" does not count
-    ("Go through one door.", False, True),  # a whole word "one" does
-])
+@pytest.mark.parametrize(
+    "text,spatial,numerical",
+    [
+        ("Take the second door on your left.", True, True),
+        ("Walk behind the sofa and stop.", True, False),
+        ("Pass 2 doors and wait.", False, True),
+        ("Go to the kitchen.", False, False),
+        ("Stop at the end of the hallway.", True, False),
+        ("Someone left the kitchen.", False, False),  # "one" inside "someone" does not count
+        ("Go through one door.", False, True),  # a whole word "one" does
+    ],
+)
 def test_token_detection(text, spatial, numerical):
     assert S.has_spatial(text) == spatial
     assert S.has_numerical(text) == numerical

@@ -29,8 +29,15 @@ def square_room():
     walls = layout.build_walls(rooms, [], CEIL)
     cabinet = L.Obj(0, "cabinet", 0, boxes=[(-0.5, 1.0, 0.0, 0.5, 1.4, 1.0)])
     plant = L.Obj(1, "plant", 0, cyl=(1.0, 0.0, 0.25, 0.0, 1.2))
-    house = L.House(scan="hand", ceiling=CEIL, camera_height=CAM, rooms=rooms, doors=[],
-                    walls=walls, objects=[cabinet, plant])
+    house = L.House(
+        scan="hand",
+        ceiling=CEIL,
+        camera_height=CAM,
+        rooms=rooms,
+        doors=[],
+        walls=walls,
+        objects=[cabinet, plant],
+    )
     return house, R.render_viewpoint(R.Primitives(house), (0.0, 0.0, CAM))
 
 
@@ -65,7 +72,7 @@ def test_depth_and_semantics_by_hand():
     assert s[24, 7, 7] == wall
     # view 15 looks along +x at the plant (r 0.25 at x = 1): ray (1, -x_cam, -y_cam)
     x, y = cell(7), cell(10)
-    a, b, c = 1 + x * x, -2.0, 1 - 0.25 ** 2  # |(t, -x t) - (1, 0)|^2 = r^2
+    a, b, c = 1 + x * x, -2.0, 1 - 0.25**2  # |(t, -x t) - (1, 0)|^2 = r^2
     t = (-b - math.sqrt(b * b - 4 * a * c)) / (2 * a)
     assert CAM - y * t < 1.2
     assert d[15, 10, 7] == pytest.approx(t, abs=1e-4)
@@ -107,16 +114,24 @@ def test_lifted_depth_lands_on_the_surfaces_hit(tiny_house):
         rest = (sem != floor) & (sem != ceiling)
         p, c = pts[rest], sem[rest]
         inst = obs["inst"][h].reshape(-1)[rest]  # the object hit (-1: a wall)
-        on_box = (on_box_surface(p, prims.boxes) & (prims.box_cls[None] == c[:, None])
-                  & (prims.box_inst[None] == inst[:, None]))
+        on_box = (
+            on_box_surface(p, prims.boxes)
+            & (prims.box_cls[None] == c[:, None])
+            & (prims.box_inst[None] == inst[:, None])
+        )
         cy = prims.cyls
         radial = np.hypot(p[:, None, 0] - cy[None, :, 0], p[:, None, 1] - cy[None, :, 1])
-        on_cyl = (((np.abs(radial - cy[None, :, 2]) < 2e-3)
-                   & (p[:, None, 2] >= cy[None, :, 3] - 2e-3)
-                   & (p[:, None, 2] <= cy[None, :, 4] + 2e-3))
-                  | ((radial <= cy[None, :, 2] + 2e-3)
-                     & ((np.abs(p[:, None, 2] - cy[None, :, 3]) < 2e-3)
-                        | (np.abs(p[:, None, 2] - cy[None, :, 4]) < 2e-3))))
+        on_cyl = (
+            (np.abs(radial - cy[None, :, 2]) < 2e-3)
+            & (p[:, None, 2] >= cy[None, :, 3] - 2e-3)
+            & (p[:, None, 2] <= cy[None, :, 4] + 2e-3)
+        ) | (
+            (radial <= cy[None, :, 2] + 2e-3)
+            & (
+                (np.abs(p[:, None, 2] - cy[None, :, 3]) < 2e-3)
+                | (np.abs(p[:, None, 2] - cy[None, :, 4]) < 2e-3)
+            )
+        )
         on_cyl &= (prims.cyl_cls[None] == c[:, None]) & (prims.cyl_inst[None] == inst[:, None])
         ok = on_box.any(1) | on_cyl.any(1)
         assert ok.all(), f"{(~ok).sum()} lifted points are on no surface of their class"

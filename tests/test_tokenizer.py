@@ -32,8 +32,7 @@ def test_hand_checked_ids(bert, vocab_lines):
     # Line numbers read with `grep -n -x`: walk 3329, past 2628, the 1997, sofa 10683.
     assert bert.encode("walk past the sofa") == [101, 3328, 2627, 1996, 10682, 102]
     # Uppercase, punctuation and a word that WordPiece splits (counter + ##top).
-    pieces = ["[CLS]", "walk", "past", "the", "sofa", "to", "the", "counter", "##top", ".",
-              "[SEP]"]
+    pieces = ["[CLS]", "walk", "past", "the", "sofa", "to", "the", "counter", "##top", ".", "[SEP]"]
     expect = [_line_id(vocab_lines, p) for p in pieces]
     assert bert.encode("Walk past the SOFA to the countertop.") == expect
     assert bert.tokenize("Walk past the SOFA to the countertop.") == pieces[1:-1]
@@ -43,8 +42,13 @@ def test_hand_checked_ids(bert, vocab_lines):
 
 
 def test_special_ids_and_size(bert, vocab_lines):
-    assert (bert.pad_id, bert.unk_id, bert.cls_id, bert.sep_id, bert.mask_id) == (0, 100, 101,
-                                                                                  102, 103)
+    assert (bert.pad_id, bert.unk_id, bert.cls_id, bert.sep_id, bert.mask_id) == (
+        0,
+        100,
+        101,
+        102,
+        103,
+    )
     assert bert.vocab_size == len(vocab_lines) == 30522
     assert bert.encode("") == [101, 102]
 
@@ -68,8 +72,9 @@ def test_encode_batch_matches_encode(bert):
 
 def test_custom_vocab_ids_follow_lines(tmp_path):
     vocab = tmp_path / "vocab.txt"
-    vocab.write_text("\n".join(["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", "walk", "##ing",
-                                "the"]) + "\n")
+    vocab.write_text(
+        "\n".join(["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", "walk", "##ing", "the"]) + "\n"
+    )
     tok = BertTokenizer(vocab)
     assert (tok.pad_id, tok.unk_id, tok.cls_id, tok.sep_id, tok.mask_id) == (0, 1, 2, 3, 4)
     assert tok.vocab_size == 8
@@ -94,13 +99,16 @@ def test_load_tokenizer_specs(tmp_path):
 
 # ---- sentencepiece ---------------------------------------------------------------------------
 
-_CORPUS = """walk past the sofa and turn left
+_CORPUS = (
+    """walk past the sofa and turn left
 go up the stairs and stop at the top
 turn right at the kitchen and wait by the table
 walk down the hallway past the bedroom door
 exit the bathroom and go straight to the living room
 stop next to the plant near the window
-""" * 20
+"""
+    * 20
+)
 
 
 @pytest.fixture(scope="module")
@@ -109,9 +117,14 @@ def spm_model(tmp_path_factory):
     d = tmp_path_factory.mktemp("spm")
     corpus = d / "corpus.txt"
     corpus.write_text(_CORPUS)
-    spm.SentencePieceTrainer.train(input=str(corpus), model_prefix=str(d / "tiny"),
-                                   vocab_size=48, model_type="unigram",
-                                   character_coverage=1.0, minloglevel=2)
+    spm.SentencePieceTrainer.train(
+        input=str(corpus),
+        model_prefix=str(d / "tiny"),
+        vocab_size=48,
+        model_type="unigram",
+        character_coverage=1.0,
+        minloglevel=2,
+    )
     return d / "tiny.model"
 
 

@@ -26,8 +26,7 @@ from bevbert_jax.maps.topo import TopoMap
 from bevbert_jax.world import scenes
 
 IDS = ["A", "B", "C", "D", "E", "F", "G"]
-POS = [[0, 0, 1.5], [0, 2, 1.5], [3, 2, 1.5], [-1, 0, 1.5], [0, 5.5, 1.5], [3, 5, 2.5],
-       [2, 0, 1.5]]
+POS = [[0, 0, 1.5], [0, 2, 1.5], [3, 2, 1.5], [-1, 0, 1.5], [0, 5.5, 1.5], [3, 5, 2.5], [2, 0, 1.5]]
 EDGES = [(0, 1), (0, 3), (0, 6), (1, 2), (1, 4), (2, 5), (2, 6), (4, 5)]
 SIZES = dict(max_nodes=10, max_cands=4, max_steps=4, max_views=37, map_scale=5, cell_size=1.0)
 K = 37  # tokens per step
@@ -55,8 +54,18 @@ def test_slots_status_and_step_ids(walk):
     assert walk.ghosts() == [3, 4, 6, 7]
     a = walk.arrays()
     assert a["node_mask"].tolist() == [True] * 8 + [False] * 2
-    assert a["node_visited"].tolist() == [False, True, True, False, False, True, False, False,
-                                          False, False]
+    assert a["node_visited"].tolist() == [
+        False,
+        True,
+        True,
+        False,
+        False,
+        True,
+        False,
+        False,
+        False,
+        False,
+    ]
     assert a["node_step_ids"].tolist() == [0, 1, 2, 0, 0, 3, 0, 0, 0, 0]
     assert walk.global_actions() == [0, 3, 4, 6, 7]
     assert walk.local_actions() == [0, 2, 7, 4]  # C's candidates B, F, G
@@ -119,13 +128,15 @@ def test_pair_distances_partial_and_full(graph, walk):
     np.testing.assert_allclose(d[s["E"], s["G"]], 3.5 + 2 + 2, rtol=1e-6)  # E-B-A-G
     np.testing.assert_allclose(d[s["D"], s["F"]], 1 + 2 + R5 + R10, rtol=1e-6)
     np.testing.assert_allclose(d, d.T)
-    full = TopoMap.from_path(graph, ["A", "B", "C"], heading=0.0, gasa_distances="full",
-                             **SIZES).arrays()
+    full = TopoMap.from_path(
+        graph, ["A", "B", "C"], heading=0.0, gasa_distances="full", **SIZES
+    ).arrays()
     np.testing.assert_allclose(full["node_dists"][s["E"], s["F"]], R1025, rtol=1e-6)
     np.testing.assert_allclose(full["node_dists"][s["E"], s["G"]], 7.5, rtol=1e-6)
     # the location feature of E now uses the unobserved E-F edge: C-F-E
-    np.testing.assert_allclose(full["node_loc_fts"][s["E"]],
-                               _loc(-3, 3.5, 0, math.pi / 2, R10 + R1025, 2), atol=1e-6)
+    np.testing.assert_allclose(
+        full["node_loc_fts"][s["E"]], _loc(-3, 3.5, 0, math.pi / 2, R10 + R1025, 2), atol=1e-6
+    )
 
 
 def test_local_action_cells(walk):
@@ -165,15 +176,20 @@ def test_pano_arrays(walk):
     hg = math.atan2(-1, -2) - math.pi / 2  # G's exact direction, not the view centre
     np.testing.assert_allclose(ang[19], [math.sin(hg), math.cos(hg), 0, 1], atol=1e-6)
     ef = math.atan2(1, 3)
-    np.testing.assert_allclose(ang[24], [math.sin(-math.pi / 2), math.cos(-math.pi / 2),
-                                         math.sin(ef), math.cos(ef)], atol=1e-6)
+    np.testing.assert_allclose(
+        ang[24],
+        [math.sin(-math.pi / 2), math.cos(-math.pi / 2), math.sin(ef), math.cos(ef)],
+        atol=1e-6,
+    )
     # a non-candidate view keeps its centre: view 5 = heading 150, elevation -30 deg
     h5, e5 = math.radians(150 - 90), math.radians(-30)
-    np.testing.assert_allclose(ang[5], [math.sin(h5), math.cos(h5), math.sin(e5),
-                                        math.cos(e5)], atol=1e-6)
+    np.testing.assert_allclose(
+        ang[5], [math.sin(h5), math.cos(h5), math.sin(e5), math.cos(e5)], atol=1e-6
+    )
     world = walk.pano_arrays("world")["pano_angles"][2]
-    np.testing.assert_allclose(world[5, :2], [math.sin(math.radians(150)),
-                                              math.cos(math.radians(150))], atol=1e-6)
+    np.testing.assert_allclose(
+        world[5, :2], [math.sin(math.radians(150)), math.cos(math.radians(150))], atol=1e-6
+    )
 
 
 def test_online_steps_without_graph_match_offline(graph, walk):

@@ -17,14 +17,23 @@ from bevbert_jax.cli.common import check_data_root, positive_int, writable_dir
 
 def add_arguments(p) -> None:
     p.add_argument("--config", required=True, help="config file[:variant], e.g. configs/tiny.py")
-    p.add_argument("--out", default=None,
-                   help="maps folder (one subfolder per split; default: data.maps_dir or "
-                        "{data.root}/maps)")
-    p.add_argument("--split", action="append", default=None,
-                   help="split to build (repeatable; default: data.train_splits + val_splits)")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="maps folder (one subfolder per split; default: data.maps_dir or {data.root}/maps)",
+    )
+    p.add_argument(
+        "--split",
+        action="append",
+        default=None,
+        help="split to build (repeatable; default: data.train_splits + val_splits)",
+    )
     p.add_argument("--shard-size", type=positive_int, default=None, help="records per shard (512)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace maps built with another config instead of refusing")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace maps built with another config instead of refusing",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -42,17 +51,27 @@ def run(args) -> int:
     splits = args.split or list(cfg.data.train_splits) + list(cfg.data.val_splits)
     size = args.shard_size or build.DEFAULT_SHARD_SIZE
     for split in splits:
-        m = build.build_maps(cfg, out / split, split=split, shard_size=size,
-                             overwrite=args.overwrite, progress=not args.no_progress,
-                             log=print)
-        mb = m.get("total_bytes", 0) / 2 ** 20
-        print(f"{split}: {m['num_samples']} samples, {m['num_records']} records of "
-              f"{m['num_paths']} paths in {m['num_shards']} shards, {mb:.1f} MiB -> "
-              f"{out / split}")
+        m = build.build_maps(
+            cfg,
+            out / split,
+            split=split,
+            shard_size=size,
+            overwrite=args.overwrite,
+            progress=not args.no_progress,
+            log=print,
+        )
+        mb = m.get("total_bytes", 0) / 2**20
+        print(
+            f"{split}: {m['num_samples']} samples, {m['num_records']} records of "
+            f"{m['num_paths']} paths in {m['num_shards']} shards, {mb:.1f} MiB -> "
+            f"{out / split}"
+        )
         d = m.get("data_sizes")
         if d:
-            print(f"{split}: longest path {d['longest_path']} viewpoints (maps.max_steps="
-                  f"{cfg.maps.max_steps}), most nodes {d['most_nodes']} incl. stop (maps.max_nodes="
-                  f"{cfg.maps.max_nodes}), most candidates {d['most_cands']} (maps.max_cands="
-                  f"{cfg.maps.max_cands})")
+            print(
+                f"{split}: longest path {d['longest_path']} viewpoints (maps.max_steps="
+                f"{cfg.maps.max_steps}), most nodes {d['most_nodes']} incl. stop (maps.max_nodes="
+                f"{cfg.maps.max_nodes}), most candidates {d['most_cands']} (maps.max_cands="
+                f"{cfg.maps.max_cands})"
+            )
     return 0

@@ -94,12 +94,16 @@ def image_format(flag: str, path: str | os.PathLike) -> str:
         try:
             import PIL  # noqa: F401, PLC0415 - matplotlib writes JPEG through Pillow
         except ImportError:
-            raise DataError(f"{flag} {path}: writing JPEG needs Pillow (pip install pillow); "
-                            f"or use .{', .'.join(IMAGE_FORMATS)}") from None
+            raise DataError(
+                f"{flag} {path}: writing JPEG needs Pillow (pip install pillow); "
+                f"or use .{', .'.join(IMAGE_FORMATS)}"
+            ) from None
         return "jpg"
     shown = f"the suffix '.{suffix}'" if suffix else "no suffix"
-    raise DataError(f"{flag} {path} has {shown}; name the image .{', .'.join(IMAGE_FORMATS)} "
-                    "or .jpg (the suffix picks the format)")
+    raise DataError(
+        f"{flag} {path} has {shown}; name the image .{', .'.join(IMAGE_FORMATS)} "
+        "or .jpg (the suffix picks the format)"
+    )
 
 
 def image_out(flag: str, path: str | os.PathLike) -> tuple[Path, str]:
@@ -115,9 +119,11 @@ def data_root_hint(root: str | os.PathLike) -> str:
     root = Path(root)
     where = "" if root.is_absolute() else f" (relative to the current folder {Path.cwd()})"
     state = "is a file, not a folder" if root.exists() else "does not exist"
-    return (f"data root {root}{where} {state}; point at one with "
-            "--config.data.root=DIR, or make the synthetic world there with "
-            f"bevbert-jax make-world --out {root}")
+    return (
+        f"data root {root}{where} {state}; point at one with "
+        "--config.data.root=DIR, or make the synthetic world there with "
+        f"bevbert-jax make-world --out {root}"
+    )
 
 
 def check_data_root(root: str | os.PathLike) -> Path:

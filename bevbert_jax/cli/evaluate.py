@@ -25,30 +25,54 @@ from bevbert_jax.evaluation.evaluate import READER, format_table, load_reference
 
 CHOICES = ("r2r", "rxr", "reverie", "synthetic")
 # other splits' files, for "the ids match val_seen" hints: (dataset, glob under root)
-_ALT_GLOBS = (("r2r", "R2R/R2R_*.json"), ("reverie", "REVERIE/REVERIE_*.json"),
-              ("rxr", "RxR/rxr_*_guide.jsonl*"))
+_ALT_GLOBS = (
+    ("r2r", "R2R/R2R_*.json"),
+    ("reverie", "REVERIE/REVERIE_*.json"),
+    ("rxr", "RxR/rxr_*_guide.jsonl*"),
+)
 
 
 def add_arguments(p) -> None:
     p.add_argument("--predictions", required=True, help="submission JSON (or JSONL) file")
-    p.add_argument("--dataset", choices=CHOICES, default=None,
-                   help="default: the config's data.dataset")
-    p.add_argument("--split", default=None,
-                   help="split name, e.g. val_unseen (picks the annotation file under the root)")
+    p.add_argument(
+        "--dataset", choices=CHOICES, default=None, help="default: the config's data.dataset"
+    )
+    p.add_argument(
+        "--split",
+        default=None,
+        help="split name, e.g. val_unseen (picks the annotation file under the root)",
+    )
     p.add_argument("--annotations", default=None, help="annotation file (overrides --split)")
-    p.add_argument("--connectivity", default=None,
-                   help="folder of {scan}_connectivity.json (default: from the config)")
-    p.add_argument("--bboxes", default=None,
-                   help="REVERIE BBoxes.json[.gz] (default: {root}/REVERIE/BBoxes.json[.gz])")
+    p.add_argument(
+        "--connectivity",
+        default=None,
+        help="folder of {scan}_connectivity.json (default: from the config)",
+    )
+    p.add_argument(
+        "--bboxes",
+        default=None,
+        help="REVERIE BBoxes.json[.gz] (default: {root}/REVERIE/BBoxes.json[.gz])",
+    )
     p.add_argument("--out", default=None, help="scores file (default: <predictions>.scores.json)")
-    p.add_argument("--lenient", action="store_true",
-                   help="score the valid entries, count the rest as failures and list them")
-    p.add_argument("--spl", choices=("shortest", "expert"), default=None,
-                   help="SPL's L: shortest start-goal distance or the expert path length "
-                        "(default: the config's eval.spl)")
-    p.add_argument("--rgs", choices=("any", "at_stop"), default="any",
-                   help="REVERIE RGS: object id right (any, DUET's scorer) or also visible "
-                        "from the stop viewpoint (at_stop)")
+    p.add_argument(
+        "--lenient",
+        action="store_true",
+        help="score the valid entries, count the rest as failures and list them",
+    )
+    p.add_argument(
+        "--spl",
+        choices=("shortest", "expert"),
+        default=None,
+        help="SPL's L: shortest start-goal distance or the expert path length "
+        "(default: the config's eval.spl)",
+    )
+    p.add_argument(
+        "--rgs",
+        choices=("any", "at_stop"),
+        default="any",
+        help="REVERIE RGS: object id right (any, DUET's scorer) or also visible "
+        "from the stop viewpoint (at_stop)",
+    )
     p.add_argument("--config", default="synthetic", help="config file[:variant] for data paths")
 
 
@@ -110,11 +134,14 @@ def _resolve(args, cfg) -> dict:
         else:
             ann_root, where = check_data_root(root), from_root
         ann = instructions.annotation_path(ann_root, READER[dataset], args.split)
-        notes.append(f"references: {ann} (--split {args.split}, {where}; --annotations FILE "
-                     "picks another)")
+        notes.append(
+            f"references: {ann} (--split {args.split}, {where}; --annotations FILE picks another)"
+        )
     else:
-        raise DataError("say which references to score against: --split NAME (a file under the "
-                        f"data root {root}) or --annotations FILE")
+        raise DataError(
+            "say which references to score against: --split NAME (a file under the "
+            f"data root {root}) or --annotations FILE"
+        )
     if args.connectivity:
         conn = Path(args.connectivity)
     else:
@@ -130,18 +157,33 @@ def _resolve(args, cfg) -> dict:
             cands += [ann.parent / n for n in ("BBoxes.json.gz", "BBoxes.json")]
             bboxes = next((c for c in cands if c.is_file()), None)
             if bboxes is None:
-                raise DataError("REVERIE scoring needs BBoxes.json[.gz]; pass --bboxes FILE "
-                                f"(not found at {', '.join(map(str, cands))})")
+                raise DataError(
+                    "REVERIE scoring needs BBoxes.json[.gz]; pass --bboxes FILE "
+                    f"(not found at {', '.join(map(str, cands))})"
+                )
             where = from_root if bboxes.parent == root / "REVERIE" else "beside the references"
             notes.append(f"bboxes: {bboxes} ({where}; --bboxes FILE picks another)")
     spl = args.spl or cfg.eval.spl
     split = args.split or _split_of(ann)
-    out = writable_file("--out", Path(args.out) if args.out
-                        else Path(str(args.predictions) + ".scores.json"), "scores.json")
-    _refuse_input_as_output(out, {"--predictions": Path(args.predictions), "--annotations": ann,
-                                  "--bboxes": bboxes})
-    return dict(dataset=dataset, root=root, connectivity=conn, annotations=ann, bboxes=bboxes,
-                spl=spl, split=split, out=out, notes=notes)
+    out = writable_file(
+        "--out",
+        Path(args.out) if args.out else Path(str(args.predictions) + ".scores.json"),
+        "scores.json",
+    )
+    _refuse_input_as_output(
+        out, {"--predictions": Path(args.predictions), "--annotations": ann, "--bboxes": bboxes}
+    )
+    return dict(
+        dataset=dataset,
+        root=root,
+        connectivity=conn,
+        annotations=ann,
+        bboxes=bboxes,
+        spl=spl,
+        split=split,
+        out=out,
+        notes=notes,
+    )
 
 
 def _refuse_input_as_output(out: Path, inputs: dict) -> None:
@@ -149,8 +191,10 @@ def _refuse_input_as_output(out: Path, inputs: dict) -> None:
     target = out.resolve()
     for flag, p in inputs.items():
         if p is not None and p.resolve() == target:
-            raise DataError(f"--out {out} is the {flag} file {p}: the scores would overwrite "
-                            "it; pass another --out (default: <predictions>.scores.json)")
+            raise DataError(
+                f"--out {out} is the {flag} file {p}: the scores would overwrite "
+                "it; pass another --out (default: <predictions>.scores.json)"
+            )
     if out.is_dir():
         raise DataError(f"--out {out} is a folder; pass a file name, e.g. --out scores.json")
 
@@ -193,29 +237,50 @@ def run(args) -> int:
     bboxes = instructions.load_bboxes(r["bboxes"]) if r["bboxes"] else None
     graphs = scenes.Scenes(r["connectivity"])
     report: list = []
-    agg, items = E.evaluate(preds, refs, graphs, r["dataset"], lenient=args.lenient,
-                            spl=r["spl"], rgs=args.rgs, bboxes=bboxes,
-                            source=str(args.predictions), split=r["split"],
-                            parse_problems=parse_problems, report=report,
-                            alternatives=_alternatives(r["root"], r["annotations"]))
+    agg, items = E.evaluate(
+        preds,
+        refs,
+        graphs,
+        r["dataset"],
+        lenient=args.lenient,
+        spl=r["spl"],
+        rgs=args.rgs,
+        bboxes=bboxes,
+        source=str(args.predictions),
+        split=r["split"],
+        parse_problems=parse_problems,
+        report=report,
+        alternatives=_alternatives(r["root"], r["annotations"]),
+    )
     groups = E.problems_by_kind(report)
     payload = {
-        "dataset": r["dataset"], "split": r["split"], "predictions": str(args.predictions),
-        "annotations": str(r["annotations"]), "connectivity": str(r["connectivity"]),
-        "spl": r["spl"], "rgs": args.rgs if r["dataset"] == "reverie" else None,
-        "lenient": bool(args.lenient), "aggregate": agg,
-        "num_items": len(items), "num_valid": sum(i["valid"] for i in items),
+        "dataset": r["dataset"],
+        "split": r["split"],
+        "predictions": str(args.predictions),
+        "annotations": str(r["annotations"]),
+        "connectivity": str(r["connectivity"]),
+        "spl": r["spl"],
+        "rgs": args.rgs if r["dataset"] == "reverie" else None,
+        "lenient": bool(args.lenient),
+        "aggregate": agg,
+        "num_items": len(items),
+        "num_valid": sum(i["valid"] for i in items),
         "problems": {k: [i for i, _ in v] for k, v in groups.items()},
         "items": items,
     }
     write_scores(r["out"], payload)
-    title = (f"{r['dataset']} {r['split']}: {payload['num_valid']} of {len(items)} "
-             f"trajectories valid (SPL: {r['spl']})")
+    title = (
+        f"{r['dataset']} {r['split']}: {payload['num_valid']} of {len(items)} "
+        f"trajectories valid (SPL: {r['spl']})"
+    )
     print(format_table(agg, title))
     for k, v in groups.items():
-        shown = ", ".join(i for i, _ in v[:E.SHOWN_IDS])
-        more = f" ... and {len(v) - E.SHOWN_IDS} more (all in {r['out']})" \
-            if len(v) > E.SHOWN_IDS else ""
+        shown = ", ".join(i for i, _ in v[: E.SHOWN_IDS])
+        more = (
+            f" ... and {len(v) - E.SHOWN_IDS} more (all in {r['out']})"
+            if len(v) > E.SHOWN_IDS
+            else ""
+        )
         print(f"counted as failures / ignored - {E.PROBLEMS[k]} [{len(v)}]: {shown}{more}")
     print(f"wrote {r['out']}")
     return 0

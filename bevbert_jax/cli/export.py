@@ -21,19 +21,31 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, help="export folder to write")
     p.add_argument("--bf16", action="store_true", help="cast floating parameters to bfloat16")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace an earlier export at --out (only a folder export wrote)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an earlier export at --out (only a folder export wrote)",
+    )
 
 
 def run(args) -> int:
     if args.config_overrides:
-        raise ConfigError("export takes no --config overrides: the export carries the config "
-                          "its checkpoint was saved with")
+        raise ConfigError(
+            "export takes no --config overrides: the export carries the config "
+            "its checkpoint was saved with"
+        )
     from bevbert_jax import checkpoint  # noqa: PLC0415 - jax/orbax only when the command runs
 
-    out = checkpoint.export(args.workdir, args.out, dtype="bfloat16" if args.bf16 else None,
-                            step=args.step, overwrite=args.overwrite)
+    out = checkpoint.export(
+        args.workdir,
+        args.out,
+        dtype="bfloat16" if args.bf16 else None,
+        step=args.step,
+        overwrite=args.overwrite,
+    )
     manifest = json.loads((out / checkpoint.MANIFEST_FILE).read_text())
-    print(f"exported step {manifest['step']} of {args.workdir}: {manifest['param_count']} params "
-          f"({manifest['dtype']}) to {out}")
+    print(
+        f"exported step {manifest['step']} of {args.workdir}: {manifest['param_count']} params "
+        f"({manifest['dtype']}) to {out}"
+    )
     return 0

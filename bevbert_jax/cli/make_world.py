@@ -13,15 +13,26 @@ from bevbert_jax.cli.common import positive_int, writable_dir
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--config", default="synthetic",
-                   help="config file[:variant] with a world group (default: synthetic)")
-    p.add_argument("--out", default=None,
-                   help="world folder to create (default: the config's data.root)")
-    p.add_argument("--workers", type=positive_int, default=min(2, os.cpu_count() or 1),
-                   help="processes rendering houses in parallel (default: up to 2)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace an existing world (only a folder make-world wrote: one "
-                        "with world.json and nothing else)")
+    p.add_argument(
+        "--config",
+        default="synthetic",
+        help="config file[:variant] with a world group (default: synthetic)",
+    )
+    p.add_argument(
+        "--out", default=None, help="world folder to create (default: the config's data.root)"
+    )
+    p.add_argument(
+        "--workers",
+        type=positive_int,
+        default=min(2, os.cpu_count() or 1),
+        help="processes rendering houses in parallel (default: up to 2)",
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing world (only a folder make-world wrote: one "
+        "with world.json and nothing else)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
@@ -30,6 +41,7 @@ def run(args) -> int:
 
     cfg = config_lib.load_config(args.config, args.config_overrides)
     out = writable_dir("--out", args.out or cfg.data.root)
-    synthetic.make_world(cfg, out, workers=args.workers, overwrite=args.overwrite,
-                         progress=not args.no_progress)
+    synthetic.make_world(
+        cfg, out, workers=args.workers, overwrite=args.overwrite, progress=not args.no_progress
+    )
     return 0

@@ -13,11 +13,16 @@ from bevbert_jax.cli.common import positive_int
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--config", required=True, help="config file[:variant], e.g. "
-                   "configs/r2r_finetune.py")
+    p.add_argument(
+        "--config", required=True, help="config file[:variant], e.g. configs/r2r_finetune.py"
+    )
     p.add_argument("--no-flops", action="store_true", help="skip the FLOP count (faster)")
-    p.add_argument("--batch-size", type=positive_int, default=1,
-                   help="samples per forward for FLOPs (default 1)")
+    p.add_argument(
+        "--batch-size",
+        type=positive_int,
+        default=1,
+        help="samples per forward for FLOPs (default 1)",
+    )
 
 
 def lang_side_params(shapes) -> int:
@@ -39,8 +44,9 @@ def forward_flops(model, config, task: str, batch_size: int = 1) -> float | None
     from bevbert_jax.models import bevbert  # noqa: PLC0415
 
     shapes = bevbert.param_shapes(model, config)
-    example = jax.eval_shape(lambda: bevbert.init_batch(config, batch_size,
-                                                        tasks=bevbert._batch_tasks(model.tasks)))
+    example = jax.eval_shape(
+        lambda: bevbert.init_batch(config, batch_size, tasks=bevbert._batch_tasks(model.tasks))
+    )
     fn = jax.jit(lambda p, b: model.apply({"params": p}, b, task, True))
     cost = fn.lower(shapes, example).cost_analysis()
     if isinstance(cost, (list, tuple)):
@@ -56,22 +62,29 @@ def run(args) -> int:
     shapes = bevbert.param_shapes(model, cfg)
     n = bevbert.count_params(shapes)
     print(f"{n} params ({n / 1e6:.2f}M)")
-    print(f"config {args.config}: variant={model.map_variant}, tasks={tuple(model.tasks)}, "
-          f"dtype={cfg.model.dtype}, hidden={model.hidden}, layers text/pano/topo/metric="
-          f"{model.text_layers}/{model.pano_layers}/{model.topo_layers}/{model.metric_layers}, "
-          f"vocab={model.vocab_size}")
+    print(
+        f"config {args.config}: variant={model.map_variant}, tasks={tuple(model.tasks)}, "
+        f"dtype={cfg.model.dtype}, hidden={model.hidden}, layers text/pano/topo/metric="
+        f"{model.text_layers}/{model.pano_layers}/{model.topo_layers}/{model.metric_layers}, "
+        f"vocab={model.vocab_size}"
+    )
     for k in sorted(shapes):
         print(f"  {k:12s} {bevbert.count_params(shapes[k]) / 1e6:9.2f}M")
     lang = lang_side_params(shapes)
-    heads = sum(bevbert.count_params(shapes[k]) for k in ("mlm_head", "msi_head", "mrc_head")
-                if k in shapes)
+    heads = sum(
+        bevbert.count_params(shapes[k]) for k in ("mlm_head", "msi_head", "mrc_head") if k in shapes
+    )
     if lang or heads:
-        print(f"pre-training extras: language side of the cross-modal layers {lang / 1e6:.2f}M"
-              f" + MLM/MSI/MRC heads {heads / 1e6:.2f}M = {(lang + heads) / 1e6:.2f}M; the "
-              f"fine-tuning model without them has {(n - lang - heads) / 1e6:.2f}M")
+        print(
+            f"pre-training extras: language side of the cross-modal layers {lang / 1e6:.2f}M"
+            f" + MLM/MSI/MRC heads {heads / 1e6:.2f}M = {(lang + heads) / 1e6:.2f}M; the "
+            f"fine-tuning model without them has {(n - lang - heads) / 1e6:.2f}M"
+        )
     emb = bevbert.count_params(shapes["text"]["embeddings"])
-    print(f"text embeddings {emb / 1e6:.2f}M (vocab {model.vocab_size} x {model.hidden} + "
-          "positions + types)")
+    print(
+        f"text embeddings {emb / 1e6:.2f}M (vocab {model.vocab_size} x {model.hidden} + "
+        "positions + types)"
+    )
     if not args.no_flops:
         tasks = [t for t in bevbert._init_tasks(model)]
         if model.has_objects and model.has_metric and "og" not in tasks:

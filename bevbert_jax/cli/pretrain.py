@@ -24,8 +24,9 @@ from bevbert_jax.cli.common import writable_dir
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--config", required=True,
-                   help="config file[:variant], e.g. configs/synthetic.py")
+    p.add_argument(
+        "--config", required=True, help="config file[:variant], e.g. configs/synthetic.py"
+    )
     p.add_argument("--workdir", required=True, help="run folder (resumed when it holds a run)")
 
 

@@ -20,8 +20,11 @@ SPLITS = ("train", "val_seen", "val_unseen")
 def add_arguments(p) -> None:
     p.add_argument("world", help="a folder written by make-world")
     p.add_argument("--scan", required=True, help="scan id, e.g. syn0000")
-    p.add_argument("--out", default="house.png",
-                   help="image to write, .png/.pdf/.svg/.jpg by its suffix (default house.png)")
+    p.add_argument(
+        "--out",
+        default="house.png",
+        help="image to write, .png/.pdf/.svg/.jpg by its suffix (default house.png)",
+    )
     p.add_argument("--path-id", type=nonnegative_int, default=None, help="R2R path_id to draw")
     p.add_argument("--dpi", type=positive_int, default=110, help="dots per inch (default 110)")
 
@@ -36,8 +39,10 @@ def find_path(world: Path, scan: str, path_id: int | None = None) -> dict | None
             if rec["scan"] == scan and (path_id is None or rec["path_id"] == path_id):
                 return {**rec, "split": split}
     if path_id is not None:
-        raise DataError(f"no R2R path {path_id} of scan {scan} under {world}/R2R; pick a "
-                        "path_id of that scan or leave --path-id out")
+        raise DataError(
+            f"no R2R path {path_id} of scan {scan} under {world}/R2R; pick a "
+            "path_id of that scan or leave --path-id out"
+        )
     return None
 
 
@@ -51,17 +56,27 @@ def run(args) -> int:
     out, fmt = image_out("--out", args.out)
     world = Path(args.world)
     if not world.is_dir():
-        raise DataError(f"world folder {world} does not exist; make one with bevbert-jax "
-                        f"make-world --out {world}")
+        raise DataError(
+            f"world folder {world} does not exist; make one with bevbert-jax "
+            f"make-world --out {world}"
+        )
     house = synthetic.load_floorplan(world, args.scan)
     rec = find_path(world, args.scan, args.path_id)
-    title = f"{args.scan}: {len(house.rooms)} rooms, {len(house.vp_ids)} viewpoints, " \
-            f"{len(house.edges)} edges"
+    title = (
+        f"{args.scan}: {len(house.rooms)} rooms, {len(house.vp_ids)} viewpoints, "
+        f"{len(house.edges)} edges"
+    )
     if rec:
-        title += f" | {rec['split']} path {rec['path_id']} ({len(rec['path']) - 1} edges, " \
-                 f"{rec['distance']:.1f} m)"
-    fig = synthetic_plot.draw_house(house, path=rec["path"] if rec else None, title=title,
-                                    instruction=rec["instructions"][0] if rec else "")
+        title += (
+            f" | {rec['split']} path {rec['path_id']} ({len(rec['path']) - 1} edges, "
+            f"{rec['distance']:.1f} m)"
+        )
+    fig = synthetic_plot.draw_house(
+        house,
+        path=rec["path"] if rec else None,
+        title=title,
+        instruction=rec["instructions"][0] if rec else "",
+    )
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = fileio.tmp_path(out)
     fig.savefig(tmp, dpi=args.dpi, bbox_inches="tight", format=fmt)

@@ -21,10 +21,17 @@ from bevbert_jax.errors import DataError
 
 
 def add_arguments(p) -> None:
-    p.add_argument("paths", nargs="+", metavar="PATH",
-                   help="maps folder (a split's, or build-maps --out), array store or world")
-    p.add_argument("--quick", action="store_true",
-                   help="check sizes only, not checksums (fast on large stores)")
+    p.add_argument(
+        "paths",
+        nargs="+",
+        metavar="PATH",
+        help="maps folder (a split's, or build-maps --out), array store or world",
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="check sizes only, not checksums (fast on large stores)",
+    )
 
 
 def _kind(d: Path) -> str | None:
@@ -38,8 +45,13 @@ def _kind(d: Path) -> str | None:
         try:
             fmt = json.loads(m.read_text()).get("format")
         except (ValueError, AttributeError):
-            return "maps" if (d / "samples.npy").exists() or any(d.glob("records-*")) \
-                else "store" if any(d.glob("shard-*.npy")) else "maps"
+            return (
+                "maps"
+                if (d / "samples.npy").exists() or any(d.glob("records-*"))
+                else "store"
+                if any(d.glob("shard-*.npy"))
+                else "maps"
+            )
         return {MAPS_FORMAT: "maps", STORE_FORMAT: "store"}.get(fmt)
     if d.is_dir() and any((s / "manifest.json").is_file() for s in d.iterdir() if s.is_dir()):
         return "maps-parent"
@@ -50,17 +62,22 @@ def _targets(path: Path) -> list[tuple[str, Path]]:
     """(kind, folder) of everything to check under ``path``."""
     kind = _kind(path) if path.is_dir() else None
     if kind is None:
-        raise DataError(f"{path} is not a maps folder, an array store or a world (no "
-                        "manifest.json or world.json); pass a folder build-maps or make-world "
-                        "wrote")
+        raise DataError(
+            f"{path} is not a maps folder, an array store or a world (no "
+            "manifest.json or world.json); pass a folder build-maps or make-world "
+            "wrote"
+        )
     if kind == "world":
         out = [("store", path / "observations")]
         if (path / "maps").is_dir() and _kind(path / "maps") == "maps-parent":
             out += _targets(path / "maps")
         return out
     if kind == "maps-parent":
-        return [("maps", s) for s in sorted(path.iterdir())
-                if s.is_dir() and (s / "manifest.json").is_file()]
+        return [
+            ("maps", s)
+            for s in sorted(path.iterdir())
+            if s.is_dir() and (s / "manifest.json").is_file()
+        ]
     return [(kind, path)]
 
 
@@ -78,11 +95,15 @@ def _check(kind: str, d: Path, full: bool) -> tuple[list[tuple[str, str]], str, 
             n = 0
         fix = check.rebuild_hint(d)
         if any(name == "manifest.json" for name, _ in problems):
-            fix = (f"run bevbert-jax build-maps --config CONFIG --out {d.parent} --split "
-                   f"{d.name} --overwrite to rebuild the folder")
+            fix = (
+                f"run bevbert-jax build-maps --config CONFIG --out {d.parent} --split "
+                f"{d.name} --overwrite to rebuild the folder"
+            )
         elif any(name == "observations" for name, _ in problems):
-            fix = (f"run bevbert-jax build-maps --config CONFIG --out {d.parent} --split "
-                   f"{d.name} --overwrite to rebuild the maps from the current store")
+            fix = (
+                f"run bevbert-jax build-maps --config CONFIG --out {d.parent} --split "
+                f"{d.name} --overwrite to rebuild the maps from the current store"
+            )
         return problems, fix, n
     problems = array_store.verify_store(d, full=full)
     try:

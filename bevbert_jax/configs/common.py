@@ -10,13 +10,24 @@ from __future__ import annotations
 import ml_collections
 
 # The paper's full-size numbers (BEVBert / LXMERT).
-FULL = dict(hidden_size=768, num_heads=12, intermediate_size=3072, text_layers=9,
-            pano_layers=2, topo_layers=4, metric_layers=4)
+FULL = dict(
+    hidden_size=768,
+    num_heads=12,
+    intermediate_size=3072,
+    text_layers=9,
+    pano_layers=2,
+    topo_layers=4,
+    metric_layers=4,
+)
 
 
 # Short names accepted in ``file.py:key=value`` variants, e.g. ``configs/r2r_pretrain.py:kappa=2``.
-ALIASES = {"kappa": "maps.kappa", "map_scale": "maps.map_scale", "cell_size": "maps.cell_size",
-           "variant": "model.map_variant"}
+ALIASES = {
+    "kappa": "maps.kappa",
+    "map_scale": "maps.map_scale",
+    "cell_size": "maps.cell_size",
+    "variant": "model.map_variant",
+}
 
 
 def base_config() -> ml_collections.ConfigDict:
@@ -163,8 +174,9 @@ def base_config() -> ml_collections.ConfigDict:
     # ckpt.init is params-only (an export folder or an LXMERT state dict); resume order in
     # bevbert_jax/checkpoint.py. ckpt.max_to_keep <= 0 keeps every checkpoint.
     c.ckpt.resume = ""
-    c.eval = ml_collections.ConfigDict(dict(every=2000, splits=("val_seen", "val_unseen"),
-                                            spl="shortest", max_steps=15))
+    c.eval = ml_collections.ConfigDict(
+        dict(every=2000, splits=("val_seen", "val_unseen"), spl="shortest", max_steps=15)
+    )
     # the checkpoint kept as 'best' (pretrain/metrics.py): a name eval/<split>/<task>/<metric>
     # with <split> in eval.splits and <task> in tasks.names (metrics: mlm acc; hsap global_acc,
     # local_acc, fused_acc; msi acc, auc; mrc acc; og acc; every task's loss), and whether a

@@ -35,9 +35,11 @@ def get_config(arg=None):
 
 def sweep(add):
     """Proxy-task and map-variant ablations on REVERIE."""
-    for names, ratios in ((("mlm", "hsap", "og"), (1, 1, 1)),
-                          (("mlm", "mrc", "hsap", "og"), (1, 1, 1, 1)),
-                          (("mlm", "mrc", "hsap", "og", "msi"), (1, 1, 1, 1, 1))):
+    for names, ratios in (
+        (("mlm", "hsap", "og"), (1, 1, 1)),
+        (("mlm", "mrc", "hsap", "og"), (1, 1, 1, 1)),
+        (("mlm", "mrc", "hsap", "og", "msi"), (1, 1, 1, 1, 1)),
+    ):
         add(**{"tasks.names": names, "tasks.ratios": ratios})
     # a variant carries the tasks it can run: MRC and OG read the objects through the metric
     # encoder (models/bevbert.py _forward_objects), so topo-only runs MLM and HSAP

@@ -47,8 +47,10 @@ def get_config(arg=None):
         common.synthetic_reverie(c)
         c.model.max_objects = 20
     elif dataset not in ("", "synthetic"):
-        raise config_lib.ConfigError(f"configs/synthetic.py:dataset={dataset}: use "
-                                     "dataset=reverie (or leave it out: R2R-style)")
+        raise config_lib.ConfigError(
+            f"configs/synthetic.py:dataset={dataset}: use "
+            "dataset=reverie (or leave it out: R2R-style)"
+        )
     c.data.make_world = True  # the built-in world: made where absent
     return config_lib.apply_arg(c, arg, common.ALIASES)
 

@@ -21,7 +21,8 @@ def get_config(arg=None):
     if dataset == "reverie":
         common.synthetic_reverie(c)
     elif dataset not in ("", "synthetic"):
-        raise config_lib.ConfigError(f"configs/tiny.py:dataset={dataset}: use dataset=reverie "
-                                     "(or leave it out)")
+        raise config_lib.ConfigError(
+            f"configs/tiny.py:dataset={dataset}: use dataset=reverie (or leave it out)"
+        )
     c.data.make_world = True  # the built-in world: made where absent
     return config_lib.apply_arg(c, arg, common.ALIASES)

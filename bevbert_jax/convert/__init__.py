@@ -43,5 +43,13 @@ from bevbert_jax.convert.importer import CHECKPOINT_FUSION_RULE, ConversionRepor
 from bevbert_jax.convert.sources import SOURCES, canonicalise, detect_source
 from bevbert_jax.convert.torch_io import load_torch_file
 
-__all__ = ["CHECKPOINT_FUSION_RULE", "SOURCES", "ConversionReport", "canonicalise",
-           "detect_source", "from_torch", "load_torch_file", "to_torch"]
+__all__ = [
+    "CHECKPOINT_FUSION_RULE",
+    "SOURCES",
+    "ConversionReport",
+    "canonicalise",
+    "detect_source",
+    "from_torch",
+    "load_torch_file",
+    "to_torch",
+]

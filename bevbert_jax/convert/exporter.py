@@ -40,14 +40,14 @@ def to_torch(params, layout: str = "pretrain") -> dict[str, np.ndarray]:
     for name, parts in inproj.items():
         canon[name] = np.concatenate([parts[0], parts[1], parts[2]], axis=0)
     if ("mlm_head", "bias") in flat:
-        canon[mapping.TIED_DECODER] = flat[("text", "embeddings", "word_embeddings",
-                                            "embedding")]
+        canon[mapping.TIED_DECODER] = flat[("text", "embeddings", "word_embeddings", "embedding")]
     if layout == "canonical":
         return canon
     if layout == "finetune":
         return {f"vln_bert.{k}": v for k, v in canon.items()}
-    return {(k if k.startswith(mapping.HEAD_PREFIXES) else f"bert.{k}"): v
-            for k, v in canon.items()}
+    return {
+        (k if k.startswith(mapping.HEAD_PREFIXES) else f"bert.{k}"): v for k, v in canon.items()
+    }
 
 
 __all__ = ["to_torch"]

@@ -48,11 +48,17 @@ class ConversionReport:
         return not (self.missing or self.unused or self.mismatched)
 
     def __str__(self) -> str:
-        lines = [f"conversion from {self.source}: {len(self.loaded)} params loaded, "
-                 f"{len(self.missing)} missing, {len(self.unused)} unused checkpoint keys, "
-                 f"{len(self.mismatched)} shape mismatches"]
-        for title, items in (("shape mismatch", self.mismatched), ("missing (kept at init)",
-                             self.missing), ("unused", self.unused), ("note", self.notes)):
+        lines = [
+            f"conversion from {self.source}: {len(self.loaded)} params loaded, "
+            f"{len(self.missing)} missing, {len(self.unused)} unused checkpoint keys, "
+            f"{len(self.mismatched)} shape mismatches"
+        ]
+        for title, items in (
+            ("shape mismatch", self.mismatched),
+            ("missing (kept at init)", self.missing),
+            ("unused", self.unused),
+            ("note", self.notes),
+        ):
             lines.extend(f"  {title}: {x}" for x in items)
         return "\n".join(lines)
 
@@ -64,9 +70,15 @@ def _param_shapes(config, tasks):
     return model, bevbert.param_shapes(model, config)
 
 
-def from_torch(state_dict: Mapping[str, Any], config, source: str = "auto",
-               init_params=None, tasks=None, strict: bool = True,
-               checkpoint_fusion_rule: str | None = None):
+def from_torch(
+    state_dict: Mapping[str, Any],
+    config,
+    source: str = "auto",
+    init_params=None,
+    tasks=None,
+    strict: bool = True,
+    checkpoint_fusion_rule: str | None = None,
+):
     """Maps a PyTorch state dict onto our parameters.
 
     Args:
@@ -94,8 +106,10 @@ def from_torch(state_dict: Mapping[str, Any], config, source: str = "auto",
     if source not in SOURCES:
         raise ValueError(f"unknown source {source!r}; use one of {SOURCES}")
     if checkpoint_fusion_rule not in (None,) + FUSION_RULES:
-        raise ValueError(f"unknown checkpoint_fusion_rule {checkpoint_fusion_rule!r}; use one "
-                         f"of {FUSION_RULES} or None")
+        raise ValueError(
+            f"unknown checkpoint_fusion_rule {checkpoint_fusion_rule!r}; use one "
+            f"of {FUSION_RULES} or None"
+        )
     if source == "auto":
         source = detect_source(state_dict.keys())
     report = ConversionReport(source=source)
@@ -119,8 +133,10 @@ def from_torch(state_dict: Mapping[str, Any], config, source: str = "auto",
         theirs = canon[e.torch_name]
         want = mapping.torch_shape(e, ours, hidden)
         if tuple(theirs.shape) != want:
-            report.mismatched.append(f"{origin[e.torch_name]}: checkpoint {tuple(theirs.shape)}"
-                                     f" vs expected {want} for {pname}")
+            report.mismatched.append(
+                f"{origin[e.torch_name]}: checkpoint {tuple(theirs.shape)}"
+                f" vs expected {want} for {pname}"
+            )
             if flat_init is not None:
                 out[e.path] = np.asarray(flat_init[e.path], np.float32)
             used.add(e.torch_name)
@@ -136,27 +152,32 @@ def from_torch(state_dict: Mapping[str, Any], config, source: str = "auto",
             mapping.permute_msi_rows(one, to_ours=True)
             out[path] = one[path]
     if mapping.MSI_OUT[1] in out and "msi_head/out/bias" in report.loaded:
-        report.notes.append("local_sem_head: output rows permuted from the authors' label order "
-                            "(mpcat40 % 40, misc first) to ours (mpcat40 - 1, misc last)")
+        report.notes.append(
+            "local_sem_head: output rows permuted from the authors' label order "
+            "(mpcat40 % 40, misc first) to ours (mpcat40 - 1, misc last)"
+        )
     copies: dict[str, int] = {}
     for name in canon:
         copies[origin[name]] = copies.get(origin[name], 0) + 1
     for name in sorted(set(canon) - used):  # a key copied to several places names its copy
-        report.unused.append(origin[name] if copies[origin[name]] == 1
-                             else f"{origin[name]} (as {name})")
+        report.unused.append(
+            origin[name] if copies[origin[name]] == 1 else f"{origin[name]} (as {name})"
+        )
     report.unused = sorted(set(report.unused) | set(unused))
     _position_note(source, config, report)
     _check_fusion_rule(source, config, report, checkpoint_fusion_rule)
     if strict and (report.mismatched or (report.missing and flat_init is None)):
-        raise DataError(f"cannot load the {source} checkpoint into this config (pass "
-                        "init_params to keep missing params at init, or fix the config):\n"
-                        + str(report))
+        raise DataError(
+            f"cannot load the {source} checkpoint into this config (pass "
+            "init_params to keep missing params at init, or fix the config):\n" + str(report)
+        )
     if not report.ok:
         log.warning("%s", report)
     if len(out) != len(flat_shapes):
         missing = [p for p in flat_shapes if p not in out]
-        raise DataError(f"parameters left unfilled: {['/'.join(p) for p in missing][:10]}; "
-                        "pass init_params")
+        raise DataError(
+            f"parameters left unfilled: {['/'.join(p) for p in missing][:10]}; pass init_params"
+        )
     return traverse_util.unflatten_dict(out), report
 
 
@@ -165,8 +186,10 @@ def _xlmr_fixups(canon, config, report):
     want = int(config.model.type_vocab_size)
     if name in canon and canon[name].shape[0] == 1 and want > 1:
         canon[name] = np.repeat(canon[name], want, axis=0)
-        report.notes.append(f"{name}: XLM-R has 1 token type; tiled to {want} rows (text uses "
-                            "row 0, panorama tokens row 1)")
+        report.notes.append(
+            f"{name}: XLM-R has 1 token type; tiled to {want} rows (text uses "
+            "row 0, panorama tokens row 1)"
+        )
 
 
 def _check_tied(canon, out, used, report):
@@ -180,17 +203,21 @@ def _check_tied(canon, out, used, report):
         used.add(mapping.TIED_DECODER)
         report.notes.append(f"{mapping.TIED_DECODER}: tied to the word embeddings (equal)")
     elif word is not None:
-        report.notes.append(f"{mapping.TIED_DECODER}: differs from the word embeddings; our "
-                            "decoder is tied, so it is not used")
+        report.notes.append(
+            f"{mapping.TIED_DECODER}: differs from the word embeddings; our "
+            "decoder is tied, so it is not used"
+        )
 
 
 def _position_note(source, config, report):
     off = int(config.model.text_position_offset)
     if source == "xlmr" and off != 2:
-        report.notes.append(f"model.text_position_offset={off}: XLM-R/RoBERTa were trained "
-                            "with positions starting at padding_idx + 1 = 2; set "
-                            "--config.model.text_position_offset=2 unless reproducing the "
-                            "authors (who used 0)")
+        report.notes.append(
+            f"model.text_position_offset={off}: XLM-R/RoBERTa were trained "
+            "with positions starting at padding_idx + 1 = 2; set "
+            "--config.model.text_position_offset=2 unless reproducing the "
+            "authors (who used 0)"
+        )
 
 
 def _check_fusion_rule(source, config, report, checkpoint_rule):
@@ -203,11 +230,20 @@ def _check_fusion_rule(source, config, report, checkpoint_rule):
         default = checkpoint_rule is None
         raise DataError(
             f"the {source} checkpoint's HSAP heads were trained with the '{trained}' fusion "
-            + ("rule (the authors' code: gated global plus gated local scores, back-off logits "
-               "for nodes outside the local action space)" if trained == "reference" else "rule")
+            + (
+                "rule (the authors' code: gated global plus gated local scores, back-off logits "
+                "for nodes outside the local action space)"
+                if trained == "reference"
+                else "rule"
+            )
             + f", but the config has model.hsap_fusion_rule='{ours}', so the fused logits "
             f"would not be the ones these weights were trained for. Set "
             f"--config.model.hsap_fusion_rule={trained}"
-            + (" (or pass checkpoint_fusion_rule='paper' for weights trained here with the "
-               "paper rule)" if default and trained == "reference" else ""))
+            + (
+                " (or pass checkpoint_fusion_rule='paper' for weights trained here with the "
+                "paper rule)"
+                if default and trained == "reference"
+                else ""
+            )
+        )
     report.notes.append(f"HSAP heads: trained with fusion rule '{trained}', the config's")

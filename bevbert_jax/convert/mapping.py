@@ -115,8 +115,15 @@ def module_table(max_layers: int = 16) -> dict[tuple, tuple[str, str]]:
 
 
 TIED_DECODER = "mlm_head.predictions.decoder.weight"  # = word embeddings (tied, not a param)
-HEAD_PREFIXES = ("global_sap_head.", "local_sap_head.", "sap_fuse_linear.", "og_head.",
-                 "local_sem_head.", "obj_classifier.", "mlm_head.")
+HEAD_PREFIXES = (
+    "global_sap_head.",
+    "local_sap_head.",
+    "sap_fuse_linear.",
+    "og_head.",
+    "local_sem_head.",
+    "obj_classifier.",
+    "mlm_head.",
+)
 
 
 def entries(flat_params: dict[tuple, object]) -> list[Entry]:
@@ -126,15 +133,26 @@ def entries(flat_params: dict[tuple, object]) -> list[Entry]:
     for path in flat_params:
         mod, leaf = path[:-1], path[-1]
         if mod not in table:
-            raise KeyError(f"parameter {'/'.join(path)} has no PyTorch name (update "
-                           "convert/mapping.py)")
+            raise KeyError(
+                f"parameter {'/'.join(path)} has no PyTorch name (update convert/mapping.py)"
+            )
         prefix, kind = table[mod]
         if kind == "dense":
-            out.append(Entry(path, f"{prefix}.weight" if leaf == "kernel" else f"{prefix}.bias",
-                             "dense_w" if leaf == "kernel" else "bias"))
+            out.append(
+                Entry(
+                    path,
+                    f"{prefix}.weight" if leaf == "kernel" else f"{prefix}.bias",
+                    "dense_w" if leaf == "kernel" else "bias",
+                )
+            )
         elif kind == "ln":
-            out.append(Entry(path, f"{prefix}.weight" if leaf == "scale" else f"{prefix}.bias",
-                             "ln_w" if leaf == "scale" else "bias"))
+            out.append(
+                Entry(
+                    path,
+                    f"{prefix}.weight" if leaf == "scale" else f"{prefix}.bias",
+                    "ln_w" if leaf == "scale" else "bias",
+                )
+            )
         elif kind == "embed":
             out.append(Entry(path, f"{prefix}.weight", "embed"))
         elif kind.startswith("inproj"):
@@ -156,9 +174,9 @@ def to_ours(entry: Entry, value: np.ndarray, hidden: int) -> np.ndarray:
     if entry.kind == "dense_w":
         return v.T
     if entry.kind == "inproj_w":
-        return v[entry.part * hidden:(entry.part + 1) * hidden].T
+        return v[entry.part * hidden : (entry.part + 1) * hidden].T
     if entry.kind == "inproj_b":
-        return v[entry.part * hidden:(entry.part + 1) * hidden]
+        return v[entry.part * hidden : (entry.part + 1) * hidden]
     return v
 
 

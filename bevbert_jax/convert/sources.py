@@ -27,32 +27,36 @@ def _strip(name: str, prefixes: tuple[str, ...]) -> str:
         changed = False
         for p in prefixes:
             if name.startswith(p):
-                name, changed = name[len(p):], True
+                name, changed = name[len(p) :], True
     return name
 
 
 def _ln_alias(name: str) -> str:
     if name.endswith(".gamma"):
-        return name[:-len("gamma")] + "weight"
+        return name[: -len("gamma")] + "weight"
     if name.endswith(".beta"):
-        return name[:-len("beta")] + "bias"
+        return name[: -len("beta")] + "bias"
     return name
 
 
 def detect_source(names) -> str:
     """Guesses the checkpoint family from its key names."""
     names = list(names)
-    if any("encoder.x_layers" in n and "global_encoder" not in n and "local_encoder" not in n
-           for n in names):
+    if any(
+        "encoder.x_layers" in n and "global_encoder" not in n and "local_encoder" not in n
+        for n in names
+    ):
         return "lxmert"
-    if any("lang_encoder." in n or "global_encoder." in n or "local_encoder." in n
-           for n in names):
+    if any("lang_encoder." in n or "global_encoder." in n or "local_encoder." in n for n in names):
         return "bevbert"
     if any(n.startswith(("roberta.", "lm_head.")) for n in names) or any(
-            n.startswith("encoder.layer.") for n in names):
+        n.startswith("encoder.layer.") for n in names
+    ):
         return "xlmr"
-    raise DataError("cannot tell the checkpoint's source from its keys (e.g. "
-                    f"{names[:3]}); pass source='lxmert', 'bevbert' or 'xlmr'")
+    raise DataError(
+        "cannot tell the checkpoint's source from its keys (e.g. "
+        f"{names[:3]}); pass source='lxmert', 'bevbert' or 'xlmr'"
+    )
 
 
 def canonicalise(state: Mapping[str, Any], source: str, notes: list[str]):
@@ -76,15 +80,15 @@ def canonicalise(state: Mapping[str, Any], source: str, notes: list[str]):
             put(_strip(name, ("vln_bert.", "bert.", "module.")), key, value)
         elif source == "lxmert":
             if name.startswith("bert.embeddings."):
-                put(name[len("bert."):], key, value)
+                put(name[len("bert.") :], key, value)
             elif name.startswith("bert.encoder.layer."):
-                put("lang_encoder.layer." + name[len("bert.encoder.layer."):], key, value)
+                put("lang_encoder.layer." + name[len("bert.encoder.layer.") :], key, value)
             elif name.startswith("bert.encoder.x_layers."):
-                rest = name[len("bert.encoder.x_layers."):]
+                rest = name[len("bert.encoder.x_layers.") :]
                 put("global_encoder.encoder.x_layers." + rest, key, value)
                 put("local_encoder.encoder.x_layers." + rest, key, value)
             elif name.startswith("cls.predictions."):
-                put("mlm_head.predictions." + name[len("cls.predictions."):], key, value)
+                put("mlm_head.predictions." + name[len("cls.predictions.") :], key, value)
             else:
                 unused.append(key)
         elif source == "xlmr":
@@ -92,19 +96,19 @@ def canonicalise(state: Mapping[str, Any], source: str, notes: list[str]):
             if name.startswith("embeddings.") and not name.endswith("position_ids"):
                 put(name, key, value)
             elif name.startswith("encoder.layer."):
-                put("lang_encoder.layer." + name[len("encoder.layer."):], key, value)
+                put("lang_encoder.layer." + name[len("encoder.layer.") :], key, value)
             elif name.startswith("lm_head.dense."):
                 put("mlm_head.predictions.transform.dense." + name.split(".")[-1], key, value)
             elif name.startswith("lm_head.layer_norm."):
-                put("mlm_head.predictions.transform.LayerNorm." + name.split(".")[-1], key,
-                    value)
+                put("mlm_head.predictions.transform.LayerNorm." + name.split(".")[-1], key, value)
             elif name == "lm_head.bias":
                 put("mlm_head.predictions.bias", key, value)
             elif name == "lm_head.decoder.weight":
                 put(mapping.TIED_DECODER, key, value)
             elif name == "lm_head.decoder.bias":
-                notes.append(f"{key}: the same tensor as lm_head.bias in HF models; not loaded "
-                             "separately")
+                notes.append(
+                    f"{key}: the same tensor as lm_head.bias in HF models; not loaded separately"
+                )
             else:
                 unused.append(key)
         else:

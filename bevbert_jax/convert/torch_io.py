@@ -41,8 +41,10 @@ def tensor_dict(obj: Any, path: str, notes: list[str]) -> dict[str, Any]:
             return dict(obj[key])
     if isinstance(obj, Mapping):
         return dict(obj)
-    raise DataError(f"{path}: not a PyTorch state dict (got {type(obj).__name__}); pass a .pth/"
-                    ".pt file saved with torch.save(model.state_dict())")
+    raise DataError(
+        f"{path}: not a PyTorch state dict (got {type(obj).__name__}); pass a .pth/"
+        ".pt file saved with torch.save(model.state_dict())"
+    )
 
 
 def load_torch_file(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], list[str]]:
@@ -57,13 +59,16 @@ def load_torch_file(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], lis
     try:
         import torch  # noqa: PLC0415 - torch is optional and only needed here
     except ImportError as e:
-        raise DataError(f"{path}: reading PyTorch files needs torch (pip install -e '.[torch]'),"
-                        " or pass a dict of numpy arrays to from_torch") from e
+        raise DataError(
+            f"{path}: reading PyTorch files needs torch (pip install -e '.[torch]'),"
+            " or pass a dict of numpy arrays to from_torch"
+        ) from e
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - re-raised with the file named
-        raise DataError(f"{path}: torch.load failed ({type(e).__name__}: {e}); is it a "
-                        "PyTorch checkpoint?") from e
+        raise DataError(
+            f"{path}: torch.load failed ({type(e).__name__}: {e}); is it a PyTorch checkpoint?"
+        ) from e
     notes: list[str] = []
     sd = tensor_dict(obj, path, notes)
     out = {}

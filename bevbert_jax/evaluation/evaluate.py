@@ -111,12 +111,16 @@ def _id_shape(ids: Iterable[str]) -> str:
     if not shapes:
         return ""
     n = shapes.most_common(1)[0][0]
-    return {1: "{instruction_id} (RxR)", 2: "{path_id}_{k} (R2R)",
-            3: "{path_id}_{objId}_{k} (REVERIE)"}.get(n, "")
+    return {
+        1: "{instruction_id} (RxR)",
+        2: "{path_id}_{k} (R2R)",
+        3: "{path_id}_{objId}_{k} (REVERIE)",
+    }.get(n, "")
 
 
-def _hints(preds: Sequence[Prediction], refs: Sequence[Reference], dataset: str, split: str,
-           alternatives) -> list[str]:
+def _hints(
+    preds: Sequence[Prediction], refs: Sequence[Reference], dataset: str, split: str, alternatives
+) -> list[str]:
     out = []
     n = len(preds)
     if not n:
@@ -124,11 +128,15 @@ def _hints(preds: Sequence[Prediction], refs: Sequence[Reference], dataset: str,
     with_obj = sum(p.pred_obj_id is not None for p in preds)
     shape = _id_shape(p.instr_id for p in preds)
     if dataset != "reverie" and with_obj > n // 2:
-        out.append(f"{with_obj} of {n} entries have predObjId and ids look like {shape or '?'}: "
-                   "a REVERIE file? (dataset reverie)")
+        out.append(
+            f"{with_obj} of {n} entries have predObjId and ids look like {shape or '?'}: "
+            "a REVERIE file? (dataset reverie)"
+        )
     if dataset == "reverie" and with_obj == 0:
-        out.append(f"no entry has predObjId and ids look like {shape or '?'}: not a REVERIE "
-                   "file? (dataset r2r / rxr)")
+        out.append(
+            f"no entry has predObjId and ids look like {shape or '?'}: not a REVERIE "
+            "file? (dataset r2r / rxr)"
+        )
     ids = {p.instr_id for p in preds}
     ref_ids = {r.instr_id for r in refs} | {r.alias for r in refs if r.alias}
     here = len(ids & ref_ids)
@@ -138,9 +146,11 @@ def _hints(preds: Sequence[Prediction], refs: Sequence[Reference], dataset: str,
         if scored and scored[0][0] > here:
             k, label = scored[0]
             name = {"r2r": "R2R", "rxr": "RxR", "reverie": "REVERIE"}.get(dataset, dataset)
-            out.append(f"the ids match {label} ({k} of {len(ids)}), not "
-                       f"{name + ' ' + split if split else 'these references'} "
-                       f"({here} of {len(ids)})")
+            out.append(
+                f"the ids match {label} ({k} of {len(ids)}), not "
+                f"{name + ' ' + split if split else 'these references'} "
+                f"({here} of {len(ids)})"
+            )
     return out
 
 
@@ -152,16 +162,24 @@ def _graph_lookup(graphs):
     return graphs
 
 
-def evaluate(predictions: Sequence[Prediction] | Sequence[Mapping] | Any,
-             references: Sequence[Any], graphs: Any, dataset: str = "r2r", *,
-             lenient: bool = False, spl: str = "shortest", rgs: str = "any",
-             bboxes: Mapping[str, Mapping] | None = None,
-             goals: Mapping[str, Collection[str]] | None = None,
-             margin: float = M.ERROR_MARGIN, source: str = "predictions", split: str = "",
-             alternatives: Mapping[str, Collection[str]] | Callable[[], Mapping] | None = None,
-             parse_problems: Sequence[Problem] = (),
-             report: list[Problem] | None = None,
-             ) -> tuple[dict[str, float], list[dict[str, Any]]]:
+def evaluate(
+    predictions: Sequence[Prediction] | Sequence[Mapping] | Any,
+    references: Sequence[Any],
+    graphs: Any,
+    dataset: str = "r2r",
+    *,
+    lenient: bool = False,
+    spl: str = "shortest",
+    rgs: str = "any",
+    bboxes: Mapping[str, Mapping] | None = None,
+    goals: Mapping[str, Collection[str]] | None = None,
+    margin: float = M.ERROR_MARGIN,
+    source: str = "predictions",
+    split: str = "",
+    alternatives: Mapping[str, Collection[str]] | Callable[[], Mapping] | None = None,
+    parse_problems: Sequence[Problem] = (),
+    report: list[Problem] | None = None,
+) -> tuple[dict[str, float], list[dict[str, Any]]]:
     """Scores predictions against reference items.
 
     Args:
@@ -207,8 +225,7 @@ def evaluate(predictions: Sequence[Prediction] | Sequence[Mapping] | Any,
     raw = list(predictions)
     preds = [p for p in raw if isinstance(p, Prediction)]
     if len(preds) < len(raw):  # raw submission entries: parse them, collecting problems
-        parsed, more = parse_predictions([p for p in raw if not isinstance(p, Prediction)],
-                                         source)
+        parsed, more = parse_predictions([p for p in raw if not isinstance(p, Prediction)], source)
         preds.extend(parsed)
         problems.extend(more)
 
@@ -218,28 +235,38 @@ def evaluate(predictions: Sequence[Prediction] | Sequence[Mapping] | Any,
         raise DataError(f"no reference items to score {source} against")
     dup_refs = [i for i, c in Counter(r.instr_id for r in refs).items() if c > 1]
     if dup_refs:
-        raise DataError(f"the references repeat instr_ids {_first(dup_refs)}; "
-                        "check the annotation file")
+        raise DataError(
+            f"the references repeat instr_ids {_first(dup_refs)}; check the annotation file"
+        )
     if all(len(r.path) < 2 for r in refs) and not reverie:
-        raise DataError(f"the references of {split or 'this split'} have no goal (every path "
-                        "holds the start only: a test split?); score a split with ground truth")
+        raise DataError(
+            f"the references of {split or 'this split'} have no goal (every path "
+            "holds the start only: a test split?); score a split with ground truth"
+        )
     if reverie and any(r.obj_id is None for r in refs):
-        raise DataError(f"the references of {split or 'this split'} have no target objId (a test "
-                        "split?); score a split with ground truth")
+        raise DataError(
+            f"the references of {split or 'this split'} have no target objId (a test "
+            "split?); score a split with ground truth"
+        )
     scans = sorted({r.scan for r in refs})
     try:
         graph_of = {s: graphs[s] for s in scans}
     except KeyError as e:
         where = getattr(graphs, "directory", None)
-        raise DataError(f"no navigation graph for scan {e.args[0]} of the references"
-                        f"{f' in {where}' if where else ''}; pass the connectivity folder "
-                        "holding it (--connectivity DIR)") from None
-    bad_refs = [r.instr_id for r in refs
-                if not r.path or any(v not in graph_of[r.scan] for v in r.path)]
+        raise DataError(
+            f"no navigation graph for scan {e.args[0]} of the references"
+            f"{f' in {where}' if where else ''}; pass the connectivity folder "
+            "holding it (--connectivity DIR)"
+        ) from None
+    bad_refs = [
+        r.instr_id for r in refs if not r.path or any(v not in graph_of[r.scan] for v in r.path)
+    ]
     if bad_refs:
-        raise DataError(f"reference paths of {_first(bad_refs)} name viewpoints not in "
-                        "their scan's graph (or are empty): annotations and connectivity "
-                        "folder do not match")
+        raise DataError(
+            f"reference paths of {_first(bad_refs)} name viewpoints not in "
+            "their scan's graph (or are empty): annotations and connectivity "
+            "folder do not match"
+        )
     goal_nodes: list[list[int]] = []
     if reverie:
         if goals is None:
@@ -254,9 +281,11 @@ def evaluate(predictions: Sequence[Prediction] | Sequence[Mapping] | Any,
             if not goal_nodes[-1]:
                 no_goal.append(f"{r.instr_id} (object {r.obj_id})")
         if no_goal:
-            raise DataError(f"no viewpoint sees the target object of {_first(no_goal)}"
-                            ": is the BBoxes file the one "
-                            "for these annotations?")
+            raise DataError(
+                f"no viewpoint sees the target object of {_first(no_goal)}"
+                ": is the BBoxes file the one "
+                "for these annotations?"
+            )
 
     # ---- match and check predictions -----------------------------------------------------
     ref_index = {r.instr_id: k for k, r in enumerate(refs)}
@@ -264,8 +293,10 @@ def evaluate(predictions: Sequence[Prediction] | Sequence[Mapping] | Any,
         if r.alias is not None:
             ref_index.setdefault(r.alias, k)
     # an entry keyed by an alias counts as its reference's id
-    canon = [refs[ref_index[p.instr_id]].instr_id if p.instr_id in ref_index else p.instr_id
-             for p in preds]
+    canon = [
+        refs[ref_index[p.instr_id]].instr_id if p.instr_id in ref_index else p.instr_id
+        for p in preds
+    ]
     counts = Counter(canon)
     for iid in sorted(counts):
         if counts[iid] > 1:
@@ -281,8 +312,11 @@ def evaluate(predictions: Sequence[Prediction] | Sequence[Mapping] | Any,
         by_ref[k] = p
     malformed_ids = {i for i, key, _ in problems if key == "malformed"}
     for k, r in enumerate(refs):
-        if k not in by_ref and counts[r.instr_id] <= 1 and not (
-                {r.instr_id, r.alias} & malformed_ids):
+        if (
+            k not in by_ref
+            and counts[r.instr_id] <= 1
+            and not ({r.instr_id, r.alias} & malformed_ids)
+        ):
             problems.append((r.instr_id, "missing", ""))
 
     pred_nodes: dict[int, list[int]] = {}
@@ -294,19 +328,21 @@ def evaluate(predictions: Sequence[Prediction] | Sequence[Mapping] | Any,
             item_problems.append((r.instr_id, "empty", ""))
         unknown = sorted({v for v in vps if v not in g.index})
         if unknown:
-            item_problems.append((r.instr_id, "unknown_viewpoint",
-                                  f"{_first(unknown, 3)} not in scan {r.scan}"))
+            item_problems.append(
+                (r.instr_id, "unknown_viewpoint", f"{_first(unknown, 3)} not in scan {r.scan}")
+            )
         if vps and vps[0] != r.path[0]:
-            item_problems.append((r.instr_id, "wrong_start",
-                                  f"starts at {vps[0]}, not {r.path[0]}"))
+            item_problems.append(
+                (r.instr_id, "wrong_start", f"starts at {vps[0]}, not {r.path[0]}")
+            )
         if vps and not unknown:
-            jumps = [(t, a, b) for t, (a, b) in enumerate(zip(vps[:-1], vps[1:]))
-                     if not g.has_edge(a, b)]
+            jumps = [
+                (t, a, b) for t, (a, b) in enumerate(zip(vps[:-1], vps[1:])) if not g.has_edge(a, b)
+            ]
             if jumps:
                 t, a, b = jumps[0]
                 more = f" and {len(jumps) - 1} more" if len(jumps) > 1 else ""
-                item_problems.append((r.instr_id, "not_adjacent",
-                                      f"step {t}: {a} -> {b}{more}"))
+                item_problems.append((r.instr_id, "not_adjacent", f"step {t}: {a} -> {b}{more}"))
         if reverie and p.pred_obj_id is None:
             item_problems.append((r.instr_id, "missing_obj", ""))
         problems.extend(item_problems)
@@ -316,8 +352,9 @@ def evaluate(predictions: Sequence[Prediction] | Sequence[Mapping] | Any,
     if report is not None:
         report.extend(problems)
     if problems and not lenient:
-        raise DataError(_problem_message(problems, preds, refs, dataset, split, source,
-                                         alternatives))
+        raise DataError(
+            _problem_message(problems, preds, refs, dataset, split, source, alternatives)
+        )
 
     # ---- score ---------------------------------------------------------------------------
     table = M.DistanceTable(graph_of)
@@ -325,14 +362,22 @@ def evaluate(predictions: Sequence[Prediction] | Sequence[Mapping] | Any,
     scan_idx = np.array([table.scan_index[refs[k].scan] for k in valid_k], dtype=np.int64)
     ref_nodes = [[graph_of[refs[k].scan].index[v] for v in refs[k].path] for k in valid_k]
     if reverie:
-        scores = M.reverie_scores(table, scan_idx, [pred_nodes[k] for k in valid_k], ref_nodes,
-                                  [goal_nodes[k] for k in valid_k],
-                                  [by_ref[k].pred_obj_id for k in valid_k],
-                                  [refs[k].obj_id for k in valid_k], spl=spl, rgs=rgs)
+        scores = M.reverie_scores(
+            table,
+            scan_idx,
+            [pred_nodes[k] for k in valid_k],
+            ref_nodes,
+            [goal_nodes[k] for k in valid_k],
+            [by_ref[k].pred_obj_id for k in valid_k],
+            [refs[k].obj_id for k in valid_k],
+            spl=spl,
+            rgs=rgs,
+        )
         names = M.REVERIE_METRICS
     else:
-        scores = M.navigation_scores(table, scan_idx, [pred_nodes[k] for k in valid_k],
-                                     ref_nodes, spl=spl, margin=margin)
+        scores = M.navigation_scores(
+            table, scan_idx, [pred_nodes[k] for k in valid_k], ref_nodes, spl=spl, margin=margin
+        )
         names = M.R2R_METRICS
     n = len(refs)
     full = {name: np.zeros(n) for name in scores}
@@ -375,9 +420,11 @@ def problems_by_kind(problems: Iterable[Problem]) -> dict[str, list[tuple[str, s
 def _problem_message(problems, preds, refs, dataset, split, source, alternatives) -> str:
     groups = problems_by_kind(problems)
     bad = len({i for i, _, _ in problems})
-    lines = [f"{source}: {bad} instr_id(s) cannot be scored against {len(refs)} reference "
-             f"items{' of ' + split if split else ''} ({dataset}); fix them or pass --lenient "
-             "to score the rest and count these as failures:"]
+    lines = [
+        f"{source}: {bad} instr_id(s) cannot be scored against {len(refs)} reference "
+        f"items{' of ' + split if split else ''} ({dataset}); fix them or pass --lenient "
+        "to score the rest and count these as failures:"
+    ]
     for h in _hints(preds, refs, dataset, split, alternatives):  # first: they explain the rest
         lines.append(f"  hint: {h}")
     for key, entries in groups.items():

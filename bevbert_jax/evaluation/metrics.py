@@ -66,8 +66,7 @@ class DistanceTable:
         self.sizes = np.array([m.shape[0] for m in mats], dtype=np.int64)  # [S]
         sq = self.sizes * self.sizes
         self.offsets = np.concatenate([[0], np.cumsum(sq)[:-1]]).astype(np.int64)  # [S]
-        self.flat = (np.concatenate([m.ravel() for m in mats]) if mats
-                     else np.zeros(0))  # [sum N^2]
+        self.flat = np.concatenate([m.ravel() for m in mats]) if mats else np.zeros(0)  # [sum N^2]
 
     def lookup(self, scan: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """d(a, b) in scan, broadcasting ``scan``, ``a`` and ``b`` (integer arrays)."""
@@ -132,8 +131,9 @@ def dtw(cost: np.ndarray, p_len: np.ndarray, r_len: np.ndarray) -> np.ndarray:
     return d[np.arange(b), p_len, r_len]
 
 
-def _path_length(table: DistanceTable, scan: np.ndarray, path: np.ndarray,
-                 length: np.ndarray) -> np.ndarray:
+def _path_length(
+    table: DistanceTable, scan: np.ndarray, path: np.ndarray, length: np.ndarray
+) -> np.ndarray:
     """Sum of d(path[t], path[t+1]) for t < length - 1 -> [B]."""
     if path.shape[1] < 2:
         return np.zeros(path.shape[0])
@@ -155,12 +155,19 @@ def _check_spl(spl: str) -> None:
 
 def _chunks(order: np.ndarray, size: int) -> Iterable[np.ndarray]:
     for s in range(0, len(order), size):
-        yield order[s:s + size]
+        yield order[s : s + size]
 
 
-def navigation_scores(table: DistanceTable, scan: np.ndarray, pred: Sequence[Sequence[int]],
-                      ref: Sequence[Sequence[int]], *, spl: str = "shortest",
-                      margin: float = ERROR_MARGIN, chunk: int = 512) -> dict[str, np.ndarray]:
+def navigation_scores(
+    table: DistanceTable,
+    scan: np.ndarray,
+    pred: Sequence[Sequence[int]],
+    ref: Sequence[Sequence[int]],
+    *,
+    spl: str = "shortest",
+    margin: float = ERROR_MARGIN,
+    chunk: int = 512,
+) -> dict[str, np.ndarray]:
     """Per-trajectory R2R / RxR metrics.
 
     Args:
@@ -180,8 +187,9 @@ def navigation_scores(table: DistanceTable, scan: np.ndarray, pred: Sequence[Seq
     n = len(pred)
     if len(ref) != n or len(scan) != n:
         raise ValueError("scan, pred and ref must have the same length")
-    out = {k: np.zeros(n) for k in ("tl", "ne", "oe", "sr", "osr", "spl", "dtw", "ndtw",
-                                    "sdtw", "cls")}
+    out = {
+        k: np.zeros(n) for k in ("tl", "ne", "oe", "sr", "osr", "spl", "dtw", "ndtw", "sdtw", "cls")
+    }
     if n == 0:
         return out
     p_all = np.array([len(x) for x in pred])
@@ -228,11 +236,19 @@ def navigation_scores(table: DistanceTable, scan: np.ndarray, pred: Sequence[Seq
     return out
 
 
-def reverie_scores(table: DistanceTable, scan: np.ndarray, pred: Sequence[Sequence[int]],
-                   ref: Sequence[Sequence[int]], goals: Sequence[Iterable[int]],
-                   pred_obj: Sequence[int | None], obj: Sequence[int], *,
-                   spl: str = "shortest", rgs: str = "any",
-                   chunk: int = 2048) -> dict[str, np.ndarray]:
+def reverie_scores(
+    table: DistanceTable,
+    scan: np.ndarray,
+    pred: Sequence[Sequence[int]],
+    ref: Sequence[Sequence[int]],
+    goals: Sequence[Iterable[int]],
+    pred_obj: Sequence[int | None],
+    obj: Sequence[int],
+    *,
+    spl: str = "shortest",
+    rgs: str = "any",
+    chunk: int = 2048,
+) -> dict[str, np.ndarray]:
     """Per-trajectory REVERIE metrics.
 
     Args:
@@ -260,8 +276,9 @@ def reverie_scores(table: DistanceTable, scan: np.ndarray, pred: Sequence[Sequen
     out = {k: np.zeros(n) for k in ("tl", "ne", "sr", "osr", "spl", "rgs", "rgspl")}
     if n == 0:
         return out
-    right = np.array([p is not None and int(p) == int(o) for p, o in zip(pred_obj, obj)],
-                     dtype=np.float64)
+    right = np.array(
+        [p is not None and int(p) == int(o) for p, o in zip(pred_obj, obj)], dtype=np.float64
+    )
     for idx in _chunks(np.argsort([len(x) for x in pred], kind="stable"), chunk):
         s = scan[idx]
         rows = np.arange(len(idx))
@@ -270,13 +287,13 @@ def reverie_scores(table: DistanceTable, scan: np.ndarray, pred: Sequence[Sequen
         pmask = np.arange(pp.shape[1])[None, :] < pl[:, None]
         # goal membership with one isin on (row, node) keys
         width = int(table.sizes[s].max())  # node indices are < width
-        goal_keys = np.array([r * width + int(v) for r, k in enumerate(idx) for v in goals[k]],
-                             dtype=np.int64)
+        goal_keys = np.array(
+            [r * width + int(v) for r, k in enumerate(idx) for v in goals[k]], dtype=np.int64
+        )
         in_goal = np.isin(rows[:, None] * width + pp, goal_keys) & pmask  # [b, P]
         tl = _path_length(table, s, pp, pl)
         start, goal = rr[:, 0], rr[rows, rl - 1]
-        ell = (table.lookup(s, start, goal) if spl == "shortest"
-               else _path_length(table, s, rr, rl))
+        ell = table.lookup(s, start, goal) if spl == "shortest" else _path_length(table, s, rr, rl)
         sr = in_goal[rows, pl - 1].astype(np.float64)
         out["tl"][idx] = tl
         out["ne"][idx] = table.lookup(s, pp[rows, pl - 1], goal)
@@ -289,8 +306,9 @@ def reverie_scores(table: DistanceTable, scan: np.ndarray, pred: Sequence[Sequen
     return out
 
 
-def aggregate(per_item: Mapping[str, np.ndarray], names: Sequence[str],
-              valid: np.ndarray | None = None) -> dict[str, float]:
+def aggregate(
+    per_item: Mapping[str, np.ndarray], names: Sequence[str], valid: np.ndarray | None = None
+) -> dict[str, float]:
     """Means of per-item scores.
 
     Rates (sr, osr, spl, ndtw, sdtw, cls, rgs, rgspl) average over every item, so an invalid

@@ -51,13 +51,16 @@ class Prediction:
 
     def to_json(self, with_obj: bool = False) -> dict[str, Any]:
         """The submission-file entry (``predObjId`` only when ``with_obj``)."""
-        out: dict[str, Any] = {"instr_id": self.instr_id,
-                               "trajectory": [[vp, float(h), float(e)]
-                                              for vp, h, e in self.trajectory]}
+        out: dict[str, Any] = {
+            "instr_id": self.instr_id,
+            "trajectory": [[vp, float(h), float(e)] for vp, h, e in self.trajectory],
+        }
         if with_obj:
             if self.pred_obj_id is None:
-                raise DataError(f"prediction {self.instr_id} has no pred_obj_id; a REVERIE "
-                                "submission needs an integer predObjId for every entry")
+                raise DataError(
+                    f"prediction {self.instr_id} has no pred_obj_id; a REVERIE "
+                    "submission needs an integer predObjId for every entry"
+                )
             out["predObjId"] = int(self.pred_obj_id)
         return out
 
@@ -86,8 +89,11 @@ def expand_path(graph, nodes: Sequence[str]) -> list[str]:
     return out
 
 
-def trajectory_from_nodes(graph, nodes: Sequence[str], start_heading: float = 0.0,
-                          ) -> list[tuple[str, float, float]]:
+def trajectory_from_nodes(
+    graph,
+    nodes: Sequence[str],
+    start_heading: float = 0.0,
+) -> list[tuple[str, float, float]]:
     """Submission trajectory for a sequence of chosen nodes.
 
     The first entry carries ``start_heading``; every later one the heading of the move that
@@ -111,15 +117,24 @@ def trajectory_from_nodes(graph, nodes: Sequence[str], start_heading: float = 0.
     return out
 
 
-def make_prediction(graph, instr_id: str, nodes: Sequence[str], start_heading: float = 0.0,
-                    pred_obj_id: int | None = None) -> Prediction:
+def make_prediction(
+    graph,
+    instr_id: str,
+    nodes: Sequence[str],
+    start_heading: float = 0.0,
+    pred_obj_id: int | None = None,
+) -> Prediction:
     """A :class:`Prediction` from the nodes an agent chose (flattened along shortest paths)."""
-    return Prediction(str(instr_id), trajectory_from_nodes(graph, nodes, start_heading),
-                      None if pred_obj_id is None else int(pred_obj_id))
+    return Prediction(
+        str(instr_id),
+        trajectory_from_nodes(graph, nodes, start_heading),
+        None if pred_obj_id is None else int(pred_obj_id),
+    )
 
 
-def write_predictions(path: str | os.PathLike, predictions: Iterable[Prediction],
-                      dataset: str = "r2r") -> Path:
+def write_predictions(
+    path: str | os.PathLike, predictions: Iterable[Prediction], dataset: str = "r2r"
+) -> Path:
     """Writes a submission file atomically (REVERIE adds ``predObjId``); returns the path."""
     with_obj = dataset == "reverie"
     data = [p.to_json(with_obj) for p in predictions]
@@ -154,16 +169,20 @@ def _parse_step(step: Any) -> list[tuple[str, float, float]] | str:
     if isinstance(step, (list, tuple)) and step:
         if all(isinstance(x, str) for x in step):  # a planned move: several viewpoints
             return [(x, 0.0, 0.0) for x in step]
-        if isinstance(step[0], str) and len(step) <= 3 and all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) for x in step[1:]):
+        if (
+            isinstance(step[0], str)
+            and len(step) <= 3
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in step[1:])
+        ):
             h = float(step[1]) if len(step) > 1 else 0.0
             e = float(step[2]) if len(step) > 2 else 0.0
             return [(step[0], h, e)]
     return f"trajectory step {step!r} is not [viewpoint, heading, elevation]"
 
 
-def parse_predictions(data: Any, source: str = "predictions"
-                      ) -> tuple[list[Prediction], list[Problem]]:
+def parse_predictions(
+    data: Any, source: str = "predictions"
+) -> tuple[list[Prediction], list[Problem]]:
     """Parses a loaded submission (list of entries, or a dict of them).
 
     Args:
@@ -180,8 +199,10 @@ def parse_predictions(data: Any, source: str = "predictions"
     if isinstance(data, dict):
         data = list(data.values())
     if not isinstance(data, list):
-        raise DataError(f"{source}: expected a JSON list of {{instr_id, trajectory}} entries, "
-                        f"got {type(data).__name__}")
+        raise DataError(
+            f"{source}: expected a JSON list of {{instr_id, trajectory}} entries, "
+            f"got {type(data).__name__}"
+        )
     preds: list[Prediction] = []
     problems: list[Problem] = []
     for k, entry in enumerate(data):
@@ -238,8 +259,9 @@ def load_json_or_jsonl(path: str | os.PathLike) -> Any:
                 return out
             return json.load(f)
     except json.JSONDecodeError as e:
-        raise DataError(f"{path} is not valid JSON ({e}); expected a list of "
-                        "{instr_id, trajectory} entries") from None
+        raise DataError(
+            f"{path} is not valid JSON ({e}); expected a list of {{instr_id, trajectory}} entries"
+        ) from None
     except (OSError, UnicodeDecodeError) as e:
         raise DataError(f"cannot read {path}: {e}") from None
 

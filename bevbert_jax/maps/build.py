@@ -149,18 +149,24 @@ def _check_pose(scan: str, vp: str, pose) -> None:
     r = m[:3, :3]
     err = float(np.abs(r.T @ r - np.eye(3)).max()) if np.isfinite(m).all() else np.inf
     det = float(np.linalg.det(r)) if np.isfinite(err) else np.nan
-    if not (err < RIGID_TOL and abs(det - 1.0) < RIGID_TOL
-            and np.allclose(m[3], [0, 0, 0, 1], atol=RIGID_TOL)):
-        raise DataError(f"scan {scan} viewpoint {vp}: the camera pose is not rigid (|R^T R - I| "
-                        f"= {err:.3g}, det R = {det:.4g}, last row {m[3].tolist()}); fix the "
-                        "pose in the connectivity file")
+    if not (
+        err < RIGID_TOL
+        and abs(det - 1.0) < RIGID_TOL
+        and np.allclose(m[3], [0, 0, 0, 1], atol=RIGID_TOL)
+    ):
+        raise DataError(
+            f"scan {scan} viewpoint {vp}: the camera pose is not rigid (|R^T R - I| "
+            f"= {err:.3g}, det R = {det:.4g}, last row {m[3].tolist()}); fix the "
+            "pose in the connectivity file"
+        )
 
 
 class RecordBuilder:
     """Builds records of one config from graphs and an observation store (numpy)."""
 
-    def __init__(self, config, scenes, store, store_name: str = "the observation store",
-                 objects=None):
+    def __init__(
+        self, config, scenes, store, store_name: str = "the observation store", objects=None
+    ):
         self.config = config
         self.max_objects = batch.sizes(config)["O"]
         self.objects = objects
@@ -170,8 +176,7 @@ class RecordBuilder:
         self.kappa, self.max_kappa = int(p.kappa), int(p.max_kappa_nodes)
         self.scenes, self.store, self.store_name = scenes, store, store_name
         # LRU of lifted points: a path's prefixes and neighbouring paths reuse nodes
-        self._points: OrderedDict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = \
-            OrderedDict()
+        self._points: OrderedDict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._views_ok: set[tuple[str, str]] = set()
         self._poses: dict[str, dict[str, list]] = {}
 
@@ -182,19 +187,26 @@ class RecordBuilder:
             directory = getattr(self.scenes, "directory", None)
             if directory is not None:
                 path = scenes_lib.connectivity_path(directory, scan)
-                poses = {d["image_id"]: d["pose"] for d in json.loads(path.read_text())
-                         if d.get("included", True)}
+                poses = {
+                    d["image_id"]: d["pose"]
+                    for d in json.loads(path.read_text())
+                    if d.get("included", True)
+                }
             self._poses[scan] = poses
         return poses
 
     def _get(self, scan: str, vp: str, field: str) -> np.ndarray:
         if (scan, vp) not in self.store:
-            raise DataError(f"scan {scan} viewpoint {vp}: not in {self.store_name} (no depth, "
-                            "no features); add its observations or drop the paths through it")
+            raise DataError(
+                f"scan {scan} viewpoint {vp}: not in {self.store_name} (no depth, "
+                "no features); add its observations or drop the paths through it"
+            )
         if field not in self.store.fields:
-            raise DataError(f"scan {scan} viewpoint {vp}: {self.store_name} has no {field} "
-                            f"(it holds {', '.join(self.store.fields)}); render / extract it "
-                            "or combine stores with open_store({field: path, ...})")
+            raise DataError(
+                f"scan {scan} viewpoint {vp}: {self.store_name} has no {field} "
+                f"(it holds {', '.join(self.store.fields)}); render / extract it "
+                "or combine stores with open_store({field: path, ...})"
+            )
         return np.asarray(self.store.get(scan, vp, fields=(field,))[field])
 
     def points(self, scan: str, vp: str, position) -> tuple[np.ndarray, np.ndarray]:
@@ -208,10 +220,15 @@ class RecordBuilder:
         if pose is not None:
             _check_pose(scan, vp, pose)
         depth = self._get(scan, vp, "depth").astype(np.float64)
-        if depth.ndim != 3 or depth.shape[0] != geometry.NUM_HEADINGS \
-                or depth.shape[1] != depth.shape[2]:
-            raise DataError(f"scan {scan} viewpoint {vp}: depth has shape {depth.shape}, "
-                            "expected [12, G, G] (the horizon views)")
+        if (
+            depth.ndim != 3
+            or depth.shape[0] != geometry.NUM_HEADINGS
+            or depth.shape[1] != depth.shape[2]
+        ):
+            raise DataError(
+                f"scan {scan} viewpoint {vp}: depth has shape {depth.shape}, "
+                "expected [12, G, G] (the horizon views)"
+            )
         metric.check_depth(depth[None], f"scan {scan} viewpoint {vp}")
         valid = depth > 0
         pts = metric.lift(depth[None], MAP_VIEW_HEADINGS[None], np.asarray(position)[None])[0]
@@ -230,8 +247,10 @@ class RecordBuilder:
         if not self.max_objects:
             return {}
         if self.objects is None:
-            raise DataError("the config has objects (model.obj_feat_dim > 0) but no object "
-                            "store was given; set --config.data.objects")
+            raise DataError(
+                "the config has objects (model.obj_feat_dim > 0) but no object "
+                "store was given; set --config.data.objects"
+            )
         from bevbert_jax.world import objects as objects_lib
 
         counts, rows, ids = [], [], []
@@ -241,17 +260,26 @@ class RecordBuilder:
             counts.append(len(keep))
             rows.extend(keep.tolist())
             ids.extend(objs.ids[keep].tolist())
-        return {"obj_count": np.array(counts, np.int16), "obj_rows": np.array(rows, np.int16),
-                "obj_ids": np.array(ids, np.int64)}
+        return {
+            "obj_count": np.array(counts, np.int16),
+            "obj_rows": np.array(rows, np.int16),
+            "obj_ids": np.array(ids, np.int64),
+        }
 
     def record(self, key: PathKey, t: int) -> dict[str, Any]:
         """The record of prefix ``t`` of a path (see the module doc)."""
         if key.scan not in self.scenes:
             raise DataError(f"unknown scan {key.scan!r}: no connectivity file for it")
         graph = self.scenes[key.scan]
-        obj = self._objects(key.scan, key.path[:t + 1])
-        topo = TopoMap.from_path(graph, key.path, t, key.heading, **topo_kwargs(self.config),
-                                 num_objects=obj["obj_count"] if obj else None)
+        obj = self._objects(key.scan, key.path[: t + 1])
+        topo = TopoMap.from_path(
+            graph,
+            key.path,
+            t,
+            key.heading,
+            **topo_kwargs(self.config),
+            num_objects=obj["obj_count"] if obj else None,
+        )
         a = topo.arrays()
         n = topo.num_nodes
         walked = [st.viewpoint for st in topo.steps]
@@ -259,26 +287,37 @@ class RecordBuilder:
             self._check_views(key.scan, vp)
         kvps = topo.kappa_nodes(self.kappa, self.max_kappa)
         pts, valid = zip(*(self.points(key.scan, vp, graph.position(vp)) for vp in kvps))
-        cells = metric.point_cells(np.stack(pts), topo.positions[topo.current], topo.heading,
-                                   map_scale=self.map_scale, cell_size=self.cell_size,
-                                   height_threshold=self.height, valid=np.stack(valid))
+        cells = metric.point_cells(
+            np.stack(pts),
+            topo.positions[topo.current],
+            topo.heading,
+            map_scale=self.map_scale,
+            cell_size=self.cell_size,
+            height_threshold=self.height,
+            valid=np.stack(valid),
+        )
         h, e, nav = topo.pano_directions()
         if t + 1 < len(key.path):
             target = topo.slot[key.path[t + 1]]
         else:
             target = 0
         local = target if a["node_cell"][target] >= 0 else -1
-        idx_dtype = np.int16 if topo.max_steps * topo.tokens_per_step < 2 ** 15 else np.int32
+        idx_dtype = np.int16 if topo.max_steps * topo.tokens_per_step < 2**15 else np.int32
         w = a["node_view_w"][:n]
         counts = np.where(w[:, 0] > 0, np.rint(1.0 / np.maximum(w[:, 0], 1e-9)), 0)
         return {
             **obj,
-            "scan": key.scan, "vps": walked, "kappa_vps": kvps, "node_vps": topo.vps[1:],
-            "t": int(t), "path_len": len(key.path),
+            "scan": key.scan,
+            "vps": walked,
+            "kappa_vps": kvps,
+            "node_vps": topo.vps[1:],
+            "t": int(t),
+            "path_len": len(key.path),
             "step_headings": np.array([st.heading for st in topo.steps], np.float32),
-            "pano_heading": h.astype(np.float32), "pano_elevation": e.astype(np.float32),
+            "pano_heading": h.astype(np.float32),
+            "pano_elevation": e.astype(np.float32),
             "pano_nav": nav.astype(np.uint8),
-            "node_view_idx": a["node_view_idx"][:n, :int(counts.max())].astype(idx_dtype),
+            "node_view_idx": a["node_view_idx"][:n, : int(counts.max())].astype(idx_dtype),
             "node_view_count": counts.astype(np.int16),
             "node_step_ids": a["node_step_ids"][:n].astype(np.int16),
             "node_visited": a["node_visited"][:n],
@@ -289,7 +328,8 @@ class RecordBuilder:
             "edges": np.array(sorted(topo.edges), np.int16).reshape(-1, 2),
             "map_start_loc_fts": a["map_start_loc_fts"],
             "point_cells": cells.astype(np.int16),
-            "hsap_target": int(target), "hsap_local_target": int(local),
+            "hsap_target": int(target),
+            "hsap_local_target": int(local),
         }
 
 
@@ -313,8 +353,11 @@ def data_sizes(plan: Plan, scenes) -> dict[str, Any]:
             most_cands = max(most_cands, len(cands))
             nodes.update(c.viewpoint for c in cands)
         where = f"scan {key.scan}, path from {key.path[0]}"
-        for k, v in (("longest_path", len(key.path)), ("most_nodes", len(nodes) + 1),
-                     ("most_cands", most_cands)):
+        for k, v in (
+            ("longest_path", len(key.path)),
+            ("most_nodes", len(nodes) + 1),
+            ("most_cands", most_cands),
+        ):
             if v > best[k][0]:
                 best[k] = (v, where)
     out: dict[str, Any] = {k: v for k, (v, _) in best.items()}
@@ -325,16 +368,21 @@ def data_sizes(plan: Plan, scenes) -> dict[str, Any]:
 def check_data_sizes(config, sizes: dict[str, Any], split: str) -> None:
     """Refuses data that does not fit the config's static sizes, naming the key to raise."""
     p = config.maps
-    limits = (("longest_path", "maps.max_steps", int(p.max_steps), "a path of {v} viewpoints"),
-              ("most_nodes", "maps.max_nodes", int(p.max_nodes),
-               "a topo map of {v} nodes (incl. stop)"),
-              ("most_cands", "maps.max_cands", int(p.max_cands), "a node with {v} candidates"))
-    problems = [f"{what.format(v=sizes[k])} ({sizes[k + '_at']}) does not fit {key}={limit}; "
-                f"raise {key} to at least {sizes[k]}"
-                for k, key, limit, what in limits if sizes[k] > limit]
+    limits = (
+        ("longest_path", "maps.max_steps", int(p.max_steps), "a path of {v} viewpoints"),
+        ("most_nodes", "maps.max_nodes", int(p.max_nodes), "a topo map of {v} nodes (incl. stop)"),
+        ("most_cands", "maps.max_cands", int(p.max_cands), "a node with {v} candidates"),
+    )
+    problems = [
+        f"{what.format(v=sizes[k])} ({sizes[k + '_at']}) does not fit {key}={limit}; "
+        f"raise {key} to at least {sizes[k]}"
+        for k, key, limit, what in limits
+        if sizes[k] > limit
+    ]
     if problems:
-        raise DataError(f"split {split}: the data does not fit the config:\n  "
-                        + "\n  ".join(problems))
+        raise DataError(
+            f"split {split}: the data does not fit the config:\n  " + "\n  ".join(problems)
+        )
 
 
 # ---- inputs from a config ---------------------------------------------------------------------
@@ -353,11 +401,12 @@ def data_paths(config) -> dict[str, Path]:
     """The data folders a config points at (``data.*`` with their defaults under the root)."""
     d = config.data
     root = Path(d.root)
-    return dict(root=root,
-                connectivity=Path(d.connectivity_dir) if d.connectivity_dir
-                else root / "connectivity",
-                observations=Path(d.observations) if d.observations else root / "observations",
-                maps=Path(d.maps_dir) if d.maps_dir else root / default_maps_name(d.dataset))
+    return dict(
+        root=root,
+        connectivity=Path(d.connectivity_dir) if d.connectivity_dir else root / "connectivity",
+        observations=Path(d.observations) if d.observations else root / "observations",
+        maps=Path(d.maps_dir) if d.maps_dir else root / default_maps_name(d.dataset),
+    )
 
 
 def default_maps_name(dataset: str) -> str:
@@ -384,18 +433,26 @@ def load_inputs(config, split: str) -> Inputs:
 
     paths = data_paths(config)
     ann, dataset = annotation_file(config, split)
-    items = instructions.load_annotations(ann, dataset=dataset,
-                                          tokenizer=tokenizers.tokenizer_from_config(config),
-                                          max_len=int(config.model.max_text_len))
+    items = instructions.load_annotations(
+        ann,
+        dataset=dataset,
+        tokenizer=tokenizers.tokenizer_from_config(config),
+        max_len=int(config.model.max_text_len),
+    )
     scenes = scenes_lib.Scenes(paths["connectivity"])
     if not paths["observations"].exists():
-        raise DataError(f"observation store {paths['observations']} does not exist; set "
-                        "--config.data.observations or build the world first")
+        raise DataError(
+            f"observation store {paths['observations']} does not exist; set "
+            "--config.data.observations or build the world first"
+        )
     store = observations.open_store(paths["observations"])
     ann_stat = ann.stat()
-    describe = dict(annotations=str(ann.resolve()), annotations_bytes=ann_stat.st_size,
-                    connectivity=str(paths["connectivity"].resolve()),
-                    observations=str(paths["observations"].resolve()))
+    describe = dict(
+        annotations=str(ann.resolve()),
+        annotations_bytes=ann_stat.st_size,
+        connectivity=str(paths["connectivity"].resolve()),
+        observations=str(paths["observations"].resolve()),
+    )
     objs = None
     if batch.sizes(config)["O"]:
         from bevbert_jax.world import objects as objects_lib
@@ -409,8 +466,9 @@ def load_inputs(config, split: str) -> Inputs:
 def build_sizes(config) -> dict[str, Any]:
     """The batch sizes and conventions a build (and its reader) depends on."""
     s = batch.sizes(config)
-    s.update(view_angle_frame=str(config.maps.view_angle_frame),
-             pad_id=int(config.model.pad_token_id))
+    s.update(
+        view_angle_frame=str(config.maps.view_angle_frame), pad_id=int(config.model.pad_token_id)
+    )
     return s
 
 
@@ -420,9 +478,13 @@ def config_hash(config, describe: dict[str, Any] | None = None) -> str:
     from bevbert_jax import config_lib
     from bevbert_jax.world import tokenizers
 
-    blob = dict(maps=config_lib.to_json_dict(config.maps), sizes=build_sizes(config),
-                inputs=describe or {}, tokenizer=tokenizers.tokenizer_fingerprint(config),
-                version=VERSION)
+    blob = dict(
+        maps=config_lib.to_json_dict(config.maps),
+        sizes=build_sizes(config),
+        inputs=describe or {},
+        tokenizer=tokenizers.tokenizer_fingerprint(config),
+        version=VERSION,
+    )
     return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -446,22 +508,32 @@ def _check_out_folder(out: Path) -> None:
     if out.is_dir() and not (out / MANIFEST).exists():
         foreign = sorted(p.name for p in out.iterdir() if not check.is_owned(p.name))
         if foreign:
-            shown = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more"
-                                              if len(foreign) > 3 else "")
-            raise DataError(f"{out} is not a maps folder (no {MANIFEST}) and holds other files "
-                            f"({shown}); build-maps only writes into an empty folder or one it "
-                            "built: choose another --out")
+            shown = ", ".join(foreign[:3]) + (
+                f" and {len(foreign) - 3} more" if len(foreign) > 3 else ""
+            )
+            raise DataError(
+                f"{out} is not a maps folder (no {MANIFEST}) and holds other files "
+                f"({shown}); build-maps only writes into an empty folder or one it "
+                "built: choose another --out"
+            )
 
 
 # ---- the build --------------------------------------------------------------------------------
 Hook = Callable[[str, int, int], None]
 
 
-def build_maps(config, out_dir: str | os.PathLike, *, split: str = "train",
-               inputs: Inputs | None = None, shard_size: int = DEFAULT_SHARD_SIZE,
-               overwrite: bool = False, progress: bool = True,
-               hook: Hook | None = None,
-               log: Callable[[str], None] | None = None) -> dict[str, Any]:
+def build_maps(
+    config,
+    out_dir: str | os.PathLike,
+    *,
+    split: str = "train",
+    inputs: Inputs | None = None,
+    shard_size: int = DEFAULT_SHARD_SIZE,
+    overwrite: bool = False,
+    progress: bool = True,
+    hook: Hook | None = None,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
     """Builds (or resumes building) the maps folder of one split.
 
     Args:
@@ -503,13 +575,15 @@ def build_maps(config, out_dir: str | os.PathLike, *, split: str = "train",
         other_store = bool(old_fp and store_fp and old_fp != store_fp)
         if old.get("config_hash") != chash or old.get("plan_hash") != phash or other_store:
             if not overwrite and (old.get("complete") or old.get("shards")):
-                what = ("from another observation store (fingerprint "
-                        f"{old_fp}, now {store_fp}: was the world regenerated?)" if other_store
-                        else f"with another config or inputs (config hash "
-                        f"{old.get('config_hash')} / plan {old.get('plan_hash')}, now {chash} / "
-                        f"{phash})")
-                raise DataError(f"{out} holds maps built {what}; use another --out or "
-                                "--overwrite")
+                what = (
+                    "from another observation store (fingerprint "
+                    f"{old_fp}, now {store_fp}: was the world regenerated?)"
+                    if other_store
+                    else f"with another config or inputs (config hash "
+                    f"{old.get('config_hash')} / plan {old.get('plan_hash')}, now {chash} / "
+                    f"{phash})"
+                )
+                raise DataError(f"{out} holds maps built {what}; use another --out or --overwrite")
             old = None
     if old is None:
         for f in _owned(out):
@@ -523,19 +597,24 @@ def build_maps(config, out_dir: str | os.PathLike, *, split: str = "train",
         else:
             done[int(sh["index"])] = sh
     if old is not None and old.get("complete"):
-        side = {n: checksum.check_file(out / n, r.get("bytes"), r.get("sha256"))
-                for n, r in ((n, old.get("files", {}).get(n, {}))
-                             for n in check.side_files(old))}
+        side = {
+            n: checksum.check_file(out / n, r.get("bytes"), r.get("sha256"))
+            for n, r in ((n, old.get("files", {}).get(n, {})) for n in check.side_files(old))
+        }
         side = {n: p for n, p in side.items() if p}
         if not damaged and not side:
             return old
         if log is not None:
             bad = {**damaged, **side}
-            log(f"{out}: repairing {len(bad)} damaged or missing file(s): "
-                + "; ".join(f"{n} {p}" for n, p in sorted(bad.items())))
+            log(
+                f"{out}: repairing {len(bad)} damaged or missing file(s): "
+                + "; ".join(f"{n} {p}" for n, p in sorted(bad.items()))
+            )
     elif damaged and log is not None:
-        log(f"{out}: rebuilding {len(damaged)} damaged shard(s): "
-            + "; ".join(f"{n} {p}" for n, p in sorted(damaged.items())))
+        log(
+            f"{out}: rebuilding {len(damaged)} damaged shard(s): "
+            + "; ".join(f"{n} {p}" for n, p in sorted(damaged.items()))
+        )
     for f in out.glob("*.tmp"):  # left by a killed build: never part of the result
         f.unlink()
 
@@ -552,38 +631,65 @@ def build_maps(config, out_dir: str | os.PathLike, *, split: str = "train",
         enc = list(it.instr_encoding)
         if len(enc) > L:  # keep the closing token last
             enc = enc[: L - 1] + enc[-1:]
-        text[i, :len(enc)] = enc
+        text[i, : len(enc)] = enc
     lengths = np.minimum(lengths, L)
     files = {}
-    for name, arr in (("samples.npy", plan.samples), ("text.npy", text),
-                      ("text_len.npy", lengths)):
+    for name, arr in (("samples.npy", plan.samples), ("text.npy", text), ("text_len.npy", lengths)):
         files[name] = checksum.file_record(fileio.write_npy(out / name, arr))
-    files["instr_ids.json"] = checksum.file_record(fileio.write_bytes(
-        out / "instr_ids.json", json.dumps([it.instr_id for it in items]).encode()))
+    files["instr_ids.json"] = checksum.file_record(
+        fileio.write_bytes(
+            out / "instr_ids.json", json.dumps([it.instr_id for it in items]).encode()
+        )
+    )
     if batch.sizes(config)["O"]:
-        targets = np.array([-1 if getattr(it, "obj_id", None) is None else int(it.obj_id)
-                            for it in items], np.int64)
+        targets = np.array(
+            [-1 if getattr(it, "obj_id", None) is None else int(it.obj_id) for it in items],
+            np.int64,
+        )
         files[check.OBJ_TARGETS] = checksum.file_record(
-            fileio.write_npy(out / check.OBJ_TARGETS, targets))
+            fileio.write_npy(out / check.OBJ_TARGETS, targets)
+        )
 
-    manifest = dict(format=FORMAT, version=VERSION, split=split, config_hash=chash,
-                    plan_hash=phash, sizes=build_sizes(config), data_sizes=seen,
-                    maps=_maps_dict(config), files=files, store_fingerprint=store_fp,
-                    inputs=inputs.describe, shard_size=shard_size, num_shards=num_shards,
-                    num_records=len(plan.records), num_samples=int(len(plan.samples)),
-                    num_instructions=len(items), num_paths=len(plan.paths),
-                    shards=[done[k] for k in sorted(done)], complete=False)
+    manifest = dict(
+        format=FORMAT,
+        version=VERSION,
+        split=split,
+        config_hash=chash,
+        plan_hash=phash,
+        sizes=build_sizes(config),
+        data_sizes=seen,
+        maps=_maps_dict(config),
+        files=files,
+        store_fingerprint=store_fp,
+        inputs=inputs.describe,
+        shard_size=shard_size,
+        num_shards=num_shards,
+        num_records=len(plan.records),
+        num_samples=int(len(plan.samples)),
+        num_instructions=len(items),
+        num_paths=len(plan.paths),
+        shards=[done[k] for k in sorted(done)],
+        complete=False,
+    )
     _write_manifest(out, manifest)
 
-    builder = RecordBuilder(config, inputs.scenes, inputs.store,
-                            inputs.describe.get("observations", "the observation store"),
-                            objects=inputs.objects)
+    builder = RecordBuilder(
+        config,
+        inputs.scenes,
+        inputs.store,
+        inputs.describe.get("observations", "the observation store"),
+        objects=inputs.objects,
+    )
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(plan.records), desc=f"build-maps {split}", unit="rec",
-                   initial=sum(int(s["num_records"]) for s in done.values()))
+        bar = tqdm(
+            total=len(plan.records),
+            desc=f"build-maps {split}",
+            unit="rec",
+            initial=sum(int(s["num_records"]) for s in done.values()),
+        )
     try:
         for k in range(num_shards):
             if k in done:
@@ -614,8 +720,14 @@ def build_maps(config, out_dir: str | os.PathLike, *, split: str = "train",
                     writer.close()
                 if tmp.exists():
                     tmp.unlink()
-            done[k] = dict(index=k, file=name, num_records=hi - lo,
-                           bytes=size, sha256=digest, payload_bytes=nbytes)
+            done[k] = dict(
+                index=k,
+                file=name,
+                num_records=hi - lo,
+                bytes=size,
+                sha256=digest,
+                payload_bytes=nbytes,
+            )
             manifest["shards"] = [done[j] for j in sorted(done)]
             _write_manifest(out, manifest)
             if hook is not None:
@@ -633,5 +745,3 @@ def _maps_dict(config) -> dict[str, Any]:
     from bevbert_jax import config_lib
 
     return config_lib.to_json_dict(config.maps)
-
-

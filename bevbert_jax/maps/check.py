@@ -21,8 +21,10 @@ from bevbert_jax.maps.records import FORMAT, MANIFEST, VERSION
 
 SIDE_FILES = ("samples.npy", "text.npy", "text_len.npy", "instr_ids.json")
 OBJ_TARGETS = "obj_targets.npy"  # REVERIE builds only: each instruction's target object id
-_OWNED = re.compile(r"^(records-\d{5}\.array_record|samples\.npy|text\.npy|text_len\.npy|"
-                    r"instr_ids\.json|obj_targets\.npy|manifest\.json)(\.tmp)?$")
+_OWNED = re.compile(
+    r"^(records-\d{5}\.array_record|samples\.npy|text\.npy|text_len\.npy|"
+    r"instr_ids\.json|obj_targets\.npy|manifest\.json)(\.tmp)?$"
+)
 
 
 def side_files(manifest: dict[str, Any]) -> tuple[str, ...]:
@@ -35,8 +37,10 @@ def side_files(manifest: dict[str, Any]) -> tuple[str, ...]:
 def rebuild_hint(directory: str | Path) -> str:
     """The command that repairs a maps folder (build-maps rebuilds only what is damaged)."""
     d = Path(directory)
-    return (f"run bevbert-jax build-maps --config CONFIG --out {d.parent} --split {d.name} "
-            "again (with the config it was built with) to rebuild it")
+    return (
+        f"run bevbert-jax build-maps --config CONFIG --out {d.parent} --split {d.name} "
+        "again (with the config it was built with) to rebuild it"
+    )
 
 
 def is_owned(name: str) -> bool:
@@ -59,25 +63,31 @@ def read_manifest(directory: str | Path) -> dict[str, Any]:
     try:
         m = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DataError(f"{path} is corrupt (not valid JSON: {e}); run bevbert-jax build-maps "
-                        f"--config CONFIG --out {Path(directory).parent} --split "
-                        f"{Path(directory).name} --overwrite to rebuild the folder") from None
+        raise DataError(
+            f"{path} is corrupt (not valid JSON: {e}); run bevbert-jax build-maps "
+            f"--config CONFIG --out {Path(directory).parent} --split "
+            f"{Path(directory).name} --overwrite to rebuild the folder"
+        ) from None
     if not isinstance(m, dict) or m.get("format") != FORMAT or m.get("version") != VERSION:
         fmt = m.get("format") if isinstance(m, dict) else None
         ver = m.get("version") if isinstance(m, dict) else None
-        raise DataError(f"{path}: format {fmt} v{ver}, expected {FORMAT} v{VERSION}; "
-                        "rebuild it with bevbert-jax build-maps --overwrite")
+        raise DataError(
+            f"{path}: format {fmt} v{ver}, expected {FORMAT} v{VERSION}; "
+            "rebuild it with bevbert-jax build-maps --overwrite"
+        )
     return m
 
 
 def shard_problem(directory: Path, shard: dict[str, Any], full: bool = True) -> str | None:
     """What is wrong with one recorded shard (None: it is intact)."""
-    return checksum.check_file(directory / shard["file"], shard.get("bytes"),
-                               shard.get("sha256"), full=full)
+    return checksum.check_file(
+        directory / shard["file"], shard.get("bytes"), shard.get("sha256"), full=full
+    )
 
 
-def verify_maps(directory: str | Path, *, full: bool = True,
-                check_store: bool = True) -> list[tuple[str, str]]:
+def verify_maps(
+    directory: str | Path, *, full: bool = True, check_store: bool = True
+) -> list[tuple[str, str]]:
     """``[(file, problem)]`` for every damaged or missing file of a maps folder.
 
     Checks the manifest, every finished shard (size and checksum), the side files
@@ -94,8 +104,13 @@ def verify_maps(directory: str | Path, *, full: bool = True,
         return [(MANIFEST, "missing: not a maps folder")]
     out = []
     if not m.get("complete"):
-        out.append((MANIFEST, f"the build is not complete ({len(m.get('shards', []))}/"
-                              f"{m.get('num_shards')} shards)"))
+        out.append(
+            (
+                MANIFEST,
+                f"the build is not complete ({len(m.get('shards', []))}/"
+                f"{m.get('num_shards')} shards)",
+            )
+        )
     for s in m.get("shards", []):
         problem = shard_problem(d, s, full=full)
         if problem:
@@ -131,7 +146,9 @@ def store_problem(manifest: dict[str, Any], store=None) -> str | None:
             return str(e)
     have = store.fingerprint()
     if have is not None and have != want:
-        return (f"built from another observation store than {store.path} (fingerprint {want}, "
-                f"the store now has {have}: was the world regenerated?); rebuild the maps with "
-                "bevbert-jax build-maps ... --overwrite")
+        return (
+            f"built from another observation store than {store.path} (fingerprint {want}, "
+            f"the store now has {have}: was the world regenerated?); rebuild the maps with "
+            "bevbert-jax build-maps ... --overwrite"
+        )
     return None

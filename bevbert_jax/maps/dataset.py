@@ -46,18 +46,28 @@ class MapsDataset:
         records are not built yet raise IndexError).
     """
 
-    def __init__(self, directory: str | os.PathLike, store=None, *, objects=None,
-                 allow_incomplete: bool = False):
+    def __init__(
+        self,
+        directory: str | os.PathLike,
+        store=None,
+        *,
+        objects=None,
+        allow_incomplete: bool = False,
+    ):
         self.directory = Path(directory)
         path = self.directory / MANIFEST
         if not path.is_file():
-            raise DataError(f"{self.directory} is not a maps folder (no {MANIFEST}); run "
-                            "bevbert-jax build-maps --out DIR first")
+            raise DataError(
+                f"{self.directory} is not a maps folder (no {MANIFEST}); run "
+                "bevbert-jax build-maps --out DIR first"
+            )
         self.manifest = check.read_manifest(self.directory)
         if not self.manifest.get("complete") and not allow_incomplete:
-            raise DataError(f"{self.directory}: the build is not complete "
-                            f"({len(self.manifest['shards'])}/{self.manifest['num_shards']} "
-                            "shards); rerun build-maps with the same arguments to finish it")
+            raise DataError(
+                f"{self.directory}: the build is not complete "
+                f"({len(self.manifest['shards'])}/{self.manifest['num_shards']} "
+                "shards); rerun build-maps with the same arguments to finish it"
+            )
         self.sizes = self.manifest["sizes"]
         self._load_index()
         self._store = store
@@ -83,8 +93,9 @@ class MapsDataset:
         self._load_index()
 
     def _damaged(self, name: str, problem: str) -> DataError:
-        return DataError(f"{self.directory / name} is {problem}; "
-                         f"{check.rebuild_hint(self.directory)}")
+        return DataError(
+            f"{self.directory / name} is {problem}; {check.rebuild_hint(self.directory)}"
+        )
 
     def _check_side_file(self, name: str) -> None:
         rec = self.manifest.get("files", {}).get(name, {})
@@ -117,8 +128,10 @@ class MapsDataset:
 
             path = self.manifest["inputs"].get("observations")
             if not path or not Path(path).exists():
-                raise DataError(f"{self.directory}: observation store {path!r} not found; pass "
-                                "open_maps(DIR, store=...)")
+                raise DataError(
+                    f"{self.directory}: observation store {path!r} not found; pass "
+                    "open_maps(DIR, store=...)"
+                )
             self._store = observations.open_store(path)
         if not self._store_checked:
             problem = check.store_problem(self.manifest, self._store)
@@ -136,10 +149,11 @@ class MapsDataset:
             inputs = self.manifest["inputs"]
             path = inputs.get("objects")
             if not path or not Path(path).exists():
-                raise DataError(f"{self.directory}: object store {path!r} not found; pass "
-                                "open_maps(DIR, objects=...)")
-            self._objects = objects_lib.H5ObjectStore(path, self.sizes["Fo"],
-                                                      self.sizes["Cobj"])
+                raise DataError(
+                    f"{self.directory}: object store {path!r} not found; pass "
+                    "open_maps(DIR, objects=...)"
+                )
+            self._objects = objects_lib.H5ObjectStore(path, self.sizes["Fo"], self.sizes["Cobj"])
         return self._objects
 
     def __len__(self) -> int:
@@ -171,8 +185,9 @@ class MapsDataset:
         try:
             return decode_record(reader.read([off])[0])
         except (RuntimeError, ValueError, TypeError, msgpack.UnpackException) as e:
-            raise self._damaged(shard["file"],
-                                f"corrupt at record {r} ({_first_line(e)})") from None
+            raise self._damaged(
+                shard["file"], f"corrupt at record {r} ({_first_line(e)})"
+            ) from None
 
     def meta(self, i: int) -> dict[str, Any]:
         """Ids of sample ``i``: instruction id, scan, walked viewpoints, t, path length (and
@@ -185,14 +200,26 @@ class MapsDataset:
                 raise self._damaged("instr_ids.json", f"corrupt ({e})") from None
         instr, r, t, n = (int(x) for x in self.samples[i])
         rec = self.record(r)
-        return dict(instr_id=self._instr_ids[instr], scan=rec["scan"], vps=list(rec["vps"]),
-                    t=t, path_len=n, record=r, kappa_vps=list(rec["kappa_vps"]),
-                    node_vps=list(rec["node_vps"]), node_positions=rec["node_positions"],
-                    edges=rec["edges"], heading=float(rec["step_headings"][-1]),
-                    obj_ids=[a.tolist() for a in np.split(np.asarray(rec["obj_ids"]), np.cumsum(
-                        rec["obj_count"])[:-1])] if "obj_count" in rec else [],
-                    target_obj=None if self.obj_targets is None
-                    else int(self.obj_targets[instr]))
+        return dict(
+            instr_id=self._instr_ids[instr],
+            scan=rec["scan"],
+            vps=list(rec["vps"]),
+            t=t,
+            path_len=n,
+            record=r,
+            kappa_vps=list(rec["kappa_vps"]),
+            node_vps=list(rec["node_vps"]),
+            node_positions=rec["node_positions"],
+            edges=rec["edges"],
+            heading=float(rec["step_headings"][-1]),
+            obj_ids=[
+                a.tolist()
+                for a in np.split(np.asarray(rec["obj_ids"]), np.cumsum(rec["obj_count"])[:-1])
+            ]
+            if "obj_count" in rec
+            else [],
+            target_obj=None if self.obj_targets is None else int(self.obj_targets[instr]),
+        )
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
         i = int(i)
@@ -220,13 +247,25 @@ class MapsDataset:
         for k, vp in enumerate(rec["vps"]):
             vf = store.get(scan, vp, fields=("view_feats",))["view_feats"]
             if vf.shape != (geometry.NUM_VIEWS, F):
-                raise DataError(f"scan {scan} viewpoint {vp}: view_feats has shape {vf.shape}, "
-                                f"the config expects {(geometry.NUM_VIEWS, F)} "
-                                "(model.view_feat_dim)")
-            feats[k, :geometry.NUM_VIEWS] = vf
+                raise DataError(
+                    f"scan {scan} viewpoint {vp}: view_feats has shape {vf.shape}, "
+                    f"the config expects {(geometry.NUM_VIEWS, F)} "
+                    "(model.view_feat_dim)"
+                )
+            feats[k, : geometry.NUM_VIEWS] = vf
         out["pano_feats"] = feats
-        out.update(pano_fields(rec["pano_heading"], rec["pano_elevation"], rec["pano_nav"],
-                               rec["step_headings"], T, V, s["view_angle_frame"], s["A"]))
+        out.update(
+            pano_fields(
+                rec["pano_heading"],
+                rec["pano_elevation"],
+                rec["pano_nav"],
+                rec["step_headings"],
+                T,
+                V,
+                s["view_angle_frame"],
+                s["A"],
+            )
+        )
         n = len(rec["node_cell"])
         cnt = rec["node_view_count"].astype(np.int64)
         idx = np.zeros((N, s["K"]), np.int32)
@@ -248,12 +287,15 @@ class MapsDataset:
         out["map_start_loc_fts"] = np.asarray(rec["map_start_loc_fts"], np.float32)
         grids, sems = [], []
         for vp in rec["kappa_vps"]:
-            obs = store.get(scan, vp, fields=tuple(f for f in ("grid_feats", "semantics")
-                                                  if f in store.fields))
+            obs = store.get(
+                scan, vp, fields=tuple(f for f in ("grid_feats", "semantics") if f in store.fields)
+            )
             g = obs["grid_feats"]
             if g.shape[-1] != Dg:
-                raise DataError(f"scan {scan} viewpoint {vp}: grid_feats has {g.shape[-1]} "
-                                f"channels, the config expects {Dg} (model.grid_feat_dim)")
+                raise DataError(
+                    f"scan {scan} viewpoint {vp}: grid_feats has {g.shape[-1]} "
+                    f"channels, the config expects {Dg} (model.grid_feat_dim)"
+                )
             grids.append(g.reshape(-1, Dg))
             if "semantics" in obs:
                 sems.append(np.asarray(obs["semantics"]).reshape(-1))
@@ -264,7 +306,7 @@ class MapsDataset:
         labels = np.zeros((S, S, s["C"]), np.float32)
         if len(sems) == len(grids):
             lab = metric.semantic_labels(np.concatenate(sems), cells, S * S)
-            labels[..., :lab.shape[-1]] = lab.reshape(S, S, -1)[..., :s["C"]]
+            labels[..., : lab.shape[-1]] = lab.reshape(S, S, -1)[..., : s["C"]]
         out["msi_labels"] = labels
         out["hsap_target"] = np.int32(rec["hsap_target"])
         out["hsap_local_target"] = np.int32(rec["hsap_local_target"])
@@ -277,8 +319,10 @@ class MapsDataset:
         s = self.sizes
         T, O, Fo, A, C = s["T"], s["O"], s["Fo"], s["A"], s["Cobj"]  # noqa: N806, E741
         if "obj_count" not in rec:
-            raise DataError(f"{self.directory}: the records hold no objects but the build "
-                            f"expects {O} per step; {check.rebuild_hint(self.directory)}")
+            raise DataError(
+                f"{self.directory}: the records hold no objects but the build "
+                f"expects {O} per step; {check.rebuild_hint(self.directory)}"
+            )
         feats = np.zeros((T, O, Fo), np.float32)
         angles = np.zeros((T, O, A), np.float32)
         boxes = np.zeros((T, O, 3), np.float32)
@@ -296,10 +340,13 @@ class MapsDataset:
             sel = slice(int(ends[k]) - n, int(ends[k]))
             objs = self.objects.get(rec["scan"], vp)
             if len(objs) <= int(rows[sel].max()) or not np.array_equal(
-                    objs.ids[rows[sel]], ids[sel]):
-                raise DataError(f"scan {rec['scan']} viewpoint {vp}: the object store "
-                                f"{self.objects.path} no longer holds the objects these maps "
-                                f"were built with; {check.rebuild_hint(self.directory)}")
+                objs.ids[rows[sel]], ids[sel]
+            ):
+                raise DataError(
+                    f"scan {rec['scan']} viewpoint {vp}: the object store "
+                    f"{self.objects.path} no longer holds the objects these maps "
+                    f"were built with; {check.rebuild_hint(self.directory)}"
+                )
             objs = objs.take(rows[sel])
             h = objs.headings.astype(np.float64)
             if s["view_angle_frame"] == "agent":
@@ -315,8 +362,14 @@ class MapsDataset:
         if target_obj is not None and target_obj >= 0:
             hit = np.flatnonzero(cur_ids == int(target_obj))
             og = int(hit[0]) if hit.size else -1
-        return dict(obj_feats=feats, obj_angles=angles, obj_boxes=boxes, obj_mask=mask,
-                    mrc_probs=probs, og_target=np.int32(og))
+        return dict(
+            obj_feats=feats,
+            obj_angles=angles,
+            obj_boxes=boxes,
+            obj_mask=mask,
+            mrc_probs=probs,
+            og_target=np.int32(og),
+        )
 
     def grain_source(self) -> MapsDataset:
         """This dataset as a grain data source (it already implements the protocol)."""
@@ -324,8 +377,10 @@ class MapsDataset:
 
     def __repr__(self) -> str:
         m = self.manifest
-        return (f"MapsDataset({str(self.directory)!r}, split={m['split']!r}, samples={len(self)},"
-                f" records={m['num_records']}, complete={m['complete']})")
+        return (
+            f"MapsDataset({str(self.directory)!r}, split={m['split']!r}, samples={len(self)},"
+            f" records={m['num_records']}, complete={m['complete']})"
+        )
 
 
 def _first_line(e: Exception) -> str:
@@ -340,8 +395,14 @@ def _pad(arr, shape, dtype) -> np.ndarray:
     return out
 
 
-def open_maps(directory: str | os.PathLike, store=None, *, split: str | None = None,
-              objects=None, allow_incomplete: bool = False) -> MapsDataset:
+def open_maps(
+    directory: str | os.PathLike,
+    store=None,
+    *,
+    split: str | None = None,
+    objects=None,
+    allow_incomplete: bool = False,
+) -> MapsDataset:
     """Opens a built maps folder (``directory`` or ``directory/split``) for reading."""
     d = Path(directory)
     if split is not None and not (d / MANIFEST).is_file():

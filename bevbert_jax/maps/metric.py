@@ -82,10 +82,16 @@ NUM_MAP_VIEWS = geometry.NUM_HEADINGS  # the 12 horizon views
 
 def check_map_params(map_scale: int, cell_size: float, height_threshold: float = 0.5) -> None:
     """Raises ``ValueError`` unless ``map_scale`` is a positive odd int and the sizes are sane."""
-    if isinstance(map_scale, bool) or not isinstance(map_scale, (int, np.integer)) \
-            or map_scale < 1 or map_scale % 2 == 0:
-        raise ValueError(f"map_scale must be a positive odd integer (the agent sits in the "
-                         f"centre cell), got {map_scale!r}")
+    if (
+        isinstance(map_scale, bool)
+        or not isinstance(map_scale, (int, np.integer))
+        or map_scale < 1
+        or map_scale % 2 == 0
+    ):
+        raise ValueError(
+            f"map_scale must be a positive odd integer (the agent sits in the "
+            f"centre cell), got {map_scale!r}"
+        )
     if not (math.isfinite(cell_size) and cell_size > 0):
         raise ValueError(f"cell_size must be a positive number of metres, got {cell_size!r}")
     if not math.isfinite(height_threshold):
@@ -120,13 +126,25 @@ def lift(depth, view_headings, positions) -> np.ndarray:
     pos = np.asarray(positions, np.float64)  # [K, 3]
     world = np.empty(depth.shape + (3,))  # [K, V, G, G, 3]
     for w in range(3):  # per world axis: 2.5x faster than one [..., 3] broadcast at K = 5
-        world[..., w] = (x * right[:, :, None, None, w] + y * down[:, :, None, None, w]
-                         + depth * fwd[:, :, None, None, w] + pos[:, None, None, None, w])
+        world[..., w] = (
+            x * right[:, :, None, None, w]
+            + y * down[:, :, None, None, w]
+            + depth * fwd[:, :, None, None, w]
+            + pos[:, None, None, None, w]
+        )
     return world
 
 
-def point_cells(points, agent_position, agent_heading: float, *, map_scale: int,
-                cell_size: float, height_threshold: float = 0.5, valid=None) -> np.ndarray:
+def point_cells(
+    points,
+    agent_position,
+    agent_heading: float,
+    *,
+    map_scale: int,
+    cell_size: float,
+    height_threshold: float = 0.5,
+    valid=None,
+) -> np.ndarray:
     """Flat egocentric cell index of world points; ``S * S`` (the dump bin) for dropped ones.
 
     Args:
@@ -184,8 +202,9 @@ def mean_by_cell(feats, cells, num_cells: int) -> tuple[np.ndarray, np.ndarray]:
         means = mat @ feats
     else:
         rows = feats[points].astype(np.float32)  # [Q, D] only the kept rows are cast
-        mat = scipy.sparse.csr_array((weights, np.arange(points.size), indptr),
-                                     shape=(num_cells, points.size))
+        mat = scipy.sparse.csr_array(
+            (weights, np.arange(points.size), indptr), shape=(num_cells, points.size)
+        )
         means = mat @ rows
     return np.asarray(means, np.float32), counts
 
@@ -224,48 +243,71 @@ def check_depth(depth, where: str | None = None, *, node_mask=None) -> None:
     bad = ~np.isfinite(depth) & live
     if bad.any():
         node, view, r, c = (int(i[0]) for i in np.nonzero(bad))
-        raise DataError(f"{p}depth has {int(bad.sum())} non-finite values (first at node {node}, "
-                        f"horizon view {view} = pano view {view + int(geometry.HORIZON_VIEWS[0])}, "
-                        f"grid cell ({r}, {c})); "
-                        "fix or re-render the depth (missing depth must be 0, which is dropped)")
+        raise DataError(
+            f"{p}depth has {int(bad.sum())} non-finite values (first at node {node}, "
+            f"horizon view {view} = pano view {view + int(geometry.HORIZON_VIEWS[0])}, "
+            f"grid cell ({r}, {c})); "
+            "fix or re-render the depth (missing depth must be 0, which is dropped)"
+        )
     neg = (depth < 0) & live
     if neg.any():
         node = int(np.nonzero(neg)[0][0])
-        raise DataError(f"{p}depth has {int(neg.sum())} negative values (first at node {node}); "
-                        "depth must be planar metres >= 0")
+        raise DataError(
+            f"{p}depth has {int(neg.sum())} negative values (first at node {node}); "
+            "depth must be planar metres >= 0"
+        )
 
 
-def _check_inputs(grid_feats, depth, view_headings, positions, agent_position, agent_heading,
-                  semantics, node_mask, where):
+def _check_inputs(
+    grid_feats,
+    depth,
+    view_headings,
+    positions,
+    agent_position,
+    agent_heading,
+    semantics,
+    node_mask,
+    where,
+):
     """Shape and value checks of build_metric_map's inputs; returns them as arrays."""
     p = _prefix(where)
     grid_feats = np.asarray(grid_feats)
     depth = np.asarray(depth)
-    if grid_feats.ndim != 5 or grid_feats.shape[1] != NUM_MAP_VIEWS \
-            or grid_feats.shape[2] != grid_feats.shape[3]:
-        raise DataError(f"{p}grid_feats has shape {grid_feats.shape}, expected "
-                        f"[K, 12, G, G, D] (the 12 horizon views, indices 12..23, of K nodes)")
+    if (
+        grid_feats.ndim != 5
+        or grid_feats.shape[1] != NUM_MAP_VIEWS
+        or grid_feats.shape[2] != grid_feats.shape[3]
+    ):
+        raise DataError(
+            f"{p}grid_feats has shape {grid_feats.shape}, expected "
+            f"[K, 12, G, G, D] (the 12 horizon views, indices 12..23, of K nodes)"
+        )
     k, v, g = grid_feats.shape[:3]
     if not (np.issubdtype(grid_feats.dtype, np.floating) or grid_feats.dtype.name == "bfloat16"):
         raise DataError(f"{p}grid_feats has dtype {grid_feats.dtype}, expected a float type")
     if depth.shape != (k, v, g, g):
-        raise DataError(f"{p}depth has shape {depth.shape}, expected {(k, v, g, g)} "
-                        f"(planar metres on the feature grid of the 12 horizon views)")
+        raise DataError(
+            f"{p}depth has shape {depth.shape}, expected {(k, v, g, g)} "
+            f"(planar metres on the feature grid of the 12 horizon views)"
+        )
     headings = np.asarray(view_headings, np.float64)
     if headings.shape != (k, v):
-        raise DataError(f"{p}view_headings has shape {headings.shape}, expected {(k, v)} "
-                        "(radians, one per horizon view of each node)")
+        raise DataError(
+            f"{p}view_headings has shape {headings.shape}, expected {(k, v)} "
+            "(radians, one per horizon view of each node)"
+        )
     positions = np.asarray(positions, np.float64)
     if positions.shape != (k, 3):
-        raise DataError(f"{p}positions has shape {positions.shape}, expected {(k, 3)} "
-                        "(camera position x, y, z of each node)")
+        raise DataError(
+            f"{p}positions has shape {positions.shape}, expected {(k, 3)} "
+            "(camera position x, y, z of each node)"
+        )
     agent_position = np.asarray(agent_position, np.float64)
     if agent_position.shape != (3,):
         raise DataError(f"{p}agent_position has shape {agent_position.shape}, expected (3,)")
     heading = np.asarray(agent_heading, np.float64)
     if heading.shape != ():
-        raise DataError(f"{p}agent_heading has shape {heading.shape}, expected a scalar "
-                        "(radians)")
+        raise DataError(f"{p}agent_heading has shape {heading.shape}, expected a scalar (radians)")
     if node_mask is None:
         node_mask = np.ones(k, bool)
     else:
@@ -274,28 +316,55 @@ def _check_inputs(grid_feats, depth, view_headings, positions, agent_position, a
             raise DataError(f"{p}node_mask has shape {node_mask.shape}, expected {(k,)}")
     check_depth(depth, where, node_mask=node_mask)
     live = node_mask[:, None, None, None]
-    for name, arr in (("view_headings", headings[node_mask]), ("positions", positions[node_mask]),
-                      ("agent_position", agent_position), ("agent_heading", heading)):
+    for name, arr in (
+        ("view_headings", headings[node_mask]),
+        ("positions", positions[node_mask]),
+        ("agent_position", agent_position),
+        ("agent_heading", heading),
+    ):
         if not np.isfinite(arr).all():
             raise DataError(f"{p}{name} has non-finite values: {arr.tolist()!r:.200}")
     if semantics is not None:
         semantics = np.asarray(semantics)
         if semantics.shape != (k, v, g, g) or semantics.dtype.kind not in "iu":
-            raise DataError(f"{p}semantics has shape {semantics.shape} and dtype "
-                            f"{semantics.dtype}, expected integer class ids of shape "
-                            f"{(k, v, g, g)}")
+            raise DataError(
+                f"{p}semantics has shape {semantics.shape} and dtype "
+                f"{semantics.dtype}, expected integer class ids of shape "
+                f"{(k, v, g, g)}"
+            )
         out = ((semantics < 0) | (semantics > UNLABELED)) & live
         if out.any():
-            raise DataError(f"{p}semantics has {int(out.sum())} values outside 0..41 (mpcat40 "
-                            f"index expected; e.g. {int(semantics[out][0])})")
-    return (grid_feats, depth, headings, positions, agent_position, float(heading), semantics,
-            node_mask)
+            raise DataError(
+                f"{p}semantics has {int(out.sum())} values outside 0..41 (mpcat40 "
+                f"index expected; e.g. {int(semantics[out][0])})"
+            )
+    return (
+        grid_feats,
+        depth,
+        headings,
+        positions,
+        agent_position,
+        float(heading),
+        semantics,
+        node_mask,
+    )
 
 
-def build_metric_map(grid_feats, depth, view_headings, positions, agent_position,
-                     agent_heading: float, *, map_scale: int = 21, cell_size: float = 0.5,
-                     height_threshold: float = 0.5, semantics=None, node_mask=None,
-                     where: str | None = None):
+def build_metric_map(
+    grid_feats,
+    depth,
+    view_headings,
+    positions,
+    agent_position,
+    agent_heading: float,
+    *,
+    map_scale: int = 21,
+    cell_size: float = 0.5,
+    height_threshold: float = 0.5,
+    semantics=None,
+    node_mask=None,
+    where: str | None = None,
+):
     """Builds one egocentric metric map from the horizon views of K nodes (numpy).
 
     Args:
@@ -323,20 +392,46 @@ def build_metric_map(grid_feats, depth, view_headings, positions, agent_position
       ValueError: bad map_scale / cell_size / height_threshold.
     """
     check_map_params(map_scale, cell_size, height_threshold)
-    (grid_feats, depth, headings, positions, agent_position, agent_heading, semantics,
-     node_mask) = _check_inputs(grid_feats, depth, view_headings, positions, agent_position,
-                                agent_heading, semantics, node_mask, where)
+    (
+        grid_feats,
+        depth,
+        headings,
+        positions,
+        agent_position,
+        agent_heading,
+        semantics,
+        node_mask,
+    ) = _check_inputs(
+        grid_feats,
+        depth,
+        view_headings,
+        positions,
+        agent_position,
+        agent_heading,
+        semantics,
+        node_mask,
+        where,
+    )
     s = map_scale
     d = grid_feats.shape[-1]
     valid = (depth > 0) & node_mask[:, None, None, None]  # [K, V, G, G]
     points = lift(np.where(valid, depth, 0.0), headings, positions)  # [K, V, G, G, 3]
-    cells = point_cells(points, agent_position, agent_heading, map_scale=s, cell_size=cell_size,
-                        height_threshold=height_threshold, valid=valid).reshape(-1)  # [P]
+    cells = point_cells(
+        points,
+        agent_position,
+        agent_heading,
+        map_scale=s,
+        cell_size=cell_size,
+        height_threshold=height_threshold,
+        valid=valid,
+    ).reshape(-1)  # [P]
     means, counts = mean_by_cell(grid_feats.reshape(-1, d), cells, s * s)
     if not np.isfinite(means).all():
         cell = int(np.nonzero(~np.isfinite(means).all(axis=1))[0][0])
-        raise DataError(f"{_prefix(where)}grid_feats has non-finite values that reach the map "
-                        f"(first in cell {cell}); fix the feature file")
+        raise DataError(
+            f"{_prefix(where)}grid_feats has non-finite values that reach the map "
+            f"(first in cell {cell}); fix the feature file"
+        )
     out = (means.reshape(s, s, d), counts.reshape(s, s))
     if semantics is not None:
         out += (semantic_labels(semantics, cells, s * s).reshape(s, s, NUM_CLASSES),)
@@ -362,8 +457,10 @@ def kappa_nodes(hops, kappa: int, *, visited=None, where: str | None = None) -> 
     h = np.asarray(hops, np.float64).reshape(-1)
     ok = _kappa_ok(h, kappa, visited)
     if int(np.sum(ok & (h == 0))) != 1:
-        raise DataError(f"{_prefix(where)}hops must have exactly one (visited) current node "
-                        f"at hop 0, got {int(np.sum(ok & (h == 0)))}")
+        raise DataError(
+            f"{_prefix(where)}hops must have exactly one (visited) current node "
+            f"at hop 0, got {int(np.sum(ok & (h == 0)))}"
+        )
     idx = np.flatnonzero(ok)
     return idx[np.lexsort((idx, h[idx]))].astype(np.int64)
 
@@ -375,8 +472,9 @@ def _kappa_ok(h, kappa, visited):
     return ok
 
 
-def kappa_node_mask(hops, kappa: int, max_kappa_nodes: int, *, visited=None,
-                    where: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+def kappa_node_mask(
+    hops, kappa: int, max_kappa_nodes: int, *, visited=None, where: str | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Static-shape :func:`kappa_nodes`: ``max_kappa_nodes`` indices and a mask (numpy).
 
     The nearest nodes are kept when more qualify (by hops, then index). Padding slots repeat the
@@ -394,8 +492,15 @@ def kappa_node_mask(hops, kappa: int, max_kappa_nodes: int, *, visited=None,
     return idx, mask
 
 
-def node_cells(node_positions, agent_position, agent_heading: float, *, map_scale: int,
-               cell_size: float, where: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+def node_cells(
+    node_positions,
+    agent_position,
+    agent_heading: float,
+    *,
+    map_scale: int,
+    cell_size: float,
+    where: str | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Egocentric (row, col) of node positions, clamped per axis to the map border (numpy).
 
     Args:
@@ -416,24 +521,38 @@ def node_cells(node_positions, agent_position, agent_heading: float, *, map_scal
     nodes = np.asarray(node_positions, np.float64)
     agent = np.asarray(agent_position, np.float64)
     if nodes.ndim != 2 or nodes.shape[1] != 3 or agent.shape != (3,):
-        raise DataError(f"{_prefix(where)}node_positions {nodes.shape} / agent_position "
-                        f"{agent.shape} must be [C, 3] / [3]")
-    if not (np.isfinite(nodes).all() and np.isfinite(agent).all()
-            and math.isfinite(agent_heading)):
-        raise DataError(f"{_prefix(where)}node positions, agent position or heading are not "
-                        "finite")
+        raise DataError(
+            f"{_prefix(where)}node_positions {nodes.shape} / agent_position "
+            f"{agent.shape} must be [C, 3] / [3]"
+        )
+    if not (np.isfinite(nodes).all() and np.isfinite(agent).all() and math.isfinite(agent_heading)):
+        raise DataError(f"{_prefix(where)}node positions, agent position or heading are not finite")
     fwd, right, _ = geometry.egocentric(nodes, agent, agent_heading)
     lim = (map_scale + 2) * cell_size
-    row, col = geometry.cell_of(np.clip(fwd, -lim, lim), np.clip(right, -lim, lim), map_scale,
-                                cell_size)
+    row, col = geometry.cell_of(
+        np.clip(fwd, -lim, lim), np.clip(right, -lim, lim), map_scale, cell_size
+    )
     return np.clip(row, 0, map_scale - 1), np.clip(col, 0, map_scale - 1)
 
 
-def node_cell_index(node_positions, agent_position, agent_heading: float, *, map_scale: int,
-                    cell_size: float, where: str | None = None) -> np.ndarray:
+def node_cell_index(
+    node_positions,
+    agent_position,
+    agent_heading: float,
+    *,
+    map_scale: int,
+    cell_size: float,
+    where: str | None = None,
+) -> np.ndarray:
     """Flat cell index ``row * S + col`` [C] of :func:`node_cells` (numpy, int64)."""
-    row, col = node_cells(node_positions, agent_position, agent_heading, map_scale=map_scale,
-                          cell_size=cell_size, where=where)
+    row, col = node_cells(
+        node_positions,
+        agent_position,
+        agent_heading,
+        map_scale=map_scale,
+        cell_size=cell_size,
+        where=where,
+    )
     return flat_index(row, col, map_scale)
 
 

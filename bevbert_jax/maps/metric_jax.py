@@ -60,8 +60,9 @@ def _sum_rows(feats, ids, num_segments: int):
     b, n, d = feats.shape
 
     def scatter(acc, rows, idx):  # [B, M, D] += rows [B, T, D] at idx [B, T]
-        return jax.vmap(lambda a, r, i: a.at[i].add(r.astype(jnp.float32),
-                                                    mode="promise_in_bounds"))(acc, rows, idx)
+        return jax.vmap(
+            lambda a, r, i: a.at[i].add(r.astype(jnp.float32), mode="promise_in_bounds")
+        )(acc, rows, idx)
 
     def one_scatter(feats, ids):
         return scatter(jnp.zeros((b, num_segments, d), jnp.float32), feats, ids)
@@ -71,21 +72,35 @@ def _sum_rows(feats, ids, num_segments: int):
         steps = n // t
 
         def body(i, acc):
-            return scatter(acc, jax.lax.dynamic_slice_in_dim(feats, i * t, t, axis=1),
-                           jax.lax.dynamic_slice_in_dim(ids, i * t, t, axis=1))
+            return scatter(
+                acc,
+                jax.lax.dynamic_slice_in_dim(feats, i * t, t, axis=1),
+                jax.lax.dynamic_slice_in_dim(ids, i * t, t, axis=1),
+            )
 
         acc = jnp.zeros((b, num_segments, d), jnp.float32)
         if steps:
             acc = jax.lax.fori_loop(0, steps, body, acc)
         if steps * t < n:
-            acc = scatter(acc, feats[:, steps * t:], ids[:, steps * t:])
+            acc = scatter(acc, feats[:, steps * t :], ids[:, steps * t :])
         return acc
 
     return jax.lax.platform_dependent(feats, ids, cpu=chunked, default=one_scatter)
 
 
-def _maps_jax(grid_feats, depth, view_headings, positions, agent_position, agent_heading,
-              node_mask, semantics, map_scale, cell_size, height_threshold):
+def _maps_jax(
+    grid_feats,
+    depth,
+    view_headings,
+    positions,
+    agent_position,
+    agent_heading,
+    node_mask,
+    semantics,
+    map_scale,
+    cell_size,
+    height_threshold,
+):
     """Batched core: leading axis B on every input; one scatter for the whole batch."""
     s = map_scale
     m = s * s
@@ -93,37 +108,54 @@ def _maps_jax(grid_feats, depth, view_headings, positions, agent_position, agent
     d = grid_feats.shape[-1]
     p = k * v * g * g
     depth = jnp.asarray(depth, jnp.float32)  # [B, K, V, G, G]
-    valid = (jnp.asarray(node_mask, bool)[:, :, None, None, None] & (depth > 0)
-             & jnp.isfinite(depth))
+    valid = jnp.asarray(node_mask, bool)[:, :, None, None, None] & (depth > 0) & jnp.isfinite(depth)
 
     def cells_one(depth, valid, headings, positions, agent_position, agent_heading):
-        rel = (jnp.asarray(positions, jnp.float32)
-               - jnp.asarray(agent_position, jnp.float32))  # relative: float32 precision
+        rel = jnp.asarray(positions, jnp.float32) - jnp.asarray(
+            agent_position, jnp.float32
+        )  # relative: float32 precision
         points = lift_jax(jnp.where(valid, depth, 0.0), headings, rel)  # [K, V, G, G, 3]
         ok = valid & jnp.isfinite(points).all(axis=-1)
-        return _cells_jax(points, jnp.asarray(agent_heading, jnp.float32), s, cell_size,
-                          height_threshold, ok).reshape(p)
+        return _cells_jax(
+            points, jnp.asarray(agent_heading, jnp.float32), s, cell_size, height_threshold, ok
+        ).reshape(p)
 
-    cells = jax.vmap(cells_one)(depth, valid, view_headings, positions, agent_position,
-                                agent_heading)  # [B, P] in [0, m]
+    cells = jax.vmap(cells_one)(
+        depth, valid, view_headings, positions, agent_position, agent_heading
+    )  # [B, P] in [0, m]
     sums = _sum_rows(jnp.asarray(grid_feats).reshape(b, p, d), cells, m + 1)[:, :m]
-    counts = jax.vmap(lambda c: jnp.zeros((m + 1,), jnp.int32).at[c].add(
-        1, mode="promise_in_bounds"))(cells)[:, :m]
+    counts = jax.vmap(
+        lambda c: jnp.zeros((m + 1,), jnp.int32).at[c].add(1, mode="promise_in_bounds")
+    )(cells)[:, :m]
     means = sums / jnp.maximum(counts, 1).astype(jnp.float32)[..., None]
     out = (means.reshape(b, s, s, d), counts.reshape(b, s, s))
     if semantics is not None:
         cls = jnp.asarray(semantics).reshape(b, p).astype(jnp.int32)
         ok = (cells < m) & (cls >= 1) & (cls <= NUM_CLASSES)
         bins = jnp.where(ok, cells * NUM_CLASSES + cls - 1, m * NUM_CLASSES)  # [B, P]
-        labels = jax.vmap(lambda i: jnp.zeros((m * NUM_CLASSES + 1,), bool).at[i].set(
-            True, mode="promise_in_bounds"))(bins)
+        labels = jax.vmap(
+            lambda i: (
+                jnp.zeros((m * NUM_CLASSES + 1,), bool).at[i].set(True, mode="promise_in_bounds")
+            )
+        )(bins)
         out += (labels[:, :-1].reshape(b, s, s, NUM_CLASSES),)
     return out
 
 
-def build_metric_map_jax(grid_feats, depth, view_headings, positions, agent_position,
-                         agent_heading, node_mask=None, *, map_scale: int = 21,
-                         cell_size: float = 0.5, height_threshold: float = 0.5, semantics=None):
+def build_metric_map_jax(
+    grid_feats,
+    depth,
+    view_headings,
+    positions,
+    agent_position,
+    agent_heading,
+    node_mask=None,
+    *,
+    map_scale: int = 21,
+    cell_size: float = 0.5,
+    height_threshold: float = 0.5,
+    semantics=None,
+):
     """jax twin of :func:`build_metric_map` for one sample (jit-able and vmap-able).
 
     For batches prefer :func:`build_metric_maps_jax` (one scatter for the whole batch; a vmap
@@ -151,17 +183,37 @@ def build_metric_map_jax(grid_feats, depth, view_headings, positions, agent_posi
     if node_mask is None:
         node_mask = jnp.ones((k,), bool)
     add = lambda x: None if x is None else jnp.asarray(x)[None]
-    out = _maps_jax(add(grid_feats), add(depth), add(view_headings), add(positions),
-                    add(agent_position), add(agent_heading), add(node_mask), add(semantics),
-                    map_scale, cell_size, height_threshold)
+    out = _maps_jax(
+        add(grid_feats),
+        add(depth),
+        add(view_headings),
+        add(positions),
+        add(agent_position),
+        add(agent_heading),
+        add(node_mask),
+        add(semantics),
+        map_scale,
+        cell_size,
+        height_threshold,
+    )
     return tuple(o[0] for o in out)
 
 
 @functools.partial(jax.jit, static_argnames=("map_scale", "cell_size", "height_threshold"))
-def build_metric_maps_jax(grid_feats, depth, view_headings, positions, agent_position,
-                          agent_heading, node_mask, *, map_scale: int = 21,
-                          cell_size: float = 0.5, height_threshold: float = 0.5,
-                          semantics=None):
+def build_metric_maps_jax(
+    grid_feats,
+    depth,
+    view_headings,
+    positions,
+    agent_position,
+    agent_heading,
+    node_mask,
+    *,
+    map_scale: int = 21,
+    cell_size: float = 0.5,
+    height_threshold: float = 0.5,
+    semantics=None,
+):
     """Jitted batch of :func:`build_metric_map_jax` over a leading axis B.
 
     Args:
@@ -172,8 +224,19 @@ def build_metric_maps_jax(grid_feats, depth, view_headings, positions, agent_pos
     Returns:
       ``(features f32 [B, S, S, D], counts int32 [B, S, S])`` (+ ``labels bool [B, S, S, 40]``).
     """
-    return _maps_jax(grid_feats, depth, view_headings, positions, agent_position, agent_heading,
-                     node_mask, semantics, map_scale, cell_size, height_threshold)
+    return _maps_jax(
+        grid_feats,
+        depth,
+        view_headings,
+        positions,
+        agent_position,
+        agent_heading,
+        node_mask,
+        semantics,
+        map_scale,
+        cell_size,
+        height_threshold,
+    )
 
 
 def kappa_node_mask_jax(hops, kappa, max_kappa_nodes: int, visited=None):
@@ -197,11 +260,13 @@ def kappa_node_mask_jax(hops, kappa, max_kappa_nodes: int, visited=None):
     return jnp.where(mask, order, order[0]), mask
 
 
-def node_cells_jax(node_positions, agent_position, agent_heading, *, map_scale: int,
-                   cell_size: float):
+def node_cells_jax(
+    node_positions, agent_position, agent_heading, *, map_scale: int, cell_size: float
+):
     """jax twin of :func:`node_cells`: (rows int32 [C], cols int32 [C]) clamped to the map."""
-    d = (jnp.asarray(node_positions, jnp.float32).reshape(-1, 3)
-         - jnp.asarray(agent_position, jnp.float32))
+    d = jnp.asarray(node_positions, jnp.float32).reshape(-1, 3) - jnp.asarray(
+        agent_position, jnp.float32
+    )
     h = jnp.asarray(agent_heading, jnp.float32)
     fwd = d[:, 0] * jnp.sin(h) + d[:, 1] * jnp.cos(h)
     right = d[:, 0] * jnp.cos(h) - d[:, 1] * jnp.sin(h)
@@ -212,11 +277,13 @@ def node_cells_jax(node_positions, agent_position, agent_heading, *, map_scale: 
     return jnp.clip(c - fr, 0, map_scale - 1), jnp.clip(c + fc, 0, map_scale - 1)
 
 
-def node_cell_index_jax(node_positions, agent_position, agent_heading, *, map_scale: int,
-                        cell_size: float):
+def node_cell_index_jax(
+    node_positions, agent_position, agent_heading, *, map_scale: int, cell_size: float
+):
     """jax twin of :func:`node_cell_index`: flat indices int32 [C]."""
-    row, col = node_cells_jax(node_positions, agent_position, agent_heading,
-                              map_scale=map_scale, cell_size=cell_size)
+    row, col = node_cells_jax(
+        node_positions, agent_position, agent_heading, map_scale=map_scale, cell_size=cell_size
+    )
     return flat_index(row, col, map_scale)
 
 

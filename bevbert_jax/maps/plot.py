@@ -28,8 +28,12 @@ def semantic_argmax(rec: dict, store, map_scale: int):
     cells = np.asarray(rec["point_cells"]).reshape(-1).astype(np.int64)
     if "semantics" not in store.fields:
         return np.zeros((map_scale, map_scale), np.int64)
-    sem = np.concatenate([np.asarray(store.get(rec["scan"], vp, fields=("semantics",))
-                                     ["semantics"]).reshape(-1) for vp in rec["kappa_vps"]])
+    sem = np.concatenate(
+        [
+            np.asarray(store.get(rec["scan"], vp, fields=("semantics",))["semantics"]).reshape(-1)
+            for vp in rec["kappa_vps"]
+        ]
+    )
     ok = (cells < m) & (sem >= 1) & (sem <= classes.NUM_CLASSES)
     hist = np.zeros((m, classes.NUM_CLASSES + 1), np.int64)
     np.add.at(hist, (cells[ok], sem[ok].astype(np.int64)), 1)
@@ -37,8 +41,9 @@ def semantic_argmax(rec: dict, store, map_scale: int):
     return np.where(hist.sum(axis=1) > 0, best, 0).reshape(map_scale, map_scale)
 
 
-def clipped_candidates(node_cell, positions, current: int, heading: float, map_scale: int,
-                       cell_size: float):
+def clipped_candidates(
+    node_cell, positions, current: int, heading: float, map_scale: int, cell_size: float
+):
     """The local-action-space nodes (``node_cell >= 0``, not stop) that lie beyond the map's
     window, as ``{slot: (row, col)}`` of their true (unclamped, fractional) cell coordinates."""
     import numpy as np
@@ -58,8 +63,7 @@ def clipped_candidates(node_cell, positions, current: int, heading: float, map_s
     return out
 
 
-def render(ds, index: int, path: str | os.PathLike, dpi: int = 120,
-           fmt: str | None = None) -> Path:
+def render(ds, index: int, path: str | os.PathLike, dpi: int = 120, fmt: str | None = None) -> Path:
     """Draws sample ``index`` of a :class:`bevbert_jax.maps.dataset.MapsDataset` to ``path``
     in ``fmt`` (default: the format ``path``'s suffix names, e.g. png, pdf, svg, jpg)."""
     import matplotlib
@@ -91,8 +95,9 @@ def render(ds, index: int, path: str | os.PathLike, dpi: int = 120,
     ax0.grid(which="minor", color="0.7", lw=0.3)
     ax0.tick_params(which="both", length=0, labelbottom=False, labelleft=False)
     c = S // 2
-    ax0.add_patch(Polygon([(c, c - 0.45), (c - 0.35, c + 0.35), (c + 0.35, c + 0.35)],
-                          color="red", zorder=3))
+    ax0.add_patch(
+        Polygon([(c, c - 0.45), (c - 0.35, c + 0.35), (c + 0.35, c + 0.35)], color="red", zorder=3)
+    )
     node_cell = x["node_cell"]
     pos = np.asarray(meta["node_positions"], np.float64)  # [n, 3], row 0 = stop
     cur = int(np.flatnonzero(x["node_step_ids"] == x["node_step_ids"].max())[0])
@@ -103,14 +108,36 @@ def render(ds, index: int, path: str | os.PathLike, dpi: int = 120,
         r, q = divmod(int(node_cell[s]), S)
         if s in clipped:  # in the edge cell the model sees it in, and where it really is
             tr, tq = clipped[s]
-            ax0.scatter([q], [r], s=160, facecolors="none", edgecolors="tab:orange", lw=1.5,
-                        ls="--", zorder=4)
-            ax0.plot([q, tq], [r, tr], ls=":", color="tab:orange", lw=1, zorder=3,
-                     clip_on=False)
-            ax0.scatter([tq], [tr], s=160, facecolors="none", edgecolors="tab:orange", lw=1.5,
-                        zorder=4, clip_on=False)
-            ax0.annotate(str(s), (tq, tr), ha="center", va="center", fontsize=7, zorder=5,
-                         annotation_clip=False)
+            ax0.scatter(
+                [q],
+                [r],
+                s=160,
+                facecolors="none",
+                edgecolors="tab:orange",
+                lw=1.5,
+                ls="--",
+                zorder=4,
+            )
+            ax0.plot([q, tq], [r, tr], ls=":", color="tab:orange", lw=1, zorder=3, clip_on=False)
+            ax0.scatter(
+                [tq],
+                [tr],
+                s=160,
+                facecolors="none",
+                edgecolors="tab:orange",
+                lw=1.5,
+                zorder=4,
+                clip_on=False,
+            )
+            ax0.annotate(
+                str(s),
+                (tq, tr),
+                ha="center",
+                va="center",
+                fontsize=7,
+                zorder=5,
+                annotation_clip=False,
+            )
             continue
         ax0.scatter([q], [r], s=160, facecolors="none", edgecolors="black", lw=1.5, zorder=4)
         ax0.annotate(str(s), (q, r), ha="center", va="center", fontsize=7, zorder=5)
@@ -123,8 +150,13 @@ def render(ds, index: int, path: str | os.PathLike, dpi: int = 120,
         ax0.set_facecolor("0.93")  # outside the window
     present = sorted(set(sem[labelled].tolist()))
     names = classes.mpcat40()
-    ax0.legend(handles=[Patch(color=palette[k - 1], label=names[k]) for k in present],
-               loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=7, frameon=False)
+    ax0.legend(
+        handles=[Patch(color=palette[k - 1], label=names[k]) for k in present],
+        loc="upper left",
+        bbox_to_anchor=(1.0, 1.0),
+        fontsize=7,
+        frameon=False,
+    )
     title = f"metric map {S}x{S} x {cell:g} m (kappa nodes: {len(rec['kappa_vps'])})"
     if clipped:
         title += f"\norange: beyond the window ({', '.join(map(str, clipped))})"
@@ -142,19 +174,36 @@ def render(ds, index: int, path: str | os.PathLike, dpi: int = 120,
         else:
             style = dict(s=110, facecolors="white", edgecolors="0.3")
         ax1.scatter([right[s]], [fwd[s]], zorder=3, **style)
-        ax1.annotate(str(s), (right[s], fwd[s]), ha="center", va="center", fontsize=7,
-                     zorder=4, color="white" if visited[s] else "black")
+        ax1.annotate(
+            str(s),
+            (right[s], fwd[s]),
+            ha="center",
+            va="center",
+            fontsize=7,
+            zorder=4,
+            color="white" if visited[s] else "black",
+        )
     half = S * cell / 2
-    ax1.add_patch(Rectangle((-half, -half), 2 * half, 2 * half, fill=False, ls="--",
-                            color="0.4"))
-    ax1.arrow(0, 0, 0, 0.6 * cell * max(1, S // 7), width=0.03 * half, color="red",
-              zorder=5, length_includes_head=True)
+    ax1.add_patch(Rectangle((-half, -half), 2 * half, 2 * half, fill=False, ls="--", color="0.4"))
+    ax1.arrow(
+        0,
+        0,
+        0,
+        0.6 * cell * max(1, S // 7),
+        width=0.03 * half,
+        color="red",
+        zorder=5,
+        length_includes_head=True,
+    )
     ax1.set_aspect("equal")
     ax1.set_xlabel("right (m)")
     ax1.set_ylabel("forward (m)")
     ax1.set_title("topo map: current red, visited blue, ghosts hollow")
-    fig.suptitle(f"{meta['instr_id']}  scan {meta['scan']}  step {meta['t'] + 1}/"
-                 f"{meta['path_len']}  at {meta['vps'][-1]}", fontsize=10)
+    fig.suptitle(
+        f"{meta['instr_id']}  scan {meta['scan']}  step {meta['t'] + 1}/"
+        f"{meta['path_len']}  at {meta['vps'][-1]}",
+        fontsize=10,
+    )
     fig.tight_layout()
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -163,5 +212,3 @@ def render(ds, index: int, path: str | os.PathLike, dpi: int = 120,
     plt.close(fig)
     fileio.commit(tmp, out)
     return out
-
-

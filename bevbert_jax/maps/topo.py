@@ -101,9 +101,19 @@ class TopoMap:
         positions are rebuilt from their heading, elevation and distance.
     """
 
-    def __init__(self, *, max_nodes: int, max_cands: int, max_steps: int, max_views: int = 37,
-                 max_objects: int = 0, map_scale: int = 21, cell_size: float = 0.5,
-                 gasa_distances: str = "partial", graph: NavGraph | None = None):
+    def __init__(
+        self,
+        *,
+        max_nodes: int,
+        max_cands: int,
+        max_steps: int,
+        max_views: int = 37,
+        max_objects: int = 0,
+        map_scale: int = 21,
+        cell_size: float = 0.5,
+        gasa_distances: str = "partial",
+        graph: NavGraph | None = None,
+    ):
         if max_views < geometry.NUM_VIEWS:
             raise ValueError(f"maps.max_views={max_views} must be >= {geometry.NUM_VIEWS}")
         if gasa_distances not in registry.GASA_DISTANCES:
@@ -131,15 +141,30 @@ class TopoMap:
         """A map sized by ``config.maps`` (and ``model.max_objects`` when objects are used)."""
         p, m = config.maps, config.model
         objs = int(m.max_objects) if int(m.obj_feat_dim) > 0 else 0
-        return cls(max_nodes=int(p.max_nodes), max_cands=int(p.max_cands),
-                   max_steps=int(p.max_steps), max_views=int(p.max_views), max_objects=objs,
-                   map_scale=int(p.map_scale), cell_size=float(p.cell_size),
-                   gasa_distances=str(p.gasa_distances), graph=graph)
+        return cls(
+            max_nodes=int(p.max_nodes),
+            max_cands=int(p.max_cands),
+            max_steps=int(p.max_steps),
+            max_views=int(p.max_views),
+            max_objects=objs,
+            map_scale=int(p.map_scale),
+            cell_size=float(p.cell_size),
+            gasa_distances=str(p.gasa_distances),
+            graph=graph,
+        )
 
     @classmethod
-    def from_path(cls, graph: NavGraph, path: Sequence[str], t: int | None = None,
-                  heading: float = 0.0, *, discrete_heading: bool = True,
-                  num_objects: Sequence[int] | None = None, **kwargs) -> TopoMap:
+    def from_path(
+        cls,
+        graph: NavGraph,
+        path: Sequence[str],
+        t: int | None = None,
+        heading: float = 0.0,
+        *,
+        discrete_heading: bool = True,
+        num_objects: Sequence[int] | None = None,
+        **kwargs,
+    ) -> TopoMap:
         """The map after walking ``path[: t + 1]`` (``t`` = index of the current node).
 
         The agent starts on ``path[0]`` facing ``heading``; arriving at ``path[k]`` it faces
@@ -166,10 +191,14 @@ class TopoMap:
             raise ValueError(f"t={t} outside the path of {len(path)} viewpoints")
         for k, a, b in graph.bad_steps(path):  # the whole path: later steps are targets
             if a == b:
-                raise DataError(f"scan {graph.scan}: viewpoint {a} (step {k} of the path) is "
-                                "not an included node of the navigation graph")
-            raise DataError(f"scan {graph.scan}: path step {k} {a} -> {b} is not an edge of the "
-                            "navigation graph; fix the path or the connectivity file")
+                raise DataError(
+                    f"scan {graph.scan}: viewpoint {a} (step {k} of the path) is "
+                    "not an included node of the navigation graph"
+                )
+            raise DataError(
+                f"scan {graph.scan}: path step {k} {a} -> {b} is not an edge of the "
+                "navigation graph; fix the path or the connectivity file"
+            )
         m = cls(graph=graph, **kwargs)
         h = float(heading)
         for k in range(t + 1):
@@ -179,11 +208,15 @@ class TopoMap:
                 cand = next((c for c in prev.candidates if c.viewpoint == vp), None)
                 if cand is None:  # a repeated viewpoint (staying put) keeps the heading
                     if vp != prev.viewpoint:
-                        raise DataError(f"scan {graph.scan}: {vp} is not a candidate of "
-                                        f"{prev.viewpoint}")
+                        raise DataError(
+                            f"scan {graph.scan}: {vp} is not a candidate of {prev.viewpoint}"
+                        )
                 else:
-                    h = (float(geometry.view_heading(cand.view_index)) if discrete_heading
-                         else cand.abs_heading)
+                    h = (
+                        float(geometry.view_heading(cand.view_index))
+                        if discrete_heading
+                        else cand.abs_heading
+                    )
             n_obj = 0 if num_objects is None else int(num_objects[k])
             m.step(vp, h, graph.candidates(vp, h), num_objects=n_obj)
         return m
@@ -196,15 +229,22 @@ class TopoMap:
             raise DataError(
                 f"scan {self.scan or '?'}: the topo map needs more than maps.max_nodes="
                 f"{self.max_nodes} nodes (incl. stop) when adding viewpoint {vp}; raise "
-                "maps.max_nodes")
+                "maps.max_nodes"
+            )
         s = len(self.vps)
         self.vps.append(vp)
         self.positions.append(np.asarray(position, dtype=np.float64))
         self.slot[vp] = s
         return s
 
-    def step(self, vp: str, heading: float, candidates: Sequence[Candidate],
-             position=None, num_objects: int = 0) -> int:
+    def step(
+        self,
+        vp: str,
+        heading: float,
+        candidates: Sequence[Candidate],
+        position=None,
+        num_objects: int = 0,
+    ) -> int:
         """Moves the agent onto ``vp`` facing ``heading`` and adds what it observes there.
 
         Args:
@@ -222,17 +262,24 @@ class TopoMap:
         t = len(self.steps)
         where = f"scan {self.scan or '?'}, viewpoint {vp}"
         if t >= self.max_steps:
-            raise DataError(f"{where}: the walk needs more than maps.max_steps="
-                            f"{self.max_steps} steps; raise maps.max_steps")
+            raise DataError(
+                f"{where}: the walk needs more than maps.max_steps="
+                f"{self.max_steps} steps; raise maps.max_steps"
+            )
         if len(candidates) > self.max_cands:
-            raise DataError(f"{where}: {len(candidates)} navigable candidates exceed "
-                            f"maps.max_cands={self.max_cands}; raise maps.max_cands")
+            raise DataError(
+                f"{where}: {len(candidates)} navigable candidates exceed "
+                f"maps.max_cands={self.max_cands}; raise maps.max_cands"
+            )
         if not 0 <= num_objects <= self.max_objects:
-            raise DataError(f"{where}: {num_objects} objects exceed model.max_objects="
-                            f"{self.max_objects}")
+            raise DataError(
+                f"{where}: {num_objects} objects exceed model.max_objects={self.max_objects}"
+            )
         if t > 0 and vp not in self.slot:
-            raise DataError(f"{where}: the agent moved to a node that is not on its topo map "
-                            "(only observed nodes can be reached)")
+            raise DataError(
+                f"{where}: the agent moved to a node that is not on its topo map "
+                "(only observed nodes can be reached)"
+            )
         if self.graph is not None:
             pos = self.graph.position(vp)
         elif position is not None:
@@ -258,11 +305,14 @@ class TopoMap:
             if cs not in self.last_step:
                 seen = self.sightings.setdefault(cs, [])
                 if len(seen) >= self.tokens_per_step:
-                    raise DataError(f"{where}: ghost {c.viewpoint} seen more than "
-                                    f"{self.tokens_per_step} times; raise maps.max_views")
+                    raise DataError(
+                        f"{where}: ghost {c.viewpoint} seen more than "
+                        f"{self.tokens_per_step} times; raise maps.max_views"
+                    )
                 seen.append((t, int(c.view_index)))
-        self.steps.append(Step(s, vp, float(heading), tuple(candidates), tuple(slots),
-                               int(num_objects)))
+        self.steps.append(
+            Step(s, vp, float(heading), tuple(candidates), tuple(slots), int(num_objects))
+        )
         self._cache.clear()
         return s
 
@@ -326,8 +376,10 @@ class TopoMap:
         if a == b:
             return [a]
         if not np.isfinite(d[a - 1, b - 1]):
-            raise DataError(f"scan {self.scan or '?'}: no observed path from {self.vps[a]} to "
-                            f"{self.vps[b]} on the agent's graph")
+            raise DataError(
+                f"scan {self.scan or '?'}: no observed path from {self.vps[a]} to "
+                f"{self.vps[b]} on the agent's graph"
+            )
         out = [b - 1]
         while out[-1] != a - 1:
             out.append(int(pred[a - 1, out[-1]]))
@@ -345,8 +397,9 @@ class TopoMap:
         """
         s = self.slot.get(target) if isinstance(target, str) else int(target)
         if s is None or not 1 <= s < self.num_nodes:
-            raise DataError(f"scan {self.scan or '?'}: plan target {target!r} is not a node of "
-                            "the topo map")
+            raise DataError(
+                f"scan {self.scan or '?'}: plan target {target!r} is not a node of the topo map"
+            )
         return [self.vps[k] for k in self._agent_path(self.current, s)[1:]]
 
     def _graph_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -358,12 +411,15 @@ class TopoMap:
         if self.gasa_distances == "full":
             gi = np.array([self.graph.node(v) for v in self.vps[1:]], dtype=np.int64)
             dist = self.graph.distances[np.ix_(gi, gi)]
-            hops = np.array([len(self.graph.shortest_path_indices(gi[c - 1], gi[j])) - 1
-                             for j in range(n)], dtype=np.float64)
+            hops = np.array(
+                [len(self.graph.shortest_path_indices(gi[c - 1], gi[j])) - 1 for j in range(n)],
+                dtype=np.float64,
+            )
         else:
             dist = self.agent_distances()
-            hops = np.array([len(self._agent_path(c, j + 1)) - 1 for j in range(n)],
-                            dtype=np.float64)
+            hops = np.array(
+                [len(self._agent_path(c, j + 1)) - 1 for j in range(n)], dtype=np.float64
+            )
         out = (dist, dist[c - 1], hops)
         self._cache["terms"] = out
         return out
@@ -398,8 +454,9 @@ class TopoMap:
             if s == STOP or s == c:
                 out[k] = batch.location_feature(0.0, 0.0, 0.0, 0.0, 0.0)
                 continue
-            rh, re, eu = geometry.relative_location(self.positions[c], self.heading,
-                                                    self.positions[s])
+            rh, re, eu = geometry.relative_location(
+                self.positions[c], self.heading, self.positions[s]
+            )
             out[k] = batch.location_feature(rh, re, eu, sp[s - 1], hops[s - 1])
         return out
 
@@ -408,8 +465,13 @@ class TopoMap:
         if not len(slots):
             return np.zeros(0, np.int64)
         pos = np.stack([self.positions[s] for s in slots])
-        return metric.node_cell_index(pos, self.positions[self.current], self.heading,
-                                      map_scale=self.map_scale, cell_size=self.cell_size)
+        return metric.node_cell_index(
+            pos,
+            self.positions[self.current],
+            self.heading,
+            map_scale=self.map_scale,
+            cell_size=self.cell_size,
+        )
 
     # ---- static-shape arrays --------------------------------------------------------------
     def arrays(self) -> dict[str, np.ndarray]:
@@ -425,13 +487,14 @@ class TopoMap:
         w = np.zeros((N, K), np.float32)  # [N, K]
         for s, t in self.last_step.items():
             st = self.steps[t]
-            toks = list(range(geometry.NUM_VIEWS)) + [self.max_views + o
-                                                      for o in range(st.num_objects)]
-            idx[s, :len(toks)] = np.asarray(toks) + t * K
-            w[s, :len(toks)] = 1.0 / len(toks)
+            toks = list(range(geometry.NUM_VIEWS)) + [
+                self.max_views + o for o in range(st.num_objects)
+            ]
+            idx[s, : len(toks)] = np.asarray(toks) + t * K
+            w[s, : len(toks)] = 1.0 / len(toks)
         for s, seen in self.sightings.items():
-            idx[s, :len(seen)] = [t * K + v for t, v in seen]
-            w[s, :len(seen)] = 1.0 / len(seen)
+            idx[s, : len(seen)] = [t * K + v for t, v in seen]
+            w[s, : len(seen)] = 1.0 / len(seen)
         step_ids = np.zeros(N, np.int32)  # [N]
         visited = np.zeros(N, bool)  # [N]
         for s, t in self.last_step.items():
@@ -444,8 +507,9 @@ class TopoMap:
         dists = np.zeros((N, N), np.float32)  # [N, N]
         dists[1:n, 1:n] = dist
         if not np.all(np.isfinite(dists)):
-            raise DataError(f"scan {self.scan or '?'}: the topo map has nodes with no path "
-                            "between them")
+            raise DataError(
+                f"scan {self.scan or '?'}: the topo map has nodes with no path between them"
+            )
         cell = np.full(N, -1, np.int32)  # [N]
         cand = list(self.steps[-1].cand_slots)
         cand_cells = self.cells_of(cand)
@@ -453,9 +517,18 @@ class TopoMap:
         cell[STOP] = metric.centre_index(S)
         nav = metric.navigability(cand_cells, S) > 0
         start = self.location_features([self.steps[0].slot])[0]
-        return dict(node_view_idx=idx, node_view_w=w, node_step_ids=step_ids, node_mask=mask,
-                    node_visited=visited, node_loc_fts=loc, node_dists=dists, node_cell=cell,
-                    map_nav=nav, map_start_loc_fts=start)
+        return dict(
+            node_view_idx=idx,
+            node_view_w=w,
+            node_step_ids=step_ids,
+            node_mask=mask,
+            node_visited=visited,
+            node_loc_fts=loc,
+            node_dists=dists,
+            node_cell=cell,
+            map_nav=nav,
+            map_start_loc_fts=start,
+        )
 
     def pano_directions(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Absolute direction and type of every view token of the walked steps.
@@ -485,8 +558,9 @@ class TopoMap:
                 nav[t, v] = 1
         return h, e, nav
 
-    def pano_arrays(self, view_angle_frame: str = "agent",
-                    angle_dim: int = 4) -> dict[str, np.ndarray]:
+    def pano_arrays(
+        self, view_angle_frame: str = "agent", angle_dim: int = 4
+    ) -> dict[str, np.ndarray]:
         """Per-step view-token fields of :mod:`bevbert_jax.batch`: ``pano_angles`` [T, V, A],
         ``pano_nav_types`` and ``pano_mask`` [T, V] (view ``v`` is token ``v``; the features
         come from the observation store).
@@ -496,19 +570,29 @@ class TopoMap:
         """
         h, e, nav = self.pano_directions()
         base = np.array([st.heading for st in self.steps])
-        return pano_fields(h, e, nav, base, self.max_steps, self.max_views, view_angle_frame,
-                           angle_dim)
+        return pano_fields(
+            h, e, nav, base, self.max_steps, self.max_views, view_angle_frame, angle_dim
+        )
 
     def __repr__(self) -> str:
-        kinds = ["stop"] + ["current" if s == self.current else
-                            ("visited" if s in self.last_step else "ghost")
-                            for s in range(1, self.num_nodes)]
+        kinds = ["stop"] + [
+            "current" if s == self.current else ("visited" if s in self.last_step else "ghost")
+            for s in range(1, self.num_nodes)
+        ]
         nodes = ", ".join(f"{s}:{self.vps[s] or 'stop'}({k})" for s, k in enumerate(kinds))
         return f"TopoMap(scan={self.scan!r}, steps={len(self.steps)}, nodes=[{nodes}])"
 
 
-def pano_fields(headings, elevations, nav, step_headings, max_steps: int, max_views: int,
-                view_angle_frame: str = "agent", angle_dim: int = 4) -> dict[str, np.ndarray]:
+def pano_fields(
+    headings,
+    elevations,
+    nav,
+    step_headings,
+    max_steps: int,
+    max_views: int,
+    view_angle_frame: str = "agent",
+    angle_dim: int = 4,
+) -> dict[str, np.ndarray]:
     """Padded pano fields from :meth:`TopoMap.pano_directions` output (also used by loaders).
 
     Args:
@@ -531,12 +615,13 @@ def pano_fields(headings, elevations, nav, step_headings, max_steps: int, max_vi
     if view_angle_frame == "agent":
         h = h - np.asarray(step_headings, np.float64)[:, None]
     ang = np.zeros((max_steps, max_views, angle_dim), np.float32)
-    ang[:n, :geometry.NUM_VIEWS] = geometry.angle_features(geometry.wrap_angle(h),
-                                                           elevations, angle_dim)
+    ang[:n, : geometry.NUM_VIEWS] = geometry.angle_features(
+        geometry.wrap_angle(h), elevations, angle_dim
+    )
     types = np.zeros((max_steps, max_views), np.int32)
-    types[:n, :geometry.NUM_VIEWS] = nav
+    types[:n, : geometry.NUM_VIEWS] = nav
     mask = np.zeros((max_steps, max_views), bool)
-    mask[:n, :geometry.NUM_VIEWS] = True
+    mask[:n, : geometry.NUM_VIEWS] = True
     return dict(pano_angles=ang, pano_nav_types=types, pano_mask=mask)
 
 
@@ -544,7 +629,13 @@ def topo_kwargs(config) -> dict:
     """The :class:`TopoMap` size and convention arguments of a config (the batch layout's sizes,
     :func:`bevbert_jax.batch.sizes`, plus the map's cell size and GASA distances)."""
     s = batch.sizes(config)
-    return dict(max_nodes=s["N"], max_cands=int(config.maps.max_cands), max_steps=s["T"],
-                max_views=s["V"], max_objects=s["O"], map_scale=s["S"],
-                cell_size=float(config.maps.cell_size),
-                gasa_distances=str(config.maps.gasa_distances))
+    return dict(
+        max_nodes=s["N"],
+        max_cands=int(config.maps.max_cands),
+        max_steps=s["T"],
+        max_views=s["V"],
+        max_objects=s["O"],
+        map_scale=s["S"],
+        cell_size=float(config.maps.cell_size),
+        gasa_distances=str(config.maps.gasa_distances),
+    )

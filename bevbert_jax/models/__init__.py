@@ -6,13 +6,12 @@
 """
 
 from bevbert_jax.models.bevbert import (
-                                        BEVBert,
-                                        count_params,
-                                        from_config,
-                                        init_batch,
-                                        init_params,
-                                        param_shapes,
+    BEVBert,
+    count_params,
+    from_config,
+    init_batch,
+    init_params,
+    param_shapes,
 )
 
-__all__ = ["BEVBert", "count_params", "from_config", "init_batch", "init_params",
-           "param_shapes"]
+__all__ = ["BEVBert", "count_params", "from_config", "init_batch", "init_params", "param_shapes"]

@@ -97,34 +97,55 @@ class BEVBert(nn.Module):
 
     def setup(self):
         if self.map_variant not in registry.MAP_VARIANTS:
-            raise ValueError(f"map_variant={self.map_variant!r}; use one of "
-                             f"{registry.MAP_VARIANTS}")
+            raise ValueError(
+                f"map_variant={self.map_variant!r}; use one of {registry.MAP_VARIANTS}"
+            )
         tasks = self.task_set
         lang_side = "mlm" in tasks
-        common = dict(hidden=self.hidden, num_heads=self.num_heads,
-                      intermediate=self.intermediate, dropout=self.dropout, eps=self.eps,
-                      dtype=self.dtype, remat=self.remat)
-        self.text = TextEncoder(self.vocab_size, num_layers=self.text_layers,
-                                max_positions=self.max_positions,
-                                type_vocab_size=self.type_vocab_size,
-                                position_offset=self.position_offset,
-                                attention_dropout=self.attention_dropout, **common)
+        common = dict(
+            hidden=self.hidden,
+            num_heads=self.num_heads,
+            intermediate=self.intermediate,
+            dropout=self.dropout,
+            eps=self.eps,
+            dtype=self.dtype,
+            remat=self.remat,
+        )
+        self.text = TextEncoder(
+            self.vocab_size,
+            num_layers=self.text_layers,
+            max_positions=self.max_positions,
+            type_vocab_size=self.type_vocab_size,
+            position_offset=self.position_offset,
+            attention_dropout=self.attention_dropout,
+            **common,
+        )
         if self.has_topo or self.has_objects:
-            self.pano = PanoEncoder(num_layers=self.pano_layers,
-                                    obj_separate_linear=(self.has_objects and self.obj_feat_dim
-                                                         != self.view_feat_dim),
-                                    use_objects=self.has_objects, **common)
+            self.pano = PanoEncoder(
+                num_layers=self.pano_layers,
+                obj_separate_linear=(self.has_objects and self.obj_feat_dim != self.view_feat_dim),
+                use_objects=self.has_objects,
+                **common,
+            )
         if self.has_topo:
-            self.topo = TopoEncoder(num_layers=self.topo_layers,
-                                    max_action_steps=self.max_action_steps,
-                                    use_gasa=self.use_gasa, gasa_max_dist=self.gasa_max_dist,
-                                    lang_side=lang_side,
-                                    attention_dropout=self.attention_dropout, **common)
+            self.topo = TopoEncoder(
+                num_layers=self.topo_layers,
+                max_action_steps=self.max_action_steps,
+                use_gasa=self.use_gasa,
+                gasa_max_dist=self.gasa_max_dist,
+                lang_side=lang_side,
+                attention_dropout=self.attention_dropout,
+                **common,
+            )
             self.global_sap = ClsHead(self.hidden, 1, self.dtype)
         if self.has_metric:
-            self.metric = MetricEncoder(num_layers=self.metric_layers, map_scale=self.map_scale,
-                                        lang_side=lang_side,
-                                        attention_dropout=self.attention_dropout, **common)
+            self.metric = MetricEncoder(
+                num_layers=self.metric_layers,
+                map_scale=self.map_scale,
+                lang_side=lang_side,
+                attention_dropout=self.attention_dropout,
+                **common,
+            )
             self.local_sap = ClsHead(self.hidden, 1, self.dtype)
             if "msi" in tasks:
                 self.msi_head = ClsHead(self.hidden, self.num_sem_classes, self.dtype)
@@ -139,25 +160,44 @@ class BEVBert(nn.Module):
         self.feat_drop = Dropout(self.feat_dropout)
 
     # ---- stages ------------------------------------------------------------------------------
-    def encode_text(self, txt_ids: jax.Array, txt_mask: jax.Array,
-                    deterministic: bool = True) -> jax.Array:
+    def encode_text(
+        self, txt_ids: jax.Array, txt_mask: jax.Array, deterministic: bool = True
+    ) -> jax.Array:
         """Stage 1: token ids [B, L] int32, mask [B, L] -> contextual words [B, L, D]."""
         return self.text(txt_ids, txt_mask, deterministic)
 
-    def encode_pano(self, pano_feats, pano_angles, pano_nav_types, pano_mask, obj_feats=None,
-                    obj_angles=None, obj_boxes=None, obj_mask=None,
-                    deterministic: bool = True):
+    def encode_pano(
+        self,
+        pano_feats,
+        pano_angles,
+        pano_nav_types,
+        pano_mask,
+        obj_feats=None,
+        obj_angles=None,
+        obj_boxes=None,
+        obj_mask=None,
+        deterministic: bool = True,
+    ):
         """Stage 2: every step's panorama -> (tokens [B, T, V + O, D], mask [B, T, V + O]).
 
         Inputs as in :mod:`bevbert_jax.batch` (``pano_*`` [B, T, V, ...], ``obj_*``
         [B, T, O, ...] or None). Feature dropout is not applied here (see ``__call__``).
         """
         type_embed = self.text.embeddings.type_embedding(1)
-        return self.pano(pano_feats, pano_angles, pano_nav_types, pano_mask, type_embed,
-                         obj_feats, obj_angles, obj_boxes, obj_mask, deterministic)
+        return self.pano(
+            pano_feats,
+            pano_angles,
+            pano_nav_types,
+            pano_mask,
+            type_embed,
+            obj_feats,
+            obj_angles,
+            obj_boxes,
+            obj_mask,
+            deterministic,
+        )
 
-    def _cell_tokens(self, map_feats, map_nav, map_mask, map_start_loc_fts, obj_embeds,
-                     obj_mask):
+    def _cell_tokens(self, map_feats, map_nav, map_mask, map_start_loc_fts, obj_embeds, obj_mask):
         cells = self.metric.embed(map_feats, map_nav, map_start_loc_fts)  # [B, S*S, D]
         b, m = cells.shape[:2]
         if self.mask_unobserved_cells:  # centre and candidate cells stay visible
@@ -169,9 +209,25 @@ class BEVBert(nn.Module):
             cell_mask = jnp.concatenate([cell_mask, obj_mask], axis=1)
         return cells, cell_mask
 
-    def navigate(self, txt_embeds, txt_mask, node_feats, node_step_ids, node_loc_fts, node_mask,
-                 node_visited, node_dists, map_feats, map_nav, map_mask, map_start_loc_fts,
-                 node_cell, obj_embeds=None, obj_mask=None, deterministic: bool = True):
+    def navigate(
+        self,
+        txt_embeds,
+        txt_mask,
+        node_feats,
+        node_step_ids,
+        node_loc_fts,
+        node_mask,
+        node_visited,
+        node_dists,
+        map_feats,
+        map_nav,
+        map_mask,
+        map_start_loc_fts,
+        node_cell,
+        obj_embeds=None,
+        obj_mask=None,
+        deterministic: bool = True,
+    ):
         """Stage 3: navigation scores over given node and cell inputs.
 
         Args:
@@ -200,8 +256,9 @@ class BEVBert(nn.Module):
             nodes = self.topo(txt_embeds, txt_bias, x, node_mask, node_dists, deterministic)
             out["node_embeds"] = nodes
         if self.has_metric:
-            tokens, tok_mask = self._cell_tokens(map_feats, map_nav, map_mask, map_start_loc_fts,
-                                                 obj_embeds, obj_mask)
+            tokens, tok_mask = self._cell_tokens(
+                map_feats, map_nav, map_mask, map_start_loc_fts, obj_embeds, obj_mask
+            )
             enc = self.metric(txt_embeds, txt_bias, tokens, tok_mask, deterministic)
             m = map_feats.shape[1] * map_feats.shape[2]
             cells = enc[:, :m]
@@ -210,13 +267,21 @@ class BEVBert(nn.Module):
                 og = self.og_head(enc[:, m:])[..., 0]
                 out["og_logits"] = jnp.where(obj_mask, og, NEG_INF)
                 out["obj_embeds"] = enc[:, m:]
-        out.update(hsap_scores(
-            nodes, cells, node_cell, node_mask, node_visited,
-            global_head=self.global_sap if self.has_topo else None,
-            local_head=self.local_sap if self.has_metric else None,
-            fuse_head=self.sap_fuse if self.has_topo and self.has_metric
-            and self.fusion == "dynamic" else None,
-            rule=self.fusion_rule))
+        out.update(
+            hsap_scores(
+                nodes,
+                cells,
+                node_cell,
+                node_mask,
+                node_visited,
+                global_head=self.global_sap if self.has_topo else None,
+                local_head=self.local_sap if self.has_metric else None,
+                fuse_head=self.sap_fuse
+                if self.has_topo and self.has_metric and self.fusion == "dynamic"
+                else None,
+                rule=self.fusion_rule,
+            )
+        )
         return out
 
     # ---- helpers over a full batch --------------------------------------------------------
@@ -234,21 +299,28 @@ class BEVBert(nn.Module):
             obj_feats = jnp.where(hide[..., None], 0.0, obj_feats)
         if need_pano:
             tokens, _ = self.encode_pano(
-                drop(batch["pano_feats"]), batch["pano_angles"], batch["pano_nav_types"],
-                batch["pano_mask"], drop(obj_feats) if has_obj else None,
+                drop(batch["pano_feats"]),
+                batch["pano_angles"],
+                batch["pano_nav_types"],
+                batch["pano_mask"],
+                drop(obj_feats) if has_obj else None,
                 batch.get("obj_angles") if has_obj else None,
                 batch.get("obj_boxes") if has_obj else None,
-                batch.get("obj_mask") if has_obj else None, deterministic)
+                batch.get("obj_mask") if has_obj else None,
+                deterministic,
+            )
             if self.has_topo:
-                prep["node_feats"] = gather_nodes(tokens, batch["node_view_idx"],
-                                                  batch["node_view_w"])
+                prep["node_feats"] = gather_nodes(
+                    tokens, batch["node_view_idx"], batch["node_view_w"]
+                )
             if has_obj:
                 cur = self._cur_step(batch)
                 v = batch["pano_feats"].shape[2]
                 step_tok = jnp.take_along_axis(tokens, cur[:, None, None, None], axis=1)[:, 0]
                 prep["obj_embeds"] = step_tok[:, v:]
-                prep["obj_mask"] = jnp.take_along_axis(batch["obj_mask"], cur[:, None, None],
-                                                       axis=1)[:, 0]
+                prep["obj_mask"] = jnp.take_along_axis(
+                    batch["obj_mask"], cur[:, None, None], axis=1
+                )[:, 0]
         if self.has_metric:
             feats = batch["map_feats"]
             if zero_cells is not None:
@@ -262,9 +334,12 @@ class BEVBert(nn.Module):
         return jnp.maximum(jnp.max(batch["node_step_ids"], axis=1) - 1, 0).astype(jnp.int32)
 
     def _map_args(self, batch, prep):
-        return dict(map_feats=prep.get("map_feats", batch.get("map_feats")),
-                    map_nav=batch["map_nav"], map_mask=batch["map_mask"],
-                    map_start_loc_fts=batch["map_start_loc_fts"])
+        return dict(
+            map_feats=prep.get("map_feats", batch.get("map_feats")),
+            map_nav=batch["map_nav"],
+            map_mask=batch["map_mask"],
+            map_start_loc_fts=batch["map_start_loc_fts"],
+        )
 
     # ---- task forwards ------------------------------------------------------------------------
     def __call__(self, batch: dict, task: str = "hsap", deterministic: bool = True) -> dict:
@@ -297,29 +372,45 @@ class BEVBert(nn.Module):
         prep = self._inputs(batch, deterministic)
         b, n = batch["node_mask"].shape
         node_feats = prep.get("node_feats", jnp.zeros((b, n, self.hidden), self.dtype))
-        return self.navigate(txt, batch["txt_mask"], node_feats, batch["node_step_ids"],
-                             batch["node_loc_fts"], batch["node_mask"], batch["node_visited"],
-                             batch["node_dists"], node_cell=batch["node_cell"],
-                             obj_embeds=prep.get("obj_embeds"), obj_mask=prep.get("obj_mask"),
-                             deterministic=deterministic, **self._map_args(batch, prep))
+        return self.navigate(
+            txt,
+            batch["txt_mask"],
+            node_feats,
+            batch["node_step_ids"],
+            batch["node_loc_fts"],
+            batch["node_mask"],
+            batch["node_visited"],
+            batch["node_dists"],
+            node_cell=batch["node_cell"],
+            obj_embeds=prep.get("obj_embeds"),
+            obj_mask=prep.get("obj_mask"),
+            deterministic=deterministic,
+            **self._map_args(batch, prep),
+        )
 
     def _forward_mlm(self, batch, deterministic):
         if "mlm" not in self.task_set:
-            raise ValueError("the MLM forward needs 'mlm' in the model's tasks (it builds the "
-                             "language side of the cross-modal layers and the MLM head)")
+            raise ValueError(
+                "the MLM forward needs 'mlm' in the model's tasks (it builds the "
+                "language side of the cross-modal layers and the MLM head)"
+            )
         txt = self.encode_text(batch["txt_ids"], batch["txt_mask"], deterministic)
         txt_bias = key_bias(batch["txt_mask"])
         prep = self._inputs(batch, deterministic)
         out_txt = jnp.zeros_like(txt)
         if self.has_topo:
             x = self.topo.embed(prep["node_feats"], batch["node_step_ids"], batch["node_loc_fts"])
-            out_txt = out_txt + self.topo.lang(txt, txt_bias, x, batch["node_mask"],
-                                               deterministic)
+            out_txt = out_txt + self.topo.lang(txt, txt_bias, x, batch["node_mask"], deterministic)
         if self.has_metric:
             a = self._map_args(batch, prep)
-            tokens, tok_mask = self._cell_tokens(a["map_feats"], a["map_nav"], a["map_mask"],
-                                                 a["map_start_loc_fts"], prep.get("obj_embeds"),
-                                                 prep.get("obj_mask"))
+            tokens, tok_mask = self._cell_tokens(
+                a["map_feats"],
+                a["map_nav"],
+                a["map_mask"],
+                a["map_start_loc_fts"],
+                prep.get("obj_embeds"),
+                prep.get("obj_mask"),
+            )
             out_txt = out_txt + self.metric.lang(txt, txt_bias, tokens, tok_mask, deterministic)
         pos = batch["mlm_positions"]  # [B, P]
         h = jnp.take_along_axis(out_txt, pos[..., None], axis=1)  # [B, P, D]
@@ -331,24 +422,35 @@ class BEVBert(nn.Module):
         txt = self.encode_text(batch["txt_ids"], batch["txt_mask"], deterministic)
         prep = self._inputs(batch, deterministic, zero_cells=batch["msi_cells"])
         a = self._map_args(batch, prep)
-        tokens, tok_mask = self._cell_tokens(a["map_feats"], a["map_nav"], a["map_mask"],
-                                             a["map_start_loc_fts"], prep.get("obj_embeds"),
-                                             prep.get("obj_mask"))
+        tokens, tok_mask = self._cell_tokens(
+            a["map_feats"],
+            a["map_nav"],
+            a["map_mask"],
+            a["map_start_loc_fts"],
+            prep.get("obj_embeds"),
+            prep.get("obj_mask"),
+        )
         enc = self.metric(txt, key_bias(batch["txt_mask"]), tokens, tok_mask, deterministic)
         s = batch["map_feats"].shape[1]
-        logits = self.msi_head(enc[:, :s * s])
+        logits = self.msi_head(enc[:, : s * s])
         return {"msi_logits": logits.reshape(logits.shape[0], s, s, -1)}
 
     def _forward_objects(self, batch, task, deterministic):
         if not (self.has_objects and self.has_metric):
             raise ValueError(f"{task} needs objects (model.obj_feat_dim > 0) and the metric map")
         txt = self.encode_text(batch["txt_ids"], batch["txt_mask"], deterministic)
-        prep = self._inputs(batch, deterministic,
-                            zero_cur_objs=batch["mrc_mask"] if task == "mrc" else None)
+        prep = self._inputs(
+            batch, deterministic, zero_cur_objs=batch["mrc_mask"] if task == "mrc" else None
+        )
         a = self._map_args(batch, prep)
-        tokens, tok_mask = self._cell_tokens(a["map_feats"], a["map_nav"], a["map_mask"],
-                                             a["map_start_loc_fts"], prep["obj_embeds"],
-                                             prep["obj_mask"])
+        tokens, tok_mask = self._cell_tokens(
+            a["map_feats"],
+            a["map_nav"],
+            a["map_mask"],
+            a["map_start_loc_fts"],
+            prep["obj_embeds"],
+            prep["obj_mask"],
+        )
         enc = self.metric(txt, key_bias(batch["txt_mask"]), tokens, tok_mask, deterministic)
         m = batch["map_feats"].shape[1] * batch["map_feats"].shape[2]
         objs = enc[:, m:]
@@ -374,21 +476,38 @@ def from_config(config, tasks: Sequence[str] | None = None, dtype: str | None = 
     if problems:
         raise ConfigError("invalid model config:\n  " + "\n  ".join(problems))
     return BEVBert(
-        vocab_size=int(m.vocab_size), hidden=int(m.hidden_size), num_heads=int(m.num_heads),
-        intermediate=int(m.intermediate_size), text_layers=int(m.text_layers),
-        pano_layers=int(m.pano_layers), topo_layers=int(m.topo_layers),
-        metric_layers=int(m.metric_layers), max_positions=int(m.max_position_embeddings),
-        type_vocab_size=int(m.type_vocab_size), position_offset=int(m.text_position_offset),
-        view_feat_dim=int(m.view_feat_dim), grid_feat_dim=int(m.grid_feat_dim),
-        obj_feat_dim=int(m.obj_feat_dim), obj_prob_size=int(m.obj_prob_size),
-        num_sem_classes=int(m.num_sem_classes), max_action_steps=int(m.max_action_steps),
-        map_scale=int(m.map_scale), map_variant=str(m.map_variant), tasks=tasks,
-        use_gasa=bool(m.gasa), gasa_max_dist=float(m.gasa_max_dist), fusion=str(m.fusion),
-        fusion_rule=str(m.hsap_fusion_rule), mask_unobserved_cells=bool(m.mask_unobserved_cells),
-        dropout=float(m.dropout), attention_dropout=float(m.attention_dropout),
-        feat_dropout=float(m.feat_dropout), eps=float(m.layer_norm_eps),
+        vocab_size=int(m.vocab_size),
+        hidden=int(m.hidden_size),
+        num_heads=int(m.num_heads),
+        intermediate=int(m.intermediate_size),
+        text_layers=int(m.text_layers),
+        pano_layers=int(m.pano_layers),
+        topo_layers=int(m.topo_layers),
+        metric_layers=int(m.metric_layers),
+        max_positions=int(m.max_position_embeddings),
+        type_vocab_size=int(m.type_vocab_size),
+        position_offset=int(m.text_position_offset),
+        view_feat_dim=int(m.view_feat_dim),
+        grid_feat_dim=int(m.grid_feat_dim),
+        obj_feat_dim=int(m.obj_feat_dim),
+        obj_prob_size=int(m.obj_prob_size),
+        num_sem_classes=int(m.num_sem_classes),
+        max_action_steps=int(m.max_action_steps),
+        map_scale=int(m.map_scale),
+        map_variant=str(m.map_variant),
+        tasks=tasks,
+        use_gasa=bool(m.gasa),
+        gasa_max_dist=float(m.gasa_max_dist),
+        fusion=str(m.fusion),
+        fusion_rule=str(m.hsap_fusion_rule),
+        mask_unobserved_cells=bool(m.mask_unobserved_cells),
+        dropout=float(m.dropout),
+        attention_dropout=float(m.attention_dropout),
+        feat_dropout=float(m.feat_dropout),
+        eps=float(m.layer_norm_eps),
         dtype=jnp.bfloat16 if (dtype or m.dtype) == "bfloat16" else jnp.float32,
-        remat=bool(m.remat))
+        remat=bool(m.remat),
+    )
 
 
 def init_batch(config, batch_size: int = 1, tasks: Sequence[str] | None = None) -> dict:

@@ -55,8 +55,15 @@ def gather_cells(cell_values: jax.Array, node_cell: jax.Array) -> tuple[jax.Arra
     return jnp.take_along_axis(cell_values, idx, axis=1), in_local
 
 
-def fuse_scores(s_global: jax.Array, s_local: jax.Array, gate: jax.Array, node_mask: jax.Array,
-                node_visited: jax.Array, in_local: jax.Array, rule: str = "paper"):
+def fuse_scores(
+    s_global: jax.Array,
+    s_local: jax.Array,
+    gate: jax.Array,
+    node_mask: jax.Array,
+    node_visited: jax.Array,
+    in_local: jax.Array,
+    rule: str = "paper",
+):
     """Hybrid action scores over nodes (paper Eq. 4), visited and padded nodes masked.
 
     Args:
@@ -91,13 +98,25 @@ def fuse_scores(s_global: jax.Array, s_local: jax.Array, gate: jax.Array, node_m
         fused = g + jnp.where(in_local, l_, backoff)
     else:
         raise ValueError(f"unknown HSAP fusion rule {rule!r}; use paper or reference")
-    return dict(global_logits=jnp.where(choosable, g, NEG_INF),
-                local_logits=jnp.where(local_ok, l_, NEG_INF),
-                fused_logits=jnp.where(choosable, fused, NEG_INF))
+    return dict(
+        global_logits=jnp.where(choosable, g, NEG_INF),
+        local_logits=jnp.where(local_ok, l_, NEG_INF),
+        fused_logits=jnp.where(choosable, fused, NEG_INF),
+    )
 
 
-def hsap_scores(node_embeds, cell_embeds, node_cell, node_mask, node_visited, *, global_head,
-                local_head, fuse_head, rule: str = "paper") -> dict:
+def hsap_scores(
+    node_embeds,
+    cell_embeds,
+    node_cell,
+    node_mask,
+    node_visited,
+    *,
+    global_head,
+    local_head,
+    fuse_head,
+    rule: str = "paper",
+) -> dict:
     """Hybrid action scores of a map variant (paper Eq. 3-4).
 
     Args:

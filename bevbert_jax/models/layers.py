@@ -93,23 +93,39 @@ def dense_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_ele
     axis of ``lhs`` with axis 0 of a 2-D ``rhs``, no batch axes) goes to ``lax.dot_general``.
     """
     dense = (((lhs.ndim - 1,), (0,)), ((), ()))
-    if (rhs.ndim != 2 or tuple(map(tuple, dimension_numbers[0])) != dense[0]
-            or tuple(map(tuple, dimension_numbers[1])) != dense[1]
-            or preferred_element_type is not None):
-        return jax.lax.dot_general(lhs, rhs, dimension_numbers, precision=precision,
-                                   preferred_element_type=preferred_element_type)
+    if (
+        rhs.ndim != 2
+        or tuple(map(tuple, dimension_numbers[0])) != dense[0]
+        or tuple(map(tuple, dimension_numbers[1])) != dense[1]
+        or preferred_element_type is not None
+    ):
+        return jax.lax.dot_general(
+            lhs,
+            rhs,
+            dimension_numbers,
+            precision=precision,
+            preferred_element_type=preferred_element_type,
+        )
     y = contract("md,df->mf", lhs.reshape(-1, lhs.shape[-1]), rhs)
     return y.reshape(lhs.shape[:-1] + (rhs.shape[1],))
 
 
-def Dense(features: int, dtype: Dtype = jnp.float32, name: str | None = None,
-          use_bias: bool = True) -> nn.Dense:  # noqa: N802 - reads like the module it builds
+def Dense(
+    features: int, dtype: Dtype = jnp.float32, name: str | None = None, use_bias: bool = True
+) -> nn.Dense:  # noqa: N802 - reads like the module it builds
     """nn.Dense with BERT init (normal 0.02, zero bias), float32 params and a compute dtype.
 
     Products go through :func:`dense_dot_general` (fast bf16 on CPU; unchanged in float32).
     """
-    return nn.Dense(features, use_bias=use_bias, dtype=dtype, param_dtype=jnp.float32,
-                    kernel_init=dense_init(), dot_general=dense_dot_general, name=name)
+    return nn.Dense(
+        features,
+        use_bias=use_bias,
+        dtype=dtype,
+        param_dtype=jnp.float32,
+        kernel_init=dense_init(),
+        dot_general=dense_dot_general,
+        name=name,
+    )
 
 
 def _fmix32(h: jax.Array) -> jax.Array:
@@ -135,19 +151,20 @@ def keep_mask(key: jax.Array, shape: tuple[int, ...], keep_prob: float) -> jax.A
     a general-purpose RNG.
     """
     n = math.prod(shape)
-    if n >= 2 ** 32:
+    if n >= 2**32:
         raise ValueError(f"dropout over {n} elements; at most 2**32 - 1 per call")
     words = jax.random.key_data(key).reshape(-1).astype(jnp.uint32)
     s0 = functools.reduce(jnp.bitwise_xor, [words[i] for i in range(0, words.shape[0], 2)])
-    s1 = functools.reduce(jnp.bitwise_xor, [words[i] for i in range(1, words.shape[0], 2)],
-                          jnp.uint32(0x27D4EB2F))
+    s1 = functools.reduce(
+        jnp.bitwise_xor, [words[i] for i in range(1, words.shape[0], 2)], jnp.uint32(0x27D4EB2F)
+    )
     idx = jnp.zeros(shape, jnp.uint32)
     stride = 1
     for axis in range(len(shape) - 1, -1, -1):
         idx = idx + jax.lax.broadcasted_iota(jnp.uint32, shape, axis) * jnp.uint32(stride)
         stride *= shape[axis]
     h = _fmix32(_fmix32(idx * jnp.uint32(0x9E3779B1) + s0) ^ s1)
-    threshold = min(int(round(keep_prob * 2.0 ** 32)), 2 ** 32 - 1)
+    threshold = min(int(round(keep_prob * 2.0**32)), 2**32 - 1)
     return h < jnp.uint32(threshold)
 
 
@@ -178,9 +195,16 @@ def layer_norm(eps: float, dtype: Dtype, name: str) -> nn.LayerNorm:
     return nn.LayerNorm(epsilon=eps, dtype=dtype, param_dtype=jnp.float32, name=name)
 
 
-def attention(q: jax.Array, k: jax.Array, v: jax.Array, bias: jax.Array | None,
-              num_heads: int, dropout_rate: float, deterministic: bool,
-              module: nn.Module) -> jax.Array:
+def attention(
+    q: jax.Array,
+    k: jax.Array,
+    v: jax.Array,
+    bias: jax.Array | None,
+    num_heads: int,
+    dropout_rate: float,
+    deterministic: bool,
+    module: nn.Module,
+) -> jax.Array:
     """Scaled dot-product attention over projected q [B, Lq, D], k/v [B, Lk, D] -> [B, Lq, D].
 
     ``bias`` (float32, broadcastable to [B, H, Lq, Lk]) is added to the logits before the
@@ -220,8 +244,13 @@ class AttentionBlock(nn.Module):
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x: jax.Array, ctx: jax.Array | None = None,
-                 bias: jax.Array | None = None, deterministic: bool = True) -> jax.Array:
+    def __call__(
+        self,
+        x: jax.Array,
+        ctx: jax.Array | None = None,
+        bias: jax.Array | None = None,
+        deterministic: bool = True,
+    ) -> jax.Array:
         ctx = x if ctx is None else ctx
         q = Dense(self.hidden, self.dtype, name="query")(x)
         k = Dense(self.hidden, self.dtype, name="key")(ctx)
@@ -265,10 +294,18 @@ class TransformerLayer(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, bias: jax.Array, deterministic: bool = True) -> jax.Array:
-        x = AttentionBlock(self.hidden, self.num_heads, self.dropout, self.attention_dropout,
-                           self.eps, self.dtype, name="attn")(x, None, bias, deterministic)
-        return FFNBlock(self.hidden, self.intermediate, self.dropout, self.eps, self.dtype,
-                        name="ffn")(x, deterministic)
+        x = AttentionBlock(
+            self.hidden,
+            self.num_heads,
+            self.dropout,
+            self.attention_dropout,
+            self.eps,
+            self.dtype,
+            name="attn",
+        )(x, None, bias, deterministic)
+        return FFNBlock(
+            self.hidden, self.intermediate, self.dropout, self.eps, self.dtype, name="ffn"
+        )(x, deterministic)
 
 
 class PreLNLayer(nn.Module):
@@ -324,10 +361,21 @@ class CrossModalLayer(nn.Module):
     lang_side: bool = False
 
     def setup(self):
-        att = dict(hidden=self.hidden, num_heads=self.num_heads, dropout=self.dropout,
-                   attention_dropout=self.attention_dropout, eps=self.eps, dtype=self.dtype)
-        ffn = dict(hidden=self.hidden, intermediate=self.intermediate, dropout=self.dropout,
-                   eps=self.eps, dtype=self.dtype)
+        att = dict(
+            hidden=self.hidden,
+            num_heads=self.num_heads,
+            dropout=self.dropout,
+            attention_dropout=self.attention_dropout,
+            eps=self.eps,
+            dtype=self.dtype,
+        )
+        ffn = dict(
+            hidden=self.hidden,
+            intermediate=self.intermediate,
+            dropout=self.dropout,
+            eps=self.eps,
+            dtype=self.dtype,
+        )
         self.cross = AttentionBlock(**att)
         self.visn_attn = AttentionBlock(**att)
         self.visn_ffn = FFNBlock(**ffn)
@@ -339,8 +387,14 @@ class CrossModalLayer(nn.Module):
         """Same as :meth:`visn` (the direction every map encoder layer runs)."""
         return self.visn(lang, lang_bias, visn, visn_bias, deterministic)
 
-    def visn(self, lang: jax.Array, lang_bias: jax.Array, visn: jax.Array,
-             visn_bias: jax.Array, deterministic: bool = True) -> jax.Array:
+    def visn(
+        self,
+        lang: jax.Array,
+        lang_bias: jax.Array,
+        visn: jax.Array,
+        visn_bias: jax.Array,
+        deterministic: bool = True,
+    ) -> jax.Array:
         """Map tokens [B, M, D] attend to words [B, L, D], then to each other; -> [B, M, D].
 
         ``lang_bias`` [B, 1, 1, L] masks padded words; ``visn_bias`` (broadcastable to
@@ -350,8 +404,14 @@ class CrossModalLayer(nn.Module):
         x = self.visn_attn(x, None, visn_bias, deterministic)
         return self.visn_ffn(x, deterministic)
 
-    def lang(self, lang: jax.Array, lang_bias: jax.Array, visn: jax.Array,
-             visn_bias: jax.Array, deterministic: bool = True) -> jax.Array:
+    def lang(
+        self,
+        lang: jax.Array,
+        lang_bias: jax.Array,
+        visn: jax.Array,
+        visn_bias: jax.Array,
+        deterministic: bool = True,
+    ) -> jax.Array:
         """Words [B, L, D] attend to map tokens [B, M, D], then to each other; -> [B, L, D].
 
         ``visn_bias`` [B, 1, 1, M] masks padded map tokens (no GASA on this side).
@@ -365,9 +425,20 @@ def cross_modal_stack(enc: nn.Module) -> list[CrossModalLayer]:
     """``enc.num_layers`` cross-modal layers ``layer_{i}`` from a map encoder's fields (for its
     ``setup``), rematerialised per layer when ``enc.remat``."""
     layer = maybe_remat(CrossModalLayer, enc.remat, 5, methods=["visn", "lang"])
-    return [layer(enc.hidden, enc.num_heads, enc.intermediate, enc.dropout,
-                  enc.attention_dropout, enc.eps, enc.dtype, enc.lang_side, name=f"layer_{i}")
-            for i in range(enc.num_layers)]
+    return [
+        layer(
+            enc.hidden,
+            enc.num_heads,
+            enc.intermediate,
+            enc.dropout,
+            enc.attention_dropout,
+            enc.eps,
+            enc.dtype,
+            enc.lang_side,
+            name=f"layer_{i}",
+        )
+        for i in range(enc.num_layers)
+    ]
 
 
 def run_visn(layers, txt, txt_bias, x, bias, deterministic: bool) -> jax.Array:
@@ -416,8 +487,9 @@ class EmbedLN(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        return layer_norm(self.eps, self.dtype, "ln")(Dense(self.hidden, self.dtype,
-                                                            name="dense")(x))
+        return layer_norm(self.eps, self.dtype, "ln")(
+            Dense(self.hidden, self.dtype, name="dense")(x)
+        )
 
 
 def maybe_remat(cls, remat: bool, deterministic_argnum: int, methods=None):

@@ -47,24 +47,45 @@ class MetricEncoder(nn.Module):
         self.nav_embeddings = embed(2, self.hidden, self.dtype, "nav_embeddings")
         self.layers = cross_modal_stack(self)
 
-    def embed(self, map_feats: jax.Array, map_nav: jax.Array,
-              start_loc_fts: jax.Array) -> jax.Array:
+    def embed(
+        self, map_feats: jax.Array, map_nav: jax.Array, start_loc_fts: jax.Array
+    ) -> jax.Array:
         """Cell inputs: features [B, S, S, Dg], navigability [B, S, S], start loc [B, 7]
         -> [B, S * S, D]."""
         b, s = map_feats.shape[:2]
         polar = jnp.asarray(geometry.polar_cell_features(s))  # [S*S, 3]
-        pos = jnp.concatenate([jnp.broadcast_to(start_loc_fts[:, None, :], (b, s * s, 7)),
-                               jnp.broadcast_to(polar[None], (b, s * s, 3))], -1)
-        return (self.fts_embed(map_feats.reshape(b, s * s, -1)) + self.pos_embed(pos)
-                + self.nav_embeddings(map_nav.reshape(b, s * s).astype(jnp.int32)))
+        pos = jnp.concatenate(
+            [
+                jnp.broadcast_to(start_loc_fts[:, None, :], (b, s * s, 7)),
+                jnp.broadcast_to(polar[None], (b, s * s, 3)),
+            ],
+            -1,
+        )
+        return (
+            self.fts_embed(map_feats.reshape(b, s * s, -1))
+            + self.pos_embed(pos)
+            + self.nav_embeddings(map_nav.reshape(b, s * s).astype(jnp.int32))
+        )
 
-    def __call__(self, txt: jax.Array, txt_bias: jax.Array, tokens: jax.Array,
-                 token_mask: jax.Array, deterministic: bool = True) -> jax.Array:
+    def __call__(
+        self,
+        txt: jax.Array,
+        txt_bias: jax.Array,
+        tokens: jax.Array,
+        token_mask: jax.Array,
+        deterministic: bool = True,
+    ) -> jax.Array:
         """Encodes cell (+ object) tokens [B, M, D] with the words [B, L, D] -> [B, M, D]."""
         bias = key_bias(token_mask)
         return run_visn(self.layers, txt, txt_bias, tokens, bias, deterministic)
 
-    def lang(self, txt: jax.Array, txt_bias: jax.Array, tokens: jax.Array,
-             token_mask: jax.Array, deterministic: bool = True) -> jax.Array:
+    def lang(
+        self,
+        txt: jax.Array,
+        txt_bias: jax.Array,
+        tokens: jax.Array,
+        token_mask: jax.Array,
+        deterministic: bool = True,
+    ) -> jax.Array:
         """MLM side: words [B, L, D] attend to the (unencoded) cell tokens -> [B, L, D]."""
         return run_lang(self.layers, txt, txt_bias, tokens, token_mask, deterministic)

@@ -52,14 +52,32 @@ class PanoEncoder(nn.Module):
         self.ln = layer_norm(self.eps, self.dtype, "ln")
         self.drop = Dropout(self.dropout)
         layer = maybe_remat(PreLNLayer, self.remat, 3)
-        self.layers = [layer(self.hidden, self.num_heads, self.intermediate, self.dropout,
-                             dtype=self.dtype, name=f"layer_{i}") for i in range(self.num_layers)]
+        self.layers = [
+            layer(
+                self.hidden,
+                self.num_heads,
+                self.intermediate,
+                self.dropout,
+                dtype=self.dtype,
+                name=f"layer_{i}",
+            )
+            for i in range(self.num_layers)
+        ]
         self.final_ln = layer_norm(self.eps, self.dtype, "final_ln")
 
-    def __call__(self, view_feats: jax.Array, view_angles: jax.Array, nav_types: jax.Array,
-                 view_mask: jax.Array, type_embed: jax.Array, obj_feats: jax.Array | None = None,
-                 obj_angles: jax.Array | None = None, obj_boxes: jax.Array | None = None,
-                 obj_mask: jax.Array | None = None, deterministic: bool = True):
+    def __call__(
+        self,
+        view_feats: jax.Array,
+        view_angles: jax.Array,
+        nav_types: jax.Array,
+        view_mask: jax.Array,
+        type_embed: jax.Array,
+        obj_feats: jax.Array | None = None,
+        obj_angles: jax.Array | None = None,
+        obj_boxes: jax.Array | None = None,
+        obj_mask: jax.Array | None = None,
+        deterministic: bool = True,
+    ):
         """Encodes every step's panorama.
 
         Args:

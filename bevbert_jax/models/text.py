@@ -24,8 +24,9 @@ from bevbert_jax.models.layers import (
 
 def embed(num: int, hidden: int, dtype: Dtype, name: str) -> nn.Embed:
     """An embedding table with BERT init (normal 0.02) and float32 params."""
-    return nn.Embed(num, hidden, dtype=dtype, param_dtype=jnp.float32,
-                    embedding_init=dense_init(), name=name)
+    return nn.Embed(
+        num, hidden, dtype=dtype, param_dtype=jnp.float32, embedding_init=dense_init(), name=name
+    )
 
 
 class TextEmbeddings(nn.Module):
@@ -47,18 +48,23 @@ class TextEmbeddings(nn.Module):
 
     def setup(self):
         self.word_embeddings = embed(self.vocab_size, self.hidden, self.dtype, "word_embeddings")
-        self.position_embeddings = embed(self.max_positions, self.hidden, self.dtype,
-                                         "position_embeddings")
-        self.token_type_embeddings = embed(self.type_vocab_size, self.hidden, self.dtype,
-                                           "token_type_embeddings")
+        self.position_embeddings = embed(
+            self.max_positions, self.hidden, self.dtype, "position_embeddings"
+        )
+        self.token_type_embeddings = embed(
+            self.type_vocab_size, self.hidden, self.dtype, "token_type_embeddings"
+        )
         self.ln = layer_norm(self.eps, self.dtype, "ln")
         self.drop = Dropout(self.dropout)
 
     def __call__(self, ids: jax.Array, deterministic: bool = True) -> jax.Array:
         """Token ids [B, L] int32 -> embeddings [B, L, D] (token type 0, positions from 0)."""
         pos = self.position_offset + jnp.arange(ids.shape[1])
-        x = (self.word_embeddings(ids) + self.position_embeddings(pos)[None]
-             + self.token_type_embeddings(jnp.zeros_like(ids)))
+        x = (
+            self.word_embeddings(ids)
+            + self.position_embeddings(pos)[None]
+            + self.token_type_embeddings(jnp.zeros_like(ids))
+        )
         return self.drop(self.ln(x), deterministic=deterministic)
 
     def type_embedding(self, type_id: int) -> jax.Array:
@@ -88,13 +94,30 @@ class TextEncoder(nn.Module):
     remat: bool = False
 
     def setup(self):
-        self.embeddings = TextEmbeddings(self.vocab_size, self.hidden, self.max_positions,
-                                         self.type_vocab_size, self.position_offset,
-                                         self.dropout, self.eps, self.dtype)
+        self.embeddings = TextEmbeddings(
+            self.vocab_size,
+            self.hidden,
+            self.max_positions,
+            self.type_vocab_size,
+            self.position_offset,
+            self.dropout,
+            self.eps,
+            self.dtype,
+        )
         layer = maybe_remat(TransformerLayer, self.remat, 3)
-        self.layers = [layer(self.hidden, self.num_heads, self.intermediate, self.dropout,
-                             self.attention_dropout, self.eps, self.dtype, name=f"layer_{i}")
-                       for i in range(self.num_layers)]
+        self.layers = [
+            layer(
+                self.hidden,
+                self.num_heads,
+                self.intermediate,
+                self.dropout,
+                self.attention_dropout,
+                self.eps,
+                self.dtype,
+                name=f"layer_{i}",
+            )
+            for i in range(self.num_layers)
+        ]
 
     def __call__(self, ids: jax.Array, mask: jax.Array, deterministic: bool = True) -> jax.Array:
         """Token ids [B, L] and mask [B, L] -> contextual word embeddings [B, L, D]."""

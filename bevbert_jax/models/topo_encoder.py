@@ -23,8 +23,9 @@ from bevbert_jax.models.layers import (
 from bevbert_jax.models.text import embed
 
 
-def gasa_bias(node_dists: jax.Array, node_mask: jax.Array, sprel=None,
-              max_dist: float = 30.0) -> jax.Array:
+def gasa_bias(
+    node_dists: jax.Array, node_mask: jax.Array, sprel=None, max_dist: float = 30.0
+) -> jax.Array:
     """Self-attention bias over nodes: padding mask plus (optionally) GASA.
 
     Args:
@@ -64,32 +65,51 @@ class TopoEncoder(nn.Module):
 
     def setup(self):
         self.pos_embed = EmbedLN(self.hidden, self.eps, self.dtype)
-        self.step_embeddings = embed(self.max_action_steps, self.hidden, self.dtype,
-                                     "step_embeddings")
+        self.step_embeddings = embed(
+            self.max_action_steps, self.hidden, self.dtype, "step_embeddings"
+        )
         if self.use_gasa:
-            self.gasa = nn.Dense(1, param_dtype=jnp.float32,
-                                 kernel_init=nn.initializers.normal(0.02))
+            self.gasa = nn.Dense(
+                1, param_dtype=jnp.float32, kernel_init=nn.initializers.normal(0.02)
+            )
         self.layers = cross_modal_stack(self)
 
-    def embed(self, node_feats: jax.Array, node_step_ids: jax.Array,
-              node_loc_fts: jax.Array) -> jax.Array:
+    def embed(
+        self, node_feats: jax.Array, node_step_ids: jax.Array, node_loc_fts: jax.Array
+    ) -> jax.Array:
         """Node inputs: features [B, N, D] + step [B, N] + location [B, N, 7] -> [B, N, D]."""
-        return (node_feats.astype(self.dtype) + self.step_embeddings(node_step_ids)
-                + self.pos_embed(node_loc_fts))
+        return (
+            node_feats.astype(self.dtype)
+            + self.step_embeddings(node_step_ids)
+            + self.pos_embed(node_loc_fts)
+        )
 
     def self_bias(self, node_mask: jax.Array, node_dists: jax.Array) -> jax.Array:
         """[B, 1, N, N] visual self-attention bias (mask + GASA)."""
-        return gasa_bias(node_dists, node_mask, self.gasa if self.use_gasa else None,
-                         self.gasa_max_dist)
+        return gasa_bias(
+            node_dists, node_mask, self.gasa if self.use_gasa else None, self.gasa_max_dist
+        )
 
-    def __call__(self, txt: jax.Array, txt_bias: jax.Array, node_inputs: jax.Array,
-                 node_mask: jax.Array, node_dists: jax.Array,
-                 deterministic: bool = True) -> jax.Array:
+    def __call__(
+        self,
+        txt: jax.Array,
+        txt_bias: jax.Array,
+        node_inputs: jax.Array,
+        node_mask: jax.Array,
+        node_dists: jax.Array,
+        deterministic: bool = True,
+    ) -> jax.Array:
         """Encodes node inputs [B, N, D] with the words [B, L, D] -> [B, N, D]."""
         bias = self.self_bias(node_mask, node_dists)
         return run_visn(self.layers, txt, txt_bias, node_inputs, bias, deterministic)
 
-    def lang(self, txt: jax.Array, txt_bias: jax.Array, node_inputs: jax.Array,
-             node_mask: jax.Array, deterministic: bool = True) -> jax.Array:
+    def lang(
+        self,
+        txt: jax.Array,
+        txt_bias: jax.Array,
+        node_inputs: jax.Array,
+        node_mask: jax.Array,
+        deterministic: bool = True,
+    ) -> jax.Array:
         """MLM side: words [B, L, D] attend to the (unencoded) node inputs -> [B, L, D]."""
         return run_lang(self.layers, txt, txt_bias, node_inputs, node_mask, deterministic)

@@ -137,8 +137,10 @@ def _local_rows(batch_size: int, process_index: int, process_count: int) -> np.n
     if process_count < 1 or not 0 <= process_index < process_count:
         raise ValueError(f"process_index {process_index} of process_count {process_count}")
     if batch_size % process_count:
-        raise ValueError(f"batch_size {batch_size} is not divisible by the {process_count} "
-                         "processes; make the global batch a multiple of the process count")
+        raise ValueError(
+            f"batch_size {batch_size} is not divisible by the {process_count} "
+            "processes; make the global batch a multiple of the process count"
+        )
     b = batch_size // process_count
     return np.arange(process_index * b, (process_index + 1) * b, dtype=np.int64)
 
@@ -159,9 +161,19 @@ class _StepBuilder:
     draws (remembering the last step it reached, so a worker's increasing steps cost O(1) each).
     """
 
-    def __init__(self, ds, builder, seed: int, names: Sequence[str], ratios: Sequence[float],
-                 eligible: dict[str, np.ndarray], batch_size: int, rows: np.ndarray,
-                 start: int, cursors: dict[str, int]):
+    def __init__(
+        self,
+        ds,
+        builder,
+        seed: int,
+        names: Sequence[str],
+        ratios: Sequence[float],
+        eligible: dict[str, np.ndarray],
+        batch_size: int,
+        rows: np.ndarray,
+        start: int,
+        cursors: dict[str, int],
+    ):
         self.ds, self.builder, self.seed = ds, builder, int(seed)
         self.names, self.ratios = tuple(names), tuple(float(r) for r in ratios)
         self.batch_size, self.rows = int(batch_size), rows
@@ -170,8 +182,9 @@ class _StepBuilder:
         self._at, self._cursors = self.start, dict(cursors)
 
     def task(self, step: int) -> str:
-        return registry.canonical_task(tasks_lib.task_for_step(self.seed, step, self.names,
-                                                               self.ratios))
+        return registry.canonical_task(
+            tasks_lib.task_for_step(self.seed, step, self.names, self.ratios)
+        )
 
     def cursors(self, step: int) -> dict[str, int]:
         """Flat cursors (epoch * n + position per task) before ``step``'s batch is taken."""
@@ -188,25 +201,31 @@ class _StepBuilder:
         step = int(step)
         task = self.task(step)
         idx, epochs = self.orders.take(task, self.cursors(step)[task], self.rows)
-        examples = [self.builder.example(self.ds, int(i), task, self.seed, int(e))
-                    for i, e in zip(idx, epochs)]
-        return _item(step, task, tasks_lib.collate(examples), idx, epochs,
-                     np.ones(len(idx), bool))
+        examples = [
+            self.builder.example(self.ds, int(i), task, self.seed, int(e))
+            for i, e in zip(idx, epochs)
+        ]
+        return _item(step, task, tasks_lib.collate(examples), idx, epochs, np.ones(len(idx), bool))
 
 
 def _item(step, task, arrays, indices, epochs, valid) -> dict[str, Any]:
     # What crosses from a grain worker: a plain tree of arrays, which grain moves through
     # shared memory. (A dataclass would be pickled whole through the result pipe, and a worker
     # still holding a large unread result there cannot exit: closing waited 25 s for it.)
-    return dict(step=np.int64(step), task=task, arrays=arrays, indices=indices, epochs=epochs,
-                valid=valid)
+    return dict(
+        step=np.int64(step), task=task, arrays=arrays, indices=indices, epochs=epochs, valid=valid
+    )
 
 
 def _batch(item: dict[str, Any]) -> Batch:
-    return Batch(int(item["step"]), str(item["task"]),
-                 {k: np.asarray(v) for k, v in item["arrays"].items()},
-                 np.asarray(item["indices"]), np.asarray(item["epochs"]),
-                 np.asarray(item["valid"]))
+    return Batch(
+        int(item["step"]),
+        str(item["task"]),
+        {k: np.asarray(v) for k, v in item["arrays"].items()},
+        np.asarray(item["indices"]),
+        np.asarray(item["epochs"]),
+        np.asarray(item["valid"]),
+    )
 
 
 # ---- the background queue ---------------------------------------------------------------------
@@ -266,8 +285,11 @@ def _grain_dataset(source, fn, num_workers: int, prefetch: int):
     ds = gp.MapDataset.source(source) if not isinstance(source, gp.MapDataset) else source
     it = ds.map(fn).to_iter_dataset(gp.ReadOptions(num_threads=0, prefetch_buffer_size=0))
     if num_workers > 0:
-        it = it.mp_prefetch(gp.MultiprocessingOptions(num_workers=num_workers,
-                                                      per_worker_buffer_size=max(prefetch, 1)))
+        it = it.mp_prefetch(
+            gp.MultiprocessingOptions(
+                num_workers=num_workers, per_worker_buffer_size=max(prefetch, 1)
+            )
+        )
     return it
 
 
@@ -293,8 +315,7 @@ class _Timed:
 
     def stats(self) -> dict[str, float]:
         """``wait_seconds`` (consumer blocked on data), ``batches``, ``examples`` so far."""
-        return dict(wait_seconds=self.wait_seconds, batches=self.batches,
-                    examples=self.examples)
+        return dict(wait_seconds=self.wait_seconds, batches=self.batches, examples=self.examples)
 
     def close(self) -> None:
         """Stops the background thread and any worker processes."""
@@ -315,8 +336,19 @@ class _Timed:
             pass
 
 
-def _setup(config, ds, builder, tokenizer, batch_size, seed, names, num_workers, prefetch,
-           process_index, process_count):
+def _setup(
+    config,
+    ds,
+    builder,
+    tokenizer,
+    batch_size,
+    seed,
+    names,
+    num_workers,
+    prefetch,
+    process_index,
+    process_count,
+):
     names = tuple(config.tasks.names if names is None else names)
     batch_size = int(config.batch_size if batch_size is None else batch_size)
     seed = int(config.seed if seed is None else seed)
@@ -354,22 +386,49 @@ class TrainPipeline(_Timed):
     ``next(pipeline)`` gives the next :class:`Batch`.
     """
 
-    def __init__(self, config, ds, *, builder=None, tokenizer=None,
-                 batch_size: int | None = None, seed: int | None = None,
-                 tasks: Sequence[str] | None = None, ratios: Sequence[float] | None = None,
-                 num_workers: int | None = None, prefetch: int = 2,
-                 process_index: int | None = None, process_count: int | None = None,
-                 state: dict[str, Any] | None = None):
+    def __init__(
+        self,
+        config,
+        ds,
+        *,
+        builder=None,
+        tokenizer=None,
+        batch_size: int | None = None,
+        seed: int | None = None,
+        tasks: Sequence[str] | None = None,
+        ratios: Sequence[float] | None = None,
+        num_workers: int | None = None,
+        prefetch: int = 2,
+        process_index: int | None = None,
+        process_count: int | None = None,
+        state: dict[str, Any] | None = None,
+    ):
         super().__init__()
-        (self.names, self.tasks, self.batch_size, self.seed, self.num_workers, self.rows,
-         self.builder, self.eligible) = _setup(config, ds, builder, tokenizer, batch_size, seed,
-                                               tasks, num_workers, prefetch, process_index,
-                                               process_count)
-        self.ratios = tuple(float(r) for r in (config.tasks.ratios if ratios is None
-                                               else ratios))
+        (
+            self.names,
+            self.tasks,
+            self.batch_size,
+            self.seed,
+            self.num_workers,
+            self.rows,
+            self.builder,
+            self.eligible,
+        ) = _setup(
+            config,
+            ds,
+            builder,
+            tokenizer,
+            batch_size,
+            seed,
+            tasks,
+            num_workers,
+            prefetch,
+            process_index,
+            process_count,
+        )
+        self.ratios = tuple(float(r) for r in (config.tasks.ratios if ratios is None else ratios))
         tasks_lib.task_for_step(self.seed, 0, self.names, self.ratios)  # validates the ratios
-        empty = [t for t, r in zip(self.tasks, self.ratios) if r > 0 and not
-                 len(self.eligible[t])]
+        empty = [t for t, r in zip(self.tasks, self.ratios) if r > 0 and not len(self.eligible[t])]
         if empty:
             raise ValueError(f"tasks {empty} have no eligible samples in {ds!r}")
         self.ds, self.prefetch = ds, int(prefetch)
@@ -379,9 +438,13 @@ class TrainPipeline(_Timed):
 
     # ---- state ----------------------------------------------------------------------------
     def _fingerprint(self) -> dict[str, Any]:
-        return dict(seed=self.seed, batch_size=self.batch_size, tasks=list(self.tasks),
-                    ratios=list(self.ratios),
-                    eligible={t: int(len(v)) for t, v in self.eligible.items()})
+        return dict(
+            seed=self.seed,
+            batch_size=self.batch_size,
+            tasks=list(self.tasks),
+            ratios=list(self.ratios),
+            eligible={t: int(len(v)) for t, v in self.eligible.items()},
+        )
 
     def get_state(self) -> dict[str, Any]:
         """The position after the last batch returned: JSON-able (module doc)."""
@@ -389,8 +452,7 @@ class TrainPipeline(_Timed):
         for t in self.tasks:
             n = max(len(self.eligible[t]), 1)
             cursors[t] = [self._cursors[t] // n, self._cursors[t] % n]
-        return dict(version=STATE_VERSION, step=self._step, cursors=cursors,
-                    **self._fingerprint())
+        return dict(version=STATE_VERSION, step=self._step, cursors=cursors, **self._fingerprint())
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Moves to a :meth:`get_state` position; the next batch is the one after it.
@@ -400,8 +462,10 @@ class TrainPipeline(_Timed):
             ratios or eligible counts differ; the message lists the differences).
         """
         if state.get("version") != STATE_VERSION:
-            raise ValueError(f"input state version {state.get('version')!r}; this pipeline "
-                             f"reads version {STATE_VERSION}")
+            raise ValueError(
+                f"input state version {state.get('version')!r}; this pipeline "
+                f"reads version {STATE_VERSION}"
+            )
         mine = self._fingerprint()
         diff = {k: (state.get(k), mine[k]) for k in _FINGERPRINT if state.get(k) != mine[k]}
         if diff:
@@ -412,8 +476,9 @@ class TrainPipeline(_Timed):
             epoch, pos = (int(v) for v in state["cursors"][t])
             n = len(self.eligible[t])
             if epoch < 0 or not 0 <= pos < max(n, 1):
-                raise ValueError(f"input state cursor of {t} = {[epoch, pos]} is outside its "
-                                 f"{n} samples")
+                raise ValueError(
+                    f"input state cursor of {t} = {[epoch, pos]} is outside its {n} samples"
+                )
             cursors[t] = epoch * n + pos
         self.close()
         self._step, self._cursors = int(state["step"]), cursors
@@ -425,9 +490,18 @@ class TrainPipeline(_Timed):
 
     # ---- iteration ------------------------------------------------------------------------
     def _step_builder(self) -> _StepBuilder:
-        return _StepBuilder(self.ds, self.builder, self.seed, self.names, self.ratios,
-                            self.eligible, self.batch_size, self.rows, self._step,
-                            self._cursors)
+        return _StepBuilder(
+            self.ds,
+            self.builder,
+            self.seed,
+            self.names,
+            self.ratios,
+            self.eligible,
+            self.batch_size,
+            self.rows,
+            self._step,
+            self._cursors,
+        )
 
     def _start(self) -> None:
         import grain.python as gp
@@ -444,8 +518,9 @@ class TrainPipeline(_Timed):
             self._start()
         b = self._next_item()
         if b.step != self._step:  # a broken invariant, not a user error
-            raise RuntimeError(f"input pipeline out of order: got step {b.step}, expected "
-                               f"{self._step}")
+            raise RuntimeError(
+                f"input pipeline out of order: got step {b.step}, expected {self._step}"
+            )
         self._cursors[b.task] += self.batch_size
         self._step += 1
         return b
@@ -463,8 +538,9 @@ class _EvalBuilder:
     def __call__(self, item) -> Batch:
         task, number, idx, valid = item
         examples = [self.builder.example(self.ds, int(i), task, self.seed, 0) for i in idx]
-        return _item(number, task, tasks_lib.collate(examples), idx,
-                     np.zeros(len(idx), np.int64), valid)
+        return _item(
+            number, task, tasks_lib.collate(examples), idx, np.zeros(len(idx), np.int64), valid
+        )
 
 
 class EvalPipeline(_Timed):
@@ -478,16 +554,44 @@ class EvalPipeline(_Timed):
     Iterating again starts a new, identical pass.
     """
 
-    def __init__(self, config, ds, *, builder=None, tokenizer=None,
-                 batch_size: int | None = None, seed: int | None = None,
-                 tasks: Sequence[str] | None = None, num_workers: int | None = None,
-                 prefetch: int = 2, process_index: int | None = None,
-                 process_count: int | None = None):
+    def __init__(
+        self,
+        config,
+        ds,
+        *,
+        builder=None,
+        tokenizer=None,
+        batch_size: int | None = None,
+        seed: int | None = None,
+        tasks: Sequence[str] | None = None,
+        num_workers: int | None = None,
+        prefetch: int = 2,
+        process_index: int | None = None,
+        process_count: int | None = None,
+    ):
         super().__init__()
-        (self.names, self.tasks, self.batch_size, self.seed, self.num_workers, self.rows,
-         self.builder, self.eligible) = _setup(config, ds, builder, tokenizer, batch_size, seed,
-                                               tasks, num_workers, prefetch, process_index,
-                                               process_count)
+        (
+            self.names,
+            self.tasks,
+            self.batch_size,
+            self.seed,
+            self.num_workers,
+            self.rows,
+            self.builder,
+            self.eligible,
+        ) = _setup(
+            config,
+            ds,
+            builder,
+            tokenizer,
+            batch_size,
+            seed,
+            tasks,
+            num_workers,
+            prefetch,
+            process_index,
+            process_count,
+        )
         self.ds, self.prefetch = ds, int(prefetch)
 
     def plan(self) -> list[tuple[str, int, np.ndarray, np.ndarray]]:
@@ -512,8 +616,14 @@ class EvalPipeline(_Timed):
         if not plan:
             return
         self._prefetcher = _Prefetcher(
-            _grain_dataset(plan, _EvalBuilder(self.ds, self.builder, self.seed),
-                           self.num_workers, self.prefetch), self.prefetch)
+            _grain_dataset(
+                plan,
+                _EvalBuilder(self.ds, self.builder, self.seed),
+                self.num_workers,
+                self.prefetch,
+            ),
+            self.prefetch,
+        )
         try:
             while True:
                 try:
@@ -545,5 +655,7 @@ def to_global(local: dict[str, np.ndarray] | Batch, mesh, axis: str = "data") ->
 
     arrays = local.arrays if isinstance(local, Batch) else local
     sharding = NamedSharding(mesh, P(axis))
-    return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v))
-            for k, v in arrays.items()}
+    return {
+        k: jax.make_array_from_process_local_data(sharding, np.asarray(v))
+        for k, v in arrays.items()
+    }

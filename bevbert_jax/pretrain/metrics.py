@@ -87,8 +87,9 @@ def count_mlm(outputs: Mapping, batch: Mapping) -> dict[str, jax.Array]:
     labels = jnp.asarray(batch["mlm_labels"])
     valid = _valid(batch, labels.shape[0])
     pred = jnp.argmax(jnp.asarray(outputs["mlm_logits"], jnp.float32), axis=-1)
-    w = jnp.where((labels >= 0) & _rows(labels, valid),
-                  jnp.asarray(batch["mlm_weights"], jnp.float32), 0.0)
+    w = jnp.where(
+        (labels >= 0) & _rows(labels, valid), jnp.asarray(batch["mlm_weights"], jnp.float32), 0.0
+    )
     return {**_ratio("acc", pred == labels, w), **_loss("mlm", outputs, batch, valid)}
 
 
@@ -106,8 +107,9 @@ def count_hsap(outputs: Mapping, batch: Mapping) -> dict[str, jax.Array]:
         out.update(_argmax_acc("global_acc", outputs["global_logits"], g_tgt, valid))
     if has_metric:
         out.update(_argmax_acc("local_acc", outputs["local_logits"], l_tgt, valid))
-    out.update(_argmax_acc("fused_acc", outputs["fused_logits"], g_tgt if has_topo else l_tgt,
-                           valid))
+    out.update(
+        _argmax_acc("fused_acc", outputs["fused_logits"], g_tgt if has_topo else l_tgt, valid)
+    )
     return {**out, **_loss("hsap", outputs, batch, valid)}
 
 
@@ -120,8 +122,13 @@ def count_msi(outputs: Mapping, batch: Mapping) -> dict[str, jax.Array]:
     cells = jnp.asarray(batch["msi_cells"], bool) & jnp.asarray(batch["map_mask"], bool)
     w = jnp.broadcast_to((cells & _rows(cells, valid))[..., None], x.shape).astype(jnp.float32)
     out = _ratio("acc", (x > 0) == (z > 0.5), w)
-    out.update({"auc/scores": jnp.where(w != 0, x, 0.0), "auc/labels": jnp.where(w != 0, z, 0.0),
-                "auc/weights": w})
+    out.update(
+        {
+            "auc/scores": jnp.where(w != 0, x, 0.0),
+            "auc/labels": jnp.where(w != 0, z, 0.0),
+            "auc/weights": w,
+        }
+    )
     return {**out, **_loss("msi", outputs, batch, valid)}
 
 
@@ -132,20 +139,29 @@ def count_mrc(outputs: Mapping, batch: Mapping) -> dict[str, jax.Array]:
     valid = _valid(batch, mask.shape[0])
     pred = jnp.argmax(jnp.asarray(outputs["mrc_logits"], jnp.float32), axis=-1)
     tgt = jnp.argmax(jnp.asarray(batch["mrc_probs"], jnp.float32), axis=-1)
-    return {**_ratio("acc", pred == tgt, mask & _rows(mask, valid)),
-            **_loss("mrc", outputs, batch, valid)}
+    return {
+        **_ratio("acc", pred == tgt, mask & _rows(mask, valid)),
+        **_loss("mrc", outputs, batch, valid),
+    }
 
 
 def count_og(outputs: Mapping, batch: Mapping) -> dict[str, jax.Array]:
     """``acc`` and ``loss`` sums of OG."""
     tgt = jnp.asarray(batch["og_target"])
     valid = _valid(batch, tgt.shape[0])
-    return {**_argmax_acc("acc", outputs["og_logits"], tgt, valid),
-            **_loss("og", outputs, batch, valid)}
+    return {
+        **_argmax_acc("acc", outputs["og_logits"], tgt, valid),
+        **_loss("og", outputs, batch, valid),
+    }
 
 
 COUNTS: dict[str, Callable[[Mapping, Mapping], dict]] = {
-    "mlm": count_mlm, "hsap": count_hsap, "msi": count_msi, "mrc": count_mrc, "og": count_og}
+    "mlm": count_mlm,
+    "hsap": count_hsap,
+    "msi": count_msi,
+    "mrc": count_mrc,
+    "og": count_og,
+}
 
 
 def count_task(task: str, outputs: Mapping, batch: Mapping) -> dict[str, jax.Array]:
@@ -159,8 +175,9 @@ def count_task(task: str, outputs: Mapping, batch: Mapping) -> dict[str, jax.Arr
 # ---- the jitted step ----------------------------------------------------------------------------
 
 
-def make_eval_step(cfg, model, mesh, task: str, param_shardings=None,
-                   on_trace: Callable[[str], None] | None = None):
+def make_eval_step(
+    cfg, model, mesh, task: str, param_shardings=None, on_trace: Callable[[str], None] | None = None
+):
     """One task's jitted eval step ``(params, batch) -> sums`` (deterministic: no dropout).
 
     Args:
@@ -182,8 +199,9 @@ def make_eval_step(cfg, model, mesh, task: str, param_shardings=None,
 
     task = registry.canonical_task(task)
     if param_shardings is None:
-        param_shardings = parallel.tree_shardings(mesh, bevbert.param_shapes(model, cfg),
-                                                  parallel.rules_from_config(cfg))
+        param_shardings = parallel.tree_shardings(
+            mesh, bevbert.param_shapes(model, cfg), parallel.rules_from_config(cfg)
+        )
 
     def step(params, batch):
         if on_trace is not None:
@@ -191,8 +209,11 @@ def make_eval_step(cfg, model, mesh, task: str, param_shardings=None,
         out = model.apply({"params": params}, batch, task, True)
         return count_task(task, out, batch)
 
-    return jax.jit(step, in_shardings=(param_shardings, parallel.batch_sharding(mesh)),
-                   out_shardings=parallel.replicated(mesh))
+    return jax.jit(
+        step,
+        in_shardings=(param_shardings, parallel.batch_sharding(mesh)),
+        out_shardings=parallel.replicated(mesh),
+    )
 
 
 # ---- the host side ------------------------------------------------------------------------------
@@ -262,8 +283,12 @@ class Accumulator:
                 raise ValueError(f"unknown sum {key!r} of task {task!r}")
         if all(k in host for k in AUC_KEYS):
             keep = np.asarray(host["auc/weights"]) != 0
-            self._auc[task].append((np.asarray(host["auc/scores"], np.float64)[keep],
-                                    np.asarray(host["auc/labels"])[keep] > 0.5))
+            self._auc[task].append(
+                (
+                    np.asarray(host["auc/scores"], np.float64)[keep],
+                    np.asarray(host["auc/labels"])[keep] > 0.5,
+                )
+            )
         self.batches[task] += 1
 
     def name(self, task: str, metric: str) -> str:
@@ -277,8 +302,7 @@ class Accumulator:
         """``{"eval/<split>/<task>/<metric>": float}``; NaN where a denominator is 0."""
         out = {}
         for (task, metric), den in self._den.items():
-            out[self.name(task, metric)] = self._num[(task, metric)] / den if den > 0 \
-                else math.nan
+            out[self.name(task, metric)] = self._num[(task, metric)] / den if den > 0 else math.nan
         for task, parts in self._auc.items():
             scores = np.concatenate([p[0] for p in parts])
             labels = np.concatenate([p[1] for p in parts])
@@ -286,8 +310,9 @@ class Accumulator:
         return dict(sorted(out.items()))
 
 
-def chance(task: str, batch: Mapping, *, vocab_words: int | None = None,
-           map_variant: str = "hybrid") -> dict[str, float]:
+def chance(
+    task: str, batch: Mapping, *, vocab_words: int | None = None, map_variant: str = "hybrid"
+) -> dict[str, float]:
     """Chance levels of a task's metrics on a (host) batch, for the note: ``{metric: value}``.
 
     - mlm ``acc``: ``1 / vocab_words`` (the number of real word ids, e.g. ``hi - lo`` of

@@ -41,7 +41,8 @@ def _path(path) -> str:
 def decay_mask(params):
     """``True`` for every parameter that gets weight decay (not :data:`NO_DECAY`)."""
     return jax.tree_util.tree_map_with_path(
-        lambda p, _: re.fullmatch(NO_DECAY, _path(p)) is None, params)
+        lambda p, _: re.fullmatch(NO_DECAY, _path(p)) is None, params
+    )
 
 
 def lr_schedule(cfg) -> Callable[[jax.Array], jax.Array]:
@@ -69,6 +70,14 @@ def make_optimizer(cfg) -> optax.GradientTransformation:
     parts = []
     if float(o.grad_clip) > 0:
         parts.append(optax.clip_by_global_norm(float(o.grad_clip)))
-    parts.append(optax.adamw(lr_schedule(cfg), b1=float(o.b1), b2=float(o.b2), eps=float(o.eps),
-                             weight_decay=float(o.weight_decay), mask=decay_mask))
+    parts.append(
+        optax.adamw(
+            lr_schedule(cfg),
+            b1=float(o.b1),
+            b2=float(o.b2),
+            eps=float(o.eps),
+            weight_decay=float(o.weight_decay),
+            mask=decay_mask,
+        )
+    )
     return optax.chain(*parts)

@@ -59,8 +59,7 @@ class TrainState:
 def _init_fn(cfg, model, tx):
     def init(rng):
         params = bevbert.init_params(model, cfg, rng)
-        return TrainState(params=params, opt_state=tx.init(params),
-                          step=jnp.zeros((), jnp.int32))
+        return TrainState(params=params, opt_state=tx.init(params), step=jnp.zeros((), jnp.int32))
 
     return init
 
@@ -72,8 +71,9 @@ def state_shardings(cfg, model, mesh, tx=None) -> TrainState:
     return parallel.tree_shardings(mesh, shapes, parallel.rules_from_config(cfg))
 
 
-def init_train_state(cfg, model, mesh, rng: jax.Array, tx=None,
-                     shardings: TrainState | None = None) -> TrainState:
+def init_train_state(
+    cfg, model, mesh, rng: jax.Array, tx=None, shardings: TrainState | None = None
+) -> TrainState:
     """A sharded train state: the fresh init, or ``ckpt.init`` converted on top of it.
 
     Args:
@@ -92,18 +92,25 @@ def init_train_state(cfg, model, mesh, rng: jax.Array, tx=None,
     state_dict = load_state_dict(path) if path else None  # a bad path fails before any work
     if shardings is None:
         shardings = state_shardings(cfg, model, mesh, tx)
-    state = jax.jit(_init_fn(cfg, model, tx), in_shardings=parallel.replicated(mesh),
-                    out_shardings=shardings)(rng)
+    state = jax.jit(
+        _init_fn(cfg, model, tx), in_shardings=parallel.replicated(mesh), out_shardings=shardings
+    )(rng)
     if state_dict is None:
         return state
     params, report = convert_init(cfg, model, state_dict, jax.device_get(state.params))
-    log.info("ckpt.init %s: %d params loaded, %d kept at init", path, len(report.loaded),
-             len(report.missing))
+    log.info(
+        "ckpt.init %s: %d params loaded, %d kept at init",
+        path,
+        len(report.loaded),
+        len(report.missing),
+    )
     params = jax.device_put(params, shardings.params)
-    return jax.jit(lambda p: TrainState(params=p, opt_state=tx.init(p),
-                                        step=jnp.zeros((), jnp.int32)),
-                   in_shardings=(shardings.params,), out_shardings=shardings, donate_argnums=0)(
-        params)
+    return jax.jit(
+        lambda p: TrainState(params=p, opt_state=tx.init(p), step=jnp.zeros((), jnp.int32)),
+        in_shardings=(shardings.params,),
+        out_shardings=shardings,
+        donate_argnums=0,
+    )(params)
 
 
 def load_state_dict(path: str) -> dict[str, np.ndarray]:
@@ -112,8 +119,10 @@ def load_state_dict(path: str) -> dict[str, np.ndarray]:
 
     if path.endswith(".npz"):
         if not os.path.isfile(path):
-            raise DataError(f"ckpt.init={path!r}: file not found; give a .pth/.pt/.npz state "
-                            "dict in the LXMERT layout, or '' to start from scratch")
+            raise DataError(
+                f"ckpt.init={path!r}: file not found; give a .pth/.pt/.npz state "
+                "dict in the LXMERT layout, or '' to start from scratch"
+            )
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
     if not path.endswith((".pth", ".pt")):
@@ -133,12 +142,20 @@ def convert_init(cfg, model, state_dict, fresh_params):
     """
     from bevbert_jax import convert  # noqa: PLC0415
 
-    return convert.from_torch(state_dict, cfg, source="lxmert", init_params=fresh_params,
-                              tasks=tuple(model.tasks))
+    return convert.from_torch(
+        state_dict, cfg, source="lxmert", init_params=fresh_params, tasks=tuple(model.tasks)
+    )
 
 
-def make_train_step(cfg, model, mesh, task: str, tx=None, shardings: TrainState | None = None,
-                    on_trace: Callable[[str], None] | None = None):
+def make_train_step(
+    cfg,
+    model,
+    mesh,
+    task: str,
+    tx=None,
+    shardings: TrainState | None = None,
+    on_trace: Callable[[str], None] | None = None,
+):
     """One task's jitted train step ``(state, batch, rng) -> (state, metrics)``.
 
     Args:
@@ -170,15 +187,25 @@ def make_train_step(cfg, model, mesh, task: str, tx=None, shardings: TrainState 
 
         loss, grads = jax.value_and_grad(loss_fn)(state.params)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
-        new = TrainState(params=optax.apply_updates(state.params, updates), opt_state=opt_state,
-                         step=state.step + 1)
-        metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads),
-                   "lr": jnp.asarray(schedule(state.step), jnp.float32)}
+        new = TrainState(
+            params=optax.apply_updates(state.params, updates),
+            opt_state=opt_state,
+            step=state.step + 1,
+        )
+        metrics = {
+            "loss": loss,
+            "grad_norm": optax.tree.norm(grads),
+            "lr": jnp.asarray(schedule(state.step), jnp.float32),
+        }
         return new, metrics
 
     rep = parallel.replicated(mesh)
-    return jax.jit(step, in_shardings=(shardings, parallel.batch_sharding(mesh), rep),
-                   out_shardings=(shardings, rep), donate_argnums=0)
+    return jax.jit(
+        step,
+        in_shardings=(shardings, parallel.batch_sharding(mesh), rep),
+        out_shardings=(shardings, rep),
+        donate_argnums=0,
+    )
 
 
 class TrainSteps:
@@ -202,8 +229,9 @@ class TrainSteps:
         """The jitted step of ``task`` (made on first use)."""
         task = registry.canonical_task(task)
         if task not in self._fns:
-            self._fns[task] = make_train_step(self.cfg, self.model, self.mesh, task, self.tx,
-                                              self.shardings, on_trace=self._count)
+            self._fns[task] = make_train_step(
+                self.cfg, self.model, self.mesh, task, self.tx, self.shardings, on_trace=self._count
+            )
         return self._fns[task]
 
     def init(self, rng: jax.Array) -> TrainState:

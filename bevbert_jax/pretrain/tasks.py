@@ -121,8 +121,9 @@ def task_for_step(seed: int, step: int, names: Sequence[str], ratios: Sequence[f
       One of ``names``, as spelled there.
     """
     p = _probs(names, ratios)
-    u = np.random.default_rng(np.random.SeedSequence(_nonneg(seed=seed, step=step)
-                                                     + [_TASK_SALT])).random()
+    u = np.random.default_rng(
+        np.random.SeedSequence(_nonneg(seed=seed, step=step) + [_TASK_SALT])
+    ).random()
     k = int(np.searchsorted(np.cumsum(p), u, side="right"))
     k = min(k, len(names) - 1)  # u < 1 but the cumulative sum may round below 1
     while p[k] == 0:  # rounding at the top edge must not pick a zero-ratio task
@@ -151,8 +152,10 @@ def eligible_indices(ds, task: str) -> np.ndarray:
     _task_code(name)
     table = np.asarray(ds.samples)
     if table.ndim != 2 or table.shape[1] != 4:
-        raise DataError(f"samples table of shape {table.shape}; expected [M, 4] rows "
-                        "(instruction, record, t, L)")
+        raise DataError(
+            f"samples table of shape {table.shape}; expected [M, 4] rows "
+            "(instruction, record, t, L)"
+        )
     if name == "msi":
         require_semantics(ds)
     if name in FULL_PATH_TASKS:
@@ -165,9 +168,11 @@ def require_semantics(ds) -> None:
     fields = getattr(getattr(ds, "store", None), "fields", None)
     if fields is None or "semantics" not in fields:
         where = getattr(ds, "directory", ds)
-        raise DataError(f"{where}: MSI is a task but the observation store has no 'semantics' "
-                        "field (the MSI targets); add semantics to the store or drop 'msi' from "
-                        "tasks.names")
+        raise DataError(
+            f"{where}: MSI is a task but the observation store has no 'semantics' "
+            "field (the MSI targets); add semantics to the store or drop 'msi' from "
+            "tasks.names"
+        )
 
 
 # ---- the tokenizer's real words ---------------------------------------------------------------
@@ -185,14 +190,20 @@ def word_id_range(tokenizer) -> tuple[int, int]:
     Raises:
       DataError: the range is empty or holds a special id.
     """
-    special = {int(tokenizer.cls_id), int(tokenizer.sep_id), int(tokenizer.pad_id),
-               int(tokenizer.unk_id), int(tokenizer.mask_id)}
+    special = {
+        int(tokenizer.cls_id),
+        int(tokenizer.sep_id),
+        int(tokenizer.pad_id),
+        int(tokenizer.unk_id),
+        int(tokenizer.mask_id),
+    }
     n = int(tokenizer.vocab_size)
     if hasattr(tokenizer, "id_to_token"):
         toks = [tokenizer.id_to_token(i) or "" for i in range(n)]
         lo = 0
-        while lo < n and (len(toks[lo]) <= 1 or (toks[lo].startswith("[")
-                                                  and toks[lo].endswith("]"))):
+        while lo < n and (
+            len(toks[lo]) <= 1 or (toks[lo].startswith("[") and toks[lo].endswith("]"))
+        ):
             lo += 1
         hi = n
         while hi > lo and toks[hi - 1].startswith("##") and len(toks[hi - 1]) == 3:
@@ -203,18 +214,28 @@ def word_id_range(tokenizer) -> tuple[int, int]:
         hi = min(hi, n)
     bad = sorted(i for i in special if lo <= i < hi)
     if hi <= lo or bad:
-        raise DataError(f"{tokenizer!r}: no clean range of word ids for MLM's random "
-                        f"replacements (found [{lo}, {hi}) with special ids {bad}); use a BERT "
-                        "vocab.txt or a sentencepiece model")
+        raise DataError(
+            f"{tokenizer!r}: no clean range of word ids for MLM's random "
+            f"replacements (found [{lo}, {hi}) with special ids {bad}); use a BERT "
+            "vocab.txt or a sentencepiece model"
+        )
     return lo, hi
 
 
 # ---- the masking, on plain arrays -------------------------------------------------------------
 
 
-def mask_tokens(ids: np.ndarray, txt_mask: np.ndarray, rng: np.random.Generator, *,
-                prob: float, mask_id: int, word_range: tuple[int, int],
-                special_ids: Sequence[int], max_predictions: int):
+def mask_tokens(
+    ids: np.ndarray,
+    txt_mask: np.ndarray,
+    rng: np.random.Generator,
+    *,
+    prob: float,
+    mask_id: int,
+    word_range: tuple[int, int],
+    special_ids: Sequence[int],
+    max_predictions: int,
+):
     """BERT masking of one instruction (module doc, ``mlm``).
 
     Args:
@@ -243,8 +264,9 @@ def mask_tokens(ids: np.ndarray, txt_mask: np.ndarray, rng: np.random.Generator,
     r = rng.random(k)
     random_words = rng.integers(word_range[0], word_range[1], k)
     new = ids.copy()
-    new[pos] = np.where(r < MASK_SHARE, mask_id,
-                        np.where(r < MASK_SHARE + RANDOM_SHARE, random_words, ids[pos]))
+    new[pos] = np.where(
+        r < MASK_SHARE, mask_id, np.where(r < MASK_SHARE + RANDOM_SHARE, random_words, ids[pos])
+    )
     positions = np.zeros(max_predictions, np.int32)
     labels = np.zeros(max_predictions, np.int32)
     weights = np.zeros(max_predictions, np.float32)
@@ -305,8 +327,13 @@ class ExampleBuilder:
 
     def __call__(self, task: str, sample: Sample, rng: np.random.Generator) -> Sample:
         name = registry.canonical_task(task)
-        fn = {"mlm": self._mlm, "msi": self._msi, "hsap": self._hsap, "mrc": self._mrc,
-              "og": self._og}.get(name)
+        fn = {
+            "mlm": self._mlm,
+            "msi": self._msi,
+            "hsap": self._hsap,
+            "mrc": self._mrc,
+            "og": self._og,
+        }.get(name)
         if fn is None:
             raise ValueError(f"unknown task {task!r}; use one of {registry.TASKS}")
         if name in ("mrc", "og") and not self.has_objects:
@@ -321,10 +348,15 @@ class ExampleBuilder:
     def _mlm(self, x: Sample, rng) -> Sample:
         tok = self.tokenizer
         ids, pos, labels, weights = mask_tokens(
-            _need(x, "txt_ids", "mlm"), _need(x, "txt_mask", "mlm"), rng, prob=self.mlm_prob,
-            mask_id=int(tok.mask_id), word_range=self.word_range,
+            _need(x, "txt_ids", "mlm"),
+            _need(x, "txt_mask", "mlm"),
+            rng,
+            prob=self.mlm_prob,
+            mask_id=int(tok.mask_id),
+            word_range=self.word_range,
             special_ids=(int(tok.cls_id), int(tok.sep_id), int(tok.pad_id)),
-            max_predictions=self.sizes["P"])
+            max_predictions=self.sizes["P"],
+        )
         x.update(txt_ids=ids, mlm_positions=pos, mlm_labels=labels, mlm_weights=weights)
         return x
 
@@ -340,13 +372,16 @@ class ExampleBuilder:
         mask = np.asarray(_need(x, "node_mask", "hsap"), bool)
         free = mask & ~np.asarray(_need(x, "node_visited", "hsap"), bool)
         local = free & (np.asarray(_need(x, "node_cell", "hsap")) >= 0)
-        for key, ok, what in (("hsap_target", free, "a real unvisited node"),
-                              ("hsap_local_target", local,
-                               "a real unvisited node of the local action space")):
+        for key, ok, what in (
+            ("hsap_target", free, "a real unvisited node"),
+            ("hsap_local_target", local, "a real unvisited node of the local action space"),
+        ):
             t = int(_need(x, key, "hsap"))
             if t != -1 and not (0 <= t < ok.size and ok[t]):
-                raise DataError(f"{key}={t} is not {what}; the HSAP head could never choose it "
-                                "(rebuild the maps)")
+                raise DataError(
+                    f"{key}={t} is not {what}; the HSAP head could never choose it "
+                    "(rebuild the maps)"
+                )
         return x
 
     def _cur_objects(self, x: Sample, task: str) -> tuple[int, np.ndarray]:
@@ -366,8 +401,10 @@ class ExampleBuilder:
         _, objs = self._cur_objects(x, "og")
         t = int(_need(x, "og_target", "og", "the target object's index"))
         if t != -1 and not (0 <= t < objs.size and objs[t]):
-            raise DataError(f"og_target={t} is not one of the current step's objects "
-                            f"({np.flatnonzero(objs).tolist()})")
+            raise DataError(
+                f"og_target={t} is not one of the current step's objects "
+                f"({np.flatnonzero(objs).tolist()})"
+            )
         return x
 
     # ---- layout -----------------------------------------------------------------------------
@@ -383,9 +420,11 @@ class ExampleBuilder:
             f = batch_lib.FIELD_BY_NAME[name]
             a = np.asarray(_need(x, name, task)).astype(f.dtype, copy=False)
             if a.shape != f.shape(self.sizes):
-                raise DataError(f"{task} example: {name} has shape {a.shape}, the batch layout "
-                                f"expects {f.shape(self.sizes)} (rebuild the maps with this "
-                                "config)")
+                raise DataError(
+                    f"{task} example: {name} has shape {a.shape}, the batch layout "
+                    f"expects {f.shape(self.sizes)} (rebuild the maps with this "
+                    "config)"
+                )
             out[name] = a
         return out
 
@@ -393,8 +432,10 @@ class ExampleBuilder:
 def _need(x: Sample, key: str, task: str, what: str = "") -> np.ndarray:
     if key not in x:
         more = f" ({what})" if what else ""
-        raise DataError(f"the {task} example needs the sample field {key!r}{more}, which this "
-                        "sample does not have")
+        raise DataError(
+            f"the {task} example needs the sample field {key!r}{more}, which this "
+            "sample does not have"
+        )
     return x[key]
 
 

@@ -60,14 +60,18 @@ def prepare_data(cfg, *, progress: bool = True, say: Callable[[str], None] = pri
         from bevbert_jax.world.synthetic import make_world
 
         if root.exists() and any(root.iterdir()):
-            raise DataError(f"data.root={str(root)!r} exists but holds no synthetic world "
-                            "(no world.json); point --config.data.root at a world, or at a new "
-                            "folder where pretrain makes one")
+            raise DataError(
+                f"data.root={str(root)!r} exists but holds no synthetic world "
+                "(no world.json); point --config.data.root at a world, or at a new "
+                "folder where pretrain makes one"
+            )
         say(f"making the synthetic world in {root} (absent)")
         make_world(cfg, root, progress=progress, log=say)
     elif not root.exists():
-        raise DataError(f"data.root={str(root)!r} does not exist; point --config.data.root at "
-                        "the dataset's folder (see README: where real data goes)")
+        raise DataError(
+            f"data.root={str(root)!r} does not exist; point --config.data.root at "
+            "the dataset's folder (see README: where real data goes)"
+        )
     out = {}
     splits = list(dict.fromkeys(list(cfg.data.train_splits) + list(cfg.eval.splits)))
     for split in splits:
@@ -75,8 +79,9 @@ def prepare_data(cfg, *, progress: bool = True, say: Callable[[str], None] = pri
         done = _complete(folder)
         if not done:
             say(f"building the {split} maps in {folder}")
-        build.build_maps(cfg, folder, split=split, progress=progress and not done,
-                         log=say if not done else None)
+        build.build_maps(
+            cfg, folder, split=split, progress=progress and not done, log=say if not done else None
+        )
         out[split] = dataset.open_maps(folder)
     return out
 
@@ -113,10 +118,10 @@ def _abstract(steps) -> Any:
     """The train state's ShapeDtypeStructs with their shardings (nothing allocated)."""
     from bevbert_jax.pretrain import step as step_lib
 
-    shapes = jax.eval_shape(step_lib._init_fn(steps.cfg, steps.model, steps.tx),
-                            jax.random.key(0))
-    return jax.tree.map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh),
-                        shapes, steps.shardings)
+    shapes = jax.eval_shape(step_lib._init_fn(steps.cfg, steps.model, steps.tx), jax.random.key(0))
+    return jax.tree.map(
+        lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shapes, steps.shardings
+    )
 
 
 def initial_state(cfg, workdir: Path, steps, rng) -> tuple[Any, dict | None, int, str]:
@@ -134,18 +139,29 @@ def initial_state(cfg, workdir: Path, steps, rng) -> tuple[Any, dict | None, int
         finally:
             ck.close()
         what = ", ".join(f"{k}: {a} -> {b}" for k, a, b in changes)
-        return (restored.state, restored.data_state, int(restored.step),
-                f"resumed from {src.path} step {restored.step}"
-                + (f" (changed: {what})" if what else ""))
+        return (
+            restored.state,
+            restored.data_state,
+            int(restored.step),
+            f"resumed from {src.path} step {restored.step}"
+            + (f" (changed: {what})" if what else ""),
+        )
     if src.kind == "init" and src.format == "export":
         params, _, manifest = checkpoint.load_export(src.path, target=_abstract(steps).params)
-        state = jax.jit(lambda p: TrainState(params=p, opt_state=steps.tx.init(p),
-                                             step=jnp.zeros((), jnp.int32)),
-                        out_shardings=steps.shardings)(params)
+        state = jax.jit(
+            lambda p: TrainState(
+                params=p, opt_state=steps.tx.init(p), step=jnp.zeros((), jnp.int32)
+            ),
+            out_shardings=steps.shardings,
+        )(params)
         return state, None, 0, f"initialised from the export {src.path} (step {manifest['step']})"
     state = steps.init(rng)  # ckpt.init state dicts (LXMERT) are converted in here
-    return state, None, 0, ("initialised from " + str(src.path) if src.kind == "init"
-                            else "initialised from scratch")
+    return (
+        state,
+        None,
+        0,
+        ("initialised from " + str(src.path) if src.kind == "init" else "initialised from scratch"),
+    )
 
 
 # ---- the run ----------------------------------------------------------------------------------
@@ -161,8 +177,10 @@ def train(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) -> di
     workdir = Path(workdir)
     lead = jax.process_index() == 0
     if len(cfg.data.train_splits) != 1:
-        raise config_lib.ConfigError(f"data.train_splits={tuple(cfg.data.train_splits)}: "
-                                     "pre-training reads one training split; give one")
+        raise config_lib.ConfigError(
+            f"data.train_splits={tuple(cfg.data.train_splits)}: "
+            "pre-training reads one training split; give one"
+        )
     mesh = parallel.make_mesh(cfg)
     datasets = _prepare_data_once(cfg, lead, say)
     model = bevbert.from_config(cfg)
@@ -170,8 +188,10 @@ def train(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) -> di
     rng = jax.random.key(int(cfg.seed))
     state, data_state, start, where = initial_state(cfg, workdir, steps, rng)
     total = int(cfg.schedule.total_steps)
-    say(f"{where}; training steps {start}..{total} on {mesh.devices.size} device(s), "
-        f"global batch {int(cfg.batch_size)}")
+    say(
+        f"{where}; training steps {start}..{total} on {mesh.devices.size} device(s), "
+        f"global batch {int(cfg.batch_size)}"
+    )
     if lead:
         config_lib.write_config(cfg, workdir)
     train_ds = datasets[str(cfg.data.train_splits[0])]
@@ -195,8 +215,14 @@ def train(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) -> di
                 raise RuntimeError(f"input pipeline at step {batch.step}, the loop at {s}")
             first = batch.task not in compiled
             t_call = time.perf_counter()
-            state, m = compiles.timed_call(batch.task, steps.get(batch.task), state,
-                                           input_lib.to_global(batch, mesh), rng, step=s + 1)
+            state, m = compiles.timed_call(
+                batch.task,
+                steps.get(batch.task),
+                state,
+                input_lib.to_global(batch, mesh),
+                rng,
+                step=s + 1,
+            )
             if first:  # compile time is logged on its own, not counted in examples/s
                 compiled.add(batch.task)
                 t_log += time.perf_counter() - t_call
@@ -205,8 +231,11 @@ def train(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) -> di
             done = s + 1
             if done % int(cfg.log.every) == 0 or done == total:
                 last = _flush(pending, writer, pipe, t_log, n_log, wait0)
-                bar.update(done, examples_per_sec=last.get("perf/examples_per_sec"),
-                           loss=last.get(f"train/{batch.task}/loss"))
+                bar.update(
+                    done,
+                    examples_per_sec=last.get("perf/examples_per_sec"),
+                    loss=last.get(f"train/{batch.task}/loss"),
+                )
                 pending, t_log, n_log, wait0 = [], time.perf_counter(), 0, pipe.wait_seconds
             else:
                 bar.update(done)
@@ -223,8 +252,9 @@ def train(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) -> di
                     best = value
                     params = checkpoint.gather_params(state)  # every process takes part
                     if lead:
-                        checkpoint.export({"params": params}, workdir / "best", cfg,
-                                          step=done, overwrite=True)
+                        checkpoint.export(
+                            {"params": params}, workdir / "best", cfg, step=done, overwrite=True
+                        )
                         _write_best(workdir, best_name, value, done)
             ckpts.save(done, state, pipe.get_state())
         if ckpts.latest_step() != total:
@@ -235,8 +265,10 @@ def train(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) -> di
         pipe.close()
         bar.close()
         writer.close()
-    say(f"done: step {total}; checkpoints in {checkpoint.checkpoint_dir(workdir)}, metrics in "
-        f"{workdir / 'metrics.jsonl'}")
+    say(
+        f"done: step {total}; checkpoints in {checkpoint.checkpoint_dir(workdir)}, metrics in "
+        f"{workdir / 'metrics.jsonl'}"
+    )
     return last
 
 
@@ -251,9 +283,14 @@ def _flush(pending, writer, pipe, t0: float, n: int, wait0: float) -> dict[str, 
     last = fetched[-1]
     dt = max(time.perf_counter() - t0, 1e-9)
     out = {f"train/{t}/loss": float(np.mean(v)) for t, v in per_task.items()}
-    out.update({"train/grad_norm": float(last["grad_norm"]), "train/lr": float(last["lr"]),
-                "perf/examples_per_sec": n / dt,
-                "perf/data_wait_share": min(1.0, (pipe.wait_seconds - wait0) / dt)})
+    out.update(
+        {
+            "train/grad_norm": float(last["grad_norm"]),
+            "train/lr": float(last["lr"]),
+            "perf/examples_per_sec": n / dt,
+            "perf/data_wait_share": min(1.0, (pipe.wait_seconds - wait0) / dt),
+        }
+    )
     writer.write(step, out)
     return out
 
@@ -268,20 +305,19 @@ def evaluate(cfg, model, mesh, params, evals: dict, fns: dict, steps) -> dict[st
         acc = metrics_lib.Accumulator(split)
         for b in pipe:
             if b.task not in fns:
-                fns[b.task] = metrics_lib.make_eval_step(cfg, model, mesh, b.task,
-                                                         steps.shardings.params)
+                fns[b.task] = metrics_lib.make_eval_step(
+                    cfg, model, mesh, b.task, steps.shardings.params
+                )
             arrays = dict(b.arrays)
             arrays["valid"] = b.valid
-            acc.add(b.task, jax.device_get(fns[b.task](params, input_lib.to_global(arrays,
-                                                                                  mesh))))
+            acc.add(b.task, jax.device_get(fns[b.task](params, input_lib.to_global(arrays, mesh))))
         out.update(acc.result())
     return out
 
 
 def _summary(step: int, scores: dict[str, float]) -> str:
     keys = [k for k in scores if k.endswith(("/acc", "/fused_acc", "/auc"))]
-    return f"step {step}: " + ", ".join(f"{k.removeprefix('eval/')} {scores[k]:.3f}"
-                                        for k in keys)
+    return f"step {step}: " + ", ".join(f"{k.removeprefix('eval/')} {scores[k]:.3f}" for k in keys)
 
 
 def _best_so_far(workdir: Path, name: str) -> float | None:

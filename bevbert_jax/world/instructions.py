@@ -55,10 +55,26 @@ from bevbert_jax.world.tokenizers import (
 )
 
 __all__ = [
-    "DATASETS", "BadStep", "BertTokenizer", "InstrItem", "SentencePieceTokenizer", "Tokenizer",
-    "annotation_path", "check_paths", "default_vocab_path", "load_annotations", "load_bboxes",
-    "load_tokenizer", "object_viewpoints", "read_pretrain_jsonl", "read_prevalent", "read_r2r",
-    "read_r2r_enc", "read_reverie", "read_rxr", "truncate",
+    "DATASETS",
+    "BadStep",
+    "BertTokenizer",
+    "InstrItem",
+    "SentencePieceTokenizer",
+    "Tokenizer",
+    "annotation_path",
+    "check_paths",
+    "default_vocab_path",
+    "load_annotations",
+    "load_bboxes",
+    "load_tokenizer",
+    "object_viewpoints",
+    "read_pretrain_jsonl",
+    "read_prevalent",
+    "read_r2r",
+    "read_r2r_enc",
+    "read_reverie",
+    "read_rxr",
+    "truncate",
 ]
 
 DATASETS = ("r2r", "r2r_enc", "pretrain_jsonl", "rxr", "reverie", "prevalent")
@@ -108,6 +124,7 @@ class BadStep(NamedTuple):
 
 # ---- file reading ----------------------------------------------------------------------------
 
+
 def _open_text(path: Path):
     if path.suffix == ".gz":
         return gzip.open(path, "rt", encoding="utf-8")
@@ -117,11 +134,14 @@ def _open_text(path: Path):
 def _check_file(path: str | os.PathLike) -> Path:
     p = Path(path)
     if not p.exists():
-        raise DataError(f"annotation file {p} does not exist; check the path, or give the data "
-                        "root and a split name instead")
+        raise DataError(
+            f"annotation file {p} does not exist; check the path, or give the data "
+            "root and a split name instead"
+        )
     if p.is_dir():
-        raise DataError(f"{p} is a folder; give an annotation file, or the data root and a "
-                        "split name instead")
+        raise DataError(
+            f"{p} is a folder; give an annotation file, or the data root and a split name instead"
+        )
     return p
 
 
@@ -158,16 +178,24 @@ def _read_json_list(path: Path, dataset: str) -> list[dict]:
         if guess is not None or (e.msg == "Extra data" and first.startswith("{")):
             hint = f"use dataset={guess}" if guess else "use dataset=pretrain_jsonl or rxr"
             raise DataError(f"{path} is a JSON-lines file, not a JSON list; {hint}") from None
-        raise DataError(f"{path} is not valid JSON ({e.msg} at line {e.lineno} column "
-                        f"{e.colno}); re-download or regenerate it") from None
+        raise DataError(
+            f"{path} is not valid JSON ({e.msg} at line {e.lineno} column "
+            f"{e.colno}); re-download or regenerate it"
+        ) from None
     if isinstance(data, dict):
-        guess = "a REVERIE BBoxes file, use load_bboxes" if all(
-            isinstance(v, dict) for v in list(data.values())[:5]) else None
-        raise DataError(f"{path} holds a JSON object, expected a list of {dataset} records"
-                        f"{'; looks like ' + guess if guess else ''}")
+        guess = (
+            "a REVERIE BBoxes file, use load_bboxes"
+            if all(isinstance(v, dict) for v in list(data.values())[:5])
+            else None
+        )
+        raise DataError(
+            f"{path} holds a JSON object, expected a list of {dataset} records"
+            f"{'; looks like ' + guess if guess else ''}"
+        )
     if not isinstance(data, list):
-        raise DataError(f"{path} holds a JSON {type(data).__name__}, expected a list of "
-                        f"{dataset} records")
+        raise DataError(
+            f"{path} holds a JSON {type(data).__name__}, expected a list of {dataset} records"
+        )
     return data
 
 
@@ -180,14 +208,18 @@ def _read_jsonl(path: Path, dataset: str) -> list[dict]:
                 if not line:
                     continue
                 if lineno == 1 and line.startswith("["):
-                    raise DataError(f"{path} is a JSON list, not JSON lines; use dataset=r2r, "
-                                    "r2r_enc, reverie or prevalent")
+                    raise DataError(
+                        f"{path} is a JSON list, not JSON lines; use dataset=r2r, "
+                        "r2r_enc, reverie or prevalent"
+                    )
                 try:
                     out.append(json.loads(line))
                 except json.JSONDecodeError as e:
-                    raise DataError(f"{path}:{lineno} is not valid JSON ({e.msg}); every line "
-                                    "must be one JSON object: re-download or regenerate "
-                                    "it") from None
+                    raise DataError(
+                        f"{path}:{lineno} is not valid JSON ({e.msg}); every line "
+                        "must be one JSON object: re-download or regenerate "
+                        "it"
+                    ) from None
     except (OSError, EOFError, UnicodeDecodeError) as e:
         raise DataError(f"{path} cannot be read ({e}); re-download it") from None
     return out
@@ -205,37 +237,46 @@ def _where(path: Path, k: int, record: Any) -> str:
 
 def _require(path: Path, k: int, record: Any, keys: Sequence[str], dataset: str) -> None:
     if not isinstance(record, dict):
-        raise DataError(f"{_where(path, k, record)} is a {type(record).__name__}, expected an "
-                        f"object; is this a {dataset} file?")
+        raise DataError(
+            f"{_where(path, k, record)} is a {type(record).__name__}, expected an "
+            f"object; is this a {dataset} file?"
+        )
     missing = [key for key in keys if key not in record]
     if missing:
         guess = _guess_dataset(record)
-        if guess and guess != dataset and not (dataset in ("r2r", "prevalent")
-                                               and guess == "r2r_enc"):
+        if (
+            guess
+            and guess != dataset
+            and not (dataset in ("r2r", "prevalent") and guess == "r2r_enc")
+        ):
             fix = f"looks like a {guess} file, use dataset={guess}"
         else:
             fix = f"a {dataset} record needs {', '.join(keys)}"
-        raise DataError(f"{_where(path, k, record)} lacks {', '.join(map(repr, missing))}; "
-                        f"{fix}")
+        raise DataError(f"{_where(path, k, record)} lacks {', '.join(map(repr, missing))}; {fix}")
 
 
 def _path_and_heading(path: Path, k: int, record: dict) -> tuple[list[str], float]:
     p = record["path"]
     if not isinstance(p, list) or not p or not all(isinstance(v, str) for v in p):
-        raise DataError(f"{_where(path, k, record)}: 'path' must be a non-empty list of "
-                        "viewpoint ids")
+        raise DataError(
+            f"{_where(path, k, record)}: 'path' must be a non-empty list of viewpoint ids"
+        )
     h = record["heading"]
     if isinstance(h, bool) or not isinstance(h, (int, float)) or not math.isfinite(h):
-        raise DataError(f"{_where(path, k, record)}: 'heading' must be a number (radians), "
-                        f"got {h!r}")
+        raise DataError(
+            f"{_where(path, k, record)}: 'heading' must be a number (radians), got {h!r}"
+        )
     return list(p), float(h)
 
 
 def _encoding(path: Path, k: int, record: dict, enc: Any, max_len: int | None) -> list[int]:
-    if not isinstance(enc, list) or not all(isinstance(i, int) and not isinstance(i, bool)
-                                            for i in enc):
-        raise DataError(f"{_where(path, k, record)}: an instruction encoding must be a list of "
-                        "integer token ids")
+    if not isinstance(enc, list) or not all(
+        isinstance(i, int) and not isinstance(i, bool) for i in enc
+    ):
+        raise DataError(
+            f"{_where(path, k, record)}: an instruction encoding must be a list of "
+            "integer token ids"
+        )
     return truncate(enc, max_len)
 
 
@@ -244,8 +285,9 @@ def _distance(record: dict) -> float | None:
     return float(d) if isinstance(d, (int, float)) and not isinstance(d, bool) else None
 
 
-def _encode_pending(items: list[InstrItem], pending: list[int], tokenizer: Tokenizer | None,
-                    max_len: int | None) -> None:
+def _encode_pending(
+    items: list[InstrItem], pending: list[int], tokenizer: Tokenizer | None, max_len: int | None
+) -> None:
     """Fills ``instr_encoding`` of ``items[i]`` for ``i in pending`` with one batch call."""
     if not pending:
         return
@@ -269,15 +311,23 @@ def _check_unique(path: Path, items: list[InstrItem]) -> None:
     seen: set[str] = set()
     for it in items:
         if it.instr_id in seen:
-            raise DataError(f"{path}: instruction id {it.instr_id} occurs twice; fix the file "
-                            "(duplicated path_id / instruction_id)")
+            raise DataError(
+                f"{path}: instruction id {it.instr_id} occurs twice; fix the file "
+                "(duplicated path_id / instruction_id)"
+            )
         seen.add(it.instr_id)
 
 
 # ---- readers ---------------------------------------------------------------------------------
 
-def _read_r2r_like(path: str | os.PathLike, dataset: str, tokenizer: Tokenizer | None,
-                   max_len: int | None, encodings: str) -> list[InstrItem]:
+
+def _read_r2r_like(
+    path: str | os.PathLike,
+    dataset: str,
+    tokenizer: Tokenizer | None,
+    max_len: int | None,
+    encodings: str,
+) -> list[InstrItem]:
     """R2R-style JSON; ``encodings``: 'never' (tokenize), 'always' (file's), 'auto'."""
     p = _check_file(path)
     data = _read_json_list(p, dataset)
@@ -289,22 +339,35 @@ def _read_r2r_like(path: str | os.PathLike, dataset: str, tokenizer: Tokenizer |
     for k, rec in enumerate(data):
         _require(p, k, rec, keys, dataset)
         if dataset != "reverie" and "objId" in rec:
-            raise DataError(f"{_where(p, k, rec)} has an 'objId': looks like a reverie file, "
-                            "use dataset=reverie")
+            raise DataError(
+                f"{_where(p, k, rec)} has an 'objId': looks like a reverie file, "
+                "use dataset=reverie"
+            )
         route, heading = _path_and_heading(p, k, rec)
         instrs = rec["instructions"]
         if not isinstance(instrs, list) or not all(isinstance(s, str) for s in instrs):
             raise DataError(f"{_where(p, k, rec)}: 'instructions' must be a list of strings")
         encs = rec.get("instr_encodings") if encodings != "never" else None
         if encs is not None and (not isinstance(encs, list) or len(encs) != len(instrs)):
-            raise DataError(f"{_where(p, k, rec)}: 'instr_encodings' must be a list with one "
-                            f"encoding per instruction ({len(instrs)})")
+            raise DataError(
+                f"{_where(p, k, rec)}: 'instr_encodings' must be a list with one "
+                f"encoding per instruction ({len(instrs)})"
+            )
         path_id = str(rec["path_id"])
         for j, text in enumerate(instrs):
             enc = _encoding(p, k, rec, encs[j], max_len) if encs is not None else []
-            items.append(InstrItem(instr_id=f"{path_id}_{j}", path_id=path_id, scan=rec["scan"],
-                                   path=route, heading=heading, instruction=text,
-                                   instr_encoding=enc, distance=_distance(rec)))
+            items.append(
+                InstrItem(
+                    instr_id=f"{path_id}_{j}",
+                    path_id=path_id,
+                    scan=rec["scan"],
+                    path=route,
+                    heading=heading,
+                    instruction=text,
+                    instr_encoding=enc,
+                    distance=_distance(rec),
+                )
+            )
             if encs is None:
                 pending.append(len(items) - 1)
     _encode_pending(items, pending, tokenizer, max_len)
@@ -312,8 +375,9 @@ def _read_r2r_like(path: str | os.PathLike, dataset: str, tokenizer: Tokenizer |
     return items
 
 
-def read_r2r(path: str | os.PathLike, tokenizer: Tokenizer | None = None,
-             max_len: int | None = 80) -> list[InstrItem]:
+def read_r2r(
+    path: str | os.PathLike, tokenizer: Tokenizer | None = None, max_len: int | None = 80
+) -> list[InstrItem]:
     """Reads an R2R JSON file (``R2R_{split}.json``), tokenizing every instruction.
 
     Args:
@@ -333,15 +397,17 @@ def read_r2r_enc(path: str | os.PathLike, max_len: int | None = 80) -> list[Inst
     return _read_r2r_like(path, "r2r_enc", None, max_len, encodings="always")
 
 
-def read_prevalent(path: str | os.PathLike, tokenizer: Tokenizer | None = None,
-                   max_len: int | None = 80) -> list[InstrItem]:
+def read_prevalent(
+    path: str | os.PathLike, tokenizer: Tokenizer | None = None, max_len: int | None = 80
+) -> list[InstrItem]:
     """Reads Prevalent-style augmentation (R2R-like JSON): the file's ``instr_encodings`` when
     it has them, otherwise its ``instructions`` tokenized with ``tokenizer``."""
     return _read_r2r_like(path, "prevalent", tokenizer, max_len, encodings="auto")
 
 
-def read_reverie(path: str | os.PathLike, tokenizer: Tokenizer | None = None,
-                 max_len: int | None = 80) -> list[InstrItem]:
+def read_reverie(
+    path: str | os.PathLike, tokenizer: Tokenizer | None = None, max_len: int | None = 80
+) -> list[InstrItem]:
     """Reads a REVERIE JSON file (``REVERIE_{split}[_enc].json``).
 
     Uses ``instr_encodings`` when present, otherwise tokenizes ``instructions``. ``obj_id`` is
@@ -360,14 +426,17 @@ def read_reverie(path: str | os.PathLike, tokenizer: Tokenizer | None = None,
             raise DataError(f"{_where(p, k, rec)}: 'instructions' must be a list of strings")
         encs = rec.get("instr_encodings")
         if encs is not None and (not isinstance(encs, list) or len(encs) != len(instrs)):
-            raise DataError(f"{_where(p, k, rec)}: 'instr_encodings' must be a list with one "
-                            f"encoding per instruction ({len(instrs)})")
+            raise DataError(
+                f"{_where(p, k, rec)}: 'instr_encodings' must be a list with one "
+                f"encoding per instruction ({len(instrs)})"
+            )
         if "objId" in rec and rec["objId"] is not None:
             try:
                 obj_id = int(rec["objId"])
             except (TypeError, ValueError):
-                raise DataError(f"{_where(p, k, rec)}: 'objId' must be an integer, got "
-                                f"{rec['objId']!r}") from None
+                raise DataError(
+                    f"{_where(p, k, rec)}: 'objId' must be an integer, got {rec['objId']!r}"
+                ) from None
             path_id = str(rec.get("path_id", str(rec["id"]).rsplit("_", 1)[0]))
             stem = f"{path_id}_{obj_id}"
         else:
@@ -376,10 +445,20 @@ def read_reverie(path: str | os.PathLike, tokenizer: Tokenizer | None = None,
             stem = str(rec["id"])
         for j, text in enumerate(instrs):
             enc = _encoding(p, k, rec, encs[j], max_len) if encs is not None else []
-            items.append(InstrItem(instr_id=f"{stem}_{j}", path_id=path_id, scan=rec["scan"],
-                                   path=route, heading=heading, instruction=text,
-                                   instr_encoding=enc, distance=_distance(rec), obj_id=obj_id,
-                                   extra={"id": str(rec["id"])}))
+            items.append(
+                InstrItem(
+                    instr_id=f"{stem}_{j}",
+                    path_id=path_id,
+                    scan=rec["scan"],
+                    path=route,
+                    heading=heading,
+                    instruction=text,
+                    instr_encoding=enc,
+                    distance=_distance(rec),
+                    obj_id=obj_id,
+                    extra={"id": str(rec["id"])},
+                )
+            )
             if encs is None:
                 pending.append(len(items) - 1)
     _encode_pending(items, pending, tokenizer, max_len)
@@ -407,14 +486,25 @@ def read_pretrain_jsonl(path: str | os.PathLike, max_len: int | None = 80) -> li
         instr_id = str(rec["instr_id"])
         path_id = str(rec.get("path_id", instr_id.rsplit("_", 1)[0]))
         obj = rec.get("objId")
-        extra = {key: v for key, v in rec.items()
-                 if key not in (*_PRETRAIN_KEYS, "path_id", "instruction", "distance", "objId")}
-        items.append(InstrItem(instr_id=instr_id, path_id=path_id, scan=rec["scan"], path=route,
-                               heading=heading, instruction=str(rec.get("instruction", "")),
-                               instr_encoding=_encoding(p, k, rec, rec["instr_encoding"],
-                                                        max_len),
-                               distance=_distance(rec),
-                               obj_id=int(obj) if obj is not None else None, extra=extra))
+        extra = {
+            key: v
+            for key, v in rec.items()
+            if key not in (*_PRETRAIN_KEYS, "path_id", "instruction", "distance", "objId")
+        }
+        items.append(
+            InstrItem(
+                instr_id=instr_id,
+                path_id=path_id,
+                scan=rec["scan"],
+                path=route,
+                heading=heading,
+                instruction=str(rec.get("instruction", "")),
+                instr_encoding=_encoding(p, k, rec, rec["instr_encoding"], max_len),
+                distance=_distance(rec),
+                obj_id=int(obj) if obj is not None else None,
+                extra=extra,
+            )
+        )
     _check_unique(p, items)
     return items
 
@@ -425,9 +515,12 @@ def _language_ok(lang: str, languages: Sequence[str] | None) -> bool:
     return any(lang == want or lang.split("-")[0] == want for want in languages)
 
 
-def read_rxr(path: str | os.PathLike, tokenizer: Tokenizer | None = None,
-             max_len: int | None = 200,
-             languages: Sequence[str] | None = None) -> list[InstrItem]:
+def read_rxr(
+    path: str | os.PathLike,
+    tokenizer: Tokenizer | None = None,
+    max_len: int | None = 200,
+    languages: Sequence[str] | None = None,
+) -> list[InstrItem]:
     """Reads RxR guide JSON lines (``rxr_{split}_guide.jsonl[.gz]`` or the authors'
     ``*_guide_enc_xlmr.jsonl``).
 
@@ -463,19 +556,44 @@ def read_rxr(path: str | os.PathLike, tokenizer: Tokenizer | None = None,
         elif "instruction" in rec:
             enc = []
         else:
-            raise DataError(f"{_where(p, k, rec)} has neither 'instruction' nor "
-                            "'instr_encoding'; is this an RxR guide file?")
-        extra = {key: v for key, v in rec.items()
-                 if key not in ("path_id", "scan", "path", "heading", "instruction",
-                                "instr_encoding", "timed_instruction")}
-        items.append(InstrItem(instr_id=instr_id, path_id=path_id, scan=rec["scan"], path=route,
-                               heading=heading, instruction=str(text), instr_encoding=enc,
-                               distance=_distance(rec), extra=extra))
+            raise DataError(
+                f"{_where(p, k, rec)} has neither 'instruction' nor "
+                "'instr_encoding'; is this an RxR guide file?"
+            )
+        extra = {
+            key: v
+            for key, v in rec.items()
+            if key
+            not in (
+                "path_id",
+                "scan",
+                "path",
+                "heading",
+                "instruction",
+                "instr_encoding",
+                "timed_instruction",
+            )
+        }
+        items.append(
+            InstrItem(
+                instr_id=instr_id,
+                path_id=path_id,
+                scan=rec["scan"],
+                path=route,
+                heading=heading,
+                instruction=str(text),
+                instr_encoding=enc,
+                distance=_distance(rec),
+                extra=extra,
+            )
+        )
         if not enc and "instr_encoding" not in rec:
             pending.append(len(items) - 1)
     if pending and tokenizer is None:
-        raise DataError(f"{p}: RxR records without 'instr_encoding' need a tokenizer; pass "
-                        "tokenizer=SentencePieceTokenizer('<xlm-roberta>/sentencepiece.bpe.model')")
+        raise DataError(
+            f"{p}: RxR records without 'instr_encoding' need a tokenizer; pass "
+            "tokenizer=SentencePieceTokenizer('<xlm-roberta>/sentencepiece.bpe.model')"
+        )
     _encode_pending(items, pending, tokenizer, max_len)
     _check_unique(p, items)
     return items
@@ -486,16 +604,26 @@ def read_rxr(path: str | os.PathLike, tokenizer: Tokenizer | None = None,
 _SPLIT_FILES: dict[str, tuple[str, ...]] = {
     "r2r": ("R2R/R2R_{split}.json", "R2R/annotations/R2R_{split}.json"),
     "r2r_enc": ("R2R/R2R_{split}_enc.json", "R2R/annotations/R2R_{split}_enc.json"),
-    "prevalent": ("R2R/prevalent_aug_{split}_enc.json",
-                  "R2R/annotations/prevalent_aug_{split}_enc.json"),
-    "pretrain_jsonl": ("R2R/R2R_{split}_enc.jsonl",
-                       "R2R/annotations/pretrain_map/R2R_{split}_enc.jsonl",
-                       "R2R/annotations/pretrain/R2R_{split}_enc.jsonl"),
-    "rxr": ("RxR/rxr_{split}_guide.jsonl.gz", "RxR/rxr_{split}_guide.jsonl",
-            "RxR/rxr_{split}_guide_enc_xlmr.jsonl",
-            "RxR/annotations/rxr_{split}_guide_enc_xlmr.jsonl"),
-    "reverie": ("REVERIE/REVERIE_{split}.json", "REVERIE/REVERIE_{split}_enc.json",
-                "REVERIE/annotations/REVERIE_{split}_enc.json"),
+    "prevalent": (
+        "R2R/prevalent_aug_{split}_enc.json",
+        "R2R/annotations/prevalent_aug_{split}_enc.json",
+    ),
+    "pretrain_jsonl": (
+        "R2R/R2R_{split}_enc.jsonl",
+        "R2R/annotations/pretrain_map/R2R_{split}_enc.jsonl",
+        "R2R/annotations/pretrain/R2R_{split}_enc.jsonl",
+    ),
+    "rxr": (
+        "RxR/rxr_{split}_guide.jsonl.gz",
+        "RxR/rxr_{split}_guide.jsonl",
+        "RxR/rxr_{split}_guide_enc_xlmr.jsonl",
+        "RxR/annotations/rxr_{split}_guide_enc_xlmr.jsonl",
+    ),
+    "reverie": (
+        "REVERIE/REVERIE_{split}.json",
+        "REVERIE/REVERIE_{split}_enc.json",
+        "REVERIE/annotations/REVERIE_{split}_enc.json",
+    ),
 }
 
 
@@ -510,21 +638,29 @@ def annotation_path(root: str | os.PathLike, dataset: str, split: str) -> Path:
     _check_dataset(dataset)
     root = Path(root)
     if not root.is_dir():
-        raise DataError(f"data root {root} does not exist; pass the folder holding R2R/, "
-                        "REVERIE/, RxR/")
+        raise DataError(
+            f"data root {root} does not exist; pass the folder holding R2R/, REVERIE/, RxR/"
+        )
     tried = [root / pattern.format(split=split) for pattern in _SPLIT_FILES[dataset]]
     for cand in tried:
         if cand.is_file():
             return cand
-    raise DataError(f"no {dataset} file for split {split!r} under {root} (tried "
-                    f"{', '.join(str(t.relative_to(root)) for t in tried)}); check the split "
-                    "name or pass the file path")
+    raise DataError(
+        f"no {dataset} file for split {split!r} under {root} (tried "
+        f"{', '.join(str(t.relative_to(root)) for t in tried)}); check the split "
+        "name or pass the file path"
+    )
 
 
-def load_annotations(path: str | os.PathLike, dataset: str = "r2r",
-                     tokenizer: Tokenizer | None = None, max_len: int | None = 80, *,
-                     split: str | None = None,
-                     languages: Sequence[str] | None = None) -> list[InstrItem]:
+def load_annotations(
+    path: str | os.PathLike,
+    dataset: str = "r2r",
+    tokenizer: Tokenizer | None = None,
+    max_len: int | None = 80,
+    *,
+    split: str | None = None,
+    languages: Sequence[str] | None = None,
+) -> list[InstrItem]:
     """Reads an instruction file of any supported dataset.
 
     Args:
@@ -559,6 +695,7 @@ def load_annotations(path: str | os.PathLike, dataset: str = "r2r",
 
 # ---- path checks -----------------------------------------------------------------------------
 
+
 def check_paths(items: Iterable[InstrItem], scenes: Any, strict: bool = False) -> list[BadStep]:
     """Every path step that is not an edge of the scan's navigation graph, by instruction id.
 
@@ -587,17 +724,27 @@ def check_paths(items: Iterable[InstrItem], scenes: Any, strict: bool = False) -
             cache[key] = steps
         bad.extend(BadStep(it.instr_id, k, a, b) for k, a, b in steps)
     if strict and bad:
-        shown = "; ".join(f"{b.instr_id} step {b.step}: "
-                          + (f"unknown scan {b.a}" if b.step < 0 else
-                             f"{b.a} not a node" if b.a == b.b else f"{b.a} -> {b.b}")
-                          for b in bad[:5])
+        shown = "; ".join(
+            f"{b.instr_id} step {b.step}: "
+            + (
+                f"unknown scan {b.a}"
+                if b.step < 0
+                else f"{b.a} not a node"
+                if b.a == b.b
+                else f"{b.a} -> {b.b}"
+            )
+            for b in bad[:5]
+        )
         more = f" (and {len(bad) - 5} more)" if len(bad) > 5 else ""
-        raise DataError(f"{len(bad)} path steps are not graph edges: {shown}{more}; fix the "
-                        "annotations or the connectivity folder")
+        raise DataError(
+            f"{len(bad)} path steps are not graph edges: {shown}{more}; fix the "
+            "annotations or the connectivity folder"
+        )
     return bad
 
 
 # ---- REVERIE objects -------------------------------------------------------------------------
+
 
 def load_bboxes(path: str | os.PathLike) -> dict[str, dict[str, dict[str, Any]]]:
     """Reads REVERIE's ``BBoxes.json[.gz]``: objects visible from each viewpoint.
@@ -611,27 +758,35 @@ def load_bboxes(path: str | os.PathLike) -> dict[str, dict[str, dict[str, Any]]]
     """
     p = Path(path)
     if not p.is_file():
-        raise DataError(f"REVERIE bounding boxes {p} do not exist; pass BBoxes.json or "
-                        "BBoxes.json.gz from the REVERIE release")
+        raise DataError(
+            f"REVERIE bounding boxes {p} do not exist; pass BBoxes.json or "
+            "BBoxes.json.gz from the REVERIE release"
+        )
     try:
         with _open_text(p) as f:
             data = json.load(f)
     except json.JSONDecodeError as e:
-        raise DataError(f"{p} is not valid JSON ({e.msg} at line {e.lineno}); re-download "
-                        "it") from None
+        raise DataError(
+            f"{p} is not valid JSON ({e.msg} at line {e.lineno}); re-download it"
+        ) from None
     except (OSError, EOFError, UnicodeDecodeError) as e:
         raise DataError(f"{p} cannot be read ({e}); re-download it") from None
     if not isinstance(data, dict):
-        raise DataError(f"{p} holds a JSON {type(data).__name__}, expected an object "
-                        "{scan_vp: {objId: {name, visible_pos, bbox2d}}}; is it BBoxes.json?")
+        raise DataError(
+            f"{p} holds a JSON {type(data).__name__}, expected an object "
+            "{scan_vp: {objId: {name, visible_pos, bbox2d}}}; is it BBoxes.json?"
+        )
     for key, objs in data.items():
         if "_" not in key or not isinstance(objs, dict):
-            raise DataError(f"{p}: entry {key!r} is not '{{scan}}_{{vp}}' -> objects; is it "
-                            "REVERIE's BBoxes.json?")
+            raise DataError(
+                f"{p}: entry {key!r} is not '{{scan}}_{{vp}}' -> objects; is it "
+                "REVERIE's BBoxes.json?"
+            )
         for oid, info in objs.items():
             if not isinstance(info, dict) or "visible_pos" not in info:
-                raise DataError(f"{p}: object {oid} of {key} lacks 'visible_pos'; is it "
-                                "REVERIE's BBoxes.json?")
+                raise DataError(
+                    f"{p}: object {oid} of {key} lacks 'visible_pos'; is it REVERIE's BBoxes.json?"
+                )
     return data
 
 

@@ -76,22 +76,35 @@ class Objects:
     def take(self, idx) -> Objects:
         """The objects at positions ``idx`` (in that order)."""
         i = np.asarray(idx, np.int64)
-        return Objects(self.ids[i], self.feats[i], self.probs[i], self.headings[i],
-                       self.elevations[i], self.sizes[i], self.image_size)
+        return Objects(
+            self.ids[i],
+            self.feats[i],
+            self.probs[i],
+            self.headings[i],
+            self.elevations[i],
+            self.sizes[i],
+            self.image_size,
+        )
 
 
 def empty(feat_dim: int, prob_size: int, image_size=REFERENCE_IMAGE_SIZE) -> Objects:
     z = np.zeros(0, np.float32)
-    return Objects(np.zeros(0, np.int64), np.zeros((0, feat_dim), np.float32),
-                   np.zeros((0, prob_size), np.float32), z, z, np.zeros((0, 2), np.float32),
-                   tuple(image_size))
+    return Objects(
+        np.zeros(0, np.int64),
+        np.zeros((0, feat_dim), np.float32),
+        np.zeros((0, prob_size), np.float32),
+        z,
+        z,
+        np.zeros((0, 2), np.float32),
+        tuple(image_size),
+    )
 
 
 def select(objs: Objects, max_objects: int) -> np.ndarray:
     """Positions of the objects a step keeps: up to ``max_objects``, largest box area first,
     equal areas in the store's order (the module doc)."""
     area = objs.sizes[:, 0].astype(np.float64) * objs.sizes[:, 1]
-    return np.argsort(-area, kind="stable")[:max(int(max_objects), 0)].astype(np.int64)
+    return np.argsort(-area, kind="stable")[: max(int(max_objects), 0)].astype(np.int64)
 
 
 def softmax(logits: np.ndarray) -> np.ndarray:
@@ -125,15 +138,22 @@ class ObjectStore(abc.ABC):
 class MemoryObjectStore(ObjectStore):
     """Objects held in a dict ``{(scan, vp): Objects}`` (tests)."""
 
-    def __init__(self, data: Mapping[tuple[str, str], Objects], feat_dim: int, prob_size: int,
-                 path: str = "<memory objects>"):
+    def __init__(
+        self,
+        data: Mapping[tuple[str, str], Objects],
+        feat_dim: int,
+        prob_size: int,
+        path: str = "<memory objects>",
+    ):
         self.path, self.feat_dim, self.prob_size = path, int(feat_dim), int(prob_size)
         self._data = dict(data)
         for k, o in self._data.items():
             if o.feats.shape[1:] != (self.feat_dim,) or o.probs.shape[1:] != (self.prob_size,):
-                raise DataError(f"{path}: {k} has features {o.feats.shape} and class "
-                                f"distributions {o.probs.shape}, expected [n, {feat_dim}] and "
-                                f"[n, {prob_size}]")
+                raise DataError(
+                    f"{path}: {k} has features {o.feats.shape} and class "
+                    f"distributions {o.probs.shape}, expected [n, {feat_dim}] and "
+                    f"[n, {prob_size}]"
+                )
 
     def get(self, scan: str, vp: str) -> Objects:
         o = self._data.get((scan, vp))
@@ -157,9 +177,11 @@ class H5ObjectStore(ObjectStore):
         self.path = str(self.file)
         self.feat_dim, self.prob_size = int(feat_dim), int(prob_size)
         if not self.file.is_file():
-            raise DataError(f"object features {self.file} do not exist; set "
-                            "--config.data.objects to the REVERIE object-feature file "
-                            f"({Path(REFERENCE_FILE).name}) or make the synthetic world")
+            raise DataError(
+                f"object features {self.file} do not exist; set "
+                "--config.data.objects to the REVERIE object-feature file "
+                f"({Path(REFERENCE_FILE).name}) or make the synthetic world"
+            )
         self._handle = None
         self._pid = None
 
@@ -175,8 +197,9 @@ class H5ObjectStore(ObjectStore):
             try:
                 self._handle = h5py.File(self.file, "r")
             except OSError as e:
-                raise DataError(f"{self.file} is not a readable HDF5 file ({e}); re-download "
-                                "it") from None
+                raise DataError(
+                    f"{self.file} is not a readable HDF5 file ({e}); re-download it"
+                ) from None
             self._pid = os.getpid()
         return self._handle
 
@@ -200,29 +223,43 @@ class H5ObjectStore(ObjectStore):
         data = np.asarray(ds[...], np.float32)
         want = self.feat_dim + self.prob_size
         if data.ndim != 2 or data.shape[1] != want:
-            raise DataError(f"{where} has shape {data.shape}, expected [n, {want}] = "
-                            f"model.obj_feat_dim={self.feat_dim} feature columns + "
-                            f"model.obj_prob_size={self.prob_size} class logits; set those "
-                            "two keys to the file's layout")
+            raise DataError(
+                f"{where} has shape {data.shape}, expected [n, {want}] = "
+                f"model.obj_feat_dim={self.feat_dim} feature columns + "
+                f"model.obj_prob_size={self.prob_size} class logits; set those "
+                "two keys to the file's layout"
+            )
         n = data.shape[0]
         attrs = ds.attrs
         missing = [a for a in ("directions", "sizes", "obj_ids") if a not in attrs]
         if missing:
-            raise DataError(f"{where} lacks the attribute(s) {', '.join(missing)}; is this a "
-                            "REVERIE object-feature file?")
+            raise DataError(
+                f"{where} lacks the attribute(s) {', '.join(missing)}; is this a "
+                "REVERIE object-feature file?"
+            )
         dirs = np.asarray(attrs["directions"], np.float32).reshape(-1, 2)
         sizes = np.asarray(attrs["sizes"], np.float32).reshape(-1, 2)
         raw_ids = np.asarray(attrs["obj_ids"]).reshape(-1)
         if not len(dirs) == len(sizes) == len(raw_ids) == n:
-            raise DataError(f"{where}: {n} objects but {len(dirs)} directions, {len(sizes)} "
-                            f"sizes and {len(raw_ids)} obj_ids")
+            raise DataError(
+                f"{where}: {n} objects but {len(dirs)} directions, {len(sizes)} "
+                f"sizes and {len(raw_ids)} obj_ids"
+            )
         try:
-            ids = np.array([int(x.decode() if isinstance(x, bytes) else x) for x in raw_ids],
-                           np.int64)
+            ids = np.array(
+                [int(x.decode() if isinstance(x, bytes) else x) for x in raw_ids], np.int64
+            )
         except ValueError:
             raise DataError(f"{where}: obj_ids {raw_ids[:3].tolist()} are not integers") from None
-        return Objects(ids, data[:, :self.feat_dim], softmax(data[:, self.feat_dim:]),
-                       dirs[:, 0].copy(), dirs[:, 1].copy(), sizes, self.image_size)
+        return Objects(
+            ids,
+            data[:, : self.feat_dim],
+            softmax(data[:, self.feat_dim :]),
+            dirs[:, 0].copy(),
+            dirs[:, 1].copy(),
+            sizes,
+            self.image_size,
+        )
 
     def close(self) -> None:
         if self._handle is not None and self._pid == os.getpid():
@@ -230,10 +267,13 @@ class H5ObjectStore(ObjectStore):
         self._handle = None
 
 
-def write_h5_objects(path: str | os.PathLike,
-                     entries: Iterable[tuple[str, str, dict[str, np.ndarray]]],
-                     image_size: tuple[int, int] = REFERENCE_IMAGE_SIZE,
-                     dtype: str = "float16", h5file=None) -> int:
+def write_h5_objects(
+    path: str | os.PathLike,
+    entries: Iterable[tuple[str, str, dict[str, np.ndarray]]],
+    image_size: tuple[int, int] = REFERENCE_IMAGE_SIZE,
+    dtype: str = "float16",
+    h5file=None,
+) -> int:
     """Writes objects in the authors' layout (module doc); returns the number of datasets.
 
     Args:
@@ -258,13 +298,15 @@ def write_h5_objects(path: str | os.PathLike,
             data = np.concatenate([a["feats"], a["logits"]], 1).astype(dtype)
             ds = f.create_dataset(f"{scan}_{vp}", data=data)
             ds.attrs["directions"] = np.stack([a["headings"], a["elevations"]], 1).astype(
-                np.float32)
+                np.float32
+            )
             sizes = np.asarray(a["sizes"], np.float32).reshape(n, 2)
             ds.attrs["sizes"] = sizes
-            ds.attrs["bboxes"] = np.asarray(a.get("bboxes", np.concatenate(
-                [np.zeros((n, 2), np.float32), sizes], 1)), np.float32)
-            ds.attrs.create("obj_ids", [str(int(i)) for i in a["ids"]],
-                            dtype=h5py.string_dtype())
+            ds.attrs["bboxes"] = np.asarray(
+                a.get("bboxes", np.concatenate([np.zeros((n, 2), np.float32), sizes], 1)),
+                np.float32,
+            )
+            ds.attrs.create("obj_ids", [str(int(i)) for i in a["ids"]], dtype=h5py.string_dtype())
             count += 1
         return count
     finally:
@@ -289,5 +331,8 @@ def default_path(config) -> Path:
 def open_objects(config, path: str | os.PathLike | None = None) -> H5ObjectStore:
     """The object store of a config (``model.obj_feat_dim`` / ``obj_prob_size`` columns)."""
     m = config.model
-    return H5ObjectStore(path if path is not None else default_path(config),
-                         int(m.obj_feat_dim), int(m.obj_prob_size))
+    return H5ObjectStore(
+        path if path is not None else default_path(config),
+        int(m.obj_feat_dim),
+        int(m.obj_prob_size),
+    )

@@ -56,9 +56,13 @@ def all_pairs_shortest_paths(num_nodes: int, edges, weights=None) -> tuple[np.nd
     e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
     if len(e):
         w = np.ones(len(e)) if weights is None else np.maximum(np.asarray(weights, float), 1e-9)
-        mat = csr_matrix((np.concatenate([w, w]), (np.concatenate([e[:, 0], e[:, 1]]),
-                                                   np.concatenate([e[:, 1], e[:, 0]]))),
-                         shape=(num_nodes, num_nodes))
+        mat = csr_matrix(
+            (
+                np.concatenate([w, w]),
+                (np.concatenate([e[:, 0], e[:, 1]]), np.concatenate([e[:, 1], e[:, 0]])),
+            ),
+            shape=(num_nodes, num_nodes),
+        )
     else:
         mat = csr_matrix((num_nodes, num_nodes))
     return shortest_path(mat, method="D", directed=False, return_predecessors=True)
@@ -107,8 +111,10 @@ class NavGraph:
         try:
             return self.index[vp]
         except KeyError:
-            raise DataError(f"viewpoint {vp!r} is not an included node of scan {self.scan}"
-                            f"{' (' + self.source + ')' if self.source else ''}") from None
+            raise DataError(
+                f"viewpoint {vp!r} is not an included node of scan {self.scan}"
+                f"{' (' + self.source + ')' if self.source else ''}"
+            ) from None
 
     def __contains__(self, vp: str) -> bool:
         return vp in self.index
@@ -157,8 +163,10 @@ class NavGraph:
             return [i]
         pred = self.predecessors
         if pred[i, j] < 0:
-            raise DataError(f"no path between {self.ids[i]} and {self.ids[j]} in scan "
-                            f"{self.scan}: they are in different connected components")
+            raise DataError(
+                f"no path between {self.ids[i]} and {self.ids[j]} in scan "
+                f"{self.scan}: they are in different connected components"
+            )
         out = [j]
         while out[-1] != i:
             out.append(int(pred[i, out[-1]]))
@@ -208,8 +216,18 @@ class NavGraph:
         dist = np.linalg.norm(d, axis=-1)
         rel = geometry.wrap_angle(abs_h - heading)
         views = geometry.view_index(abs_h, elev)
-        return [Candidate(self.ids[j], int(j), float(rel[k]), float(elev[k]), float(abs_h[k]),
-                          float(dist[k]), int(views[k])) for k, j in enumerate(nb)]
+        return [
+            Candidate(
+                self.ids[j],
+                int(j),
+                float(rel[k]),
+                float(elev[k]),
+                float(abs_h[k]),
+                float(dist[k]),
+                int(views[k]),
+            )
+            for k, j in enumerate(nb)
+        ]
 
 
 def parse_connectivity(data: list, scan: str, source: str = "") -> NavGraph:
@@ -223,22 +241,29 @@ def parse_connectivity(data: list, scan: str, source: str = "") -> NavGraph:
             raise DataError(f"{where}: entry {k} is not an object")
         missing = [r for r in required if r not in item]
         if missing:
-            raise DataError(f"{where}: entry {k} ({item.get('image_id', '?')}) lacks "
-                            f"{', '.join(missing)}; is this a Matterport connectivity file?")
+            raise DataError(
+                f"{where}: entry {k} ({item.get('image_id', '?')}) lacks "
+                f"{', '.join(missing)}; is this a Matterport connectivity file?"
+            )
         if len(item["unobstructed"]) != len(data):
-            raise DataError(f"{where}: entry {k} ({item['image_id']}) has "
-                            f"{len(item['unobstructed'])} 'unobstructed' flags for "
-                            f"{len(data)} viewpoints")
+            raise DataError(
+                f"{where}: entry {k} ({item['image_id']}) has "
+                f"{len(item['unobstructed'])} 'unobstructed' flags for "
+                f"{len(data)} viewpoints"
+            )
         if len(item["pose"]) != 16:
-            raise DataError(f"{where}: entry {k} ({item['image_id']}) has a pose of "
-                            f"{len(item['pose'])} numbers, expected 16 (row-major 4x4)")
+            raise DataError(
+                f"{where}: entry {k} ({item['image_id']}) has a pose of "
+                f"{len(item['pose'])} numbers, expected 16 (row-major 4x4)"
+            )
     included = [k for k, item in enumerate(data) if item["included"]]
     remap = {k: i for i, k in enumerate(included)}
     ids = [data[k]["image_id"] for k in included]
     if len(set(ids)) != len(ids):
         raise DataError(f"{where}: duplicated image_id")
-    positions = np.array([geometry.position_from_pose(data[k]["pose"]) for k in included],
-                         dtype=np.float64).reshape(-1, 3)
+    positions = np.array(
+        [geometry.position_from_pose(data[k]["pose"]) for k in included], dtype=np.float64
+    ).reshape(-1, 3)
     if not np.all(np.isfinite(positions)):
         raise DataError(f"{where}: non-finite camera position")
     heights = np.array([float(data[k].get("height", 0.0)) for k in included], dtype=np.float64)
@@ -250,10 +275,10 @@ def parse_connectivity(data: list, scan: str, source: str = "") -> NavGraph:
                 a, b = remap[k], remap[j]
                 edges.add((min(a, b), max(a, b)))
     e = np.array(sorted(edges), dtype=np.int64).reshape(-1, 2)
-    w = (np.linalg.norm(positions[e[:, 0]] - positions[e[:, 1]], axis=-1) if len(e)
-         else np.zeros(0))
-    return NavGraph(scan=scan, ids=ids, positions=positions, heights=heights, edges=e,
-                    weights=w, source=source)
+    w = np.linalg.norm(positions[e[:, 0]] - positions[e[:, 1]], axis=-1) if len(e) else np.zeros(0)
+    return NavGraph(
+        scan=scan, ids=ids, positions=positions, heights=heights, edges=e, weights=w, source=source
+    )
 
 
 def connectivity_path(directory: str | os.PathLike, scan: str) -> Path:
@@ -265,10 +290,14 @@ def load_graph(directory: str | os.PathLike, scan: str) -> NavGraph:
     path = connectivity_path(directory, scan)
     if not path.is_file():
         if not Path(directory).is_dir():
-            raise DataError(f"connectivity folder {directory} does not exist; pass the folder "
-                            "holding {scan}_connectivity.json files (--connectivity)")
-        raise DataError(f"unknown scan {scan!r}: {path} does not exist (known scans: "
-                        f"{len(list_scans(directory))} in {directory})")
+            raise DataError(
+                f"connectivity folder {directory} does not exist; pass the folder "
+                "holding {scan}_connectivity.json files (--connectivity)"
+            )
+        raise DataError(
+            f"unknown scan {scan!r}: {path} does not exist (known scans: "
+            f"{len(list_scans(directory))} in {directory})"
+        )
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as e:
@@ -279,7 +308,7 @@ def load_graph(directory: str | os.PathLike, scan: str) -> NavGraph:
 def list_scans(directory: str | os.PathLike) -> list[str]:
     """Scan ids with a connectivity file in ``directory``, sorted."""
     suffix = "_connectivity.json"
-    return sorted(p.name[:-len(suffix)] for p in Path(directory).glob(f"*{suffix}"))
+    return sorted(p.name[: -len(suffix)] for p in Path(directory).glob(f"*{suffix}"))
 
 
 class Scenes:
@@ -288,8 +317,10 @@ class Scenes:
     def __init__(self, directory: str | os.PathLike, scans: Iterable[str] | None = None):
         self.directory = Path(directory)
         if not self.directory.is_dir():
-            raise DataError(f"connectivity folder {self.directory} does not exist; pass the "
-                            "folder holding {scan}_connectivity.json files")
+            raise DataError(
+                f"connectivity folder {self.directory} does not exist; pass the "
+                "folder holding {scan}_connectivity.json files"
+            )
         self.scans = list(scans) if scans is not None else list_scans(self.directory)
         self._graphs: dict[str, NavGraph] = {}
 
@@ -309,9 +340,13 @@ class Scenes:
         return len(self.scans)
 
 
-def to_connectivity(ids: Sequence[str], positions: np.ndarray, edges: Iterable[tuple[int, int]],
-                    heights: Sequence[float] | None = None,
-                    headings: Sequence[float] | None = None) -> list[dict]:
+def to_connectivity(
+    ids: Sequence[str],
+    positions: np.ndarray,
+    edges: Iterable[tuple[int, int]],
+    heights: Sequence[float] | None = None,
+    headings: Sequence[float] | None = None,
+) -> list[dict]:
     """Writes a graph back out in the Matterport connectivity format (for synthetic worlds).
 
     ``visible`` is set equal to ``unobstructed``; poses are camera-to-world with the camera
@@ -327,7 +362,14 @@ def to_connectivity(ids: Sequence[str], positions: np.ndarray, edges: Iterable[t
         c, s = np.cos(h), np.sin(h)
         x, y, z = (float(v) for v in positions[i])
         pose = [c, s, 0.0, x, -s, c, 0.0, y, 0.0, 0.0, 1.0, z, 0.0, 0.0, 0.0, 1.0]
-        out.append(dict(image_id=ids[i], pose=pose, included=True,
-                        visible=[bool(v) for v in adj[i]], unobstructed=[bool(v) for v in adj[i]],
-                        height=float(heights[i]) if heights is not None else 1.5))
+        out.append(
+            dict(
+                image_id=ids[i],
+                pose=pose,
+                included=True,
+                visible=[bool(v) for v in adj[i]],
+                unobstructed=[bool(v) for v in adj[i]],
+                height=float(heights[i]) if heights is not None else 1.5,
+            )
+        )
     return out

@@ -43,8 +43,7 @@ class Tokenizer(Protocol):
 
     def tokenize(self, text: str) -> list[str]: ...
     def encode(self, text: str, max_len: int | None = None) -> list[int]: ...
-    def encode_batch(self, texts: Sequence[str],
-                     max_len: int | None = None) -> list[list[int]]: ...
+    def encode_batch(self, texts: Sequence[str], max_len: int | None = None) -> list[list[int]]: ...
     def decode(self, ids: Sequence[int]) -> str: ...
 
 
@@ -58,9 +57,10 @@ def truncate(ids: Sequence[int], max_len: int | None) -> list[int]:
     if max_len is None or len(ids) <= max_len:
         return ids
     if max_len < 2:
-        raise ValueError(f"max_len must be at least 2 to hold the start and end tokens, "
-                         f"got {max_len}")
-    return ids[:max_len - 1] + ids[-1:]
+        raise ValueError(
+            f"max_len must be at least 2 to hold the start and end tokens, got {max_len}"
+        )
+    return ids[: max_len - 1] + ids[-1:]
 
 
 def default_vocab_path() -> Path:
@@ -86,21 +86,26 @@ class BertTokenizer:
 
         path = Path(vocab_path) if vocab_path else default_vocab_path()
         if not path.is_file():
-            raise DataError(f"vocabulary {path} does not exist; pass a BERT vocab.txt or leave "
-                            "the vocab empty to use the packaged BERT-uncased vocabulary")
+            raise DataError(
+                f"vocabulary {path} does not exist; pass a BERT vocab.txt or leave "
+                "the vocab empty to use the packaged BERT-uncased vocabulary"
+            )
         try:
             tokens = path.read_text(encoding="utf-8").splitlines()
         except UnicodeDecodeError:
-            raise DataError(f"vocabulary {path} is not UTF-8 text; pass a BERT vocab.txt "
-                            "(one token per line)") from None
+            raise DataError(
+                f"vocabulary {path} is not UTF-8 text; pass a BERT vocab.txt (one token per line)"
+            ) from None
         index = {}
         for i, tok in enumerate(tokens):
             index.setdefault(tok.strip(), i)
         missing = [t for t in BERT_SPECIAL_TOKENS if t not in index]
         if missing:
-            raise DataError(f"vocabulary {path} lacks {' '.join(missing)}; use a BERT vocab.txt "
-                            "(e.g. the packaged bert_uncased_vocab.txt) that defines "
-                            f"{' '.join(BERT_SPECIAL_TOKENS)}")
+            raise DataError(
+                f"vocabulary {path} lacks {' '.join(missing)}; use a BERT vocab.txt "
+                "(e.g. the packaged bert_uncased_vocab.txt) that defines "
+                f"{' '.join(BERT_SPECIAL_TOKENS)}"
+            )
         self.vocab_path = path
         self.lowercase = lowercase
         self.pad_id = index["[PAD]"]
@@ -157,19 +162,25 @@ class SentencePieceTokenizer:
         try:
             import sentencepiece as spm
         except ImportError:  # pragma: no cover - sentencepiece is a [rxr]/[dev] extra
-            raise DataError("the sentencepiece tokenizer needs the sentencepiece package: "
-                            "pip install 'bevbert-jax[rxr]'") from None
+            raise DataError(
+                "the sentencepiece tokenizer needs the sentencepiece package: "
+                "pip install 'bevbert-jax[rxr]'"
+            ) from None
         path = Path(model_path)
         if not path.is_file():
-            raise DataError(f"sentencepiece model {path} does not exist; pass the model file "
-                            "(for RxR, XLM-R's sentencepiece.bpe.model)")
+            raise DataError(
+                f"sentencepiece model {path} does not exist; pass the model file "
+                "(for RxR, XLM-R's sentencepiece.bpe.model)"
+            )
         sp = spm.SentencePieceProcessor()
         try:
             sp.Load(str(path))
         except (OSError, RuntimeError) as e:
             why = (str(e).strip().splitlines() or ["unreadable"])[0]
-            raise DataError(f"{path} is not a sentencepiece model ({why}); pass a .model file "
-                            "(for RxR, XLM-R's sentencepiece.bpe.model)") from None
+            raise DataError(
+                f"{path} is not a sentencepiece model ({why}); pass a .model file "
+                "(for RxR, XLM-R's sentencepiece.bpe.model)"
+            ) from None
         self.model_path = path
         self.xlmr_ids = xlmr_ids
         self._sp = sp
@@ -183,8 +194,10 @@ class SentencePieceTokenizer:
             self.cls_id, self.sep_id = sp.bos_id(), sp.eos_id()
             self.pad_id, self.unk_id = sp.pad_id(), sp.unk_id()
             if min(self.cls_id, self.sep_id, self.pad_id) < 0:
-                raise DataError(f"sentencepiece model {path} lacks a bos, eos or pad piece; "
-                                "train it with bos_id/eos_id/pad_id set, or use xlmr_ids=True")
+                raise DataError(
+                    f"sentencepiece model {path} lacks a bos, eos or pad piece; "
+                    "train it with bos_id/eos_id/pad_id set, or use xlmr_ids=True"
+                )
             mask = sp.PieceToId("<mask>")
             has_mask = sp.IdToPiece(mask) == "<mask>"
             self.mask_id = mask if has_mask else n
@@ -244,12 +257,16 @@ def tokenizer_file(cfg) -> Path:
         return default_vocab_path()
     path = Path(spec).expanduser()
     if path.suffix not in (".txt", ".model"):
-        raise DataError(f"data.vocab={spec!r}: unknown tokenizer file type {path.suffix!r}; "
-                        "give a BERT vocab.txt (*.txt), a sentencepiece model (*.model, e.g. "
-                        "XLM-R's sentencepiece.bpe.model for RxR), or '' for BERT-uncased")
+        raise DataError(
+            f"data.vocab={spec!r}: unknown tokenizer file type {path.suffix!r}; "
+            "give a BERT vocab.txt (*.txt), a sentencepiece model (*.model, e.g. "
+            "XLM-R's sentencepiece.bpe.model for RxR), or '' for BERT-uncased"
+        )
     if not path.is_file():
-        raise DataError(f"data.vocab={spec!r}: no such file; give the path of a BERT vocab.txt "
-                        "or a sentencepiece .model, or '' for the packaged BERT-uncased vocab")
+        raise DataError(
+            f"data.vocab={spec!r}: no such file; give the path of a BERT vocab.txt "
+            "or a sentencepiece .model, or '' for the packaged BERT-uncased vocab"
+        )
     return path
 
 
@@ -259,8 +276,11 @@ def tokenizer_fingerprint(cfg) -> dict[str, str]:
     import hashlib
 
     path = tokenizer_file(cfg)
-    return dict(kind="sentencepiece" if path.suffix == ".model" else "wordpiece",
-                file=path.name, sha256=hashlib.sha256(path.read_bytes()).hexdigest())
+    return dict(
+        kind="sentencepiece" if path.suffix == ".model" else "wordpiece",
+        file=path.name,
+        sha256=hashlib.sha256(path.read_bytes()).hexdigest(),
+    )
 
 
 def tokenizer_from_config(cfg) -> BertTokenizer | SentencePieceTokenizer:
@@ -285,7 +305,9 @@ def tokenizer_from_config(cfg) -> BertTokenizer | SentencePieceTokenizer:
     if tok.pad_id != int(m.pad_token_id):
         problems.append(f"pad id {tok.pad_id} but model.pad_token_id={m.pad_token_id}")
     if problems:
-        raise ConfigError(f"the tokenizer of data.vocab={str(cfg.data.vocab)!r} ({path}) has "
-                          f"{' and '.join(problems)}; set data.vocab to the model's vocabulary "
-                          "(RxR: XLM-R's sentencepiece.bpe.model) or change the model group")
+        raise ConfigError(
+            f"the tokenizer of data.vocab={str(cfg.data.vocab)!r} ({path}) has "
+            f"{' and '.join(problems)}; set data.vocab to the model's vocabulary "
+            "(RxR: XLM-R's sentencepiece.bpe.model) or change the model group"
+        )
     return tok

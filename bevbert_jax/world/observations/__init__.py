@@ -56,6 +56,16 @@ from bevbert_jax.world.observations.base import (
 from bevbert_jax.world.observations.composite import CompositeStore, copy_store, open_store
 from bevbert_jax.world.observations.hdf5 import H5Store
 
-__all__ = ["DEFAULT_DTYPES", "DEPTH_SCALE", "FIELD_NAMES", "ArrayStore", "ArrayStoreWriter",
-           "CompositeStore", "H5Store", "MemoryStore", "ObservationStore", "copy_store",
-           "open_store"]
+__all__ = [
+    "DEFAULT_DTYPES",
+    "DEPTH_SCALE",
+    "FIELD_NAMES",
+    "ArrayStore",
+    "ArrayStoreWriter",
+    "CompositeStore",
+    "H5Store",
+    "MemoryStore",
+    "ObservationStore",
+    "copy_store",
+    "open_store",
+]

@@ -37,8 +37,14 @@ def _row_bytes(shape: tuple[int, ...], dtype: np.dtype) -> int:
 def _npy_header(shape: tuple[int, ...], dtype: np.dtype) -> bytes:
     """The ``.npy`` (version 1.0) header of a C-ordered array (what ``np.save`` writes)."""
     buf = io.BytesIO()
-    np.lib.format.write_array_header_1_0(buf, {"descr": np.lib.format.dtype_to_descr(
-        np.dtype(dtype)), "fortran_order": False, "shape": tuple(int(x) for x in shape)})
+    np.lib.format.write_array_header_1_0(
+        buf,
+        {
+            "descr": np.lib.format.dtype_to_descr(np.dtype(dtype)),
+            "fortran_order": False,
+            "shape": tuple(int(x) for x in shape),
+        },
+    )
     return buf.getvalue()
 
 
@@ -56,13 +62,16 @@ def fix_hint(directory: Path) -> str:
     """How to repair a damaged store: a synthetic world's is regenerated with make-world."""
     world = Path(directory).parent
     if (world / "world.json").is_file():
-        return (f"regenerate the world: bevbert-jax make-world --out {world} --overwrite "
-                "(with the config it was made with)")
+        return (
+            f"regenerate the world: bevbert-jax make-world --out {world} --overwrite "
+            "(with the config it was made with)"
+        )
     return "the store is damaged: copy it again or rebuild it"
 
 
-def verify_store(directory: str | os.PathLike, manifest: dict | None = None,
-                 full: bool = True) -> list[tuple[str, str]]:
+def verify_store(
+    directory: str | os.PathLike, manifest: dict | None = None, full: bool = True
+) -> list[tuple[str, str]]:
     """``[(file name, problem)]`` of an array store folder (see :meth:`ArrayStore.verify`)."""
     directory = Path(directory)
     if manifest is None:
@@ -74,8 +83,9 @@ def verify_store(directory: str | os.PathLike, manifest: dict | None = None,
     for s in manifest.get("shards", []):
         for f in manifest.get("fields", {}):
             p = _shard_file(directory, int(s["index"]), f)
-            problem = checksum.check_file(p, s.get("bytes", {}).get(f),
-                                          s.get("sha256", {}).get(f), full=full)
+            problem = checksum.check_file(
+                p, s.get("bytes", {}).get(f), s.get("sha256", {}).get(f), full=full
+            )
             if problem:
                 out.append((p.name, problem))
     return out
@@ -86,15 +96,20 @@ def _read_manifest(directory: Path) -> dict:
     try:
         m = json.loads(mpath.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DataError(f"{mpath} is corrupt (not valid JSON: {e}); "
-                        f"{fix_hint(directory)}") from None
+        raise DataError(
+            f"{mpath} is corrupt (not valid JSON: {e}); {fix_hint(directory)}"
+        ) from None
     if not isinstance(m, dict) or m.get("format") != FORMAT:
-        raise DataError(f"{mpath} is not a bevbert-jax array store manifest (format "
-                        f"{m.get('format') if isinstance(m, dict) else None!r}); open the "
-                        "folder of a store written by ArrayStoreWriter")
+        raise DataError(
+            f"{mpath} is not a bevbert-jax array store manifest (format "
+            f"{m.get('format') if isinstance(m, dict) else None!r}); open the "
+            "folder of a store written by ArrayStoreWriter"
+        )
     if m.get("version") != VERSION:
-        raise DataError(f"{mpath}: array store version {m.get('version')} is not supported "
-                        f"(this code reads version {VERSION}); rebuild the store")
+        raise DataError(
+            f"{mpath}: array store version {m.get('version')} is not supported "
+            f"(this code reads version {VERSION}); rebuild the store"
+        )
     return m
 
 
@@ -115,9 +130,15 @@ class ArrayStoreWriter:
     Use as a context manager, or call :meth:`close`; only a closed store is marked complete.
     """
 
-    def __init__(self, out_dir: str | os.PathLike, fields: Mapping[str, Any],
-                 shard_size: int = 1024, mode: str = "w", overwrite: bool = False,
-                 attrs: Mapping[str, Any] | None = None):
+    def __init__(
+        self,
+        out_dir: str | os.PathLike,
+        fields: Mapping[str, Any],
+        shard_size: int = 1024,
+        mode: str = "w",
+        overwrite: bool = False,
+        attrs: Mapping[str, Any] | None = None,
+    ):
         if shard_size < 1:
             raise DataError(f"shard_size must be positive, got {shard_size}")
         if mode not in ("w", "a"):
@@ -130,16 +151,20 @@ class ArrayStoreWriter:
             m = _read_manifest(self.directory)
             have = {f: (tuple(v["shape"]), np.dtype(v["dtype"])) for f, v in m["fields"].items()}
             if have != self.fields:
-                raise DataError(f"{mpath}: the store holds fields {_describe(have)}, the writer "
-                                f"was given {_describe(self.fields)}; append with the same "
-                                "fields or write a new store")
+                raise DataError(
+                    f"{mpath}: the store holds fields {_describe(have)}, the writer "
+                    f"was given {_describe(self.fields)}; append with the same "
+                    "fields or write a new store"
+                )
             self._shards = list(m["shards"])
             self.attrs = {**m.get("attrs", {}), **(attrs or {})}
         else:
             if mpath.is_file() and not overwrite:
-                raise DataError(f"{self.directory} already holds an array store; pass "
-                                "mode='a' to append, overwrite=True to replace it, or another "
-                                "folder")
+                raise DataError(
+                    f"{self.directory} already holds an array store; pass "
+                    "mode='a' to append, overwrite=True to replace it, or another "
+                    "folder"
+                )
             self.directory.mkdir(parents=True, exist_ok=True)
             if mpath.is_file():
                 for p in self.directory.glob("shard-*.npy"):
@@ -156,12 +181,21 @@ class ArrayStoreWriter:
 
     # -- manifest / shards
     def _write_manifest(self, complete: bool) -> None:
-        fileio.write_json(self.directory / MANIFEST, {
-            "format": FORMAT, "version": VERSION, "complete": complete,
-            "shard_size": self.shard_size,
-            "fields": {f: {"shape": list(s), "dtype": d.str} for f, (s, d) in self.fields.items()},
-            "num_keys": sum(s["count"] for s in self._shards),
-            "shards": self._shards, "attrs": self.attrs})
+        fileio.write_json(
+            self.directory / MANIFEST,
+            {
+                "format": FORMAT,
+                "version": VERSION,
+                "complete": complete,
+                "shard_size": self.shard_size,
+                "fields": {
+                    f: {"shape": list(s), "dtype": d.str} for f, (s, d) in self.fields.items()
+                },
+                "num_keys": sum(s["count"] for s in self._shards),
+                "shards": self._shards,
+                "attrs": self.attrs,
+            },
+        )
 
     def _partial(self, field: str) -> Path:
         return _shard_file(self.directory, len(self._shards), field).with_suffix(".npy.partial")
@@ -224,9 +258,15 @@ class ArrayStoreWriter:
             os.replace(src, _shard_file(self.directory, index, f))
         fileio.fsync_dir(self.directory)
         self._buf = None
-        self._shards.append({"index": index, "count": n,
-                             "keys": [[s, v] for s, v in self._buf_keys],
-                             "bytes": sizes, "sha256": sums})
+        self._shards.append(
+            {
+                "index": index,
+                "count": n,
+                "keys": [[s, v] for s, v in self._buf_keys],
+                "bytes": sizes,
+                "sha256": sums,
+            }
+        )
         self._buf_keys = []
         self._write_manifest(complete=False)
 
@@ -247,21 +287,27 @@ class ArrayStoreWriter:
         if self._closed:
             raise DataError(f"array store writer for {self.directory} is closed")
         if (scan, vp) in self._known:
-            raise DataError(f"{self.directory}: viewpoint {vp} of scan {scan} was already "
-                            "added; skip keys that are `in` the writer when resuming")
+            raise DataError(
+                f"{self.directory}: viewpoint {vp} of scan {scan} was already "
+                "added; skip keys that are `in` the writer when resuming"
+            )
         missing = [f for f in self.fields if f not in arrays]
         extra = [f for f in arrays if f not in self.fields]
         if missing or extra:
-            raise DataError(f"{self.directory}: add({scan}, {vp}) got fields "
-                            f"{sorted(arrays)}, the store holds {sorted(self.fields)}"
-                            + (f" (missing {', '.join(missing)})" if missing else "")
-                            + (f" (unknown {', '.join(extra)})" if extra else ""))
+            raise DataError(
+                f"{self.directory}: add({scan}, {vp}) got fields "
+                f"{sorted(arrays)}, the store holds {sorted(self.fields)}"
+                + (f" (missing {', '.join(missing)})" if missing else "")
+                + (f" (unknown {', '.join(extra)})" if extra else "")
+            )
         rows = {}
         for f, (shape, dtype) in self.fields.items():
             a = np.asarray(arrays[f])
             if a.shape != shape:
-                raise DataError(f"{self.directory}: field {f} of {scan}/{vp} has shape "
-                                f"{a.shape}, the store holds {shape}")
+                raise DataError(
+                    f"{self.directory}: field {f} of {scan}/{vp} has shape "
+                    f"{a.shape}, the store holds {shape}"
+                )
             rows[f] = _cast(a, dtype, f"{self.directory}: field {f} of {scan}/{vp}")
         if self._buf is None:
             self._open_buffer()
@@ -308,16 +354,21 @@ class ArrayStore(ObservationStore):
         self.directory = Path(directory)
         self.path = str(self.directory)
         if not (self.directory / MANIFEST).is_file():
-            raise DataError(f"{self.directory} has no {MANIFEST}: not an array store (write "
-                            "one with ArrayStoreWriter, or pass an HDF5 file)")
+            raise DataError(
+                f"{self.directory} has no {MANIFEST}: not an array store (write "
+                "one with ArrayStoreWriter, or pass an HDF5 file)"
+            )
         m = _read_manifest(self.directory)
         if not m.get("complete") and not allow_incomplete:
-            raise DataError(f"array store {self.directory} is incomplete (its writer did not "
-                            "close); finish it with ArrayStoreWriter(..., mode='a') or pass "
-                            "allow_incomplete=True")
+            raise DataError(
+                f"array store {self.directory} is incomplete (its writer did not "
+                "close); finish it with ArrayStoreWriter(..., mode='a') or pass "
+                "allow_incomplete=True"
+            )
         self.manifest = m
-        self._fields = {f: (tuple(v["shape"]), np.dtype(v["dtype"]))
-                        for f, v in m["fields"].items()}
+        self._fields = {
+            f: (tuple(v["shape"]), np.dtype(v["dtype"])) for f, v in m["fields"].items()
+        }
         self._index: dict[Key, tuple[int, int]] = {}
         for shard in m["shards"]:
             for row, (scan, vp) in enumerate(shard["keys"]):
@@ -339,9 +390,14 @@ class ArrayStore(ObservationStore):
         size, for stores written before checksums were recorded). Cheap: read from the
         manifest, not the shards; a regenerated world has another fingerprint."""
         m = self.manifest
-        blob = dict(fields=m["fields"], attrs=m.get("attrs", {}),
-                    shards=[[s["index"], s["count"], s["keys"], s.get("sha256"),
-                             s.get("bytes")] for s in m["shards"]])
+        blob = dict(
+            fields=m["fields"],
+            attrs=m.get("attrs", {}),
+            shards=[
+                [s["index"], s["count"], s["keys"], s.get("sha256"), s.get("bytes")]
+                for s in m["shards"]
+            ],
+        )
         return checksum.bytes_sha256(json.dumps(blob, sort_keys=True).encode())[:16]
 
     def verify(self, full: bool = True) -> list[tuple[str, str]]:
@@ -369,18 +425,23 @@ class ArrayStore(ObservationStore):
             rec = self._shard_meta.get(shard, {})
             problem = checksum.check_file(p, rec.get("bytes", {}).get(field), None, full=False)
             if problem:
-                raise DataError(f"array store {self.directory}: shard file {p.name} is "
-                                f"{problem}; {self.fix}")
+                raise DataError(
+                    f"array store {self.directory}: shard file {p.name} is {problem}; {self.fix}"
+                )
             try:
                 mm = np.load(p, mmap_mode="r")
             except (ValueError, OSError, EOFError) as e:
-                raise DataError(f"array store {self.directory}: shard file {p.name} cannot be "
-                                f"read ({e}); {self.fix}") from None
+                raise DataError(
+                    f"array store {self.directory}: shard file {p.name} cannot be "
+                    f"read ({e}); {self.fix}"
+                ) from None
             shape, dtype = self._fields[field]
             if mm.shape[1:] != shape or mm.dtype != dtype:
-                raise DataError(f"array store {self.directory}: {p.name} holds {mm.shape} "
-                                f"{mm.dtype}, the manifest says [n, {shape}] {dtype}; "
-                                "rebuild the store")
+                raise DataError(
+                    f"array store {self.directory}: {p.name} holds {mm.shape} "
+                    f"{mm.dtype}, the manifest says [n, {shape}] {dtype}; "
+                    "rebuild the store"
+                )
             self._maps[(shard, field)] = mm
         return mm
 

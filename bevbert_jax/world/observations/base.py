@@ -14,8 +14,12 @@ import numpy as np
 from bevbert_jax.errors import DataError
 
 FIELD_NAMES = ("view_feats", "grid_feats", "depth", "semantics")
-DEFAULT_DTYPES = {"view_feats": np.float16, "grid_feats": np.float16, "depth": np.float32,
-                  "semantics": np.uint8}
+DEFAULT_DTYPES = {
+    "view_feats": np.float16,
+    "grid_feats": np.float16,
+    "depth": np.float32,
+    "semantics": np.uint8,
+}
 MANIFEST = "manifest.json"
 FORMAT = "bevbert-jax/array-store"
 VERSION = 1
@@ -53,14 +57,12 @@ class ObservationStore(abc.ABC):
         """Every ``(scan, viewpoint)`` held."""
 
     @abc.abstractmethod
-    def _get(self, scan: str, vp: str, fields: Sequence[str]) -> dict[str, np.ndarray]:
-        ...
+    def _get(self, scan: str, vp: str, fields: Sequence[str]) -> dict[str, np.ndarray]: ...
 
     @abc.abstractmethod
     def __contains__(self, key: object) -> bool: ...
 
-    def get(self, scan: str, vp: str,
-            fields: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+    def get(self, scan: str, vp: str, fields: Sequence[str] | None = None) -> dict[str, np.ndarray]:
         """The arrays of one viewpoint.
 
         Args:
@@ -76,8 +78,9 @@ class ObservationStore(abc.ABC):
         """
         return self._get(scan, vp, self._check_fields(fields))
 
-    def get_many(self, keys: Sequence[Key],
-                 fields: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+    def get_many(
+        self, keys: Sequence[Key], fields: Sequence[str] | None = None
+    ) -> dict[str, np.ndarray]:
         """Stacked arrays ``{field: [K, *shape]}`` of several viewpoints."""
         names = self._check_fields(fields)
         spec = self.fields
@@ -96,15 +99,19 @@ class ObservationStore(abc.ABC):
             fields = (fields,)
         unknown = [f for f in fields if f not in have]
         if unknown:
-            raise DataError(f"observation store {self.path} has no field "
-                            f"{', '.join(unknown)} (it has {', '.join(have) or 'none'}); "
-                            "open a store that holds it or combine stores with open_store({...})")
+            raise DataError(
+                f"observation store {self.path} has no field "
+                f"{', '.join(unknown)} (it has {', '.join(have) or 'none'}); "
+                "open a store that holds it or combine stores with open_store({...})"
+            )
         return list(fields)
 
     def _missing(self, scan: str, vp: str) -> DataError:
-        return DataError(f"observation store {self.path} has no viewpoint {vp} of scan {scan}; "
-                         "build the store for this scan/viewpoint set (or check the scan and "
-                         "viewpoint ids)")
+        return DataError(
+            f"observation store {self.path} has no viewpoint {vp} of scan {scan}; "
+            "build the store for this scan/viewpoint set (or check the scan and "
+            "viewpoint ids)"
+        )
 
     def __len__(self) -> int:
         return len(self.keys())
@@ -137,6 +144,7 @@ class ObservationStore(abc.ABC):
 
 # ---- in memory -------------------------------------------------------------------------------
 
+
 class MemoryStore(ObservationStore):
     """A store held in a dict ``{(scan, vp): {field: array}}`` (synthetic worlds, tests).
 
@@ -145,16 +153,17 @@ class MemoryStore(ObservationStore):
 
     def __init__(self, data: Mapping[Key, Mapping[str, np.ndarray]], path: str = "<memory>"):
         self.path = path
-        self._data = {tuple(k): {f: np.asarray(v) for f, v in d.items()}
-                      for k, d in data.items()}
+        self._data = {tuple(k): {f: np.asarray(v) for f, v in d.items()} for k, d in data.items()}
         self._fields: dict[str, FieldSpec] = {}
         for k, d in self._data.items():
             if not self._fields:
                 self._fields = {f: (v.shape, v.dtype) for f, v in d.items()}
             if {f: (v.shape, v.dtype) for f, v in d.items()} != self._fields:
-                raise DataError(f"memory store: entry {k} has fields "
-                                f"{ {f: (v.shape, str(v.dtype)) for f, v in d.items()} }, "
-                                f"expected {self._fields}")
+                raise DataError(
+                    f"memory store: entry {k} has fields "
+                    f"{ {f: (v.shape, str(v.dtype)) for f, v in d.items()} }, "
+                    f"expected {self._fields}"
+                )
 
     @property
     def fields(self) -> dict[str, FieldSpec]:
@@ -175,11 +184,15 @@ class MemoryStore(ObservationStore):
 
 # ---- our sharded array store -----------------------------------------------------------------
 
+
 def _normalise_fields(fields: Mapping[str, Any]) -> dict[str, FieldSpec]:
     out = {}
     for name, spec in fields.items():
-        if (isinstance(spec, (tuple, list)) and len(spec) == 2
-                and isinstance(spec[0], (tuple, list))):
+        if (
+            isinstance(spec, (tuple, list))
+            and len(spec) == 2
+            and isinstance(spec[0], (tuple, list))
+        ):
             shape, dtype = spec
         else:
             shape, dtype = spec, DEFAULT_DTYPES.get(name, np.float32)
@@ -188,12 +201,16 @@ def _normalise_fields(fields: Mapping[str, Any]) -> dict[str, FieldSpec]:
         try:
             shape = tuple(int(s) for s in shape)
         except (TypeError, ValueError):
-            raise DataError(f"field {name!r}: shape must be a tuple of ints, got {shape!r}; "
-                            "pass fields={name: (shape, dtype)} or {name: shape}") from None
+            raise DataError(
+                f"field {name!r}: shape must be a tuple of ints, got {shape!r}; "
+                "pass fields={name: (shape, dtype)} or {name: shape}"
+            ) from None
         out[name] = (shape, np.dtype(dtype))
     if not out:
-        raise DataError("an array store needs at least one field, e.g. "
-                        "fields={'depth': ((12, 14, 14), 'float32')}")
+        raise DataError(
+            "an array store needs at least one field, e.g. "
+            "fields={'depth': ((12, 14, 14), 'float32')}"
+        )
     return out
 
 
@@ -206,8 +223,11 @@ def _cast(a: np.ndarray, dtype: np.dtype, where: str) -> np.ndarray:
         with np.errstate(over="ignore", invalid="ignore"):
             out = a.astype(dtype)
         if not np.isfinite(out).all():
-            why = ("has non-finite values" if not np.isfinite(a).all()
-                   else f"exceeds the {dtype.name} range")
+            why = (
+                "has non-finite values"
+                if not np.isfinite(a).all()
+                else f"exceeds the {dtype.name} range"
+            )
             raise DataError(f"{where} {why}; fix the input or store it as float32")
         return out
     if np.issubdtype(dtype, np.integer):
@@ -215,8 +235,7 @@ def _cast(a: np.ndarray, dtype: np.dtype, where: str) -> np.ndarray:
             raise DataError(f"{where} holds non-integer values for an {dtype.name} field")
         info = np.iinfo(dtype)
         if a.size and (a.min() < info.min or a.max() > info.max):
-            raise DataError(f"{where} has values outside {info.min}..{info.max} "
-                            f"({dtype.name})")
+            raise DataError(f"{where} has values outside {info.min}..{info.max} ({dtype.name})")
     return a.astype(dtype)
 
 
@@ -229,5 +248,3 @@ def _cast(a: np.ndarray, dtype: np.dtype, where: str) -> np.ndarray:
 # ---- opening and copying ---------------------------------------------------------------------
 
 _H5_SUFFIXES = (".h5", ".hdf5", ".hdf")
-
-

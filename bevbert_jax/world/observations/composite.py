@@ -35,9 +35,11 @@ class CompositeStore(ObservationStore):
         if isinstance(stores, Mapping):
             for f, s in stores.items():
                 if f not in s.fields:
-                    raise DataError(f"store {s.path} has no field {f} (it has "
-                                    f"{', '.join(s.fields)}); map each field to a store that "
-                                    "holds it")
+                    raise DataError(
+                        f"store {s.path} has no field {f} (it has "
+                        f"{', '.join(s.fields)}); map each field to a store that "
+                        "holds it"
+                    )
                 self._by_field[f] = s
         else:
             for s in stores:
@@ -81,8 +83,9 @@ class CompositeStore(ObservationStore):
         return hashlib.sha256(repr(parts).encode()).hexdigest()[:16]
 
 
-def open_store(path: str | os.PathLike | ObservationStore | Mapping[str, Any],
-               **kw: Any) -> ObservationStore:
+def open_store(
+    path: str | os.PathLike | ObservationStore | Mapping[str, Any], **kw: Any
+) -> ObservationStore:
     """Opens an observation store.
 
     Args:
@@ -99,16 +102,25 @@ def open_store(path: str | os.PathLike | ObservationStore | Mapping[str, Any],
     arr_opts = {"allow_incomplete"}
     unknown = set(kw) - h5_opts - arr_opts
     if unknown:
-        raise DataError(f"open_store: unknown option(s) {', '.join(sorted(unknown))}; valid: "
-                        f"{', '.join(sorted(h5_opts | arr_opts))}")
+        raise DataError(
+            f"open_store: unknown option(s) {', '.join(sorted(unknown))}; valid: "
+            f"{', '.join(sorted(h5_opts | arr_opts))}"
+        )
     if isinstance(path, ObservationStore):
         return path
     if isinstance(path, Mapping):
         rest = {k: v for k, v in kw.items() if k != "field"}
         members = {}
         for f, p in path.items():
-            s = open_store(p, **({"field": f} if not isinstance(p, ObservationStore)
-                                 and Path(p).suffix in _H5_SUFFIXES else {}), **rest)
+            s = open_store(
+                p,
+                **(
+                    {"field": f}
+                    if not isinstance(p, ObservationStore) and Path(p).suffix in _H5_SUFFIXES
+                    else {}
+                ),
+                **rest,
+            )
             members[f] = s
         return CompositeStore(members)
     p = Path(path)
@@ -117,19 +129,28 @@ def open_store(path: str | os.PathLike | ObservationStore | Mapping[str, Any],
     if p.is_file():
         if p.suffix.lower() in _H5_SUFFIXES:
             return H5Store(p, **{k: v for k, v in kw.items() if k in h5_opts})
-        raise DataError(f"{p} is neither an HDF5 file (.h5/.hdf5) nor an array-store folder; "
-                        "pass one of those")
+        raise DataError(
+            f"{p} is neither an HDF5 file (.h5/.hdf5) nor an array-store folder; pass one of those"
+        )
     if p.suffix.lower() in _H5_SUFFIXES:
-        raise DataError(f"HDF5 store {p} does not exist; download the authors' feature file "
-                        "(e.g. img_features/depth_14x14.hdf5) or fix the path")
-    raise DataError(f"observation store {p} does not exist; pass an array-store folder (built "
-                    "with ArrayStoreWriter) or one of the authors' HDF5 feature files")
+        raise DataError(
+            f"HDF5 store {p} does not exist; download the authors' feature file "
+            "(e.g. img_features/depth_14x14.hdf5) or fix the path"
+        )
+    raise DataError(
+        f"observation store {p} does not exist; pass an array-store folder (built "
+        "with ArrayStoreWriter) or one of the authors' HDF5 feature files"
+    )
 
 
-def copy_store(src: ObservationStore, out_dir: str | os.PathLike,
-               fields: Mapping[str, Any] | Sequence[str] | None = None,
-               keys: Iterable[Key] | None = None, shard_size: int = 1024,
-               progress: bool = True) -> ArrayStore:
+def copy_store(
+    src: ObservationStore,
+    out_dir: str | os.PathLike,
+    fields: Mapping[str, Any] | Sequence[str] | None = None,
+    keys: Iterable[Key] | None = None,
+    shard_size: int = 1024,
+    progress: bool = True,
+) -> ArrayStore:
     """Copies (a subset of) a store into a new array store, e.g. the authors' HDF5 files into
     fast memory-mapped shards. Resumes an interrupted copy of the same fields.
 
@@ -153,8 +174,9 @@ def copy_store(src: ObservationStore, out_dir: str | os.PathLike,
     todo = list(keys) if keys is not None else src.keys()
     out = Path(out_dir)
     mode = "a" if (out / MANIFEST).is_file() else "w"
-    with ArrayStoreWriter(out, fields, shard_size=shard_size, mode=mode,
-                          attrs={"source": src.path}) as w:
+    with ArrayStoreWriter(
+        out, fields, shard_size=shard_size, mode=mode, attrs={"source": src.path}
+    ) as w:
         rest = [k for k in todo if k not in w]
         it: Iterable[Key] = rest
         if progress:

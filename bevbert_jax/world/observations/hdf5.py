@@ -49,19 +49,29 @@ class H5Store(ObservationStore):
     float32. A file is opened on first access and kept open (re-opened after a fork).
     """
 
-    def __init__(self, path: str | os.PathLike, field: str | None = None, *,
-                 feat_dim: int | None = None, depth_scale: float = DEPTH_SCALE,
-                 semantic_zero_as: int = 40):
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        field: str | None = None,
+        *,
+        feat_dim: int | None = None,
+        depth_scale: float = DEPTH_SCALE,
+        semantic_zero_as: int = 40,
+    ):
         self.file = Path(path)
         self.path = str(self.file)
         if not self.file.is_file():
-            raise DataError(f"HDF5 store {self.file} does not exist; download the authors' "
-                            "feature file (e.g. img_features/depth_14x14.hdf5) or pass the "
-                            "folder of an array store")
+            raise DataError(
+                f"HDF5 store {self.file} does not exist; download the authors' "
+                "feature file (e.g. img_features/depth_14x14.hdf5) or pass the "
+                "folder of an array store"
+            )
         field = field or _guess_field(self.file)
         if field not in FIELD_NAMES:
-            raise DataError(f"HDF5 store {self.file}: field {field!r} unknown; pass "
-                            f"field= one of {', '.join(FIELD_NAMES)}")
+            raise DataError(
+                f"HDF5 store {self.file}: field {field!r} unknown; pass "
+                f"field= one of {', '.join(FIELD_NAMES)}"
+            )
         self.field = field
         self.feat_dim = feat_dim
         self.depth_scale = float(depth_scale)
@@ -78,8 +88,9 @@ class H5Store(ObservationStore):
             try:
                 self._handle = h5py.File(self.file, "r")
             except OSError as e:
-                raise DataError(f"{self.file} is not a readable HDF5 file ({e}); re-download "
-                                "it") from None
+                raise DataError(
+                    f"{self.file} is not a readable HDF5 file ({e}); re-download it"
+                ) from None
             self._pid = os.getpid()
         return self._handle
 
@@ -88,30 +99,39 @@ class H5Store(ObservationStore):
         where = f"HDF5 store {self.file}: dataset {key}"
         if f == "view_feats":
             if raw.ndim != 2 or raw.shape[0] != 36:
-                raise DataError(f"{where} has shape {raw.shape}, expected [36, F] view "
-                                "features; pass the right field=")
+                raise DataError(
+                    f"{where} has shape {raw.shape}, expected [36, F] view "
+                    "features; pass the right field="
+                )
             if self.feat_dim is not None:
                 if raw.shape[1] < self.feat_dim:
-                    raise DataError(f"{where} has {raw.shape[1]} columns, feat_dim asks for "
-                                    f"{self.feat_dim}; lower feat_dim")
-                raw = raw[:, :self.feat_dim]
+                    raise DataError(
+                        f"{where} has {raw.shape[1]} columns, feat_dim asks for "
+                        f"{self.feat_dim}; lower feat_dim"
+                    )
+                raw = raw[:, : self.feat_dim]
             return np.ascontiguousarray(raw)
         if f == "grid_feats":
             if raw.ndim == 3 and raw.shape[:2] == (12, 196):
                 return raw.reshape(12, 14, 14, raw.shape[2])
             if raw.ndim == 4 and raw.shape[:3] == (12, 14, 14):
                 return raw
-            raise DataError(f"{where} has shape {raw.shape}, expected [12, 196, D] or "
-                            "[12, 14, 14, D] grid features; pass the right field=")
+            raise DataError(
+                f"{where} has shape {raw.shape}, expected [12, 196, D] or "
+                "[12, 14, 14, D] grid features; pass the right field="
+            )
         if raw.shape != (12, 14, 14):
-            raise DataError(f"{where} has shape {raw.shape}, expected [12, 14, 14] {f}; pass "
-                            "the right field=")
+            raise DataError(
+                f"{where} has shape {raw.shape}, expected [12, 14, 14] {f}; pass the right field="
+            )
         if f == "depth":
             d = raw.astype(np.float32)
             if self.depth_scale != 1.0 and d.size and float(d.max()) > 1.0 + 1e-3:
-                raise DataError(f"{where} holds depths up to {float(d.max()):.2f}, more than "
-                                "the 0..1 of a normalised depth file: it stores metres, pass "
-                                "depth_scale=1.0")
+                raise DataError(
+                    f"{where} holds depths up to {float(d.max()):.2f}, more than "
+                    "the 0..1 of a normalised depth file: it stores metres, pass "
+                    "depth_scale=1.0"
+                )
             return d * np.float32(self.depth_scale)
         s = raw.astype(np.uint8)
         if self.semantic_zero_as:

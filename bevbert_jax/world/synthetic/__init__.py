@@ -19,5 +19,15 @@ from bevbert_jax.world.synthetic.generate import (
     scan_id,
 )
 
-__all__ = ["FORMAT", "SPLITS", "build_house", "check_world", "load_floorplan", "make_world",
-           "nav_graph", "observation_fields", "process_house", "scan_id"]
+__all__ = [
+    "FORMAT",
+    "SPLITS",
+    "build_house",
+    "check_world",
+    "load_floorplan",
+    "make_world",
+    "nav_graph",
+    "observation_fields",
+    "process_house",
+    "scan_id",
+]

@@ -30,15 +30,20 @@ _SIDES = {"s": (0.0, 1.0), "n": (0.0, -1.0), "w": (1.0, 0.0), "e": (-1.0, 0.0)} 
 
 
 def _overlap(a, b, margin=0.0) -> bool:
-    return (a[0] < b[2] + margin and b[0] < a[2] + margin and a[1] < b[3] + margin
-            and b[1] < a[3] + margin)
+    return (
+        a[0] < b[2] + margin
+        and b[0] < a[2] + margin
+        and a[1] < b[3] + margin
+        and b[1] < a[3] + margin
+    )
 
 
 class _Placer:
     """Places the objects of one room on free floor and free wall stretches."""
 
-    def __init__(self, rng, house_rooms, room: Room, doors: list[Door], objects: list[Obj],
-                 ceiling: float):
+    def __init__(
+        self, rng, house_rooms, room: Room, doors: list[Door], objects: list[Obj], ceiling: float
+    ):
         self.rng, self.room, self.objects, self.ceiling = rng, room, objects, ceiling
         self.all_rooms = house_rooms
         self.inner = room.inner
@@ -49,8 +54,9 @@ class _Placer:
             side = self._door_side(d)
             u = d.centre[0] if d.axis == "y" else d.centre[1]
             self.busy.append(self._rect_on_side(side, u, d.width + 0.5, DOOR_ZONE))
-            self.wall_busy.append((side, u - d.width / 2 - 0.15, u + d.width / 2 + 0.15, 0.0,
-                                   ceiling))
+            self.wall_busy.append(
+                (side, u - d.width / 2 - 0.15, u + d.width / 2 + 0.15, 0.0, ceiling)
+            )
 
     def _door_side(self, d: Door) -> str:
         x0, y0, x1, y1 = self.room.rect
@@ -79,8 +85,10 @@ class _Placer:
         nx, ny = _SIDES[side]
         p = {"s": (u, y0), "n": (u, y1), "w": (x0, u), "e": (x1, u)}[side]
         q = (p[0] - 0.3 * nx, p[1] - 0.3 * ny)
-        return not any(r.rect[0] <= q[0] <= r.rect[2] and r.rect[1] <= q[1] <= r.rect[3]
-                       for r in self.all_rooms)
+        return not any(
+            r.rect[0] <= q[0] <= r.rect[2] and r.rect[1] <= q[1] <= r.rect[3]
+            for r in self.all_rooms
+        )
 
     def free(self, rect, margin=0.05) -> bool:
         x0, y0, x1, y1 = self.inner
@@ -93,20 +101,34 @@ class _Placer:
         r = self.rng
         return (float(r.uniform(*k.w)), float(r.uniform(*k.d)), float(r.uniform(*k.h)))
 
-    def _add(self, kind, rect, z0, z1, facing=(0.0, 0.0), support=-1, wall=False,
-             block=True) -> Obj:
+    def _add(
+        self, kind, rect, z0, z1, facing=(0.0, 0.0), support=-1, wall=False, block=True
+    ) -> Obj:
         k = KINDS[kind]
         if kind == "column":  # floor to ceiling
             z1 = self.ceiling
         if k.cyl:
             cx, cy = (rect[0] + rect[2]) / 2, (rect[1] + rect[3]) / 2
             r = min(rect[2] - rect[0], rect[3] - rect[1]) / 2
-            o = Obj(len(self.objects), kind, self.room.index, cyl=(cx, cy, r, z0, z1),
-                    facing=facing, support=support, wall=wall)
+            o = Obj(
+                len(self.objects),
+                kind,
+                self.room.index,
+                cyl=(cx, cy, r, z0, z1),
+                facing=facing,
+                support=support,
+                wall=wall,
+            )
         else:
-            o = Obj(len(self.objects), kind, self.room.index,
-                    boxes=[(rect[0], rect[1], z0, rect[2], rect[3], z1)], facing=facing,
-                    support=support, wall=wall)
+            o = Obj(
+                len(self.objects),
+                kind,
+                self.room.index,
+                boxes=[(rect[0], rect[1], z0, rect[2], rect[3], z1)],
+                facing=facing,
+                support=support,
+                wall=wall,
+            )
         self.objects.append(o)
         if block and not wall and support < 0:
             self.busy.append(rect)
@@ -151,8 +173,11 @@ class _Placer:
         x0, y0, x1, y1 = anchor.footprint
         half = ((x1 - x0) if fx else (y1 - y0)) / 2
         cx, cy = c[0] + fx * (half + gap + d / 2), c[1] + fy * (half + gap + d / 2)
-        rect = ((cx - w / 2, cy - d / 2, cx + w / 2, cy + d / 2) if fx == 0 else
-                (cx - d / 2, cy - w / 2, cx + d / 2, cy + w / 2))
+        rect = (
+            (cx - w / 2, cy - d / 2, cx + w / 2, cy + d / 2)
+            if fx == 0
+            else (cx - d / 2, cy - w / 2, cx + d / 2, cy + w / 2)
+        )
         if not self.free(rect, margin=0.0):
             return None
         facing = (-fx, -fy) if facing_back else (0.0, 0.0)
@@ -225,8 +250,9 @@ class _Placer:
                     out.append(self._add(kind, rect, 0.0, h, facing=facing))
         return out
 
-    def on_wall(self, kind, z0, sides="snwe", exterior=False, u=None, side=None,
-                tries=14) -> Obj | None:
+    def on_wall(
+        self, kind, z0, sides="snwe", exterior=False, u=None, side=None, tries=14
+    ) -> Obj | None:
         """A thin object mounted on a wall between heights z0 and z0 + h."""
         w, d, h = self._size(kind)
         z1 = min(z0 + h, self.ceiling - 0.1)
@@ -238,15 +264,20 @@ class _Placer:
             uu = float(self.rng.uniform(a + w / 2 + 0.1, b - w / 2 - 0.1)) if u is None else u
             if exterior and not self.exterior(sd, uu):
                 continue
-            if any(s == sd and uu - w / 2 < u1 and u0 < uu + w / 2 and z0 < bz1 and bz0 < z1
-                   for s, u0, u1, bz0, bz1 in self.wall_busy):
+            if any(
+                s == sd and uu - w / 2 < u1 and u0 < uu + w / 2 and z0 < bz1 and bz0 < z1
+                for s, u0, u1, bz0, bz1 in self.wall_busy
+            ):
                 if u is not None:
                     return None
                 continue
             rect = self._rect_on_side(sd, uu, w, d)
             # tall furniture in front of the spot hides it: skip spots behind it
-            blocked = any(_overlap(rect, o.footprint, 0.02) and o.zrange[1] > z0
-                          and not o.wall for o in self.objects if o.room == self.room.index)
+            blocked = any(
+                _overlap(rect, o.footprint, 0.02) and o.zrange[1] > z0 and not o.wall
+                for o in self.objects
+                if o.room == self.room.index
+            )
             if blocked:
                 continue
             self.wall_busy.append((sd, uu - w / 2, uu + w / 2, z0, z1))
@@ -257,8 +288,9 @@ class _Placer:
         return {v: k for k, v in _SIDES.items()}[tuple(o.facing)]
 
 
-def furnish(rng: np.random.Generator, rooms: list[Room], doors: list[Door],
-            ceiling: float) -> list[Obj]:
+def furnish(
+    rng: np.random.Generator, rooms: list[Room], doors: list[Door], ceiling: float
+) -> list[Obj]:
     """Doors' leaves and casings, then each room's furniture by its type; returns objects."""
     objects: list[Obj] = []
     # doors first: every "door" passage gets a leaf and casing (one object id)
@@ -272,17 +304,31 @@ def furnish(rng: np.random.Generator, rooms: list[Room], doors: list[Door],
     if rng.random() < 0.7:  # a closed front door at the near end of the hallway
         w = float(rng.uniform(0.9, 1.0))
         cy = (y0 + y1) / 2
-        objects.append(Obj(len(objects), "front door", 0,
-                           boxes=[(x0 + WALL_T / 2, cy - w / 2, 0.0, x0 + WALL_T / 2 + 0.05,
-                                   cy + w / 2, DOOR_TOP)], facing=(1.0, 0.0), wall=True))
+        objects.append(
+            Obj(
+                len(objects),
+                "front door",
+                0,
+                boxes=[
+                    (x0 + WALL_T / 2, cy - w / 2, 0.0, x0 + WALL_T / 2 + 0.05, cy + w / 2, DOOR_TOP)
+                ],
+                facing=(1.0, 0.0),
+                wall=True,
+            )
+        )
     for room in rooms:
         p = _Placer(rng, rooms, room, doors, objects, ceiling)
         _FURNISHERS.get(room.type, _furnish_generic)(p, rng)
         if room.type != "hallway":
             for _ in range(int(rng.integers(1, 3))):
                 win = p.on_wall("window", 0.9, exterior=True)
-                if win is not None and room.type in ("bedroom", "living room", "family room",
-                                                     "dining room", "library"):
+                if win is not None and room.type in (
+                    "bedroom",
+                    "living room",
+                    "family room",
+                    "dining room",
+                    "library",
+                ):
                     _dress_window(p, rng, win)
         for _ in range(int(rng.integers(0, 3))):
             p.on_wall("picture", float(rng.uniform(1.3, 1.6)))
@@ -295,10 +341,11 @@ def _door_object(index: int, d: Door, rooms: list[Room]) -> Obj:
     c = d.centre[1] if d.axis == "y" else d.centre[0]
     h, w, t = WALL_T / 2, d.width, 0.08
     top = DOOR_TOP + t
-    boxes = [_thicken(wall_box(d.axis, c, u - w / 2 - t, u - w / 2, 0.0, top), d.axis, 0.02),
-             _thicken(wall_box(d.axis, c, u + w / 2, u + w / 2 + t, 0.0, top), d.axis, 0.02),
-             _thicken(wall_box(d.axis, c, u - w / 2 - t, u + w / 2 + t, DOOR_TOP, top),
-                      d.axis, 0.02)]
+    boxes = [
+        _thicken(wall_box(d.axis, c, u - w / 2 - t, u - w / 2, 0.0, top), d.axis, 0.02),
+        _thicken(wall_box(d.axis, c, u + w / 2, u + w / 2 + t, 0.0, top), d.axis, 0.02),
+        _thicken(wall_box(d.axis, c, u - w / 2 - t, u + w / 2 + t, DOOR_TOP, top), d.axis, 0.02),
+    ]
     # the leaf: hinged at the low end of the gap, opened 90 degrees into room b
     rb = rooms[d.rooms[1]].rect
     inward = 1.0 if (rb[1] >= c - 1e-6 if d.axis == "y" else rb[0] >= c - 1e-6) else -1.0
@@ -337,8 +384,14 @@ def _dress_window(p: _Placer, rng, win: Obj) -> None:
             p.on_wall("curtain", 0.15, u=u + s * (half + w / 2 + 0.02), side=side)
     else:
         rect = p._rect_on_side(side, u, 2 * half + 0.04, 0.07)
-        p._add("blinds", rect, z1 - float(rng.uniform(0.4, 0.6)), z1 + 0.02,
-               facing=win.facing, wall=True)
+        p._add(
+            "blinds",
+            rect,
+            z1 - float(rng.uniform(0.4, 0.6)),
+            z1 + 0.02,
+            facing=win.facing,
+            wall=True,
+        )
 
 
 def _furnish_bedroom(p: _Placer, rng) -> None:
@@ -404,8 +457,13 @@ def _furnish_kitchen(p: _Placer, rng) -> None:
         if isl is not None:
             p.around(isl, int(rng.integers(2, 4)), kind="stool")
             c = isl.centre
-            p._add("chandelier", (c[0] - 0.3, c[1] - 0.3, c[0] + 0.3, c[1] + 0.3),
-                   p.ceiling - 0.45, p.ceiling - 0.05, block=False)
+            p._add(
+                "chandelier",
+                (c[0] - 0.3, c[1] - 0.3, c[0] + 0.3, c[1] + 0.3),
+                p.ceiling - 0.45,
+                p.ceiling - 0.05,
+                block=False,
+            )
     elif rng.random() < 0.6:
         t = p.centre_obj("table", jitter=0.3)
         if t is not None:
@@ -419,8 +477,13 @@ def _furnish_dining(p: _Placer, rng) -> None:
     if t is not None:
         p.around(t, int(rng.integers(2, 4)) * 2)
         c = t.centre
-        p._add("chandelier", (c[0] - 0.3, c[1] - 0.3, c[0] + 0.3, c[1] + 0.3),
-               p.ceiling - 0.45, p.ceiling - 0.05, block=False)
+        p._add(
+            "chandelier",
+            (c[0] - 0.3, c[1] - 0.3, c[0] + 0.3, c[1] + 0.3),
+            p.ceiling - 0.45,
+            p.ceiling - 0.05,
+            block=False,
+        )
     if rng.random() < 0.7:
         p.against_wall("cabinet")
     if rng.random() < 0.6:
@@ -526,8 +589,15 @@ def _furnish_generic(p: _Placer, rng) -> None:
 
 
 _FURNISHERS = {
-    "bedroom": _furnish_bedroom, "living room": _furnish_living, "kitchen": _furnish_kitchen,
-    "dining room": _furnish_dining, "bathroom": _furnish_bathroom, "office": _furnish_office,
-    "laundry room": _furnish_laundry, "family room": _furnish_family, "gym": _furnish_gym,
-    "library": _furnish_library, "hallway": _furnish_hallway,
+    "bedroom": _furnish_bedroom,
+    "living room": _furnish_living,
+    "kitchen": _furnish_kitchen,
+    "dining room": _furnish_dining,
+    "bathroom": _furnish_bathroom,
+    "office": _furnish_office,
+    "laundry room": _furnish_laundry,
+    "family room": _furnish_family,
+    "gym": _furnish_gym,
+    "library": _furnish_library,
+    "hallway": _furnish_hallway,
 }

@@ -75,6 +75,7 @@ def scan_id(index: int) -> str:
 
 # ---- one house ---------------------------------------------------------------------------------
 
+
 def house_tasks(wc) -> list[tuple[int, tuple[str, ...]]]:
     """(house index, splits it serves) for every house of the world, in order."""
     out = []
@@ -94,8 +95,10 @@ def build_house(wc, index: int) -> House:
     house = layout.generate_floorplan(rng, wc, scan_id(index))
     graph_gen.make_graph(rng, house, wc)
     if len(house.vp_ids) < 2:
-        raise ConfigError(f"house {house.scan} got {len(house.vp_ids)} viewpoints; lower "
-                          "world.viewpoint_spacing or raise world.room_min_size")
+        raise ConfigError(
+            f"house {house.scan} got {len(house.vp_ids)} viewpoints; lower "
+            "world.viewpoint_spacing or raise world.room_min_size"
+        )
     return house
 
 
@@ -105,8 +108,14 @@ def nav_graph(house: House) -> NavGraph:
 
     e = house.edges
     w = np.linalg.norm(house.vp_pos[e[:, 0]] - house.vp_pos[e[:, 1]], axis=-1)
-    return NavGraph(scan=house.scan, ids=list(house.vp_ids), positions=house.vp_pos,
-                    heights=np.full(len(house.vp_ids), house.camera_height), edges=e, weights=w)
+    return NavGraph(
+        scan=house.scan,
+        ids=list(house.vp_ids),
+        positions=house.vp_pos,
+        heights=np.full(len(house.vp_ids), house.camera_height),
+        edges=e,
+        weights=w,
+    )
 
 
 def eligible_paths(graph: NavGraph, lo: int, hi: int) -> list[list[int]]:
@@ -124,14 +133,18 @@ def eligible_paths(graph: NavGraph, lo: int, hi: int) -> list[list[int]]:
 
 
 def _sample_r2r(graph, wc, rng, n: int, exclude: set) -> list[tuple[list[int], float]]:
-    paths = [p for p in eligible_paths(graph, wc.path_min_edges, wc.path_max_edges)
-             if (p[0], p[-1]) not in exclude]
+    paths = [
+        p
+        for p in eligible_paths(graph, wc.path_min_edges, wc.path_max_edges)
+        if (p[0], p[-1]) not in exclude
+    ]
     if not paths:
         raise ConfigError(
             f"house {graph.scan}: no shortest path has {wc.path_min_edges}..{wc.path_max_edges} "
             f"edges (the graph has {graph.num_nodes} viewpoints, diameter "
             f"{int(np.max(graph.hops[np.isfinite(graph.hops)]))} edges); lower "
-            "world.path_min_edges or raise world.rooms_min / world.room_min_size")
+            "world.path_min_edges or raise world.rooms_min / world.room_min_size"
+        )
     pick = rng.permutation(len(paths))[:n]
     return [(paths[k], float(rng.uniform(0, 2 * math.pi))) for k in pick]
 
@@ -148,8 +161,9 @@ def _sample_reverie(graph, describer, wc, rng, n: int, exclude: set):
         if oid in exclude:
             continue
         goal = int(targets[oid][int(rng.integers(len(targets[oid])))])
-        starts = np.flatnonzero((hops[:, goal] >= wc.path_min_edges)
-                                & (hops[:, goal] <= wc.path_max_edges))
+        starts = np.flatnonzero(
+            (hops[:, goal] >= wc.path_min_edges) & (hops[:, goal] <= wc.path_max_edges)
+        )
         rng.shuffle(starts)
         for s in starts:
             p = graph.shortest_path_indices(int(s), goal)
@@ -174,8 +188,7 @@ def process_house(wc, index: int, splits: tuple[str, ...]) -> dict[str, Any]:
     wc = _ns(wc)
     house = build_house(wc, index)
     prims = render.Primitives(house)
-    enc = render.VisualEncoder(wc.seed, wc.grid_feat_dim, wc.view_feat_dim,
-                                         wc.feature_noise)
+    enc = render.VisualEncoder(wc.seed, wc.grid_feat_dim, wc.view_feat_dim, wc.feature_noise)
     fdt = np.dtype(wc.feature_dtype)
     arrays, bboxes, visible, objects = [], {}, [], []
     horizon = geometry.HORIZON_VIEWS
@@ -183,14 +196,26 @@ def process_house(wc, index: int, splits: tuple[str, ...]) -> dict[str, Any]:
         obs = render.render_viewpoint(prims, house.vp_pos[k])
         rng = np.random.default_rng([int(wc.seed), int(index), 2, k])
         grid, view = enc.encode(obs, index, prims.room_type, rng)
-        arrays.append(dict(view_feats=view.astype(fdt), grid_feats=grid.astype(fdt),
-                           depth=obs["depth"][horizon].astype(np.float32),
-                           semantics=obs["semantics"][horizon].astype(np.uint8)))
+        arrays.append(
+            dict(
+                view_feats=view.astype(fdt),
+                grid_feats=grid.astype(fdt),
+                depth=obs["depth"][horizon].astype(np.float32),
+                semantics=obs["semantics"][horizon].astype(np.uint8),
+            )
+        )
         vis = render.visible_objects(obs, house)
         visible.append({int(o) for o in vis})
-        objects.append(render.object_observations(  # its own stream: the fields above stay
-            obs, house, enc, index, prims.room_type,
-            np.random.default_rng([int(wc.seed), int(index), 3, k])))
+        objects.append(
+            render.object_observations(  # its own stream: the fields above stay
+                obs,
+                house,
+                enc,
+                index,
+                prims.room_type,
+                np.random.default_rng([int(wc.seed), int(index), 3, k]),
+            )
+        )
         if vis:
             bboxes[f"{house.scan}_{vp}"] = vis
     describer = language.Describer(house, visible)
@@ -206,30 +231,64 @@ def process_house(wc, index: int, splits: tuple[str, ...]) -> dict[str, Any]:
         items = []
         for path, heading in _sample_r2r(graph, wc, rng, n, used_pairs) if n else []:
             used_pairs.update({(path[0], path[-1]), (path[-1], path[0])})
-            texts = [describer.describe(path, heading, rng)
-                     for _ in range(wc.instructions_per_path)]
-            items.append(([house.vp_ids[i] for i in path], heading,
-                          graph.path_length([house.vp_ids[i] for i in path]), texts))
+            texts = [
+                describer.describe(path, heading, rng) for _ in range(wc.instructions_per_path)
+            ]
+            items.append(
+                (
+                    [house.vp_ids[i] for i in path],
+                    heading,
+                    graph.path_length([house.vp_ids[i] for i in path]),
+                    texts,
+                )
+            )
         out_r2r[split] = items
         rng = np.random.default_rng([int(wc.seed), int(index), code + REVERIE_CODE])
-        n = (wc.reverie_paths_per_house if split == "train"
-             else wc.reverie_val_paths_per_house)
+        n = wc.reverie_paths_per_house if split == "train" else wc.reverie_val_paths_per_house
         items = []
-        for path, heading, oid, goals in (_sample_reverie(graph, describer, wc, rng, n,
-                                                          used_targets) if n else []):
+        for path, heading, oid, goals in (
+            _sample_reverie(graph, describer, wc, rng, n, used_targets) if n else []
+        ):
             used_targets.add(oid)
-            texts = [describer.describe_goal(oid, path[-1], rng)
-                     for _ in range(wc.instructions_per_path)]
-            items.append(([house.vp_ids[i] for i in path], heading, oid,
-                          [house.vp_ids[g] for g in goals], texts))
+            texts = [
+                describer.describe_goal(oid, path[-1], rng) for _ in range(wc.instructions_per_path)
+            ]
+            items.append(
+                (
+                    [house.vp_ids[i] for i in path],
+                    heading,
+                    oid,
+                    [house.vp_ids[g] for g in goals],
+                    texts,
+                )
+            )
         out_rev[split] = items
-    conn = scenes.to_connectivity(house.vp_ids, house.vp_pos, [tuple(e) for e in house.edges],
-                                  heights=[house.camera_height] * len(house.vp_ids))
-    stats = dict(viewpoints=len(house.vp_ids), edges=int(len(house.edges)),
-                 rooms=len(house.rooms), objects=len(house.objects), doors=len(house.doors))
-    return dict(index=index, scan=house.scan, splits=splits, floorplan=house.to_dict(),
-                connectivity=conn, arrays=arrays, bboxes=bboxes, objects=objects, r2r=out_r2r,
-                reverie=out_rev, stats=stats)
+    conn = scenes.to_connectivity(
+        house.vp_ids,
+        house.vp_pos,
+        [tuple(e) for e in house.edges],
+        heights=[house.camera_height] * len(house.vp_ids),
+    )
+    stats = dict(
+        viewpoints=len(house.vp_ids),
+        edges=int(len(house.edges)),
+        rooms=len(house.rooms),
+        objects=len(house.objects),
+        doors=len(house.doors),
+    )
+    return dict(
+        index=index,
+        scan=house.scan,
+        splits=splits,
+        floorplan=house.to_dict(),
+        connectivity=conn,
+        arrays=arrays,
+        bboxes=bboxes,
+        objects=objects,
+        r2r=out_r2r,
+        reverie=out_rev,
+        stats=stats,
+    )
 
 
 def _ns(wc):
@@ -242,15 +301,26 @@ def _ns(wc):
 
 # ---- the whole world ---------------------------------------------------------------------------
 
+
 def observation_fields(wc) -> dict[str, tuple[tuple[int, ...], str]]:
     """The observation store's fields for a world config."""
-    return {"view_feats": ((36, wc.view_feat_dim), wc.feature_dtype),
-            "grid_feats": ((12, 14, 14, wc.grid_feat_dim), wc.feature_dtype),
-            "depth": ((12, 14, 14), "float32"), "semantics": ((12, 14, 14), "uint8")}
+    return {
+        "view_feats": ((36, wc.view_feat_dim), wc.feature_dtype),
+        "grid_feats": ((12, 14, 14, wc.grid_feat_dim), wc.feature_dtype),
+        "depth": ((12, 14, 14), "float32"),
+        "semantics": ((12, 14, 14), "uint8"),
+    }
 
 
-def make_world(cfg, out: str | os.PathLike, *, workers: int = 1, overwrite: bool = False,
-               progress: bool = True, log: Callable[[str], None] | None = print) -> dict:
+def make_world(
+    cfg,
+    out: str | os.PathLike,
+    *,
+    workers: int = 1,
+    overwrite: bool = False,
+    progress: bool = True,
+    log: Callable[[str], None] | None = print,
+) -> dict:
     """Generates the synthetic world of ``cfg.world`` into ``out``.
 
     Args:
@@ -290,25 +360,27 @@ def make_world(cfg, out: str | os.PathLike, *, workers: int = 1, overwrite: bool
     need = estimate_bytes(wc)
     free = shutil.disk_usage(out.parent).free
     if free < need:
-        raise DataError(f"not enough disk space for the world in {out.parent}: it needs about "
-                        f"{human_bytes(need)}, {human_bytes(free)} is free; free some space, "
-                        "choose another --out or make a smaller world "
-                        "(--config.world.train_houses=N)")
+        raise DataError(
+            f"not enough disk space for the world in {out.parent}: it needs about "
+            f"{human_bytes(need)}, {human_bytes(free)} is free; free some space, "
+            "choose another --out or make a smaller world "
+            "(--config.world.train_houses=N)"
+        )
     if need > LARGE_WORLD and log:
-        log(f"note: this world needs about {human_bytes(need)} of disk "
-            f"({human_bytes(free)} free in {out.parent})")
+        log(
+            f"note: this world needs about {human_bytes(need)} of disk "
+            f"({human_bytes(free)} free in {out.parent})"
+        )
     tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
     marker = tmp / OWNER_FILE
-    fileio.write_json(marker, dict(pid=os.getpid(), host=socket.gethostname(),
-                                   started=time.time()))
+    fileio.write_json(marker, dict(pid=os.getpid(), host=socket.gethostname(), started=time.time()))
     tasks = house_tasks(wc)
     try:
         tokenizer = tokenizer_from_config(cfg) if hasattr(cfg, "data") else BertTokenizer()
-        manifest = _generate_into(tmp, wc, tasks, workers, progress, tokenizer,
-                                  ArrayStoreWriter)
+        manifest = _generate_into(tmp, wc, tasks, workers, progress, tokenizer, ArrayStoreWriter)
         manifest["generation_seconds"] = round(time.perf_counter() - t0, 2)
         fileio.write_json(tmp / "world.json", manifest, indent=2)
         marker.unlink()
@@ -324,23 +396,28 @@ def make_world(cfg, out: str | os.PathLike, *, workers: int = 1, overwrite: bool
         shutil.rmtree(tmp, ignore_errors=True)
         if isinstance(e, OSError) and e.errno == errno.ENOSPC:
             free = shutil.disk_usage(out.parent).free
-            raise DataError(f"disk full while writing the world to {out}: it needs about "
-                            f"{human_bytes(need)} and {human_bytes(free)} is free (the partial "
-                            "world was removed); free some space or choose another --out, "
-                            "then run make-world again") from None
+            raise DataError(
+                f"disk full while writing the world to {out}: it needs about "
+                f"{human_bytes(need)} and {human_bytes(free)} is free (the partial "
+                "world was removed); free some space or choose another --out, "
+                "then run make-world again"
+            ) from None
         raise
     if log:
         c = manifest["counts"]
-        log(f"wrote {out}: {c['houses']} houses, {c['viewpoints']} viewpoints, "
+        log(
+            f"wrote {out}: {c['houses']} houses, {c['viewpoints']} viewpoints, "
             f"{c['r2r_instructions']} R2R and {c['reverie_instructions']} REVERIE instructions "
-            f"in {manifest['generation_seconds']:.1f} s")
+            f"in {manifest['generation_seconds']:.1f} s"
+        )
     return manifest
 
 
 # ---- where a world may be written ------------------------------------------------------------
 
-WORLD_ENTRIES = frozenset({"world.json", "connectivity", "floorplans", "observations", "R2R",
-                           "REVERIE"})
+WORLD_ENTRIES = frozenset(
+    {"world.json", "connectivity", "floorplans", "observations", "R2R", "REVERIE"}
+)
 OWNER_FILE = ".owner.json"  # pid and host of the make-world writing a partial folder
 LARGE_WORLD = 1_000_000_000  # bytes: say how much disk a world takes before making it
 
@@ -376,13 +453,22 @@ def check_world_out(out: Path, overwrite: bool) -> None:
 
     r = out.resolve()
     cwd = Path.cwd().resolve()
-    special = ("the file system root" if r == Path(r.anchor) else
-               "your home folder" if r == Path.home().resolve() else
-               "the working directory" if r == cwd else
-               "a folder above the working directory" if cwd.is_relative_to(r) else None)
+    special = (
+        "the file system root"
+        if r == Path(r.anchor)
+        else "your home folder"
+        if r == Path.home().resolve()
+        else "the working directory"
+        if r == cwd
+        else "a folder above the working directory"
+        if cwd.is_relative_to(r)
+        else None
+    )
     if special:
-        raise DataError(f"--out {out} is {special}; make-world writes a world folder of its "
-                        "own: pass a new folder, e.g. --out workdirs/world")
+        raise DataError(
+            f"--out {out} is {special}; make-world writes a world folder of its "
+            "own: pass a new folder, e.g. --out workdirs/world"
+        )
     if not out.exists():
         return
     if not out.is_dir():
@@ -391,27 +477,37 @@ def check_world_out(out: Path, overwrite: bool) -> None:
     if not entries:
         return
     if not overwrite:
-        raise DataError(f"{out} already exists; pass --overwrite to replace it or choose "
-                        "another --out folder")
+        raise DataError(
+            f"{out} already exists; pass --overwrite to replace it or choose another --out folder"
+        )
     manifest = out / "world.json"
     if not manifest.is_file():
-        raise DataError(f"{out} is not a world made by make-world (no world.json; it holds "
-                        f"{_shown(entries)}); --overwrite replaces only a world: choose another "
-                        "--out")
+        raise DataError(
+            f"{out} is not a world made by make-world (no world.json; it holds "
+            f"{_shown(entries)}); --overwrite replaces only a world: choose another "
+            "--out"
+        )
     try:
         fmt = json.loads(manifest.read_text()).get("format")
     except (ValueError, AttributeError):
         fmt = FORMAT  # a damaged manifest of ours: the entries below decide
     if fmt != FORMAT:
-        raise DataError(f"{manifest} is not a bevbert-jax world manifest (format {fmt!r}); "
-                        "--overwrite replaces only a world made by make-world: choose another "
-                        "--out")
-    foreign = [n for n in entries if n not in WORLD_ENTRIES
-               and not (n == "maps" and _is_maps_tree(out / n))]
+        raise DataError(
+            f"{manifest} is not a bevbert-jax world manifest (format {fmt!r}); "
+            "--overwrite replaces only a world made by make-world: choose another "
+            "--out"
+        )
+    foreign = [
+        n
+        for n in entries
+        if n not in WORLD_ENTRIES and not (n == "maps" and _is_maps_tree(out / n))
+    ]
     if foreign:
-        raise DataError(f"{out} holds files make-world did not write ({_shown(foreign)}); "
-                        "--overwrite replaces only what make-world wrote: move them out of "
-                        "the folder or choose another --out")
+        raise DataError(
+            f"{out} holds files make-world did not write ({_shown(foreign)}); "
+            "--overwrite replaces only what make-world wrote: move them out of "
+            "the folder or choose another --out"
+        )
 
 
 def _alive(pid: int) -> bool:
@@ -433,7 +529,7 @@ def clean_stale_partials(out: Path, log: Callable[[str], None] | None) -> list[P
     """
     removed, busy = [], []
     for p in sorted(out.parent.glob(f".{out.name}.*-*")):
-        kind, _, pid = p.name[len(out.name) + 2:].rpartition("-")
+        kind, _, pid = p.name[len(out.name) + 2 :].rpartition("-")
         if kind not in ("partial", "old") or not pid.isdigit() or not p.is_dir():
             continue
         host = socket.gethostname()
@@ -448,12 +544,16 @@ def clean_stale_partials(out: Path, log: Callable[[str], None] | None) -> list[P
         shutil.rmtree(p, ignore_errors=True)
         removed.append(p)
     if log and removed:
-        log(f"removed {len(removed)} folder(s) left by an interrupted make-world: "
-            + ", ".join(str(p) for p in removed))
+        log(
+            f"removed {len(removed)} folder(s) left by an interrupted make-world: "
+            + ", ".join(str(p) for p in removed)
+        )
     if log and busy:
-        log("note: " + ", ".join(str(p) for p in busy) + " belong(s) to a make-world that is "
+        log(
+            "note: " + ", ".join(str(p) for p in busy) + " belong(s) to a make-world that is "
             "still running (or runs on another host); not touched: delete them yourself if "
-            "no make-world is running")
+            "no make-world is running"
+        )
     return removed
 
 
@@ -467,8 +567,9 @@ def estimate_bytes(wc, sample: int = 8) -> int:
     idx = [i for i, _ in house_tasks(wc)]
     picked = idx[:: max(1, len(idx) // sample)][:sample]
     vps = float(np.mean([len(build_house(wc, i).vp_ids) for i in picked]))
-    per_vp = sum(int(np.prod(shape)) * np.dtype(dt).itemsize
-                 for shape, dt in observation_fields(wc).values())
+    per_vp = sum(
+        int(np.prod(shape)) * np.dtype(dt).itemsize for shape, dt in observation_fields(wc).values()
+    )
     return int(len(idx) * vps * per_vp * 1.05)
 
 
@@ -503,8 +604,9 @@ def _generate_into(root: Path, wc, tasks, workers, progress, tokenizer, writer_c
     from bevbert_jax.world import objects as objects_lib
     from bevbert_jax.world.synthetic import render
 
-    writer = writer_cls(root / "observations", observation_fields(wc),
-                        attrs={"source": FORMAT, "seed": wc.seed})
+    writer = writer_cls(
+        root / "observations", observation_fields(wc), attrs={"source": FORMAT, "seed": wc.seed}
+    )
     r2r = {s: [] for s in SPLITS}
     rev = {s: [] for s in SPLITS}
     bboxes: dict[str, dict] = {}
@@ -518,11 +620,15 @@ def _generate_into(root: Path, wc, tasks, workers, progress, tokenizer, writer_c
             vps = [v["id"] for v in res["floorplan"]["viewpoints"]]
             for vp, arr in zip(vps, res["arrays"]):
                 writer.add(scan, vp, **arr)
-            objects_lib.write_h5_objects(None, ((scan, vp, o) for vp, o in
-                                                zip(vps, res["objects"])),
-                                         image_size=(224, 224), h5file=obj_file)
-            fileio.write_json(root / "connectivity" / f"{scan}_connectivity.json",
-                              res["connectivity"])
+            objects_lib.write_h5_objects(
+                None,
+                ((scan, vp, o) for vp, o in zip(vps, res["objects"])),
+                image_size=(224, 224),
+                h5file=obj_file,
+            )
+            fileio.write_json(
+                root / "connectivity" / f"{scan}_connectivity.json", res["connectivity"]
+            )
             fileio.write_json(root / "floorplans" / f"{scan}.json", res["floorplan"])
             bboxes.update(res["bboxes"])
             for s in res["splits"]:
@@ -536,19 +642,34 @@ def _generate_into(root: Path, wc, tasks, workers, progress, tokenizer, writer_c
     (root / "connectivity" / "scans.txt").write_text("\n".join(all_scans) + "\n")
     counts = _write_annotations(root, r2r, rev, tokenizer)
     fileio.write_json(root / "REVERIE" / "BBoxes.json", bboxes)
-    counts.update(houses=len(stats), viewpoints=sum(s["viewpoints"] for s in stats),
-                  edges=sum(s["edges"] for s in stats), objects=sum(s["objects"] for s in stats),
-                  rooms=sum(s["rooms"] for s in stats))
-    return dict(format=FORMAT, version=VERSION, seed=wc.seed, config=vars(wc),
-                splits=split_scans, counts=counts,
-                observation_fields={k: [list(s), d] for k, (s, d) in
-                                    observation_fields(wc).items()},
-                bbox_image_size=[224, 224],
-                object_classes=list(render.OBJECT_CLASSES),  # objects.hdf5 logit columns
-                files=sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file()
-                             and p.name != OWNER_FILE and "observations" not in p.parts
-                             and "connectivity" not in p.parts and "floorplans" not in p.parts)
-                + ["connectivity/", "floorplans/", "observations/"])
+    counts.update(
+        houses=len(stats),
+        viewpoints=sum(s["viewpoints"] for s in stats),
+        edges=sum(s["edges"] for s in stats),
+        objects=sum(s["objects"] for s in stats),
+        rooms=sum(s["rooms"] for s in stats),
+    )
+    return dict(
+        format=FORMAT,
+        version=VERSION,
+        seed=wc.seed,
+        config=vars(wc),
+        splits=split_scans,
+        counts=counts,
+        observation_fields={k: [list(s), d] for k, (s, d) in observation_fields(wc).items()},
+        bbox_image_size=[224, 224],
+        object_classes=list(render.OBJECT_CLASSES),  # objects.hdf5 logit columns
+        files=sorted(
+            str(p.relative_to(root))
+            for p in root.rglob("*")
+            if p.is_file()
+            and p.name != OWNER_FILE
+            and "observations" not in p.parts
+            and "connectivity" not in p.parts
+            and "floorplans" not in p.parts
+        )
+        + ["connectivity/", "floorplans/", "observations/"],
+    )
 
 
 def _write_annotations(root: Path, r2r, rev, tokenizer) -> dict:
@@ -562,15 +683,28 @@ def _write_annotations(root: Path, r2r, rev, tokenizer) -> dict:
         encs = iter(tokenizer.encode_batch(texts) if texts else [])
         for scan, path, heading, dist, instrs in r2r[split]:
             e = [next(encs) for _ in instrs]
-            rec = dict(distance=round(dist, 2), scan=scan,
-                       path_id=path_id, path=path, heading=round(heading, 4),
-                       instructions=instrs)
+            rec = dict(
+                distance=round(dist, 2),
+                scan=scan,
+                path_id=path_id,
+                path=path,
+                heading=round(heading, 4),
+                instructions=instrs,
+            )
             recs.append(rec)
             enc_recs.append({**rec, "instr_encodings": e})
             for k, (t, ids) in enumerate(zip(instrs, e)):
-                lines.append(dict(instr_id=f"{path_id}_{k}", path_id=path_id, scan=scan,
-                                  path=path, heading=round(heading, 4), instruction=t,
-                                  instr_encoding=ids))
+                lines.append(
+                    dict(
+                        instr_id=f"{path_id}_{k}",
+                        path_id=path_id,
+                        scan=scan,
+                        path=path,
+                        heading=round(heading, 4),
+                        instruction=t,
+                        instr_encoding=ids,
+                    )
+                )
             path_id += 1
         fileio.write_json(root / "R2R" / f"R2R_{split}.json", recs)
         fileio.write_json(root / "R2R" / f"R2R_{split}_enc.json", enc_recs)
@@ -583,12 +717,31 @@ def _write_annotations(root: Path, r2r, rev, tokenizer) -> dict:
         encs = iter(tokenizer.encode_batch(texts) if texts else [])
         for scan, path, heading, oid, goals, instrs in rev[split]:
             e = [next(encs) for _ in instrs]
-            recs.append(dict(id=f"{path_id}_{oid}", path_id=path_id, scan=scan, path=path,
-                             heading=round(heading, 4), instructions=instrs, objId=oid))
+            recs.append(
+                dict(
+                    id=f"{path_id}_{oid}",
+                    path_id=path_id,
+                    scan=scan,
+                    path=path,
+                    heading=round(heading, 4),
+                    instructions=instrs,
+                    objId=oid,
+                )
+            )
             for k, (t, ids) in enumerate(zip(instrs, e)):
-                lines.append(dict(instr_id=f"{path_id}_{oid}_{k}", path_id=path_id, scan=scan,
-                                  path=path, heading=round(heading, 4), instruction=t,
-                                  instr_encoding=ids, objId=oid, pos_vps=goals))
+                lines.append(
+                    dict(
+                        instr_id=f"{path_id}_{oid}_{k}",
+                        path_id=path_id,
+                        scan=scan,
+                        path=path,
+                        heading=round(heading, 4),
+                        instruction=t,
+                        instr_encoding=ids,
+                        objId=oid,
+                        pos_vps=goals,
+                    )
+                )
             path_id += 1
         fileio.write_json(root / "REVERIE" / f"REVERIE_{split}.json", recs)
         fileio.write_jsonl(root / "REVERIE" / f"REVERIE_{split}_enc.jsonl", lines)
@@ -607,7 +760,9 @@ def load_floorplan(world_dir: str | os.PathLike, scan: str) -> House:
     p = Path(world_dir) / "floorplans" / f"{scan}.json"
     if not p.is_file():
         known = sorted(q.stem for q in (Path(world_dir) / "floorplans").glob("*.json"))
-        raise DataError(f"{p} does not exist: {world_dir} is not a synthetic world or has no "
-                        f"scan {scan!r} (scans: {', '.join(known[:8])}"
-                        f"{'...' if len(known) > 8 else ''})")
+        raise DataError(
+            f"{p} does not exist: {world_dir} is not a synthetic world or has no "
+            f"scan {scan!r} (scans: {', '.join(known[:8])}"
+            f"{'...' if len(known) > 8 else ''})"
+        )
     return House.from_dict(json.loads(p.read_text()))

@@ -44,10 +44,12 @@ def floor_obstacles(house: House) -> np.ndarray:
 
 def _point_free(pts: np.ndarray, rects: np.ndarray, clearance: float) -> np.ndarray:
     """Whether each point [P, 2] is at least ``clearance`` from every rect [K, 4]."""
-    dx = np.maximum(np.maximum(rects[None, :, 0] - pts[:, None, 0],
-                               pts[:, None, 0] - rects[None, :, 2]), 0.0)
-    dy = np.maximum(np.maximum(rects[None, :, 1] - pts[:, None, 1],
-                               pts[:, None, 1] - rects[None, :, 3]), 0.0)
+    dx = np.maximum(
+        np.maximum(rects[None, :, 0] - pts[:, None, 0], pts[:, None, 0] - rects[None, :, 2]), 0.0
+    )
+    dy = np.maximum(
+        np.maximum(rects[None, :, 1] - pts[:, None, 1], pts[:, None, 1] - rects[None, :, 3]), 0.0
+    )
     return (np.hypot(dx, dy) >= clearance).all(-1)
 
 
@@ -71,11 +73,12 @@ def segments_clear(a: np.ndarray, b: np.ndarray, rects: np.ndarray, inflate: flo
     return ~hit.any(-1)
 
 
-def sample_viewpoints(rng: np.random.Generator, house: House, spacing: float,
-                      max_viewpoints: int) -> tuple[np.ndarray, np.ndarray]:
+def sample_viewpoints(
+    rng: np.random.Generator, house: House, spacing: float, max_viewpoints: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Viewpoint floor positions [N, 2] and their rooms [N]."""
     obst = floor_obstacles(house)
-    objs = obst[len(house.walls[house.walls[:, 2] < 0.5]):]
+    objs = obst[len(house.walls[house.walls[:, 2] < 0.5]) :]
     pts: list[np.ndarray] = []
     rooms: list[int] = []
 
@@ -138,9 +141,13 @@ def rooms_crossed(house: House, a: np.ndarray, b: np.ndarray, step: float = 0.1)
     return (np.diff(rooms, axis=1) != 0).sum(1)
 
 
-def build_edges(pos: np.ndarray, obstacles: np.ndarray, max_edge_length: float,
-                beta: float = GRAPH_BETA, house: House | None = None
-                ) -> tuple[np.ndarray, np.ndarray]:
+def build_edges(
+    pos: np.ndarray,
+    obstacles: np.ndarray,
+    max_edge_length: float,
+    beta: float = GRAPH_BETA,
+    house: House | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Navigation edges [E, 2] (i < j) among floor positions [N, 2] and the candidate matrix.
 
     With ``house``, an edge may pass through at most one doorway (as a walker would stop in

@@ -23,8 +23,16 @@ DOOR_ZONE = 1.1  # free floor kept in front of every door (m)
 
 # Matterport region types used here: (name in instructions, Matterport region code).
 ROOM_TYPES: dict[str, str] = {
-    "hallway": "h", "living room": "l", "kitchen": "k", "bedroom": "b", "bathroom": "a",
-    "dining room": "d", "office": "o", "laundry room": "j", "family room": "f", "gym": "w",
+    "hallway": "h",
+    "living room": "l",
+    "kitchen": "k",
+    "bedroom": "b",
+    "bathroom": "a",
+    "dining room": "d",
+    "office": "o",
+    "laundry room": "j",
+    "family room": "f",
+    "gym": "w",
     "library": "i",
 }
 ROOM_TYPE_NAMES = tuple(ROOM_TYPES)
@@ -43,59 +51,62 @@ class Kind:
     front: bool = False  # has a meaningful front ("in front of", "behind")
 
 
-KINDS: dict[str, Kind] = {k.words: k for k in [
-    Kind("bed", "bed", (1.4, 1.8), (1.95, 2.1), (0.5, 0.6), front=True),
-    Kind("nightstand", "chest_of_drawers", (0.45, 0.55), (0.4, 0.45), (0.55, 0.65)),
-    Kind("dresser", "chest_of_drawers", (1.0, 1.4), (0.45, 0.55), (0.8, 1.0), front=True),
-    Kind("wardrobe", "cabinet", (1.0, 1.6), (0.55, 0.65), (1.9, 2.1), front=True),
-    Kind("cabinet", "cabinet", (0.6, 1.2), (0.4, 0.5), (0.8, 1.0), front=True),
-    Kind("sofa", "sofa", (1.8, 2.4), (0.85, 0.95), (0.8, 0.9), front=True),
-    Kind("armchair", "chair", (0.8, 0.9), (0.8, 0.9), (0.8, 0.95), front=True),
-    Kind("coffee table", "table", (0.9, 1.2), (0.5, 0.7), (0.4, 0.48)),
-    Kind("dining table", "table", (1.4, 1.9), (0.85, 1.0), (0.73, 0.77)),
-    Kind("desk", "table", (1.2, 1.6), (0.6, 0.75), (0.72, 0.76), front=True),
-    Kind("table", "table", (0.7, 1.0), (0.5, 0.7), (0.7, 0.8)),
-    Kind("chair", "chair", (0.42, 0.48), (0.42, 0.48), (0.85, 0.95), front=True),
-    Kind("tv", "tv_monitor", (1.0, 1.4), (0.06, 0.06), (0.6, 0.8)),
-    Kind("monitor", "tv_monitor", (0.5, 0.6), (0.12, 0.12), (0.35, 0.4)),
-    Kind("tv stand", "furniture", (1.2, 1.6), (0.4, 0.45), (0.5, 0.6)),
-    Kind("fireplace", "fireplace", (1.2, 1.6), (0.45, 0.55), (1.0, 1.2), front=True),
-    Kind("bookshelf", "shelving", (0.8, 1.2), (0.3, 0.38), (1.8, 2.0), front=True),
-    Kind("shelf", "shelving", (0.8, 1.0), (0.3, 0.35), (1.2, 1.5), front=True),
-    Kind("counter", "counter", (2.0, 3.2), (0.6, 0.62), (0.88, 0.92), front=True),
-    Kind("kitchen island", "counter", (1.4, 1.9), (0.8, 1.0), (0.88, 0.92)),
-    Kind("sink", "sink", (0.55, 0.65), (0.45, 0.5), (0.82, 0.88), front=True),
-    Kind("stove", "appliances", (0.6, 0.62), (0.6, 0.62), (0.88, 0.92), front=True),
-    Kind("fridge", "appliances", (0.75, 0.85), (0.65, 0.72), (1.75, 1.9), front=True),
-    Kind("washing machine", "appliances", (0.6, 0.62), (0.6, 0.62), (0.85, 0.9), front=True),
-    Kind("dryer", "appliances", (0.6, 0.62), (0.6, 0.62), (0.85, 0.9), front=True),
-    Kind("stool", "stool", (0.36, 0.42), (0.36, 0.42), (0.62, 0.7), cyl=True),
-    Kind("toilet", "toilet", (0.38, 0.42), (0.62, 0.7), (0.72, 0.8), front=True),
-    Kind("bathtub", "bathtub", (1.5, 1.7), (0.72, 0.8), (0.52, 0.58)),
-    Kind("shower", "shower", (0.85, 0.95), (0.85, 0.95), (2.0, 2.1)),
-    Kind("towel", "towel", (0.4, 0.6), (0.05, 0.05), (0.5, 0.6)),
-    Kind("mirror", "mirror", (0.6, 1.0), (0.03, 0.03), (0.7, 0.9)),
-    Kind("picture", "picture", (0.5, 1.0), (0.03, 0.03), (0.4, 0.7)),
-    Kind("window", "window", (0.9, 1.6), (0.05, 0.05), (1.1, 1.2)),
-    Kind("curtain", "curtain", (0.3, 0.4), (0.08, 0.08), (2.1, 2.2)),
-    Kind("blinds", "blinds", (0.9, 1.6), (0.06, 0.06), (0.5, 0.6)),
-    Kind("whiteboard", "board_panel", (1.2, 1.8), (0.03, 0.03), (0.8, 0.9)),
-    Kind("plant", "plant", (0.35, 0.55), (0.35, 0.55), (0.8, 1.4), cyl=True),
-    Kind("lamp", "lighting", (0.3, 0.4), (0.3, 0.4), (1.5, 1.7), cyl=True),
-    Kind("table lamp", "lighting", (0.22, 0.28), (0.22, 0.28), (0.4, 0.5), cyl=True),
-    Kind("chandelier", "lighting", (0.5, 0.7), (0.5, 0.7), (0.35, 0.45), cyl=True),
-    Kind("cushion", "cushion", (0.4, 0.5), (0.15, 0.2), (0.35, 0.4)),
-    Kind("pillow", "cushion", (0.5, 0.6), (0.3, 0.35), (0.12, 0.15)),
-    Kind("clothes", "clothes", (0.4, 0.6), (0.3, 0.5), (0.08, 0.12)),
-    Kind("box", "objects", (0.35, 0.55), (0.3, 0.45), (0.3, 0.45)),
-    Kind("basket", "objects", (0.4, 0.5), (0.4, 0.5), (0.4, 0.5), cyl=True),
-    Kind("treadmill", "gym_equipment", (0.75, 0.85), (1.7, 1.9), (1.2, 1.4), front=True),
-    Kind("exercise bike", "gym_equipment", (0.5, 0.6), (1.0, 1.2), (1.1, 1.3), front=True),
-    Kind("bench", "seating", (1.1, 1.4), (0.38, 0.45), (0.43, 0.48)),
-    Kind("column", "column", (0.3, 0.4), (0.3, 0.4), (0.0, 0.0), cyl=True),
-    Kind("door", "door", (0.9, 1.0), (0.04, 0.04), (DOOR_TOP, DOOR_TOP)),
-    Kind("front door", "door", (0.9, 1.0), (0.05, 0.05), (DOOR_TOP, DOOR_TOP)),
-]}
+KINDS: dict[str, Kind] = {
+    k.words: k
+    for k in [
+        Kind("bed", "bed", (1.4, 1.8), (1.95, 2.1), (0.5, 0.6), front=True),
+        Kind("nightstand", "chest_of_drawers", (0.45, 0.55), (0.4, 0.45), (0.55, 0.65)),
+        Kind("dresser", "chest_of_drawers", (1.0, 1.4), (0.45, 0.55), (0.8, 1.0), front=True),
+        Kind("wardrobe", "cabinet", (1.0, 1.6), (0.55, 0.65), (1.9, 2.1), front=True),
+        Kind("cabinet", "cabinet", (0.6, 1.2), (0.4, 0.5), (0.8, 1.0), front=True),
+        Kind("sofa", "sofa", (1.8, 2.4), (0.85, 0.95), (0.8, 0.9), front=True),
+        Kind("armchair", "chair", (0.8, 0.9), (0.8, 0.9), (0.8, 0.95), front=True),
+        Kind("coffee table", "table", (0.9, 1.2), (0.5, 0.7), (0.4, 0.48)),
+        Kind("dining table", "table", (1.4, 1.9), (0.85, 1.0), (0.73, 0.77)),
+        Kind("desk", "table", (1.2, 1.6), (0.6, 0.75), (0.72, 0.76), front=True),
+        Kind("table", "table", (0.7, 1.0), (0.5, 0.7), (0.7, 0.8)),
+        Kind("chair", "chair", (0.42, 0.48), (0.42, 0.48), (0.85, 0.95), front=True),
+        Kind("tv", "tv_monitor", (1.0, 1.4), (0.06, 0.06), (0.6, 0.8)),
+        Kind("monitor", "tv_monitor", (0.5, 0.6), (0.12, 0.12), (0.35, 0.4)),
+        Kind("tv stand", "furniture", (1.2, 1.6), (0.4, 0.45), (0.5, 0.6)),
+        Kind("fireplace", "fireplace", (1.2, 1.6), (0.45, 0.55), (1.0, 1.2), front=True),
+        Kind("bookshelf", "shelving", (0.8, 1.2), (0.3, 0.38), (1.8, 2.0), front=True),
+        Kind("shelf", "shelving", (0.8, 1.0), (0.3, 0.35), (1.2, 1.5), front=True),
+        Kind("counter", "counter", (2.0, 3.2), (0.6, 0.62), (0.88, 0.92), front=True),
+        Kind("kitchen island", "counter", (1.4, 1.9), (0.8, 1.0), (0.88, 0.92)),
+        Kind("sink", "sink", (0.55, 0.65), (0.45, 0.5), (0.82, 0.88), front=True),
+        Kind("stove", "appliances", (0.6, 0.62), (0.6, 0.62), (0.88, 0.92), front=True),
+        Kind("fridge", "appliances", (0.75, 0.85), (0.65, 0.72), (1.75, 1.9), front=True),
+        Kind("washing machine", "appliances", (0.6, 0.62), (0.6, 0.62), (0.85, 0.9), front=True),
+        Kind("dryer", "appliances", (0.6, 0.62), (0.6, 0.62), (0.85, 0.9), front=True),
+        Kind("stool", "stool", (0.36, 0.42), (0.36, 0.42), (0.62, 0.7), cyl=True),
+        Kind("toilet", "toilet", (0.38, 0.42), (0.62, 0.7), (0.72, 0.8), front=True),
+        Kind("bathtub", "bathtub", (1.5, 1.7), (0.72, 0.8), (0.52, 0.58)),
+        Kind("shower", "shower", (0.85, 0.95), (0.85, 0.95), (2.0, 2.1)),
+        Kind("towel", "towel", (0.4, 0.6), (0.05, 0.05), (0.5, 0.6)),
+        Kind("mirror", "mirror", (0.6, 1.0), (0.03, 0.03), (0.7, 0.9)),
+        Kind("picture", "picture", (0.5, 1.0), (0.03, 0.03), (0.4, 0.7)),
+        Kind("window", "window", (0.9, 1.6), (0.05, 0.05), (1.1, 1.2)),
+        Kind("curtain", "curtain", (0.3, 0.4), (0.08, 0.08), (2.1, 2.2)),
+        Kind("blinds", "blinds", (0.9, 1.6), (0.06, 0.06), (0.5, 0.6)),
+        Kind("whiteboard", "board_panel", (1.2, 1.8), (0.03, 0.03), (0.8, 0.9)),
+        Kind("plant", "plant", (0.35, 0.55), (0.35, 0.55), (0.8, 1.4), cyl=True),
+        Kind("lamp", "lighting", (0.3, 0.4), (0.3, 0.4), (1.5, 1.7), cyl=True),
+        Kind("table lamp", "lighting", (0.22, 0.28), (0.22, 0.28), (0.4, 0.5), cyl=True),
+        Kind("chandelier", "lighting", (0.5, 0.7), (0.5, 0.7), (0.35, 0.45), cyl=True),
+        Kind("cushion", "cushion", (0.4, 0.5), (0.15, 0.2), (0.35, 0.4)),
+        Kind("pillow", "cushion", (0.5, 0.6), (0.3, 0.35), (0.12, 0.15)),
+        Kind("clothes", "clothes", (0.4, 0.6), (0.3, 0.5), (0.08, 0.12)),
+        Kind("box", "objects", (0.35, 0.55), (0.3, 0.45), (0.3, 0.45)),
+        Kind("basket", "objects", (0.4, 0.5), (0.4, 0.5), (0.4, 0.5), cyl=True),
+        Kind("treadmill", "gym_equipment", (0.75, 0.85), (1.7, 1.9), (1.2, 1.4), front=True),
+        Kind("exercise bike", "gym_equipment", (0.5, 0.6), (1.0, 1.2), (1.1, 1.3), front=True),
+        Kind("bench", "seating", (1.1, 1.4), (0.38, 0.45), (0.43, 0.48)),
+        Kind("column", "column", (0.3, 0.4), (0.3, 0.4), (0.0, 0.0), cyl=True),
+        Kind("door", "door", (0.9, 1.0), (0.04, 0.04), (DOOR_TOP, DOOR_TOP)),
+        Kind("front door", "door", (0.9, 1.0), (0.05, 0.05), (DOOR_TOP, DOOR_TOP)),
+    ]
+}
 KIND_NAMES = tuple(KINDS)
 STRUCTURE = ("wall", "floor", "ceiling")  # kinds without an object id
 
@@ -162,8 +173,12 @@ class Obj:
             cx, cy, r = self.cyl[:3]
             return (cx - r, cy - r, cx + r, cy + r)
         b = np.array(self.boxes)
-        return (float(b[:, 0].min()), float(b[:, 1].min()), float(b[:, 3].max()),
-                float(b[:, 4].max()))
+        return (
+            float(b[:, 0].min()),
+            float(b[:, 1].min()),
+            float(b[:, 3].max()),
+            float(b[:, 4].max()),
+        )
 
     @property
     def zrange(self) -> tuple[float, float]:
@@ -198,46 +213,108 @@ class House:
         """Index of the room containing each point [..., 2] (-1 outside every room)."""
         p = np.asarray(xy, dtype=np.float64)
         r = np.array([rm.rect for rm in self.rooms])  # [R, 4]
-        inside = ((p[..., None, 0] >= r[:, 0]) & (p[..., None, 0] <= r[:, 2])
-                  & (p[..., None, 1] >= r[:, 1]) & (p[..., None, 1] <= r[:, 3]))
+        inside = (
+            (p[..., None, 0] >= r[:, 0])
+            & (p[..., None, 0] <= r[:, 2])
+            & (p[..., None, 1] >= r[:, 1])
+            & (p[..., None, 1] <= r[:, 3])
+        )
         return np.where(inside.any(-1), inside.argmax(-1), -1)
 
     def to_dict(self) -> dict:
         """The floor plan as JSON-able python values."""
         return dict(
-            scan=self.scan, ceiling=self.ceiling, camera_height=self.camera_height,
-            rooms=[dict(index=r.index, type=r.type, code=ROOM_TYPES[r.type],
-                        rect=[round(v, 4) for v in r.rect]) for r in self.rooms],
-            doors=[dict(index=d.index, rooms=list(d.rooms), axis=d.axis,
-                        centre=[round(v, 4) for v in d.centre], width=round(d.width, 4),
-                        kind=d.kind, obj=d.obj) for d in self.doors],
+            scan=self.scan,
+            ceiling=self.ceiling,
+            camera_height=self.camera_height,
+            rooms=[
+                dict(
+                    index=r.index,
+                    type=r.type,
+                    code=ROOM_TYPES[r.type],
+                    rect=[round(v, 4) for v in r.rect],
+                )
+                for r in self.rooms
+            ],
+            doors=[
+                dict(
+                    index=d.index,
+                    rooms=list(d.rooms),
+                    axis=d.axis,
+                    centre=[round(v, 4) for v in d.centre],
+                    width=round(d.width, 4),
+                    kind=d.kind,
+                    obj=d.obj,
+                )
+                for d in self.doors
+            ],
             walls=[[round(float(v), 4) for v in b] for b in self.walls],
-            objects=[dict(id=o.index, kind=o.kind, name=o.kind.replace(" ", "#"),
-                          mpcat40=KINDS[o.kind].cls, mpcat40_index=o.cls, room=o.room,
-                          boxes=[[round(v, 4) for v in b] for b in o.boxes],
-                          cyl=None if o.cyl is None else [round(v, 4) for v in o.cyl],
-                          facing=list(o.facing), support=o.support, wall=o.wall)
-                     for o in self.objects],
-            viewpoints=[dict(id=v, position=[round(float(c), 4) for c in p], room=int(r))
-                        for v, p, r in zip(self.vp_ids, self.vp_pos, self.vp_room)],
-            edges=[[int(a), int(b)] for a, b in self.edges])
+            objects=[
+                dict(
+                    id=o.index,
+                    kind=o.kind,
+                    name=o.kind.replace(" ", "#"),
+                    mpcat40=KINDS[o.kind].cls,
+                    mpcat40_index=o.cls,
+                    room=o.room,
+                    boxes=[[round(v, 4) for v in b] for b in o.boxes],
+                    cyl=None if o.cyl is None else [round(v, 4) for v in o.cyl],
+                    facing=list(o.facing),
+                    support=o.support,
+                    wall=o.wall,
+                )
+                for o in self.objects
+            ],
+            viewpoints=[
+                dict(id=v, position=[round(float(c), 4) for c in p], room=int(r))
+                for v, p, r in zip(self.vp_ids, self.vp_pos, self.vp_room)
+            ],
+            edges=[[int(a), int(b)] for a, b in self.edges],
+        )
 
     @classmethod
     def from_dict(cls, d: dict) -> House:
         """Inverse of :meth:`to_dict`."""
         rooms = [Room(r["index"], r["type"], tuple(r["rect"])) for r in d["rooms"]]
-        doors = [Door(x["index"], tuple(x["rooms"]), x["axis"], tuple(x["centre"]), x["width"],
-                      x["kind"], x["obj"]) for x in d["doors"]]
-        objs = [Obj(o["id"], o["kind"], o["room"], [tuple(b) for b in o["boxes"]],
-                    None if o["cyl"] is None else tuple(o["cyl"]), tuple(o["facing"]),
-                    o["support"], o["wall"]) for o in d["objects"]]
+        doors = [
+            Door(
+                x["index"],
+                tuple(x["rooms"]),
+                x["axis"],
+                tuple(x["centre"]),
+                x["width"],
+                x["kind"],
+                x["obj"],
+            )
+            for x in d["doors"]
+        ]
+        objs = [
+            Obj(
+                o["id"],
+                o["kind"],
+                o["room"],
+                [tuple(b) for b in o["boxes"]],
+                None if o["cyl"] is None else tuple(o["cyl"]),
+                tuple(o["facing"]),
+                o["support"],
+                o["wall"],
+            )
+            for o in d["objects"]
+        ]
         vps = d.get("viewpoints", [])
-        return cls(scan=d["scan"], ceiling=d["ceiling"], camera_height=d["camera_height"],
-                   rooms=rooms, doors=doors, walls=np.array(d["walls"], np.float64).reshape(-1, 6),
-                   objects=objs, vp_ids=[v["id"] for v in vps],
-                   vp_pos=np.array([v["position"] for v in vps], np.float64).reshape(-1, 3),
-                   vp_room=np.array([v["room"] for v in vps], np.int64),
-                   edges=np.array(d.get("edges", []), np.int64).reshape(-1, 2))
+        return cls(
+            scan=d["scan"],
+            ceiling=d["ceiling"],
+            camera_height=d["camera_height"],
+            rooms=rooms,
+            doors=doors,
+            walls=np.array(d["walls"], np.float64).reshape(-1, 6),
+            objects=objs,
+            vp_ids=[v["id"] for v in vps],
+            vp_pos=np.array([v["position"] for v in vps], np.float64).reshape(-1, 3),
+            vp_room=np.array([v["room"] for v in vps], np.int64),
+            edges=np.array(d.get("edges", []), np.int64).reshape(-1, 2),
+        )
 
 
 # ---- rooms and doors ---------------------------------------------------------------------------

@@ -26,13 +26,58 @@ from bevbert_jax import geometry
 from bevbert_jax.world.synthetic.house import KINDS, ROOM_TYPE_NAMES, House
 
 SPATIAL_TOKENS = (
-    "on the left", "on your left", "to the left", "to your left", "left of", "left side of",
-    "leftmost", "on the right", "on your right", "to the right", "to your right", "right of",
-    "right side of", "rightmost", "near", "nearest", "behind", "between", "next to", "end of",
-    "edge of", "front of", "middle of", "top of", "bottom of")
-NUMERICAL_TOKENS = ("first", "second", "third", "fourth", "fifth", "sixth", "seventh", "eighth",
-                    "one", "two", "three", "four", "five", "six", "seven", "eight",
-                    "1", "2", "3", "4", "5", "6", "7", "8")
+    "on the left",
+    "on your left",
+    "to the left",
+    "to your left",
+    "left of",
+    "left side of",
+    "leftmost",
+    "on the right",
+    "on your right",
+    "to the right",
+    "to your right",
+    "right of",
+    "right side of",
+    "rightmost",
+    "near",
+    "nearest",
+    "behind",
+    "between",
+    "next to",
+    "end of",
+    "edge of",
+    "front of",
+    "middle of",
+    "top of",
+    "bottom of",
+)
+NUMERICAL_TOKENS = (
+    "first",
+    "second",
+    "third",
+    "fourth",
+    "fifth",
+    "sixth",
+    "seventh",
+    "eighth",
+    "one",
+    "two",
+    "three",
+    "four",
+    "five",
+    "six",
+    "seven",
+    "eight",
+    "1",
+    "2",
+    "3",
+    "4",
+    "5",
+    "6",
+    "7",
+    "8",
+)
 ORDINALS = NUMERICAL_TOKENS[:8]
 COUNTS = NUMERICAL_TOKENS[8:16]
 _SPATIAL_RE = re.compile(r"\b(" + "|".join(re.escape(t) for t in SPATIAL_TOKENS) + r")\b")
@@ -50,26 +95,90 @@ def has_numerical(text: str) -> bool:
 
 
 # objects worth naming as landmarks (things on a wall or on other things mostly are not)
-LANDMARKS = frozenset({
-    "bed", "nightstand", "dresser", "wardrobe", "cabinet", "sofa", "armchair", "coffee table",
-    "dining table", "desk", "table", "chair", "tv", "tv stand", "fireplace", "bookshelf", "shelf",
-    "counter", "kitchen island", "sink", "stove", "fridge", "washing machine", "dryer", "stool",
-    "toilet", "bathtub", "shower", "mirror", "picture", "window", "whiteboard", "plant", "lamp",
-    "treadmill", "exercise bike", "bench", "column", "basket", "box", "front door"})
-PLURALS = {"bench": "benches", "bookshelf": "bookshelves", "box": "boxes", "shelf": "shelves",
-           "dining table": "dining tables", "coffee table": "coffee tables"}
+LANDMARKS = frozenset(
+    {
+        "bed",
+        "nightstand",
+        "dresser",
+        "wardrobe",
+        "cabinet",
+        "sofa",
+        "armchair",
+        "coffee table",
+        "dining table",
+        "desk",
+        "table",
+        "chair",
+        "tv",
+        "tv stand",
+        "fireplace",
+        "bookshelf",
+        "shelf",
+        "counter",
+        "kitchen island",
+        "sink",
+        "stove",
+        "fridge",
+        "washing machine",
+        "dryer",
+        "stool",
+        "toilet",
+        "bathtub",
+        "shower",
+        "mirror",
+        "picture",
+        "window",
+        "whiteboard",
+        "plant",
+        "lamp",
+        "treadmill",
+        "exercise bike",
+        "bench",
+        "column",
+        "basket",
+        "box",
+        "front door",
+    }
+)
+PLURALS = {
+    "bench": "benches",
+    "bookshelf": "bookshelves",
+    "box": "boxes",
+    "shelf": "shelves",
+    "dining table": "dining tables",
+    "coffee table": "coffee tables",
+}
 VERBS = {
-    "lamp": ("turn on", "switch off"), "table lamp": ("turn on", "switch off"),
-    "chandelier": ("turn on", "look at"), "window": ("open", "close", "clean"),
-    "fridge": ("open", "clean"), "bed": ("make", "touch"), "pillow": ("bring me", "fluff"),
-    "cushion": ("bring me", "fluff"), "towel": ("bring me", "fold"), "plant": ("water", "touch"),
-    "picture": ("straighten", "look at"), "sink": ("clean", "wipe"), "toilet": ("clean",),
-    "tv": ("turn off", "turn on"), "monitor": ("turn off", "wipe"), "chair": ("push in", "move"),
-    "stool": ("move", "touch"), "mirror": ("wipe", "clean"), "clothes": ("fold", "bring me"),
-    "basket": ("empty", "bring me"), "box": ("open", "bring me"), "curtain": ("open", "close"),
-    "blinds": ("open", "close"), "door": ("close", "open"), "stove": ("clean", "turn off"),
-    "washing machine": ("open", "empty"), "dryer": ("open", "empty"), "bathtub": ("clean",),
-    "shower": ("clean", "turn off"), "whiteboard": ("wipe", "clean"),
+    "lamp": ("turn on", "switch off"),
+    "table lamp": ("turn on", "switch off"),
+    "chandelier": ("turn on", "look at"),
+    "window": ("open", "close", "clean"),
+    "fridge": ("open", "clean"),
+    "bed": ("make", "touch"),
+    "pillow": ("bring me", "fluff"),
+    "cushion": ("bring me", "fluff"),
+    "towel": ("bring me", "fold"),
+    "plant": ("water", "touch"),
+    "picture": ("straighten", "look at"),
+    "sink": ("clean", "wipe"),
+    "toilet": ("clean",),
+    "tv": ("turn off", "turn on"),
+    "monitor": ("turn off", "wipe"),
+    "chair": ("push in", "move"),
+    "stool": ("move", "touch"),
+    "mirror": ("wipe", "clean"),
+    "clothes": ("fold", "bring me"),
+    "basket": ("empty", "bring me"),
+    "box": ("open", "bring me"),
+    "curtain": ("open", "close"),
+    "blinds": ("open", "close"),
+    "door": ("close", "open"),
+    "stove": ("clean", "turn off"),
+    "washing machine": ("open", "empty"),
+    "dryer": ("open", "empty"),
+    "bathtub": ("clean",),
+    "shower": ("clean", "turn off"),
+    "whiteboard": ("wipe", "clean"),
 }
 GENERIC_VERBS = ("touch", "find", "clean", "wipe down", "look at")
 
@@ -80,40 +189,83 @@ T = {  # phrase templates; every word in them must be in the BERT vocabulary (te
     "slight_left": ("turn slightly left", "bear to the left", "veer a little to the left"),
     "slight_right": ("turn slightly right", "bear to the right", "veer a little to the right"),
     "ahead": ("walk forward", "go straight ahead", "walk straight"),
-    "exit": ("exit the {room}", "walk out of the {room}", "leave the {room}",
-             "go out of the {room}"),
+    "exit": (
+        "exit the {room}",
+        "walk out of the {room}",
+        "leave the {room}",
+        "go out of the {room}",
+    ),
     "exit_door": (" through the door {where}", " using the door {where}", " by the door {where}"),
     "exit_extreme": (" through the {extreme} door", " using the {extreme} door"),
     "traverse_hall": ("walk down the {room}", "go along the {room}", "continue down the {room}"),
-    "traverse_room": ("walk across the {room}", "go through the {room}",
-                      "continue through the {room}"),
+    "traverse_room": (
+        "walk across the {room}",
+        "go through the {room}",
+        "continue through the {room}",
+    ),
     "cross": ("cross the {room}", "walk straight across the {room}"),
     "pass_doors": ("pass {count} {doors} {side}", "walk past {count} {doors} {side}"),
-    "take_door": ("take the {ordinal} door {side}", "go through the {ordinal} door {side}",
-                  "turn into the {ordinal} door {side}", "enter the {ordinal} door {side}"),
-    "take_front": ("go through the door in front of you", "walk through the doorway ahead",
-                   "continue through the door at the end of the {room}"),
-    "enter": ("enter the {room}", "go into the {room}", "walk into the {room}",
-              "step into the {room}"),
-    "enter_side": ("enter the {room} {side}", "turn {dir} into the {room}",
-                   "go into the {room} {side}"),
-    "pass": ("walk past the {obj} {side}", "go past the {obj} {side}",
-             "pass the {obj} {side}", "keep the {obj} {side}"),
+    "take_door": (
+        "take the {ordinal} door {side}",
+        "go through the {ordinal} door {side}",
+        "turn into the {ordinal} door {side}",
+        "enter the {ordinal} door {side}",
+    ),
+    "take_front": (
+        "go through the door in front of you",
+        "walk through the doorway ahead",
+        "continue through the door at the end of the {room}",
+    ),
+    "enter": (
+        "enter the {room}",
+        "go into the {room}",
+        "walk into the {room}",
+        "step into the {room}",
+    ),
+    "enter_side": (
+        "enter the {room} {side}",
+        "turn {dir} into the {room}",
+        "go into the {room} {side}",
+    ),
+    "pass": (
+        "walk past the {obj} {side}",
+        "go past the {obj} {side}",
+        "pass the {obj} {side}",
+        "keep the {obj} {side}",
+    ),
     "pass_plain": ("walk past the {obj}", "go past the {obj}", "pass by the {obj}"),
     "pass_many": ("walk past the {count} {objs} {side}", "pass the {count} {objs}"),
     "behind": ("walk behind the {obj}", "go behind the {obj}", "pass behind the {obj}"),
     "front": ("walk in front of the {obj}", "pass in front of the {obj}"),
-    "between": ("walk between the {a} and the {b}", "go between the {a} and the {b}",
-                "pass between the {a} and the {b}"),
-    "turn_at": ("turn {dir} at the {obj}", "make a {dir} at the {obj}",
-                "turn {dir} when you reach the {obj}", "turn {dir} near the {obj}"),
+    "between": (
+        "walk between the {a} and the {b}",
+        "go between the {a} and the {b}",
+        "pass between the {a} and the {b}",
+    ),
+    "turn_at": (
+        "turn {dir} at the {obj}",
+        "make a {dir} at the {obj}",
+        "turn {dir} when you reach the {obj}",
+        "turn {dir} near the {obj}",
+    ),
     "turn": ("turn {dir}", "make a {dir} turn", "go {dir}"),
-    "stop_near": ("stop next to the {obj}", "wait next to the {obj}", "stop near the {obj}",
-                  "wait by the {obj}", "stop beside the {obj}"),
-    "stop_near_side": ("stop with the {obj} {side}", "wait when the {obj} is {side}",
-                       "stop near the {obj} {side}"),
-    "stop_front": ("stop in front of the {obj}", "wait in front of the {obj}",
-                   "stand in front of the {obj}"),
+    "stop_near": (
+        "stop next to the {obj}",
+        "wait next to the {obj}",
+        "stop near the {obj}",
+        "wait by the {obj}",
+        "stop beside the {obj}",
+    ),
+    "stop_near_side": (
+        "stop with the {obj} {side}",
+        "wait when the {obj} is {side}",
+        "stop near the {obj} {side}",
+    ),
+    "stop_front": (
+        "stop in front of the {obj}",
+        "wait in front of the {obj}",
+        "stand in front of the {obj}",
+    ),
     "stop_between": ("stop between the {a} and the {b}", "wait between the {a} and the {b}"),
     "stop_end": ("stop at the end of the {room}", "wait at the end of the {room}"),
     "stop_middle": ("stop in the middle of the {room}", "wait in the middle of the {room}"),
@@ -121,22 +273,30 @@ T = {  # phrase templates; every word in them must be in the BERT vocabulary (te
     "stop_nearest": ("stop at the nearest {obj}", "wait by the nearest {obj}"),
     "stop_plain": ("stop there", "wait there", "stop in the {room}", "wait in the {room}"),
     "joiners": (", then ", " and ", ". ", ", ", ". then ", ". after that, ", ", ", ". "),
-    "reverie": ("go to the {room} and {verb} the {obj}{rel}", "{verb} the {obj}{rel} in the {room}",
-                "in the {room}, {verb} the {obj}{rel}",
-                "find the {obj}{rel} in the {room} and {verb} it",
-                "please go to the {room} and {verb} the {obj}{rel}"),
+    "reverie": (
+        "go to the {room} and {verb} the {obj}{rel}",
+        "{verb} the {obj}{rel} in the {room}",
+        "in the {room}, {verb} the {obj}{rel}",
+        "find the {obj}{rel} in the {room} and {verb} it",
+        "please go to the {room} and {verb} the {obj}{rel}",
+    ),
     "rel_top": (" on top of the {ref}", " on the {ref}"),
     "rel_next": (" next to the {ref}", " near the {ref}", " beside the {ref}"),
     "rel_between": (" between the {a} and the {b}",),
-    "rel_side": (" to the {dir} of the {ref}", " on the {dir} side of the {ref}",
-                 " {dir} of the {ref}"),
+    "rel_side": (
+        " to the {dir} of the {ref}",
+        " on the {dir} side of the {ref}",
+        " {dir} of the {ref}",
+    ),
     "rel_front": (" in front of the {ref}",),
     "rel_behind": (" behind the {ref}",),
     "rel_ordinal": (" that is {ordinal} from the {dir}",),
     "rel_extreme": (" that is {extreme}",),
 }
-SIDE_WORDS = {"left": ("on your left", "to your left", "on the left"),
-              "right": ("on your right", "to your right", "on the right")}
+SIDE_WORDS = {
+    "left": ("on your left", "to your left", "on the left"),
+    "right": ("on your right", "to your right", "on the right"),
+}
 
 
 def grammar_words() -> set[str]:
@@ -146,9 +306,24 @@ def grammar_words() -> set[str]:
     texts += [w for v in SIDE_WORDS.values() for w in v]
     texts += list(ROOM_TYPE_NAMES) + list(KINDS) + [plural(k) for k in KINDS]
     texts += [v for vs in VERBS.values() for v in vs] + list(GENERIC_VERBS)
-    texts += list(ORDINALS) + list(COUNTS) + ["door", "doors", "doorway", "doorways", "left",
-                                              "right", "leftmost", "rightmost", "in", "front",
-                                              "of", "you"]
+    texts += (
+        list(ORDINALS)
+        + list(COUNTS)
+        + [
+            "door",
+            "doors",
+            "doorway",
+            "doorways",
+            "left",
+            "right",
+            "leftmost",
+            "rightmost",
+            "in",
+            "front",
+            "of",
+            "you",
+        ]
+    )
     for t in texts:
         words.update(re.findall(r"[a-z]+", re.sub(r"\{[a-z_]+\}", " ", t.lower())))
     return words
@@ -194,8 +369,9 @@ class Describer:
         self.obj_room = np.array([o.room for o in objs], np.int64)
         self.kind = [o.kind for o in objs]
         self.landmark = np.array([o.kind in LANDMARKS for o in objs], bool)
-        self.room_doors = {r.index: [d for d in house.doors if r.index in d.rooms]
-                           for r in house.rooms}
+        self.room_doors = {
+            r.index: [d for d in house.doors if r.index in d.rooms] for r in house.rooms
+        }
 
     # ---- helpers ------------------------------------------------------------------------
     def room_name(self, r: int) -> str:
@@ -203,8 +379,10 @@ class Describer:
 
     def _unique_in_room(self, oid: int) -> bool:
         k, r = self.kind[oid], self.obj_room[oid]
-        return sum(1 for j in range(len(self.kind)) if self.kind[j] == k
-                   and self.obj_room[j] == r) == 1
+        return (
+            sum(1 for j in range(len(self.kind)) if self.kind[j] == k and self.obj_room[j] == r)
+            == 1
+        )
 
     def _seen(self, nodes: Sequence[int]) -> set[int]:
         out: set[int] = set()
@@ -275,8 +453,12 @@ class Describer:
             door = self._door_between(room, nxt["room"], nxt["p0"]) if nxt else None
             # walking direction in the room: from its first to its last viewpoint on the
             # path, else the step that crosses it
-            inside = [k for k in range(len(path)) if self.h.vp_room[path[k]] == room
-                      and run["s0"] - 1e-6 <= node_s[k] <= run["s1"] + 1e-6]
+            inside = [
+                k
+                for k in range(len(path))
+                if self.h.vp_room[path[k]] == room
+                and run["s0"] - 1e-6 <= node_s[k] <= run["s1"] + 1e-6
+            ]
             ref = pts[inside[0]] if inside else run["p0"]
             d_run = pts[inside[-1]] - pts[inside[0]] if len(inside) >= 2 else np.zeros(2)
             if np.linalg.norm(d_run) < 0.5:
@@ -284,8 +466,11 @@ class Describer:
                 d_run = steps[k]
             d_run = d_run / max(np.linalg.norm(d_run), 1e-9)
             max_landmarks = 2 if len(runs) <= 2 else 1
-            landmark = (self._pass_landmark(run, pts, seen, used, goal=last, rng=rng)
-                        if n_landmarks < max_landmarks else None)
+            landmark = (
+                self._pass_landmark(run, pts, seen, used, goal=last, rng=rng)
+                if n_landmarks < max_landmarks
+                else None
+            )
             n_landmarks += landmark is not None
             if i == 0 and not last:  # "walk past the bed and leave the bedroom ..."
                 clauses.extend([landmark, self._exit_start(run, door, hs[0], rng)])
@@ -299,19 +484,29 @@ class Describer:
             else:
                 if i > 0 and not entered and rng.random() < 0.6:
                     clauses.append(_pick(rng, T["enter"]).format(room=name))
-                elif (run["s1"] - run["s0"] > 2.5 and rng.random() < 0.6
-                      and (not entered or self.h.rooms[room].type == "hallway")):
-                    clauses.append(_pick(rng, T[_traverse_key(self.h.rooms[room])]).format(
-                        room=name))
+                elif (
+                    run["s1"] - run["s0"] > 2.5
+                    and rng.random() < 0.6
+                    and (not entered or self.h.rooms[room].type == "hallway")
+                ):
+                    clauses.append(
+                        _pick(rng, T[_traverse_key(self.h.rooms[room])]).format(room=name)
+                    )
                 clauses.append(landmark)
             if last:
-                clauses.append(self._stop(path, run, hs[-1], seen, used, goal_room, rng,
-                                          [r["room"] for r in runs]))
+                clauses.append(
+                    self._stop(
+                        path, run, hs[-1], seen, used, goal_room, rng, [r["room"] for r in runs]
+                    )
+                )
         return _join(clauses, rng)
 
     def _door_words(self, door, origin, direction, rng) -> tuple[str, float]:
-        rel = float(geometry.wrap_angle(geometry.heading_of(np.array(door.centre) - origin)
-                                        - geometry.heading_of(direction)))
+        rel = float(
+            geometry.wrap_angle(
+                geometry.heading_of(np.array(door.centre) - origin) - geometry.heading_of(direction)
+            )
+        )
         if abs(np.degrees(rel)) < 30:
             return "in front of you", rel
         return _pick_side(rng, "right" if rel > 0 else "left"), rel
@@ -346,8 +541,7 @@ class Describer:
                 head.append(_pick(rng, T["cross"]).format(room=name))
             return head, [_pick(rng, T["enter"]).format(room=nname)]
         if rng.random() < 0.6 or door is None:
-            head.append(_pick(rng, T[_traverse_key(self.h.rooms[run["room"]])]).format(
-                room=name))
+            head.append(_pick(rng, T[_traverse_key(self.h.rooms[run["room"]])]).format(room=name))
         if door is None:
             return head, [_pick(rng, T["enter"]).format(room=nname)]
         e = ref
@@ -372,29 +566,43 @@ class Describer:
         if other and rng.random() < 0.4 and len(other) <= len(COUNTS):
             other_side = "left" if side == "right" else "right"
             n = len(other)
-            out.append(_pick(rng, T["pass_doors"]).format(
-                count=COUNTS[n - 1] if rng.random() < 0.8 else str(n),
-                doors="door" if n == 1 else "doors", side=_pick_side(rng, other_side)))
+            out.append(
+                _pick(rng, T["pass_doors"]).format(
+                    count=COUNTS[n - 1] if rng.random() < 0.8 else str(n),
+                    doors="door" if n == 1 else "doors",
+                    side=_pick_side(rng, other_side),
+                )
+            )
         if 1 <= ordinal <= len(ORDINALS) and (ordinal > 1 or rng.random() < 0.6):
-            out.append(_pick(rng, T["take_door"]).format(ordinal=ORDINALS[ordinal - 1],
-                                                         side=_pick_side(rng, side))
-                       + (f" into the {nname}" if rng.random() < 0.6 else ""))
+            out.append(
+                _pick(rng, T["take_door"]).format(
+                    ordinal=ORDINALS[ordinal - 1], side=_pick_side(rng, side)
+                )
+                + (f" into the {nname}" if rng.random() < 0.6 else "")
+            )
         else:
-            out.append(_pick(rng, T["enter_side"]).format(room=nname, side=_pick_side(rng, side),
-                                                          dir=side))
+            out.append(
+                _pick(rng, T["enter_side"]).format(room=nname, side=_pick_side(rng, side), dir=side)
+            )
         return head, out
 
     def _near_path(self, run, pts, seen, radius=1.3):
         """Landmarks of the run's room near the polyline: (id, dist, closest point, dir)."""
-        ids = [int(o) for o in np.flatnonzero(self.landmark & (self.obj_room == run["room"]))
-               if int(o) in seen]
+        ids = [
+            int(o)
+            for o in np.flatnonzero(self.landmark & (self.obj_room == run["room"]))
+            if int(o) in seen
+        ]
         if not ids:
             return []
         a, b = pts[:-1], pts[1:]  # [S, 2]
         ab = b - a
         c = self.centre[ids]  # [K, 2]
-        t = np.clip(np.einsum("ksd,sd->ks", c[:, None] - a[None], ab)
-                    / np.maximum((ab * ab).sum(-1), 1e-9), 0.0, 1.0)  # [K, S]
+        t = np.clip(
+            np.einsum("ksd,sd->ks", c[:, None] - a[None], ab) / np.maximum((ab * ab).sum(-1), 1e-9),
+            0.0,
+            1.0,
+        )  # [K, S]
         q = a[None] + t[..., None] * ab[None]  # [K, S, 2]
         fp = self.fp[ids][:, None]  # [K, 1, 4]
         dx = np.maximum(np.maximum(fp[..., 0] - q[..., 0], q[..., 0] - fp[..., 2]), 0.0)
@@ -405,8 +613,9 @@ class Describer:
         for k, oid in enumerate(ids):
             s = best[k]
             if d[k, s] < radius:
-                out.append((oid, float(d[k, s]), q[k, s],
-                            ab[s] / max(float(np.linalg.norm(ab[s])), 1e-9)))
+                out.append(
+                    (oid, float(d[k, s]), q[k, s], ab[s] / max(float(np.linalg.norm(ab[s])), 1e-9))
+                )
         return out
 
     def _pass_landmark(self, run, pts, seen, used, goal, rng) -> str | None:
@@ -416,7 +625,7 @@ class Describer:
         near = [x for x in self._near_path(run, pts, seen) if x[0] not in used]
         if goal:  # leave the objects at the goal to the stop clause
             g = pts[-1]
-            near = [x for x in near if float(_rect_dist(g, self.fp[x[0]:x[0] + 1])[0]) > 1.6]
+            near = [x for x in near if float(_rect_dist(g, self.fp[x[0] : x[0] + 1])[0]) > 1.6]
         if not near:
             return None
         # several of one kind on one side: count them
@@ -427,8 +636,9 @@ class Describer:
         if many and rng.random() < 0.6:
             (kind, side), ids = many[int(rng.integers(len(many)))]
             used.update(ids)
-            return _pick(rng, T["pass_many"]).format(count=COUNTS[len(ids) - 1],
-                                                     objs=plural(kind), side=_pick_side(rng, side))
+            return _pick(rng, T["pass_many"]).format(
+                count=COUNTS[len(ids) - 1], objs=plural(kind), side=_pick_side(rng, side)
+            )
         unique = [x for x in near if self._unique_in_room(x[0])]
         if not unique:
             return None
@@ -457,9 +667,12 @@ class Describer:
         name = self.room_name(goal_room)
         room = self.h.rooms[goal_room]
         options: list[str] = []
-        cand = [int(o) for o in np.flatnonzero(self.landmark & (self.obj_room == goal_room))
-                if int(o) in self.visible[path[-1]] and int(o) not in used]
-        dist = {o: float(_rect_dist(g, self.fp[o:o + 1])[0]) for o in cand}
+        cand = [
+            int(o)
+            for o in np.flatnonzero(self.landmark & (self.obj_room == goal_room))
+            if int(o) in self.visible[path[-1]] and int(o) not in used
+        ]
+        dist = {o: float(_rect_dist(g, self.fp[o : o + 1])[0]) for o in cand}
         near = [o for o in cand if dist[o] < 1.4]
         fwd = geometry.direction(h_last)[:2]
         unique_near = [o for o in near if self._unique_in_room(o)]
@@ -468,16 +681,24 @@ class Describer:
             options.append(_pick(rng, T["stop_near"]).format(obj=self.kind[o]))
             rel = self.centre[o] - g
             if abs(float(np.dot(rel, fwd))) < 0.8 * np.linalg.norm(rel):
-                options.append(_pick(rng, T["stop_near_side"]).format(
-                    obj=self.kind[o], side=_pick_side(rng, _side(fwd, rel))))
+                options.append(
+                    _pick(rng, T["stop_near_side"]).format(
+                        obj=self.kind[o], side=_pick_side(rng, _side(fwd, rel))
+                    )
+                )
             ob = self.h.objects[o]
             if KINDS[ob.kind].front and any(ob.facing):
                 v = g - self.centre[o]
                 if float(np.dot(v, np.array(ob.facing))) > 0.6 * np.linalg.norm(v):
                     options.append(_pick(rng, T["stop_front"]).format(obj=ob.kind))
-        pairs = [(a, b) for a in unique_near for b in unique_near if a < b
-                 and np.dot(self.centre[a] - g, self.centre[b] - g) < -0.5 * np.linalg.norm(
-                     self.centre[a] - g) * np.linalg.norm(self.centre[b] - g)]
+        pairs = [
+            (a, b)
+            for a in unique_near
+            for b in unique_near
+            if a < b
+            and np.dot(self.centre[a] - g, self.centre[b] - g)
+            < -0.5 * np.linalg.norm(self.centre[a] - g) * np.linalg.norm(self.centre[b] - g)
+        ]
         if pairs:
             a, b = pairs[int(rng.integers(len(pairs)))]
             options.append(_pick(rng, T["stop_between"]).format(a=self.kind[a], b=self.kind[b]))
@@ -513,8 +734,12 @@ class Describer:
         for oid, o in enumerate(self.h.objects):
             if o.kind in ("curtain", "blinds", "front door"):
                 continue
-            vps = [k for k in range(len(self.pos)) if oid in self.visible[k]
-                   and float(_rect_dist(self.pos[k], self.fp[oid:oid + 1])[0]) <= max_dist]
+            vps = [
+                k
+                for k in range(len(self.pos))
+                if oid in self.visible[k]
+                and float(_rect_dist(self.pos[k], self.fp[oid : oid + 1])[0]) <= max_dist
+            ]
             if vps:
                 out[oid] = vps
         return out
@@ -533,24 +758,40 @@ class Describer:
     def _relation(self, oid: int, vp: int, rng) -> str:
         o = self.h.objects[oid]
         g = self.pos[vp]
-        same = [j for j in range(len(self.kind)) if self.kind[j] == o.kind
-                and self.obj_room[j] == o.room]
+        same = [
+            j
+            for j in range(len(self.kind))
+            if self.kind[j] == o.kind and self.obj_room[j] == o.room
+        ]
         options: list[str] = []
         if o.support >= 0:
             options.append(_pick(rng, T["rel_top"]).format(ref=self.kind[o.support]))
-        refs = [j for j in np.flatnonzero(self.landmark & (self.obj_room == o.room))
-                if j != oid and self.kind[j] != o.kind and j != o.support
-                and self.h.objects[j].support != oid]
-        gap = {int(j): float(_rect_dist(self.centre[j], self.fp[oid:oid + 1])[0]
-                              + _rect_dist(self.centre[oid], self.fp[j:j + 1])[0]) / 2
-               for j in refs}
+        refs = [
+            j
+            for j in np.flatnonzero(self.landmark & (self.obj_room == o.room))
+            if j != oid
+            and self.kind[j] != o.kind
+            and j != o.support
+            and self.h.objects[j].support != oid
+        ]
+        gap = {
+            int(j): float(
+                _rect_dist(self.centre[j], self.fp[oid : oid + 1])[0]
+                + _rect_dist(self.centre[oid], self.fp[j : j + 1])[0]
+            )
+            / 2
+            for j in refs
+        }
         close = sorted((j for j in gap if gap[j] < 1.2 and self._unique_in_room(j)), key=gap.get)
         if close:
             ref = close[0]
             options.append(_pick(rng, T["rel_next"]).format(ref=self.kind[ref]))
             view = self.centre[oid] - g
-            rel_h = float(geometry.wrap_angle(geometry.heading_of(self.centre[ref] - g)
-                                              - geometry.heading_of(view)))
+            rel_h = float(
+                geometry.wrap_angle(
+                    geometry.heading_of(self.centre[ref] - g) - geometry.heading_of(view)
+                )
+            )
             if abs(np.degrees(rel_h)) > 12 and len(same) >= 1:
                 # the target is left of the reference when the reference is to its right
                 side = "left" if rel_h > 0 else "right"
@@ -566,26 +807,39 @@ class Describer:
         for a in close:
             for b in close:
                 va, vb = self.centre[a] - self.centre[oid], self.centre[b] - self.centre[oid]
-                if a < b and self.kind[a] != self.kind[b] and np.dot(va, vb) < -0.5 * (
-                        np.linalg.norm(va) * np.linalg.norm(vb)):
-                    options.append(_pick(rng, T["rel_between"]).format(a=self.kind[a],
-                                                                       b=self.kind[b]))
+                if (
+                    a < b
+                    and self.kind[a] != self.kind[b]
+                    and np.dot(va, vb) < -0.5 * (np.linalg.norm(va) * np.linalg.norm(vb))
+                ):
+                    options.append(
+                        _pick(rng, T["rel_between"]).format(a=self.kind[a], b=self.kind[b])
+                    )
         if 2 <= len(same) <= len(ORDINALS):
             view_h = geometry.heading_of(np.mean(self.centre[same], 0) - g)
-            rel = [float(geometry.wrap_angle(geometry.heading_of(self.centre[j] - g) - view_h))
-                   for j in same]
+            rel = [
+                float(geometry.wrap_angle(geometry.heading_of(self.centre[j] - g) - view_h))
+                for j in same
+            ]
             order = [same[k] for k in np.argsort(rel)]  # left (negative) to right
             k = order.index(oid)
-            if all(j in self.visible[vp] for j in same) and np.min(np.abs(np.diff(np.sort(
-                    rel)))) > np.radians(8):
+            if all(j in self.visible[vp] for j in same) and np.min(
+                np.abs(np.diff(np.sort(rel)))
+            ) > np.radians(8):
                 if k == 0 or k == len(same) - 1:
-                    options.append(_pick(rng, T["rel_extreme"]).format(
-                        extreme="leftmost" if k == 0 else "rightmost"))
+                    options.append(
+                        _pick(rng, T["rel_extreme"]).format(
+                            extreme="leftmost" if k == 0 else "rightmost"
+                        )
+                    )
                 if rng.random() < 0.5 or not options:
                     from_left = rng.random() < 0.5
                     n = k + 1 if from_left else len(same) - k
-                    options.append(_pick(rng, T["rel_ordinal"]).format(
-                        ordinal=ORDINALS[n - 1], dir="left" if from_left else "right"))
+                    options.append(
+                        _pick(rng, T["rel_ordinal"]).format(
+                            ordinal=ORDINALS[n - 1], dir="left" if from_left else "right"
+                        )
+                    )
         if not options:
             return ""
         return options[int(rng.integers(len(options)))]

@@ -81,8 +81,7 @@ def _rooms_and_doors(rng, wc) -> tuple[list[Room], list[Door]]:
         for a, b in zip(idx[:-1], idx[1:]):
             if rng.random() < 0.25:
                 ra, rb = rooms[a].rect, rooms[b].rect
-                lo_, hi_ = ((max(ra[1], rb[1]), 0.0) if side == "s"
-                            else (hall, min(ra[3], rb[3])))
+                lo_, hi_ = (max(ra[1], rb[1]), 0.0) if side == "s" else (hall, min(ra[3], rb[3]))
                 add_door(a, b, "x", ra[2], lo_, hi_, "door", float(rng.uniform(0.9, 1.0)))
     if end:
         last_s = rooms[n_s]
@@ -92,8 +91,9 @@ def _rooms_and_doors(rng, wc) -> tuple[list[Room], list[Door]]:
         depth = float(rng.uniform(max(lo, 3.5), max(hi, 3.5) + 1.0))
         er = Room(len(rooms), "", (length, y0, length + depth, y1))
         rooms.append(er)
-        doors.append(Door(len(doors), (0, er.index), "x", (length, hall / 2), hall - 0.3,
-                          "opening"))
+        doors.append(
+            Door(len(doors), (0, er.index), "x", (length, hall / 2), hall - 0.3, "opening")
+        )
     return rooms, doors
 
 
@@ -113,8 +113,17 @@ def _assign_types(rng, rooms: list[Room], has_end: bool) -> None:
     if rest:
         rest[-1].type = "bathroom"
         rest = rest[:-1]
-    extras = ["bedroom", "dining room", "office", "bathroom", "laundry room", "family room",
-              "gym", "library", "bedroom"]
+    extras = [
+        "bedroom",
+        "dining room",
+        "office",
+        "bathroom",
+        "laundry room",
+        "family room",
+        "gym",
+        "library",
+        "bedroom",
+    ]
     for k, r in enumerate(rest):
         if k == 0:
             r.type = "bedroom"
@@ -123,6 +132,7 @@ def _assign_types(rng, rooms: list[Room], has_end: bool) -> None:
 
 
 # ---- walls -------------------------------------------------------------------------------------
+
 
 def _union(intervals: list[tuple[float, float]]) -> list[list[float]]:
     out: list[list[float]] = []
@@ -154,8 +164,12 @@ def build_walls(rooms: list[Room], doors: list[Door], ceiling: float) -> np.ndar
     lines: dict[tuple[str, float], list[tuple[float, float]]] = {}
     for r in rooms:
         x0, y0, x1, y1 = r.rect
-        for axis, c, a, b in (("y", y0, x0, x1), ("y", y1, x0, x1), ("x", x0, y0, y1),
-                              ("x", x1, y0, y1)):
+        for axis, c, a, b in (
+            ("y", y0, x0, x1),
+            ("y", y1, x0, x1),
+            ("x", x0, y0, y1),
+            ("x", x1, y0, y1),
+        ):
             lines.setdefault((axis, round(c, 6)), []).append((a, b))
     h = WALL_T / 2
     boxes = []
@@ -222,8 +236,15 @@ def generate_floorplan(rng: np.random.Generator, wc, scan: str) -> House:
     _assign_types(rng, rooms, has_end)
     walls = build_walls(rooms, doors, ceiling)
     objects = furnish(rng, rooms, doors, ceiling)
-    house = House(scan=scan, ceiling=ceiling, camera_height=float(rng.uniform(1.45, 1.6)),
-                  rooms=rooms, doors=doors, walls=walls, objects=objects)
+    house = House(
+        scan=scan,
+        ceiling=ceiling,
+        camera_height=float(rng.uniform(1.45, 1.6)),
+        rooms=rooms,
+        doors=doors,
+        walls=walls,
+        objects=objects,
+    )
     offset = rng.uniform(-20.0, 20.0, 2)
     _rotate(house, int(rng.integers(4)), offset)
     return house

@@ -13,9 +13,17 @@ import numpy as np
 from bevbert_jax.world.synthetic.house import House
 
 ROOM_COLOURS = {
-    "hallway": "#eeeeee", "living room": "#fde9c9", "kitchen": "#d9f0d3", "bedroom": "#dbe5f7",
-    "bathroom": "#d3f0f0", "dining room": "#f7e1d7", "office": "#ece2f4",
-    "laundry room": "#e5e5cc", "family room": "#fbe0e8", "gym": "#e0e0f0", "library": "#efe6d2",
+    "hallway": "#eeeeee",
+    "living room": "#fde9c9",
+    "kitchen": "#d9f0d3",
+    "bedroom": "#dbe5f7",
+    "bathroom": "#d3f0f0",
+    "dining room": "#f7e1d7",
+    "office": "#ece2f4",
+    "laundry room": "#e5e5cc",
+    "family room": "#fbe0e8",
+    "gym": "#e0e0f0",
+    "library": "#efe6d2",
 }
 
 
@@ -23,12 +31,19 @@ ROOM_COLOURS = {
 def _class_colours() -> dict[int, str]:
     """mpcat40 index -> its colour in the packaged mpcat40.tsv."""
     text = resources.files("bevbert_jax").joinpath("assets/mpcat40.tsv").read_text()
-    return {int(r["mpcat40index"]): r["hex"]
-            for r in csv.DictReader(text.splitlines(), delimiter="\t")}
+    return {
+        int(r["mpcat40index"]): r["hex"] for r in csv.DictReader(text.splitlines(), delimiter="\t")
+    }
 
 
-def draw_house(house: House, path: Sequence[str] | None = None, title: str = "",
-               instruction: str = "", ax=None, label_objects: bool = True):
+def draw_house(
+    house: House,
+    path: Sequence[str] | None = None,
+    title: str = "",
+    instruction: str = "",
+    ax=None,
+    label_objects: bool = True,
+):
     """Draws ``house`` on a matplotlib axis (made if ``None``); returns the figure.
 
     Args:
@@ -51,27 +66,60 @@ def draw_house(house: House, path: Sequence[str] | None = None, title: str = "",
         fig = ax.figure
     for r in house.rooms:
         x0, y0, x1, y1 = r.rect
-        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color=ROOM_COLOURS.get(r.type, "#fff"),
-                               zorder=0))
-        ax.text((x0 + x1) / 2, (y0 + y1) / 2, r.type.upper(), ha="center", va="center",
-                fontsize=9, color="#555", alpha=0.8, zorder=1, fontweight="bold")
+        ax.add_patch(
+            Rectangle((x0, y0), x1 - x0, y1 - y0, color=ROOM_COLOURS.get(r.type, "#fff"), zorder=0)
+        )
+        ax.text(
+            (x0 + x1) / 2,
+            (y0 + y1) / 2,
+            r.type.upper(),
+            ha="center",
+            va="center",
+            fontsize=9,
+            color="#555",
+            alpha=0.8,
+            zorder=1,
+            fontweight="bold",
+        )
     for b in house.walls:
         colour = "#222" if b[2] < 0.5 else "#bbb"  # lintels over doors drawn light
-        ax.add_patch(Rectangle((b[0], b[1]), b[3] - b[0], b[4] - b[1], color=colour,
-                               zorder=3 if b[2] < 0.5 else 2))
+        ax.add_patch(
+            Rectangle(
+                (b[0], b[1]), b[3] - b[0], b[4] - b[1], color=colour, zorder=3 if b[2] < 0.5 else 2
+            )
+        )
     for o in house.objects:
         colour = _class_colours().get(o.cls, "#7f7f7f")
         if o.cyl is not None:
-            ax.add_patch(Circle(o.cyl[:2], o.cyl[2], facecolor=colour, edgecolor="#333",
-                                lw=0.5, zorder=4, alpha=0.9))
+            ax.add_patch(
+                Circle(
+                    o.cyl[:2],
+                    o.cyl[2],
+                    facecolor=colour,
+                    edgecolor="#333",
+                    lw=0.5,
+                    zorder=4,
+                    alpha=0.9,
+                )
+            )
         for b in o.boxes:
-            ax.add_patch(Rectangle((b[0], b[1]), b[3] - b[0], b[4] - b[1], facecolor=colour,
-                                   edgecolor="#333", lw=0.5, zorder=4 + (o.support >= 0),
-                                   alpha=0.9))
+            ax.add_patch(
+                Rectangle(
+                    (b[0], b[1]),
+                    b[3] - b[0],
+                    b[4] - b[1],
+                    facecolor=colour,
+                    edgecolor="#333",
+                    lw=0.5,
+                    zorder=4 + (o.support >= 0),
+                    alpha=0.9,
+                )
+            )
         if label_objects and o.kind not in ("curtain", "door"):
             c = o.centre
-            ax.text(c[0], c[1], o.kind, fontsize=5.5, ha="center", va="center", zorder=8,
-                    color="#111")
+            ax.text(
+                c[0], c[1], o.kind, fontsize=5.5, ha="center", va="center", zorder=8, color="#111"
+            )
     pos = house.vp_pos
     for a, b in house.edges:
         ax.plot(pos[[a, b], 0], pos[[a, b], 1], color="#4a7bd0", lw=0.8, alpha=0.7, zorder=5)
@@ -81,12 +129,19 @@ def draw_house(house: House, path: Sequence[str] | None = None, title: str = "",
         p = pos[[idx[v] for v in path]]
         ax.plot(p[:, 0], p[:, 1], color="#d62728", lw=2.8, zorder=7)
         for k in range(len(p) - 1):
-            ax.annotate("", xy=p[k + 1, :2], xytext=p[k, :2], zorder=7,
-                        arrowprops=dict(arrowstyle="->", color="#d62728", lw=2.0))
-        ax.scatter(p[:1, 0], p[:1, 1], s=160, color="#ffd92f", edgecolor="k", zorder=9,
-                   label="start")
-        ax.scatter(p[-1:, 0], p[-1:, 1], s=160, color="#2ca02c", edgecolor="k", zorder=9,
-                   label="goal")
+            ax.annotate(
+                "",
+                xy=p[k + 1, :2],
+                xytext=p[k, :2],
+                zorder=7,
+                arrowprops=dict(arrowstyle="->", color="#d62728", lw=2.0),
+            )
+        ax.scatter(
+            p[:1, 0], p[:1, 1], s=160, color="#ffd92f", edgecolor="k", zorder=9, label="start"
+        )
+        ax.scatter(
+            p[-1:, 0], p[-1:, 1], s=160, color="#2ca02c", edgecolor="k", zorder=9, label="goal"
+        )
         ax.legend(loc="upper right", fontsize=8)
     rects = np.array([r.rect for r in house.rooms])
     ax.set_xlim(rects[:, 0].min() - 0.5, rects[:, 2].max() + 0.5)

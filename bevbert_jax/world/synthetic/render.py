@@ -40,8 +40,9 @@ def view_rays() -> np.ndarray:
     """World-frame ray of every cell of every view [36, 14, 14, 3] (planar-depth scale)."""
     cam = geometry.grid_rays()  # [14, 14, 3]
     idx = np.arange(geometry.NUM_VIEWS)
-    right, down, fwd = geometry.camera_axes(geometry.view_heading(idx),
-                                            geometry.view_elevation(idx))
+    right, down, fwd = geometry.camera_axes(
+        geometry.view_heading(idx), geometry.view_elevation(idx)
+    )
     axes = np.stack([right, down, fwd], 1)  # [36, 3 (cam axis), 3 (world)]
     return np.einsum("rcj,vjw->vrcw", cam, axes)
 
@@ -103,12 +104,12 @@ def _box_hits(boxes: np.ndarray, o: np.ndarray, r: np.ndarray, chunk: int = 512)
     order = np.argsort(octant, kind="stable")
     bounds = np.searchsorted(octant[order], np.arange(9))
     for q in range(8):
-        rows = order[bounds[q]:bounds[q + 1]]
+        rows = order[bounds[q] : bounds[q + 1]]
         pos = [(q >> a) & 1 for a in range(3)]
         near = [lo[:, a] if pos[a] else hi[:, a] for a in range(3)]  # entry planes [P]
         far = [hi[:, a] if pos[a] else lo[:, a] for a in range(3)]
         for s in range(0, len(rows), chunk):
-            sel = rows[s:s + chunk]
+            sel = rows[s : s + chunk]
             iv = inv[sel]
             tn = iv[:, 0:1] * near[0]  # [C, P]
             np.maximum(tn, iv[:, 1:2] * near[1], out=tn)
@@ -147,8 +148,8 @@ def cast(prims: Primitives, origin, rays: np.ndarray):
         dx, dy = o[0] - c[:, 0], o[1] - c[:, 1]  # [Q]
         a = r[:, 0:1] ** 2 + r[:, 1:2] ** 2  # [R, 1]
         bq = 2 * (r[:, 0:1] * dx + r[:, 1:2] * dy)  # [R, Q]
-        cq = dx ** 2 + dy ** 2 - c[:, 2] ** 2  # [Q]
-        disc = bq ** 2 - 4 * a * cq
+        cq = dx**2 + dy**2 - c[:, 2] ** 2  # [Q]
+        disc = bq**2 - 4 * a * cq
         sq = np.sqrt(np.maximum(disc, 0.0))
         t_in = (-bq - sq) / (2 * a)
         t_out = (-bq + sq) / (2 * a)
@@ -166,8 +167,9 @@ def cast(prims: Primitives, origin, rays: np.ndarray):
         cls = np.where(use, prims.cyl_cls[ic], cls)
         kind = np.where(use, prims.cyl_kind[ic], kind)
         inst = np.where(use, prims.cyl_inst[ic], inst)
-    tz = np.where(r[:, 2] < 0, -o[2] / r[:, 2], np.where(r[:, 2] > 0,
-                                                          (prims.ceiling - o[2]) / r[:, 2], FAR))
+    tz = np.where(
+        r[:, 2] < 0, -o[2] / r[:, 2], np.where(r[:, 2] > 0, (prims.ceiling - o[2]) / r[:, 2], FAR)
+    )
     use = tz < best
     best = np.where(use, tz, best)
     cls = np.where(use, np.where(r[:, 2] < 0, FLOOR_CLS, CEILING_CLS), cls)
@@ -180,8 +182,12 @@ def rooms_of(prims: Primitives, pts: np.ndarray) -> np.ndarray:
     """Room index of each point [..., 2 or 3] (-1 outside)."""
     p = np.asarray(pts)
     r = prims.room_rects
-    inside = ((p[..., None, 0] >= r[:, 0]) & (p[..., None, 0] <= r[:, 2])
-              & (p[..., None, 1] >= r[:, 1]) & (p[..., None, 1] <= r[:, 3]))
+    inside = (
+        (p[..., None, 0] >= r[:, 0])
+        & (p[..., None, 0] <= r[:, 2])
+        & (p[..., None, 1] >= r[:, 1])
+        & (p[..., None, 1] <= r[:, 3])
+    )
     return np.where(inside.any(-1), inside.argmax(-1), -1)
 
 
@@ -200,10 +206,14 @@ def render_viewpoint(prims: Primitives, position) -> dict[str, np.ndarray]:
     unit = flat / np.linalg.norm(flat, axis=-1, keepdims=True)
     room = rooms_of(prims, pts - 0.05 * unit)  # step back onto the visible side of a wall
     shape = rays.shape[:3]
-    return dict(depth=t.reshape(shape).astype(np.float32),
-                semantics=cls.reshape(shape).astype(np.uint8), kind=kind.reshape(shape),
-                inst=inst.reshape(shape), room=room.reshape(shape),
-                points=pts.reshape(*shape, 3))
+    return dict(
+        depth=t.reshape(shape).astype(np.float32),
+        semantics=cls.reshape(shape).astype(np.uint8),
+        kind=kind.reshape(shape),
+        inst=inst.reshape(shape),
+        room=room.reshape(shape),
+        points=pts.reshape(*shape, 3),
+    )
 
 
 class VisualEncoder:
@@ -234,18 +244,30 @@ class VisualEncoder:
         self.phase = rng.uniform(0, 2 * math.pi, d).astype(np.float32)
         self.proj = (rng.standard_normal((d, view_dim)) / math.sqrt(d)).astype(np.float32)
 
-    def cell_features(self, obs: dict[str, np.ndarray], house_index: int,
-                      room_types: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def cell_features(
+        self,
+        obs: dict[str, np.ndarray],
+        house_index: int,
+        room_types: np.ndarray,
+        rng: np.random.Generator,
+    ) -> np.ndarray:
         """Features [..., D] of rendered cells (``obs`` from :func:`render_viewpoint`)."""
         inst = obs["inst"]
         h = np.uint64(house_index)
-        inst_row = np.where(inst >= 0, (inst.astype(np.uint64) * np.uint64(2654435761)
-                                        + h * np.uint64(40503)) % np.uint64(self.INST_ROWS), 0)
+        inst_row = np.where(
+            inst >= 0,
+            (inst.astype(np.uint64) * np.uint64(2654435761) + h * np.uint64(40503))
+            % np.uint64(self.INST_ROWS),
+            0,
+        )
         q = np.floor(obs["points"] / 0.5).astype(np.int64).astype(np.uint64)
-        tex_row = ((q[..., 0] * np.uint64(73856093)) ^ (q[..., 1] * np.uint64(19349663))
-                   ^ (q[..., 2] * np.uint64(83492791)) ^ (h * np.uint64(2246822519))
-                   ^ (obs["kind"].astype(np.uint64) * np.uint64(3266489917))) % np.uint64(
-                       self.TEX_ROWS)
+        tex_row = (
+            (q[..., 0] * np.uint64(73856093))
+            ^ (q[..., 1] * np.uint64(19349663))
+            ^ (q[..., 2] * np.uint64(83492791))
+            ^ (h * np.uint64(2246822519))
+            ^ (obs["kind"].astype(np.uint64) * np.uint64(3266489917))
+        ) % np.uint64(self.TEX_ROWS)
         room = obs["room"]
         rtype = np.where(room >= 0, room_types[np.maximum(room, 0)], len(ROOM_INDEX))
         f = self.cls[obs["semantics"].astype(np.int64)] + self.kind[obs["kind"]]
@@ -257,8 +279,13 @@ class VisualEncoder:
             f += self.noise * rng.standard_normal(f.shape, dtype=np.float32)
         return f.astype(np.float32)
 
-    def encode(self, obs: dict[str, np.ndarray], house_index: int, room_types: np.ndarray,
-               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def encode(
+        self,
+        obs: dict[str, np.ndarray],
+        house_index: int,
+        room_types: np.ndarray,
+        rng: np.random.Generator,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(grid_feats [12, 14, 14, D], view_feats [36, F]) of one rendered viewpoint.
 
         A view feature projects the mean feature of the view's 7 x 7 sub-grid of cells (every
@@ -266,11 +293,13 @@ class VisualEncoder:
         the cells.
         """
         horizon = geometry.HORIZON_VIEWS
-        grid = self.cell_features({k: v[horizon] for k, v in obs.items()}, house_index,
-                                  room_types, rng)  # [12, 14, 14, D]
+        grid = self.cell_features(
+            {k: v[horizon] for k, v in obs.items()}, house_index, room_types, rng
+        )  # [12, 14, 14, D]
         off = np.setdiff1d(np.arange(geometry.NUM_VIEWS), horizon)
-        sub = self.cell_features({k: v[off][:, 1::2, 1::2] for k, v in obs.items()},
-                                 house_index, room_types, rng)  # [24, 7, 7, D]
+        sub = self.cell_features(
+            {k: v[off][:, 1::2, 1::2] for k, v in obs.items()}, house_index, room_types, rng
+        )  # [24, 7, 7, D]
         means = np.zeros((geometry.NUM_VIEWS, self.grid_dim), np.float32)
         means[horizon] = grid[:, 1::2, 1::2].mean(axis=(1, 2))
         means[off] = sub.mean(axis=(1, 2))
@@ -306,11 +335,19 @@ def visible_objects(obs: dict[str, np.ndarray], house: House) -> dict[str, dict]
     out: dict[str, dict] = {}
     for k, u in enumerate(uniq):
         view, oid = int(u // m), int(u % m)
-        e = out.setdefault(str(oid), dict(name=house.objects[oid].kind.replace(" ", "#"),
-                                          visible_pos=[], bbox2d=[]))
+        e = out.setdefault(
+            str(oid),
+            dict(name=house.objects[oid].kind.replace(" ", "#"), visible_pos=[], bbox2d=[]),
+        )
         e["visible_pos"].append(view)
-        e["bbox2d"].append([int(cmin[k]) * cell, int(rmin[k]) * cell,
-                            int(cmax[k] - cmin[k] + 1) * cell, int(rmax[k] - rmin[k] + 1) * cell])
+        e["bbox2d"].append(
+            [
+                int(cmin[k]) * cell,
+                int(rmin[k]) * cell,
+                int(cmax[k] - cmin[k] + 1) * cell,
+                int(rmax[k] - rmin[k] + 1) * cell,
+            ]
+        )
     return out
 
 
@@ -321,9 +358,14 @@ OBJECT_LOGIT_PEAK = 5.0  # logit of the true kind (about 0.75 of the mass with 5
 OBJECT_LOGIT_NOISE = 0.5  # std of the seeded noise on every class logit
 
 
-def object_observations(obs: dict[str, np.ndarray], house: House, enc: VisualEncoder,
-                        house_index: int, room_types: np.ndarray,
-                        rng: np.random.Generator) -> dict[str, np.ndarray]:
+def object_observations(
+    obs: dict[str, np.ndarray],
+    house: House,
+    enc: VisualEncoder,
+    house_index: int,
+    room_types: np.ndarray,
+    rng: np.random.Generator,
+) -> dict[str, np.ndarray]:
     """The objects one rendered viewpoint sees, in the authors' object-feature terms.
 
     Per object with at least one cell in any of the 36 views: its ``OBJECT_TOP_VIEWS`` views
@@ -345,9 +387,15 @@ def object_observations(obs: dict[str, np.ndarray], house: House, enc: VisualEnc
     n_cls = len(OBJECT_CLASSES)
     if len(v) == 0:
         z = np.zeros(0, np.float32)
-        return dict(ids=np.zeros(0, np.int64), feats=np.zeros((0, enc.view_dim), np.float32),
-                    logits=np.zeros((0, n_cls), np.float32), headings=z, elevations=z,
-                    sizes=np.zeros((0, 2), np.float32), bboxes=np.zeros((0, 4), np.float32))
+        return dict(
+            ids=np.zeros(0, np.int64),
+            feats=np.zeros((0, enc.view_dim), np.float32),
+            logits=np.zeros((0, n_cls), np.float32),
+            headings=z,
+            elevations=z,
+            sizes=np.zeros((0, 2), np.float32),
+            bboxes=np.zeros((0, 4), np.float32),
+        )
     uniq, slot = np.unique(inst[v, r, c], return_inverse=True)  # object of each seen cell
     n = len(uniq)
     counts = np.zeros((n, geometry.NUM_VIEWS), np.int64)
@@ -356,8 +404,10 @@ def object_observations(obs: dict[str, np.ndarray], house: House, enc: VisualEnc
     top = np.zeros_like(counts, bool)
     top[np.arange(n)[:, None], ranked[:, :OBJECT_TOP_VIEWS]] = True
     use = top[slot, v] & (counts[slot, v] > 0)
-    sub = {k: obs[k][v[use], r[use], c[use]]
-           for k in ("semantics", "kind", "inst", "room", "depth", "points")}
+    sub = {
+        k: obs[k][v[use], r[use], c[use]]
+        for k in ("semantics", "kind", "inst", "room", "depth", "points")
+    }
     f = enc.cell_features(sub, house_index, room_types, rng)  # [M, D]
     k_use = slot[use]
     sums = np.zeros((n, enc.grid_dim), np.float64)
@@ -389,6 +439,12 @@ def object_observations(obs: dict[str, np.ndarray], house: House, enc: VisualEnc
     logits = OBJECT_LOGIT_NOISE * rng.standard_normal((n, n_cls)).astype(np.float32)
     logits[np.arange(n), kinds] += OBJECT_LOGIT_PEAK
     order = np.lexsort((uniq, -(sizes[:, 0] * sizes[:, 1])))  # largest first, then id
-    return dict(ids=uniq[order].astype(np.int64), feats=feats[order], logits=logits[order],
-                headings=headings[order], elevations=elevations[order], sizes=sizes[order],
-                bboxes=bboxes[order])
+    return dict(
+        ids=uniq[order].astype(np.int64),
+        feats=feats[order],
+        logits=logits[order],
+        headings=headings[order],
+        elevations=elevations[order],
+        sizes=sizes[order],
+        bboxes=bboxes[order],
+    )
