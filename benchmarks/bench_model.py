@@ -70,6 +70,17 @@ def peak_matmul_flops(dtype, sizes=(1024, 2048, 3072), reps: int = 5) -> float:
     return best_rate
 
 
+def step_flops(lowered_or_compiled) -> float:
+    """XLA cost-analysis FLOPs of a lowered or compiled jitted function (0 when XLA gives none).
+
+    For a program partitioned over several devices this is the FLOPs of ONE device's program.
+    """
+    cost = lowered_or_compiled.cost_analysis()
+    if isinstance(cost, (list, tuple)):
+        cost = cost[0]
+    return float(cost.get("flops", 0.0)) if cost else 0.0
+
+
 def dropout_mask_table(shape=(8, 12, 441, 441), reps: int = 5) -> None:
     """Keep-mask cost for one full-size attention-probability dropout, per generator."""
     gens = {
@@ -130,18 +141,12 @@ def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0,
 
     jstep = jax.jit(step, donate_argnums=(0, 1))
     if flops_only:
-        cost = jstep.lower(params, opt_state, b, jax.random.key(1)).cost_analysis()
-        if isinstance(cost, (list, tuple)):
-            cost = cost[0]
         return dict(step_s=float("nan"), compile_s=float("nan"), params=M.count_params(params),
-                    flops=float(cost.get("flops", 0.0)) if cost else 0.0)
+                    flops=step_flops(jstep.lower(params, opt_state, b, jax.random.key(1))))
     t0 = time.perf_counter()
     compiled = jstep.lower(params, opt_state, b, jax.random.key(1)).compile()
     compile_s = time.perf_counter() - t0
-    cost = compiled.cost_analysis()
-    if isinstance(cost, (list, tuple)):
-        cost = cost[0]
-    flops = float(cost.get("flops", 0.0)) if cost else 0.0
+    flops = step_flops(compiled)
     times = []
     key = jax.random.key(2)
     for i in range(warmup + steps):
