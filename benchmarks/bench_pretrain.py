@@ -20,8 +20,14 @@ steps, tasks and batches; the fastest of ``--repeats`` is reported.
 - MFU = sum over the timed steps of the XLA cost-analysis FLOPs of that step's compiled task
   step (:func:`bench_model.step_flops`, per device, times the device count) / the window's wall
   time / this machine's peak matmul rate (:func:`bench_model.peak_matmul_flops`, measured in the
-  parent before and after every row, the highest seen used for all rows).
-- data wait = the pipeline's ``wait_seconds`` over the window / its wall time.
+  parent before and after every row, the highest seen used for all rows). With N devices the
+  count includes the optimiser update and clip that every device repeats on its replica.
+- data wait = the pipeline's ``wait_seconds`` over the window / its wall time. The loop
+  dispatches asynchronously, so the consumer may block on the queue while the device still
+  computes: the wait is not all lost time. Hence also ``s/step, data ready``: the same steps
+  (same tasks and batches) with every global batch made before the clock starts, and ``input
+  overhead`` = 1 - that / the loop's time, what the input side (building examples on the same
+  cores, ``to_global``) really costs the loop (can read slightly negative from noise).
 
 Table 2: the full-size step at DESIGN.md's anchor shapes (:func:`bench_model.make_config` /
 :func:`bench_model.bench_one`, batch 8, forward + backward + clip + AdamW on dummy batches)
@@ -169,8 +175,9 @@ def run_row(name: str, dtype: str, data: Path, steps: int, warmup: int, repeats:
         flops[t] = bench_model.step_flops(ts.get(t).lower(state, g, rng).compile()) * n_dev
     del seen
     start = pipe.get_state()
-    best = None
+    best, best_ready = None, float("inf")
     for _ in range(repeats):
+        # (a) the loop body: next(pipe) -> to_global -> step, dispatched asynchronously
         pipe.set_state(start)
         for _ in range(warmup):
             b = next(pipe)
@@ -191,10 +198,25 @@ def run_row(name: str, dtype: str, data: Path, steps: int, warmup: int, repeats:
         losses = [float(x["loss"]) for x in jax.device_get(pending)]
         if not all(np.isfinite(losses)):
             raise RuntimeError(f"{name}: non-finite loss in the timed steps: {losses}")
+        # (b) the same steps with their global batches made before the clock starts: the
+        # steps alone, so (a) - (b) is what the input side really costs the loop
+        pipe.set_state(start)
+        ready = [(b.task, input_lib.to_global(b, mesh)) for b in
+                 (next(pipe) for _ in range(warmup + steps))]
+        for task, g in ready[:warmup]:
+            state, m = ts(task, state, g, rng)
+        jax.block_until_ready((state, m))
+        t0 = time.perf_counter()
+        for task, g in ready[warmup:]:
+            state, m = ts(task, state, g, rng)
+        jax.block_until_ready((state, m))
+        best_ready = min(best_ready, time.perf_counter() - t0)
+        del ready
     pipe.close()
     mix = best["mix"]
     return dict(config=name, devices=n_dev, dtype=dtype, batch=bsz, steps=steps,
-                wall_s=best["wall_s"], wait_s=None if name == "full" else best["wait_s"],
+                wall_s=best["wall_s"], ready_s=best_ready,
+                wait_s=None if name == "full" else best["wait_s"],
                 flops=sum(flops[t] for t in mix), task_flops=flops, compile_s=compile_s,
                 mix={t: mix.count(t) for t in live}, traces=dict(ts.traces),
                 params=int(bevbert.count_params(state.params)))
@@ -232,9 +254,10 @@ def _spawn(args, name: str, devices: int, dtype: str) -> dict | None:
 
 def _loop_table(rows: list[dict], peaks: dict[str, float]) -> list[str]:
     out = ["| config | devices | dtype | global batch | params | tasks timed (mlm/hsap/msi) "
-           "| GFLOP/step | s/step | examples/s | MFU | data wait "
+           "| GFLOP/step | s/step | examples/s | MFU | data wait | s/step, data ready "
+           "| input overhead "
            "| first call s (compile; mlm/hsap/msi) |",
-           "|---|---:|---|---:|---:|---|---:|---:|---:|---:|---:|---|"]
+           "|---|---:|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---|"]
     for r in rows:
         order = [t for t in ("mlm", "hsap", "msi") if t in r["mix"]] + sorted(
             t for t in r["mix"] if t not in ("mlm", "hsap", "msi"))
@@ -246,6 +269,7 @@ def _loop_table(rows: list[dict], peaks: dict[str, float]) -> list[str]:
             f"| {r['params'] / 1e6:.2f}M | {'/'.join(str(r['mix'][t]) for t in order)} "
             f"| {r['flops'] / r['steps'] / 1e9:.2f} | {r['wall_s'] / r['steps']:.3f} "
             f"| {r['steps'] * r['batch'] / r['wall_s']:.1f} | {100 * mfu:.1f}% | {wait} "
+            f"| {r['ready_s'] / r['steps']:.3f} | {100 * (1 - r['ready_s'] / r['wall_s']):.1f}% "
             f"| {first} |")
     return out
 
