@@ -244,7 +244,8 @@ def _spawn(args, name: str, devices: int, dtype: str) -> dict | None:
     for line in p.stdout.splitlines():
         if line.startswith(MARK):
             return json.loads(line[len(MARK):])
-    print(f"  {name} x{devices} {dtype}: failed (exit {p.returncode})\n{p.stdout[-2000:]}",
+    why = " (killed: out of memory?)" if p.returncode == -9 else ""
+    print(f"  {name} x{devices} {dtype}: failed (exit {p.returncode}{why})\n{p.stdout[-2000:]}",
           flush=True)
     return None
 
