@@ -37,6 +37,7 @@ from bevbert_jax import config_lib, registry, testing
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.models.layers import keep_mask
 from bevbert_jax.pretrain.losses import reduce_loss, task_losses
+from bevbert_jax.pretrain.optim import make_optimizer
 
 WEIGHTS = {"mlm": 5, "hsap": 5, "msi": 1}
 # the dataset configs whose own shapes --shipped measures
@@ -136,7 +137,7 @@ def make_config(name: str, batch_size: int, shapes: str, remat: bool, dtype: str
 def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0, flops_only: bool = False):
     model = M.from_config(cfg)
     params = jax.jit(lambda k: M.init_params(model, cfg, k))(jax.random.key(seed))
-    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(1e-4, weight_decay=0.01))
+    opt = make_optimizer(cfg)  # the reference's AdamW, clip and schedule, as in training
     opt_state = opt.init(params)
     b = {k: jnp.asarray(v) for k, v in testing.dummy_batch(cfg, int(cfg.batch_size), seed).items()}
 
