@@ -139,6 +139,7 @@ def runs(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow  # three processes compile the model cold: ~100 s on 2 cores; run with -m slow
 def test_two_processes_train_like_one_with_the_same_global_batch(runs):
     single, multi = _train_rows(runs / "single"), _train_rows(runs / "multi")
     assert [s for s, _, _ in single] == list(range(1, STEPS + 1))
@@ -165,6 +166,7 @@ def test_two_processes_train_like_one_with_the_same_global_batch(runs):
         np.testing.assert_allclose(ev[k], ev1[k], rtol=1e-4, atol=1e-5, err_msg=k)
 
 
+@pytest.mark.slow  # shares the three-process run above
 def test_only_process_zero_writes_logs_and_every_process_checkpoints(runs):
     multi = runs / "multi"
     # both processes share the workdir: a second writer would repeat every row and open a

@@ -341,6 +341,7 @@ WORLD = [
 ]
 
 
+@pytest.mark.slow  # a world, its REVERIE maps, the object model: ~35-60 s; -m slow
 def test_synthetic_reverie_round_trip(tmp_path):
     jax = pytest.importorskip("jax")
     from bevbert_jax.models import bevbert

@@ -402,6 +402,7 @@ def tiny8():
     return dict(cfg=cfg, model=model, mesh=mesh, params=params)
 
 
+@pytest.mark.slow  # compiles three eval steps on the 8-device mesh: ~25-45 s; run with -m slow
 def test_eval_step_end_to_end_on_the_mesh(tiny8):
     cfg, model, mesh, params = (tiny8[k] for k in ("cfg", "model", "mesh", "params"))
     b = int(cfg.batch_size)
