@@ -54,26 +54,12 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))  # bench_model, imported (not copied) for peak and FLOP counting
 
-# tests/test_pretrain_run.py's reduced world and the sizes that fit it (the logging, checkpoint
+from bevbert_jax import testing  # noqa: E402 - numpy only: jax starts later, per subprocess
+
+# the tests' reduced world and the sizes that fit it (the logging, checkpoint
 # and schedule overrides of that test are left out: the benchmark does not run train())
 TINY_WORLD = [
-    "world.train_houses=2",
-    "world.val_seen_houses=1",
-    "world.val_unseen_houses=1",
-    "world.rooms_min=3",
-    "world.rooms_max=5",
-    "world.paths_per_house=4",
-    "world.val_paths_per_house=2",
-    "world.reverie_paths_per_house=1",
-    "world.reverie_val_paths_per_house=1",
-    "world.instructions_per_path=2",
-    "model.grid_feat_dim=16",
-    "model.view_feat_dim=8",
-    "maps.max_cands=16",
-    "maps.max_nodes=48",
-    "maps.max_steps=8",
-    "maps.map_scale=7",
-    "maps.cell_size=1.0",
+    *testing.TINY_WORLD,
     "maps.max_kappa_nodes=8",
     "batch_size=8",
 ]

@@ -13,31 +13,13 @@ import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
 
 from bevbert_jax import batch as batch_lib  # noqa: E402
-from bevbert_jax import config_lib  # noqa: E402
+from bevbert_jax import config_lib, testing  # noqa: E402
 from bevbert_jax.maps import build, dataset  # noqa: E402
 from bevbert_jax.models import bevbert  # noqa: E402
 from bevbert_jax.pretrain.losses import reduce_loss, task_losses  # noqa: E402
 from bevbert_jax.world import synthetic  # noqa: E402
 
-WORLD = [
-    "world.train_houses=2",
-    "world.val_seen_houses=1",
-    "world.val_unseen_houses=1",
-    "world.rooms_min=3",
-    "world.rooms_max=5",
-    "world.paths_per_house=4",
-    "world.val_paths_per_house=2",
-    "world.reverie_paths_per_house=1",
-    "world.reverie_val_paths_per_house=1",
-    "world.instructions_per_path=2",
-    "model.grid_feat_dim=16",
-    "model.view_feat_dim=8",
-    "maps.max_cands=16",
-    "maps.max_nodes=48",
-    "maps.max_steps=8",
-    "maps.map_scale=7",
-    "maps.cell_size=1.0",
-]
+WORLD = list(testing.TINY_WORLD)
 
 
 @pytest.fixture(scope="module")
