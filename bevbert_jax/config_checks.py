@@ -450,15 +450,97 @@ def parse_metric_name(name: str) -> tuple[str, str, str] | None:
     return parts[1], parts[2], parts[3]
 
 
+# fine-tuning's navigation metrics (evaluation/): eval/<split>/<metric>[+<metric>...]
+NAV_METRICS = ("tl", "ne", "sr", "osr", "spl", "ndtw", "sdtw", "cls", "rgs", "rgspl")
+NAV_LOWER_BETTER = ("tl", "ne")
+OBJECT_METRICS = ("rgs", "rgspl")
+STAGES = ("pretrain", "finetune")
+
+
+def parse_nav_metric_name(name: str) -> tuple[str, tuple[str, ...]] | None:
+    """``eval/<split>/<m>[+<m>...]`` -> ``(split, metrics)``; None for any other form (the
+    value is the sum of the metrics, e.g. ``eval/val_unseen/sr+spl``)."""
+    parts = str(name).split("/")
+    if len(parts) != 3 or parts[0] != "eval" or not all(parts[1:]):
+        return None
+    return parts[1], tuple(m.strip() for m in parts[2].split("+"))
+
+
+def _check_nav_best(c) -> Iterator[str]:
+    e = c.eval
+    parsed = parse_nav_metric_name(e.best_metric)
+    if parsed is None:
+        yield (
+            f"eval.best_metric={e.best_metric!r}: a fine-tuning config keeps the best "
+            "checkpoint by navigation metrics, eval/<split>/<metric>[+<metric>...], e.g. "
+            "'eval/val_unseen/sr+spl'"
+        )
+        return
+    split, names = parsed
+    if split not in tuple(e.splits):
+        yield (
+            f"eval.best_metric={e.best_metric!r}: split {split!r} is not validated; use one "
+            f"of eval.splits {tuple(e.splits)}"
+        )
+    bad = [m for m in names if m not in NAV_METRICS]
+    if bad:
+        yield (
+            f"eval.best_metric={e.best_metric!r}: unknown metric {', '.join(map(repr, bad))}; "
+            f"use {', '.join(NAV_METRICS)} joined by '+'"
+        )
+        return
+    if int(c.model.obj_feat_dim) <= 0 and any(m in OBJECT_METRICS for m in names):
+        yield (
+            f"eval.best_metric={e.best_metric!r}: rgs / rgspl need objects "
+            "(model.obj_feat_dim > 0, REVERIE)"
+        )
+    lower = [m in NAV_LOWER_BETTER for m in names]
+    if any(lower) and not all(lower):
+        yield (
+            f"eval.best_metric={e.best_metric!r} adds metrics where larger is better to ones "
+            f"where smaller is better ({', '.join(NAV_LOWER_BETTER)}); pick one kind"
+        )
+        return
+    want = "min" if all(lower) else "max"
+    if e.best_mode in BEST_MODES and e.best_mode != want:
+        yield (
+            f"eval.best_mode={e.best_mode!r} would keep the worst checkpoint by "
+            f"{'+'.join(names)}; use eval.best_mode={want!r}"
+        )
+
+
+def check_agent(c) -> Iterator[str]:
+    """The agent group and the stage (reads ``agent``, ``stage`` and ``maps``)."""
+    a = c.agent
+    yield from _one_of("stage", c.stage, STAGES)
+    yield from _one_of("agent.expert", a.expert, ("goal", "fidelity"))
+    yield from _one_of("agent.student", a.student, ("sample", "argmax"))
+    if int(a.max_steps) < 1:
+        yield f"agent.max_steps={a.max_steps} must be >= 1 (decisions per episode)"
+    elif c.stage == "finetune" and int(a.max_steps) > int(c.maps.max_steps):
+        yield (
+            f"agent.max_steps={a.max_steps} decisions observe {a.max_steps} panoramas but "
+            f"maps.max_steps={c.maps.max_steps} holds fewer; raise maps.max_steps"
+        )
+    for k in ("teacher_weight", "og_weight"):
+        if not float(a[k]) >= 0:
+            yield f"agent.{k}={a[k]} must be >= 0"
+    if int(a.eval_episodes) < 0:
+        yield f"agent.eval_episodes={a.eval_episodes} must be >= 0 (0: every episode)"
+
+
 def check_eval(c) -> Iterator[str]:
     """eval.every / splits, and eval.best_metric against eval.splits, tasks.names and the map
-    variant (reads ``eval``, ``tasks`` and ``model``)."""
+    variant (reads ``eval``, ``tasks``, ``model`` and ``stage``)."""
     e = c.eval
     if e.every < 1:
         yield f"eval.every={e.every} must be >= 1 (steps between validations)"
     if not tuple(e.splits):
         yield "eval.splits is empty; name at least one split, e.g. ('val_unseen',)"
     yield from _one_of("eval.best_mode", e.best_mode, BEST_MODES)
+    if c.stage == "finetune":
+        yield from _check_nav_best(c)
+        return
     parsed = parse_metric_name(e.best_metric)
     if parsed is None:
         yield (
@@ -516,7 +598,8 @@ CHECKS: dict[str, Check] = {
     "optim": check_optim,
     "mesh": check_mesh,
     "world": check_world,
-    "eval": check_eval,  # also reads tasks.names and model.map_variant
+    "eval": check_eval,  # also reads tasks.names, model.map_variant and stage
+    "agent": check_agent,  # also reads stage and maps.max_steps
 }
 
 

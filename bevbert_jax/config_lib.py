@@ -259,7 +259,10 @@ def apply_overrides(cfg: ml_collections.ConfigDict, overrides: Sequence[tuple[st
 
 
 def load_config(
-    spec: str, overrides: Iterable[str] | dict[str, Any] = (), validate_config: bool = True
+    spec: str,
+    overrides: Iterable[str] | dict[str, Any] = (),
+    validate_config: bool = True,
+    stage: str | None = None,
 ) -> ml_collections.ConfigDict:
     """Loads ``PATH[:ARG]``, applies ``key=value`` overrides, locks and validates it.
 
@@ -267,14 +270,29 @@ def load_config(
       spec: config file path or packaged name, optionally ``:arg`` passed to get_config.
       overrides: strings ``a.b=value`` (as from ``--config.a.b=value``) or a dict.
       validate_config: run :func:`validate` (default True).
+      stage: the command's stage (``pretrain`` / ``finetune``): a file that serves several
+        stages (a module-level ``STAGES`` tuple, e.g. ``configs/synthetic.py``) is loaded with
+        ``stage=<stage>`` in its variant unless the variant names one; a config of another
+        stage is refused, naming the file to use instead.
 
     Returns:
       The locked config.
     """
     module, arg = load_module(spec)
+    if stage is not None and stage in getattr(module, "STAGES", ()):
+        items = [a.strip() for a in (arg or "").split(",") if a.strip()]
+        if not any(a.partition("=")[0].strip() == "stage" for a in items):
+            arg = ",".join([f"stage={stage}", *items])
     cfg = module.get_config(arg)
     if not isinstance(cfg, ml_collections.ConfigDict):
         raise ConfigError(f"get_config of {spec} must return an ml_collections.ConfigDict")
+    if stage is not None and cfg.get("stage", "pretrain") != stage:
+        other = {"pretrain": "a *_pretrain.py", "finetune": "a *_finetune.py"}[stage]
+        raise ConfigError(
+            f"{spec.partition(':')[0]} is a {cfg.get('stage', 'pretrain')} config; the "
+            f"{stage} command needs {other} config (or one serving both stages, e.g. "
+            "configs/synthetic.py)"
+        )
     cfg.lock()
     items = (
         overrides.items()

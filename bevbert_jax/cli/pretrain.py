@@ -39,7 +39,7 @@ def run(args) -> int:
     from bevbert_jax import config_lib
     from bevbert_jax.pretrain import train
 
-    cfg = config_lib.load_config(args.config, args.config_overrides)
+    cfg = config_lib.load_config(args.config, args.config_overrides, stage="pretrain")
     workdir = writable_dir("--workdir", Path(args.workdir))
     train.train(cfg, workdir)
     return 0

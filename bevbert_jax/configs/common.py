@@ -33,6 +33,7 @@ ALIASES = {
 def base_config() -> ml_collections.ConfigDict:
     """Every key any stage reads, with the paper's defaults; experiment files override."""
     c = ml_collections.ConfigDict()
+    c.stage = "pretrain"  # pretrain | finetune: which command the config is for (finetune())
     c.seed = 0
     c.batch_size = 8  # global batch, split over the data axis of the mesh
 
@@ -175,7 +176,7 @@ def base_config() -> ml_collections.ConfigDict:
     # bevbert_jax/checkpoint.py. ckpt.max_to_keep <= 0 keeps every checkpoint.
     c.ckpt.resume = ""
     c.eval = ml_collections.ConfigDict(
-        dict(every=2000, splits=("val_seen", "val_unseen"), spl="shortest", max_steps=15)
+        dict(every=2000, splits=("val_seen", "val_unseen"), spl="shortest")
     )
     # the checkpoint kept as 'best' (pretrain/metrics.py): a name eval/<split>/<task>/<metric>
     # with <split> in eval.splits and <task> in tasks.names (metrics: mlm acc; hsap global_acc,
@@ -183,13 +184,28 @@ def base_config() -> ml_collections.ConfigDict:
     # larger ("max": accuracies, AUC) or a smaller ("min": losses) value is better
     c.eval.best_metric = "eval/val_unseen/hsap/fused_acc"
     c.eval.best_mode = "max"
+
+    # ---- the agent (navigate/; online fine-tuning and `evaluate --checkpoint`) --------------
+    a = c.agent = ml_collections.ConfigDict()
+    a.max_steps = 15  # decisions (= panoramas) per episode, the reference's max_action_len
+    a.expert = "goal"  # pseudo labels: goal (R2R, REVERIE) | fidelity (RxR, nDTW)
+    a.teacher_weight = 0.2  # loss weight of the teacher-forcing rollout (RxR 0.8)
+    a.student = "sample"  # student forcing: sample | argmax the fused scores
+    a.stop_at_best = True  # end at the visited node with the highest stop probability
+    a.og_weight = 1.0  # REVERIE object-grounding loss weight
+    a.eval_episodes = 0  # episodes scored per split during fine-tuning (0: all)
     return c
 
 
 def finetune(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     """The settings every online fine-tuning config shares, in place (the reference's
     ``map_nav_src/scripts/run_*.sh``): lr 1e-5 without warm-up, feature dropout 0.4, HSAP as the
-    task, and GASA over the agent's observed graph (online it knows only the edges it saw)."""
+    task, GASA over the agent's observed graph (online it knows only the edges it saw), and the
+    best checkpoint by SR + SPL on val_unseen (REVERIE: SR + RGS, RxR: SR + nDTW; set by their
+    files). ``maps.max_steps`` is tied to ``agent.max_steps`` (one panorama per decision)."""
+    c.stage = "finetune"
+    c.maps.max_steps = c.agent.get_ref("max_steps")
+    c.eval.best_metric = "eval/val_unseen/sr+spl"
     c.optim.lr = 1e-5
     c.schedule.warmup_steps = 0
     c.model.feat_dropout = 0.4
@@ -216,14 +232,20 @@ def rxr_text(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
 def split_dataset_variant(arg: str | None) -> tuple[str, str]:
     """``(dataset, rest)`` of a ``file.py:dataset=NAME,...`` variant string (``''`` without a
     ``dataset=`` item); the rest goes to ``config_lib.apply_arg``."""
-    dataset, rest = "", []
+    dataset, rest = split_variant(arg, "dataset")
+    return dataset, rest
+
+
+def split_variant(arg: str | None, name: str) -> tuple[str, str]:
+    """``(value, rest)`` of the ``name=VALUE`` item of a variant string (``''`` without it)."""
+    value, rest = "", []
     for part in (arg or "").split(","):
-        key, eq, value = part.strip().partition("=")
-        if key.strip() == "dataset" and eq:
-            dataset = value.strip()
+        key, eq, v = part.strip().partition("=")
+        if key.strip() == name and eq:
+            value = v.strip()
         elif part.strip():
             rest.append(part.strip())
-    return dataset, ",".join(rest)
+    return value, ",".join(rest)
 
 
 def synthetic_reverie(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:

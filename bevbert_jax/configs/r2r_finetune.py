@@ -13,11 +13,10 @@ def get_config(arg=None):
     c.data.root = "data/r2r"
     c.batch_size = 16
     c.schedule.total_steps = 40_000
-    # Online episodes: one panorama per decision, at most eval.max_steps = 15 (the reference's
+    # Online episodes: one panorama per decision, at most agent.max_steps = 15 (the reference's
     # max_action_len). N: a greedy walk that always visits the ghost adding the most new nodes
     # sees at most 80 nodes incl. stop in 15 panoramas from any R2R start (train 80, val_seen
     # 71, val_unseen 79) -- a lower bound on the worst case; a walk that needs more raises
     # naming maps.max_nodes.
-    c.maps.max_steps = 15
     c.maps.max_nodes = 80
     return config_lib.apply_arg(c, arg, common.ALIASES)

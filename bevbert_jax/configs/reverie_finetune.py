@@ -18,10 +18,10 @@ def get_config(arg=None):
     c.model.max_text_len = 100
     c.batch_size = 16
     c.schedule.total_steps = 40_000
-    # Online episodes: at most eval.max_steps = 15 panoramas; the greedy most-new-nodes walk of
+    # Online episodes: at most agent.max_steps = 15 panoramas; the greedy most-new-nodes walk of
     # 15 panoramas sees at most 78 nodes incl. stop from any REVERIE start (train 78, val_seen
     # 71, val_unseen 77; see r2r_finetune.py).
-    c.maps.max_steps = 15
+    c.eval.best_metric = "eval/val_unseen/sr+rgs"
     c.maps.max_nodes = 78
     c.tasks.names = ("hsap", "og")
     c.tasks.ratios = (1, 1)

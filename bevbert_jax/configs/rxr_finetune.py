@@ -13,9 +13,11 @@ def get_config(arg=None):
     c = common.finetune(common.base_config())
     common.rxr_text(c)
     # Not measured (no RxR data under ../shared/data).
-    c.maps.max_steps = 20  # one panorama per decision, max_action_len 20
+    c.agent.max_steps = 20  # max_action_len 20 (maps.max_steps follows: one panorama each)
+    c.agent.expert = "fidelity"  # nDTW-oriented pseudo labels
+    c.agent.teacher_weight = 0.8
+    c.eval.best_metric = "eval/val_unseen/sr+ndtw"
     c.maps.max_nodes = 100
-    c.eval.max_steps = 20
     c.batch_size = 8
     c.schedule.total_steps = 100_000
     return config_lib.apply_arg(c, arg, common.ALIASES)

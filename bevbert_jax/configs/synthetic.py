@@ -11,6 +11,7 @@ from bevbert_jax.configs import common
 
 def get_config(arg=None):
     dataset, arg = common.split_dataset_variant(arg)
+    stage, arg = common.split_variant(arg, "stage")
     c = common.base_config()
     m = c.model
     m.hidden_size = 128
@@ -52,7 +53,36 @@ def get_config(arg=None):
             "dataset=reverie (or leave it out: R2R-style)"
         )
     c.data.make_world = True  # the built-in world: made where absent
+    if stage == "finetune":
+        synthetic_finetune(c)
+    elif stage not in ("", "pretrain"):
+        raise config_lib.ConfigError(f"configs/synthetic.py:stage={stage}: use pretrain or finetune")
     return config_lib.apply_arg(c, arg, common.ALIASES)
+
+
+# `bevbert-jax finetune` asks for stage=finetune, `pretrain` for stage=pretrain
+STAGES = ("pretrain", "finetune")
+
+
+def synthetic_finetune(c):
+    """Online fine-tuning on the synthetic world (``bevbert-jax finetune`` loads this file with
+    ``stage=finetune``): the reference's fine-tuning settings (:func:`common.finetune`) at the
+    world's scale. Paths have 4..8 viewpoints, so 12 decisions leave room to explore; the topo
+    map can hold every viewpoint of a house (``world.max_viewpoints`` + stop), so no walk
+    overflows it."""
+    common.finetune(c)
+    c.agent.max_steps = 12
+    c.maps.max_nodes = int(c.world.max_viewpoints) + 1
+    c.optim.lr = 1e-4
+    c.batch_size = 8
+    c.schedule.total_steps = 300
+    c.ckpt.every = 100
+    c.log.every = 10
+    c.eval.every = 100
+    if c.data.dataset == "reverie":
+        c.tasks.names = ("hsap", "og")
+        c.tasks.ratios = (1, 1)
+        c.eval.best_metric = "eval/val_unseen/sr+rgs"
 
 
 def sweep(add):

@@ -10,6 +10,7 @@ from bevbert_jax.configs import common
 
 def get_config(arg=None):
     dataset, arg = common.split_dataset_variant(arg)
+    stage, arg = common.split_variant(arg, "stage")
     c = common.tiny_model(common.base_config())
     c.data.dataset = "synthetic"
     c.schedule.total_steps = 20
@@ -25,4 +26,25 @@ def get_config(arg=None):
             f"configs/tiny.py:dataset={dataset}: use dataset=reverie (or leave it out)"
         )
     c.data.make_world = True  # the built-in world: made where absent
+    if stage == "finetune":  # online fine-tuning at test size
+        common.finetune(c)
+        c.agent.max_steps = 6
+        c.maps.max_nodes = int(c.world.max_viewpoints) + 1
+        c.optim.lr = 1e-3
+        c.model.feat_dropout = 0.0
+        c.batch_size = 4
+        c.schedule.total_steps = 4
+        c.ckpt.every = 2
+        c.log.every = 1
+        c.eval.every = 2
+        c.agent.eval_episodes = 8
+        if c.data.dataset == "reverie":
+            c.tasks.names = ("hsap", "og")
+            c.tasks.ratios = (1, 1)
+            c.eval.best_metric = "eval/val_unseen/sr+rgs"
+    elif stage not in ("", "pretrain"):
+        raise config_lib.ConfigError(f"configs/tiny.py:stage={stage}: use pretrain or finetune")
     return config_lib.apply_arg(c, arg, common.ALIASES)
+
+
+STAGES = ("pretrain", "finetune")  # see configs/synthetic.py
