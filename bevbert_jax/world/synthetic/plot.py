@@ -43,6 +43,7 @@ def draw_house(
     instruction: str = "",
     ax=None,
     label_objects: bool = True,
+    show_graph: bool = True,
 ):
     """Draws ``house`` on a matplotlib axis (made if ``None``); returns the figure.
 
@@ -53,6 +54,7 @@ def draw_house(
       instruction: wrapped under the title.
       ax: an existing axis.
       label_objects: write each object's name beside it.
+      show_graph: draw the viewpoints and edges (off: the caller draws its own graph on top).
     """
     import matplotlib
 
@@ -121,9 +123,10 @@ def draw_house(
                 c[0], c[1], o.kind, fontsize=5.5, ha="center", va="center", zorder=8, color="#111"
             )
     pos = house.vp_pos
-    for a, b in house.edges:
-        ax.plot(pos[[a, b], 0], pos[[a, b], 1], color="#4a7bd0", lw=0.8, alpha=0.7, zorder=5)
-    ax.scatter(pos[:, 0], pos[:, 1], s=14, color="#1f4fa0", zorder=6)
+    if show_graph:
+        for a, b in house.edges:
+            ax.plot(pos[[a, b], 0], pos[[a, b], 1], color="#4a7bd0", lw=0.8, alpha=0.7, zorder=5)
+        ax.scatter(pos[:, 0], pos[:, 1], s=14, color="#1f4fa0", zorder=6)
     if path:
         idx = {v: k for k, v in enumerate(house.vp_ids)}
         p = pos[[idx[v] for v in path]]
