@@ -26,6 +26,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "pretrain": ("bevbert_jax.cli.pretrain", "pre-train (MLM, HSAP, MSI [, MRC, OG]) in a workdir"),
     "model-info": ("bevbert_jax.cli.model_info", "parameter count and FLOPs of a config's model"),
     "evaluate": ("bevbert_jax.cli.evaluate", "score a predictions file (SR, SPL, nDTW, RGS...)"),
+    "show-episode": (
+        "bevbert_jax.cli.show_episode",
+        "draw one episode: the agent's path and map, the expert path, the instruction (PNG)",
+    ),
     "verify": (
         "bevbert_jax.cli.verify",
         "check every shard of maps folders, observation stores and worlds",
