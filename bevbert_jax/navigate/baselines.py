@@ -1,0 +1,62 @@
+"""Model-free baselines for the results table (numpy only, seeded).
+
+- :func:`random_walk`: from the start, ``max_steps`` moves, each to a uniformly drawn
+  neighbour of the current viewpoint (stops early on a node without neighbours).
+- :func:`random_node`: the shortest path on the scan graph to a uniformly drawn other node
+  reachable from the start (the start alone when there is none).
+
+Both return benchmark trajectories ``[(vp, heading, elevation), ...]`` starting with the start
+viewpoint at the start heading, the moves' headings those of :meth:`NavEnv.walk`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from bevbert_jax.navigate.env import Episode, NavEnv, Trajectory
+
+
+def _rng(rng) -> np.random.Generator:
+    return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+
+
+def random_walk(env: NavEnv, ep: Episode, max_steps: int, rng) -> Trajectory:
+    """A random walk of ``max_steps`` moves from the episode's start.
+
+    Args:
+      env: the environment.
+      ep: the episode (its start and heading are used).
+      max_steps: moves to make.
+      rng: a numpy Generator or a seed.
+    """
+    rng = _rng(rng)
+    env.check_episode(dataclasses.replace(ep, path=(ep.start,)))  # the start only
+    g = env.graph(ep.scan)
+    vps = [ep.start]
+    for _ in range(int(max_steps)):
+        nb = g.neighbors(vps[-1])
+        if not nb:
+            break
+        vps.append(nb[int(rng.integers(len(nb)))])
+    return [(ep.start, float(ep.heading), 0.0)] + env.walk(ep.scan, vps, ep.heading)
+
+
+def random_node(env: NavEnv, ep: Episode, rng) -> Trajectory:
+    """The shortest path from the start to a uniformly drawn other reachable node.
+
+    Args:
+      env: the environment.
+      ep: the episode.
+      rng: a numpy Generator or a seed.
+    """
+    rng = _rng(rng)
+    env.check_episode(dataclasses.replace(ep, path=(ep.start,)))  # the start only
+    g = env.graph(ep.scan)
+    i = g.node(ep.start)
+    others = [j for j in np.flatnonzero(np.isfinite(g.distances[i])) if j != i]
+    vps = [ep.start]
+    if others:
+        vps = g.shortest_path(ep.start, g.ids[int(others[int(rng.integers(len(others)))])])
+    return [(ep.start, float(ep.heading), 0.0)] + env.walk(ep.scan, vps, ep.heading)
