@@ -24,6 +24,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "build-maps": ("bevbert_jax.cli.build_maps", "precompute topo + metric maps into shards"),
     "show-map": ("bevbert_jax.cli.show_map", "render a built sample's metric and topo map (PNG)"),
     "pretrain": ("bevbert_jax.cli.pretrain", "pre-train (MLM, HSAP, MSI [, MRC, OG]) in a workdir"),
+    "finetune": (
+        "bevbert_jax.cli.finetune",
+        "fine-tune the agent online (teacher + student forcing) in a workdir",
+    ),
     "model-info": ("bevbert_jax.cli.model_info", "parameter count and FLOPs of a config's model"),
     "evaluate": ("bevbert_jax.cli.evaluate", "score a predictions file (SR, SPL, nDTW, RGS...)"),
     "show-episode": (

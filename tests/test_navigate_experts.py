@@ -90,9 +90,12 @@ def test_fidelity_target_by_hand(grid):
     # the shortest path B - A - D, which reproduces the reference (nDTW 1) -> D (3)
     back = ["A", "B", "A", "D"]
     assert fidelity_target(at_b, grid, ["A", "B"], back, _mask(0, 3, 4, 5)) == 3
-    # without D: stop [A, B] = 6 (B-A 2, B-D 4); C [A, B, C]: C-D alone costs 6;
-    # E [A, B, E]: E-D alone 6 -> stop
-    assert fidelity_target(at_b, grid, ["A", "B"], back, _mask(0, 4, 5)) == STOP
+    # without D the expert still does not stop off the goal (it stops only on the reference's
+    # end, as the reference's _teacher_action_r4r): rows of d(walk, ref) for C are
+    # [4, 2, 4, 6] and for E (E-B-A, E-B, E-B-A, E-B-A-D) also [4, 2, 4, 6], so [A, B, C] and
+    # [A, B, E] both have DTW 0 + 0 + 2 + ... = 8 (rows A [0, 2, 0, 2], B [2, 0, 2, 4]) -> the
+    # tie goes to the lowest slot, C (4)
+    assert fidelity_target(at_b, grid, ["A", "B"], back, _mask(0, 4, 5)) == 4
     # at the end of the reference: stop (nDTW 1 cannot be beaten)
     at_f = _topo(grid, ref)
     assert fidelity_target(at_f, grid, ref, ref, _mask(0, 3, 5)) == STOP

@@ -33,7 +33,19 @@ _ALT_GLOBS = (
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--predictions", required=True, help="submission JSON (or JSONL) file")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--predictions", help="submission JSON (or JSONL) file to score")
+    src.add_argument(
+        "--checkpoint",
+        help="an export folder (W/best of a finetune run, or bevbert-jax export): run the "
+        "agent on --split, write the submission, then score it",
+    )
+    p.add_argument(
+        "--submission",
+        default=None,
+        help="with --checkpoint: where the submission goes (default: beside --out, "
+        "submission_<split>.json); episodes_<split>.jsonl (for show-episode) goes beside it",
+    )
     p.add_argument(
         "--dataset", choices=CHOICES, default=None, help="default: the config's data.dataset"
     )
@@ -73,7 +85,12 @@ def add_arguments(p) -> None:
         help="REVERIE RGS: object id right (any, DUET's scorer) or also visible "
         "from the stop viewpoint (at_stop)",
     )
-    p.add_argument("--config", default="synthetic", help="config file[:variant] for data paths")
+    p.add_argument(
+        "--config",
+        default=None,
+        help="config file[:variant] for data paths (default: synthetic; with --checkpoint: the "
+        "export's own config)",
+    )
 
 
 def _alternatives(root: Path, current: Path):
@@ -224,11 +241,75 @@ def write_scores(path: Path, payload: dict) -> None:
 
 def run(args) -> int:
     from bevbert_jax import config_lib
+
+    if args.checkpoint:
+        return run_checkpoint(args)
+    cfg = config_lib.load_config(args.config or "synthetic", args.config_overrides)
+    return score_file(args, cfg)
+
+
+def run_checkpoint(args) -> int:
+    """``--checkpoint E --split S``: the agent's greedy episodes on S -> submission (+ episode
+    logs) -> scored as ``--predictions`` would score that file."""
+    from bevbert_jax import checkpoint, config_lib
+    from bevbert_jax.cli.common import writable_file
+    from bevbert_jax.navigate import finetune
+
+    if not args.split:
+        raise DataError("--checkpoint needs --split NAME, the split to run the agent on")
+    if args.annotations:
+        raise DataError("--checkpoint runs the agent on the config's --split; drop --annotations")
+    exp = Path(args.checkpoint)
+    if args.config:
+        cfg = config_lib.load_config(args.config, args.config_overrides, stage="finetune")
+    else:
+        _, ecfg, _ = checkpoint.load_export(exp)
+        cfg = config_lib.from_json_dict(config_lib.to_json_dict(ecfg))
+        if str(cfg.get("stage", "pretrain")) != "finetune":
+            raise DataError(
+                f"{exp} is a pre-training export; its config has no agent. Fine-tune it "
+                "(bevbert-jax finetune --config.ckpt.init=...) or pass --config with a "
+                "fine-tuning config to run it as an agent"
+            )
+        cfg.unlock()
+        config_lib.apply_overrides(
+            cfg,
+            [
+                (k[len("config.") :] if k.startswith("config.") else k, v)
+                for k, _, v in (o.partition("=") for o in args.config_overrides)
+            ],
+        )
+        cfg.lock()
+        config_lib.validate(cfg)
+    out = writable_file(
+        "--out",
+        Path(args.out) if args.out else Path(f"scores_{args.split}.json"),
+        "scores.json",
+    )
+    sub = writable_file(
+        "--submission",
+        Path(args.submission) if args.submission else out.parent / f"submission_{args.split}.json",
+        "submission.json",
+    )
+    if sub.resolve() == out.resolve():
+        raise DataError(f"--submission and --out are the same file {out}; give two names")
+    episodes_file = sub.parent / f"episodes_{args.split}.jsonl"
+    result = finetune.agent_on_split(cfg, exp, args.split, sub, episodes_file)
+    print(f"wrote {sub} ({result['episodes']} episodes) and {episodes_file}")
+    if not result["has_paths"]:
+        print(f"{args.split} has no expert paths (a test split?): nothing to score")
+        return 0
+    args.predictions = str(sub)
+    args.out = str(out)
+    args.config = args.config or "synthetic"
+    return score_file(args, cfg)
+
+
+def score_file(args, cfg) -> int:
     from bevbert_jax.evaluation import evaluate as E
     from bevbert_jax.evaluation import submission
     from bevbert_jax.world import instructions, scenes
 
-    cfg = config_lib.load_config(args.config, args.config_overrides)
     r = _resolve(args, cfg)
     for note in r["notes"]:  # before anything can fail: the files the defaults picked
         print(f"using {note}", flush=True)

@@ -101,16 +101,37 @@ def fidelity_target(
       margin: the nDTW threshold in metres.
 
     Returns:
-      The argmax over stop (score ``nDTW(walked, reference)``) and each choosable non-stop
-      slot ``s`` (score ``nDTW(walked + shortest_path(current, vps[s])[1:], reference)`` on
-      the scan graph); stop wins ties, then the lowest slot.
+      Stop (0) when the agent stands on the reference's last viewpoint (as the reference's
+      ``_teacher_action_r4r``: the fidelity expert stops only at the goal); otherwise the
+      choosable non-stop slot ``s`` maximising ``nDTW(walked + shortest_path(current,
+      vps[s])[1:], reference)`` on the scan graph (ties: the lowest slot); stop when no other
+      slot is choosable.
     """
     walked = list(walked)
     cur = topo.current_viewpoint
+    if cur == reference[-1]:
+        return STOP
     if not walked or walked[-1] != cur:
         walked = walked + [cur]
     slots = _slots(topo, choosable)
-    paths = [walked] + [walked + graph.shortest_path(cur, topo.vps[s])[1:] for s in slots]
+    if not slots:
+        return STOP
+    paths = [walked + graph.shortest_path(cur, topo.vps[s])[1:] for s in slots]
     score = ndtw(graph, paths, reference, margin)
     first = int(np.flatnonzero(score >= score.max() - TIE_TOL)[0])
-    return STOP if first == 0 else int(slots[first - 1])
+    return int(slots[first])
+
+
+def path_target(topo: TopoMap, reference: Sequence[str], t: int, choosable: np.ndarray) -> int:
+    """Teacher forcing's label (the reference's imitation learning): at decision ``t`` of an
+    agent that has followed the expert path, the slot of ``reference[t + 1]`` (stop at its
+    end); -1 when that node cannot be chosen (a path that returns to a visited node), for the
+    caller to fall back on the expert of :func:`goal_target` / :func:`fidelity_target`."""
+    if topo.current_viewpoint != reference[min(t, len(reference) - 1)]:
+        return -1
+    if t >= len(reference) - 1:
+        return STOP
+    s = topo.slot.get(reference[t + 1])
+    if s is None or not choosable[s]:
+        return -1
+    return int(s)

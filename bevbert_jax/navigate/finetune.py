@@ -1,0 +1,596 @@
+"""Online fine-tuning (``bevbert-jax finetune``) and running the agent on a split.
+
+One *iteration* (a schedule step) takes the next ``batch_size`` training episodes (a seeded
+permutation per epoch, a pure function of the seed and the iteration, so a resumed run sees the
+episodes a run that never stopped would), rolls them out twice and makes one update:
+
+1. teacher forcing: the agent follows the pseudo labels (weight ``agent.teacher_weight``,
+   0.2 for R2R/REVERIE and 0.8 for RxR as in the reference);
+2. student forcing: it follows its own sampled (``agent.student='sample'``) or greedy actions,
+   labelled at every state it reaches by the expert (``agent.expert``: goal-oriented for
+   R2R/REVERIE, fidelity-oriented (nDTW) for RxR), weight 1;
+3. both rollouts' recorded steps are replayed in one jitted loss (:meth:`Policy.episode_loss`)
+   and AdamW makes one update (lr 1e-5 in the reference's configs).
+
+Every ``eval.every`` iterations the agent walks every episode of ``eval.splits`` greedily (or
+the first ``agent.eval_episodes``); the scores (``eval/<split>/{sr,spl,ndtw,...}``) go to
+``W/metrics.jsonl`` and the parameters that are best by ``eval.best_metric`` (a sum such as
+``eval/val_unseen/sr+spl``) are exported to ``W/best``. Checkpoints, resume and exports are
+pre-training's (:mod:`bevbert_jax.checkpoint`): the workdir's latest checkpoint > ``ckpt.resume``
+> ``ckpt.init`` (a pre-training export; only the parameters the fine-tuning model has are
+taken) > scratch.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from bevbert_jax import checkpoint, config_checks, config_lib, logs, parallel
+from bevbert_jax.config_lib import ConfigError
+from bevbert_jax.errors import DataError
+
+log = logging.getLogger(__name__)
+
+# config keys a parameter file must share with the config it is used with: they change the
+# parameters' shapes or what the parameters mean (feature sizes, vocabulary, map geometry)
+FIT_KEYS = (
+    "model.hidden_size",
+    "model.num_heads",
+    "model.intermediate_size",
+    "model.text_layers",
+    "model.pano_layers",
+    "model.topo_layers",
+    "model.metric_layers",
+    "model.vocab_size",
+    "model.max_position_embeddings",
+    "model.type_vocab_size",
+    "model.text_position_offset",
+    "model.view_feat_dim",
+    "model.grid_feat_dim",
+    "model.angle_feat_dim",
+    "model.obj_feat_dim",
+    "model.max_action_steps",
+    "model.map_variant",
+    "model.fusion",
+    "maps.map_scale",
+    "maps.cell_size",
+)
+
+
+def _get(cfg, dotted: str):
+    node = cfg
+    for part in dotted.split("."):
+        if part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+def check_fits(cfg, other, what: str) -> None:
+    """DataError naming the first :data:`FIT_KEYS` key where ``other`` (the config a parameter
+    file was made with) differs from ``cfg``."""
+    for k in FIT_KEYS:
+        a, b = _get(other, k), _get(cfg, k)
+        if a is not None and b is not None and a != b:
+            raise DataError(
+                f"{what} was made with {k}={a!r} but the config has {k}={b!r}; use a config "
+                f"with {k}={a!r} (--config.{k}={a!r}) or parameters made for {b!r}"
+            )
+
+
+# ---- data -------------------------------------------------------------------------------------
+def ensure_world(cfg, say: Callable[[str], None] = print) -> None:
+    """Makes the synthetic world at ``data.root`` when the config asks for it and it is absent
+    (as pre-training does); refuses a missing data root otherwise."""
+    from bevbert_jax.maps import build
+
+    root = build.data_paths(cfg)["root"]
+    if bool(cfg.data.make_world) and not (root / "world.json").is_file():
+        from bevbert_jax.world.synthetic import make_world
+
+        if root.exists() and any(root.iterdir()):
+            raise DataError(
+                f"data.root={str(root)!r} exists but holds no synthetic world "
+                "(no world.json); point --config.data.root at a world, or at a new "
+                "folder where the world is made"
+            )
+        say(f"making the synthetic world in {root} (absent)")
+        make_world(cfg, root, progress=bool(cfg.log.progress), log=say)
+    elif not root.exists():
+        raise DataError(
+            f"data.root={str(root)!r} does not exist; point --config.data.root at "
+            "the dataset's folder (see README: where real data goes)"
+        )
+
+
+def load_split(cfg, split: str) -> tuple[list, list]:
+    """(instruction items, :class:`~bevbert_jax.navigate.env.Episode` s) of one split."""
+    from bevbert_jax.maps import build
+    from bevbert_jax.navigate import env as env_lib
+    from bevbert_jax.world import instructions, tokenizers
+
+    ann, dataset = build.annotation_file(cfg, split)
+    items = instructions.load_annotations(
+        ann,
+        dataset=dataset,
+        tokenizer=tokenizers.tokenizer_from_config(cfg),
+        max_len=int(cfg.model.max_text_len),
+    )
+    eps = env_lib.episodes_from_items(
+        items, int(cfg.model.max_text_len), int(cfg.model.pad_token_id)
+    )
+    return items, eps
+
+
+def scoring_dataset(cfg) -> str:
+    return "r2r" if str(cfg.data.dataset) == "synthetic" else str(cfg.data.dataset)
+
+
+def _bboxes(cfg):
+    from bevbert_jax.maps import build
+    from bevbert_jax.world import instructions
+
+    root = build.data_paths(cfg)["root"]
+    for name in ("BBoxes.json.gz", "BBoxes.json"):
+        p = root / "REVERIE" / name
+        if p.is_file():
+            return instructions.load_bboxes(p)
+    raise DataError(
+        f"REVERIE scoring needs {root / 'REVERIE' / 'BBoxes.json'} (the objects' viewpoints); "
+        "put the file there"
+    )
+
+
+# ---- the agent on a split -------------------------------------------------------------------
+def run_agent(
+    policy, params, env, episodes, *, progress: bool = False, desc: str = "episodes"
+) -> list[dict[str, Any]]:
+    """Greedy rollouts of every episode, ``cfg.batch_size`` at a time; the episode logs."""
+    from bevbert_jax.navigate.rollout import rollout
+
+    b = int(policy.cfg.batch_size)
+    out: list[dict[str, Any]] = []
+    bar = logs.Progress(len(episodes), enabled=progress, desc=desc) if progress else None
+    for i in range(0, len(episodes), b):
+        got, _ = rollout(policy, params, env, episodes[i : i + b], mode="argmax")
+        out.extend(got)
+        if bar is not None:
+            bar.update(min(i + b, len(episodes)))
+    if bar is not None:
+        bar.close()
+    return out
+
+
+def predictions(episode_logs, dataset: str):
+    """Submission entries (:class:`~bevbert_jax.evaluation.submission.Prediction`) of episode
+    logs; REVERIE's ``pred_obj_id`` is -1 where the agent saw no object at its stop."""
+    from bevbert_jax.evaluation.submission import Prediction
+
+    out = []
+    for e in episode_logs:
+        obj = e.get("pred_obj_id")
+        if dataset == "reverie" and obj is None:
+            obj = -1
+        out.append(Prediction(e["instr_id"], [tuple(s) for s in e["trajectory"]], obj))
+    return out
+
+
+def score(cfg, env, items, preds, split: str) -> dict[str, float]:
+    """The scorer's aggregate metrics of predictions on a split with expert paths."""
+    from bevbert_jax.evaluation import evaluate as E
+
+    dataset = scoring_dataset(cfg)
+    agg, _ = E.evaluate(
+        preds,
+        items,
+        env.scenes,
+        dataset,
+        spl=str(cfg.eval.spl),
+        bboxes=_bboxes(cfg) if dataset == "reverie" else None,
+        split=split,
+    )
+    return agg
+
+
+def has_paths(items) -> bool:
+    return all(len(it.path) > 1 for it in items)
+
+
+def make_policy(cfg, model, env):
+    """The :class:`~bevbert_jax.navigate.policy.Policy` of a model over an environment's store
+    (its grid-feature dtype and size)."""
+    from bevbert_jax.navigate.policy import Policy
+
+    shape, dtype = env.store.fields["grid_feats"][:2]
+    return Policy(cfg, model, np.dtype(dtype), int(shape[1]))
+
+
+# ---- state ----------------------------------------------------------------------------------
+def _abstract(cfg, model, tx, shardings):
+    from bevbert_jax.pretrain import step as step_lib
+
+    shapes = jax.eval_shape(step_lib._init_fn(cfg, model, tx), jax.random.key(0))
+    return jax.tree.map(
+        lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shapes, shardings
+    )
+
+
+def params_from_export(path, cfg, abstract_params) -> tuple[Any, list[str], Any]:
+    """The parameters of an export folder fitted to a model: the ones the model has (by path)
+    are taken, the ones it lacks are left out (e.g. the MLM head of a pre-training export).
+
+    Returns:
+      (params as numpy with the model's tree (None leaves where the export has none), the
+      paths the export lacks, the export's config).
+
+    Raises:
+      DataError: the export's config differs on a :data:`FIT_KEYS` key, or a shape differs.
+    """
+    params, ecfg, _ = checkpoint.load_export(path)
+    check_fits(cfg, ecfg, f"the export {path}")
+    flat = {"/".join(map(str, k)): v for k, v in _flatten(params)}
+    missing: list[str] = []
+
+    def pick(kp, target):
+        name = "/".join(_key_name(p) for p in kp)
+        if name not in flat:
+            missing.append(name)
+            return None
+        v = np.asarray(flat[name])
+        if tuple(v.shape) != tuple(target.shape):
+            raise DataError(
+                f"the export {path}: parameter {name} has shape {tuple(v.shape)} but the "
+                f"model needs {tuple(target.shape)}; the export was made with another model "
+                "config"
+            )
+        return v.astype(target.dtype)
+
+    picked = jax.tree_util.tree_map_with_path(pick, abstract_params)
+    return picked, missing, ecfg
+
+
+def _key_name(p) -> str:
+    return str(getattr(p, "key", getattr(p, "name", getattr(p, "idx", p))))
+
+
+def _flatten(tree, prefix=()):
+    if isinstance(tree, dict):
+        for k, v in tree.items():
+            yield from _flatten(v, prefix + (k,))
+    else:
+        yield prefix, tree
+
+
+def initial_state(cfg, workdir: Path, model, tx, shardings, rng):
+    """(state, start iteration, a sentence saying where from)."""
+    import jax.numpy as jnp
+
+    from bevbert_jax.pretrain import step as step_lib
+    from bevbert_jax.pretrain.step import TrainState
+
+    abstract = _abstract(cfg, model, tx, shardings)
+    src = checkpoint.resume_source(workdir, cfg)
+    if src.kind in ("workdir", "checkpoint"):
+        ck = checkpoint.Checkpoints(src.path)
+        try:
+            saved = ck.restore_config(src.step)
+            if saved.get("stage", "pretrain") != "finetune":
+                raise DataError(
+                    f"{src.path} holds a pre-training run; fine-tune in another --workdir "
+                    "with --config.ckpt.init=<its export>"
+                )
+            changes = checkpoint.check_same_config(saved, cfg)
+            restored = ck.restore(abstract, src.step)
+        finally:
+            ck.close()
+        what = ", ".join(f"{k}: {a} -> {b}" for k, a, b in changes)
+        return (
+            restored.state,
+            int(restored.step),
+            f"resumed from {src.path} step {restored.step}"
+            + (f" (changed: {what})" if what else ""),
+        )
+    fresh = jax.jit(step_lib._init_fn(cfg, model, tx), out_shardings=shardings)(rng)
+    if src.kind == "init" and src.format == "export":
+        picked, missing, _ = params_from_export(src.path, cfg, abstract.params)
+        base = jax.device_get(fresh.params)
+        params = jax.tree.map(lambda p, b: b if p is None else p, picked, base, is_leaf=_none)
+        params = jax.device_put(params, shardings.params)
+        state = jax.jit(
+            lambda p: TrainState(params=p, opt_state=tx.init(p), step=jnp.zeros((), jnp.int32)),
+            out_shardings=shardings,
+        )(params)
+        note = (
+            f" ({len(missing)} parameter arrays new: {', '.join(missing[:4])})" if missing else ""
+        )
+        return state, 0, f"initialised from the export {src.path}{note}"
+    if src.kind == "init":  # an LXMERT / torch state dict
+        return (
+            step_lib.init_train_state(cfg, model, parallel.make_mesh(cfg), rng, tx),
+            0,
+            (f"initialised from {src.path}"),
+        )
+    return fresh, 0, "initialised from scratch (no ckpt.init: the agent starts untrained)"
+
+
+def _none(x) -> bool:
+    return x is None
+
+
+# ---- the run ----------------------------------------------------------------------------------
+def _check_stage(cfg) -> None:
+    if str(cfg.stage) != "finetune":
+        raise ConfigError(
+            f"stage={cfg.stage!r}: fine-tuning needs a fine-tuning config (a *_finetune.py "
+            "file, or configs/synthetic.py which the finetune command loads with stage=finetune)"
+        )
+    if config_checks.parse_nav_metric_name(cfg.eval.best_metric) is None:  # pragma: no cover
+        raise ConfigError(f"eval.best_metric={cfg.eval.best_metric!r} is not a navigation metric")
+
+
+def order(seed: int, epoch: int, n: int) -> np.ndarray:
+    """The training episodes' order in an epoch (a pure function of seed and epoch)."""
+    return np.random.default_rng([int(seed), 7, int(epoch)]).permutation(n)
+
+
+def batch_indices(seed: int, iteration: int, batch_size: int, n: int) -> np.ndarray:
+    """Indices of iteration ``iteration``'s episodes: consecutive slices of the epochs'
+    permutations (an epoch's tail is topped up from the next epoch)."""
+    start = int(iteration) * int(batch_size)
+    out = []
+    while len(out) < batch_size:
+        epoch, pos = divmod(start + len(out), n)
+        perm = order(seed, epoch, n)
+        out.extend(perm[pos : pos + batch_size - len(out)].tolist())
+    return np.asarray(out, np.int64)
+
+
+def evaluate_splits(cfg, policy, params, env, splits: dict, say=print) -> dict[str, float]:
+    """``eval/<split>/<metric>`` of greedy rollouts on the validation splits."""
+    out: dict[str, float] = {}
+    limit = int(cfg.agent.eval_episodes)
+    for split, (items, eps) in splits.items():
+        if limit:
+            items, eps = items[:limit], eps[:limit]
+        got = run_agent(policy, params, env, eps)
+        agg = score(cfg, env, items, predictions(got, scoring_dataset(cfg)), split)
+        for k, v in agg.items():
+            out[f"eval/{split}/{k}"] = float(v)
+        out[f"eval/{split}/steps"] = float(np.mean([len(e["decisions"]) for e in got]))
+    return out
+
+
+def best_value(cfg, scores: dict[str, float]) -> float | None:
+    split, names = config_checks.parse_nav_metric_name(cfg.eval.best_metric)
+    vals = [scores.get(f"eval/{split}/{m}") for m in names]
+    if any(v is None for v in vals):
+        return None
+    return float(sum(vals))
+
+
+def finetune(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) -> dict[str, float]:
+    """Runs (or resumes) online fine-tuning in ``workdir``; returns the last logged metrics."""
+    import jax.numpy as jnp
+
+    from bevbert_jax.models import bevbert
+    from bevbert_jax.navigate.env import NavEnv
+    from bevbert_jax.navigate.policy import make_train_step
+    from bevbert_jax.navigate.rollout import rollout
+    from bevbert_jax.pretrain import metrics as metrics_lib
+    from bevbert_jax.pretrain import step as step_lib
+    from bevbert_jax.pretrain.optim import lr_schedule, make_optimizer
+
+    _check_stage(cfg)
+    workdir = Path(workdir)
+    lead = jax.process_index() == 0
+    if len(cfg.data.train_splits) != 1:
+        raise ConfigError(
+            f"data.train_splits={tuple(cfg.data.train_splits)}: fine-tuning reads one "
+            "training split; give one"
+        )
+    ensure_world(cfg, say)
+    env = NavEnv.from_config(cfg)
+    train_split = str(cfg.data.train_splits[0])
+    train_items, train_eps = load_split(cfg, train_split)
+    if not train_eps:
+        raise DataError(f"the {train_split} split has no episodes")
+    evals = {s: load_split(cfg, s) for s in cfg.eval.splits}
+    for s, (items, _) in evals.items():
+        if not has_paths(items):
+            raise ConfigError(
+                f"eval.splits holds {s!r}, which has no expert paths to score (a test split?); "
+                "validate on splits with references"
+            )
+    mesh = parallel.make_mesh(cfg)
+    model = bevbert.from_config(cfg)
+    tx = make_optimizer(cfg)
+    shardings = step_lib.state_shardings(cfg, model, mesh, tx)
+    rng = jax.random.key(int(cfg.seed))
+    state, start, where = initial_state(cfg, workdir, model, tx, shardings, rng)
+    total = int(cfg.schedule.total_steps)
+    b = int(cfg.batch_size)
+    say(
+        f"{where}; fine-tuning iterations {start}..{total} on {mesh.devices.size} device(s), "
+        f"{b} episodes x (teacher + {cfg.agent.student}) per iteration, "
+        f"{len(train_eps)} training episodes"
+    )
+    if lead:
+        config_lib.write_config(cfg, workdir)
+    policy = make_policy(cfg, model, env)
+    train_step = make_train_step(policy, mesh, tx, shardings, lr_schedule(cfg))
+    ckpts = checkpoint.Checkpoints(checkpoint.checkpoint_dir(workdir), cfg)
+    writer = logs.MetricsWriter(workdir, enabled=lead, start_step=start)
+    bar = logs.Progress(total, start_step=start, enabled=bool(cfg.log.progress) and lead)
+    best_name, best_mode = str(cfg.eval.best_metric), str(cfg.eval.best_mode)
+    best = _best_so_far(workdir, best_name)
+    tw = float(cfg.agent.teacher_weight)
+    pending: list[tuple[int, Any, float, float]] = []
+    last: dict[str, float] = {}
+    t_log = time.perf_counter()
+    try:
+        for it in range(start, total):
+            idx = batch_indices(int(cfg.seed), it, b, len(train_eps))
+            eps = [train_eps[i] for i in idx]
+            np_rng = np.random.default_rng([int(cfg.seed), 11, it])
+            t0 = time.perf_counter()
+            parts = []
+            if tw > 0:
+                _, rec = rollout(policy, state.params, env, eps, mode="teacher", record=True)
+                parts.append(rec.episodes(tw))
+            got, rec = rollout(
+                policy,
+                state.params,
+                env,
+                eps,
+                mode=str(cfg.agent.student),
+                rng=np_rng,
+                record=True,
+            )
+            parts.append(rec.episodes(1.0))
+            t_roll = time.perf_counter() - t0
+            episodes = {
+                k: (
+                    jnp.concatenate([p[k] for p in parts])
+                    if isinstance(parts[0][k], jax.Array)
+                    else np.concatenate([p[k] for p in parts])
+                )
+                for k in parts[0]
+            }
+            state, m = train_step(state, episodes, rng)
+            sr = float(np.mean([_success(env, e) for e in got]))
+            pending.append((it + 1, m, t_roll, sr))
+            done = it + 1
+            if done % int(cfg.log.every) == 0 or done == total:
+                last = _flush(pending, writer, b, time.perf_counter() - t_log)
+                pending, t_log = [], time.perf_counter()
+                bar.update(done, loss=last.get("train/loss"))
+            else:
+                bar.update(done)
+            if int(cfg.eval.every) > 0 and (done % int(cfg.eval.every) == 0 or done == total):
+                t_eval = time.perf_counter()
+                scores = evaluate_splits(cfg, policy, state.params, env, evals, say)
+                scores["perf/eval_seconds"] = time.perf_counter() - t_eval
+                t_log += scores["perf/eval_seconds"]
+                writer.write(done, scores)
+                last.update(scores)
+                say(_summary(done, scores, cfg))
+                value = best_value(cfg, scores)
+                if value is not None and metrics_lib.is_better(value, best, best_mode):
+                    best = value
+                    params = checkpoint.gather_params(state)
+                    if lead:
+                        checkpoint.export(
+                            {"params": params}, workdir / "best", cfg, step=done, overwrite=True
+                        )
+                        _write_best(workdir, best_name, value, done)
+            ckpts.save(done, state, {"iteration": done})
+        if ckpts.latest_step() != total:
+            ckpts.save(total, state, {"iteration": total}, force=True)
+    finally:
+        ckpts.wait_until_finished()
+        ckpts.close()
+        bar.close()
+        writer.close()
+    say(
+        f"done: iteration {total}; checkpoints in {checkpoint.checkpoint_dir(workdir)}, metrics "
+        f"in {workdir / 'metrics.jsonl'}"
+    )
+    return last
+
+
+def _success(env, e: dict) -> float:
+    if not e["expert_path"]:
+        return float("nan")
+    g = env.graph(e["scan"])
+    return float(g.distance(e["trajectory"][-1][0], e["expert_path"][-1]) <= 3.0)
+
+
+def _flush(pending, writer, batch_size: int, dt: float) -> dict[str, float]:
+    fetched = jax.device_get([m for _, m, _, _ in pending])
+    for (step, _, _, _), m in zip(pending, fetched):
+        logs.check_finite(m, step, "finetune", [])
+    step = pending[-1][0]
+    out = {
+        "train/loss": float(np.mean([float(m["loss"]) for m in fetched])),
+        "train/nav_loss": float(np.mean([float(m["nav_loss"]) for m in fetched])),
+        "train/grad_norm": float(fetched[-1]["grad_norm"]),
+        "train/lr": float(fetched[-1]["lr"]),
+        "train/student_sr": float(np.nanmean([p[3] for p in pending])),
+        "perf/episodes_per_sec": len(pending) * batch_size / max(dt, 1e-9),
+        "perf/rollout_share": float(sum(p[2] for p in pending)) / max(dt, 1e-9),
+    }
+    if any(float(m["og_loss"]) for m in fetched):
+        out["train/og_loss"] = float(np.mean([float(m["og_loss"]) for m in fetched]))
+    writer.write(step, out)
+    return out
+
+
+def _summary(step: int, scores: dict[str, float], cfg) -> str:
+    parts = []
+    for split in cfg.eval.splits:
+        keys = ("sr", "spl", "ndtw") + (("rgs",) if scoring_dataset(cfg) == "reverie" else ())
+        vals = ", ".join(
+            f"{k.upper()} {scores[f'eval/{split}/{k}']:.3f}"
+            for k in keys
+            if f"eval/{split}/{k}" in scores
+        )
+        parts.append(f"{split}: {vals}")
+    return f"iteration {step}: " + "; ".join(parts)
+
+
+def _best_so_far(workdir: Path, name: str) -> float | None:
+    try:
+        d = json.loads((workdir / "best.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return float(d["value"]) if d.get("metric") == name else None
+
+
+def _write_best(workdir: Path, name: str, value: float, step: int) -> None:
+    from bevbert_jax import fileio
+
+    fileio.write_json(workdir / "best.json", {"metric": name, "value": value, "step": step})
+
+
+# ---- an export as an agent (``bevbert-jax evaluate --checkpoint``) -----------------------------
+def load_agent(cfg, export_path):
+    """(policy, params, env) of an export run with ``cfg`` (the export's own config, or one it
+    fits: :func:`check_fits`). Every parameter the agent needs must be in the export."""
+    from bevbert_jax.models import bevbert
+    from bevbert_jax.navigate.env import NavEnv
+
+    model = bevbert.from_config(cfg)
+    abstract = bevbert.param_shapes(model, cfg)
+    picked, missing, _ = params_from_export(export_path, cfg, abstract)
+    if missing:
+        raise DataError(
+            f"the export {export_path} lacks {len(missing)} parameter arrays the agent needs "
+            f"({', '.join(missing[:3])}); export a fine-tuned run (W/best of bevbert-jax "
+            "finetune)"
+        )
+    env = NavEnv.from_config(cfg)
+    return make_policy(cfg, model, env), picked, env
+
+
+def agent_on_split(cfg, export_path, split: str, submission_path, episodes_path) -> dict:
+    """Runs an export's agent greedily on every episode of ``split``; writes the submission
+    (the benchmark format) and the episode logs (JSON lines, for show-episode)."""
+    from bevbert_jax import fileio
+    from bevbert_jax.evaluation import submission
+
+    policy, params, env = load_agent(cfg, export_path)
+    items, eps = load_split(cfg, split)
+    got = run_agent(policy, params, env, eps, progress=bool(cfg.log.progress), desc=split)
+    dataset = scoring_dataset(cfg)
+    submission.write_predictions(submission_path, predictions(got, dataset), dataset)
+    text = "".join(json.dumps(e) + "\n" for e in got)
+    fileio.write_bytes(Path(episodes_path), text.encode())
+    return {"episodes": len(got), "has_paths": has_paths(items)}

@@ -1,0 +1,462 @@
+"""The agent's jitted model steps: a gradient-free policy step and a replayed episode loss.
+
+The rollout (:mod:`bevbert_jax.navigate.rollout`) is a Python loop that, at each decision step,
+updates every episode's topo map on the host and calls :meth:`Policy.step` once for all the
+episodes still running. What the step needs is split in two:
+
+*Buffers* (on the device, one row per episode, kept for the whole episode; :meth:`Policy.buffers`)
+  ``txt`` [B, L, D] the instruction, encoded once at the start (:meth:`Policy.encode_text`);
+  ``tokens`` [B, T, V + O, D] the contextual pano tokens of every step, each panorama encoded
+  once, at the step that observed it; ``grid`` [B, T, 12, G, G, Dg], ``depth`` [B, T, 12, G, G]
+  and ``pos`` [B, T, 3] the grid features, depth and camera position observed at each step, from
+  which the kappa-order metric map of any later step is built on the device.
+
+*Step inputs* (from the host, small; :data:`STEP_FIELDS`)
+  the new panorama (``pano_*`` [b, V, ...], ``obj_*`` [b, O, ...]) and its grid features, depth
+  and position, plus the topo map's arrays at this step (``node_*``, ``map_nav``,
+  ``map_start_loc_fts``), the buffer steps of the kappa-order nodes (``kappa_idx``,
+  ``kappa_mask``) and the agent's pose (``agent_pos``, ``agent_heading``).
+
+The step writes the new panorama's tokens and observations into the buffers at step ``t`` (in
+place: the buffers are donated), gathers each node's features from the token buffer, builds
+the metric map from the buffered grid features of the kappa-order nodes and scores the
+actions. Only the running episodes are computed: their rows are packed into the smallest
+bucket (a power of two, or B) that holds them, so a finished episode costs no model time and
+the step compiles once per bucket size, never per step.
+
+The episode loss (:meth:`Policy.loss`) *replays* what the rollout recorded: the instruction and
+every step's panorama are encoded again (with gradients, dropout on), then a ``lax.scan`` over
+the steps rebuilds each step's inputs exactly as the rollout's step did and adds the step's
+cross-entropy. The scan body is rematerialised (``jax.checkpoint``) and the panorama encoding
+too, so the backward pass keeps the recorded inputs and one step's activations instead of every
+step's: memory grows with the inputs, not with the activations of the episode. With dropout off,
+the replay's logits equal the rollout's (tested), so the loss is the loss of the actions taken.
+
+Differences from the reference: it samples student-forcing actions from the network in train
+mode (dropout on); our rollout acts with the eval-mode network and applies dropout in the
+replay only.
+"""
+
+from __future__ import annotations
+
+import collections
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from bevbert_jax import batch as batch_lib
+from bevbert_jax import geometry, parallel
+from bevbert_jax.maps import metric_jax
+from bevbert_jax.maps.build import MAP_VIEW_HEADINGS
+from bevbert_jax.models.layers import NEG_INF
+from bevbert_jax.models.pano import gather_nodes
+
+IGNORE = -1  # target of a step without a label (padding, finished episodes)
+
+# per-step inputs from the host, with their per-row shapes (letters as in bevbert_jax.batch)
+OBS_FIELDS = ("pano_feats", "pano_angles", "pano_nav_types", "pano_mask", "grid", "depth", "pos")
+OBJ_FIELDS = ("obj_feats", "obj_angles", "obj_boxes", "obj_mask")
+MAP_FIELDS = (
+    "node_view_idx",
+    "node_view_w",
+    "node_step_ids",
+    "node_loc_fts",
+    "node_mask",
+    "node_visited",
+    "node_dists",
+    "node_cell",
+    "map_nav",
+    "map_start_loc_fts",
+    "kappa_idx",
+    "kappa_mask",
+    "agent_pos",
+    "agent_heading",
+)
+
+
+def step_spec(
+    cfg, grid_dtype=np.float16, grid_size: int = geometry.GRID
+) -> dict[str, tuple[tuple[int, ...], Any]]:
+    """``{field: (per-row shape, dtype)}`` of one step's host inputs (obs + map fields)."""
+    s = batch_lib.sizes(cfg)
+    V, F, A, N, K, S, O = s["V"], s["F"], s["A"], s["N"], s["K"], s["S"], s["O"]  # noqa: N806, E741
+    G, Dg = int(grid_size), s["Dg"]  # noqa: N806
+    Kk = int(cfg.maps.max_kappa_nodes)  # noqa: N806
+    h = geometry.NUM_HEADINGS
+    spec = dict(
+        pano_feats=((V, F), np.float32),
+        pano_angles=((V, A), np.float32),
+        pano_nav_types=((V,), np.int32),
+        pano_mask=((V,), bool),
+        grid=((h, G, G, Dg), np.dtype(grid_dtype)),
+        depth=((h, G, G), np.float32),
+        pos=((3,), np.float32),
+        node_view_idx=((N, K), np.int32),
+        node_view_w=((N, K), np.float32),
+        node_step_ids=((N,), np.int32),
+        node_loc_fts=((N, batch_lib.LOC_DIM), np.float32),
+        node_mask=((N,), bool),
+        node_visited=((N,), bool),
+        node_dists=((N, N), np.float32),
+        node_cell=((N,), np.int32),
+        map_nav=((S, S), bool),
+        map_start_loc_fts=((batch_lib.LOC_DIM,), np.float32),
+        kappa_idx=((Kk,), np.int32),
+        kappa_mask=((Kk,), bool),
+        agent_pos=((3,), np.float32),
+        agent_heading=((), np.float32),
+    )
+    if O:
+        spec.update(
+            obj_feats=((O, s["Fo"]), np.float32),
+            obj_angles=((O, A), np.float32),
+            obj_boxes=((O, 3), np.float32),
+            obj_mask=((O,), bool),
+        )
+    return spec
+
+
+def buckets(batch_size: int) -> tuple[int, ...]:
+    """Row counts the policy step compiles for: powers of two below ``batch_size``, and it."""
+    out, b = [], 1
+    while b < batch_size:
+        out.append(b)
+        b *= 2
+    return tuple(out) + (int(batch_size),)
+
+
+def bucket_for(n: int, batch_size: int) -> int:
+    """The smallest bucket that holds ``n`` running episodes."""
+    return next(b for b in buckets(batch_size) if b >= n)
+
+
+# ---- the model stages as functions of a bound module (model.apply(..., method=...)) ----------
+def _encode_panos(module, obs: dict, deterministic: bool):
+    """Pano tokens [B, T, V + O, D] of panoramas [B, T, V, ...] (feature dropout first)."""
+    drop = lambda x: module.feat_drop(x, deterministic=deterministic)  # noqa: E731
+    has_obj = module.has_objects and "obj_feats" in obs
+    tokens, _ = module.encode_pano(
+        drop(obs["pano_feats"]),
+        obs["pano_angles"],
+        obs["pano_nav_types"],
+        obs["pano_mask"],
+        drop(obs["obj_feats"]) if has_obj else None,
+        obs.get("obj_angles") if has_obj else None,
+        obs.get("obj_boxes") if has_obj else None,
+        obs.get("obj_mask") if has_obj else None,
+        deterministic,
+    )
+    return tokens
+
+
+def _navigate(module, txt, txt_mask, tokens, cur, step: dict, map_feats, map_mask, deterministic):
+    """Scores of one step from the rows' token buffers [b, T, K, D] and the step's inputs."""
+    if module.has_topo:
+        node_feats = gather_nodes(tokens, step["node_view_idx"], step["node_view_w"])
+    else:
+        node_feats = jnp.zeros(step["node_mask"].shape + (module.hidden,), module.dtype)
+    obj_embeds = obj_mask = None
+    if module.has_objects and "obj_mask" in step:
+        cur_tok = jnp.take_along_axis(tokens, cur[:, None, None, None], axis=1)[:, 0]  # [b, K, D]
+        v = cur_tok.shape[1] - step["obj_mask"].shape[-1]
+        obj_embeds, obj_mask = cur_tok[:, v:], step["obj_mask"]
+    feats = module.feat_drop(map_feats, deterministic=deterministic) if module.has_metric else None
+    return module.navigate(
+        txt,
+        txt_mask,
+        node_feats,
+        step["node_step_ids"],
+        step["node_loc_fts"],
+        step["node_mask"],
+        step["node_visited"],
+        step["node_dists"],
+        feats,
+        step["map_nav"],
+        map_mask,
+        step["map_start_loc_fts"],
+        step["node_cell"],
+        obj_embeds,
+        obj_mask,
+        deterministic,
+    )
+
+
+def _metric_map(cfg, grid, depth, pos, step: dict):
+    """The kappa-order metric map [b, S, S, Dg] and its observed cells [b, S, S] of one step,
+    from the rows' buffered observations (grid [b, T, 12, G, G, Dg], depth, pos [b, T, 3])."""
+    idx = step["kappa_idx"]  # [b, Kk] buffer steps of the kappa-order nodes
+    take = lambda a: jnp.take_along_axis(  # noqa: E731
+        a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), axis=1
+    )
+    k = idx.shape[1]
+    headings = jnp.broadcast_to(
+        jnp.asarray(MAP_VIEW_HEADINGS, jnp.float32), (idx.shape[0], k, len(MAP_VIEW_HEADINGS))
+    )
+    feats, counts = metric_jax.build_metric_maps_jax(
+        take(grid),
+        take(depth),
+        headings,
+        take(pos),
+        step["agent_pos"],
+        step["agent_heading"],
+        step["kappa_mask"],
+        map_scale=int(cfg.maps.map_scale),
+        cell_size=float(cfg.maps.cell_size),
+        height_threshold=float(cfg.maps.height_threshold),
+    )
+    return jax.lax.stop_gradient(feats), counts > 0
+
+
+def _split(step: dict):
+    obs = {k: step[k] for k in OBS_FIELDS + OBJ_FIELDS if k in step}
+    return obs
+
+
+def cross_entropy(logits, target):
+    """Per-row cross-entropy [b] of logits [b, N] (NEG_INF = not choosable) against ``target``
+    [b] (:data:`IGNORE` rows, and targets that are not choosable, give 0)."""
+    logits = logits.astype(jnp.float32)
+    ok = (target >= 0) & (
+        jnp.take_along_axis(logits, jnp.maximum(target, 0)[:, None], axis=1)[:, 0] > NEG_INF / 2
+    )
+    logp = jax.nn.log_softmax(logits, axis=-1)
+    picked = jnp.take_along_axis(logp, jnp.maximum(target, 0)[:, None], axis=1)[:, 0]
+    return jnp.where(ok, -picked, 0.0), ok
+
+
+class Policy:
+    """The jitted steps of one model and config (each compiled once per shape).
+
+    Args:
+      cfg: the fine-tuning config.
+      model: :func:`bevbert_jax.models.bevbert.from_config` of it.
+      grid_dtype: the observation store's grid-feature dtype (the buffers keep it).
+      grid_size: grid cells per view side (G).
+    """
+
+    def __init__(self, cfg, model, grid_dtype=np.float16, grid_size: int = geometry.GRID):
+        self.cfg, self.model = cfg, model
+        self.sizes = batch_lib.sizes(cfg)
+        self.grid_dtype = np.dtype(grid_dtype)
+        self.spec = step_spec(cfg, self.grid_dtype, grid_size)
+        self.traces: collections.Counter[str] = collections.Counter()
+        self._text = jax.jit(self._text_fn)
+        self._step = jax.jit(self._step_fn, donate_argnums=(1,))
+
+    # ---- rollout ----------------------------------------------------------------------------
+    def buffers(self, batch_size: int, params) -> dict[str, jax.Array]:
+        """Zero buffers of ``batch_size`` episode rows (see the module doc)."""
+        s = self.sizes
+        T = s["T"]  # noqa: N806
+        tok = jax.eval_shape(
+            lambda p: self.model.apply(
+                {"params": p},
+                self._zero_obs(1, 1),
+                True,
+                method=_encode_panos,
+            ),
+            params,
+        )
+        spec = self.spec
+        out = {
+            "tokens": jnp.zeros((batch_size, T) + tok.shape[2:], tok.dtype),
+            "grid": jnp.zeros((batch_size, T) + spec["grid"][0], spec["grid"][1]),
+            "depth": jnp.zeros((batch_size, T) + spec["depth"][0], np.float32),
+            "pos": jnp.zeros((batch_size, T, 3), np.float32),
+        }
+        return out
+
+    def _zero_obs(self, b: int, t: int) -> dict:
+        keys = ("pano_feats", "pano_angles", "pano_nav_types", "pano_mask") + OBJ_FIELDS
+        return {
+            k: jnp.zeros((b, t) + self.spec[k][0], self.spec[k][1]) for k in keys if k in self.spec
+        }
+
+    def _text_fn(self, params, txt_ids, txt_mask):
+        self.traces["text"] += 1
+        return self.model.apply({"params": params}, txt_ids, txt_mask, True, method="encode_text")
+
+    def encode_text(self, params, txt_ids, txt_mask) -> jax.Array:
+        """The instructions [B, L] -> contextual words [B, L, D] (eval mode, once per episode)."""
+        return self._text(params, jnp.asarray(txt_ids), jnp.asarray(txt_mask))
+
+    def _step_fn(self, params, bufs, txt, txt_mask, rows, t, step):
+        self.traces[f"step/{rows.shape[0]}"] += 1
+        model, cfg = self.model, self.cfg
+        b_all = bufs["tokens"].shape[0]
+        p = {"params": params}
+        obs = {k: v[:, None] for k, v in _split(step).items()}  # [b, 1, ...]
+        tok = model.apply(p, obs, True, method=_encode_panos)[:, 0]  # [b, K, D]
+        new = dict(bufs)
+        new["tokens"] = (
+            bufs["tokens"].at[rows, t].set(tok.astype(bufs["tokens"].dtype), mode="drop")
+        )
+        for k, src in (("grid", "grid"), ("depth", "depth"), ("pos", "pos")):
+            new[k] = bufs[k].at[rows, t].set(step[src].astype(bufs[k].dtype), mode="drop")
+        r = jnp.clip(rows, 0, b_all - 1)
+        tokens = new["tokens"][r]
+        map_feats, map_mask = _metric_map(cfg, new["grid"][r], new["depth"][r], new["pos"][r], step)
+        out = model.apply(
+            p, txt[r], txt_mask[r], tokens, t, step, map_feats, map_mask, True, method=_navigate
+        )
+        keep = {k: out[k] for k in ("fused_logits", "gate", "og_logits") if k in out}
+        return new, keep
+
+    def step(self, params, bufs, txt, txt_mask, rows, t, step: dict):
+        """One decision of the running episodes.
+
+        Args:
+          params: model params.
+          bufs: :meth:`buffers` (donated: use the returned ones).
+          txt, txt_mask: [B, L, D] / [B, L] from :meth:`encode_text`.
+          rows: int32 [b] buffer row of each running episode (``B``: a padding row, dropped).
+          t: int32 [b] the step index of each row (its number of earlier decisions).
+          step: ``{field: [b, ...]}`` of :func:`step_spec` for those rows.
+
+        Returns:
+          (buffers, ``{fused_logits [b, N], gate [b] (, og_logits [b, O])}`` float32).
+        """
+        return self._step(params, bufs, txt, txt_mask, rows, t, step)
+
+    # ---- replayed loss ------------------------------------------------------------------------
+    def episode_loss(self, params, episodes: dict, rng, deterministic: bool = False):
+        """The recorded episodes' loss (see the module doc).
+
+        Args:
+          params: model params (differentiated).
+          episodes: ``txt_ids``, ``txt_mask`` [E, L]; ``grid``, ``depth``, ``pos`` [E, T, ...]
+            (the rollout's buffers); every other field of :func:`step_spec` as [E, T, ...];
+            ``target`` [E, T] int32 (the pseudo-label slot; :data:`IGNORE` where no step was
+            taken), ``og_target`` [E, T] (REVERIE; IGNORE without a label), ``weight`` [E]
+            float32 (the rollout's loss weight). The sum is divided by ``cfg.batch_size`` (the
+            episodes of one rollout), as the reference divides by its batch size.
+          rng: dropout key.
+          deterministic: no dropout (for tests: then the logits are the rollout's).
+
+        Returns:
+          (loss [], aux dict: ``nav_loss``, ``og_loss``, ``steps`` (labelled steps), ``logits``
+          [T, E, N] the replayed fused logits).
+        """
+        model, cfg = self.model, self.cfg
+        p = {"params": params}
+        k_txt, k_pano, k_nav = jax.random.split(rng, 3)
+        txt = model.apply(
+            p,
+            episodes["txt_ids"],
+            episodes["txt_mask"],
+            deterministic,
+            method="encode_text",
+            rngs={"dropout": k_txt},
+        )
+        obs = {
+            k: episodes[k]
+            for k in ("pano_feats", "pano_angles", "pano_nav_types", "pano_mask") + OBJ_FIELDS
+            if k in episodes
+        }
+
+        @jax.checkpoint
+        def encode(params, obs):
+            return model.apply(
+                {"params": params},
+                obs,
+                deterministic,
+                method=_encode_panos,
+                rngs={"dropout": k_pano},
+            )
+
+        tokens = encode(params, obs)  # [E, T, K, D]
+        per_step = {k: jnp.swapaxes(episodes[k], 0, 1) for k in MAP_FIELDS if k in episodes}
+        if "obj_mask" in episodes:
+            per_step["obj_mask"] = jnp.swapaxes(episodes["obj_mask"], 0, 1)
+        xs = dict(
+            step=per_step,
+            target=jnp.swapaxes(episodes["target"], 0, 1),
+            og_target=jnp.swapaxes(episodes["og_target"], 0, 1),
+            t=jnp.arange(episodes["target"].shape[1], dtype=jnp.int32),
+        )
+        weight = episodes["weight"].astype(jnp.float32)
+        og_weight = float(cfg.agent.og_weight)
+        e = weight.shape[0]
+
+        @jax.checkpoint
+        def body(params, tokens, txt, x):
+            step = x["step"]
+            cur = jnp.full((e,), x["t"], jnp.int32)
+            map_feats, map_mask = _metric_map(
+                cfg, episodes["grid"], episodes["depth"], episodes["pos"], step
+            )
+            out = model.apply(
+                {"params": params},
+                txt,
+                episodes["txt_mask"],
+                tokens,
+                cur,
+                step,
+                map_feats,
+                map_mask,
+                deterministic,
+                method=_navigate,
+                rngs={"dropout": jax.random.fold_in(k_nav, x["t"])},
+            )
+            ce, ok = cross_entropy(out["fused_logits"], x["target"])
+            nav = jnp.sum(ce * weight)
+            og = jnp.zeros((), jnp.float32)
+            if "og_logits" in out:
+                oce, _ = cross_entropy(out["og_logits"], x["og_target"])
+                og = jnp.sum(oce * weight) * og_weight
+            return nav, og, jnp.sum(ok), out["fused_logits"]
+
+        def scan_fn(carry, x):
+            nav, og, n, logits = body(params, tokens, txt, x)
+            return (carry[0] + nav, carry[1] + og, carry[2] + n), logits
+
+        (nav, og, n), logits = jax.lax.scan(
+            scan_fn, (jnp.zeros(()), jnp.zeros(()), jnp.zeros((), jnp.int32)), xs
+        )
+        norm = float(cfg.batch_size)
+        loss = (nav + og) / norm
+        return loss, dict(nav_loss=nav / norm, og_loss=og / norm, steps=n, logits=logits)
+
+
+def make_train_step(policy: Policy, mesh, tx, shardings, schedule):
+    """``(state, episodes, rng) -> (state, metrics)``: the replayed loss, its gradient and one
+    optimiser update (jitted once; ``state`` donated). Episodes are split over the mesh's data
+    axis."""
+    from bevbert_jax.pretrain.step import TrainState
+
+    def fn(state, episodes, rng):
+        policy.traces["train"] += 1
+        rng = jax.random.fold_in(rng, state.step)
+
+        def loss_fn(params):
+            loss, aux = policy.episode_loss(params, episodes, rng)
+            aux.pop("logits")
+            return loss, aux
+
+        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        new = TrainState(
+            params=optax.apply_updates(state.params, updates),
+            opt_state=opt_state,
+            step=state.step + 1,
+        )
+        metrics = {
+            "loss": loss,
+            "nav_loss": aux["nav_loss"],
+            "og_loss": aux["og_loss"],
+            "labelled_steps": aux["steps"],
+            "grad_norm": optax.tree.norm(grads),
+            "lr": jnp.asarray(schedule(state.step), jnp.float32),
+        }
+        return new, metrics
+
+    rep = parallel.replicated(mesh)
+    return jax.jit(
+        fn,
+        in_shardings=(shardings, parallel.batch_sharding(mesh), rep),
+        out_shardings=(shardings, rep),
+        donate_argnums=0,
+    )
