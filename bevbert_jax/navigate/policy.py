@@ -322,7 +322,9 @@ class Policy:
         return self._step(params, bufs, txt, txt_mask, rows, t, step)
 
     # ---- replayed loss ------------------------------------------------------------------------
-    def episode_loss(self, params, episodes: dict, rng, deterministic: bool = False):
+    def episode_loss(
+        self, params, episodes: dict, rng, deterministic: bool = False, remat: bool = True
+    ):
         """The recorded episodes' loss (see the module doc).
 
         Args:
@@ -335,6 +337,9 @@ class Policy:
             episodes of one rollout), as the reference divides by its batch size.
           rng: dropout key.
           deterministic: no dropout (for tests: then the logits are the rollout's).
+          remat: rematerialise the panorama encoding and every step (the default); False keeps
+            every step's activations for the backward pass, as whole-episode autograd does
+            (benchmarks compare the two).
 
         Returns:
           (loss [], aux dict: ``nav_loss``, ``og_loss``, ``steps`` (labelled steps), ``logits``
@@ -357,7 +362,9 @@ class Policy:
             if k in episodes
         }
 
-        @jax.checkpoint
+        ckpt = jax.checkpoint if remat else (lambda f: f)
+
+        @ckpt
         def encode(params, obs):
             return model.apply(
                 {"params": params},
@@ -381,7 +388,7 @@ class Policy:
         og_weight = float(cfg.agent.og_weight)
         e = weight.shape[0]
 
-        @jax.checkpoint
+        @ckpt
         def body(params, tokens, txt, x):
             step = x["step"]
             cur = jnp.full((e,), x["t"], jnp.int32)

@@ -27,7 +27,7 @@ from bevbert_jax import batch as batch_lib
 from bevbert_jax import geometry, registry
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps.topo import STOP, TopoMap, pano_fields, topo_kwargs
-
+from bevbert_jax.navigate import experts
 from bevbert_jax.navigate.policy import IGNORE, Policy, bucket_for
 
 MODES = ("teacher", "sample", "argmax")
@@ -249,8 +249,6 @@ def rollout(
             ok = choosable(a, variant)
             masks[i] = ok
             if need_labels:
-                from bevbert_jax.navigate import experts
-
                 label = -1
                 if mode == "teacher":  # imitation: the next node of the expert path
                     label = experts.path_target(r.topo, r.ep.path, t, ok)
