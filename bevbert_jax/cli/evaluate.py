@@ -251,7 +251,6 @@ def run(args) -> int:
 def run_checkpoint(args) -> int:
     """``--checkpoint E --split S``: the agent's greedy episodes on S -> submission (+ episode
     logs) -> scored as ``--predictions`` would score that file."""
-    from bevbert_jax import checkpoint, config_lib
     from bevbert_jax.cli.common import writable_file
     from bevbert_jax.navigate import finetune
 
@@ -260,27 +259,7 @@ def run_checkpoint(args) -> int:
     if args.annotations:
         raise DataError("--checkpoint runs the agent on the config's --split; drop --annotations")
     exp = Path(args.checkpoint)
-    if args.config:
-        cfg = config_lib.load_config(args.config, args.config_overrides, stage="finetune")
-    else:
-        _, ecfg, _ = checkpoint.load_export(exp)
-        cfg = config_lib.from_json_dict(config_lib.to_json_dict(ecfg))
-        if str(cfg.get("stage", "pretrain")) != "finetune":
-            raise DataError(
-                f"{exp} is a pre-training export; its config has no agent. Fine-tune it "
-                "(bevbert-jax finetune --config.ckpt.init=...) or pass --config with a "
-                "fine-tuning config to run it as an agent"
-            )
-        cfg.unlock()
-        config_lib.apply_overrides(
-            cfg,
-            [
-                (k[len("config.") :] if k.startswith("config.") else k, v)
-                for k, _, v in (o.partition("=") for o in args.config_overrides)
-            ],
-        )
-        cfg.lock()
-        config_lib.validate(cfg)
+    cfg = finetune.agent_config(exp, args.config, args.config_overrides)
     out = writable_file(
         "--out",
         Path(args.out) if args.out else Path(f"scores_{args.split}.json"),

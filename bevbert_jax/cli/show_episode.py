@@ -4,6 +4,10 @@
 
     bevbert-jax show-episode --episodes episodes.jsonl (--instr-id ID | --index K) \\
         [--config synthetic] [--out episode.png] [--dpi 120]
+    bevbert-jax show-episode --checkpoint W2/best --split val_unseen --index 0
+
+The second form runs a fine-tuned export's agent on that episode first (the export's config
+gives the data paths unless ``--config`` names a fine-tuning config it fits).
 
 ``--episodes`` is an episode log, one JSON object per line as the rollout writes it (format in
 the navigate spec); ``--instr-id`` picks an episode by id, ``--index`` by its 0-based line
@@ -38,6 +42,12 @@ def add_arguments(p) -> None:
     src.add_argument(
         "--episodes", default=None, help="episode log (JSONL, one episode per line) to draw from"
     )
+    src.add_argument(
+        "--checkpoint",
+        default=None,
+        help="or an export (a fine-tuned agent): run it on the episode of --split first",
+    )
+    src.add_argument("--split", default=None, help="with --checkpoint: the split, e.g. val_unseen")
     pick = p.add_mutually_exclusive_group(required=True)
     pick.add_argument("--instr-id", default=None, help="the episode's instr_id, e.g. 4332_0")
     pick.add_argument(
@@ -45,8 +55,9 @@ def add_arguments(p) -> None:
     )
     p.add_argument(
         "--config",
-        default="synthetic",
-        help="config file[:variant] for the data paths (graph, floor plan); default synthetic",
+        default=None,
+        help="config file[:variant] for the data paths (graph, floor plan); default synthetic, "
+        "with --checkpoint the export's own config",
     )
     p.add_argument(
         "--out",
@@ -224,15 +235,25 @@ def run(args) -> int:
 
     if args.out is not None:
         image_out("--out", args.out)  # a bad --out fails before any work
-    if not args.episodes:
+    if bool(args.episodes) == bool(args.checkpoint):
         raise DataError(
-            "say which episodes to draw from: --episodes FILE.jsonl (the rollout's episode log) "
-            "with --instr-id ID or --index K"
+            "say which episode to draw: --episodes FILE.jsonl (the rollout's episode log) or "
+            "--checkpoint EXPORT --split NAME (run the agent), with --instr-id ID or --index K"
         )
-    cfg = config_lib.load_config(args.config, args.config_overrides)
-    episode = load_episode(args.episodes, instr_id=args.instr_id, index=args.index)
+    if args.checkpoint:
+        from bevbert_jax.navigate import finetune
+
+        if not args.split:
+            raise DataError("--checkpoint needs --split NAME, the split of the episode")
+        cfg = finetune.agent_config(Path(args.checkpoint), args.config, args.config_overrides)
+        episode = finetune.agent_episode(
+            cfg, Path(args.checkpoint), args.split, instr_id=args.instr_id, index=args.index
+        )
+    else:
+        cfg = config_lib.load_config(args.config or "synthetic", args.config_overrides)
+        episode = load_episode(args.episodes, instr_id=args.instr_id, index=args.index)
     out, _ = image_out("--out", args.out or default_out(episode["instr_id"]))
-    if out.resolve() == Path(args.episodes).resolve():
+    if args.episodes and out.resolve() == Path(args.episodes).resolve():
         raise DataError(f"--out {out} is the --episodes file; pass another --out")
     out = render(cfg, episode, out, dpi=args.dpi)
     print(f"wrote {out}")

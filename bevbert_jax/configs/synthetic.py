@@ -56,7 +56,9 @@ def get_config(arg=None):
     if stage == "finetune":
         synthetic_finetune(c)
     elif stage not in ("", "pretrain"):
-        raise config_lib.ConfigError(f"configs/synthetic.py:stage={stage}: use pretrain or finetune")
+        raise config_lib.ConfigError(
+            f"configs/synthetic.py:stage={stage}: use pretrain or finetune"
+        )
     return config_lib.apply_arg(c, arg, common.ALIASES)
 
 

@@ -561,6 +561,32 @@ def _write_best(workdir: Path, name: str, value: float, step: int) -> None:
 
 
 # ---- an export as an agent (``bevbert-jax evaluate --checkpoint``) -----------------------------
+def agent_config(export_path, spec: str | None = None, overrides=()):
+    """The config to run an export's agent with: ``spec`` (a fine-tuning config the export must
+    fit) when given, else the export's own config (which must be a fine-tuning one), with the
+    ``key=value`` overrides applied."""
+    if spec:
+        return config_lib.load_config(spec, overrides, stage="finetune")
+    _, ecfg, _ = checkpoint.load_export(export_path)
+    cfg = config_lib.from_json_dict(config_lib.to_json_dict(ecfg))
+    if str(cfg.get("stage", "pretrain")) != "finetune":
+        raise DataError(
+            f"{export_path} is a pre-training export; its config has no agent. Fine-tune it "
+            "(bevbert-jax finetune --config.ckpt.init=...) or pass --config with a "
+            "fine-tuning config to run it as an agent"
+        )
+    cfg.unlock()
+    config_lib.apply_overrides(
+        cfg,
+        [
+            (k[len("config.") :] if k.startswith("config.") else k, v)
+            for k, _, v in (str(o).partition("=") for o in overrides)
+        ],
+    )
+    cfg.lock()
+    return config_lib.validate(cfg)
+
+
 def load_agent(cfg, export_path):
     """(policy, params, env) of an export run with ``cfg`` (the export's own config, or one it
     fits: :func:`check_fits`). Every parameter the agent needs must be in the export."""
@@ -578,6 +604,27 @@ def load_agent(cfg, export_path):
         )
     env = NavEnv.from_config(cfg)
     return make_policy(cfg, model, env), picked, env
+
+
+def agent_episode(cfg, export_path, split: str, instr_id=None, index=None) -> dict:
+    """The episode log of an export's agent on one episode of ``split`` (by id or position)."""
+    policy, params, env = load_agent(cfg, export_path)
+    _, eps = load_split(cfg, split)
+    if index is not None:
+        if not 0 <= int(index) < len(eps):
+            raise DataError(
+                f"--index {index} is outside the {len(eps)} episodes of {split} (0..{len(eps) - 1})"
+            )
+        ep = eps[int(index)]
+    else:
+        found = [e for e in eps if str(e.instr_id) == str(instr_id)]
+        if not found:
+            raise DataError(
+                f"--instr-id {instr_id}: no such episode in {split} ({len(eps)} episodes, "
+                f"e.g. {', '.join(e.instr_id for e in eps[:3])})"
+            )
+        ep = found[0]
+    return run_agent(policy, params, env, [ep])[0]
 
 
 def agent_on_split(cfg, export_path, split: str, submission_path, episodes_path) -> dict:
