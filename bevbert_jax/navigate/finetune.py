@@ -354,18 +354,76 @@ def batch_indices(seed: int, iteration: int, batch_size: int, n: int) -> np.ndar
 
 
 def evaluate_splits(cfg, policy, params, env, splits: dict, say=print) -> dict[str, float]:
-    """``eval/<split>/<metric>`` of greedy rollouts on the validation splits."""
+    """``eval/<split>/<metric>`` of greedy rollouts on the validation splits. With several
+    processes each walks its share of the episodes and the metrics' sums are combined."""
+    from bevbert_jax.evaluation import evaluate as E
+    from bevbert_jax.evaluation import metrics as M
+
     out: dict[str, float] = {}
     limit = int(cfg.agent.eval_episodes)
+    n_proc, me = jax.process_count(), jax.process_index()
+    dataset = scoring_dataset(cfg)
+    names = M.REVERIE_METRICS if dataset == "reverie" else M.R2R_METRICS
     for split, (items, eps) in splits.items():
         if limit:
             items, eps = items[:limit], eps[:limit]
+        items, eps = items[me::n_proc], eps[me::n_proc]
         got = run_agent(policy, params, env, eps)
-        agg = score(cfg, env, items, predictions(got, scoring_dataset(cfg)), split)
-        for k, v in agg.items():
-            out[f"eval/{split}/{k}"] = float(v)
-        out[f"eval/{split}/steps"] = float(np.mean([len(e["decisions"]) for e in got]))
+        sums = np.zeros((len(names) + 1, 2), np.float64)  # (sum, count) per metric; steps
+        if got:
+            _, per_item = E.evaluate(
+                predictions(got, dataset),
+                items,
+                env.scenes,
+                dataset,
+                spl=str(cfg.eval.spl),
+                bboxes=_bboxes(cfg) if dataset == "reverie" else None,
+                split=split,
+            )
+            for j, name in enumerate(names):
+                vals = [it.get(name) for it in per_item]
+                if name in M.RATE_METRICS:
+                    sums[j] = (sum(v or 0.0 for v in vals), len(vals))
+                else:
+                    ok = [v for v in vals if v is not None]
+                    sums[j] = (sum(ok), len(ok))
+            sums[-1] = (sum(len(e["decisions"]) for e in got), len(got))
+        if n_proc > 1:
+            from jax.experimental import multihost_utils
+
+            sums = np.asarray(multihost_utils.process_allgather(sums)).sum(axis=0)
+        for j, name in enumerate(names):
+            out[f"eval/{split}/{name}"] = float(sums[j, 0] / sums[j, 1]) if sums[j, 1] else np.nan
+        out[f"eval/{split}/steps"] = float(sums[-1, 0] / max(sums[-1, 1], 1))
     return out
+
+
+def local_params(params):
+    """The parameters as this process's own arrays (the rollout runs on one local device and
+    its steps differ between processes, so it must not touch other processes' arrays)."""
+    if jax.process_count() == 1:
+        return params
+    return jax.tree.map(lambda x: x.addressable_data(0), params)
+
+
+def _to_train_input(parts: list[dict], mesh) -> dict:
+    """The teacher and student rollouts' episodes as the train step's global batch (device
+    buffers stay on the device in a single process; several processes go through the host)."""
+    import jax.numpy as jnp
+
+    if jax.process_count() == 1:
+        return {
+            k: (
+                jnp.concatenate([p[k] for p in parts])
+                if isinstance(parts[0][k], jax.Array)
+                else np.concatenate([p[k] for p in parts])
+            )
+            for k in parts[0]
+        }
+    from bevbert_jax.pretrain.input import to_global
+
+    local = {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]}
+    return to_global(local, mesh)
 
 
 def best_value(cfg, scores: dict[str, float]) -> float | None:
@@ -377,9 +435,12 @@ def best_value(cfg, scores: dict[str, float]) -> float | None:
 
 
 def finetune(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) -> dict[str, float]:
-    """Runs (or resumes) online fine-tuning in ``workdir``; returns the last logged metrics."""
-    import jax.numpy as jnp
+    """Runs (or resumes) online fine-tuning in ``workdir``; returns the last logged metrics.
 
+    Several processes (``jax.distributed``): each rolls out its ``batch_size / processes``
+    episodes of the iteration on its own device, the update is one data-parallel step over all
+    of them, and validation episodes are split between the processes.
+    """
     from bevbert_jax.models import bevbert
     from bevbert_jax.navigate.env import NavEnv
     from bevbert_jax.navigate.policy import make_train_step
@@ -417,6 +478,15 @@ def finetune(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) ->
     state, start, where = initial_state(cfg, workdir, model, tx, shardings, rng)
     total = int(cfg.schedule.total_steps)
     b = int(cfg.batch_size)
+    n_proc, me = jax.process_count(), jax.process_index()
+    if b % n_proc:
+        raise ConfigError(f"batch_size={b} does not split over {n_proc} processes")
+    if n_proc > 1 and int(cfg.mesh.model) != 1:
+        raise ConfigError(
+            "multi-process fine-tuning replicates the parameters (each process rolls out on its "
+            f"own device); set mesh.model=1 (now {cfg.mesh.model})"
+        )
+    b_local = b // n_proc
     say(
         f"{where}; fine-tuning iterations {start}..{total} on {mesh.devices.size} device(s), "
         f"{b} episodes x (teacher + {cfg.agent.student}) per iteration, "
@@ -438,33 +508,21 @@ def finetune(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) ->
     try:
         for it in range(start, total):
             idx = batch_indices(int(cfg.seed), it, b, len(train_eps))
-            eps = [train_eps[i] for i in idx]
-            np_rng = np.random.default_rng([int(cfg.seed), 11, it])
+            mine = range(me * b_local, (me + 1) * b_local)
+            eps = [train_eps[idx[k]] for k in mine]
+            np_rng = [np.random.default_rng([int(cfg.seed), 11, it, k]) for k in mine]
+            params = local_params(state.params)
             t0 = time.perf_counter()
             parts = []
+            kw = dict(record=True, batch_size=b_local)
             if tw > 0:
-                _, rec = rollout(policy, state.params, env, eps, mode="teacher", record=True)
+                _, rec = rollout(policy, params, env, eps, mode="teacher", **kw)
                 parts.append(rec.episodes(tw))
-            got, rec = rollout(
-                policy,
-                state.params,
-                env,
-                eps,
-                mode=str(cfg.agent.student),
-                rng=np_rng,
-                record=True,
-            )
+            student = str(cfg.agent.student)
+            got, rec = rollout(policy, params, env, eps, mode=student, rng=np_rng, **kw)
             parts.append(rec.episodes(1.0))
             t_roll = time.perf_counter() - t0
-            episodes = {
-                k: (
-                    jnp.concatenate([p[k] for p in parts])
-                    if isinstance(parts[0][k], jax.Array)
-                    else np.concatenate([p[k] for p in parts])
-                )
-                for k in parts[0]
-            }
-            state, m = train_step(state, episodes, rng)
+            state, m = train_step(state, _to_train_input(parts, mesh), rng)
             sr = float(np.mean([_success(env, e) for e in got]))
             pending.append((it + 1, m, t_roll, sr))
             done = it + 1
@@ -476,7 +534,7 @@ def finetune(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) ->
                 bar.update(done)
             if int(cfg.eval.every) > 0 and (done % int(cfg.eval.every) == 0 or done == total):
                 t_eval = time.perf_counter()
-                scores = evaluate_splits(cfg, policy, state.params, env, evals, say)
+                scores = evaluate_splits(cfg, policy, local_params(state.params), env, evals, say)
                 scores["perf/eval_seconds"] = time.perf_counter() - t_eval
                 t_log += scores["perf/eval_seconds"]
                 writer.write(done, scores)

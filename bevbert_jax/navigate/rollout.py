@@ -161,7 +161,7 @@ def rollout(
     episodes,
     *,
     mode: str = "argmax",
-    rng: np.random.Generator | None = None,
+    rng=None,
     record: bool = False,
     batch_size: int | None = None,
     text=None,
@@ -176,7 +176,8 @@ def rollout(
       mode: ``teacher`` (act on the labels: the expert path's next node while the agent is on
         it, the reference's imitation learning, else the expert's), ``sample`` or ``argmax``
         (the fused scores; labelled by the expert of ``agent.expert`` when recording).
-      rng: numpy generator for ``sample``.
+      rng: for ``sample``: a numpy generator, or one per episode (then an episode's actions do
+        not depend on which other episodes share its rollout, e.g. across processes).
       record: keep the inputs and labels for :meth:`Policy.episode_loss` (needs expert paths).
       batch_size: buffer rows (default ``cfg.batch_size``); fewer episodes leave rows unused.
 
@@ -194,6 +195,9 @@ def rollout(
         raise ValueError(f"{len(episodes)} episodes for {B} rows")
     if mode == "sample" and rng is None:
         raise ValueError("mode='sample' needs rng")
+    rngs = list(rng) if isinstance(rng, (list, tuple)) else [rng] * len(episodes)
+    if len(rngs) != len(episodes):
+        raise ValueError(f"{len(rngs)} generators for {len(episodes)} episodes")
     max_steps = int(cfg.agent.max_steps)
     variant = str(cfg.model.map_variant)
     expert = str(cfg.agent.expert)
@@ -280,7 +284,7 @@ def rollout(
             if mode == "teacher":
                 action = labels[i]
             elif mode == "sample":
-                action = int(rng.choice(len(probs), p=probs))
+                action = int(rngs[i].choice(len(probs), p=probs))
             else:
                 action = int(np.argmax(out["fused_logits"][j]))
             only_stop = int(masks[i].sum()) <= 1
