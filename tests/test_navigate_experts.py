@@ -12,7 +12,7 @@ import pytest
 from bevbert_jax import config_lib, testing
 from bevbert_jax.maps.topo import STOP, TopoMap
 from bevbert_jax.navigate.env import NavEnv
-from bevbert_jax.navigate.experts import fidelity_target, goal_target, ndtw
+from bevbert_jax.navigate.experts import fidelity_target, goal_target, ndtw, path_target
 from bevbert_jax.world import scenes
 
 # a 2 x 3 grid with 2 m edges and no D-E edge:   D   E - F
@@ -100,6 +100,20 @@ def test_fidelity_target_by_hand(grid):
     at_f = _topo(grid, ref)
     assert fidelity_target(at_f, grid, ref, ref, _mask(0, 3, 5)) == STOP
     assert fidelity_target(at_b, grid, ["A", "B"], ref, _mask(0)) == STOP
+
+
+def test_path_target_by_hand(grid):
+    # slots at A: A 1, B 2, D 3; after A -> B: C 4, E 5
+    at_a, at_b = _topo(grid, ["A"]), _topo(grid, ["A", "B"])
+    ref = ["A", "B", "C", "F"]
+    assert path_target(at_a, ref, 0, _mask(0, 2, 3)) == 2  # the next node, B
+    assert path_target(at_b, ref, 1, _mask(0, 3, 4, 5)) == 4  # C
+    # the end of the path: stop
+    assert path_target(_topo(grid, ref), ref, 3, _mask(0, 3, 5)) == 0
+    # off the path (the agent is not on ref[t]): -1, the caller asks the expert instead
+    assert path_target(at_b, ref, 0, _mask(0, 3, 4, 5)) == -1
+    # a path that returns to a visited node (A is visited at B): not choosable -> -1
+    assert path_target(at_b, ["A", "B", "A", "D"], 1, _mask(0, 3, 4, 5)) == -1
 
 
 # ---- followed on the synthetic world ----------------------------------------------------------

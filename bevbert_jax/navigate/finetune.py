@@ -399,9 +399,10 @@ def evaluate_splits(cfg, policy, params, env, splits: dict, say=print) -> dict[s
 
 
 def local_params(params):
-    """The parameters as this process's own arrays (the rollout runs on one local device and
-    its steps differ between processes, so it must not touch other processes' arrays)."""
-    if jax.process_count() == 1:
+    """The parameters as arrays on one of this process's devices: the rollout runs there (its
+    steps differ between processes, so it must not touch other processes' arrays, and a
+    replicated step would repeat the same work on every local device)."""
+    if all(len(x.sharding.device_set) == 1 for x in jax.tree.leaves(params)):
         return params
     return jax.tree.map(lambda x: x.addressable_data(0), params)
 
@@ -412,7 +413,7 @@ def _to_train_input(parts: list[dict], mesh) -> dict:
     import jax.numpy as jnp
 
     if jax.process_count() == 1:
-        return {
+        out = {
             k: (
                 jnp.concatenate([p[k] for p in parts])
                 if isinstance(parts[0][k], jax.Array)
@@ -420,6 +421,9 @@ def _to_train_input(parts: list[dict], mesh) -> dict:
             )
             for k in parts[0]
         }
+        if mesh.devices.size > 1:
+            out = jax.device_put(out, parallel.batch_sharding(mesh))
+        return out
     from bevbert_jax.pretrain.input import to_global
 
     local = {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]}
