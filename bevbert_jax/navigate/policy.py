@@ -243,6 +243,7 @@ class Policy:
         self.grid_dtype = np.dtype(grid_dtype)
         self.spec = step_spec(cfg, self.grid_dtype, grid_size)
         self.traces: collections.Counter[str] = collections.Counter()
+        self._tok_shape = None
         self._text = jax.jit(self._text_fn)
         self._step = jax.jit(self._step_fn, donate_argnums=(1,))
 
@@ -251,15 +252,14 @@ class Policy:
         """Zero buffers of ``batch_size`` episode rows (see the module doc)."""
         s = self.sizes
         T = s["T"]  # noqa: N806
-        tok = jax.eval_shape(
-            lambda p: self.model.apply(
-                {"params": p},
-                self._zero_obs(1, 1),
-                True,
-                method=_encode_panos,
-            ),
-            params,
-        )
+        if self._tok_shape is None:  # one trace of the pano encoder, not one per rollout
+            self._tok_shape = jax.eval_shape(
+                lambda p: self.model.apply(
+                    {"params": p}, self._zero_obs(1, 1), True, method=_encode_panos
+                ),
+                params,
+            )
+        tok = self._tok_shape
         spec = self.spec
         out = {
             "tokens": jnp.zeros((batch_size, T) + tok.shape[2:], tok.dtype),
