@@ -415,8 +415,8 @@ def _to_train_input(parts: list[dict], mesh) -> dict:
     if jax.process_count() == 1:
         out = {
             k: (
-                jnp.concatenate([p[k] for p in parts])
-                if isinstance(parts[0][k], jax.Array)
+                jnp.concatenate([jnp.asarray(p[k]) for p in parts])
+                if any(isinstance(p[k], jax.Array) for p in parts)
                 else np.concatenate([p[k] for p in parts])
             )
             for k in parts[0]
@@ -527,6 +527,7 @@ def finetune(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) ->
             parts.append(rec.episodes(1.0))
             t_roll = time.perf_counter() - t0
             state, m = train_step(state, _to_train_input(parts, mesh), rng)
+            jax.block_until_ready(m)  # the next rollout waits for the update anyway
             sr = float(np.mean([_success(env, e) for e in got]))
             pending.append((it + 1, m, t_roll, sr))
             done = it + 1

@@ -164,7 +164,7 @@ def rollout(
     rng=None,
     record: bool = False,
     batch_size: int | None = None,
-    text=None,
+    teacher_scores: bool = False,
 ) -> tuple[list[dict[str, Any]], Recording | None]:
     """Runs a batch of episodes to their end.
 
@@ -180,6 +180,9 @@ def rollout(
         not depend on which other episodes share its rollout, e.g. across processes).
       record: keep the inputs and labels for :meth:`Policy.episode_loss` (needs expert paths).
       batch_size: buffer rows (default ``cfg.batch_size``); fewer episodes leave rows unused.
+      teacher_scores: in ``teacher`` mode, run the policy step anyway (its scores fill
+        ``Recording.logits`` and the stop probabilities). Off by default: the teacher's actions
+        need no model, so the rollout only records (host work, no model time).
 
     Returns:
       (episode logs (the show-episode format: trajectory, decisions, map, ...), a
@@ -207,8 +210,15 @@ def rollout(
     txt_mask = np.zeros((B, L), bool)
     for i, ep in enumerate(episodes):
         txt_ids[i], txt_mask[i] = ep.txt_ids[:L], ep.txt_mask[:L]
-    txt = policy.encode_text(params, txt_ids, txt_mask)
-    bufs = policy.buffers(B, params)
+    use_model = mode != "teacher" or teacher_scores
+    if use_model:
+        txt = policy.encode_text(params, txt_ids, txt_mask)
+        bufs = policy.buffers(B, params)
+    else:  # the observations the replay reads, kept on the host
+        bufs = {
+            k: np.zeros((B, T) + policy.spec[k][0], policy.spec[k][1])
+            for k in ("grid", "depth", "pos")
+        }
     run: list[_Running] = []
     kw = topo_kwargs(cfg)
     for ep in episodes:
@@ -270,17 +280,25 @@ def rollout(
                 if sizes["O"] and r.ep.obj_id is not None and r.obj_ids is not None:
                     hit = np.flatnonzero(np.asarray(r.obj_ids) == int(r.ep.obj_id))
                     host["og_target"][i, t] = int(hit[0]) if hit.size else IGNORE
-        bufs, out = policy.step(params, bufs, txt, txt_mask, rows, np.full(b, t, np.int32), arrays)
-        out = {k: np.asarray(v) for k, v in out.items()}
+        if use_model:
+            bufs, out = policy.step(
+                params, bufs, txt, txt_mask, rows, np.full(b, t, np.int32), arrays
+            )
+            out = {k: np.asarray(v) for k, v in out.items()}
+        else:
+            for j, i in enumerate(active):
+                for k in ("grid", "depth", "pos"):
+                    bufs[k][i, t] = arrays[k][j]
         for j, i in enumerate(active):
             r = run[i]
-            if record:
-                seen_logits[i, t] = out["fused_logits"][j]
-            probs = _softmax(out["fused_logits"][j])
-            r.stop_probs[r.vp] = float(probs[STOP])
-            if "og_logits" in out and r.obj_ids is not None and len(r.obj_ids):
-                k = int(np.argmax(out["og_logits"][j][: len(r.obj_ids)]))
-                r.og_pred[r.vp] = int(r.obj_ids[k])
+            if use_model:
+                if record:
+                    seen_logits[i, t] = out["fused_logits"][j]
+                probs = _softmax(out["fused_logits"][j])
+                r.stop_probs[r.vp] = float(probs[STOP])
+                if "og_logits" in out and r.obj_ids is not None and len(r.obj_ids):
+                    k = int(np.argmax(out["og_logits"][j][: len(r.obj_ids)]))
+                    r.og_pred[r.vp] = int(r.obj_ids[k])
             if mode == "teacher":
                 action = labels[i]
             elif mode == "sample":
