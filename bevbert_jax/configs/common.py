@@ -194,6 +194,7 @@ def base_config() -> ml_collections.ConfigDict:
     a.stop_at_best = True  # end at the visited node with the highest stop probability
     a.og_weight = 1.0  # REVERIE object-grounding loss weight
     a.eval_episodes = 0  # episodes scored per split during fine-tuning (0: all)
+    a.blind = False  # instruction-blind baseline: every instruction is just [CLS] [SEP]
     return c
 
 

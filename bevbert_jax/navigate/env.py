@@ -70,11 +70,15 @@ class Episode:
         return self.path[-1]
 
 
-def episodes_from_items(items: Sequence[Any], max_len: int, pad_id: int) -> list[Episode]:
+def episodes_from_items(
+    items: Sequence[Any], max_len: int, pad_id: int, blind: bool = False
+) -> list[Episode]:
     """Episodes of instruction items (:class:`~bevbert_jax.world.instructions.InstrItem`).
 
     Encodings longer than ``max_len`` are cut with the closing token kept last (as the maps
-    builder's ``text.npy``); shorter ones are padded with ``pad_id``.
+    builder's ``text.npy``); shorter ones are padded with ``pad_id``. ``blind``: every
+    instruction is reduced to its opening and closing tokens (``[CLS] [SEP]``), for the
+    instruction-blind baseline agent.
     """
     from bevbert_jax.world.tokenizers import truncate
 
@@ -83,6 +87,8 @@ def episodes_from_items(items: Sequence[Any], max_len: int, pad_id: int) -> list
         if not it.path:
             raise DataError(f"instruction {it.instr_id} (scan {it.scan}) has an empty path")
         enc = truncate(list(it.instr_encoding), int(max_len))
+        if blind and len(enc) > 2:
+            enc = [enc[0], enc[-1]]
         ids = np.full(int(max_len), int(pad_id), np.int32)
         ids[: len(enc)] = enc
         mask = np.arange(int(max_len)) < len(enc)

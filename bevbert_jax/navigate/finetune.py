@@ -125,7 +125,7 @@ def load_split(cfg, split: str) -> tuple[list, list]:
         max_len=int(cfg.model.max_text_len),
     )
     eps = env_lib.episodes_from_items(
-        items, int(cfg.model.max_text_len), int(cfg.model.pad_token_id)
+        items, int(cfg.model.max_text_len), int(cfg.model.pad_token_id), bool(cfg.agent.blind)
     )
     return items, eps
 
