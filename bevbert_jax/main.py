@@ -28,6 +28,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "bevbert_jax.cli.finetune",
         "fine-tune the agent online (teacher + student forcing) in a workdir",
     ),
+    "demo": (
+        "bevbert_jax.cli.demo",
+        "world, maps, pre-training, fine-tuning and evaluation on the synthetic world, one table",
+    ),
     "model-info": ("bevbert_jax.cli.model_info", "parameter count and FLOPs of a config's model"),
     "evaluate": ("bevbert_jax.cli.evaluate", "score a predictions file (SR, SPL, nDTW, RGS...)"),
     "show-episode": (

@@ -1,0 +1,44 @@
+"""``bevbert-jax demo``: world, maps, pre-training, fine-tuning and evaluation of a small BEVBert
+on the built-in synthetic world, ending with a results table and a picture.
+
+::
+
+    bevbert-jax demo [--workdir workdirs/demo] [--config configs/synthetic.py] [--seeds 3]
+        [--quick] [--config.KEY=VALUE ...]
+
+Everything is written under ``--workdir``; rerunning continues an interrupted demo. See
+:mod:`bevbert_jax.demo`.
+"""
+
+from __future__ import annotations
+
+from bevbert_jax.cli.common import positive_int, writable_dir
+
+
+def add_arguments(p) -> None:
+    p.add_argument(
+        "--config",
+        default="configs/synthetic.py",
+        help="config file serving both stages (default configs/synthetic.py)",
+    )
+    p.add_argument(
+        "--workdir", default="workdirs/demo", help="where everything goes (default workdirs/demo)"
+    )
+    p.add_argument(
+        "--seeds", type=positive_int, default=3, help="seeds of each random baseline (default 3)"
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="tiny budgets (a smoke run of every stage, numbers meaningless)",
+    )
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from bevbert_jax import demo
+
+    workdir = writable_dir("--workdir", Path(args.workdir))
+    demo.run(args.config, args.config_overrides, workdir, seeds=args.seeds, quick=args.quick)
+    return 0

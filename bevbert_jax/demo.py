@@ -1,0 +1,275 @@
+"""``bevbert-jax demo``: the whole pipeline on the built-in synthetic world, in one workdir.
+
+Stages (each resumes when its output is already there, so an interrupted demo continues):
+
+1. **world** and **maps**: the synthetic world (``{W}/world``) and its hybrid maps, made when
+   absent;
+2. **pretrain**: MLM, HSAP and MSI (5:5:1) -> ``{W}/pretrain`` (its ``best`` export);
+3. **finetune**: the agent, initialised from the pre-training export -> ``{W}/finetune``;
+4. **baseline agents**, fine-tuned the same way: without pre-training (``{W}/finetune_scratch``)
+   and instruction-blind (every instruction ``[CLS] [SEP]``, ``{W}/finetune_blind``);
+5. **evaluate**: every agent's greedy episodes on val_seen and val_unseen (the fine-tuning run's
+   last validation, over every episode), beside a random walker and a shortest path to a random
+   node (``--seeds`` seeds each), as a table (printed, ``{W}/results.md``, ``{W}/results.json``);
+   the fine-tuned agent's val_unseen submission, episode logs and scores under ``{W}/eval``, and
+   a picture of a few of its val_unseen episodes, ``{W}/episodes_val_unseen.png``.
+
+Everything goes under the workdir ``W``, the resolved configs of both stages too
+(``{W}/config.json``). The budgets are the config's (``configs/synthetic.py``: its pretrain
+and finetune stages' ``schedule.total_steps``); ``--quick`` shrinks them for a smoke run.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bevbert_jax import config_lib, fileio
+
+TABLE_METRICS = ("sr", "spl", "ndtw", "ne")
+AGENTS = (
+    ("bevbert", "BEVBert agent (pre-trained + fine-tuned)", "finetune"),
+    ("scratch", "same agent, no pre-training", "finetune_scratch"),
+    ("blind", "instruction-blind agent", "finetune_blind"),
+)
+QUICK = dict(pretrain=20, finetune=4, eval_episodes=16)
+
+
+def configs(spec: str, overrides: Sequence[str], workdir: Path, quick: bool = False):
+    """(pretrain config, finetune config) of the demo: data under ``{W}/world`` unless the
+    overrides point ``data.root`` elsewhere (then the maps still go under ``{W}``)."""
+    ov = list(overrides)
+    keys = {o.partition("=")[0].removeprefix("config.") for o in ov}
+    extra = []
+    if "data.root" not in keys:
+        extra.append(f"data.root={workdir / 'world'}")
+    elif "data.maps_dir" not in keys:
+        extra.append(f"data.maps_dir={workdir / 'maps'}")
+    pre = config_lib.load_config(spec, [*extra, *ov], stage="pretrain", validate_config=False)
+    ft = config_lib.load_config(spec, [*extra, *ov], stage="finetune", validate_config=False)
+    if quick:
+        _quick(pre, ft)
+    ft.unlock()
+    ft.ckpt.init = str(workdir / "pretrain" / "best")
+    ft.eval.every = int(ft.schedule.total_steps)  # one validation, at the end, on every episode
+    ft.lock()
+    return config_lib.validate(pre), config_lib.validate(ft)
+
+
+def _quick(pre, ft) -> None:
+    for c in (pre, ft):
+        c.unlock()
+    pre.schedule.total_steps = QUICK["pretrain"]
+    pre.schedule.warmup_steps = 2
+    pre.eval.every = QUICK["pretrain"]
+    ft.schedule.total_steps = QUICK["finetune"]
+    ft.agent.eval_episodes = QUICK["eval_episodes"]
+    for c in (pre, ft):
+        c.lock()
+
+
+def _variant(cfg, **changes):
+    c = config_lib.from_json_dict(config_lib.to_json_dict(cfg))
+    c.unlock()
+    for k, v in changes.items():
+        group, _, key = k.partition(".")
+        c[group][key] = v
+    c.lock()
+    return config_lib.validate(c)
+
+
+def _final_eval(workdir: Path) -> dict[str, float]:
+    from bevbert_jax import logs
+
+    out: dict[str, float] = {}
+    for row in logs.read_metrics(workdir):
+        out.update({k: v for k, v in row.items() if k.startswith("eval/")})
+    return out
+
+
+def _done(workdir: Path, total: int) -> bool:
+    from bevbert_jax import checkpoint
+
+    if not (workdir / "checkpoints").is_dir():
+        return False
+    ck = checkpoint.Checkpoints(checkpoint.checkpoint_dir(workdir))
+    try:
+        return ck.latest_step() == total
+    finally:
+        ck.close()
+
+
+def baselines(cfg, env, splits: dict, seeds: int) -> dict[str, dict[str, list[float]]]:
+    """``{name: {eval/<split>/<metric>: [one value per seed]}}`` of the model-free baselines:
+    a random walk of the expert paths' mean number of moves, and the shortest path to a random
+    node of the house."""
+    from bevbert_jax.evaluation.submission import Prediction
+    from bevbert_jax.navigate import baselines as B
+    from bevbert_jax.navigate import finetune
+
+    out: dict[str, dict[str, list[float]]] = {"random_walk": {}, "random_node": {}}
+    for split, (items, eps) in splits.items():
+        moves = int(round(np.mean([len(e.path) - 1 for e in eps])))
+        for seed in range(seeds):
+            rng = np.random.default_rng([seed, 3])
+            for name, walk in (
+                ("random_walk", lambda e, rng=rng, m=moves: B.random_walk(env, e, m, rng)),
+                ("random_node", lambda e, rng=rng: B.random_node(env, e, rng)),
+            ):
+                preds = [Prediction(e.instr_id, list(walk(e))) for e in eps]
+                agg = finetune.score(cfg, env, items, preds, split)
+                for k, v in agg.items():
+                    out[name].setdefault(f"eval/{split}/{k}", []).append(float(v))
+    return out
+
+
+def table(rows: list[tuple[str, dict[str, Any]]], splits: Sequence[str]) -> str:
+    """A markdown table: one row per agent, SR / SPL / nDTW / NE per split (mean +- std over
+    seeds where a row has several)."""
+    head = ["agent"] + [f"{s} {m.upper()}" for s in splits for m in TABLE_METRICS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, vals in rows:
+        cells = [name]
+        for s in splits:
+            for m in TABLE_METRICS:
+                v = vals.get(f"eval/{s}/{m}")
+                if v is None:
+                    cells.append("-")
+                    continue
+                v = np.atleast_1d(np.asarray(v, np.float64))
+                scale, unit = (1.0, " m") if m == "ne" else (100.0, "")
+                text = f"{scale * v.mean():.1f}{unit}"
+                if len(v) > 1:
+                    text += f" ± {scale * v.std():.1f}"
+                cells.append(text)
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def picture(cfg, logs: list[dict], out: Path, n: int = 4) -> Path:
+    """A grid of ``n`` episodes (floor plan, the agent's path, the expert path, the
+    instruction) as one PNG."""
+    import tempfile
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from bevbert_jax.cli.show_episode import render
+
+    chosen = logs[:n]
+    cols = 2
+    rows = (len(chosen) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(cols * 8, rows * 8), squeeze=False)
+    with tempfile.TemporaryDirectory() as tmp:
+        for k, ep in enumerate(chosen):
+            p = render(cfg, ep, Path(tmp) / f"{k}.png", dpi=100)
+            ax = axes[k // cols][k % cols]
+            ax.imshow(plt.imread(p))
+            ax.axis("off")
+    for k in range(len(chosen), rows * cols):
+        axes[k // cols][k % cols].axis("off")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp_out = out.with_name(out.name + ".tmp.png")
+    fig.savefig(tmp_out, dpi=100)
+    plt.close(fig)
+    tmp_out.replace(out)
+    return out
+
+
+def run(
+    spec: str,
+    overrides: Sequence[str],
+    workdir: str | Path,
+    *,
+    seeds: int = 3,
+    quick: bool = False,
+    say: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Runs (or resumes) every stage; returns the results table's values."""
+    from bevbert_jax.navigate import finetune
+    from bevbert_jax.navigate.env import NavEnv
+    from bevbert_jax.pretrain import train
+
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    pre, ft = configs(spec, overrides, workdir, quick)
+    fileio.write_json(
+        workdir / "config.json",
+        {"pretrain": config_lib.to_json_dict(pre), "finetune": config_lib.to_json_dict(ft)},
+        indent=1,
+    )
+    t0 = time.perf_counter()
+    times: dict[str, float] = {}
+
+    def stage(name: str, fn: Callable[[], Any]) -> Any:
+        say(f"== {name}")
+        t = time.perf_counter()
+        got = fn()
+        times[name] = time.perf_counter() - t
+        say(f"== {name}: {times[name]:.0f} s")
+        return got
+
+    stage(
+        "world and maps", lambda: train.prepare_data(pre, progress=bool(pre.log.progress), say=say)
+    )
+    if not _done(workdir / "pretrain", int(pre.schedule.total_steps)):
+        stage("pretrain", lambda: train.train(pre, workdir / "pretrain", say=say))
+    variants = {
+        "bevbert": ft,
+        "scratch": _variant(ft, **{"ckpt.init": ""}),
+        "blind": _variant(ft, **{"agent.blind": True}),
+    }
+    results: list[tuple[str, dict[str, Any]]] = []
+    for key, label, folder in AGENTS:
+        w = workdir / folder
+        if not _done(w, int(ft.schedule.total_steps)):
+            stage(
+                f"finetune: {label}", lambda c=variants[key], w=w: finetune.finetune(c, w, say=say)
+            )
+        results.append((label, _final_eval(w)))
+    env = NavEnv.from_config(ft)
+    limit = int(ft.agent.eval_episodes)
+    splits = {}
+    for s in ft.eval.splits:
+        items, eps = finetune.load_split(ft, s)
+        splits[s] = (items[:limit], eps[:limit]) if limit else (items, eps)
+    base = stage("baselines", lambda: baselines(ft, env, splits, seeds))
+    results.append((f"random walker ({seeds} seeds)", base["random_walk"]))
+    results.append((f"shortest path to a random node ({seeds} seeds)", base["random_node"]))
+    # the agent's val_unseen submission, episode logs and scores, and a picture of a few
+    split = "val_unseen" if "val_unseen" in splits else next(iter(splits))
+    ev = workdir / "eval"
+    sub, logs_file = ev / f"submission_{split}.json", ev / f"episodes_{split}.jsonl"
+    stage(
+        "submission",
+        lambda: finetune.agent_on_split(ft, workdir / "finetune" / "best", split, sub, logs_file),
+    )
+    logs = [json.loads(line) for line in logs_file.read_text().splitlines() if line.strip()]
+    png = stage("picture", lambda: picture(ft, logs, workdir / f"episodes_{split}.png"))
+    text = table(results, list(splits))
+    total = time.perf_counter() - t0
+    md = (
+        f"# bevbert-jax demo ({workdir})\n\n{text}\n\nSR, SPL, nDTW in %, NE in metres; "
+        f"greedy agents; {', '.join(f'{s}: {len(splits[s][1])} episodes' for s in splits)}. "
+        f"Stage times: "
+        + ", ".join(f"{k} {v:.0f} s" for k, v in times.items())
+        + f"; total {total:.0f} s.\n"
+    )
+    fileio.write_bytes(workdir / "results.md", md.encode())
+    payload = {
+        "rows": [{"agent": n, **{k: v for k, v in r.items()}} for n, r in results],
+        "seconds": times,
+        "total_seconds": total,
+    }
+    fileio.write_json(workdir / "results.json", payload, indent=1)
+    say("\n" + text + "\n")
+    say(f"wrote {workdir / 'results.md'}, {png} and the submission {sub}")
+    return payload
