@@ -179,6 +179,7 @@ class NavEnv:
         self.max_steps = None if max_steps is None else int(max_steps)
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[tuple[str, str], dict[str, np.ndarray]] = OrderedDict()
+        self._missing: dict[str, list[str]] = {}  # scan -> viewpoints the store lacks
         where = getattr(store, "path", "") or type(store).__name__
         fields = store.fields
         missing = [f for f in REQUIRED_FIELDS if f not in fields]
@@ -287,6 +288,27 @@ class NavEnv:
     def missing_viewpoints(self, scan: str) -> list[str]:
         """The graph's viewpoints of ``scan`` that the observation store lacks."""
         return [vp for vp in self.graph(scan).ids if (scan, vp) not in self.store]
+
+    def check_reachable(self, ep: Episode) -> None:
+        """DataError if the store lacks a viewpoint the agent can reach from the episode's
+        start (naming it, the scan and the store's file or folder), so that a rollout fails
+        before it runs the model rather than when it first walks there. The store is
+        searched once per scan."""
+        if ep.scan not in self._missing:
+            self._missing[ep.scan] = self.missing_viewpoints(ep.scan)
+        if not self._missing[ep.scan]:
+            return
+        g = self.graph(ep.scan)
+        d = g.distances[g.node(ep.start)]
+        reached = [vp for vp in self._missing[ep.scan] if np.isfinite(d[g.node(vp)])]
+        if reached:
+            vp = reached[0]
+            more = f" (and {len(reached) - 1} more)" if len(reached) > 1 else ""
+            raise DataError(
+                f"episode {ep.instr_id}, scan {ep.scan}: the graph reaches viewpoint {vp}"
+                f"{more} but the observation store {_store_where(self.store, ep.scan, vp)} "
+                "has no entry for it; add its observations (or fix the connectivity / the store)"
+            )
 
     # ---- observing and moving -------------------------------------------------------------
     def _arrays(self, scan: str, vp: str) -> dict[str, np.ndarray]:

@@ -198,6 +198,11 @@ def rollout(
     variant = str(cfg.model.map_variant)
     expert = str(cfg.agent.expert)
     need_labels = record or mode == "teacher"
+    for ep in episodes:  # bad episodes and stores fail before any model call
+        env.check_episode(ep)
+        env.check_reachable(ep)
+        if need_labels and len(ep.path) < 1:
+            raise DataError(f"episode {ep.instr_id} has no expert path to learn from")
     L = sizes["L"]  # noqa: N806
     txt_ids = np.zeros((B, L), np.int32)
     txt_mask = np.zeros((B, L), bool)
@@ -208,9 +213,6 @@ def rollout(
     run: list[_Running] = []
     kw = topo_kwargs(cfg)
     for ep in episodes:
-        env.check_episode(ep)
-        if need_labels and len(ep.path) < 1:
-            raise DataError(f"episode {ep.instr_id} has no expert path to learn from")
         g = env.graph(ep.scan)
         r = _Running(ep, g, TopoMap(graph=g, **kw), ep.start, float(ep.heading))
         r.trajectory.append((ep.start, float(ep.heading), 0.0))
