@@ -464,6 +464,9 @@ def finetune(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) ->
                 )
                 for k in parts[0]
             }
+            # the recorded buffers live where the policy step left them (replicated over the
+            # mesh): the train step takes its episodes split over the data axis
+            episodes = jax.device_put(episodes, parallel.batch_sharding(mesh))
             state, m = train_step(state, episodes, rng)
             sr = float(np.mean([_success(env, e) for e in got]))
             pending.append((it + 1, m, t_roll, sr))
