@@ -298,6 +298,8 @@ def initial_state(cfg, workdir: Path, model, tx, shardings, rng):
             f"resumed from {src.path} step {restored.step}"
             + (f" (changed: {what})" if what else ""),
         )
+    if src.kind == "init" and src.format == "export":  # refuse a misfit before compiling
+        _check_export_fits(cfg, src.path)
     fresh = jax.jit(step_lib._init_fn(cfg, model, tx), out_shardings=shardings)(rng)
     if src.kind == "init" and src.format == "export":
         picked, missing, _ = params_from_export(src.path, cfg, abstract.params)
@@ -319,6 +321,17 @@ def initial_state(cfg, workdir: Path, model, tx, shardings, rng):
             (f"initialised from {src.path}"),
         )
     return fresh, 0, "initialised from scratch (no ckpt.init: the agent starts untrained)"
+
+
+def _check_export_fits(cfg, path: Path) -> None:
+    """:func:`check_fits` on an export's config file alone (cheap; an unreadable file is left
+    to :func:`checkpoint.load_export`, which names it)."""
+    try:
+        ecfg = json.loads((Path(path) / checkpoint.CONFIG_FILE).read_text())
+    except (OSError, ValueError):
+        return
+    if isinstance(ecfg, dict):
+        check_fits(cfg, ecfg, f"the export {path}")
 
 
 def _none(x) -> bool:
