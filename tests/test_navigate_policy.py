@@ -1,0 +1,299 @@
+"""navigate.policy and navigate.rollout on a tiny synthetic world with random parameters.
+
+What is checked, each against an independent computation:
+
+- the replayed loss's logits are the logits the rollout acted on (teacher and argmax rollouts);
+- one online step equals the offline model (``model.apply(..., 'hsap')`` on the standard batch
+  layout) on the same inputs, with the metric map built by the numpy builder from the store;
+- the loss is a numpy cross-entropy of those logits against the recorded labels;
+- the policy step compiles once per bucket, finished episodes leave the batch;
+- the rematerialised gradient equals whole-episode autograd;
+- a store missing a viewpoint the graph reaches is refused before any model call.
+"""
+
+from __future__ import annotations
+
+import collections
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bevbert_jax import batch as batch_lib
+from bevbert_jax import config_lib, geometry, testing
+from bevbert_jax.errors import DataError
+from bevbert_jax.maps import metric
+from bevbert_jax.maps.build import MAP_VIEW_HEADINGS
+from bevbert_jax.models import bevbert
+from bevbert_jax.navigate import finetune
+from bevbert_jax.navigate import rollout as rollout_lib
+from bevbert_jax.navigate.env import NavEnv
+from bevbert_jax.navigate.policy import bucket_for
+from bevbert_jax.world import observations, scenes
+
+
+@pytest.fixture(scope="module")
+def nav(tmp_path_factory):
+    from bevbert_jax.world import synthetic
+
+    root = tmp_path_factory.mktemp("navpolicy") / "world"
+    cfg = config_lib.load_config(
+        "tiny", [*testing.TINY_WORLD, f"data.root={root}"], stage="finetune"
+    )
+    synthetic.make_world(cfg, root, progress=False, log=None)
+    env = NavEnv.from_config(cfg)
+    _, eps = finetune.load_split(cfg, "train")
+    model = bevbert.from_config(cfg)
+    params = jax.jit(lambda k: bevbert.init_params(model, cfg, k))(jax.random.key(0))
+    policy = finetune.make_policy(cfg, model, env)
+    return dict(root=root, cfg=cfg, env=env, eps=eps, model=model, params=params, policy=policy)
+
+
+def _varied(eps, n):
+    """``n`` episodes with different path lengths where the split has them (they end at
+    different steps of a teacher rollout)."""
+    by_len = {}
+    for e in eps:
+        by_len.setdefault(len(e.path), e)
+    picked = sorted(by_len.values(), key=lambda e: -len(e.path))[:n]
+    rest = [e for e in eps if e not in picked]
+    return picked + rest[: n - len(picked)]
+
+
+@pytest.fixture(scope="module")
+def recorded(nav):
+    """Teacher and argmax rollouts of the same 4 episodes, recorded, and their replays."""
+    policy, params = nav["policy"], nav["params"]
+    eps = _varied(nav["eps"], nav["cfg"].batch_size)
+    replay = jax.jit(lambda p, e: policy.episode_loss(p, e, jax.random.key(1), deterministic=True))
+    out = {}
+    for mode in ("teacher", "argmax"):
+        logs, rec = rollout_lib.rollout(policy, params, nav["env"], eps, mode=mode, record=True)
+        episodes = rec.episodes(0.2 if mode == "teacher" else 1.0)
+        loss, aux = replay(params, episodes)
+        out[mode] = dict(logs=logs, rec=rec, episodes=episodes, loss=loss, aux=aux)
+    return eps, out
+
+
+def _taken(logs, t_max):
+    """bool [E, T]: the steps each episode decided at."""
+    m = np.zeros((len(logs), t_max), bool)
+    for i, e in enumerate(logs):
+        m[i, : len(e["decisions"])] = True
+    return m
+
+
+@pytest.mark.parametrize("mode", ["teacher", "argmax"])
+def test_replayed_logits_are_the_rollouts(recorded, nav, mode):
+    eps, runs = recorded
+    r = runs[mode]
+    replayed = np.asarray(r["aux"]["logits"]).swapaxes(0, 1)  # [E, T, N]
+    taken = _taken(r["logs"], replayed.shape[1])
+    assert taken.sum() > len(eps)  # more than one step per episode on average
+    np.testing.assert_allclose(replayed[taken], r["rec"].logits[taken], rtol=1e-5, atol=1e-5)
+    assert not np.isfinite(r["rec"].logits[~taken]).any()  # steps not taken are not recorded
+
+
+def test_teacher_rollout_walks_the_expert_path(recorded, nav):
+    """Teacher forcing decides once on every expert-path node (the last one stops)."""
+    eps, runs = recorded
+    max_steps = int(nav["cfg"].agent.max_steps)
+    lens = set()
+    for ep, log in zip(eps, runs["teacher"]["logs"]):
+        want = list(ep.path[:max_steps])
+        assert log["decisions"] == want
+        assert [s[0] for s in log["trajectory"]] == want
+        lens.add(len(want))
+        if len(ep.path) <= max_steps:
+            assert log["stop_reason"] == "stop"
+    assert len(lens) > 1  # the episodes end at different steps (used by the bucket test)
+
+
+def _arrival_headings(log):
+    """The agent's heading at each decision, from the trajectory: the decision at step t is
+    where move t-1 ended (a shortest path reaches its end only at its end)."""
+    traj, out, p = log["trajectory"], [], 0
+    for t, vp in enumerate(log["decisions"]):
+        if t:
+            p = next(k for k in range(p + 1, len(traj)) if traj[k][0] == vp)
+        assert traj[p][0] == vp
+        out.append(traj[p][1])
+    return out
+
+
+def _kappa1(graph, decisions, t):
+    """The kappa=1 nodes at step t by hand: the current viewpoint and every visited viewpoint
+    adjacent to it (both visited, so the agent knows that edge, and an edge is the shortest
+    path between its ends)."""
+    cur = decisions[t]
+    return {cur} | {v for v in decisions[:t] if graph.has_edge(cur, v)}
+
+
+def test_online_step_equals_the_offline_model(recorded, nav):
+    cfg, env, model, params = nav["cfg"], nav["env"], nav["model"], nav["params"]
+    assert int(cfg.maps.kappa) == 1  # _kappa1
+    eps, runs = recorded
+    s = batch_lib.sizes(cfg)
+    fwd = jax.jit(lambda p, b: model.apply({"params": p}, b, "hsap", True)["fused_logits"])
+    checked = 0
+    for mode in ("teacher", "argmax"):
+        host, logs, logits = runs[mode]["rec"].host, runs[mode]["logs"], runs[mode]["rec"].logits
+        for i, (ep, log) in enumerate(zip(eps, logs)):
+            g = env.graph(ep.scan)
+            headings = _arrival_headings(log)
+            assert headings[0] == pytest.approx(ep.heading)
+            n_steps = len(log["decisions"])
+            for t in sorted({0, n_steps // 2, n_steps - 1}):
+                vps = sorted(_kappa1(g, log["decisions"], t))
+                if len(vps) > int(cfg.maps.max_kappa_nodes):
+                    continue  # truncated by the config: the order of the cut is the code's
+                cur = log["decisions"][t]
+                obs = [env.observe(ep.scan, v, 0.0) for v in vps]
+                feats, counts = metric.build_metric_map(
+                    np.stack([o.grid_feats for o in obs]),
+                    np.stack([o.depth for o in obs]),
+                    np.tile(MAP_VIEW_HEADINGS, (len(vps), 1)),
+                    np.stack([g.position(v) for v in vps]),
+                    g.position(cur),
+                    headings[t],
+                    map_scale=int(cfg.maps.map_scale),
+                    cell_size=float(cfg.maps.cell_size),
+                    height_threshold=float(cfg.maps.height_threshold),
+                )
+                # the recorded panoramas are the store's views of the viewpoints walked
+                for k in range(t + 1):
+                    want = env.observe(ep.scan, log["decisions"][k], 0.0).view_feats
+                    np.testing.assert_allclose(host["pano_feats"][i, k, : geometry.NUM_VIEWS], want)
+                walked = np.arange(s["T"]) <= t  # later steps: not observed yet
+                b = {
+                    "txt_ids": ep.txt_ids,
+                    "txt_mask": ep.txt_mask,
+                    "map_feats": feats,
+                    "map_mask": counts > 0,
+                }
+                for k in ("pano_feats", "pano_angles", "pano_nav_types", "pano_mask"):
+                    x = host[k][i]
+                    b[k] = np.where(walked.reshape((-1,) + (1,) * (x.ndim - 1)), x, 0)
+                for k in (
+                    "node_view_idx",
+                    "node_view_w",
+                    "node_step_ids",
+                    "node_loc_fts",
+                    "node_mask",
+                    "node_visited",
+                    "node_dists",
+                    "node_cell",
+                    "map_nav",
+                    "map_start_loc_fts",
+                ):
+                    b[k] = host[k][i, t]
+                spec = {f.name: f.dtype for f in batch_lib.FIELDS}
+                b = {k: jnp.asarray(np.asarray(v, spec[k])[None]) for k, v in b.items()}
+                offline = np.asarray(fwd(params, b))[0]
+                np.testing.assert_allclose(offline, logits[i, t], rtol=1e-4, atol=1e-4)
+                checked += 1
+    assert checked >= 8
+
+
+def test_loss_is_the_weighted_cross_entropy(recorded, nav):
+    cfg = nav["cfg"]
+    _, runs = recorded
+    for mode, weight in (("teacher", 0.2), ("argmax", 1.0)):
+        r = runs[mode]
+        logits = np.asarray(r["aux"]["logits"], np.float64).swapaxes(0, 1)  # [E, T, N]
+        target = r["rec"].host["target"]
+        total, n = 0.0, 0
+        for e in range(target.shape[0]):
+            for t in range(target.shape[1]):
+                if target[e, t] < 0:
+                    continue
+                z = logits[e, t]
+                logp = z - z.max() - np.log(np.exp(z - z.max()).sum())
+                total += -logp[target[e, t]] * weight
+                n += 1
+        taken = _taken(r["logs"], target.shape[1])
+        assert n == taken.sum()  # every step taken has a label (the expert always has one)
+        assert int(r["aux"]["steps"]) == n
+        assert float(r["loss"]) == pytest.approx(total / int(cfg.batch_size), rel=1e-5)
+
+
+def test_one_compile_per_bucket_and_finished_episodes_leave(nav, monkeypatch):
+    cfg, env, params, policy = nav["cfg"], nav["env"], nav["params"], nav["policy"]
+    b_max = int(cfg.batch_size)
+    calls = []
+    real = policy.step
+
+    def spy(params, bufs, txt, txt_mask, rows, t, step):
+        calls.append((len(rows), int((np.asarray(rows) < b_max).sum()), int(t[0])))
+        return real(params, bufs, txt, txt_mask, rows, t, step)
+
+    monkeypatch.setattr(policy, "step", spy)
+    eps = _varied(nav["eps"], b_max)
+    seen_sizes = set()
+    for n in (b_max, 3, 1, 2, b_max):
+        calls.clear()
+        logs, _ = rollout_lib.rollout(policy, params, env, eps[:n], mode="teacher")
+        lens = [len(e["decisions"]) for e in logs]
+        assert len(calls) == max(lens)
+        for size, real_rows, t in calls:
+            running = sum(k > t for k in lens)  # episodes still deciding at step t
+            assert real_rows == running
+            assert size == bucket_for(running, b_max)
+            seen_sizes.add(size)
+    assert {1, 2, b_max} <= seen_sizes  # smaller buckets were used
+    # each bucket traced once, whatever ran before on this policy (the other tests' rollouts)
+    assert policy.traces["text"] == 1
+    steps = {k: v for k, v in policy.traces.items() if k.startswith("step/")}
+    assert {f"step/{b}" for b in seen_sizes} <= set(steps) and set(steps.values()) == {1}
+
+
+@pytest.mark.slow  # two compiles of the episode's gradient (~50 s on 2 cores)
+def test_remat_gradient_equals_whole_episode_autograd(recorded, nav):
+    policy, params = nav["policy"], nav["params"]
+    _, runs = recorded
+    episodes = runs["teacher"]["episodes"]
+
+    def grad(remat):
+        f = lambda p: policy.episode_loss(p, episodes, jax.random.key(3), remat=remat)[0]  # noqa: E731
+        return jax.jit(jax.grad(f))(params)
+
+    g1, g0 = grad(True), grad(False)
+    leaves = jax.tree_util.tree_leaves_with_path(g0)
+    assert sum(float(jnp.abs(x).sum()) > 0 for _, x in leaves) > len(leaves) // 2
+    for (path, a), b in zip(leaves, jax.tree_util.tree_leaves(g1)):
+        np.testing.assert_allclose(
+            np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-6, err_msg=jax.tree_util.keystr(path)
+        )
+
+
+def test_store_missing_a_reached_viewpoint_is_refused_before_the_model(nav, tmp_path):
+    cfg, env = nav["cfg"], nav["env"]
+    ep = max(nav["eps"], key=lambda e: len(e.path))
+    drop = ep.path[-1]  # reached only at the end of the episode
+    keys = [k for k in env.store.keys() if k != (ep.scan, drop)]
+    folder = tmp_path / "obs_missing"
+    observations.copy_store(env.store, folder, keys=keys, progress=False)
+    bad = NavEnv(
+        scenes.Scenes(nav["root"] / "connectivity"),
+        observations.open_store(folder),
+        view_feat_dim=int(cfg.model.view_feat_dim),
+        grid_feat_dim=int(cfg.model.grid_feat_dim),
+    )
+    policy = finetune.make_policy(cfg, nav["model"], bad)
+    called = collections.Counter()
+
+    def no_model(name):
+        def f(*a, **k):
+            called[name] += 1
+            raise AssertionError(f"{name} ran before the store was checked")
+
+        return f
+
+    policy.step, policy.encode_text = no_model("step"), no_model("encode_text")
+    for mode in ("teacher", "argmax"):
+        with pytest.raises(DataError) as e:
+            rollout_lib.rollout(policy, nav["params"], bad, [ep], mode=mode)
+        msg = str(e.value)
+        assert drop in msg and ep.scan in msg and str(folder) in msg
+    assert not called
