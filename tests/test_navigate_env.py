@@ -174,7 +174,7 @@ def test_feature_size_mismatch_names_the_key():
 # ---- the synthetic world ----------------------------------------------------------------------
 def test_from_config_observes_the_synthetic_world(world, env):
     assert env.view_feat_dim == 8 and env.grid_feat_dim == 16 and env.max_objects == 0
-    assert env.max_steps == int(world["cfg"].eval.max_steps)
+    assert env.max_steps == int(world["cfg"].agent.max_steps)
     store = world["store"]
     for ep in episodes_from_items(world["items"], 80, 0):
         g = env.graph(ep.scan)

@@ -160,7 +160,7 @@ class NavEnv:
       max_objects: objects kept per viewpoint (0: none, even with a store).
       view_feat_dim: ``model.view_feat_dim``, checked against the store (None: not checked).
       grid_feat_dim: ``model.grid_feat_dim``, checked against the store (None: not checked).
-      max_steps: the episode step limit (``eval.max_steps``; None: the caller's).
+      max_steps: the episode step limit (``agent.max_steps``; None: the caller's).
       cache_size: viewpoints whose arrays are kept in an LRU cache.
     """
 
@@ -185,6 +185,7 @@ class NavEnv:
         self.max_steps = None if max_steps is None else int(max_steps)
         self.cache_size = int(cache_size)
         self._cache: OrderedDict[tuple[str, str], dict[str, np.ndarray]] = OrderedDict()
+        self._missing: dict[str, list[str]] = {}  # scan -> viewpoints the store lacks
         where = getattr(store, "path", "") or type(store).__name__
         fields = store.fields
         missing = [f for f in REQUIRED_FIELDS if f not in fields]
@@ -228,7 +229,7 @@ class NavEnv:
             from bevbert_jax.world import objects as objects_lib
 
             objs = objects_lib.open_objects(cfg)
-        max_steps = cfg.eval.get("max_steps") if "eval" in cfg else None
+        max_steps = cfg.agent.max_steps if "agent" in cfg else None
         return cls(
             scenes,
             store,
@@ -293,6 +294,27 @@ class NavEnv:
     def missing_viewpoints(self, scan: str) -> list[str]:
         """The graph's viewpoints of ``scan`` that the observation store lacks."""
         return [vp for vp in self.graph(scan).ids if (scan, vp) not in self.store]
+
+    def check_reachable(self, ep: Episode) -> None:
+        """DataError if the store lacks a viewpoint the agent can reach from the episode's
+        start (naming it, the scan and the store's file or folder), so that a rollout fails
+        before it runs the model rather than when it first walks there. The store is
+        searched once per scan."""
+        if ep.scan not in self._missing:
+            self._missing[ep.scan] = self.missing_viewpoints(ep.scan)
+        if not self._missing[ep.scan]:
+            return
+        g = self.graph(ep.scan)
+        d = g.distances[g.node(ep.start)]
+        reached = [vp for vp in self._missing[ep.scan] if np.isfinite(d[g.node(vp)])]
+        if reached:
+            vp = reached[0]
+            more = f" (and {len(reached) - 1} more)" if len(reached) > 1 else ""
+            raise DataError(
+                f"episode {ep.instr_id}, scan {ep.scan}: the graph reaches viewpoint {vp}"
+                f"{more} but the observation store {_store_where(self.store, ep.scan, vp)} "
+                "has no entry for it; add its observations (or fix the connectivity / the store)"
+            )
 
     # ---- observing and moving -------------------------------------------------------------
     def _arrays(self, scan: str, vp: str) -> dict[str, np.ndarray]:
