@@ -239,7 +239,7 @@ def check_optim(c) -> Iterator[str]:
     if c.optim.lr <= 0:
         yield f"optim.lr={c.optim.lr} must be > 0"
     yield from _one_of("optim.name", c.optim.name, ("adamw",))
-    yield from _one_of("schedule.decay", c.schedule.decay, ("linear", "cosine"))
+    yield from _one_of("schedule.decay", c.schedule.decay, ("linear", "cosine", "constant"))
     if c.optim.grad_clip < 0:
         yield f"optim.grad_clip={c.optim.grad_clip} must be >= 0 (0: no clipping)"
     if c.schedule.warmup_steps > c.schedule.total_steps:

@@ -174,3 +174,16 @@ def test_gradients_clipped_to_global_norm_5():
     state = tx.init(params)
     _, state = tx.update(small, state, params)
     np.testing.assert_allclose(optax.tree_utils.tree_get(state, "mu")["w"], [0.06, 0.0], rtol=1e-6)
+
+
+def test_constant_schedule_is_the_rate_after_warmup():
+    """schedule.decay='constant' (the reference's fine-tuning): lr / W ramps up over the
+    warm-up, then lr itself at every later step, the last one included."""
+    cfg = config_lib.load_config(
+        "tiny", ["schedule.decay=constant", "schedule.warmup_steps=4", "schedule.total_steps=10"]
+    )
+    f = optim.lr_schedule(cfg)
+    lr = float(cfg.optim.lr)
+    got = [float(f(k)) for k in range(12)]
+    want = [lr * (k + 1) / 4 for k in range(3)] + [lr] * 9
+    np.testing.assert_allclose(got, want, rtol=1e-6)

@@ -200,15 +200,20 @@ def base_config() -> ml_collections.ConfigDict:
 
 def finetune(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     """The settings every online fine-tuning config shares, in place (the reference's
-    ``map_nav_src/scripts/run_*.sh``): lr 1e-5 without warm-up, feature dropout 0.4, HSAP as the
+    ``map_nav_src/scripts/run_*.sh`` and ``agent_base.py``): torch AdamW's defaults at a constant
+    lr 1e-5 without warm-up or clipping, feature dropout 0.4, HSAP as the
     task, GASA over the agent's observed graph (online it knows only the edges it saw), and the
     best checkpoint by SR + SPL on val_unseen (REVERIE: SR + RGS, RxR: SR + nDTW; set by their
     files). ``maps.max_steps`` is tied to ``agent.max_steps`` (one panorama per decision)."""
     c.stage = "finetune"
     c.maps.max_steps = c.agent.get_ref("max_steps")
     c.eval.best_metric = "eval/val_unseen/sr+spl"
-    c.optim.lr = 1e-5
+    c.optim.lr = 1e-5  # the reference: torch AdamW(lr=1e-5) defaults, constant, no clipping
+    c.optim.b2 = 0.999
+    c.optim.eps = 1e-8
+    c.optim.grad_clip = 0.0
     c.schedule.warmup_steps = 0
+    c.schedule.decay = "constant"
     c.model.feat_dropout = 0.4
     c.maps.gasa_distances = "partial"
     c.tasks.names = ("hsap",)

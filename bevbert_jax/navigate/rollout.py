@@ -8,9 +8,11 @@ metric map is built there, on the device). The action is the label (teacher forc
 of the fused scores or their argmax; a chosen node that is not adjacent is reached along the
 shortest path on the agent's graph (:meth:`TopoMap.plan`). An episode ends when it chooses the
 stop node, when only the stop node is left to choose (everything seen was visited) or after
-``agent.max_steps`` decisions; with ``agent.stop_at_best`` (the reference's behaviour) it then
-moves to the visited node with the highest stop probability. Finished episodes leave the policy
-step's batch.
+``agent.max_steps`` decisions; a training rollout (``teacher`` / ``sample``) also ends when the
+agent stands on the goal, whatever it chose (the reference's rule: its label there is stop, and
+no label then teaches walking past the goal); with ``agent.stop_at_best`` (the reference's
+behaviour) it then moves to the visited node with the highest stop probability. Finished
+episodes leave the policy step's batch.
 
 With ``record=True`` the rollout keeps what each step saw (:func:`policy.step_spec` fields,
 the labels) for :meth:`Policy.episode_loss`.
@@ -308,6 +310,11 @@ def rollout(
             else:
                 action = int(np.argmax(out["fused_logits"][j]))
             only_stop = int(masks[i].sum()) <= 1
+            # training rollouts end on the goal whatever the action (the reference's oracle stop;
+            # the label there is stop), so no label teaches walking past it
+            at_goal = mode != "argmax" and len(r.ep.path) > 1 and r.vp == r.ep.goal
+            if at_goal:
+                action = STOP
             if action == STOP or t == max_steps - 1 or only_stop:
                 reason = (
                     "stop"

@@ -50,13 +50,18 @@ def lr_schedule(cfg) -> Callable[[jax.Array], jax.Array]:
     lr = float(cfg.optim.lr)
     warmup, total = int(cfg.schedule.warmup_steps), int(cfg.schedule.total_steps)
     kind = str(cfg.schedule.decay)
-    if kind not in ("linear", "cosine"):
-        raise ValueError(f"schedule.decay={kind!r}; use linear or cosine")
+    if kind not in ("linear", "cosine", "constant"):
+        raise ValueError(f"schedule.decay={kind!r}; use linear, cosine or constant")
 
     def schedule(k):
         s = jnp.asarray(k, jnp.float32) + 1.0  # the reference's global_step
         frac = jnp.clip((s - warmup) / max(total - warmup, 1), 0.0, 1.0)
-        after = 1.0 - frac if kind == "linear" else 0.5 * (1.0 + jnp.cos(math.pi * frac))
+        if kind == "constant":  # the reference's fine-tuning: AdamW at a fixed rate
+            after = jnp.ones_like(frac)
+        elif kind == "linear":
+            after = 1.0 - frac
+        else:
+            after = 0.5 * (1.0 + jnp.cos(math.pi * frac))
         return lr * jnp.where(s < warmup, s / max(warmup, 1), after)
 
     return schedule
