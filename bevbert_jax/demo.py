@@ -15,7 +15,9 @@ Stages (each resumes when its output is already there, so an interrupted demo co
    a picture of a few of its val_unseen episodes, ``{W}/episodes_val_unseen.png``.
 
 Everything goes under the workdir ``W``, the resolved configs of both stages too
-(``{W}/config.json``). The budgets are the config's (``configs/synthetic.py``: its pretrain
+(``{W}/config.json``). ``--config.KEY=VALUE`` overrides apply to both stages, except
+``tasks.*`` (the pre-training proxy tasks, e.g. the paper's Table 6 ablation), which only
+pre-training reads. The budgets are the config's (``configs/synthetic.py``: its pretrain
 and finetune stages' ``schedule.total_steps``); ``--quick`` shrinks them for a smoke run.
 """
 
@@ -50,8 +52,11 @@ def configs(spec: str, overrides: Sequence[str], workdir: Path, quick: bool = Fa
         extra.append(f"data.root={workdir / 'world'}")
     elif "data.maps_dir" not in keys:
         extra.append(f"data.maps_dir={workdir / 'maps'}")
+    # tasks.* name the pre-training proxy tasks (the paper's Table 6); the agent always trains
+    # its navigation task (HSAP, + OG with objects), so they do not reach the finetune stage
+    ov_ft = [o for o in ov if not o.partition("=")[0].removeprefix("config.").startswith("tasks.")]
     pre = config_lib.load_config(spec, [*extra, *ov], stage="pretrain", validate_config=False)
-    ft = config_lib.load_config(spec, [*extra, *ov], stage="finetune", validate_config=False)
+    ft = config_lib.load_config(spec, [*extra, *ov_ft], stage="finetune", validate_config=False)
     if quick:
         _quick(pre, ft)
     ft.unlock()
