@@ -510,7 +510,7 @@ def _check_nav_best(c) -> Iterator[str]:
 
 
 def check_agent(c) -> Iterator[str]:
-    """The agent group and the stage (reads ``agent``, ``stage`` and ``maps``)."""
+    """The agent and demo groups and the stage (reads ``agent``, ``demo``, ``stage``, ``maps``)."""
     a = c.agent
     yield from _one_of("stage", c.stage, STAGES)
     yield from _one_of("agent.expert", a.expert, ("goal", "fidelity"))
@@ -527,6 +527,9 @@ def check_agent(c) -> Iterator[str]:
             yield f"agent.{k}={a[k]} must be >= 0"
     if int(a.eval_episodes) < 0:
         yield f"agent.eval_episodes={a.eval_episodes} must be >= 0 (0: every episode)"
+    for k in ("seeds", "episodes_shown"):
+        if int(c.demo[k]) < 1:
+            yield f"demo.{k}={c.demo[k]} must be >= 1"
 
 
 def check_eval(c) -> Iterator[str]:
@@ -599,7 +602,7 @@ CHECKS: dict[str, Check] = {
     "mesh": check_mesh,
     "world": check_world,
     "eval": check_eval,  # also reads tasks.names, model.map_variant and stage
-    "agent": check_agent,  # also reads stage and maps.max_steps
+    "agent": check_agent,  # also reads demo, stage and maps.max_steps
 }
 
 

@@ -7,10 +7,11 @@ Stages (each resumes when its output is already there, so an interrupted demo co
 2. **pretrain**: MLM, HSAP and MSI (5:5:1) -> ``{W}/pretrain`` (its ``best`` export);
 3. **finetune**: the agent, initialised from the pre-training export -> ``{W}/finetune``;
 4. **baseline agents**, fine-tuned the same way: without pre-training (``{W}/finetune_scratch``)
-   and instruction-blind (every instruction ``[CLS] [SEP]``, ``{W}/finetune_blind``);
+   and instruction-blind (every instruction ``[CLS] [SEP]``, ``{W}/finetune_blind``); skipped
+   with ``demo.baseline_agents=False`` (ablation sweeps);
 5. **evaluate**: every agent's greedy episodes on val_seen and val_unseen (the fine-tuning run's
    last validation, over every episode), beside a random walker and a shortest path to a random
-   node (``--seeds`` seeds each), as a table (printed, ``{W}/results.md``, ``{W}/results.json``);
+   node (``demo.seeds`` seeds each), as a table (printed, ``{W}/results.md``, ``{W}/results.json``);
    the fine-tuned agent's val_unseen submission, episode logs and scores under ``{W}/eval``, and
    a picture of a few of its val_unseen episodes, ``{W}/episodes_val_unseen.png``.
 
@@ -194,7 +195,6 @@ def run(
     overrides: Sequence[str],
     workdir: str | Path,
     *,
-    seeds: int = 3,
     quick: bool = False,
     say: Callable[[str], None] = print,
 ) -> dict[str, Any]:
@@ -232,8 +232,10 @@ def run(
         "scratch": _variant(ft, **{"ckpt.init": ""}),
         "blind": _variant(ft, **{"agent.blind": True}),
     }
+    seeds = int(ft.demo.seeds)
     results: list[tuple[str, dict[str, Any]]] = []
-    for key, label, folder in AGENTS:
+    agents = AGENTS if bool(ft.demo.baseline_agents) else AGENTS[:1]
+    for key, label, folder in agents:
         w = workdir / folder
         if not _done(w, int(ft.schedule.total_steps)):
             stage(
@@ -258,7 +260,10 @@ def run(
         lambda: finetune.agent_on_split(ft, workdir / "finetune" / "best", split, sub, logs_file),
     )
     logs = [json.loads(line) for line in logs_file.read_text().splitlines() if line.strip()]
-    png = stage("picture", lambda: picture(ft, logs, workdir / f"episodes_{split}.png"))
+    png = stage(
+        "picture",
+        lambda: picture(ft, logs, workdir / f"episodes_{split}.png", int(ft.demo.episodes_shown)),
+    )
     text = table(results, list(splits))
     total = time.perf_counter() - t0
     md = (

@@ -3,8 +3,8 @@ on the built-in synthetic world, ending with a results table and a picture.
 
 ::
 
-    bevbert-jax demo [--workdir workdirs/demo] [--config configs/synthetic.py] [--seeds 3]
-        [--quick] [--config.KEY=VALUE ...]
+    bevbert-jax demo [--workdir workdirs/demo] [--config configs/synthetic.py] [--quick]
+        [--config.demo.seeds=3] [--config.KEY=VALUE ...]
 
 Everything is written under ``--workdir``; rerunning continues an interrupted demo. See
 :mod:`bevbert_jax.demo`.
@@ -12,7 +12,7 @@ Everything is written under ``--workdir``; rerunning continues an interrupted de
 
 from __future__ import annotations
 
-from bevbert_jax.cli.common import positive_int, writable_dir
+from bevbert_jax.cli.common import writable_dir
 
 
 def add_arguments(p) -> None:
@@ -23,9 +23,6 @@ def add_arguments(p) -> None:
     )
     p.add_argument(
         "--workdir", default="workdirs/demo", help="where everything goes (default workdirs/demo)"
-    )
-    p.add_argument(
-        "--seeds", type=positive_int, default=3, help="seeds of each random baseline (default 3)"
     )
     p.add_argument(
         "--quick",
@@ -40,5 +37,5 @@ def run(args) -> int:
     from bevbert_jax import demo
 
     workdir = writable_dir("--workdir", Path(args.workdir))
-    demo.run(args.config, args.config_overrides, workdir, seeds=args.seeds, quick=args.quick)
+    demo.run(args.config, args.config_overrides, workdir, quick=args.quick)
     return 0

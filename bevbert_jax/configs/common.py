@@ -195,6 +195,12 @@ def base_config() -> ml_collections.ConfigDict:
     a.og_weight = 1.0  # REVERIE object-grounding loss weight
     a.eval_episodes = 0  # episodes scored per split during fine-tuning (0: all)
     a.blind = False  # instruction-blind baseline: every instruction is just [CLS] [SEP]
+
+    # ---- bevbert-jax demo (demo.py) -----------------------------------------------------------
+    d = c.demo = ml_collections.ConfigDict()
+    d.baseline_agents = True  # also fine-tune the no-pre-training and instruction-blind agents
+    d.seeds = 3  # seeds of each random baseline (random walker, random node)
+    d.episodes_shown = 4  # val_unseen episodes in the demo's picture
     return c
 
 
