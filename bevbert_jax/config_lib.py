@@ -359,11 +359,30 @@ def write_config(
     return fileio.write_json(Path(workdir) / name, to_json_dict(cfg), indent=2, sort_keys=True)
 
 
-def from_json_dict(d: dict) -> ml_collections.ConfigDict:
-    """Rebuilds a locked config from :func:`to_json_dict` output (e.g. an export's config)."""
+def from_json_dict(d: dict, fill_defaults: bool = True) -> ml_collections.ConfigDict:
+    """Rebuilds a locked config from :func:`to_json_dict` output (e.g. an export's config).
+
+    ``fill_defaults``: groups and keys that ``configs.common.base_config()`` has and ``d`` lacks
+    (a config saved by an older version, before they existed) get their default values; a
+    saved value is never changed.
+    """
+    if fill_defaults:
+        from bevbert_jax.configs import common  # noqa: PLC0415
+
+        d = _with_defaults(d, to_json_dict(common.base_config()))
     cfg = ml_collections.ConfigDict(d)
     cfg.lock()
     return cfg
+
+
+def _with_defaults(d: dict, base: dict) -> dict:
+    out = dict(d)
+    for k, v in base.items():
+        if k not in out:
+            out[k] = v
+        elif isinstance(v, dict) and isinstance(out[k], dict):
+            out[k] = _with_defaults(out[k], v)
+    return out
 
 
 def split_config_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
