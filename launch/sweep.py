@@ -24,7 +24,8 @@ def expand(config: str, command: str, workdir: str, extra: list[str]) -> list[li
     """Returns one argv per run of the config file's sweep.
 
     Every run's full config (the file, the run's overrides, then ``extra``) is loaded and
-    validated here, before anything runs; a ConfigError names each run that fails.
+    validated here, before anything runs (for ``demo``, both of its stages, as the demo loads
+    them); a ConfigError names each run that fails.
     """
     from bevbert_jax import config_lib
 
@@ -51,6 +52,10 @@ def expand(config: str, command: str, workdir: str, extra: list[str]) -> list[li
                     "this run sweeps; drop them or the run"
                 )
             config_lib.load_config(config, overrides + list(extra))
+            if command == "demo":  # both of the demo's stages, as it will load them
+                from bevbert_jax import demo
+
+                demo.configs(config, overrides + list(extra), Path(workdir) / name)
         except config_lib.ConfigError as e:
             failed.append(
                 f"run {i + 1}/{len(runs)} {name} ({' '.join(overrides)}): "

@@ -1,0 +1,30 @@
+"""Paper Table 5, map variants: topo-only / metric-only / hybrid maps on the synthetic world.
+
+Usage::
+
+    python launch/sweep.py --config configs/ablations/map_variant.py --command demo \
+        --workdir runs/map_variant --run
+    python launch/collect_ablations.py --runs runs/map_variant
+
+A variant pre-trains the tasks its maps can run: topo-only has no metric map, hence no MSI
+(MLM + HSAP at 5:5); metric-only and hybrid pre-train MLM + HSAP + MSI (5:5:1). The paper's
+depth rows (sensing / estimated) have no counterpart: the synthetic world's grid features are
+projected with exact depth. ``benchmarks/spatial_reasoning.py --runs runs/map_variant/variant=hybrid
+runs/map_variant/map_variant=topo_...`` compares the hybrid and topo-only agents (paper Fig. 5).
+"""
+
+from bevbert_jax.configs import synthetic
+
+STAGES = ("pretrain", "finetune")  # `bevbert-jax demo` loads both stages from this file
+
+
+def get_config(arg=None):
+    c = synthetic.get_config(arg)
+    c.demo.baseline_agents = False  # an ablation run fine-tunes the main agent only
+    return c
+
+
+def sweep(add):
+    add(**{"model.map_variant": "topo", "tasks.names": ("mlm", "hsap"), "tasks.ratios": (5, 5)})
+    add(**{"model.map_variant": "metric"})
+    add(**{"model.map_variant": "hybrid"})
