@@ -1,0 +1,350 @@
+"""The paper's ablations as sweeps (configs/ablations/), the table that collects them
+(launch/collect_ablations.py) and the spatial-reasoning analysis (benchmarks/spatial_reasoning.py)
+on hand-made demo runs in the demo's layout, with hand-chosen numbers."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bevbert_jax import config_lib, demo
+from bevbert_jax.world import scenes
+from bevbert_jax.world.synthetic import language
+
+ROOT = Path(__file__).resolve().parents[1]
+ABLATIONS = sorted(
+    p for p in (ROOT / "bevbert_jax" / "configs" / "ablations").glob("*.py") if p.stem[0] != "_"
+)
+
+
+def _script(rel: str):
+    name = f"_script_{Path(rel).stem}"
+    spec = importlib.util.spec_from_file_location(name, ROOT / rel)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod  # dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return mod
+
+
+sweep = _script("launch/sweep.py")
+collect = _script("launch/collect_ablations.py")
+spatial = _script("benchmarks/spatial_reasoning.py")
+
+
+# ---- the grids ---------------------------------------------------------------------------------
+def test_one_grid_per_paper_table():
+    assert [p.stem for p in ABLATIONS] == ["kappa", "map_scale", "map_variant", "proxy_tasks"]
+
+
+@pytest.mark.parametrize("path", ABLATIONS, ids=lambda p: p.stem)
+def test_every_ablation_expands_into_valid_demo_runs(path, tmp_path):
+    module, _ = config_lib.load_module(str(path))
+    assert module.STAGES == ("pretrain", "finetune")
+    runs = []
+    module.sweep(lambda **kw: runs.append(kw))
+    cmds = sweep.expand(str(path), "demo", str(tmp_path), [])  # validates both stages
+    assert len(cmds) == len(runs) >= 3
+    for cmd in cmds:
+        assert cmd[:3] == ["bevbert-jax", "demo", "--config"]
+        rest, overrides = config_lib.split_config_args(cmd[1:])
+        pre, ft = demo.configs(str(path), overrides, Path(rest[4]))
+        assert pre.stage == "pretrain" and ft.stage == "finetune"
+        assert ft.tasks.names == ("hsap",)  # tasks.* reach pre-training only
+        # ablation runs fine-tune the main agent only; the proxy grid's full row also the
+        # no-pre-training agent (Table 6's row "none")
+        full_proxy = path.stem == "proxy_tasks" and "msi" in pre.tasks.names
+        assert bool(ft.demo.baseline_agents) == full_proxy
+        if pre.model.map_variant == "topo":
+            assert "msi" not in pre.tasks.names
+
+
+def test_grid_values_and_the_packaged_name():
+    def grid(stem):
+        module, _ = config_lib.load_module(f"ablations/{stem}")  # found by its packaged name
+        runs = []
+        module.sweep(lambda **kw: runs.append(kw))
+        return runs
+
+    assert [r["maps.kappa"] for r in grid("kappa")] == [0, 1, 2]
+    assert [r["model.map_variant"] for r in grid("map_variant")] == ["topo", "metric", "hybrid"]
+    assert [(r["maps.map_scale"], r["maps.cell_size"]) for r in grid("map_scale")] == [
+        (7, 0.5),
+        (11, 0.5),
+        (15, 0.5),
+        (11, 1.0),
+    ]
+    assert [r["tasks.names"] for r in grid("proxy_tasks")] == [
+        ("mlm",),
+        ("mlm", "hsap"),
+        ("mlm", "hsap", "msi"),
+    ]
+    assert (ROOT / "configs" / "ablations" / "kappa.py").is_file()  # configs/ is the package's
+
+
+# ---- collect_ablations -------------------------------------------------------------------------
+CONFIG = {  # the keys a demo's config.json holds that the table reads (a real one holds all)
+    "stage": "finetune",
+    "model": {"map_variant": "hybrid", "map_scale": 11},
+    "maps": {"map_scale": 11, "cell_size": 0.5, "kappa": 1},
+    "tasks": {"names": ["hsap"], "ratios": [1]},
+    "data": {"root": "runs/x/world"},
+    "schedule": {"total_steps": 300},
+    "demo": {"baseline_agents": False},
+}
+
+
+def _metrics(split_values: dict[str, tuple[float, float, float, float]]) -> dict[str, float]:
+    return {
+        f"eval/{s}/{m}": v
+        for s, vals in split_values.items()
+        for m, v in zip(("sr", "spl", "ndtw", "ne"), vals)
+    }
+
+
+def make_run(folder: Path, *, results=None, final=None, scratch=None, **changes) -> Path:
+    """A demo workdir: config.json (both stages; ``group.key=value`` changes), and
+    results.json rows (``results``: the main agent, ``scratch``: the no-pre-training agent) or
+    the fine-tuning run's metrics.jsonl with a validation at its last step (``final``)."""
+    stages = {}
+    for stage in ("pretrain", "finetune"):
+        c = json.loads(json.dumps(CONFIG))
+        c["stage"] = stage
+        if stage == "pretrain":
+            c["tasks"] = {"names": ["mlm", "hsap", "msi"], "ratios": [5, 5, 1]}
+        for k, v in changes.items():
+            group, key = k.split("__")
+            if group != "tasks" or stage == "pretrain":
+                c[group][key] = v
+        c["model"]["map_scale"] = c["maps"]["map_scale"]
+        stages[stage] = c
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps(stages))
+    if results is not None:
+        rows = [{"agent": collect.MAIN_AGENT, **_metrics(results)}]
+        if scratch is not None:
+            rows.append({"agent": collect.SCRATCH_AGENT, **_metrics(scratch)})
+        rows.append({"agent": "random walker (3 seeds)", "eval/val_unseen/sr": [0.1, 0.2, 0.3]})
+        (folder / "results.json").write_text(json.dumps({"rows": rows, "seconds": {}}))
+    if final is not None:
+        (folder / "finetune").mkdir()
+        lines = [
+            {"step": 100, **_metrics({"val_unseen": (0.9, 0.9, 0.9, 0.1)})},  # not the last
+            {"step": 300, "train/loss": 1.0},
+            {"step": 300, **_metrics(final)},
+        ]
+        (folder / "finetune" / "metrics.jsonl").write_text(
+            "".join(json.dumps(r) + "\n" for r in lines) + '{"step": 3'  # a torn last line
+        )
+    return folder
+
+
+def test_collect_a_kappa_grid(tmp_path, capsys):
+    g = tmp_path / "kappa"
+    make_run(
+        g / "kappa=0",
+        results={"val_seen": (0.5, 0.4, 0.6, 2.5), "val_unseen": (0.25, 0.2, 0.3, 4.0)},
+        maps__kappa=0,
+    )
+    make_run(
+        g / "kappa=1",
+        results={"val_seen": (0.75, 0.5, 0.7, 1.5), "val_unseen": (0.5, 0.375, 0.5, 3.0)},
+        maps__kappa=1,
+    )
+    make_run(
+        g / "kappa=2",
+        final={"val_seen": (0.625, 0.5, 0.75, 2.0), "val_unseen": (0.4, 0.3, 0.4, 3.5)},
+        maps__kappa=2,
+    )
+    make_run(g / "kappa=3", maps__kappa=3)  # started, nothing finished
+    (g / "world").mkdir()
+    out = tmp_path / "t" / "table.md"
+    assert collect.main(["--runs", str(g), "--out", str(out)]) == 0
+    got = capsys.readouterr()
+    head = (
+        "| # | κ | val_seen SR | val_seen SPL | val_seen nDTW | val_seen NE | val_unseen SR "
+        "| val_unseen SPL | val_unseen nDTW | val_unseen NE | run |"
+    )
+    assert got.out.splitlines()[:5] == [
+        head,
+        "|" + "---|" * 11,
+        f"| 1 | 0 | 50.0 | 40.0 | 60.0 | 2.50 m | 25.0 | 20.0 | 30.0 | 4.00 m | {g}/kappa=0 |",
+        f"| 2 | 1 | **75.0** | **50.0** | 70.0 | **1.50 m** | **50.0** | **37.5** | **50.0** "
+        f"| **3.00 m** | {g}/kappa=1 |",
+        f"| 3 | 2 | 62.5 | **50.0** | **75.0** | 2.00 m | 40.0 | 30.0 | 40.0 | 3.50 m "
+        f"| {g}/kappa=2 (finetune/metrics.jsonl) |",
+    ]
+    assert f"skipped {g}/kappa=3: unfinished" in got.err
+    assert f"skipped {g}/world: not a demo run" in got.err
+    text = out.read_text()
+    assert head in text and "kappa=3: unfinished" in text
+
+
+def test_collect_proxy_tasks_adds_the_none_row_and_map_sizes(tmp_path, capsys):
+    g = tmp_path / "proxy"
+    r = {"val_seen": (0.5, 0.5, 0.5, 2.0), "val_unseen": (0.5, 0.5, 0.5, 2.0)}
+    make_run(g / "a", results=r, tasks__names=["mlm"], tasks__ratios=[1])
+    make_run(
+        g / "b",
+        results=r,
+        scratch={"val_seen": (0.25, 0.25, 0.25, 5.0), "val_unseen": (0.0, 0.0, 0.1, 6.0)},
+        demo__baseline_agents=True,
+    )
+    assert collect.main(["--runs", str(g)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("| # | proxy tasks | val_seen SR |")  # demo.* is no column
+    assert [line.split(" | ")[1] for line in lines[2:5]] == ["none", "MLM", "MLM + HSAP + MSI"]
+    assert lines[2].endswith(f"{g}/b (same agent, no pre-training) |")
+    # Table 7: scale and cell size, and the map's extent
+    g = tmp_path / "scale"
+    make_run(g / "s7", results=r, maps__map_scale=7)
+    make_run(g / "s11c1", results=r, maps__cell_size=1.0)
+    assert collect.main(["--runs", str(g / "s7"), "--runs", str(g / "s11c1")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("| # | scale | cell size | map size | val_seen SR |")
+    assert [line.split(" | ")[1:4] for line in lines[2:4]] == [
+        ["7×7", "0.5 m", "3.5 m"],
+        ["11×11", "1 m", "11 m"],
+    ]
+    # one run: the column comes from the folder's name
+    assert collect.main(["--runs", str(tmp_path / "kappa=2")]) == 2  # (missing)
+    make_run(tmp_path / "kappa=2", results=r, maps__kappa=2)
+    capsys.readouterr()
+    assert collect.main(["--runs", str(tmp_path / "kappa=2")]) == 0
+    assert capsys.readouterr().out.splitlines()[2].startswith("| 1 | 2 | 50.0 |")
+
+
+def test_collect_errors_are_one_line(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "pre").mkdir()
+    (tmp_path / "pre" / "config.json").write_text(json.dumps({"stage": "pretrain"}))
+    for name, msg in (
+        ("nope", "no such folder"),
+        ("empty", "not a demo run (no config.json) nor a folder of demo runs"),
+        ("pre", "not a demo run (its config.json has no 'pretrain' and 'finetune' stages"),
+    ):
+        assert collect.main(["--runs", str(tmp_path / name)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("collect_ablations: error: --runs") and msg in err, err
+        assert err.count("\n") == 1
+
+
+# ---- spatial reasoning -------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "text, paper, words",
+    [
+        ("Walk forward and stop.", 0, 1),
+        ("Turn left, then take the second door on your left.", 2, 3),
+        # a phrase counts once, the longest first; 'nearest' is not also 'near'
+        ("Stop to your left of the nearest chair, in front of the TV.", 3, 2),
+        ("Pass the two stools between the bed and the end of the hallway.", 3, 2),
+        ("Go through the door, turn right, walk past 3 chairs.", 1, 3),
+        ("Leftmost door; LEFT SIDE OF the desk; bottom of the stairs", 3, 1),
+    ],
+)
+def test_token_counts(text, paper, words):
+    assert spatial.count_tokens(text) == paper
+    assert spatial.count_tokens(text, spatial.WORDS) == words
+
+
+def test_paper_tokens_are_the_ones_the_world_speaks():
+    assert spatial.SPATIAL_TOKENS == language.SPATIAL_TOKENS
+    assert spatial.NUMERICAL_TOKENS == language.NUMERICAL_TOKENS
+
+
+def test_buckets():
+    b = spatial.parse_buckets("0-1,2,3,4,5+")
+    assert [spatial.bucket_of(n, b) for n in (0, 1, 2, 4, 5, 17)] == [
+        "0-1",
+        "0-1",
+        "2",
+        "4",
+        "5+",
+        "5+",
+    ]
+    assert spatial.bucket_of(3, spatial.parse_buckets("0-1,4+")) is None
+    for bad in ("0-1,1-2", "a", "3-1", "2+,5"):
+        with pytest.raises(spatial.SpatialError):
+            spatial.parse_buckets(bad)
+
+
+def _line_world(root: Path) -> Path:
+    """One scan: viewpoints v0..v5 on a line, 2 m apart."""
+    conn = root / "world" / "connectivity"
+    conn.mkdir(parents=True)
+    ids = [f"v{k}" for k in range(6)]
+    pos = np.array([[2.0 * k, 0.0, 1.5] for k in range(6)])
+    data = scenes.to_connectivity(ids, pos, [(k, k + 1) for k in range(5)])
+    (conn / "s0_connectivity.json").write_text(json.dumps(data))
+    return conn
+
+
+def _spatial_run(folder: Path, episodes: list[tuple[str, list[str]]]) -> Path:
+    """A demo run whose val_unseen episodes all follow the expert path v0 -> v4 (goal v4) with
+    the instruction and the walk given."""
+    (folder / "eval").mkdir(parents=True)
+    cfg = {"finetune": {"data": {"root": str(folder / "world"), "connectivity_dir": ""}}}
+    (folder / "config.json").write_text(json.dumps({"pretrain": {}, **cfg}))
+    logs = [
+        {
+            "instr_id": f"{k}_0",
+            "scan": "s0",
+            "instruction": text,
+            "trajectory": [[v, 0.0, 0.0] for v in walk],
+            "expert_path": ["v0", "v1", "v2", "v3", "v4"],
+        }
+        for k, (text, walk) in enumerate(episodes)
+    ]
+    logs.append({**logs[0], "instr_id": "x", "expert_path": []})  # no expert path: left out
+    text = "".join(json.dumps(e) + "\n" for e in logs)
+    (folder / "eval" / "episodes_val_unseen.jsonl").write_text(text)
+    return folder
+
+
+def test_spatial_reasoning_table(tmp_path, capsys):
+    plain = "Walk forward and stop."  # 0 paper tokens
+    two = "Take the second door on your left."  # 2
+    five = "Go between the bed and the sofa, stop next to the first chair on your right, near it."
+    assert [spatial.count_tokens(t) for t in (plain, two, five)] == [0, 2, 5]
+    straight = ["v0", "v1", "v2", "v3", "v4"]  # success, SPL 1
+    short = ["v0", "v1", "v2", "v3"]  # 2 m from the goal: a success, SPL 1
+    far = ["v0", "v1", "v2"]  # 4 m: a failure
+    detour = ["v0", "v1", "v2", "v3", "v4", "v5", "v4"]  # success, SPL 8 / 12
+    hybrid = _spatial_run(
+        tmp_path / "hybrid", [(plain, straight), (plain, far), (two, detour), (five, short)]
+    )
+    _line_world(hybrid)
+    topo = _spatial_run(
+        tmp_path / "topo", [(plain, straight), (plain, straight), (two, far), (five, far)]
+    )
+    conn = _line_world(tmp_path / "elsewhere")
+    args = ["--runs", str(hybrid), str(topo), "--buckets", "0-1,2,3,4,5+"]
+    assert spatial.main([*args, "--connectivity", str(conn)]) == 0
+    got = capsys.readouterr()
+    assert got.out.splitlines()[:9] == [
+        "| paper tokens | episodes | hybrid SR | hybrid SPL | topo SR | topo SPL |",
+        "|---|---|---|---|---|---|",
+        "| 0-1 | 2 | 50.0 | 50.0 | 100.0 | 100.0 |",
+        "| 2 | 1 | 100.0 | 66.7 | 0.0 | 0.0 |",
+        "| 3 | 0 | - | - | - | - |",
+        "| 4 | 0 | - | - | - | - |",
+        "| 5+ | 1 | 100.0 | 100.0 | 0.0 | 0.0 |",
+        "| all | 4 | 75.0 | 66.7 | 50.0 | 50.0 |",
+        "",
+    ]
+    assert "hybrid: 1 episodes without an expert path left out" in got.err
+    # the run's own connectivity (config.json's data.root); topo's has none there
+    assert spatial.main(["--runs", str(hybrid), "--min-episodes", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "| 3 |" not in out and "| 5+ | 1 | 100.0 | 100.0 |" in out
+    assert spatial.main(["--runs", str(topo)]) == 2
+    assert "pass --connectivity DIR" in capsys.readouterr().err
+    assert spatial.main(["--runs", str(tmp_path / "nope")]) == 2
+    assert "no such folder" in capsys.readouterr().err
+    (tmp_path / "half").mkdir()
+    assert spatial.main(["--runs", str(tmp_path / "half")]) == 2
+    assert "has no eval/episodes_val_unseen.jsonl" in capsys.readouterr().err
