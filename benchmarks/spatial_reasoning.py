@@ -296,9 +296,13 @@ def main(argv=None) -> int:
     except (SpatialError, DataError) as e:
         print(f"spatial_reasoning: error: {e}", file=sys.stderr)
         return 2
+    what = {
+        "paper": "the paper's spatial and numerical tokens",
+        "words": "spatial and numerical words",
+    }
     legend = (
-        f"SR / SPL in % on {a.split}, grouped by the number of {a.tokens} spatial and "
-        "numerical tokens in the instruction."
+        f"SR / SPL in % on {a.split}, grouped by the number of {what[a.tokens]} in the "
+        f"instruction (--tokens {a.tokens})."
     )
     print(text + "\n\n" + legend)
     for n in notes:

@@ -14,7 +14,7 @@ the config keys (from each run's resolved ``config.json``; ``tasks.*`` from its 
 whose values differ between the runs found, unfinished ones included, or ``--keys``. Where the
 proxy tasks are a column, a run whose results.json has the demo's 'same agent, no pre-training'
 row (demo.baseline_agents on) adds it as the row "none" (paper Table 6, row 1). The best value
-of each metric column is in bold.
+of each metric column is in bold (unless every run has it).
 """
 
 from __future__ import annotations
@@ -250,7 +250,8 @@ def table(runs: list[Run], keys: list[str] | None = None) -> tuple[str, list[str
     best = []
     for j, (_, m) in enumerate((s, m) for s in SPLITS for m in METRICS):
         col = [v[j] for v in values if v[j] is not None]
-        best.append(None if len(col) < 2 else (min(col) if m == "ne" else max(col)))
+        # no bold where every run has the same value
+        best.append(None if len(set(col)) < 2 else (min(col) if m == "ne" else max(col)))
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for i, ((cols, _, where), vals) in enumerate(zip(rows, values)):
         cells = [str(i + 1)] + [cell_text(k, c) for k, c in zip(keys, cols)]
