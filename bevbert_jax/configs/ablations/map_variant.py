@@ -8,9 +8,11 @@ Usage::
 
 A variant pre-trains the tasks its maps can run: topo-only has no metric map, hence no MSI
 (MLM + HSAP at 5:5); metric-only and hybrid pre-train MLM + HSAP + MSI (5:5:1). The paper's
-depth rows (sensing / estimated) have no counterpart: the synthetic world's grid features are
-projected with exact depth. ``benchmarks/spatial_reasoning.py --runs runs/map_variant/variant=hybrid
-runs/map_variant/map_variant=topo_...`` compares the hybrid and topo-only agents (paper Fig. 5).
+depth rows (sensing / estimated) have no counterpart: the metric maps project the synthetic
+world's rendered depth. The hybrid and topo-only agents side by side (paper Fig. 5)::
+
+    python benchmarks/spatial_reasoning.py --runs runs/map_variant/map_variant=hybrid \
+        runs/map_variant/map_variant=topo_names=mlm,hsap_ratios=5,5
 """
 
 from bevbert_jax.configs import synthetic
