@@ -57,6 +57,11 @@ ITEMS = ("state", "data", "config")
 # Not listed on purpose: batch_size, optim.*, seed, data.* (paths could point at other data;
 # data.num_workers is recorded in grain's iterator state), model.dtype, eval.splits / metrics.
 # The workdir itself is not part of the config, so a moved workdir resumes.
+# Keys added to the config after checkpoints of earlier versions were written (Dec 2026: the
+# agent for fine-tuning and the demo): a saved config without them resumes while they keep
+# their defaults.
+ADDED_KEYS: tuple[str, ...] = ("stage", "agent.*", "demo.*")
+
 RESUMABLE_KEYS: tuple[str, ...] = (
     "schedule.total_steps",
     "ckpt.every",
@@ -274,7 +279,10 @@ def check_same_config(
       The allowed differences as ``(key, saved value, current value)`` (to log them).
 
     Raises:
-      ConfigError: listing every other differing key as ``key: saved -> current``.
+      ConfigError: listing every other differing key as ``key: saved -> current``. A key of
+      :data:`ADDED_KEYS` that the saved config lacks is no difference while it has its default
+      value (the saved run, made before the key existed, behaved as the default); any other
+      absent key is one.
     """
 
     def as_json(c):
@@ -282,12 +290,22 @@ def check_same_config(
             config_lib.to_json_dict(c) if not isinstance(c, Mapping) else c, "a config"
         )
 
+    from bevbert_jax.configs import common
+
     old, new = _flatten(as_json(saved)), _flatten(as_json(current))
+    default = _flatten(as_json(common.base_config()))
     missing = object()
     diffs = [
         (k, old.get(k, missing), new.get(k, missing))
         for k in sorted(set(old) | set(new))
         if old.get(k, missing) != new.get(k, missing)
+        # a key added after the checkpoint was saved, at its default: the saved run had it too
+        and not (
+            k not in old
+            and k in default
+            and new.get(k) == default[k]
+            and any(fnmatch.fnmatchcase(k, p) for p in ADDED_KEYS)
+        )
     ]
     ok = [d for d in diffs if any(fnmatch.fnmatchcase(d[0], p) for p in allowed)]
     bad = [d for d in diffs if d not in ok]

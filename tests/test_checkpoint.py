@@ -351,3 +351,19 @@ def test_cli_export(tmp_path, mesh, capsys):
     assert "exported step 4" in capsys.readouterr().out
     params, _, manifest = ck.load_export(tmp_path / "e")
     assert manifest["dtype"] == "bfloat16" and params["emb"].dtype == ml_dtypes.bfloat16
+
+
+def test_a_config_saved_before_a_key_existed_still_loads_and_resumes():
+    """An older version's saved config lacks keys added since (agent.blind, the demo group):
+    from_json_dict gives them their defaults without changing a saved value, and resuming is
+    not refused for them while they keep the default (it is for any other value)."""
+    cfg = config_lib.load_config("tiny", ["optim.lr=0.125"])
+    old = config_lib.to_json_dict(cfg)
+    del old["demo"]
+    del old["agent"]["blind"]
+    back = config_lib.from_json_dict(old)
+    assert back.demo.seeds == 3 and back.agent.blind is False and back.optim.lr == 0.125
+    assert ck.check_same_config(old, cfg) == []
+    changed = config_lib.load_config("tiny", ["optim.lr=0.125", "agent.blind=True"])
+    with pytest.raises(config_lib.ConfigError, match="agent.blind: <absent> -> true"):
+        ck.check_same_config(old, changed)
