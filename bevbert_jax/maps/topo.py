@@ -446,18 +446,18 @@ class TopoMap:
 
     def location_features(self, slots: Sequence[int] | None = None) -> np.ndarray:
         """The 7-d location features [len(slots), 7] of nodes relative to the current node."""
-        slots = list(range(self.num_nodes)) if slots is None else list(slots)
+        slots = np.arange(self.num_nodes) if slots is None else np.asarray(list(slots), np.int64)
         c = self.current
         _, sp, hops = self._graph_terms()
         out = np.zeros((len(slots), batch.LOC_DIM), dtype=np.float32)
-        for k, s in enumerate(slots):
-            if s == STOP or s == c:
-                out[k] = batch.location_feature(0.0, 0.0, 0.0, 0.0, 0.0)
-                continue
+        other = (slots != STOP) & (slots != c)  # the stop node and the current one: all zero
+        out[~other] = batch.location_feature(0.0, 0.0, 0.0, 0.0, 0.0)
+        if other.any():  # one vectorised call (equal to the per-node one, tested)
+            s = slots[other]
             rh, re, eu = geometry.relative_location(
-                self.positions[c], self.heading, self.positions[s]
+                self.positions[c], self.heading, np.stack([self.positions[k] for k in s])
             )
-            out[k] = batch.location_feature(rh, re, eu, sp[s - 1], hops[s - 1])
+            out[other] = batch.location_feature(rh, re, eu, sp[s - 1], hops[s - 1])
         return out
 
     def cells_of(self, slots: Sequence[int]) -> np.ndarray:

@@ -241,6 +241,7 @@ def rollout(
         host["txt_ids"], host["txt_mask"] = txt_ids, txt_mask
         host["row_used"] = (np.arange(B) < len(episodes)).astype(np.float32)
         seen_logits = np.full((B, T, sizes["N"]), -np.inf, np.float32)
+    step_arrays: dict[int, dict[str, np.ndarray]] = {}
     for t in range(max_steps):
         active = [i for i, r in enumerate(run) if not r.done]
         if not active:
@@ -248,7 +249,16 @@ def rollout(
         b = bucket_for(len(active), B)
         rows = np.full(b, B, np.int32)
         rows[: len(active)] = active
-        arrays = {k: np.zeros((b,) + shape, dtype) for k, (shape, dtype) in policy.spec.items()}
+        arrays = step_arrays.get(b)
+        if arrays is None:  # host inputs of a bucket, reused by its later steps (no realloc:
+            # the grid alone is b x 3.6 MB at the full sizes); every field of a running row is
+            # rewritten below, the padding rows are zeroed
+            arrays = step_arrays[b] = {
+                k: np.zeros((b,) + shape, dtype) for k, (shape, dtype) in policy.spec.items()
+            }
+        else:
+            for v in arrays.values():
+                v[len(active) :] = 0
         labels, masks = {}, {}
         for j, i in enumerate(active):
             r = run[i]
