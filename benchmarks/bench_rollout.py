@@ -4,7 +4,8 @@ One row per (config, walk): :func:`bevbert_jax.navigate.rollout.rollout` in ``ar
 ``--batches`` batches of ``batch_size`` episodes (val_unseen, then val_seen), after one untimed
 pass over the same batches (which compiles the text encoder and every bucket of the policy step
 those batches reach; a recompilation in the timed passes is reported). The fastest of
-``--repeats`` passes is reported.
+``--repeats`` passes is reported (defaults: synthetic 2 batches x 2 passes, full 1 x 1: a
+full-size step takes seconds here). Compilations are cached under ``--cache``.
 
 - ``in jit``: wall time inside :meth:`Policy.step` and :meth:`Policy.encode_text` calls, each
   timed up to ``block_until_ready`` of its outputs (includes moving the step's host inputs to
@@ -66,6 +67,8 @@ FULL_WORLD = (
 CONFIGS = ("synthetic", "full")
 WALKS = {"asis": "as is", "nostop": "no stop"}
 TARGET_OUTSIDE = 0.25
+# (batches a pass, timed passes) per config: a full-size step takes seconds on 2 cores
+PASSES = {"synthetic": (2, 2), "full": (1, 1)}
 
 
 def make_config(name: str, data: Path, overrides=()):
@@ -238,8 +241,18 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--configs", default=",".join(CONFIGS), help="comma list of synthetic,full")
     ap.add_argument("--walks", default="asis,nostop", help="comma list of asis,nostop")
-    ap.add_argument("--batches", type=int, default=2, help="batches of batch_size episodes a pass")
-    ap.add_argument("--repeats", type=int, default=2, help="timed passes (the fastest is kept)")
+    ap.add_argument(
+        "--batches",
+        type=int,
+        default=None,
+        help="batches of batch_size episodes a pass (default: synthetic 2, full 1)",
+    )
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=None,
+        help="timed passes, the fastest is kept (default: synthetic 2, full 1)",
+    )
     ap.add_argument("--data", type=Path, default=Path("/tmp/navbench"), help="worlds go here")
     ap.add_argument(
         "--cache",
@@ -262,7 +275,10 @@ def main(argv=None) -> int:
             raise SystemExit(f"unknown walk {w!r}; use one of {tuple(WALKS)}")
     print(
         f"jax {jax.__version__}, {jax.devices()[0].platform}, {jax.device_count()} device(s); "
-        f"{args.batches} batches x {args.repeats} repeats",
+        "batches x timed passes: "
+        + ", ".join(
+            f"{c} {args.batches or PASSES[c][0]} x {args.repeats or PASSES[c][1]}" for c in CONFIGS
+        ),
         flush=True,
     )
     rows = []
@@ -270,8 +286,10 @@ def main(argv=None) -> int:
         t = time.perf_counter()
         s = setup(name, args.data)
         print(f"  [{name}] set up in {time.perf_counter() - t:.1f} s", flush=True)
+        nb, nr = PASSES[name]
+        nb, nr = args.batches or nb, args.repeats or nr
         for w in walks:
-            r = bench_row(s, w, args.batches, args.repeats, args.profile)
+            r = bench_row(s, w, nb, nr, args.profile)
             r.update(config=name, walk=WALKS[w])
             rows.append(r)
             print(
