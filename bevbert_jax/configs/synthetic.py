@@ -75,12 +75,14 @@ def synthetic_finetune(c):
     common.finetune(c)
     c.agent.max_steps = 12
     c.maps.max_nodes = int(c.world.max_viewpoints) + 1
+    # 2-core CPU budget (about 3 s an iteration, and about 1 min a validation of both splits);
+    # lr 1e-4: the reference's 1e-5 barely moves the small model in this many updates
     c.optim.lr = 1e-4
     c.batch_size = 8
-    c.schedule.total_steps = 300
-    c.ckpt.every = 100
+    c.schedule.total_steps = 60
+    c.ckpt.every = 30
     c.log.every = 10
-    c.eval.every = 100
+    c.eval.every = 30
     if c.data.dataset == "reverie":
         c.tasks.names = ("hsap", "og")
         c.tasks.ratios = (1, 1)
