@@ -433,3 +433,24 @@ def test_eval_step_end_to_end_on_the_mesh(tiny8):
         assert math.isfinite(v), k
         if not k.endswith("/loss"):
             assert 0.0 <= v <= 1.0, (k, v)
+
+
+def test_shuffled_text_sums_swap_instructions_half_a_batch_away():
+    """The grounding check scores the same rows with the instruction of the row B/2 away: a
+    score that reads the text sees it rolled, and only the fused-accuracy sums are kept."""
+    from bevbert_jax import parallel
+    from bevbert_jax.pretrain import train
+
+    cfg = config_lib.load_config("tiny", ["mesh.data=1", "mesh.model=1"])
+    mesh = parallel.make_mesh(cfg, jax.devices()[:1])
+    ids = np.arange(8, dtype=np.int32)[:, None] * np.ones((1, 3), np.int32)  # row r says r
+    arrays = {"txt_ids": ids, "txt_mask": np.ones((8, 3), bool), "row": np.arange(8)}
+
+    def fn(params, batch):  # "right" when the text names the row itself
+        hit = (batch["txt_ids"][:, 0] == batch["row"]).sum()
+        return {"fused_acc/num": hit, "fused_acc/den": 8, "global_acc/num": 8}
+
+    got = train._shuffled_text_sums(jax.jit(fn), None, arrays, mesh)
+    assert sorted(got) == ["shuffled_text_fused_acc/den", "shuffled_text_fused_acc/num"]
+    assert int(got["shuffled_text_fused_acc/num"]) == 0  # every row got another row's text
+    assert int(fn(None, arrays)["fused_acc/num"]) == 8
