@@ -42,36 +42,12 @@ import re
 import sys
 from pathlib import Path
 
-SPATIAL_TOKENS = (  # paper, appendix table "Templates of spatial and numerical tokens"
-    "on the left",
-    "on your left",
-    "to the left",
-    "to your left",
-    "left of",
-    "left side of",
-    "leftmost",
-    "on the right",
-    "on your right",
-    "to the right",
-    "to your right",
-    "right of",
-    "right side of",
-    "rightmost",
-    "near",
-    "nearest",
-    "behind",
-    "between",
-    "next to",
-    "end of",
-    "edge of",
-    "front of",
-    "middle of",
-    "top of",
-    "bottom of",
-)
+# the paper's appendix table "Templates of spatial and numerical tokens", which the synthetic
+# instructions are written from: one list, in bevbert_jax/world/synthetic/language.py
+from bevbert_jax.world.synthetic.language import NUMERICAL_TOKENS, SPATIAL_TOKENS  # noqa: E402
+
 _ORDINALS = ("first", "second", "third", "fourth", "fifth", "sixth", "seventh", "eighth")
 _NUMBERS = ("one", "two", "three", "four", "five", "six", "seven", "eight")
-NUMERICAL_TOKENS = _ORDINALS + _NUMBERS + tuple(str(k) for k in range(1, 9))
 PAPER = SPATIAL_TOKENS + NUMERICAL_TOKENS
 WORDS = (
     "left",

@@ -14,7 +14,6 @@ import pytest
 
 from bevbert_jax import config_lib, demo
 from bevbert_jax.world import scenes
-from bevbert_jax.world.synthetic import language
 
 ROOT = Path(__file__).resolve().parents[1]
 ABLATIONS = sorted(
@@ -251,9 +250,13 @@ def test_token_counts(text, paper, words):
     assert spatial.count_tokens(text, spatial.WORDS) == words
 
 
-def test_paper_tokens_are_the_ones_the_world_speaks():
-    assert spatial.SPATIAL_TOKENS == language.SPATIAL_TOKENS
-    assert spatial.NUMERICAL_TOKENS == language.NUMERICAL_TOKENS
+def test_paper_tokens_are_the_appendix_table():
+    # the paper's appendix lists 25 spatial phrases and 24 numerical tokens (8 ordinals, 8
+    # number words, the digits 1..8)
+    assert len(spatial.SPATIAL_TOKENS) == 25 and len(set(spatial.SPATIAL_TOKENS)) == 25
+    assert len(spatial.NUMERICAL_TOKENS) == 24
+    assert {"to your left", "rightmost", "next to", "bottom of"} <= set(spatial.SPATIAL_TOKENS)
+    assert {"third", "five", "8"} <= set(spatial.NUMERICAL_TOKENS)
 
 
 def test_buckets():

@@ -270,3 +270,24 @@ def test_show_episode_draws_an_evaluated_episode(runs, evaluated):
     assert main(args) == 0
     data = png.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+
+
+def test_evaluate_refuses_to_write_into_the_export(runs, capsys):
+    root = runs["root"]
+    export = root / "run" / "best"
+    before = sorted(p.name for p in export.iterdir())
+    rc = main(
+        [
+            "evaluate",
+            "--checkpoint",
+            str(export),
+            "--split",
+            "val_unseen",
+            "--out",
+            str(export / "scores.json"),
+            *_world(root / "world"),
+        ]
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc != 0 and len(err) == 1 and "inside the export" in err[0]
+    assert sorted(p.name for p in export.iterdir()) == before

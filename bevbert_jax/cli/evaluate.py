@@ -273,6 +273,9 @@ def run_checkpoint(args) -> int:
     if sub.resolve() == out.resolve():
         raise DataError(f"--submission and --out are the same file {out}; give two names")
     episodes_file = sub.parent / f"episodes_{args.split}.jsonl"
+    for flag, p in (("--out", out), ("--submission", sub), ("the episode log", episodes_file)):
+        if exp.resolve() in p.resolve().parents:  # never write into the export
+            raise DataError(f"{flag} {p} is inside the export {exp}; write the results elsewhere")
     result = finetune.agent_on_split(cfg, exp, args.split, sub, episodes_file)
     print(f"wrote {sub} ({result['episodes']} episodes) and {episodes_file}")
     if not result["has_paths"]:

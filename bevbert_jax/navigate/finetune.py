@@ -87,30 +87,6 @@ def check_fits(cfg, other, what: str) -> None:
 
 
 # ---- data -------------------------------------------------------------------------------------
-def ensure_world(cfg, say: Callable[[str], None] = print) -> None:
-    """Makes the synthetic world at ``data.root`` when the config asks for it and it is absent
-    (as pre-training does); refuses a missing data root otherwise."""
-    from bevbert_jax.maps import build
-
-    root = build.data_paths(cfg)["root"]
-    if bool(cfg.data.make_world) and not (root / "world.json").is_file():
-        from bevbert_jax.world.synthetic import make_world
-
-        if root.exists() and any(root.iterdir()):
-            raise DataError(
-                f"data.root={str(root)!r} exists but holds no synthetic world "
-                "(no world.json); point --config.data.root at a world, or at a new "
-                "folder where the world is made"
-            )
-        say(f"making the synthetic world in {root} (absent)")
-        make_world(cfg, root, progress=bool(cfg.log.progress), log=say)
-    elif not root.exists():
-        raise DataError(
-            f"data.root={str(root)!r} does not exist; point --config.data.root at "
-            "the dataset's folder (see README: where real data goes)"
-        )
-
-
 def load_split(cfg, split: str) -> tuple[list, list]:
     """(instruction items, :class:`~bevbert_jax.navigate.env.Episode` s) of one split."""
     from bevbert_jax.maps import build
@@ -236,7 +212,9 @@ def params_from_export(path, cfg, abstract_params) -> tuple[Any, list[str], Any]
     """
     params, ecfg, _ = checkpoint.load_export(path)
     check_fits(cfg, ecfg, f"the export {path}")
-    flat = {"/".join(map(str, k)): v for k, v in _flatten(params)}
+    from flax import traverse_util
+
+    flat = traverse_util.flatten_dict(params, sep="/")
     missing: list[str] = []
 
     def pick(kp, target):
@@ -259,14 +237,6 @@ def params_from_export(path, cfg, abstract_params) -> tuple[Any, list[str], Any]
 
 def _key_name(p) -> str:
     return str(getattr(p, "key", getattr(p, "name", getattr(p, "idx", p))))
-
-
-def _flatten(tree, prefix=()):
-    if isinstance(tree, dict):
-        for k, v in tree.items():
-            yield from _flatten(v, prefix + (k,))
-    else:
-        yield prefix, tree
 
 
 def initial_state(cfg, workdir: Path, model, tx, shardings, rng):
@@ -464,6 +434,7 @@ def finetune(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) ->
     from bevbert_jax.navigate.rollout import rollout
     from bevbert_jax.pretrain import metrics as metrics_lib
     from bevbert_jax.pretrain import step as step_lib
+    from bevbert_jax.pretrain import train as train_lib
     from bevbert_jax.pretrain.optim import lr_schedule, make_optimizer
 
     _check_stage(cfg)
@@ -474,7 +445,7 @@ def finetune(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) ->
             f"data.train_splits={tuple(cfg.data.train_splits)}: fine-tuning reads one "
             "training split; give one"
         )
-    ensure_world(cfg, say)
+    train_lib.ensure_world(cfg, progress=bool(cfg.log.progress), say=say)
     env = NavEnv.from_config(cfg)
     train_split = str(cfg.data.train_splits[0])
     train_items, train_eps = load_split(cfg, train_split)
@@ -517,7 +488,7 @@ def finetune(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) ->
     writer = logs.MetricsWriter(workdir, enabled=lead, start_step=start)
     bar = logs.Progress(total, start_step=start, enabled=bool(cfg.log.progress) and lead)
     best_name, best_mode = str(cfg.eval.best_metric), str(cfg.eval.best_mode)
-    best = _best_so_far(workdir, best_name)
+    best = train_lib._best_so_far(workdir, best_name)
     tw = float(cfg.agent.teacher_weight)
     pending: list[tuple[int, Any, float, float]] = []
     last: dict[str, float] = {}
@@ -566,7 +537,7 @@ def finetune(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) ->
                         checkpoint.export(
                             {"params": params}, workdir / "best", cfg, step=done, overwrite=True
                         )
-                        _write_best(workdir, best_name, value, done)
+                        train_lib._write_best(workdir, best_name, value, done)
             ckpts.save(done, state, {"iteration": done})
         if ckpts.latest_step() != total:
             ckpts.save(total, state, {"iteration": total}, force=True)
@@ -620,20 +591,6 @@ def _summary(step: int, scores: dict[str, float], cfg) -> str:
         )
         parts.append(f"{split}: {vals}")
     return f"iteration {step}: " + "; ".join(parts)
-
-
-def _best_so_far(workdir: Path, name: str) -> float | None:
-    try:
-        d = json.loads((workdir / "best.json").read_text())
-    except (OSError, ValueError):
-        return None
-    return float(d["value"]) if d.get("metric") == name else None
-
-
-def _write_best(workdir: Path, name: str, value: float, step: int) -> None:
-    from bevbert_jax import fileio
-
-    fileio.write_json(workdir / "best.json", {"metric": name, "value": value, "step": step})
 
 
 # ---- an export as an agent (``bevbert-jax evaluate --checkpoint``) -----------------------------

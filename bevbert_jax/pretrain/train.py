@@ -55,23 +55,7 @@ def prepare_data(cfg, *, progress: bool = True, say: Callable[[str], None] = pri
     from bevbert_jax.maps import build, dataset
 
     paths = build.data_paths(cfg)
-    root = paths["root"]
-    if bool(cfg.data.make_world) and not (root / "world.json").is_file():
-        from bevbert_jax.world.synthetic import make_world
-
-        if root.exists() and any(root.iterdir()):
-            raise DataError(
-                f"data.root={str(root)!r} exists but holds no synthetic world "
-                "(no world.json); point --config.data.root at a world, or at a new "
-                "folder where pretrain makes one"
-            )
-        say(f"making the synthetic world in {root} (absent)")
-        make_world(cfg, root, progress=progress, log=say)
-    elif not root.exists():
-        raise DataError(
-            f"data.root={str(root)!r} does not exist; point --config.data.root at "
-            "the dataset's folder (see README: where real data goes)"
-        )
+    ensure_world(cfg, progress=progress, say=say)
     out = {}
     splits = list(dict.fromkeys(list(cfg.data.train_splits) + list(cfg.eval.splits)))
     for split in splits:
@@ -84,6 +68,31 @@ def prepare_data(cfg, *, progress: bool = True, say: Callable[[str], None] = pri
         )
         out[split] = dataset.open_maps(folder)
     return out
+
+
+def ensure_world(cfg, *, progress: bool = True, say: Callable[[str], None] = print) -> None:
+    """Makes the synthetic world at ``data.root`` when the config asks for it (``data.make_world``)
+    and it is absent; refuses a missing data root, or a folder there that holds something else.
+    Pre-training and fine-tuning share it."""
+    from bevbert_jax.maps import build
+
+    root = build.data_paths(cfg)["root"]
+    if bool(cfg.data.make_world) and not (root / "world.json").is_file():
+        from bevbert_jax.world.synthetic import make_world
+
+        if root.exists() and any(root.iterdir()):
+            raise DataError(
+                f"data.root={str(root)!r} exists but holds no synthetic world "
+                "(no world.json); point --config.data.root at a world, or at a new "
+                "folder where the world is made"
+            )
+        say(f"making the synthetic world in {root} (absent)")
+        make_world(cfg, root, progress=progress, log=say)
+    elif not root.exists():
+        raise DataError(
+            f"data.root={str(root)!r} does not exist; point --config.data.root at "
+            "the dataset's folder (see README: where real data goes)"
+        )
 
 
 def _prepare_data_once(cfg, lead: bool, say: Callable[[str], None]) -> dict:
