@@ -285,9 +285,7 @@ def test_xlmr_base_real_keys():
 
 def test_official_bevbert_r2r_pretrain_real_keys():
     """Every key of the authors' checkpoint fills one of ours and nothing is left over."""
-    cfg = config_lib.load_config(
-        "configs/r2r_pretrain.py", ["model.view_feat_dim=512", "model.hsap_fusion_rule=reference"]
-    )
+    cfg = config_lib.load_config("configs/r2r_pretrain.py", ["model.hsap_fusion_rule=reference"])
     sd = _state(
         "bevbert_r2r_pretrain_keys.txt",
         2,

@@ -520,11 +520,13 @@ def _bert_layer(d, i):
 
 
 def test_full_size_param_counts_and_shapes():
-    d, i, v = 768, 3072, 30522
+    """Counted by hand from the authors' layout (their vilmodel.py and configs/r2r_model.json):
+    R2R views are 512-d CLIP features (``img_linear`` 512 -> 768), grid features 768-d."""
+    d, i, v, f = 768, 3072, 30522, 512
     head = (d * d + d) + 2 * d + (d + 1)
     text = v * d + 512 * d + 2 * d + 2 * d + 9 * _bert_layer(d, i)
     pre_ln = 4 * (d * d + d) + 4 * d + (d * i + i) + (i * d + d)
-    pano = (768 * d + d + 2 * d) + (7 * d + d + 2 * d) + 3 * d + 2 * d + 2 * pre_ln + 2 * d
+    pano = (f * d + d + 2 * d) + (7 * d + d + 2 * d) + 3 * d + 2 * d + 2 * pre_ln + 2 * d
     attn = 4 * (d * d + d) + 2 * d
     ffn = (d * i + i) + (i * d + d) + 2 * d
     visn_layer = 2 * attn + ffn
@@ -542,10 +544,14 @@ def test_full_size_param_counts_and_shapes():
         cfg = config_lib.load_config(spec)
         model = M.from_config(cfg)
         assert M.count_params(M.param_shapes(model, cfg)) == want, spec
-    assert abs(finetune / 1e6 - 181) < 0.5 and abs((finetune + lang + mlm + msi) / 1e6 - 239) < 0.5
+    # DESIGN.md's count of the authors' R2R pre-training model (GlocalTextPathCMTPreTraining)
+    assert finetune + lang + mlm + msi == 238_831_719
+    assert abs(finetune / 1e6 - 181) < 0.5
     cfg = config_lib.load_config("configs/r2r_pretrain.py")
     model = M.from_config(cfg)
     shapes = M.param_shapes(model, cfg)
+    assert shapes["pano"]["img_embed"]["dense"]["kernel"].shape == (512, 768)
+    assert shapes["metric"]["fts_embed"]["dense"]["kernel"].shape == (768, 768)
     example = jax.eval_shape(lambda: M.init_batch(cfg, 2))
     outs = {
         t: jax.eval_shape(lambda p, x, t=t: model.apply({"params": p}, x, t), shapes, example)
@@ -562,7 +568,7 @@ def test_model_info_cli(capsys):
 
     assert main.main(["model-info", "--config", "configs/r2r_finetune.py", "--no-flops"]) == 0
     out = capsys.readouterr().out
-    assert out.splitlines()[0] == "181079813 params (181.08M)"
+    assert out.splitlines()[0] == "180883205 params (180.88M)"  # 512-d CLIP views
     assert (
         main.main(
             [

@@ -227,6 +227,21 @@ def finetune(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     return c
 
 
+# The authors' R2R and RxR view features are CLIP ViT-B/16 image embeddings, 512-d (their
+# configs/{r2r,rxr}_model.json: image_feat_size 512; scripts/ft_{r2r,rxr}.bash: ft_dim=512);
+# REVERIE's are ImageNet ViT-B/16, 768-d. The grid (patch) features are 768-d in all three.
+CLIP_VIEW_FEAT_DIM = 512
+
+
+def clip_views(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """The authors' R2R / RxR view features in place: ``model.view_feat_dim`` (and the data and
+    world sizes tied to it) = :data:`CLIP_VIEW_FEAT_DIM`. With it the R2R pre-training model has
+    the authors' 238,831,719 parameters (768-d views would add a 256 x 768 slice to the view
+    projection ``pano/img_embed/dense/kernel``)."""
+    c.model.view_feat_dim = CLIP_VIEW_FEAT_DIM
+    return c
+
+
 def rxr_text(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     """RxR's multilingual text side in place: the RxR data root and XLM-R base's vocabulary
     (250,002 sentencepiece tokens), 514 positions starting at padding_idx + 1 = 2, pad id 1,

@@ -10,6 +10,7 @@ from bevbert_jax.configs import common
 def get_config(arg=None):
     c = common.base_config()
     c.data.dataset = "r2r"
+    common.clip_views(c)  # CLIP ViT-B/16 views, 512-d, as the authors' R2R
     c.data.root = "data/r2r"
     c.batch_size = 64
     c.optim.lr = 5e-5

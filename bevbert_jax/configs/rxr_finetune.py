@@ -12,6 +12,7 @@ from bevbert_jax.configs import common
 def get_config(arg=None):
     c = common.finetune(common.base_config())
     common.rxr_text(c)
+    common.clip_views(c)  # CLIP ViT-B/16 views, 512-d, as the authors' RxR
     # Not measured (no RxR data under ../shared/data).
     c.agent.max_steps = 20  # max_action_len 20 (maps.max_steps follows: one panorama each)
     c.agent.expert = "fidelity"  # nDTW-oriented pseudo labels

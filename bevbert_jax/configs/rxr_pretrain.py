@@ -17,6 +17,7 @@ from bevbert_jax.configs import common
 def get_config(arg=None):
     c = common.base_config()
     common.rxr_text(c)
+    common.clip_views(c)  # CLIP ViT-B/16 views, 512-d, as the authors' RxR
     c.model.max_mlm_predictions = 40
     # Not measured (no RxR annotations under ../shared/data); build-maps reports the longest
     # path and the most nodes it sees and refuses data that does not fit.
