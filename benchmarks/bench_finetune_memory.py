@@ -5,7 +5,7 @@ One row per (episode length T, remat): ``jax.jit(jax.value_and_grad(Policy.episo
 lowered and compiled (never run) on abstract inputs of ``E = 2 x batch`` episodes (teacher +
 student forcing, as one :func:`bevbert_jax.navigate.finetune.finetune` iteration replays), at
 configs/r2r_finetune.py's model and map sizes (hidden 768, 9/2/4/4 layers, L = 80 words,
-N = 80 nodes, 21 x 21 map, view and grid features 768), with ``maps.max_steps =
+N = 80 nodes, 21 x 21 map, view features 512, grid features 768), with ``maps.max_steps =
 agent.max_steps = T``. Memory is XLA's compiled memory analysis:
 
 - ``temp``: the live intermediates (activations kept for the backward pass, workspaces);

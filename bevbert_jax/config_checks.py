@@ -275,6 +275,12 @@ def check_mesh(c) -> Iterator[str]:
             f"batch_size={c.batch_size} is not divisible by mesh.data={c.mesh.data}; the "
             "global batch is split evenly over the data axis"
         )
+    fsdp_min = c.mesh.get("fsdp_min_size", 1)
+    if isinstance(fsdp_min, bool) or not isinstance(fsdp_min, int) or fsdp_min < 1:
+        yield (
+            f"mesh.fsdp_min_size={fsdp_min!r} must be a positive element count (smaller "
+            "parameters stay replicated under an 'fsdp' rule)"
+        )
     rules = c.mesh.param_rules
     if not isinstance(rules, (tuple, list)) or not rules:
         yield (
@@ -291,10 +297,12 @@ def check_mesh(c) -> Iterator[str]:
             re.compile(regex)
         except (re.error, TypeError) as e:
             yield f"mesh.param_rules[{i}] regex {regex!r} does not compile ({e})"
+        if spec == "fsdp":  # configs/common.FSDP_SPEC, resolved by bevbert_jax/parallel.py
+            continue
         if not isinstance(spec, (tuple, list)):
             yield (
                 f"mesh.param_rules[{i}] spec {spec!r} must be a tuple of mesh axis names or "
-                "None per array dimension, e.g. (None, 'model')"
+                "None per array dimension, e.g. (None, 'model'), or 'fsdp'"
             )
             continue
         named = []

@@ -6,7 +6,16 @@ over ``data`` (:func:`batch_sharding`); parameters follow ``cfg.mesh.param_rules
 ``(regex, spec)`` pairs matched against each parameter's '/'-joined path
 (``text/layer_0/attn/query/kernel``), the first full match winning. A spec is a
 PartitionSpec-like tuple (``()`` = replicated, ``(None, 'model')`` = the last of two dimensions
-over ``model``); the default ``((".*", ()),)`` replicates everything (plain data parallelism).
+over ``model``) or the string ``'fsdp'``; the default ``((".*", ()),)`` replicates everything
+(plain data parallelism).
+
+``'fsdp'`` (fully sharded data parallel, the preset ``configs/common.PARAM_RULES['fsdp']``, e.g.
+``configs/r2r_pretrain.py:sharding=fsdp``) splits each parameter of at least
+``cfg.mesh.fsdp_min_size`` elements over the ``data`` axis along its largest dimension that the
+axis size divides, and replicates the rest (biases, LayerNorms, small tables). Parameters and
+AdamW moments then take 1 / ``data`` of the memory per device; XLA gathers a kernel where the
+step uses it and reduce-scatters its gradient, so the losses are those of replicated
+parameters up to float summation order.
 Optimiser state takes the sharding of the parameter it mirrors (:func:`tree_shardings` reads
 the parameter path out of the state's key path), so rules written for params cover it too.
 
@@ -17,6 +26,7 @@ process and the same mesh code spans them all.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 from collections.abc import Mapping, Sequence
@@ -28,6 +38,7 @@ from jax.sharding import PartitionSpec as P
 
 from bevbert_jax import config_checks
 from bevbert_jax.config_lib import ConfigError
+from bevbert_jax.configs import common
 from bevbert_jax.errors import LaunchError
 
 # ---- multi-host start ------------------------------------------------------------------------
@@ -135,7 +146,27 @@ def initialize_distributed(environ: Mapping[str, str] | None = None) -> bool:
 # ---- meshes and shardings -----------------------------------------------------------------------
 
 AXES = config_checks.MESH_AXES  # ('data', 'model')
-REPLICATED_RULES = ((".*", ()),)
+REPLICATED_RULES = common.PARAM_RULES["replicate"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Fsdp:
+    """The ``'fsdp'`` spec of a rule: split a parameter of at least ``min_size`` elements over
+    ``axis`` along its largest dimension the axis size divides (the first such of equal
+    ones); replicate it when it is smaller or no dimension divides."""
+
+    min_size: int = common.FSDP_MIN_SIZE
+    axis: str = "data"
+
+    def spec(self, shape: tuple[int, ...], mesh: Mesh) -> P:
+        n = int(mesh.shape[self.axis])
+        if n == 1 or int(np.prod(shape)) < self.min_size:
+            return P()
+        fits = [i for i, d in enumerate(shape) if d % n == 0]
+        if not fits:
+            return P()
+        best = max(fits, key=lambda i: (shape[i], -i))
+        return P(*[self.axis if i == best else None for i in range(len(shape))])
 
 
 def make_mesh(cfg, devices: Sequence[jax.Device] | None = None) -> Mesh:
@@ -171,6 +202,10 @@ def _path_name(path) -> str:
 def _spec_for(name: str, shape: tuple[int, ...], rules, mesh: Mesh) -> P:
     for regex, spec in rules:
         if re.fullmatch(regex, name):
+            if spec == common.FSDP_SPEC:
+                spec = Fsdp()
+            if isinstance(spec, Fsdp):
+                return spec.spec(shape, mesh)
             spec = tuple(tuple(s) if isinstance(s, list) else s for s in spec)
             if len(spec) > len(shape):
                 raise ConfigError(
@@ -214,5 +249,9 @@ def param_shardings(mesh: Mesh, params_shape, rules=REPLICATED_RULES):
 
 
 def rules_from_config(cfg):
-    """``cfg.mesh.param_rules`` as a tuple of ``(regex, spec tuple)`` pairs."""
-    return tuple((str(r), tuple(s)) for r, s in cfg.mesh.param_rules)
+    """``cfg.mesh.param_rules`` as a tuple of ``(regex, spec)`` pairs, a spec being a tuple or
+    an :class:`Fsdp` (``'fsdp'`` with ``cfg.mesh.fsdp_min_size``)."""
+    fsdp = Fsdp(min_size=int(cfg.mesh.get("fsdp_min_size", common.FSDP_MIN_SIZE)))
+    return tuple(
+        (str(r), fsdp if s == common.FSDP_SPEC else tuple(s)) for r, s in cfg.mesh.param_rules
+    )

@@ -227,6 +227,89 @@ def test_param_rules_shard_a_matching_param_over_model(run8):
         parallel.param_shardings(mesh, {"w": jax.ShapeDtypeStruct((4,), np.float32)}, (("v", ()),))
 
 
+def test_fsdp_rules_shard_params_and_moments_and_keep_the_losses(run8):
+    """``tiny:sharding=fsdp`` on the 8 x 1 mesh: each param of >= 512 elements split over
+    ``data`` along its largest dimension that 8 divides, the rest replicated; three steps of
+    each task give the replicated run's losses."""
+    cfg = config_lib.load_config(
+        "tiny:sharding=fsdp",
+        [
+            "model.dropout=0.1",
+            "model.attention_dropout=0.1",
+            "optim.lr=0.003",
+            "schedule.total_steps=40",
+            "mesh.fsdp_min_size=512",
+        ],
+    )
+    assert tuple(map(tuple, cfg.mesh.param_rules)) == ((".*", "fsdp"),)
+    model, mesh = M.from_config(cfg), run8["mesh"]
+    steps = S.TrainSteps(cfg, model, mesh)
+    flat = {"/".join(k): v for k, v in traverse_util.flatten_dict(steps.shardings.params).items()}
+    # by hand from the tiny sizes (hidden 32, ffn 64, vocab 30522 = 8 * 3815 + 2)
+    want = {
+        "text/layer_0/ffn/inter/kernel": P(None, "data"),  # (32, 64): 64 is the larger
+        "text/layer_0/ffn/out/kernel": P("data", None),  # (64, 32)
+        "text/layer_0/attn/query/kernel": P("data", None),  # (32, 32): the first of equals
+        "text/embeddings/word_embeddings/embedding": P(None, "data"),  # 30522 % 8 = 2
+        "text/layer_0/ffn/inter/bias": P(),  # 64 < 512 elements
+        "mlm_head/bias": P(),  # 30522 elements, but 8 does not divide it
+    }
+    for name, spec in want.items():
+        assert flat[name].spec == spec, name
+    state = _place(dict(steps=steps), run8["init"])  # the replicated run's init, now split
+    kernel = state.params["text"]["layer_0"]["ffn"]["inter"]["kernel"]
+    assert {s.data.shape for s in kernel.addressable_shards} == {(32, 8)}
+    mu = [
+        x
+        for p, x in jax.tree_util.tree_leaves_with_path(state.opt_state)
+        if parallel._path_name(p) == "text/layer_0/ffn/inter/kernel"
+    ]
+    assert len(mu) == 2 and all(x.sharding.spec == P(None, "data") for x in mu)
+    ref = _place(run8, run8["init"])
+    batch = jax.device_put(run8["batch"], parallel.batch_sharding(mesh))
+    rng = jax.random.key(7)
+    for task in ("mlm", "hsap", "msi", "mlm", "hsap", "msi", "mlm", "hsap", "msi"):
+        ref, m_ref = run8["steps"](task, ref, batch, rng)
+        state, m = steps(task, state, batch, rng)
+        for k in ("loss", "grad_norm"):
+            np.testing.assert_allclose(float(m[k]), float(m_ref[k]), rtol=1e-5, err_msg=k)
+    kernel = state.params["text"]["layer_0"]["ffn"]["inter"]["kernel"]
+    assert kernel.sharding.spec == P(None, "data") and not kernel.sharding.is_fully_replicated
+    got, exp = _flat(jax.device_get(state.params)), _flat(jax.device_get(ref.params))
+    for k in exp:
+        np.testing.assert_allclose(got[k], exp[k], rtol=1e-4, atol=1e-6, err_msg=k)
+    # a fresh sharded init places its params by the same rules
+    fresh = steps.init(jax.random.key(0))
+    emb = fresh.params["text"]["embeddings"]["word_embeddings"]["embedding"]
+    assert emb.sharding.spec == P(None, "data")
+    assert {s.data.shape for s in emb.addressable_shards} == {(30522, 4)}
+
+
+def test_fsdp_rules_split_the_full_model_over_8_devices():
+    """configs/r2r_pretrain.py:sharding=fsdp at full size, by eval_shape only: the big tables
+    and kernels split 8 ways, what stays whole (biases, LayerNorms, small tables) is under
+    0.2% of the parameters."""
+    cfg = config_lib.load_config("configs/r2r_pretrain.py:sharding=fsdp")
+    model = M.from_config(cfg)
+    mesh = parallel.make_mesh(cfg)
+    shapes = traverse_util.flatten_dict(M.param_shapes(model, cfg), sep="/")
+    sh = traverse_util.flatten_dict(S.state_shardings(cfg, model, mesh).params, sep="/")
+    want = {
+        "text/embeddings/word_embeddings/embedding": P(None, "data"),  # (30522, 768)
+        "text/embeddings/position_embeddings/embedding": P(None, "data"),  # (512, 768)
+        "text/layer_0/ffn/inter/kernel": P(None, "data"),  # (768, 3072)
+        "pano/img_embed/dense/kernel": P(None, "data"),  # (512, 768)
+        "topo/step_embeddings/embedding": P(None, "data"),  # (100, 768): 8 does not divide 100
+        "topo/pos_embed/dense/kernel": P(),  # (7, 768): 5,376 < 65,536 elements
+        "mlm_head/bias": P(),  # (30522,)
+    }
+    for name, spec in want.items():
+        assert sh[name].spec == spec, name
+    whole = sum(int(np.prod(shapes[k].shape)) for k in shapes if sh[k].spec == P())
+    total = sum(int(np.prod(v.shape)) for v in shapes.values())
+    assert total == 238_831_719 and whole < 2e-3 * total, whole  # seen: 421,479
+
+
 # ---- ckpt.init: a state dict with the real LXMERT key names and the tiny config's shapes ----
 _TO_LXMERT = (
     ("embeddings.", "module.bert.embeddings."),

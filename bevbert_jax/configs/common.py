@@ -21,6 +21,15 @@ FULL = dict(
 )
 
 
+# Named sets of ``mesh.param_rules`` (see bevbert_jax/parallel.py): every parameter replicated
+# (plain data parallelism), or FSDP: each parameter of at least ``mesh.fsdp_min_size`` elements
+# split over the ``data`` axis along its largest dimension that axis divides, the rest
+# replicated. ``file.py:sharding=fsdp`` picks one (:func:`apply_sharding`). The full R2R model
+# (239M parameters, ~2.9 GB with AdamW's moments) needs fsdp to fit 8 devices of a host.
+FSDP_SPEC = "fsdp"
+FSDP_MIN_SIZE = 2**16  # elements; smaller parameters (biases, LayerNorms) stay replicated
+PARAM_RULES = {"replicate": ((".*", ()),), "fsdp": ((".*", FSDP_SPEC),)}
+
 # Short names accepted in ``file.py:key=value`` variants, e.g. ``configs/r2r_pretrain.py:kappa=2``.
 ALIASES = {
     "kappa": "maps.kappa",
@@ -166,8 +175,16 @@ def base_config() -> ml_collections.ConfigDict:
     # ---- mesh / checkpoints / logs / eval ----------------------------------------------------
     # mesh axes over ALL devices of all processes (-1: the rest); param_rules: (regex,
     # PartitionSpec-like tuple) pairs, the first regex that fully matches a '/'-joined param path
-    # wins, e.g. ((".*/kernel", (None, "model")), (".*", ())) shards kernels' outputs over 'model'
-    c.mesh = ml_collections.ConfigDict(dict(data=-1, model=1, param_rules=((".*", ()),)))
+    # wins, e.g. ((".*/kernel", (None, "model")), (".*", ())) shards kernels' outputs over
+    # 'model'; a spec may be "fsdp" (PARAM_RULES["fsdp"], see bevbert_jax/parallel.py)
+    c.mesh = ml_collections.ConfigDict(
+        dict(
+            data=-1,
+            model=1,
+            param_rules=PARAM_RULES["replicate"],
+            fsdp_min_size=FSDP_MIN_SIZE,
+        )
+    )
     c.ckpt = ml_collections.ConfigDict(dict(every=2000, max_to_keep=3, init="", async_save=True))
     c.log = ml_collections.ConfigDict(dict(every=100, progress=True))
     # ckpt.resume: a full checkpoint to start from when the workdir has none (another run's
@@ -261,6 +278,23 @@ def split_dataset_variant(arg: str | None) -> tuple[str, str]:
     ``dataset=`` item); the rest goes to ``config_lib.apply_arg``."""
     dataset, rest = split_variant(arg, "dataset")
     return dataset, rest
+
+
+def apply_sharding(c: ml_collections.ConfigDict, arg: str | None) -> str:
+    """Takes a ``sharding=NAME`` item out of a variant string and sets ``mesh.param_rules`` to
+    ``PARAM_RULES[NAME]`` (``replicate`` | ``fsdp``); returns the rest of the string.
+
+    Raises:
+      ConfigError: an unknown name (the message lists the known ones).
+    """
+    name, rest = split_variant(arg, "sharding")
+    if name:
+        if name not in PARAM_RULES:
+            from bevbert_jax.config_lib import ConfigError  # noqa: PLC0415 - no import cycle
+
+            raise ConfigError(f"sharding={name}: use one of {', '.join(sorted(PARAM_RULES))}")
+        c.mesh.param_rules = PARAM_RULES[name]
+    return rest
 
 
 def split_variant(arg: str | None, name: str) -> tuple[str, str]:

@@ -1,6 +1,8 @@
 """R2R pre-training at the paper's size: MLM, HSAP and MSI mixed 5:5:1, 21x21 maps of 0.5 m.
 
-Usage: ``--config configs/r2r_pretrain.py:map_scale=11,kappa=2``.
+Usage: ``--config configs/r2r_pretrain.py:map_scale=11,kappa=2``; ``:sharding=fsdp`` splits the
+parameters and AdamW moments over the data axis (``common.PARAM_RULES``): 2.67 GiB of train state
+per device replicated, 0.34 GiB at 8 devices with fsdp (``benchmarks/bench_sharding_memory.py``).
 """
 
 from bevbert_jax import config_lib
@@ -9,6 +11,7 @@ from bevbert_jax.configs import common
 
 def get_config(arg=None):
     c = common.base_config()
+    arg = common.apply_sharding(c, arg)  # sharding=fsdp: mesh.param_rules preset
     c.data.dataset = "r2r"
     common.clip_views(c)  # CLIP ViT-B/16 views, 512-d, as the authors' R2R
     c.data.root = "data/r2r"

@@ -11,6 +11,7 @@ from bevbert_jax.configs import common
 
 def get_config(arg=None):
     c = common.base_config()
+    arg = common.apply_sharding(c, arg)  # sharding=fsdp: mesh.param_rules preset
     c.data.dataset = "reverie"
     c.data.root = "data/reverie"
     c.model.obj_feat_dim = 768  # = view_feat_dim: objects share the view projection

@@ -16,6 +16,7 @@ from bevbert_jax.configs import common
 
 def get_config(arg=None):
     c = common.base_config()
+    arg = common.apply_sharding(c, arg)  # sharding=fsdp: mesh.param_rules preset
     common.rxr_text(c)
     common.clip_views(c)  # CLIP ViT-B/16 views, 512-d, as the authors' RxR
     c.model.max_mlm_predictions = 40

@@ -12,6 +12,7 @@ def get_config(arg=None):
     dataset, arg = common.split_dataset_variant(arg)
     stage, arg = common.split_variant(arg, "stage")
     c = common.tiny_model(common.base_config())
+    arg = common.apply_sharding(c, arg)  # sharding=fsdp: mesh.param_rules preset
     c.data.dataset = "synthetic"
     c.schedule.total_steps = 20
     c.schedule.warmup_steps = 2

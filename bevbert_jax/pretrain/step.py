@@ -64,10 +64,16 @@ def _init_fn(cfg, model, tx):
     return init
 
 
+def state_shapes(cfg, model, tx=None) -> TrainState:
+    """The train state's ShapeDtypeStructs, from ``jax.eval_shape`` of its init (no
+    allocation, no FLOPs)."""
+    tx = make_optimizer(cfg) if tx is None else tx
+    return jax.eval_shape(_init_fn(cfg, model, tx), jax.random.key(0))
+
+
 def state_shardings(cfg, model, mesh, tx=None) -> TrainState:
     """The sharding of every leaf of the train state, from ``jax.eval_shape`` (no allocation)."""
-    tx = make_optimizer(cfg) if tx is None else tx
-    shapes = jax.eval_shape(_init_fn(cfg, model, tx), jax.random.key(0))
+    shapes = state_shapes(cfg, model, tx)
     return parallel.tree_shardings(mesh, shapes, parallel.rules_from_config(cfg))
 
 
