@@ -60,20 +60,47 @@ def _env(devices: int, **extra: str) -> dict[str, str]:
     return env
 
 
-def _start(name: str, root: Path, workdir: Path, env: dict[str, str]):
+# ``bevbert-jax`` with its train pipeline raising KeyboardInterrupt when asked for the batch of
+# (0-based) step STOP, as Ctrl-C there would: the run stops and exits 130 (as in
+# tests/test_pretrain_run.py, here in every process of a multi-process run)
+_STOPPING_MAIN = """
+import sys
+from bevbert_jax.main import main
+from bevbert_jax.pretrain import input as input_lib
+real = input_lib.TrainPipeline.__next__
+def stopping(self):
+    batch = real(self)
+    if batch.step == STOP:
+        raise KeyboardInterrupt
+    return batch
+input_lib.TrainPipeline.__next__ = stopping
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def _start(
+    name: str,
+    root: Path,
+    workdir: Path,
+    env: dict[str, str],
+    extra: tuple[str, ...] = (),
+    stop: int | None = None,
+):
     out = open(root / f"{name}.out", "w")
     err = open(root / f"{name}.err", "w")
+    entry = ["-m", "bevbert_jax.main"]
+    if stop is not None:
+        entry = ["-c", _STOPPING_MAIN.replace("STOP", str(int(stop)))]
     argv = [
         sys.executable,
-        "-m",
-        "bevbert_jax.main",
+        *entry,
         "pretrain",
         "--config",
         "tiny",
         "--workdir",
         str(workdir),
         f"--config.data.root={root / 'world'}",
-        *[f"--config.{o}" for o in RUN],
+        *[f"--config.{o}" for o in (*RUN, *extra)],
     ]
     proc = subprocess.Popen(argv, cwd=REPO, env=env, stdout=out, stderr=err)
     out.close()
@@ -90,6 +117,42 @@ def _train_rows(workdir: Path) -> list[tuple[int, str, float]]:
     ]
 
 
+def _wait(procs, root: Path, deadline: float, want_rc: int = 0) -> None:
+    """Waits for every process to exit ``want_rc`` by ``deadline`` (perf_counter); on failure
+    kills the rest and prints each one's stderr tail."""
+    try:
+        for name, proc in procs:
+            try:
+                rc = proc.wait(timeout=max(1.0, deadline - time.perf_counter()))
+            except subprocess.TimeoutExpired:
+                pytest.fail(f"{name} still running after {TIMEOUT_S} s in all")
+            if rc != want_rc:
+                pytest.fail(f"{name} exited {rc}, not {want_rc}")
+    except BaseException:
+        for _, proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        for name, _ in procs:
+            tail = (root / f"{name}.err").read_text()[-3000:]
+            print(f"---- {name} stderr (tail) ----\n{tail}", file=sys.stderr)
+        raise
+
+
+def _two_processes(root: Path, workdir: Path, prefix: str, **start):
+    coordinator = dict(BEVBERT_COORDINATOR=f"127.0.0.1:{_free_port()}", BEVBERT_NUM_PROCESSES="2")
+    return [
+        _start(
+            f"{prefix}{i}",
+            root,
+            workdir,
+            _env(2, **coordinator, BEVBERT_PROCESS_ID=str(i)),
+            **start,
+        )
+        for i in range(2)
+    ]
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     from bevbert_jax.pretrain import train
@@ -100,38 +163,11 @@ def runs(tmp_path_factory):
     cfg = config_lib.load_config("tiny", [*RUN, f"data.root={root / 'world'}"])
     train.prepare_data(cfg, progress=False, say=lambda _: None)
     t_data = time.perf_counter()
-    port = _free_port()
-    coordinator = dict(BEVBERT_COORDINATOR=f"127.0.0.1:{port}", BEVBERT_NUM_PROCESSES="2")
     procs = [
         _start("single", root, root / "single", _env(4)),
-        *[
-            _start(
-                f"process{i}",
-                root,
-                root / "multi",
-                _env(2, **coordinator, BEVBERT_PROCESS_ID=str(i)),
-            )
-            for i in range(2)
-        ],
+        *_two_processes(root, root / "multi", "process"),
     ]
-    deadline = t0 + TIMEOUT_S
-    try:
-        for name, proc in procs:
-            try:
-                rc = proc.wait(timeout=max(1.0, deadline - time.perf_counter()))
-            except subprocess.TimeoutExpired:
-                pytest.fail(f"{name} still running after {TIMEOUT_S} s in all")
-            if rc != 0:
-                pytest.fail(f"{name} exited {rc}")
-    except BaseException:
-        for _, proc in procs:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-        for name, _ in procs:
-            tail = (root / f"{name}.err").read_text()[-3000:]
-            print(f"---- {name} stderr (tail) ----\n{tail}", file=sys.stderr)
-        raise
+    _wait(procs, root, t0 + TIMEOUT_S)
     print(
         f"two-process test: {time.perf_counter() - t0:.1f} s (data {t_data - t0:.1f} s)",
         file=sys.stderr,
@@ -181,6 +217,37 @@ def test_only_process_zero_writes_logs_and_every_process_checkpoints(runs):
     assert ckpts == [str(STEPS)]
     out0, out1 = (runs / "process0.out").read_text(), (runs / "process1.out").read_text()
     assert "on 4 device(s)" in out0 and "on 4 device(s)" in out1
+
+
+STOP = 1  # 0-based: the second step's batch; the checkpoint of step 1 is the last one
+
+
+@pytest.fixture(scope="module")
+def resumed(runs):
+    """Two processes of the same run, checkpointing every step, stopped (Ctrl-C in both) when
+    asking for the batch of step 2, then started again in the same workdir."""
+    t0 = time.perf_counter()
+    work = runs / "resumed"
+    every = ("ckpt.every=1",)  # losses do not depend on it; the stop leaves step 1's
+    _wait(_two_processes(runs, work, "stopped", extra=every, stop=STOP), runs, t0 + TIMEOUT_S, 130)
+    ckpts = sorted(int(p.name) for p in (work / "checkpoints").iterdir() if p.name.isdigit())
+    assert ckpts and ckpts[-1] == STOP
+    _wait(_two_processes(runs, work, "restarted", extra=every), runs, t0 + TIMEOUT_S)
+    print(f"two-process resume test: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return work
+
+
+@pytest.mark.slow  # two more pairs of processes: ~60 s on 2 cores with a warm compile cache
+def test_two_processes_stopped_and_resumed_train_like_an_uninterrupted_run(runs, resumed):
+    """The resumed steps restore params, optimiser state and each process's iterator share."""
+    whole, split = _train_rows(runs / "multi"), _train_rows(resumed)
+    assert [s for s, _, _ in split] == list(range(1, STEPS + 1))  # step 1 once, then 2..STEPS
+    assert [(s, k) for s, k, _ in split] == [(s, k) for s, k, _ in whole]
+    np.testing.assert_allclose([v for *_, v in split], [v for *_, v in whole], rtol=1e-5)
+    for i in range(2):
+        out = (runs / f"restarted{i}.out").read_text()
+        assert f"step {STOP}" in out and "resumed from" in out, out[-2000:]
+        assert f"training steps {STOP}..{STEPS} on 4 device(s)" in out, out[-2000:]
 
 
 # ---- the launch variables ------------------------------------------------------------------
