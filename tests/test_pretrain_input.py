@@ -330,8 +330,13 @@ def test_eval_covers_each_sample_once_with_the_padding_masked(world):
         assert (~valid).sum() == 4 * len(bs) - len(e) > 0  # 7 and 21 are not multiples of 4
         spec = batch_lib.batch_spec(cfg, tasks=(t,))
         for b in bs:
+            extra = (
+                {I.OTHER_TEXT[0]: spec["txt_ids"], I.OTHER_TEXT[1]: spec["txt_mask"]}
+                if t == "hsap"
+                else {}
+            )
             assert {k: (v.shape[1:], v.dtype) for k, v in b.arrays.items()} == {
-                k: (s.shape, s.dtype) for k, s in spec.items()
+                k: (s.shape, s.dtype) for k, s in {**spec, **extra}.items()
             }
     # a valid-weighted metric over the padded batches = the metric over the split's samples
     hs = [b for b in batches if b.task == "hsap"]
@@ -361,3 +366,28 @@ def test_eval_covers_each_sample_once_with_the_padding_masked(world):
         assert np.array_equal(np.concatenate([h0.valid, h1.valid]), b.valid)
         for k in b.arrays:
             assert np.array_equal(np.concatenate([h0.arrays[k], h1.arrays[k]]), b.arrays[k])
+
+
+def test_eval_hsap_rows_carry_the_instruction_of_the_sample_half_the_split_away(world):
+    """The grounding check's other instruction: the k-th eligible HSAP sample is paired with
+    the (k + n // 2) % n-th, read back from the dataset here."""
+    cfg, ds, builder = world
+    ev = I.EvalPipeline(
+        cfg, ds, builder=builder, batch_size=4, num_workers=0, process_index=0, process_count=1
+    )
+    e = T.eligible_indices(ds, "hsap").tolist()
+    n = len(e)
+    seen = 0
+    for b in ev:
+        if b.task != "hsap":
+            assert not set(I.OTHER_TEXT) & set(b.arrays)
+            continue
+        for r, (i, ok) in enumerate(zip(b.indices, b.valid)):
+            if not ok:
+                continue
+            partner = ds[e[(e.index(int(i)) + n // 2) % n]]
+            assert np.array_equal(b.arrays["other_txt_ids"][r], partner["txt_ids"])
+            assert np.array_equal(b.arrays["other_txt_mask"][r], partner["txt_mask"])
+            seen += 1
+    assert seen == n
+    assert I.text_partners(np.array([3, 5, 9, 11, 20])) == {3: 9, 5: 11, 9: 20, 11: 3, 20: 5}

@@ -435,9 +435,10 @@ def test_eval_step_end_to_end_on_the_mesh(tiny8):
             assert 0.0 <= v <= 1.0, (k, v)
 
 
-def test_shuffled_text_sums_swap_instructions_half_a_batch_away():
-    """The grounding check scores the same rows with the instruction of the row B/2 away: a
-    score that reads the text sees it rolled, and only the fused-accuracy sums are kept."""
+def test_shuffled_text_sums_swap_in_the_partner_instructions():
+    """The grounding check scores the same rows with other instructions: the eval pass's
+    partner instructions when given, else the row B/2 away's; only the fused-accuracy sums are
+    kept."""
     from bevbert_jax import parallel
     from bevbert_jax.pretrain import train
 
@@ -454,3 +455,8 @@ def test_shuffled_text_sums_swap_instructions_half_a_batch_away():
     assert sorted(got) == ["shuffled_text_fused_acc/den", "shuffled_text_fused_acc/num"]
     assert int(got["shuffled_text_fused_acc/num"]) == 0  # every row got another row's text
     assert int(fn(None, arrays)["fused_acc/num"]) == 8
+    # with the eval pass's partner instructions, those are used: rows 2 and 5 get their own
+    other_ids = np.array([7, 6, 2, 4, 3, 5, 0, 1], np.int32)[:, None] * np.ones((1, 3), np.int32)
+    other = {"other_txt_ids": other_ids, "other_txt_mask": np.ones((8, 3), bool)}
+    got = train._shuffled_text_sums(jax.jit(fn), None, arrays, mesh, other)
+    assert int(got["shuffled_text_fused_acc/num"]) == 2

@@ -529,18 +529,36 @@ class TrainPipeline(_Timed):
 # ---- evaluation ---------------------------------------------------------------------------------
 
 
-class _EvalBuilder:
-    """Picklable ``(task, number, indices, valid) -> Batch`` of the eval pass."""
+OTHER_TEXT = ("other_txt_ids", "other_txt_mask")
 
-    def __init__(self, ds, builder, seed: int):
+
+def text_partners(eligible: np.ndarray) -> dict[int, int]:
+    """The grounding check's partner of each HSAP sample: the eligible sample half the split
+    away (``eligible[(k + n // 2) % n]`` for the k-th). Samples are stored path by path, so the
+    partner's instruction describes another path (a roll within a batch would mostly pair
+    the prefixes of one path, whose instructions say the same)."""
+    n = len(eligible)
+    return {int(eligible[k]): int(eligible[(k + n // 2) % n]) for k in range(n)}
+
+
+class _EvalBuilder:
+    """Picklable ``(task, number, indices, valid) -> Batch`` of the eval pass. HSAP batches
+    also carry ``other_txt_ids`` / ``other_txt_mask``: each row's :func:`text_partners`
+    instruction (for ``hsap/shuffled_text_fused_acc``)."""
+
+    def __init__(self, ds, builder, seed: int, partners: dict[int, int] | None = None):
         self.ds, self.builder, self.seed = ds, builder, int(seed)
+        self.partners = partners or {}
 
     def __call__(self, item) -> Batch:
         task, number, idx, valid = item
         examples = [self.builder.example(self.ds, int(i), task, self.seed, 0) for i in idx]
-        return _item(
-            number, task, tasks_lib.collate(examples), idx, np.zeros(len(idx), np.int64), valid
-        )
+        arrays = tasks_lib.collate(examples)
+        if task == "hsap" and self.partners:
+            others = [self.ds[self.partners[int(i)]] for i in idx]
+            for key, name in zip(("txt_ids", "txt_mask"), OTHER_TEXT):
+                arrays[name] = np.stack([o[key] for o in others]).astype(arrays[key].dtype)
+        return _item(number, task, arrays, idx, np.zeros(len(idx), np.int64), valid)
 
 
 class EvalPipeline(_Timed):
@@ -618,7 +636,12 @@ class EvalPipeline(_Timed):
         self._prefetcher = _Prefetcher(
             _grain_dataset(
                 plan,
-                _EvalBuilder(self.ds, self.builder, self.seed),
+                _EvalBuilder(
+                    self.ds,
+                    self.builder,
+                    self.seed,
+                    text_partners(self.eligible["hsap"]) if "hsap" in self.eligible else None,
+                ),
                 self.num_workers,
                 self.prefetch,
             ),

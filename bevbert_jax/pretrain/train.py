@@ -319,25 +319,31 @@ def evaluate(cfg, model, mesh, params, evals: dict, fns: dict, steps) -> dict[st
                 )
             arrays = dict(b.arrays)
             arrays["valid"] = b.valid
+            other = {k: arrays.pop(k) for k in input_lib.OTHER_TEXT if k in arrays}
             acc.add(b.task, jax.device_get(fns[b.task](params, input_lib.to_global(arrays, mesh))))
-            if b.task == "hsap":  # grounding: the same maps with other samples' instructions
-                acc.add("hsap", _shuffled_text_sums(fns["hsap"], params, arrays, mesh))
+            if b.task == "hsap":  # grounding: the same maps with other paths' instructions
+                acc.add("hsap", _shuffled_text_sums(fns["hsap"], params, arrays, mesh, other))
         out.update(acc.result())
     return out
 
 
-def _shuffled_text_sums(fn, params, arrays: dict, mesh) -> dict:
-    """HSAP's fused-accuracy sums with every row's instruction taken from the row half a batch
-    away (``hsap/shuffled_text_fused_acc``). A model that reads the instruction loses accuracy
-    there; one that ignores it scores the same as ``fused_acc`` (rows that share an
-    instruction, prefixes of one path, make the gap smaller than a full shuffle's)."""
+def _shuffled_text_sums(fn, params, arrays: dict, mesh, other: dict | None = None) -> dict:
+    """HSAP's fused-accuracy sums with every row's instruction swapped for another path's
+    (``hsap/shuffled_text_fused_acc``): ``other`` holds the eval pass's partner instructions
+    (``other_txt_ids`` / ``other_txt_mask``, :func:`~bevbert_jax.pretrain.input.text_partners`);
+    without them, the row half a batch away's (weaker: rows of a batch are often prefixes of
+    one path). A model that reads the instruction loses accuracy there; one that ignores it
+    scores the same as ``fused_acc``."""
     from bevbert_jax.pretrain import input as input_lib
 
-    shift = max(1, len(arrays["txt_ids"]) // 2)
-    rolled = dict(arrays)
-    for k in ("txt_ids", "txt_mask"):
-        rolled[k] = np.roll(np.asarray(arrays[k]), shift, axis=0)
-    sums = jax.device_get(fn(params, input_lib.to_global(rolled, mesh)))
+    swapped = dict(arrays)
+    if other:
+        swapped["txt_ids"], swapped["txt_mask"] = (other[k] for k in input_lib.OTHER_TEXT)
+    else:
+        shift = max(1, len(arrays["txt_ids"]) // 2)
+        for k in ("txt_ids", "txt_mask"):
+            swapped[k] = np.roll(np.asarray(arrays[k]), shift, axis=0)
+    sums = jax.device_get(fn(params, input_lib.to_global(swapped, mesh)))
     return {f"shuffled_text_{k}": v for k, v in sums.items() if k.startswith("fused_acc/")}
 
 
