@@ -38,7 +38,13 @@ def get_config(arg=None):
     c.data.dataset = "synthetic"
     c.data.root = "workdirs/world"
     c.batch_size = 16
-    c.optim.lr = 3e-4
+    # lr 1e-3 and no dropout: this small model, trained from scratch on a small world, learns to
+    # read the instruction only so (HSAP alone, 600 steps: the val_unseen fused accuracy drops
+    # by 0.048 when each row gets another path's instruction, against 0.005 at lr 3e-4 with
+    # dropout 0.1; the world's features carry their own noise, world.feature_noise)
+    m.dropout = 0.0
+    m.attention_dropout = 0.0
+    c.optim.lr = 1e-3
     c.schedule.total_steps = 2000
     c.schedule.warmup_steps = 100
     c.ckpt.every = 500
@@ -76,8 +82,13 @@ def synthetic_finetune(c):
     c.agent.max_steps = 12
     c.maps.max_nodes = int(c.world.max_viewpoints) + 1
     # 2-core CPU budget (about 3 s an iteration, and about 1 min a validation of both splits);
-    # lr 1e-4: the reference's 1e-5 barely moves the small model in this many updates
-    c.optim.lr = 1e-4
+    # lr 5e-5: the reference's 1e-5 barely moves the small model in this many updates.
+    # Teacher weight 1 (the reference's R2R 0.2): this small model barely tells the goal from
+    # the instruction yet, so its sampled episodes mostly wander to agent.max_steps and their
+    # labels almost never say stop; at 0.2 the agent learnt to stop stopping within 40 updates
+    # (val_unseen SR 23 -> 11 %, TL 10 -> 34 m), at 1.0 it did not (SR 24.5 %, TL 18 m)
+    c.optim.lr = 5e-5
+    c.agent.teacher_weight = 1.0
     c.batch_size = 8
     c.schedule.total_steps = 60
     c.ckpt.every = 30
