@@ -38,10 +38,13 @@ def get_config(arg=None):
     c.data.dataset = "synthetic"
     c.data.root = "workdirs/world"
     c.batch_size = 16
-    # lr 1e-3 and no dropout: this small model, trained from scratch on a small world, learns to
-    # read the instruction only so (HSAP alone, 600 steps: the val_unseen fused accuracy drops
-    # by 0.048 when each row gets another path's instruction, against 0.005 at lr 3e-4 with
-    # dropout 0.1; the world's features carry their own noise, world.feature_noise)
+    # lr 1e-3 and no dropout: this small model, trained from scratch on a small world, reads
+    # the instruction more so (benchmarks/grounding.py: the val_unseen HSAP fused accuracy lost
+    # when each row gets another path's instruction). HSAP alone, 600 steps: 0.048 against
+    # 0.005 at lr 3e-4 with dropout 0.1. The demo's 5:5:1 x 2000 steps: 0.051 against 0.023,
+    # MLM accuracy 0.59 against 0.28, but fused accuracy 0.607 against 0.633 and the zero-shot
+    # agent's val_unseen SR 25.9 % against 27.3 % (216 episodes: within noise). The world's
+    # features carry their own noise (world.feature_noise).
     m.dropout = 0.0
     m.attention_dropout = 0.0
     c.optim.lr = 1e-3
