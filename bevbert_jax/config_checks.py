@@ -118,6 +118,7 @@ def check_model(c) -> Iterator[str]:
             yield f"model.{k}={m[k]} must be >= 0"
     yield from _one_of("model.map_variant", m.map_variant, registry.MAP_VARIANTS)
     yield from _one_of("model.dtype", m.dtype, registry.DTYPES)
+    yield from _one_of("model.kernels", m.kernels, registry.KERNELS)
     yield from _one_of("model.fusion", m.fusion, registry.FUSIONS)
     yield from _one_of("model.hsap_fusion_rule", m.hsap_fusion_rule, registry.FUSION_RULES)
     for k in ("dropout", "attention_dropout", "feat_dropout"):

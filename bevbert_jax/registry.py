@@ -8,7 +8,7 @@ these tables, and nothing else spells the literals.
 - :data:`MAP_VARIANTS`: ``model.map_variant`` values and which maps each has;
   :func:`runnable_tasks` says which tasks a variant (with or without objects) can run.
 - :data:`GASA_DISTANCES`, :data:`VIEW_ANGLE_FRAMES`, :data:`FUSIONS`, :data:`FUSION_RULES`,
-  :data:`DTYPES`, :data:`DATASETS`: the other enumerated config values.
+  :data:`DTYPES`, :data:`KERNELS`, :data:`DATASETS`: the other enumerated config values.
 """
 
 from __future__ import annotations
@@ -38,6 +38,8 @@ VIEW_ANGLE_FRAMES = ("agent", "world")  # view headings relative to the agent | 
 FUSIONS = ("dynamic", "fixed")  # HSAP gate: sigmoid FFN | 0.5
 FUSION_RULES = ("paper", "reference")  # HSAP fusion: paper Eq. 4 | the authors' code
 DTYPES = ("float32", "bfloat16")
+# model.kernels: CPU tricks | the accelerators' own kernels | by jax.default_backend()
+KERNELS = ("auto", "cpu", "accelerator")
 DATASETS = ("synthetic", "r2r", "rxr", "reverie")
 
 

@@ -80,6 +80,10 @@ def base_config() -> ml_collections.ConfigDict:
     m.map_variant = "hybrid"  # hybrid | topo | metric
     m.dtype = "float32"  # compute dtype: float32 | bfloat16
     m.remat = False  # rematerialise each transformer layer
+    # auto | cpu | accelerator: XLA:CPU tricks (mixed-precision bf16 einsums, counter-hash
+    # dropout) or plain einsums, bernoulli dropout and jax.nn.dot_product_attention for
+    # GPU/TPU; auto picks cpu on the CPU backend (models.layers.resolve_kernels)
+    m.kernels = "auto"
     m.layer_norm_eps = 1e-12
     m.max_objects = 20  # REVERIE object tokens per step (used only when obj_feat_dim > 0)
     m.obj_prob_size = 1000  # MRC target classes (REVERIE)

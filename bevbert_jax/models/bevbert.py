@@ -31,7 +31,7 @@ import jax.numpy as jnp
 
 from bevbert_jax import registry
 from bevbert_jax.models.heads import MLMHead, hsap_scores
-from bevbert_jax.models.layers import NEG_INF, ClsHead, Dropout, key_bias
+from bevbert_jax.models.layers import NEG_INF, ClsHead, Dropout, key_bias, resolve_kernels
 from bevbert_jax.models.metric_encoder import MetricEncoder
 from bevbert_jax.models.pano import PanoEncoder, gather_nodes
 from bevbert_jax.models.text import TextEncoder
@@ -76,6 +76,7 @@ class BEVBert(nn.Module):
     feat_dropout: float = 0.0
     eps: float = 1e-12
     dtype: jnp.dtype = jnp.float32
+    kernels: str = "cpu"  # layers.KERNELS (the config's 'auto' is resolved by from_config)
     remat: bool = False
 
     # ---- structure ---------------------------------------------------------------------------
@@ -109,6 +110,7 @@ class BEVBert(nn.Module):
             dropout=self.dropout,
             eps=self.eps,
             dtype=self.dtype,
+            kernels=self.kernels,
             remat=self.remat,
         )
         self.text = TextEncoder(
@@ -137,7 +139,7 @@ class BEVBert(nn.Module):
                 attention_dropout=self.attention_dropout,
                 **common,
             )
-            self.global_sap = ClsHead(self.hidden, 1, self.dtype)
+            self.global_sap = ClsHead(self.hidden, 1, self.dtype, self.kernels)
         if self.has_metric:
             self.metric = MetricEncoder(
                 num_layers=self.metric_layers,
@@ -146,18 +148,22 @@ class BEVBert(nn.Module):
                 attention_dropout=self.attention_dropout,
                 **common,
             )
-            self.local_sap = ClsHead(self.hidden, 1, self.dtype)
+            self.local_sap = ClsHead(self.hidden, 1, self.dtype, self.kernels)
             if "msi" in tasks:
-                self.msi_head = ClsHead(self.hidden, self.num_sem_classes, self.dtype)
+                self.msi_head = ClsHead(self.hidden, self.num_sem_classes, self.dtype, self.kernels)
             if self.has_objects:
-                self.og_head = ClsHead(self.hidden, 1, self.dtype)
+                self.og_head = ClsHead(self.hidden, 1, self.dtype, self.kernels)
                 if "mrc" in tasks:
-                    self.mrc_head = ClsHead(self.hidden, self.obj_prob_size, self.dtype)
+                    self.mrc_head = ClsHead(
+                        self.hidden, self.obj_prob_size, self.dtype, self.kernels
+                    )
         if self.has_topo and self.has_metric and self.fusion == "dynamic":
-            self.sap_fuse = ClsHead(self.hidden, 1, self.dtype)
+            self.sap_fuse = ClsHead(self.hidden, 1, self.dtype, self.kernels)
         if lang_side:
-            self.mlm_head = MLMHead(self.hidden, self.vocab_size, self.eps, self.dtype)
-        self.feat_drop = Dropout(self.feat_dropout)
+            self.mlm_head = MLMHead(
+                self.hidden, self.vocab_size, self.eps, self.dtype, self.kernels
+            )
+        self.feat_drop = Dropout(self.feat_dropout, self.kernels)
 
     # ---- stages ------------------------------------------------------------------------------
     def encode_text(
@@ -507,6 +513,7 @@ def from_config(config, tasks: Sequence[str] | None = None, dtype: str | None = 
         eps=float(m.layer_norm_eps),
         dtype=jnp.bfloat16 if (dtype or m.dtype) == "bfloat16" else jnp.float32,
         remat=bool(m.remat),
+        kernels=resolve_kernels(str(m.kernels)),
     )
 
 

@@ -34,11 +34,12 @@ class MLMHead(nn.Module):
     vocab_size: int
     eps: float = 1e-12
     dtype: Dtype = jnp.float32
+    kernels: str = "cpu"  # layers.KERNELS
 
     @nn.compact
     def __call__(self, h: jax.Array, attend) -> jax.Array:
         """Hidden states [..., D] at masked positions -> vocabulary logits [..., vocab] float32."""
-        h = gelu(Dense(self.hidden, self.dtype, name="transform")(h))
+        h = gelu(Dense(self.hidden, self.dtype, name="transform", kernels=self.kernels)(h))
         h = layer_norm(self.eps, self.dtype, "ln")(h)
         bias = self.param("bias", nn.initializers.zeros, (self.vocab_size,), jnp.float32)
         return attend(h).astype(jnp.float32) + bias

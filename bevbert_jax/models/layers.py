@@ -9,6 +9,14 @@ float32. Parameter names are stable: the PyTorch converters depend on them.
 Attention biases are float32 arrays broadcastable to ``[B, H, Lq, Lk]``; masked keys get
 :data:`NEG_INF`, a large finite negative (a fully padded query row then gives a harmless
 uniform average instead of NaN).
+
+Kernels (``kernels`` field, :data:`KERNELS`; ``model.kernels`` in the config, resolved by
+:func:`resolve_kernels`): ``'cpu'`` uses the tricks that make XLA:CPU fast (:func:`mixed_einsum`
+for bfloat16 products, the counter-hash dropout :func:`keep_mask`); ``'accelerator'`` leaves
+the choice to XLA's GPU/TPU backends: plain ``dot_general`` in the compute dtype,
+``jax.random.bernoulli`` dropout, and ``jax.nn.dot_product_attention`` (XLA or cuDNN picks the
+kernel) wherever no attention-probability dropout is applied. Both compute the same function
+(with dropout off: the same outputs and gradients up to float rounding); dropout masks differ.
 """
 
 from __future__ import annotations
@@ -23,6 +31,17 @@ import jax.numpy as jnp
 
 NEG_INF = -1e9  # additive bias of masked keys / masked logits (finite: no NaN rows)
 Dtype = Any
+KERNELS = ("cpu", "accelerator")  # resolved kernel sets (registry.KERNELS adds 'auto')
+
+
+def resolve_kernels(kernels: str, backend: str | None = None) -> str:
+    """``model.kernels`` -> one of :data:`KERNELS`: ``'auto'`` is ``'cpu'`` on the CPU backend
+    (``jax.default_backend()`` unless ``backend`` is given) and ``'accelerator'`` elsewhere."""
+    if kernels == "auto":
+        return "cpu" if (backend or jax.default_backend()) == "cpu" else "accelerator"
+    if kernels not in KERNELS:
+        raise ValueError(f"model.kernels={kernels!r}; use one of auto, {', '.join(KERNELS)}")
+    return kernels
 
 
 def dense_init(stddev: float = 0.02):
@@ -74,14 +93,17 @@ def _mixed_einsum_bwd(spec, res, g):
 mixed_einsum.defvjp(_mixed_einsum_fwd, _mixed_einsum_bwd)
 
 
-def contract(spec: str, a: jax.Array, b: jax.Array, out_dtype: Dtype | None = None) -> jax.Array:
-    """``einsum`` for the compute dtype: :func:`mixed_einsum` for bf16 operands, else plain.
+def contract(
+    spec: str, a: jax.Array, b: jax.Array, out_dtype: Dtype | None = None, kernels: str = "cpu"
+) -> jax.Array:
+    """``einsum`` for the compute dtype: with ``kernels='cpu'``, :func:`mixed_einsum` for bf16
+    operands, else plain ``jnp.einsum``.
 
     Float32 operands give exactly ``jnp.einsum``. The result is cast to ``out_dtype``
     (default: ``a``'s dtype), so bf16 attention logits can stay float32.
     """
     out_dtype = a.dtype if out_dtype is None else out_dtype
-    if a.dtype == jnp.bfloat16 and b.dtype == jnp.bfloat16:
+    if kernels == "cpu" and a.dtype == jnp.bfloat16 and b.dtype == jnp.bfloat16:
         return mixed_einsum(spec, a, b).astype(out_dtype)
     return jnp.einsum(spec, a, b).astype(out_dtype)
 
@@ -111,20 +133,26 @@ def dense_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_ele
 
 
 def Dense(
-    features: int, dtype: Dtype = jnp.float32, name: str | None = None, use_bias: bool = True
+    features: int,
+    dtype: Dtype = jnp.float32,
+    name: str | None = None,
+    use_bias: bool = True,
+    kernels: str = "cpu",
 ) -> nn.Dense:  # noqa: N802 - reads like the module it builds
     """nn.Dense with BERT init (normal 0.02, zero bias), float32 params and a compute dtype.
 
-    Products go through :func:`dense_dot_general` (fast bf16 on CPU; unchanged in float32).
+    With ``kernels='cpu'`` products go through :func:`dense_dot_general` (fast bf16 on CPU;
+    unchanged in float32); with ``'accelerator'`` through flax's own ``lax.dot_general``.
     """
+    extra = {"dot_general": dense_dot_general} if kernels == "cpu" else {}
     return nn.Dense(
         features,
         use_bias=use_bias,
         dtype=dtype,
         param_dtype=jnp.float32,
         kernel_init=dense_init(),
-        dot_general=dense_dot_general,
         name=name,
+        **extra,
     )
 
 
@@ -168,26 +196,32 @@ def keep_mask(key: jax.Array, shape: tuple[int, ...], keep_prob: float) -> jax.A
     return h < jnp.uint32(threshold)
 
 
-def dropout(x: jax.Array, rate: float, key: jax.Array) -> jax.Array:
-    """Inverted dropout of ``x`` with :func:`keep_mask` (training only; callers decide)."""
+def dropout(x: jax.Array, rate: float, key: jax.Array, kernels: str = "cpu") -> jax.Array:
+    """Inverted dropout of ``x`` (training only; callers decide): the keep-mask is
+    :func:`keep_mask` with ``kernels='cpu'``, ``jax.random.bernoulli`` (as ``nn.Dropout``)
+    with ``'accelerator'``."""
     if rate <= 0.0:
         return x
     if rate >= 1.0:
         return jnp.zeros_like(x)
-    keep = keep_mask(key, x.shape, 1.0 - rate)
+    if kernels == "cpu":
+        keep = keep_mask(key, x.shape, 1.0 - rate)
+    else:
+        keep = jax.random.bernoulli(key, 1.0 - rate, x.shape)
     return jnp.where(keep, x * (1.0 / (1.0 - rate)), 0.0).astype(x.dtype)
 
 
 class Dropout(nn.Module):
-    """``nn.Dropout`` with the fast counter-hash mask (:func:`keep_mask`); 'dropout' RNG."""
+    """``nn.Dropout`` with the kernel set's mask (:func:`dropout`); 'dropout' RNG."""
 
     rate: float
+    kernels: str = "cpu"
 
     @nn.compact
     def __call__(self, x: jax.Array, deterministic: bool = True) -> jax.Array:
         if deterministic or self.rate <= 0.0:
             return x
-        return dropout(x, self.rate, self.make_rng("dropout"))
+        return dropout(x, self.rate, self.make_rng("dropout"), self.kernels)
 
 
 def layer_norm(eps: float, dtype: Dtype, name: str) -> nn.LayerNorm:
@@ -204,29 +238,42 @@ def attention(
     dropout_rate: float,
     deterministic: bool,
     module: nn.Module,
+    kernels: str = "cpu",
 ) -> jax.Array:
     """Scaled dot-product attention over projected q [B, Lq, D], k/v [B, Lk, D] -> [B, Lq, D].
 
     ``bias`` (float32, broadcastable to [B, H, Lq, Lk]) is added to the logits before the
     softmax, which runs in float32. Dropout on the probabilities (as BERT) uses ``module``'s
-    'dropout' RNG stream.
+    'dropout' RNG stream. With ``kernels='accelerator'`` and no probability dropout this is
+    ``jax.nn.dot_product_attention`` (the backend picks the implementation: XLA or cuDNN);
+    that API has no dropout, so training with attention dropout takes the explicit path below.
     """
     b, lq, d = q.shape
     lk = k.shape[1]
     dh = d // num_heads
+    drop = dropout_rate > 0.0 and not deterministic
+    if kernels == "accelerator" and not drop:
+        q4 = q.reshape(b, lq, num_heads, dh)  # [B, L, H, dh], the API's layout
+        k4 = k.reshape(b, lk, num_heads, dh)
+        v4 = v.reshape(b, lk, num_heads, dh)
+        if bias is not None:  # the API wants a rank-4 bias in the operands' dtype
+            bias = jnp.broadcast_to(bias, (bias.shape[0], bias.shape[1], lq, lk))
+            bias = bias.astype(q.dtype)
+        out = jax.nn.dot_product_attention(q4, k4, v4, bias=bias)
+        return out.reshape(b, lq, d)
     # heads-major [B, H, L, dh]: batch axes leading in every product, forward and backward
     # (XLA:CPU lacks a bf16 x bf16 -> f32 kernel for some interleaved-batch products)
     q = q.reshape(b, lq, num_heads, dh).transpose(0, 2, 1, 3)
     k = k.reshape(b, lk, num_heads, dh).transpose(0, 2, 1, 3)
     v = v.reshape(b, lk, num_heads, dh).transpose(0, 2, 1, 3)
-    logits = contract("bhqd,bhkd->bhqk", q, k, jnp.float32)
+    logits = contract("bhqd,bhkd->bhqk", q, k, jnp.float32, kernels)
     logits = logits * (1.0 / math.sqrt(dh))  # [B, H, Lq, Lk]
     if bias is not None:
         logits = logits + bias
     probs = jax.nn.softmax(logits, axis=-1)
-    if dropout_rate > 0.0 and not deterministic:
-        probs = dropout(probs, dropout_rate, module.make_rng("dropout"))
-    out = contract("bhqk,bhkd->bhqd", probs.astype(v.dtype), v)
+    if drop:
+        probs = dropout(probs, dropout_rate, module.make_rng("dropout"), kernels)
+    out = contract("bhqk,bhkd->bhqd", probs.astype(v.dtype), v, None, kernels)
     return out.transpose(0, 2, 1, 3).reshape(b, lq, d)
 
 
@@ -242,6 +289,7 @@ class AttentionBlock(nn.Module):
     attention_dropout: float = 0.1
     eps: float = 1e-12
     dtype: Dtype = jnp.float32
+    kernels: str = "cpu"  # see the module doc
 
     @nn.compact
     def __call__(
@@ -252,12 +300,14 @@ class AttentionBlock(nn.Module):
         deterministic: bool = True,
     ) -> jax.Array:
         ctx = x if ctx is None else ctx
-        q = Dense(self.hidden, self.dtype, name="query")(x)
-        k = Dense(self.hidden, self.dtype, name="key")(ctx)
-        v = Dense(self.hidden, self.dtype, name="value")(ctx)
-        h = attention(q, k, v, bias, self.num_heads, self.attention_dropout, deterministic, self)
-        h = Dense(self.hidden, self.dtype, name="out")(h)
-        h = Dropout(self.dropout)(h, deterministic=deterministic)
+        q = Dense(self.hidden, self.dtype, name="query", kernels=self.kernels)(x)
+        k = Dense(self.hidden, self.dtype, name="key", kernels=self.kernels)(ctx)
+        v = Dense(self.hidden, self.dtype, name="value", kernels=self.kernels)(ctx)
+        h = attention(
+            q, k, v, bias, self.num_heads, self.attention_dropout, deterministic, self, self.kernels
+        )
+        h = Dense(self.hidden, self.dtype, name="out", kernels=self.kernels)(h)
+        h = Dropout(self.dropout, self.kernels)(h, deterministic=deterministic)
         return layer_norm(self.eps, self.dtype, "ln")(h + x.astype(h.dtype))
 
 
@@ -272,12 +322,13 @@ class FFNBlock(nn.Module):
     dropout: float = 0.1
     eps: float = 1e-12
     dtype: Dtype = jnp.float32
+    kernels: str = "cpu"  # see the module doc
 
     @nn.compact
     def __call__(self, x: jax.Array, deterministic: bool = True) -> jax.Array:
-        h = gelu(Dense(self.intermediate, self.dtype, name="inter")(x))
-        h = Dense(self.hidden, self.dtype, name="out")(h)
-        h = Dropout(self.dropout)(h, deterministic=deterministic)
+        h = gelu(Dense(self.intermediate, self.dtype, name="inter", kernels=self.kernels)(x))
+        h = Dense(self.hidden, self.dtype, name="out", kernels=self.kernels)(h)
+        h = Dropout(self.dropout, self.kernels)(h, deterministic=deterministic)
         return layer_norm(self.eps, self.dtype, "ln")(h + x.astype(h.dtype))
 
 
@@ -291,6 +342,7 @@ class TransformerLayer(nn.Module):
     attention_dropout: float = 0.1
     eps: float = 1e-12
     dtype: Dtype = jnp.float32
+    kernels: str = "cpu"  # see the module doc
 
     @nn.compact
     def __call__(self, x: jax.Array, bias: jax.Array, deterministic: bool = True) -> jax.Array:
@@ -301,10 +353,17 @@ class TransformerLayer(nn.Module):
             self.attention_dropout,
             self.eps,
             self.dtype,
+            self.kernels,
             name="attn",
         )(x, None, bias, deterministic)
         return FFNBlock(
-            self.hidden, self.intermediate, self.dropout, self.eps, self.dtype, name="ffn"
+            self.hidden,
+            self.intermediate,
+            self.dropout,
+            self.eps,
+            self.dtype,
+            self.kernels,
+            name="ffn",
         )(x, deterministic)
 
 
@@ -322,22 +381,25 @@ class PreLNLayer(nn.Module):
     dropout: float = 0.1
     ln_eps: float = 1e-5
     dtype: Dtype = jnp.float32
+    kernels: str = "cpu"  # see the module doc
 
     @nn.compact
     def __call__(self, x: jax.Array, bias: jax.Array, deterministic: bool = True) -> jax.Array:
         h = layer_norm(self.ln_eps, self.dtype, "ln1")(x)
-        q = Dense(self.hidden, self.dtype, name="query")(h)
-        k = Dense(self.hidden, self.dtype, name="key")(h)
-        v = Dense(self.hidden, self.dtype, name="value")(h)
+        q = Dense(self.hidden, self.dtype, name="query", kernels=self.kernels)(h)
+        k = Dense(self.hidden, self.dtype, name="key", kernels=self.kernels)(h)
+        v = Dense(self.hidden, self.dtype, name="value", kernels=self.kernels)(h)
         # torch's nn.MultiheadAttention applies its dropout to the attention probabilities
-        h = attention(q, k, v, bias, self.num_heads, self.dropout, deterministic, self)
-        h = Dense(self.hidden, self.dtype, name="out")(h)
-        x = x + Dropout(self.dropout)(h, deterministic=deterministic)
+        h = attention(
+            q, k, v, bias, self.num_heads, self.dropout, deterministic, self, self.kernels
+        )
+        h = Dense(self.hidden, self.dtype, name="out", kernels=self.kernels)(h)
+        x = x + Dropout(self.dropout, self.kernels)(h, deterministic=deterministic)
         h = layer_norm(self.ln_eps, self.dtype, "ln2")(x)
-        h = gelu(Dense(self.intermediate, self.dtype, name="inter")(h))
-        h = Dropout(self.dropout)(h, deterministic=deterministic)
-        h = Dense(self.hidden, self.dtype, name="ffn_out")(h)
-        return x + Dropout(self.dropout)(h, deterministic=deterministic)
+        h = gelu(Dense(self.intermediate, self.dtype, name="inter", kernels=self.kernels)(h))
+        h = Dropout(self.dropout, self.kernels)(h, deterministic=deterministic)
+        h = Dense(self.hidden, self.dtype, name="ffn_out", kernels=self.kernels)(h)
+        return x + Dropout(self.dropout, self.kernels)(h, deterministic=deterministic)
 
 
 class CrossModalLayer(nn.Module):
@@ -359,6 +421,7 @@ class CrossModalLayer(nn.Module):
     eps: float = 1e-12
     dtype: Dtype = jnp.float32
     lang_side: bool = False
+    kernels: str = "cpu"  # see the module doc
 
     def setup(self):
         att = dict(
@@ -368,6 +431,7 @@ class CrossModalLayer(nn.Module):
             attention_dropout=self.attention_dropout,
             eps=self.eps,
             dtype=self.dtype,
+            kernels=self.kernels,
         )
         ffn = dict(
             hidden=self.hidden,
@@ -375,6 +439,7 @@ class CrossModalLayer(nn.Module):
             dropout=self.dropout,
             eps=self.eps,
             dtype=self.dtype,
+            kernels=self.kernels,
         )
         self.cross = AttentionBlock(**att)
         self.visn_attn = AttentionBlock(**att)
@@ -435,6 +500,7 @@ def cross_modal_stack(enc: nn.Module) -> list[CrossModalLayer]:
             enc.eps,
             enc.dtype,
             enc.lang_side,
+            kernels=enc.kernels,
             name=f"layer_{i}",
         )
         for i in range(enc.num_layers)
@@ -467,12 +533,15 @@ class ClsHead(nn.Module):
     hidden: int
     out_features: int = 1
     dtype: Dtype = jnp.float32
+    kernels: str = "cpu"  # see the module doc
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        h = nn.relu(Dense(self.hidden, self.dtype, name="dense")(x))
+        h = nn.relu(Dense(self.hidden, self.dtype, name="dense", kernels=self.kernels)(x))
         h = layer_norm(1e-12, self.dtype, "ln")(h)
-        return Dense(self.out_features, self.dtype, name="out")(h).astype(jnp.float32)
+        return Dense(self.out_features, self.dtype, name="out", kernels=self.kernels)(h).astype(
+            jnp.float32
+        )
 
 
 class EmbedLN(nn.Module):
@@ -484,11 +553,12 @@ class EmbedLN(nn.Module):
     hidden: int
     eps: float = 1e-12
     dtype: Dtype = jnp.float32
+    kernels: str = "cpu"  # see the module doc
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         return layer_norm(self.eps, self.dtype, "ln")(
-            Dense(self.hidden, self.dtype, name="dense")(x)
+            Dense(self.hidden, self.dtype, name="dense", kernels=self.kernels)(x)
         )
 
 

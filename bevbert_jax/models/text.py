@@ -45,6 +45,7 @@ class TextEmbeddings(nn.Module):
     dropout: float = 0.1
     eps: float = 1e-12
     dtype: Dtype = jnp.float32
+    kernels: str = "cpu"  # layers.KERNELS
 
     def setup(self):
         self.word_embeddings = embed(self.vocab_size, self.hidden, self.dtype, "word_embeddings")
@@ -55,7 +56,7 @@ class TextEmbeddings(nn.Module):
             self.type_vocab_size, self.hidden, self.dtype, "token_type_embeddings"
         )
         self.ln = layer_norm(self.eps, self.dtype, "ln")
-        self.drop = Dropout(self.dropout)
+        self.drop = Dropout(self.dropout, self.kernels)
 
     def __call__(self, ids: jax.Array, deterministic: bool = True) -> jax.Array:
         """Token ids [B, L] int32 -> embeddings [B, L, D] (token type 0, positions from 0)."""
@@ -91,6 +92,7 @@ class TextEncoder(nn.Module):
     attention_dropout: float = 0.1
     eps: float = 1e-12
     dtype: Dtype = jnp.float32
+    kernels: str = "cpu"  # layers.KERNELS
     remat: bool = False
 
     def setup(self):
@@ -103,6 +105,7 @@ class TextEncoder(nn.Module):
             self.dropout,
             self.eps,
             self.dtype,
+            self.kernels,
         )
         layer = maybe_remat(TransformerLayer, self.remat, 3)
         self.layers = [
@@ -114,6 +117,7 @@ class TextEncoder(nn.Module):
                 self.attention_dropout,
                 self.eps,
                 self.dtype,
+                self.kernels,
                 name=f"layer_{i}",
             )
             for i in range(self.num_layers)

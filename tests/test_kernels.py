@@ -1,0 +1,143 @@
+"""model.kernels: the XLA:CPU tricks and the accelerators' kernels compute the same model.
+
+'cpu' uses hand-written mixed-precision einsums and the counter-hash dropout; 'accelerator'
+uses plain dot_generals, bernoulli dropout and jax.nn.dot_product_attention. The two are
+independent implementations of the same formulas, so with dropout off each checks the other.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bevbert_jax import checkpoint, config_lib, testing
+from bevbert_jax.config_lib import ConfigError
+from bevbert_jax.models import bevbert as M
+from bevbert_jax.models import layers
+from bevbert_jax.pretrain.losses import reduce_loss, task_losses
+
+TASKS = ("mlm", "hsap", "msi")
+
+
+def _models(dtype: str):
+    cfg = config_lib.load_config("tiny")
+    config_lib.apply_override(cfg, "model.dtype", dtype)
+    out = {}
+    for k in layers.KERNELS:
+        config_lib.apply_override(cfg, "model.kernels", k)
+        out[k] = M.from_config(cfg, tasks=TASKS)
+    return cfg, out
+
+
+@pytest.fixture(scope="module")
+def fp32():
+    cfg, models = _models("float32")
+    params = jax.jit(lambda k: M.init_params(models["cpu"], cfg, k))(jax.random.key(0))
+    batch = {k: jnp.asarray(v) for k, v in testing.dummy_batch(cfg, 2, 0, tasks=TASKS).items()}
+    return cfg, models, params, batch
+
+
+def _leaves(tree):
+    return {
+        jax.tree_util.keystr(p): np.asarray(v, np.float32)
+        for p, v in jax.tree_util.tree_leaves_with_path(tree)
+    }
+
+
+def test_from_config_resolves_auto_to_the_backend_and_keeps_explicit_values():
+    cfg = config_lib.load_config("tiny")
+    assert cfg.model.kernels == "auto"
+    assert M.from_config(cfg).kernels == "cpu"  # the tests run on the CPU backend
+    assert layers.resolve_kernels("auto", backend="gpu") == "accelerator"
+    assert layers.resolve_kernels("auto", backend="tpu") == "accelerator"
+    assert layers.resolve_kernels("accelerator", backend="cpu") == "accelerator"
+    with pytest.raises(ValueError, match="model.kernels='gpu'; use one of auto, cpu"):
+        layers.resolve_kernels("gpu")
+
+
+def test_unknown_kernels_value_is_refused_by_the_config_checks():
+    with pytest.raises(ConfigError, match=r"model.kernels='cuda'; use one of auto, cpu, accel"):
+        config_lib.load_config("tiny", ["model.kernels=cuda"])
+
+
+def test_a_saved_config_without_the_key_loads_and_resumes():
+    cfg = config_lib.load_config("tiny")
+    old = config_lib.to_json_dict(cfg)
+    del old["model"]["kernels"]  # as written before the key existed
+    assert config_lib.from_json_dict(old).model.kernels == "auto"
+    assert checkpoint.check_same_config(old, cfg) == []
+    cfg.model.kernels = "accelerator"  # a real change is still one
+    with pytest.raises(ConfigError, match="model.kernels"):
+        checkpoint.check_same_config(old, cfg)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_fp32_forward_outputs_agree(fp32, task):
+    _, models, params, batch = fp32
+    a = jax.jit(lambda p, b: models["cpu"].apply({"params": p}, b, task))(params, batch)
+    b_ = jax.jit(lambda p, b: models["accelerator"].apply({"params": p}, b, task))(params, batch)
+    la, lb = _leaves(a), _leaves(b_)
+    assert la.keys() == lb.keys() and la
+    for k in la:
+        np.testing.assert_allclose(la[k], lb[k], rtol=1e-5, atol=1e-5, err_msg=f"{task} {k}")
+
+
+@pytest.mark.parametrize("task", ("hsap", "mlm"))
+def test_fp32_gradients_agree(fp32, task):
+    _, models, params, batch = fp32
+
+    def loss(model):
+        def f(p):
+            out = model.apply({"params": p}, batch, task)
+            return reduce_loss(*task_losses(task, out, batch))
+
+        return jax.jit(jax.value_and_grad(f))(params)
+
+    (va, ga), (vb, gb) = loss(models["cpu"]), loss(models["accelerator"])
+    np.testing.assert_allclose(float(va), float(vb), rtol=1e-5)
+    la, lb = _leaves(ga), _leaves(gb)
+    scale = max(np.abs(v).max() for v in la.values())
+    for k in la:
+        np.testing.assert_allclose(la[k], lb[k], rtol=1e-4, atol=1e-5 * scale, err_msg=k)
+
+
+def test_bf16_forward_outputs_agree_loosely():
+    cfg, models = _models("bfloat16")
+    params = jax.jit(lambda k: M.init_params(models["cpu"], cfg, k))(jax.random.key(0))
+    batch = {k: jnp.asarray(v) for k, v in testing.dummy_batch(cfg, 2, 0, tasks=TASKS).items()}
+    outs = [
+        _leaves(jax.jit(lambda p, m=m: m.apply({"params": p}, batch, "hsap"))(params))
+        for m in (models["cpu"], models["accelerator"])
+    ]
+    for k in outs[0]:
+        a, b = outs[0][k], outs[1][k]
+        ok = np.abs(a) < 1e8  # NEG_INF-masked logits are equal up to bf16 rounding of -1e9
+        np.testing.assert_allclose(a[ok], b[ok], rtol=0.05, atol=0.05, err_msg=k)
+
+
+def test_attention_kernels_agree_with_a_float64_reference():
+    """Both attention paths against numpy softmax(q k^T / sqrt(dh) + bias) v in float64."""
+    rng = np.random.default_rng(0)
+    b, lq, lk, h, dh = 2, 3, 5, 2, 4
+    q, k, v = (rng.standard_normal((b, n, h * dh)).astype(np.float32) for n in (lq, lk, lk))
+    mask = np.array([[1, 1, 1, 0, 0], [1, 1, 1, 1, 1]], bool)
+    bias = np.where(mask, 0.0, layers.NEG_INF).astype(np.float32)[:, None, None, :]
+    qh, kh, vh = (
+        x.reshape(b, -1, h, dh).transpose(0, 2, 1, 3).astype(np.float64) for x in (q, k, v)
+    )
+    logits = qh @ kh.transpose(0, 1, 3, 2) / np.sqrt(dh) + bias
+    p = np.exp(logits - logits.max(-1, keepdims=True))
+    want = ((p / p.sum(-1, keepdims=True)) @ vh).transpose(0, 2, 1, 3).reshape(b, lq, h * dh)
+    for kern in layers.KERNELS:
+        got = layers.attention(q, k, v, jnp.asarray(bias), h, 0.1, True, None, kern)
+        np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-5, err_msg=kern)
+
+
+def test_accelerator_dropout_rate():
+    x = jnp.ones((200, 500), jnp.float32)
+    y = np.asarray(layers.dropout(x, 0.25, jax.random.key(3), "accelerator"))
+    kept = y != 0
+    assert abs(kept.mean() - 0.75) < 0.01
+    np.testing.assert_allclose(y[kept], 1 / 0.75, rtol=1e-6)
