@@ -141,3 +141,34 @@ def test_accelerator_dropout_rate():
     kept = y != 0
     assert abs(kept.mean() - 0.75) < 0.01
     np.testing.assert_allclose(y[kept], 1 / 0.75, rtol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", (jnp.float32, jnp.bfloat16))
+def test_add_bias_forward_and_bias_gradient_match_numpy(dtype):
+    rng = np.random.default_rng(1)
+    y = rng.standard_normal((3, 5, 7)).astype(np.float32)
+    b = rng.standard_normal(7).astype(np.float32)
+    w = rng.standard_normal((3, 5, 7)).astype(np.float32)
+    yj, bj = jnp.asarray(y, dtype), jnp.asarray(b, dtype)
+    out = layers.add_bias(yj, bj)
+    np.testing.assert_array_equal(np.asarray(out), np.asarray(yj + bj))
+    gy, gb = jax.grad(
+        lambda y_, b_: jnp.sum(layers.add_bias(y_, b_).astype(jnp.float32) * w), argnums=(0, 1)
+    )(yj, bj)
+    tol = 1e-5 if dtype == jnp.float32 else 3e-2
+    np.testing.assert_allclose(np.asarray(gy, np.float32), w, rtol=tol, atol=tol)
+    want = w.astype(np.float64).sum((0, 1))  # d/db sum(w * (y + b)) = sum of w over rows
+    np.testing.assert_allclose(np.asarray(gb, np.float32), want, rtol=tol, atol=tol * 10)
+
+
+def test_cpu_dense_has_nn_dense_params_and_outputs():
+    x = jax.random.normal(jax.random.key(0), (2, 3, 6))
+    ours = layers.Dense(4, kernels="cpu")
+    flax_dense = layers.Dense(4, kernels="accelerator")
+    p = ours.init(jax.random.key(1), x)
+    q = flax_dense.init(jax.random.key(1), x)
+    assert jax.tree_util.tree_structure(p) == jax.tree_util.tree_structure(q)
+    np.testing.assert_array_equal(p["params"]["kernel"], q["params"]["kernel"])
+    want = np.asarray(x) @ np.asarray(p["params"]["kernel"]) + np.asarray(p["params"]["bias"])
+    np.testing.assert_allclose(np.asarray(ours.apply(p, x)), want, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(flax_dense.apply(p, x)), want, rtol=1e-6, atol=1e-6)

@@ -132,19 +132,66 @@ def dense_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_ele
     return y.reshape(lhs.shape[:-1] + (rhs.shape[1],))
 
 
+@jax.custom_vjp
+def add_bias(y: jax.Array, bias: jax.Array) -> jax.Array:
+    """``y + bias`` over the last axis, whose bias gradient is a matrix-vector product.
+
+    Autodiff would take the bias gradient as a sum over every leading axis, which XLA:CPU
+    rewrites into a reduce-window fused with its producer: about 90 ms for one [3528, 3072]
+    FFN gradient inside the full-size step, against ~3 ms as ``ones @ g``, a dot (float32
+    accumulation; bf16 gradients are widened first). The forward is exactly ``y + bias``.
+    """
+    return y + bias
+
+
+def _add_bias_fwd(y, bias):
+    return y + bias, bias
+
+
+def _add_bias_bwd(bias, g):
+    g2 = g.reshape(-1, g.shape[-1]).astype(jnp.float32)
+    db = jnp.dot(jnp.ones((g2.shape[0],), jnp.float32), g2, preferred_element_type=jnp.float32)
+    return g, db.astype(bias.dtype)
+
+
+add_bias.defvjp(_add_bias_fwd, _add_bias_bwd)
+
+
+class CpuDense(nn.Module):
+    """``nn.Dense`` for the 'cpu' kernels: the same params (``kernel`` [in, F], ``bias`` [F],
+    float32) and forward (inputs, kernel and bias cast to ``dtype``; ``x @ kernel + bias``), with
+    the product in :func:`dense_dot_general` and the bias in :func:`add_bias`."""
+
+    features: int
+    use_bias: bool = True
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", dense_init(), (x.shape[-1], self.features), jnp.float32)
+        x, kernel = x.astype(self.dtype), kernel.astype(self.dtype)
+        y = dense_dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ())))
+        if self.use_bias:
+            bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+            y = add_bias(y, bias.astype(self.dtype))
+        return y
+
+
 def Dense(
     features: int,
     dtype: Dtype = jnp.float32,
     name: str | None = None,
     use_bias: bool = True,
     kernels: str = "cpu",
-) -> nn.Dense:  # noqa: N802 - reads like the module it builds
-    """nn.Dense with BERT init (normal 0.02, zero bias), float32 params and a compute dtype.
+) -> nn.Module:  # noqa: N802 - reads like the module it builds
+    """A dense layer with BERT init (normal 0.02, zero bias), float32 params, a compute dtype.
 
-    With ``kernels='cpu'`` products go through :func:`dense_dot_general` (fast bf16 on CPU;
-    unchanged in float32); with ``'accelerator'`` through flax's own ``lax.dot_general``.
+    ``kernels='cpu'``: :class:`CpuDense` (products in :func:`dense_dot_general`, fast bf16 on
+    CPU and unchanged in float32; bias gradients as dots); ``'accelerator'``: flax's
+    ``nn.Dense``. Both have the params ``kernel`` and ``bias``.
     """
-    extra = {"dot_general": dense_dot_general} if kernels == "cpu" else {}
+    if kernels == "cpu":
+        return CpuDense(features, use_bias=use_bias, dtype=dtype, name=name)
     return nn.Dense(
         features,
         use_bias=use_bias,
@@ -152,7 +199,6 @@ def Dense(
         param_dtype=jnp.float32,
         kernel_init=dense_init(),
         name=name,
-        **extra,
     )
 
 
