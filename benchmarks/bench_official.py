@@ -6,7 +6,9 @@ repetition, one fresh process of ours (:func:`bench_model.bench_one` at the anch
 batch 8, text 80, 5 x 37 views, 21 topo nodes, 21 x 21 map, dropout 0.1; forward + backward +
 clip + AdamW) with one fresh process of the authors' runner, swapping which goes first on every
 repetition. Each process reports its best step after ``--warmup`` untimed steps; the table gives
-the median over repetitions of those bests and ours / theirs.
+the median (``--stat min``: the best) over repetitions of those bests and ours / theirs. On a
+machine that others load unevenly the best is the steadier estimate; ``--rotate K`` starts the
+turn order K places later, so that a second run can go first with the other side.
 
 The authors' side is a user-supplied command (``--official``), so none of their code lives in
 this repository. It is run as ``<official> --task T --dtype D --steps S --warmup W
@@ -99,6 +101,8 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--baseline", type=Path, help="another checkout of this repository to time as well"
     )
+    ap.add_argument("--stat", choices=("median", "min"), default="median")
+    ap.add_argument("--rotate", type=int, default=0, help="turn-order offset of repetition 0")
     ap.add_argument("--ours-child", nargs=2, metavar=("TASK", "DTYPE"), help=argparse.SUPPRESS)
     ap.add_argument("--root", type=Path, default=HERE.parent, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -132,7 +136,7 @@ def main(argv=None) -> int:
                     sides.append((who, cmd + common, env_for(root)))
                 theirs = shlex.split(args.official) + ["--task", task, "--dtype", dtype]
                 sides.append(("theirs", theirs + common, dict(os.environ)))
-                k = rep % len(sides)  # rotate who goes first
+                k = (rep + args.rotate) % len(sides)  # rotate who goes first
                 print(f"rep {rep} {task} {dtype}", flush=True)
                 for who, cmd, env in sides[k:] + sides[:k]:
                     s = _run(cmd, env, args.timeout)
@@ -141,10 +145,14 @@ def main(argv=None) -> int:
 
     def med(task, dtype, who):
         v = res.get((task, dtype, who))
-        return statistics.median(v) if v else float("nan")
+        if not v:
+            return float("nan")
+        return statistics.median(v) if args.stat == "median" else min(v)
 
+    for (task, dtype, who), v in sorted(res.items()):
+        print(f"  {task:5s} {dtype:9s} {who:7s} " + " ".join(f"{x:.2f}" for x in v))
     print(
-        f"\nbatch {args.batch_size}; median over {args.reps} interleaved rounds of each "
+        f"\nbatch {args.batch_size}; {args.stat} over {args.reps} interleaved rounds of each "
         f"process's best of {args.steps} steps (after {args.warmup} warm-up)"
     )
     base = "base" in roots

@@ -31,7 +31,9 @@ steps, tasks and batches; the fastest of ``--repeats`` is reported.
 
 Table 2: the full-size step at DESIGN.md's anchor shapes (:func:`bench_model.make_config` /
 :func:`bench_model.bench_one`, batch 8, forward + backward + clip + AdamW on dummy batches)
-beside the authors' PyTorch step times quoted in DESIGN.md, which are not re-run here.
+beside the authors' PyTorch step times quoted in DESIGN.md, which are not re-run here
+(``benchmarks/bench_official.py`` runs the authors' model and ours interleaved, the only
+comparison DESIGN.md counts).
 
 Usage::
 
