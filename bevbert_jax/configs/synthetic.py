@@ -75,6 +75,14 @@ def get_config(arg=None):
 STAGES = ("pretrain", "finetune")
 
 
+def ablation_config(arg=None):
+    """An ablation grid's base (configs/ablations/*.py): this config, whose demo fine-tunes the
+    main agent only (no baseline agents)."""
+    c = get_config(arg)
+    c.demo.baseline_agents = False
+    return c
+
+
 def synthetic_finetune(c):
     """Online fine-tuning on the synthetic world (``bevbert-jax finetune`` loads this file with
     ``stage=finetune``): the reference's fine-tuning settings (:func:`common.finetune`) at the

@@ -161,10 +161,15 @@ def predictions(episode_logs, dataset: str):
 
 def score(cfg, env, items, preds, split: str) -> dict[str, float]:
     """The scorer's aggregate metrics of predictions on a split with expert paths."""
+    return _score_items(cfg, env, items, preds, split)[0]
+
+
+def _score_items(cfg, env, items, preds, split: str):
+    """The scorer's ``(aggregate, per-item)`` metrics of predictions on a split."""
     from bevbert_jax.evaluation import evaluate as E
 
     dataset = scoring_dataset(cfg)
-    agg, _ = E.evaluate(
+    return E.evaluate(
         preds,
         items,
         env.scenes,
@@ -173,7 +178,6 @@ def score(cfg, env, items, preds, split: str) -> dict[str, float]:
         bboxes=_bboxes(cfg) if dataset == "reverie" else None,
         split=split,
     )
-    return agg
 
 
 def has_paths(items) -> bool:
@@ -339,7 +343,6 @@ def batch_indices(seed: int, iteration: int, batch_size: int, n: int) -> np.ndar
 def evaluate_splits(cfg, policy, params, env, splits: dict, say=print) -> dict[str, float]:
     """``eval/<split>/<metric>`` of greedy rollouts on the validation splits. With several
     processes each walks its share of the episodes and the metrics' sums are combined."""
-    from bevbert_jax.evaluation import evaluate as E
     from bevbert_jax.evaluation import metrics as M
 
     out: dict[str, float] = {}
@@ -354,15 +357,7 @@ def evaluate_splits(cfg, policy, params, env, splits: dict, say=print) -> dict[s
         got = run_agent(policy, params, env, eps)
         sums = np.zeros((len(names) + 1, 2), np.float64)  # (sum, count) per metric; steps
         if got:
-            _, per_item = E.evaluate(
-                predictions(got, dataset),
-                items,
-                env.scenes,
-                dataset,
-                spl=str(cfg.eval.spl),
-                bboxes=_bboxes(cfg) if dataset == "reverie" else None,
-                split=split,
-            )
+            _, per_item = _score_items(cfg, env, items, predictions(got, dataset), split)
             for j, name in enumerate(names):
                 vals = [it.get(name) for it in per_item]
                 if name in M.RATE_METRICS:

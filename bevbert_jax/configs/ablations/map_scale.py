@@ -19,8 +19,7 @@ STAGES = ("pretrain", "finetune")  # `bevbert-jax demo` loads both stages from t
 
 
 def get_config(arg=None):
-    c = synthetic.get_config(arg)
-    c.demo.baseline_agents = False  # an ablation run fine-tunes the main agent only
+    c = synthetic.ablation_config(arg)
     return c
 
 

@@ -24,8 +24,7 @@ STAGES = ("pretrain", "finetune")  # `bevbert-jax demo` loads both stages from t
 
 def get_config(arg=None):
     stage, _ = common.split_variant(arg, "stage")
-    c = synthetic.get_config(arg)
-    c.demo.baseline_agents = False  # an ablation run fine-tunes the main agent only
+    c = synthetic.ablation_config(arg)
     if stage in ("", "pretrain"):
         c.eval.best_metric = "eval/val_unseen/mlm/acc"
     return c
