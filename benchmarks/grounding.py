@@ -70,10 +70,10 @@ def main(argv=None) -> int:
         if n < bs:  # one compile: pad the last batch with its first row
             batch = {k: np.concatenate([v, np.repeat(v[:1], bs - n, 0)]) for k, v in batch.items()}
         own.append(np.asarray(predict(params, batch))[:n])
-        texts = [ds[partner[int(i)]] for i in rows]
+        texts = [ds.instruction(partner[int(i)]) for i in rows]
         swapped = dict(batch)
-        for k in ("txt_ids", "txt_mask"):
-            col = np.stack([x[k] for x in texts]).astype(batch[k].dtype)
+        for j, k in enumerate(("txt_ids", "txt_mask")):
+            col = np.stack([x[j] for x in texts]).astype(batch[k].dtype)
             swapped[k] = np.concatenate([col, np.repeat(col[:1], bs - n, 0)]) if n < bs else col
         other.append(np.asarray(predict(params, swapped))[:n])
         target.append(batch["hsap_target"][:n])

@@ -228,10 +228,14 @@ class MapsDataset:
         instr, r, _, _ = (int(x) for x in self.samples[i])
         target = None if self.obj_targets is None else int(self.obj_targets[instr])
         out = self.finish(self.record(r), target_obj=target)
-        L = self.sizes["L"]
-        out["txt_ids"] = np.asarray(self.text[instr], np.int32)
-        out["txt_mask"] = np.arange(L) < int(self.text_len[instr])
+        out["txt_ids"], out["txt_mask"] = self.instruction(i)
         return out
+
+    def instruction(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Sample ``i``'s ``(txt_ids [L] int32, txt_mask [L] bool)`` alone (no record read)."""
+        instr = int(self.samples[int(i)][0])
+        ids = np.asarray(self.text[instr], np.int32)
+        return ids, np.arange(self.sizes["L"]) < int(self.text_len[instr])
 
     def finish(self, rec: dict[str, Any], target_obj: int | None = None) -> dict[str, np.ndarray]:
         """Pads a record to the batch layout and finishes its metric map from the store.

@@ -555,9 +555,9 @@ class _EvalBuilder:
         examples = [self.builder.example(self.ds, int(i), task, self.seed, 0) for i in idx]
         arrays = tasks_lib.collate(examples)
         if task == "hsap" and self.partners:
-            others = [self.ds[self.partners[int(i)]] for i in idx]
-            for key, name in zip(("txt_ids", "txt_mask"), OTHER_TEXT):
-                arrays[name] = np.stack([o[key] for o in others]).astype(arrays[key].dtype)
+            others = [self.ds.instruction(self.partners[int(i)]) for i in idx]
+            for j, (key, name) in enumerate(zip(("txt_ids", "txt_mask"), OTHER_TEXT)):
+                arrays[name] = np.stack([o[j] for o in others]).astype(arrays[key].dtype)
         return _item(number, task, arrays, idx, np.zeros(len(idx), np.int64), valid)
 
 
