@@ -60,6 +60,10 @@ def configs(spec: str, overrides: Sequence[str], workdir: Path, quick: bool = Fa
     ft = config_lib.load_config(spec, [*extra, *ov_ft], stage="finetune", validate_config=False)
     if quick:
         _quick(pre, ft)
+    if "eval.every" not in keys:  # pre-training validates once, at its end (the best export)
+        pre.unlock()
+        pre.eval.every = int(pre.schedule.total_steps)
+        pre.lock()
     ft.unlock()
     ft.ckpt.init = str(workdir / "pretrain" / "best")
     ft.eval.every = int(ft.schedule.total_steps)  # one validation, at the end, on every episode

@@ -48,7 +48,9 @@ def get_config(arg=None):
     m.dropout = 0.0
     m.attention_dropout = 0.0
     c.optim.lr = 1e-3
-    c.schedule.total_steps = 2000
+    # 1600 steps: `bevbert-jax demo` (this pre-training and three fine-tunings) fits in 20 min
+    # on an idle 2-core CPU (0.27 s a step here, 0.31 s with the input pipeline)
+    c.schedule.total_steps = 1600
     c.schedule.warmup_steps = 100
     c.ckpt.every = 500
     c.log.every = 50
@@ -92,7 +94,7 @@ def synthetic_finetune(c):
     common.finetune(c)
     c.agent.max_steps = 12
     c.maps.max_nodes = int(c.world.max_viewpoints) + 1
-    # 2-core CPU budget (about 3 s an iteration, and about 1 min a validation of both splits);
+    # 2-core CPU budget (about 3 s an iteration, and about 40 s a validation of both splits);
     # lr 5e-5: the reference's 1e-5 barely moves the small model in this many updates.
     # Teacher weight 1 (the reference's R2R 0.2): this small model barely tells the goal from
     # the instruction yet, so its sampled episodes mostly wander to agent.max_steps and their
@@ -101,10 +103,10 @@ def synthetic_finetune(c):
     c.optim.lr = 5e-5
     c.agent.teacher_weight = 1.0
     c.batch_size = 8
-    c.schedule.total_steps = 60
-    c.ckpt.every = 30
+    c.schedule.total_steps = 40
+    c.ckpt.every = 20
     c.log.every = 10
-    c.eval.every = 30
+    c.eval.every = 20
     if c.data.dataset == "reverie":
         c.tasks.names = ("hsap", "og")
         c.tasks.ratios = (1, 1)
