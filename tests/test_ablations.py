@@ -351,3 +351,54 @@ def test_spatial_reasoning_table(tmp_path, capsys):
     (tmp_path / "half").mkdir()
     assert spatial.main(["--runs", str(tmp_path / "half")]) == 2
     assert "has no eval/episodes_val_unseen.jsonl" in capsys.readouterr().err
+
+
+# ---- seeds of the demo (launch/collect_seeds.py) ---------------------------------------------
+
+seeds = _script("launch/collect_seeds.py")
+
+
+def _seed_run(folder: Path, main_sr: float, blind_sr: float, walk: list[float]) -> Path:
+    folder.mkdir(parents=True)
+    rows = [
+        {"agent": seeds.MAIN_AGENT, "eval/val_unseen/sr": main_sr, "eval/val_unseen/ne": 7.0},
+        {"agent": "instruction-blind agent", "eval/val_unseen/sr": blind_sr},
+        {"agent": "random walker (3 seeds)", "eval/val_unseen/sr": walk},
+    ]
+    (folder / "results.json").write_text(json.dumps({"rows": rows}))
+    return folder
+
+
+def test_collect_seeds_table_and_margins(tmp_path, capsys):
+    runs = [
+        _seed_run(tmp_path / "s0", 0.30, 0.20, [0.05, 0.10, 0.15]),
+        _seed_run(tmp_path / "s1", 0.40, 0.10, [0.05, 0.10, 0.15]),
+    ]
+    out = tmp_path / "seeds.md"
+    assert seeds.main(["--runs", *map(str, runs), "--out", str(out)]) == 0
+    md = out.read_text()
+    # main: mean of 30 and 40 = 35.0, population std 5.0; blind 15.0 +- 5.0; the walker's
+    # per-run mean is 10 in both runs -> 10.0 +- 0.0
+    assert "| BEVBert agent (pre-trained + fine-tuned) | 35.0 ± 5.0 | - | - | 7.0 m ± 0.0 |" in md
+    assert "| instruction-blind agent | 15.0 ± 5.0 |" in md
+    assert "| random walker (3 seeds) | 10.0 ± 0.0 |" in md
+    # margins by run: blind 30-20 = +10, 40-10 = +30 (min +10, mean +20); walker +20, +30
+    assert "| instruction-blind agent | +10.0 | +30.0 | +10.0 | +20.0 |" in md
+    assert "| random walker (3 seeds) | +20.0 | +30.0 | +20.0 | +25.0 |" in md
+    assert md in capsys.readouterr().out
+
+
+def test_collect_seeds_errors_are_one_line(tmp_path, capsys):
+    ok = _seed_run(tmp_path / "ok", 0.3, 0.2, [0.1])
+    (tmp_path / "unfinished").mkdir()
+    assert seeds.main(["--runs", str(ok), str(tmp_path / "unfinished")]) == 2
+    err = capsys.readouterr().err
+    assert "has no results.json: not a finished demo run" in err and "Traceback" not in err
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "results.json").write_text(json.dumps({"rows": [{"agent": seeds.MAIN_AGENT}]}))
+    assert seeds.main(["--runs", str(ok), str(other)]) == 2
+    assert "collect runs of the same demo" in capsys.readouterr().err
+    (other / "results.json").write_text("{not json")
+    assert seeds.main(["--runs", str(other)]) == 2
+    assert "is not a demo's results.json" in capsys.readouterr().err
