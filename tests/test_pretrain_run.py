@@ -99,6 +99,7 @@ def test_a_resumed_run_continues_with_the_same_losses(runs):
     assert len({round(v, 4) for _, v in whole.values()}) > 3
 
 
+@pytest.mark.slow  # about 45 s on 2 cores: it trains on past the fixture's run
 def test_a_larger_total_steps_continues_the_run(runs, capsys):
     assert main(_args(runs, runs / "extended", 3)) == 0
     capsys.readouterr()
