@@ -402,3 +402,12 @@ def test_collect_seeds_errors_are_one_line(tmp_path, capsys):
     (other / "results.json").write_text("{not json")
     assert seeds.main(["--runs", str(other)]) == 2
     assert "is not a demo's results.json" in capsys.readouterr().err
+
+
+def test_the_demo_validates_pretraining_once_at_its_end(tmp_path):
+    cfg = str(ROOT / "configs" / "synthetic.py")
+    pre, ft = demo.configs(cfg, [], tmp_path)
+    assert int(pre.eval.every) == int(pre.schedule.total_steps) == 1600
+    assert int(ft.eval.every) == int(ft.schedule.total_steps) == 40
+    pre, _ = demo.configs(cfg, ["eval.every=400"], tmp_path)
+    assert int(pre.eval.every) == 400 and int(pre.schedule.total_steps) == 1600
