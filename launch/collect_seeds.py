@@ -7,8 +7,10 @@ of the demo's main agent over every other row on one split's SR, run by run.
         [--split val_unseen] [--out seeds.md]
 
 A run is a finished demo workdir (its ``results.json``). A trained agent's row gives one value
-a run; a random baseline's row (several seeds within a run) gives the mean of its seeds in
-each run. The margin of a run is the main agent's SR minus the row's SR in that run, in points.
+a run (mean ± std over the runs); a random baseline's row has several seeds within a run, and
+the table pools them over the runs (mean ± std over every seed of every run), while its margin
+in a run is taken against the mean of its seeds in that run. The margin of a run is the main
+agent's SR minus the row's SR in that run, in points.
 """
 
 from __future__ import annotations
@@ -63,14 +65,20 @@ def collect(runs: list[Path], split: str = "val_unseen") -> tuple[str, str]:
                 f"{run}'s agents ({', '.join(got)}) are not {runs[0]}'s ({', '.join(names)}); "
                 "collect runs of the same demo"
             )
-    table_rows = []
+    table_rows, shown = [], []
     for i, name in enumerate(names):
         keys = [k for k in loaded[0][i] if k.startswith("eval/")]
         vals = {k: [per_run_value(rows[i][k]) for rows in loaded if k in rows[i]] for k in keys}
         table_rows.append((name, vals))
+        # shown: a random baseline's seeds pooled over the runs (its spread over seeds)
+        pooled = {
+            k: [float(x) for rows in loaded if k in rows[i] for x in np.atleast_1d(rows[i][k])]
+            for k in keys
+        }
+        shown.append((name, pooled))
     found = {k for _, v in table_rows for k in v}
     splits = [s for s in SPLITS if any(k.startswith(f"eval/{s}/") for k in found)]
-    text = demo.table(table_rows, splits)
+    text = demo.table(shown, splits)
     key = f"eval/{split}/sr"
     main = dict(table_rows)[MAIN_AGENT].get(key)
     if not main:

@@ -378,11 +378,12 @@ def test_collect_seeds_table_and_margins(tmp_path, capsys):
     assert seeds.main(["--runs", *map(str, runs), "--out", str(out)]) == 0
     md = out.read_text()
     # main: mean of 30 and 40 = 35.0, population std 5.0; blind 15.0 +- 5.0; the walker's
-    # per-run mean is 10 in both runs -> 10.0 +- 0.0
+    # six seeds 5, 10, 15, 5, 10, 15: mean 10.0, population std sqrt(50 / 3) = 4.08
     assert "| BEVBert agent (pre-trained + fine-tuned) | 35.0 ± 5.0 | - | - | 7.0 m ± 0.0 |" in md
     assert "| instruction-blind agent | 15.0 ± 5.0 |" in md
-    assert "| random walker (3 seeds) | 10.0 ± 0.0 |" in md
-    # margins by run: blind 30-20 = +10, 40-10 = +30 (min +10, mean +20); walker +20, +30
+    assert "| random walker (3 seeds) | 10.0 ± 4.1 |" in md
+    # margins by run: blind 30-20 = +10, 40-10 = +30 (min +10, mean +20); walker (its mean in
+    # a run, 10) +20, +30
     assert "| instruction-blind agent | +10.0 | +30.0 | +10.0 | +20.0 |" in md
     assert "| random walker (3 seeds) | +20.0 | +30.0 | +20.0 | +25.0 |" in md
     assert md in capsys.readouterr().out

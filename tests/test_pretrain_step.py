@@ -184,7 +184,7 @@ def run8_ref_loss(run8):
     return float(run8["steps"]("hsap", state, b, jax.random.key(3))[1]["loss"])
 
 
-@pytest.mark.slow  # 8 fake devices, sharded and replicated runs of the tiny model: 25-50 s on 2 cores
+@pytest.mark.slow  # 8 fake devices, sharded and replicated tiny-model runs: 25-50 s (2 cores)
 def test_param_rules_shard_a_matching_param_over_model(run8):
     rule = r"text/layer_\d+/ffn/inter/kernel"
     cfg = _cfg(
@@ -228,7 +228,7 @@ def test_param_rules_shard_a_matching_param_over_model(run8):
         parallel.param_shardings(mesh, {"w": jax.ShapeDtypeStruct((4,), np.float32)}, (("v", ()),))
 
 
-@pytest.mark.slow  # 8 fake devices, sharded and replicated runs of the tiny model: 25-50 s on 2 cores
+@pytest.mark.slow  # 8 fake devices, sharded and replicated tiny-model runs: 25-50 s (2 cores)
 def test_fsdp_rules_shard_params_and_moments_and_keep_the_losses(run8):
     """``tiny:sharding=fsdp`` on the 8 x 1 mesh: each param of >= 512 elements split over
     ``data`` along its largest dimension that 8 divides, the rest replicated; three steps of
