@@ -41,15 +41,15 @@ def get_config(arg=None):
     # lr 1e-3 and no dropout: this small model, trained from scratch on a small world, reads
     # the instruction more so (benchmarks/grounding.py: the val_unseen HSAP fused accuracy lost
     # when each row gets another path's instruction). HSAP alone, 600 steps: 0.048 against
-    # 0.005 at lr 3e-4 with dropout 0.1. The demo's 5:5:1 x 2000 steps: 0.051 against 0.023,
-    # MLM accuracy 0.59 against 0.28, but fused accuracy 0.607 against 0.633 and the zero-shot
-    # agent's val_unseen SR 25.9 % against 27.3 % (216 episodes: within noise). The world's
-    # features carry their own noise (world.feature_noise).
+    # 0.005 at lr 3e-4 with dropout 0.1. The demo's earlier budget, 5:5:1 x 2000 steps: 0.051
+    # against 0.023, MLM accuracy 0.59 against 0.28, but fused accuracy 0.607 against 0.633 and
+    # the zero-shot agent's val_unseen SR 25.9 % against 27.3 % (216 episodes: within noise).
+    # The world's features carry their own noise (world.feature_noise).
     m.dropout = 0.0
     m.attention_dropout = 0.0
     c.optim.lr = 1e-3
     # 1600 steps: `bevbert-jax demo` (this pre-training and three fine-tunings) fits in 20 min
-    # on an idle 2-core CPU (0.27 s a step here, 0.31 s with the input pipeline)
+    # on an idle 2-core CPU (563 s here, compilation and the final validation included)
     c.schedule.total_steps = 1600
     c.schedule.warmup_steps = 100
     c.ckpt.every = 500
