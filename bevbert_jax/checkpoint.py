@@ -645,6 +645,7 @@ def load_export(path: str | os.PathLike, target: Any = None):
         ) from None
     if not pdir.is_dir():
         raise DataError(f"{pdir} is missing; run bevbert-jax export again")
+    pdir = pdir.absolute()  # orbax finds no item metadata under a relative path
     try:
         with ocp.StandardCheckpointer() as ckptr:
             if target is None:

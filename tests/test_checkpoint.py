@@ -290,6 +290,19 @@ def test_export_from_workdir_tiny_model_params_only(tmp_path, mesh):
     assert size < 1.5 * 4 * expected
 
 
+def test_an_export_loads_from_a_relative_path(tmp_path, mesh, monkeypatch):
+    from flax import traverse_util
+
+    # the demo's default workdir is relative (workdirs/demo); orbax alone finds no metadata there
+    save(tmp_path / "w", make_cfg(), make_state(mesh), [3])
+    out = ck.export(str(tmp_path / "w"), tmp_path / "e")
+    monkeypatch.chdir(tmp_path)
+    loaded, _, _ = ck.load_export("e")
+    ref, _, _ = ck.load_export(out)
+    a, b = traverse_util.flatten_dict(loaded), traverse_util.flatten_dict(ref)
+    assert set(a) == set(b) and all(np.array_equal(a[k], b[k]) for k in a)
+
+
 def test_export_refuses_a_folder_it_did_not_write(tmp_path, mesh):
     state = make_state(mesh)
     out = tmp_path / "e"
