@@ -22,7 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-MAIN_AGENT = "BEVBert agent (pre-trained + fine-tuned)"  # bevbert_jax.demo.AGENTS
+from bevbert_jax import demo
+
+MAIN_AGENT = demo.AGENTS[0][1]  # the demo's main agent's row
 SPLITS = ("val_seen", "val_unseen")
 
 
@@ -42,6 +44,8 @@ def load(run: Path) -> list[dict]:
         rows = json.loads(path.read_text())["rows"]
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise CollectError(f"{path} is not a demo's results.json ({e})") from None
+    if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+        raise CollectError(f"{path} is not a demo's results.json (its rows are not objects)")
     if not any(r.get("agent") == MAIN_AGENT for r in rows):
         raise CollectError(f"{path} has no row {MAIN_AGENT!r}")
     return rows
@@ -54,8 +58,6 @@ def per_run_value(v) -> float:
 
 def collect(runs: list[Path], split: str = "val_unseen") -> tuple[str, str]:
     """(the table over the runs, the margins section), as markdown."""
-    from bevbert_jax import demo
-
     loaded = [load(r) for r in runs]
     names = [r["agent"] for r in loaded[0]]
     for run, rows in zip(runs[1:], loaded[1:], strict=True):
@@ -105,6 +107,9 @@ def main(argv=None) -> int:
     ap.add_argument("--split", default="val_unseen", help="the split of the margins")
     ap.add_argument("--out", type=Path, help="also write the markdown here")
     args = ap.parse_args(argv)
+    if args.out and any(args.out.resolve() == (r / "results.json").resolve() for r in args.runs):
+        print(f"collect_seeds: --out {args.out} is one of the runs' results.json", file=sys.stderr)
+        return 2
     try:
         text, margins = collect(args.runs, args.split)
     except CollectError as e:

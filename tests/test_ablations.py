@@ -403,6 +403,13 @@ def test_collect_seeds_errors_are_one_line(tmp_path, capsys):
     (other / "results.json").write_text("{not json")
     assert seeds.main(["--runs", str(other)]) == 2
     assert "is not a demo's results.json" in capsys.readouterr().err
+    (other / "results.json").write_text(json.dumps({"rows": [1, 2]}))
+    assert seeds.main(["--runs", str(other)]) == 2
+    assert "its rows are not objects" in capsys.readouterr().err
+    before = (ok / "results.json").read_text()
+    assert seeds.main(["--runs", str(ok), "--out", str(ok / "results.json")]) == 2
+    assert "is one of the runs' results.json" in capsys.readouterr().err
+    assert (ok / "results.json").read_text() == before
 
 
 def test_the_demo_validates_pretraining_once_at_its_end(tmp_path):
