@@ -84,7 +84,7 @@ def test_fp32_forward_outputs_agree(fp32, task):
         np.testing.assert_allclose(la[k], lb[k], rtol=1e-5, atol=1e-5, err_msg=f"{task} {k}")
 
 
-@pytest.mark.parametrize("task", ("hsap", "mlm"))
+@pytest.mark.parametrize("task", (pytest.param("hsap", marks=pytest.mark.slow), "mlm"))
 def test_fp32_gradients_agree(fp32, task):
     _, models, params, batch = fp32
 

@@ -319,6 +319,7 @@ def test_bf16_close_to_fp32(tiny, task, key):
         assert_bf16_close(1.08 * ref[real], ref[real])
 
 
+@pytest.mark.slow  # about 30 s on 2 cores
 def test_bf16_training_step_runs_and_tracks_fp32_gradients(tiny):
     """bf16 forward + backward (the fast mixed-precision products) against float32 grads."""
     b, p = tiny["batch"], tiny["params"]
@@ -437,6 +438,7 @@ class _Stacks(nn.Module):
         )
 
 
+@pytest.mark.slow  # about 30 s on 2 cores
 def test_remat_with_dropout_gives_identical_outputs_and_gradients():
     """Every rematerialised stack, dropout live, the same rng: the recomputed forward draws the
     same masks, so outputs and gradients equal the plain ones (the MLM side included)."""

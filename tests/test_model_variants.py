@@ -107,6 +107,7 @@ def test_unobserved_cells_get_no_attention(tiny):
 # ---- REVERIE: objects through the view projection (obj_feat_dim == view_feat_dim) -----------
 
 
+@pytest.mark.slow  # about 25 s on 2 cores
 def test_objects_of_view_dimension_share_the_view_projection():
     tasks = ("mrc", "hsap", "og")
     cfg = config_lib.load_config("tiny", {"model.obj_feat_dim": 16, "model.obj_prob_size": 5})
