@@ -70,6 +70,24 @@ def test_encode_batch_matches_encode(bert):
     assert all(len(e) <= 12 and e[-1] == 102 for e in bert.encode_batch(texts, 12))
 
 
+def test_bert_rules_for_odd_text(bert, vocab_lines):
+    # BERT's basic tokenizer and WordPiece, by the rules of its tokenization.py (not by any
+    # version of `tokenizers`, whose 1.x defaults differ): a word of more than 100 characters
+    # is one [UNK]; special tokens written in the text stay whole; CJK characters are words of
+    # their own; control characters vanish and zero-width ones split nothing; punctuation is
+    # split off character by character.
+    assert bert.tokenize("x" * 101) == ["[UNK]"]
+    assert bert.tokenize("x" * 100)[0] == "xx"
+    assert len(bert.tokenize("x" * 100)) > 1
+    assert bert.tokenize("go [MASK] left") == ["go", "[MASK]", "left"]
+    assert bert.encode("go [MASK]")[2] == 103
+    assert bert.tokenize("\u53a8 stop")[1:] == ["stop"]
+    assert len(bert.tokenize("\u53a8\u623f stop")) == 3
+    assert bert.tokenize("a\x00b\tc") == ["ab", "c"]
+    assert bert.tokenize("don't!!") == ["don", "'", "t", "!", "!"]
+    assert bert.decode(bert.encode("go [MASK] left")) == "go left"
+
+
 def test_custom_vocab_ids_follow_lines(tmp_path):
     vocab = tmp_path / "vocab.txt"
     vocab.write_text(

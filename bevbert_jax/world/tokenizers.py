@@ -5,7 +5,7 @@ Both tokenizers share one small interface: ``tokenize(text) -> list[str]``,
 ``max_len`` with the closing token kept last), ``encode_batch(texts, max_len)``, ``decode(ids)``,
 and the ids ``cls_id``, ``sep_id``, ``pad_id``, ``mask_id``, ``unk_id`` plus ``vocab_size``.
 
-:class:`BertTokenizer` wraps the fast ``tokenizers.BertWordPieceTokenizer``; its default
+:class:`BertTokenizer` is BERT's WordPiece pipeline in the fast ``tokenizers``; its default
 vocabulary is the BERT-uncased ``vocab.txt`` shipped in the package (30,522 tokens,
 ``[PAD]=0, [UNK]=100, [CLS]=101, [SEP]=102, [MASK]=103``), so synthetic and real runs share it and
 LXMERT's word embeddings line up.
@@ -68,8 +68,29 @@ def default_vocab_path() -> Path:
     return Path(str(resources.files("bevbert_jax").joinpath("assets/bert_uncased_vocab.txt")))
 
 
+def _wordpiece(vocab: dict[str, int], lowercase: bool):
+    """BERT's WordPiece pipeline from ``tokenizers`` components: the BERT normaliser (clean
+    text, CJK characters split, accents stripped with ``lowercase``), BERT's pre-tokeniser
+    (whitespace and punctuation), WordPiece with ``[UNK]``, the ``##`` decoder and BERT's
+    special tokens kept whole, and whether it is 1.x's compiled tokenizer (``Tokenizer.compile()``:
+    it encodes, 0.x's tokenizer encodes itself)."""
+    from tokenizers import Tokenizer, decoders, models, normalizers, pre_tokenizers
+
+    # BERT: a word of more than 100 characters is one [UNK] (1.x has no limit by default)
+    tok = Tokenizer(models.WordPiece(vocab, unk_token="[UNK]", max_input_chars_per_word=100))
+    tok.normalizer = normalizers.BertNormalizer(
+        clean_text=True, handle_chinese_chars=True, strip_accents=None, lowercase=lowercase
+    )
+    tok.pre_tokenizer = pre_tokenizers.BertPreTokenizer()
+    tok.decoder = decoders.WordPiece(prefix="##")
+    tok.add_special_tokens(list(BERT_SPECIAL_TOKENS))
+    compile_ = getattr(tok, "compile", None)
+    return (compile_(), True) if compile_ is not None else (tok, False)
+
+
 class BertTokenizer:
-    """BERT WordPiece tokenizer (uncased by default) built on ``tokenizers``.
+    """BERT WordPiece tokenizer (uncased by default) built on ``tokenizers`` (0.21 and later,
+    1.x included).
 
     Args:
       vocab_path: a BERT ``vocab.txt`` (one token per line, id = line number - 1); ``None`` or
@@ -82,8 +103,6 @@ class BertTokenizer:
     """
 
     def __init__(self, vocab_path: str | os.PathLike | None = None, lowercase: bool = True):
-        from tokenizers import BertWordPieceTokenizer
-
         path = Path(vocab_path) if vocab_path else default_vocab_path()
         if not path.is_file():
             raise DataError(
@@ -114,13 +133,17 @@ class BertTokenizer:
         self.sep_id = index["[SEP]"]
         self.mask_id = index["[MASK]"]
         self.vocab_size = len(tokens)
-        self._tok = BertWordPieceTokenizer(str(path), lowercase=lowercase)
+        self._tok, self._compiled = _wordpiece(
+            {t.strip(): i for i, t in reversed(list(enumerate(tokens)))}, lowercase
+        )
 
     def __repr__(self) -> str:
         return f"BertTokenizer({str(self.vocab_path)!r}, lowercase={self.lowercase})"
 
     def tokenize(self, text: str) -> list[str]:
         """WordPiece tokens of ``text`` without ``[CLS]``/``[SEP]``."""
+        if self._compiled:  # tokenizers 1.x: an Encoding holds ids only
+            return list(self._tok.tokenize(text, add_special_tokens=False))
         return self._tok.encode(text, add_special_tokens=False).tokens
 
     def encode(self, text: str, max_len: int | None = None) -> list[int]:
