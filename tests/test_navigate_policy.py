@@ -322,3 +322,33 @@ def test_teacher_forcing_runs_no_model(nav, monkeypatch):
     assert sorted(a) == sorted(b)
     for k in a:
         np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)
+
+
+def test_a_metric_only_agent_rolls_out_on_its_local_action_space(nav):
+    """The metric-only model has no pano encoder (nothing reads its tokens): its rollouts run,
+    their replayed logits are the logits acted on, and the only choosable nodes are those with
+    a cell in the local metric map (node_cell >= 0), the stop node included."""
+    from bevbert_jax.models.heads import NEG_INF
+
+    cfg = config_lib.load_config(
+        "tiny",
+        [*testing.TINY_WORLD, f"data.root={nav['root']}", "model.map_variant=metric"],
+        stage="finetune",
+    )
+    model = bevbert.from_config(cfg)
+    params = jax.jit(lambda k: bevbert.init_params(model, cfg, k))(jax.random.key(0))
+    assert "pano" not in params
+    policy = finetune.make_policy(cfg, model, nav["env"])
+    eps = nav["eps"][: cfg.batch_size]
+    logs, rec = rollout_lib.rollout(policy, params, nav["env"], eps, mode="argmax", record=True)
+    replay = jax.jit(lambda p, e: policy.episode_loss(p, e, jax.random.key(1), deterministic=True))
+    _, aux = replay(params, rec.episodes(1.0))
+    replayed = np.asarray(aux["logits"]).swapaxes(0, 1)
+    taken = _taken(logs, replayed.shape[1])
+    assert taken.sum() >= len(eps)
+    np.testing.assert_allclose(replayed[taken], rec.logits[taken], rtol=1e-5, atol=1e-5)
+    choosable = rec.logits[taken] > NEG_INF / 2
+    in_map = rec.host["node_cell"][taken] >= 0
+    assert choosable.any(axis=-1).all()
+    assert not (choosable & ~in_map).any()
+    assert (rec.host["node_mask"][taken] & ~in_map).any()  # nodes it could not choose

@@ -135,9 +135,14 @@ def bucket_for(n: int, batch_size: int) -> int:
 
 # ---- the model stages as functions of a bound module (model.apply(..., method=...)) ----------
 def _encode_panos(module, obs: dict, deterministic: bool):
-    """Pano tokens [B, T, V + O, D] of panoramas [B, T, V, ...] (feature dropout first)."""
+    """Pano tokens [B, T, V + O, D] of panoramas [B, T, V, ...] (feature dropout first).
+
+    A metric-only model without objects has no pano encoder: nothing reads its tokens, so they
+    are one zero token per step, [B, T, 1, D]."""
     drop = lambda x: module.feat_drop(x, deterministic=deterministic)  # noqa: E731
     has_obj = module.has_objects and "obj_feats" in obs
+    if not (module.has_topo or module.has_objects):
+        return jnp.zeros(obs["pano_feats"].shape[:2] + (1, module.hidden), module.dtype)
     tokens, _ = module.encode_pano(
         drop(obs["pano_feats"]),
         obs["pano_angles"],
