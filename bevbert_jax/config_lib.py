@@ -45,6 +45,12 @@ def resolve_config_path(name: str) -> Path:
         for f in PACKAGED_CONFIG_DIR.glob("*.py")
         if not f.name.startswith("_") and f.stem != "common"
     )
+    if p.is_file():  # e.g. a run's resolved config.json: a record, not a config file
+        raise ConfigError(
+            f"config file {name!r} is not a Python config; give a .py file with "
+            "get_config(arg) or a packaged config name, with --config.KEY=VALUE overrides (a "
+            "run's config.json records what it resolved to; it cannot be loaded as a config)"
+        )
     raise ConfigError(
         f"config file {name!r} not found; give a path to a .py file with get_config(arg) or one "
         f"of the packaged configs: {', '.join(available)}"

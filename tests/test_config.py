@@ -86,6 +86,13 @@ def test_missing_config_file_names_choices():
         config_lib.load_config("configs/nope.py")
 
 
+def test_a_config_json_is_refused_as_not_a_python_config(tmp_path):
+    path = config_lib.write_config(config_lib.load_config("tiny"), tmp_path / "wd")
+    with pytest.raises(config_lib.ConfigError, match="is not a Python config") as e:
+        config_lib.load_config(str(path))
+    assert "not found" not in str(e.value)
+
+
 def test_write_config_json(tmp_path):
     c = config_lib.load_config("tiny")
     path = config_lib.write_config(c, tmp_path / "wd")
