@@ -7,6 +7,13 @@
 
 Both return benchmark trajectories ``[(vp, heading, elevation), ...]`` starting with the start
 viewpoint at the start heading, the moves' headings those of :meth:`NavEnv.walk`.
+
+- :func:`best_blind_stop`: not an agent but a bound. The stop node that an instruction-blind
+  agent that knows the house's graph and the generator's path prior would pick: the node within
+  the success radius of the most goals the prior allows from the start (the synthetic world
+  draws its paths uniformly from the shortest paths of ``path_min_edges..path_max_edges``
+  edges, so a start's goals are uniform over those ends). Its SR over a split is the best SR
+  any instruction-blind agent can expect there (``benchmarks/blind_bound.py``).
 """
 
 from __future__ import annotations
@@ -60,3 +67,32 @@ def random_node(env: NavEnv, ep: Episode, rng) -> Trajectory:
     if others:
         vps = g.shortest_path(ep.start, g.ids[int(others[int(rng.integers(len(others)))])])
     return [(ep.start, float(ep.heading), 0.0)] + env.walk(ep.scan, vps, ep.heading)
+
+
+def prior_goals(graph, start: int, min_edges: int, max_edges: int) -> np.ndarray:
+    """Node indices a path from ``start`` can end at under the synthetic world's prior: every
+    node whose shortest path (by length) from ``start`` has ``min_edges..max_edges`` edges."""
+    hops = graph.hops[start]
+    near = np.flatnonzero((hops >= min_edges) & (hops <= max_edges))
+    return np.array(
+        [
+            j
+            for j in near
+            if min_edges <= len(graph.shortest_path_indices(start, int(j))) - 1 <= max_edges
+        ],
+        dtype=np.int64,
+    )
+
+
+def best_blind_stop(
+    graph, start: int, min_edges: int, max_edges: int, radius: float = 3.0
+) -> tuple[int, float]:
+    """(node, its success probability): the node within ``radius`` metres (graph distance,
+    as NE; strictly less, as SR) of the largest share of :func:`prior_goals` of ``start``, the
+    lowest index among ties; (start, 0.0) when the prior allows no goal."""
+    goals = prior_goals(graph, start, min_edges, max_edges)
+    if not len(goals):
+        return start, 0.0
+    cover = (graph.distances[:, goals] < radius).mean(axis=1)
+    v = int(np.argmax(cover))
+    return v, float(cover[v])

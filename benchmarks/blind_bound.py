@@ -1,0 +1,91 @@
+"""The best SR an instruction-blind agent can reach on the synthetic world's splits.
+
+An agent that ignores the instruction can still know the house's graph and how the world
+draws its paths: uniformly from the shortest paths of ``world.path_min_edges..path_max_edges``
+edges, so from a given start every such end is equally likely. The best it can do is stop at
+the node within 3 m of the most of those ends
+(:func:`bevbert_jax.navigate.baselines.best_blind_stop`). Over a split this gives:
+
+- ``blind bound SR``: the share of episodes whose real goal is within 3 m of that node (the
+  number to set beside the agents' SR: the instruction-blind agent cannot expect more);
+- ``expected``: the same bound as the mean success probability under the prior;
+- ``random node SR``: the share of a house's nodes within 3 m of the goal, averaged over the
+  episodes (what a stop at a uniformly drawn node expects; the demo's 'shortest path to a
+  random node' draws among the other reachable nodes).
+
+Usage::
+
+    python benchmarks/blind_bound.py --data-root workdirs/demo/world
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+sys.path.insert(0, str(ROOT))  # this checkout's bevbert_jax, not another editable install
+
+
+def bound(cfg, splits) -> list[dict]:
+    from bevbert_jax.navigate import baselines, finetune
+    from bevbert_jax.navigate.env import NavEnv
+
+    env = NavEnv.from_config(cfg)
+    lo, hi = int(cfg.world.path_min_edges), int(cfg.world.path_max_edges)
+    rows = []
+    for split in splits:
+        _, eps = finetune.load_split(cfg, split)
+        hit, expect, near = [], [], []
+        for ep in eps:
+            g = env.graph(ep.scan)
+            goal = g.node(ep.goal)
+            v, p = baselines.best_blind_stop(g, g.node(ep.start), lo, hi)
+            hit.append(g.distances[v, goal] < 3.0)
+            expect.append(p)
+            near.append(float((g.distances[:, goal] < 3.0).mean()))
+        rows.append(
+            dict(
+                split=split,
+                episodes=len(eps),
+                bound=100 * float(np.mean(hit)),
+                expected=100 * float(np.mean(expect)),
+                random_node=100 * float(np.mean(near)),
+            )
+        )
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data-root", required=True, help="the synthetic world (W/world of a demo)")
+    ap.add_argument("--config", default=str(ROOT / "configs/synthetic.py"))
+    ap.add_argument("--splits", default="val_seen,val_unseen")
+    args = ap.parse_args(argv)
+    from bevbert_jax import config_lib
+    from bevbert_jax.errors import DataError
+
+    try:
+        cfg = config_lib.load_config(args.config, [f"data.root={args.data_root}"], stage="finetune")
+        rows = bound(cfg, [s for s in args.splits.split(",") if s])
+    except (config_lib.ConfigError, DataError, FileNotFoundError) as e:
+        print(f"blind_bound: {e}", file=sys.stderr)
+        return 2
+    print("| split | episodes | blind bound SR | expected | random node SR |")
+    print("|---|---:|---:|---:|---:|")
+    for r in rows:
+        print(
+            f"| {r['split']} | {r['episodes']} | {r['bound']:.1f} | {r['expected']:.1f} | "
+            f"{r['random_node']:.1f} |"
+        )
+    print("\nSR in %: the best stop of an agent that knows the graph and the path prior, not the")
+    print("instruction (benchmarks/blind_bound.py).")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
