@@ -31,12 +31,23 @@ ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))  # this checkout's bevbert_jax, not another editable install
 
 
+def path_prior(cfg) -> tuple[int, int]:
+    """(min, max) edges of the world's paths: from the world's own ``world.json`` (the settings
+    it was made with), else from the config's ``world`` group."""
+    import json
+
+    made = Path(str(cfg.data.root)) / "world.json"
+    w = json.loads(made.read_text()).get("config", {}) if made.is_file() else {}
+    lo = w.get("path_min_edges", cfg.world.path_min_edges)
+    return int(lo), int(w.get("path_max_edges", cfg.world.path_max_edges))
+
+
 def bound(cfg, splits) -> list[dict]:
     from bevbert_jax.navigate import baselines, finetune
     from bevbert_jax.navigate.env import NavEnv
 
     env = NavEnv.from_config(cfg)
-    lo, hi = int(cfg.world.path_min_edges), int(cfg.world.path_max_edges)
+    lo, hi = path_prior(cfg)
     rows = []
     for split in splits:
         _, eps = finetune.load_split(cfg, split)
@@ -75,6 +86,8 @@ def main(argv=None) -> int:
     except (config_lib.ConfigError, DataError, FileNotFoundError) as e:
         print(f"blind_bound: {e}", file=sys.stderr)
         return 2
+    lo, hi = path_prior(cfg)
+    print(f"paths of {lo}..{hi} edges\n")
     print("| split | episodes | blind bound SR | expected | random node SR |")
     print("|---|---:|---:|---:|---:|")
     for r in rows:
