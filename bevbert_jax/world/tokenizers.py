@@ -72,8 +72,10 @@ def _wordpiece(vocab: dict[str, int], lowercase: bool):
     """BERT's WordPiece pipeline from ``tokenizers`` components: the BERT normaliser (clean
     text, CJK characters split, accents stripped with ``lowercase``), BERT's pre-tokeniser
     (whitespace and punctuation), WordPiece with ``[UNK]``, the ``##`` decoder and BERT's
-    special tokens kept whole, and whether it is 1.x's compiled tokenizer (``Tokenizer.compile()``:
-    it encodes, 0.x's tokenizer encodes itself)."""
+    special tokens kept whole.
+
+    Returns (tokenizer, compiled): on 1.x the compiled tokenizer of ``Tokenizer.compile()``,
+    which alone encodes; on 0.x the tokenizer itself."""
     from tokenizers import Tokenizer, decoders, models, normalizers, pre_tokenizers
 
     # BERT: a word of more than 100 characters is one [UNK] (1.x has no limit by default)
@@ -133,9 +135,7 @@ class BertTokenizer:
         self.sep_id = index["[SEP]"]
         self.mask_id = index["[MASK]"]
         self.vocab_size = len(tokens)
-        self._tok, self._compiled = _wordpiece(
-            {t.strip(): i for i, t in reversed(list(enumerate(tokens)))}, lowercase
-        )
+        self._tok, self._compiled = _wordpiece(index, lowercase)
 
     def __repr__(self) -> str:
         return f"BertTokenizer({str(self.vocab_path)!r}, lowercase={self.lowercase})"
