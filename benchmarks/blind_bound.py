@@ -37,17 +37,23 @@ def path_prior(cfg) -> tuple[int, int]:
     import json
 
     made = Path(str(cfg.data.root)) / "world.json"
-    w = json.loads(made.read_text()).get("config", {}) if made.is_file() else {}
+    try:
+        w = json.loads(made.read_text()).get("config", {}) if made.is_file() else {}
+    except (ValueError, AttributeError):
+        raise ValueError(
+            f"{made} is not a world.json of make-world; make the world again"
+        ) from None
     lo = w.get("path_min_edges", cfg.world.path_min_edges)
     return int(lo), int(w.get("path_max_edges", cfg.world.path_max_edges))
 
 
-def bound(cfg, splits) -> list[dict]:
+def bound(cfg, splits, lo: int, hi: int) -> list[dict]:
+    """One row a split: the blind bound for paths of ``lo``..``hi`` edges (see the module doc)."""
+    from bevbert_jax.evaluation.metrics import ERROR_MARGIN as R
     from bevbert_jax.navigate import baselines, finetune
     from bevbert_jax.navigate.env import NavEnv
 
     env = NavEnv.from_config(cfg)
-    lo, hi = path_prior(cfg)
     rows = []
     for split in splits:
         _, eps = finetune.load_split(cfg, split)
@@ -56,9 +62,9 @@ def bound(cfg, splits) -> list[dict]:
             g = env.graph(ep.scan)
             goal = g.node(ep.goal)
             v, p = baselines.best_blind_stop(g, g.node(ep.start), lo, hi)
-            hit.append(g.distances[v, goal] < 3.0)
+            hit.append(g.distances[v, goal] < R)
             expect.append(p)
-            near.append(float((g.distances[:, goal] < 3.0).mean()))
+            near.append(float((g.distances[:, goal] < R).mean()))
         rows.append(
             dict(
                 split=split,
@@ -82,11 +88,11 @@ def main(argv=None) -> int:
 
     try:
         cfg = config_lib.load_config(args.config, [f"data.root={args.data_root}"], stage="finetune")
-        rows = bound(cfg, [s for s in args.splits.split(",") if s])
-    except (config_lib.ConfigError, DataError, FileNotFoundError) as e:
+        lo, hi = path_prior(cfg)
+        rows = bound(cfg, [s for s in args.splits.split(",") if s], lo, hi)
+    except (config_lib.ConfigError, DataError, FileNotFoundError, ValueError) as e:
         print(f"blind_bound: {e}", file=sys.stderr)
         return 2
-    lo, hi = path_prior(cfg)
     print(f"paths of {lo}..{hi} edges\n")
     print("| split | episodes | blind bound SR | expected | random node SR |")
     print("|---|---:|---:|---:|---:|")

@@ -22,6 +22,7 @@ import dataclasses
 
 import numpy as np
 
+from bevbert_jax.evaluation.metrics import ERROR_MARGIN
 from bevbert_jax.navigate.env import Episode, NavEnv, Trajectory
 
 
@@ -71,21 +72,15 @@ def random_node(env: NavEnv, ep: Episode, rng) -> Trajectory:
 
 def prior_goals(graph, start: int, min_edges: int, max_edges: int) -> np.ndarray:
     """Node indices a path from ``start`` can end at under the synthetic world's prior: every
-    node whose shortest path (by length) from ``start`` has ``min_edges..max_edges`` edges."""
-    hops = graph.hops[start]
-    near = np.flatnonzero((hops >= min_edges) & (hops <= max_edges))
-    return np.array(
-        [
-            j
-            for j in near
-            if min_edges <= len(graph.shortest_path_indices(start, int(j))) - 1 <= max_edges
-        ],
-        dtype=np.int64,
-    )
+    node whose shortest path (by length) from ``start`` has ``min_edges..max_edges`` edges (the
+    generator's own rule, :func:`bevbert_jax.world.synthetic.generate.path_ends`)."""
+    from bevbert_jax.world.synthetic.generate import path_ends
+
+    return path_ends(graph, start, min_edges, max_edges)
 
 
 def best_blind_stop(
-    graph, start: int, min_edges: int, max_edges: int, radius: float = 3.0
+    graph, start: int, min_edges: int, max_edges: int, radius: float = ERROR_MARGIN
 ) -> tuple[int, float]:
     """(node, its success probability): the node within ``radius`` metres (graph distance,
     as NE; strictly less, as SR) of the largest share of :func:`prior_goals` of ``start``, the

@@ -118,18 +118,26 @@ def nav_graph(house: House) -> NavGraph:
     )
 
 
+def path_ends(graph: NavGraph, start: int, lo: int, hi: int) -> np.ndarray:
+    """The nodes (ascending) other than ``start`` whose shortest path (by length) from
+    ``start`` has ``lo``..``hi`` edges: where a path of the world from ``start`` can end."""
+    hops = graph.hops[start]
+    near = np.flatnonzero((hops >= lo) & (hops <= hi))
+    ends = [
+        int(j)
+        for j in near
+        if j != start and lo <= len(graph.shortest_path_indices(start, int(j))) - 1 <= hi
+    ]
+    return np.array(ends, dtype=np.int64)
+
+
 def eligible_paths(graph: NavGraph, lo: int, hi: int) -> list[list[int]]:
     """Shortest paths (by length) with ``lo``..``hi`` edges, for every ordered node pair."""
-    n = graph.num_nodes
-    hops = graph.hops
-    out = []
-    for i in range(n):
-        for j in range(n):
-            if i != j and lo <= hops[i, j] <= hi:
-                p = graph.shortest_path_indices(i, j)
-                if lo <= len(p) - 1 <= hi:
-                    out.append(p)
-    return out
+    return [
+        graph.shortest_path_indices(i, int(j))
+        for i in range(graph.num_nodes)
+        for j in path_ends(graph, i, lo, hi)
+    ]
 
 
 def _sample_r2r(graph, wc, rng, n: int, exclude: set) -> list[tuple[list[int], float]]:
