@@ -458,3 +458,19 @@ def test_synthetic_world_end_to_end(tmp_path):
         np.testing.assert_allclose(x["map_feats"], feats, atol=1e-4)
         np.testing.assert_array_equal(x["map_mask"], counts > 0)
         assert x["map_mask"].sum() > 10  # a rendered room fills part of the map
+
+
+def test_a_cut_instruction_is_reported(world, tmp_path):
+    # 1_0 has 4 tokens, the others 3: at max_text_len 3 one of three is cut, its [SEP] kept
+    lines = []
+    cfg = _config(**{"model.max_text_len": "3"})
+    out = tmp_path / "train"
+    build.build_maps(cfg, out, inputs=_inputs(world), progress=False, log=lines.append)
+    assert len(lines) == 1, lines
+    assert "1 of 3 instructions (33.3 %)" in lines[0] and "max_text_len=3" in lines[0]
+    assert "the longest: 4" in lines[0]
+    ds = dataset.open_maps(out)
+    assert ds[0]["txt_ids"].tolist() == [101, 2000, 102]
+    lines.clear()
+    build.build_maps(_config(), tmp_path / "whole", inputs=_inputs(world), log=lines.append)
+    assert lines == []

@@ -632,6 +632,13 @@ def build_maps(
         if len(enc) > L:  # keep the closing token last
             enc = enc[: L - 1] + enc[-1:]
         text[i, : len(enc)] = enc
+    cut = int(np.sum(lengths > L))
+    if cut and log is not None:  # the cut end is where the path stops: worth knowing
+        log(
+            f"{split}: {cut} of {len(items)} instructions ({100 * cut / len(items):.1f} %) are "
+            f"longer than model.max_text_len={L} tokens (the longest: {int(lengths.max())}); "
+            "their ends are cut, the closing token kept. Raise model.max_text_len to keep them"
+        )
     lengths = np.minimum(lengths, L)
     files = {}
     for name, arr in (("samples.npy", plan.samples), ("text.npy", text), ("text_len.npy", lengths)):
