@@ -18,7 +18,8 @@ Stages (each resumes when its output is already there, so an interrupted demo co
 Everything goes under the workdir ``W``, the resolved configs of both stages too
 (``{W}/config.json``). ``--config.KEY=VALUE`` overrides apply to both stages, except
 ``tasks.*`` (the pre-training proxy tasks, e.g. the paper's Table 6 ablation), which only
-pre-training reads. The budgets are the config's (``configs/synthetic.py``: its pretrain
+pre-training reads; ``--config.finetune.KEY=VALUE`` (``--config.pretrain.KEY=VALUE``) applies
+to that stage alone. The budgets are the config's (``configs/synthetic.py``: its pretrain
 and finetune stages' ``schedule.total_steps``); ``--quick`` shrinks them for a smoke run.
 """
 
@@ -43,20 +44,46 @@ AGENTS = (
 QUICK = dict(pretrain=20, finetune=4, eval_episodes=16)
 
 
+STAGE_PREFIXES = ("pretrain", "finetune")  # --config.finetune.KEY=VALUE: that stage alone
+
+
+def stage_overrides(overrides: Sequence[str], stage: str) -> list[str]:
+    """The demo's ``KEY=VALUE`` overrides that reach ``stage`` (pretrain | finetune).
+
+    A plain key reaches both stages, except ``tasks.*`` (the pre-training proxy tasks, the
+    paper's Table 6: the agent always trains its navigation task), which reaches pre-training
+    only. ``pretrain.KEY`` / ``finetune.KEY`` reach that stage only, as ``KEY``
+    (``finetune.optim.lr=1e-5``: the fine-tuning lr alone), and win over a plain ``KEY``.
+    """
+    out, own = [], []
+    for o in overrides:
+        key, eq, value = o.partition("=")
+        key = key.removeprefix("config.")
+        head, _, rest = key.partition(".")
+        if head in STAGE_PREFIXES:
+            if not rest:
+                raise config_lib.ConfigError(
+                    f"--config.{key}: name a key after '{head}.', e.g. {head}.optim.lr=1e-5"
+                )
+            if head == stage:
+                own.append(f"{rest}{eq}{value}")
+        elif not (stage == "finetune" and head == "tasks"):
+            out.append(f"{key}{eq}{value}")
+    return out + own
+
+
 def configs(spec: str, overrides: Sequence[str], workdir: Path, quick: bool = False):
     """(pretrain config, finetune config) of the demo: data under ``{W}/world`` unless the
-    overrides point ``data.root`` elsewhere (then the maps still go under ``{W}``)."""
-    ov = list(overrides)
-    keys = {o.partition("=")[0].removeprefix("config.") for o in ov}
+    overrides point ``data.root`` elsewhere (then the maps still go under ``{W}``).
+    :func:`stage_overrides` says which override reaches which stage."""
+    ov_pre, ov_ft = stage_overrides(overrides, "pretrain"), stage_overrides(overrides, "finetune")
+    keys = {o.partition("=")[0] for o in ov_pre}
     extra = []
     if "data.root" not in keys:
         extra.append(f"data.root={workdir / 'world'}")
     elif "data.maps_dir" not in keys:
         extra.append(f"data.maps_dir={workdir / 'maps'}")
-    # tasks.* name the pre-training proxy tasks (the paper's Table 6); the agent always trains
-    # its navigation task (HSAP, + OG with objects), so they do not reach the finetune stage
-    ov_ft = [o for o in ov if not o.partition("=")[0].removeprefix("config.").startswith("tasks.")]
-    pre = config_lib.load_config(spec, [*extra, *ov], stage="pretrain", validate_config=False)
+    pre = config_lib.load_config(spec, [*extra, *ov_pre], stage="pretrain", validate_config=False)
     ft = config_lib.load_config(spec, [*extra, *ov_ft], stage="finetune", validate_config=False)
     if quick:
         _quick(pre, ft)

@@ -419,3 +419,19 @@ def test_the_demo_validates_pretraining_once_at_its_end(tmp_path):
     assert int(ft.eval.every) == int(ft.schedule.total_steps) == 40
     pre, _ = demo.configs(cfg, ["eval.every=400"], tmp_path)
     assert int(pre.eval.every) == 400 and int(pre.schedule.total_steps) == 1600
+
+
+def test_demo_overrides_reach_one_stage_with_its_prefix(tmp_path):
+    cfg = str(ROOT / "configs" / "synthetic.py")
+    pre, ft = demo.configs(cfg, ["config.finetune.optim.lr=1e-5"], tmp_path)
+    assert float(ft.optim.lr) == 1e-5 and float(pre.optim.lr) == 1e-3  # synthetic.py's own
+    pre, ft = demo.configs(cfg, ["pretrain.schedule.total_steps=300", "optim.lr=2e-4"], tmp_path)
+    assert int(pre.schedule.total_steps) == 300 == int(pre.eval.every)
+    assert int(ft.schedule.total_steps) == 40
+    assert float(pre.optim.lr) == float(ft.optim.lr) == 2e-4  # a plain key reaches both
+    _, ft = demo.configs(cfg, ["finetune.optim.lr=3e-5", "optim.lr=2e-4"], tmp_path)
+    assert float(ft.optim.lr) == 3e-5  # the stage's own override wins
+    with pytest.raises(config_lib.ConfigError, match="name a key after 'finetune.'"):
+        demo.configs(cfg, ["finetune=3"], tmp_path)
+    with pytest.raises(config_lib.ConfigError, match="optim.lrr"):
+        demo.configs(cfg, ["finetune.optim.lrr=3"], tmp_path)

@@ -4,7 +4,10 @@ on the built-in synthetic world, ending with a results table and a picture.
 ::
 
     bevbert-jax demo [--workdir workdirs/demo] [--config configs/synthetic.py] [--quick]
-        [--config.demo.seeds=3] [--config.KEY=VALUE ...]
+        [--config.demo.seeds=3] [--config.KEY=VALUE ...] [--config.finetune.KEY=VALUE ...]
+
+A ``--config.KEY=VALUE`` reaches both stages (``tasks.*`` pre-training only); prefixed with
+``pretrain.`` or ``finetune.``, one stage alone (``--config.finetune.optim.lr=1e-5``).
 
 Everything is written under ``--workdir``; rerunning continues an interrupted demo. See
 :mod:`bevbert_jax.demo`.
