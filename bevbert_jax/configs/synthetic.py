@@ -21,7 +21,14 @@ def get_config(arg=None):
     m.pano_layers = 1
     m.topo_layers = 2
     m.metric_layers = 2
-    m.max_text_len = 48
+    # 80 tokens, as for R2R: the world's instructions have 41 on average and up to about 100.
+    # At 48, 28 % of the train instructions lost their ends (where the path stops; build-maps
+    # now reports cut instructions); at 80, 0.4 %. Seed 0's pre-training at 80 against 48
+    # (benchmarks/grounding.py): the val_unseen HSAP stop decision loses 0.190 of accuracy with
+    # another path's instruction, against 0.116; run as the agent, it scores val_unseen SR 30.1 %
+    # (30.6 % at 48) and 16.7 % with blank instructions (23.6 %). It costs 16 % of the
+    # pre-training step.
+    m.max_text_len = 80
     m.view_feat_dim = 64
     m.grid_feat_dim = 64
     m.max_action_steps = 32
