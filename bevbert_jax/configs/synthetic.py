@@ -21,14 +21,13 @@ def get_config(arg=None):
     m.pano_layers = 1
     m.topo_layers = 2
     m.metric_layers = 2
-    # 80 tokens, as for R2R: the world's instructions have 41 on average and up to about 100.
-    # At 48, 28 % of the train instructions lost their ends (where the path stops; build-maps
-    # now reports cut instructions); at 80, 0.4 %. Seed 0's pre-training at 80 against 48
-    # (benchmarks/grounding.py): the val_unseen HSAP stop decision loses 0.190 of accuracy with
-    # another path's instruction, against 0.116; run as the agent, it scores val_unseen SR 30.1 %
-    # (30.6 % at 48) and 16.7 % with blank instructions (23.6 %). It costs 16 % of the
-    # pre-training step.
-    m.max_text_len = 80
+    # 48 tokens cut 28 % of the world's train instructions (22 % of val_unseen; 41 tokens on
+    # average, up to about 100): they lose their ends, where the path stops, and build-maps
+    # says so. 80 tokens (0.4 % cut) measured no better over 3 seeds (`bevbert-jax demo
+    # --config.model.max_text_len=80`, val_unseen SR): the pre-trained agent 30.1 / 33.3 / 21.8 %
+    # against 30.6 / 25.0 / 31.9 % at 48, the fine-tuned agent 28.2 / 19.4 / 14.8 % against
+    # 32.9 / 26.9 / 20.4 %, and pre-training 16 % slower a step. So 48 stays.
+    m.max_text_len = 48
     m.view_feat_dim = 64
     m.grid_feat_dim = 64
     m.max_action_steps = 32
