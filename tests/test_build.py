@@ -398,6 +398,27 @@ def test_build_maps_cli_from_config_paths(world, tmp_path):
     assert main.main(args) == 0  # finished: a no-op
 
 
+def test_build_maps_cli_says_how_many_instructions_it_cuts(world, tmp_path, capsys):
+    from bevbert_jax import main
+
+    root = tmp_path / "data"
+    (root / "R2R").mkdir(parents=True)
+    # [CLS] walk to the bedroom [SEP] is 6 tokens, [CLS] go north [SEP] 4: at 5, one is cut
+    ann = [dict(scan="toy", path_id=7, path=["A", "B"], heading=0.0,
+                instructions=["walk to the bedroom", "go north"])]  # fmt: skip
+    (root / "R2R" / "R2R_train.json").write_text(json.dumps(ann))
+    args = ["build-maps", "--config", "tiny", "--split", "train", "--no-progress",
+            f"--config.data.root={root}", f"--config.data.connectivity_dir={world['conn']}",
+            f"--config.data.observations={world['root'] / 'observations'}",
+            "--config.data.dataset=r2r", "--config.model.max_text_len=5"]  # fmt: skip
+    assert main.main(args) == 0
+    out = capsys.readouterr().out
+    assert "train: 1 of 2 instructions (50.0 %) are longer than model.max_text_len=5" in out
+    assert "(the longest: 6)" in out
+    ds = dataset.open_maps(root / "maps", split="train")
+    assert ds[0]["txt_ids"].tolist() == [101, 3328, 2000, 1996, 102]  # the closing id kept
+
+
 SYN = [
     "world.train_houses=2",
     "world.val_seen_houses=1",

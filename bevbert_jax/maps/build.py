@@ -437,7 +437,7 @@ def load_inputs(config, split: str) -> Inputs:
         ann,
         dataset=dataset,
         tokenizer=tokenizers.tokenizer_from_config(config),
-        max_len=int(config.model.max_text_len),
+        max_len=None,  # whole: build_maps cuts them to model.max_text_len and says how many
     )
     scenes = scenes_lib.Scenes(paths["connectivity"])
     if not paths["observations"].exists():
