@@ -235,8 +235,8 @@ def run(
     from bevbert_jax.pretrain import train
 
     workdir = Path(workdir)
+    pre, ft = configs(spec, overrides, workdir, quick)  # a bad override leaves no folder behind
     workdir.mkdir(parents=True, exist_ok=True)
-    pre, ft = configs(spec, overrides, workdir, quick)
     fileio.write_json(
         workdir / "config.json",
         {"pretrain": config_lib.to_json_dict(pre), "finetune": config_lib.to_json_dict(ft)},

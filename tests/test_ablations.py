@@ -435,3 +435,6 @@ def test_demo_overrides_reach_one_stage_with_its_prefix(tmp_path):
         demo.configs(cfg, ["finetune=3"], tmp_path)
     with pytest.raises(config_lib.ConfigError, match="optim.lrr"):
         demo.configs(cfg, ["finetune.optim.lrr=3"], tmp_path)
+    with pytest.raises(config_lib.ConfigError):  # refused before anything is written
+        demo.run(cfg, ["finetune=3"], tmp_path / "w", say=lambda _: None)
+    assert not (tmp_path / "w").exists()
