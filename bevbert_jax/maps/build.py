@@ -554,6 +554,8 @@ def build_maps(
     """
     from array_record.python.array_record_module import ArrayRecordWriter
 
+    from bevbert_jax.world import tokenizers
+
     out = Path(out_dir)
     inputs = inputs if inputs is not None else load_inputs(config, split)
     plan = make_plan(inputs.items)
@@ -628,9 +630,7 @@ def build_maps(
     pad = int(config.model.pad_token_id)
     text = np.full((len(items), L), pad, np.int32)
     for i, it in enumerate(items):
-        enc = list(it.instr_encoding)
-        if len(enc) > L:  # keep the closing token last
-            enc = enc[: L - 1] + enc[-1:]
+        enc = tokenizers.truncate(it.instr_encoding, L)  # the closing token kept last
         text[i, : len(enc)] = enc
     cut = int(np.sum(lengths > L))
     if cut and log is not None:  # the cut end is where the path stops: worth knowing
