@@ -16,7 +16,8 @@ Stages (each resumes when its output is already there, so an interrupted demo co
    a picture of a few of its val_unseen episodes, ``{W}/episodes_val_unseen.png``.
 
 Everything goes under the workdir ``W``, the resolved configs of both stages too
-(``{W}/config.json``). ``--config.KEY=VALUE`` overrides apply to both stages, except
+(``{W}/config.json``), and JAX's compilation cache (``{W}/jax_cache``, unless one is configured:
+:func:`compilation_cache`). ``--config.KEY=VALUE`` overrides apply to both stages, except
 ``tasks.*`` (the pre-training proxy tasks, e.g. the paper's Table 6 ablation), which only
 pre-training reads; ``--config.finetune.KEY=VALUE`` (``--config.pretrain.KEY=VALUE``) applies
 to that stage alone. The budgets are the config's (``configs/synthetic.py``: its pretrain
@@ -129,6 +130,24 @@ def _final_eval(workdir: Path) -> dict[str, float]:
     return out
 
 
+def compilation_cache(workdir: Path) -> Path | None:
+    """Turns on JAX's persistent compilation cache in ``{W}/jax_cache`` (the three fine-tunings
+    share their shapes, so the second and third load the first one's executables instead of
+    compiling again; a resumed demo loads them all) and returns it; None, changing nothing,
+    where a cache is already configured (``JAX_COMPILATION_CACHE_DIR`` or
+    ``jax_compilation_cache_dir``). The executables are the ones a compilation would make, so
+    the results do not change."""
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:
+        return None
+    cache = workdir / "jax_cache"
+    cache.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(cache))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    return cache
+
+
 def _done(workdir: Path, total: int) -> bool:
     from bevbert_jax import checkpoint
 
@@ -237,6 +256,7 @@ def run(
     workdir = Path(workdir)
     pre, ft = configs(spec, overrides, workdir, quick)  # a bad override leaves no folder behind
     workdir.mkdir(parents=True, exist_ok=True)
+    compilation_cache(workdir)
     fileio.write_json(
         workdir / "config.json",
         {"pretrain": config_lib.to_json_dict(pre), "finetune": config_lib.to_json_dict(ft)},

@@ -438,3 +438,45 @@ def test_demo_overrides_reach_one_stage_with_its_prefix(tmp_path):
     with pytest.raises(config_lib.ConfigError):  # refused before anything is written
         demo.run(cfg, ["finetune=3"], tmp_path / "w", say=lambda _: None)
     assert not (tmp_path / "w").exists()
+
+
+_CACHE_PROBE = """
+import sys
+from pathlib import Path
+import jax, jax.numpy as jnp
+from bevbert_jax import demo
+got = demo.compilation_cache(Path(sys.argv[1]))
+print("cache", got)
+if got is not None:
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)  # cache even this one
+jax.jit(lambda x: jnp.tanh(x @ x.T).sum())(jnp.ones((8, 8))).block_until_ready()
+"""
+
+
+def _probe(workdir, **env):
+    import os
+    import subprocess
+
+    e = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    e.update(env)
+    r = subprocess.run(
+        [sys.executable, "-c", _CACHE_PROBE, str(workdir)],
+        env=e,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    return r.stdout
+
+
+def test_the_demo_caches_its_compilations_in_the_workdir_unless_a_cache_is_set(tmp_path):
+    w = tmp_path / "w"
+    assert f"cache {w / 'jax_cache'}" in _probe(w)
+    entries = sorted(p.name for p in (w / "jax_cache").iterdir())
+    assert entries  # the jitted function's executable was written there
+    _probe(w)  # the same function again: loaded, nothing new written
+    assert sorted(p.name for p in (w / "jax_cache").iterdir()) == entries
+    mine = tmp_path / "mine"
+    out = _probe(tmp_path / "w2", JAX_COMPILATION_CACHE_DIR=str(mine))
+    assert "cache None" in out and not (tmp_path / "w2").exists()  # the user's cache is kept
