@@ -20,6 +20,32 @@ import sys
 from pathlib import Path
 
 
+def _load(config: str, overrides: list[str], command: str, workdir: Path) -> None:
+    """Loads and validates a run's config as its command will: for ``demo`` both of its stages
+    (so ``pretrain.KEY`` / ``finetune.KEY`` overrides, which reach one stage, are understood)."""
+    from bevbert_jax import config_lib
+
+    if command == "demo":
+        from bevbert_jax import demo
+
+        demo.configs(config, overrides, workdir)
+    else:
+        config_lib.load_config(config, overrides)
+
+
+def _sweep_key(key: str, command: str) -> str:
+    """The config key an extra override sets, as a sweep's run names it (a demo's
+    ``finetune.model.kappa`` sets ``model.kappa``)."""
+    key = key.removeprefix("config.")
+    if command == "demo":
+        from bevbert_jax import demo
+
+        head, _, rest = key.partition(".")
+        if head in demo.STAGE_PREFIXES and rest:
+            return rest
+    return key
+
+
 def expand(config: str, command: str, workdir: str, extra: list[str]) -> list[list[str]]:
     """Returns one argv per run of the config file's sweep.
 
@@ -34,8 +60,9 @@ def expand(config: str, command: str, workdir: str, extra: list[str]) -> list[li
         raise config_lib.ConfigError(f"{config} has no sweep(add) function")
     runs: list[dict] = []
     module.sweep(lambda **kw: runs.append(kw))
-    config_lib.load_config(config, extra)  # a bad extra override is one error, not one per run
-    extra_keys = {e.partition("=")[0].removeprefix("config.") for e in extra}
+    # a bad extra override is one error, not one per run
+    _load(config, list(extra), command, Path(workdir) / "_check")
+    extra_keys = {_sweep_key(e.partition("=")[0], command) for e in extra}
     cmds, failed = [], []
     seen = set()
     for i, kw in enumerate(runs):
@@ -51,11 +78,7 @@ def expand(config: str, command: str, workdir: str, extra: list[str]) -> list[li
                     f"the extra overrides set {', '.join(clash)}, which "
                     "this run sweeps; drop them or the run"
                 )
-            config_lib.load_config(config, overrides + list(extra))
-            if command == "demo":  # both of the demo's stages, as it will load them
-                from bevbert_jax import demo
-
-                demo.configs(config, overrides + list(extra), Path(workdir) / name)
+            _load(config, overrides + list(extra), command, Path(workdir) / name)
         except config_lib.ConfigError as e:
             failed.append(
                 f"run {i + 1}/{len(runs)} {name} ({' '.join(overrides)}): "

@@ -62,6 +62,25 @@ def test_every_ablation_expands_into_valid_demo_runs(path, tmp_path):
             assert "msi" not in pre.tasks.names
 
 
+def test_a_demo_grid_takes_extra_overrides_for_one_stage(tmp_path):
+    """``--config.finetune.KEY=VALUE`` after a demo grid reaches every run's fine-tuning only
+    (the README's way to rerun the grids at the earlier feature dropout); one that sets a key
+    the grid sweeps is refused."""
+    path = ROOT / "configs" / "ablations" / "kappa.py"
+    extra = ["config.finetune.model.feat_dropout=0.4"]
+    cmds = sweep.expand(str(path), "demo", str(tmp_path), extra)
+    assert len(cmds) == 3 and all(c[-1] == "--config.finetune.model.feat_dropout=0.4" for c in cmds)
+    for cmd in cmds:
+        rest, overrides = config_lib.split_config_args(cmd[1:])
+        pre, ft = demo.configs(str(path), overrides, Path(rest[4]))
+        assert (pre.model.feat_dropout, ft.model.feat_dropout) == (0.0, 0.4)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # validating writes nothing
+    with pytest.raises(config_lib.ConfigError, match="sweeps"):
+        sweep.expand(str(path), "demo", str(tmp_path), ["config.finetune.maps.kappa=2"])
+    with pytest.raises(config_lib.ConfigError, match="unknown config key"):
+        sweep.expand(str(path), "pretrain", str(tmp_path), extra)  # one stage: no prefixes
+
+
 def test_grid_values_and_the_packaged_name():
     def grid(stem):
         module, _ = config_lib.load_module(f"ablations/{stem}")  # found by its packaged name
