@@ -109,6 +109,13 @@ def synthetic_finetune(c):
     # (val_unseen SR 23 -> 11 %, TL 10 -> 34 m), at 1.0 it did not (SR 24.5 %, TL 18 m)
     c.optim.lr = 5e-5
     c.agent.teacher_weight = 1.0
+    # No feature dropout (the reference's 0.4, common.finetune; this model was pre-trained
+    # without dropout). Over 3 seeds (`bevbert-jax demo`, val_unseen SR) it changes the agent
+    # little, 33.8 / 26.9 / 21.8 % against 32.9 / 26.9 / 20.4 % at 0.4, and costs the
+    # instruction-blind agent 5 points on the unseen houses (11.1 / 22.2 / 15.3 % against
+    # 19.4 / 27.8 / 16.7 %; on val_seen, the training houses, it loses nothing): the margin is
+    # +22.7 / +4.6 / +6.5 points against +13.4 / -0.9 / +3.7
+    c.model.feat_dropout = 0.0
     c.batch_size = 8
     c.schedule.total_steps = 40
     c.ckpt.every = 20
