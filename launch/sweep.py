@@ -33,17 +33,14 @@ def _load(config: str, overrides: list[str], command: str, workdir: Path) -> Non
         config_lib.load_config(config, overrides)
 
 
-def _sweep_key(key: str, command: str) -> str:
-    """The config key an extra override sets, as a sweep's run names it (a demo's
-    ``finetune.model.kappa`` sets ``model.kappa``)."""
-    key = key.removeprefix("config.")
+def _extra_keys(extra: list[str], command: str) -> set[str]:
+    """The config keys the extra overrides set, as a sweep's runs name them (for ``demo``, what
+    reaches either stage: ``finetune.model.kappa`` sets ``model.kappa``)."""
     if command == "demo":
         from bevbert_jax import demo
 
-        head, _, rest = key.partition(".")
-        if head in demo.STAGE_PREFIXES and rest:
-            return rest
-    return key
+        extra = [*demo.stage_overrides(extra, "pretrain"), *demo.stage_overrides(extra, "finetune")]
+    return {e.partition("=")[0].removeprefix("config.") for e in extra}
 
 
 def expand(config: str, command: str, workdir: str, extra: list[str]) -> list[list[str]]:
@@ -62,7 +59,7 @@ def expand(config: str, command: str, workdir: str, extra: list[str]) -> list[li
     module.sweep(lambda **kw: runs.append(kw))
     # a bad extra override is one error, not one per run
     _load(config, list(extra), command, Path(workdir) / "_check")
-    extra_keys = {_sweep_key(e.partition("=")[0], command) for e in extra}
+    extra_keys = _extra_keys(list(extra), command)
     cmds, failed = [], []
     seen = set()
     for i, kw in enumerate(runs):
