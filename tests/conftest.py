@@ -1,12 +1,27 @@
-"""Test setup: 8 fake CPU devices (before jax starts), a compilation cache, shared-data paths."""
+"""Test setup: 8 fake CPU devices and quick compiles (before jax starts), a compilation cache,
+the longest test files first, shared-data paths."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
-os.environ["XLA_FLAGS"] = (
-    os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
+# 8 fake devices; and, unless XLA_FLAGS already sets them, XLA:CPU's quicker compiles (the
+# tiny models' tests are mostly compilation: about half the compile time, a slower run) and
+# single-threaded Eigen (two test workers share the cores)
+_FLAGS = {
+    "xla_force_host_platform_device_count": "8",
+    "xla_backend_optimization_level": "0",
+    "xla_cpu_multi_thread_eigen": "false",
+}
+_xla_flags = os.environ.get("XLA_FLAGS", "")
+os.environ["XLA_FLAGS"] = " ".join(
+    [_xla_flags]
+    + [
+        f"--{k}={v}"
+        for k, v in _FLAGS.items()
+        if k == "xla_force_host_platform_device_count" or f"--{k}=" not in _xla_flags
+    ]
 ).strip()
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MPLBACKEND", "Agg")
@@ -33,6 +48,30 @@ def _enable_compilation_cache() -> None:
 
 
 _enable_compilation_cache()
+
+
+# The test files that take longest (seconds on 2 cores, 2 workers), longest first. With
+# ``--dist loadfile --no-loadscope-reorder`` each file goes whole to the next free worker in
+# this order, so the long ones start first and the short ones fill in around them.
+LONGEST_FIRST = (
+    "test_pretrain_step.py",  # ~220 s
+    "test_pretrain_run.py",  # ~130 s
+    "test_finetune_run.py",  # ~125 s
+    "test_model.py",
+    "test_navigate_policy.py",
+    "test_sharding.py",
+    "test_kernels.py",
+    "test_model_variants.py",
+    "test_losses.py",
+    "test_convert_real_keys.py",
+    "test_blocks_integration.py",
+    "test_pretrain_tasks.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: else as found
 
 
 def shared_path(*parts: str) -> Path:

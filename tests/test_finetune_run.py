@@ -71,8 +71,11 @@ def _pretraining_export(root):
         "tiny", [*testing.TINY_WORLD, f"data.root={root / 'world'}"], stage="pretrain"
     )
     model = bevbert.from_config(cfg)
-    params = jax.jit(lambda k: bevbert.init_params(model, cfg, k))(jax.random.key(7))
-    params = jax.tree.map(lambda x: x + SHIFT, params)
+    rng = np.random.default_rng(7)  # numpy draws: no compilation of the initialiser
+    params = jax.tree.map(
+        lambda s: (0.02 * rng.standard_normal(s.shape) + SHIFT).astype(s.dtype),
+        bevbert.param_shapes(model, cfg),
+    )
     checkpoint.export({"params": params}, root / "export", cfg, step=0)
 
 

@@ -234,6 +234,11 @@ def _model_case(tasks, overrides=None, batch_size=3):
     return cfg, model, params, batch
 
 
+# ~60 s on 2 cores. By default the tiny model's task losses are checked elsewhere:
+# test_pretrain_step (MLM, HSAP and MSI train, their losses fall), test_kernels (their
+# gradients, two ways), test_pretrain_tasks (the MRC and OG losses on object examples; their
+# gradients only here)
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["r2r", "reverie"])
 def test_task_losses_on_the_tiny_model_forward_and_gradients(case):
     if case == "r2r":

@@ -545,13 +545,12 @@ def test_full_size_param_counts_and_shapes():
     ):
         cfg = config_lib.load_config(spec)
         model = M.from_config(cfg)
-        assert M.count_params(M.param_shapes(model, cfg)) == want, spec
+        shapes = M.param_shapes(model, cfg)
+        assert M.count_params(shapes) == want, spec
     # DESIGN.md's count of the authors' R2R pre-training model (GlocalTextPathCMTPreTraining)
     assert finetune + lang + mlm + msi == 238_831_719
     assert abs(finetune / 1e6 - 181) < 0.5
-    cfg = config_lib.load_config("configs/r2r_pretrain.py")
-    model = M.from_config(cfg)
-    shapes = M.param_shapes(model, cfg)
+    # the pre-training model's, from the loop's last pass
     assert shapes["pano"]["img_embed"]["dense"]["kernel"].shape == (512, 768)
     assert shapes["metric"]["fts_embed"]["dense"]["kernel"].shape == (768, 768)
     example = jax.eval_shape(lambda: M.init_batch(cfg, 2))

@@ -21,6 +21,10 @@ WORLD = [
     "ckpt.every=3",
     "eval.every=100",
     "optim.lr=1e-3",
+    # two of the three tasks (the train steps' own tests cover MLM): fewer compilations
+    "tasks.names=('hsap', 'msi')",
+    "tasks.ratios=(1, 1)",
+    "eval.splits=('val_unseen',)",
 ]
 
 
@@ -49,39 +53,46 @@ def _losses(workdir) -> dict[int, tuple[str, float]]:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
+    """One run, killed during step 6 (after the checkpoint of step 3, with steps 1-5 logged),
+    then started again: it makes the world and its maps first, and the resumed run recomputes
+    steps 4 and 5, whose losses the killed run had logged."""
     root = tmp_path_factory.mktemp("pretrain")
-    assert main(_args(root, root / "whole", 6)) == 0  # makes the world and its maps first
-    # the same run killed during step 5 (after the checkpoint of step 3), then started again
     from bevbert_jax.pretrain import input as input_lib
 
     real = input_lib.TrainPipeline.__next__
 
     def interrupted(self):
         batch = real(self)
-        if batch.step == 4:  # 0-based: the 5th step
+        if batch.step == 5:  # 0-based: the 6th step
             raise KeyboardInterrupt
         return batch
 
     input_lib.TrainPipeline.__next__ = interrupted
     try:
-        assert main(_args(root, root / "split", 6)) == 130
+        assert main(_args(root, root / "whole", 6)) == 130
     finally:
         input_lib.TrainPipeline.__next__ = real
-    assert main(_args(root, root / "split", 6)) == 0  # resumes at step 3
-    return root
+    killed = _losses(root / "whole")
+    kept = sorted(
+        int(p.name) for p in (root / "whole" / "checkpoints").iterdir() if p.name.isdigit()
+    )
+    assert main(_args(root, root / "whole", 6)) == 0  # resumes at step 3
+    return dict(root=root, killed=killed, kept=kept)
 
 
 def test_the_run_makes_its_data_and_leaves_logs_and_checkpoints(runs):
-    root = runs
+    root = runs["root"]
     assert (root / "world" / "world.json").is_file()
-    for split in ("train", "val_seen", "val_unseen"):
+    for split in ("train", "val_unseen"):
         manifest = json.loads((root / "world" / "maps" / split / "manifest.json").read_text())
         assert manifest["complete"]
+    assert not (root / "world" / "maps" / "val_seen").exists()  # eval.splits leaves it out
     w = root / "whole"
     steps = sorted(int(p.name) for p in (w / "checkpoints").iterdir() if p.name.isdigit())
     assert steps[-1] == 6 and set(steps) <= {3, 6}
     rows = logs.read_metrics(w)
-    assert [r["step"] for r in rows if any(k.startswith("train/") for k in r)] == [1, 2, 3, 4, 5, 6]
+    logged = [r["step"] for r in rows if any(k.startswith("train/") for k in r)]
+    assert logged == [1, 2, 3, 4, 5, 4, 5, 6]  # the killed run's 1-5, the resumed run's 4-6
     assert any(k.startswith("eval/val_unseen/") for r in rows for k in r)  # eval at the end
     assert list((w / "tensorboard").iterdir())
     saved = json.loads((w / "config.json").read_text())
@@ -89,28 +100,29 @@ def test_the_run_makes_its_data_and_leaves_logs_and_checkpoints(runs):
 
 
 def test_a_resumed_run_continues_with_the_same_losses(runs):
-    whole, split = _losses(runs / "whole"), _losses(runs / "split")
-    assert sorted(whole) == sorted(split) == [1, 2, 3, 4, 5, 6]
-    for step in range(1, 7):
-        (task_a, a), (task_b, b) = whole[step], split[step]
+    killed, resumed = runs["killed"], _losses(runs["root"] / "whole")
+    assert runs["kept"] == [3]  # the kill left the checkpoint of step 3 only
+    assert sorted(killed) == [1, 2, 3, 4, 5] and sorted(resumed) == [1, 2, 3, 4, 5, 6]
+    for step in (4, 5):  # trained again from the checkpoint of step 3
+        (task_a, a), (task_b, b) = killed[step], resumed[step]
         assert task_a == task_b, step  # the task follows from (seed, step) alone
         np.testing.assert_allclose(b, a, rtol=2e-5, err_msg=f"step {step}")
     # the steps differ from one another, so equal losses are not a constant
-    assert len({round(v, 4) for _, v in whole.values()}) > 3
+    assert len({round(v, 4) for _, v in resumed.values()}) > 3
 
 
 @pytest.mark.slow  # about 45 s on 2 cores: it trains on past the fixture's run
 def test_a_larger_total_steps_continues_the_run(runs, capsys):
-    assert main(_args(runs, runs / "extended", 3)) == 0
+    assert main(_args(runs["root"], runs["root"] / "extended", 3)) == 0
     capsys.readouterr()
-    assert main(_args(runs, runs / "extended", 5)) == 0
+    assert main(_args(runs["root"], runs["root"] / "extended", 5)) == 0
     out = capsys.readouterr().out
     assert "step 3" in out and "total_steps: 3 -> 5" in out
-    assert sorted(_losses(runs / "extended")) == [1, 2, 3, 4, 5]
+    assert sorted(_losses(runs["root"] / "extended")) == [1, 2, 3, 4, 5]
 
 
 def test_a_restart_with_another_config_is_refused_naming_the_difference(runs, capsys):
-    rc = main(_args(runs, runs / "whole", 8, "--config.optim.lr=5e-4"))
+    rc = main(_args(runs["root"], runs["root"] / "whole", 8, "--config.optim.lr=5e-4"))
     err = capsys.readouterr().err
     assert rc == 2 and "optim.lr" in err and "0.001" in err and "0.0005" in err
     assert "Traceback" not in err
@@ -118,7 +130,7 @@ def test_a_restart_with_another_config_is_refused_naming_the_difference(runs, ca
 
 def test_export_writes_params_only(runs, tmp_path):
     out = tmp_path / "export"
-    assert main(["export", "--workdir", str(runs / "whole"), "--out", str(out)]) == 0
+    assert main(["export", "--workdir", str(runs["root"] / "whole"), "--out", str(out)]) == 0
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["step"] == 6
     cfg = config_lib.from_json_dict(json.loads((out / "config.json").read_text()))
@@ -131,7 +143,7 @@ def test_an_export_converts_to_the_authors_layout_and_back(runs, tmp_path):
     from bevbert_jax import checkpoint, convert
 
     out = tmp_path / "export"
-    assert main(["export", "--workdir", str(runs / "whole"), "--out", str(out)]) == 0
+    assert main(["export", "--workdir", str(runs["root"] / "whole"), "--out", str(out)]) == 0
     params, cfg, _ = checkpoint.load_export(out)
     sd = convert.to_torch(params, layout="pretrain")
     assert "bert.embeddings.word_embeddings.weight" in sd and "global_sap_head.net.0.weight" in sd

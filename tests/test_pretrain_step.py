@@ -106,6 +106,7 @@ def test_dropout_is_active_and_folds_in_the_step(run8):
     assert a != loss(jax.random.key(1), step=1)  # ...folded with the step
 
 
+@pytest.mark.slow  # ~50 s on 2 cores; test_sharding checks the 8-device gradients by default
 def test_eight_devices_give_the_one_device_result(run8):
     """The same global batch and rng on a 1-device mesh: same losses and params."""
     cfg, model = run8["cfg"], run8["model"]
