@@ -9,20 +9,10 @@ from pathlib import Path
 # 8 fake devices; and, unless XLA_FLAGS already sets them, XLA:CPU's quicker compiles (the
 # tiny models' tests are mostly compilation: about half the compile time, a slower run) and
 # single-threaded Eigen (two test workers share the cores)
-_FLAGS = {
-    "xla_force_host_platform_device_count": "8",
-    "xla_backend_optimization_level": "0",
-    "xla_cpu_multi_thread_eigen": "false",
-}
-_xla_flags = os.environ.get("XLA_FLAGS", "")
-os.environ["XLA_FLAGS"] = " ".join(
-    [_xla_flags]
-    + [
-        f"--{k}={v}"
-        for k, v in _FLAGS.items()
-        if k == "xla_force_host_platform_device_count" or f"--{k}=" not in _xla_flags
-    ]
-).strip()
+QUICK_XLA = {"xla_backend_optimization_level": "0", "xla_cpu_multi_thread_eigen": "false"}
+_xla_flags = os.environ.get("XLA_FLAGS", "").split() + ["--xla_force_host_platform_device_count=8"]
+_xla_flags += [f"--{k}={v}" for k, v in QUICK_XLA.items() if f"--{k}=" not in " ".join(_xla_flags)]
+os.environ["XLA_FLAGS"] = " ".join(_xla_flags)
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
@@ -54,15 +44,14 @@ _enable_compilation_cache()
 # ``--dist loadfile --no-loadscope-reorder`` each file goes whole to the next free worker in
 # this order, so the long ones start first and the short ones fill in around them.
 LONGEST_FIRST = (
-    "test_pretrain_step.py",  # ~220 s
-    "test_pretrain_run.py",  # ~130 s
-    "test_finetune_run.py",  # ~125 s
-    "test_model.py",
-    "test_navigate_policy.py",
-    "test_sharding.py",
+    "test_pretrain_step.py",  # ~190 s
+    "test_pretrain_run.py",  # ~150 s
+    "test_model.py",  # 85-140 s
+    "test_finetune_run.py",  # ~135 s
     "test_kernels.py",
+    "test_sharding.py",
+    "test_navigate_policy.py",
     "test_model_variants.py",
-    "test_losses.py",
     "test_convert_real_keys.py",
     "test_blocks_integration.py",
     "test_pretrain_tasks.py",

@@ -550,7 +550,7 @@ def test_full_size_param_counts_and_shapes():
     # DESIGN.md's count of the authors' R2R pre-training model (GlocalTextPathCMTPreTraining)
     assert finetune + lang + mlm + msi == 238_831_719
     assert abs(finetune / 1e6 - 181) < 0.5
-    # the pre-training model's, from the loop's last pass
+    assert spec == "configs/r2r_pretrain.py"  # cfg, model, shapes: the loop's last pass
     assert shapes["pano"]["img_embed"]["dense"]["kernel"].shape == (512, 768)
     assert shapes["metric"]["fts_embed"]["dense"]["kernel"].shape == (768, 768)
     example = jax.eval_shape(lambda: M.init_batch(cfg, 2))
