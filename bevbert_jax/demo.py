@@ -12,8 +12,10 @@ Stages (each resumes when its output is already there, so an interrupted demo co
 5. **evaluate**: every agent's greedy episodes on val_seen and val_unseen (the fine-tuning run's
    last validation, over every episode), beside a random walker and a shortest path to a random
    node (``demo.seeds`` seeds each), as a table (printed, ``{W}/results.md``, ``{W}/results.json``);
-   the fine-tuned agent's val_unseen submission, episode logs and scores under ``{W}/eval``, and
-   a picture of a few of its val_unseen episodes, ``{W}/episodes_val_unseen.png``.
+   the fine-tuned agent's val_unseen submission and episode logs under ``{W}/eval`` (those of
+   the validation that chose ``{W}/finetune/best``, when it walked every episode, else a new
+   walk of that export), and a picture of a few of its val_unseen episodes,
+   ``{W}/episodes_val_unseen.png``.
 
 Everything goes under the workdir ``W``, the resolved configs of both stages too
 (``{W}/config.json``), and JAX's compilation cache (``{W}/jax_cache``, unless one is configured:
@@ -158,6 +160,21 @@ def _done(workdir: Path, total: int) -> bool:
         return ck.latest_step() == total
     finally:
         ck.close()
+
+
+def _submission(cfg, run: Path, split: str, sub: Path, logs_file: Path, say) -> None:
+    """The agent's submission and episode logs of ``split``: those of the validation that
+    chose ``run/best`` when it walked the whole split (the same greedy walks with the same
+    parameters), else a new walk of the export."""
+    from bevbert_jax.navigate import finetune
+
+    _, eps = finetune.load_split(cfg, split)
+    got = finetune.best_episodes(run, split, len(eps))
+    if got is None:
+        finetune.agent_on_split(cfg, run / "best", split, sub, logs_file)
+        return
+    say(f"the {split} episodes of the validation that chose {run / 'best'}, not walked again")
+    finetune.write_walk(cfg, got, sub, logs_file)
 
 
 def baselines(cfg, env, splits: dict, seeds: int) -> dict[str, dict[str, list[float]]]:
@@ -306,10 +323,7 @@ def run(
     split = "val_unseen" if "val_unseen" in splits else next(iter(splits))
     ev = workdir / "eval"
     sub, logs_file = ev / f"submission_{split}.json", ev / f"episodes_{split}.jsonl"
-    stage(
-        "submission",
-        lambda: finetune.agent_on_split(ft, workdir / "finetune" / "best", split, sub, logs_file),
-    )
+    stage("submission", lambda: _submission(ft, workdir / "finetune", split, sub, logs_file, say))
     logs = [json.loads(line) for line in logs_file.read_text().splitlines() if line.strip()]
     png = stage(
         "picture",

@@ -203,6 +203,32 @@ def evaluated(runs, tmp_path_factory):
     return out
 
 
+def _jsonl(path):
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def test_the_best_validation_keeps_its_episodes(runs, evaluated, tmp_path):
+    """The run's last validation (agent.eval_episodes=4: the tiny world's whole val_unseen)
+    chose ``best``; its episode logs are kept, and they are the walks of the export that
+    ``evaluate`` loads and walks again."""
+    import shutil
+
+    run = runs["root"] / "run"
+    best = json.loads((run / "best.json").read_text())
+    info = json.loads((run / "best_episodes" / "info.json").read_text())
+    assert info == {"step": best["step"], "episodes": {"val_unseen": 4}}
+    kept = _jsonl(run / "best_episodes" / "episodes_val_unseen.jsonl")
+    walked = _jsonl(evaluated / "episodes_val_unseen.jsonl")
+    assert len(walked) == 4 and kept == walked
+    assert finetune.best_episodes(run, "val_unseen", 4) == kept
+    assert finetune.best_episodes(run, "val_unseen", 5) is None  # another count of episodes
+    assert finetune.best_episodes(run, "val_seen", 4) is None  # not validated
+    stale = tmp_path / "stale"  # best.json names another step: not the best one's episodes
+    shutil.copytree(run / "best_episodes", stale / "best_episodes")
+    (stale / "best.json").write_text(json.dumps({**best, "step": best["step"] + 1}))
+    assert finetune.best_episodes(stale, "val_unseen", 4) is None
+
+
 def test_evaluate_checkpoint_writes_a_valid_submission(runs, evaluated):
     root = runs["root"]
     sub = json.loads((evaluated / "submission_val_unseen.json").read_text())

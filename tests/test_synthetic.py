@@ -1,6 +1,7 @@
 """Synthetic world: determinism, graphs, real formats, validation, atomic writing, CLI."""
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +39,38 @@ def world(tmp_path_factory):
     out = tmp_path_factory.mktemp("synthetic") / "world"
     manifest = synthetic.make_world(tiny_cfg(), out, progress=False, log=None)
     return out, manifest
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+
+
+def test_two_worker_processes_write_the_same_world(world, tmp_path):
+    """Houses rendered in 2 spawned processes (make-world's default on 2 cores; the demo's
+    for a world of 8 houses or more): the same files, byte for byte, as in-process."""
+    out, manifest = world
+    two = synthetic.make_world(tiny_cfg(), tmp_path / "w2", workers=2, progress=False, log=None)
+    a, b = _files(out), _files(tmp_path / "w2")
+    assert sorted(a) == sorted(b) and len(a) > 10
+    assert [k for k in a if a[k] != b[k]] == ["world.json"]  # its generation_seconds
+    manifest, two = dict(manifest), dict(two)
+    assert manifest.pop("generation_seconds") >= 0 and two.pop("generation_seconds") >= 0
+    assert manifest == two
+
+
+def test_a_missing_world_of_8_houses_or_more_is_made_by_two_workers(monkeypatch, tmp_path):
+    """``train.ensure_world`` (pretrain, finetune, demo): the default world (30 houses) in 2
+    processes on 2 cores; a smaller one in this process (spawning costs more than it saves)."""
+    from bevbert_jax.pretrain import train
+
+    seen = []
+    monkeypatch.setattr(
+        synthetic.generate, "make_world", lambda cfg, root, **kw: seen.append(kw["workers"])
+    )
+    for extra in ([], TINY):
+        cfg = config_lib.load_config("synthetic", [*extra, f"data.root={tmp_path / 'w'}"])
+        train.ensure_world(cfg, progress=False, say=lambda m: None)
+    assert seen == [min(2, os.cpu_count() or 1), 1]
 
 
 def test_feature_dims_follow_the_model():

@@ -6,13 +6,13 @@ world group is overridden like any config field (``--config.world.train_houses=1
 
 from __future__ import annotations
 
-import os
-
 from bevbert_jax import config_lib
 from bevbert_jax.cli.common import positive_int, writable_dir
 
 
 def add_arguments(p) -> None:
+    from bevbert_jax.world.synthetic.generate import default_workers
+
     p.add_argument(
         "--config",
         default="synthetic",
@@ -24,7 +24,7 @@ def add_arguments(p) -> None:
     p.add_argument(
         "--workers",
         type=positive_int,
-        default=min(2, os.cpu_count() or 1),
+        default=default_workers(),
         help="processes rendering houses in parallel (default: up to 2)",
     )
     p.add_argument(

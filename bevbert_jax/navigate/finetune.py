@@ -340,9 +340,12 @@ def batch_indices(seed: int, iteration: int, batch_size: int, n: int) -> np.ndar
     return np.asarray(out, np.int64)
 
 
-def evaluate_splits(cfg, policy, params, env, splits: dict, say=print) -> dict[str, float]:
+def evaluate_splits(
+    cfg, policy, params, env, splits: dict, say=print, walked: dict | None = None
+) -> dict[str, float]:
     """``eval/<split>/<metric>`` of greedy rollouts on the validation splits. With several
-    processes each walks its share of the episodes and the metrics' sums are combined."""
+    processes each walks its share of the episodes and the metrics' sums are combined.
+    ``walked``, a dict, receives each split's episode logs (this process's share)."""
     from bevbert_jax.evaluation import metrics as M
 
     out: dict[str, float] = {}
@@ -355,6 +358,8 @@ def evaluate_splits(cfg, policy, params, env, splits: dict, say=print) -> dict[s
             items, eps = items[:limit], eps[:limit]
         items, eps = items[me::n_proc], eps[me::n_proc]
         got = run_agent(policy, params, env, eps)
+        if walked is not None:
+            walked[split] = got
         sums = np.zeros((len(names) + 1, 2), np.float64)  # (sum, count) per metric; steps
         if got:
             _, per_item = _score_items(cfg, env, items, predictions(got, dataset), split)
@@ -518,7 +523,10 @@ def finetune(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) ->
                 bar.update(done)
             if int(cfg.eval.every) > 0 and (done % int(cfg.eval.every) == 0 or done == total):
                 t_eval = time.perf_counter()
-                scores = evaluate_splits(cfg, policy, local_params(state.params), env, evals, say)
+                walked: dict[str, list] = {}
+                scores = evaluate_splits(
+                    cfg, policy, local_params(state.params), env, evals, say, walked
+                )
                 scores["perf/eval_seconds"] = time.perf_counter() - t_eval
                 t_log += scores["perf/eval_seconds"]
                 writer.write(done, scores)
@@ -532,6 +540,8 @@ def finetune(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) ->
                         checkpoint.export(
                             {"params": params}, workdir / "best", cfg, step=done, overwrite=True
                         )
+                        if n_proc == 1:  # with several, each process walked only its share
+                            write_best_episodes(workdir, walked, done)
                         train_lib._write_best(workdir, best_name, value, done)
             ckpts.save(done, state, {"iteration": done})
         if ckpts.latest_step() != total:
@@ -658,14 +668,56 @@ def agent_episode(cfg, export_path, split: str, instr_id=None, index=None) -> di
 def agent_on_split(cfg, export_path, split: str, submission_path, episodes_path) -> dict:
     """Runs an export's agent greedily on every episode of ``split``; writes the submission
     (the benchmark format) and the episode logs (JSON lines, for show-episode)."""
-    from bevbert_jax import fileio
-    from bevbert_jax.evaluation import submission
-
     policy, params, env = load_agent(cfg, export_path)
     items, eps = load_split(cfg, split)
     got = run_agent(policy, params, env, eps, progress=bool(cfg.log.progress), desc=split)
+    write_walk(cfg, got, submission_path, episodes_path)
+    return {"episodes": len(got), "has_paths": has_paths(items)}
+
+
+def write_walk(cfg, got: list[dict], submission_path, episodes_path) -> None:
+    """Writes episode logs as the submission (the benchmark format) and as JSON lines."""
+    from bevbert_jax import fileio
+    from bevbert_jax.evaluation import submission
+
     dataset = scoring_dataset(cfg)
     submission.write_predictions(submission_path, predictions(got, dataset), dataset)
     text = "".join(json.dumps(e) + "\n" for e in got)
     fileio.write_bytes(Path(episodes_path), text.encode())
-    return {"episodes": len(got), "has_paths": has_paths(items)}
+
+
+BEST_EPISODES = "best_episodes"
+
+
+def write_best_episodes(workdir: Path, walked: dict[str, list], step: int) -> None:
+    """``W/best_episodes/episodes_<split>.jsonl``: the episode logs of the validation whose
+    parameters ``W/best`` holds, and ``info.json`` (``step``, episodes per split). ``info.json``
+    goes first and comes back last, all before ``best.json`` names the step, so an
+    interrupted write is never taken for the best one's (:func:`best_episodes` checks the
+    step)."""
+    from bevbert_jax import fileio
+
+    out = Path(workdir) / BEST_EPISODES
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "info.json").unlink(missing_ok=True)
+    for split, got in walked.items():
+        text = "".join(json.dumps(e) + "\n" for e in got)
+        fileio.write_bytes(out / f"episodes_{split}.jsonl", text.encode())
+    info = {"step": int(step), "episodes": {s: len(g) for s, g in walked.items()}}
+    fileio.write_json(out / "info.json", info, indent=1)
+
+
+def best_episodes(workdir: Path, split: str, count: int) -> list[dict] | None:
+    """The episode logs of ``split`` that the validation of ``W/best`` walked, if it walked
+    ``count`` of them and ``best.json`` names its step; else None (walk them again)."""
+    workdir = Path(workdir)
+    try:
+        best = json.loads((workdir / "best.json").read_text())
+        info = json.loads((workdir / BEST_EPISODES / "info.json").read_text())
+        if int(info["step"]) != int(best["step"]) or info["episodes"].get(split) != count:
+            return None
+        text = (workdir / BEST_EPISODES / f"episodes_{split}.jsonl").read_text()
+        got = [json.loads(line) for line in text.splitlines() if line.strip()]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+    return got if len(got) == count else None

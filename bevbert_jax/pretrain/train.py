@@ -78,7 +78,7 @@ def ensure_world(cfg, *, progress: bool = True, say: Callable[[str], None] = pri
 
     root = build.data_paths(cfg)["root"]
     if bool(cfg.data.make_world) and not (root / "world.json").is_file():
-        from bevbert_jax.world.synthetic import make_world
+        from bevbert_jax.world.synthetic.generate import default_workers, house_tasks, make_world
 
         if root.exists() and any(root.iterdir()):
             raise DataError(
@@ -87,7 +87,8 @@ def ensure_world(cfg, *, progress: bool = True, say: Callable[[str], None] = pri
                 "folder where the world is made"
             )
         say(f"making the synthetic world in {root} (absent)")
-        make_world(cfg, root, progress=progress, log=say)
+        houses = len(house_tasks(cfg.world))
+        make_world(cfg, root, workers=default_workers(houses), progress=progress, log=say)
     elif not root.exists():
         raise DataError(
             f"data.root={str(root)!r} does not exist; point --config.data.root at "

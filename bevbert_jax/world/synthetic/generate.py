@@ -76,6 +76,15 @@ def scan_id(index: int) -> str:
 # ---- one house ---------------------------------------------------------------------------------
 
 
+def default_workers(houses: int | None = None) -> int:
+    """Processes that render houses when none is asked for: up to 2 (one per core), and 1 for
+    a world of under 8 ``houses`` (a spawned worker takes seconds to start; a house about
+    1-3 s on 2 cores)."""
+    if houses is not None and houses < 8:
+        return 1
+    return min(2, os.cpu_count() or 1)
+
+
 def house_tasks(wc) -> list[tuple[int, tuple[str, ...]]]:
     """(house index, splits it serves) for every house of the world, in order."""
     out = []
