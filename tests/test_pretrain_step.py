@@ -72,22 +72,28 @@ def test_mesh_and_shardings(run8):
     assert {s.data.shape[0] for s in ids.addressable_shards} == {1}  # 8 rows over 8 devices
 
 
+# steps of the learning test: MLM falls slowest (seen after 10 / 20 steps, last 3 over first 2:
+# mlm 0.90 / 0.78, hsap 0.64 / 0.35, msi 0.72 / 0.53)
+FALL_STEPS = {"mlm": 20, "hsap": 10, "msi": 10}
+
+
 @pytest.mark.parametrize("task", TASKS)
 def test_loss_falls_on_a_fixed_batch(run8, task):
     state = _place(run8, run8["init"])
     batch = jax.device_put(run8["batch"], parallel.batch_sharding(run8["mesh"]))
     rng = jax.random.key(1)
     losses, lrs = [], []
-    for _ in range(20):
+    n = FALL_STEPS[task]
+    for _ in range(n):
         state, m = run8["steps"](task, state, batch, rng)
         m = jax.device_get(m)
         assert np.isfinite(m["loss"]) and np.isfinite(m["grad_norm"]) and m["grad_norm"] > 0
         losses.append(float(m["loss"]))
         lrs.append(float(m["lr"]))
-    assert int(state.step) == 20
+    assert int(state.step) == n
     sched = lr_schedule(run8["cfg"])
-    np.testing.assert_allclose(lrs, [float(sched(k)) for k in range(20)], rtol=1e-5)
-    # seen: mlm 10.3 (chance ln 30522 = 10.33) -> 8.0, hsap 4.9 -> 1.6, msi 0.70 -> 0.36
+    np.testing.assert_allclose(lrs, [float(sched(k)) for k in range(n)], rtol=1e-5)
+    # seen: mlm 10.3 (chance ln 30522 = 10.33) -> 8.0 in 20 steps
     first, last = np.mean(losses[:2]), np.mean(losses[-3:])
     assert last < 0.85 * first, (task, losses)
 
