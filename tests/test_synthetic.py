@@ -58,6 +58,34 @@ def test_two_worker_processes_write_the_same_world(world, tmp_path):
     assert manifest == two
 
 
+def test_workers_that_stop_leave_the_other_houses_to_this_process(world, tmp_path, monkeypatch):
+    """A pool whose workers die (as when spawn cannot re-import the caller's script) after the
+    first house: the rest are rendered in-process, into the same world."""
+    from concurrent.futures import Future
+    from concurrent.futures.process import BrokenProcessPool
+
+    class Broken:  # the first house done, then every worker gone
+        def __init__(self, *a, **k):
+            self.n = 0
+
+        def submit(self, fn, *args):
+            f = Future()
+            if self.n == 0:
+                f.set_result(fn(*args))
+            else:
+                f.set_exception(BrokenProcessPool("a worker died"))
+            self.n += 1
+            return f
+
+        def shutdown(self, **k):
+            pass
+
+    monkeypatch.setattr(synthetic.generate, "ProcessPoolExecutor", Broken)
+    synthetic.make_world(tiny_cfg(), tmp_path / "w2", workers=2, progress=False, log=None)
+    a, b = _files(world[0]), _files(tmp_path / "w2")
+    assert sorted(a) == sorted(b) and [k for k in a if a[k] != b[k]] == ["world.json"]
+
+
 def test_a_missing_world_of_8_houses_or_more_is_made_by_two_workers(monkeypatch, tmp_path):
     """``train.ensure_world`` (pretrain, finetune, demo): the default world (30 houses) in 2
     processes on 2 cores; a smaller one in this process (spawning costs more than it saves)."""

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import errno
 import json
+import logging
 import math
 import os
 import shutil
@@ -46,6 +47,7 @@ import socket
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from types import SimpleNamespace
 from typing import TYPE_CHECKING, Any
@@ -59,6 +61,8 @@ from bevbert_jax.config_lib import ConfigError, to_json_dict
 if TYPE_CHECKING:
     from bevbert_jax.world.scenes import NavGraph
     from bevbert_jax.world.synthetic.house import House
+
+logger = logging.getLogger(__name__)
 
 FORMAT = "bevbert-jax synthetic world"
 VERSION = 1
@@ -606,12 +610,20 @@ def _results(wc, tasks, workers):
 
     ctx = multiprocessing.get_context("spawn")  # no forked copies of a caller's threads
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+    done = 0
     try:
         futures = [pool.submit(process_house, d, index, splits) for index, splits in tasks]
         for f in futures:
             yield f.result()
+            done += 1
+    except BrokenProcessPool as e:
+        # a worker died, e.g. it could not start: spawn re-imports the calling script, which
+        # fails where that script starts the work without an `if __name__ == "__main__":` guard
+        logger.warning("house workers stopped (%s); rendering the other houses in this process", e)
     finally:  # on an error or interrupt, drop the houses not started yet
         pool.shutdown(wait=True, cancel_futures=True)
+    for index, splits in tasks[done:]:  # the same houses: the world does not depend on workers
+        yield process_house(d, index, splits)
 
 
 def _generate_into(root: Path, wc, tasks, workers, progress, tokenizer, writer_cls) -> dict:
