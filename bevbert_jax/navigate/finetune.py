@@ -682,8 +682,7 @@ def write_walk(cfg, got: list[dict], submission_path, episodes_path) -> None:
 
     dataset = scoring_dataset(cfg)
     submission.write_predictions(submission_path, predictions(got, dataset), dataset)
-    text = "".join(json.dumps(e) + "\n" for e in got)
-    fileio.write_bytes(Path(episodes_path), text.encode())
+    fileio.write_jsonl(episodes_path, got)
 
 
 BEST_EPISODES = "best_episodes"
@@ -701,8 +700,7 @@ def write_best_episodes(workdir: Path, walked: dict[str, list], step: int) -> No
     out.mkdir(parents=True, exist_ok=True)
     (out / "info.json").unlink(missing_ok=True)
     for split, got in walked.items():
-        text = "".join(json.dumps(e) + "\n" for e in got)
-        fileio.write_bytes(out / f"episodes_{split}.jsonl", text.encode())
+        fileio.write_jsonl(out / f"episodes_{split}.jsonl", got)
     info = {"step": int(step), "episodes": {s: len(g) for s, g in walked.items()}}
     fileio.write_json(out / "info.json", info, indent=1)
 
@@ -710,14 +708,15 @@ def write_best_episodes(workdir: Path, walked: dict[str, list], step: int) -> No
 def best_episodes(workdir: Path, split: str, count: int) -> list[dict] | None:
     """The episode logs of ``split`` that the validation of ``W/best`` walked, if it walked
     ``count`` of them and ``best.json`` names its step; else None (walk them again)."""
+    from bevbert_jax.evaluation.submission import load_json_or_jsonl
+
     workdir = Path(workdir)
     try:
         best = json.loads((workdir / "best.json").read_text())
         info = json.loads((workdir / BEST_EPISODES / "info.json").read_text())
         if int(info["step"]) != int(best["step"]) or info["episodes"].get(split) != count:
             return None
-        text = (workdir / BEST_EPISODES / f"episodes_{split}.jsonl").read_text()
-        got = [json.loads(line) for line in text.splitlines() if line.strip()]
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        got = load_json_or_jsonl(workdir / BEST_EPISODES / f"episodes_{split}.jsonl")
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):  # DataError too
         return None
     return got if len(got) == count else None
