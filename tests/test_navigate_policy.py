@@ -8,6 +8,7 @@ What is checked, each against an independent computation:
 - the loss is a numpy cross-entropy of those logits against the recorded labels;
 - the policy step compiles once per bucket, finished episodes leave the batch;
 - the rematerialised gradient equals whole-episode autograd;
+- the packed replay (labelled rows only) equals the step-by-step replay, loss and gradient;
 - a store missing a viewpoint the graph reaches is refused before any model call.
 """
 
@@ -269,6 +270,65 @@ def test_remat_gradient_equals_whole_episode_autograd(recorded, nav):
         np.testing.assert_allclose(
             np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-6, err_msg=jax.tree_util.keystr(path)
         )
+
+
+def test_pack_rows_orders_each_shards_labelled_rows_first():
+    """pack_rows against a loop over the rows: in each shard the labelled (episode, step) rows
+    come first, in (episode, step) order, then the others; chunk c holds each shard's packed
+    rows c * E/G ... (c + 1) * E/G - 1, every row stays in its shard, and a chunk is active
+    when it holds a labelled row."""
+    from bevbert_jax.navigate.policy import pack_rows
+
+    rng = np.random.default_rng(0)
+    e, t, groups = 6, 5, 2
+    labelled = rng.random((e, t)) < 0.4
+    labelled[3:] = False  # the second shard: one labelled row only
+    labelled[4, 2] = True
+    got = {k: np.asarray(v) for k, v in pack_rows(jnp.asarray(labelled), groups).items()}
+    el = e // groups
+    for g in range(groups):
+        cells = [(i, s) for i in range(g * el, (g + 1) * el) for s in range(t)]
+        want = [c for c in cells if labelled[c]] + [c for c in cells if not labelled[c]]
+        for pos, (i, s) in enumerate(want):
+            c, j = divmod(pos, el)
+            assert (got["e"][c, g * el + j], got["t"][c, g * el + j]) == (i, s)
+    n_lab = [labelled[g * el : (g + 1) * el].sum() for g in range(groups)]
+    want_active = [any(c * el < n for n in n_lab) for c in range(t)]
+    assert got["active"].tolist() == want_active
+    assert want_active.count(True) == -(-max(n_lab) // el)  # ceil(most labelled / E/G)
+
+
+def test_packed_replay_equals_the_step_by_step_replay(recorded, nav):
+    """The packed replay (labelled rows only, by chunks, within 1 or 2 shards) gives the loss,
+    the labelled-step count and the gradient of the step-by-step replay of every episode at
+    every step; the teacher and argmax recordings together, as the train step gets them."""
+    policy, params = nav["policy"], nav["params"]
+    _, runs = recorded
+    a, b = runs["teacher"]["episodes"], runs["argmax"]["episodes"]
+    episodes = {k: jnp.concatenate([jnp.asarray(a[k]), jnp.asarray(b[k])]) for k in a}
+    labelled = np.asarray(episodes["target"]) >= 0
+    assert 0 < labelled.sum() < labelled.size * 0.8  # there are rows to leave out
+
+    def run(**kw):
+        def f(p):
+            loss, aux = policy.episode_loss(p, episodes, jax.random.key(3), **kw)
+            return loss, aux["steps"]
+
+        (loss, steps), g = jax.jit(jax.value_and_grad(f, has_aux=True))(params)
+        return float(loss), int(steps), g
+
+    ref = run(pack=False)
+    assert ref[1] == labelled.sum()
+    for groups in (1, 2):
+        got = run(groups=groups)
+        assert got[1] == ref[1]
+        np.testing.assert_allclose(got[0], ref[0], rtol=1e-5)
+        leaves = jax.tree_util.tree_leaves_with_path(ref[2])
+        for (path, x), y in zip(leaves, jax.tree_util.tree_leaves(got[2])):
+            name = jax.tree_util.keystr(path)
+            np.testing.assert_allclose(
+                np.asarray(y), np.asarray(x), rtol=1e-4, atol=1e-6, err_msg=name
+            )
 
 
 def test_store_missing_a_reached_viewpoint_is_refused_before_the_model(nav, tmp_path):

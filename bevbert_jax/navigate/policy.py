@@ -29,8 +29,14 @@ every step's panorama are encoded again (with gradients, dropout on), then a ``l
 the steps rebuilds each step's inputs exactly as the rollout's step did and adds the step's
 cross-entropy. The scan body is rematerialised (``jax.checkpoint``) and the panorama encoding
 too, so the backward pass keeps the recorded inputs and one step's activations instead of every
-step's: memory grows with the inputs, not with the activations of the episode. With dropout off,
-the replay's logits equal the rollout's (tested), so the loss is the loss of the actions taken.
+step's: memory grows with the inputs, not with the activations of the episode. The scan replays
+only the labelled (episode, step) rows (:func:`pack_rows`): T chunks of E rows, the labelled
+rows first within each data shard, and a chunk without one is skipped (``lax.cond``). Episodes
+end at different steps (a teacher episode at its path's end, a student one when it stops), so
+most of the E x T rows are padding; on the synthetic world a fine-tuning iteration runs about 2x
+faster than replaying every step of every episode, with the same losses (``pack=False``). With
+dropout off, the replay's logits equal the rollout's (tested), so the loss is the loss of the
+actions taken.
 
 Differences from the reference: it samples student-forcing actions from the network in train
 mode (dropout on); our rollout acts with the eval-mode network and applies dropout in the
@@ -196,15 +202,21 @@ def _metric_map(cfg, grid, depth, pos, step: dict):
     take = lambda a: jnp.take_along_axis(  # noqa: E731
         a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), axis=1
     )
-    k = idx.shape[1]
+    return _kappa_map(cfg, take(grid), take(depth), take(pos), step)
+
+
+def _kappa_map(cfg, grid, depth, pos, step: dict):
+    """:func:`_metric_map` from the kappa-order nodes' observations (grid [b, Kk, 12, G, G, Dg],
+    depth [b, Kk, 12, G, G], pos [b, Kk, 3]), already gathered."""
+    b, k = step["kappa_idx"].shape
     headings = jnp.broadcast_to(
-        jnp.asarray(MAP_VIEW_HEADINGS, jnp.float32), (idx.shape[0], k, len(MAP_VIEW_HEADINGS))
+        jnp.asarray(MAP_VIEW_HEADINGS, jnp.float32), (b, k, len(MAP_VIEW_HEADINGS))
     )
     feats, counts = metric_jax.build_metric_maps_jax(
-        take(grid),
-        take(depth),
+        grid,
+        depth,
         headings,
-        take(pos),
+        pos,
         step["agent_pos"],
         step["agent_heading"],
         step["kappa_mask"],
@@ -328,7 +340,14 @@ class Policy:
 
     # ---- replayed loss ------------------------------------------------------------------------
     def episode_loss(
-        self, params, episodes: dict, rng, deterministic: bool = False, remat: bool = True
+        self,
+        params,
+        episodes: dict,
+        rng,
+        deterministic: bool = False,
+        remat: bool = True,
+        pack: bool = True,
+        groups: int = 1,
     ):
         """The recorded episodes' loss (see the module doc).
 
@@ -345,10 +364,18 @@ class Policy:
           remat: rematerialise the panorama encoding and every step (the default); False keeps
             every step's activations for the backward pass, as whole-episode autograd does
             (benchmarks compare the two).
+          pack: replay only the labelled (episode, step) rows (the default; see
+            :func:`pack_rows`): the scan runs over T chunks of E rows, the labelled rows first,
+            and a chunk without one is skipped (``lax.cond``), so the replay costs what the
+            labelled steps need, not E x T steps. False replays step by step, every episode at
+            every step (the reference for tests; the same loss up to the summation order).
+          groups: the data-parallel shards of the E episodes (the mesh's ``data`` axis): rows
+            are packed within each shard, so no row leaves its device.
 
         Returns:
           (loss [], aux dict: ``nav_loss``, ``og_loss``, ``steps`` (labelled steps), ``logits``
-          [T, E, N] the replayed fused logits).
+          [T, E, N] the replayed fused logits, by step and episode (with ``pack``, zeros at the
+          steps of skipped chunks)).
         """
         model, cfg = self.model, self.cfg
         p = {"params": params}
@@ -380,46 +407,88 @@ class Policy:
             )
 
         tokens = encode(params, obs)  # [E, T, K, D]
-        per_step = {k: jnp.swapaxes(episodes[k], 0, 1) for k in MAP_FIELDS if k in episodes}
+        step_keys = [k for k in MAP_FIELDS if k in episodes]
         if "obj_mask" in episodes:
-            per_step["obj_mask"] = jnp.swapaxes(episodes["obj_mask"], 0, 1)
-        xs = dict(
-            step=per_step,
-            target=jnp.swapaxes(episodes["target"], 0, 1),
-            og_target=jnp.swapaxes(episodes["og_target"], 0, 1),
-            t=jnp.arange(episodes["target"].shape[1], dtype=jnp.int32),
-        )
+            step_keys.append("obj_mask")
         weight = episodes["weight"].astype(jnp.float32)
         og_weight = float(cfg.agent.og_weight)
-        e = weight.shape[0]
-
-        @ckpt
-        def body(params, tokens, txt, x):
-            step = x["step"]
-            cur = jnp.full((e,), x["t"], jnp.int32)
-            map_feats, map_mask = _metric_map(
-                cfg, episodes["grid"], episodes["depth"], episodes["pos"], step
+        e, t_max = episodes["target"].shape
+        if pack:
+            labelled = (episodes["target"] != IGNORE) | (episodes["og_target"] != IGNORE)
+            rows = pack_rows(labelled, groups)
+            per_row = lambda a: _packed(a, rows, groups)  # noqa: E731 [E, T, ...] -> [T, E, ...]
+            xs = dict(
+                step={k: per_row(episodes[k]) for k in step_keys},
+                target=per_row(episodes["target"]),
+                og_target=per_row(episodes["og_target"]),
+                t=rows["t"],
+                e=rows["e"],
+                active=rows["active"],
+                chunk=jnp.arange(t_max, dtype=jnp.int32),
             )
+        else:
+            xs = dict(
+                step={k: jnp.swapaxes(episodes[k], 0, 1) for k in step_keys},
+                target=jnp.swapaxes(episodes["target"], 0, 1),
+                og_target=jnp.swapaxes(episodes["og_target"], 0, 1),
+                chunk=jnp.arange(t_max, dtype=jnp.int32),
+            )
+
+        def replay_rows(params, tokens, txt, x):
+            step = x["step"]
+            if pack:  # rows of several episodes and steps: gather each row's episode
+                cur, src = x["t"], x["e"]
+                own = lambda a: _take_rows(a, src, groups)  # noqa: E731
+                kk = step["kappa_idx"]
+                at_kappa = lambda a: _take_rows(a, src, groups, kk)  # noqa: E731
+                map_feats, map_mask = _kappa_map(
+                    cfg,
+                    at_kappa(episodes["grid"]),
+                    at_kappa(episodes["depth"]),
+                    at_kappa(episodes["pos"]),
+                    step,
+                )
+                r_txt, r_mask, r_tok, r_w = (
+                    own(txt),
+                    own(episodes["txt_mask"]),
+                    own(tokens),
+                    own(weight),
+                )
+            else:
+                cur = jnp.full((e,), x["chunk"], jnp.int32)
+                map_feats, map_mask = _metric_map(
+                    cfg, episodes["grid"], episodes["depth"], episodes["pos"], step
+                )
+                r_txt, r_mask, r_tok, r_w = txt, episodes["txt_mask"], tokens, weight
             out = model.apply(
                 {"params": params},
-                txt,
-                episodes["txt_mask"],
-                tokens,
+                r_txt,
+                r_mask,
+                r_tok,
                 cur,
                 step,
                 map_feats,
                 map_mask,
                 deterministic,
                 method=_navigate,
-                rngs={"dropout": jax.random.fold_in(k_nav, x["t"])},
+                rngs={"dropout": jax.random.fold_in(k_nav, x["chunk"])},
             )
             ce, ok = cross_entropy(out["fused_logits"], x["target"])
-            nav = jnp.sum(ce * weight)
+            nav = jnp.sum(ce * r_w)
             og = jnp.zeros((), jnp.float32)
             if "og_logits" in out:
                 oce, _ = cross_entropy(out["og_logits"], x["og_target"])
-                og = jnp.sum(oce * weight) * og_weight
+                og = jnp.sum(oce * r_w) * og_weight
             return nav, og, jnp.sum(ok), out["fused_logits"]
+
+        @ckpt
+        def body(params, tokens, txt, x):
+            if not pack:
+                return replay_rows(params, tokens, txt, x)
+            run = lambda: replay_rows(params, tokens, txt, x)  # noqa: E731
+            shapes = jax.eval_shape(run)
+            skip = lambda: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)  # noqa: E731
+            return jax.lax.cond(x["active"], run, skip)
 
         def scan_fn(carry, x):
             nav, og, n, logits = body(params, tokens, txt, x)
@@ -428,9 +497,73 @@ class Policy:
         (nav, og, n), logits = jax.lax.scan(
             scan_fn, (jnp.zeros(()), jnp.zeros(()), jnp.zeros((), jnp.int32)), xs
         )
+        if pack:  # back to [T, E, N] by step and episode
+            logits = jnp.zeros_like(logits).at[rows["t"], rows["e"]].set(logits)
         norm = float(cfg.batch_size)
         loss = (nav + og) / norm
         return loss, dict(nav_loss=nav / norm, og_loss=og / norm, steps=n, logits=logits)
+
+
+def pack_rows(labelled, groups: int = 1) -> dict[str, jax.Array]:
+    """The replay's row order: the (episode, step) rows of each of ``groups`` shards of the
+    episodes, labelled rows first (each shard's rows in (episode, step) order otherwise).
+
+    Args:
+      labelled: bool [E, T], E a multiple of ``groups``.
+      groups: shards of the episodes (contiguous, E / groups episodes each).
+
+    Returns:
+      ``e``, ``t`` int32 [T, E]: chunk c's row j replays step ``t[c, j]`` of episode
+      ``e[c, j]`` (of the same shard as row j); ``active`` bool [T]: the chunk holds a labelled
+      row. Chunk c holds the shards' packed rows c * (E / groups) ... (c + 1) * (E / groups) - 1.
+    """
+    e, t = labelled.shape
+    el = e // groups
+    flat = labelled.reshape(groups, el * t)
+    order = jnp.argsort(~flat, axis=1, stable=True)  # [G, El * T]
+    lab = jnp.take_along_axis(flat, order, axis=1)
+    src_e = (order // t + (jnp.arange(groups) * el)[:, None]).astype(jnp.int32)
+    src_t = (order % t).astype(jnp.int32)
+    chunked = lambda a: _chunk_major(a, t)  # noqa: E731
+    return dict(e=chunked(src_e), t=chunked(src_t), active=chunked(lab).any(axis=1))
+
+
+def _chunk_major(a, t: int):
+    """[G, T * El, ...] (each shard's packed rows) -> [T, G * El, ...] (chunks of rows)."""
+    g, r = a.shape[:2]
+    a = a.reshape((g, t, r // t) + a.shape[2:])
+    a = jnp.moveaxis(a, 1, 0)
+    return a.reshape((t, r // t * g) + a.shape[3:])
+
+
+def _by_shard(a, groups: int):
+    return a.reshape((groups, a.shape[0] // groups) + a.shape[1:])
+
+
+def _take_rows(a, src, groups: int, steps=None):
+    """Each row's episode ``a[src[j]]`` (``a`` [E, ...], ``src`` [E] global indices into the
+    row's own shard), or with ``steps`` [E, K] its steps ``a[src[j], steps[j]]`` [E, K, ...]:
+    gathered shard by shard (a batched gather over the data axis, local to each device)."""
+    ag = _by_shard(a, groups)
+    base = (jnp.arange(groups, dtype=src.dtype) * ag.shape[1])[:, None]
+    ig = _by_shard(src, groups) - base
+    if steps is None:
+        out = jax.vmap(lambda x, i: x[i])(ag, ig)
+    else:
+        out = jax.vmap(lambda x, i, k: x[i[:, None], k])(ag, ig, _by_shard(steps, groups))
+    return out.reshape((a.shape[0],) + out.shape[2:])
+
+
+def _packed(a, rows: dict, groups: int):
+    """Per-(episode, step) field ``a`` [E, T, ...] in the packed row order [T, E, ...]."""
+    t = a.shape[1]
+    ag = _by_shard(a, groups)
+    el = ag.shape[1]
+    # rows["e"] / ["t"] are chunk-major [T, E]; back to each shard's packed order [G, T * El]
+    shard = lambda r: jnp.moveaxis(r.reshape(t, groups, el), 1, 0).reshape(groups, t * el)  # noqa: E731
+    base = (jnp.arange(groups, dtype=jnp.int32) * el)[:, None]
+    out = jax.vmap(lambda x, i, j: x[i, j])(ag, shard(rows["e"]) - base, shard(rows["t"]))
+    return _chunk_major(out, t)
 
 
 def make_train_step(policy: Policy, mesh, tx, shardings, schedule):
@@ -439,12 +572,14 @@ def make_train_step(policy: Policy, mesh, tx, shardings, schedule):
     axis."""
     from bevbert_jax.pretrain.step import TrainState
 
+    groups = int(mesh.shape["data"])
+
     def fn(state, episodes, rng):
         policy.traces["train"] += 1
         rng = jax.random.fold_in(rng, state.step)
 
         def loss_fn(params):
-            loss, aux = policy.episode_loss(params, episodes, rng)
+            loss, aux = policy.episode_loss(params, episodes, rng, groups=groups)
             aux.pop("logits")
             return loss, aux
 
