@@ -397,22 +397,40 @@ class Policy:
         ckpt = jax.checkpoint if remat else (lambda f: f)
 
         @ckpt
-        def encode(params, obs):
+        def encode(params, obs, key):
             return model.apply(
                 {"params": params},
                 obs,
                 deterministic,
                 method=_encode_panos,
-                rngs={"dropout": k_pano},
+                rngs={"dropout": key},
             )
 
-        tokens = encode(params, obs)  # [E, T, K, D]
+        e, t_max = episodes["target"].shape
+        if pack and (model.has_topo or model.has_objects):
+            # only the observed panoramas (a step not taken has none), chunk by chunk
+            seen = pack_rows(episodes["pano_mask"].any(axis=-1), groups)
+            chunks = dict(
+                obs={k: _packed(v, seen, groups)[:, :, None] for k, v in obs.items()},
+                active=seen["active"],
+                chunk=jnp.arange(t_max, dtype=jnp.int32),
+            )
+
+            def encode_chunk(_, x):  # [E, 1, V, ...] -> [E, K, D]
+                run = lambda: encode(params, x["obs"], jax.random.fold_in(k_pano, x["chunk"]))  # noqa: E731
+                shape = jax.eval_shape(run)
+                tok = jax.lax.cond(x["active"], run, lambda: jnp.zeros(shape.shape, shape.dtype))
+                return None, tok[:, 0]
+
+            _, tok = jax.lax.scan(encode_chunk, None, chunks)  # [T, E, K, D] by chunk
+            tokens = _unpacked(tok, seen, groups)  # [E, T, K, D]; zeros where not observed
+        else:
+            tokens = encode(params, obs, k_pano)  # [E, T, K, D]
         step_keys = [k for k in MAP_FIELDS if k in episodes]
         if "obj_mask" in episodes:
             step_keys.append("obj_mask")
         weight = episodes["weight"].astype(jnp.float32)
         og_weight = float(cfg.agent.og_weight)
-        e, t_max = episodes["target"].shape
         if pack:
             labelled = (episodes["target"] != IGNORE) | (episodes["og_target"] != IGNORE)
             rows = pack_rows(labelled, groups)
@@ -498,7 +516,7 @@ class Policy:
             scan_fn, (jnp.zeros(()), jnp.zeros(()), jnp.zeros((), jnp.int32)), xs
         )
         if pack:  # back to [T, E, N] by step and episode
-            logits = jnp.zeros_like(logits).at[rows["t"], rows["e"]].set(logits)
+            logits = jnp.swapaxes(_unpacked(logits, rows, groups), 0, 1)
         norm = float(cfg.batch_size)
         loss = (nav + og) / norm
         return loss, dict(nav_loss=nav / norm, og_loss=og / norm, steps=n, logits=logits)
@@ -552,6 +570,23 @@ def _take_rows(a, src, groups: int, steps=None):
     else:
         out = jax.vmap(lambda x, i, k: x[i[:, None], k])(ag, ig, _by_shard(steps, groups))
     return out.reshape((a.shape[0],) + out.shape[2:])
+
+
+def _unpacked(a, rows: dict, groups: int):
+    """The inverse of :func:`_packed`: rows [T, E, ...] in the packed order -> [E, T, ...] by
+    (episode, step), scattered shard by shard."""
+    t, e = a.shape[:2]
+    el = e // groups
+    ag = jnp.moveaxis(a.reshape((t, groups, el) + a.shape[2:]), 1, 0)  # [G, T, El, ...]
+    base = (jnp.arange(groups, dtype=jnp.int32) * el)[:, None, None]
+    src_e = jnp.moveaxis(rows["e"].reshape(t, groups, el), 1, 0) - base
+    src_t = jnp.moveaxis(rows["t"].reshape(t, groups, el), 1, 0)
+
+    def one(x, i, j):
+        return jnp.zeros((el, t) + x.shape[2:], x.dtype).at[i, j].set(x)
+
+    out = jax.vmap(one)(ag, src_e, src_t)  # [G, El, T, ...]
+    return out.reshape((e, t) + a.shape[2:])
 
 
 def _packed(a, rows: dict, groups: int):
