@@ -331,6 +331,46 @@ def test_packed_replay_equals_the_step_by_step_replay(recorded, nav):
             )
 
 
+@pytest.mark.slow  # a REVERIE world and two compiles of the gradient (~80 s on 2 cores)
+def test_packed_replay_with_objects_equals_the_step_by_step_replay(tmp_path):
+    """REVERIE: the packed replay carries the objects (their tokens, masks and OG labels) with
+    its rows: the navigation and OG losses, the logits of the steps taken and the gradient equal
+    the step-by-step replay's."""
+    from bevbert_jax.world import synthetic
+
+    root = tmp_path / "world"
+    cfg = config_lib.load_config(
+        "tiny:dataset=reverie", [*testing.TINY_WORLD, f"data.root={root}"], stage="finetune"
+    )
+    synthetic.make_world(cfg, root, progress=False, log=None)
+    env = NavEnv.from_config(cfg)
+    _, eps = finetune.load_split(cfg, "train")
+    model = bevbert.from_config(cfg)
+    params = jax.jit(lambda k: bevbert.init_params(model, cfg, k))(jax.random.key(0))
+    policy = finetune.make_policy(cfg, model, env)
+    _, rec = rollout_lib.rollout(
+        policy, params, env, eps[: cfg.batch_size], mode="argmax", record=True
+    )
+    episodes = rec.episodes(1.0)
+    assert (np.asarray(episodes["og_target"]) >= 0).any()
+
+    def run(**kw):
+        def f(p):
+            loss, aux = policy.episode_loss(p, episodes, jax.random.key(3), True, **kw)
+            return loss, (aux["og_loss"], aux["logits"])
+
+        (loss, (og, logits)), g = jax.jit(jax.value_and_grad(f, has_aux=True))(params)
+        return float(loss), float(og), np.asarray(logits), g
+
+    ref, got = run(pack=False), run()
+    assert ref[1] > 0
+    np.testing.assert_allclose(got[:2], ref[:2], rtol=1e-5)
+    taken = np.asarray(episodes["target"]).T >= 0  # [T, E] as the logits
+    np.testing.assert_allclose(got[2][taken], ref[2][taken], rtol=1e-5, atol=1e-5)
+    for x, y in zip(jax.tree_util.tree_leaves(ref[3]), jax.tree_util.tree_leaves(got[3])):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-4, atol=1e-6)
+
+
 def test_store_missing_a_reached_viewpoint_is_refused_before_the_model(nav, tmp_path):
     cfg, env = nav["cfg"], nav["env"]
     ep = max(nav["eps"], key=lambda e: len(e.path))
