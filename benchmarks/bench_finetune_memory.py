@@ -17,12 +17,15 @@ agent.max_steps = T``. Memory is XLA's compiled memory analysis:
 ``remat=True`` is ours (:meth:`Policy.episode_loss`: the panorama encoding and every scan step
 rematerialised, so the backward pass keeps the recorded inputs and one step's activations);
 ``remat=False`` keeps every step's activations (whole-episode autograd, as the reference's
-PyTorch loss does). The issue's target: ours at T = 15 costs at most 2x T = 1.
+PyTorch loss does). The issue's target: ours at T = 15 costs at most 2x T = 1. The loss
+replays the labelled rows packed by chunks (``pack=True``, the default); ``--pack false``
+measures the step-by-step replay of every episode at every step instead.
 
 Usage (compiling is slow at these sizes: ~1 min a row on 2 cores)::
 
     python benchmarks/bench_finetune_memory.py
     python benchmarks/bench_finetune_memory.py --steps 1,15 --remat true --batch-size 4
+    python benchmarks/bench_finetune_memory.py --steps 1,15 --remat true --pack false
 """
 
 from __future__ import annotations
@@ -72,7 +75,9 @@ def nbytes(tree) -> int:
     return sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree))
 
 
-def measure(steps: int, remat: bool, batch_size: int, grid_dtype: str, overrides=()) -> dict:
+def measure(
+    steps: int, remat: bool, batch_size: int, grid_dtype: str, overrides=(), pack: bool = True
+) -> dict:
     """Compiled memory of the loss + gradient at episode length ``steps``."""
     from bevbert_jax.models import bevbert
     from bevbert_jax.navigate.policy import Policy
@@ -84,7 +89,7 @@ def measure(steps: int, remat: bool, batch_size: int, grid_dtype: str, overrides
     eps = abstract_episodes(policy, 2 * batch_size)
 
     def loss(params, episodes, rng):
-        out, aux = policy.episode_loss(params, episodes, rng, remat=remat)
+        out, aux = policy.episode_loss(params, episodes, rng, remat=remat, pack=pack)
         return out, aux["steps"]
 
     fn = jax.jit(jax.value_and_grad(loss, has_aux=True))
@@ -121,6 +126,12 @@ def main(argv=None) -> int:
     ap.add_argument("--remat", default="true,false", help="comma list of true (ours),false")
     ap.add_argument("--batch-size", type=int, default=8, help="episodes a rollout (E = 2x)")
     ap.add_argument(
+        "--pack",
+        default="true",
+        choices=("true", "false"),
+        help="replay the labelled rows packed (true, ours) or every step of every episode",
+    )
+    ap.add_argument(
         "--grid-dtype", default="float16", help="the store's grid-feature dtype (buffers keep it)"
     )
     ap.add_argument(
@@ -129,15 +140,17 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     steps = [int(s) for s in args.steps.split(",") if s]
     remats = [{"true": True, "false": False}[r.strip().lower()] for r in args.remat.split(",")]
+    pack = args.pack == "true"
     print(
         f"jax {jax.__version__}, {jax.devices()[0].platform}; configs/r2r_finetune.py sizes, "
-        f"E = {2 * args.batch_size} episodes (teacher + student of batch {args.batch_size})",
+        f"E = {2 * args.batch_size} episodes (teacher + student of batch {args.batch_size}), "
+        f"{'packed' if pack else 'step-by-step'} replay",
         flush=True,
     )
     rows = []
     for remat in remats:
         for t in steps:
-            r = measure(t, remat, args.batch_size, args.grid_dtype, args.override)
+            r = measure(t, remat, args.batch_size, args.grid_dtype, args.override, pack)
             rows.append(r)
             print(
                 f"  T={t:2d} remat={remat!s:5}: temp {gib(r['temp'])} GiB, args "

@@ -95,9 +95,10 @@ def setup(name: str, data: Path, overrides=(), seed: int = 0):
     from bevbert_jax.models import bevbert
     from bevbert_jax.navigate import finetune
     from bevbert_jax.navigate.env import NavEnv
+    from bevbert_jax.pretrain import train
 
     cfg = make_config(name, data, overrides)
-    finetune.ensure_world(cfg, say=lambda m: print(f"  [{name}] {m}", flush=True))
+    train.ensure_world(cfg, say=lambda m: print(f"  [{name}] {m}", flush=True))
     env = NavEnv.from_config(cfg)
     eps = []
     for split in ("val_unseen", "val_seen"):
