@@ -24,19 +24,20 @@ actions. Only the running episodes are computed: their rows are packed into the 
 bucket (a power of two, or B) that holds them, so a finished episode costs no model time and
 the step compiles once per bucket size, never per step.
 
-The episode loss (:meth:`Policy.loss`) *replays* what the rollout recorded: the instruction and
-every step's panorama are encoded again (with gradients, dropout on), then a ``lax.scan`` over
-the steps rebuilds each step's inputs exactly as the rollout's step did and adds the step's
-cross-entropy. The scan body is rematerialised (``jax.checkpoint``) and the panorama encoding
-too, so the backward pass keeps the recorded inputs and one step's activations instead of every
-step's: memory grows with the inputs, not with the activations of the episode. The scan replays
-only the labelled (episode, step) rows (:func:`pack_rows`): T chunks of E rows, the labelled
-rows first within each data shard, and a chunk without one is skipped (``lax.cond``). Episodes
-end at different steps (a teacher episode at its path's end, a student one when it stops), so
-most of the E x T rows are padding; on the synthetic world a fine-tuning iteration runs about 2x
-faster than replaying every step of every episode, with the same losses (``pack=False``). With
-dropout off, the replay's logits equal the rollout's (tested), so the loss is the loss of the
-actions taken.
+The episode loss (:meth:`Policy.episode_loss`) *replays* what the rollout recorded: the
+instruction and every step's panorama are encoded again (with gradients, dropout on), then a
+``lax.scan`` over the steps rebuilds each step's inputs exactly as the rollout's step did and
+adds the step's cross-entropy. The scan body is rematerialised (``jax.checkpoint``) and the
+panorama encoding too, so the backward pass keeps the recorded inputs and one step's activations
+instead of every step's: memory grows with the inputs, not with the activations of the episode.
+The scan replays only the labelled (episode, step) rows (:func:`pack_rows`): T chunks of E rows,
+the labelled rows first within each data shard, and a chunk without one is skipped
+(``lax.cond``); the panoramas are encoded the same way, only the observed ones. Episodes end at
+different steps (a teacher episode at its path's end, a student one when it stops), so most of
+the E x T rows are padding (54 % in a synthetic fine-tuning iteration): there the replay runs
+1.8x faster than replaying every step of every episode, with the same losses (``pack=False``;
+``benchmarks/bench_replay.py``). With dropout off, the replay's logits equal the rollout's
+(tested), so the loss is the loss of the actions taken.
 
 Differences from the reference: it samples student-forcing actions from the network in train
 mode (dropout on); our rollout acts with the eval-mode network and applies dropout in the
