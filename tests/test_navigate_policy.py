@@ -299,7 +299,7 @@ def test_pack_rows_orders_each_shards_labelled_rows_first():
 
 
 def test_packed_replay_equals_the_step_by_step_replay(recorded, nav):
-    """The packed replay (labelled rows only, by chunks, within 1 or 2 shards) gives the loss,
+    """The packed replay (labelled rows only, by chunks, within 2 shards) gives the loss,
     the labelled-step count and the gradient of the step-by-step replay of every episode at
     every step; the teacher and argmax recordings together, as the train step gets them."""
     policy, params = nav["policy"], nav["params"]
@@ -319,16 +319,14 @@ def test_packed_replay_equals_the_step_by_step_replay(recorded, nav):
 
     ref = run(pack=False)
     assert ref[1] == labelled.sum()
-    for groups in (1, 2):
-        got = run(groups=groups)
-        assert got[1] == ref[1]
-        np.testing.assert_allclose(got[0], ref[0], rtol=1e-5)
-        leaves = jax.tree_util.tree_leaves_with_path(ref[2])
-        for (path, x), y in zip(leaves, jax.tree_util.tree_leaves(got[2])):
-            name = jax.tree_util.keystr(path)
-            np.testing.assert_allclose(
-                np.asarray(y), np.asarray(x), rtol=1e-4, atol=1e-6, err_msg=name
-            )
+    # 2 shards (1 shard, the fine-tuning of one device, is the replay of the tests above)
+    got = run(groups=2)
+    assert got[1] == ref[1]
+    np.testing.assert_allclose(got[0], ref[0], rtol=1e-5)
+    leaves = jax.tree_util.tree_leaves_with_path(ref[2])
+    for (path, x), y in zip(leaves, jax.tree_util.tree_leaves(got[2])):
+        name = jax.tree_util.keystr(path)
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-4, atol=1e-6, err_msg=name)
 
 
 @pytest.mark.slow  # a REVERIE world and two compiles of the gradient (~80 s on 2 cores)
