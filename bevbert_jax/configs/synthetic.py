@@ -101,7 +101,7 @@ def synthetic_finetune(c):
     common.finetune(c)
     c.agent.max_steps = 12
     c.maps.max_nodes = int(c.world.max_viewpoints) + 1
-    # 2-core CPU budget (about 3 s an iteration, and about 40 s a validation of both splits);
+    # 2-core CPU budget (4-8 s an iteration on 2026-12-22, 40-90 s a validation of both splits);
     # lr 5e-5: the reference's 1e-5 barely moves the small model in this many updates.
     # Teacher weight 1 (the reference's R2R 0.2): this small model barely tells the goal from
     # the instruction yet, so its sampled episodes mostly wander to agent.max_steps and their
