@@ -34,14 +34,11 @@ from bevbert_jax.navigate.policy import bucket_for
 from bevbert_jax.world import observations, scenes
 
 
-@pytest.fixture(scope="module")
-def nav(tmp_path_factory):
+def _agent(root, spec: str = "tiny") -> dict:
+    """A tiny world made at ``root``, its train episodes and a random-parameter agent on it."""
     from bevbert_jax.world import synthetic
 
-    root = tmp_path_factory.mktemp("navpolicy") / "world"
-    cfg = config_lib.load_config(
-        "tiny", [*testing.TINY_WORLD, f"data.root={root}"], stage="finetune"
-    )
+    cfg = config_lib.load_config(spec, [*testing.TINY_WORLD, f"data.root={root}"], stage="finetune")
     synthetic.make_world(cfg, root, progress=False, log=None)
     env = NavEnv.from_config(cfg)
     _, eps = finetune.load_split(cfg, "train")
@@ -49,6 +46,11 @@ def nav(tmp_path_factory):
     params = jax.jit(lambda k: bevbert.init_params(model, cfg, k))(jax.random.key(0))
     policy = finetune.make_policy(cfg, model, env)
     return dict(root=root, cfg=cfg, env=env, eps=eps, model=model, params=params, policy=policy)
+
+
+@pytest.fixture(scope="module")
+def nav(tmp_path_factory):
+    return _agent(tmp_path_factory.mktemp("navpolicy") / "world")
 
 
 def _varied(eps, n):
@@ -334,18 +336,8 @@ def test_packed_replay_with_objects_equals_the_step_by_step_replay(tmp_path):
     """REVERIE: the packed replay carries the objects (their tokens, masks and OG labels) with
     its rows: the navigation and OG losses, the logits of the steps taken and the gradient equal
     the step-by-step replay's."""
-    from bevbert_jax.world import synthetic
-
-    root = tmp_path / "world"
-    cfg = config_lib.load_config(
-        "tiny:dataset=reverie", [*testing.TINY_WORLD, f"data.root={root}"], stage="finetune"
-    )
-    synthetic.make_world(cfg, root, progress=False, log=None)
-    env = NavEnv.from_config(cfg)
-    _, eps = finetune.load_split(cfg, "train")
-    model = bevbert.from_config(cfg)
-    params = jax.jit(lambda k: bevbert.init_params(model, cfg, k))(jax.random.key(0))
-    policy = finetune.make_policy(cfg, model, env)
+    a = _agent(tmp_path / "world", "tiny:dataset=reverie")
+    cfg, env, eps, params, policy = a["cfg"], a["env"], a["eps"], a["params"], a["policy"]
     _, rec = rollout_lib.rollout(
         policy, params, env, eps[: cfg.batch_size], mode="argmax", record=True
     )
