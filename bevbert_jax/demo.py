@@ -224,9 +224,31 @@ def table(rows: list[tuple[str, dict[str, Any]]], splits: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
+def shown_episodes(logs: list[dict], n: int, success) -> list[dict]:
+    """The ``n`` episodes of the picture: successes and failures half and half where the logs
+    have both (successes first, the extra one when ``n`` is odd), each from another path, in
+    the logs' order; then what is left, in that order, where one kind runs short.
+
+    ``success(ep)`` says whether episode ``ep`` succeeded (None: no goal to score, a failure
+    here). An ``instr_id`` ``{path}_{k}`` names its path (the episode itself otherwise)."""
+    seen, wins, losses, rest = set(), [], [], []
+    for ep in logs:
+        path = str(ep.get("instr_id", id(ep))).rsplit("_", 1)[0]
+        if path in seen:
+            rest.append(ep)
+            continue
+        seen.add(path)
+        (wins if success(ep) else losses).append(ep)
+    n_win = min(len(wins), max(n - len(losses), (n + 1) // 2))
+    chosen = wins[:n_win] + losses[: n - n_win]
+    extra = wins[n_win:] + losses[n - n_win :] + rest
+    return chosen + extra[: n - len(chosen)]
+
+
 def picture(cfg, logs: list[dict], out: Path, n: int = 4) -> Path:
     """A grid of ``n`` episodes (floor plan, the agent's path, the expert path, the
-    instruction) as one PNG."""
+    instruction) as one PNG: successes and failures half and half, each from another path
+    (:func:`shown_episodes`)."""
     import tempfile
 
     import matplotlib
@@ -234,9 +256,17 @@ def picture(cfg, logs: list[dict], out: Path, n: int = 4) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from bevbert_jax.cli.show_episode import render
+    from bevbert_jax.cli.show_episode import load_graph, render
+    from bevbert_jax.navigate.plot import outcome
 
-    chosen = logs[:n]
+    graphs = {}
+
+    def success(ep):
+        if ep["scan"] not in graphs:
+            graphs[ep["scan"]] = load_graph(cfg, ep["scan"])
+        return outcome(ep, graphs[ep["scan"]])["success"]
+
+    chosen = shown_episodes(logs, n, success)
     cols = 2
     rows = (len(chosen) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(cols * 8, rows * 8), squeeze=False)

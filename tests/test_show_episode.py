@@ -271,3 +271,34 @@ def test_a_matterport_episode_without_a_floor_plan(tmp_path, capsys):
     assert cli.main(argv) == 0, capsys.readouterr().err
     assert plot.find_house(tmp_path / "no-world", rec["scan"], graph) is None
     assert_drawn(out, 40)
+
+
+def _ep(instr_id):
+    return {"instr_id": instr_id}
+
+
+@pytest.mark.parametrize(
+    "wins, n, want",
+    [
+        # paths 1..6; path 1 has three instructions, whose repeats come last
+        ({"1_0", "3_0", "5_0"}, 4, ["1_0", "3_0", "2_0", "4_0"]),
+        ({"2_0"}, 4, ["2_0", "1_0", "3_0", "4_0"]),  # one success: three failures
+        ({"1_0", "2_0", "3_0", "4_0", "5_0"}, 4, ["1_0", "2_0", "3_0", "6_0"]),  # one failure
+        ({"1_0", "3_0", "5_0"}, 3, ["1_0", "3_0", "2_0"]),  # odd: the extra one a success
+        (set(), 2, ["1_0", "2_0"]),
+    ],
+)
+def test_demo_picture_shows_successes_and_failures_of_different_paths(wins, n, want):
+    from bevbert_jax import demo
+
+    logs = [_ep(i) for i in ("1_0", "1_1", "2_0", "1_2", "3_0", "4_0", "5_0", "6_0")]
+    got = demo.shown_episodes(logs, n, lambda ep: ep["instr_id"] in wins)
+    assert [ep["instr_id"] for ep in got] == want
+
+
+def test_demo_picture_fills_up_with_repeated_paths():
+    from bevbert_jax import demo
+
+    logs = [_ep(i) for i in ("7_0", "7_1", "7_2", "8_0")]
+    got = demo.shown_episodes(logs, 4, lambda ep: ep["instr_id"] == "8_0")
+    assert [ep["instr_id"] for ep in got] == ["8_0", "7_0", "7_1", "7_2"]
