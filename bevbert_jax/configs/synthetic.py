@@ -54,9 +54,10 @@ def get_config(arg=None):
     m.dropout = 0.0
     m.attention_dropout = 0.0
     c.optim.lr = 1e-3
-    # 1600 steps: `bevbert-jax demo` (this pre-training and three fine-tunings) took 19 min on
-    # this project's idle 2-core box on 2026-12-18 (this pre-training 563 s, compilation and the
-    # final validation included) and 29 min on 2026-12-21 (830 s): the box's speed varies
+    # 1600 steps: `bevbert-jax demo` (this pre-training and three fine-tunings) took 14 min on
+    # this project's idle 2-core box on 2026-12-22 from a fresh install (this pre-training
+    # 446 s, compilation and the final validation included); 19 and 29 min on 2026-12-18 and
+    # 2026-12-21 before the packed replay and the huge pages: the box's speed varies
     c.schedule.total_steps = 1600
     c.schedule.warmup_steps = 100
     c.ckpt.every = 500
