@@ -162,15 +162,17 @@ def hugepage_env(
 
 
 def _restart_with_hugepages() -> None:
-    """Starts the command again (same interpreter and arguments) under :func:`hugepage_env`,
-    before anything heavy is imported; where that fails, goes on as it is."""
+    """Starts the command again under :func:`hugepage_env`, before anything heavy is imported:
+    the same interpreter with the same command line (``sys.orig_argv``: the console script, or
+    ``-m bevbert_jax.main``, with the interpreter's own options), so that the same code runs;
+    where that fails, goes on as it is."""
     env = hugepage_env(dict(os.environ))
-    if env is None:
+    if env is None or not sys.executable or len(sys.orig_argv) < 2:
         return
     try:
         sys.stdout.flush()
         sys.stderr.flush()
-        os.execve(sys.executable, [sys.executable, "-m", "bevbert_jax.main", *sys.argv[1:]], env)
+        os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)
     except OSError:
         pass
 

@@ -96,16 +96,13 @@ def test_the_command_starts_again_with_huge_pages_once(monkeypatch):
 
     monkeypatch.setattr(cli.os, "execve", execve)
     monkeypatch.setattr(cli, "hugepage_env", lambda environ: {**environ, "GLIBC_TUNABLES": "T"})
-    monkeypatch.setattr(cli.sys, "argv", ["bevbert-jax", "config", "--config", "tiny"])
+    # the console script as its shebang runs it: the interpreter, the script, the arguments
+    script = ["/venv/bin/python3", "/venv/bin/bevbert-jax", "config", "--config", "tiny"]
+    monkeypatch.setattr(cli.sys, "orig_argv", script)
+    monkeypatch.setattr(cli.sys, "argv", script[1:])
     with pytest.raises(Started):
         cli.main()
-    assert calls == [
-        (
-            sys.executable,
-            [sys.executable, "-m", "bevbert_jax.main", "config", "--config", "tiny"],
-            "T",
-        )
-    ]
+    assert calls == [(sys.executable, [sys.executable, *script[1:]], "T")]
     calls.clear()
     assert cli.main(["--help"]) == 0  # a call from Python never starts again
     assert calls == []
