@@ -311,6 +311,7 @@ def run(
     )
     t0 = time.perf_counter()
     times: dict[str, float] = {}
+    earlier: list[str] = []  # stages that an earlier run of this workdir finished
 
     def stage(name: str, fn: Callable[[], Any]) -> Any:
         say(f"== {name}")
@@ -325,6 +326,8 @@ def run(
     )
     if not _done(workdir / "pretrain", int(pre.schedule.total_steps)):
         stage("pretrain", lambda: train.train(pre, workdir / "pretrain", say=say))
+    else:
+        earlier.append("pretrain")
     variants = {
         "bevbert": ft,
         "scratch": _variant(ft, **{"ckpt.init": ""}),
@@ -339,6 +342,8 @@ def run(
             stage(
                 f"finetune: {label}", lambda c=variants[key], w=w: finetune.finetune(c, w, say=say)
             )
+        else:
+            earlier.append(f"finetune: {label}")
         results.append((label, _final_eval(w)))
     env = NavEnv.from_config(ft)
     limit = int(ft.agent.eval_episodes)
@@ -366,13 +371,16 @@ def run(
         f"greedy agents; {', '.join(f'{s}: {len(splits[s][1])} episodes' for s in splits)}. "
         f"Stage times: "
         + ", ".join(f"{k} {v:.0f} s" for k, v in times.items())
-        + f"; total {total:.0f} s.\n"
+        + f"; total {total:.0f} s"
+        + (f" (done by an earlier run, not timed here: {', '.join(earlier)})" if earlier else "")
+        + ".\n"
     )
     fileio.write_bytes(workdir / "results.md", md.encode())
     payload = {
         "rows": [{"agent": n, **{k: v for k, v in r.items()}} for n, r in results],
         "seconds": times,
         "total_seconds": total,
+        "done_earlier": earlier,
     }
     fileio.write_json(workdir / "results.json", payload, indent=1)
     say("\n" + text + "\n")
