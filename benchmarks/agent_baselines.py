@@ -94,12 +94,12 @@ def fmt(k: str, m: float, s: float | None) -> str:
 
 
 def run(args) -> list[dict]:
+    from bevbert_jax import prepare
     from bevbert_jax.navigate import finetune
     from bevbert_jax.navigate.env import NavEnv
-    from bevbert_jax.pretrain import train
 
     cfg = load_config(args)
-    train.ensure_world(cfg, say=lambda m: print(f"  {m}", flush=True))
+    prepare.ensure_world(cfg, say=lambda m: print(f"  {m}", flush=True))
     dataset = finetune.scoring_dataset(cfg)
     walk_steps = int(args.walk_steps or cfg.agent.max_steps)
     agent = None

@@ -38,10 +38,9 @@ def child(world: str, steps: int, warmup: int, cache: str) -> None:
 
     import jax
 
-    from bevbert_jax import config_lib, parallel
+    from bevbert_jax import config_lib, parallel, prepare
     from bevbert_jax.models import bevbert
     from bevbert_jax.pretrain import input as input_lib
-    from bevbert_jax.pretrain import train
     from bevbert_jax.pretrain.step import TrainSteps
 
     jax.config.update("jax_compilation_cache_dir", cache)
@@ -51,7 +50,7 @@ def child(world: str, steps: int, warmup: int, cache: str) -> None:
     ts = TrainSteps(cfg, bevbert.from_config(cfg), mesh)
     rng = jax.random.key(int(cfg.seed))
     state = ts.init(rng)
-    ds = train.prepare_data(cfg, progress=False, say=lambda m: None)
+    ds = prepare.prepare_maps(cfg, progress=False, say=lambda m: None)
     pipe = input_lib.TrainPipeline(cfg, ds[str(cfg.data.train_splits[0])])
     try:
         for _ in range(warmup):

@@ -30,6 +30,7 @@ import numpy as np  # noqa: E402
 
 from bevbert_jax import config_lib  # noqa: E402
 from bevbert_jax.maps import build, dataset  # noqa: E402
+from bevbert_jax.world import inputs as inputs_lib  # noqa: E402
 from bevbert_jax.world import observations, scenes  # noqa: E402
 from bevbert_jax.world.instructions import InstrItem  # noqa: E402
 
@@ -115,7 +116,7 @@ def main() -> None:
         for kappa in args.kappa:
             cfg = config_lib.load_config(args.config, {"maps.kappa": str(kappa)})
             out = root / f"maps_k{kappa}"
-            inputs = build.Inputs(items, sc, store, dict(observations=str(root / "obs")))
+            inputs = inputs_lib.Inputs(items, sc, store, dict(observations=str(root / "obs")))
             t0 = time.perf_counter()
             m = build.build_maps(cfg, out, inputs=inputs, progress=False)
             t_build = time.perf_counter() - t0

@@ -10,7 +10,7 @@ steps, tasks and batches; the fastest of ``--repeats`` is reported.
 
 - ``tiny``: configs/tiny.py with tests/test_pretrain_run.py's reduced world; ``synthetic``:
   configs/synthetic.py on its default world. Both read real maps, made once under ``--data``
-  (``train.prepare_data``: world + maps of every split) and reused after.
+  (``bevbert_jax.prepare.prepare_maps``: world + maps of every split) and reused after.
 - ``full`` (only with ``--full``): configs/r2r_pretrain.py at its shipped shapes, batch
   ``--full-batch-per-device`` per device, on :func:`bevbert_jax.testing.dummy_batch` batches
   (no data, so no data wait: n/a).
@@ -99,11 +99,13 @@ def make_config(name: str, devices: int, dtype: str, data: Path, full_per_device
 
 def prepare(name: str, data: Path) -> None:
     """World + maps of every split of a data-reading config, made under ``data`` if absent."""
-    from bevbert_jax.pretrain import train
+    from bevbert_jax import prepare as prepare_lib
 
     cfg = make_config(name, 1, "float32", data, 1)
     t = time.perf_counter()
-    train.prepare_data(cfg, progress=False, say=lambda m: print(f"  [{name}] {m}", flush=True))
+    prepare_lib.prepare_maps(
+        cfg, progress=False, say=lambda m: print(f"  [{name}] {m}", flush=True)
+    )
     print(
         f"  [{name}] data ready under {cfg.data.root} ({time.perf_counter() - t:.1f} s)", flush=True
     )
@@ -120,10 +122,10 @@ def run_row(
     import numpy as np
 
     from bevbert_jax import parallel, registry, testing
+    from bevbert_jax import prepare as prepare_lib
     from bevbert_jax.models import bevbert
     from bevbert_jax.pretrain import input as input_lib
     from bevbert_jax.pretrain import tasks as tasks_lib
-    from bevbert_jax.pretrain import train
     from bevbert_jax.pretrain.step import TrainSteps
 
     jax.config.update("jax_compilation_cache_dir", str(data / "jax-cache"))
@@ -172,7 +174,7 @@ def run_row(
 
         pipe = _Dummy()
     else:
-        ds = train.prepare_data(cfg, progress=False, say=lambda m: None)
+        ds = prepare_lib.prepare_maps(cfg, progress=False, say=lambda m: None)
         pipe = input_lib.TrainPipeline(cfg, ds[str(cfg.data.train_splits[0])])
 
     # compile: the loop's steps until every task of the mix has run once (as train() does)

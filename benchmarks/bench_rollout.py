@@ -92,13 +92,13 @@ def make_config(name: str, data: Path, overrides=()):
 def setup(name: str, data: Path, overrides=(), seed: int = 0):
     """(cfg, env, episodes (val_unseen then val_seen), model, random params, policy); the
     world is made if absent."""
+    from bevbert_jax import prepare
     from bevbert_jax.models import bevbert
     from bevbert_jax.navigate import finetune
     from bevbert_jax.navigate.env import NavEnv
-    from bevbert_jax.pretrain import train
 
     cfg = make_config(name, data, overrides)
-    train.ensure_world(cfg, say=lambda m: print(f"  [{name}] {m}", flush=True))
+    prepare.ensure_world(cfg, say=lambda m: print(f"  [{name}] {m}", flush=True))
     env = NavEnv.from_config(cfg)
     eps = []
     for split in ("val_unseen", "val_seen"):

@@ -36,18 +36,18 @@ def main(argv=None) -> int:
 
     from bevbert_jax import checkpoint, config_lib
     from bevbert_jax.errors import DataError
-    from bevbert_jax.maps import build
     from bevbert_jax.maps.dataset import open_maps
     from bevbert_jax.models import bevbert
     from bevbert_jax.pretrain import input as input_lib
     from bevbert_jax.pretrain.tasks import ExampleBuilder, collate, eligible_indices
+    from bevbert_jax.world import inputs
 
     try:
         params, cfg, _ = checkpoint.load_export(args.checkpoint)
         if args.data_root:
             cfg = config_lib.from_json_dict(config_lib.to_json_dict(cfg))
             config_lib.apply_override(cfg, "data.root", args.data_root)
-        ds = open_maps(build.data_paths(cfg)["maps"] / args.split)
+        ds = open_maps(inputs.data_paths(cfg)["maps"] / args.split)
     except (DataError, config_lib.ConfigError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -256,8 +256,8 @@ def picture(cfg, logs: list[dict], out: Path, n: int = 4) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from bevbert_jax.cli.show_episode import load_graph, render
-    from bevbert_jax.navigate.plot import outcome
+    from bevbert_jax.navigate.plot import outcome, render_episode
+    from bevbert_jax.world.inputs import load_graph
 
     graphs = {}
 
@@ -272,7 +272,7 @@ def picture(cfg, logs: list[dict], out: Path, n: int = 4) -> Path:
     fig, axes = plt.subplots(rows, cols, figsize=(cols * 8, rows * 8), squeeze=False)
     with tempfile.TemporaryDirectory() as tmp:
         for k, ep in enumerate(chosen):
-            p = render(cfg, ep, Path(tmp) / f"{k}.png", dpi=100)
+            p = render_episode(cfg, ep, Path(tmp) / f"{k}.png", dpi=100)
             ax = axes[k // cols][k % cols]
             ax.imshow(plt.imread(p))
             ax.axis("off")
@@ -296,6 +296,7 @@ def run(
     say: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Runs (or resumes) every stage; returns the results table's values."""
+    from bevbert_jax import prepare
     from bevbert_jax.navigate import finetune
     from bevbert_jax.navigate.env import NavEnv
     from bevbert_jax.pretrain import train
@@ -322,7 +323,8 @@ def run(
         return got
 
     stage(
-        "world and maps", lambda: train.prepare_data(pre, progress=bool(pre.log.progress), say=say)
+        "world and maps",
+        lambda: prepare.prepare_maps(pre, progress=bool(pre.log.progress), say=say),
     )
     if not _done(workdir / "pretrain", int(pre.schedule.total_steps)):
         stage("pretrain", lambda: train.train(pre, workdir / "pretrain", say=say))

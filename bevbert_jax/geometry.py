@@ -66,6 +66,9 @@ def view_heading(index) -> np.ndarray:
     return (np.asarray(index) % NUM_HEADINGS) * HEADING_STEP
 
 
+MAP_VIEW_HEADINGS = view_heading(HORIZON_VIEWS)  # [12] absolute radians of the metric map's views
+
+
 def view_elevation(index) -> np.ndarray:
     """Elevation (radians) of panorama view ``index`` (0..35)."""
     return ELEVATIONS[np.asarray(index) // NUM_HEADINGS]

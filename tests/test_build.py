@@ -16,6 +16,7 @@ from bevbert_jax import batch, config_lib, geometry
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import build, dataset, metric
 from bevbert_jax.maps.topo import TopoMap, topo_kwargs
+from bevbert_jax.world import inputs as inputs_lib
 from bevbert_jax.world import observations, scenes
 from bevbert_jax.world.instructions import InstrItem
 
@@ -75,7 +76,7 @@ def world(tmp_path_factory):
 
 
 def _inputs(world, store=None, items=None, conn=None):
-    return build.Inputs(
+    return inputs_lib.Inputs(
         items or world["items"],
         scenes.Scenes(conn or world["conn"]),
         store if store is not None else world["store"],

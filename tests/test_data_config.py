@@ -14,6 +14,7 @@ from bevbert_jax import config_lib
 from bevbert_jax.config_lib import ConfigError
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import build
+from bevbert_jax.world import inputs as inputs_lib
 from bevbert_jax.world import instructions, observations, scenes, tokenizers
 
 IDS = ["A", "B", "C", "D", "E", "F", "G"]
@@ -108,8 +109,15 @@ def test_tokenizer_from_config_default_file_and_errors(tmp_path, data_root):
 def test_builder_uses_the_configs_vocab_and_hashes_its_checksum(tmp_path, data_root):
     vocab = _vocab(tmp_path / "vocab.txt", TINY_VOCAB)
     plain, custom = _cfg(data_root), _cfg(data_root, f"data.vocab={vocab}")
-    assert build.load_inputs(plain, "train").items[0].instr_encoding[0] == 101
-    assert list(build.load_inputs(custom, "train").items[0].instr_encoding) == [2, 5, 6, 7, 8, 3]
+    assert inputs_lib.load_inputs(plain, "train").items[0].instr_encoding[0] == 101
+    assert list(inputs_lib.load_inputs(custom, "train").items[0].instr_encoding) == [
+        2,
+        5,
+        6,
+        7,
+        8,
+        3,
+    ]
     h_plain, h_custom = build.config_hash(plain), build.config_hash(custom)
     assert h_plain != h_custom
     _vocab(vocab, TINY_VOCAB[:5] + TINY_VOCAB[:4:-1])  # same path, other ids

@@ -155,13 +155,13 @@ def _two_processes(root: Path, workdir: Path, prefix: str, **start):
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    from bevbert_jax.pretrain import train
+    from bevbert_jax import prepare
 
     root = tmp_path_factory.mktemp("multiprocess")
     t0 = time.perf_counter()
     # the world and its maps once, here, so that the runs only train
     cfg = config_lib.load_config("tiny", [*RUN, f"data.root={root / 'world'}"])
-    train.prepare_data(cfg, progress=False, say=lambda _: None)
+    prepare.prepare_maps(cfg, progress=False, say=lambda _: None)
     t_data = time.perf_counter()
     procs = [
         _start("single", root, root / "single", _env(4)),

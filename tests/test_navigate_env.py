@@ -11,10 +11,10 @@ import pytest
 
 from bevbert_jax import config_lib, testing
 from bevbert_jax.errors import DataError
-from bevbert_jax.maps import build
 from bevbert_jax.maps.topo import TopoMap
 from bevbert_jax.navigate import baselines
 from bevbert_jax.navigate.env import Episode, NavEnv, episodes_from_items
+from bevbert_jax.world import inputs as inputs_lib
 from bevbert_jax.world import objects as objects_lib
 from bevbert_jax.world import observations, scenes
 from bevbert_jax.world.instructions import InstrItem
@@ -38,7 +38,7 @@ def world(tmp_path_factory):
     root = tmp_path_factory.mktemp("navworld") / "world"
     cfg = _config(root)
     synthetic.make_world(cfg, root, progress=False, log=None)
-    inputs = build.load_inputs(cfg, "train")
+    inputs = inputs_lib.load_inputs(cfg, "train")
     return dict(root=root, cfg=cfg, items=inputs.items, store=inputs.store)
 
 
@@ -220,7 +220,7 @@ def test_from_config_reverie_objects(world):
     assert env.max_objects == int(cfg.model.max_objects) > 0
     objs = objects_lib.open_objects(cfg)
     seen = 0
-    for ep in episodes_from_items(build.load_inputs(cfg, "train").items, 80, 0):
+    for ep in episodes_from_items(inputs_lib.load_inputs(cfg, "train").items, 80, 0):
         for vp in ep.path:
             obs = env.observe(ep.scan, vp, ep.heading)
             allobj = objs.get(ep.scan, vp)

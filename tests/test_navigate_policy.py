@@ -25,7 +25,6 @@ from bevbert_jax import batch as batch_lib
 from bevbert_jax import config_lib, geometry, testing
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import metric
-from bevbert_jax.maps.build import MAP_VIEW_HEADINGS
 from bevbert_jax.models import bevbert
 from bevbert_jax.navigate import finetune
 from bevbert_jax.navigate import rollout as rollout_lib
@@ -158,7 +157,7 @@ def test_online_step_equals_the_offline_model(recorded, nav):
                 feats, counts = metric.build_metric_map(
                     np.stack([o.grid_feats for o in obs]),
                     np.stack([o.depth for o in obs]),
-                    np.tile(MAP_VIEW_HEADINGS, (len(vps), 1)),
+                    np.tile(geometry.MAP_VIEW_HEADINGS, (len(vps), 1)),
                     np.stack([g.position(v) for v in vps]),
                     g.position(cur),
                     headings[t],

@@ -19,6 +19,7 @@ from bevbert_jax import config_lib, geometry
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import build, dataset
 from bevbert_jax.pretrain import tasks as T
+from bevbert_jax.world import inputs as inputs_lib
 from bevbert_jax.world import objects as O
 from bevbert_jax.world import observations, scenes
 from bevbert_jax.world.instructions import InstrItem
@@ -217,7 +218,7 @@ def _build(world, out, **over):
         "tiny",
         {"maps.kappa": "1", "model.obj_feat_dim": str(D), "model.obj_prob_size": str(C), **over},
     )
-    inputs = build.Inputs(
+    inputs = inputs_lib.Inputs(
         world["items"],
         scenes.Scenes(world["conn"]),
         world["store"],
@@ -307,7 +308,7 @@ def test_builder_without_an_object_store_names_the_key(hand_world, tmp_path):
     cfg = config_lib.load_config(
         "tiny", {"model.obj_feat_dim": str(D), "model.obj_prob_size": str(C)}
     )
-    inputs = build.Inputs(
+    inputs = inputs_lib.Inputs(
         hand_world["items"],
         scenes.Scenes(hand_world["conn"]),
         hand_world["store"],

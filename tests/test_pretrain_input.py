@@ -15,6 +15,7 @@ from bevbert_jax import batch as batch_lib
 from bevbert_jax import config_lib
 from bevbert_jax.pretrain import input as I
 from bevbert_jax.pretrain import tasks as T
+from bevbert_jax.world import inputs as inputs_lib
 from bevbert_jax.world.tokenizers import BertTokenizer
 
 IDS = ["A", "B", "C", "D", "E", "F", "G"]
@@ -82,7 +83,7 @@ def world(tmp_path_factory):
         for k, (p, t) in enumerate(zip(PATHS, TEXTS))
     ]
     cfg = _cfg()
-    inputs = build.Inputs(
+    inputs = inputs_lib.Inputs(
         items, scenes.Scenes(root / "conn"), store, dict(observations=str(root / "obs"))
     )
     build.build_maps(cfg, root / "maps", inputs=inputs, shard_size=4, progress=False)

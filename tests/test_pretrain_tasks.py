@@ -16,6 +16,7 @@ from bevbert_jax import batch as batch_lib
 from bevbert_jax import config_lib, testing
 from bevbert_jax.errors import DataError
 from bevbert_jax.pretrain import tasks as T
+from bevbert_jax.world import inputs as inputs_lib
 from bevbert_jax.world.tokenizers import BertTokenizer
 
 CLS, SEP, PAD, MASK = 101, 102, 0, 103
@@ -458,7 +459,7 @@ def toy_maps(tmp_path_factory, tok):
     ]
     _TOY_ITEMS[:] = items
     cfg = _cfg()
-    inputs = build.Inputs(
+    inputs = inputs_lib.Inputs(
         items, scenes.Scenes(root / "conn"), store, dict(observations=str(root / "obs"))
     )
     build.build_maps(cfg, root / "maps", inputs=inputs, shard_size=4, progress=False)
@@ -477,7 +478,7 @@ def test_eligible_indices_on_built_maps(toy_maps):
         assert meta["t"] == meta["path_len"] - 1 and len(meta["vps"]) == meta["path_len"]
     assert T.eligible_indices(ds, "msi").tolist() == list(range(len(ds)))
     bare = _write_store(root / "obs_nosem", np.random.default_rng(0), semantics=False)
-    inputs = build.Inputs(
+    inputs = inputs_lib.Inputs(
         _TOY_ITEMS, scenes.Scenes(root / "conn"), bare, dict(observations=str(root / "obs_nosem"))
     )
     build.build_maps(cfg, root / "maps_nosem", inputs=inputs, shard_size=4, progress=False)

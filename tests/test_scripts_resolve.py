@@ -74,7 +74,7 @@ def test_the_check_finds_a_moved_function():
         "def main():\n"
         "    import bevbert_jax.pretrain.train as T\n"
         "    finetune.no_such_function()\n"
-        "    train.ensure_world\n"
+        "    train.train\n"
         "    T.no_such_name\n"
     )
     assert unresolved(src) == [

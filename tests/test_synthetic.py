@@ -87,9 +87,9 @@ def test_workers_that_stop_leave_the_other_houses_to_this_process(world, tmp_pat
 
 
 def test_a_missing_world_of_8_houses_or_more_is_made_by_two_workers(monkeypatch, tmp_path):
-    """``train.ensure_world`` (pretrain, finetune, demo): the default world (30 houses) in 2
+    """``prepare.ensure_world`` (pretrain, finetune, demo): the default world (30 houses) in 2
     processes on 2 cores; a smaller one in this process (spawning costs more than it saves)."""
-    from bevbert_jax.pretrain import train
+    from bevbert_jax import prepare
 
     seen = []
     monkeypatch.setattr(
@@ -97,7 +97,7 @@ def test_a_missing_world_of_8_houses_or_more_is_made_by_two_workers(monkeypatch,
     )
     for extra in ([], TINY):
         cfg = config_lib.load_config("synthetic", [*extra, f"data.root={tmp_path / 'w'}"])
-        train.ensure_world(cfg, progress=False, say=lambda m: None)
+        prepare.ensure_world(cfg, progress=False, say=lambda m: None)
     assert seen == [min(2, os.cpu_count() or 1), 1]
 
 

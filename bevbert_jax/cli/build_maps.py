@@ -12,7 +12,7 @@ interruption continues where it stopped (see :mod:`bevbert_jax.maps.build`).
 
 from __future__ import annotations
 
-from bevbert_jax.cli.common import check_data_root, positive_int, writable_dir
+from bevbert_jax.cli.common import positive_int, writable_dir
 
 
 def add_arguments(p) -> None:
@@ -42,12 +42,13 @@ def run(args) -> int:
 
     from bevbert_jax import config_lib
     from bevbert_jax.maps import build
+    from bevbert_jax.world.inputs import check_data_root, data_paths
 
     cfg = config_lib.load_config(args.config, args.config_overrides)
     d = cfg.data
     if not (d.annotations and d.connectivity_dir and d.observations):  # some come from the root
         check_data_root(d.root)
-    out = writable_dir("--out", Path(args.out) if args.out else build.data_paths(cfg)["maps"])
+    out = writable_dir("--out", Path(args.out) if args.out else data_paths(cfg)["maps"])
     splits = args.split or list(cfg.data.train_splits) + list(cfg.data.val_splits)
     size = args.shard_size or build.DEFAULT_SHARD_SIZE
     for split in splits:

@@ -112,22 +112,3 @@ def image_out(flag: str, path: str | os.PathLike) -> tuple[Path, str]:
         writable_file(flag, path)  # the "is a folder" message
     fmt = image_format(flag, path)
     return writable_file(flag, path), fmt
-
-
-def data_root_hint(root: str | os.PathLike) -> str:
-    """What to do about a data root that does not exist (for error messages)."""
-    root = Path(root)
-    where = "" if root.is_absolute() else f" (relative to the current folder {Path.cwd()})"
-    state = "is a file, not a folder" if root.exists() else "does not exist"
-    return (
-        f"data root {root}{where} {state}; point at one with "
-        "--config.data.root=DIR, or make the synthetic world there with "
-        f"bevbert-jax make-world --out {root}"
-    )
-
-
-def check_data_root(root: str | os.PathLike) -> Path:
-    root = Path(root)
-    if not root.is_dir():
-        raise DataError(data_root_hint(root))
-    return root

@@ -128,8 +128,9 @@ def _input_file(flag: str, value: str) -> Path:
 
 def _resolve(args, cfg) -> dict:
     """The files to score with; ``notes`` says which of them came from defaults."""
-    from bevbert_jax.cli.common import check_data_root, writable_file
+    from bevbert_jax.cli.common import writable_file
     from bevbert_jax.world import instructions
+    from bevbert_jax.world.inputs import check_data_root
 
     dataset = args.dataset or cfg.data.dataset
     if dataset not in CHOICES:

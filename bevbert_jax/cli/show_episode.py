@@ -30,7 +30,7 @@ import re
 from pathlib import Path
 from typing import Any
 
-from bevbert_jax.cli.common import check_data_root, image_out, nonnegative_int, positive_int
+from bevbert_jax.cli.common import image_out, nonnegative_int, positive_int
 from bevbert_jax.errors import DataError
 
 REQUIRED = ("instr_id", "scan", "trajectory")
@@ -188,44 +188,6 @@ def load_episode(path, instr_id: str | None = None, index: int | None = None) ->
 # ---- the picture ------------------------------------------------------------------------------
 
 
-def load_graph(cfg, scan: str):
-    """The navigation graph of ``scan`` from the config's connectivity folder."""
-    from bevbert_jax.maps.build import data_paths
-    from bevbert_jax.world import scenes
-
-    paths = data_paths(cfg)
-    conn = paths["connectivity"]
-    if not conn.is_dir():
-        if not cfg.data.connectivity_dir:
-            check_data_root(paths["root"])  # the data root's own message
-        key = "data.connectivity_dir" if cfg.data.connectivity_dir else "data.root"
-        raise DataError(
-            f"connectivity folder {conn} does not exist ({key}); point at the folder holding "
-            "{scan}_connectivity.json with --config.data.connectivity_dir=DIR"
-        )
-    return scenes.load_graph(conn, scan)
-
-
-def render(cfg, episode: dict, out, *, dpi: int = 120) -> Path:
-    """Draws ``episode`` over its scan's graph (and floor plan, in the synthetic world).
-
-    Args:
-      cfg: a config; its data paths give the graph and the synthetic house.
-      episode: an episode log dict (from :func:`load_episode` or a rollout).
-      out: the image path (its suffix picks the format).
-      dpi: dots per inch.
-
-    Returns:
-      The written image's path.
-    """
-    from bevbert_jax.maps.build import data_paths
-    from bevbert_jax.navigate import plot
-
-    graph = load_graph(cfg, episode["scan"])
-    house = plot.find_house(data_paths(cfg)["root"], episode["scan"], graph)
-    return plot.draw_episode(episode, graph, out, house=house, dpi=dpi)
-
-
 def default_out(instr_id: Any) -> str:
     return "episode_" + re.sub(r"[^A-Za-z0-9._-]+", "_", str(instr_id)) + ".png"
 
@@ -255,6 +217,8 @@ def run(args) -> int:
     out, _ = image_out("--out", args.out or default_out(episode["instr_id"]))
     if args.episodes and out.resolve() == Path(args.episodes).resolve():
         raise DataError(f"--out {out} is the --episodes file; pass another --out")
-    out = render(cfg, episode, out, dpi=args.dpi)
+    from bevbert_jax.navigate.plot import render_episode
+
+    out = render_episode(cfg, episode, out, dpi=args.dpi)
     print(f"wrote {out}")
     return 0

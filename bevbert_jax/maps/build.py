@@ -87,12 +87,12 @@ from bevbert_jax.errors import DataError
 from bevbert_jax.maps import check, metric
 from bevbert_jax.maps.records import FORMAT, MANIFEST, SHARD_PATTERN, VERSION, encode_record
 from bevbert_jax.maps.topo import TopoMap, topo_kwargs
+from bevbert_jax.world import inputs as inputs_lib
 from bevbert_jax.world import scenes as scenes_lib
 
 DEFAULT_SHARD_SIZE = 512
 RIGID_TOL = 1e-3  # |R^T R - I| and |det R - 1| tolerance of a camera-to-world pose
 POINT_CACHE = 1024  # lifted viewpoints kept (56 KB each)
-MAP_VIEW_HEADINGS = geometry.view_heading(geometry.HORIZON_VIEWS)  # [12] absolute radians
 
 
 # ---- the plan ---------------------------------------------------------------------------------
@@ -231,7 +231,9 @@ class RecordBuilder:
             )
         metric.check_depth(depth[None], f"scan {scan} viewpoint {vp}")
         valid = depth > 0
-        pts = metric.lift(depth[None], MAP_VIEW_HEADINGS[None], np.asarray(position)[None])[0]
+        pts = metric.lift(
+            depth[None], geometry.MAP_VIEW_HEADINGS[None], np.asarray(position)[None]
+        )[0]
         self._points[key] = (pts, valid)
         if len(self._points) > POINT_CACHE:
             self._points.popitem(last=False)
@@ -385,83 +387,6 @@ def check_data_sizes(config, sizes: dict[str, Any], split: str) -> None:
         )
 
 
-# ---- inputs from a config ---------------------------------------------------------------------
-@dataclasses.dataclass
-class Inputs:
-    """What a build reads; ``describe`` names the files (for the manifest and the hash)."""
-
-    items: list
-    scenes: Any
-    store: Any
-    describe: dict[str, Any]
-    objects: Any = None  # the object store (configs with objects)
-
-
-def data_paths(config) -> dict[str, Path]:
-    """The data folders a config points at (``data.*`` with their defaults under the root)."""
-    d = config.data
-    root = Path(d.root)
-    return dict(
-        root=root,
-        connectivity=Path(d.connectivity_dir) if d.connectivity_dir else root / "connectivity",
-        observations=Path(d.observations) if d.observations else root / "observations",
-        maps=Path(d.maps_dir) if d.maps_dir else root / default_maps_name(d.dataset),
-    )
-
-
-def default_maps_name(dataset: str) -> str:
-    """The maps folder's name under the data root: ``maps`` for R2R-style instructions (the
-    synthetic world's default, R2R), ``maps_<dataset>`` for the others, so that one world's
-    REVERIE and R2R maps do not collide."""
-    return "maps" if str(dataset) in ("synthetic", "r2r") else f"maps_{dataset}"
-
-
-def annotation_file(config, split: str) -> tuple[Path, str]:
-    """(annotation file, reader dataset name) of ``split`` for a config."""
-    from bevbert_jax.world import instructions
-
-    d = config.data
-    dataset = "r2r" if d.dataset == "synthetic" else str(d.dataset)
-    if d.annotations:
-        return Path(str(d.annotations).format(split=split)), dataset
-    return instructions.annotation_path(data_paths(config)["root"], dataset, split), dataset
-
-
-def load_inputs(config, split: str) -> Inputs:
-    """Annotations of ``split``, the navigation graphs and the observation store of a config."""
-    from bevbert_jax.world import instructions, observations, tokenizers
-
-    paths = data_paths(config)
-    ann, dataset = annotation_file(config, split)
-    items = instructions.load_annotations(
-        ann,
-        dataset=dataset,
-        tokenizer=tokenizers.tokenizer_from_config(config),
-        max_len=None,  # whole: build_maps cuts them to model.max_text_len and says how many
-    )
-    scenes = scenes_lib.Scenes(paths["connectivity"])
-    if not paths["observations"].exists():
-        raise DataError(
-            f"observation store {paths['observations']} does not exist; set "
-            "--config.data.observations or build the world first"
-        )
-    store = observations.open_store(paths["observations"])
-    ann_stat = ann.stat()
-    describe = dict(
-        annotations=str(ann.resolve()),
-        annotations_bytes=ann_stat.st_size,
-        connectivity=str(paths["connectivity"].resolve()),
-        observations=str(paths["observations"].resolve()),
-    )
-    objs = None
-    if batch.sizes(config)["O"]:
-        from bevbert_jax.world import objects as objects_lib
-
-        objs = objects_lib.open_objects(config)
-        describe.update(objs.describe(), objects=str(Path(objs.path).resolve()))
-    return Inputs(items, scenes, store, describe, objs)
-
-
 # ---- fingerprint ------------------------------------------------------------------------------
 def build_sizes(config) -> dict[str, Any]:
     """The batch sizes and conventions a build (and its reader) depends on."""
@@ -527,7 +452,7 @@ def build_maps(
     out_dir: str | os.PathLike,
     *,
     split: str = "train",
-    inputs: Inputs | None = None,
+    inputs: inputs_lib.Inputs | None = None,
     shard_size: int = DEFAULT_SHARD_SIZE,
     overwrite: bool = False,
     progress: bool = True,
@@ -557,7 +482,7 @@ def build_maps(
     from bevbert_jax.world import tokenizers
 
     out = Path(out_dir)
-    inputs = inputs if inputs is not None else load_inputs(config, split)
+    inputs = inputs if inputs is not None else inputs_lib.load_inputs(config, split)
     plan = make_plan(inputs.items)
     seen = data_sizes(plan, inputs.scenes)
     check_data_sizes(config, seen, split)  # before anything is written

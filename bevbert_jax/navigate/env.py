@@ -207,13 +207,13 @@ class NavEnv:
     @classmethod
     def from_config(cls, cfg) -> NavEnv:
         """The environment of a config: ``data.connectivity_dir`` / ``data.observations``
-        (defaults under ``data.root``, as :func:`bevbert_jax.maps.build.data_paths`), the
+        (defaults under ``data.root``, as :func:`bevbert_jax.world.inputs.data_paths`), the
         object store of :func:`bevbert_jax.world.objects.open_objects` when the batch layout
         has objects, and the feature sizes of ``model``."""
         from bevbert_jax import batch
-        from bevbert_jax.maps.build import data_paths
         from bevbert_jax.world import observations
         from bevbert_jax.world import scenes as scenes_lib
+        from bevbert_jax.world.inputs import data_paths
 
         paths = data_paths(cfg)
         scenes = scenes_lib.Scenes(paths["connectivity"])

@@ -36,6 +36,7 @@ import numpy as np
 from bevbert_jax import checkpoint, config_checks, config_lib, logs, parallel
 from bevbert_jax.config_lib import ConfigError
 from bevbert_jax.errors import DataError
+from bevbert_jax.world import inputs as inputs_lib
 
 log = logging.getLogger(__name__)
 
@@ -89,11 +90,10 @@ def check_fits(cfg, other, what: str) -> None:
 # ---- data -------------------------------------------------------------------------------------
 def load_split(cfg, split: str) -> tuple[list, list]:
     """(instruction items, :class:`~bevbert_jax.navigate.env.Episode` s) of one split."""
-    from bevbert_jax.maps import build
     from bevbert_jax.navigate import env as env_lib
     from bevbert_jax.world import instructions, tokenizers
 
-    ann, dataset = build.annotation_file(cfg, split)
+    ann, dataset = inputs_lib.annotation_file(cfg, split)
     items = instructions.load_annotations(
         ann,
         dataset=dataset,
@@ -111,10 +111,9 @@ def scoring_dataset(cfg) -> str:
 
 
 def _bboxes(cfg):
-    from bevbert_jax.maps import build
     from bevbert_jax.world import instructions
 
-    root = build.data_paths(cfg)["root"]
+    root = inputs_lib.data_paths(cfg)["root"]
     for name in ("BBoxes.json.gz", "BBoxes.json"):
         p = root / "REVERIE" / name
         if p.is_file():
@@ -428,6 +427,7 @@ def finetune(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) ->
     episodes of the iteration on its own device, the update is one data-parallel step over all
     of them, and validation episodes are split between the processes.
     """
+    from bevbert_jax import prepare
     from bevbert_jax.models import bevbert
     from bevbert_jax.navigate.env import NavEnv
     from bevbert_jax.navigate.policy import make_train_step
@@ -445,7 +445,7 @@ def finetune(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) ->
             f"data.train_splits={tuple(cfg.data.train_splits)}: fine-tuning reads one "
             "training split; give one"
         )
-    train_lib.ensure_world(cfg, progress=bool(cfg.log.progress), say=say)
+    prepare.ensure_world(cfg, progress=bool(cfg.log.progress), say=say)
     env = NavEnv.from_config(cfg)
     train_split = str(cfg.data.train_splits[0])
     train_items, train_eps = load_split(cfg, train_split)

@@ -26,6 +26,7 @@ import numpy as np
 from bevbert_jax import fileio
 from bevbert_jax.errors import DataError
 from bevbert_jax.evaluation.metrics import ERROR_MARGIN
+from bevbert_jax.world import inputs as inputs_lib
 
 if TYPE_CHECKING:
     from bevbert_jax.world.scenes import NavGraph
@@ -348,3 +349,20 @@ def draw_episode(
         return fileio.commit(tmp, out)
     finally:
         plt.close(fig)
+
+
+def render_episode(cfg, episode: dict, out, *, dpi: int = 120) -> Path:
+    """Draws ``episode`` over its scan's graph (and floor plan, in the synthetic world).
+
+    Args:
+      cfg: a config; its data paths give the graph and the synthetic house.
+      episode: an episode log dict (from :func:`load_episode` or a rollout).
+      out: the image path (its suffix picks the format).
+      dpi: dots per inch.
+
+    Returns:
+      The written image's path.
+    """
+    graph = inputs_lib.load_graph(cfg, episode["scan"])
+    house = find_house(inputs_lib.data_paths(cfg)["root"], episode["scan"], graph)
+    return draw_episode(episode, graph, out, house=house, dpi=dpi)

@@ -57,7 +57,6 @@ import optax
 from bevbert_jax import batch as batch_lib
 from bevbert_jax import geometry, parallel
 from bevbert_jax.maps import metric_jax
-from bevbert_jax.maps.build import MAP_VIEW_HEADINGS
 from bevbert_jax.models.layers import NEG_INF
 from bevbert_jax.models.pano import gather_nodes
 
@@ -211,7 +210,8 @@ def _kappa_map(cfg, grid, depth, pos, step: dict):
     depth [b, Kk, 12, G, G], pos [b, Kk, 3]), already gathered."""
     b, k = step["kappa_idx"].shape
     headings = jnp.broadcast_to(
-        jnp.asarray(MAP_VIEW_HEADINGS, jnp.float32), (b, k, len(MAP_VIEW_HEADINGS))
+        jnp.asarray(geometry.MAP_VIEW_HEADINGS, jnp.float32),
+        (b, k, len(geometry.MAP_VIEW_HEADINGS)),
     )
     feats, counts = metric_jax.build_metric_maps_jax(
         grid,

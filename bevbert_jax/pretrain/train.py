@@ -2,10 +2,8 @@
 
 ``train(cfg, workdir)`` is what ``bevbert-jax pretrain --config C --workdir W`` runs:
 
-1. **Data.** For the synthetic dataset the world is made under ``data.root`` if it is absent;
-   the maps of every train and validation split are built (or resumed, or repaired) under
-   ``data.maps_dir`` (default ``{root}/maps``). Real datasets must be built with ``build-maps``
-   first; their absence is an error that says so.
+1. **Data.** :func:`bevbert_jax.prepare.prepare_maps`: the synthetic world made where absent,
+   the maps of every train and validation split built (or resumed, or repaired).
 2. **State.** Where the run starts from is :func:`bevbert_jax.checkpoint.resume_source`'s order
    (the workdir's latest checkpoint > ``ckpt.resume`` > ``ckpt.init`` > scratch). A resumed run
    must have the saved config except for the keys of
@@ -37,88 +35,9 @@ from typing import Any
 import jax
 import numpy as np
 
-from bevbert_jax import checkpoint, config_lib, logs, parallel
-from bevbert_jax.errors import DataError
+from bevbert_jax import checkpoint, config_lib, logs, parallel, prepare
 
 log = logging.getLogger(__name__)
-
-
-# ---- data -----------------------------------------------------------------------------------
-
-
-def prepare_data(cfg, *, progress: bool = True, say: Callable[[str], None] = print) -> dict:
-    """The maps datasets of every train and validation split, made first where absent.
-
-    Returns:
-      ``{split: MapsDataset}`` for ``data.train_splits + eval.splits``.
-    """
-    from bevbert_jax.maps import build, dataset
-
-    paths = build.data_paths(cfg)
-    ensure_world(cfg, progress=progress, say=say)
-    out = {}
-    splits = list(dict.fromkeys(list(cfg.data.train_splits) + list(cfg.eval.splits)))
-    for split in splits:
-        folder = paths["maps"] / split
-        done = _complete(folder)
-        if not done:
-            say(f"building the {split} maps in {folder}")
-        build.build_maps(
-            cfg, folder, split=split, progress=progress and not done, log=say if not done else None
-        )
-        out[split] = dataset.open_maps(folder)
-    return out
-
-
-def ensure_world(cfg, *, progress: bool = True, say: Callable[[str], None] = print) -> None:
-    """Makes the synthetic world at ``data.root`` when the config asks for it (``data.make_world``)
-    and it is absent; refuses a missing data root, or a folder there that holds something else.
-    Pre-training and fine-tuning share it."""
-    from bevbert_jax.maps import build
-
-    root = build.data_paths(cfg)["root"]
-    if bool(cfg.data.make_world) and not (root / "world.json").is_file():
-        from bevbert_jax.world.synthetic.generate import default_workers, house_tasks, make_world
-
-        if root.exists() and any(root.iterdir()):
-            raise DataError(
-                f"data.root={str(root)!r} exists but holds no synthetic world "
-                "(no world.json); point --config.data.root at a world, or at a new "
-                "folder where the world is made"
-            )
-        say(f"making the synthetic world in {root} (absent)")
-        houses = len(house_tasks(cfg.world))
-        make_world(cfg, root, workers=default_workers(houses), progress=progress, log=say)
-    elif not root.exists():
-        raise DataError(
-            f"data.root={str(root)!r} does not exist; point --config.data.root at "
-            "the dataset's folder (see README: where real data goes)"
-        )
-
-
-def _prepare_data_once(cfg, lead: bool, say: Callable[[str], None]) -> dict:
-    """:func:`prepare_data` by process 0 first, the others after it (a barrier), so that
-    processes sharing a filesystem do not write the same world and maps at once; on a host
-    without process 0's files the others then make their own (the same, deterministic)."""
-    if jax.process_count() == 1:
-        return prepare_data(cfg, progress=bool(cfg.log.progress), say=say)
-    from jax.experimental import multihost_utils
-
-    if lead:
-        datasets = prepare_data(cfg, progress=bool(cfg.log.progress), say=say)
-    multihost_utils.sync_global_devices("bevbert_jax.prepare_data")
-    if not lead:
-        datasets = prepare_data(cfg, progress=False, say=say)
-    return datasets
-
-
-def _complete(folder: Path) -> bool:
-    import json
-
-    try:
-        return bool(json.loads((folder / "manifest.json").read_text()).get("complete"))
-    except (OSError, ValueError):
-        return False
 
 
 # ---- state ----------------------------------------------------------------------------------
@@ -192,7 +111,7 @@ def train(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) -> di
             "pre-training reads one training split; give one"
         )
     mesh = parallel.make_mesh(cfg)
-    datasets = _prepare_data_once(cfg, lead, say)
+    datasets = prepare.prepare_maps_once(cfg, lead, say)
     model = bevbert.from_config(cfg)
     steps = TrainSteps(cfg, model, mesh)
     rng = jax.random.key(int(cfg.seed))
