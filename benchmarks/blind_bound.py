@@ -84,13 +84,13 @@ def main(argv=None) -> int:
     ap.add_argument("--splits", default="val_seen,val_unseen")
     args = ap.parse_args(argv)
     from bevbert_jax import config_lib
-    from bevbert_jax.errors import DataError
+    from bevbert_jax.errors import ConfigError, DataError
 
     try:
         cfg = config_lib.load_config(args.config, [f"data.root={args.data_root}"], stage="finetune")
         lo, hi = path_prior(cfg)
         rows = bound(cfg, [s for s in args.splits.split(",") if s], lo, hi)
-    except (config_lib.ConfigError, DataError, FileNotFoundError, ValueError) as e:
+    except (ConfigError, DataError, FileNotFoundError, ValueError) as e:
         print(f"blind_bound: {e}", file=sys.stderr)
         return 2
     print(f"paths of {lo}..{hi} edges\n")

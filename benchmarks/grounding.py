@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from bevbert_jax import checkpoint, config_lib
-    from bevbert_jax.errors import DataError
+    from bevbert_jax.errors import ConfigError, DataError
     from bevbert_jax.maps import build
     from bevbert_jax.maps.dataset import open_maps
     from bevbert_jax.models import bevbert
@@ -48,7 +48,7 @@ def main(argv=None) -> int:
             cfg = config_lib.from_json_dict(config_lib.to_json_dict(cfg))
             config_lib.apply_override(cfg, "data.root", args.data_root)
         ds = open_maps(build.data_paths(cfg)["maps"] / args.split)
-    except (DataError, config_lib.ConfigError, OSError) as e:
+    except (DataError, ConfigError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     model = bevbert.from_config(cfg, tasks=("hsap",))

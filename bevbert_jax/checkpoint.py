@@ -38,8 +38,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from bevbert_jax import config_lib, fileio
-from bevbert_jax.config_lib import ConfigError
-from bevbert_jax.errors import DataError
+from bevbert_jax.errors import ConfigError, DataError
 
 CHECKPOINT_DIR = "checkpoints"  # W/checkpoints/<step>/{state,data,config}
 ITEMS = ("state", "data", "config")

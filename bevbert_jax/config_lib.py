@@ -21,11 +21,11 @@ from typing import Any
 
 import ml_collections
 
+# ConfigError is defined in errors.py; ``config_lib.ConfigError`` (this import) keeps working
+# for one release for code outside the package that catches it by its old name.
+from bevbert_jax.errors import ConfigError
+
 PACKAGED_CONFIG_DIR = Path(__file__).resolve().parent / "configs"
-
-
-class ConfigError(ValueError):
-    """A config that cannot be used; the message says what to change."""
 
 
 def resolve_config_path(name: str) -> Path:

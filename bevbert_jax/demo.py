@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from bevbert_jax import config_lib, fileio
+from bevbert_jax.errors import ConfigError
 
 TABLE_METRICS = ("sr", "spl", "ndtw", "ne")
 AGENTS = (
@@ -65,7 +66,7 @@ def stage_overrides(overrides: Sequence[str], stage: str) -> list[str]:
         head, _, rest = key.partition(".")
         if head in STAGE_PREFIXES:
             if not rest:
-                raise config_lib.ConfigError(
+                raise ConfigError(
                     f"--config.{key}: name a key after '{head}.', e.g. {head}.optim.lr=1e-5"
                 )
             if head == stage:

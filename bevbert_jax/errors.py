@@ -2,6 +2,8 @@
 
 ``DataError`` is bad input (a missing file, a malformed JSON, a viewpoint not in the graph): its
 message names the file or item and says what to do. The CLI prints it as one line and exits 2.
+``ConfigError`` is a config that cannot be used; it lives here, below ``config_lib``,
+``config_checks`` and ``configs/``, so that each of them can raise it without importing another.
 """
 
 from __future__ import annotations
@@ -9,6 +11,10 @@ from __future__ import annotations
 
 class DataError(ValueError):
     """Bad input data; the message names the offending file/item and the fix."""
+
+
+class ConfigError(ValueError):
+    """A config that cannot be used; the message says what to change."""
 
 
 class LaunchError(RuntimeError):

@@ -181,12 +181,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv is None:  # the command itself (not a call from Python)
         _restart_with_hugepages()
     from bevbert_jax import config_lib
-    from bevbert_jax.errors import DataError, LaunchError
+    from bevbert_jax.errors import ConfigError, DataError, LaunchError
 
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         rest, overrides = config_lib.split_config_args(argv)
-    except config_lib.ConfigError as e:
+    except ConfigError as e:
         print(f"bevbert-jax: error: {e}", file=sys.stderr)
         return 2
     first = next((a for a in rest if not a.startswith("-")), None)
@@ -207,7 +207,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return code
     except BrokenPipeError:
         return _quiet_broken_pipe()
-    except config_lib.ConfigError as e:
+    except ConfigError as e:
         print(f"bevbert-jax {args.command}: error: {e}", file=sys.stderr)
         return 2
     except (DataError, LaunchError) as e:

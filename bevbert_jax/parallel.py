@@ -37,9 +37,8 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from bevbert_jax import config_checks
-from bevbert_jax.config_lib import ConfigError
 from bevbert_jax.configs import common
-from bevbert_jax.errors import LaunchError
+from bevbert_jax.errors import ConfigError, LaunchError
 
 # ---- multi-host start ------------------------------------------------------------------------
 

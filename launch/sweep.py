@@ -51,10 +51,11 @@ def expand(config: str, command: str, workdir: str, extra: list[str]) -> list[li
     them); a ConfigError names each run that fails.
     """
     from bevbert_jax import config_lib
+    from bevbert_jax.errors import ConfigError
 
     module, _ = config_lib.load_module(config)
     if not hasattr(module, "sweep"):
-        raise config_lib.ConfigError(f"{config} has no sweep(add) function")
+        raise ConfigError(f"{config} has no sweep(add) function")
     runs: list[dict] = []
     module.sweep(lambda **kw: runs.append(kw))
     # a bad extra override is one error, not one per run
@@ -71,12 +72,12 @@ def expand(config: str, command: str, workdir: str, extra: list[str]) -> list[li
         try:
             clash = sorted(set(kw) & extra_keys)
             if clash:
-                raise config_lib.ConfigError(
+                raise ConfigError(
                     f"the extra overrides set {', '.join(clash)}, which "
                     "this run sweeps; drop them or the run"
                 )
             _load(config, overrides + list(extra), command, Path(workdir) / name)
-        except config_lib.ConfigError as e:
+        except ConfigError as e:
             failed.append(
                 f"run {i + 1}/{len(runs)} {name} ({' '.join(overrides)}): "
                 + str(e).replace("\n", "\n    ")
@@ -86,7 +87,7 @@ def expand(config: str, command: str, workdir: str, extra: list[str]) -> list[li
         cmd += [f"--config.{o}" for o in overrides] + [f"--{e}" for e in extra]
         cmds.append(cmd)
     if failed:
-        raise config_lib.ConfigError(
+        raise ConfigError(
             f"{len(failed)} of {len(runs)} runs of the sweep of {config} "
             "have invalid configs (nothing was run):\n  " + "\n  ".join(failed)
         )
@@ -107,6 +108,7 @@ def _text(v) -> str:
 
 def main(argv=None) -> int:
     from bevbert_jax import config_lib
+    from bevbert_jax.errors import ConfigError
 
     rest, extra = config_lib.split_config_args(sys.argv[1:] if argv is None else argv)
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -117,7 +119,7 @@ def main(argv=None) -> int:
     a = p.parse_args(rest)
     try:
         cmds = expand(a.config, a.command, a.workdir, extra)
-    except config_lib.ConfigError as e:
+    except ConfigError as e:
         print(f"sweep: error: {e}", file=sys.stderr)
         return 2
     for cmd in cmds:

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from bevbert_jax import config_lib, demo
+from bevbert_jax.errors import ConfigError
 from bevbert_jax.world import scenes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,9 +76,9 @@ def test_a_demo_grid_takes_extra_overrides_for_one_stage(tmp_path):
         pre, ft = demo.configs(str(path), overrides, Path(rest[4]))
         assert (pre.model.feat_dropout, ft.model.feat_dropout) == (0.0, 0.4)
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # validating writes nothing
-    with pytest.raises(config_lib.ConfigError, match="sweeps"):
+    with pytest.raises(ConfigError, match="sweeps"):
         sweep.expand(str(path), "demo", str(tmp_path), ["config.finetune.maps.kappa=2"])
-    with pytest.raises(config_lib.ConfigError, match="unknown config key"):
+    with pytest.raises(ConfigError, match="unknown config key"):
         sweep.expand(str(path), "pretrain", str(tmp_path), extra)  # one stage: no prefixes
 
 
@@ -450,11 +451,11 @@ def test_demo_overrides_reach_one_stage_with_its_prefix(tmp_path):
     assert float(pre.optim.lr) == float(ft.optim.lr) == 2e-4  # a plain key reaches both
     _, ft = demo.configs(cfg, ["finetune.optim.lr=3e-5", "optim.lr=2e-4"], tmp_path)
     assert float(ft.optim.lr) == 3e-5  # the stage's own override wins
-    with pytest.raises(config_lib.ConfigError, match="name a key after 'finetune.'"):
+    with pytest.raises(ConfigError, match="name a key after 'finetune.'"):
         demo.configs(cfg, ["finetune=3"], tmp_path)
-    with pytest.raises(config_lib.ConfigError, match="optim.lrr"):
+    with pytest.raises(ConfigError, match="optim.lrr"):
         demo.configs(cfg, ["finetune.optim.lrr=3"], tmp_path)
-    with pytest.raises(config_lib.ConfigError):  # refused before anything is written
+    with pytest.raises(ConfigError):  # refused before anything is written
         demo.run(cfg, ["finetune=3"], tmp_path / "w", say=lambda _: None)
     assert not (tmp_path / "w").exists()
 

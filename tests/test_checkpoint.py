@@ -17,7 +17,7 @@ from jax.sharding import PartitionSpec as P
 from bevbert_jax import checkpoint as ck
 from bevbert_jax import config_lib
 from bevbert_jax import main as cli
-from bevbert_jax.errors import DataError
+from bevbert_jax.errors import ConfigError, DataError
 
 # hand-counted: dense kernel 4*3 + bias 3 + emb 16*2
 STATE_PARAM_COUNT = 12 + 3 + 32
@@ -155,7 +155,7 @@ def test_different_config_is_refused_naming_the_key(tmp_path, mesh):
     with ck.Checkpoints(ck.checkpoint_dir(tmp_path)) as c:
         saved = c.restore_config()
     changed = make_cfg(**{"optim.lr": 0.002, "schedule.total_steps": 40})
-    with pytest.raises(config_lib.ConfigError) as e:
+    with pytest.raises(ConfigError) as e:
         ck.check_same_config(saved, changed)
     msg = str(e.value)
     assert "optim.lr: 0.001 -> 0.002" in msg
@@ -169,7 +169,7 @@ def test_different_config_is_refused_naming_the_key(tmp_path, mesh):
     # a key the saved config lacks is a difference too
     saved_less = json.loads(json.dumps(saved))
     del saved_less["model"]["gasa"]
-    with pytest.raises(config_lib.ConfigError, match=r"model.gasa: <absent> -> true"):
+    with pytest.raises(ConfigError, match=r"model.gasa: <absent> -> true"):
         ck.check_same_config(saved_less, make_cfg())
 
 
@@ -378,5 +378,5 @@ def test_a_config_saved_before_a_key_existed_still_loads_and_resumes():
     assert back.demo.seeds == 3 and back.agent.blind is False and back.optim.lr == 0.125
     assert ck.check_same_config(old, cfg) == []
     changed = config_lib.load_config("tiny", ["optim.lr=0.125", "agent.blind=True"])
-    with pytest.raises(config_lib.ConfigError, match="agent.blind: <absent> -> true"):
+    with pytest.raises(ConfigError, match="agent.blind: <absent> -> true"):
         ck.check_same_config(old, changed)

@@ -17,6 +17,7 @@ import pytest
 
 from bevbert_jax import config_lib
 from bevbert_jax import main as cli
+from bevbert_jax.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = [
@@ -492,7 +493,7 @@ def test_kappa_beyond_max_kappa_nodes_is_refused(capsys):
         "raise maps.max_kappa_nodes to 8",
         "lower maps.kappa to 5",
     )
-    with pytest.raises(config_lib.ConfigError, match="max_kappa_nodes=3"):
+    with pytest.raises(ConfigError, match="max_kappa_nodes=3"):
         config_lib.load_config("tiny", ["maps.kappa=3"])  # 4 nodes on a 4-step walk
     assert config_lib.load_config("tiny", ["maps.kappa=2"]).maps.kappa == 2
     # a walk shorter than kappa never reaches more nodes than it has

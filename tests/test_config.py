@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from bevbert_jax import config_lib
+from bevbert_jax.errors import ConfigError
 from bevbert_jax.main import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,7 +33,7 @@ def test_packaged_name_resolves_like_path():
 
 
 def test_unknown_key_lists_valid_keys():
-    with pytest.raises(config_lib.ConfigError) as e:
+    with pytest.raises(ConfigError) as e:
         config_lib.load_config("tiny", ["maps.kapa=1"])
     assert "maps.kapa" in str(e.value) and "maps.kappa" in str(e.value)
 
@@ -56,7 +57,7 @@ def test_types_are_kept():
     assert isinstance(c.maps.cell_size, float) and c.maps.cell_size == 1.0
     assert c.model.remat is True
     assert tuple(c.tasks.names) == ("mlm", "hsap")
-    with pytest.raises(config_lib.ConfigError, match="integer"):
+    with pytest.raises(ConfigError, match="integer"):
         config_lib.load_config("tiny", ["maps.kappa=one"])
 
 
@@ -71,24 +72,24 @@ def test_types_are_kept():
     ],
 )
 def test_validation_messages(override, needle):
-    with pytest.raises(config_lib.ConfigError, match=needle):
+    with pytest.raises(ConfigError, match=needle):
         config_lib.load_config("tiny", [override])
 
 
 def test_validation_reports_every_problem():
-    with pytest.raises(config_lib.ConfigError) as e:
+    with pytest.raises(ConfigError) as e:
         config_lib.load_config("tiny", ["maps.map_scale=8", "maps.kappa=-1"])
     assert "map_scale" in str(e.value) and "kappa" in str(e.value)
 
 
 def test_missing_config_file_names_choices():
-    with pytest.raises(config_lib.ConfigError, match="synthetic"):
+    with pytest.raises(ConfigError, match="synthetic"):
         config_lib.load_config("configs/nope.py")
 
 
 def test_a_config_json_is_refused_as_not_a_python_config(tmp_path):
     path = config_lib.write_config(config_lib.load_config("tiny"), tmp_path / "wd")
-    with pytest.raises(config_lib.ConfigError, match="is not a Python config") as e:
+    with pytest.raises(ConfigError, match="is not a Python config") as e:
         config_lib.load_config(str(path))
     assert "not found" not in str(e.value)
 

@@ -11,6 +11,7 @@ import jax
 import pytest
 
 from bevbert_jax import config_checks, config_lib, registry
+from bevbert_jax.errors import ConfigError
 from bevbert_jax.main import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -58,7 +59,7 @@ def test_sweep_fails_before_running_and_names_the_run(tmp_path):
         "    add(**{'model.map_variant': 'topo'})\n"
     )  # tiny's tasks have msi
     sweep = _sweep_module()
-    with pytest.raises(config_lib.ConfigError) as e:
+    with pytest.raises(ConfigError) as e:
         sweep.expand(str(cfg), "pretrain", "runs/x", [])
     msg = str(e.value)
     assert "run 2/2 map_variant=topo" in msg and "msi" in msg and "run 1/2" not in msg
@@ -70,11 +71,11 @@ def test_sweep_fails_before_running_and_names_the_run(tmp_path):
         ["config.tasks.names=('mlm','hsap')", "config.tasks.ratios=(1,1)"],
     )
     assert len(cmds) == 2 and all("--config.tasks.ratios=(1,1)" in c for c in cmds)
-    with pytest.raises(config_lib.ConfigError, match="max_kappa_nodes=0"):
+    with pytest.raises(ConfigError, match="max_kappa_nodes=0"):
         sweep.expand(str(cfg), "pretrain", "runs/x", ["config.maps.max_kappa_nodes=0"])
-    with pytest.raises(config_lib.ConfigError, match="set maps.kappa, which this run sweeps"):
+    with pytest.raises(ConfigError, match="set maps.kappa, which this run sweeps"):
         sweep.expand(str(cfg), "pretrain", "runs/x", ["config.maps.kappa=1"])
-    with pytest.raises(config_lib.ConfigError, match="contradictory"):
+    with pytest.raises(ConfigError, match="contradictory"):
         sweep.expand(
             str(cfg), "pretrain", "runs/x", ["config.model.map_scale=5", "config.maps.map_scale=9"]
         )
@@ -93,14 +94,14 @@ def test_a_deleted_key_is_reported_not_skipped():
     cfg = _unlocked_tiny()
     del cfg.maps["max_kappa_nodes"]
     cfg.maps.gasa_distances = "bogus"
-    with pytest.raises(config_lib.ConfigError, match="maps.max_kappa_nodes"):
+    with pytest.raises(ConfigError, match="maps.max_kappa_nodes"):
         config_lib.validate(cfg)
 
 
 def test_a_missing_group_is_one_clear_message():
     cfg = _unlocked_tiny()
     del cfg["world"]
-    with pytest.raises(config_lib.ConfigError) as e:
+    with pytest.raises(ConfigError) as e:
         config_lib.validate(cfg)
     assert str(e.value).count("\n") == 0 and "no 'world' group" in str(e.value)
 
@@ -133,7 +134,7 @@ def test_a_bug_in_a_check_raises(monkeypatch):
     ],
 )
 def test_config_command_rejects_what_the_model_rejects(override, needle, capsys):
-    with pytest.raises(config_lib.ConfigError) as e:
+    with pytest.raises(ConfigError) as e:
         config_lib.load_config("tiny", [override])
     msg = str(e.value)
     assert "\n" not in msg and needle in msg, msg  # one line, no crash
@@ -149,23 +150,23 @@ def test_model_checks_live_in_config_checks():
     d = config_lib.to_json_dict(config_lib.load_config("tiny"))
     d["model"]["map_scale"] = 9
     cfg = config_lib.from_json_dict(d)
-    with pytest.raises(config_lib.ConfigError, match="model.map_scale=9 != maps.map_scale=7"):
+    with pytest.raises(ConfigError, match="model.map_scale=9 != maps.map_scale=7"):
         config_lib.validate(cfg)
-    with pytest.raises(config_lib.ConfigError, match="model.map_scale=9 != maps.map_scale=7"):
+    with pytest.raises(ConfigError, match="model.map_scale=9 != maps.map_scale=7"):
         bevbert.from_config(cfg)
-    with pytest.raises(config_lib.ConfigError, match="has og, which needs .*objects"):
+    with pytest.raises(ConfigError, match="has og, which needs .*objects"):
         bevbert.from_config(
             config_lib.load_config("tiny", ["model.map_variant=metric"]), tasks=("hsap", "og")
         )
 
 
 def test_tied_overrides_conflict_unless_equal():
-    with pytest.raises(config_lib.ConfigError) as e:
+    with pytest.raises(ConfigError) as e:
         config_lib.load_config("tiny", ["model.map_scale=11", "maps.map_scale=31"])
     assert "model.map_scale=11" in str(e.value) and "maps.map_scale=31" in str(e.value)
     c = config_lib.load_config("tiny", ["model.map_scale=11", "maps.map_scale=11"])
     assert c.model.map_scale == c.maps.map_scale == 11
-    with pytest.raises(config_lib.ConfigError, match="model.max_text_len=20.*data.max_instr"):
+    with pytest.raises(ConfigError, match="model.max_text_len=20.*data.max_instr"):
         config_lib.load_config("tiny", ["model.max_text_len=20", "data.max_instr_len=22"])
     # the same key twice: the later value wins, and a later unrelated key does not trip
     c = config_lib.load_config(

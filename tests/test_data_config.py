@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 
 from bevbert_jax import config_lib
-from bevbert_jax.config_lib import ConfigError
-from bevbert_jax.errors import DataError
+from bevbert_jax.errors import ConfigError, DataError
 from bevbert_jax.maps import build
 from bevbert_jax.world import instructions, observations, scenes, tokenizers
 

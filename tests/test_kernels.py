@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from bevbert_jax import checkpoint, config_lib, testing
-from bevbert_jax.config_lib import ConfigError
+from bevbert_jax.errors import ConfigError
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.models import layers
 from bevbert_jax.pretrain.losses import reduce_loss, task_losses

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from bevbert_jax import config_checks, config_lib, parallel, testing
-from bevbert_jax.config_lib import ConfigError
+from bevbert_jax.errors import ConfigError
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.pretrain import metrics as E
 

@@ -13,7 +13,7 @@ from flax import traverse_util
 from jax.sharding import PartitionSpec as P
 
 from bevbert_jax import config_checks, config_lib, convert, parallel, testing
-from bevbert_jax.errors import DataError
+from bevbert_jax.errors import ConfigError, DataError
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.pretrain import step as S
 from bevbert_jax.pretrain.optim import lr_schedule
@@ -160,26 +160,26 @@ def test_one_compilation_per_task_over_a_mixed_run(run8):
 
 def test_mesh_or_batch_mismatch_is_a_config_error_naming_the_keys():
     cfg = _cfg("mesh.data=2", "mesh.model=2")  # valid alone; 4 != 8 devices
-    with pytest.raises(config_lib.ConfigError) as e:
+    with pytest.raises(ConfigError) as e:
         parallel.make_mesh(cfg)
     msg = str(e.value)
     assert "mesh.data=2" in msg and "mesh.model=2" in msg and "8 devices" in msg
     cfg = _cfg("batch_size=12")  # data=-1 -> 8 devices; 12 % 8
-    with pytest.raises(config_lib.ConfigError, match=r"batch_size=12 .*mesh\.data=-1 -> 8"):
+    with pytest.raises(ConfigError, match=r"batch_size=12 .*mesh\.data=-1 -> 8"):
         parallel.make_mesh(cfg)
     cfg = _cfg("mesh.model=3")  # 8 devices do not split into model axis 3
-    with pytest.raises(config_lib.ConfigError, match="mesh.model=3"):
+    with pytest.raises(ConfigError, match="mesh.model=3"):
         parallel.make_mesh(cfg)
     # a fixed data axis that does not divide the batch is caught before any device is known
     with pytest.raises(
-        config_lib.ConfigError,
+        ConfigError,
         match=r"batch_size=8 is not divisible by "
         r"mesh\.data=3",
     ):
         _cfg("mesh.data=3")
-    with pytest.raises(config_lib.ConfigError, match="at most one axis may be -1"):
+    with pytest.raises(ConfigError, match="at most one axis may be -1"):
         _cfg("mesh.model=-1")
-    with pytest.raises(config_lib.ConfigError, match=r"param_rules\[0\].*names axis 'fsdp'"):
+    with pytest.raises(ConfigError, match=r"param_rules\[0\].*names axis 'fsdp'"):
         _cfg("mesh.param_rules=(('.*', ('fsdp',)),)")
     assert not config_checks.mesh_problems(_cfg("mesh.data=4", "mesh.model=2"), 8)
 
@@ -227,11 +227,11 @@ def test_param_rules_shard_a_matching_param_over_model(run8):
     kernel = state.params["text"]["layer_0"]["ffn"]["inter"]["kernel"]
     assert kernel.sharding.spec == P(None, "model") and not kernel.sharding.is_fully_replicated
     np.testing.assert_allclose(float(m["loss"]), run8_ref_loss(run8), rtol=2e-5)
-    with pytest.raises(config_lib.ConfigError, match="does not divide"):
+    with pytest.raises(ConfigError, match="does not divide"):
         parallel.param_shardings(
             mesh, {"w": jax.ShapeDtypeStruct((3, 5), np.float32)}, ((".*", (None, "model")),)
         )
-    with pytest.raises(config_lib.ConfigError, match="match no rule for w"):
+    with pytest.raises(ConfigError, match="match no rule for w"):
         parallel.param_shardings(mesh, {"w": jax.ShapeDtypeStruct((4,), np.float32)}, (("v", ()),))
 
 

@@ -10,7 +10,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
 from bevbert_jax import config_lib
-from bevbert_jax.errors import DataError
+from bevbert_jax.errors import ConfigError, DataError
 from bevbert_jax.main import main
 from bevbert_jax.world import instructions, observations, scenes, synthetic
 
@@ -211,13 +211,13 @@ def test_files_in_the_real_formats(world):
     ],
 )
 def test_impossible_configs_fail_validation(override, needle):
-    with pytest.raises(config_lib.ConfigError, match=needle):
+    with pytest.raises(ConfigError, match=needle):
         config_lib.load_config("synthetic", override)
 
 
 def test_path_length_beyond_the_graph_says_what_to_change():
     wc = tiny_cfg("world.path_min_edges=40", "world.path_max_edges=45").world
-    with pytest.raises(config_lib.ConfigError, match="lower world.path_min_edges"):
+    with pytest.raises(ConfigError, match="lower world.path_min_edges"):
         synthetic.process_house(wc, 0, ("train",))
 
 

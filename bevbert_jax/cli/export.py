@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 
-from bevbert_jax.config_lib import ConfigError
+from bevbert_jax.errors import ConfigError
 
 
 def add_arguments(p) -> None:

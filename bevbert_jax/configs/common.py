@@ -294,7 +294,7 @@ def apply_sharding(c: ml_collections.ConfigDict, arg: str | None) -> str:
     name, rest = split_variant(arg, "sharding")
     if name:
         if name not in PARAM_RULES:
-            from bevbert_jax.config_lib import ConfigError  # noqa: PLC0415 - no import cycle
+            from bevbert_jax.errors import ConfigError  # noqa: PLC0415 - no import cycle
 
             raise ConfigError(f"sharding={name}: use one of {', '.join(sorted(PARAM_RULES))}")
         c.mesh.param_rules = PARAM_RULES[name]

@@ -7,6 +7,7 @@ objects with MLM, MRC, HSAP and OG (:func:`bevbert_jax.configs.common.synthetic_
 
 from bevbert_jax import config_lib
 from bevbert_jax.configs import common
+from bevbert_jax.errors import ConfigError
 
 
 def get_config(arg=None):
@@ -67,7 +68,7 @@ def get_config(arg=None):
         common.synthetic_reverie(c)
         c.model.max_objects = 20
     elif dataset not in ("", "synthetic"):
-        raise config_lib.ConfigError(
+        raise ConfigError(
             f"configs/synthetic.py:dataset={dataset}: use "
             "dataset=reverie (or leave it out: R2R-style)"
         )
@@ -75,9 +76,7 @@ def get_config(arg=None):
     if stage == "finetune":
         synthetic_finetune(c)
     elif stage not in ("", "pretrain"):
-        raise config_lib.ConfigError(
-            f"configs/synthetic.py:stage={stage}: use pretrain or finetune"
-        )
+        raise ConfigError(f"configs/synthetic.py:stage={stage}: use pretrain or finetune")
     return config_lib.apply_arg(c, arg, common.ALIASES)
 
 

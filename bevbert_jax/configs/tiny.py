@@ -6,6 +6,7 @@ Usage: ``--config configs/tiny.py`` (variants: ``configs/tiny.py:kappa=2,map_sca
 
 from bevbert_jax import config_lib
 from bevbert_jax.configs import common
+from bevbert_jax.errors import ConfigError
 
 
 def get_config(arg=None):
@@ -23,7 +24,7 @@ def get_config(arg=None):
     if dataset == "reverie":
         common.synthetic_reverie(c)
     elif dataset not in ("", "synthetic"):
-        raise config_lib.ConfigError(
+        raise ConfigError(
             f"configs/tiny.py:dataset={dataset}: use dataset=reverie (or leave it out)"
         )
     c.data.make_world = True  # the built-in world: made where absent
@@ -44,7 +45,7 @@ def get_config(arg=None):
             c.tasks.ratios = (1, 1)
             c.eval.best_metric = "eval/val_unseen/sr+rgs"
     elif stage not in ("", "pretrain"):
-        raise config_lib.ConfigError(f"configs/tiny.py:stage={stage}: use pretrain or finetune")
+        raise ConfigError(f"configs/tiny.py:stage={stage}: use pretrain or finetune")
     return config_lib.apply_arg(c, arg, common.ALIASES)
 
 

@@ -474,7 +474,7 @@ def from_config(config, tasks: Sequence[str] | None = None, dtype: str | None = 
       dtype: override ``config.model.dtype``.
     """
     from bevbert_jax import config_checks  # noqa: PLC0415
-    from bevbert_jax.config_lib import ConfigError  # noqa: PLC0415
+    from bevbert_jax.errors import ConfigError  # noqa: PLC0415
 
     m = config.model
     tasks = tuple(config.tasks.names if tasks is None else tasks)

@@ -34,8 +34,7 @@ import jax
 import numpy as np
 
 from bevbert_jax import checkpoint, config_checks, config_lib, logs, parallel
-from bevbert_jax.config_lib import ConfigError
-from bevbert_jax.errors import DataError
+from bevbert_jax.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 

@@ -38,7 +38,7 @@ import jax
 import numpy as np
 
 from bevbert_jax import checkpoint, config_lib, logs, parallel
-from bevbert_jax.errors import DataError
+from bevbert_jax.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
 
@@ -187,7 +187,7 @@ def train(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) -> di
     workdir = Path(workdir)
     lead = jax.process_index() == 0
     if len(cfg.data.train_splits) != 1:
-        raise config_lib.ConfigError(
+        raise ConfigError(
             f"data.train_splits={tuple(cfg.data.train_splits)}: "
             "pre-training reads one training split; give one"
         )

@@ -317,7 +317,7 @@ def tokenizer_from_config(cfg) -> BertTokenizer | SentencePieceTokenizer:
       ConfigError: the tokenizer has more ids than ``model.vocab_size`` or another pad id than
         ``model.pad_token_id``.
     """
-    from bevbert_jax.config_lib import ConfigError
+    from bevbert_jax.errors import ConfigError
 
     path = tokenizer_file(cfg)
     tok = SentencePieceTokenizer(path) if path.suffix == ".model" else BertTokenizer(path)

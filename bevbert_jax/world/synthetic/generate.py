@@ -56,7 +56,8 @@ import numpy as np
 
 from bevbert_jax import fileio
 from bevbert_jax.config_checks import check_world
-from bevbert_jax.config_lib import ConfigError, to_json_dict
+from bevbert_jax.config_lib import to_json_dict
+from bevbert_jax.errors import ConfigError
 
 if TYPE_CHECKING:
     from bevbert_jax.world.scenes import NavGraph
