@@ -13,9 +13,13 @@ Enumerated values (tasks, variants, GASA modes, ...) come from :mod:`bevbert_jax
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable, Iterable, Iterator, Sequence
 
+import ml_collections
+
 from bevbert_jax import registry
+from bevbert_jax.configs import base
 
 Check = Callable[[object], Iterable[str]]
 
@@ -33,7 +37,6 @@ def _positive(group, prefix: str, keys: Sequence[str], low: int = 1) -> Iterator
 
 # ---- structure ----------------------------------------------------------------------------------
 def _keys(cfg, prefix: str = "") -> dict[str, object]:
-    import ml_collections  # noqa: PLC0415
 
     out = {}
     for k, v in cfg.items():
@@ -47,11 +50,9 @@ def _keys(cfg, prefix: str = "") -> dict[str, object]:
 def check_structure(c) -> Iterator[str]:
     """Groups and keys of the base config that ``c`` lacks (a renamed key is reported here,
     instead of making a check fail or be skipped)."""
-    from bevbert_jax.configs import common  # noqa: PLC0415
-
-    base = common.base_config()
+    defaults = base.base_config()
     absent = {"group": [], "key": []}
-    for group, value in base.items():
+    for group, value in defaults.items():
         if group not in c:
             absent["group" if hasattr(value, "items") else "key"].append(repr(group))
     if absent["group"] or absent["key"]:  # one message for all (a config of another program)
@@ -64,7 +65,7 @@ def check_structure(c) -> Iterator[str]:
             f"the config has no {what}; build configs from "
             "bevbert_jax.configs.common.base_config() (it defines every group)"
         )
-    for group, value in base.items():
+    for group, value in defaults.items():
         if group not in c:
             continue
         if not hasattr(value, "items"):
@@ -267,7 +268,6 @@ def check_mesh(c) -> Iterator[str]:
     """What the mesh group says on its own (the device count is checked by
     :func:`mesh_problems` when the devices are known): axis sizes, the global batch against a
     fixed data axis, and the parameter sharding rules."""
-    import re  # noqa: PLC0415
 
     sizes = list(_mesh_sizes(c))
     yield from sizes

@@ -21,6 +21,9 @@ from typing import Any
 
 import ml_collections
 
+from bevbert_jax import config_checks
+from bevbert_jax.configs import base
+
 # ConfigError is defined in errors.py; ``config_lib.ConfigError`` (this import) keeps working
 # for one release for code outside the package that catches it by its old name.
 from bevbert_jax.errors import ConfigError
@@ -139,12 +142,6 @@ def _valid_keys(cfg: ml_collections.ConfigDict, prefix: str = "") -> list[str]:
     return out
 
 
-def _variant_aliases() -> dict[str, str]:
-    from bevbert_jax.configs import common  # noqa: PLC0415 - imports only ml_collections
-
-    return dict(common.ALIASES)
-
-
 def close_keys(
     dotted: str, keys: Sequence[str], aliases: dict[str, str] | None = None, n: int = 3
 ) -> list[str]:
@@ -178,7 +175,7 @@ def unknown_key_message(
     if close:
         msg += f"; did you mean {' or '.join(close)}?"
     msg += f" ({len(keys)} keys: bevbert-jax config --config CONFIG lists them"
-    names = aliases if variant else _variant_aliases()
+    names = aliases if variant else base.ALIASES
     if variant:
         msg += f"; short names: {', '.join(f'{a}={b}' for a, b in names.items())})"
     else:
@@ -331,8 +328,6 @@ def validate(cfg: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     Nothing is skipped: a config that lacks a group or key is reported as such, and a check
     that raises (a bug in the check) propagates.
     """
-    from bevbert_jax import config_checks  # noqa: PLC0415 - config_checks imports no config_lib
-
     problems = config_checks.problems(cfg)
     if len(problems) == 1:
         raise ConfigError(f"invalid config: {problems[0]}")
@@ -360,7 +355,7 @@ def write_config(
     cfg: ml_collections.ConfigDict, workdir: str | os.PathLike, name: str = "config.json"
 ) -> Path:
     """Writes the resolved config to ``workdir/name`` atomically; returns the path."""
-    from bevbert_jax import fileio
+    from bevbert_jax import fileio  # start-up time: numpy, which loading a config never needs
 
     return fileio.write_json(Path(workdir) / name, to_json_dict(cfg), indent=2, sort_keys=True)
 
@@ -368,14 +363,12 @@ def write_config(
 def from_json_dict(d: dict, fill_defaults: bool = True) -> ml_collections.ConfigDict:
     """Rebuilds a locked config from :func:`to_json_dict` output (e.g. an export's config).
 
-    ``fill_defaults``: groups and keys that ``configs.common.base_config()`` has and ``d`` lacks
+    ``fill_defaults``: groups and keys that ``configs.base.base_config()`` has and ``d`` lacks
     (a config saved by an older version, before they existed) get their default values; a
     saved value is never changed.
     """
     if fill_defaults:
-        from bevbert_jax.configs import common  # noqa: PLC0415
-
-        d = _with_defaults(d, to_json_dict(common.base_config()))
+        d = _with_defaults(d, to_json_dict(base.base_config()))
     cfg = ml_collections.ConfigDict(d)
     cfg.lock()
     return cfg

@@ -153,3 +153,174 @@ def test_every_finetune_config_has_the_references_finetuning_settings(name):
     assert c.model.feat_dropout == 0.4
     assert c.maps.gasa_distances == "partial"
     assert "hsap" in c.tasks.names
+
+
+# ---- the default config, written down: base_config's blocks must give exactly these ----------
+
+# every key of configs/base.py's base_config() and its default, as to_json_dict gives them
+BASE_CONFIG = {
+    "agent.blind": False,
+    "agent.eval_episodes": 0,
+    "agent.expert": "goal",
+    "agent.max_steps": 15,
+    "agent.og_weight": 1.0,
+    "agent.stop_at_best": True,
+    "agent.student": "sample",
+    "agent.teacher_weight": 0.2,
+    "batch_size": 8,
+    "ckpt.async_save": True,
+    "ckpt.every": 2000,
+    "ckpt.init": "",
+    "ckpt.max_to_keep": 3,
+    "ckpt.resume": "",
+    "data.annotations": "",
+    "data.augmentation": "",
+    "data.connectivity_dir": "",
+    "data.dataset": "synthetic",
+    "data.grid_feat_dim": 768,
+    "data.make_world": False,
+    "data.maps_dir": "",
+    "data.max_instr_len": 80,
+    "data.num_sem_classes": 40,
+    "data.num_workers": 0,
+    "data.objects": "",
+    "data.observations": "",
+    "data.root": "workdirs/world",
+    "data.train_splits": ["train"],
+    "data.val_splits": ["val_seen", "val_unseen"],
+    "data.view_feat_dim": 768,
+    "data.vocab": "",
+    "demo.baseline_agents": True,
+    "demo.episodes_shown": 4,
+    "demo.seeds": 3,
+    "eval.best_metric": "eval/val_unseen/hsap/fused_acc",
+    "eval.best_mode": "max",
+    "eval.every": 2000,
+    "eval.spl": "shortest",
+    "eval.splits": ["val_seen", "val_unseen"],
+    "log.every": 100,
+    "log.progress": True,
+    "maps.cell_size": 0.5,
+    "maps.gasa_distances": "full",
+    "maps.height_threshold": 0.5,
+    "maps.kappa": 1,
+    "maps.map_scale": 21,
+    "maps.max_cands": 16,
+    "maps.max_kappa_nodes": 8,
+    "maps.max_nodes": 50,
+    "maps.max_steps": 16,
+    "maps.max_views": 37,
+    "maps.view_angle_frame": "agent",
+    "mesh.data": -1,
+    "mesh.fsdp_min_size": 65536,
+    "mesh.model": 1,
+    "mesh.param_rules": [[".*", []]],
+    "model.angle_feat_dim": 4,
+    "model.attention_dropout": 0.1,
+    "model.dropout": 0.1,
+    "model.dtype": "float32",
+    "model.feat_dropout": 0.0,
+    "model.fusion": "dynamic",
+    "model.gasa": True,
+    "model.gasa_max_dist": 30.0,
+    "model.grid_feat_dim": 768,
+    "model.hidden_size": 768,
+    "model.hsap_fusion_rule": "paper",
+    "model.intermediate_size": 3072,
+    "model.kernels": "auto",
+    "model.layer_norm_eps": 1e-12,
+    "model.map_scale": 21,
+    "model.map_variant": "hybrid",
+    "model.mask_unobserved_cells": False,
+    "model.max_action_steps": 100,
+    "model.max_mlm_predictions": 20,
+    "model.max_objects": 20,
+    "model.max_position_embeddings": 512,
+    "model.max_text_len": 80,
+    "model.metric_layers": 4,
+    "model.num_heads": 12,
+    "model.num_sem_classes": 40,
+    "model.obj_feat_dim": 0,
+    "model.obj_prob_size": 1000,
+    "model.pad_token_id": 0,
+    "model.pano_layers": 2,
+    "model.remat": False,
+    "model.text_layers": 9,
+    "model.text_position_offset": 0,
+    "model.topo_layers": 4,
+    "model.type_vocab_size": 2,
+    "model.view_feat_dim": 768,
+    "model.vocab_size": 30522,
+    "optim.b1": 0.9,
+    "optim.b2": 0.98,
+    "optim.eps": 1e-06,
+    "optim.grad_clip": 5.0,
+    "optim.lr": 5e-05,
+    "optim.name": "adamw",
+    "optim.weight_decay": 0.01,
+    "schedule.decay": "linear",
+    "schedule.total_steps": 100000,
+    "schedule.warmup_steps": 10000,
+    "seed": 0,
+    "stage": "pretrain",
+    "tasks.mlm_mask_prob": 0.15,
+    "tasks.msi_mask_prob": 0.15,
+    "tasks.names": ["mlm", "hsap", "msi"],
+    "tasks.ratios": [5, 5, 1],
+    "world.feature_dtype": "float16",
+    "world.feature_noise": 0.1,
+    "world.grid_feat_dim": 768,
+    "world.house_max_length": 24.0,
+    "world.instructions_per_path": 3,
+    "world.max_edge_length": 4.0,
+    "world.max_viewpoints": 80,
+    "world.path_max_edges": 7,
+    "world.path_min_edges": 3,
+    "world.paths_per_house": 40,
+    "world.reverie_paths_per_house": 12,
+    "world.reverie_val_paths_per_house": 6,
+    "world.room_max_size": 5.0,
+    "world.room_min_size": 2.6,
+    "world.rooms_max": 8,
+    "world.rooms_min": 5,
+    "world.seed": 0,
+    "world.train_houses": 24,
+    "world.val_paths_per_house": 12,
+    "world.val_seen_houses": 6,
+    "world.val_unseen_houses": 6,
+    "world.view_feat_dim": 768,
+    "world.viewpoint_spacing": 1.4,
+}
+
+# the keys that share one FieldReference (one value, set through any of them)
+BASE_TIES = [
+    ["data.grid_feat_dim", "model.grid_feat_dim", "world.grid_feat_dim"],
+    ["data.max_instr_len", "model.max_text_len"],
+    ["data.num_sem_classes", "model.num_sem_classes"],
+    ["data.view_feat_dim", "model.view_feat_dim", "world.view_feat_dim"],
+    ["maps.map_scale", "model.map_scale"],
+]
+
+
+def _flat(d, prefix=""):
+    for k, v in d.items():
+        if isinstance(v, dict):
+            yield from _flat(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
+def test_base_config_keys_defaults_and_ties():
+    from bevbert_jax.configs import base
+
+    c = base.base_config()
+    assert dict(_flat(config_lib.to_json_dict(c))) == BASE_CONFIG
+    for tied in BASE_TIES:  # setting one key of a tie moves the others
+        node, leaf = c, tied[0].split(".")
+        for p in leaf[:-1]:
+            node = node[p]
+        node[leaf[-1]] = 7
+        assert [dict(_flat(config_lib.to_json_dict(c)))[k] for k in tied] == [7] * len(tied)
+    untied = base.base_config()
+    untied.maps.max_nodes = 7
+    assert untied.agent.max_steps == 15 and untied.maps.max_steps == 16
