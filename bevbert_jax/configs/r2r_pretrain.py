@@ -1,8 +1,8 @@
 """R2R pre-training at the paper's size: MLM, HSAP and MSI mixed 5:5:1, 21x21 maps of 0.5 m.
 
 Usage: ``--config configs/r2r_pretrain.py:map_scale=11,kappa=2``; ``:sharding=fsdp`` splits the
-parameters and AdamW moments over the data axis (``common.PARAM_RULES``): 2.67 GiB of train state
-per device replicated, 0.34 GiB at 8 devices with fsdp (``benchmarks/bench_sharding_memory.py``).
+parameters and AdamW moments over the data axis (``common.PARAM_RULES``), which the full model
+needs to fit 8 devices (docs/configs.md, "Sharding").
 """
 
 from bevbert_jax import config_lib

@@ -3,6 +3,7 @@
 Usage: ``--config configs/synthetic.py`` or ``configs/synthetic.py:kappa=2,map_scale=11``;
 ``configs/synthetic.py:dataset=reverie`` pre-trains on the world's REVERIE instructions and
 objects with MLM, MRC, HSAP and OG (:func:`bevbert_jax.configs.common.synthetic_reverie`).
+The measurements behind the numbers below are in docs/configs.md.
 """
 
 from bevbert_jax import config_lib
@@ -22,12 +23,8 @@ def get_config(arg=None):
     m.pano_layers = 1
     m.topo_layers = 2
     m.metric_layers = 2
-    # 48 tokens cut 28 % of the world's train instructions (22 % of val_unseen; 41 tokens on
-    # average, up to about 100): they lose their ends, where the path stops, and build-maps
-    # says so. 80 tokens (0.4 % cut) measured no better over 3 seeds (`bevbert-jax demo
-    # --config.model.max_text_len=80`, val_unseen SR): the pre-trained agent 30.1 / 33.3 / 21.8 %
-    # against 30.6 / 25.0 / 31.9 % at 48, the fine-tuned agent 28.2 / 19.4 / 14.8 % against
-    # 32.9 / 26.9 / 20.4 %, and pre-training 16 % slower a step. So 48 stays.
+    # cuts the ends of about a quarter of the world's instructions (build-maps says so), and
+    # longer texts measured no better and slower (docs/configs.md, "max_text_len")
     m.max_text_len = 48
     m.view_feat_dim = 64
     m.grid_feat_dim = 64
@@ -45,20 +42,12 @@ def get_config(arg=None):
     c.data.dataset = "synthetic"
     c.data.root = "workdirs/world"
     c.batch_size = 16
-    # lr 1e-3 and no dropout: this small model, trained from scratch on a small world, reads
-    # the instruction more so (benchmarks/grounding.py: the val_unseen HSAP fused accuracy lost
-    # when each row gets another path's instruction). HSAP alone, 600 steps: 0.048 against
-    # 0.005 at lr 3e-4 with dropout 0.1. The demo's earlier budget, 5:5:1 x 2000 steps: 0.051
-    # against 0.023, MLM accuracy 0.59 against 0.28, but fused accuracy 0.607 against 0.633 and
-    # the zero-shot agent's val_unseen SR 25.9 % against 27.3 % (216 episodes: within noise).
-    # The world's features carry their own noise (world.feature_noise).
+    # lr 1e-3 and no dropout: this small model, trained from scratch on a small world, then
+    # reads the instruction more (docs/configs.md, "lr and dropout")
     m.dropout = 0.0
     m.attention_dropout = 0.0
     c.optim.lr = 1e-3
-    # 1600 steps: `bevbert-jax demo` (this pre-training and three fine-tunings) took 14 min on
-    # this project's idle 2-core box on 2026-12-22 from a fresh install (this pre-training
-    # 446 s, compilation and the final validation included); 19 and 29 min on 2026-12-18 and
-    # 2026-12-21 before the packed replay and the huge pages: the box's speed varies
+    # the demo's time budget on a 2-core CPU (docs/configs.md, "schedule")
     c.schedule.total_steps = 1600
     c.schedule.warmup_steps = 100
     c.ckpt.every = 500
@@ -101,22 +90,14 @@ def synthetic_finetune(c):
     common.finetune(c)
     c.agent.max_steps = 12
     c.maps.max_nodes = int(c.world.max_viewpoints) + 1
-    # 2-core CPU budget (4-8 s an iteration on 2026-12-22, 40-90 s a validation of both splits);
-    # lr 5e-5: the reference's 1e-5 barely moves the small model in this many updates.
-    # Teacher weight 1 (the reference's R2R 0.2): this small model barely tells the goal from
-    # the instruction yet, so its sampled episodes mostly wander to agent.max_steps and their
-    # labels almost never say stop; at 0.2 the agent learnt to stop stopping within 40 updates
-    # (val_unseen SR 23 -> 11 %, TL 10 -> 34 m), at 1.0 it did not (SR 24.5 %, TL 18 m)
+    # the reference's 1e-5 barely moves the small model in this many updates; this small
+    # model barely tells the goal from the instruction yet: at the reference's teacher weight
+    # 0.2 it learnt to stop stopping (docs/configs.md, "teacher weight")
     c.optim.lr = 5e-5
     c.agent.teacher_weight = 1.0
-    # No feature dropout (the reference's 0.4, common.finetune; this model was pre-trained
-    # without dropout). Over 3 seeds (`bevbert-jax demo`, val_unseen SR) it changes the agent
-    # little, 33.8 / 26.9 / 21.8 % against 32.9 / 26.9 / 20.4 % at 0.4, and costs the
-    # instruction-blind agent 5 points on the unseen houses (11.1 / 22.2 / 15.3 % against
-    # 19.4 / 27.8 / 16.7 %; on val_seen, the training houses, it loses nothing): the margin is
-    # +22.7 / +4.6 / +6.5 points against +13.4 / -0.9 / +3.7
+    # pre-trained without dropout; 0.4 helps the agent little (docs/configs.md, "feature dropout")
     c.model.feat_dropout = 0.0
-    c.batch_size = 8
+    c.batch_size = 8  # a 2-core CPU budget (docs/configs.md, "fine-tuning schedule")
     c.schedule.total_steps = 40
     c.ckpt.every = 20
     c.log.every = 10
