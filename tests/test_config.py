@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from bevbert_jax import config_lib
+from bevbert_jax import config_lib, testing
 from bevbert_jax.errors import ConfigError
 from bevbert_jax.main import main
 
@@ -324,3 +324,62 @@ def test_base_config_keys_defaults_and_ties():
     untied = base.base_config()
     untied.maps.max_nodes = 7
     assert untied.agent.max_steps == 15 and untied.maps.max_steps == 16
+
+
+# ---- the variant words: one parser for every file ------------------------------------------
+
+CONFIG_FILES = sorted(
+    str(p.relative_to(ROOT / "bevbert_jax"))
+    for p in (ROOT / "bevbert_jax" / "configs").rglob("*.py")
+    if p.stem not in ("__init__", "common", "base")
+)
+SYNTHETIC_FILES = [f for f in CONFIG_FILES if "_" not in Path(f).stem or "ablations" in f]
+
+
+def test_every_file_takes_the_shared_words_alike():
+    assert "configs/tiny.py" in SYNTHETIC_FILES and "configs/r2r_pretrain.py" not in SYNTHETIC_FILES
+    for f in CONFIG_FILES:
+        module, _ = config_lib.load_module(f)
+        fsdp = module.get_config("sharding=fsdp")
+        assert fsdp.mesh.param_rules == ((".*", "fsdp"),), f
+        own = module.get_config(None)
+        assert module.get_config(f"dataset={own.data.dataset}").to_dict() == own.to_dict(), f
+        assert module.get_config(f"stage={own.stage}").to_dict() == own.to_dict(), f
+        with pytest.raises(ConfigError, match=rf"{f}:dataset=mars: {f} takes dataset="):
+            module.get_config("dataset=mars")
+        takes = rf"{f}:sharding=tp: {f} takes sharding=replicate \| fsdp \(or leave it out\)"
+        with pytest.raises(ConfigError, match=takes):
+            module.get_config("kappa=2,sharding=tp")
+        with pytest.raises(ConfigError, match=rf"{f}:stage needs a value"):
+            module.get_config("stage")
+        if f in SYNTHETIC_FILES:
+            for stage in ("pretrain", "finetune"):
+                preset = config_lib.to_json_dict(module.get_config(f"stage={stage},world=test"))
+                c = module.get_config(f"stage={stage}")
+                config_lib.apply_overrides(c, [o.split("=", 1) for o in testing.TINY_WORLD])
+                assert preset == config_lib.to_json_dict(c), (f, stage)
+        else:
+            with pytest.raises(ConfigError, match=rf"{f}:world=test: {f} takes no world= word"):
+                module.get_config("world=test")
+            other = {"pretrain": "finetune", "finetune": "pretrain"}[own.stage]
+            takes = rf"{f}:stage={other}: {f} takes stage={own.stage}$"
+            with pytest.raises(ConfigError, match=takes):
+                module.get_config(f"stage={other}")
+
+
+def test_synthetic_and_tiny_share_the_finetuning_and_reverie_overlays():
+    for f in ("configs/synthetic.py", "configs/tiny.py"):
+        c = config_lib.load_config(f"{f}:dataset=reverie", stage="finetune")
+        assert (c.stage, c.data.dataset) == ("finetune", "reverie")
+        assert tuple(c.tasks.names) == ("hsap", "og")
+        assert c.eval.best_metric == "eval/val_unseen/sr+rgs"
+        assert c.model.feat_dropout == 0.0 and c.maps.max_nodes == c.world.max_viewpoints + 1
+        assert c.maps.max_steps == c.agent.max_steps  # tied by common.finetune
+        takes = rf"{f}:stage=eval: {f} takes stage=pretrain \| finetune \(or leave it out\)"
+        with pytest.raises(ConfigError, match=takes):
+            config_lib.load_config(f"{f}:stage=eval")
+    assert config_lib.load_config("tiny", stage="finetune").agent.max_steps == 6
+    assert config_lib.load_config("synthetic", stage="finetune").agent.max_steps == 12
+    rev = config_lib.load_config("configs/reverie_finetune.py")
+    assert tuple(rev.tasks.names) == ("hsap", "og")
+    assert rev.eval.best_metric == "eval/val_unseen/sr+rgs"

@@ -29,7 +29,7 @@ FULL = dict(
 # Named sets of ``mesh.param_rules`` (see bevbert_jax/parallel.py): every parameter replicated
 # (plain data parallelism), or FSDP: each parameter of at least ``mesh.fsdp_min_size`` elements
 # split over the ``data`` axis along its largest dimension that axis divides, the rest
-# replicated. ``file.py:sharding=fsdp`` picks one (``configs/common.apply_sharding``); the full
+# replicated. ``file.py:sharding=fsdp`` picks one (``configs/common.parse_variant``); the full
 # R2R model needs fsdp to fit 8 devices of a host (docs/configs.md).
 FSDP_SPEC = "fsdp"
 FSDP_MIN_SIZE = 2**16  # elements; smaller parameters (biases, LayerNorms) stay replicated

@@ -3,11 +3,11 @@
 Usage: ``--config configs/r2r_finetune.py --config.ckpt.init=PRETRAINED_EXPORT``.
 """
 
-from bevbert_jax import config_lib
 from bevbert_jax.configs import common
 
 
 def get_config(arg=None):
+    v = common.parse_variant(arg, __file__, datasets=("r2r",), stages=("finetune",))
     c = common.finetune(common.base_config())
     c.data.dataset = "r2r"
     common.clip_views(c)  # CLIP ViT-B/16 views, 512-d, as the authors' R2R
@@ -20,4 +20,4 @@ def get_config(arg=None):
     # 71, val_unseen 79) -- a lower bound on the worst case; a walk that needs more raises
     # naming maps.max_nodes.
     c.maps.max_nodes = 80
-    return config_lib.apply_arg(c, arg, common.ALIASES)
+    return common.finish(c, v)

@@ -5,13 +5,12 @@ parameters and AdamW moments over the data axis (``common.PARAM_RULES``), which 
 needs to fit 8 devices (docs/configs.md, "Sharding").
 """
 
-from bevbert_jax import config_lib
 from bevbert_jax.configs import common
 
 
 def get_config(arg=None):
+    v = common.parse_variant(arg, __file__, datasets=("r2r",), stages=("pretrain",))
     c = common.base_config()
-    arg = common.apply_sharding(c, arg)  # sharding=fsdp: mesh.param_rules preset
     c.data.dataset = "r2r"
     common.clip_views(c)  # CLIP ViT-B/16 views, 512-d, as the authors' R2R
     c.data.root = "data/r2r"
@@ -26,7 +25,7 @@ def get_config(arg=None):
     # most candidates of a walked node is 13 (maps.max_cands stays 16).
     c.maps.max_steps = 7
     c.maps.max_nodes = 44
-    return config_lib.apply_arg(c, arg, common.ALIASES)
+    return common.finish(c, v)
 
 
 def sweep(add):

@@ -4,11 +4,11 @@
 Usage: ``--config configs/reverie_finetune.py --config.ckpt.init=PRETRAINED_EXPORT``.
 """
 
-from bevbert_jax import config_lib
 from bevbert_jax.configs import common
 
 
 def get_config(arg=None):
+    v = common.parse_variant(arg, __file__, datasets=("reverie",), stages=("finetune",))
     c = common.finetune(common.base_config())
     c.data.dataset = "reverie"
     c.data.root = "data/reverie"
@@ -21,8 +21,6 @@ def get_config(arg=None):
     # Online episodes: at most agent.max_steps = 15 panoramas; the greedy most-new-nodes walk of
     # 15 panoramas sees at most 78 nodes incl. stop from any REVERIE start (train 78, val_seen
     # 71, val_unseen 77; see r2r_finetune.py).
-    c.eval.best_metric = "eval/val_unseen/sr+rgs"
     c.maps.max_nodes = 78
-    c.tasks.names = ("hsap", "og")
-    c.tasks.ratios = (1, 1)
-    return config_lib.apply_arg(c, arg, common.ALIASES)
+    common.reverie_finetune_tasks(c)
+    return common.finish(c, v)

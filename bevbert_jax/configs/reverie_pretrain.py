@@ -5,13 +5,12 @@ MRC classes) per panorama.
 Usage: ``--config configs/reverie_pretrain.py:map_scale=11``.
 """
 
-from bevbert_jax import config_lib
 from bevbert_jax.configs import common
 
 
 def get_config(arg=None):
+    v = common.parse_variant(arg, __file__, datasets=("reverie",), stages=("pretrain",))
     c = common.base_config()
-    arg = common.apply_sharding(c, arg)  # sharding=fsdp: mesh.param_rules preset
     c.data.dataset = "reverie"
     c.data.root = "data/reverie"
     c.model.obj_feat_dim = 768  # = view_feat_dim: objects share the view projection
@@ -31,7 +30,7 @@ def get_config(arg=None):
     # nodes incl. stop (train 37, val_seen 35, val_unseen 35); at most 13 candidates.
     c.maps.max_steps = 10
     c.maps.max_nodes = 37
-    return config_lib.apply_arg(c, arg, common.ALIASES)
+    return common.finish(c, v)
 
 
 def sweep(add):

@@ -5,11 +5,11 @@ Usage: ``--config configs/rxr_finetune.py --config.ckpt.init=PRETRAINED_EXPORT``
 ``rxr_pretrain.py`` for the text-encoder settings (vocabulary, positions, padding).
 """
 
-from bevbert_jax import config_lib
 from bevbert_jax.configs import common
 
 
 def get_config(arg=None):
+    v = common.parse_variant(arg, __file__, datasets=("rxr",), stages=("finetune",))
     c = common.finetune(common.base_config())
     common.rxr_text(c)
     common.clip_views(c)  # CLIP ViT-B/16 views, 512-d, as the authors' RxR
@@ -21,4 +21,4 @@ def get_config(arg=None):
     c.maps.max_nodes = 100
     c.batch_size = 8
     c.schedule.total_steps = 100_000
-    return config_lib.apply_arg(c, arg, common.ALIASES)
+    return common.finish(c, v)

@@ -10,13 +10,12 @@ at padding_idx + 1 = 2, hence ``text_position_offset=2`` (the authors used 0: se
 Usage: ``--config configs/rxr_pretrain.py:map_scale=11,kappa=2``.
 """
 
-from bevbert_jax import config_lib
 from bevbert_jax.configs import common
 
 
 def get_config(arg=None):
+    v = common.parse_variant(arg, __file__, datasets=("rxr",), stages=("pretrain",))
     c = common.base_config()
-    arg = common.apply_sharding(c, arg)  # sharding=fsdp: mesh.param_rules preset
     common.rxr_text(c)
     common.clip_views(c)  # CLIP ViT-B/16 views, 512-d, as the authors' RxR
     c.model.max_mlm_predictions = 40
@@ -32,7 +31,7 @@ def get_config(arg=None):
     c.tasks.names = ("mlm", "hsap", "msi")
     c.tasks.ratios = (5, 5, 1)
     c.maps.kappa = 1
-    return config_lib.apply_arg(c, arg, common.ALIASES)
+    return common.finish(c, v)
 
 
 def sweep(add):

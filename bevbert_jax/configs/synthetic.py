@@ -2,18 +2,27 @@
 
 Usage: ``--config configs/synthetic.py`` or ``configs/synthetic.py:kappa=2,map_scale=11``;
 ``configs/synthetic.py:dataset=reverie`` pre-trains on the world's REVERIE instructions and
-objects with MLM, MRC, HSAP and OG (:func:`bevbert_jax.configs.common.synthetic_reverie`).
+objects with MLM, MRC, HSAP and OG (:func:`bevbert_jax.configs.common.synthetic_reverie`);
+``stage=finetune`` is the online fine-tuning (``bevbert-jax finetune`` asks for it itself);
+``world=test`` the two-house test world (:data:`bevbert_jax.configs.common.TEST_WORLD`).
 The measurements behind the numbers below are in docs/configs.md.
 """
 
-from bevbert_jax import config_lib
 from bevbert_jax.configs import common
-from bevbert_jax.errors import ConfigError
+
+# `bevbert-jax finetune` asks for stage=finetune, `pretrain` for stage=pretrain
+STAGES = ("pretrain", "finetune")
+# the variant words this file (and the ablations built on it) takes; see common.parse_variant
+WORDS = dict(datasets=("synthetic", "reverie"), stages=STAGES, worlds=tuple(common.WORLDS))
 
 
 def get_config(arg=None):
-    dataset, arg = common.split_dataset_variant(arg)
-    stage, arg = common.split_variant(arg, "stage")
+    v = common.parse_variant(arg, __file__, **WORDS)
+    return common.finish(build(v), v)
+
+
+def build(v: common.Variant):
+    """This file's config for a parsed variant, before the variant's presets and overrides."""
     c = common.base_config()
     m = c.model
     m.hidden_size = 128
@@ -53,59 +62,39 @@ def get_config(arg=None):
     c.ckpt.every = 500
     c.log.every = 50
     c.eval.every = 500
-    if dataset == "reverie":
+    if v.dataset == "reverie":
         common.synthetic_reverie(c)
-        c.model.max_objects = 20
-    elif dataset not in ("", "synthetic"):
-        raise ConfigError(
-            f"configs/synthetic.py:dataset={dataset}: use "
-            "dataset=reverie (or leave it out: R2R-style)"
-        )
     c.data.make_world = True  # the built-in world: made where absent
-    if stage == "finetune":
+    if v.stage == "finetune":
         synthetic_finetune(c)
-    elif stage not in ("", "pretrain"):
-        raise ConfigError(f"configs/synthetic.py:stage={stage}: use pretrain or finetune")
-    return config_lib.apply_arg(c, arg, common.ALIASES)
+    return c
 
 
-# `bevbert-jax finetune` asks for stage=finetune, `pretrain` for stage=pretrain
-STAGES = ("pretrain", "finetune")
-
-
-def ablation_config(arg=None):
-    """An ablation grid's base (configs/ablations/*.py): this config, whose demo fine-tunes the
-    main agent only (no baseline agents)."""
-    c = get_config(arg)
+def ablation_config(v: common.Variant):
+    """An ablation grid's base (configs/ablations/*.py) for a parsed variant: this config,
+    whose demo fine-tunes the main agent only (no baseline agents); the caller finishes it
+    (:func:`common.finish`)."""
+    c = build(v)
     c.demo.baseline_agents = False
     return c
 
 
 def synthetic_finetune(c):
     """Online fine-tuning on the synthetic world (``bevbert-jax finetune`` loads this file with
-    ``stage=finetune``): the reference's fine-tuning settings (:func:`common.finetune`) at the
-    world's scale. Paths have 4..8 viewpoints, so 12 decisions leave room to explore; the topo
-    map can hold every viewpoint of a house (``world.max_viewpoints`` + stop), so no walk
-    overflows it."""
-    common.finetune(c)
+    ``stage=finetune``): :func:`common.synthetic_finetune` at this model's size. Paths have
+    4..8 viewpoints, so 12 decisions leave room to explore."""
+    common.synthetic_finetune(c)
     c.agent.max_steps = 12
-    c.maps.max_nodes = int(c.world.max_viewpoints) + 1
     # the reference's 1e-5 barely moves the small model in this many updates; this small
     # model barely tells the goal from the instruction yet: at the reference's teacher weight
     # 0.2 it learnt to stop stopping (docs/configs.md, "teacher weight")
     c.optim.lr = 5e-5
     c.agent.teacher_weight = 1.0
-    # pre-trained without dropout; 0.4 helps the agent little (docs/configs.md, "feature dropout")
-    c.model.feat_dropout = 0.0
     c.batch_size = 8  # a 2-core CPU budget (docs/configs.md, "fine-tuning schedule")
     c.schedule.total_steps = 40
     c.ckpt.every = 20
     c.log.every = 10
     c.eval.every = 20
-    if c.data.dataset == "reverie":
-        c.tasks.names = ("hsap", "og")
-        c.tasks.ratios = (1, 1)
-        c.eval.best_metric = "eval/val_unseen/sr+rgs"
 
 
 def sweep(add):

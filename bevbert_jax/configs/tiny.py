@@ -1,19 +1,20 @@
 """Test-size config: the synthetic world at hidden 32, one layer per encoder, 7x7 maps.
 
 Usage: ``--config configs/tiny.py`` (variants: ``configs/tiny.py:kappa=2,map_scale=5``;
-``configs/tiny.py:dataset=reverie``: the synthetic world's REVERIE objects, 3 per panorama).
+``configs/tiny.py:dataset=reverie``: the synthetic world's REVERIE objects, 3 per panorama;
+``stage=finetune``, ``sharding=fsdp``, ``world=test`` as in every file, see
+:func:`bevbert_jax.configs.common.parse_variant`).
 """
 
-from bevbert_jax import config_lib
 from bevbert_jax.configs import common
-from bevbert_jax.errors import ConfigError
+
+STAGES = ("pretrain", "finetune")  # see configs/synthetic.py
+WORDS = dict(datasets=("synthetic", "reverie"), stages=STAGES, worlds=tuple(common.WORLDS))
 
 
 def get_config(arg=None):
-    dataset, arg = common.split_dataset_variant(arg)
-    stage, arg = common.split_variant(arg, "stage")
+    v = common.parse_variant(arg, __file__, **WORDS)
     c = common.tiny_model(common.base_config())
-    arg = common.apply_sharding(c, arg)  # sharding=fsdp: mesh.param_rules preset
     c.data.dataset = "synthetic"
     c.schedule.total_steps = 20
     c.schedule.warmup_steps = 2
@@ -21,32 +22,22 @@ def get_config(arg=None):
     c.ckpt.every = 10
     c.log.every = 5
     c.eval.every = 10
-    if dataset == "reverie":
+    if v.dataset == "reverie":
         common.synthetic_reverie(c)
-    elif dataset not in ("", "synthetic"):
-        raise ConfigError(
-            f"configs/tiny.py:dataset={dataset}: use dataset=reverie (or leave it out)"
-        )
     c.data.make_world = True  # the built-in world: made where absent
-    if stage == "finetune":  # online fine-tuning at test size
-        common.finetune(c)
-        c.agent.max_steps = 6
-        c.maps.max_nodes = int(c.world.max_viewpoints) + 1
-        c.optim.lr = 1e-3
-        c.model.feat_dropout = 0.0
-        c.batch_size = 4
-        c.schedule.total_steps = 4
-        c.ckpt.every = 2
-        c.log.every = 1
-        c.eval.every = 2
-        c.agent.eval_episodes = 8
-        if c.data.dataset == "reverie":
-            c.tasks.names = ("hsap", "og")
-            c.tasks.ratios = (1, 1)
-            c.eval.best_metric = "eval/val_unseen/sr+rgs"
-    elif stage not in ("", "pretrain"):
-        raise ConfigError(f"configs/tiny.py:stage={stage}: use pretrain or finetune")
-    return config_lib.apply_arg(c, arg, common.ALIASES)
+    if v.stage == "finetune":  # online fine-tuning at test size
+        common.synthetic_finetune(c)
+        _finetune_sizes(c)
+    return common.finish(c, v)
 
 
-STAGES = ("pretrain", "finetune")  # see configs/synthetic.py
+def _finetune_sizes(c):
+    """The test-size numbers of online fine-tuning (a few updates of a few episodes)."""
+    c.agent.max_steps = 6
+    c.optim.lr = 1e-3
+    c.batch_size = 4
+    c.schedule.total_steps = 4
+    c.ckpt.every = 2
+    c.log.every = 1
+    c.eval.every = 2
+    c.agent.eval_episodes = 8

@@ -10,14 +10,14 @@ kappa = 0 builds the metric map from the current node's panorama only; kappa = k
 visited nodes within k hops (``maps.max_kappa_nodes`` = 6 of configs/synthetic.py holds them).
 """
 
-from bevbert_jax.configs import synthetic
+from bevbert_jax.configs import common, synthetic
 
 STAGES = ("pretrain", "finetune")  # `bevbert-jax demo` loads both stages from this file
 
 
 def get_config(arg=None):
-    c = synthetic.ablation_config(arg)
-    return c
+    v = common.parse_variant(arg, __file__, **synthetic.WORDS)
+    return common.finish(synthetic.ablation_config(v), v)
 
 
 def sweep(add):

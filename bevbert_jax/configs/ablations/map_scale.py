@@ -13,14 +13,14 @@ The paper sweeps 11 x 11 cells of 0.5 m and 1.0 m, and 21 and 31 cells of 0.5 m 
 Scales are odd so that the agent sits at the centre cell (config_checks refuses even ones).
 """
 
-from bevbert_jax.configs import synthetic
+from bevbert_jax.configs import common, synthetic
 
 STAGES = ("pretrain", "finetune")  # `bevbert-jax demo` loads both stages from this file
 
 
 def get_config(arg=None):
-    c = synthetic.ablation_config(arg)
-    return c
+    v = common.parse_variant(arg, __file__, **synthetic.WORDS)
+    return common.finish(synthetic.ablation_config(v), v)
 
 
 def sweep(add):

@@ -15,14 +15,14 @@ world's rendered depth. The hybrid and topo-only agents side by side (paper Fig.
         runs/map_variant/map_variant=topo_names=mlm,hsap_ratios=5,5
 """
 
-from bevbert_jax.configs import synthetic
+from bevbert_jax.configs import common, synthetic
 
 STAGES = ("pretrain", "finetune")  # `bevbert-jax demo` loads both stages from this file
 
 
 def get_config(arg=None):
-    c = synthetic.ablation_config(arg)
-    return c
+    v = common.parse_variant(arg, __file__, **synthetic.WORDS)
+    return common.finish(synthetic.ablation_config(v), v)
 
 
 def sweep(add):

@@ -23,11 +23,11 @@ STAGES = ("pretrain", "finetune")  # `bevbert-jax demo` loads both stages from t
 
 
 def get_config(arg=None):
-    stage, _ = common.split_variant(arg, "stage")
-    c = synthetic.ablation_config(arg)
-    if stage in ("", "pretrain"):
+    v = common.parse_variant(arg, __file__, **synthetic.WORDS)
+    c = synthetic.ablation_config(v)
+    if v.stage == "pretrain":
         c.eval.best_metric = "eval/val_unseen/mlm/acc"
-    return c
+    return common.finish(c, v)
 
 
 def sweep(add):
