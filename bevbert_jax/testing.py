@@ -10,6 +10,7 @@ import numpy as np
 
 from bevbert_jax import geometry
 from bevbert_jax.batch import batch_spec, location_feature, sizes
+from bevbert_jax.configs import common
 from bevbert_jax.maps import metric
 
 
@@ -188,25 +189,5 @@ def dummy_batch(
     return out
 
 
-# A two-house synthetic world (plus one val_seen and one val_unseen house) and the map sizes
-# that fit it, as config overrides for the tiny config: tests and benchmarks that make a real
-# world and its maps in seconds use it.
-TINY_WORLD = (
-    "world.train_houses=2",
-    "world.val_seen_houses=1",
-    "world.val_unseen_houses=1",
-    "world.rooms_min=3",
-    "world.rooms_max=5",
-    "world.paths_per_house=4",
-    "world.val_paths_per_house=2",
-    "world.reverie_paths_per_house=1",
-    "world.reverie_val_paths_per_house=1",
-    "world.instructions_per_path=2",
-    "model.grid_feat_dim=16",
-    "model.view_feat_dim=8",
-    "maps.max_cands=16",
-    "maps.max_nodes=48",
-    "maps.max_steps=8",
-    "maps.map_scale=7",
-    "maps.cell_size=1.0",
-)
+# the test world's overrides, owned by configs/common.py (``CONFIG:world=test`` applies them)
+TINY_WORLD = common.TEST_WORLD

@@ -419,27 +419,10 @@ def test_build_maps_cli_says_how_many_instructions_it_cuts(world, tmp_path, caps
     assert ds[0]["txt_ids"].tolist() == [101, 3328, 2000, 1996, 102]  # the closing id kept
 
 
-SYN = [
-    "world.train_houses=2",
-    "world.val_seen_houses=1",
-    "world.val_unseen_houses=1",
-    "world.rooms_min=3",
-    "world.rooms_max=5",
-    "world.paths_per_house=4",
-    "world.val_paths_per_house=2",
-    "world.reverie_paths_per_house=1",
-    "world.reverie_val_paths_per_house=1",
-    "world.instructions_per_path=2",
-    "model.grid_feat_dim=16",
-    "model.view_feat_dim=8",
-    "maps.max_cands=16",
-]
-
-
 def test_synthetic_world_end_to_end(tmp_path):
     from bevbert_jax.world import synthetic
 
-    cfg = config_lib.load_config("synthetic", [*SYN, f"data.root={tmp_path / 'world'}"])
+    cfg = config_lib.load_config("synthetic:world=test", [f"data.root={tmp_path / 'world'}"])
     synthetic.make_world(cfg, tmp_path / "world", progress=False, log=None)
     m = build.build_maps(
         cfg, tmp_path / "maps" / "train", split="train", progress=False, shard_size=16
