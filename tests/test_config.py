@@ -383,3 +383,19 @@ def test_synthetic_and_tiny_share_the_finetuning_and_reverie_overlays():
     rev = config_lib.load_config("configs/reverie_finetune.py")
     assert tuple(rev.tasks.names) == ("hsap", "og")
     assert rev.eval.best_metric == "eval/val_unseen/sr+rgs"
+
+
+def test_config_modules_import_one_way():
+    """errors <- configs/base <- config_checks <- config_lib <- configs/common, function-local
+    imports counted: no module imports one to its right."""
+    import ast
+
+    order = ["errors", "configs.base", "config_checks", "config_lib", "configs.common"]
+    for i, name in enumerate(order):
+        path = ROOT / "bevbert_jax" / f"{name.replace('.', '/')}.py"
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("bevbert_jax"):
+                mod = node.module.removeprefix("bevbert_jax").lstrip(".")
+                found |= {f"{mod}.{a.name}".lstrip(".") for a in node.names} | {mod}
+        assert not found & set(order[i + 1 :]), (name, sorted(found & set(order[i + 1 :])))
