@@ -36,6 +36,7 @@ import jax
 import numpy as np
 
 from bevbert_jax import checkpoint, config_lib, logs, parallel, prepare
+from bevbert_jax.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -106,7 +107,7 @@ def train(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) -> di
     workdir = Path(workdir)
     lead = jax.process_index() == 0
     if len(cfg.data.train_splits) != 1:
-        raise config_lib.ConfigError(
+        raise ConfigError(
             f"data.train_splits={tuple(cfg.data.train_splits)}: "
             "pre-training reads one training split; give one"
         )
