@@ -1,7 +1,7 @@
 """glibc's malloc with and without transparent huge pages, on the synthetic pre-training loop.
 
 ``bevbert-jax`` starts itself again with ``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``
-(:func:`bevbert_jax.main.hugepage_env`). This times why: each row is a fresh child process
+(:func:`bevbert_jax.hugepages.hugepage_env`). This times why: each row is a fresh child process
 (the tunable is read when a process starts) that runs the real loop body of
 :func:`bevbert_jax.pretrain.train.train` (``next(pipeline)`` -> ``to_global`` -> the task's
 jitted step, tasks drawn 5:5:1) on configs/synthetic.py: ``--warmup`` steps (compilation

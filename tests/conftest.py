@@ -16,8 +16,8 @@ os.environ["XLA_FLAGS"] = " ".join(_xla_flags)
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MPLBACKEND", "Agg")
 # glibc's malloc on transparent huge pages, as the bevbert-jax command starts itself
-# (bevbert_jax.main.hugepage_env): xdist's workers start after this file is read and inherit it
-from bevbert_jax.main import hugepage_env  # noqa: E402 - cheap: no jax
+# (bevbert_jax.hugepages.hugepage_env): xdist's workers start after this file is read and inherit it
+from bevbert_jax.hugepages import hugepage_env  # noqa: E402 - cheap: no jax
 
 _env = hugepage_env(dict(os.environ))
 if _env is not None:
