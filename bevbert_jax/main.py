@@ -16,7 +16,8 @@ import os
 import sys
 from collections.abc import Sequence
 
-from bevbert_jax import hugepages
+from bevbert_jax import config_lib, hugepages
+from bevbert_jax.errors import DataError, LaunchError
 
 # name -> (module, one-line help). A subcommand is listed here once it works end to end.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -123,9 +124,6 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     if argv is None:  # the command itself (not a call from Python)
         hugepages.restart_with_hugepages()
-    from bevbert_jax import config_lib
-    from bevbert_jax.errors import DataError, LaunchError
-
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         rest, overrides = config_lib.split_config_args(argv)

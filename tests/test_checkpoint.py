@@ -350,7 +350,7 @@ def test_load_export_errors_name_the_file(tmp_path, mesh):
 
 
 def test_cli_export(tmp_path, mesh, capsys):
-    rc = cli.main(["export", "--workdir", str(tmp_path / "empty"), "--out", str(tmp_path / "e")])
+    rc = cli.main(["export", "--workdir", str(tmp_path / "empty"), "--export", str(tmp_path / "e")])
     err = capsys.readouterr().err
     assert rc == 2
     assert err.count("\n") == 1 and "no checkpoint to export" in err, err
@@ -358,7 +358,7 @@ def test_cli_export(tmp_path, mesh, capsys):
 
     save(tmp_path / "w", make_cfg(), make_state(mesh, step=4), [4])
     rc = cli.main(
-        ["export", "--workdir", str(tmp_path / "w"), "--out", str(tmp_path / "e"), "--bf16"]
+        ["export", "--workdir", str(tmp_path / "w"), "--export", str(tmp_path / "e"), "--bf16"]
     )
     assert rc == 0, capsys.readouterr().err
     assert "exported step 4" in capsys.readouterr().out

@@ -84,7 +84,7 @@ def expert_predictions(root: Path, split: str = "val_seen") -> list[dict]:
 # ---- the general mechanism ----------------------------------------------------------------------
 def test_argparse_errors_are_one_line(capsys):
     fails(capsys, ["nosuch"], "invalid choice", "--help")
-    fails(capsys, ["model-info"], "required: --config", "bevbert-jax model-info --help")
+    fails(capsys, ["pretrain"], "required: --workdir", "bevbert-jax pretrain --help")
     fails(capsys, ["config", "--config", "tiny", "--bogus"], "unrecognized arguments: --bogus")
 
 
@@ -93,11 +93,11 @@ def test_argparse_errors_are_one_line(capsys):
     [
         (["model-info", "--config", "tiny", "--batch-size", "0"], "--batch-size"),
         (["model-info", "--config", "tiny", "--batch-size", "-3"], "--batch-size"),
-        (["show-world", "w", "--scan", "s", "--dpi", "0"], "--dpi"),
-        (["show-world", "w", "--scan", "s", "--dpi", "x"], "--dpi"),
+        (["show-world", "--world", "w", "--scan", "s", "--dpi", "0"], "--dpi"),
+        (["show-world", "--world", "w", "--scan", "s", "--dpi", "x"], "--dpi"),
         (["make-world", "--workers", "0"], "--workers"),  # was silently 1
         (["build-maps", "--config", "synthetic", "--shard-size", "0"], "--shard-size"),  # was 512
-        (["show-world", "w", "--scan", "s", "--path-id", "-1"], "--path-id"),
+        (["show-world", "--world", "w", "--scan", "s", "--path-id", "-1"], "--path-id"),
     ],
 )
 def test_numbers_out_of_range_are_refused_by_the_parser(argv, needle, capsys):
@@ -164,7 +164,7 @@ def test_a_closed_pipe_stops_quietly():
 def _out_cases(tmp_path, world):
     root, maps = world
     return {
-        "make-world": ["make-world", *TINY_FLAGS, "--no-progress", "--out"],
+        "make-world": ["make-world", *TINY_FLAGS, "--no-progress", "--world"],
         "build-maps": [
             "build-maps",
             "--config",
@@ -172,10 +172,10 @@ def _out_cases(tmp_path, world):
             *TINY_FLAGS,
             f"--config.data.root={root}",
             "--no-progress",
-            "--out",
+            "--maps",
         ],
         "show-map": ["show-map", "--maps", str(maps / "train"), "--out"],
-        "show-world": ["show-world", str(root), "--scan", "syn0000", "--out"],
+        "show-world": ["show-world", "--world", str(root), "--scan", "syn0000", "--out"],
         "config": ["config", "--config", "tiny", "--workdir"],
     }
 
@@ -209,10 +209,10 @@ def test_an_output_folder_that_is_a_file(world, tmp_path, capsys):
     root, maps = world
     afile = tmp_path / "afile"
     afile.write_text("x")
-    fails(capsys, ["make-world", "--out", str(afile)], "--out", "is a file, not a folder")
+    fails(capsys, ["make-world", "--world", str(afile)], "--world", "is a file, not a folder")
     fails(
         capsys,
-        ["build-maps", "--config", "synthetic", f"--config.data.root={root}", "--out", str(afile)],
+        ["build-maps", "--config", "synthetic", f"--config.data.root={root}", "--maps", str(afile)],
         "is a file, not a folder",
     )
     fails(
@@ -271,7 +271,10 @@ def test_images_are_written_in_the_format_their_suffix_names(world, tmp_path, ca
     pytest.importorskip("PIL") if suffix == ".jpg" else None
     root, maps = world
     house, sample = tmp_path / f"house{suffix}", tmp_path / f"map{suffix}"
-    assert cli.main(["show-world", str(root), "--scan", "syn0000", "--out", str(house)]) == 0
+    assert (
+        cli.main(["show-world", "--world", str(root), "--scan", "syn0000", "--out", str(house)])
+        == 0
+    )
     assert cli.main(["show-map", "--maps", str(maps / "train"), "--out", str(sample)]) == 0
     for f in (house, sample):
         assert f.read_bytes().startswith(MAGIC[suffix]), f
@@ -289,7 +292,7 @@ def test_unknown_image_suffixes_are_refused(world, tmp_path, capsys, monkeypatch
     )
     fails(
         capsys,
-        ["show-world", str(root), "--scan", "syn0000", "--out", str(tmp_path / "house")],
+        ["show-world", "--world", str(root), "--scan", "syn0000", "--out", str(tmp_path / "house")],
         "no suffix",
     )
     monkeypatch.setitem(sys.modules, "PIL", None)  # Pillow not installed
@@ -333,6 +336,7 @@ def test_show_world_without_a_world(tmp_path, capsys):
         capsys,
         [
             "show-world",
+            "--world",
             str(tmp_path / "nowhere"),
             "--scan",
             "syn0000",

@@ -2,7 +2,7 @@
 
 A tiny ``pretrain`` run and its ``export`` are the initialisation; ``finetune`` runs from it
 (2 iterations; 0 iterations for the initial state; slow: 4 iterations uninterrupted and
-killed after 2 then resumed), ``evaluate --checkpoint`` runs the agent
+killed after 2 then resumed), ``evaluate --export`` runs the agent
 and writes a submission which ``evaluate --predictions`` scores again, ``show-episode`` draws
 one episode. The expected values come from elsewhere: the export's own parameters, the graph
 (adjacency, success by distance), the uninterrupted run, the scorer on the written file.
@@ -191,7 +191,7 @@ def evaluated(runs, tmp_path_factory):
     out = tmp_path_factory.mktemp("scores")
     args = [
         "evaluate",
-        "--checkpoint",
+        "--export",
         str(root / "run" / "best"),
         "--split",
         "val_unseen",
@@ -308,7 +308,7 @@ def test_evaluate_refuses_to_write_into_the_export(runs, capsys):
     rc = main(
         [
             "evaluate",
-            "--checkpoint",
+            "--export",
             str(export),
             "--split",
             "val_unseen",

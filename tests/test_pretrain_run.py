@@ -130,7 +130,7 @@ def test_a_restart_with_another_config_is_refused_naming_the_difference(runs, ca
 
 def test_export_writes_params_only(runs, tmp_path):
     out = tmp_path / "export"
-    assert main(["export", "--workdir", str(runs["root"] / "whole"), "--out", str(out)]) == 0
+    assert main(["export", "--workdir", str(runs["root"] / "whole"), "--export", str(out)]) == 0
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["step"] == 6
     cfg = config_lib.from_json_dict(json.loads((out / "config.json").read_text()))
@@ -143,7 +143,7 @@ def test_an_export_converts_to_the_authors_layout_and_back(runs, tmp_path):
     from bevbert_jax import checkpoint, convert
 
     out = tmp_path / "export"
-    assert main(["export", "--workdir", str(runs["root"] / "whole"), "--out", str(out)]) == 0
+    assert main(["export", "--workdir", str(runs["root"] / "whole"), "--export", str(out)]) == 0
     params, cfg, _ = checkpoint.load_export(out)
     sd = convert.to_torch(params, layout="pretrain")
     assert "bert.embeddings.word_embeddings.weight" in sd and "global_sap_head.net.0.weight" in sd

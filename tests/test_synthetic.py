@@ -264,10 +264,10 @@ def test_cli_make_and_show_world(tmp_path):
     manifest = json.loads((out / "world.json").read_text())
     assert manifest["counts"]["houses"] == 1 and manifest["seed"] == 0
     png = tmp_path / "house.png"
-    assert main(["show-world", str(out), "--scan", "syn0000", "--out", str(png)]) == 0
+    assert main(["show-world", "--world", str(out), "--scan", "syn0000", "--out", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert main(["show-world", str(out), "--scan", "nope", "--out", str(png)]) == 2
+    assert main(["show-world", "--world", str(out), "--scan", "nope", "--out", str(png)]) == 2
     assert (
-        main(["make-world", "--out", str(tmp_path / "x"), "--config.world.max_viewpoints=0"]) == 2
+        main(["make-world", "--world", str(tmp_path / "x"), "--config.world.max_viewpoints=0"]) == 2
     )
     assert not Path(tmp_path / "x").exists()

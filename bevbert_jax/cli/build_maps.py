@@ -2,8 +2,8 @@
 
 ::
 
-    bevbert-jax build-maps --config configs/synthetic.py [--out DIR] [--split train ...]
-        [--shard-size 512] [--overwrite] [--config.maps.kappa=2]
+    bevbert-jax build-maps --config configs/synthetic.py [--maps DIR] [--split train ...]
+        [--shard-size 512] [--overwrite] [--no-progress] [--config.maps.kappa=2]
 
 Each split goes to ``DIR/{split}`` (default ``DIR`` = ``data.maps_dir`` or ``{root}/maps``;
 splits default to ``data.train_splits`` + ``data.val_splits``). Rerunning after an
@@ -12,12 +12,23 @@ interruption continues where it stopped (see :mod:`bevbert_jax.maps.build`).
 
 from __future__ import annotations
 
-from bevbert_jax.cli.common import positive_int, writable_dir
+from pathlib import Path
+
+from bevbert_jax import config_lib
+from bevbert_jax.cli.common import (
+    add_config,
+    add_no_progress,
+    add_renamed,
+    positive_int,
+    writable_dir,
+)
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--config", required=True, help="config file[:variant], e.g. configs/tiny.py")
-    p.add_argument(
+    add_config(p)
+    add_renamed(
+        p,
+        "--maps",
         "--out",
         default=None,
         help="maps folder (one subfolder per split; default: data.maps_dir or {data.root}/maps)",
@@ -34,21 +45,18 @@ def add_arguments(p) -> None:
         action="store_true",
         help="replace maps built with another config instead of refusing",
     )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_no_progress(p)
 
 
 def run(args) -> int:
-    from pathlib import Path
-
-    from bevbert_jax import config_lib
-    from bevbert_jax.maps import build
-    from bevbert_jax.world.inputs import check_data_root, data_paths
+    from bevbert_jax.maps import build  # lazy: start-up
+    from bevbert_jax.world.inputs import check_data_root, data_paths  # lazy: start-up
 
     cfg = config_lib.load_config(args.config, args.config_overrides)
     d = cfg.data
     if not (d.annotations and d.connectivity_dir and d.observations):  # some come from the root
         check_data_root(d.root)
-    out = writable_dir("--out", Path(args.out) if args.out else data_paths(cfg)["maps"])
+    out = writable_dir("--maps", Path(args.maps) if args.maps else data_paths(cfg)["maps"])
     splits = args.split or list(cfg.data.train_splits) + list(cfg.data.val_splits)
     size = args.shard_size or build.DEFAULT_SHARD_SIZE
     for split in splits:

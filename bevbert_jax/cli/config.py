@@ -5,11 +5,11 @@ from __future__ import annotations
 import json
 
 from bevbert_jax import config_lib
-from bevbert_jax.cli.common import writable_dir
+from bevbert_jax.cli.common import add_config, writable_dir
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--config", required=True, help="config file[:variant], e.g. configs/tiny.py")
+    add_config(p)
     p.add_argument("--workdir", default=None, help="also write config.json into this folder")
 
 

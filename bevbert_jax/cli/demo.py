@@ -3,7 +3,7 @@ on the built-in synthetic world, ending with a results table and a picture.
 
 ::
 
-    bevbert-jax demo [--workdir workdirs/demo] [--config configs/synthetic.py] [--quick]
+    bevbert-jax demo [--workdir workdirs/demo] [--config synthetic] [--quick] [--no-progress]
         [--config.demo.seeds=3] [--config.KEY=VALUE ...] [--config.finetune.KEY=VALUE ...]
 
 A ``--config.KEY=VALUE`` reaches both stages (``tasks.*`` pre-training only); prefixed with
@@ -15,15 +15,13 @@ Everything is written under ``--workdir``; rerunning continues an interrupted de
 
 from __future__ import annotations
 
-from bevbert_jax.cli.common import writable_dir
+from pathlib import Path
+
+from bevbert_jax.cli.common import add_config, add_no_progress, progress_overrides, writable_dir
 
 
 def add_arguments(p) -> None:
-    p.add_argument(
-        "--config",
-        default="configs/synthetic.py",
-        help="config file serving both stages (default configs/synthetic.py)",
-    )
+    add_config(p, "config file serving both stages")
     p.add_argument(
         "--workdir", default="workdirs/demo", help="where everything goes (default workdirs/demo)"
     )
@@ -32,13 +30,12 @@ def add_arguments(p) -> None:
         action="store_true",
         help="tiny budgets (a smoke run of every stage, numbers meaningless)",
     )
+    add_no_progress(p)
 
 
 def run(args) -> int:
-    from pathlib import Path
-
-    from bevbert_jax import demo
+    from bevbert_jax import demo  # lazy: start-up
 
     workdir = writable_dir("--workdir", Path(args.workdir))
-    demo.run(args.config, args.config_overrides, workdir, quick=args.quick)
+    demo.run(args.config, progress_overrides(args), workdir, quick=args.quick)
     return 0

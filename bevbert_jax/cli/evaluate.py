@@ -5,6 +5,7 @@
     bevbert-jax evaluate --predictions preds.json --dataset r2r --split val_unseen \\
         [--annotations R2R_val_unseen.json] [--connectivity DIR] [--bboxes BBoxes.json.gz] \\
         [--out scores.json] [--lenient] [--spl shortest|expert] [--config synthetic]
+    bevbert-jax evaluate --export W2/best --split val_unseen [--out scores.json] [--no-progress]
 
 Data flags default to the config's data root (``data.root``; ``data.connectivity_dir``
 defaults to ``{root}/connectivity``, the split's annotation file is found under ``{root}``
@@ -20,8 +21,18 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from bevbert_jax import config_lib, fileio
+from bevbert_jax.cli.common import (
+    DEFAULT_CONFIG,
+    add_no_progress,
+    add_renamed,
+    progress_overrides,
+    writable_file,
+)
 from bevbert_jax.errors import DataError
-from bevbert_jax.evaluation.evaluate import READER, format_table, load_references
+from bevbert_jax.evaluation import evaluate as E
+from bevbert_jax.evaluation import submission
+from bevbert_jax.evaluation.evaluate import READER, format_table, load_references, split_label
 
 CHOICES = ("r2r", "rxr", "reverie", "synthetic")
 # other splits' files, for "the ids match val_seen" hints: (dataset, glob under root)
@@ -35,7 +46,9 @@ _ALT_GLOBS = (
 def add_arguments(p) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--predictions", help="submission JSON (or JSONL) file to score")
-    src.add_argument(
+    add_renamed(
+        src,
+        "--export",
         "--checkpoint",
         help="an export folder (W/best of a finetune run, or bevbert-jax export): run the "
         "agent on --split, write the submission, then score it",
@@ -43,7 +56,7 @@ def add_arguments(p) -> None:
     p.add_argument(
         "--submission",
         default=None,
-        help="with --checkpoint: where the submission goes (default: beside --out, "
+        help="with --export: where the submission goes (default: beside --out, "
         "submission_<split>.json); episodes_<split>.jsonl (for show-episode) goes beside it",
     )
     p.add_argument(
@@ -88,15 +101,15 @@ def add_arguments(p) -> None:
     p.add_argument(
         "--config",
         default=None,
-        help="config file[:variant] for data paths (default: synthetic; with --checkpoint: the "
+        help="config file[:variant] for data paths (default: synthetic; with --export: the "
         "export's own config)",
     )
+    add_no_progress(p)
 
 
 def _alternatives(root: Path, current: Path):
     """Callable -> ``{"R2R val_seen": ids, ...}`` for the other annotation files under root
     and beside the current one (read only when a file does not match its references)."""
-    from bevbert_jax.evaluation.evaluate import split_label
 
     def load():
         out = {}
@@ -128,9 +141,8 @@ def _input_file(flag: str, value: str) -> Path:
 
 def _resolve(args, cfg) -> dict:
     """The files to score with; ``notes`` says which of them came from defaults."""
-    from bevbert_jax.cli.common import writable_file
-    from bevbert_jax.world import instructions
-    from bevbert_jax.world.inputs import check_data_root
+    from bevbert_jax.world import instructions  # lazy: start-up
+    from bevbert_jax.world.inputs import check_data_root  # lazy: start-up
 
     dataset = args.dataset or cfg.data.dataset
     if dataset not in CHOICES:
@@ -218,7 +230,6 @@ def _refuse_input_as_output(out: Path, inputs: dict) -> None:
 
 
 def _split_of(path: Path) -> str:
-    from bevbert_jax.evaluation.evaluate import split_label
 
     return split_label(path)
 
@@ -235,32 +246,29 @@ def _json_safe(x):
 
 def write_scores(path: Path, payload: dict) -> None:
     """Writes JSON atomically (temp file + rename)."""
-    from bevbert_jax import fileio
 
     fileio.write_json(path, _json_safe(payload), indent=1)
 
 
 def run(args) -> int:
-    from bevbert_jax import config_lib
 
-    if args.checkpoint:
-        return run_checkpoint(args)
-    cfg = config_lib.load_config(args.config or "synthetic", args.config_overrides)
+    if args.export:
+        return run_export(args)
+    cfg = config_lib.load_config(args.config or DEFAULT_CONFIG, progress_overrides(args))
     return score_file(args, cfg)
 
 
-def run_checkpoint(args) -> int:
-    """``--checkpoint E --split S``: the agent's greedy episodes on S -> submission (+ episode
+def run_export(args) -> int:
+    """``--export E --split S``: the agent's greedy episodes on S -> submission (+ episode
     logs) -> scored as ``--predictions`` would score that file."""
-    from bevbert_jax.cli.common import writable_file
-    from bevbert_jax.navigate import finetune
+    from bevbert_jax.navigate import finetune  # lazy: start-up
 
     if not args.split:
-        raise DataError("--checkpoint needs --split NAME, the split to run the agent on")
+        raise DataError("--export needs --split NAME, the split to run the agent on")
     if args.annotations:
-        raise DataError("--checkpoint runs the agent on the config's --split; drop --annotations")
-    exp = Path(args.checkpoint)
-    cfg = finetune.agent_config(exp, args.config, args.config_overrides)
+        raise DataError("--export runs the agent on the config's --split; drop --annotations")
+    exp = Path(args.export)
+    cfg = finetune.agent_config(exp, args.config, progress_overrides(args))
     out = writable_file(
         "--out",
         Path(args.out) if args.out else Path(f"scores_{args.split}.json"),
@@ -284,14 +292,12 @@ def run_checkpoint(args) -> int:
         return 0
     args.predictions = str(sub)
     args.out = str(out)
-    args.config = args.config or "synthetic"
+    args.config = args.config or DEFAULT_CONFIG
     return score_file(args, cfg)
 
 
 def score_file(args, cfg) -> int:
-    from bevbert_jax.evaluation import evaluate as E
-    from bevbert_jax.evaluation import submission
-    from bevbert_jax.world import instructions, scenes
+    from bevbert_jax.world import instructions, scenes  # lazy: start-up
 
     r = _resolve(args, cfg)
     for note in r["notes"]:  # before anything can fail: the files the defaults picked

@@ -2,7 +2,7 @@
 
 ::
 
-    bevbert-jax export --workdir W --out E [--bf16] [--step N] [--overwrite]
+    bevbert-jax export --workdir W --export E [--bf16] [--step N] [--overwrite]
 
 Writes ``E/params`` (orbax, parameters only), ``E/config.json`` (the config the checkpoint was
 saved with) and ``E/manifest.json`` (step, versions, parameter count, dtype); see
@@ -13,19 +13,21 @@ from __future__ import annotations
 
 import json
 
+from bevbert_jax.cli.common import add_no_progress, add_renamed
 from bevbert_jax.config_lib import ConfigError
 
 
 def add_arguments(p) -> None:
     p.add_argument("--workdir", required=True, help="training workdir (holds checkpoints/)")
-    p.add_argument("--out", required=True, help="export folder to write")
+    add_renamed(p, "--export", "--out", required=True, help="export folder to write")
     p.add_argument("--bf16", action="store_true", help="cast floating parameters to bfloat16")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
     p.add_argument(
         "--overwrite",
         action="store_true",
-        help="replace an earlier export at --out (only a folder export wrote)",
+        help="replace an earlier export at --export (only a folder export wrote)",
     )
+    add_no_progress(p)  # accepted as every long command does; export draws no bar
 
 
 def run(args) -> int:
@@ -34,11 +36,11 @@ def run(args) -> int:
             "export takes no --config overrides: the export carries the config "
             "its checkpoint was saved with"
         )
-    from bevbert_jax import checkpoint  # noqa: PLC0415 - jax/orbax only when the command runs
+    from bevbert_jax import checkpoint  # lazy: start-up
 
     out = checkpoint.export(
         args.workdir,
-        args.out,
+        args.export,
         dtype="bfloat16" if args.bf16 else None,
         step=args.step,
         overwrite=args.overwrite,

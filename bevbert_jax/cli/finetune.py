@@ -18,26 +18,25 @@ val_unseen). Rerun with a larger ``schedule.total_steps`` to continue. See
 
 from __future__ import annotations
 
-from bevbert_jax.cli.common import writable_dir
+from pathlib import Path
+
+from bevbert_jax import config_lib
+from bevbert_jax.cli.common import add_config, add_no_progress, progress_overrides, writable_dir
 
 
 def add_arguments(p) -> None:
-    p.add_argument(
-        "--config", required=True, help="config file[:variant], e.g. configs/synthetic.py"
-    )
+    add_config(p)
     p.add_argument("--workdir", required=True, help="run folder (resumed when it holds a run)")
+    add_no_progress(p)
 
 
 def run(args) -> int:
-    from pathlib import Path
-
-    from bevbert_jax import parallel
+    from bevbert_jax import parallel  # lazy: start-up
 
     parallel.initialize_distributed()
-    from bevbert_jax import config_lib
-    from bevbert_jax.navigate import finetune
+    from bevbert_jax.navigate import finetune  # lazy: start-up
 
-    cfg = config_lib.load_config(args.config, args.config_overrides, stage="finetune")
+    cfg = config_lib.load_config(args.config, progress_overrides(args), stage="finetune")
     workdir = writable_dir("--workdir", Path(args.workdir))
     finetune.finetune(cfg, workdir)
     return 0

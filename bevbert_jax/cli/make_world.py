@@ -1,25 +1,26 @@
 """``bevbert-jax make-world``: generate the synthetic world (:mod:`bevbert_jax.world.synthetic`).
 
-Example: ``bevbert-jax make-world --config configs/synthetic.py --out workdirs/world``; the
+Example: ``bevbert-jax make-world --config configs/synthetic.py --world workdirs/world``; the
 world group is overridden like any config field (``--config.world.train_houses=100``).
 """
 
 from __future__ import annotations
 
 from bevbert_jax import config_lib
-from bevbert_jax.cli.common import positive_int, writable_dir
+from bevbert_jax.cli.common import (
+    add_config,
+    add_no_progress,
+    add_renamed,
+    positive_int,
+    writable_dir,
+)
+from bevbert_jax.world.synthetic.generate import default_workers
 
 
 def add_arguments(p) -> None:
-    from bevbert_jax.world.synthetic.generate import default_workers
-
-    p.add_argument(
-        "--config",
-        default="synthetic",
-        help="config file[:variant] with a world group (default: synthetic)",
-    )
-    p.add_argument(
-        "--out", default=None, help="world folder to create (default: the config's data.root)"
+    add_config(p, "config file[:variant] with a world group")
+    add_renamed(
+        p, "--world", "--out", default=None, help="world folder to create (default: data.root)"
     )
     p.add_argument(
         "--workers",
@@ -33,14 +34,14 @@ def add_arguments(p) -> None:
         help="replace an existing world (only a folder make-world wrote: one "
         "with world.json and nothing else)",
     )
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    add_no_progress(p)
 
 
 def run(args) -> int:
-    from bevbert_jax.world import synthetic
+    from bevbert_jax.world import synthetic  # lazy: start-up
 
     cfg = config_lib.load_config(args.config, args.config_overrides)
-    out = writable_dir("--out", args.out or cfg.data.root)
+    out = writable_dir("--world", args.world or cfg.data.root)
     synthetic.make_world(
         cfg, out, workers=args.workers, overwrite=args.overwrite, progress=not args.no_progress
     )

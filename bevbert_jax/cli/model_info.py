@@ -9,13 +9,11 @@ on the first line, then a per-module breakdown and what separates a pre-training
 from __future__ import annotations
 
 from bevbert_jax import config_lib
-from bevbert_jax.cli.common import positive_int
+from bevbert_jax.cli.common import add_config, positive_int
 
 
 def add_arguments(p) -> None:
-    p.add_argument(
-        "--config", required=True, help="config file[:variant], e.g. configs/r2r_finetune.py"
-    )
+    add_config(p)
     p.add_argument("--no-flops", action="store_true", help="skip the FLOP count (faster)")
     p.add_argument(
         "--batch-size",
@@ -27,7 +25,7 @@ def add_arguments(p) -> None:
 
 def lang_side_params(shapes) -> int:
     """Parameters of the cross-modal layers' language side (present only with MLM)."""
-    from bevbert_jax.models.bevbert import count_params  # noqa: PLC0415 - jax only when run
+    from bevbert_jax.models.bevbert import count_params  # lazy: start-up
 
     total = 0
     for enc in ("topo", "metric"):
@@ -39,9 +37,9 @@ def lang_side_params(shapes) -> int:
 
 def forward_flops(model, config, task: str, batch_size: int = 1) -> float | None:
     """XLA cost-analysis FLOPs of one ``task`` forward (eval mode) over ``batch_size`` samples."""
-    import jax  # noqa: PLC0415
+    import jax  # lazy: start-up
 
-    from bevbert_jax.models import bevbert  # noqa: PLC0415
+    from bevbert_jax.models import bevbert  # lazy: start-up
 
     shapes = bevbert.param_shapes(model, config)
     example = jax.eval_shape(
@@ -56,7 +54,7 @@ def forward_flops(model, config, task: str, batch_size: int = 1) -> float | None
 
 def run(args) -> int:
     cfg = config_lib.load_config(args.config, args.config_overrides)
-    from bevbert_jax.models import bevbert  # noqa: PLC0415 - jax only when the command runs
+    from bevbert_jax.models import bevbert  # lazy: start-up
 
     model = bevbert.from_config(cfg)
     shapes = bevbert.param_shapes(model, cfg)

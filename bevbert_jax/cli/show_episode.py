@@ -4,7 +4,7 @@
 
     bevbert-jax show-episode --episodes episodes.jsonl (--instr-id ID | --index K) \\
         [--config synthetic] [--out episode.png] [--dpi 120]
-    bevbert-jax show-episode --checkpoint W2/best --split val_unseen --index 0
+    bevbert-jax show-episode --export W2/best --split val_unseen --index 0
 
 The second form runs a fine-tuned export's agent on that episode first (the export's config
 gives the data paths unless ``--config`` names a fine-tuning config it fits).
@@ -30,7 +30,16 @@ import re
 from pathlib import Path
 from typing import Any
 
-from bevbert_jax.cli.common import image_out, nonnegative_int, positive_int
+from bevbert_jax import config_lib
+from bevbert_jax.cli.common import (
+    DEFAULT_CONFIG,
+    add_no_progress,
+    add_renamed,
+    image_out,
+    nonnegative_int,
+    positive_int,
+    progress_overrides,
+)
 from bevbert_jax.errors import DataError
 
 REQUIRED = ("instr_id", "scan", "trajectory")
@@ -42,12 +51,14 @@ def add_arguments(p) -> None:
     src.add_argument(
         "--episodes", default=None, help="episode log (JSONL, one episode per line) to draw from"
     )
-    src.add_argument(
+    add_renamed(
+        src,
+        "--export",
         "--checkpoint",
         default=None,
         help="or an export (a fine-tuned agent): run it on the episode of --split first",
     )
-    src.add_argument("--split", default=None, help="with --checkpoint: the split, e.g. val_unseen")
+    src.add_argument("--split", default=None, help="with --export: the split, e.g. val_unseen")
     pick = p.add_mutually_exclusive_group(required=True)
     pick.add_argument("--instr-id", default=None, help="the episode's instr_id, e.g. 4332_0")
     pick.add_argument(
@@ -57,7 +68,7 @@ def add_arguments(p) -> None:
         "--config",
         default=None,
         help="config file[:variant] for the data paths (graph, floor plan); default synthetic, "
-        "with --checkpoint the export's own config",
+        "with --export the export's own config",
     )
     p.add_argument(
         "--out",
@@ -65,6 +76,7 @@ def add_arguments(p) -> None:
         help="image to write, .png/.pdf/.svg/.jpg by its suffix (default episode_<instr_id>.png)",
     )
     p.add_argument("--dpi", type=positive_int, default=120, help="dots per inch (default 120)")
+    add_no_progress(p)
 
 
 # ---- the episode ------------------------------------------------------------------------------
@@ -193,31 +205,29 @@ def default_out(instr_id: Any) -> str:
 
 
 def run(args) -> int:
-    from bevbert_jax import config_lib
-
     if args.out is not None:
         image_out("--out", args.out)  # a bad --out fails before any work
-    if bool(args.episodes) == bool(args.checkpoint):
+    if bool(args.episodes) == bool(args.export):
         raise DataError(
             "say which episode to draw: --episodes FILE.jsonl (the rollout's episode log) or "
-            "--checkpoint EXPORT --split NAME (run the agent), with --instr-id ID or --index K"
+            "--export EXPORT --split NAME (run the agent), with --instr-id ID or --index K"
         )
-    if args.checkpoint:
-        from bevbert_jax.navigate import finetune
+    if args.export:
+        from bevbert_jax.navigate import finetune  # lazy: start-up
 
         if not args.split:
-            raise DataError("--checkpoint needs --split NAME, the split of the episode")
-        cfg = finetune.agent_config(Path(args.checkpoint), args.config, args.config_overrides)
+            raise DataError("--export needs --split NAME, the split of the episode")
+        cfg = finetune.agent_config(Path(args.export), args.config, progress_overrides(args))
         episode = finetune.agent_episode(
-            cfg, Path(args.checkpoint), args.split, instr_id=args.instr_id, index=args.index
+            cfg, Path(args.export), args.split, instr_id=args.instr_id, index=args.index
         )
     else:
-        cfg = config_lib.load_config(args.config or "synthetic", args.config_overrides)
+        cfg = config_lib.load_config(args.config or DEFAULT_CONFIG, progress_overrides(args))
         episode = load_episode(args.episodes, instr_id=args.instr_id, index=args.index)
     out, _ = image_out("--out", args.out or default_out(episode["instr_id"]))
     if args.episodes and out.resolve() == Path(args.episodes).resolve():
         raise DataError(f"--out {out} is the --episodes file; pass another --out")
-    from bevbert_jax.navigate.plot import render_episode
+    from bevbert_jax.navigate.plot import render_episode  # lazy: start-up
 
     out = render_episode(cfg, episode, out, dpi=args.dpi)
     print(f"wrote {out}")

@@ -4,7 +4,7 @@
 
     bevbert-jax show-map --maps DIR [--split train] [--index 0] [--out map.png]
 
-``--maps`` is a split's folder (``workdirs/maps/train``) or the folder ``build-maps --out`` made
+``--maps`` is a split's folder (``workdirs/maps/train``) or the folder ``build-maps --maps`` made
 (``workdirs/maps``) with ``--split``. The image's format is the one ``--out``'s suffix names
 (.png, .pdf, .svg, or .jpg with Pillow). The drawing is :func:`bevbert_jax.maps.plot.render`.
 """
@@ -40,7 +40,7 @@ def add_arguments(p) -> None:
 
 
 def splits_in(folder: Path) -> list[str]:
-    """The split subfolders (with a manifest) of a folder ``build-maps --out`` made."""
+    """The split subfolders (with a manifest) of a folder ``build-maps --maps`` made."""
     if not folder.is_dir():
         return []
     return sorted(d.name for d in folder.iterdir() if (d / MANIFEST).is_file())
@@ -52,7 +52,7 @@ def maps_folder(maps: str, split: str | None) -> Path:
     if not d.exists():
         raise DataError(
             f"--maps {d} does not exist; build maps with bevbert-jax build-maps "
-            f"--config CONFIG --out {d}"
+            f"--config CONFIG --maps {d}"
         )
     if (d / MANIFEST).is_file():
         if split is not None and split != d.name:
@@ -80,19 +80,19 @@ def maps_folder(maps: str, split: str | None) -> Path:
         )
     raise DataError(
         f"--maps {d} is not a maps folder (no {MANIFEST}, and no split folders "
-        "with one); run bevbert-jax build-maps --out DIR first"
+        "with one); run bevbert-jax build-maps --maps DIR first"
     )
 
 
 def run(args) -> int:
-    from bevbert_jax.maps import dataset
-    from bevbert_jax.maps.plot import render
+    from bevbert_jax.maps import dataset  # lazy: start-up
+    from bevbert_jax.maps.plot import render  # lazy: start-up
 
     out, fmt = image_out("--out", args.out or f"map_{args.index}.png")
     folder = maps_folder(args.maps, args.split)
     store = None
     if args.observations:
-        from bevbert_jax.world import observations
+        from bevbert_jax.world import observations  # lazy: start-up
 
         store = observations.open_store(args.observations)
     ds = dataset.open_maps(folder, store)

@@ -1,4 +1,5 @@
-"""``bevbert-jax show-world DIR --scan S --out house.png``: draw one house of a synthetic world.
+"""``bevbert-jax show-world --world DIR --scan S --out house.png``: draw one house of a synthetic
+world.
 
 The picture shows the floor plan (rooms, walls, doors, furniture coloured by mpcat40 class), the
 navigation graph and one expert path with its instruction (the first R2R path of the scan in
@@ -11,14 +12,20 @@ import json
 from pathlib import Path
 
 from bevbert_jax import fileio
-from bevbert_jax.cli.common import image_out, nonnegative_int, positive_int
+from bevbert_jax.cli.common import (
+    add_renamed_positional,
+    image_out,
+    nonnegative_int,
+    positive_int,
+)
 from bevbert_jax.errors import DataError
 
 SPLITS = ("train", "val_seen", "val_unseen")
 
 
 def add_arguments(p) -> None:
-    p.add_argument("world", help="a folder written by make-world")
+    p.add_argument("--world", default=None, help="a world folder, written by make-world")
+    add_renamed_positional(p, "--world", "world", "WORLD")
     p.add_argument("--scan", required=True, help="scan id, e.g. syn0000")
     p.add_argument(
         "--out",
@@ -47,18 +54,20 @@ def find_path(world: Path, scan: str, path_id: int | None = None) -> dict | None
 
 
 def run(args) -> int:
-    import matplotlib
+    import matplotlib  # lazy: start-up
 
     matplotlib.use("Agg")
-    from bevbert_jax.world import synthetic
-    from bevbert_jax.world.synthetic import plot as synthetic_plot
+    from bevbert_jax.world import synthetic  # lazy: start-up
+    from bevbert_jax.world.synthetic import plot as synthetic_plot  # lazy: start-up
 
+    if args.world is None:
+        raise DataError("say which world to draw: --world DIR (a folder make-world wrote)")
     out, fmt = image_out("--out", args.out)
     world = Path(args.world)
     if not world.is_dir():
         raise DataError(
             f"world folder {world} does not exist; make one with bevbert-jax "
-            f"make-world --out {world}"
+            f"make-world --world {world}"
         )
     house = synthetic.load_floorplan(world, args.scan)
     rec = find_path(world, args.scan, args.path_id)

@@ -2,10 +2,11 @@
 
 ::
 
-    bevbert-jax verify PATH [PATH ...] [--quick]
+    bevbert-jax verify PATH [PATH ...] [--quick] [--no-progress]
 
 ``PATH`` is a split's maps folder, a folder of them (``build-maps --out``), an observation
-array store, or a synthetic world (its observation store and any ``maps/`` inside it). Every
+array store, or a synthetic world (its observation store and any ``maps/`` inside it): the
+paths stay positional, as they may be any of these. Every
 file is compared with the size and SHA-256 its manifest recorded when it was written
 (``--quick``: sizes only), and maps are checked against the observation store they were built
 from. Prints one line per damaged file and how to repair it; exits 1 if anything is damaged,
@@ -17,6 +18,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from bevbert_jax.cli.common import add_no_progress
 from bevbert_jax.errors import DataError
 
 
@@ -25,18 +27,19 @@ def add_arguments(p) -> None:
         "paths",
         nargs="+",
         metavar="PATH",
-        help="maps folder (a split's, or build-maps --out), array store or world",
+        help="maps folder (a split's, or build-maps --maps), array store or world",
     )
     p.add_argument(
         "--quick",
         action="store_true",
         help="check sizes only, not checksums (fast on large stores)",
     )
+    add_no_progress(p)  # accepted as every long command does; verify draws no bar
 
 
 def _kind(d: Path) -> str | None:
-    from bevbert_jax.maps.records import FORMAT as MAPS_FORMAT
-    from bevbert_jax.world.observations.base import FORMAT as STORE_FORMAT
+    from bevbert_jax.maps.records import FORMAT as MAPS_FORMAT  # lazy: start-up
+    from bevbert_jax.world.observations.base import FORMAT as STORE_FORMAT  # lazy: start-up
 
     if (d / "world.json").is_file():
         return "world"
@@ -83,8 +86,8 @@ def _targets(path: Path) -> list[tuple[str, Path]]:
 
 def _check(kind: str, d: Path, full: bool) -> tuple[list[tuple[str, str]], str, int]:
     """(problems, fix, number of files checked)."""
-    from bevbert_jax.maps import check
-    from bevbert_jax.world.observations import array_store
+    from bevbert_jax.maps import check  # lazy: start-up
+    from bevbert_jax.world.observations import array_store  # lazy: start-up
 
     if kind == "maps":
         problems = check.verify_maps(d, full=full)
@@ -96,12 +99,12 @@ def _check(kind: str, d: Path, full: bool) -> tuple[list[tuple[str, str]], str, 
         fix = check.rebuild_hint(d)
         if any(name == "manifest.json" for name, _ in problems):
             fix = (
-                f"run bevbert-jax build-maps --config CONFIG --out {d.parent} --split "
+                f"run bevbert-jax build-maps --config CONFIG --maps {d.parent} --split "
                 f"{d.name} --overwrite to rebuild the folder"
             )
         elif any(name == "observations" for name, _ in problems):
             fix = (
-                f"run bevbert-jax build-maps --config CONFIG --out {d.parent} --split "
+                f"run bevbert-jax build-maps --config CONFIG --maps {d.parent} --split "
                 f"{d.name} --overwrite to rebuild the maps from the current store"
             )
         return problems, fix, n
