@@ -21,12 +21,19 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import TYPE_CHECKING, Any
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.collections import LineCollection
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle
 
 from bevbert_jax import fileio
 from bevbert_jax.errors import DataError
 from bevbert_jax.evaluation.metrics import ERROR_MARGIN
 from bevbert_jax.world import inputs as inputs_lib
+from bevbert_jax.world import synthetic
+from bevbert_jax.world.synthetic.plot import draw_house
 
 if TYPE_CHECKING:
     from bevbert_jax.world.scenes import NavGraph
@@ -100,8 +107,6 @@ def find_house(root: str | os.PathLike, scan: str, graph: NavGraph | None = None
     rebuilt from that config (house ``i`` depends only on the seed and ``i``). A rebuilt house
     whose viewpoints differ from ``graph``'s is not used.
     """
-    from bevbert_jax.world import synthetic
-
     root = Path(root)
     if (root / "floorplans" / f"{scan}.json").is_file():
         return synthetic.load_floorplan(root, scan)
@@ -215,21 +220,10 @@ def draw_episode(
     Raises:
       DataError: the log does not fit the graph (:func:`check_episode`).
     """
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.collections import LineCollection
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Circle
-
     check_episode(episode, graph)
-    out = Path(out_path)
     vps = walked(episode)
     expert = list(episode.get("expert_path") or [])
-    o = outcome(episode, graph)
-    pos = graph.positions
-
     fig = plt.figure(figsize=FIGSIZE, layout="constrained")
     try:
         grid = fig.add_gridspec(2, 1, height_ratios=[12, 1])
@@ -237,118 +231,148 @@ def draw_episode(
         foot = fig.add_subplot(grid[1])
         foot.axis("off")
         if house is not None:
-            from bevbert_jax.world.synthetic.plot import draw_house
-
             draw_house(house, ax=ax, label_objects=False, show_graph=False)
-        # the scan graph, lightly: the floors the episode is on (Matterport scans have several)
-        shown = _episode_floors(graph, [*vps, *expert])
-        e = graph.edges[shown[graph.edges].all(-1)]
-        ax.add_collection(LineCollection(pos[e][..., :2], colors=GRAPH, lw=0.7, zorder=5))
-        ax.scatter(pos[shown, 0], pos[shown, 1], s=8, color=GRAPH, zorder=5)
-        # the agent's topo map
-        node_xy: dict[str, np.ndarray] = {}
-        for n in episode.get("nodes") or []:
-            p = n.get("position")
-            node_xy[n["vp"]] = np.asarray(p if p is not None else graph.position(n["vp"]))[:2]
-        for a, b in episode.get("edges") or []:
-            pa = node_xy.get(a, graph.position(a)[:2] if a in graph else None)
-            pb = node_xy.get(b, graph.position(b)[:2] if b in graph else None)
-            if pa is not None and pb is not None:
-                ax.plot([pa[0], pb[0]], [pa[1], pb[1]], color=MAP_EDGE, lw=1.4, ls="--", zorder=6)
-        for kind, style in (
-            ("ghost", dict(s=60, facecolor="white", edgecolor=VISITED, linestyle="--", lw=1.2)),
-            ("visited", dict(s=60, color=VISITED, edgecolor="k", lw=0.6)),
-        ):
-            xy = [node_xy[n["vp"]] for n in episode.get("nodes") or [] if n.get("kind") == kind]
-            if xy:
-                xy = np.array(xy)
-                ax.scatter(xy[:, 0], xy[:, 1], zorder=7, **style)
-        # the expert path under the walked one
-        if expert:
-            p = pos[[graph.node(v) for v in expert]]
-            ax.plot(p[:, 0], p[:, 1], color=EXPERT, lw=6, alpha=0.45, zorder=8)
-        w = pos[[graph.node(v) for v in vps]]
-        ax.plot(w[:, 0], w[:, 1], color=WALKED, lw=2.0, zorder=9)
-        for k in range(len(w) - 1):
-            if vps[k] != vps[k + 1]:
-                ax.annotate(
-                    "",
-                    xy=w[k + 1, :2],
-                    xytext=w[k, :2],
-                    zorder=9,
-                    arrowprops=dict(arrowstyle="-|>", color=WALKED, lw=1.6, mutation_scale=14),
-                )
-        for vp, steps in _visit_labels(vps).items():
-            ax.annotate(
-                ",".join(map(str, steps)),
-                xy=graph.position(vp)[:2],
-                xytext=(5, 5),
-                textcoords="offset points",
-                fontsize=8,
-                fontweight="bold",
-                color=WALKED,
-                zorder=12,
-                bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.75),
-            )
-        # start, goal, stop
-        ax.scatter(*w[0, :2], s=260, marker="*", color=START, edgecolor="k", zorder=11)
-        if expert:
-            g = graph.position(expert[-1])
-            ax.scatter(*g[:2], s=260, marker="*", color=EXPERT, edgecolor="k", zorder=11)
-            ax.add_patch(
-                Circle(g[:2], ERROR_MARGIN, fill=False, ec=EXPERT, ls=":", lw=1.2, zorder=10)
-            )
-        ax.scatter(*w[-1, :2], s=140, marker="X", color=WALKED, edgecolor="k", zorder=11)
-
+        _draw_scan_graph(ax, graph, [*vps, *expert])
+        node_xy = _draw_topo_map(ax, episode, graph)
+        walk = _draw_paths(ax, graph, vps, expert)
+        _draw_markers(ax, graph, walk, expert)
         if house is None:  # a real scan: the episode's surroundings, not the whole building
-            xy = np.concatenate(
-                [
-                    w[:, :2],
-                    np.array(list(node_xy.values())).reshape(-1, 2),
-                    pos[[graph.node(v) for v in expert], :2].reshape(-1, 2),
-                ]
-            )
-            mid = (xy.min(0) + xy.max(0)) / 2
-            half = max(float((xy.max(0) - xy.min(0)).max()) / 2 + VIEW_MARGIN, MIN_HALF_VIEW)
-            lo, hi = mid - half, mid + half
-            ax.set_xlim(lo[0], hi[0])
-            ax.set_ylim(lo[1], hi[1])
-            ax.set_aspect("equal")
-            ax.set_xlabel("x (m)")
-            ax.set_ylabel("y (m)")
-            ax.grid(alpha=0.2)
+            _frame_surroundings(ax, graph, walk, node_xy, expert)
         ax.set_title(_title(episode), fontsize=9, loc="left")
-
-        def mark(**kw):
-            return Line2D([], [], ls="", **kw)
-
-        handles = [
-            (Line2D([], [], color=GRAPH, lw=1), "scan graph"),
-            (Line2D([], [], color=MAP_EDGE, lw=1.4, ls="--"), "agent's map edges"),
-            (mark(marker="o", color=VISITED, mec="k", ms=8), "visited node"),
-            (mark(marker="o", mfc="white", mec=VISITED, ms=8), "ghost node"),
-            (Line2D([], [], color=WALKED, lw=2, marker=">", ms=6), "walked (numbered)"),
-            (Line2D([], [], color=EXPERT, lw=6, alpha=0.45), "expert path"),
-            (mark(marker="*", color=START, mec="k", ms=14), "start"),
-            (mark(marker="*", color=EXPERT, mec="k", ms=14), f"goal ({ERROR_MARGIN:g} m ring)"),
-            (mark(marker="X", color=WALKED, mec="k", ms=10), "stop"),
-        ]
-        foot.legend(
-            *zip(*handles), loc="upper center", ncol=5, fontsize=8, frameon=False, borderaxespad=0
-        )
-        foot.text(
-            0.5, 0.0, _caption(episode, o, house is not None), ha="center", va="bottom", fontsize=9
-        )
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = fileio.tmp_path(out)
-        try:
-            fig.savefig(tmp, dpi=dpi, format=_image_format(out))
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-        return fileio.commit(tmp, out)
+        _draw_footer(foot, episode, outcome(episode, graph), house is not None)
+        return _save(fig, Path(out_path), dpi)
     finally:
         plt.close(fig)
+
+
+def _draw_scan_graph(ax, graph: NavGraph, vps: Sequence[str]) -> None:
+    """The scan graph, lightly: the floors the episode is on (Matterport scans have several)."""
+    pos = graph.positions
+    shown = _episode_floors(graph, vps)
+    e = graph.edges[shown[graph.edges].all(-1)]
+    ax.add_collection(LineCollection(pos[e][..., :2], colors=GRAPH, lw=0.7, zorder=5))
+    ax.scatter(pos[shown, 0], pos[shown, 1], s=8, color=GRAPH, zorder=5)
+
+
+def _draw_topo_map(ax, episode: dict, graph: NavGraph) -> dict[str, np.ndarray]:
+    """The agent's topo map at the episode's end (edges, visited and ghost nodes); returns
+    where each of its nodes was drawn."""
+    node_xy: dict[str, np.ndarray] = {}
+    for n in episode.get("nodes") or []:
+        p = n.get("position")
+        node_xy[n["vp"]] = np.asarray(p if p is not None else graph.position(n["vp"]))[:2]
+    for a, b in episode.get("edges") or []:
+        pa = node_xy.get(a, graph.position(a)[:2] if a in graph else None)
+        pb = node_xy.get(b, graph.position(b)[:2] if b in graph else None)
+        if pa is not None and pb is not None:
+            ax.plot([pa[0], pb[0]], [pa[1], pb[1]], color=MAP_EDGE, lw=1.4, ls="--", zorder=6)
+    for kind, style in (
+        ("ghost", dict(s=60, facecolor="white", edgecolor=VISITED, linestyle="--", lw=1.2)),
+        ("visited", dict(s=60, color=VISITED, edgecolor="k", lw=0.6)),
+    ):
+        xy = [node_xy[n["vp"]] for n in episode.get("nodes") or [] if n.get("kind") == kind]
+        if xy:
+            xy = np.array(xy)
+            ax.scatter(xy[:, 0], xy[:, 1], zorder=7, **style)
+    return node_xy
+
+
+def _draw_paths(ax, graph: NavGraph, vps: Sequence[str], expert: Sequence[str]) -> np.ndarray:
+    """The expert path under the walked one (arrowed, each viewpoint numbered by the steps
+    that stood on it); returns the walk's positions [T, 3]."""
+    pos = graph.positions
+    if expert:
+        p = pos[[graph.node(v) for v in expert]]
+        ax.plot(p[:, 0], p[:, 1], color=EXPERT, lw=6, alpha=0.45, zorder=8)
+    w = pos[[graph.node(v) for v in vps]]
+    ax.plot(w[:, 0], w[:, 1], color=WALKED, lw=2.0, zorder=9)
+    for k in range(len(w) - 1):
+        if vps[k] != vps[k + 1]:
+            ax.annotate(
+                "",
+                xy=w[k + 1, :2],
+                xytext=w[k, :2],
+                zorder=9,
+                arrowprops=dict(arrowstyle="-|>", color=WALKED, lw=1.6, mutation_scale=14),
+            )
+    for vp, steps in _visit_labels(vps).items():
+        ax.annotate(
+            ",".join(map(str, steps)),
+            xy=graph.position(vp)[:2],
+            xytext=(5, 5),
+            textcoords="offset points",
+            fontsize=8,
+            fontweight="bold",
+            color=WALKED,
+            zorder=12,
+            bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.75),
+        )
+    return w
+
+
+def _draw_markers(ax, graph: NavGraph, walk: np.ndarray, expert: Sequence[str]) -> None:
+    """Start, goal (with the success radius) and stop."""
+    ax.scatter(*walk[0, :2], s=260, marker="*", color=START, edgecolor="k", zorder=11)
+    if expert:
+        g = graph.position(expert[-1])
+        ax.scatter(*g[:2], s=260, marker="*", color=EXPERT, edgecolor="k", zorder=11)
+        ax.add_patch(Circle(g[:2], ERROR_MARGIN, fill=False, ec=EXPERT, ls=":", lw=1.2, zorder=10))
+    ax.scatter(*walk[-1, :2], s=140, marker="X", color=WALKED, edgecolor="k", zorder=11)
+
+
+def _frame_surroundings(ax, graph: NavGraph, walk, node_xy: dict, expert: Sequence[str]) -> None:
+    """Limits the axes to the episode's extent plus VIEW_MARGIN (at least MIN_HALF_VIEW)."""
+    xy = np.concatenate(
+        [
+            walk[:, :2],
+            np.array(list(node_xy.values())).reshape(-1, 2),
+            graph.positions[[graph.node(v) for v in expert], :2].reshape(-1, 2),
+        ]
+    )
+    mid = (xy.min(0) + xy.max(0)) / 2
+    half = max(float((xy.max(0) - xy.min(0)).max()) / 2 + VIEW_MARGIN, MIN_HALF_VIEW)
+    lo, hi = mid - half, mid + half
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.grid(alpha=0.2)
+
+
+def _draw_footer(foot, episode: dict, o: dict, house_shown: bool) -> None:
+    """The legend and the caption with the outcome."""
+
+    def mark(**kw):
+        return Line2D([], [], ls="", **kw)
+
+    handles = [
+        (Line2D([], [], color=GRAPH, lw=1), "scan graph"),
+        (Line2D([], [], color=MAP_EDGE, lw=1.4, ls="--"), "agent's map edges"),
+        (mark(marker="o", color=VISITED, mec="k", ms=8), "visited node"),
+        (mark(marker="o", mfc="white", mec=VISITED, ms=8), "ghost node"),
+        (Line2D([], [], color=WALKED, lw=2, marker=">", ms=6), "walked (numbered)"),
+        (Line2D([], [], color=EXPERT, lw=6, alpha=0.45), "expert path"),
+        (mark(marker="*", color=START, mec="k", ms=14), "start"),
+        (mark(marker="*", color=EXPERT, mec="k", ms=14), f"goal ({ERROR_MARGIN:g} m ring)"),
+        (mark(marker="X", color=WALKED, mec="k", ms=10), "stop"),
+    ]
+    foot.legend(
+        *zip(*handles), loc="upper center", ncol=5, fontsize=8, frameon=False, borderaxespad=0
+    )
+    foot.text(0.5, 0.0, _caption(episode, o, house_shown), ha="center", va="bottom", fontsize=9)
+
+
+def _save(fig, out: Path, dpi: int) -> Path:
+    """Writes the figure atomically (a temp file renamed over ``out``)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = fileio.tmp_path(out)
+    try:
+        fig.savefig(tmp, dpi=dpi, format=_image_format(out))
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return fileio.commit(tmp, out)
 
 
 def render_episode(cfg, episode: dict, out, *, dpi: int = 120) -> Path:
