@@ -29,6 +29,7 @@ and finetune stages' ``schedule.total_steps``); ``--quick`` shrinks them for a s
 from __future__ import annotations
 
 import json
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -36,7 +37,14 @@ from typing import Any
 
 import numpy as np
 
-from bevbert_jax import config_lib, fileio
+from bevbert_jax import config_lib, fileio, logs
+from bevbert_jax.evaluation.submission import Prediction
+from bevbert_jax.navigate import baselines as B
+from bevbert_jax.navigate.env import NavEnv
+from bevbert_jax.world.inputs import load_graph
+
+# jax, the stages and matplotlib are imported where they are used (# lazy: start-up):
+# launch/collect_seeds.py and launch/sweep.py read this module's table and overrides only
 
 TABLE_METRICS = ("sr", "spl", "ndtw", "ne")
 AGENTS = (
@@ -124,8 +132,6 @@ def _variant(cfg, **changes):
 
 
 def _final_eval(workdir: Path) -> dict[str, float]:
-    from bevbert_jax import logs
-
     out: dict[str, float] = {}
     for row in logs.read_metrics(workdir):
         out.update({k: v for k, v in row.items() if k.startswith("eval/")})
@@ -139,7 +145,7 @@ def compilation_cache(workdir: Path) -> Path | None:
     where a cache is already configured (``JAX_COMPILATION_CACHE_DIR`` or
     ``jax_compilation_cache_dir``). The executables are the ones a compilation would make, so
     the results do not change."""
-    import jax
+    import jax  # lazy: start-up
 
     if jax.config.jax_compilation_cache_dir:
         return None
@@ -151,7 +157,7 @@ def compilation_cache(workdir: Path) -> Path | None:
 
 
 def _done(workdir: Path, total: int) -> bool:
-    from bevbert_jax import checkpoint
+    from bevbert_jax import checkpoint  # lazy: start-up
 
     if not (workdir / "checkpoints").is_dir():
         return False
@@ -166,7 +172,7 @@ def _submission(cfg, run: Path, split: str, sub: Path, logs_file: Path, say) -> 
     """The agent's submission and episode logs of ``split``: those of the validation that
     chose ``run/best`` when it walked the whole split (the same greedy walks with the same
     parameters), else a new walk of the export."""
-    from bevbert_jax.navigate import finetune
+    from bevbert_jax.navigate import finetune  # lazy: start-up
 
     _, eps = finetune.load_split(cfg, split)
     got = finetune.best_episodes(run, split, len(eps))
@@ -181,9 +187,7 @@ def baselines(cfg, env, splits: dict, seeds: int) -> dict[str, dict[str, list[fl
     """``{name: {eval/<split>/<metric>: [one value per seed]}}`` of the model-free baselines:
     a random walk of the expert paths' mean number of moves, and the shortest path to a random
     node of the house."""
-    from bevbert_jax.evaluation.submission import Prediction
-    from bevbert_jax.navigate import baselines as B
-    from bevbert_jax.navigate import finetune
+    from bevbert_jax.navigate import finetune  # lazy: start-up
 
     out: dict[str, dict[str, list[float]]] = {"random_walk": {}, "random_node": {}}
     for split, (items, eps) in splits.items():
@@ -249,15 +253,12 @@ def picture(cfg, logs: list[dict], out: Path, n: int = 4) -> Path:
     """A grid of ``n`` episodes (floor plan, the agent's path, the expert path, the
     instruction) as one PNG: successes and failures half and half, each from another path
     (:func:`shown_episodes`)."""
-    import tempfile
-
-    import matplotlib
+    import matplotlib  # lazy: start-up
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: start-up
 
-    from bevbert_jax.navigate.plot import outcome, render_episode
-    from bevbert_jax.world.inputs import load_graph
+    from bevbert_jax.navigate.plot import outcome, render_episode  # lazy: start-up
 
     graphs = {}
 
@@ -296,10 +297,9 @@ def run(
     say: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Runs (or resumes) every stage; returns the results table's values."""
-    from bevbert_jax import prepare
-    from bevbert_jax.navigate import finetune
-    from bevbert_jax.navigate.env import NavEnv
-    from bevbert_jax.pretrain import train
+    from bevbert_jax import prepare  # lazy: start-up
+    from bevbert_jax.navigate import finetune  # lazy: start-up
+    from bevbert_jax.pretrain import train  # lazy: start-up
 
     workdir = Path(workdir)
     pre, ft = configs(spec, overrides, workdir, quick)  # a bad override leaves no folder behind
