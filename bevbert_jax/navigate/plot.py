@@ -117,7 +117,7 @@ def find_house(root: str | os.PathLike, scan: str, graph: NavGraph | None = None
     try:
         wc = json.loads(manifest.read_text())["config"]
         house = synthetic.build_house(SimpleNamespace(**wc), int(m.group(1)))
-    except Exception:  # noqa: BLE001 - a picture without a floor plan beats no picture
+    except Exception:  # a picture without a floor plan beats no picture
         return None
     if graph is not None and list(house.vp_ids) != list(graph.ids):
         return None
