@@ -141,60 +141,22 @@ def _input_file(flag: str, value: str) -> Path:
 
 def _resolve(args, cfg) -> dict:
     """The files to score with; ``notes`` says which of them came from defaults."""
-    from bevbert_jax.world import instructions  # lazy: start-up
-    from bevbert_jax.world.inputs import check_data_root  # lazy: start-up
-
     dataset = args.dataset or cfg.data.dataset
     if dataset not in CHOICES:
         raise DataError(f"dataset {dataset!r} cannot be scored; use --dataset r2r, rxr or reverie")
     _input_file("--predictions", args.predictions)
     root = Path(cfg.data.root)
-    notes = []
+    notes: list[str] = []
     world = ", which is a synthetic world" if (root / "world.json").is_file() else ""
     from_root = f"default under data.root={root}{world}"
-    if args.annotations:
-        ann = _input_file("--annotations", args.annotations)
-    elif cfg.data.annotations and Path(cfg.data.annotations).is_file():
-        ann = Path(cfg.data.annotations)
-        notes.append(f"references: {ann} (data.annotations; --annotations FILE picks another)")
-    elif args.split:
-        if cfg.data.annotations and Path(cfg.data.annotations).is_dir():
-            ann_root = Path(cfg.data.annotations)
-            where = f"under data.annotations={ann_root}"
-        else:
-            ann_root, where = check_data_root(root), from_root
-        ann = instructions.annotation_path(ann_root, READER[dataset], args.split)
-        notes.append(
-            f"references: {ann} (--split {args.split}, {where}; --annotations FILE picks another)"
-        )
-    else:
-        raise DataError(
-            "say which references to score against: --split NAME (a file under the "
-            f"data root {root}) or --annotations FILE"
-        )
+    ann = _references(args, cfg, dataset, from_root, notes)
     if args.connectivity:
         conn = Path(args.connectivity)
     else:
         conn = Path(cfg.data.connectivity_dir or root / "connectivity")
         where = "data.connectivity_dir" if cfg.data.connectivity_dir else from_root
         notes.append(f"connectivity: {conn} ({where}; --connectivity DIR picks another)")
-    bboxes = None
-    if dataset == "reverie":
-        if args.bboxes:
-            bboxes = _input_file("--bboxes", args.bboxes)
-        else:
-            cands = [root / "REVERIE" / n for n in ("BBoxes.json.gz", "BBoxes.json")]
-            cands += [ann.parent / n for n in ("BBoxes.json.gz", "BBoxes.json")]
-            bboxes = next((c for c in cands if c.is_file()), None)
-            if bboxes is None:
-                raise DataError(
-                    "REVERIE scoring needs BBoxes.json[.gz]; pass --bboxes FILE "
-                    f"(not found at {', '.join(map(str, cands))})"
-                )
-            where = from_root if bboxes.parent == root / "REVERIE" else "beside the references"
-            notes.append(f"bboxes: {bboxes} ({where}; --bboxes FILE picks another)")
-    spl = args.spl or cfg.eval.spl
-    split = args.split or _split_of(ann)
+    bboxes = _bboxes(args, root, ann, from_root, notes) if dataset == "reverie" else None
     out = writable_file(
         "--out",
         Path(args.out) if args.out else Path(str(args.predictions) + ".scores.json"),
@@ -209,11 +171,59 @@ def _resolve(args, cfg) -> dict:
         connectivity=conn,
         annotations=ann,
         bboxes=bboxes,
-        spl=spl,
-        split=split,
+        spl=args.spl or cfg.eval.spl,
+        split=args.split or _split_of(ann),
         out=out,
         notes=notes,
     )
+
+
+def _references(args, cfg, dataset: str, from_root: str, notes: list[str]) -> Path:
+    """The annotation file: ``--annotations``, else ``data.annotations`` (a file), else the
+    ``--split``'s file under ``data.annotations`` (a folder) or the data root."""
+    from bevbert_jax.world import instructions  # lazy: start-up
+    from bevbert_jax.world.inputs import check_data_root  # lazy: start-up
+
+    root = Path(cfg.data.root)
+    if args.annotations:
+        return _input_file("--annotations", args.annotations)
+    if cfg.data.annotations and Path(cfg.data.annotations).is_file():
+        ann = Path(cfg.data.annotations)
+        notes.append(f"references: {ann} (data.annotations; --annotations FILE picks another)")
+        return ann
+    if not args.split:
+        raise DataError(
+            "say which references to score against: --split NAME (a file under the "
+            f"data root {root}) or --annotations FILE"
+        )
+    if cfg.data.annotations and Path(cfg.data.annotations).is_dir():
+        ann_root = Path(cfg.data.annotations)
+        where = f"under data.annotations={ann_root}"
+    else:
+        ann_root, where = check_data_root(root), from_root
+    ann = instructions.annotation_path(ann_root, READER[dataset], args.split)
+    notes.append(
+        f"references: {ann} (--split {args.split}, {where}; --annotations FILE picks another)"
+    )
+    return ann
+
+
+def _bboxes(args, root: Path, ann: Path, from_root: str, notes: list[str]) -> Path:
+    """REVERIE's BBoxes.json[.gz]: ``--bboxes``, else under ``{root}/REVERIE`` or beside the
+    references."""
+    if args.bboxes:
+        return _input_file("--bboxes", args.bboxes)
+    cands = [root / "REVERIE" / n for n in ("BBoxes.json.gz", "BBoxes.json")]
+    cands += [ann.parent / n for n in ("BBoxes.json.gz", "BBoxes.json")]
+    bboxes = next((c for c in cands if c.is_file()), None)
+    if bboxes is None:
+        raise DataError(
+            "REVERIE scoring needs BBoxes.json[.gz]; pass --bboxes FILE "
+            f"(not found at {', '.join(map(str, cands))})"
+        )
+    where = from_root if bboxes.parent == root / "REVERIE" else "beside the references"
+    notes.append(f"bboxes: {bboxes} ({where}; --bboxes FILE picks another)")
+    return bboxes
 
 
 def _refuse_input_as_output(out: Path, inputs: dict) -> None:
