@@ -4,7 +4,7 @@
 
     bevbert-jax verify PATH [PATH ...] [--quick] [--no-progress]
 
-``PATH`` is a split's maps folder, a folder of them (``build-maps --out``), an observation
+``PATH`` is a split's maps folder, a folder of them (``build-maps --maps``), an observation
 array store, or a synthetic world (its observation store and any ``maps/`` inside it): the
 paths stay positional, as they may be any of these. Every
 file is compared with the size and SHA-256 its manifest recorded when it was written
