@@ -126,3 +126,14 @@ def test_help_imports_no_jax():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def test_an_old_spelling_runs_the_command_after_its_notice(tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("not a folder")
+    assert cli.main(["make-world", "--out", str(afile)]) == 2
+    notice, error = capsys.readouterr().err.splitlines()
+    assert notice == (
+        "bevbert-jax make-world: --out is now --world; the old name goes in the next release"
+    )
+    assert error.startswith("bevbert-jax make-world: error: --world ") and "not a folder" in error
