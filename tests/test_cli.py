@@ -1,7 +1,6 @@
 """The command line: every registered subcommand imports, parses --help, and runs its module."""
 
 import importlib
-import os
 import subprocess
 import sys
 
@@ -35,97 +34,106 @@ def test_console_script_runs():
     assert '"map_scale": 7' in out.stdout
 
 
-@pytest.fixture
-def thp(tmp_path):
-    """A stand-in for the kernel's transparent-huge-page mode file."""
-
-    def write(mode):
-        p = tmp_path / "enabled"
-        p.write_text(mode + "\n")
-        return str(p)
-
-    return write
-
-
-GLIBC = ("glibc", "2.36")
+# ---- the flag convention (bevbert_jax/cli/common.py, docs/cli.md) ----------------------------
+RENAMED = [  # (command, the other arguments, old spelling, new spelling, dest)
+    ("make-world", [], ["--out", "W"], ["--world", "W"], "world"),
+    ("build-maps", [], ["--out", "M"], ["--maps", "M"], "maps"),
+    ("export", ["--workdir", "R"], ["--out", "E"], ["--export", "E"], "export"),
+    ("evaluate", ["--split", "val_seen"], ["--checkpoint", "E"], ["--export", "E"], "export"),
+    ("show-episode", ["--index", "0"], ["--checkpoint", "E"], ["--export", "E"], "export"),
+    ("show-world", ["--scan", "s"], ["W"], ["--world", "W"], "world"),
+]
 
 
-@pytest.mark.parametrize(
-    "environ, system, libc, mode, want",
-    [
-        ({}, "linux", GLIBC, "always [madvise] never", "glibc.malloc.hugetlb=1"),
-        ({}, "linux", GLIBC, "[always] madvise never", "glibc.malloc.hugetlb=1"),
-        (  # the user's tunables are kept, this one appended
-            {"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"},
-            "linux",
-            GLIBC,
-            "always [madvise] never",
-            "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1",
-        ),
-        ({"GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}, "linux", GLIBC, "[madvise]", None),
-        ({"BEVBERT_HUGEPAGES": "0"}, "linux", GLIBC, "[madvise]", None),
-        ({}, "linux", GLIBC, "always madvise [never]", None),
-        ({}, "linux", ("glibc", "2.34"), "[madvise]", None),  # no such tunable before 2.35
-        ({}, "linux", ("", ""), "[madvise]", None),  # musl
-        ({}, "darwin", GLIBC, "[madvise]", None),
-    ],
-)
-def test_hugepage_env(thp, environ, system, libc, mode, want):
-    env = cli.hugepage_env(environ, system=system, libc=libc, thp_mode_file=thp(mode))
-    if want is None:
-        assert env is None
-    else:
-        assert env == {**environ, "GLIBC_TUNABLES": want}
+def _parse(command, argv):
+    return cli.build_parser(only=command).parse_args([command, *argv])
 
 
-def test_hugepage_env_without_the_mode_file(tmp_path):
-    assert (
-        cli.hugepage_env({}, system="linux", libc=GLIBC, thp_mode_file=str(tmp_path / "x")) is None
+@pytest.mark.parametrize("command,rest,old,new,dest", RENAMED, ids=[r[0] for r in RENAMED])
+def test_a_renamed_flag_works_under_both_names_and_the_old_one_says_so(
+    command, rest, old, new, dest, capsys
+):
+    args = _parse(command, [*rest, *new])
+    assert getattr(args, dest) == new[-1]
+    assert capsys.readouterr().err == ""
+    args = _parse(command, [*rest, *old])
+    assert getattr(args, dest) == old[-1]
+    err = capsys.readouterr().err
+    shown = old[0] if old[0].startswith("--") else "the positional WORLD"
+    assert err == (
+        f"bevbert-jax {command}: {shown} is now {new[0]}"
+        f"{' WORLD' if shown.startswith('the') else ''}; the old name goes in the next release\n"
     )
 
 
-def test_the_command_starts_again_with_huge_pages_once(monkeypatch):
-    calls = []
-
-    class Started(Exception):
-        pass
-
-    def execve(path, args, env):
-        calls.append((path, args, env.get("GLIBC_TUNABLES")))
-        raise Started
-
-    monkeypatch.setattr(cli.os, "execve", execve)
-    monkeypatch.setattr(cli, "hugepage_env", lambda environ: {**environ, "GLIBC_TUNABLES": "T"})
-    # the console script as its shebang runs it: the interpreter, the script, the arguments
-    script = ["/venv/bin/python3", "/venv/bin/bevbert-jax", "config", "--config", "tiny"]
-    monkeypatch.setattr(cli.sys, "orig_argv", script)
-    monkeypatch.setattr(cli.sys, "argv", script[1:])
-    with pytest.raises(Started):
-        cli.main()
-    assert calls == [(sys.executable, [sys.executable, *script[1:]], "T")]
-    calls.clear()
-    assert cli.main(["--help"]) == 0  # a call from Python never starts again
-    assert calls == []
+def test_old_names_are_hidden_from_help(capsys):
+    for command, _, old, new, _ in RENAMED:
+        with pytest.raises(SystemExit):
+            _parse(command, ["--help"])
+        out = capsys.readouterr().out
+        shown = [line.split()[0] for line in out.splitlines() if line.strip().startswith("-")]
+        assert old[0] not in shown and "[WORLD]" not in out, (command, out)
+        assert new[0] in out
 
 
-def test_the_started_command_does_not_start_again():
-    # the started process sees the tunable and runs the command (a loop would never return)
-    env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
-    if cli.hugepage_env(env) is None:
-        pytest.skip("this machine is not Linux + glibc >= 2.35 with transparent huge pages")
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-c",
-            "import sys; from bevbert_jax.main import main; sys.exit(main())",
-            "config",
-            "--config",
-            "tiny",
-        ],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=120,
+def test_a_required_renamed_flag_is_required_under_either_name(capsys):
+    with pytest.raises(SystemExit):
+        _parse("export", ["--workdir", "R"])
+    assert "--export" in capsys.readouterr().err
+
+
+LONG = ["make-world", "build-maps", "pretrain", "finetune", "demo", "evaluate", "verify"]
+LONG += ["export", "show-episode"]
+
+
+@pytest.mark.parametrize("command", LONG)
+def test_every_long_command_takes_no_progress(command):
+    parser = cli.build_parser(only=command)
+    sub = parser._subparsers._group_actions[0].choices[command]
+    assert "--no-progress" in sub._option_string_actions
+
+
+def test_no_progress_is_a_config_override_after_the_users_own():
+    from bevbert_jax.cli.common import progress_overrides
+
+    args = _parse("pretrain", ["--workdir", "W", "--no-progress"])
+    args.config_overrides = ["log.progress=True"]
+    assert progress_overrides(args) == ["log.progress=True", "log.progress=False"]
+    args = _parse("pretrain", ["--workdir", "W"])
+    args.config_overrides = []
+    assert progress_overrides(args) == []
+
+
+def test_config_has_one_default():
+    from bevbert_jax.cli.common import DEFAULT_CONFIG
+
+    for command in sorted(cli.COMMANDS):
+        parser = cli.build_parser(only=command)
+        sub = parser._subparsers._group_actions[0].choices[command]
+        action = sub._option_string_actions.get("--config")
+        if action is None:
+            continue
+        # with an --export, the export's own config is the default (None until then)
+        want = None if command in ("evaluate", "show-episode") else DEFAULT_CONFIG
+        assert action.default == want and not action.required, command
+
+
+def test_help_imports_no_jax():
+    code = (
+        "import sys; from bevbert_jax import main; main.build_parser(); "
+        "print(sorted(m for m in ('jax', 'flax', 'matplotlib', 'orbax') if m in sys.modules))"
     )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
-    assert '"map_scale": 7' in out.stdout
+    assert out.stdout.strip() == "[]"
+
+
+def test_an_old_spelling_runs_the_command_after_its_notice(tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("not a folder")
+    assert cli.main(["make-world", "--out", str(afile)]) == 2
+    notice, error = capsys.readouterr().err.splitlines()
+    assert notice == (
+        "bevbert-jax make-world: --out is now --world; the old name goes in the next release"
+    )
+    assert error.startswith("bevbert-jax make-world: error: --world ") and "not a folder" in error

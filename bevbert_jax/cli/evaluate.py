@@ -5,6 +5,7 @@
     bevbert-jax evaluate --predictions preds.json --dataset r2r --split val_unseen \\
         [--annotations R2R_val_unseen.json] [--connectivity DIR] [--bboxes BBoxes.json.gz] \\
         [--out scores.json] [--lenient] [--spl shortest|expert] [--config synthetic]
+    bevbert-jax evaluate --export W2/best --split val_unseen [--out scores.json] [--no-progress]
 
 Data flags default to the config's data root (``data.root``; ``data.connectivity_dir``
 defaults to ``{root}/connectivity``, the split's annotation file is found under ``{root}``
@@ -20,8 +21,18 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from bevbert_jax import config_lib, fileio
+from bevbert_jax.cli.common import (
+    DEFAULT_CONFIG,
+    add_no_progress,
+    add_renamed,
+    progress_overrides,
+    writable_file,
+)
 from bevbert_jax.errors import DataError
-from bevbert_jax.evaluation.evaluate import READER, format_table, load_references
+from bevbert_jax.evaluation import evaluate as E
+from bevbert_jax.evaluation import submission
+from bevbert_jax.evaluation.evaluate import READER, format_table, load_references, split_label
 
 CHOICES = ("r2r", "rxr", "reverie", "synthetic")
 # other splits' files, for "the ids match val_seen" hints: (dataset, glob under root)
@@ -35,7 +46,9 @@ _ALT_GLOBS = (
 def add_arguments(p) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--predictions", help="submission JSON (or JSONL) file to score")
-    src.add_argument(
+    add_renamed(
+        src,
+        "--export",
         "--checkpoint",
         help="an export folder (W/best of a finetune run, or bevbert-jax export): run the "
         "agent on --split, write the submission, then score it",
@@ -43,7 +56,7 @@ def add_arguments(p) -> None:
     p.add_argument(
         "--submission",
         default=None,
-        help="with --checkpoint: where the submission goes (default: beside --out, "
+        help="with --export: where the submission goes (default: beside --out, "
         "submission_<split>.json); episodes_<split>.jsonl (for show-episode) goes beside it",
     )
     p.add_argument(
@@ -88,15 +101,15 @@ def add_arguments(p) -> None:
     p.add_argument(
         "--config",
         default=None,
-        help="config file[:variant] for data paths (default: synthetic; with --checkpoint: the "
+        help="config file[:variant] for data paths (default: synthetic; with --export: the "
         "export's own config)",
     )
+    add_no_progress(p)
 
 
 def _alternatives(root: Path, current: Path):
     """Callable -> ``{"R2R val_seen": ids, ...}`` for the other annotation files under root
     and beside the current one (read only when a file does not match its references)."""
-    from bevbert_jax.evaluation.evaluate import split_label
 
     def load():
         out = {}
@@ -128,61 +141,22 @@ def _input_file(flag: str, value: str) -> Path:
 
 def _resolve(args, cfg) -> dict:
     """The files to score with; ``notes`` says which of them came from defaults."""
-    from bevbert_jax.cli.common import writable_file
-    from bevbert_jax.world import instructions
-    from bevbert_jax.world.inputs import check_data_root
-
     dataset = args.dataset or cfg.data.dataset
     if dataset not in CHOICES:
         raise DataError(f"dataset {dataset!r} cannot be scored; use --dataset r2r, rxr or reverie")
     _input_file("--predictions", args.predictions)
     root = Path(cfg.data.root)
-    notes = []
+    notes: list[str] = []
     world = ", which is a synthetic world" if (root / "world.json").is_file() else ""
     from_root = f"default under data.root={root}{world}"
-    if args.annotations:
-        ann = _input_file("--annotations", args.annotations)
-    elif cfg.data.annotations and Path(cfg.data.annotations).is_file():
-        ann = Path(cfg.data.annotations)
-        notes.append(f"references: {ann} (data.annotations; --annotations FILE picks another)")
-    elif args.split:
-        if cfg.data.annotations and Path(cfg.data.annotations).is_dir():
-            ann_root = Path(cfg.data.annotations)
-            where = f"under data.annotations={ann_root}"
-        else:
-            ann_root, where = check_data_root(root), from_root
-        ann = instructions.annotation_path(ann_root, READER[dataset], args.split)
-        notes.append(
-            f"references: {ann} (--split {args.split}, {where}; --annotations FILE picks another)"
-        )
-    else:
-        raise DataError(
-            "say which references to score against: --split NAME (a file under the "
-            f"data root {root}) or --annotations FILE"
-        )
+    ann = _references(args, cfg, dataset, from_root, notes)
     if args.connectivity:
         conn = Path(args.connectivity)
     else:
         conn = Path(cfg.data.connectivity_dir or root / "connectivity")
         where = "data.connectivity_dir" if cfg.data.connectivity_dir else from_root
         notes.append(f"connectivity: {conn} ({where}; --connectivity DIR picks another)")
-    bboxes = None
-    if dataset == "reverie":
-        if args.bboxes:
-            bboxes = _input_file("--bboxes", args.bboxes)
-        else:
-            cands = [root / "REVERIE" / n for n in ("BBoxes.json.gz", "BBoxes.json")]
-            cands += [ann.parent / n for n in ("BBoxes.json.gz", "BBoxes.json")]
-            bboxes = next((c for c in cands if c.is_file()), None)
-            if bboxes is None:
-                raise DataError(
-                    "REVERIE scoring needs BBoxes.json[.gz]; pass --bboxes FILE "
-                    f"(not found at {', '.join(map(str, cands))})"
-                )
-            where = from_root if bboxes.parent == root / "REVERIE" else "beside the references"
-            notes.append(f"bboxes: {bboxes} ({where}; --bboxes FILE picks another)")
-    spl = args.spl or cfg.eval.spl
-    split = args.split or _split_of(ann)
+    bboxes = _bboxes(args, root, ann, from_root, notes) if dataset == "reverie" else None
     out = writable_file(
         "--out",
         Path(args.out) if args.out else Path(str(args.predictions) + ".scores.json"),
@@ -197,11 +171,59 @@ def _resolve(args, cfg) -> dict:
         connectivity=conn,
         annotations=ann,
         bboxes=bboxes,
-        spl=spl,
-        split=split,
+        spl=args.spl or cfg.eval.spl,
+        split=args.split or _split_of(ann),
         out=out,
         notes=notes,
     )
+
+
+def _references(args, cfg, dataset: str, from_root: str, notes: list[str]) -> Path:
+    """The annotation file: ``--annotations``, else ``data.annotations`` (a file), else the
+    ``--split``'s file under ``data.annotations`` (a folder) or the data root."""
+    from bevbert_jax.world import instructions  # lazy: start-up
+    from bevbert_jax.world.inputs import check_data_root  # lazy: start-up
+
+    root = Path(cfg.data.root)
+    if args.annotations:
+        return _input_file("--annotations", args.annotations)
+    if cfg.data.annotations and Path(cfg.data.annotations).is_file():
+        ann = Path(cfg.data.annotations)
+        notes.append(f"references: {ann} (data.annotations; --annotations FILE picks another)")
+        return ann
+    if not args.split:
+        raise DataError(
+            "say which references to score against: --split NAME (a file under the "
+            f"data root {root}) or --annotations FILE"
+        )
+    if cfg.data.annotations and Path(cfg.data.annotations).is_dir():
+        ann_root = Path(cfg.data.annotations)
+        where = f"under data.annotations={ann_root}"
+    else:
+        ann_root, where = check_data_root(root), from_root
+    ann = instructions.annotation_path(ann_root, READER[dataset], args.split)
+    notes.append(
+        f"references: {ann} (--split {args.split}, {where}; --annotations FILE picks another)"
+    )
+    return ann
+
+
+def _bboxes(args, root: Path, ann: Path, from_root: str, notes: list[str]) -> Path:
+    """REVERIE's BBoxes.json[.gz]: ``--bboxes``, else under ``{root}/REVERIE`` or beside the
+    references."""
+    if args.bboxes:
+        return _input_file("--bboxes", args.bboxes)
+    cands = [root / "REVERIE" / n for n in ("BBoxes.json.gz", "BBoxes.json")]
+    cands += [ann.parent / n for n in ("BBoxes.json.gz", "BBoxes.json")]
+    bboxes = next((c for c in cands if c.is_file()), None)
+    if bboxes is None:
+        raise DataError(
+            "REVERIE scoring needs BBoxes.json[.gz]; pass --bboxes FILE "
+            f"(not found at {', '.join(map(str, cands))})"
+        )
+    where = from_root if bboxes.parent == root / "REVERIE" else "beside the references"
+    notes.append(f"bboxes: {bboxes} ({where}; --bboxes FILE picks another)")
+    return bboxes
 
 
 def _refuse_input_as_output(out: Path, inputs: dict) -> None:
@@ -218,7 +240,6 @@ def _refuse_input_as_output(out: Path, inputs: dict) -> None:
 
 
 def _split_of(path: Path) -> str:
-    from bevbert_jax.evaluation.evaluate import split_label
 
     return split_label(path)
 
@@ -235,32 +256,29 @@ def _json_safe(x):
 
 def write_scores(path: Path, payload: dict) -> None:
     """Writes JSON atomically (temp file + rename)."""
-    from bevbert_jax import fileio
 
     fileio.write_json(path, _json_safe(payload), indent=1)
 
 
 def run(args) -> int:
-    from bevbert_jax import config_lib
 
-    if args.checkpoint:
-        return run_checkpoint(args)
-    cfg = config_lib.load_config(args.config or "synthetic", args.config_overrides)
+    if args.export:
+        return run_export(args)
+    cfg = config_lib.load_config(args.config or DEFAULT_CONFIG, progress_overrides(args))
     return score_file(args, cfg)
 
 
-def run_checkpoint(args) -> int:
-    """``--checkpoint E --split S``: the agent's greedy episodes on S -> submission (+ episode
+def run_export(args) -> int:
+    """``--export E --split S``: the agent's greedy episodes on S -> submission (+ episode
     logs) -> scored as ``--predictions`` would score that file."""
-    from bevbert_jax.cli.common import writable_file
-    from bevbert_jax.navigate import finetune
+    from bevbert_jax.navigate import finetune  # lazy: start-up
 
     if not args.split:
-        raise DataError("--checkpoint needs --split NAME, the split to run the agent on")
+        raise DataError("--export needs --split NAME, the split to run the agent on")
     if args.annotations:
-        raise DataError("--checkpoint runs the agent on the config's --split; drop --annotations")
-    exp = Path(args.checkpoint)
-    cfg = finetune.agent_config(exp, args.config, args.config_overrides)
+        raise DataError("--export runs the agent on the config's --split; drop --annotations")
+    exp = Path(args.export)
+    cfg = finetune.agent_config(exp, args.config, progress_overrides(args))
     out = writable_file(
         "--out",
         Path(args.out) if args.out else Path(f"scores_{args.split}.json"),
@@ -284,14 +302,12 @@ def run_checkpoint(args) -> int:
         return 0
     args.predictions = str(sub)
     args.out = str(out)
-    args.config = args.config or "synthetic"
+    args.config = args.config or DEFAULT_CONFIG
     return score_file(args, cfg)
 
 
 def score_file(args, cfg) -> int:
-    from bevbert_jax.evaluation import evaluate as E
-    from bevbert_jax.evaluation import submission
-    from bevbert_jax.world import instructions, scenes
+    from bevbert_jax.world import instructions, scenes  # lazy: start-up
 
     r = _resolve(args, cfg)
     for note in r["notes"]:  # before anything can fail: the files the defaults picked
