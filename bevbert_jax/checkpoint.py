@@ -40,6 +40,7 @@ import orbax.checkpoint as ocp
 from bevbert_jax import config_lib, fileio
 from bevbert_jax.config_lib import ConfigError
 from bevbert_jax.errors import DataError
+from bevbert_jax.models.bevbert import count_params
 
 CHECKPOINT_DIR = "checkpoints"  # W/checkpoints/<step>/{state,data,config}
 ITEMS = ("state", "data", "config")
@@ -444,10 +445,6 @@ def _state_step(state: Any) -> int:
     if step is None:
         raise ValueError("the train state has no step; pass step= to export")
     return int(jax.device_get(step))
-
-
-def count_params(tree: Any) -> int:
-    return int(sum(np.prod(np.shape(x), dtype=np.int64) for x in jax.tree.leaves(tree)))
 
 
 def _float_dtype(tree: Any) -> str:

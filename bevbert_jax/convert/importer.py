@@ -20,10 +20,10 @@ from flax import traverse_util
 from bevbert_jax.convert import mapping
 from bevbert_jax.convert.sources import SOURCES, canonicalise, detect_source
 from bevbert_jax.errors import DataError
+from bevbert_jax.registry import FUSION_RULES
 
 log = logging.getLogger(__name__)
 
-FUSION_RULES = ("paper", "reference")
 # The HSAP fusion rule each source's released weights were trained with: the authors' code adds
 # the gated local scores onto gated global ones, with back-off logits for non-local nodes
 # (``reference``), not paper Eq. 4 (``paper``). Sources without HSAP heads are absent.

@@ -32,13 +32,11 @@ in-process (``to_iter_dataset`` with no read threads); ``> 0`` adds ``mp_prefetc
 spawned processes, each building whole local batches of the steps ``start + w, start + w + W,
 ...``; grain interleaves them back in step order, so the batches do not depend on the worker
 count. grain's own iterator state is not used: restoring rebuilds the grain dataset from the
-restored cursors (the worker processes restart, ~1-2 s each). On top, a background thread keeps
+restored cursors (the worker processes restart). On top, a background thread keeps
 ``prefetch`` finished batches queued, and :attr:`TrainPipeline.wait_seconds` is the time the
-consumer spent blocked on that queue (the benchmark's data-wait share). Seen on the shared 2-core
-CPU (Dec 2026): a 2,730-sample synthetic world gives ~1,000-1,200 examples/s in-process with the
-tiny config and ~800/s with the synthetic one; 1 or 2 workers are no faster there (~730-980/s:
-two cores, and each batch crosses a process boundary), so 0 is the right default on small CPUs.
-With a consumer that computes for 50 ms per step, the data wait is ~0.1% of the time.
+consumer spent blocked on that queue (the benchmark's data-wait share). 0 workers is the
+default because on small CPUs each batch crossing a process boundary costs more than a worker
+saves (the measurements: docs/performance.md).
 
 Evaluation (:class:`EvalPipeline`): per task, one fixed pass over a split's eligible samples in
 ascending order (no shuffle; masks from ``example_rng(seed, 0, index, task)``, the same every
@@ -147,7 +145,7 @@ def _local_rows(batch_size: int, process_index: int, process_count: int) -> np.n
 
 def _process(process_index: int | None, process_count: int | None) -> tuple[int, int]:
     if process_index is None or process_count is None:
-        import jax
+        import jax  # lazy: start-up (grain workers import this module without jax)
 
         process_index = jax.process_index() if process_index is None else process_index
         process_count = jax.process_count() if process_count is None else process_count
@@ -258,7 +256,7 @@ class _Prefetcher:
                 if not self._put(_batch(item)):
                     return
             self._put(self._DONE)
-        except BaseException as e:  # noqa: BLE001 - re-raised in the consumer
+        except BaseException as e:  # re-raised in the consumer
             self._put(e)
 
     def get(self):
@@ -280,7 +278,7 @@ class _Prefetcher:
 
 def _grain_dataset(source, fn, num_workers: int, prefetch: int):
     """``source`` (a grain range or sequence) mapped by ``fn``, in-process or in workers."""
-    import grain.python as gp
+    import grain.python as gp  # lazy: start-up (grain imports jax)
 
     ds = gp.MapDataset.source(source) if not isinstance(source, gp.MapDataset) else source
     it = ds.map(fn).to_iter_dataset(gp.ReadOptions(num_threads=0, prefetch_buffer_size=0))
@@ -313,6 +311,10 @@ class _Timed:
         self.examples += len(item.indices)
         return item
 
+    def _adopt(self, setup: _Setup) -> None:
+        for field in dataclasses.fields(setup):
+            setattr(self, field.name, getattr(setup, field.name))
+
     def stats(self) -> dict[str, float]:
         """``wait_seconds`` (consumer blocked on data), ``batches``, ``examples`` so far."""
         return dict(wait_seconds=self.wait_seconds, batches=self.batches, examples=self.examples)
@@ -332,8 +334,22 @@ class _Timed:
     def __del__(self):
         try:
             self.close()
-        except Exception:  # noqa: BLE001 - interpreter shutdown
+        except Exception:  # interpreter shutdown
             pass
+
+
+@dataclasses.dataclass(frozen=True)
+class _Setup:
+    """What both pipelines resolve from the config and their overrides (:func:`_setup`)."""
+
+    names: tuple[str, ...]  # the task names as given
+    tasks: tuple[str, ...]  # their canonical names
+    batch_size: int  # global
+    seed: int
+    num_workers: int
+    rows: np.ndarray  # this process's rows of each global batch
+    builder: Any  # the tasks' ExampleBuilder
+    eligible: dict[str, np.ndarray]  # canonical task -> its eligible sample indices
 
 
 def _setup(
@@ -362,7 +378,7 @@ def _setup(
     if len(set(canon)) != len(canon):
         raise ValueError(f"tasks {names} name a task twice")
     eligible = {t: tasks_lib.eligible_indices(ds, t) for t in canon}
-    return names, canon, batch_size, seed, workers, rows, builder, eligible
+    return _Setup(names, canon, batch_size, seed, workers, rows, builder, eligible)
 
 
 # ---- training -----------------------------------------------------------------------------------
@@ -404,27 +420,20 @@ class TrainPipeline(_Timed):
         state: dict[str, Any] | None = None,
     ):
         super().__init__()
-        (
-            self.names,
-            self.tasks,
-            self.batch_size,
-            self.seed,
-            self.num_workers,
-            self.rows,
-            self.builder,
-            self.eligible,
-        ) = _setup(
-            config,
-            ds,
-            builder,
-            tokenizer,
-            batch_size,
-            seed,
-            tasks,
-            num_workers,
-            prefetch,
-            process_index,
-            process_count,
+        self._adopt(
+            _setup(
+                config,
+                ds,
+                builder,
+                tokenizer,
+                batch_size,
+                seed,
+                tasks,
+                num_workers,
+                prefetch,
+                process_index,
+                process_count,
+            )
         )
         self.ratios = tuple(float(r) for r in (config.tasks.ratios if ratios is None else ratios))
         tasks_lib.task_for_step(self.seed, 0, self.names, self.ratios)  # validates the ratios
@@ -504,7 +513,7 @@ class TrainPipeline(_Timed):
         )
 
     def _start(self) -> None:
-        import grain.python as gp
+        import grain.python as gp  # lazy: start-up (grain imports jax)
 
         steps = gp.MapDataset.range(self._step, _RANGE_END)
         dataset = _grain_dataset(steps, self._step_builder(), self.num_workers, self.prefetch)
@@ -588,27 +597,20 @@ class EvalPipeline(_Timed):
         process_count: int | None = None,
     ):
         super().__init__()
-        (
-            self.names,
-            self.tasks,
-            self.batch_size,
-            self.seed,
-            self.num_workers,
-            self.rows,
-            self.builder,
-            self.eligible,
-        ) = _setup(
-            config,
-            ds,
-            builder,
-            tokenizer,
-            batch_size,
-            seed,
-            tasks,
-            num_workers,
-            prefetch,
-            process_index,
-            process_count,
+        self._adopt(
+            _setup(
+                config,
+                ds,
+                builder,
+                tokenizer,
+                batch_size,
+                seed,
+                tasks,
+                num_workers,
+                prefetch,
+                process_index,
+                process_count,
+            )
         )
         self.ds, self.prefetch = ds, int(prefetch)
 
@@ -672,9 +674,9 @@ def to_global(local: dict[str, np.ndarray] | Batch, mesh, axis: str = "data") ->
     Returns:
       ``{name: jax.Array [B, ...]}`` with ``NamedSharding(mesh, P(axis))``.
     """
-    import jax
-    from jax.sharding import NamedSharding
-    from jax.sharding import PartitionSpec as P
+    import jax  # lazy: start-up (grain workers import this module without jax)
+    from jax.sharding import NamedSharding  # lazy: start-up
+    from jax.sharding import PartitionSpec as P  # lazy: start-up
 
     arrays = local.arrays if isinstance(local, Batch) else local
     sharding = NamedSharding(mesh, P(axis))
