@@ -15,10 +15,24 @@ from bevbert_jax.maps import metric, metric_jax
 G = 14
 V = 12
 RAY = 0.5 / 7  # camera-frame x (and y) of grid cell 7: (7 + 0.5 - 7) / 7
-# One jitted single-sample builder shared by the tests (one compile per shape, not op by op).
-map_jax = jax.jit(
-    metric_jax.build_metric_map_jax, static_argnames=("map_scale", "cell_size", "height_threshold")
-)
+
+
+def map_jax(feats, depth, hd, pos, agent, heading, node_mask=None, semantics=None):
+    """One sample through the library's batched, jitted builder (a batch of one)."""
+    if node_mask is None:
+        node_mask = np.ones(len(feats), bool)
+    one = lambda x: None if x is None else np.asarray(x)[None]
+    out = metric_jax.build_metric_maps_jax(
+        one(feats),
+        one(depth),
+        one(hd),
+        one(pos),
+        one(agent),
+        one(heading),
+        one(node_mask),
+        semantics=one(semantics),
+    )
+    return tuple(np.asarray(o[0]) for o in out)
 
 
 def one_node(agent_pos, view_heading, pixels, d=3, feat_fn=None):
@@ -286,24 +300,13 @@ def test_chunked_cpu_scatter_agrees(monkeypatch):
     rng = np.random.default_rng(13)
     b, k, d, s, cell = 2, 2, 16, 11, 0.5
     feats, depth, hd, pos, heading, _, mask = _random_batch(rng, b, k, d, s, cell)
-    fn = jax.jit(
-        lambda *a, **kw: metric_jax.build_metric_map_jax(*a, **kw),
-        static_argnames=("map_scale", "cell_size"),
-    )  # its own cache: traced anew
+    fresh = jax.jit(  # its own cache: traced anew with the small chunks
+        metric_jax.build_metric_maps_jax.__wrapped__, static_argnames=("map_scale", "cell_size")
+    )
+    fj, cj = jax.device_get(
+        fresh(feats, depth, hd, pos, pos[:, 0], heading, mask, map_scale=s, cell_size=cell)
+    )
     for i in range(b):
-        fj, cj = jax.device_get(
-            fn(
-                feats[i],
-                depth[i],
-                hd[i],
-                pos[i],
-                pos[i, 0],
-                heading[i],
-                mask[i],
-                map_scale=s,
-                cell_size=cell,
-            )
-        )
         f, c = metric.build_metric_map(
             feats[i],
             depth[i],
@@ -315,8 +318,8 @@ def test_chunked_cpu_scatter_agrees(monkeypatch):
             cell_size=cell,
             node_mask=mask[i],
         )
-        np.testing.assert_array_equal(cj, c)
-        np.testing.assert_allclose(fj, f, atol=2e-6)
+        np.testing.assert_array_equal(cj[i], c)
+        np.testing.assert_allclose(fj[i], f, atol=2e-6)
 
 
 def test_batched_jax_compiles_once_per_shape():
@@ -344,12 +347,6 @@ def test_kappa_nodes_and_static_mask():
     assert idx.tolist() == [1, 0, 4, 1, 1] and mask.tolist() == [True] * 3 + [False] * 2
     idx, mask = metric.kappa_node_mask(hops, 2, 2)  # truncated to the nearest
     assert idx.tolist() == [1, 0] and mask.all()
-    kappa_jax = jax.jit(metric_jax.kappa_node_mask_jax, static_argnames="max_kappa_nodes")
-    for kappa, kmax in ((0, 3), (1, 5), (2, 2), (2, 8)):
-        ij, mj = kappa_jax(hops, kappa, kmax)  # kappa traced
-        i, m = metric.kappa_node_mask(hops, kappa, kmax)
-        np.testing.assert_array_equal(np.asarray(ij), i)
-        np.testing.assert_array_equal(np.asarray(mj), m)
     with pytest.raises(DataError, match="hop 0"):
         metric.kappa_nodes([1, 2], 1)
 
@@ -402,10 +399,6 @@ def test_node_cells_clamped_and_flat_index():
     flat = metric.node_cell_index(cands, agent, h, map_scale=21, cell_size=0.5)
     assert flat.tolist() == [178, 178, 10, 336, 230]
     assert metric.centre_index(21) == 220 and metric.centre_index(11) == 60
-    fj = jax.jit(metric_jax.node_cell_index_jax, static_argnames=("map_scale", "cell_size"))(
-        cands, agent, h, map_scale=21, cell_size=0.5
-    )
-    assert np.asarray(fj).tolist() == flat.tolist()
 
 
 def test_polar_cell_features_hand_values():
@@ -434,10 +427,6 @@ def test_navigability():
     nav = metric.navigability([178, 10, 178, 5], 21, cand_mask=[True, True, True, False])
     assert nav.shape == (21, 21) and nav.dtype == np.float32
     assert set(np.flatnonzero(nav).tolist()) == {178, 10, 220}
-    navj = jax.jit(metric_jax.navigability_jax, static_argnames="map_scale")(
-        np.array([178, 10, 178, 5]), 21, np.array([True, True, True, False])
-    )
-    np.testing.assert_array_equal(np.asarray(navj), nav)
 
 
 # ---- bad input -----------------------------------------------------------------------------

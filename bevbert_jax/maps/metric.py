@@ -4,7 +4,7 @@ A metric map is an ``S x S`` grid of ``cell_size`` metre cells around the agent 
 agent in the centre cell), forward "up" (smaller row) and right a larger column, as fixed in
 ``bevbert_jax.geometry``. Each cell holds the mean of the grid features that project into it.
 
-Pipeline (numpy, for the offline builder; the ``*_jax`` twins for the device are in
+Pipeline (numpy, for the offline builder; the ``build_metric_maps_jax`` twin for the device is in
 :mod:`bevbert_jax.maps.metric_jax`, and tests prove they agree):
 
 1. **lift** -- planar depth ``[K, 12, G, G]`` of the 12 horizon views of ``K`` nodes, the camera
@@ -28,8 +28,8 @@ panorama's base heading, if any.
 Helpers around it:
 
 * kappa-order integration: :func:`kappa_nodes` (the node subset within ``kappa`` hops of the
-  current node on the topo map, current node first) and :func:`kappa_node_mask` /
-  :func:`kappa_node_mask_jax` (the static-shape variant: ``max_kappa_nodes`` indices + mask).
+  current node on the topo map, current node first) and :func:`kappa_node_mask` (the
+  static-shape variant: ``max_kappa_nodes`` indices + mask).
 * local action space: :func:`node_cells` / :func:`node_cell_index` (node positions -> cells,
   clamped per axis to the map border; several nodes may share a cell). The flat cell index is
   ``row * S + col``; the agent's (stop) cell is :func:`centre_index` ``= (S * S) // 2`` (220 at
@@ -48,9 +48,8 @@ Typical use (offline builder; ``hops`` [N] from the topo map, ``grid``, ``depth`
     nav = metric.navigability(cand, 21)                              # [S, S]
 
 Online (on device, static shapes, :mod:`bevbert_jax.maps.metric_jax`): gather
-``max_kappa_nodes`` nodes with ``kappa_node_mask_jax`` and call ``build_metric_maps_jax``
-(batched, jitted) or ``build_metric_map_jax`` (one sample; jit / vmap it yourself). The polar
-cell embedding is :func:`bevbert_jax.geometry.polar_cell_features`.
+``max_kappa_nodes`` nodes with a node mask and call ``build_metric_maps_jax`` (batched,
+jitted). The polar cell embedding is :func:`bevbert_jax.geometry.polar_cell_features`.
 
 Only the numpy entry points validate values (they raise ``DataError`` naming what is wrong,
 prefixed with ``where``); the jax twins cannot raise under jit and silently drop bad points.

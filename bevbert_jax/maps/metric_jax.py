@@ -1,7 +1,7 @@
-"""The metric map on device: jax.numpy twins of :mod:`bevbert_jax.maps.metric` (online path).
+"""The metric map on device: the jax.numpy twin of :mod:`bevbert_jax.maps.metric` (online path).
 
 Static shapes, node masks instead of variable node lists, no value checks (a jitted function
-cannot raise: bad points are dropped). Tests prove each twin agrees with its numpy original.
+cannot raise: bad points are dropped). Tests prove it agrees with its numpy original.
 :func:`build_metric_maps_jax` is the batched, jitted entry point of the online fine-tuning path.
 """
 
@@ -13,7 +13,6 @@ import jax
 import jax.numpy as jnp
 
 from bevbert_jax import geometry
-from bevbert_jax.geometry import centre_index, flat_index
 from bevbert_jax.world.classes import NUM_CLASSES
 
 # float32 elements per scatter step on CPU, over the whole batch (~2.4 MB): XLA's CPU scatter
@@ -142,63 +141,6 @@ def _maps_jax(
     return out
 
 
-def build_metric_map_jax(
-    grid_feats,
-    depth,
-    view_headings,
-    positions,
-    agent_position,
-    agent_heading,
-    node_mask=None,
-    *,
-    map_scale: int = 21,
-    cell_size: float = 0.5,
-    height_threshold: float = 0.5,
-    semantics=None,
-):
-    """jax twin of :func:`build_metric_map` for one sample (jit-able and vmap-able).
-
-    For batches prefer :func:`build_metric_maps_jax` (one scatter for the whole batch; a vmap
-    of this function is correct but slower on CPU).
-
-    Args:
-      grid_feats: [K, 12, G, G, D] any float dtype (float32 accumulation).
-      depth: [K, 12, G, G] planar metres; <= 0 or non-finite pixels are dropped.
-      view_headings: [K, 12] radians.
-      positions: [K, 3].
-      agent_position: [3].
-      agent_heading: scalar radians.
-      node_mask: bool [K] (None = all); False nodes (padding) contribute nothing.
-      map_scale, cell_size, height_threshold: static, as in :func:`build_metric_map`.
-      semantics: optional int [K, 12, G, G] mpcat40 ids.
-
-    Returns:
-      ``(features f32 [S, S, D], counts int32 [S, S])`` (+ ``labels bool [S, S, 40]``).
-
-    Memory: the features are read in place (cast to float32 chunk by chunk on CPU) into
-    ``S * S + 1`` accumulator rows (the last one collects dropped points); no [P, S * S]
-    one-hot is formed.
-    """
-    k = grid_feats.shape[0]
-    if node_mask is None:
-        node_mask = jnp.ones((k,), bool)
-    add = lambda x: None if x is None else jnp.asarray(x)[None]
-    out = _maps_jax(
-        add(grid_feats),
-        add(depth),
-        add(view_headings),
-        add(positions),
-        add(agent_position),
-        add(agent_heading),
-        add(node_mask),
-        add(semantics),
-        map_scale,
-        cell_size,
-        height_threshold,
-    )
-    return tuple(o[0] for o in out)
-
-
 @functools.partial(jax.jit, static_argnames=("map_scale", "cell_size", "height_threshold"))
 def build_metric_maps_jax(
     grid_feats,
@@ -214,7 +156,8 @@ def build_metric_maps_jax(
     height_threshold: float = 0.5,
     semantics=None,
 ):
-    """Jitted batch of :func:`build_metric_map_jax` over a leading axis B.
+    """jax twin of :func:`~bevbert_jax.maps.metric.build_metric_map`, jitted, over a leading
+    batch axis B (one scatter for the whole batch).
 
     Args:
       grid_feats: [B, K, 12, G, G, D]; depth [B, K, 12, G, G]; view_headings [B, K, 12];
@@ -237,62 +180,3 @@ def build_metric_maps_jax(
         cell_size,
         height_threshold,
     )
-
-
-def kappa_node_mask_jax(hops, kappa, max_kappa_nodes: int, visited=None):
-    """jax twin of :func:`kappa_node_mask` (no check of the current node; jit with
-    ``max_kappa_nodes`` static; ``kappa`` may be traced).
-
-    Returns:
-      (indices int32 [max_kappa_nodes], mask bool [max_kappa_nodes]).
-    """
-    h = jnp.asarray(hops, jnp.float32).reshape(-1)
-    n = h.shape[0]
-    ok = jnp.isfinite(h) & (h >= 0) & (h <= kappa)
-    if visited is not None:
-        ok &= jnp.asarray(visited, bool).reshape(-1)
-    key = jnp.where(ok, h, jnp.inf)
-    if n < max_kappa_nodes:
-        key = jnp.concatenate([key, jnp.full((max_kappa_nodes - n,), jnp.inf)])
-        ok = jnp.concatenate([ok, jnp.zeros((max_kappa_nodes - n,), bool)])
-    order = jnp.argsort(key, stable=True)[:max_kappa_nodes].astype(jnp.int32)
-    mask = ok[order]
-    return jnp.where(mask, order, order[0]), mask
-
-
-def node_cells_jax(
-    node_positions, agent_position, agent_heading, *, map_scale: int, cell_size: float
-):
-    """jax twin of :func:`node_cells`: (rows int32 [C], cols int32 [C]) clamped to the map."""
-    d = jnp.asarray(node_positions, jnp.float32).reshape(-1, 3) - jnp.asarray(
-        agent_position, jnp.float32
-    )
-    h = jnp.asarray(agent_heading, jnp.float32)
-    fwd = d[:, 0] * jnp.sin(h) + d[:, 1] * jnp.cos(h)
-    right = d[:, 0] * jnp.cos(h) - d[:, 1] * jnp.sin(h)
-    c = map_scale // 2
-    lim = float(c + 1)
-    fr = jnp.clip(jnp.floor(fwd / cell_size + 0.5), -lim, lim).astype(jnp.int32)
-    fc = jnp.clip(jnp.floor(right / cell_size + 0.5), -lim, lim).astype(jnp.int32)
-    return jnp.clip(c - fr, 0, map_scale - 1), jnp.clip(c + fc, 0, map_scale - 1)
-
-
-def node_cell_index_jax(
-    node_positions, agent_position, agent_heading, *, map_scale: int, cell_size: float
-):
-    """jax twin of :func:`node_cell_index`: flat indices int32 [C]."""
-    row, col = node_cells_jax(
-        node_positions, agent_position, agent_heading, map_scale=map_scale, cell_size=cell_size
-    )
-    return flat_index(row, col, map_scale)
-
-
-def navigability_jax(cand_cells, map_scale: int, cand_mask=None):
-    """jax twin of :func:`navigability`: float32 [S, S] (1 at centre and candidate cells)."""
-    cells = jnp.asarray(cand_cells, jnp.int32).reshape(-1)
-    m = map_scale * map_scale
-    if cand_mask is not None:
-        cells = jnp.where(jnp.asarray(cand_mask, bool).reshape(-1), cells, m)
-    out = jnp.zeros((m + 1,), jnp.float32).at[cells].set(1.0, mode="drop")
-    out = out.at[centre_index(map_scale)].set(1.0)
-    return out[:m].reshape(map_scale, map_scale)
