@@ -390,7 +390,7 @@ def batch_spec(config, tasks=None, targets: bool = True) -> dict[str, Any]:
     Returns:
       ``{name: jax.ShapeDtypeStruct(shape, dtype)}``; field meanings in ``FIELDS``.
     """
-    import jax  # here, so that the numpy stages (maps, the builder, grain workers) need no jax
+    import jax  # lazy: start-up (the numpy stages, the builder and grain workers need no jax)
 
     s = sizes(config)
     return {

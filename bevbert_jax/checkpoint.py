@@ -36,9 +36,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
+from jax.experimental import multihost_utils
 
 from bevbert_jax import config_lib, fileio
 from bevbert_jax.config_lib import ConfigError
+from bevbert_jax.configs import common
 from bevbert_jax.errors import DataError
 from bevbert_jax.models.bevbert import count_params
 
@@ -292,8 +294,6 @@ def check_same_config(
             config_lib.to_json_dict(c) if not isinstance(c, Mapping) else c, "a config"
         )
 
-    from bevbert_jax.configs import common
-
     old, new = _flatten(as_json(saved)), _flatten(as_json(current))
     default = _flatten(as_json(common.base_config()))
     missing = object()
@@ -426,7 +426,6 @@ def gather_params(state: Any) -> Any:
     processes are gathered with a collective); replicated ones are read locally. Then one
     process can :func:`export` the result (``{"params": gathered}`` with ``step``).
     """
-    from jax.experimental import multihost_utils
 
     def one(x):
         if isinstance(x, jax.Array) and not x.is_fully_addressable and not x.is_fully_replicated:
@@ -652,7 +651,7 @@ def load_export(path: str | os.PathLike, target: Any = None):
                     params = reader.restore(pdir, args=ocp.args.PyTreeRestore(restore_args=to_np))
             else:
                 params = ckptr.restore(pdir, target)
-    except Exception as e:  # noqa: BLE001 - orbax/tensorstore raise many types
+    except Exception as e:  # orbax/tensorstore raise many types
         raise DataError(
             f"{pdir} cannot be read ({type(e).__name__}: {str(e)[:200]}); run "
             "bevbert-jax export again"

@@ -49,7 +49,11 @@ from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import IO, Any
 
+import jax
 import numpy as np
+from tensorboard.compat.proto import event_pb2, summary_pb2
+from tensorboard.summary.writer.event_file_writer import EventFileWriter
+from tqdm import tqdm
 
 log = logging.getLogger(__name__)
 
@@ -60,8 +64,6 @@ _MAX_IDS_IN_MESSAGE = 64
 
 
 def _is_process_zero() -> bool:
-    import jax
-
     return jax.process_index() == 0
 
 
@@ -82,9 +84,6 @@ class _EventWriter:
     """Scalar summaries into a TensorBoard event file (no TensorFlow needed)."""
 
     def __init__(self, logdir: Path):
-        from tensorboard.compat.proto import event_pb2, summary_pb2
-        from tensorboard.summary.writer.event_file_writer import EventFileWriter
-
         self._event_pb2 = event_pb2
         self._summary_pb2 = summary_pb2
         self._writer = EventFileWriter(str(logdir))
@@ -305,8 +304,6 @@ class Progress:
         file: IO | None = None,
         desc: str = "train",
     ):
-        from tqdm import tqdm
-
         if not 0 <= start_step <= total_steps:
             raise ValueError(f"start_step {start_step} outside [0, total_steps={total_steps}]")
         self.total = int(total_steps)
@@ -391,7 +388,6 @@ class CompileLog:
         """``fn(*args, **kwargs)``; the first call for ``task`` is timed and recorded."""
         if task in self.seconds:
             return fn(*args, **kwargs)
-        import jax
 
         start = time.perf_counter()
         out = jax.block_until_ready(fn(*args, **kwargs))

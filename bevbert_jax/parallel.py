@@ -135,7 +135,7 @@ def initialize_distributed(environ: Mapping[str, str] | None = None) -> bool:
         return True
     try:
         jax.distributed.initialize(**request)
-    except Exception as e:  # noqa: BLE001 - jax raises RuntimeError / XlaRuntimeError / ValueError
+    except Exception as e:  # jax raises RuntimeError / XlaRuntimeError / ValueError
         what = ", ".join(f"{k}={v}" for k, v in request.items())
         call = f"jax.distributed.initialize({what})" + ("" if what else " (cluster detection)")
         first = (str(e).strip().splitlines() or [type(e).__name__])[0]

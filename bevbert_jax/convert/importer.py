@@ -20,6 +20,7 @@ from flax import traverse_util
 from bevbert_jax.convert import mapping
 from bevbert_jax.convert.sources import SOURCES, canonicalise, detect_source
 from bevbert_jax.errors import DataError
+from bevbert_jax.models import bevbert
 from bevbert_jax.registry import FUSION_RULES
 
 log = logging.getLogger(__name__)
@@ -64,8 +65,6 @@ class ConversionReport:
 
 
 def _param_shapes(config, tasks):
-    from bevbert_jax.models import bevbert  # noqa: PLC0415 - keep convert import light
-
     model = bevbert.from_config(config, tasks=tasks)
     return model, bevbert.param_shapes(model, config)
 

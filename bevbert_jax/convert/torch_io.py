@@ -57,7 +57,7 @@ def load_torch_file(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], lis
     if not os.path.isfile(path):
         raise DataError(f"{path}: checkpoint file not found; give the path of a .pth/.pt file")
     try:
-        import torch  # noqa: PLC0415 - torch is optional and only needed here
+        import torch  # optional: torch
     except ImportError as e:
         raise DataError(
             f"{path}: reading PyTorch files needs torch (pip install -e '.[torch]'),"
@@ -65,7 +65,7 @@ def load_torch_file(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], lis
         ) from e
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - re-raised with the file named
+    except Exception as e:  # re-raised with the file named
         raise DataError(
             f"{path}: torch.load failed ({type(e).__name__}: {e}); is it a PyTorch checkpoint?"
         ) from e

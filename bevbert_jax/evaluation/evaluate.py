@@ -24,7 +24,11 @@ import numpy as np
 
 from bevbert_jax.errors import DataError
 from bevbert_jax.evaluation import metrics as M
+from bevbert_jax.evaluation.metrics import RATE_METRICS
 from bevbert_jax.evaluation.submission import Prediction, Problem, parse_predictions
+from bevbert_jax.world import instructions
+from bevbert_jax.world.instructions import object_viewpoints
+from bevbert_jax.world.scenes import Scenes
 
 DATASETS = ("r2r", "rxr", "reverie", "synthetic")
 
@@ -80,8 +84,6 @@ def goal_viewpoints(bboxes: Mapping[str, Mapping[str, Any]]) -> dict[str, list[s
     An object counts as visible from a viewpoint only when its ``visible_pos`` is non-empty, as
     REVERIE's and DUET's scorers count it (:func:`instructions.object_viewpoints`).
     """
-    from bevbert_jax.world.instructions import object_viewpoints
-
     return object_viewpoints(bboxes)
 
 
@@ -156,8 +158,6 @@ def _hints(
 
 def _graph_lookup(graphs):
     if isinstance(graphs, (str, os.PathLike)):
-        from bevbert_jax.world.scenes import Scenes
-
         return Scenes(graphs)
     return graphs
 
@@ -453,16 +453,12 @@ class _IdsOnly:
 
 def load_references(path, dataset: str):
     """Reference items of an annotation file, without tokenizing (ids and paths only)."""
-    from bevbert_jax.world import instructions
-
     fmt = READER[dataset]
     return instructions.load_annotations(path, fmt, tokenizer=_IdsOnly(), max_len=None)
 
 
 def format_table(aggregate: dict, title: str = "") -> str:
     """A two-column table: rates in percent, distances in metres."""
-    from bevbert_jax.evaluation.metrics import RATE_METRICS
-
     rows = []
     for k, v in aggregate.items():
         if k in RATE_METRICS:

@@ -81,14 +81,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from array_record.python.array_record_module import ArrayRecordWriter
+from tqdm import tqdm
 
-from bevbert_jax import batch, checksum, fileio, geometry
+from bevbert_jax import batch, checksum, config_lib, fileio, geometry
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import check, metric
 from bevbert_jax.maps.records import FORMAT, MANIFEST, SHARD_PATTERN, VERSION, encode_record
 from bevbert_jax.maps.topo import TopoMap, topo_kwargs
 from bevbert_jax.world import inputs as inputs_lib
+from bevbert_jax.world import objects as objects_lib
 from bevbert_jax.world import scenes as scenes_lib
+from bevbert_jax.world import tokenizers
 
 DEFAULT_SHARD_SIZE = 512
 RIGID_TOL = 1e-3  # |R^T R - I| and |det R - 1| tolerance of a camera-to-world pose
@@ -253,7 +257,6 @@ class RecordBuilder:
                 "the config has objects (model.obj_feat_dim > 0) but no object "
                 "store was given; set --config.data.objects"
             )
-        from bevbert_jax.world import objects as objects_lib
 
         counts, rows, ids = [], [], []
         for vp in walked:
@@ -400,9 +403,6 @@ def build_sizes(config) -> dict[str, Any]:
 def config_hash(config, describe: dict[str, Any] | None = None) -> str:
     """Hash of everything that changes the records and texts: the maps group, sizes, inputs
     and the tokenizer file's checksum (``data.vocab``)."""
-    from bevbert_jax import config_lib
-    from bevbert_jax.world import tokenizers
-
     blob = dict(
         maps=config_lib.to_json_dict(config.maps),
         sizes=build_sizes(config),
@@ -477,9 +477,6 @@ def build_maps(
     Returns:
       The final manifest.
     """
-    from array_record.python.array_record_module import ArrayRecordWriter
-
-    from bevbert_jax.world import tokenizers
 
     out = Path(out_dir)
     inputs = inputs if inputs is not None else inputs_lib.load_inputs(config, split)
@@ -614,8 +611,6 @@ def build_maps(
     )
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(
             total=len(plan.records),
             desc=f"build-maps {split}",
@@ -674,6 +669,4 @@ def build_maps(
 
 
 def _maps_dict(config) -> dict[str, Any]:
-    from bevbert_jax import config_lib
-
     return config_lib.to_json_dict(config.maps)

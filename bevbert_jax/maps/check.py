@@ -18,6 +18,7 @@ from typing import Any
 from bevbert_jax import checksum
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps.records import FORMAT, MANIFEST, VERSION
+from bevbert_jax.world import observations
 
 SIDE_FILES = ("samples.npy", "text.npy", "text_len.npy", "instr_ids.json")
 OBJ_TARGETS = "obj_targets.npy"  # REVERIE builds only: each instruction's target object id
@@ -136,8 +137,6 @@ def store_problem(manifest: dict[str, Any], store=None) -> str | None:
         return None
     path = manifest.get("inputs", {}).get("observations")
     if store is None:
-        from bevbert_jax.world import observations
-
         if not path or not Path(path).exists():
             return f"the observation store {path} it was built from is gone"
         try:

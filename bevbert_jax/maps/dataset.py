@@ -23,12 +23,15 @@ from typing import Any
 
 import msgpack
 import numpy as np
+from array_record.python.array_record_module import ArrayRecordReader
 
 from bevbert_jax import batch, checksum, geometry
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import check, metric
 from bevbert_jax.maps.records import MANIFEST, decode_record
 from bevbert_jax.maps.topo import pano_fields
+from bevbert_jax.world import objects as objects_lib
+from bevbert_jax.world import observations
 
 
 # ---- reading ----------------------------------------------------------------------------------
@@ -124,8 +127,6 @@ class MapsDataset:
         """The observation store, checked against the fingerprint recorded at build time (maps
         of a regenerated world are refused, not drawn over the new observations)."""
         if self._store is None:
-            from bevbert_jax.world import observations
-
             path = self.manifest["inputs"].get("observations")
             if not path or not Path(path).exists():
                 raise DataError(
@@ -144,8 +145,6 @@ class MapsDataset:
     def objects(self):
         """The object store of a build with objects (the manifest's file unless given)."""
         if self._objects is None:
-            from bevbert_jax.world import objects as objects_lib
-
             inputs = self.manifest["inputs"]
             path = inputs.get("objects")
             if not path or not Path(path).exists():
@@ -165,8 +164,6 @@ class MapsDataset:
 
     def record(self, r: int) -> dict[str, Any]:
         """The raw (compact, unpadded) record ``r``."""
-        from array_record.python.array_record_module import ArrayRecordReader
-
         size = int(self.manifest["shard_size"])
         k, off = divmod(int(r), size)
         if k not in self._shards:
@@ -321,7 +318,7 @@ class MapsDataset:
     def _object_fields(self, rec: dict[str, Any], target_obj: int | None) -> dict[str, Any]:
         """The object fields of a record (module doc), from the object store."""
         s = self.sizes
-        T, O, Fo, A, C = s["T"], s["O"], s["Fo"], s["A"], s["Cobj"]  # noqa: N806, E741
+        T, O, Fo, A, C = s["T"], s["O"], s["Fo"], s["A"], s["Cobj"]  # noqa: E741
         if "obj_count" not in rec:
             raise DataError(
                 f"{self.directory}: the records hold no objects but the build "

@@ -15,14 +15,15 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from bevbert_jax import fileio
+import numpy as np
+from matplotlib.patches import Patch, Polygon, Rectangle
+
+from bevbert_jax import fileio, geometry
+from bevbert_jax.world import classes
 
 
 def semantic_argmax(rec: dict, store, map_scale: int):
     """Most frequent mpcat40 class (1..40) per cell [S, S]; 0 where no labelled point fell."""
-    import numpy as np
-
-    from bevbert_jax.world import classes
 
     m = map_scale * map_scale
     cells = np.asarray(rec["point_cells"]).reshape(-1).astype(np.int64)
@@ -46,9 +47,6 @@ def clipped_candidates(
 ):
     """The local-action-space nodes (``node_cell >= 0``, not stop) that lie beyond the map's
     window, as ``{slot: (row, col)}`` of their true (unclamped, fractional) cell coordinates."""
-    import numpy as np
-
-    from bevbert_jax import geometry
 
     pos = np.asarray(positions, np.float64)
     fwd, right, _ = geometry.egocentric(pos, pos[current], heading)
@@ -66,15 +64,10 @@ def clipped_candidates(
 def render(ds, index: int, path: str | os.PathLike, dpi: int = 120, fmt: str | None = None) -> Path:
     """Draws sample ``index`` of a :class:`bevbert_jax.maps.dataset.MapsDataset` to ``path``
     in ``fmt`` (default: the format ``path``'s suffix names, e.g. png, pdf, svg, jpg)."""
-    import matplotlib
+    import matplotlib  # lazy: start-up (Agg is chosen before pyplot loads)
 
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-    import numpy as np
-    from matplotlib.patches import Patch, Polygon, Rectangle
-
-    from bevbert_jax import geometry
-    from bevbert_jax.world import classes
+    import matplotlib.pyplot as plt  # lazy: start-up
 
     x, meta = ds[index], ds.meta(index)
     rec = ds.record(meta["record"])

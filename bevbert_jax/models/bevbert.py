@@ -29,7 +29,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from bevbert_jax import registry
+from bevbert_jax import batch as batch_lib
+from bevbert_jax import config_checks, registry
+from bevbert_jax.config_lib import ConfigError
 from bevbert_jax.models.heads import MLMHead, hsap_scores
 from bevbert_jax.models.layers import NEG_INF, ClsHead, Dropout, key_bias, resolve_kernels
 from bevbert_jax.models.metric_encoder import MetricEncoder
@@ -293,7 +295,7 @@ class BEVBert(nn.Module):
     # ---- helpers over a full batch --------------------------------------------------------
     def _inputs(self, batch, deterministic, zero_cells=None, zero_cur_objs=None):
         """Shared preparation: feature dropout, panorama tokens, node features, objects."""
-        drop = lambda x: self.feat_drop(x, deterministic=deterministic)  # noqa: E731
+        drop = lambda x: self.feat_drop(x, deterministic=deterministic)
         has_obj = self.has_objects and "obj_feats" in batch
         need_pano = self.has_topo or has_obj
         prep = {}
@@ -473,9 +475,6 @@ def from_config(config, tasks: Sequence[str] | None = None, dtype: str | None = 
       tasks: override ``config.tasks.names`` (decides the language side and heads).
       dtype: override ``config.model.dtype``.
     """
-    from bevbert_jax import config_checks  # noqa: PLC0415
-    from bevbert_jax.config_lib import ConfigError  # noqa: PLC0415
-
     m = config.model
     tasks = tuple(config.tasks.names if tasks is None else tasks)
     problems = config_checks.model_problems(config, tasks)
@@ -519,8 +518,6 @@ def from_config(config, tasks: Sequence[str] | None = None, dtype: str | None = 
 
 def init_batch(config, batch_size: int = 1, tasks: Sequence[str] | None = None) -> dict:
     """Zero inputs of the config's layout (for ``init`` / ``eval_shape``), ``[batch_size, ...]``."""
-    from bevbert_jax import batch as batch_lib
-
     spec = batch_lib.batch_spec(config, tasks=tasks)
     return {k: jnp.zeros((batch_size,) + v.shape, v.dtype) for k, v in spec.items()}
 

@@ -183,7 +183,7 @@ def Dense(
     name: str | None = None,
     use_bias: bool = True,
     kernels: str = "cpu",
-) -> nn.Module:  # noqa: N802 - reads like the module it builds
+) -> nn.Module:  # reads like the module it builds
     """A dense layer with BERT init (normal 0.02, zero bias), float32 params, a compute dtype.
 
     ``kernels='cpu'``: :class:`CpuDense` (products in :func:`dense_dot_general`, fast bf16 on

@@ -24,6 +24,7 @@ import numpy as np
 
 from bevbert_jax.evaluation.metrics import ERROR_MARGIN
 from bevbert_jax.navigate.env import Episode, NavEnv, Trajectory
+from bevbert_jax.world.synthetic.generate import path_ends
 
 
 def _rng(rng) -> np.random.Generator:
@@ -74,8 +75,6 @@ def prior_goals(graph, start: int, min_edges: int, max_edges: int) -> np.ndarray
     """Node indices a path from ``start`` can end at under the synthetic world's prior: every
     node whose shortest path (by length) from ``start`` has ``min_edges..max_edges`` edges (the
     generator's own rule, :func:`bevbert_jax.world.synthetic.generate.path_ends`)."""
-    from bevbert_jax.world.synthetic.generate import path_ends
-
     return path_ends(graph, start, min_edges, max_edges)
 
 

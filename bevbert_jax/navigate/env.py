@@ -28,9 +28,14 @@ from typing import Any
 
 import numpy as np
 
-from bevbert_jax import geometry
+from bevbert_jax import batch, geometry
 from bevbert_jax.errors import DataError
+from bevbert_jax.world import objects as objects_lib
+from bevbert_jax.world import observations
+from bevbert_jax.world import scenes as scenes_lib
+from bevbert_jax.world.inputs import data_paths
 from bevbert_jax.world.scenes import Candidate, NavGraph
+from bevbert_jax.world.tokenizers import truncate
 
 CACHE_SIZE = 256  # viewpoints whose arrays are kept (an R2R episode sees ~10-20 panoramas)
 REQUIRED_FIELDS = ("view_feats", "grid_feats", "depth")
@@ -80,8 +85,6 @@ def episodes_from_items(
     instruction is reduced to its opening and closing tokens (``[CLS] [SEP]``), for the
     instruction-blind baseline agent.
     """
-    from bevbert_jax.world.tokenizers import truncate
-
     out = []
     for it in items:
         if not it.path:
@@ -210,11 +213,6 @@ class NavEnv:
         (defaults under ``data.root``, as :func:`bevbert_jax.world.inputs.data_paths`), the
         object store of :func:`bevbert_jax.world.objects.open_objects` when the batch layout
         has objects, and the feature sizes of ``model``."""
-        from bevbert_jax import batch
-        from bevbert_jax.world import observations
-        from bevbert_jax.world import scenes as scenes_lib
-        from bevbert_jax.world.inputs import data_paths
-
         paths = data_paths(cfg)
         scenes = scenes_lib.Scenes(paths["connectivity"])
         if not Path(paths["observations"]).exists():
@@ -226,8 +224,6 @@ class NavEnv:
         n_obj = int(batch.sizes(cfg)["O"])
         objs = None
         if n_obj:
-            from bevbert_jax.world import objects as objects_lib
-
             objs = objects_lib.open_objects(cfg)
         max_steps = cfg.agent.max_steps if "agent" in cfg else None
         return cls(
@@ -354,8 +350,6 @@ class NavEnv:
         arr = self._arrays(scan, vp)
         objs, ids = None, np.zeros(0, np.int64)
         if self.objects is not None and self.max_objects > 0:
-            from bevbert_jax.world import objects as objects_lib
-
             allobj = self.objects.get(scan, vp)
             keep = objects_lib.select(allobj, self.max_objects)
             objs = allobj.take(keep)

@@ -83,7 +83,7 @@ def choosable(arrays: dict[str, np.ndarray], map_variant: str) -> np.ndarray:
 
 
 def _objects_fields(obs, cfg, heading: float, sizes) -> dict[str, np.ndarray]:
-    O, Fo, A = sizes["O"], sizes["Fo"], sizes["A"]  # noqa: N806, E741
+    O, Fo, A = sizes["O"], sizes["Fo"], sizes["A"]  # noqa: E741
     feats = np.zeros((O, Fo), np.float32)
     angles = np.zeros((O, A), np.float32)
     boxes = np.zeros((O, 3), np.float32)
@@ -104,7 +104,7 @@ def _objects_fields(obs, cfg, heading: float, sizes) -> dict[str, np.ndarray]:
 def step_inputs(cfg, topo: TopoMap, obs, sizes: dict[str, int]) -> dict[str, np.ndarray]:
     """The host inputs of one step (:func:`policy.step_spec` fields) for a map that has just
     taken the step of observation ``obs``."""
-    V, F, A = sizes["V"], sizes["F"], sizes["A"]  # noqa: N806
+    V, F, A = sizes["V"], sizes["F"], sizes["A"]
     a = topo.arrays()
     h, e, nav = topo.pano_directions()
     pf = pano_fields(
@@ -194,8 +194,8 @@ def rollout(
         raise ValueError(f"mode={mode!r}; use one of {MODES}")
     cfg = policy.cfg
     sizes = batch_lib.sizes(cfg)
-    B = int(batch_size or cfg.batch_size)  # noqa: N806
-    T = sizes["T"]  # noqa: N806
+    B = int(batch_size or cfg.batch_size)
+    T = sizes["T"]
     if len(episodes) > B:
         raise ValueError(f"{len(episodes)} episodes for {B} rows")
     if mode == "sample" and rng is None:
@@ -212,7 +212,7 @@ def rollout(
         env.check_reachable(ep)
         if need_labels and len(ep.path) < 1:
             raise DataError(f"episode {ep.instr_id} has no expert path to learn from")
-    L = sizes["L"]  # noqa: N806
+    L = sizes["L"]
     txt_ids = np.zeros((B, L), np.int32)
     txt_mask = np.zeros((B, L), bool)
     for i, ep in enumerate(episodes):

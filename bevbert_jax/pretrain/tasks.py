@@ -51,6 +51,7 @@ import numpy as np
 from bevbert_jax import batch as batch_lib
 from bevbert_jax import registry
 from bevbert_jax.errors import DataError
+from bevbert_jax.world.tokenizers import tokenizer_from_config
 
 Sample = dict[str, np.ndarray]
 Builder = Callable[[Sample, np.random.Generator], Sample]
@@ -251,7 +252,7 @@ def mask_tokens(
       unused prediction slots have position 0, label 0, weight 0.
     """
     ids = np.asarray(ids, np.int32)
-    L = ids.shape[0]  # noqa: N806 - the layout's axis letter
+    L = ids.shape[0]  # the layout's axis letter
     cand = np.asarray(txt_mask, bool) & ~np.isin(ids, np.asarray(list(special_ids), np.int32))
     chosen = cand & (rng.random(L) < prob)
     where = np.flatnonzero(cand)
@@ -312,8 +313,6 @@ class ExampleBuilder:
     @property
     def tokenizer(self):
         if self._tokenizer is None:
-            from bevbert_jax.world.tokenizers import tokenizer_from_config
-
             self._tokenizer = tokenizer_from_config(self.config)
         return self._tokenizer
 

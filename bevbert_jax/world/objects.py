@@ -192,7 +192,7 @@ class H5ObjectStore(ObjectStore):
 
     def _h5(self):
         if self._handle is None or self._pid != os.getpid():
-            import h5py
+            import h5py  # lazy: start-up (h5py only for HDF5 object files)
 
             try:
                 self._handle = h5py.File(self.file, "r")
@@ -285,7 +285,7 @@ def write_h5_objects(
       dtype: of the feature + logit rows.
       h5file: an open, writable ``h5py.File`` to add to (make-world writes house by house).
     """
-    import h5py
+    import h5py  # lazy: start-up (h5py only for HDF5 object files)
 
     f = h5file if h5file is not None else h5py.File(path, "w")
     try:

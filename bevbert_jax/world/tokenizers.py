@@ -20,12 +20,16 @@ hold. With ``xlmr_ids=False`` the model's own ids are used unchanged.
 
 from __future__ import annotations
 
+import hashlib
 import os
 from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
 from typing import Protocol
 
+import tokenizers as hf
+
+from bevbert_jax.config_lib import ConfigError
 from bevbert_jax.errors import DataError
 
 BERT_SPECIAL_TOKENS = ("[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]")
@@ -76,15 +80,13 @@ def _wordpiece(vocab: dict[str, int], lowercase: bool):
 
     Returns (tokenizer, compiled): on 1.x the compiled tokenizer of ``Tokenizer.compile()``,
     which alone encodes; on 0.x the tokenizer itself."""
-    from tokenizers import Tokenizer, decoders, models, normalizers, pre_tokenizers
-
     # BERT: a word of more than 100 characters is one [UNK] (1.x has no limit by default)
-    tok = Tokenizer(models.WordPiece(vocab, unk_token="[UNK]", max_input_chars_per_word=100))
-    tok.normalizer = normalizers.BertNormalizer(
+    tok = hf.Tokenizer(hf.models.WordPiece(vocab, unk_token="[UNK]", max_input_chars_per_word=100))
+    tok.normalizer = hf.normalizers.BertNormalizer(
         clean_text=True, handle_chinese_chars=True, strip_accents=None, lowercase=lowercase
     )
-    tok.pre_tokenizer = pre_tokenizers.BertPreTokenizer()
-    tok.decoder = decoders.WordPiece(prefix="##")
+    tok.pre_tokenizer = hf.pre_tokenizers.BertPreTokenizer()
+    tok.decoder = hf.decoders.WordPiece(prefix="##")
     tok.add_special_tokens(list(BERT_SPECIAL_TOKENS))
     compile_ = getattr(tok, "compile", None)
     return (compile_(), True) if compile_ is not None else (tok, False)
@@ -183,7 +185,7 @@ class SentencePieceTokenizer:
 
     def __init__(self, model_path: str | os.PathLike, xlmr_ids: bool = True):
         try:
-            import sentencepiece as spm
+            import sentencepiece as spm  # optional: sentencepiece
         except ImportError:  # pragma: no cover - sentencepiece is a [rxr]/[dev] extra
             raise DataError(
                 "the sentencepiece tokenizer needs the sentencepiece package: "
@@ -296,8 +298,6 @@ def tokenizer_file(cfg) -> Path:
 def tokenizer_fingerprint(cfg) -> dict[str, str]:
     """What identifies a config's tokenizer: its kind, file name and the file's sha256 (the
     map builder puts it in its config hash, so maps built with another vocabulary are stale)."""
-    import hashlib
-
     path = tokenizer_file(cfg)
     return dict(
         kind="sentencepiece" if path.suffix == ".model" else "wordpiece",
@@ -317,8 +317,6 @@ def tokenizer_from_config(cfg) -> BertTokenizer | SentencePieceTokenizer:
       ConfigError: the tokenizer has more ids than ``model.vocab_size`` or another pad id than
         ``model.pad_token_id``.
     """
-    from bevbert_jax.config_lib import ConfigError
-
     path = tokenizer_file(cfg)
     tok = SentencePieceTokenizer(path) if path.suffix == ".model" else BertTokenizer(path)
     m = cfg.model

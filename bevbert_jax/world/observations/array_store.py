@@ -337,7 +337,7 @@ class ArrayStoreWriter:
             self._closed = True
             try:
                 self._commit_shard()
-            except Exception:  # noqa: BLE001 - the original error matters more
+            except Exception:  # the original error matters more
                 self._close_buffer()
 
 

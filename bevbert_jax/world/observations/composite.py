@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from bevbert_jax.errors import DataError
 from bevbert_jax.world.observations.array_store import ArrayStore, ArrayStoreWriter
@@ -78,7 +80,6 @@ class CompositeStore(ObservationStore):
         parts = [(f, s.fingerprint()) for f, s in self._by_field.items()]
         if any(fp is None for _, fp in parts):
             return None
-        import hashlib
 
         return hashlib.sha256(repr(parts).encode()).hexdigest()[:16]
 
@@ -180,8 +181,6 @@ def copy_store(
         rest = [k for k in todo if k not in w]
         it: Iterable[Key] = rest
         if progress:
-            from tqdm import tqdm
-
             it = tqdm(rest, desc=f"copy to {out.name}", unit="vp")
         for scan, vp in it:
             w.add(scan, vp, **src.get(scan, vp, list(fields)))

@@ -83,7 +83,7 @@ class H5Store(ObservationStore):
 
     def _h5(self):
         if self._handle is None or self._pid != os.getpid():
-            import h5py
+            import h5py  # lazy: start-up (h5py only when an HDF5 store is opened)
 
             try:
                 self._handle = h5py.File(self.file, "r")

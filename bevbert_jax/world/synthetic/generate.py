@@ -41,6 +41,7 @@ import errno
 import json
 import logging
 import math
+import multiprocessing
 import os
 import shutil
 import socket
@@ -50,17 +51,25 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from types import SimpleNamespace
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
-from bevbert_jax import fileio
+from bevbert_jax import fileio, geometry
+from bevbert_jax.checksum import human_bytes
 from bevbert_jax.config_checks import check_world
 from bevbert_jax.config_lib import ConfigError, to_json_dict
-
-if TYPE_CHECKING:
-    from bevbert_jax.world.scenes import NavGraph
-    from bevbert_jax.world.synthetic.house import House
+from bevbert_jax.errors import DataError
+from bevbert_jax.maps import check
+from bevbert_jax.world import objects as objects_lib
+from bevbert_jax.world import scenes
+from bevbert_jax.world.observations import ArrayStoreWriter
+from bevbert_jax.world.scenes import NavGraph
+from bevbert_jax.world.synthetic import graph as graph_gen
+from bevbert_jax.world.synthetic import language, layout, render
+from bevbert_jax.world.synthetic.house import House
+from bevbert_jax.world.tokenizers import BertTokenizer, tokenizer_from_config
 
 logger = logging.getLogger(__name__)
 
@@ -101,9 +110,6 @@ def house_tasks(wc) -> list[tuple[int, tuple[str, ...]]]:
 
 def build_house(wc, index: int) -> House:
     """The floor plan, viewpoints and graph of house ``index`` (no rendering)."""
-    from bevbert_jax.world.synthetic import graph as graph_gen
-    from bevbert_jax.world.synthetic import layout
-
     rng = np.random.default_rng([int(wc.seed), int(index), 1])
     house = layout.generate_floorplan(rng, wc, scan_id(index))
     graph_gen.make_graph(rng, house, wc)
@@ -117,8 +123,6 @@ def build_house(wc, index: int) -> House:
 
 def nav_graph(house: House) -> NavGraph:
     """The house's :class:`~bevbert_jax.world.scenes.NavGraph`."""
-    from bevbert_jax.world.scenes import NavGraph
-
     e = house.edges
     w = np.linalg.norm(house.vp_pos[e[:, 0]] - house.vp_pos[e[:, 1]], axis=-1)
     return NavGraph(
@@ -202,10 +206,6 @@ def process_house(wc, index: int, splits: tuple[str, ...]) -> dict[str, Any]:
       split, R2R items ``(path, heading, metres, [instructions])`` and REVERIE items
       ``(path, heading, obj_id, pos_vps, [instructions])``.
     """
-    from bevbert_jax import geometry
-    from bevbert_jax.world import scenes
-    from bevbert_jax.world.synthetic import language, render
-
     wc = _ns(wc)
     house = build_house(wc, index)
     prims = render.Primitives(house)
@@ -364,10 +364,6 @@ def make_world(
         a world folder; the disk is too small for the world (estimated from the config and
         checked before starting; a disk that fills up on the way is the same one-line error).
     """
-    from bevbert_jax.errors import DataError
-    from bevbert_jax.world.observations import ArrayStoreWriter
-    from bevbert_jax.world.tokenizers import BertTokenizer, tokenizer_from_config
-
     t0 = time.perf_counter()
     wc_cfg = cfg.world if hasattr(cfg, "world") else cfg
     wc = _ns(wc_cfg)
@@ -449,8 +445,6 @@ def _shown(names: list[str], n: int = 3) -> str:
 
 def _is_maps_tree(d: Path) -> bool:
     """A folder of split folders written by build-maps (the maps of this world)."""
-    from bevbert_jax.maps import check
-
     if not d.is_dir() or d.is_symlink():
         return False
     for split in d.iterdir():
@@ -470,8 +464,6 @@ def check_world_out(out: Path, overwrite: bool) -> None:
     folder, the working directory or a folder above it, a file, and any folder holding
     something else.
     """
-    from bevbert_jax.errors import DataError
-
     r = out.resolve()
     cwd = Path.cwd().resolve()
     special = (
@@ -594,19 +586,12 @@ def estimate_bytes(wc, sample: int = 8) -> int:
     return int(len(idx) * vps * per_vp * 1.05)
 
 
-def human_bytes(n: float) -> str:
-    from bevbert_jax.checksum import human_bytes as hb
-
-    return hb(n)
-
-
 def _results(wc, tasks, workers):
     d = vars(wc)
     if workers <= 1:
         for index, splits in tasks:
             yield process_house(d, index, splits)
         return
-    import multiprocessing
 
     ctx = multiprocessing.get_context("spawn")  # no forked copies of a caller's threads
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
@@ -627,11 +612,7 @@ def _results(wc, tasks, workers):
 
 
 def _generate_into(root: Path, wc, tasks, workers, progress, tokenizer, writer_cls) -> dict:
-    import h5py
-    from tqdm import tqdm
-
-    from bevbert_jax.world import objects as objects_lib
-    from bevbert_jax.world.synthetic import render
+    import h5py  # lazy: start-up (h5py only when the objects file is written)
 
     writer = writer_cls(
         root / "observations", observation_fields(wc), attrs={"source": FORMAT, "seed": wc.seed}
@@ -783,9 +764,6 @@ def _write_annotations(root: Path, r2r, rev, tokenizer) -> dict:
 
 def load_floorplan(world_dir: str | os.PathLike, scan: str) -> House:
     """The :class:`~bevbert_jax.world.synthetic.house.House` of ``scan`` in a written world."""
-    from bevbert_jax.errors import DataError
-    from bevbert_jax.world.synthetic.house import House
-
     p = Path(world_dir) / "floorplans" / f"{scan}.json"
     if not p.is_file():
         known = sorted(q.stem for q in (Path(world_dir) / "floorplans").glob("*.json"))

@@ -9,6 +9,7 @@ from collections.abc import Sequence
 from importlib import resources
 
 import numpy as np
+from matplotlib.patches import Circle, Rectangle
 
 from bevbert_jax.world.synthetic.house import House
 
@@ -56,11 +57,10 @@ def draw_house(
       label_objects: write each object's name beside it.
       show_graph: draw the viewpoints and edges (off: the caller draws its own graph on top).
     """
-    import matplotlib
+    import matplotlib  # lazy: start-up (Agg is chosen before pyplot loads)
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.patches import Circle, Rectangle
+    import matplotlib.pyplot as plt  # lazy: start-up
 
     if ax is None:
         fig, ax = plt.subplots(figsize=(13, 11))
