@@ -60,8 +60,8 @@ ITEMS = ("state", "data", "config")
 # Not listed on purpose: batch_size, optim.*, seed, data.* (paths could point at other data;
 # data.num_workers is recorded in grain's iterator state), model.dtype, eval.splits / metrics.
 # The workdir itself is not part of the config, so a moved workdir resumes.
-# Keys added to the config after checkpoints of earlier versions were written (Dec 2026: the
-# agent for fine-tuning and the demo; model.kernels, whose default 'auto' is the kernel set
+# Keys added to the config after checkpoints of earlier versions were written (the agent for
+# fine-tuning and the demo; model.kernels, whose default 'auto' is the kernel set
 # every earlier run used on CPU): a saved config without them resumes while they keep their
 # defaults.
 ADDED_KEYS: tuple[str, ...] = ("stage", "agent.*", "demo.*", "model.kernels")

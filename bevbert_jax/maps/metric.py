@@ -54,10 +54,9 @@ jitted). The polar cell embedding is :func:`bevbert_jax.geometry.polar_cell_feat
 Only the numpy entry points validate values (they raise ``DataError`` naming what is wrong,
 prefixed with ``where``); the jax twins cannot raise under jit and silently drop bad points.
 
-Speed (benchmarks/bench_metric.py, 2-core CPU): with float32 features both paths run within
-about 1.3-2.8x of the memory-bandwidth floor. numpy's float16 -> float32 cast is scalar
-(~1.7 ns per element), so with float16 features the numpy path is cast-bound (~11-13x the
-floor) while the jax twin stays at ~3x: prefer the jax twin (it runs on CPU too) for float16.
+Speed: numpy's float16 -> float32 cast is scalar, so with float16 features the numpy path is
+cast-bound: prefer the jax twin (it runs on CPU too) for float16 (measurements:
+docs/performance.md).
 """
 
 from __future__ import annotations
@@ -124,7 +123,7 @@ def lift(depth, view_headings, positions) -> np.ndarray:
     y = depth * rays[..., 1]
     pos = np.asarray(positions, np.float64)  # [K, 3]
     world = np.empty(depth.shape + (3,))  # [K, V, G, G, 3]
-    for w in range(3):  # per world axis: 2.5x faster than one [..., 3] broadcast at K = 5
+    for w in range(3):  # per world axis: faster than one [..., 3] broadcast
         world[..., w] = (
             x * right[:, :, None, None, w]
             + y * down[:, :, None, None, w]

@@ -16,9 +16,8 @@ from bevbert_jax import geometry
 from bevbert_jax.world.classes import NUM_CLASSES
 
 # float32 elements per scatter step on CPU, over the whole batch (~2.4 MB): XLA's CPU scatter
-# reads its update rows slowly from DRAM (~1.5 ns per element, 4-9x the copy-bandwidth floor),
-# so the features are streamed through cache chunk by chunk instead (then ~1.3-2x the floor,
-# see benchmarks/bench_metric.py). Other backends do one scatter.
+# reads its update rows slowly from DRAM, so the features are streamed through cache chunk by
+# chunk instead (measurements: docs/performance.md). Other backends do one scatter.
 _CPU_CHUNK_FLOATS = 600_000
 
 

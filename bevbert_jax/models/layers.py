@@ -66,7 +66,7 @@ def mixed_einsum(spec: str, a: jax.Array, b: jax.Array) -> jax.Array:
     For bfloat16 operands. XLA's CPU backend runs a bf16 x bf16 product on its fast matrix
     units (AMX / oneDNN) only when the product accumulates in float32
     (``preferred_element_type``); a plain bf16 einsum, and the transposed products autodiff
-    derives from one, take a path about 3x slower (benchmarks/bench_model.py). The backward
+    derives from one, take a much slower path (docs/performance.md). The backward
     pass here is written out so that its two products are bf16 x bf16 -> f32 as well.
     ``spec`` is a two-operand spec without ellipsis in which every index appears in at least
     two of the three terms (true for dense layers and attention). Keep batch axes leading in
@@ -137,9 +137,9 @@ def add_bias(y: jax.Array, bias: jax.Array) -> jax.Array:
     """``y + bias`` over the last axis, whose bias gradient is a matrix-vector product.
 
     Autodiff would take the bias gradient as a sum over every leading axis, which XLA:CPU
-    rewrites into a reduce-window fused with its producer: about 90 ms for one [3528, 3072]
-    FFN gradient inside the full-size step, against ~3 ms as ``ones @ g``, a dot (float32
-    accumulation; bf16 gradients are widened first). The forward is exactly ``y + bias``.
+    rewrites into a slow reduce-window fused with its producer; here it is ``ones @ g``, a dot
+    (float32 accumulation; bf16 gradients are widened first; the timings:
+    docs/performance.md). The forward is exactly ``y + bias``.
     """
     return y + bias
 
@@ -216,9 +216,10 @@ def keep_mask(key: jax.Array, shape: tuple[int, ...], keep_prob: float) -> jax.A
 
     A counter-based hash: element ``i`` (row-major index) keeps when
     ``fmix32(fmix32(i * 0x9E3779B1 + s0) ^ s1) < keep_prob * 2**32``, where ``s0``/``s1``
-    fold the key's words. XLA fuses this into a dozen integer ops per element, ~10x cheaper on
-    CPU than ``jax.random.bernoulli`` (threefry or RngBitGenerator), which cost about a fifth
-    of a full-size training step (``benchmarks/bench_model.py`` prints the comparison). Masks
+    fold the key's words. XLA fuses this into a dozen integer ops per element, far cheaper on
+    CPU than ``jax.random.bernoulli`` (threefry or RngBitGenerator), which costs a large share
+    of a full-size training step (docs/performance.md; ``benchmarks/bench_model.py`` prints
+    the comparison). Masks
     are a pure function of (key, shape): bit-identical on every backend and under any sharding
     (the counter is the global index), so resumed runs repeat them exactly. Statistical quality
     is ample for dropout (tests check rates, pair independence and key independence); it is not
