@@ -116,10 +116,34 @@ def from_torch(
     model, shapes = _param_shapes(config, tasks)
     flat_shapes = traverse_util.flatten_dict(shapes)
     flat_init = traverse_util.flatten_dict(init_params) if init_params is not None else None
-    used: set[str] = set()
-    out: dict[tuple, np.ndarray] = {}
     if source == "xlmr":
         _xlmr_fixups(canon, config, report)
+    out, used = _fill(canon, origin, flat_shapes, flat_init, report)
+    _check_tied(canon, out, used, report)
+    _permute_msi(out, report)
+    _report_unused(canon, origin, used, unused, report)
+    _position_note(source, config, report)
+    _check_fusion_rule(source, config, report, checkpoint_fusion_rule)
+    if strict and (report.mismatched or (report.missing and flat_init is None)):
+        raise DataError(
+            f"cannot load the {source} checkpoint into this config (pass "
+            "init_params to keep missing params at init, or fix the config):\n" + str(report)
+        )
+    if not report.ok:
+        log.warning("%s", report)
+    if len(out) != len(flat_shapes):
+        missing = [p for p in flat_shapes if p not in out]
+        raise DataError(
+            f"parameters left unfilled: {['/'.join(p) for p in missing][:10]}; pass init_params"
+        )
+    return traverse_util.unflatten_dict(out), report
+
+
+def _fill(canon, origin, flat_shapes, flat_init, report: ConversionReport):
+    """Each of our leaves from its checkpoint tensor (else from ``flat_init``, if given);
+    returns (flat params, the checkpoint names used) and reports loaded / missing / mismatched."""
+    used: set[str] = set()
+    out: dict[tuple, np.ndarray] = {}
     for e in mapping.entries(flat_shapes):
         ours = tuple(flat_shapes[e.path].shape)
         pname = "/".join(e.path)
@@ -143,7 +167,11 @@ def from_torch(
         out[e.path] = np.ascontiguousarray(mapping.to_ours(e, theirs, hidden), np.float32)
         used.add(e.torch_name)
         report.loaded.append(pname)
-    _check_tied(canon, out, used, report)
+    return out, used
+
+
+def _permute_msi(out, report: ConversionReport) -> None:
+    """MSI output rows from the authors' label order to ours (only rows the checkpoint gave)."""
     loaded = set(report.loaded)  # only rows that came from the checkpoint are in its order
     for path in mapping.MSI_OUT:
         if path in out and "/".join(path) in loaded:
@@ -155,6 +183,9 @@ def from_torch(
             "local_sem_head: output rows permuted from the authors' label order "
             "(mpcat40 % 40, misc first) to ours (mpcat40 - 1, misc last)"
         )
+
+
+def _report_unused(canon, origin, used, unused, report: ConversionReport) -> None:
     copies: dict[str, int] = {}
     for name in canon:
         copies[origin[name]] = copies.get(origin[name], 0) + 1
@@ -163,21 +194,6 @@ def from_torch(
             origin[name] if copies[origin[name]] == 1 else f"{origin[name]} (as {name})"
         )
     report.unused = sorted(set(report.unused) | set(unused))
-    _position_note(source, config, report)
-    _check_fusion_rule(source, config, report, checkpoint_fusion_rule)
-    if strict and (report.mismatched or (report.missing and flat_init is None)):
-        raise DataError(
-            f"cannot load the {source} checkpoint into this config (pass "
-            "init_params to keep missing params at init, or fix the config):\n" + str(report)
-        )
-    if not report.ok:
-        log.warning("%s", report)
-    if len(out) != len(flat_shapes):
-        missing = [p for p in flat_shapes if p not in out]
-        raise DataError(
-            f"parameters left unfilled: {['/'.join(p) for p in missing][:10]}; pass init_params"
-        )
-    return traverse_util.unflatten_dict(out), report
 
 
 def _xlmr_fixups(canon, config, report):

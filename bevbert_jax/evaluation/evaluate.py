@@ -212,15 +212,39 @@ def evaluate(
       DataError: bad references / graphs, or (unless ``lenient``) any bad prediction; the
         message lists every offending id grouped by problem.
     """
+    _check_modes(dataset, spl, rgs)
+    reverie = dataset == "reverie"
+    graphs = _graph_lookup(graphs)
+    preds, problems = _collect(predictions, parse_problems, source)
+    refs = [as_reference(r) for r in references]
+    graph_of = _check_references(refs, graphs, reverie, split, source)
+    goal_nodes = _goal_nodes(refs, graph_of, goals, bboxes) if reverie else []
+    by_ref = _match(preds, refs, problems)
+    pred_nodes = _check_trajectories(by_ref, refs, graph_of, reverie, problems)
+    if report is not None:
+        report.extend(problems)
+    if problems and not lenient:
+        raise DataError(
+            _problem_message(problems, preds, refs, dataset, split, source, alternatives)
+        )
+    full, valid, names = _score(
+        refs, graph_of, pred_nodes, by_ref, goal_nodes, reverie, spl=spl, rgs=rgs, margin=margin
+    )
+    agg = M.aggregate(full, names, valid)
+    return agg, _per_item(refs, full, valid, problems, by_ref, reverie)
+
+
+def _check_modes(dataset: str, spl: str, rgs: str) -> None:
     if dataset not in DATASETS:
         raise DataError(f"unknown dataset {dataset!r}; use one of {', '.join(DATASETS)}")
     if spl not in M.SPL_MODES:
         raise DataError(f"spl={spl!r}; use one of {', '.join(M.SPL_MODES)} (eval.spl / --spl)")
     if rgs not in M.RGS_MODES:
         raise DataError(f"rgs={rgs!r}; use one of {', '.join(M.RGS_MODES)}")
-    reverie = dataset == "reverie"
-    graphs = _graph_lookup(graphs)
 
+
+def _collect(predictions, parse_problems, source: str) -> tuple[list[Prediction], list[Problem]]:
+    """The predictions as :class:`Prediction` s, and the problems found reading them."""
     problems: list[Problem] = list(parse_problems)
     raw = list(predictions)
     preds = [p for p in raw if isinstance(p, Prediction)]
@@ -228,9 +252,11 @@ def evaluate(
         parsed, more = parse_predictions([p for p in raw if not isinstance(p, Prediction)], source)
         preds.extend(parsed)
         problems.extend(more)
+    return preds, problems
 
-    # ---- references ----------------------------------------------------------------------
-    refs = [as_reference(r) for r in references]
+
+def _check_references(refs: Sequence[Reference], graphs, reverie: bool, split: str, source: str):
+    """``scan -> graph`` of the references' scans, after checking the references can be scored."""
     if not refs:
         raise DataError(f"no reference items to score {source} against")
     dup_refs = [i for i, c in Counter(r.instr_id for r in refs).items() if c > 1]
@@ -267,27 +293,36 @@ def evaluate(
             "their scan's graph (or are empty): annotations and connectivity "
             "folder do not match"
         )
-    goal_nodes: list[list[int]] = []
-    if reverie:
-        if goals is None:
-            if bboxes is None:
-                raise DataError("REVERIE scoring needs the BBoxes.json file (--bboxes)")
-            goals = goal_viewpoints(bboxes)
-        no_goal = []
-        for r in refs:
-            g = graph_of[r.scan]
-            vps = goals.get(f"{r.scan}_{r.obj_id}", ())
-            goal_nodes.append([g.index[v] for v in vps if v in g.index])
-            if not goal_nodes[-1]:
-                no_goal.append(f"{r.instr_id} (object {r.obj_id})")
-        if no_goal:
-            raise DataError(
-                f"no viewpoint sees the target object of {_first(no_goal)}"
-                ": is the BBoxes file the one "
-                "for these annotations?"
-            )
+    return graph_of
 
-    # ---- match and check predictions -----------------------------------------------------
+
+def _goal_nodes(refs: Sequence[Reference], graph_of, goals, bboxes) -> list[list[int]]:
+    """REVERIE: per reference, the graph nodes its target object is visible from."""
+    if goals is None:
+        if bboxes is None:
+            raise DataError("REVERIE scoring needs the BBoxes.json file (--bboxes)")
+        goals = goal_viewpoints(bboxes)
+    goal_nodes: list[list[int]] = []
+    no_goal = []
+    for r in refs:
+        g = graph_of[r.scan]
+        vps = goals.get(f"{r.scan}_{r.obj_id}", ())
+        goal_nodes.append([g.index[v] for v in vps if v in g.index])
+        if not goal_nodes[-1]:
+            no_goal.append(f"{r.instr_id} (object {r.obj_id})")
+    if no_goal:
+        raise DataError(
+            f"no viewpoint sees the target object of {_first(no_goal)}"
+            ": is the BBoxes file the one "
+            "for these annotations?"
+        )
+    return goal_nodes
+
+
+def _match(
+    preds: Sequence[Prediction], refs: Sequence[Reference], problems: list[Problem]
+) -> dict[int, Prediction]:
+    """Reference index -> its one prediction; appends missing / unknown / duplicated ids."""
     ref_index = {r.instr_id: k for k, r in enumerate(refs)}
     for k, r in enumerate(refs):
         if r.alias is not None:
@@ -318,45 +353,49 @@ def evaluate(
             and not ({r.instr_id, r.alias} & malformed_ids)
         ):
             problems.append((r.instr_id, "missing", ""))
+    return by_ref
 
+
+def _trajectory_problems(p: Prediction, r: Reference, g, reverie: bool) -> list[Problem]:
+    """What is wrong with one matched prediction's trajectory (and object), in report order."""
+    item_problems = []
+    vps = M.collapse_repeats(p.viewpoints)
+    if not vps:
+        item_problems.append((r.instr_id, "empty", ""))
+    unknown = sorted({v for v in vps if v not in g.index})
+    if unknown:
+        item_problems.append(
+            (r.instr_id, "unknown_viewpoint", f"{_first(unknown, 3)} not in scan {r.scan}")
+        )
+    if vps and vps[0] != r.path[0]:
+        item_problems.append((r.instr_id, "wrong_start", f"starts at {vps[0]}, not {r.path[0]}"))
+    if vps and not unknown:
+        jumps = [
+            (t, a, b) for t, (a, b) in enumerate(zip(vps[:-1], vps[1:])) if not g.has_edge(a, b)
+        ]
+        if jumps:
+            t, a, b = jumps[0]
+            more = f" and {len(jumps) - 1} more" if len(jumps) > 1 else ""
+            item_problems.append((r.instr_id, "not_adjacent", f"step {t}: {a} -> {b}{more}"))
+    if reverie and p.pred_obj_id is None:
+        item_problems.append((r.instr_id, "missing_obj", ""))
+    return item_problems
+
+
+def _check_trajectories(by_ref, refs, graph_of, reverie: bool, problems: list[Problem]):
+    """Reference index -> the node path of each valid prediction; appends the others' problems."""
     pred_nodes: dict[int, list[int]] = {}
     for k, p in sorted(by_ref.items()):
         r, g = refs[k], graph_of[refs[k].scan]
-        item_problems = []
-        vps = M.collapse_repeats(p.viewpoints)
-        if not vps:
-            item_problems.append((r.instr_id, "empty", ""))
-        unknown = sorted({v for v in vps if v not in g.index})
-        if unknown:
-            item_problems.append(
-                (r.instr_id, "unknown_viewpoint", f"{_first(unknown, 3)} not in scan {r.scan}")
-            )
-        if vps and vps[0] != r.path[0]:
-            item_problems.append(
-                (r.instr_id, "wrong_start", f"starts at {vps[0]}, not {r.path[0]}")
-            )
-        if vps and not unknown:
-            jumps = [
-                (t, a, b) for t, (a, b) in enumerate(zip(vps[:-1], vps[1:])) if not g.has_edge(a, b)
-            ]
-            if jumps:
-                t, a, b = jumps[0]
-                more = f" and {len(jumps) - 1} more" if len(jumps) > 1 else ""
-                item_problems.append((r.instr_id, "not_adjacent", f"step {t}: {a} -> {b}{more}"))
-        if reverie and p.pred_obj_id is None:
-            item_problems.append((r.instr_id, "missing_obj", ""))
+        item_problems = _trajectory_problems(p, r, g, reverie)
         problems.extend(item_problems)
         if not item_problems:
-            pred_nodes[k] = [g.index[v] for v in vps]
+            pred_nodes[k] = [g.index[v] for v in M.collapse_repeats(p.viewpoints)]
+    return pred_nodes
 
-    if report is not None:
-        report.extend(problems)
-    if problems and not lenient:
-        raise DataError(
-            _problem_message(problems, preds, refs, dataset, split, source, alternatives)
-        )
 
-    # ---- score ---------------------------------------------------------------------------
+def _score(refs, graph_of, pred_nodes, by_ref, goal_nodes, reverie: bool, *, spl, rgs, margin):
+    """Per-reference metric arrays (NaN / 0 for invalid items), the valid mask, metric names."""
     table = M.DistanceTable(graph_of)
     valid_k = sorted(pred_nodes)
     scan_idx = np.array([table.scan_index[refs[k].scan] for k in valid_k], dtype=np.int64)
@@ -387,8 +426,11 @@ def evaluate(
         full[name][valid_k] = scores[name]
     valid = np.zeros(n, bool)
     valid[valid_k] = True
-    agg = M.aggregate(full, names, valid)
+    return full, valid, names
 
+
+def _per_item(refs, full, valid, problems, by_ref, reverie: bool) -> list[dict[str, Any]]:
+    """One dict per reference item, in reference order (:func:`evaluate`'s ``per_item``)."""
     per_problem: dict[str, list[str]] = defaultdict(list)
     for iid, key, _ in problems:
         per_problem[iid].append(key)
@@ -398,7 +440,7 @@ def evaluate(
         if not valid[k]:
             keys = per_problem.get(r.instr_id, []) + per_problem.get(r.alias or "", [])
             item["problems"] = sorted(set(keys or ["missing"]))
-        for name in scores:
+        for name in full:
             v = float(full[name][k])
             item[name] = v if np.isfinite(v) else None
         if reverie:
@@ -406,7 +448,7 @@ def evaluate(
             item["pred_obj_id"] = None if p is None else p.pred_obj_id
             item["obj_id"] = r.obj_id
         per_item.append(item)
-    return agg, per_item
+    return per_item
 
 
 def problems_by_kind(problems: Iterable[Problem]) -> dict[str, list[tuple[str, str]]]:

@@ -20,14 +20,9 @@ What is materialised (the choice, and its sizes)
   semantics and averages them per cell (:func:`bevbert_jax.maps.metric.mean_by_cell`), and it
   pads everything to the batch layout of :mod:`bevbert_jax.batch`.
 
-  Measured at R2R scale (``benchmarks/bench_maps_build.py``: config r2r_pretrain, S = 21,
-  0.5 m cells, Dg = 768, 64-viewpoint lattice house, paths of 5..7 viewpoints): a record's
-  payload is 8.8 / 12.7 / 15.8 KB at kappa 0 / 1 / 2 (1.0 / 1.8 / 2.5 integrated nodes; the
-  cell assignment is 4.7 KB per node), and ArrayRecord's zstd brings it to ~2.4 / 3.0 / 3.5 KB
-  on disk. A finished float16 map alone would be ``21 * 21 * 768 * 2 = 677 KB`` per record,
-  ~200x more (R2R train, ~28k records: ~85 MB instead of ~19 GB). The loader finishes
-  ~100-150 samples/s on one core at kappa 1 (reading ~3.6 MB of grid features per node from
-  the memory-mapped store), far above what a training step consumes.
+  The loader, not the builder, finishes the map because a record is a small fraction of a
+  finished ``S * S * Dg`` float16 map and the loader keeps ahead of a training step (the
+  measured sizes and rates: docs/performance.md).
 
 Layout of a maps folder (one folder per split)
   ``manifest.json`` (format, version, config hash, plan hash, sizes, the sizes the data needs
@@ -477,7 +472,6 @@ def build_maps(
     Returns:
       The final manifest.
     """
-
     out = Path(out_dir)
     inputs = inputs if inputs is not None else inputs_lib.load_inputs(config, split)
     plan = make_plan(inputs.items)
@@ -487,6 +481,49 @@ def build_maps(
     store_fp = _store_fingerprint(inputs.store)
     _check_out_folder(out)
     out.mkdir(parents=True, exist_ok=True)
+    old = _previous_build(out, overwrite, chash, phash, store_fp)
+    done, damaged = _intact_shards(out, old)
+    if _nothing_to_repair(out, old, damaged, log):
+        return old
+    for f in out.glob("*.tmp"):  # left by a killed build: never part of the result
+        f.unlink()
+
+    if old is not None and old.get("shard_size") != shard_size:
+        shard_size = int(old["shard_size"])  # resume with the layout already on disk
+    num_shards = (len(plan.records) + shard_size - 1) // shard_size
+    text, lengths = _texts(config, inputs.items, split, log)
+    manifest = dict(
+        format=FORMAT,
+        version=VERSION,
+        split=split,
+        config_hash=chash,
+        plan_hash=phash,
+        sizes=build_sizes(config),
+        data_sizes=seen,
+        maps=_maps_dict(config),
+        files=_write_side_files(out, config, plan, inputs.items, text, lengths),
+        store_fingerprint=store_fp,
+        inputs=inputs.describe,
+        shard_size=shard_size,
+        num_shards=num_shards,
+        num_records=len(plan.records),
+        num_samples=int(len(plan.samples)),
+        num_instructions=len(inputs.items),
+        num_paths=len(plan.paths),
+        shards=[done[k] for k in sorted(done)],
+        complete=False,
+    )
+    _write_manifest(out, manifest)
+    _write_shards(out, config, inputs, plan, manifest, done, split, progress, hook)
+    manifest["complete"] = True
+    manifest["total_bytes"] = int(sum(s["bytes"] for s in done.values()))
+    _write_manifest(out, manifest)
+    return manifest
+
+
+def _previous_build(out: Path, overwrite: bool, chash: str, phash: str, store_fp) -> dict | None:
+    """The manifest of the build to resume (``{}``: unreadable, overwritten) or None (start
+    afresh: the folder's own files are deleted); refuses another config's or store's maps."""
     old = None
     if (out / MANIFEST).is_file():
         try:
@@ -512,7 +549,12 @@ def build_maps(
     if old is None:
         for f in _owned(out):
             f.unlink()
-    # finished shards that are still intact (size and checksum); the others are rebuilt
+    return old
+
+
+def _intact_shards(out: Path, old: dict | None) -> tuple[dict[int, dict], dict[str, str]]:
+    """Finished shards that are still intact (size and checksum), and the damaged ones'
+    problems (those are rebuilt)."""
     done, damaged = {}, {}
     for sh in (old or {}).get("shards", []):
         problem = check.shard_problem(out, sh)
@@ -520,6 +562,11 @@ def build_maps(
             damaged[sh["file"]] = problem
         else:
             done[int(sh["index"])] = sh
+    return done, damaged
+
+
+def _nothing_to_repair(out: Path, old: dict | None, damaged: dict[str, str], log) -> bool:
+    """True when ``old`` is a complete build with every file intact; else says what is rebuilt."""
     if old is not None and old.get("complete"):
         side = {
             n: checksum.check_file(out / n, r.get("bytes"), r.get("sha256"))
@@ -527,7 +574,7 @@ def build_maps(
         }
         side = {n: p for n, p in side.items() if p}
         if not damaged and not side:
-            return old
+            return True
         if log is not None:
             bad = {**damaged, **side}
             log(
@@ -539,14 +586,11 @@ def build_maps(
             f"{out}: rebuilding {len(damaged)} damaged shard(s): "
             + "; ".join(f"{n} {p}" for n, p in sorted(damaged.items()))
         )
-    for f in out.glob("*.tmp"):  # left by a killed build: never part of the result
-        f.unlink()
+    return False
 
-    num_shards = (len(plan.records) + shard_size - 1) // shard_size
-    if old is not None and old.get("shard_size") != shard_size:
-        shard_size = int(old["shard_size"])  # resume with the layout already on disk
-        num_shards = (len(plan.records) + shard_size - 1) // shard_size
-    items = inputs.items
+
+def _texts(config, items, split: str, log) -> tuple[np.ndarray, np.ndarray]:
+    """The instructions' token ids ``int32 [I, L]`` (padded, long ones cut) and lengths [I]."""
     lengths = np.array([len(it.instr_encoding) for it in items], np.int32)
     L = int(config.model.max_text_len)
     pad = int(config.model.pad_token_id)
@@ -561,7 +605,11 @@ def build_maps(
             f"longer than model.max_text_len={L} tokens (the longest: {int(lengths.max())}); "
             "their ends are cut, the closing token kept. Raise model.max_text_len to keep them"
         )
-    lengths = np.minimum(lengths, L)
+    return text, np.minimum(lengths, L)
+
+
+def _write_side_files(out: Path, config, plan: Plan, items, text, lengths) -> dict[str, Any]:
+    """Writes samples, texts, instruction ids (and REVERIE targets); their file records."""
     files = {}
     for name, arr in (("samples.npy", plan.samples), ("text.npy", text), ("text_len.npy", lengths)):
         files[name] = checksum.file_record(fileio.write_npy(out / name, arr))
@@ -578,30 +626,11 @@ def build_maps(
         files[check.OBJ_TARGETS] = checksum.file_record(
             fileio.write_npy(out / check.OBJ_TARGETS, targets)
         )
+    return files
 
-    manifest = dict(
-        format=FORMAT,
-        version=VERSION,
-        split=split,
-        config_hash=chash,
-        plan_hash=phash,
-        sizes=build_sizes(config),
-        data_sizes=seen,
-        maps=_maps_dict(config),
-        files=files,
-        store_fingerprint=store_fp,
-        inputs=inputs.describe,
-        shard_size=shard_size,
-        num_shards=num_shards,
-        num_records=len(plan.records),
-        num_samples=int(len(plan.samples)),
-        num_instructions=len(items),
-        num_paths=len(plan.paths),
-        shards=[done[k] for k in sorted(done)],
-        complete=False,
-    )
-    _write_manifest(out, manifest)
 
+def _write_shards(out, config, inputs, plan, manifest, done, split, progress, hook) -> None:
+    """Writes every shard not in ``done``, recording each in ``done`` and the manifest."""
     builder = RecordBuilder(
         config,
         inputs.scenes,
@@ -618,43 +647,10 @@ def build_maps(
             initial=sum(int(s["num_records"]) for s in done.values()),
         )
     try:
-        for k in range(num_shards):
+        for k in range(manifest["num_shards"]):
             if k in done:
                 continue
-            name = SHARD_PATTERN.format(k)
-            final, tmp = out / name, out / (name + ".tmp")
-            lo, hi = k * shard_size, min((k + 1) * shard_size, len(plan.records))
-            writer = ArrayRecordWriter(str(tmp), "group_size:1")
-            try:
-                nbytes = 0
-                for r in range(lo, hi):
-                    p, t = plan.records[r]
-                    data = encode_record(builder.record(plan.paths[p], t))
-                    writer.write(data)
-                    nbytes += len(data)
-                    if bar is not None:
-                        bar.update(1)
-                    if hook is not None:
-                        hook("record", k, r)
-                writer.close()
-                writer = None
-                with open(tmp, "rb+") as f:
-                    os.fsync(f.fileno())
-                digest, size = checksum.file_sha256(tmp)
-                fileio.commit(tmp, final)
-            finally:
-                if writer is not None:
-                    writer.close()
-                if tmp.exists():
-                    tmp.unlink()
-            done[k] = dict(
-                index=k,
-                file=name,
-                num_records=hi - lo,
-                bytes=size,
-                sha256=digest,
-                payload_bytes=nbytes,
-            )
+            done[k] = _write_shard(out, k, manifest["shard_size"], plan, builder, bar, hook)
             manifest["shards"] = [done[j] for j in sorted(done)]
             _write_manifest(out, manifest)
             if hook is not None:
@@ -662,10 +658,39 @@ def build_maps(
     finally:
         if bar is not None:
             bar.close()
-    manifest["complete"] = True
-    manifest["total_bytes"] = int(sum(s["bytes"] for s in done.values()))
-    _write_manifest(out, manifest)
-    return manifest
+
+
+def _write_shard(out: Path, k: int, shard_size: int, plan: Plan, builder, bar, hook) -> dict:
+    """Shard ``k``: written to ``*.tmp``, fsynced and renamed; its manifest entry."""
+    name = SHARD_PATTERN.format(k)
+    final, tmp = out / name, out / (name + ".tmp")
+    lo, hi = k * shard_size, min((k + 1) * shard_size, len(plan.records))
+    writer = ArrayRecordWriter(str(tmp), "group_size:1")
+    try:
+        nbytes = 0
+        for r in range(lo, hi):
+            p, t = plan.records[r]
+            data = encode_record(builder.record(plan.paths[p], t))
+            writer.write(data)
+            nbytes += len(data)
+            if bar is not None:
+                bar.update(1)
+            if hook is not None:
+                hook("record", k, r)
+        writer.close()
+        writer = None
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        digest, size = checksum.file_sha256(tmp)
+        fileio.commit(tmp, final)
+    finally:
+        if writer is not None:
+            writer.close()
+        if tmp.exists():
+            tmp.unlink()
+    return dict(
+        index=k, file=name, num_records=hi - lo, bytes=size, sha256=digest, payload_bytes=nbytes
+    )
 
 
 def _maps_dict(config) -> dict[str, Any]:

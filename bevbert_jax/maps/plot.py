@@ -73,15 +73,35 @@ def render(ds, index: int, path: str | os.PathLike, dpi: int = 120, fmt: str | N
     rec = ds.record(meta["record"])
     S = int(ds.sizes["S"])
     cell = float(ds.manifest["maps"]["cell_size"])
-    sem = semantic_argmax(rec, ds.store, S)
+    pos = np.asarray(meta["node_positions"], np.float64)  # [n, 3], row 0 = stop
+    cur = int(np.flatnonzero(x["node_step_ids"] == x["node_step_ids"].max())[0])
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(12, 6))
+    _draw_metric(ax0, plt, x, meta, rec, ds.store, S, cell, pos, cur)
+    _draw_topo(ax1, x, meta, S, cell, pos, cur)
+    fig.suptitle(
+        f"{meta['instr_id']}  scan {meta['scan']}  step {meta['t'] + 1}/"
+        f"{meta['path_len']}  at {meta['vps'][-1]}",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = fileio.tmp_path(out)
+    fig.savefig(tmp, dpi=dpi, format=fmt or out.suffix.lstrip(".").lower() or "png")
+    plt.close(fig)
+    fileio.commit(tmp, out)
+    return out
+
+
+def _draw_metric(ax0, plt, x, meta, rec, store, S: int, cell: float, pos, cur: int) -> None:
+    """The metric map: cells by class, the agent, its candidates (those beyond the window too)."""
+    sem = semantic_argmax(rec, store, S)
     palette = plt.get_cmap("tab20")(np.arange(20))
     palette = np.concatenate([palette, plt.get_cmap("tab20b")(np.arange(20))])  # [40, 4]
     img = np.ones((S, S, 3))
     img[x["map_mask"]] = 0.85
     labelled = sem > 0
     img[labelled] = palette[sem[labelled] - 1, :3]
-
-    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(12, 6))
     ax0.imshow(img, interpolation="nearest", extent=(-0.5, S - 0.5, S - 0.5, -0.5))
     ax0.set_xticks(np.arange(-0.5, S, 1), minor=True)
     ax0.set_yticks(np.arange(-0.5, S, 1), minor=True)
@@ -92,9 +112,32 @@ def render(ds, index: int, path: str | os.PathLike, dpi: int = 120, fmt: str | N
         Polygon([(c, c - 0.45), (c - 0.35, c + 0.35), (c + 0.35, c + 0.35)], color="red", zorder=3)
     )
     node_cell = x["node_cell"]
-    pos = np.asarray(meta["node_positions"], np.float64)  # [n, 3], row 0 = stop
-    cur = int(np.flatnonzero(x["node_step_ids"] == x["node_step_ids"].max())[0])
     clipped = clipped_candidates(node_cell, pos, cur, meta["heading"], S, cell)
+    _draw_candidates(ax0, node_cell, clipped, S)
+    if clipped:
+        rows = [r for r, _ in clipped.values()] + [-0.5, S - 0.5]
+        cols = [q for _, q in clipped.values()] + [-0.5, S - 0.5]
+        ax0.set_xlim(min(cols) - 0.7, max(cols) + 0.7)
+        ax0.set_ylim(max(rows) + 0.7, min(rows) - 0.7)
+        ax0.add_patch(Rectangle((-0.5, -0.5), S, S, fill=False, color="0.3", lw=1))
+        ax0.set_facecolor("0.93")  # outside the window
+    present = sorted(set(sem[labelled].tolist()))
+    names = classes.mpcat40()
+    ax0.legend(
+        handles=[Patch(color=palette[k - 1], label=names[k]) for k in present],
+        loc="upper left",
+        bbox_to_anchor=(1.0, 1.0),
+        fontsize=7,
+        frameon=False,
+    )
+    title = f"metric map {S}x{S} x {cell:g} m (kappa nodes: {len(rec['kappa_vps'])})"
+    if clipped:
+        title += f"\norange: beyond the window ({', '.join(map(str, clipped))})"
+    ax0.set_title(title)
+
+
+def _draw_candidates(ax0, node_cell, clipped, S: int) -> None:
+    """Circles in the candidates' cells; one beyond the window also where it really is."""
     for s in np.flatnonzero(node_cell >= 0):
         if s == 0:
             continue
@@ -134,26 +177,10 @@ def render(ds, index: int, path: str | os.PathLike, dpi: int = 120, fmt: str | N
             continue
         ax0.scatter([q], [r], s=160, facecolors="none", edgecolors="black", lw=1.5, zorder=4)
         ax0.annotate(str(s), (q, r), ha="center", va="center", fontsize=7, zorder=5)
-    if clipped:
-        rows = [r for r, _ in clipped.values()] + [-0.5, S - 0.5]
-        cols = [q for _, q in clipped.values()] + [-0.5, S - 0.5]
-        ax0.set_xlim(min(cols) - 0.7, max(cols) + 0.7)
-        ax0.set_ylim(max(rows) + 0.7, min(rows) - 0.7)
-        ax0.add_patch(Rectangle((-0.5, -0.5), S, S, fill=False, color="0.3", lw=1))
-        ax0.set_facecolor("0.93")  # outside the window
-    present = sorted(set(sem[labelled].tolist()))
-    names = classes.mpcat40()
-    ax0.legend(
-        handles=[Patch(color=palette[k - 1], label=names[k]) for k in present],
-        loc="upper left",
-        bbox_to_anchor=(1.0, 1.0),
-        fontsize=7,
-        frameon=False,
-    )
-    title = f"metric map {S}x{S} x {cell:g} m (kappa nodes: {len(rec['kappa_vps'])})"
-    if clipped:
-        title += f"\norange: beyond the window ({', '.join(map(str, clipped))})"
-    ax0.set_title(title)
+
+
+def _draw_topo(ax1, x, meta, S: int, cell: float, pos, cur: int) -> None:
+    """The topo map in the agent's frame, with the metric map's extent."""
     fwd, right, _ = geometry.egocentric(pos, pos[cur], meta["heading"])
     for a, b in np.asarray(meta["edges"], np.int64):
         ax1.plot([right[a], right[b]], [fwd[a], fwd[b]], color="0.6", lw=1, zorder=1)
@@ -192,16 +219,3 @@ def render(ds, index: int, path: str | os.PathLike, dpi: int = 120, fmt: str | N
     ax1.set_xlabel("right (m)")
     ax1.set_ylabel("forward (m)")
     ax1.set_title("topo map: current red, visited blue, ghosts hollow")
-    fig.suptitle(
-        f"{meta['instr_id']}  scan {meta['scan']}  step {meta['t'] + 1}/"
-        f"{meta['path_len']}  at {meta['vps'][-1]}",
-        fontsize=10,
-    )
-    fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = fileio.tmp_path(out)
-    fig.savefig(tmp, dpi=dpi, format=fmt or out.suffix.lstrip(".").lower() or "png")
-    plt.close(fig)
-    fileio.commit(tmp, out)
-    return out

@@ -195,106 +195,38 @@ def rollout(
     cfg = policy.cfg
     sizes = batch_lib.sizes(cfg)
     B = int(batch_size or cfg.batch_size)
-    T = sizes["T"]
     if len(episodes) > B:
         raise ValueError(f"{len(episodes)} episodes for {B} rows")
-    if mode == "sample" and rng is None:
-        raise ValueError("mode='sample' needs rng")
-    rngs = list(rng) if isinstance(rng, (list, tuple)) else [rng] * len(episodes)
-    if len(rngs) != len(episodes):
-        raise ValueError(f"{len(rngs)} generators for {len(episodes)} episodes")
-    max_steps = int(cfg.agent.max_steps)
-    variant = str(cfg.model.map_variant)
-    expert = str(cfg.agent.expert)
-    need_labels = record or mode == "teacher"
-    for ep in episodes:  # bad episodes and stores fail before any model call
-        env.check_episode(ep)
-        env.check_reachable(ep)
-        if need_labels and len(ep.path) < 1:
-            raise DataError(f"episode {ep.instr_id} has no expert path to learn from")
-    L = sizes["L"]
-    txt_ids = np.zeros((B, L), np.int32)
-    txt_mask = np.zeros((B, L), bool)
-    for i, ep in enumerate(episodes):
-        txt_ids[i], txt_mask[i] = ep.txt_ids[:L], ep.txt_mask[:L]
-    use_model = mode != "teacher" or teacher_scores
-    if use_model:
-        txt = policy.encode_text(params, txt_ids, txt_mask)
-        bufs = policy.buffers(B, params)
-    else:  # the observations the replay reads, kept on the host
-        bufs = {
-            k: np.zeros((B, T) + policy.spec[k][0], policy.spec[k][1])
-            for k in ("grid", "depth", "pos")
-        }
-    run: list[_Running] = []
-    kw = topo_kwargs(cfg)
-    for ep in episodes:
-        g = env.graph(ep.scan)
-        r = _Running(ep, g, TopoMap(graph=g, **kw), ep.start, float(ep.heading))
-        r.trajectory.append((ep.start, float(ep.heading), 0.0))
-        run.append(r)
-    host = None
+    st = _Settings(
+        cfg=cfg,
+        sizes=sizes,
+        mode=mode,
+        rngs=_generators(mode, rng, episodes),
+        record=record,
+        need_labels=record or mode == "teacher",
+        use_model=mode != "teacher" or teacher_scores,
+    )
+    _check_episodes(env, episodes, st.need_labels)
+    txt_ids, txt_mask = _texts(episodes, B, sizes["L"])
+    txt = policy.encode_text(params, txt_ids, txt_mask) if st.use_model else None
+    bufs = policy.buffers(B, params) if st.use_model else _host_buffers(policy, B, sizes["T"])
+    run = _start(env, episodes, cfg)
+    host, seen_logits = None, None
     if record:
-        host = {
-            k: np.zeros((B, T) + shape, dtype)
-            for k, (shape, dtype) in policy.spec.items()
-            if k not in ("grid", "depth", "pos")
-        }
-        host["target"] = np.full((B, T), IGNORE, np.int32)
-        host["og_target"] = np.full((B, T), IGNORE, np.int32)
-        host["txt_ids"], host["txt_mask"] = txt_ids, txt_mask
-        host["row_used"] = (np.arange(B) < len(episodes)).astype(np.float32)
-        seen_logits = np.full((B, T, sizes["N"]), -np.inf, np.float32)
+        host = _recording(policy, B, sizes["T"], txt_ids, txt_mask, len(episodes))
+        seen_logits = np.full((B, sizes["T"], sizes["N"]), -np.inf, np.float32)
     step_arrays: dict[int, dict[str, np.ndarray]] = {}
-    for t in range(max_steps):
+    for t in range(st.max_steps):
         active = [i for i, r in enumerate(run) if not r.done]
         if not active:
             break
         b = bucket_for(len(active), B)
         rows = np.full(b, B, np.int32)
         rows[: len(active)] = active
-        arrays = step_arrays.get(b)
-        if arrays is None:  # host inputs of a bucket, reused by its later steps (no realloc:
-            # the grid alone is b x 3.6 MB at the full sizes); every field of a running row is
-            # rewritten below, the padding rows are zeroed
-            arrays = step_arrays[b] = {
-                k: np.zeros((b,) + shape, dtype) for k, (shape, dtype) in policy.spec.items()
-            }
-        else:
-            for v in arrays.values():
-                v[len(active) :] = 0
-        labels, masks = {}, {}
-        for j, i in enumerate(active):
-            r = run[i]
-            obs = env.observe(r.ep.scan, r.vp, r.heading)
-            r.obj_ids = getattr(obs, "object_ids", None)
-            n_obj = 0 if obs.objects is None else len(obs.objects)
-            r.topo.step(r.vp, r.heading, obs.candidates, num_objects=n_obj)
-            r.decisions.append(r.vp)
-            inputs, a = step_inputs(cfg, r.topo, obs, sizes)
-            for k, v in inputs.items():
-                arrays[k][j] = v
-            ok = choosable(a, variant)
-            masks[i] = ok
-            if need_labels:
-                label = -1
-                if mode == "teacher":  # imitation: the next node of the expert path
-                    label = experts.path_target(r.topo, r.ep.path, t, ok)
-                if label < 0 and expert == "fidelity":
-                    walked = [s[0] for s in r.trajectory]
-                    label = experts.fidelity_target(r.topo, r.graph, walked, r.ep.path, ok)
-                elif label < 0:
-                    label = experts.goal_target(r.topo, r.graph, r.ep.goal, ok)
-                labels[i] = int(label)
-            if record:
-                for k, v in inputs.items():
-                    if k in host:
-                        host[k][i, t] = v
-                host["target"][i, t] = labels[i]
-                if sizes["O"] and r.ep.obj_id is not None and r.obj_ids is not None:
-                    hit = np.flatnonzero(np.asarray(r.obj_ids) == int(r.ep.obj_id))
-                    host["og_target"][i, t] = int(hit[0]) if hit.size else IGNORE
-        if use_model:
+        arrays = _bucket_arrays(step_arrays, b, len(active), policy.spec)
+        labels, masks = _observe(env, run, active, t, arrays, host, st)
+        out = None
+        if st.use_model:
             bufs, out = policy.step(
                 params, bufs, txt, txt_mask, rows, np.full(b, t, np.int32), arrays
             )
@@ -303,44 +235,182 @@ def rollout(
             for j, i in enumerate(active):
                 for k in ("grid", "depth", "pos"):
                     bufs[k][i, t] = arrays[k][j]
-        for j, i in enumerate(active):
-            r = run[i]
-            if use_model:
-                if record:
-                    seen_logits[i, t] = out["fused_logits"][j]
-                probs = _softmax(out["fused_logits"][j])
-                r.stop_probs[r.vp] = float(probs[STOP])
-                if "og_logits" in out and r.obj_ids is not None and len(r.obj_ids):
-                    k = int(np.argmax(out["og_logits"][j][: len(r.obj_ids)]))
-                    r.og_pred[r.vp] = int(r.obj_ids[k])
-            if mode == "teacher":
-                action = labels[i]
-            elif mode == "sample":
-                action = int(rngs[i].choice(len(probs), p=probs))
-            else:
-                action = int(np.argmax(out["fused_logits"][j]))
-            only_stop = int(masks[i].sum()) <= 1
-            # training rollouts end on the goal whatever the action (the reference's oracle stop;
-            # the label there is stop), so no label teaches walking past it
-            at_goal = mode != "argmax" and len(r.ep.path) > 1 and r.vp == r.ep.goal
-            if at_goal:
-                action = STOP
-            if action == STOP or t == max_steps - 1 or only_stop:
-                reason = (
-                    "stop"
-                    if action == STOP and not only_stop
-                    else ("no_ghosts" if only_stop else "max_steps")
-                )
-                _finish(
-                    env, r, reason, stop_at_best=bool(cfg.agent.stop_at_best) and mode != "teacher"
-                )
-                continue
-            _move(env, r, action)
+        _act(env, run, active, t, out, labels, masks, seen_logits, st)
     for r in run:
         if not r.done:  # pragma: no cover - every path above ends by max_steps
             _finish(env, r, "max_steps", stop_at_best=False)
     logs = [_episode_log(r) for r in run]
     return logs, (Recording(host, bufs, seen_logits) if record else None)
+
+
+@dataclass(frozen=True)
+class _Settings:
+    """What every step of one rollout reads."""
+
+    cfg: Any
+    sizes: dict[str, int]
+    mode: str
+    rngs: list
+    record: bool
+    need_labels: bool  # recording, or acting on the labels
+    use_model: bool  # the policy step runs (not a teacher rollout without scores)
+
+    @property
+    def max_steps(self) -> int:
+        return int(self.cfg.agent.max_steps)
+
+
+def _generators(mode: str, rng, episodes) -> list:
+    if mode == "sample" and rng is None:
+        raise ValueError("mode='sample' needs rng")
+    rngs = list(rng) if isinstance(rng, (list, tuple)) else [rng] * len(episodes)
+    if len(rngs) != len(episodes):
+        raise ValueError(f"{len(rngs)} generators for {len(episodes)} episodes")
+    return rngs
+
+
+def _check_episodes(env, episodes, need_labels: bool) -> None:
+    for ep in episodes:  # bad episodes and stores fail before any model call
+        env.check_episode(ep)
+        env.check_reachable(ep)
+        if need_labels and len(ep.path) < 1:
+            raise DataError(f"episode {ep.instr_id} has no expert path to learn from")
+
+
+def _texts(episodes, B: int, L: int) -> tuple[np.ndarray, np.ndarray]:
+    txt_ids = np.zeros((B, L), np.int32)
+    txt_mask = np.zeros((B, L), bool)
+    for i, ep in enumerate(episodes):
+        txt_ids[i], txt_mask[i] = ep.txt_ids[:L], ep.txt_mask[:L]
+    return txt_ids, txt_mask
+
+
+def _host_buffers(policy: Policy, B: int, T: int) -> dict[str, np.ndarray]:
+    """The observations the replay reads, kept on the host (no model in the rollout)."""
+    return {
+        k: np.zeros((B, T) + policy.spec[k][0], policy.spec[k][1]) for k in ("grid", "depth", "pos")
+    }
+
+
+def _start(env, episodes, cfg) -> list[_Running]:
+    run: list[_Running] = []
+    kw = topo_kwargs(cfg)
+    for ep in episodes:
+        g = env.graph(ep.scan)
+        r = _Running(ep, g, TopoMap(graph=g, **kw), ep.start, float(ep.heading))
+        r.trajectory.append((ep.start, float(ep.heading), 0.0))
+        run.append(r)
+    return run
+
+
+def _recording(policy: Policy, B: int, T: int, txt_ids, txt_mask, n: int) -> dict:
+    """The host arrays ``[B, T, ...]`` a recording rollout fills (observations aside)."""
+    host = {
+        k: np.zeros((B, T) + shape, dtype)
+        for k, (shape, dtype) in policy.spec.items()
+        if k not in ("grid", "depth", "pos")
+    }
+    host["target"] = np.full((B, T), IGNORE, np.int32)
+    host["og_target"] = np.full((B, T), IGNORE, np.int32)
+    host["txt_ids"], host["txt_mask"] = txt_ids, txt_mask
+    host["row_used"] = (np.arange(B) < n).astype(np.float32)
+    return host
+
+
+def _bucket_arrays(step_arrays: dict, b: int, n_active: int, spec) -> dict[str, np.ndarray]:
+    """The host inputs of bucket ``b``, reused by its later steps (no realloc: the grid alone is
+    b x 3.6 MB at the full sizes); running rows are rewritten, the padding rows zeroed."""
+    arrays = step_arrays.get(b)
+    if arrays is None:
+        arrays = step_arrays[b] = {
+            k: np.zeros((b,) + shape, dtype) for k, (shape, dtype) in spec.items()
+        }
+    else:
+        for v in arrays.values():
+            v[n_active:] = 0
+    return arrays
+
+
+def _observe(env, run, active, t: int, arrays, host, st: _Settings):
+    """Each running episode observes and maps its step into row ``j`` of ``arrays``; returns
+    the labels (when needed) and the choosable slots, by episode."""
+    labels, masks = {}, {}
+    for j, i in enumerate(active):
+        r = run[i]
+        obs = env.observe(r.ep.scan, r.vp, r.heading)
+        r.obj_ids = getattr(obs, "object_ids", None)
+        n_obj = 0 if obs.objects is None else len(obs.objects)
+        r.topo.step(r.vp, r.heading, obs.candidates, num_objects=n_obj)
+        r.decisions.append(r.vp)
+        inputs, a = step_inputs(st.cfg, r.topo, obs, st.sizes)
+        for k, v in inputs.items():
+            arrays[k][j] = v
+        ok = choosable(a, str(st.cfg.model.map_variant))
+        masks[i] = ok
+        if st.need_labels:
+            labels[i] = _label(r, t, ok, st)
+        if st.record:
+            _record_step(host, i, t, inputs, labels[i], r, st.sizes)
+    return labels, masks
+
+
+def _label(r: _Running, t: int, ok: np.ndarray, st: _Settings) -> int:
+    label = -1
+    if st.mode == "teacher":  # imitation: the next node of the expert path
+        label = experts.path_target(r.topo, r.ep.path, t, ok)
+    if label < 0 and str(st.cfg.agent.expert) == "fidelity":
+        walked = [s[0] for s in r.trajectory]
+        label = experts.fidelity_target(r.topo, r.graph, walked, r.ep.path, ok)
+    elif label < 0:
+        label = experts.goal_target(r.topo, r.graph, r.ep.goal, ok)
+    return int(label)
+
+
+def _record_step(host, i: int, t: int, inputs, label: int, r: _Running, sizes) -> None:
+    for k, v in inputs.items():
+        if k in host:
+            host[k][i, t] = v
+    host["target"][i, t] = label
+    if sizes["O"] and r.ep.obj_id is not None and r.obj_ids is not None:
+        hit = np.flatnonzero(np.asarray(r.obj_ids) == int(r.ep.obj_id))
+        host["og_target"][i, t] = int(hit[0]) if hit.size else IGNORE
+
+
+def _act(env, run, active, t: int, out, labels, masks, seen_logits, st: _Settings) -> None:
+    """Each running episode takes its action: a move, or the end of its episode."""
+    max_steps = st.max_steps
+    for j, i in enumerate(active):
+        r = run[i]
+        if st.use_model:
+            if st.record:
+                seen_logits[i, t] = out["fused_logits"][j]
+            probs = _softmax(out["fused_logits"][j])
+            r.stop_probs[r.vp] = float(probs[STOP])
+            if "og_logits" in out and r.obj_ids is not None and len(r.obj_ids):
+                k = int(np.argmax(out["og_logits"][j][: len(r.obj_ids)]))
+                r.og_pred[r.vp] = int(r.obj_ids[k])
+        if st.mode == "teacher":
+            action = labels[i]
+        elif st.mode == "sample":
+            action = int(st.rngs[i].choice(len(probs), p=probs))
+        else:
+            action = int(np.argmax(out["fused_logits"][j]))
+        only_stop = int(masks[i].sum()) <= 1
+        # training rollouts end on the goal whatever the action (the reference's oracle stop;
+        # the label there is stop), so no label teaches walking past it
+        at_goal = st.mode != "argmax" and len(r.ep.path) > 1 and r.vp == r.ep.goal
+        if at_goal:
+            action = STOP
+        if action == STOP or t == max_steps - 1 or only_stop:
+            reason = (
+                "stop"
+                if action == STOP and not only_stop
+                else ("no_ghosts" if only_stop else "max_steps")
+            )
+            stop_at_best = bool(st.cfg.agent.stop_at_best) and st.mode != "teacher"
+            _finish(env, r, reason, stop_at_best=stop_at_best)
+            continue
+        _move(env, r, action)
 
 
 def _move(env, r: _Running, slot: int) -> None:

@@ -208,6 +208,47 @@ def process_house(wc, index: int, splits: tuple[str, ...]) -> dict[str, Any]:
     """
     wc = _ns(wc)
     house = build_house(wc, index)
+    arrays, bboxes, visible, objects = _render_house(wc, index, house)
+    describer = language.Describer(house, visible)
+    graph = nav_graph(house)
+    out_r2r: dict[str, list] = {}
+    out_rev: dict[str, list] = {}
+    used_pairs: set = set()
+    used_targets: set = set()
+    for split in splits:
+        out_r2r[split] = _r2r_items(wc, index, split, house, graph, describer, used_pairs)
+        out_rev[split] = _reverie_items(wc, index, split, house, graph, describer, used_targets)
+    conn = scenes.to_connectivity(
+        house.vp_ids,
+        house.vp_pos,
+        [tuple(e) for e in house.edges],
+        heights=[house.camera_height] * len(house.vp_ids),
+    )
+    stats = dict(
+        viewpoints=len(house.vp_ids),
+        edges=int(len(house.edges)),
+        rooms=len(house.rooms),
+        objects=len(house.objects),
+        doors=len(house.doors),
+    )
+    return dict(
+        index=index,
+        scan=house.scan,
+        splits=splits,
+        floorplan=house.to_dict(),
+        connectivity=conn,
+        arrays=arrays,
+        bboxes=bboxes,
+        objects=objects,
+        r2r=out_r2r,
+        reverie=out_rev,
+        stats=stats,
+    )
+
+
+def _render_house(wc, index: int, house: House):
+    """Per viewpoint: the stored arrays, the objects it sees (REVERIE boxes, the describer's
+    visibility) and the object observations."""
     prims = render.Primitives(house)
     enc = render.VisualEncoder(wc.seed, wc.grid_feat_dim, wc.view_feat_dim, wc.feature_noise)
     fdt = np.dtype(wc.feature_dtype)
@@ -239,77 +280,50 @@ def process_house(wc, index: int, splits: tuple[str, ...]) -> dict[str, Any]:
         )
         if vis:
             bboxes[f"{house.scan}_{vp}"] = vis
-    describer = language.Describer(house, visible)
-    graph = nav_graph(house)
-    out_r2r: dict[str, list] = {}
-    out_rev: dict[str, list] = {}
-    used_pairs: set = set()
-    used_targets: set = set()
-    for split in splits:
-        code = SPLIT_CODE[split]
-        rng = np.random.default_rng([int(wc.seed), int(index), code])
-        n = wc.paths_per_house if split == "train" else wc.val_paths_per_house
-        items = []
-        for path, heading in _sample_r2r(graph, wc, rng, n, used_pairs) if n else []:
-            used_pairs.update({(path[0], path[-1]), (path[-1], path[0])})
-            texts = [
-                describer.describe(path, heading, rng) for _ in range(wc.instructions_per_path)
-            ]
-            items.append(
-                (
-                    [house.vp_ids[i] for i in path],
-                    heading,
-                    graph.path_length([house.vp_ids[i] for i in path]),
-                    texts,
-                )
+    return arrays, bboxes, visible, objects
+
+
+def _r2r_items(wc, index: int, split: str, house, graph, describer, used_pairs: set) -> list:
+    """A split's R2R items ``(path, heading, metres, [instructions])`` of one house."""
+    rng = np.random.default_rng([int(wc.seed), int(index), SPLIT_CODE[split]])
+    n = wc.paths_per_house if split == "train" else wc.val_paths_per_house
+    items = []
+    for path, heading in _sample_r2r(graph, wc, rng, n, used_pairs) if n else []:
+        used_pairs.update({(path[0], path[-1]), (path[-1], path[0])})
+        texts = [describer.describe(path, heading, rng) for _ in range(wc.instructions_per_path)]
+        items.append(
+            (
+                [house.vp_ids[i] for i in path],
+                heading,
+                graph.path_length([house.vp_ids[i] for i in path]),
+                texts,
             )
-        out_r2r[split] = items
-        rng = np.random.default_rng([int(wc.seed), int(index), code + REVERIE_CODE])
-        n = wc.reverie_paths_per_house if split == "train" else wc.reverie_val_paths_per_house
-        items = []
-        for path, heading, oid, goals in (
-            _sample_reverie(graph, describer, wc, rng, n, used_targets) if n else []
-        ):
-            used_targets.add(oid)
-            texts = [
-                describer.describe_goal(oid, path[-1], rng) for _ in range(wc.instructions_per_path)
-            ]
-            items.append(
-                (
-                    [house.vp_ids[i] for i in path],
-                    heading,
-                    oid,
-                    [house.vp_ids[g] for g in goals],
-                    texts,
-                )
+        )
+    return items
+
+
+def _reverie_items(wc, index: int, split: str, house, graph, describer, used: set) -> list:
+    """A split's REVERIE items ``(path, heading, obj_id, pos_vps, [instructions])``."""
+    rng = np.random.default_rng([int(wc.seed), int(index), SPLIT_CODE[split] + REVERIE_CODE])
+    n = wc.reverie_paths_per_house if split == "train" else wc.reverie_val_paths_per_house
+    items = []
+    for path, heading, oid, goals in (
+        _sample_reverie(graph, describer, wc, rng, n, used) if n else []
+    ):
+        used.add(oid)
+        texts = [
+            describer.describe_goal(oid, path[-1], rng) for _ in range(wc.instructions_per_path)
+        ]
+        items.append(
+            (
+                [house.vp_ids[i] for i in path],
+                heading,
+                oid,
+                [house.vp_ids[g] for g in goals],
+                texts,
             )
-        out_rev[split] = items
-    conn = scenes.to_connectivity(
-        house.vp_ids,
-        house.vp_pos,
-        [tuple(e) for e in house.edges],
-        heights=[house.camera_height] * len(house.vp_ids),
-    )
-    stats = dict(
-        viewpoints=len(house.vp_ids),
-        edges=int(len(house.edges)),
-        rooms=len(house.rooms),
-        objects=len(house.objects),
-        doors=len(house.doors),
-    )
-    return dict(
-        index=index,
-        scan=house.scan,
-        splits=splits,
-        floorplan=house.to_dict(),
-        connectivity=conn,
-        arrays=arrays,
-        bboxes=bboxes,
-        objects=objects,
-        r2r=out_r2r,
-        reverie=out_rev,
-        stats=stats,
-    )
+        )
+    return items
 
 
 def _ns(wc):

@@ -66,6 +66,30 @@ def draw_house(
         fig, ax = plt.subplots(figsize=(13, 11))
     else:
         fig = ax.figure
+    _draw_rooms(ax, house)
+    _draw_objects(ax, house, label_objects)
+    pos = house.vp_pos
+    if show_graph:
+        for a, b in house.edges:
+            ax.plot(pos[[a, b], 0], pos[[a, b], 1], color="#4a7bd0", lw=0.8, alpha=0.7, zorder=5)
+        ax.scatter(pos[:, 0], pos[:, 1], s=14, color="#1f4fa0", zorder=6)
+    if path:
+        _draw_path(ax, house, path)
+    rects = np.array([r.rect for r in house.rooms])
+    ax.set_xlim(rects[:, 0].min() - 0.5, rects[:, 2].max() + 0.5)
+    ax.set_ylim(rects[:, 1].min() - 0.5, rects[:, 3].max() + 0.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    text = title
+    if instruction:
+        text += "\n" + "\n".join(textwrap.wrap(instruction, 110))
+    ax.set_title(text, fontsize=9, loc="left")
+    return fig
+
+
+def _draw_rooms(ax, house: House) -> None:
+    """Room floors with their names, then the walls (lintels over doors light)."""
     for r in house.rooms:
         x0, y0, x1, y1 = r.rect
         ax.add_patch(
@@ -90,6 +114,10 @@ def draw_house(
                 (b[0], b[1]), b[3] - b[0], b[4] - b[1], color=colour, zorder=3 if b[2] < 0.5 else 2
             )
         )
+
+
+def _draw_objects(ax, house: House, label_objects: bool) -> None:
+    """Each object's footprint (cylinder and boxes) in its class colour, optionally named."""
     for o in house.objects:
         colour = _class_colours().get(o.cls, "#7f7f7f")
         if o.cyl is not None:
@@ -122,38 +150,21 @@ def draw_house(
             ax.text(
                 c[0], c[1], o.kind, fontsize=5.5, ha="center", va="center", zorder=8, color="#111"
             )
-    pos = house.vp_pos
-    if show_graph:
-        for a, b in house.edges:
-            ax.plot(pos[[a, b], 0], pos[[a, b], 1], color="#4a7bd0", lw=0.8, alpha=0.7, zorder=5)
-        ax.scatter(pos[:, 0], pos[:, 1], s=14, color="#1f4fa0", zorder=6)
-    if path:
-        idx = {v: k for k, v in enumerate(house.vp_ids)}
-        p = pos[[idx[v] for v in path]]
-        ax.plot(p[:, 0], p[:, 1], color="#d62728", lw=2.8, zorder=7)
-        for k in range(len(p) - 1):
-            ax.annotate(
-                "",
-                xy=p[k + 1, :2],
-                xytext=p[k, :2],
-                zorder=7,
-                arrowprops=dict(arrowstyle="->", color="#d62728", lw=2.0),
-            )
-        ax.scatter(
-            p[:1, 0], p[:1, 1], s=160, color="#ffd92f", edgecolor="k", zorder=9, label="start"
+
+
+def _draw_path(ax, house: House, path: Sequence[str]) -> None:
+    """The expert path as arrows, its start yellow and its goal green."""
+    idx = {v: k for k, v in enumerate(house.vp_ids)}
+    p = house.vp_pos[[idx[v] for v in path]]
+    ax.plot(p[:, 0], p[:, 1], color="#d62728", lw=2.8, zorder=7)
+    for k in range(len(p) - 1):
+        ax.annotate(
+            "",
+            xy=p[k + 1, :2],
+            xytext=p[k, :2],
+            zorder=7,
+            arrowprops=dict(arrowstyle="->", color="#d62728", lw=2.0),
         )
-        ax.scatter(
-            p[-1:, 0], p[-1:, 1], s=160, color="#2ca02c", edgecolor="k", zorder=9, label="goal"
-        )
-        ax.legend(loc="upper right", fontsize=8)
-    rects = np.array([r.rect for r in house.rooms])
-    ax.set_xlim(rects[:, 0].min() - 0.5, rects[:, 2].max() + 0.5)
-    ax.set_ylim(rects[:, 1].min() - 0.5, rects[:, 3].max() + 0.5)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    text = title
-    if instruction:
-        text += "\n" + "\n".join(textwrap.wrap(instruction, 110))
-    ax.set_title(text, fontsize=9, loc="left")
-    return fig
+    ax.scatter(p[:1, 0], p[:1, 1], s=160, color="#ffd92f", edgecolor="k", zorder=9, label="start")
+    ax.scatter(p[-1:, 0], p[-1:, 1], s=160, color="#2ca02c", edgecolor="k", zorder=9, label="goal")
+    ax.legend(loc="upper right", fontsize=8)
