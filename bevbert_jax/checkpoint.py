@@ -36,9 +36,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
+from jax.experimental import multihost_utils
 
 from bevbert_jax import config_lib, fileio
+from bevbert_jax.configs import base as base_configs
 from bevbert_jax.errors import ConfigError, DataError
+from bevbert_jax.models.bevbert import count_params
 
 CHECKPOINT_DIR = "checkpoints"  # W/checkpoints/<step>/{state,data,config}
 ITEMS = ("state", "data", "config")
@@ -56,8 +59,8 @@ ITEMS = ("state", "data", "config")
 # Not listed on purpose: batch_size, optim.*, seed, data.* (paths could point at other data;
 # data.num_workers is recorded in grain's iterator state), model.dtype, eval.splits / metrics.
 # The workdir itself is not part of the config, so a moved workdir resumes.
-# Keys added to the config after checkpoints of earlier versions were written (Dec 2026: the
-# agent for fine-tuning and the demo; model.kernels, whose default 'auto' is the kernel set
+# Keys added to the config after checkpoints of earlier versions were written (the agent for
+# fine-tuning and the demo; model.kernels, whose default 'auto' is the kernel set
 # every earlier run used on CPU): a saved config without them resumes while they keep their
 # defaults.
 ADDED_KEYS: tuple[str, ...] = ("stage", "agent.*", "demo.*", "model.kernels")
@@ -290,10 +293,8 @@ def check_same_config(
             config_lib.to_json_dict(c) if not isinstance(c, Mapping) else c, "a config"
         )
 
-    from bevbert_jax.configs import common
-
     old, new = _flatten(as_json(saved)), _flatten(as_json(current))
-    default = _flatten(as_json(common.base_config()))
+    default = _flatten(as_json(base_configs.base_config()))
     missing = object()
     diffs = [
         (k, old.get(k, missing), new.get(k, missing))
@@ -424,7 +425,6 @@ def gather_params(state: Any) -> Any:
     processes are gathered with a collective); replicated ones are read locally. Then one
     process can :func:`export` the result (``{"params": gathered}`` with ``step``).
     """
-    from jax.experimental import multihost_utils
 
     def one(x):
         if isinstance(x, jax.Array) and not x.is_fully_addressable and not x.is_fully_replicated:
@@ -443,10 +443,6 @@ def _state_step(state: Any) -> int:
     if step is None:
         raise ValueError("the train state has no step; pass step= to export")
     return int(jax.device_get(step))
-
-
-def count_params(tree: Any) -> int:
-    return int(sum(np.prod(np.shape(x), dtype=np.int64) for x in jax.tree.leaves(tree)))
 
 
 def _float_dtype(tree: Any) -> str:
@@ -654,7 +650,7 @@ def load_export(path: str | os.PathLike, target: Any = None):
                     params = reader.restore(pdir, args=ocp.args.PyTreeRestore(restore_args=to_np))
             else:
                 params = ckptr.restore(pdir, target)
-    except Exception as e:  # noqa: BLE001 - orbax/tensorstore raise many types
+    except Exception as e:  # orbax/tensorstore raise many types
         raise DataError(
             f"{pdir} cannot be read ({type(e).__name__}: {str(e)[:200]}); run "
             "bevbert-jax export again"
