@@ -476,7 +476,7 @@ def _check_export_out(out: Path, overwrite: bool) -> None:
     if not out.exists():
         return
     if not out.is_dir():
-        raise DataError(f"--out {out} is a file; give a folder for the export")
+        raise DataError(f"--export {out} is a file; give a folder for the export")
     entries = sorted(e.name for e in out.iterdir())
     if not entries:
         return
@@ -484,19 +484,19 @@ def _check_export_out(out: Path, overwrite: bool) -> None:
     ours = manifest is not None and manifest.get("format") == EXPORT_FORMAT
     if not ours:
         raise DataError(
-            f"--out {out} is not empty ({', '.join(entries[:5])}"
+            f"--export {out} is not empty ({', '.join(entries[:5])}"
             f"{'...' if len(entries) > 5 else ''}) and was not written by bevbert-jax "
             "export; choose another --out"
         )
     if set(entries) - _EXPORT_ENTRIES:
         raise DataError(
-            f"--out {out} is an export but also holds "
+            f"--export {out} is an export but also holds "
             f"{', '.join(sorted(set(entries) - _EXPORT_ENTRIES))}; move them out "
             "or choose another --out"
         )
     if not overwrite:
         raise DataError(
-            f"--out {out} holds an export already (step {manifest.get('step')}); "
+            f"--export {out} holds an export already (step {manifest.get('step')}); "
             "pass --overwrite to replace it or choose another --out"
         )
 

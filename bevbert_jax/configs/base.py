@@ -257,7 +257,7 @@ def eval_block() -> ml_collections.ConfigDict:
 
 
 def agent_block() -> ml_collections.ConfigDict:
-    """``agent``: the navigating agent (navigate/; fine-tuning and ``evaluate --checkpoint``)."""
+    """``agent``: the navigating agent (navigate/; fine-tuning and ``evaluate --export``)."""
     a = ml_collections.ConfigDict()
     a.max_steps = 15  # decisions (= panoramas) per episode, the reference's max_action_len
     a.expert = "goal"  # pseudo labels: goal (R2R, REVERIE) | fidelity (RxR, nDTW)

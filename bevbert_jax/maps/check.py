@@ -39,7 +39,7 @@ def rebuild_hint(directory: str | Path) -> str:
     """The command that repairs a maps folder (build-maps rebuilds only what is damaged)."""
     d = Path(directory)
     return (
-        f"run bevbert-jax build-maps --config CONFIG --out {d.parent} --split {d.name} "
+        f"run bevbert-jax build-maps --config CONFIG --maps {d.parent} --split {d.name} "
         "again (with the config it was built with) to rebuild it"
     )
 
@@ -66,7 +66,7 @@ def read_manifest(directory: str | Path) -> dict[str, Any]:
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DataError(
             f"{path} is corrupt (not valid JSON: {e}); run bevbert-jax build-maps "
-            f"--config CONFIG --out {Path(directory).parent} --split "
+            f"--config CONFIG --maps {Path(directory).parent} --split "
             f"{Path(directory).name} --overwrite to rebuild the folder"
         ) from None
     if not isinstance(m, dict) or m.get("format") != FORMAT or m.get("version") != VERSION:

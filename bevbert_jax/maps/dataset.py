@@ -62,7 +62,7 @@ class MapsDataset:
         if not path.is_file():
             raise DataError(
                 f"{self.directory} is not a maps folder (no {MANIFEST}); run "
-                "bevbert-jax build-maps --out DIR first"
+                "bevbert-jax build-maps --maps DIR first"
             )
         self.manifest = check.read_manifest(self.directory)
         if not self.manifest.get("complete") and not allow_incomplete:

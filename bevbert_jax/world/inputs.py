@@ -97,7 +97,7 @@ def data_root_hint(root: str | os.PathLike) -> str:
     return (
         f"data root {root}{where} {state}; point at one with "
         "--config.data.root=DIR, or make the synthetic world there with "
-        f"bevbert-jax make-world --out {root}"
+        f"bevbert-jax make-world --world {root}"
     )
 
 

@@ -63,7 +63,7 @@ def fix_hint(directory: Path) -> str:
     world = Path(directory).parent
     if (world / "world.json").is_file():
         return (
-            f"regenerate the world: bevbert-jax make-world --out {world} --overwrite "
+            f"regenerate the world: bevbert-jax make-world --world {world} --overwrite "
             "(with the config it was made with)"
         )
     return "the store is damaged: copy it again or rebuild it"

@@ -394,7 +394,7 @@ def make_world(
         raise DataError(
             f"not enough disk space for the world in {out.parent}: it needs about "
             f"{human_bytes(need)}, {human_bytes(free)} is free; free some space, "
-            "choose another --out or make a smaller world "
+            "choose another --world or make a smaller world "
             "(--config.world.train_houses=N)"
         )
     if need > LARGE_WORLD and log:
@@ -493,26 +493,26 @@ def check_world_out(out: Path, overwrite: bool) -> None:
     )
     if special:
         raise DataError(
-            f"--out {out} is {special}; make-world writes a world folder of its "
-            "own: pass a new folder, e.g. --out workdirs/world"
+            f"--world {out} is {special}; make-world writes a world folder of its "
+            "own: pass a new folder, e.g. --world workdirs/world"
         )
     if not out.exists():
         return
     if not out.is_dir():
-        raise DataError(f"--out {out} is a file, not a folder; choose another --out")
+        raise DataError(f"--world {out} is a file, not a folder; choose another --world")
     entries = sorted(p.name for p in out.iterdir())
     if not entries:
         return
     if not overwrite:
         raise DataError(
-            f"{out} already exists; pass --overwrite to replace it or choose another --out folder"
+            f"{out} already exists; pass --overwrite to replace it or choose another --world folder"
         )
     manifest = out / "world.json"
     if not manifest.is_file():
         raise DataError(
             f"{out} is not a world made by make-world (no world.json; it holds "
             f"{_shown(entries)}); --overwrite replaces only a world: choose another "
-            "--out"
+            "--world"
         )
     try:
         fmt = json.loads(manifest.read_text()).get("format")
@@ -522,7 +522,7 @@ def check_world_out(out: Path, overwrite: bool) -> None:
         raise DataError(
             f"{manifest} is not a bevbert-jax world manifest (format {fmt!r}); "
             "--overwrite replaces only a world made by make-world: choose another "
-            "--out"
+            "--world"
         )
     foreign = [
         n
