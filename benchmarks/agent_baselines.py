@@ -2,11 +2,11 @@
 
 For each split (default val_seen and val_unseen) and method, the episodes are walked and the
 trajectories scored by the project's scorer (:func:`bevbert_jax.evaluation.evaluate.evaluate`,
-via :func:`bevbert_jax.navigate.finetune.score`, as ``bevbert-jax finetune`` scores its
+via :func:`bevbert_jax.navigate.agent.score`, as ``bevbert-jax finetune`` scores its
 evaluations and ``bevbert-jax evaluate`` a submission):
 
 - ``agent``: an export's agent (``--checkpoint``, a fine-tuning export such as ``W/best``),
-  greedy (:func:`bevbert_jax.navigate.finetune.run_agent`), as ``bevbert-jax evaluate
+  greedy (:func:`bevbert_jax.navigate.agent.run_agent`), as ``bevbert-jax evaluate
   --checkpoint`` runs it; or, with ``--random-agent``, the same agent with random parameters
   (a smoke test, and the untrained floor);
 - ``random walk``: :func:`bevbert_jax.navigate.baselines.random_walk`, ``--walk-steps`` moves
@@ -55,13 +55,13 @@ RATES = ("sr", "spl", "ndtw", "rgs", "rgspl")
 
 def load_config(args):
     from bevbert_jax import config_lib
-    from bevbert_jax.navigate import finetune
+    from bevbert_jax.navigate import agent as agent_lib
 
     over = list(args.override)
     if args.data_root:
         over.append(f"data.root={args.data_root}")
     if args.checkpoint:
-        return finetune.agent_config(args.checkpoint, args.config, over)
+        return agent_lib.agent_config(args.checkpoint, args.config, over)
     return config_lib.load_config(args.config or DEFAULT_CONFIG, over, stage="finetune")
 
 
@@ -95,16 +95,16 @@ def fmt(k: str, m: float, s: float | None) -> str:
 
 def run(args) -> list[dict]:
     from bevbert_jax import prepare
-    from bevbert_jax.navigate import finetune
+    from bevbert_jax.navigate import agent as agent_lib
     from bevbert_jax.navigate.env import NavEnv
 
     cfg = load_config(args)
     prepare.ensure_world(cfg, say=lambda m: print(f"  {m}", flush=True))
-    dataset = finetune.scoring_dataset(cfg)
+    dataset = agent_lib.scoring_dataset(cfg)
     walk_steps = int(args.walk_steps or cfg.agent.max_steps)
     agent = None
     if args.checkpoint:
-        policy, params, env = finetune.load_agent(cfg, args.checkpoint)
+        policy, params, env = agent_lib.load_agent(cfg, args.checkpoint)
         agent = ("agent", policy, params)
     else:
         env = NavEnv.from_config(cfg)
@@ -115,27 +115,27 @@ def run(args) -> list[dict]:
 
             model = bevbert.from_config(cfg)
             params = bevbert.init_params(model, cfg, jax.random.key(int(cfg.seed)))
-            agent = ("agent (random params)", finetune.make_policy(cfg, model, env), params)
+            agent = ("agent (random params)", agent_lib.make_policy(cfg, model, env), params)
     rows = []
     for split in args.splits.split(","):
-        items, eps = finetune.load_split(cfg, split)
+        items, eps = agent_lib.load_split(cfg, split)
         if args.episodes:
             items, eps = items[: args.episodes], eps[: args.episodes]
-        if not finetune.has_paths(items):
+        if not agent_lib.has_paths(items):
             raise SystemExit(f"split {split} has no expert paths to score against")
         print(f"  [{split}] {len(eps)} episodes", flush=True)
         if agent is not None:
             name, policy, params = agent
             t = time.perf_counter()
-            got = finetune.run_agent(policy, params, env, eps)
-            agg = finetune.score(cfg, env, items, finetune.predictions(got, dataset), split)
+            got = agent_lib.run_agent(policy, params, env, eps)
+            agg = agent_lib.score(cfg, env, items, agent_lib.predictions(got, dataset), split)
             rows.append(dict(split=split, method=name, seeds=1, n=len(eps), mean=agg, std=None))
             print(f"  [{split}] {name}: {time.perf_counter() - t:.1f} s", flush=True)
         for method in ("random walk", "random node"):
             runs = []
             for seed in range(args.seeds):
                 preds = baseline_predictions(env, eps, method, seed, walk_steps, dataset)
-                runs.append(finetune.score(cfg, env, items, preds, split))
+                runs.append(agent_lib.score(cfg, env, items, preds, split))
             keys = runs[0].keys()
             ms = {k: mean_std([r[k] for r in runs]) for k in keys}
             rows.append(

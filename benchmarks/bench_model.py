@@ -37,7 +37,7 @@ from bevbert_jax import config_lib, registry, testing
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.models.layers import keep_mask
 from bevbert_jax.pretrain.losses import reduce_loss, task_losses
-from bevbert_jax.pretrain.optim import make_optimizer
+from bevbert_jax.train.optim import make_optimizer
 
 WEIGHTS = {"mlm": 5, "hsap": 5, "msi": 1}
 # the dataset configs whose own shapes --shipped measures

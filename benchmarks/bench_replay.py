@@ -71,15 +71,16 @@ def main(argv=None) -> int:
 
     import bench_rollout  # noqa: E402 - this folder's: the world and the policy
 
-    from bevbert_jax.navigate import finetune
+    from bevbert_jax.navigate import agent
     from bevbert_jax.navigate.policy import IGNORE, pack_rows
+    from bevbert_jax.train import start
 
     cfg, env, _, model, params, policy = bench_rollout.setup("synthetic", args.data)
     if args.init:
-        params, _, _ = finetune.params_from_export(
+        params, _, _ = start.params_from_export(
             Path(args.init), cfg, jax.eval_shape(lambda: params)
         )
-    _, train_eps = finetune.load_split(cfg, "train")
+    _, train_eps = agent.load_split(cfg, "train")
     recorded = record(cfg, policy, params, env, train_eps, args.batches, args.seed)
     e, t = recorded[0]["target"].shape
     lab = np.mean([float(np.mean(np.asarray(r["target"]) != IGNORE)) for r in recorded])

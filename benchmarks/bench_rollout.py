@@ -94,7 +94,7 @@ def setup(name: str, data: Path, overrides=(), seed: int = 0):
     world is made if absent."""
     from bevbert_jax import prepare
     from bevbert_jax.models import bevbert
-    from bevbert_jax.navigate import finetune
+    from bevbert_jax.navigate import agent
     from bevbert_jax.navigate.env import NavEnv
 
     cfg = make_config(name, data, overrides)
@@ -102,10 +102,10 @@ def setup(name: str, data: Path, overrides=(), seed: int = 0):
     env = NavEnv.from_config(cfg)
     eps = []
     for split in ("val_unseen", "val_seen"):
-        eps += finetune.load_split(cfg, split)[1]
+        eps += agent.load_split(cfg, split)[1]
     model = bevbert.from_config(cfg)
     params = bevbert.init_params(model, cfg, jax.random.key(seed))
-    policy = finetune.make_policy(cfg, model, env)
+    policy = agent.make_policy(cfg, model, env)
     return cfg, env, eps, model, params, policy
 
 

@@ -6,7 +6,7 @@ moments (~23 GB) ran this 2-core box out of host memory before. Two measures per
 
 - ``state``: the train state (params, AdamW ``mu`` / ``nu``, step) from ``jax.eval_shape`` of
   its init, each leaf counted at the shape of one device's shard
-  (``NamedSharding.shard_shape`` of :func:`bevbert_jax.pretrain.step.state_shardings`); the
+  (``NamedSharding.shard_shape`` of :func:`bevbert_jax.train.state.state_shardings`); the
   largest over the devices (they are all equal here).
 - with ``--compile TASK``: the real jitted train step of that task
   (:func:`bevbert_jax.pretrain.step.make_train_step`, state donated) lowered on abstract inputs
@@ -67,14 +67,15 @@ def measure(config: str, rules: str, task: str | None, batch_per_device: int, ov
     from bevbert_jax import config_lib, parallel
     from bevbert_jax.models import bevbert
     from bevbert_jax.pretrain import step as S
+    from bevbert_jax.train import state as state_lib
 
     cfg = config_lib.load_config(f"{config}:sharding={rules}", list(overrides))
     n = jax.device_count()
     config_lib.apply_override(cfg, "batch_size", str(batch_per_device * n))
     model = bevbert.from_config(cfg)
     mesh = parallel.make_mesh(cfg)
-    shapes = S.state_shapes(cfg, model)
-    shardings = S.state_shardings(cfg, model, mesh)
+    shapes = state_lib.state_shapes(cfg, model)
+    shardings = state_lib.state_shardings(cfg, model, mesh)
     per, whole = state_bytes_per_device(shapes, shardings)
     row = dict(
         rules=rules,

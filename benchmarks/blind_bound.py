@@ -50,13 +50,13 @@ def path_prior(cfg) -> tuple[int, int]:
 def bound(cfg, splits, lo: int, hi: int) -> list[dict]:
     """One row a split: the blind bound for paths of ``lo``..``hi`` edges (see the module doc)."""
     from bevbert_jax.evaluation.metrics import ERROR_MARGIN as R
-    from bevbert_jax.navigate import baselines, finetune
+    from bevbert_jax.navigate import agent, baselines
     from bevbert_jax.navigate.env import NavEnv
 
     env = NavEnv.from_config(cfg)
     rows = []
     for split in splits:
-        _, eps = finetune.load_split(cfg, split)
+        _, eps = agent.load_split(cfg, split)
         hit, expect, near = [], [], []
         for ep in eps:
             g = env.graph(ep.scan)

@@ -166,15 +166,15 @@ def _submission(cfg, run: Path, split: str, sub: Path, logs_file: Path, say) -> 
     """The agent's submission and episode logs of ``split``: those of the validation that
     chose ``run/best`` when it walked the whole split (the same greedy walks with the same
     parameters), else a new walk of the export."""
-    from bevbert_jax.navigate import finetune
+    from bevbert_jax.navigate import agent, finetune
 
-    _, eps = finetune.load_split(cfg, split)
+    _, eps = agent.load_split(cfg, split)
     got = finetune.best_episodes(run, split, len(eps))
     if got is None:
-        finetune.agent_on_split(cfg, run / "best", split, sub, logs_file)
+        agent.agent_on_split(cfg, run / "best", split, sub, logs_file)
         return
     say(f"the {split} episodes of the validation that chose {run / 'best'}, not walked again")
-    finetune.write_walk(cfg, got, sub, logs_file)
+    agent.write_walk(cfg, got, sub, logs_file)
 
 
 def baselines(cfg, env, splits: dict, seeds: int) -> dict[str, dict[str, list[float]]]:
@@ -182,8 +182,8 @@ def baselines(cfg, env, splits: dict, seeds: int) -> dict[str, dict[str, list[fl
     a random walk of the expert paths' mean number of moves, and the shortest path to a random
     node of the house."""
     from bevbert_jax.evaluation.submission import Prediction
+    from bevbert_jax.navigate import agent
     from bevbert_jax.navigate import baselines as B
-    from bevbert_jax.navigate import finetune
 
     out: dict[str, dict[str, list[float]]] = {"random_walk": {}, "random_node": {}}
     for split, (items, eps) in splits.items():
@@ -195,7 +195,7 @@ def baselines(cfg, env, splits: dict, seeds: int) -> dict[str, dict[str, list[fl
                 ("random_node", lambda e, rng=rng: B.random_node(env, e, rng)),
             ):
                 preds = [Prediction(e.instr_id, list(walk(e))) for e in eps]
-                agg = finetune.score(cfg, env, items, preds, split)
+                agg = agent.score(cfg, env, items, preds, split)
                 for k, v in agg.items():
                     out[name].setdefault(f"eval/{split}/{k}", []).append(float(v))
     return out
@@ -297,7 +297,7 @@ def run(
 ) -> dict[str, Any]:
     """Runs (or resumes) every stage; returns the results table's values."""
     from bevbert_jax import prepare
-    from bevbert_jax.navigate import finetune
+    from bevbert_jax.navigate import agent, finetune
     from bevbert_jax.navigate.env import NavEnv
     from bevbert_jax.pretrain import train
 
@@ -351,7 +351,7 @@ def run(
     limit = int(ft.agent.eval_episodes)
     splits = {}
     for s in ft.eval.splits:
-        items, eps = finetune.load_split(ft, s)
+        items, eps = agent.load_split(ft, s)
         splits[s] = (items[:limit], eps[:limit]) if limit else (items, eps)
     base = stage("baselines", lambda: baselines(ft, env, splits, seeds))
     results.append((f"random walker ({seeds} seeds)", base["random_walk"]))

@@ -17,7 +17,7 @@ import pytest
 
 from bevbert_jax import checkpoint, logs, testing
 from bevbert_jax.main import main
-from bevbert_jax.navigate import finetune
+from bevbert_jax.navigate import agent, finetune
 from bevbert_jax.world import scenes
 
 SHIFT = 0.25  # added to the exported parameters
@@ -233,7 +233,7 @@ def test_evaluate_checkpoint_writes_a_valid_submission(runs, evaluated):
     root = runs["root"]
     sub = json.loads((evaluated / "submission_val_unseen.json").read_text())
     cfg, _ = _finetune_cfg(root)
-    items, _ = finetune.load_split(cfg, "val_unseen")
+    items, _ = agent.load_split(cfg, "val_unseen")
     by_id = {it.instr_id: it for it in items}
     assert sorted(e["instr_id"] for e in sub) == sorted(by_id)  # every episode, once
     graphs = scenes.Scenes(root / "world" / "connectivity")

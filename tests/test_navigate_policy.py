@@ -26,7 +26,7 @@ from bevbert_jax import config_lib, geometry, testing
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import metric
 from bevbert_jax.models import bevbert
-from bevbert_jax.navigate import finetune
+from bevbert_jax.navigate import agent
 from bevbert_jax.navigate import rollout as rollout_lib
 from bevbert_jax.navigate.env import NavEnv
 from bevbert_jax.navigate.policy import bucket_for
@@ -40,10 +40,10 @@ def _agent(root, spec: str = "tiny") -> dict:
     cfg = config_lib.load_config(spec, [*testing.TINY_WORLD, f"data.root={root}"], stage="finetune")
     synthetic.make_world(cfg, root, progress=False, log=None)
     env = NavEnv.from_config(cfg)
-    _, eps = finetune.load_split(cfg, "train")
+    _, eps = agent.load_split(cfg, "train")
     model = bevbert.from_config(cfg)
     params = jax.jit(lambda k: bevbert.init_params(model, cfg, k))(jax.random.key(0))
-    policy = finetune.make_policy(cfg, model, env)
+    policy = agent.make_policy(cfg, model, env)
     return dict(root=root, cfg=cfg, env=env, eps=eps, model=model, params=params, policy=policy)
 
 
@@ -373,7 +373,7 @@ def test_store_missing_a_reached_viewpoint_is_refused_before_the_model(nav, tmp_
         view_feat_dim=int(cfg.model.view_feat_dim),
         grid_feat_dim=int(cfg.model.grid_feat_dim),
     )
-    policy = finetune.make_policy(cfg, nav["model"], bad)
+    policy = agent.make_policy(cfg, nav["model"], bad)
     called = collections.Counter()
 
     def no_model(name):
@@ -427,7 +427,7 @@ def test_a_metric_only_agent_rolls_out_on_its_local_action_space(nav):
     model = bevbert.from_config(cfg)
     params = jax.jit(lambda k: bevbert.init_params(model, cfg, k))(jax.random.key(0))
     assert "pano" not in params
-    policy = finetune.make_policy(cfg, model, nav["env"])
+    policy = agent.make_policy(cfg, model, nav["env"])
     eps = nav["eps"][: cfg.batch_size]
     logs, rec = rollout_lib.rollout(policy, params, nav["env"], eps, mode="argmax", record=True)
     replay = jax.jit(lambda p, e: policy.episode_loss(p, e, jax.random.key(1), deterministic=True))

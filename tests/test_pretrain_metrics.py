@@ -15,6 +15,7 @@ from bevbert_jax import config_checks, config_lib, parallel, testing
 from bevbert_jax.config_lib import ConfigError
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.pretrain import metrics as E
+from bevbert_jax.train import best as best_lib
 
 NEG = -1e9
 
@@ -345,22 +346,26 @@ def test_chance_levels():
 
 # ---- the best checkpoint and its config ---------------------------------------------------------
 def test_is_better():
-    assert E.is_better(0.5, 0.4, "max") and not E.is_better(0.4, 0.5, "max")
-    assert E.is_better(0.4, 0.5, "min") and not E.is_better(0.5, 0.4, "min")
-    assert not E.is_better(0.5, 0.5, "max") and not E.is_better(0.5, 0.5, "min")
-    assert E.is_better(0.1, None, "max") and E.is_better(0.1, math.nan, "min")
-    assert not E.is_better(math.nan, 0.1, "max") and not E.is_better(None, None, "max")
-    assert not E.is_better(math.nan, None, "max") and not E.is_better(math.nan, math.nan, "min")
+    assert best_lib.is_better(0.5, 0.4, "max") and not best_lib.is_better(0.4, 0.5, "max")
+    assert best_lib.is_better(0.4, 0.5, "min") and not best_lib.is_better(0.5, 0.4, "min")
+    assert not best_lib.is_better(0.5, 0.5, "max") and not best_lib.is_better(0.5, 0.5, "min")
+    assert best_lib.is_better(0.1, None, "max") and best_lib.is_better(0.1, math.nan, "min")
+    assert not best_lib.is_better(math.nan, 0.1, "max") and not best_lib.is_better(
+        None, None, "max"
+    )
+    assert not best_lib.is_better(math.nan, None, "max") and not best_lib.is_better(
+        math.nan, math.nan, "min"
+    )
     with pytest.raises(ValueError):
-        E.is_better(1.0, 0.0, "up")
+        best_lib.is_better(1.0, 0.0, "up")
 
 
 def test_best_metric_config_default_and_check():
     cfg = config_lib.load_config("tiny")
-    assert E.best_metric(cfg) == ("eval/val_unseen/hsap/fused_acc", "max")
+    assert best_lib.best_metric(cfg) == ("eval/val_unseen/hsap/fused_acc", "max")
     assert not [p for p in config_checks.problems(cfg) if p.startswith("[eval]")]
     ok = config_lib.load_config("tiny", ["eval.best_metric=eval/val_seen/msi/auc"])
-    assert E.best_metric(ok)[0] == "eval/val_seen/msi/auc"
+    assert best_lib.best_metric(ok)[0] == "eval/val_seen/msi/auc"
     config_lib.load_config(
         "tiny", ["eval.best_metric=eval/val_unseen/mlm/loss", "eval.best_mode=min"]
     )

@@ -13,7 +13,7 @@ from flax import traverse_util
 from bevbert_jax import config_lib
 from bevbert_jax.configs import common
 from bevbert_jax.models import bevbert as M
-from bevbert_jax.pretrain import optim
+from bevbert_jax.train import optim
 
 
 def _cfg(*overrides):

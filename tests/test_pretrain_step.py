@@ -16,7 +16,8 @@ from bevbert_jax import config_checks, config_lib, convert, parallel, testing
 from bevbert_jax.errors import DataError
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.pretrain import step as S
-from bevbert_jax.pretrain.optim import lr_schedule
+from bevbert_jax.train import state as state_lib
+from bevbert_jax.train.optim import lr_schedule
 
 TASKS = ("mlm", "hsap", "msi")
 DATA = Path(__file__).parent / "data"
@@ -202,7 +203,7 @@ def test_param_rules_shard_a_matching_param_over_model(run8):
     model = M.from_config(cfg)
     mesh = parallel.make_mesh(cfg)
     assert dict(mesh.shape) == {"data": 4, "model": 2}
-    sh = S.state_shardings(cfg, model, mesh)  # eval_shape only: nothing allocated
+    sh = state_lib.state_shardings(cfg, model, mesh)  # eval_shape only: nothing allocated
     flat = {"/".join(k): v for k, v in traverse_util.flatten_dict(sh.params).items()}
     name = "text/layer_0/ffn/inter/kernel"
     assert flat[name].spec == P(None, "model")
@@ -302,7 +303,7 @@ def test_fsdp_rules_split_the_full_model_over_8_devices():
     model = M.from_config(cfg)
     mesh = parallel.make_mesh(cfg)
     shapes = traverse_util.flatten_dict(M.param_shapes(model, cfg), sep="/")
-    sh = traverse_util.flatten_dict(S.state_shardings(cfg, model, mesh).params, sep="/")
+    sh = traverse_util.flatten_dict(state_lib.state_shardings(cfg, model, mesh).params, sep="/")
     want = {
         "text/embeddings/word_embeddings/embedding": P(None, "data"),  # (30522, 768)
         "text/embeddings/position_embeddings/embedding": P(None, "data"),  # (512, 768)
@@ -363,7 +364,7 @@ def lxmert_init(run8, tmp_path_factory):
     with cfg.unlocked():
         cfg.ckpt.init = str(path)
     try:
-        state = S.init_train_state(
+        state = state_lib.init_train_state(
             cfg,
             run8["model"],
             run8["mesh"],
@@ -418,7 +419,7 @@ def test_ckpt_init_keeps_the_fresh_msi_head(run8, lxmert_init):
 def test_ckpt_init_missing_file_fails_first(run8, tmp_path):
     cfg = _cfg(f"ckpt.init={tmp_path / 'absent.npz'}")
     with pytest.raises(DataError, match="ckpt.init=.*absent.npz.*not found"):
-        S.init_train_state(
+        state_lib.init_train_state(
             cfg,
             run8["model"],
             run8["mesh"],

@@ -253,14 +253,14 @@ def run_checkpoint(args) -> int:
     """``--checkpoint E --split S``: the agent's greedy episodes on S -> submission (+ episode
     logs) -> scored as ``--predictions`` would score that file."""
     from bevbert_jax.cli.common import writable_file
-    from bevbert_jax.navigate import finetune
+    from bevbert_jax.navigate import agent
 
     if not args.split:
         raise DataError("--checkpoint needs --split NAME, the split to run the agent on")
     if args.annotations:
         raise DataError("--checkpoint runs the agent on the config's --split; drop --annotations")
     exp = Path(args.checkpoint)
-    cfg = finetune.agent_config(exp, args.config, args.config_overrides)
+    cfg = agent.agent_config(exp, args.config, args.config_overrides)
     out = writable_file(
         "--out",
         Path(args.out) if args.out else Path(f"scores_{args.split}.json"),
@@ -277,7 +277,7 @@ def run_checkpoint(args) -> int:
     for flag, p in (("--out", out), ("--submission", sub), ("the episode log", episodes_file)):
         if exp.resolve() in p.resolve().parents:  # never write into the export
             raise DataError(f"{flag} {p} is inside the export {exp}; write the results elsewhere")
-    result = finetune.agent_on_split(cfg, exp, args.split, sub, episodes_file)
+    result = agent.agent_on_split(cfg, exp, args.split, sub, episodes_file)
     print(f"wrote {sub} ({result['episodes']} episodes) and {episodes_file}")
     if not result["has_paths"]:
         print(f"{args.split} has no expert paths (a test split?): nothing to score")

@@ -203,12 +203,12 @@ def run(args) -> int:
             "--checkpoint EXPORT --split NAME (run the agent), with --instr-id ID or --index K"
         )
     if args.checkpoint:
-        from bevbert_jax.navigate import finetune
+        from bevbert_jax.navigate import agent
 
         if not args.split:
             raise DataError("--checkpoint needs --split NAME, the split of the episode")
-        cfg = finetune.agent_config(Path(args.checkpoint), args.config, args.config_overrides)
-        episode = finetune.agent_episode(
+        cfg = agent.agent_config(Path(args.checkpoint), args.config, args.config_overrides)
+        episode = agent.agent_episode(
             cfg, Path(args.checkpoint), args.split, instr_id=args.instr_id, index=args.index
         )
     else:

@@ -11,7 +11,7 @@ episodes still running. What the step needs is split in two:
   and ``pos`` [B, T, 3] the grid features, depth and camera position observed at each step, from
   which the kappa-order metric map of any later step is built on the device.
 
-*Step inputs* (from the host, small; :data:`STEP_FIELDS`)
+*Step inputs* (from the host, small; :func:`step_spec`)
   the new panorama (``pano_*`` [b, V, ...], ``obj_*`` [b, O, ...]) and its grid features, depth
   and position, plus the topo map's arrays at this step (``node_*``, ``map_nav``,
   ``map_start_loc_fts``), the buffer steps of the kappa-order nodes (``kappa_idx``,
@@ -33,9 +33,9 @@ instead of every step's: memory grows with the inputs, not with the activations 
 The scan replays only the labelled (episode, step) rows (:func:`pack_rows`): T chunks of E rows,
 the labelled rows first within each data shard, and a chunk without one is skipped
 (``lax.cond``); the panoramas are encoded the same way, only the observed ones. Episodes end at
-different steps (a teacher episode at its path's end, a student one when it stops), so most of
-the E x T rows are padding (54 % in a synthetic fine-tuning iteration): there the replay runs
-1.8x faster than replaying every step of every episode, with the same losses (``pack=False``;
+different steps (a teacher episode at its path's end, a student one when it stops), so many of
+the E x T rows are padding, which packing skips with the same losses as replaying every step of
+every episode (``pack=False``; the measured speed-up is in docs/performance.md, from
 ``benchmarks/bench_replay.py``). With dropout off, the replay's logits equal the rollout's
 (tested), so the loss is the loss of the actions taken.
 
@@ -52,19 +52,21 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from bevbert_jax import batch as batch_lib
-from bevbert_jax import geometry, parallel
+from bevbert_jax import geometry
 from bevbert_jax.maps import metric_jax
 from bevbert_jax.models.layers import NEG_INF
 from bevbert_jax.models.pano import gather_nodes
+from bevbert_jax.train.update import make_update_step
 
 IGNORE = -1  # target of a step without a label (padding, finished episodes)
 
 # per-step inputs from the host, with their per-row shapes (letters as in bevbert_jax.batch)
-OBS_FIELDS = ("pano_feats", "pano_angles", "pano_nav_types", "pano_mask", "grid", "depth", "pos")
+PANO_FIELDS = ("pano_feats", "pano_angles", "pano_nav_types", "pano_mask")
 OBJ_FIELDS = ("obj_feats", "obj_angles", "obj_boxes", "obj_mask")
+VIEW_FIELDS = PANO_FIELDS + OBJ_FIELDS  # what the panorama encoder reads
+OBS_FIELDS = PANO_FIELDS + ("grid", "depth", "pos")
 MAP_FIELDS = (
     "node_view_idx",
     "node_view_w",
@@ -288,9 +290,10 @@ class Policy:
         return out
 
     def _zero_obs(self, b: int, t: int) -> dict:
-        keys = ("pano_feats", "pano_angles", "pano_nav_types", "pano_mask") + OBJ_FIELDS
         return {
-            k: jnp.zeros((b, t) + self.spec[k][0], self.spec[k][1]) for k in keys if k in self.spec
+            k: jnp.zeros((b, t) + self.spec[k][0], self.spec[k][1])
+            for k in VIEW_FIELDS
+            if k in self.spec
         }
 
     def _text_fn(self, params, txt_ids, txt_mask):
@@ -379,135 +382,29 @@ class Policy:
           steps of skipped chunks)).
         """
         model, cfg = self.model, self.cfg
-        p = {"params": params}
         k_txt, k_pano, k_nav = jax.random.split(rng, 3)
         txt = model.apply(
-            p,
+            {"params": params},
             episodes["txt_ids"],
             episodes["txt_mask"],
             deterministic,
             method="encode_text",
             rngs={"dropout": k_txt},
         )
-        obs = {
-            k: episodes[k]
-            for k in ("pano_feats", "pano_angles", "pano_nav_types", "pano_mask") + OBJ_FIELDS
-            if k in episodes
-        }
-
         ckpt = jax.checkpoint if remat else (lambda f: f)
-
-        @ckpt
-        def encode(params, obs, key):
-            return model.apply(
-                {"params": params},
-                obs,
-                deterministic,
-                method=_encode_panos,
-                rngs={"dropout": key},
-            )
-
-        e, t_max = episodes["target"].shape
-        if pack and (model.has_topo or model.has_objects):
-            # only the observed panoramas (a step not taken has none), chunk by chunk
-            seen = pack_rows(episodes["pano_mask"].any(axis=-1), groups)
-            chunks = dict(
-                obs={k: _packed(v, seen, groups)[:, :, None] for k, v in obs.items()},
-                active=seen["active"],
-                chunk=jnp.arange(t_max, dtype=jnp.int32),
-            )
-
-            def encode_chunk(_, x):  # [E, 1, V, ...] -> [E, K, D]
-                run = lambda: encode(params, x["obs"], jax.random.fold_in(k_pano, x["chunk"]))  # noqa: E731
-                shape = jax.eval_shape(run)
-                tok = jax.lax.cond(x["active"], run, lambda: jnp.zeros(shape.shape, shape.dtype))
-                return None, tok[:, 0]
-
-            _, tok = jax.lax.scan(encode_chunk, None, chunks)  # [T, E, K, D] by chunk
-            tokens = _unpacked(tok, seen, groups)  # [E, T, K, D]; zeros where not observed
-        else:
-            tokens = encode(params, obs, k_pano)  # [E, T, K, D]
-        step_keys = [k for k in MAP_FIELDS if k in episodes]
-        if "obj_mask" in episodes:
-            step_keys.append("obj_mask")
-        weight = episodes["weight"].astype(jnp.float32)
-        og_weight = float(cfg.agent.og_weight)
+        tokens = self._replay_tokens(params, episodes, k_pano, deterministic, ckpt, pack, groups)
+        rows = None
         if pack:
             labelled = (episodes["target"] != IGNORE) | (episodes["og_target"] != IGNORE)
             rows = pack_rows(labelled, groups)
-            per_row = lambda a: _packed(a, rows, groups)  # noqa: E731 [E, T, ...] -> [T, E, ...]
-            xs = dict(
-                step={k: per_row(episodes[k]) for k in step_keys},
-                target=per_row(episodes["target"]),
-                og_target=per_row(episodes["og_target"]),
-                t=rows["t"],
-                e=rows["e"],
-                active=rows["active"],
-                chunk=jnp.arange(t_max, dtype=jnp.int32),
-            )
-        else:
-            xs = dict(
-                step={k: jnp.swapaxes(episodes[k], 0, 1) for k in step_keys},
-                target=jnp.swapaxes(episodes["target"], 0, 1),
-                og_target=jnp.swapaxes(episodes["og_target"], 0, 1),
-                chunk=jnp.arange(t_max, dtype=jnp.int32),
-            )
-
-        def replay_rows(params, tokens, txt, x):
-            step = x["step"]
-            if pack:  # rows of several episodes and steps: gather each row's episode
-                cur, src = x["t"], x["e"]
-                own = lambda a: _take_rows(a, src, groups)  # noqa: E731
-                kk = step["kappa_idx"]
-                at_kappa = lambda a: _take_rows(a, src, groups, kk)  # noqa: E731
-                map_feats, map_mask = _kappa_map(
-                    cfg,
-                    at_kappa(episodes["grid"]),
-                    at_kappa(episodes["depth"]),
-                    at_kappa(episodes["pos"]),
-                    step,
-                )
-                r_txt, r_mask, r_tok, r_w = (
-                    own(txt),
-                    own(episodes["txt_mask"]),
-                    own(tokens),
-                    own(weight),
-                )
-            else:
-                cur = jnp.full((e,), x["chunk"], jnp.int32)
-                map_feats, map_mask = _metric_map(
-                    cfg, episodes["grid"], episodes["depth"], episodes["pos"], step
-                )
-                r_txt, r_mask, r_tok, r_w = txt, episodes["txt_mask"], tokens, weight
-            out = model.apply(
-                {"params": params},
-                r_txt,
-                r_mask,
-                r_tok,
-                cur,
-                step,
-                map_feats,
-                map_mask,
-                deterministic,
-                method=_navigate,
-                rngs={"dropout": jax.random.fold_in(k_nav, x["chunk"])},
-            )
-            ce, ok = cross_entropy(out["fused_logits"], x["target"])
-            nav = jnp.sum(ce * r_w)
-            og = jnp.zeros((), jnp.float32)
-            if "og_logits" in out:
-                oce, _ = cross_entropy(out["og_logits"], x["og_target"])
-                og = jnp.sum(oce * r_w) * og_weight
-            return nav, og, jnp.sum(ok), out["fused_logits"]
+        xs = _replay_inputs(episodes, rows, groups)
+        replay = self._replay_chunk(episodes, k_nav, deterministic, pack, groups)
 
         @ckpt
         def body(params, tokens, txt, x):
             if not pack:
-                return replay_rows(params, tokens, txt, x)
-            run = lambda: replay_rows(params, tokens, txt, x)  # noqa: E731
-            shapes = jax.eval_shape(run)
-            skip = lambda: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)  # noqa: E731
-            return jax.lax.cond(x["active"], run, skip)
+                return replay(params, tokens, txt, x)
+            return _if_active(x["active"], lambda: replay(params, tokens, txt, x))
 
         def scan_fn(carry, x):
             nav, og, n, logits = body(params, tokens, txt, x)
@@ -521,6 +418,127 @@ class Policy:
         norm = float(cfg.batch_size)
         loss = (nav + og) / norm
         return loss, dict(nav_loss=nav / norm, og_loss=og / norm, steps=n, logits=logits)
+
+    def _replay_tokens(self, params, episodes: dict, key, deterministic, ckpt, pack, groups):
+        """The replay's pano tokens [E, T, K, D] of every recorded step. With ``pack`` only the
+        observed panoramas are encoded, chunk by chunk (zeros where a step was not taken)."""
+        model = self.model
+        obs = {k: episodes[k] for k in VIEW_FIELDS if k in episodes}
+
+        @ckpt
+        def encode(params, obs, key):
+            return model.apply(
+                {"params": params},
+                obs,
+                deterministic,
+                method=_encode_panos,
+                rngs={"dropout": key},
+            )
+
+        if not (pack and (model.has_topo or model.has_objects)):
+            return encode(params, obs, key)  # [E, T, K, D]
+        seen = pack_rows(episodes["pano_mask"].any(axis=-1), groups)
+        chunks = dict(
+            obs={k: _packed(v, seen, groups)[:, :, None] for k, v in obs.items()},
+            active=seen["active"],
+            chunk=jnp.arange(episodes["target"].shape[1], dtype=jnp.int32),
+        )
+
+        def encode_chunk(_, x):  # [E, 1, V, ...] -> [E, K, D]
+            run = lambda: encode(params, x["obs"], jax.random.fold_in(key, x["chunk"]))  # noqa: E731
+            return None, _if_active(x["active"], run)[:, 0]
+
+        _, tok = jax.lax.scan(encode_chunk, None, chunks)  # [T, E, K, D] by chunk
+        return _unpacked(tok, seen, groups)
+
+    def _replay_chunk(self, episodes: dict, key, deterministic, pack, groups):
+        """``(params, tokens, txt, x) -> (nav loss, og loss, labelled rows, fused logits)`` of
+        one chunk ``x`` of the scan's inputs (:func:`_replay_inputs`)."""
+        model, cfg = self.model, self.cfg
+        weight = episodes["weight"].astype(jnp.float32)
+        og_weight = float(cfg.agent.og_weight)
+
+        def replay(params, tokens, txt, x):
+            cur, (r_txt, r_mask, r_tok, r_w), (map_feats, map_mask) = _row_inputs(
+                cfg, episodes, tokens, txt, weight, x, pack, groups
+            )
+            out = model.apply(
+                {"params": params},
+                r_txt,
+                r_mask,
+                r_tok,
+                cur,
+                x["step"],
+                map_feats,
+                map_mask,
+                deterministic,
+                method=_navigate,
+                rngs={"dropout": jax.random.fold_in(key, x["chunk"])},
+            )
+            return _row_losses(out, x, r_w, og_weight)
+
+        return replay
+
+
+def _if_active(active, run):
+    """``run()`` where ``active``, else zeros of its shapes (``lax.cond``: a chunk without a
+    labelled row costs no model time)."""
+    shapes = jax.eval_shape(run)
+    skip = lambda: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)  # noqa: E731
+    return jax.lax.cond(active, run, skip)
+
+
+def _replay_inputs(episodes: dict, rows: dict | None, groups: int) -> dict:
+    """The replay scan's inputs by chunk: each row's step fields and targets, and with packed
+    ``rows`` (:func:`pack_rows`) their episode, step and whether the chunk is active."""
+    step_keys = [k for k in MAP_FIELDS if k in episodes]
+    if "obj_mask" in episodes:
+        step_keys.append("obj_mask")
+    if rows is None:  # step by step: chunk t is every episode's step t
+        per_row = lambda a: jnp.swapaxes(a, 0, 1)  # noqa: E731
+    else:
+        per_row = lambda a: _packed(a, rows, groups)  # noqa: E731 [E, T, ...] -> [T, E, ...]
+    xs = dict(
+        step={k: per_row(episodes[k]) for k in step_keys},
+        target=per_row(episodes["target"]),
+        og_target=per_row(episodes["og_target"]),
+        chunk=jnp.arange(episodes["target"].shape[1], dtype=jnp.int32),
+    )
+    if rows is not None:
+        xs.update(t=rows["t"], e=rows["e"], active=rows["active"])
+    return xs
+
+
+def _row_inputs(cfg, episodes: dict, tokens, txt, weight, x: dict, pack: bool, groups: int):
+    """A chunk's rows' step index [E], (text, text mask, tokens, loss weight) and metric map
+    (features, observed cells): with ``pack`` each row's own episode's, gathered."""
+    step = x["step"]
+    if not pack:
+        cur = jnp.full((episodes["target"].shape[0],), x["chunk"], jnp.int32)
+        maps = _metric_map(cfg, episodes["grid"], episodes["depth"], episodes["pos"], step)
+        return cur, (txt, episodes["txt_mask"], tokens, weight), maps
+    src = x["e"]
+    own = lambda a: _take_rows(a, src, groups)  # noqa: E731
+    at_kappa = lambda a: _take_rows(a, src, groups, step["kappa_idx"])  # noqa: E731
+    maps = _kappa_map(
+        cfg,
+        at_kappa(episodes["grid"]),
+        at_kappa(episodes["depth"]),
+        at_kappa(episodes["pos"]),
+        step,
+    )
+    return x["t"], (own(txt), own(episodes["txt_mask"]), own(tokens), own(weight)), maps
+
+
+def _row_losses(out: dict, x: dict, weight, og_weight: float):
+    """(weighted navigation loss, weighted object-grounding loss, labelled rows, logits)."""
+    ce, ok = cross_entropy(out["fused_logits"], x["target"])
+    nav = jnp.sum(ce * weight)
+    og = jnp.zeros((), jnp.float32)
+    if "og_logits" in out:
+        oce, _ = cross_entropy(out["og_logits"], x["og_target"])
+        og = jnp.sum(oce * weight) * og_weight
+    return nav, og, jnp.sum(ok), out["fused_logits"]
 
 
 def pack_rows(labelled, groups: int = 1) -> dict[str, jax.Array]:
@@ -604,42 +622,20 @@ def _packed(a, rows: dict, groups: int):
 
 def make_train_step(policy: Policy, mesh, tx, shardings, schedule):
     """``(state, episodes, rng) -> (state, metrics)``: the replayed loss, its gradient and one
-    optimiser update (jitted once; ``state`` donated). Episodes are split over the mesh's data
-    axis."""
-    from bevbert_jax.pretrain.step import TrainState
-
+    optimiser update (:func:`bevbert_jax.train.update.make_update_step`, jitted once; ``state``
+    donated). Episodes are split over the mesh's data axis; metrics ``loss``, ``nav_loss``,
+    ``og_loss``, ``labelled_steps``, ``grad_norm`` and ``lr``."""
     groups = int(mesh.shape["data"])
 
-    def fn(state, episodes, rng):
-        policy.traces["train"] += 1
-        rng = jax.random.fold_in(rng, state.step)
-
-        def loss_fn(params):
-            loss, aux = policy.episode_loss(params, episodes, rng, groups=groups)
-            aux.pop("logits")
-            return loss, aux
-
-        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-        updates, opt_state = tx.update(grads, state.opt_state, state.params)
-        new = TrainState(
-            params=optax.apply_updates(state.params, updates),
-            opt_state=opt_state,
-            step=state.step + 1,
-        )
-        metrics = {
-            "loss": loss,
+    def loss_fn(params, episodes, rng):
+        loss, aux = policy.episode_loss(params, episodes, rng, groups=groups)
+        return loss, {
             "nav_loss": aux["nav_loss"],
             "og_loss": aux["og_loss"],
             "labelled_steps": aux["steps"],
-            "grad_norm": optax.tree.norm(grads),
-            "lr": jnp.asarray(schedule(state.step), jnp.float32),
         }
-        return new, metrics
 
-    rep = parallel.replicated(mesh)
-    return jax.jit(
-        fn,
-        in_shardings=(shardings, parallel.batch_sharding(mesh), rep),
-        out_shardings=(shardings, rep),
-        donate_argnums=0,
-    )
+    def count() -> None:
+        policy.traces["train"] += 1
+
+    return make_update_step(loss_fn, tx, schedule, mesh, shardings, on_trace=count)

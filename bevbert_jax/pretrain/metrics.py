@@ -1,5 +1,5 @@
 """Validation metrics of the pre-training tasks: a jitted eval step returning SUMS, a host-side
-accumulator, chance levels and the best-checkpoint rule.
+accumulator and chance levels (the best-checkpoint rule is :mod:`bevbert_jax.train.best`'s).
 
 The eval step (:func:`make_eval_step`) runs one task's deterministic forward (no dropout) and
 turns it into numerators and denominators (``<metric>/num``, ``<metric>/den``, float32
@@ -366,25 +366,3 @@ def chance(
         ok = valid & (np.asarray(batch["og_target"]) >= 0)
         return {"acc": float(np.mean(1.0 / np.maximum(objs[ok], 1))) if ok.any() else math.nan}
     raise ValueError(f"unknown task {task!r}; use one of {registry.TASKS}")
-
-
-# ---- the best checkpoint ------------------------------------------------------------------------
-
-
-def best_metric(cfg) -> tuple[str, str]:
-    """``(eval.best_metric, eval.best_mode)``: the metric name that picks the best checkpoint
-    and whether larger (``max``) or smaller (``min``) is better (checked by
-    :func:`bevbert_jax.config_checks.check_eval`)."""
-    return str(cfg.eval.best_metric), str(cfg.eval.best_mode)
-
-
-def is_better(new: float | None, best: float | None, mode: str = "max") -> bool:
-    """Whether ``new`` beats ``best`` under ``mode``; a NaN or missing ``new`` never does, and
-    any finite ``new`` beats a missing or NaN ``best``. Equal values are not better."""
-    if mode not in config_checks.BEST_MODES:
-        raise ValueError(f"mode={mode!r}; use one of {config_checks.BEST_MODES}")
-    if new is None or math.isnan(float(new)):
-        return False
-    if best is None or math.isnan(float(best)):
-        return True
-    return float(new) > float(best) if mode == "max" else float(new) < float(best)

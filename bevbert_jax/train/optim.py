@@ -1,4 +1,4 @@
-"""The reference's pre-training optimiser in optax: clipped AdamW on a warm-up/decay schedule.
+"""Both stages' optimiser in optax: the reference's clipped AdamW on a warm-up/decay schedule.
 
 As the authors' ``pretrain_src`` (UNITER/DUET lineage): AdamW with betas (``optim.b1``,
 ``optim.b2``) = (0.9, 0.98), ``optim.eps`` = 1e-6, decoupled weight decay ``optim.weight_decay``

@@ -1,0 +1,213 @@
+"""Where a run starts from, for both stages, and fitting an export's parameters to a model.
+
+The order is :func:`bevbert_jax.checkpoint.resume_source`'s (the first that applies wins):
+  1. the workdir's latest checkpoint: state, optimiser, step and input-pipeline state restored;
+     the config must be the saved one except for :data:`~bevbert_jax.checkpoint.RESUMABLE_KEYS`;
+  2. a named full checkpoint (``ckpt.resume``): state, optimiser and step;
+  3. params-only init (``ckpt.init``), with a fresh optimiser state at step 0: an export, which
+     must fit the model exactly (``fit='exact'``, pre-training) or gives the parameters the
+     model has, the rest kept at their fresh init (``fit='partial'``, fine-tuning from a
+     pre-training export); or a state dict in the authors' LXMERT layout, converted on top of
+     a fresh init (:func:`bevbert_jax.train.state.init_train_state`);
+  4. scratch: the fresh init.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+from flax import traverse_util
+
+from bevbert_jax import checkpoint
+from bevbert_jax.errors import DataError
+from bevbert_jax.train import state as state_lib
+
+# config keys a parameter file must share with the config it is used with: they change the
+# parameters' shapes or what the parameters mean (feature sizes, vocabulary, map geometry)
+FIT_KEYS = (
+    "model.hidden_size",
+    "model.num_heads",
+    "model.intermediate_size",
+    "model.text_layers",
+    "model.pano_layers",
+    "model.topo_layers",
+    "model.metric_layers",
+    "model.vocab_size",
+    "model.max_position_embeddings",
+    "model.type_vocab_size",
+    "model.text_position_offset",
+    "model.view_feat_dim",
+    "model.grid_feat_dim",
+    "model.angle_feat_dim",
+    "model.obj_feat_dim",
+    "model.max_action_steps",
+    "model.map_variant",
+    "model.fusion",
+    "maps.map_scale",
+    "maps.cell_size",
+)
+
+SCRATCH_NOTES = {"finetune": " (no ckpt.init: the agent starts untrained)"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Start:
+    """A run's first state: ``state``, the input pipeline's saved state (``data_state``, None
+    unless resumed), the ``step`` it starts at, and ``where``, a sentence saying where from."""
+
+    state: Any
+    data_state: Any
+    step: int
+    where: str
+
+
+def initial_state(
+    cfg, workdir: Path, model, mesh, tx, shardings, rng, *, stage: str, fit: str
+) -> Start:
+    """The state a run in ``workdir`` starts from (the module doc's order).
+
+    Args:
+      cfg, model, mesh, tx, shardings: the run's config, model, mesh, optimiser and the
+        train state's shardings (:func:`bevbert_jax.train.state.state_shardings`).
+      rng: key of the fresh init.
+      stage: ``pretrain`` or ``finetune`` (a fine-tuning run resumes fine-tuning checkpoints
+        only).
+      fit: ``exact`` or ``partial``: how an export given as ``ckpt.init`` must fit the model.
+
+    Raises:
+      DataError: a named source is missing or does not fit.
+    """
+    src = checkpoint.resume_source(workdir, cfg)
+    if src.kind in ("workdir", "checkpoint"):
+        return _resume(src, cfg, state_lib.abstract_state(cfg, model, tx, shardings), stage)
+    if src.kind == "init" and src.format == "export":
+        if fit == "exact":
+            return _from_whole_export(src.path, cfg, model, tx, shardings)
+        return _from_partial_export(src.path, cfg, model, mesh, tx, shardings, rng)
+    state = state_lib.init_train_state(cfg, model, mesh, rng, tx, shardings)  # LXMERT here
+    if src.kind == "init":
+        return Start(state, None, 0, f"initialised from {src.path}")
+    return Start(state, None, 0, "initialised from scratch" + SCRATCH_NOTES.get(stage, ""))
+
+
+def _resume(src, cfg, abstract, stage: str) -> Start:
+    ck = checkpoint.Checkpoints(src.path)
+    try:
+        saved = ck.restore_config(src.step)
+        if stage == "finetune" and saved.get("stage", "pretrain") != "finetune":
+            raise DataError(
+                f"{src.path} holds a pre-training run; fine-tune in another --workdir "
+                "with --config.ckpt.init=<its export>"
+            )
+        changes = checkpoint.check_same_config(saved, cfg)
+        restored = ck.restore(abstract, src.step)
+    finally:
+        ck.close()
+    what = ", ".join(f"{k}: {a} -> {b}" for k, a, b in changes)
+    return Start(
+        restored.state,
+        restored.data_state,
+        int(restored.step),
+        f"resumed from {src.path} step {restored.step}" + (f" (changed: {what})" if what else ""),
+    )
+
+
+def _from_whole_export(path, cfg, model, tx, shardings) -> Start:
+    """Every parameter from the export, restored straight into the model's shardings."""
+    abstract = state_lib.abstract_state(cfg, model, tx, shardings)
+    params, _, manifest = checkpoint.load_export(path, target=abstract.params)
+    state = state_lib.state_from_params(params, tx, shardings)
+    return Start(state, None, 0, f"initialised from the export {path} (step {manifest['step']})")
+
+
+def _from_partial_export(path, cfg, model, mesh, tx, shardings, rng) -> Start:
+    """The parameters the model has from the export, the others at their fresh init."""
+    check_export_fits(cfg, path)  # refuse a misfit before compiling
+    abstract = state_lib.abstract_state(cfg, model, tx, shardings)
+    fresh = state_lib.fresh_state(cfg, model, mesh, rng, tx, shardings)
+    picked, missing, _ = params_from_export(path, cfg, abstract.params)
+    base = jax.device_get(fresh.params)
+    params = jax.tree.map(lambda p, b: b if p is None else p, picked, base, is_leaf=_none)
+    params = jax.device_put(params, shardings.params)
+    state = state_lib.state_from_params(params, tx, shardings)
+    note = f" ({len(missing)} parameter arrays new: {', '.join(missing[:4])})" if missing else ""
+    return Start(state, None, 0, f"initialised from the export {path}{note}")
+
+
+def _none(x) -> bool:
+    return x is None
+
+
+def _get(cfg, dotted: str):
+    node = cfg
+    for part in dotted.split("."):
+        if part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+def check_fits(cfg, other, what: str) -> None:
+    """DataError naming the first :data:`FIT_KEYS` key where ``other`` (the config a parameter
+    file was made with) differs from ``cfg``."""
+    for k in FIT_KEYS:
+        a, b = _get(other, k), _get(cfg, k)
+        if a is not None and b is not None and a != b:
+            raise DataError(
+                f"{what} was made with {k}={a!r} but the config has {k}={b!r}; use a config "
+                f"with {k}={a!r} (--config.{k}={a!r}) or parameters made for {b!r}"
+            )
+
+
+def check_export_fits(cfg, path: Path) -> None:
+    """:func:`check_fits` on an export's config file alone (cheap; an unreadable file is left
+    to :func:`checkpoint.load_export`, which names it)."""
+    try:
+        ecfg = json.loads((Path(path) / checkpoint.CONFIG_FILE).read_text())
+    except (OSError, ValueError):
+        return
+    if isinstance(ecfg, dict):
+        check_fits(cfg, ecfg, f"the export {path}")
+
+
+def params_from_export(path, cfg, abstract_params) -> tuple[Any, list[str], Any]:
+    """The parameters of an export folder fitted to a model: the ones the model has (by path)
+    are taken, the ones it lacks are left out (e.g. the MLM head of a pre-training export).
+
+    Returns:
+      (params as numpy with the model's tree (None leaves where the export has none), the
+      paths the export lacks, the export's config).
+
+    Raises:
+      DataError: the export's config differs on a :data:`FIT_KEYS` key, or a shape differs.
+    """
+    params, ecfg, _ = checkpoint.load_export(path)
+    check_fits(cfg, ecfg, f"the export {path}")
+    flat = traverse_util.flatten_dict(params, sep="/")
+    missing: list[str] = []
+
+    def pick(kp, target):
+        name = "/".join(_key_name(p) for p in kp)
+        if name not in flat:
+            missing.append(name)
+            return None
+        v = np.asarray(flat[name])
+        if tuple(v.shape) != tuple(target.shape):
+            raise DataError(
+                f"the export {path}: parameter {name} has shape {tuple(v.shape)} but the "
+                f"model needs {tuple(target.shape)}; the export was made with another model "
+                "config"
+            )
+        return v.astype(target.dtype)
+
+    picked = jax.tree_util.tree_map_with_path(pick, abstract_params)
+    return picked, missing, ecfg
+
+
+def _key_name(p) -> str:
+    return str(getattr(p, "key", getattr(p, "name", getattr(p, "idx", p))))
