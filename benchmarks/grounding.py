@@ -13,7 +13,7 @@ the instruction scores the same both ways. The table splits the samples by decis
 
 Usage::
 
-    python benchmarks/grounding.py --checkpoint W/best [--split val_unseen] [--data-root DIR]
+    python benchmarks/grounding.py --export W/best [--split val_unseen] [--data-root DIR]
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import numpy as np
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--checkpoint", required=True, help="a pre-training export (W/best)")
+    ap.add_argument("--export", required=True, help="a pre-training export (W/best)")
     ap.add_argument("--split", default="val_unseen")
     ap.add_argument("--data-root", help="data.root (default: the export's)")
     ap.add_argument("--batch-size", type=int, default=64)
@@ -43,7 +43,7 @@ def main(argv=None) -> int:
     from bevbert_jax.world import inputs
 
     try:
-        params, cfg, _ = checkpoint.load_export(args.checkpoint)
+        params, cfg, _ = checkpoint.load_export(args.export)
         if args.data_root:
             cfg = config_lib.from_json_dict(config_lib.to_json_dict(cfg))
             config_lib.apply_override(cfg, "data.root", args.data_root)
@@ -86,7 +86,7 @@ def main(argv=None) -> int:
         ("stop", ok & (target == 0)),
         ("later moves", ok & (t_of > 0) & (target != 0)),
     )
-    print(f"HSAP fused accuracy, {args.split}, {args.checkpoint}")
+    print(f"HSAP fused accuracy, {args.split}, {args.export}")
     print("| decisions | n | own instruction | another path's | gap |")
     print("|---|---:|---:|---:|---:|")
     for name, sel in groups:

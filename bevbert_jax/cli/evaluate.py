@@ -271,14 +271,14 @@ def run(args) -> int:
 def run_export(args) -> int:
     """``--export E --split S``: the agent's greedy episodes on S -> submission (+ episode
     logs) -> scored as ``--predictions`` would score that file."""
-    from bevbert_jax.navigate import finetune  # lazy: start-up
+    from bevbert_jax.navigate import agent  # lazy: start-up
 
     if not args.split:
         raise DataError("--export needs --split NAME, the split to run the agent on")
     if args.annotations:
         raise DataError("--export runs the agent on the config's --split; drop --annotations")
     exp = Path(args.export)
-    cfg = finetune.agent_config(exp, args.config, progress_overrides(args))
+    cfg = agent.agent_config(exp, args.config, progress_overrides(args))
     out = writable_file(
         "--out",
         Path(args.out) if args.out else Path(f"scores_{args.split}.json"),
@@ -295,7 +295,7 @@ def run_export(args) -> int:
     for flag, p in (("--out", out), ("--submission", sub), ("the episode log", episodes_file)):
         if exp.resolve() in p.resolve().parents:  # never write into the export
             raise DataError(f"{flag} {p} is inside the export {exp}; write the results elsewhere")
-    result = finetune.agent_on_split(cfg, exp, args.split, sub, episodes_file)
+    result = agent.agent_on_split(cfg, exp, args.split, sub, episodes_file)
     print(f"wrote {sub} ({result['episodes']} episodes) and {episodes_file}")
     if not result["has_paths"]:
         print(f"{args.split} has no expert paths (a test split?): nothing to score")

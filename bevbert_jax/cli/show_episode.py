@@ -213,12 +213,12 @@ def run(args) -> int:
             "--export EXPORT --split NAME (run the agent), with --instr-id ID or --index K"
         )
     if args.export:
-        from bevbert_jax.navigate import finetune  # lazy: start-up
+        from bevbert_jax.navigate import agent  # lazy: start-up
 
         if not args.split:
             raise DataError("--export needs --split NAME, the split of the episode")
-        cfg = finetune.agent_config(Path(args.export), args.config, progress_overrides(args))
-        episode = finetune.agent_episode(
+        cfg = agent.agent_config(Path(args.export), args.config, progress_overrides(args))
+        episode = agent.agent_episode(
             cfg, Path(args.export), args.split, instr_id=args.instr_id, index=args.index
         )
     else:
