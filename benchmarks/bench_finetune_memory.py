@@ -58,7 +58,7 @@ def abstract_episodes(policy, n: int) -> dict[str, jax.ShapeDtypeStruct]:
     """The :meth:`Policy.episode_loss` input of ``n`` recorded episodes, as shapes (what
     :meth:`Recording.episodes` gives: every :func:`policy.step_spec` field [E, T, ...])."""
     s = policy.sizes
-    T, L = s["T"], s["L"]  # noqa: N806
+    T, L = s["T"], s["L"]
     sds = jax.ShapeDtypeStruct
     out = {k: sds((n, T) + shape, np.dtype(dt)) for k, (shape, dt) in policy.spec.items()}
     out.update(

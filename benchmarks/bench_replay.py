@@ -69,7 +69,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
 
-    import bench_rollout  # noqa: E402 - this folder's: the world and the policy
+    import bench_rollout
 
     from bevbert_jax.navigate import agent
     from bevbert_jax.navigate.policy import IGNORE, pack_rows

@@ -173,7 +173,7 @@ def run_pass(policy, params, env, batches) -> tuple[float, list]:
 
 def bench_row(setup_out, walk: str, batches: int, repeats: int, profile: int) -> dict:
     cfg, env, eps, _, params, policy = setup_out
-    B = int(cfg.batch_size)  # noqa: N806
+    B = int(cfg.batch_size)
     if len(eps) < B * batches:
         raise SystemExit(f"{len(eps)} episodes for {batches} batches of {B}; use fewer batches")
     bs = [eps[i * B : (i + 1) * B] for i in range(batches)]

@@ -44,7 +44,7 @@ from pathlib import Path
 
 # the paper's appendix table "Templates of spatial and numerical tokens", which the synthetic
 # instructions are written from: one list, in bevbert_jax/world/synthetic/language.py
-from bevbert_jax.world.synthetic.language import NUMERICAL_TOKENS, SPATIAL_TOKENS  # noqa: E402
+from bevbert_jax.world.synthetic.language import NUMERICAL_TOKENS, SPATIAL_TOKENS
 
 _ORDINALS = ("first", "second", "third", "fourth", "fifth", "sixth", "seventh", "eighth")
 _NUMBERS = ("one", "two", "three", "four", "five", "six", "seven", "eight")

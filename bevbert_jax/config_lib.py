@@ -68,7 +68,7 @@ def _import_file(path: Path):
     module = importlib.util.module_from_spec(spec)
     try:
         spec.loader.exec_module(module)
-    except Exception as e:  # noqa: BLE001 - re-raised with the file named
+    except Exception as e:
         raise ConfigError(f"config file {path} failed to import: {type(e).__name__}: {e}") from e
     return module
 

@@ -107,7 +107,7 @@ def test_msi_labels_and_logits_line_up(built):
     feats, labels = x["map_feats"][obs], x["msi_labels"][obs] > 0  # [cells, D], [cells, C]
     assert labels.sum() > 50
     top = np.argmax(feats @ proto.T / np.sum(proto**2, axis=1), axis=1)  # best prototype
-    hit = lambda lab: float(np.mean(lab[np.arange(len(lab)), top]))  # noqa: E731
+    hit = lambda lab: float(np.mean(lab[np.arange(len(lab)), top]))
     # cells hold ~2 of 40 classes; the best-fitting prototype is one of them in most cells,
     # but not when the labels are read one class off or from the transposed map
     lab_t = np.swapaxes(x["msi_labels"], 1, 2)[obs] > 0

@@ -190,7 +190,7 @@ def test_runnable_tasks_match_the_model(variant, objects):
     shapes = bevbert.param_shapes(model, cfg)
     example = jax.eval_shape(lambda: bevbert.init_batch(cfg, 1, tasks=registry.TASKS))
     for task in registry.TASKS:
-        run = lambda p, x, t=task: model.apply({"params": p}, x, t)  # noqa: E731
+        run = lambda p, x, t=task: model.apply({"params": p}, x, t)
         if task in runnable:
             jax.eval_shape(run, shapes, example)
         else:

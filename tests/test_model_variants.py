@@ -193,7 +193,7 @@ def test_text_position_offset_reads_the_table_from_row_offset(tiny):
         np.roll(table, -2, axis=0)
     )
     enc = lambda m, q: jax.jit(
-        lambda q, x: m.apply(  # noqa: E731
+        lambda q, x: m.apply(
             {"params": q}, x["txt_ids"], x["txt_mask"], method=M.BEVBert.encode_text
         )
     )(q, b)
@@ -221,7 +221,7 @@ def test_full_model_remat_with_dropout_gives_the_same_outputs_and_gradients():
 
     def outputs(model, q, k, deterministic=False):
         k1, k2 = jax.random.split(k)
-        rng = lambda key: None if deterministic else {"dropout": key}  # noqa: E731
+        rng = lambda key: None if deterministic else {"dropout": key}
         h = model.apply({"params": q}, b, "hsap", deterministic, rngs=rng(k1))["fused_logits"]
         m = model.apply({"params": q}, b, "mlm", deterministic, rngs=rng(k2))["mlm_logits"]
         return jnp.where(h > NEG, h, 0.0), m

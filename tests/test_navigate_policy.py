@@ -261,7 +261,7 @@ def test_remat_gradient_equals_whole_episode_autograd(recorded, nav):
     episodes = runs["teacher"]["episodes"]
 
     def grad(remat):
-        f = lambda p: policy.episode_loss(p, episodes, jax.random.key(3), remat=remat)[0]  # noqa: E731
+        f = lambda p: policy.episode_loss(p, episodes, jax.random.key(3), remat=remat)[0]
         return jax.jit(jax.grad(f))(params)
 
     g1, g0 = grad(True), grad(False)

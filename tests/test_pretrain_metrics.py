@@ -126,10 +126,7 @@ def test_count_msi_by_hand():
     assert E.roc_auc(s["auc/scores"], s["auc/labels"], w) == 0.25
     x, z = out["msi_logits"][0], batch["msi_labels"][0]
     bce = lambda a, y: (
-        -(
-            y * math.log(1 / (1 + math.exp(-a)))  # noqa: E731
-            + (1 - y) * math.log(1 / (1 + math.exp(a)))
-        )
+        -(y * math.log(1 / (1 + math.exp(-a))) + (1 - y) * math.log(1 / (1 + math.exp(a))))
     )
     want = sum(bce(x[r, c, k], z[r, c, k]) for r, c in ((0, 0), (1, 0)) for k in range(2))
     assert s["loss/den"] == 4.0
@@ -250,7 +247,7 @@ def test_two_batches_accumulate_to_one_batch_of_both(task):
     two = E.Accumulator("val_seen")
     two.add(task, E.count_task(task, oa, ba))
     two.add(task, E.count_task(task, ob, bb))
-    cat = lambda x, y: {k: np.concatenate([x[k], y[k]]) for k in x}  # noqa: E731
+    cat = lambda x, y: {k: np.concatenate([x[k], y[k]]) for k in x}
     one = E.Accumulator("val_seen")
     one.add(task, E.count_task(task, cat(oa, ob), cat(ba, bb)))
     r2, r1 = two.result(), one.result()

@@ -68,7 +68,7 @@ import scipy.sparse
 
 from bevbert_jax import geometry
 from bevbert_jax.errors import DataError
-from bevbert_jax.geometry import centre_index, flat_index  # noqa: F401 - part of this API
+from bevbert_jax.geometry import centre_index, flat_index
 from bevbert_jax.world.classes import NUM_CLASSES, UNLABELED
 
 NUM_MAP_VIEWS = geometry.NUM_HEADINGS  # the 12 horizon views

@@ -329,7 +329,7 @@ class _Loop:
         say(summary(done, scores, cfg))
         also = None
         if jax.process_count() == 1:  # with several, each process walked only its share
-            also = lambda: write_best_episodes(self.workdir, walked, done)  # noqa: E731
+            also = lambda: write_best_episodes(self.workdir, walked, done)
         self.log.best.offer(best_value(cfg, scores), state, cfg, done, also=also)
 
     def close(self) -> None:

@@ -90,9 +90,9 @@ def step_spec(
 ) -> dict[str, tuple[tuple[int, ...], Any]]:
     """``{field: (per-row shape, dtype)}`` of one step's host inputs (obs + map fields)."""
     s = batch_lib.sizes(cfg)
-    V, F, A, N, K, S, O = s["V"], s["F"], s["A"], s["N"], s["K"], s["S"], s["O"]  # noqa: N806, E741
-    G, Dg = int(grid_size), s["Dg"]  # noqa: N806
-    Kk = int(cfg.maps.max_kappa_nodes)  # noqa: N806
+    V, F, A, N, K, S, O = s["V"], s["F"], s["A"], s["N"], s["K"], s["S"], s["O"]  # noqa: E741
+    G, Dg = int(grid_size), s["Dg"]
+    Kk = int(cfg.maps.max_kappa_nodes)
     h = geometry.NUM_HEADINGS
     spec = dict(
         pano_feats=((V, F), np.float32),
@@ -147,7 +147,7 @@ def _encode_panos(module, obs: dict, deterministic: bool):
 
     A metric-only model without objects has no pano encoder: nothing reads its tokens, so they
     are one zero token per step, [B, T, 1, D]."""
-    drop = lambda x: module.feat_drop(x, deterministic=deterministic)  # noqa: E731
+    drop = lambda x: module.feat_drop(x, deterministic=deterministic)
     has_obj = module.has_objects and "obj_feats" in obs
     if not (module.has_topo or module.has_objects):
         return jnp.zeros(obs["pano_feats"].shape[:2] + (1, module.hidden), module.dtype)
@@ -201,9 +201,7 @@ def _metric_map(cfg, grid, depth, pos, step: dict):
     """The kappa-order metric map [b, S, S, Dg] and its observed cells [b, S, S] of one step,
     from the rows' buffered observations (grid [b, T, 12, G, G, Dg], depth, pos [b, T, 3])."""
     idx = step["kappa_idx"]  # [b, Kk] buffer steps of the kappa-order nodes
-    take = lambda a: jnp.take_along_axis(  # noqa: E731
-        a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), axis=1
-    )
+    take = lambda a: jnp.take_along_axis(a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), axis=1)
     return _kappa_map(cfg, take(grid), take(depth), take(pos), step)
 
 
@@ -271,7 +269,7 @@ class Policy:
     def buffers(self, batch_size: int, params) -> dict[str, jax.Array]:
         """Zero buffers of ``batch_size`` episode rows (see the module doc)."""
         s = self.sizes
-        T = s["T"]  # noqa: N806
+        T = s["T"]
         if self._tok_shape is None:  # one trace of the pano encoder, not one per rollout
             self._tok_shape = jax.eval_shape(
                 lambda p: self.model.apply(
@@ -445,7 +443,7 @@ class Policy:
         )
 
         def encode_chunk(_, x):  # [E, 1, V, ...] -> [E, K, D]
-            run = lambda: encode(params, x["obs"], jax.random.fold_in(key, x["chunk"]))  # noqa: E731
+            run = lambda: encode(params, x["obs"], jax.random.fold_in(key, x["chunk"]))
             return None, _if_active(x["active"], run)[:, 0]
 
         _, tok = jax.lax.scan(encode_chunk, None, chunks)  # [T, E, K, D] by chunk
@@ -484,7 +482,7 @@ def _if_active(active, run):
     """``run()`` where ``active``, else zeros of its shapes (``lax.cond``: a chunk without a
     labelled row costs no model time)."""
     shapes = jax.eval_shape(run)
-    skip = lambda: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)  # noqa: E731
+    skip = lambda: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
     return jax.lax.cond(active, run, skip)
 
 
@@ -495,9 +493,9 @@ def _replay_inputs(episodes: dict, rows: dict | None, groups: int) -> dict:
     if "obj_mask" in episodes:
         step_keys.append("obj_mask")
     if rows is None:  # step by step: chunk t is every episode's step t
-        per_row = lambda a: jnp.swapaxes(a, 0, 1)  # noqa: E731
+        per_row = lambda a: jnp.swapaxes(a, 0, 1)
     else:
-        per_row = lambda a: _packed(a, rows, groups)  # noqa: E731 [E, T, ...] -> [T, E, ...]
+        per_row = lambda a: _packed(a, rows, groups)
     xs = dict(
         step={k: per_row(episodes[k]) for k in step_keys},
         target=per_row(episodes["target"]),
@@ -518,8 +516,8 @@ def _row_inputs(cfg, episodes: dict, tokens, txt, weight, x: dict, pack: bool, g
         maps = _metric_map(cfg, episodes["grid"], episodes["depth"], episodes["pos"], step)
         return cur, (txt, episodes["txt_mask"], tokens, weight), maps
     src = x["e"]
-    own = lambda a: _take_rows(a, src, groups)  # noqa: E731
-    at_kappa = lambda a: _take_rows(a, src, groups, step["kappa_idx"])  # noqa: E731
+    own = lambda a: _take_rows(a, src, groups)
+    at_kappa = lambda a: _take_rows(a, src, groups, step["kappa_idx"])
     maps = _kappa_map(
         cfg,
         at_kappa(episodes["grid"]),
@@ -561,7 +559,7 @@ def pack_rows(labelled, groups: int = 1) -> dict[str, jax.Array]:
     lab = jnp.take_along_axis(flat, order, axis=1)
     src_e = (order // t + (jnp.arange(groups) * el)[:, None]).astype(jnp.int32)
     src_t = (order % t).astype(jnp.int32)
-    chunked = lambda a: _chunk_major(a, t)  # noqa: E731
+    chunked = lambda a: _chunk_major(a, t)
     return dict(e=chunked(src_e), t=chunked(src_t), active=chunked(lab).any(axis=1))
 
 
@@ -614,7 +612,7 @@ def _packed(a, rows: dict, groups: int):
     ag = _by_shard(a, groups)
     el = ag.shape[1]
     # rows["e"] / ["t"] are chunk-major [T, E]; back to each shard's packed order [G, T * El]
-    shard = lambda r: jnp.moveaxis(r.reshape(t, groups, el), 1, 0).reshape(groups, t * el)  # noqa: E731
+    shard = lambda r: jnp.moveaxis(r.reshape(t, groups, el), 1, 0).reshape(groups, t * el)
     base = (jnp.arange(groups, dtype=jnp.int32) * el)[:, None]
     out = jax.vmap(lambda x, i, j: x[i, j])(ag, shard(rows["e"]) - base, shard(rows["t"]))
     return _chunk_major(out, t)

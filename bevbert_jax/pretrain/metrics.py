@@ -195,7 +195,7 @@ def make_eval_step(
       returns :func:`count_task`'s dict, replicated (the AUC arrays are gathered so that every
       host can read them), for :meth:`Accumulator.add`.
     """
-    from bevbert_jax.models import bevbert  # noqa: PLC0415
+    from bevbert_jax.models import bevbert
 
     task = registry.canonical_task(task)
     if param_shardings is None:
