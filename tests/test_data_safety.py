@@ -463,7 +463,7 @@ def test_corrupt_manifest_from_every_command_and_the_way_out(world, maps, capsys
         "build-maps",
         "--config",
         "configs/synthetic.py",
-        "--out",
+        "--maps",
         str(maps),
         "--split",
         "train",
@@ -491,7 +491,7 @@ def test_store_reader_names_a_damaged_shard(world):
     with pytest.raises(
         DataError,
         match=r"shard-00000.grid_feats.npy is truncated .*make-world "
-        r"--out .* --overwrite",
+        r"--world .* --overwrite",
     ):
         store.get(*key)
     del rec["bytes"]  # an older manifest: numpy's mmap ValueError becomes a DataError

@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bevbert_jax import config_checks, parallel, registry
+from bevbert_jax.models import bevbert
 from bevbert_jax.pretrain.losses import task_losses
 
 EVAL_METRICS = config_checks.EVAL_METRICS
@@ -195,8 +196,6 @@ def make_eval_step(
       returns :func:`count_task`'s dict, replicated (the AUC arrays are gathered so that every
       host can read them), for :meth:`Accumulator.add`.
     """
-    from bevbert_jax.models import bevbert
-
     task = registry.canonical_task(task)
     if param_shardings is None:
         param_shardings = parallel.tree_shardings(
