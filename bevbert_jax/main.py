@@ -24,6 +24,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "config": ("bevbert_jax.cli.config", "print the resolved config"),
     "make-world": ("bevbert_jax.cli.make_world", "generate the synthetic world"),
     "show-world": ("bevbert_jax.cli.show_world", "draw a synthetic house (PNG)"),
+    "check-data": (
+        "bevbert_jax.cli.check_data",
+        "every input a config's stages need: found or missing, counts, shapes, what makes it",
+    ),
+    "import-features": (
+        "bevbert_jax.cli.import_features",
+        "convert the authors' feature files (HDF5) into our observation store",
+    ),
     "build-maps": ("bevbert_jax.cli.build_maps", "precompute topo + metric maps into shards"),
     "show-map": ("bevbert_jax.cli.show_map", "render a built sample's metric and topo map (PNG)"),
     "pretrain": ("bevbert_jax.cli.pretrain", "pre-train (MLM, HSAP, MSI [, MRC, OG]) in a workdir"),
@@ -34,6 +42,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": (
         "bevbert_jax.cli.demo",
         "world, maps, pre-training, fine-tuning and evaluation on the synthetic world, one table",
+    ),
+    "import-checkpoint": (
+        "bevbert_jax.cli.import_checkpoint",
+        "a PyTorch checkpoint (the authors', LXMERT, XLM-R) -> an export folder",
+    ),
+    "export-checkpoint": (
+        "bevbert_jax.cli.export_checkpoint",
+        "an export folder -> a state dict with the authors' names (.npz, .pt)",
     ),
     "model-info": ("bevbert_jax.cli.model_info", "parameter count and FLOPs of a config's model"),
     "evaluate": ("bevbert_jax.cli.evaluate", "score a predictions file (SR, SPL, nDTW, RGS...)"),

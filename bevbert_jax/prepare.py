@@ -2,9 +2,10 @@
 
 The stages (pre-training, fine-tuning, the demo) and the benchmarks call these before their
 first step: :func:`ensure_world` makes the built-in synthetic world when the config asks for it
-(``data.make_world``), :func:`prepare_maps` builds (or resumes, or repairs) the maps of every
-train and validation split. Real datasets are not made here: a missing one is an error that
-names it.
+(``data.make_world``) and, in the authors' layout, converts their feature files once into our
+observation store (:func:`import_features`, also ``bevbert-jax import-features``);
+:func:`prepare_maps` builds (or resumes, or repairs) the maps of every train and validation
+split. Real datasets are not made here: a missing one is an error that names it.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from jax.experimental import multihost_utils
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import build, dataset
 from bevbert_jax.world import inputs as inputs_lib
+from bevbert_jax.world import layout, observations
 from bevbert_jax.world.synthetic import generate
 
 
@@ -66,6 +68,69 @@ def ensure_world(cfg, *, progress: bool = True, say: Callable[[str], None] = pri
             f"data.root={str(root)!r} does not exist; point --config.data.root at "
             "the dataset's folder (see README: where real data goes)"
         )
+    ensure_observations(cfg, progress=progress, say=say)
+
+
+def ensure_observations(cfg, *, progress: bool = True, say: Callable[[str], None] = print) -> None:
+    """In the authors' layout, converts their feature files into the observation store the
+    first time a stage needs it (their gzip HDF5 is slow to read on every step)."""
+    if cfg.data.observations or not layout.is_authors(cfg.data.root):
+        return
+    if layout.observations(cfg).found is None:
+        out = layout.observations(cfg).candidates[0]
+        say(
+            f"converting the authors' feature files into {out} "
+            "(once; bevbert-jax import-features does it alone)"
+        )
+        import_features(cfg, progress=progress, say=say)
+
+
+def import_features(
+    cfg,
+    out: str | Path | None = None,
+    *,
+    shard_size: int = 1024,
+    progress: bool = True,
+    say: Callable[[str], None] = print,
+) -> Path:
+    """Converts the authors' feature files (:func:`bevbert_jax.world.layout.feature_files`)
+    into an array store at ``out`` (default: the config's observations folder); an interrupted
+    conversion resumes. Returns the store's folder."""
+    sources = layout.feature_files(cfg)
+    if not sources:
+        raise DataError(
+            f"data.root={cfg.data.root!r} is not the authors' layout (no datasets/ or "
+            "img_features/ in it): import-features reads their feature files from there"
+        )
+    need = layout.required_fields(cfg)
+    for f, inp in sources.items():
+        if f in need and inp.found is None:
+            raise DataError(inp.missing())
+    found = {f: inp.found for f, inp in sources.items() if inp.found is not None}
+    out = Path(out) if out else layout.observations(cfg).candidates[0]
+    if out.exists() and not (out / "manifest.json").is_file() and any(out.iterdir()):
+        raise DataError(
+            f"{out} exists and is not an observation store; pass another folder "
+            "(import-features --observations DIR, then --config.data.observations=DIR)"
+        )
+    store = observations.open_store(found, feat_dim=int(cfg.model.view_feat_dim))
+    if (out / "manifest.json").is_file():
+        have = observations.open_store(out, allow_incomplete=True)
+        if set(found) <= set(have.fields) and set(store.keys()) <= set(have.keys()):
+            say(f"{out}: already holds every viewpoint of {', '.join(found)}; nothing to convert")
+            return out
+    try:
+        done = observations.copy_store(store, out, shard_size=shard_size, progress=progress)
+    except PermissionError as e:
+        raise DataError(
+            f"cannot write the observation store {out} ({e.strerror}); convert elsewhere: "
+            "bevbert-jax import-features --observations DIR, then --config.data.observations=DIR"
+        ) from None
+    say(
+        f"{out}: {len(done)} viewpoints of {', '.join(found)} "
+        f"from {', '.join(p.name for p in found.values())}"
+    )
+    return out
 
 
 def prepare_maps_once(cfg, lead: bool, say: Callable[[str], None]) -> dict:

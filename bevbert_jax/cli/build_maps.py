@@ -49,6 +49,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
+    from bevbert_jax import prepare  # lazy: start-up
     from bevbert_jax.maps import build  # lazy: start-up
     from bevbert_jax.world.inputs import check_data_root, data_paths  # lazy: start-up
 
@@ -58,6 +59,7 @@ def run(args) -> int:
         check_data_root(d.root)
     out = writable_dir("--maps", Path(args.maps) if args.maps else data_paths(cfg)["maps"])
     splits = args.split or list(cfg.data.train_splits) + list(cfg.data.val_splits)
+    prepare.ensure_observations(cfg, progress=not args.no_progress, say=print)
     size = args.shard_size or build.DEFAULT_SHARD_SIZE
     for split in splits:
         m = build.build_maps(

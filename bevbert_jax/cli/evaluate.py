@@ -33,6 +33,7 @@ from bevbert_jax.errors import DataError
 from bevbert_jax.evaluation import evaluate as E
 from bevbert_jax.evaluation import submission
 from bevbert_jax.evaluation.evaluate import READER, format_table, load_references, split_label
+from bevbert_jax.world import layout
 
 CHOICES = ("r2r", "rxr", "reverie", "synthetic")
 # other splits' files, for "the ids match val_seen" hints: (dataset, glob under root)
@@ -153,10 +154,10 @@ def _resolve(args, cfg) -> dict:
     if args.connectivity:
         conn = Path(args.connectivity)
     else:
-        conn = Path(cfg.data.connectivity_dir or root / "connectivity")
+        conn = layout.connectivity(cfg).candidates[0]
         where = "data.connectivity_dir" if cfg.data.connectivity_dir else from_root
         notes.append(f"connectivity: {conn} ({where}; --connectivity DIR picks another)")
-    bboxes = _bboxes(args, root, ann, from_root, notes) if dataset == "reverie" else None
+    bboxes = _bboxes(args, cfg, root, ann, from_root, notes) if dataset == "reverie" else None
     out = writable_file(
         "--out",
         Path(args.out) if args.out else Path(str(args.predictions) + ".scores.json"),
@@ -201,19 +202,22 @@ def _references(args, cfg, dataset: str, from_root: str, notes: list[str]) -> Pa
         where = f"under data.annotations={ann_root}"
     else:
         ann_root, where = check_data_root(root), from_root
-    ann = instructions.annotation_path(ann_root, READER[dataset], args.split)
+    if ann_root == root:
+        ann = layout.annotations(cfg, args.split, stage="finetune").get()
+    else:
+        ann = instructions.annotation_path(ann_root, READER[dataset], args.split)
     notes.append(
         f"references: {ann} (--split {args.split}, {where}; --annotations FILE picks another)"
     )
     return ann
 
 
-def _bboxes(args, root: Path, ann: Path, from_root: str, notes: list[str]) -> Path:
+def _bboxes(args, cfg, root: Path, ann: Path, from_root: str, notes: list[str]) -> Path:
     """REVERIE's BBoxes.json[.gz]: ``--bboxes``, else under ``{root}/REVERIE`` or beside the
     references."""
     if args.bboxes:
         return _input_file("--bboxes", args.bboxes)
-    cands = [root / "REVERIE" / n for n in ("BBoxes.json.gz", "BBoxes.json")]
+    cands = list(layout.bboxes(cfg).candidates)
     cands += [ann.parent / n for n in ("BBoxes.json.gz", "BBoxes.json")]
     bboxes = next((c for c in cands if c.is_file()), None)
     if bboxes is None:
@@ -221,7 +225,7 @@ def _bboxes(args, root: Path, ann: Path, from_root: str, notes: list[str]) -> Pa
             "REVERIE scoring needs BBoxes.json[.gz]; pass --bboxes FILE "
             f"(not found at {', '.join(map(str, cands))})"
         )
-    where = from_root if bboxes.parent == root / "REVERIE" else "beside the references"
+    where = from_root if bboxes in layout.bboxes(cfg).candidates else "beside the references"
     notes.append(f"bboxes: {bboxes} ({where}; --bboxes FILE picks another)")
     return bboxes
 

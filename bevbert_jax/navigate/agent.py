@@ -22,19 +22,13 @@ from bevbert_jax.navigate.policy import Policy
 from bevbert_jax.navigate.rollout import rollout
 from bevbert_jax.train.start import params_from_export
 from bevbert_jax.world import inputs as inputs_lib
-from bevbert_jax.world import instructions, tokenizers
+from bevbert_jax.world import instructions, layout
 
 
 # ---- data -------------------------------------------------------------------------------------
 def load_split(cfg, split: str) -> tuple[list, list]:
     """(instruction items, :class:`~bevbert_jax.navigate.env.Episode` s) of one split."""
-    ann, dataset = inputs_lib.annotation_file(cfg, split)
-    items = instructions.load_annotations(
-        ann,
-        dataset=dataset,
-        tokenizer=tokenizers.tokenizer_from_config(cfg),
-        max_len=int(cfg.model.max_text_len),
-    )
+    items = inputs_lib.load_items(cfg, split, max_len=int(cfg.model.max_text_len))
     eps = episodes_from_items(
         items, int(cfg.model.max_text_len), int(cfg.model.pad_token_id), bool(cfg.agent.blind)
     )
@@ -46,15 +40,7 @@ def scoring_dataset(cfg) -> str:
 
 
 def _bboxes(cfg):
-    root = inputs_lib.data_paths(cfg)["root"]
-    for name in ("BBoxes.json.gz", "BBoxes.json"):
-        p = root / "REVERIE" / name
-        if p.is_file():
-            return instructions.load_bboxes(p)
-    raise DataError(
-        f"REVERIE scoring needs {root / 'REVERIE' / 'BBoxes.json'} (the objects' viewpoints); "
-        "put the file there"
-    )
+    return instructions.load_bboxes(layout.bboxes(cfg).get())
 
 
 # ---- the agent on a split ---------------------------------------------------------------------

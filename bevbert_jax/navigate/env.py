@@ -23,17 +23,16 @@ from __future__ import annotations
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from bevbert_jax import batch, geometry
 from bevbert_jax.errors import DataError
+from bevbert_jax.world import layout
 from bevbert_jax.world import objects as objects_lib
-from bevbert_jax.world import observations
 from bevbert_jax.world import scenes as scenes_lib
-from bevbert_jax.world.inputs import data_paths
+from bevbert_jax.world.inputs import open_observations
 from bevbert_jax.world.scenes import Candidate, NavGraph
 from bevbert_jax.world.tokenizers import truncate
 
@@ -210,17 +209,11 @@ class NavEnv:
     @classmethod
     def from_config(cls, cfg) -> NavEnv:
         """The environment of a config: ``data.connectivity_dir`` / ``data.observations``
-        (defaults under ``data.root``, as :func:`bevbert_jax.world.inputs.data_paths`), the
+        (defaults under ``data.root``, as :mod:`bevbert_jax.world.layout` puts them), the
         object store of :func:`bevbert_jax.world.objects.open_objects` when the batch layout
         has objects, and the feature sizes of ``model``."""
-        paths = data_paths(cfg)
-        scenes = scenes_lib.Scenes(paths["connectivity"])
-        if not Path(paths["observations"]).exists():
-            raise DataError(
-                f"observation store {paths['observations']} does not exist; set "
-                "--config.data.observations or build the world first"
-            )
-        store = observations.open_store(paths["observations"])
+        scenes = scenes_lib.Scenes(layout.connectivity(cfg).get())
+        store = open_observations(cfg)
         n_obj = int(batch.sizes(cfg)["O"])
         objs = None
         if n_obj:

@@ -123,18 +123,17 @@ def init_train_state(
     return state_from_params(params, tx, shardings, donate=True)
 
 
-def load_state_dict(path: str) -> dict[str, np.ndarray]:
-    """A ``.pth``/``.pt`` (torch) or ``.npz`` state dict as ``{name: numpy array}``."""
+def load_state_dict(path: str, what: str = "ckpt.init") -> dict[str, np.ndarray]:
+    """A torch (``.pth``/``.pt``, or the authors' suffix-less ``ckpts/r2r_best``) or ``.npz``
+    state dict as ``{name: numpy array}``; ``what`` names the setting in messages."""
+    if not os.path.isfile(path):
+        raise DataError(
+            f"{what}={path!r}: file not found; give a .pth/.pt/.npz state dict"
+            + (" in the LXMERT layout, or '' to start from scratch" if what == "ckpt.init" else "")
+        )
     if path.endswith(".npz"):
-        if not os.path.isfile(path):
-            raise DataError(
-                f"ckpt.init={path!r}: file not found; give a .pth/.pt/.npz state "
-                "dict in the LXMERT layout, or '' to start from scratch"
-            )
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
-    if not path.endswith((".pth", ".pt")):
-        raise DataError(f"ckpt.init={path!r}: expected a .pth, .pt or .npz state dict")
     sd, notes = convert.load_torch_file(path)
     for n in notes:
         log.info("%s", n)

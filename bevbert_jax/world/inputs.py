@@ -14,7 +14,7 @@ from typing import Any
 
 from bevbert_jax import batch
 from bevbert_jax.errors import DataError
-from bevbert_jax.world import instructions, observations, tokenizers
+from bevbert_jax.world import instructions, layout, observations, tokenizers
 from bevbert_jax.world import objects as objects_lib
 from bevbert_jax.world import scenes as scenes_lib
 
@@ -31,13 +31,14 @@ class Inputs:
 
 
 def data_paths(config) -> dict[str, Path]:
-    """The data folders a config points at (``data.*`` with their defaults under the root)."""
+    """The data folders a config points at (``data.*``, else where :mod:`layout` puts them
+    under the root)."""
     d = config.data
     root = Path(d.root)
     return dict(
         root=root,
-        connectivity=Path(d.connectivity_dir) if d.connectivity_dir else root / "connectivity",
-        observations=Path(d.observations) if d.observations else root / "observations",
+        connectivity=layout.connectivity(config).candidates[0],
+        observations=layout.observations(config).candidates[0],
         maps=Path(d.maps_dir) if d.maps_dir else root / default_maps_name(d.dataset),
     )
 
@@ -50,38 +51,52 @@ def default_maps_name(dataset: str) -> str:
 
 
 def annotation_file(config, split: str) -> tuple[Path, str]:
-    """(annotation file, reader dataset name) of ``split`` for a config."""
-    d = config.data
-    dataset = "r2r" if d.dataset == "synthetic" else str(d.dataset)
-    if d.annotations:
-        return Path(str(d.annotations).format(split=split)), dataset
-    return instructions.annotation_path(data_paths(config)["root"], dataset, split), dataset
+    """(annotation file, its reader) of ``split`` for a config; DataError when it is missing."""
+    if not config.data.annotations and not layout.is_authors(config.data.root):
+        check_data_root(config.data.root)
+    inp = layout.annotations(config, split)
+    return inp.get(), inp.reader
+
+
+def load_items(config, split: str, tokenizer=None, max_len: int | None = None) -> list:
+    """The instructions of ``split``, and ``data.augmentation``'s after them for the training
+    split (:func:`bevbert_jax.world.layout.augmentation`)."""
+    tokenizer = tokenizer or tokenizers.tokenizer_from_config(config)
+    ann, reader = annotation_file(config, split)
+    items = instructions.load_annotations(ann, dataset=reader, tokenizer=tokenizer, max_len=max_len)
+    aug = layout.augmentation(config) if split == str(config.data.train_splits[0]) else None
+    if aug is not None:
+        items += instructions.load_annotations(
+            aug.get(), dataset=aug.reader, tokenizer=tokenizer, max_len=max_len
+        )
+    return items
+
+
+def open_observations(config):
+    """The config's observation store (:func:`bevbert_jax.world.layout.observations`)."""
+    return observations.open_store(layout.observations(config).get())
 
 
 def load_inputs(config, split: str) -> Inputs:
     """Annotations of ``split``, the navigation graphs and the observation store of a config."""
-    paths = data_paths(config)
-    ann, dataset = annotation_file(config, split)
-    items = instructions.load_annotations(
-        ann,
-        dataset=dataset,
-        tokenizer=tokenizers.tokenizer_from_config(config),
-        max_len=None,  # whole: build_maps cuts them to model.max_text_len and says how many
-    )
-    scenes = scenes_lib.Scenes(paths["connectivity"])
-    if not paths["observations"].exists():
-        raise DataError(
-            f"observation store {paths['observations']} does not exist; set "
-            "--config.data.observations or build the world first"
-        )
-    store = observations.open_store(paths["observations"])
-    ann_stat = ann.stat()
+    ann, _ = annotation_file(config, split)
+    # whole: build_maps cuts them to model.max_text_len and says how many
+    items = load_items(config, split, max_len=None)
+    conn = layout.connectivity(config).get()
+    scenes = scenes_lib.Scenes(conn)
+    obs = layout.observations(config).get()
+    store = observations.open_store(obs)
     describe = dict(
         annotations=str(ann.resolve()),
-        annotations_bytes=ann_stat.st_size,
-        connectivity=str(paths["connectivity"].resolve()),
-        observations=str(paths["observations"].resolve()),
+        annotations_bytes=ann.stat().st_size,
+        connectivity=str(conn.resolve()),
+        observations=str(obs.resolve()),
     )
+    aug = layout.augmentation(config) if split == str(config.data.train_splits[0]) else None
+    if aug is not None:
+        describe.update(
+            augmentation=str(aug.get().resolve()), augmentation_bytes=aug.get().stat().st_size
+        )
     objs = None
     if batch.sizes(config)["O"]:
         objs = objects_lib.open_objects(config)
@@ -111,14 +126,6 @@ def check_data_root(root: str | os.PathLike) -> Path:
 
 def load_graph(cfg, scan: str):
     """The navigation graph of ``scan`` from the config's connectivity folder."""
-    paths = data_paths(cfg)
-    conn = paths["connectivity"]
-    if not conn.is_dir():
-        if not cfg.data.connectivity_dir:
-            check_data_root(paths["root"])  # the data root's own message
-        key = "data.connectivity_dir" if cfg.data.connectivity_dir else "data.root"
-        raise DataError(
-            f"connectivity folder {conn} does not exist ({key}); point at the folder holding "
-            "{scan}_connectivity.json with --config.data.connectivity_dir=DIR"
-        )
-    return scenes_lib.load_graph(conn, scan)
+    if not cfg.data.connectivity_dir and not layout.is_authors(cfg.data.root):
+        check_data_root(cfg.data.root)  # the data root's own message
+    return scenes_lib.load_graph(layout.connectivity(cfg).get(), scan)

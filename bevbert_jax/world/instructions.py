@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from bevbert_jax.errors import DataError
+from bevbert_jax.world import layout
 from bevbert_jax.world.tokenizers import (
     BertTokenizer,
     SentencePieceTokenizer,
@@ -601,31 +602,6 @@ def read_rxr(
 
 # ---- split names -----------------------------------------------------------------------------
 
-_SPLIT_FILES: dict[str, tuple[str, ...]] = {
-    "r2r": ("R2R/R2R_{split}.json", "R2R/annotations/R2R_{split}.json"),
-    "r2r_enc": ("R2R/R2R_{split}_enc.json", "R2R/annotations/R2R_{split}_enc.json"),
-    "prevalent": (
-        "R2R/prevalent_aug_{split}_enc.json",
-        "R2R/annotations/prevalent_aug_{split}_enc.json",
-    ),
-    "pretrain_jsonl": (
-        "R2R/R2R_{split}_enc.jsonl",
-        "R2R/annotations/pretrain_map/R2R_{split}_enc.jsonl",
-        "R2R/annotations/pretrain/R2R_{split}_enc.jsonl",
-    ),
-    "rxr": (
-        "RxR/rxr_{split}_guide.jsonl.gz",
-        "RxR/rxr_{split}_guide.jsonl",
-        "RxR/rxr_{split}_guide_enc_xlmr.jsonl",
-        "RxR/annotations/rxr_{split}_guide_enc_xlmr.jsonl",
-    ),
-    "reverie": (
-        "REVERIE/REVERIE_{split}.json",
-        "REVERIE/REVERIE_{split}_enc.json",
-        "REVERIE/annotations/REVERIE_{split}_enc.json",
-    ),
-}
-
 
 def _check_dataset(dataset: str) -> None:
     if dataset not in DATASETS:
@@ -641,7 +617,7 @@ def annotation_path(root: str | os.PathLike, dataset: str, split: str) -> Path:
         raise DataError(
             f"data root {root} does not exist; pass the folder holding R2R/, REVERIE/, RxR/"
         )
-    tried = [root / pattern.format(split=split) for pattern in _SPLIT_FILES[dataset]]
+    tried = [root / pattern.format(split=split) for pattern in layout.OUR_ANNOTATIONS[dataset]]
     for cand in tried:
         if cand.is_file():
             return cand

@@ -36,10 +36,11 @@ from pathlib import Path
 import numpy as np
 
 from bevbert_jax.errors import DataError
+from bevbert_jax.world import layout
 
 REFERENCE_IMAGE_SIZE = (640, 480)  # (W, H) of the authors' object boxes
-REFERENCE_FILE = "REVERIE/features/obj.avg.top3.min80_vit_base_patch16_224_imagenet.hdf5"
-SYNTHETIC_FILE = "REVERIE/objects.hdf5"  # what make-world writes
+REFERENCE_FILE = layout.OBJECTS_FILE
+SYNTHETIC_FILE = layout.SYNTHETIC_OBJECTS  # what make-world writes
 
 
 @dataclass(frozen=True)
@@ -315,17 +316,10 @@ def write_h5_objects(
 
 
 def default_path(config) -> Path:
-    """The object file of a config: ``data.objects``, else the first that exists of
-    ``{root}/`` :data:`REFERENCE_FILE` and ``{root}/`` :data:`SYNTHETIC_FILE` (the reference
-    name when neither does, for the message)."""
-    d = config.data
-    if d.get("objects"):
-        return Path(d.objects)
-    root = Path(d.root)
-    for rel in (REFERENCE_FILE, SYNTHETIC_FILE):
-        if (root / rel).is_file():
-            return root / rel
-    return root / REFERENCE_FILE
+    """The object file of a config (:func:`bevbert_jax.world.layout.objects`): the one found,
+    else the first name tried (for the message)."""
+    inp = layout.objects(config)
+    return inp.found or inp.candidates[0]
 
 
 def open_objects(config, path: str | os.PathLike | None = None) -> H5ObjectStore:
