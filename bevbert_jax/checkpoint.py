@@ -472,7 +472,7 @@ def _read_manifest(path: Path) -> dict | None:
     return m if isinstance(m, dict) else None
 
 
-def _check_export_out(out: Path, overwrite: bool) -> None:
+def check_export_out(out: Path, overwrite: bool) -> None:
     if not out.exists():
         return
     if not out.is_dir():
@@ -529,7 +529,7 @@ def export(
       DataError: no checkpoint in the workdir; ``out_dir`` holds something else.
     """
     out = Path(out_dir).absolute()
-    _check_export_out(out, overwrite)
+    check_export_out(out, overwrite)
     if isinstance(source, (str, os.PathLike)):
         directory = checkpoint_dir(source)
         if not _finished_steps(directory):

@@ -23,7 +23,9 @@ def _authors_names() -> set[str]:
 
 def test_round_trip_through_the_cli(tmp_path, capsys):
     cfg = config_lib.load_config("configs/tiny.py", [])
-    params = jax.device_get(bevbert.init_params(bevbert.from_config(cfg), cfg, jax.random.key(7)))
+    shapes = bevbert.param_shapes(bevbert.from_config(cfg), cfg)
+    rng = np.random.default_rng(7)  # values the config's fresh init would not give
+    params = jax.tree.map(lambda s: rng.standard_normal(s.shape).astype(s.dtype), shapes)
     sd = convert.to_torch(params, layout="pretrain")
     # every name is one the authors' pre-training model has (the list was written from their
     # model definition, not from our exporter)

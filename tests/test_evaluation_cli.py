@@ -170,7 +170,9 @@ def test_missing_split_and_annotations(root, tmp_path, capsys):
     assert _run(root, "--predictions", preds, "--dataset", "r2r") == 2
     assert "--split" in capsys.readouterr().err
     assert _run(root, "--predictions", preds, "--dataset", "r2r", "--split", "test") == 2
-    assert "no r2r file for split 'test'" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "test annotations: not found" in err and "R2R/R2R_test.json" in err
+    assert "check-data" in err
 
 
 def test_out_that_is_an_input_is_refused(root, tmp_path, capsys):

@@ -210,7 +210,9 @@ def test_from_config_bad_input(world, tmp_path):
         NavEnv.from_config(_config(world["root"], "model.view_feat_dim=12"))
     with pytest.raises(DataError, match=r"grid_feats are 16-d but model.grid_feat_dim=32"):
         NavEnv.from_config(_config(world["root"], "model.grid_feat_dim=32"))
-    with pytest.raises(DataError, match="does not exist"):
+    with pytest.raises(
+        DataError, match=r"observations: not found \(tried .*none; data.observations"
+    ):
         NavEnv.from_config(_config(world["root"], f"data.observations={tmp_path / 'none'}"))
 
 

@@ -203,7 +203,7 @@ def _references(args, cfg, dataset: str, from_root: str, notes: list[str]) -> Pa
     else:
         ann_root, where = check_data_root(root), from_root
     if ann_root == root:
-        ann = layout.annotations(cfg, args.split, stage="finetune").get()
+        ann = layout.annotations(cfg, args.split, "finetune", READER[dataset]).get()
     else:
         ann = instructions.annotation_path(ann_root, READER[dataset], args.split)
     notes.append(

@@ -16,6 +16,8 @@ config's fresh init, and the report says which. See :mod:`bevbert_jax.convert`.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from bevbert_jax import config_lib
 from bevbert_jax.cli.common import add_config, add_no_progress
 
@@ -45,17 +47,25 @@ def run(args) -> int:
     from bevbert_jax.train.state import load_state_dict  # lazy: start-up
 
     cfg = config_lib.load_config(args.config, args.config_overrides)
+    checkpoint.check_export_out(Path(args.export).absolute(), args.overwrite)  # before any work
     sd = load_state_dict(args.torch_checkpoint, what="--torch-checkpoint")
     model = bevbert.from_config(cfg)
-    fresh = jax.device_get(bevbert.init_params(model, cfg, jax.random.key(int(cfg.seed))))
-    params, report = convert.from_torch(
-        sd,
-        cfg,
-        source=args.source,
-        init_params=fresh,
-        tasks=tuple(model.tasks),
-        checkpoint_fusion_rule=args.checkpoint_fusion_rule,
-    )
+
+    def convert_with(fresh):
+        return convert.from_torch(
+            sd,
+            cfg,
+            source=args.source,
+            init_params=fresh,
+            tasks=tuple(model.tasks),
+            strict=fresh is not None,
+            checkpoint_fusion_rule=args.checkpoint_fusion_rule,
+        )
+
+    params, report = convert_with(None)
+    if report.missing or report.mismatched:  # the fresh init fills the rest (and names a misfit)
+        init = jax.jit(lambda rng: bevbert.init_params(model, cfg, rng))
+        params, report = convert_with(jax.device_get(init(jax.random.key(int(cfg.seed)))))
     out = checkpoint.export({"params": params}, args.export, cfg, step=0, overwrite=args.overwrite)
     print(
         f"{report.source}: {len(report.loaded)} parameters from {args.torch_checkpoint}, "

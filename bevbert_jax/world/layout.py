@@ -149,10 +149,11 @@ _AUGMENTATION = {  # data.augmentation=prevalent in the authors' layout
 }
 
 
-def annotations(cfg, split: str, stage: str | None = None) -> Input:
+def annotations(cfg, split: str, stage: str | None = None, dataset: str | None = None) -> Input:
     """The annotation file of ``split`` (the test split's too) for ``stage`` (default: the
-    config's; scoring asks for ``finetune``'s, the files the benchmarks' ids come from)."""
-    d, dataset = cfg.data, _dataset(cfg)
+    config's; scoring asks for ``finetune``'s, the files the benchmarks' ids come from) and
+    ``dataset`` (default: the config's; ``evaluate --dataset`` names another)."""
+    d, dataset = cfg.data, dataset or _dataset(cfg)
     what = f"{split} annotations"
     if d.annotations:
         p = Path(str(d.annotations).format(split=split))
