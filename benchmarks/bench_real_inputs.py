@@ -99,7 +99,12 @@ def write_root(root: Path, conn: Path, ann: Path, scans: list[str], rng) -> int:
         (root / rel).parent.mkdir(parents=True, exist_ok=True)
         with h5py.File(root / rel, "w") as f:
             for s, vp in vps:
-                x = rng.integers(0, 40, shape) if dtype == np.uint8 else rng.standard_normal(shape)
+                if dtype == np.uint8:
+                    x = rng.integers(0, 40, shape)
+                elif "depth" in rel:  # the authors' depth is normalised to 0..1 (10 m)
+                    x = rng.random(shape)
+                else:
+                    x = rng.standard_normal(shape)
                 f.create_dataset(f"{s}_{vp}", data=x.astype(dtype), compression=comp)
     return len(vps)
 
