@@ -78,6 +78,12 @@ def ensure_observations(cfg, *, progress: bool = True, say: Callable[[str], None
         return
     if layout.observations(cfg).found is None:
         out = layout.observations(cfg).candidates[0]
+        if jax.process_count() > 1:  # processes converting into one folder at once would clash
+            raise DataError(
+                f"{out} is absent: convert the authors' feature files once before a "
+                "multi-process run: bevbert-jax import-features --config CONFIG "
+                f"--config.data.root={cfg.data.root}"
+            )
         say(
             f"converting the authors' feature files into {out} "
             "(once; bevbert-jax import-features does it alone)"

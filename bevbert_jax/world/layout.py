@@ -75,7 +75,8 @@ def is_authors(root: str | Path) -> bool:
     return any((Path(root) / m).is_dir() for m in AUTHORS_MARKERS)
 
 
-def _dataset(cfg) -> str:
+def dataset_of(cfg) -> str:
+    """The dataset whose file names a config reads (the synthetic world's are R2R's)."""
     return "r2r" if str(cfg.data.dataset) == "synthetic" else str(cfg.data.dataset)
 
 
@@ -153,7 +154,7 @@ def annotations(cfg, split: str, stage: str | None = None, dataset: str | None =
     """The annotation file of ``split`` (the test split's too) for ``stage`` (default: the
     config's; scoring asks for ``finetune``'s, the files the benchmarks' ids come from) and
     ``dataset`` (default: the config's; ``evaluate --dataset`` names another)."""
-    d, dataset = cfg.data, dataset or _dataset(cfg)
+    d, dataset = cfg.data, dataset or dataset_of(cfg)
     what = f"{split} annotations"
     if d.annotations:
         p = Path(str(d.annotations).format(split=split))
@@ -182,7 +183,7 @@ def annotations(cfg, split: str, stage: str | None = None, dataset: str | None =
 def augmentation(cfg) -> Input | None:
     """The extra training instructions ``data.augmentation`` asks for (a file, or
     ``prevalent``: the authors' Prevalent file in their layout); None when it asks for none."""
-    d, dataset = cfg.data, _dataset(cfg)
+    d, dataset = cfg.data, dataset_of(cfg)
     if not d.augmentation:
         return None
     what = "augmentation"
@@ -285,7 +286,7 @@ def feature_files(cfg) -> dict[str, Input]:
         return {}
     clip = int(cfg.model.view_feat_dim) == 512
     views = "clip" if clip else "imagenet"
-    grids = ("imagenet", "clip") if _dataset(cfg) == "reverie" else ("clip", "imagenet")
+    grids = ("imagenet", "clip") if dataset_of(cfg) == "reverie" else ("clip", "imagenet")
     how = f"the authors' features: {AUTHORS_README}"
     rows = {
         "view_feats": (

@@ -88,7 +88,7 @@ def survey(cfg, *, with_test: bool = True) -> list[Row]:
     rows += _observation_rows(cfg, wanted)
     if batch.sizes(cfg)["O"]:
         rows.append(_row(layout.objects(cfg)))
-    if layout._dataset(cfg) == "reverie":
+    if layout.dataset_of(cfg) == "reverie":
         rows.append(_row(layout.bboxes(cfg)))
     return rows
 
