@@ -304,3 +304,33 @@ def test_from_the_authors_downloads_to_a_test_submission(tmp_path, capsys):
     }
     for e in test_sub:  # the leaderboard's format: [viewpoint, heading, elevation] from the start
         assert all(len(step) == 3 for step in e["trajectory"])
+
+
+def test_prevalent_augmentation_is_appended_to_the_training_split(tmp_path):
+    from bevbert_jax import config_lib
+    from bevbert_jax.errors import DataError
+    from bevbert_jax.world import inputs
+
+    root = write_authors_root(tmp_path / "d")
+    pm = root / "datasets/R2R/annotations/pretrain_map"
+    lines = (pm / "R2R_train_enc.jsonl").read_text().splitlines()
+    aug = [json.loads(x) | {"instr_id": f"aug{k}_0"} for k, x in enumerate(lines[:5])]
+    (pm / "R2R_prevalent_aug_train_enc.jsonl").write_text(
+        "".join(json.dumps(a) + "\n" for a in aug)
+    )
+    over = [f"data.root={root}", "data.augmentation=prevalent"]
+    cfg = config_lib.load_config("configs/r2r_pretrain.py", over)
+    train = inputs.load_items(cfg, "train")
+    assert len(train) == len(lines) + 5 and [it.instr_id for it in train[-5:]] == [
+        f"aug{k}_0" for k in range(5)
+    ]
+    assert len(inputs.load_items(cfg, "val_seen")) == 12  # validation splits get none
+    (tmp_path / "ours" / "R2R").mkdir(parents=True)  # our layout holds no Prevalent file
+    shutil.copy(
+        root / "datasets/R2R/annotations/R2R_train_enc.json", tmp_path / "ours/R2R/R2R_train.json"
+    )
+    ours = config_lib.load_config(
+        "configs/r2r_pretrain.py", [f"data.root={tmp_path / 'ours'}", over[1]]
+    )
+    with pytest.raises(DataError, match="prevalent names the authors' R2R Prevalent file"):
+        inputs.load_items(ours, "train")

@@ -42,7 +42,6 @@ class Input:
     makes: str
     folder: bool = False
     readers: tuple[str, ...] = ()  # annotations: the reader of each candidate
-    required: bool = True
 
     @property
     def found(self) -> Path | None:
