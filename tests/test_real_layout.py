@@ -147,7 +147,9 @@ def test_check_data_lists_every_input_and_what_makes_the_store(authors_root, cap
     assert "R2R_test_enc.json" in out  # the test split, optional, found
     # val_unseen: 15 paths x 3 instructions on one scan
     assert "45 instructions, 1 scans (pretrain_jsonl)" in out
-    assert "observations" in out and "made" in out and "import-features" in out
+    row = next(ln for ln in out.splitlines() if ln.startswith("observations "))
+    assert row.split()[1] == "made" and row.endswith(str(authors_root / "observations"))
+    assert "made by: bevbert-jax import-features" in out
     assert "[36, 512] float32" in out and f"[12, 14, 14, {GRID}]" in out
 
 
