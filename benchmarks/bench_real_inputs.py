@@ -10,11 +10,13 @@ workers):
 
 1. ``import-features``: viewpoints converted per second; bytes on disk per viewpoint;
 2. reads: viewpoints per second, every field, from the HDF5 files and from our shards;
-3. ``build-maps`` (``r2r_pretrain``: 21 x 21 maps of 0.5 m, kappa 1) over the same paths:
-   records per second reading each store;
-4. the loader (:class:`bevbert_jax.maps.dataset.MapsDataset` samples, the kappa nodes' grid
-   features averaged per cell): samples per second and bytes read per sample from each store
-   (HDF5: the chunks' stored bytes of the datasets it touched; shards: the rows' bytes);
+3. ``build-maps`` (``r2r_pretrain``: 21 x 21 maps of 0.5 m, kappa 1) over the same paths,
+   with the metric map averaged by the loader (``maps.metric_in_records=False``; from each
+   store) and stored in the records (the default): records per second, bytes per record;
+4. the loader (:class:`bevbert_jax.maps.dataset.MapsDataset` samples) over each build:
+   samples per second and bytes read per sample (the record's bytes plus, from the store, the
+   views' and, where the loader averages the map, the kappa nodes' grids and semantics; HDF5:
+   the chunks' stored bytes of the datasets it touched, shards: the rows' bytes);
 5. the model's FLOPs per pre-training sample: XLA's cost analysis of one forward per task at
    the shipped ``r2r_pretrain`` sizes, x 3 for forward + backward, mixed MLM:HSAP:MSI 5:5:1;
 
@@ -64,6 +66,13 @@ FILES = {  # field: (file under the root, shape, dtype, compression)
     "depth": ("img_features/depth_14x14.hdf5", (12, 14, 14), np.float32, None),
     "semantics": ("img_features/semantic_14x14.hdf5", (12, 14, 14), np.uint8, "gzip"),
 }
+
+
+BUILDS = (  # row name, store, maps.metric_in_records
+    ("HDF5, map averaged by the loader", "HDF5", "False"),
+    ("shards, map averaged by the loader", "shards", "False"),
+    ("shards, map stored in the records", "shards", "True"),
+)
 
 
 def pick_scans(conn: Path, want: int) -> list[str]:
@@ -222,19 +231,24 @@ def main() -> None:
         sc = scenes.Scenes(layout.connectivity(cfg).get())
         stored = stored_sizes(root)
         built = {}
-        for name, st in stores.items():
-            out = Path(tmp) / f"maps_{name}"
-            inputs = inputs_lib.Inputs(items, sc, st, dict(observations=str(shards)))
+        for name, st, in_records in BUILDS:
+            bcfg = config_lib.load_config(
+                "r2r_pretrain", {"data.root": str(root), "maps.metric_in_records": in_records}
+            )
+            out = Path(tmp) / f"maps_{name}_{in_records}"
+            inputs = inputs_lib.Inputs(items, sc, stores[st], dict(observations=str(shards)))
             t0 = time.perf_counter()
-            m = build.build_maps(cfg, out, inputs=inputs, progress=False)
+            m = build.build_maps(bcfg, out, inputs=inputs, progress=False)
             rate = m["num_records"] / (time.perf_counter() - t0)
-            built[name] = (out, m, rate)
+            built[name] = (out, m, st)
             per_instr = m["num_records"] / len(items)
+            per_rec = sum(x["payload_bytes"] for x in m["shards"]) / m["num_records"]
             rows.append(
                 (
                     f"build-maps, {name}",
-                    f"{rate:.1f} records/s",
-                    f"R2R train: {R2R_TRAIN_INSTR * per_instr / rate / 3600:.1f} h on one core "
+                    f"{rate:.1f} records/s, {per_rec / 2**20:.3f} MiB/record",
+                    f"R2R train: {R2R_TRAIN_INSTR * per_instr / rate / 3600:.1f} h on one core, "
+                    f"{R2R_TRAIN_INSTR * per_instr * per_rec / 2**30:.1f} GiB "
                     f"(extrapolated; {per_instr:.1f} records per instruction)",
                 )
             )
@@ -257,10 +271,10 @@ def main() -> None:
             ("samples/s to feed", f"H100 {need_h100:.0f}, v5e host {need_v5e:.0f}", "at 40 % MFU")
         )
 
-        for name, st in stores.items():
-            out, m, _ = built[name]
-            counted = Counting(st, stored if name == "HDF5" else None)
+        for name, (out, m, st) in built.items():
+            counted = Counting(stores[st], stored if st == "HDF5" else None)
             ds = dataset.open_maps(out, counted)
+            per_rec = sum(x["payload_bytes"] for x in m["shards"]) / m["num_records"]
             idx = rng.integers(0, len(ds), args.load)
             ds[int(idx[0])]
             counted.bytes = 0
@@ -268,7 +282,7 @@ def main() -> None:
             for i in idx:
                 ds[int(i)]
             rate = len(idx) / (time.perf_counter() - t0)
-            per = counted.bytes / len(idx)
+            per = counted.bytes / len(idx) + per_rec
             rows.append(
                 (
                     f"loader, {name}",

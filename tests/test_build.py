@@ -92,6 +92,15 @@ def built(world, tmp_path_factory):
     return cfg, out, manifest
 
 
+@pytest.fixture(scope="module")
+def built_unfinished(world, tmp_path_factory):
+    """The same build with ``maps.metric_in_records=False``: the loader averages the grids."""
+    out = tmp_path_factory.mktemp("maps_unfinished") / "train"
+    cfg = _config(**{"maps.metric_in_records": "False"})
+    manifest = build.build_maps(cfg, out, inputs=_inputs(world), shard_size=2, progress=False)
+    return cfg, out, manifest
+
+
 def test_plan_shares_records_between_instructions(world):
     plan = build.make_plan(world["items"])
     assert len(plan.paths) == 2 and len(plan.records) == 5
@@ -178,11 +187,14 @@ def test_metric_map_by_hand(built):
     np.testing.assert_array_equal(x["map_nav"], nav)
 
 
-def test_metric_map_matches_direct_build(built, world):
-    # Sample 2: at C (facing east) with kappa = 1 -> nodes C and B: the loader's map (stored
-    # cells + mean per cell) equals metric.build_metric_map on the raw observations.
-    cfg, out, _ = built
+@pytest.mark.parametrize("which", ["built", "built_unfinished"])
+def test_metric_map_matches_direct_build(which, world, request):
+    # Sample 2: at C (facing east) with kappa = 1 -> nodes C and B: the loader's map equals
+    # metric.build_metric_map on the raw observations; a map stored in the records is rounded
+    # once to the grid features' float16, a map averaged by the loader is the float32 mean.
+    cfg, out, _ = request.getfixturevalue(which)
     ds = dataset.open_maps(out)
+    assert ("map_cells" in ds.record(0)) == (which == "built")
     x, meta = ds[2], ds.meta(2)
     assert meta["kappa_vps"] == ["C", "B"]
     obs = world["obs"]
@@ -200,9 +212,36 @@ def test_metric_map_matches_direct_build(built, world):
         height_threshold=0.5,
         semantics=np.stack([obs[("toy", v)]["semantics"] for v in nodes]),
     )
-    np.testing.assert_allclose(x["map_feats"], feats, atol=1e-5)
+    if which == "built":
+        np.testing.assert_allclose(x["map_feats"], feats, rtol=2.0**-11, atol=1e-7)
+        assert not np.array_equal(x["map_feats"], feats)  # the rounding is really there
+    else:
+        np.testing.assert_allclose(x["map_feats"], feats, atol=1e-6)
     np.testing.assert_array_equal(x["map_mask"], counts > 0)
     np.testing.assert_array_equal(x["msi_labels"], labels.astype(np.float32))
+
+
+def test_records_with_the_map_are_the_occupied_cells(built, built_unfinished):
+    # Stored: the occupied cells' float16 features (+ 40 label bits); the point cells stay.
+    (_, out, _), (_, out_u, _) = built, built_unfinished
+    ds, du = dataset.open_maps(out), dataset.open_maps(out_u)
+    for r in range(ds.num_records):
+        rec = ds.record(r)
+        cells = np.asarray(rec["point_cells"]).reshape(-1)
+        occupied = np.unique(cells[cells < 49])
+        np.testing.assert_array_equal(rec["map_cells"], occupied)
+        assert rec["map_cell_feats"].shape == (occupied.size, D)
+        assert rec["map_cell_feats"].dtype == np.float16
+        assert rec["map_cell_labels"].shape == (occupied.size, 5)
+        np.testing.assert_array_equal(du.record(r)["point_cells"], rec["point_cells"])
+    for i in range(len(ds)):
+        a, b = ds[i], du[i]
+        assert a.keys() == b.keys()
+        for k in a:
+            if k == "map_feats":
+                np.testing.assert_allclose(a[k], b[k], rtol=2.0**-11, atol=1e-7)
+            else:
+                np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
 class Interrupt(Exception):
@@ -291,6 +330,24 @@ def test_bad_inputs_name_scan_and_viewpoint(world, tmp_path):
         tmp_path / "nodepth",
         _inputs(world, observations.MemoryStore(no_depth)),
         r"scan toy viewpoint A: .*no depth",
+    )
+    obs = {k: dict(v) for k, v in world["obs"].items()}
+    obs[("toy", "B")]["grid_feats"] = obs[("toy", "B")]["grid_feats"].copy()
+    obs[("toy", "B")]["grid_feats"][0, 10, 3, 0] = np.inf  # lands on the map at C
+    _expect_clean_failure(
+        cfg,
+        tmp_path / "inf",
+        _inputs(world, observations.MemoryStore(obs)),
+        r"scan toy: grid_feats of viewpoints .*B.* hold non-finite values",
+    )
+    for arrays in obs.values():
+        arrays["grid_feats"] = np.zeros((12, 14, 14, D + 1), np.float16)
+    _expect_clean_failure(
+        cfg,
+        tmp_path / "width",
+        _inputs(world, observations.MemoryStore(obs)),
+        r"scan toy viewpoint A: grid_feats has 17 channels, the config expects 16 "
+        r"\(model.grid_feat_dim\)",
     )
     bad = [InstrItem("9_0", "9", "toy", ["A", "C"], 0.0, "", [101, 102])]
     _expect_clean_failure(
@@ -460,7 +517,7 @@ def test_synthetic_world_end_to_end(tmp_path):
             map_scale=cfg.maps.map_scale,
             cell_size=cfg.maps.cell_size,
         )
-        np.testing.assert_allclose(x["map_feats"], feats, atol=1e-4)
+        np.testing.assert_allclose(x["map_feats"], feats, rtol=2.0**-11, atol=1e-6)
         np.testing.assert_array_equal(x["map_mask"], counts > 0)
         assert x["map_mask"].sum() > 10  # a rendered room fills part of the map
 

@@ -211,6 +211,7 @@ BASE_CONFIG = {
     "maps.max_steps": 16,
     "maps.max_views": 37,
     "maps.view_angle_frame": "agent",
+    "maps.metric_in_records": True,
     "mesh.data": -1,
     "mesh.fsdp_min_size": 65536,
     "mesh.model": 1,

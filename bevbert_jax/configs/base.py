@@ -117,6 +117,7 @@ def maps_block(r: Refs) -> ml_collections.ConfigDict:
     p.max_kappa_nodes = 8  # nodes integrated into one metric map (static)
     p.gasa_distances = "full"  # full: scan-graph shortest paths (reference pre-training); partial: agent's observed graph (fine-tuning, online)
     p.view_angle_frame = "agent"  # agent: relative to current heading; world: absolute
+    p.metric_in_records = True  # True: records hold the finished metric map (fast loader); False: the loader averages the grids (~20x smaller records)
     return p
 
 

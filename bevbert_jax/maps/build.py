@@ -12,17 +12,19 @@ What is materialised (the choice, and its sizes)
   Instructions that share a path (R2R has 3 per path) share its *records*: one record per
   (scan, path, start heading, t). A record holds the finished topo-map arrays in compact
   dtypes, unpadded (node tables, 7-d location features, GASA distances, local-action cells,
-  step ids, per-step view directions and candidate types, HSAP targets) and, for the metric
-  map, the egocentric cell of every grid point of the kappa-order nodes (``int16 [k, 12, 14,
-  14]``, ``S * S`` = dropped), computed from depth and poses at build time. Per-viewpoint
-  arrays (view features, grid features, depth, semantics) stay in the observation store,
-  stored once. The loader finishes the map: it reads the ``k`` nodes' grid features and
-  semantics and averages them per cell (:func:`bevbert_jax.maps.metric.mean_by_cell`), and it
-  pads everything to the batch layout of :mod:`bevbert_jax.batch`.
+  step ids, per-step view directions and candidate types, HSAP targets), the egocentric cell of
+  every grid point of the kappa-order nodes (``int16 [k, 12, 14, 14]``, ``S * S`` = dropped),
+  computed from depth and poses, and the finished metric map of its occupied cells: their ids
+  (``map_cells``), the per-cell mean of the grid features (``map_cell_feats``, float32 mean
+  rounded to the grid features' dtype) and the MSI labels as 40 packed bits
+  (``map_cell_labels``). View features stay in the observation store, stored once; the loader
+  scatters the map and pads everything to the batch layout of :mod:`bevbert_jax.batch`.
 
-  The loader, not the builder, finishes the map because a record is a small fraction of a
-  finished ``S * S * Dg`` float16 map and the loader keeps ahead of a training step (the
-  measured sizes and rates: docs/performance.md).
+  The map is finished here because averaging the kappa nodes' grids per sample made the loader
+  too slow to feed an accelerator at the authors' sizes (0.57 MiB per record buys ~2.7x the
+  samples per core: docs/performance.md). ``maps.metric_in_records=False`` keeps records at
+  ~12 KiB and lets the loader average the grids instead, for a dataset whose records would not
+  fit the disk (Prevalent's ~1M instructions).
 
 Layout of a maps folder (one folder per split)
   ``manifest.json`` (format, version, config hash, plan hash, sizes, the sizes the data needs
@@ -173,6 +175,8 @@ class RecordBuilder:
         self.map_scale, self.cell_size = int(p.map_scale), float(p.cell_size)
         self.height = float(p.height_threshold)
         self.kappa, self.max_kappa = int(p.kappa), int(p.max_kappa_nodes)
+        self.finish_map = bool(p.get("metric_in_records", True))
+        self.grid_dim = int(batch.sizes(config)["Dg"])
         self.scenes, self.store, self.store_name = scenes, store, store_name
         # LRU of lifted points: a path's prefixes and neighbouring paths reuse nodes
         self._points: OrderedDict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = OrderedDict()
@@ -238,6 +242,38 @@ class RecordBuilder:
             self._points.popitem(last=False)
         return pts, valid
 
+    def metric_map(self, scan: str, kvps: Sequence[str], cells: np.ndarray) -> dict[str, Any]:
+        """The finished metric map of a record, occupied cells only (module doc)."""
+        s = self.map_scale
+        grids, sems = [], []
+        for vp in kvps:
+            g = self._get(scan, vp, "grid_feats")
+            if g.shape[-1] != self.grid_dim:
+                raise DataError(
+                    f"scan {scan} viewpoint {vp}: grid_feats has {g.shape[-1]} channels, "
+                    f"the config expects {self.grid_dim} (model.grid_feat_dim)"
+                )
+            grids.append(g.reshape(-1, self.grid_dim))
+            if "semantics" in self.store.fields:
+                sems.append(self._get(scan, vp, "semantics").reshape(-1))
+        flat = np.asarray(cells).reshape(-1).astype(np.int64)
+        means, counts = metric.mean_by_cell(np.concatenate(grids), flat, s * s)
+        occupied = np.flatnonzero(counts > 0)
+        feats = means[occupied]
+        if not np.isfinite(feats).all():
+            raise DataError(
+                f"scan {scan}: grid_feats of viewpoints {', '.join(kvps)} hold non-finite "
+                "values that reach the metric map; fix the feature file"
+            )
+        out = {
+            "map_cells": occupied.astype(np.int16),
+            "map_cell_feats": feats.astype(np.result_type(grids[0].dtype, np.float16)),
+        }
+        if sems:
+            labels = metric.semantic_labels(np.concatenate(sems), flat, s * s)
+            out["map_cell_labels"] = np.packbits(labels[occupied], axis=-1)
+        return out
+
     def _check_views(self, scan: str, vp: str) -> None:
         if (scan, vp) not in self._views_ok:
             self._get(scan, vp, "view_feats")
@@ -296,6 +332,7 @@ class RecordBuilder:
             height_threshold=self.height,
             valid=np.stack(valid),
         )
+        finished = self.metric_map(key.scan, kvps, cells) if self.finish_map else {}
         h, e, nav = topo.pano_directions()
         if t + 1 < len(key.path):
             target = topo.slot[key.path[t + 1]]
@@ -307,6 +344,7 @@ class RecordBuilder:
         counts = np.where(w[:, 0] > 0, np.rint(1.0 / np.maximum(w[:, 0], 1e-9)), 0)
         return {
             **obj,
+            **finished,
             "scan": key.scan,
             "vps": walked,
             "kappa_vps": kvps,
@@ -665,7 +703,9 @@ def _write_shard(out: Path, k: int, shard_size: int, plan: Plan, builder, bar, h
     name = SHARD_PATTERN.format(k)
     final, tmp = out / name, out / (name + ".tmp")
     lo, hi = k * shard_size, min((k + 1) * shard_size, len(plan.records))
-    writer = ArrayRecordWriter(str(tmp), "group_size:1")
+    # stored maps barely compress and zstd decoding cost more than the read; cells compress 4x
+    options = "group_size:1,uncompressed" if builder.finish_map else "group_size:1"
+    writer = ArrayRecordWriter(str(tmp), options)
     try:
         nbytes = 0
         for r in range(lo, hi):

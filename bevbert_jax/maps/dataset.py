@@ -1,8 +1,9 @@
 """Reading a built maps folder: :class:`MapsDataset`, a random-access source of finished samples.
 
-``ds[i]`` reads sample ``i``'s record (see :mod:`bevbert_jax.maps.records`), finishes its metric
-map from the observation store (per-cell means of the kappa-order nodes' grid features and
-semantics) and pads everything to the batch layout of :mod:`bevbert_jax.batch`. It is also a
+``ds[i]`` reads sample ``i``'s record (see :mod:`bevbert_jax.maps.records`), scatters the
+metric map it holds (or, for records built with ``maps.metric_in_records=False``, averages the
+kappa-order nodes' grid features and semantics from the observation store), reads the views
+and pads everything to the batch layout of :mod:`bevbert_jax.batch`. It is also a
 grain ``RandomAccessDataSource``. The writer is :mod:`bevbert_jax.maps.build`.
 
 With objects (``model.obj_feat_dim > 0``) it also fills ``obj_feats``, ``obj_angles`` (the
@@ -32,6 +33,7 @@ from bevbert_jax.maps.records import MANIFEST, decode_record
 from bevbert_jax.maps.topo import pano_fields
 from bevbert_jax.world import objects as objects_lib
 from bevbert_jax.world import observations
+from bevbert_jax.world.classes import NUM_CLASSES
 
 
 # ---- reading ----------------------------------------------------------------------------------
@@ -235,7 +237,7 @@ class MapsDataset:
         return ids, np.arange(self.sizes["L"]) < int(self.text_len[instr])
 
     def finish(self, rec: dict[str, Any], target_obj: int | None = None) -> dict[str, np.ndarray]:
-        """Pads a record to the batch layout and finishes its metric map from the store.
+        """Pads a record to the batch layout, with its metric map and the store's views.
 
         ``target_obj``: the instruction's target object id (builds with objects; None or -1:
         none), for ``og_target``.
@@ -286,11 +288,25 @@ class MapsDataset:
         out["node_cell"] = cell
         out["map_nav"] = metric.navigability(cell[cell >= 0], S) > 0  # stop -> centre cell
         out["map_start_loc_fts"] = np.asarray(rec["map_start_loc_fts"], np.float32)
+        if "map_cells" in rec:
+            out.update(_stored_map(rec, S, Dg, s["C"]))
+        else:
+            out.update(self._averaged_map(rec, scan, store))
+        out["hsap_target"] = np.int32(rec["hsap_target"])
+        out["hsap_local_target"] = np.int32(rec["hsap_local_target"])
+        if s.get("O", 0):
+            out.update(self._object_fields(rec, target_obj))
+        return out
+
+    def _averaged_map(self, rec: dict[str, Any], scan: str, store) -> dict[str, np.ndarray]:
+        """``map_feats``, ``map_mask``, ``msi_labels`` averaged from the kappa nodes' grids
+        (records built with ``maps.metric_in_records=False``)."""
+        s = self.sizes
+        S, Dg = s["S"], s["Dg"]
         grids, sems = [], []
+        fields = tuple(f for f in ("grid_feats", "semantics") if f in store.fields)
         for vp in rec["kappa_vps"]:
-            obs = store.get(
-                scan, vp, fields=tuple(f for f in ("grid_feats", "semantics") if f in store.fields)
-            )
+            obs = store.get(scan, vp, fields=fields)
             g = obs["grid_feats"]
             if g.shape[-1] != Dg:
                 raise DataError(
@@ -302,18 +318,15 @@ class MapsDataset:
                 sems.append(np.asarray(obs["semantics"]).reshape(-1))
         cells = np.asarray(rec["point_cells"]).reshape(-1).astype(np.int64)
         means, counts = metric.mean_by_cell(np.concatenate(grids), cells, S * S)
-        out["map_feats"] = means.reshape(S, S, Dg)
-        out["map_mask"] = (counts > 0).reshape(S, S)
         labels = np.zeros((S, S, s["C"]), np.float32)
         if len(sems) == len(grids):
             lab = metric.semantic_labels(np.concatenate(sems), cells, S * S)
             labels[..., : lab.shape[-1]] = lab.reshape(S, S, -1)[..., : s["C"]]
-        out["msi_labels"] = labels
-        out["hsap_target"] = np.int32(rec["hsap_target"])
-        out["hsap_local_target"] = np.int32(rec["hsap_local_target"])
-        if s.get("O", 0):
-            out.update(self._object_fields(rec, target_obj))
-        return out
+        return dict(
+            map_feats=means.reshape(S, S, Dg),
+            map_mask=(counts > 0).reshape(S, S),
+            msi_labels=labels,
+        )
 
     def _object_fields(self, rec: dict[str, Any], target_obj: int | None) -> dict[str, Any]:
         """The object fields of a record (module doc), from the object store."""
@@ -387,6 +400,30 @@ class MapsDataset:
 def _first_line(e: Exception) -> str:
     text = str(e).strip().splitlines()
     return text[0][:200] if text else type(e).__name__
+
+
+def _stored_map(rec: dict[str, Any], S: int, Dg: int, C: int) -> dict[str, np.ndarray]:
+    """``map_feats``, ``map_mask``, ``msi_labels`` scattered from a record's occupied cells."""
+    cells = np.asarray(rec["map_cells"], np.int64)
+    stored = np.asarray(rec["map_cell_feats"])
+    if stored.shape != (cells.size, Dg):
+        raise DataError(
+            f"the record's metric map has shape {stored.shape}, the config expects "
+            f"{(cells.size, Dg)} (model.grid_feat_dim); rebuild the maps with this config"
+        )
+    feats = np.zeros((S * S, Dg), np.float32)
+    feats[cells] = stored
+    mask = np.zeros(S * S, bool)
+    mask[cells] = True
+    labels = np.zeros((S * S, C), np.float32)
+    if "map_cell_labels" in rec:
+        bits = np.unpackbits(np.asarray(rec["map_cell_labels"]), axis=-1)
+        labels[cells, : min(C, NUM_CLASSES)] = bits[:, : min(C, NUM_CLASSES)]
+    return dict(
+        map_feats=feats.reshape(S, S, Dg),
+        map_mask=mask.reshape(S, S),
+        msi_labels=labels.reshape(S, S, C),
+    )
 
 
 def _pad(arr, shape, dtype) -> np.ndarray:
