@@ -397,6 +397,50 @@ def test_grain_source_and_pickle(built):
     np.testing.assert_array_equal(clone[4]["map_feats"], ds[4]["map_feats"])
 
 
+def test_tfds_data_source_reads_the_maps_in_place(built):
+    # The optional TFDS builder (.[tfds], in .[dev] so CI runs this): tfds.data_source gives the
+    # loader's samples, a grain pipeline batches them, and only TFDS's description is written.
+    import grain
+    import tensorflow_datasets as tfds
+
+    from bevbert_jax.maps import tfds_builder
+
+    cfg, out, manifest = built
+    root = out.parent
+    before = {p: p.stat().st_mtime_ns for p in out.iterdir()}
+    src = tfds.data_source("bevbert_maps", split="train", builder_kwargs=dict(maps=str(root)))
+    ds = dataset.open_maps(out)
+    assert len(src) == len(ds) == manifest["num_samples"]
+    for i in (0, len(ds) - 1):
+        a, b = src[i], ds[i]
+        assert a.keys() == b.keys()
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    builder = tfds.builder("bevbert_maps", maps=str(root))
+    assert builder.info.splits["train"].num_examples == manifest["num_samples"]
+    sizes = manifest["sizes"]
+    for name, feature in builder.info.features.items():
+        assert feature.shape == batch.FIELD_BY_NAME[name].shape(sizes), name
+    info = root / tfds_builder.INFO_FOLDER / "bevbert_maps" / "1.0.0"
+    assert sorted(p.name for p in info.iterdir()) == [
+        "dataset_info.json",
+        "features.json",
+        "metadata.json",
+    ]
+    assert {p: p.stat().st_mtime_ns for p in out.iterdir()} == before
+    first = grain.MapDataset.source(src).batch(2)[0]
+    assert first["map_feats"].shape == (2, *ds[0]["map_feats"].shape)
+    np.testing.assert_array_equal(first["node_mask"][1], ds[1]["node_mask"])
+    with pytest.raises(DataError, match=r"has no split 'val_seen' \(built: train\).*build-maps"):
+        builder.as_data_source("val_seen")
+    # a description left by another build of the folder is replaced, not trusted
+    (info / "metadata.json").write_text('{"train": "stale"}')
+    fresh = tfds.builder("bevbert_maps", maps=str(root))
+    assert dict(fresh.info.metadata) == {
+        "train": f"{manifest['config_hash']}:{manifest['plan_hash']}"
+    }
+
+
 def test_show_map_writes_a_png(built, tmp_path):
     from bevbert_jax import main
 
