@@ -138,7 +138,7 @@ class BevbertMaps(tfds.core.DatasetBuilder):
         return MapsDataset(self._maps / name)
 
     def _as_dataset(self, split, decoders=None, read_config=None, shuffle_files=False):
-        raise NotImplementedError(
+        raise DataError(
             "bevbert_maps has no tf.data form (its records are not tf.Example protos); "
             "use tfds.data_source('bevbert_maps', ...) or builder.as_data_source()"
         )
