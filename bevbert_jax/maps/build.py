@@ -21,7 +21,7 @@ What is materialised (the choice, and its sizes)
   scatters the map and pads everything to the batch layout of :mod:`bevbert_jax.batch`.
 
   The map is finished here because averaging the kappa nodes' grids per sample made the loader
-  too slow to feed an accelerator at the authors' sizes (0.57 MiB per record buys ~2.7x the
+  too slow to feed an accelerator at the authors' sizes (0.57 MiB per record buys ~3x the
   samples per core: docs/performance.md). ``maps.metric_in_records=False`` keeps records at
   ~12 KiB and lets the loader average the grids instead, for a dataset whose records would not
   fit the disk (Prevalent's ~1M instructions).
