@@ -96,6 +96,31 @@ def test_h5_reader_refuses_another_layout(tmp_path):
         O.H5ObjectStore(tmp_path / "absent.hdf5", 4, 3)
 
 
+def test_check_data_reads_the_object_file_with_the_models_widths(tmp_path):
+    from bevbert_jax import config_lib
+    from bevbert_jax.world import survey
+
+    path = _write_authors_file(tmp_path / "obj.hdf5")  # 4 feature + 3 class columns
+
+    def row(feat_dim):
+        cfg = config_lib.load_config(
+            "tiny",
+            {
+                "data.objects": str(path),
+                "model.obj_feat_dim": str(feat_dim),
+                "model.obj_prob_size": "3",
+            },
+        )
+        return survey.objects_row(cfg)
+
+    good = row(4)
+    assert good.status == "found" and good.holds == "2 viewpoints with objects"
+    assert good.note == ""
+    bad = row(5)
+    assert bad.note.startswith("bad: ") and "obj_feat_dim=5" in bad.note
+    assert "scanA_vp1" in bad.note  # names the dataset
+
+
 def test_writer_round_trips_through_the_reader(tmp_path):
     arrays = dict(
         ids=np.array([5, 9]),

@@ -214,6 +214,10 @@ class H5ObjectStore(ObjectStore):
     def describe(self) -> dict:
         return {**super().describe(), "objects_bytes": self.file.stat().st_size}
 
+    def keys(self) -> list[tuple[str, str]]:
+        """``(scan, viewpoint)`` of every viewpoint with objects (a dataset in the file)."""
+        return [tuple(k.split("_", 1)) for k in self._h5() if "_" in k]
+
     def get(self, scan: str, vp: str) -> Objects:
         h5 = self._h5()
         key = f"{scan}_{vp}"

@@ -12,6 +12,7 @@ from pathlib import Path
 from bevbert_jax import batch
 from bevbert_jax.errors import DataError
 from bevbert_jax.world import instructions, layout, observations, scenes
+from bevbert_jax.world import objects as objects_lib
 
 
 @dataclasses.dataclass
@@ -87,10 +88,32 @@ def survey(cfg, *, with_test: bool = True) -> list[Row]:
         wanted = {s: set(graphs[s].ids) for s in wanted if s in graphs}
     rows += _observation_rows(cfg, wanted)
     if batch.sizes(cfg)["O"]:
-        rows.append(_row(layout.objects(cfg)))
+        rows.append(objects_row(cfg))
     if layout.dataset_of(cfg) == "reverie":
         rows.append(_row(layout.bboxes(cfg)))
     return rows
+
+
+def objects_row(cfg) -> Row:
+    """The object-feature file's row: viewpoints with objects, and its first dataset read with
+    the model's widths (``model.obj_feat_dim`` + ``model.obj_prob_size`` columns)."""
+    inp = layout.objects(cfg)
+    r = _row(inp)
+    if inp.found is None:
+        return r
+    store = objects_lib.H5ObjectStore(
+        inp.found, int(cfg.model.obj_feat_dim), int(cfg.model.obj_prob_size)
+    )
+    try:
+        keys = store.keys()
+        r.holds = f"{len(keys)} viewpoints with objects"
+        if keys:
+            store.get(*keys[0])
+    except DataError as e:
+        r.note = f"bad: {e}"
+    finally:
+        store.close()
+    return r
 
 
 def _look_at_annotations(r: Row, inp: layout.Input, graphs, wanted: dict) -> None:
