@@ -190,8 +190,8 @@ def test_metric_map_by_hand(built):
 @pytest.mark.parametrize("which", ["built", "built_unfinished"])
 def test_metric_map_matches_direct_build(which, world, request):
     # Sample 2: at C (facing east) with kappa = 1 -> nodes C and B: the loader's map equals
-    # metric.build_metric_map on the raw observations; a map stored in the records is rounded
-    # once to the grid features' float16, a map averaged by the loader is the float32 mean.
+    # metric.build_metric_map on the raw observations, whether the records hold the map or the
+    # loader averages the grids.
     cfg, out, _ = request.getfixturevalue(which)
     ds = dataset.open_maps(out)
     assert ("map_cells" in ds.record(0)) == (which == "built")
@@ -212,17 +212,14 @@ def test_metric_map_matches_direct_build(which, world, request):
         height_threshold=0.5,
         semantics=np.stack([obs[("toy", v)]["semantics"] for v in nodes]),
     )
-    if which == "built":
-        np.testing.assert_allclose(x["map_feats"], feats, rtol=2.0**-11, atol=1e-7)
-        assert not np.array_equal(x["map_feats"], feats)  # the rounding is really there
-    else:
-        np.testing.assert_allclose(x["map_feats"], feats, atol=1e-6)
+    np.testing.assert_allclose(x["map_feats"], feats, atol=1e-6)
     np.testing.assert_array_equal(x["map_mask"], counts > 0)
     np.testing.assert_array_equal(x["msi_labels"], labels.astype(np.float32))
 
 
 def test_records_with_the_map_are_the_occupied_cells(built, built_unfinished):
-    # Stored: the occupied cells' float16 features (+ 40 label bits); the point cells stay.
+    # Stored: the occupied cells' float32 means (+ 40 label bits); the point cells stay; the
+    # samples are the loader's own averages, bit for bit.
     (_, out, _), (_, out_u, _) = built, built_unfinished
     ds, du = dataset.open_maps(out), dataset.open_maps(out_u)
     for r in range(ds.num_records):
@@ -231,17 +228,14 @@ def test_records_with_the_map_are_the_occupied_cells(built, built_unfinished):
         occupied = np.unique(cells[cells < 49])
         np.testing.assert_array_equal(rec["map_cells"], occupied)
         assert rec["map_cell_feats"].shape == (occupied.size, D)
-        assert rec["map_cell_feats"].dtype == np.float16
+        assert rec["map_cell_feats"].dtype == np.float32
         assert rec["map_cell_labels"].shape == (occupied.size, 5)
         np.testing.assert_array_equal(du.record(r)["point_cells"], rec["point_cells"])
     for i in range(len(ds)):
         a, b = ds[i], du[i]
         assert a.keys() == b.keys()
         for k in a:
-            if k == "map_feats":
-                np.testing.assert_allclose(a[k], b[k], rtol=2.0**-11, atol=1e-7)
-            else:
-                np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
 class Interrupt(Exception):
@@ -561,7 +555,7 @@ def test_synthetic_world_end_to_end(tmp_path):
             map_scale=cfg.maps.map_scale,
             cell_size=cfg.maps.cell_size,
         )
-        np.testing.assert_allclose(x["map_feats"], feats, rtol=2.0**-11, atol=1e-6)
+        np.testing.assert_allclose(x["map_feats"], feats, atol=1e-4)
         np.testing.assert_array_equal(x["map_mask"], counts > 0)
         assert x["map_mask"].sum() > 10  # a rendered room fills part of the map
 

@@ -15,13 +15,13 @@ What is materialised (the choice, and its sizes)
   step ids, per-step view directions and candidate types, HSAP targets), the egocentric cell of
   every grid point of the kappa-order nodes (``int16 [k, 12, 14, 14]``, ``S * S`` = dropped),
   computed from depth and poses, and the finished metric map of its occupied cells: their ids
-  (``map_cells``), the per-cell mean of the grid features (``map_cell_feats``, float32 mean
-  rounded to the grid features' dtype) and the MSI labels as 40 packed bits
+  (``map_cells``), the per-cell mean of the grid features (``map_cell_feats``, float32, so a
+  sample is the one the loader averaged before maps held it) and the MSI labels as 40 packed bits
   (``map_cell_labels``). View features stay in the observation store, stored once; the loader
   scatters the map and pads everything to the batch layout of :mod:`bevbert_jax.batch`.
 
   The map is finished here because averaging the kappa nodes' grids per sample made the loader
-  too slow to feed an accelerator at the authors' sizes (0.57 MiB per record buys ~3x the
+  too slow to feed an accelerator at the authors' sizes (1.1 MiB per record buys ~3x the
   samples per core: docs/performance.md). ``maps.metric_in_records=False`` keeps records at
   ~12 KiB and lets the loader average the grids instead, for a dataset whose records would not
   fit the disk (Prevalent's ~1M instructions).
@@ -267,7 +267,7 @@ class RecordBuilder:
             )
         out = {
             "map_cells": occupied.astype(np.int16),
-            "map_cell_feats": feats.astype(np.result_type(grids[0].dtype, np.float16)),
+            "map_cell_feats": feats,  # float32: exactly the means the loader used to compute
         }
         if sems:
             labels = metric.semantic_labels(np.concatenate(sems), flat, s * s)
