@@ -433,6 +433,14 @@ def test_tfds_data_source_reads_the_maps_in_place(built):
     assert dict(fresh.info.metadata) == {
         "train": f"{manifest['config_hash']}:{manifest['plan_hash']}"
     }
+    # ... but a stale folder holding a file that is not TFDS's description is left alone
+    assert not info.exists()  # the stale description went; tfds.builder does not prepare
+    info.mkdir(parents=True)
+    (info / "metadata.json").write_text('{"train": "stale"}')
+    (info / "notes.txt").write_text("mine")
+    with pytest.raises(DataError, match=r"holds files .*notes.txt"):
+        tfds.builder("bevbert_maps", maps=str(root))
+    assert (info / "notes.txt").read_text() == "mine"
 
 
 def test_show_map_writes_a_png(built, tmp_path):

@@ -38,6 +38,7 @@ except ImportError as e:  # optional: tfds
     ) from e
 
 INFO_FOLDER = "tfds"  # under the maps folder: TFDS's description of the dataset, nothing else
+DESCRIPTION = ("dataset_info.json", "features.json", "metadata.json")  # all that is written there
 
 
 def _splits(maps: Path) -> dict[str, dict[str, Any]]:
@@ -90,6 +91,13 @@ class BevbertMaps(tfds.core.DatasetBuilder):
             except (ValueError, OSError):
                 fresh = False
             if not fresh:
+                extra = sorted(p.name for p in folder.iterdir() if p.name not in DESCRIPTION)
+                if extra:
+                    raise DataError(
+                        f"{folder} describes another build of {self._maps} and holds files "
+                        f"TFDS's description does not ({', '.join(extra)}); move them or "
+                        "pass data_dir= elsewhere"
+                    )
                 shutil.rmtree(folder)
 
     def _info(self) -> tfds.core.DatasetInfo:
