@@ -165,6 +165,7 @@ BASE_CONFIG = {
     "agent.max_steps": 15,
     "agent.og_weight": 1.0,
     "agent.stop_at_best": True,
+    "agent.oracle_stop": True,
     "agent.student": "sample",
     "agent.teacher_weight": 0.2,
     "batch_size": 8,

@@ -67,6 +67,19 @@ def test_goal_target_by_hand(grid):
     assert goal_target(at_a, grid, "F", _mask(0, 5, 6, 7)) == STOP
 
 
+def test_goal_target_past_the_goal(grid):
+    """Walked A -> B -> C past the goal B: the plain label leads on toward the goal's
+    neighbours (B is visited, not choosable), ``past_goal_stop`` says stop there."""
+    at_c = _topo(grid, ["A", "B", "C"])
+    ok = ~np.isin(np.arange(N), [at_c.slot[v] for v in "ABC"]) & (np.arange(N) < at_c.num_nodes)
+    # from C, goal B: D 6 + 4, E 4 + 2, F 2 + 4 -> tie E / F -> the lower slot
+    want = min(at_c.slot["E"], at_c.slot["F"])
+    assert goal_target(at_c, grid, "B", ok) == want
+    assert goal_target(at_c, grid, "B", ok, past_goal_stop=True) == STOP
+    # a goal not yet visited is unchanged by the flag: at C, goal E -> E
+    assert goal_target(at_c, grid, "E", ok, past_goal_stop=True) == at_c.slot["E"]
+
+
 def test_ndtw_by_hand(grid):
     ref = ["A", "B", "C", "F"]  # |R| = 4, threshold 3 m: nDTW = exp(-DTW / 12)
     got = ndtw(grid, [["A"], ["A", "B"], ["A", "D"], ref, ["A", "A", "B", "C", "F"]], ref)

@@ -15,6 +15,7 @@ What is checked, each against an independent computation:
 from __future__ import annotations
 
 import collections
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -441,3 +442,40 @@ def test_a_metric_only_agent_rolls_out_on_its_local_action_space(nav):
     assert choosable.any(axis=-1).all()
     assert not (choosable & ~in_map).any()
     assert (rec.host["node_mask"][taken] & ~in_map).any()  # nodes it could not choose
+
+
+def test_oracle_stop_ends_sampled_walks_on_the_goal_and_off_labels_the_walk_past(nav, monkeypatch):
+    """``agent.oracle_stop`` (the reference): a sampled training walk that reaches its goal
+    ends there. Off, walks go on past the goal, and every decision on or past it is labelled
+    stop (the stop_at_best agent goes back); before the goal, labels are unchanged."""
+    from bevbert_jax.maps.topo import STOP
+
+    policy, params, env = nav["policy"], nav["params"], nav["env"]
+    B = int(nav["cfg"].batch_size)
+    # goals one edge from the start: a random policy reaches (and passes) them often
+    eps = [dataclasses.replace(e, path=tuple(e.path[:2])) for e in nav["eps"][: 6 * B]]
+    seen = collections.Counter()
+    for oracle in (True, False):
+        cfg = config_lib.from_json_dict(config_lib.to_json_dict(nav["cfg"]))
+        cfg.agent.oracle_stop = oracle
+        monkeypatch.setattr(policy, "cfg", cfg)
+        for k in range(0, len(eps), B):
+            chunk = eps[k : k + B]
+            rngs = [np.random.default_rng(100 + k + j) for j in range(len(chunk))]
+            logs, rec = rollout_lib.rollout(
+                policy, params, env, chunk, mode="sample", rng=rngs, record=True
+            )
+            for i, (ep, log) in enumerate(zip(chunk, logs)):
+                dec = log["decisions"]
+                at = [t for t, v in enumerate(dec) if v == ep.goal]
+                labels = rec.host["target"][i, : len(dec)]
+                if oracle:
+                    assert at in ([], [len(dec) - 1]), (dec, ep.goal)
+                    seen["oracle_reached"] += bool(at)
+                    continue
+                if at:
+                    assert (labels[at[0] :] == STOP).all(), (dec, labels)
+                    seen["walked_past"] += at[0] < len(dec) - 1
+                assert (labels[: at[0] if at else len(dec)] != STOP).all() or not at
+    # the sampling reached goals with the oracle, and walked past one without it
+    assert seen["oracle_reached"] > 0 and seen["walked_past"] > 0, seen

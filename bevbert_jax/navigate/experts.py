@@ -35,7 +35,9 @@ def _slots(topo: TopoMap, choosable: np.ndarray) -> list[int]:
     return [s for s in range(1, n) if c[s]]
 
 
-def goal_target(topo: TopoMap, graph: NavGraph, goal: str, choosable: np.ndarray) -> int:
+def goal_target(
+    topo: TopoMap, graph: NavGraph, goal: str, choosable: np.ndarray, past_goal_stop: bool = False
+) -> int:
     """The goal-oriented pseudo label (R2R / REVERIE).
 
     Args:
@@ -43,13 +45,18 @@ def goal_target(topo: TopoMap, graph: NavGraph, goal: str, choosable: np.ndarray
       graph: the scan's navigation graph (distances in metres).
       goal: the goal viewpoint (the expert path's last).
       choosable: bool ``[max_nodes]`` over slots (slot 0 = stop).
+      past_goal_stop: stop too once the goal is a visited node (a walk past it): an agent that
+        ends at its visited node of highest stop probability (``agent.stop_at_best``) goes back.
 
     Returns:
-      0 (stop) on the goal; else the choosable non-stop slot ``s`` minimising
-      ``d(current, vps[s]) + d(vps[s], goal)`` (ties: lowest slot); 0 when there is none.
+      0 (stop) on the goal (or past it, with ``past_goal_stop``); else the choosable non-stop
+      slot ``s`` minimising ``d(current, vps[s]) + d(vps[s], goal)`` (ties: lowest slot); 0
+      when there is none.
     """
     cur = topo.current_viewpoint
     if cur == goal:
+        return STOP
+    if past_goal_stop and topo.slot.get(goal) in set(topo.visited()):
         return STOP
     slots = _slots(topo, choosable)
     if not slots:

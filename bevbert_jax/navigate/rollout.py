@@ -10,7 +10,9 @@ shortest path on the agent's graph (:meth:`TopoMap.plan`). An episode ends when 
 stop node, when only the stop node is left to choose (everything seen was visited) or after
 ``agent.max_steps`` decisions; a training rollout (``teacher`` / ``sample``) also ends when the
 agent stands on the goal, whatever it chose (the reference's rule: its label there is stop, and
-no label then teaches walking past the goal); with ``agent.stop_at_best`` (the reference's
+no label then teaches walking past the goal; ``agent.oracle_stop=False`` lets a sampled walk go
+past, and past it the goal-oriented label is stop when ``agent.stop_at_best`` would take the
+agent back); with ``agent.stop_at_best`` (the reference's
 behaviour) it then moves to the visited node with the highest stop probability. Finished
 episodes leave the policy step's batch.
 
@@ -362,7 +364,9 @@ def _label(r: _Running, t: int, ok: np.ndarray, st: _Settings) -> int:
         walked = [s[0] for s in r.trajectory]
         label = experts.fidelity_target(r.topo, r.graph, walked, r.ep.path, ok)
     elif label < 0:
-        label = experts.goal_target(r.topo, r.graph, r.ep.goal, ok)
+        # past the goal (only without the oracle stop), stopping sends a stop_at_best agent back
+        past = not st.cfg.agent.oracle_stop and bool(st.cfg.agent.stop_at_best)
+        label = experts.goal_target(r.topo, r.graph, r.ep.goal, ok, past_goal_stop=past)
     return int(label)
 
 
@@ -396,9 +400,10 @@ def _act(env, run, active, t: int, out, labels, masks, seen_logits, st: _Setting
         else:
             action = int(np.argmax(out["fused_logits"][j]))
         only_stop = int(masks[i].sum()) <= 1
-        # training rollouts end on the goal whatever the action (the reference's oracle stop;
-        # the label there is stop), so no label teaches walking past it
-        at_goal = st.mode != "argmax" and len(r.ep.path) > 1 and r.vp == r.ep.goal
+        # the reference's oracle stop: a training rollout ends on the goal whatever the action
+        # (the label there is stop), so no label teaches walking past it; off, the walk goes on
+        oracle = st.mode == "teacher" or bool(st.cfg.agent.oracle_stop)
+        at_goal = oracle and st.mode != "argmax" and len(r.ep.path) > 1 and r.vp == r.ep.goal
         if at_goal:
             action = STOP
         if action == STOP or t == max_steps - 1 or only_stop:
