@@ -243,7 +243,17 @@ def test_mlm_decoder_is_tied_to_word_embeddings(tiny):
     x = 0.5 * x * (1 + np.vectorize(math.erf)(x / math.sqrt(2)))
     x = (x - x.mean(-1, keepdims=True)) / np.sqrt(x.var(-1, keepdims=True) + 1e-12)
     x = x * np.asarray(hp["ln"]["scale"]) + np.asarray(hp["ln"]["bias"])
-    np.testing.assert_allclose(got, x @ emb.T + np.asarray(hp["bias"]), rtol=1e-4, atol=1e-4)
+    want = x @ emb.T + np.asarray(hp["bias"])
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+    # a subset of the vocabulary: those columns of the numpy logits, in the ids' order
+    ids = np.array([1037, 5, 30521, 2000])
+    bias = np.random.default_rng(2).standard_normal(emb.shape[0]).astype(np.float32)
+    hb = dict(hp, bias=jnp.asarray(bias))  # a bias that is not zero, as after training
+    sub = head.apply(
+        {"params": hb}, jnp.asarray(h), lambda x: x @ emb[ids].T, vocab_ids=jnp.asarray(ids)
+    )
+    want = want - np.asarray(hp["bias"]) + bias
+    np.testing.assert_allclose(sub, want[:, ids], rtol=1e-4, atol=1e-4)
     # and inside the model: changing the embedding table changes the MLM logits
     b = tiny["batch"]
     p2 = jax.tree_util.tree_map(lambda a: a, p)

@@ -37,11 +37,17 @@ class MLMHead(nn.Module):
     kernels: str = "cpu"  # layers.KERNELS
 
     @nn.compact
-    def __call__(self, h: jax.Array, attend) -> jax.Array:
-        """Hidden states [..., D] at masked positions -> vocabulary logits [..., vocab] float32."""
+    def __call__(self, h: jax.Array, attend, vocab_ids: jax.Array | None = None) -> jax.Array:
+        """Hidden states [..., D] at masked positions -> vocabulary logits [..., vocab] float32.
+
+        ``vocab_ids`` [K]: the logits of those tokens only, [..., K] (``attend`` then maps to
+        those K, e.g. the word embeddings' rows ``vocab_ids``): a corpus's word pieces.
+        """
         h = gelu(Dense(self.hidden, self.dtype, name="transform", kernels=self.kernels)(h))
         h = layer_norm(self.eps, self.dtype, "ln")(h)
         bias = self.param("bias", nn.initializers.zeros, (self.vocab_size,), jnp.float32)
+        if vocab_ids is not None:
+            bias = bias[vocab_ids]
         return attend(h).astype(jnp.float32) + bias
 
 
