@@ -79,16 +79,16 @@ def main(argv=None) -> int:
     P = args.max_predictions or builder.sizes["P"]
     opt = tx.init(params)
 
-    corpus = np.unique(np.concatenate([text[i, : text_len[i]] for i in range(len(text))]))
-    vocab = jnp.asarray(corpus) if args.corpus_vocab else None
-    # a label's column among the scored tokens (all of them, or the corpus's)
-    column = np.zeros(int(cfg.model.vocab_size), np.int32)
-    column[corpus] = np.arange(len(corpus))
-    words = np.setdiff1d(corpus, special)  # the corpus's random replacements
     V = int(cfg.model.vocab_size)
-    word_range = (V, V + len(words)) if args.corpus_vocab else builder.word_range
-    if not args.corpus_vocab:
-        column = np.arange(V, dtype=np.int32)
+    corpus = np.unique(np.concatenate([text[i, : text_len[i]] for i in range(len(text))]))
+    words = np.setdiff1d(corpus, special)  # the corpus's random replacements
+    if args.corpus_vocab:
+        vocab = jnp.asarray(corpus)
+        column = np.zeros(V, np.int32)  # a label's column among the corpus's tokens
+        column[corpus] = np.arange(len(corpus))
+        word_range = (V, V + len(words))  # drawn past the vocabulary, mapped onto words below
+    else:
+        vocab, column, word_range = None, np.arange(V, dtype=np.int32), builder.word_range
 
     def text_mlm(m, ids, mask, pos):  # the text encoder and the MLM head, nothing else
         h = jnp.take_along_axis(m.encode_text(ids, mask, True), pos[..., None], axis=1)

@@ -265,7 +265,7 @@ def agent_block() -> ml_collections.ConfigDict:
     a.teacher_weight = 0.2  # loss weight of the teacher-forcing rollout (RxR 0.8)
     a.student = "sample"  # student forcing: sample | argmax the fused scores
     a.stop_at_best = True  # end at the visited node with the highest stop probability
-    a.oracle_stop = True  # a sampled training episode ends on the goal (the reference); False: it may walk past and is labelled back
+    a.oracle_stop = True  # a sampled training episode ends on the goal (the reference); False: it may walk past, labelled stop there
     a.og_weight = 1.0  # REVERIE object-grounding loss weight
     a.eval_episodes = 0  # episodes scored per split during fine-tuning (0: all)
     a.blind = False  # instruction-blind baseline: every instruction is just [CLS] [SEP]
