@@ -60,7 +60,9 @@ def main(argv=None) -> int:
 
     try:
         cfg = config_lib.load_config(args.config, {"data.root": args.data_root, "seed": args.seed})
-        checkpoint.check_export_out(Path(args.out).absolute(), False)
+        out = Path(args.out).absolute()
+        if out.exists() and any(out.iterdir()):
+            raise DataError(f"{out} is not empty; choose another --out (nothing was written)")
         ds = open_maps(inputs.data_paths(cfg)["maps"] / "train")
     except (DataError, ConfigError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -138,7 +140,7 @@ def main(argv=None) -> int:
                 f"{time.time() - t0:.0f} s",
                 flush=True,
             )
-    out = checkpoint.export(types.SimpleNamespace(params=params), args.out, cfg, step=args.steps)
+    out = checkpoint.export(types.SimpleNamespace(params=params), out, cfg, step=args.steps)
     print(f"{args.steps} steps in {time.time() - t0:.0f} s; export -> {out}")
     return 0
 
