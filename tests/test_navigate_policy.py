@@ -475,7 +475,7 @@ def test_oracle_stop_ends_sampled_walks_on_the_goal_and_off_labels_the_walk_past
                     continue
                 if at:
                     assert (labels[at[0] :] == STOP).all(), (dec, labels)
+                    assert (labels[: at[0]] != STOP).all(), (dec, labels)
                     seen["walked_past"] += at[0] < len(dec) - 1
-                assert (labels[: at[0] if at else len(dec)] != STOP).all() or not at
     # the sampling reached goals with the oracle, and walked past one without it
     assert seen["oracle_reached"] > 0 and seen["walked_past"] > 0, seen
