@@ -1,0 +1,183 @@
+"""Skybox conventions and the renderer, against directions and depths computed independently."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from bevbert_jax import geometry
+from bevbert_jax.errors import DataError
+from bevbert_jax.features import render, skybox
+from tests.conftest import SHARED_DATA
+
+# a level Matterport-like pose camera looking along heading 40 degrees (x right, y down, z forward)
+H0 = math.radians(40.0)
+FWD = np.array([math.sin(H0), math.cos(H0), 0.0])
+RIGHT = np.array([math.cos(H0), -math.sin(H0), 0.0])
+DOWN = np.array([0.0, 0.0, -1.0])
+POSE_R = np.stack([RIGHT, DOWN, FWD], 1)  # columns: the camera axes in the world
+
+
+def _face_pixel_dirs(rotation, size):
+    """Unit world direction through each face pixel centre [6, S, S, 3], from the face names:
+    up/forward/right/behind/left/down of the pose camera, up face's bottom edge on face 1."""
+    right, down, fwd = (rotation[:, i] for i in range(3))
+    frames = [  # (image right, image down, look) in the world
+        (right, fwd, -down),  # up: bottom edge toward forward
+        (right, down, fwd),
+        (-fwd, down, right),
+        (-right, down, -fwd),
+        (fwd, down, -right),
+        (right, -fwd, down),  # down: top edge toward forward
+    ]
+    t = (np.arange(size) + 0.5) / size * 2 - 1
+    out = []
+    for r, d, look in frames:
+        v = look + t[None, :, None] * r + t[:, None, None] * d
+        out.append(v / np.linalg.norm(v, axis=-1, keepdims=True))
+    return np.stack(out)
+
+
+def _pixel_dirs(spec):
+    """Unit world ray of each rendered pixel, from headings/elevations and the pinhole model."""
+    f = (spec.height / 2) / math.tan(math.radians(spec.vfov) / 2)
+    out = []
+    for v in spec.views:
+        h, e = geometry.view_heading(v), geometry.view_elevation(v)
+        fwd = geometry.direction(h, e)
+        right = np.array([math.cos(h), -math.sin(h), 0.0])
+        up = np.cross(right, fwd)
+        xs = (np.arange(spec.width) + 0.5 - spec.width / 2) / f
+        ys = (np.arange(spec.height) + 0.5 - spec.height / 2) / f
+        d = fwd + xs[None, :, None] * right - ys[:, None, None] * up
+        out.append(d / np.linalg.norm(d, axis=-1, keepdims=True))
+    return np.stack(out)
+
+
+def test_face_frames_look_where_the_simulator_puts_them():
+    fr = skybox.face_frames(POSE_R)
+    np.testing.assert_allclose(fr[0, 2], [0, 0, 1], atol=1e-12)  # up
+    np.testing.assert_allclose(fr[5, 2], [0, 0, -1], atol=1e-12)  # down
+    heads = np.degrees(geometry.heading_of(fr[1:5, 2]))
+    np.testing.assert_allclose(heads, [40, 130, 220, 310], atol=1e-9)  # turning right
+    for f in range(6):  # each face is a proper photo: right x down = look
+        np.testing.assert_allclose(np.cross(fr[f, 0], fr[f, 1]), fr[f, 2], atol=1e-12)
+    np.testing.assert_allclose(fr[0, 1], fr[1, 2], atol=1e-12)  # up face's bottom meets face 1
+    np.testing.assert_allclose(fr[5, 1], -fr[1, 2], atol=1e-12)  # down face's top meets face 1
+
+
+@pytest.mark.skipif(
+    not (SHARED_DATA / "matterport" / "connectivity").is_dir(),
+    reason="../shared/data/matterport/connectivity (real poses) is not on this machine",
+)
+def test_real_poses_give_level_side_faces():
+    conn = SHARED_DATA / "matterport" / "connectivity"
+    for scan in ("17DRP5sb8fy", "2azQ1b91cZZ"):
+        for vp in json.loads((conn / f"{scan}_connectivity.json").read_text()):
+            fr = skybox.face_frames(skybox.pose_rotation(vp["pose"]))
+            assert fr[0, 2, 2] > 0.95 and fr[5, 2, 2] < -0.95, vp["image_id"]
+            assert np.all(np.abs(fr[1:5, 2, 2]) < 0.2), vp["image_id"]
+
+
+def test_views_read_the_faces_in_every_direction_and_across_seams():
+    """Faces painted with their own pixel directions: every rendered pixel shows its ray."""
+    size = 48
+    faces = _face_pixel_dirs(POSE_R, size).astype(np.float32)
+    spec = render.ViewSpec(24, 32, 60.0, tuple(range(36)))
+    got = np.asarray(render.render_rgb(faces, POSE_R, spec))
+    want = _pixel_dirs(spec)
+    got = got / np.linalg.norm(got, axis=-1, keepdims=True)
+    ang = np.degrees(np.arccos(np.clip((got * want).sum(-1), -1, 1)))
+    assert ang.max() < 0.5, ang.max()  # bilinear on a smooth field: far below a pixel (1.9 deg)
+    up = render.ViewSpec(16, 16, 120.0, (24, 30))  # wide views over the up face's seams
+    got = np.asarray(render.render_rgb(faces, POSE_R, up))
+    got = got / np.linalg.norm(got, axis=-1, keepdims=True)
+    ang = np.degrees(np.arccos(np.clip((got * _pixel_dirs(up)).sum(-1), -1, 1)))
+    assert ang.max() < 0.5, ang.max()
+
+
+def test_a_marker_appears_in_the_view_that_looks_at_it():
+    size = 64
+    dirs = _face_pixel_dirs(POSE_R, size)
+    target = geometry.direction(math.radians(150.0), math.radians(30.0))  # view 2 * 12 + 5
+    faces = np.where((dirs @ target > math.cos(math.radians(4.0)))[..., None], 255.0, 0.0)
+    faces = np.concatenate([faces, np.zeros_like(faces)], -1).astype(np.float32)  # 2 channels
+    got = np.asarray(
+        render.render_rgb(faces, POSE_R, render.GRID_VIEWS._replace(views=tuple(range(36))))
+    )
+    assert got.shape == (36, 224, 224, 2)
+    centre = got[:, 111:113, 111:113, 0].min((1, 2))
+    assert centre[29] > 254.9 and np.delete(centre, 29).max() == 0.0
+    rows, cols = np.nonzero(got[29, ..., 0] > 128)
+    assert abs(rows.mean() - 111.5) < 1.0 and abs(cols.mean() - 111.5) < 1.0
+    rows, cols = np.nonzero(got[17, ..., 0] > 128)  # same heading, horizon: above the centre
+    assert rows.mean() < 60 and abs(cols.mean() - 111.5) < 1.0
+    rows, cols = np.nonzero(got[28, ..., 0] > 128)  # 30 degrees to its left: right of centre
+    assert cols.mean() > 160 and abs(rows.mean() - 111.5) < 30
+    assert got[..., 1].max() == 0.0
+
+
+def _room_depth(dirs, half):
+    """Euclidean distance along unit directions to the walls of an axis-aligned box room."""
+    t = np.full(dirs.shape[:-1], np.inf)
+    for a in range(3):
+        with np.errstate(divide="ignore"):
+            ta = np.where(dirs[..., a] > 0, half[a][1], half[a][0]) / np.abs(dirs[..., a])
+        t = np.minimum(t, ta)
+    return t
+
+
+def test_depth_is_planar_metres_of_the_room_and_pools_over_known_pixels():
+    size = 256
+    half = [(2.0, 3.0), (1.5, 4.0), (1.4, 1.1)]  # -x +x, -y +y, -z +z distances to the walls
+    faces = _room_depth(_face_pixel_dirs(POSE_R, size), half).astype(np.float32)
+    faces[1, :8, :8] = 0.0  # a hole
+    spec = render.GRID_VIEWS
+    got = np.asarray(render.render_depth(faces, POSE_R, spec))
+    dirs = _pixel_dirs(spec)
+    axis = geometry.direction(geometry.view_heading(np.asarray(spec.views)), 0.0)
+    want = _room_depth(dirs, half) * np.einsum("vhwc,vc->vhw", dirs, axis)
+    ok = got > 0
+    assert ok.mean() > 0.99
+    rel = np.abs(got[ok] - want[ok]) / want[ok]
+    assert np.median(rel) < 0.005 and np.quantile(rel, 0.99) < 0.05
+    pooled = np.asarray(render.pool_depth(got))
+    assert pooled.shape == (12, 14, 14)
+    block = got[3, 16:32, 32:48]
+    assert pooled[3, 1, 2] == pytest.approx(block[block > 0].mean(), rel=1e-5)
+
+
+def test_pool_depth_by_hand():
+    d = np.zeros((4, 4), np.float32)
+    d[0, 0], d[1, 1] = 2.0, 4.0  # block (0, 0): mean of the two non-zero pixels
+    d[2:, 2:] = 1.0
+    np.testing.assert_allclose(np.asarray(render.pool_depth(d, grid=2)), [[3.0, 0.0], [0.0, 1.0]])
+    with pytest.raises(ValueError, match="blocks"):
+        render.pool_depth(np.zeros((5, 4)), grid=2)
+
+
+def test_strip_files_round_trip_and_bad_files_say_so(tmp_path):
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (6, 16, 16, 3)).astype(np.uint8)
+    rgb[:] = rgb[:, :1, :1]  # flat faces survive JPEG
+    depth = rng.uniform(0.5, 12.0, (6, 16, 16)).astype(np.float32)
+    depth[2, 3, 4] = 0.0
+    skybox.write_strip(skybox.small_path(tmp_path, "s", "v"), rgb)
+    skybox.write_strip(skybox.depth_path(tmp_path, "s", "v"), depth)
+    back = skybox.read_faces(tmp_path, "s", "v")
+    assert back.shape == (6, 16, 16, 3)  # JPEG: compare face interiors
+    assert np.abs(back[:, 4:12, 4:12].astype(int) - rgb[:, 4:12, 4:12]).max() <= 4
+    d = skybox.read_depth(tmp_path, "s", "v")
+    np.testing.assert_allclose(d, depth, atol=0.5 / skybox.DEPTH_UNITS_PER_METRE)
+    assert d[2, 3, 4] == 0.0
+    with pytest.raises(DataError, match="missing.*matterport_skybox_images"):
+        skybox.read_faces(tmp_path, "s", "other")
+    skybox.write_strip(skybox.small_path(tmp_path, "s", "w"), rgb[:5])
+    with pytest.raises(DataError, match="six square faces"):
+        skybox.read_faces(tmp_path, "s", "w")
+    skybox.depth_path(tmp_path, "s", "x").write_bytes(b"not a png")
+    with pytest.raises(DataError, match="not a readable image"):
+        skybox.read_depth(tmp_path, "s", "x")
