@@ -32,6 +32,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "bevbert_jax.cli.import_features",
         "convert the authors' feature files (HDF5) into our observation store",
     ),
+    "make-skyboxes": (
+        "bevbert_jax.cli.make_skyboxes",
+        "write a synthetic world's skyboxes in Matterport's layout",
+    ),
+    "extract-features": (
+        "bevbert_jax.cli.extract_features",
+        "Matterport skyboxes -> views, grid and depth features in our store (no simulator)",
+    ),
     "build-maps": ("bevbert_jax.cli.build_maps", "precompute topo + metric maps into shards"),
     "show-map": ("bevbert_jax.cli.show_map", "render a built sample's metric and topo map (PNG)"),
     "pretrain": ("bevbert_jax.cli.pretrain", "pre-train (MLM, HSAP, MSI [, MRC, OG]) in a workdir"),

@@ -4,9 +4,10 @@ A pixel's ray leaves the camera at (heading, elevation) of :mod:`bevbert_jax.geo
 (x right, y down, z forward; pixel centres at +0.5, a vertical field of view ``vfov`` as the
 simulator's ``setCameraVFOV``), is turned into the pose-camera frame of the skybox and meets the
 cube face it points at most (:data:`skybox.FACE_AXES`). Colour is bilinear across seams: each
-of the four taps is a pixel centre on the face's plane extended past its edge, and a tap beyond
-the edge is read from the face its direction falls on (nearest pixel there). Depth is read
-nearest, as the simulator's depth texture, and turned from Euclidean distance to planar depth.
+face is given a one-pixel border whose pixel centres lie on the face's plane extended past its
+edge, read from the face each one's direction falls on (nearest pixel there), and the four taps
+are read from the bordered face. Depth is read nearest, as the simulator's depth texture, and
+turned from Euclidean distance to planar depth.
 """
 
 from __future__ import annotations
@@ -73,26 +74,37 @@ def _nearest(face, u, v, size: int) -> jax.Array:
     return (face * size + row) * size + col
 
 
-def _bilinear(flat: jax.Array, c: jax.Array, size: int) -> jax.Array:
-    """Colour [..., C] at pose-frame directions c [..., 3] from faces flattened [6 S S, C]."""
-    axes = jnp.asarray(skybox.FACE_AXES, c.dtype)
+def pad_faces(faces: jax.Array) -> jax.Array:
+    """[6, S, S, C] -> [6, S + 2, S + 2, C]: each face with a one-pixel border read from its
+    neighbours (the border pixel centres on the face's extended plane, looked up nearest), so
+    that bilinear taps never leave a face."""
+    size = faces.shape[1]
+    axes = jnp.asarray(skybox.FACE_AXES, jnp.float32)
+    t = (jnp.arange(-1, size + 1, dtype=jnp.float32) + 0.5) * (2.0 / size) - 1.0
+    d = (
+        axes[:, None, None, 2]
+        + t[None, None, :, None] * axes[:, None, None, 0]
+        + t[None, :, None, None] * axes[:, None, None, 1]
+    )  # [6, S + 2, S + 2, 3] pose-frame directions
+    flat = faces.reshape(-1, faces.shape[-1])
+    return flat[_nearest(*_face_of(d), size)]
+
+
+def _bilinear(padded: jax.Array, c: jax.Array) -> jax.Array:
+    """Colour [..., C] at pose-frame directions c [..., 3] from :func:`pad_faces` output."""
+    size = padded.shape[1] - 2
+    flat = padded.reshape(-1, padded.shape[-1])
     face, u, v = _face_of(c)
-    col, row = _pixel(u, size), _pixel(v, size)
-    c0, r0 = jnp.floor(col), jnp.floor(row)
+    col = jnp.clip(_pixel(u, size), -0.5, size - 0.5) + 1.0  # in padded pixels
+    row = jnp.clip(_pixel(v, size), -0.5, size - 0.5) + 1.0
+    c0 = jnp.floor(col).astype(jnp.int32)
+    r0 = jnp.floor(row).astype(jnp.int32)
     fc, fr = (col - c0)[..., None], (row - r0)[..., None]
-    frame = axes[face]  # [..., 3, 3]
-    out = 0.0
-    for dr, wr in ((0, 1.0 - fr), (1, fr)):
-        for dc, wc in ((0, 1.0 - fc), (1, fc)):
-            ut = (c0 + dc + 0.5) * (2.0 / size) - 1.0
-            vt = (r0 + dr + 0.5) * (2.0 / size) - 1.0
-            d = (
-                frame[..., 2, :]
-                + ut[..., None] * frame[..., 0, :]
-                + vt[..., None] * frame[..., 1, :]
-            )
-            out = out + wr * wc * flat[_nearest(*_face_of(d), size)]
-    return out
+    base = (face * (size + 2) + r0) * (size + 2) + c0
+    w = size + 2
+    return (1.0 - fr) * ((1.0 - fc) * flat[base] + fc * flat[base + 1]) + fr * (
+        (1.0 - fc) * flat[base + w] + fc * flat[base + w + 1]
+    )
 
 
 def _pose_frame(rays: jax.Array, rotation: jax.Array) -> jax.Array:
@@ -111,11 +123,10 @@ def render_rgb(faces: jax.Array, rotation: jax.Array, spec: ViewSpec) -> jax.Arr
     Returns:
       [V, H, W, C] float32, in the faces' units (0..255 for JPEG faces).
     """
-    size = faces.shape[1]
-    flat = faces.reshape(-1, faces.shape[-1]).astype(jnp.float32)
+    padded = pad_faces(faces.astype(jnp.float32))
     rays = jnp.asarray(view_rays(spec))
     rot = rotation.astype(jnp.float32)
-    return jax.lax.map(lambda r: _bilinear(flat, _pose_frame(r, rot), size), rays)
+    return jax.lax.map(lambda r: _bilinear(padded, _pose_frame(r, rot)), rays)
 
 
 @functools.partial(jax.jit, static_argnames=("spec",))

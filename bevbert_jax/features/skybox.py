@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bevbert_jax import fileio
 from bevbert_jax.errors import DataError
 
 NUM_FACES = 6
@@ -142,11 +143,11 @@ def write_strip(path: str | os.PathLike, faces: np.ndarray) -> None:
 
     f = np.asarray(faces)
     strip = np.concatenate(list(f), axis=1)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     if f.ndim == 3:
         units = np.where(np.isfinite(strip), strip * DEPTH_UNITS_PER_METRE, 0)
         units = np.where((units > 0) & (units < 65535.5), np.round(units), 0).astype(np.uint16)
-        Image.fromarray(units).save(path)
+        im, kw = Image.fromarray(units), dict(format="PNG")
     else:
-        Image.fromarray(strip.astype(np.uint8), "RGB").save(path, quality=95)
+        im, kw = Image.fromarray(strip.astype(np.uint8), "RGB"), dict(format="JPEG", quality=95)
+    fileio.atomic_write(path, lambda fh: im.save(fh, **kw))

@@ -349,8 +349,9 @@ def to_connectivity(
 ) -> list[dict]:
     """Writes a graph back out in the Matterport connectivity format (for synthetic worlds).
 
-    ``visible`` is set equal to ``unobstructed``; poses are camera-to-world with the camera
-    rotated by ``headings`` (0 when omitted) about z.
+    ``visible`` is set equal to ``unobstructed``; poses are camera-to-world for a level camera
+    looking along ``headings`` (0 when omitted), with Matterport's pose axes (x right, y down,
+    z forward), so a skybox written for the pose is read as Matterport's are.
     """
     n = len(ids)
     adj = np.zeros((n, n), dtype=bool)
@@ -361,7 +362,8 @@ def to_connectivity(
         h = 0.0 if headings is None else float(headings[i])
         c, s = np.cos(h), np.sin(h)
         x, y, z = (float(v) for v in positions[i])
-        pose = [c, s, 0.0, x, -s, c, 0.0, y, 0.0, 0.0, 1.0, z, 0.0, 0.0, 0.0, 1.0]
+        # columns: right (c, -s, 0), down (0, 0, -1), forward (s, c, 0)
+        pose = [c, 0.0, s, x, -s, 0.0, c, y, 0.0, -1.0, 0.0, z, 0.0, 0.0, 0.0, 1.0]
         out.append(
             dict(
                 image_id=ids[i],

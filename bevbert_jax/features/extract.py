@@ -1,0 +1,197 @@
+"""Skyboxes + connectivity + encoders -> our observation store (views, grid, depth[, semantics]).
+
+Per viewpoint (:func:`extract_features`): the 36 views rendered at the view features' settings
+(:data:`render.PANO_VIEWS`) through the view encoder (its embedding; timm's with its 1000
+logits, as DUET's files), the 12 horizon views at 90 degrees, at the grid encoder's input size
+(224 x 224 for a ViT-B/16), through the grid encoder (its patch tokens, 14 x 14), the depth
+skybox rendered at the same 12 views at 224 x 224 and pooled to 14 x 14 over known pixels, in
+metres. Semantics need the Habitat meshes: they are copied
+from a store the user has (the authors' ``semantic_14x14.hdf5`` or any observation store).
+
+Batches of viewpoints are split over every local device (``jax.local_devices()``); JPEG/PNG
+decoding runs in threads ahead of the device. The store is written shard by shard and a
+stopped run resumes where it stopped; a store made with other encoders or settings is refused.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import json
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from bevbert_jax import checksum, geometry
+from bevbert_jax.errors import DataError
+from bevbert_jax.features import render, skybox
+from bevbert_jax.features.encode import Encoder
+from bevbert_jax.world import scenes
+from bevbert_jax.world.observations import ArrayStoreWriter, ObservationStore
+
+Key = tuple[str, str]
+
+
+def viewpoints(connectivity_dir: str | os.PathLike, scans: Sequence[str] | None = None):
+    """``[(scan, vp, rotation [3, 3])]`` of every included viewpoint, scans in order."""
+    conn = Path(connectivity_dir)
+    if scans is None:
+        scans = scenes.list_scans(conn)
+        if not scans:
+            raise DataError(f"{conn} holds no *_connectivity.json files; pass --connectivity DIR")
+    out = []
+    for scan in scans:
+        p = scenes.connectivity_path(conn, scan)
+        if not p.is_file():
+            raise DataError(f"{p} does not exist: scan {scan!r} is not in {conn}")
+        try:
+            entries = json.loads(p.read_text())
+        except json.JSONDecodeError as e:
+            raise DataError(f"{p} is not valid JSON ({e}); download it again") from None
+        for v in entries:
+            if v.get("included", True):
+                out.append((scan, v["image_id"], skybox.pose_rotation(v["pose"])))
+    return out
+
+
+def _read(scans_dir, source: str, item):
+    scan, vp, rot = item
+    return (
+        skybox.read_faces(scans_dir, scan, vp, source),
+        skybox.read_depth(scans_dir, scan, vp),
+        rot,
+    )
+
+
+def grid_spec(grid_enc: Encoder) -> render.ViewSpec:
+    """The horizon views at the grid encoder's input size (224 for a ViT-B/16)."""
+    return render.GRID_VIEWS._replace(height=grid_enc.cfg.image, width=grid_enc.cfg.image)
+
+
+def _step_fn(view_enc: Encoder, grid_enc: Encoder, pano: render.ViewSpec, sharding):
+    gspec = grid_spec(grid_enc)
+
+    def step(vparams, gparams, faces, depth, rot):
+        def one(f, d, r):
+            views = render.render_rgb(f, r, pano)
+            grid = render.render_rgb(f, r, gspec)
+            dep = render.pool_depth(render.render_depth(d, r, render.GRID_VIEWS))
+            return views, grid, dep
+
+        views, grid, dep = jax.vmap(one)(faces, depth, rot)
+        b = faces.shape[0]
+        vf = view_enc.view_features(vparams, views.reshape(-1, *views.shape[2:]))
+        gf = grid_enc.apply(gparams, grid.reshape(-1, *grid.shape[2:]))["patch_tokens"]
+        g = geometry.GRID
+        return vf.reshape(b, len(pano.views), -1), gf.reshape(b, 12, g, g, -1), dep
+
+    return jax.jit(step, in_shardings=(None, None, sharding, sharding, sharding))
+
+
+def store_attrs(view_enc, grid_enc, view_w, grid_w, pano, source, semantics) -> dict:
+    """What the store was made from: a resumed run must agree."""
+
+    def enc(e, w):
+        return {"encoder": e.name, "weights": Path(w).name, "sha256": checksum.file_sha256(w)[0]}
+
+    return {
+        "made_by": "bevbert-jax extract-features",
+        "views": {**enc(view_enc, view_w), "render": list(pano)},
+        "grid": {**enc(grid_enc, grid_w), "render": list(grid_spec(grid_enc))},
+        "skybox": source,
+        "semantics": semantics,
+    }
+
+
+def extract_features(
+    scans_dir: str | os.PathLike,
+    connectivity_dir: str | os.PathLike,
+    out: str | os.PathLike,
+    view_enc: Encoder,
+    grid_enc: Encoder,
+    attrs: dict,
+    *,
+    scans: Sequence[str] | None = None,
+    semantics: ObservationStore | None = None,
+    batch_per_device: int = 1,
+    pano: render.ViewSpec = render.PANO_VIEWS,
+    source: str = "small",
+    shard_size: int = 1024,
+    progress: bool = True,
+    say: Callable[[str], None] = print,
+) -> dict[str, int]:
+    """Writes (or resumes) the observation store ``out``; returns ``{"written", "kept"}``."""
+    from tqdm import tqdm
+
+    if grid_enc.cfg.grid != geometry.GRID:
+        raise DataError(
+            f"the grid encoder gives {grid_enc.cfg.grid} x {grid_enc.cfg.grid} patches; the "
+            f"store holds {geometry.GRID} x {geometry.GRID} (a ViT-B/16 at 224 px)"
+        )
+    items = viewpoints(connectivity_dir, scans)
+    fields = {
+        "view_feats": ((len(pano.views), view_enc.view_dim), "float16"),
+        "grid_feats": ((12, geometry.GRID, geometry.GRID, grid_enc.cfg.width), "float16"),
+        "depth": ((12, geometry.GRID, geometry.GRID), "float32"),
+    }
+    if semantics is not None:
+        fields["semantics"] = ((12, geometry.GRID, geometry.GRID), "uint8")
+        missing = [(s, v) for s, v, _ in items if (s, v) not in semantics]
+        if missing:
+            raise DataError(
+                f"{semantics.path} has no semantics for {len(missing)} of the {len(items)} "
+                f"viewpoints (e.g. {missing[0][0]}_{missing[0][1]})"
+            )
+    out = Path(out)
+    attrs = json.loads(json.dumps(attrs))  # as the manifest will hold them
+    manifest = out / "manifest.json"
+    if manifest.is_file():
+        old = json.loads(manifest.read_text()).get("attrs", {})
+        if old != attrs:
+            diff = sorted(k for k in set(old) | set(attrs) if old.get(k) != attrs.get(k))
+            raise DataError(
+                f"{out} holds features made otherwise ({', '.join(diff)} differ); "
+                "extract into another folder (--observations DIR)"
+            )
+    elif out.exists() and any(out.iterdir()):
+        raise DataError(f"{out} exists and is not an observation store; pass another folder")
+    devices = jax.local_devices()
+    mesh = jax.sharding.Mesh(np.array(devices), ("data",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+    step = _step_fn(view_enc, grid_enc, pano, sharding)
+    bsz = batch_per_device * len(devices)
+    counts = {"written": 0, "kept": 0}
+    with ArrayStoreWriter(out, fields, shard_size=shard_size, mode="a", attrs=attrs) as w:
+        todo = [it for it in items if (it[0], it[1]) not in w]
+        counts["kept"] = len(items) - len(todo)
+        if counts["kept"]:
+            say(f"{out}: {counts['kept']} viewpoints already extracted; {len(todo)} to go")
+        batches = [todo[i : i + bsz] for i in range(0, len(todo), bsz)]
+        bar = tqdm(total=len(todo), desc="extract-features", unit="viewpoint", disable=not progress)
+        with concurrent.futures.ThreadPoolExecutor(max_workers=4) as pool:
+            pending = [pool.map(lambda it: _read(scans_dir, source, it), b) for b in batches[:2]]
+            for i, b in enumerate(batches):
+                loaded = list(pending.pop(0))
+                if i + 2 < len(batches):
+                    pending.append(
+                        pool.map(lambda it: _read(scans_dir, source, it), batches[i + 2])
+                    )
+                loaded += [loaded[-1]] * (bsz - len(loaded))  # pad the last batch
+                f, d, r = (np.stack(x) for x in zip(*loaded))
+                vf, gf, dep = jax.device_get(
+                    step(view_enc.params, grid_enc.params, f, d, r.astype(np.float32))
+                )
+                for k, (scan, vp, _) in enumerate(b):
+                    row = dict(view_feats=vf[k], grid_feats=gf[k], depth=dep[k])
+                    if semantics is not None:
+                        row["semantics"] = semantics.get(scan, vp, ["semantics"])["semantics"]
+                    w.add(scan, vp, **row)
+                counts["written"] += len(b)
+                bar.update(len(b))
+        bar.close()
+    return counts
+
+
+__all__ = ["extract_features", "store_attrs", "viewpoints"]

@@ -1,0 +1,156 @@
+"""extract-features end to end on the built-in world: skyboxes written by make-skyboxes, read
+back as Matterport's, give the world's own depth, and a store build-maps takes."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from bevbert_jax import config_lib, testing
+from bevbert_jax import main as cli
+from bevbert_jax.errors import DataError
+from bevbert_jax.features import encode, skybox
+from bevbert_jax.models import vit
+from bevbert_jax.world import observations
+from tests.test_features_encoders import _random_state
+
+SCAN = "syn0000"  # the small world's train house (7 viewpoints)
+SMALL = ("world.train_houses=1", "world.rooms_min=2", "world.rooms_max=3")
+
+
+def _weights(path, seed=0, family="clip"):
+    """A one-block, 64-wide ViT on 56 px images (14 x 14 patches of 4 px), as an .npz."""
+    base = vit.CLIP_B16 if family == "clip" else vit.IMAGENET_B16
+    clip = family == "clip"
+    sizes = dict(
+        width=64, layers=1, heads=1, mlp=64, proj_dim=16 * clip, num_classes=5 * (not clip)
+    )
+    sizes.update(image=56, patch=4)
+    cfg = dataclasses.replace(base, **sizes)
+    np.savez(path, **_random_state(cfg, np.random.default_rng(seed), family))
+    return path
+
+
+@pytest.fixture(scope="module")
+def extracted(tmp_path_factory):
+    from bevbert_jax.world import synthetic
+
+    base = tmp_path_factory.mktemp("extract")
+    world = base / "world"
+    flags = [f"data.root={world}", *testing.TINY_WORLD, *SMALL]
+    synthetic.make_world(config_lib.load_config("tiny", flags), world, progress=False, log=None)
+    argv = ["make-skyboxes", "--world", str(world), "--scan", SCAN, "--size", "64", "--no-progress"]
+    assert cli.main(argv) == 0
+    weights = _weights(base / "clip_tiny.npz")
+    store = base / "feat"
+    argv = [
+        "extract-features", "--weights", str(weights), "--scans", str(world / "scans"),
+        "--observations", str(store), "--semantics", str(world / "observations"),
+        "--scan", SCAN, "--view-size", "30x40", "--batch", "4", "--no-progress",
+        "--config", "tiny", f"--config.data.root={world}",
+    ]  # fmt: skip
+    assert cli.main(argv) == 0
+    return world, store, argv, flags
+
+
+def test_extracted_depth_is_the_worlds_and_semantics_are_copied(extracted):
+    world, store, _, _ = extracted
+    ours, theirs = observations.open_store(store), observations.open_store(world / "observations")
+    keys = ours.keys()
+    assert len(keys) == 7 and {s for s, _ in keys} == {SCAN}
+    assert set(keys) <= set(theirs.keys())
+    rel = []
+    for k in keys:
+        a, b = ours.get(*k), theirs.get(*k)
+        assert a["view_feats"].shape == (36, 16) and a["grid_feats"].shape == (12, 14, 14, 64)
+        np.testing.assert_array_equal(a["semantics"], b["semantics"])
+        assert np.all(a["depth"] > 0)
+        r = np.abs(a["depth"] - b["depth"]) / b["depth"]
+        assert np.median(r) < 0.01, k  # the world: one ray per cell centre; ours: a 16 x 16 mean
+        rel.append(r)
+    rel = np.concatenate([r.ravel() for r in rel])
+    assert np.quantile(rel, 0.9) < 0.05
+    assert np.isfinite(ours.get(*keys[0])["view_feats"].astype(np.float32)).all()
+
+
+def test_a_rerun_resumes_and_other_weights_are_refused(extracted, capsys, tmp_path):
+    world, store, argv, _ = extracted
+    before = json.loads((store / "manifest.json").read_text())
+    assert cli.main(argv) == 0
+    assert "0 viewpoints extracted" in capsys.readouterr().out
+    assert json.loads((store / "manifest.json").read_text())["shards"] == before["shards"]
+    other = list(argv)
+    other[other.index("--weights") + 1] = str(_weights(tmp_path / "other.npz", seed=1))
+    assert cli.main(other) == 2
+    err = capsys.readouterr().err.strip()
+    assert "made otherwise (grid, views differ)" in err and len(err.splitlines()) == 1
+
+
+def test_build_maps_takes_the_extracted_store(extracted, tmp_path):
+    from bevbert_jax.maps import build, dataset
+
+    world, store, _, flags = extracted
+    over = [*flags, f"data.observations={store}", "model.view_feat_dim=16",
+            "model.grid_feat_dim=64"]  # fmt: skip
+    cfg = config_lib.load_config("tiny", over)
+    build.build_maps(cfg, tmp_path / "maps" / "train", split="train", progress=False)
+    ds = dataset.open_maps(tmp_path / "maps", split="train")
+    assert len(ds) > 0
+
+
+def test_user_errors_are_one_line(extracted, capsys, tmp_path):
+    world, store, argv, _ = extracted
+
+    def fails(args, *needles):
+        assert cli.main(args) == 2
+        err = capsys.readouterr().err.strip()
+        assert "Traceback" not in err and len(err.splitlines()) == 1, err
+        for n in needles:
+            assert n in err, err
+
+    swap = lambda flag, value: [value if a == argv[argv.index(flag) + 1] else a for a in argv]  # noqa: E731
+    fails(swap("--weights", str(tmp_path / "none.pt")), "encoder weights not found")
+    fails(swap("--scans", str(tmp_path / "nowhere")), "--scans", "does not exist")
+    fails(swap("--observations", str(world / "observations")), "made otherwise")
+    fails(swap("--view-size", "big"), "HEIGHTxWIDTH")
+    timm = _weights(tmp_path / "timm.npz", family="timm")
+    fails(swap("--weights", str(timm)), "no visual.conv1.weight", "not a clip-vit-b16 encoder")
+    fails(["make-skyboxes", "--world", str(tmp_path)], "not a synthetic world")
+
+
+def test_full_size_faces_and_the_encoder_sizes_are_read_as_stored(tmp_path):
+    rgb = (
+        np.zeros((6, 16, 16, 3), np.uint8) + np.arange(6, dtype=np.uint8)[:, None, None, None] * 40
+    )
+    for i, p in enumerate(skybox.face_paths(tmp_path, "s", "v")):
+        from PIL import Image
+
+        p.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(rgb[i]).save(p, quality=95)
+    back = skybox.read_faces(tmp_path, "s", "v", source="full")
+    assert np.abs(back.astype(int) - rgb).max() <= 2
+    state = encode.load_state(_weights(tmp_path / "w.npz", family="timm"))
+    cfg = encode.config_from_state(state, "imagenet-vit-b16")
+    assert (cfg.width, cfg.layers, cfg.heads, cfg.mlp, cfg.num_classes) == (64, 1, 1, 64, 5)
+    assert (cfg.image, cfg.patch, cfg.resize, cfg.act) == (56, 4, 62, "gelu")
+    with pytest.raises(DataError, match="unknown encoder"):
+        encode.config_from_state(state, "resnet")
+
+
+def test_preprocess_resizes_as_pil_and_crops_as_torchvision():
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    small = rng.integers(0, 256, (30, 40, 3)).astype(np.uint8)
+    img = np.asarray(Image.fromarray(small).resize((640, 480), Image.BILINEAR))  # smooth-ish
+    cfg = vit.CLIP_B16
+    got = np.asarray(encode.preprocess(img[None].astype(np.float32), cfg))[0]
+    ref = Image.fromarray(img).resize((298, 224), Image.BICUBIC)  # short side 224, 640 * 224 / 480
+    ref = np.asarray(ref)[:, 37 : 37 + 224].astype(np.float32)
+    ref = (ref / 255.0 - np.asarray(cfg.mean)) / np.asarray(cfg.std)
+    err = np.abs(got - ref) * np.asarray(cfg.std) * 255.0  # in 8-bit levels
+    assert got.shape == (224, 224, 3)
+    assert np.median(err) <= 1.0 and np.quantile(err, 0.99) <= 3.0
