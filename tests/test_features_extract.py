@@ -49,7 +49,7 @@ def extracted(tmp_path_factory):
     argv = [
         "extract-features", "--weights", str(weights), "--scans", str(world / "scans"),
         "--observations", str(store), "--semantics", str(world / "observations"),
-        "--scan", SCAN, "--view-size", "30x40", "--batch", "4", "--no-progress",
+        "--scan", SCAN, "--view-size", "30x40", "--batch", "1", "--no-progress",
         "--config", "tiny", f"--config.data.root={world}",
     ]  # fmt: skip
     assert cli.main(argv) == 0
@@ -99,6 +99,33 @@ def test_build_maps_takes_the_extracted_store(extracted, tmp_path):
     build.build_maps(cfg, tmp_path / "maps" / "train", split="train", progress=False)
     ds = dataset.open_maps(tmp_path / "maps", split="train")
     assert len(ds) > 0
+
+
+def test_the_authors_hdf5_layout_reads_back(extracted, tmp_path, capsys):
+    world, store, argv, _ = extracted
+    ours = observations.open_store(store)
+    assert cli.main([*argv, "--hdf5", str(tmp_path)]) == 0  # the store is complete: files only
+    names = {"view_feats": "pth_vit_base_patch16_224_clip.hdf5",
+             "grid_feats": "vit_b16_224_clip_patch.hdf5", "depth": "depth_14x14.hdf5",
+             "semantics": "semantic_14x14.hdf5"}  # fmt: skip
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names.values())
+    back = {f: observations.H5Store(tmp_path / n, field=f) for f, n in names.items()}
+    for k in ours.keys():
+        a = ours.get(*k)
+        np.testing.assert_array_equal(back["view_feats"].get(*k)["view_feats"], a["view_feats"])
+        np.testing.assert_array_equal(back["grid_feats"].get(*k)["grid_feats"], a["grid_feats"])
+        np.testing.assert_allclose(back["depth"].get(*k)["depth"], np.minimum(a["depth"], 10.0),
+                                   rtol=1e-6)  # fmt: skip
+        s = a["semantics"]
+        want = np.where((s >= 1) & (s <= 39), s, 40)  # their 0 is misc, read back as 40
+        np.testing.assert_array_equal(back["semantics"].get(*k)["semantics"], want)
+    capsys.readouterr()
+    assert cli.main([*argv, "--hdf5", str(tmp_path)]) == 2
+    assert "pth_vit_base_patch16_224_clip.hdf5 exists" in capsys.readouterr().err
+    with pytest.raises(DataError, match="exists"):
+        observations.write_authors_files(
+            ours, tmp_path, {"depth": "depth_14x14.hdf5"}, progress=False
+        )
 
 
 def test_user_errors_are_one_line(extracted, capsys, tmp_path):

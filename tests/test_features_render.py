@@ -74,12 +74,16 @@ def test_face_frames_look_where_the_simulator_puts_them():
     reason="../shared/data/matterport/connectivity (real poses) is not on this machine",
 )
 def test_real_poses_give_level_side_faces():
-    conn = SHARED_DATA / "matterport" / "connectivity"
-    for scan in ("17DRP5sb8fy", "2azQ1b91cZZ"):
-        for vp in json.loads((conn / f"{scan}_connectivity.json").read_text()):
+    """On every real pose the up face looks up and the side faces are level (a few cameras
+    are tilted by up to 24 degrees)."""
+    off = []
+    for path in sorted((SHARED_DATA / "matterport" / "connectivity").glob("*_connectivity.json")):
+        for vp in json.loads(path.read_text()):
             fr = skybox.face_frames(skybox.pose_rotation(vp["pose"]))
-            assert fr[0, 2, 2] > 0.95 and fr[5, 2, 2] < -0.95, vp["image_id"]
-            assert np.all(np.abs(fr[1:5, 2, 2]) < 0.2), vp["image_id"]
+            off += [fr[0, 2, 2], -fr[5, 2, 2], *np.cos(np.arcsin(fr[1:5, 2, 2]))]
+    deg = np.degrees(np.arccos(np.clip(off, -1, 1)))
+    assert len(deg) == 6 * 10_800
+    assert np.median(deg) < 2.0 and deg.max() < 25.0
 
 
 def test_views_read_the_faces_in_every_direction_and_across_seams():

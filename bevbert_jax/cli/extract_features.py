@@ -6,12 +6,13 @@
         [--grid-weights FILE --grid-encoder NAME] [--scans DIR] [--connectivity DIR]
         [--observations DIR] [--semantics FILE_OR_STORE] [--scan ID ...] [--batch 2]
         [--view-size 480x640] [--view-vfov 60] [--skybox small|full] [--dtype auto]
-        [--shard-size 1024] [--no-progress] [--config CONFIG]
+        [--shard-size 1024] [--hdf5 DIR] [--no-progress] [--config CONFIG]
 
 ``--scans`` is the folder of Matterport's scans (``{scan}/matterport_skybox_images/``; default
 ``{data.root}/scans``), ``--connectivity`` the graphs (default: the config's), ``--observations``
 the store to write (default: where the config's stages read it). The grid encoder defaults to
-the view encoder. See docs/features.md.
+the view encoder. ``--hdf5 DIR`` also writes the store in the authors' HDF5 layout, under
+their file names. See docs/features.md.
 """
 
 from __future__ import annotations
@@ -44,6 +45,9 @@ def add_arguments(p) -> None:
     p.add_argument("--skybox", default="small", choices=("small", "full"))
     p.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16"))
     p.add_argument("--shard-size", type=positive_int, default=1024, help="viewpoints per shard")
+    p.add_argument(
+        "--hdf5", default=None, help="also write the authors' HDF5 files into this folder"
+    )
     add_no_progress(p)
 
 
@@ -110,6 +114,20 @@ def run(args) -> int:
         shard_size=args.shard_size,
         progress=not args.no_progress,
     )
+    if args.hdf5:
+        family = {"clip": "clip", "timm": "imagenet"}
+        names = {
+            "view_feats": f"pth_vit_base_patch16_224_{family[view_enc.cfg.family]}.hdf5",
+            "grid_feats": f"vit_b16_224_{family[grid_enc.cfg.family]}_patch.hdf5",
+            "depth": "depth_14x14.hdf5",
+        }
+        if sem is not None:
+            names["semantics"] = "semantic_14x14.hdf5"
+        files = observations.write_authors_files(
+            observations.open_store(out), writable_dir("--hdf5", args.hdf5), names,
+            progress=not args.no_progress,
+        )  # fmt: skip
+        print(f"{args.hdf5}: {', '.join(p.name for p in files)}")
     print(
         f"{out}: {counts['written']} viewpoints extracted, {counts['kept']} already there "
         f"(views {view_enc.name} {view_enc.view_dim}-d, grid {grid_enc.name} "

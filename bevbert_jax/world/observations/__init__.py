@@ -54,7 +54,7 @@ from bevbert_jax.world.observations.base import (
     ObservationStore,
 )
 from bevbert_jax.world.observations.composite import CompositeStore, copy_store, open_store
-from bevbert_jax.world.observations.hdf5 import H5Store
+from bevbert_jax.world.observations.hdf5 import H5Store, write_authors_files
 
 __all__ = [
     "DEFAULT_DTYPES",
@@ -68,4 +68,5 @@ __all__ = [
     "ObservationStore",
     "copy_store",
     "open_store",
+    "write_authors_files",
 ]

@@ -175,3 +175,58 @@ class H5Store(ObservationStore):
         if self._handle is not None and self._pid == os.getpid():
             self._handle.close()
         self._handle = None
+
+
+def write_authors_files(
+    store: ObservationStore,
+    out_dir: str | os.PathLike,
+    names: dict[str, str],
+    progress: bool = True,
+) -> list[Path]:
+    """Writes ``store``'s fields in the authors' HDF5 layout (what :class:`H5Store` reads).
+
+    Args:
+      names: ``{field: file name}`` of the fields to write, e.g. ``{"depth": "depth_14x14.hdf5"}``.
+
+    Layouts: views ``[36, F]`` float32; grid ``[12, 196, D]`` float16, gzip; depth ``[12, 14,
+    14]`` float32 divided by :data:`DEPTH_SCALE` and clipped to 1 (their Habitat depth stops at
+    10 m); semantics ``[12, 14, 14]`` uint8, gzip, ``index % 40`` with every index outside 1..40
+    taken as 40 (misc). Existing files are refused, never overwritten; a file is written under a
+    temporary name and renamed when complete.
+
+    Returns:
+      the files written.
+    """
+    import h5py
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    targets = {f: out / n for f, n in names.items()}
+    for f, p in targets.items():
+        if f not in store.fields:
+            raise DataError(f"{store.path} has no {f} to write to {p}")
+        if p.exists():
+            raise DataError(f"{p} exists; remove it or write the HDF5 files elsewhere")
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    keys = store.keys()
+    for f, p in targets.items():
+        tmp = p.with_name(p.name + ".partial")
+        with h5py.File(tmp, "w") as h5:
+            for scan, vp in tqdm(keys, desc=p.name, unit="viewpoint", disable=not progress):
+                a = store.get(scan, vp, [f])[f]
+                opts: dict = {}
+                if f == "view_feats":
+                    a = a.astype(np.float32)
+                elif f == "grid_feats":
+                    a, opts = a.reshape(12, 196, -1).astype(np.float16), {"compression": "gzip"}
+                elif f == "depth":
+                    a = np.clip(a.astype(np.float32) / np.float32(DEPTH_SCALE), 0.0, 1.0)
+                else:
+                    s = a.astype(np.int64)
+                    a = (np.where((s < 1) | (s > 40), 40, s) % 40).astype(np.uint8)
+                    opts = {"compression": "gzip"}
+                h5.create_dataset(_key(scan, vp), data=a, **opts)
+        tmp.replace(p)
+        written.append(p)
+    return written
