@@ -141,7 +141,7 @@ def test_user_errors_are_one_line(extracted, capsys, tmp_path):
     swap = lambda flag, value: [value if a == argv[argv.index(flag) + 1] else a for a in argv]  # noqa: E731
     fails(swap("--weights", str(tmp_path / "none.pt")), "encoder weights not found")
     fails(swap("--scans", str(tmp_path / "nowhere")), "--scans", "does not exist")
-    fails(swap("--observations", str(world / "observations")), "made otherwise")
+    fails(swap("--observations", str(world / "observations")), "did not write", "another folder")
     fails(swap("--view-size", "big"), "HEIGHTxWIDTH")
     timm = _weights(tmp_path / "timm.npz", family="timm")
     fails(swap("--weights", str(timm)), "no visual.conv1.weight", "not a clip-vit-b16 encoder")

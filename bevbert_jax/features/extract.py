@@ -149,6 +149,11 @@ def extract_features(
     manifest = out / "manifest.json"
     if manifest.is_file():
         old = json.loads(manifest.read_text()).get("attrs", {})
+        if old.get("made_by") != attrs["made_by"]:
+            raise DataError(
+                f"{out} holds an observation store extract-features did not write; extract "
+                "into another folder (--observations DIR)"
+            )
         if old != attrs:
             diff = sorted(k for k in set(old) | set(attrs) if old.get(k) != attrs.get(k))
             raise DataError(
