@@ -219,3 +219,24 @@ def test_vit_b16_matches_open_clip_and_timm_at_random_weights(name):
         v = v.numpy()
         err = np.abs(np.asarray(got[k]) - v).max() / np.abs(v).max()
         assert err < 1e-5, (k, err)
+
+
+@pytest.mark.torch
+def test_a_torchscript_clip_archive_loads_as_openai_ships_it(tmp_path):
+    """OpenAI's ViT-B-16.pt is a TorchScript archive of the whole CLIP model."""
+    torch = pytest.importorskip("torch")
+    open_clip = pytest.importorskip("open_clip")
+    from bevbert_jax.features import encode
+
+    model = open_clip.create_model("ViT-B-16-quickgelu", pretrained=None).eval()
+    _randomise(model.visual, 3)
+    image = torch.randn(1, 3, 224, 224, generator=torch.Generator().manual_seed(2))
+    traced = torch.jit.trace(model.visual, image)
+    path = tmp_path / "ViT-B-16.pt"
+    traced.save(str(path))
+    enc = encode.Encoder("clip-vit-b16", path)
+    assert enc.cfg == vit.CLIP_B16
+    with torch.no_grad():
+        want = model.visual(image).numpy()
+    got = enc.model.apply({"params": enc.params}, jnp.asarray(image.numpy().transpose(0, 2, 3, 1)))
+    assert np.abs(np.asarray(got["embed"]) - want).max() / np.abs(want).max() < 1e-5
