@@ -89,6 +89,35 @@ def test_a_rerun_resumes_and_other_weights_are_refused(extracted, capsys, tmp_pa
     assert "made otherwise (grid, views differ)" in err and len(err.splitlines()) == 1
 
 
+def test_two_hosts_extract_halves_and_merge_into_the_same_store(extracted, tmp_path):
+    from bevbert_jax.features import extract
+
+    world, store, argv, _ = extracted
+    enc = encode.Encoder("clip-vit-b16", argv[argv.index("--weights") + 1])
+    attrs = json.loads((store / "manifest.json").read_text())["attrs"]
+    out = tmp_path / "merged"
+    kw = dict(scans=[SCAN], semantics=observations.open_store(world / "observations"),
+              pano=extract.render.ViewSpec(30, 40, 60.0, tuple(range(36))), progress=False,
+              barrier=lambda: None)  # fmt: skip
+    conn = world / "connectivity"
+    one = extract.extract_features(
+        world / "scans", conn, out, enc, enc, attrs, process=(1, 2), **kw
+    )
+    assert one["written"] == 3 and not (out / "manifest.json").exists()
+    zero = extract.extract_features(
+        world / "scans", conn, out, enc, enc, attrs, process=(0, 2), **kw
+    )
+    assert zero["written"] == 4 and sorted(p.name for p in out.iterdir() if p.is_dir()) == []
+    merged, single = observations.open_store(out), observations.open_store(store)
+    assert sorted(merged.keys()) == sorted(single.keys())
+    for k in single.keys():
+        a, b = merged.get(*k), single.get(*k)
+        for f in b:
+            np.testing.assert_allclose(a[f].astype(np.float32), b[f].astype(np.float32),
+                                       rtol=1e-3, atol=1e-3, err_msg=f)  # fmt: skip
+    assert merged.verify() == []
+
+
 def test_build_maps_takes_the_extracted_store(extracted, tmp_path):
     from bevbert_jax.maps import build, dataset
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from bevbert_jax import config_lib
+from bevbert_jax import config_lib, parallel
 from bevbert_jax.cli.common import add_config, add_no_progress, positive_int, writable_dir
 from bevbert_jax.errors import DataError
 
@@ -69,6 +69,7 @@ def run(args) -> int:
     from bevbert_jax.world import observations
     from bevbert_jax.world.inputs import data_paths
 
+    parallel.initialize_distributed()  # several hosts: before anything touches a device
     cfg = config_lib.load_config(args.config, args.config_overrides)
     root = Path(cfg.data.root)
     scans_dir = Path(args.scans) if args.scans else root / "scans"
@@ -114,7 +115,7 @@ def run(args) -> int:
         shard_size=args.shard_size,
         progress=not args.no_progress,
     )
-    if args.hdf5:
+    if args.hdf5 and jax.process_index() == 0:  # the merged store is complete on process 0
         family = {"clip": "clip", "timm": "imagenet"}
         names = {
             "view_feats": f"pth_vit_base_patch16_224_{family[view_enc.cfg.family]}.hdf5",

@@ -8,14 +8,16 @@ skybox rendered at the same 12 views at 224 x 224 and pooled to 14 x 14 over kno
 metres. Semantics need the Habitat meshes: they are copied
 from a store the user has (the authors' ``semantic_14x14.hdf5`` or any observation store).
 
-Batches of viewpoints are split over every local device (``jax.local_devices()``); JPEG/PNG
-decoding runs in threads ahead of the device. The store is written shard by shard and a
+Batches of viewpoints are split over every local device (``jax.local_devices()``), and the
+viewpoints over every process (host) of a ``jax.distributed`` run; JPEG/PNG decoding runs in
+threads ahead of the device. The store is written shard by shard and a
 stopped run resumes where it stopped; a store made with other encoders or settings is refused.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
+import functools
 import json
 import os
 from collections.abc import Callable, Sequence
@@ -29,7 +31,7 @@ from bevbert_jax.errors import DataError
 from bevbert_jax.features import render, skybox
 from bevbert_jax.features.encode import Encoder
 from bevbert_jax.world import scenes
-from bevbert_jax.world.observations import ArrayStoreWriter, ObservationStore
+from bevbert_jax.world.observations import ArrayStore, ArrayStoreWriter, ObservationStore
 
 Key = tuple[str, str]
 
@@ -70,6 +72,7 @@ def grid_spec(grid_enc: Encoder) -> render.ViewSpec:
     return render.GRID_VIEWS._replace(height=grid_enc.cfg.image, width=grid_enc.cfg.image)
 
 
+@functools.lru_cache(maxsize=4)  # one compile per (encoders, views, devices)
 def _step_fn(view_enc: Encoder, grid_enc: Encoder, pano: render.ViewSpec, sharding):
     gspec = grid_spec(grid_enc)
 
@@ -105,6 +108,29 @@ def store_attrs(view_enc, grid_enc, view_w, grid_w, pano, source, semantics) -> 
     }
 
 
+def _check_out(out: Path, attrs: dict) -> None:
+    """Refuses a folder that holds anything but this extraction's store and host parts."""
+    manifest = out / "manifest.json"
+    if manifest.is_file():
+        old = json.loads(manifest.read_text()).get("attrs", {})
+        if old.get("made_by") != attrs["made_by"]:
+            raise DataError(
+                f"{out} holds an observation store extract-features did not write; extract "
+                "into another folder (--observations DIR)"
+            )
+        if old != attrs:
+            diff = sorted(k for k in set(old) | set(attrs) if old.get(k) != attrs.get(k))
+            raise DataError(
+                f"{out} holds features made otherwise ({', '.join(diff)} differ); "
+                "extract into another folder (--observations DIR)"
+            )
+    elif out.exists() and any(not p.name.startswith(PART) for p in out.iterdir()):
+        raise DataError(f"{out} exists and is not an observation store; pass another folder")
+
+
+PART = "part-"  # one host's share while several hosts extract, merged into the store at the end
+
+
 def extract_features(
     scans_dir: str | os.PathLike,
     connectivity_dir: str | os.PathLike,
@@ -121,8 +147,16 @@ def extract_features(
     shard_size: int = 1024,
     progress: bool = True,
     say: Callable[[str], None] = print,
+    process: tuple[int, int] | None = None,
+    barrier: Callable[[], None] | None = None,
 ) -> dict[str, int]:
-    """Writes (or resumes) the observation store ``out``; returns ``{"written", "kept"}``."""
+    """Writes (or resumes) the observation store ``out``; returns ``{"written", "kept"}``.
+
+    With several processes (``process`` = (index, count), default JAX's), each extracts every
+    ``count``-th viewpoint still missing into ``out/part-{index}-of-{count}``; after
+    ``barrier`` (default: every process reaching it) process 0 moves the parts' shards into
+    ``out``.
+    """
     from tqdm import tqdm
 
     if grid_enc.cfg.grid != geometry.GRID:
@@ -130,6 +164,7 @@ def extract_features(
             f"the grid encoder gives {grid_enc.cfg.grid} x {grid_enc.cfg.grid} patches; the "
             f"store holds {geometry.GRID} x {geometry.GRID} (a ViT-B/16 at 224 px)"
         )
+    pi, pn = process or (jax.process_index(), jax.process_count())
     items = viewpoints(connectivity_dir, scans)
     fields = {
         "view_feats": ((len(pano.views), view_enc.view_dim), "float16"),
@@ -146,31 +181,21 @@ def extract_features(
             )
     out = Path(out)
     attrs = json.loads(json.dumps(attrs))  # as the manifest will hold them
-    manifest = out / "manifest.json"
-    if manifest.is_file():
-        old = json.loads(manifest.read_text()).get("attrs", {})
-        if old.get("made_by") != attrs["made_by"]:
-            raise DataError(
-                f"{out} holds an observation store extract-features did not write; extract "
-                "into another folder (--observations DIR)"
-            )
-        if old != attrs:
-            diff = sorted(k for k in set(old) | set(attrs) if old.get(k) != attrs.get(k))
-            raise DataError(
-                f"{out} holds features made otherwise ({', '.join(diff)} differ); "
-                "extract into another folder (--observations DIR)"
-            )
-    elif out.exists() and any(out.iterdir()):
-        raise DataError(f"{out} exists and is not an observation store; pass another folder")
+    _check_out(out, attrs)
+    done = set()
+    if (out / "manifest.json").is_file():
+        done = set(ArrayStore(out, allow_incomplete=True).keys())
+    mine = [it for it in items if (it[0], it[1]) not in done][pi::pn]
+    target = out if pn == 1 else out / f"{PART}{pi:03d}-of-{pn:03d}"
     devices = jax.local_devices()
     mesh = jax.sharding.Mesh(np.array(devices), ("data",))
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
     step = _step_fn(view_enc, grid_enc, pano, sharding)
     bsz = batch_per_device * len(devices)
-    counts = {"written": 0, "kept": 0}
-    with ArrayStoreWriter(out, fields, shard_size=shard_size, mode="a", attrs=attrs) as w:
-        todo = [it for it in items if (it[0], it[1]) not in w]
-        counts["kept"] = len(items) - len(todo)
+    counts = {"written": 0, "kept": len(done)}
+    with ArrayStoreWriter(target, fields, shard_size=shard_size, mode="a", attrs=attrs) as w:
+        todo = [it for it in mine if (it[0], it[1]) not in w]
+        counts["kept"] += len(mine) - len(todo)
         if counts["kept"]:
             say(f"{out}: {counts['kept']} viewpoints already extracted; {len(todo)} to go")
         batches = [todo[i : i + bsz] for i in range(0, len(todo), bsz)]
@@ -196,7 +221,29 @@ def extract_features(
                 counts["written"] += len(b)
                 bar.update(len(b))
         bar.close()
+    if pn > 1:
+        if barrier is None:
+            from jax.experimental import multihost_utils
+
+            multihost_utils.sync_global_devices("extract-features: parts written")
+        else:
+            barrier()
+        if pi == 0:
+            merge_parts(out, fields, shard_size, attrs)
     return counts
 
 
-__all__ = ["extract_features", "store_attrs", "viewpoints"]
+def merge_parts(out: Path, fields: dict, shard_size: int, attrs: dict) -> int:
+    """Moves every host part's shards into the store ``out`` and removes the parts' folders."""
+    moved = 0
+    with ArrayStoreWriter(out, fields, shard_size=shard_size, mode="a", attrs=attrs) as w:
+        for part in sorted(p for p in out.iterdir() if p.name.startswith(PART) and p.is_dir()):
+            if (part / "manifest.json").is_file():
+                moved += w.absorb(part)
+            for leftover in part.glob("*.partial"):  # a part writer's unfinished shard
+                leftover.unlink()
+            part.rmdir()  # only this extraction's files were there, and they moved
+    return moved
+
+
+__all__ = ["extract_features", "merge_parts", "store_attrs", "viewpoints"]

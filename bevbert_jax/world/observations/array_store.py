@@ -319,6 +319,42 @@ class ArrayStoreWriter:
         if len(self._buf_keys) == self.shard_size:
             self._commit_shard()
 
+    def absorb(self, other: str | os.PathLike) -> int:
+        """Moves the shards of another store with the same fields into this one: renamed, their
+        checksums kept, the other store's manifest removed (several hosts' parts, merged).
+
+        Returns:
+          the viewpoints moved.
+        """
+        other = Path(other)
+        m = _read_manifest(other)
+        have = {f: (tuple(v["shape"]), np.dtype(v["dtype"])) for f, v in m["fields"].items()}
+        if have != self.fields:
+            raise DataError(
+                f"{other} holds fields {_describe(have)}, {self.directory} "
+                f"{_describe(self.fields)}: only stores of the same fields merge"
+            )
+        self._commit_shard()
+        keys = [(s, v) for shard in m["shards"] for s, v in shard["keys"]]
+        dup = [k for k in keys if k in self._known]
+        if dup:
+            raise DataError(f"{other} and {self.directory} both hold {dup[0][0]}_{dup[0][1]}")
+        moved = 0
+        for shard in m["shards"]:
+            index = len(self._shards)
+            for f in self.fields:
+                os.replace(
+                    _shard_file(other, int(shard["index"]), f),
+                    _shard_file(self.directory, index, f),
+                )
+            self._shards.append({**shard, "index": index})
+            self._known.update((s, v) for s, v in shard["keys"])
+            moved += int(shard["count"])
+            self._write_manifest(complete=False)
+        fileio.fsync_dir(self.directory)
+        (other / MANIFEST).unlink()
+        return moved
+
     def close(self) -> None:
         """Writes the last shard and marks the store complete."""
         if self._closed:
