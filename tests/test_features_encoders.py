@@ -240,3 +240,25 @@ def test_a_torchscript_clip_archive_loads_as_openai_ships_it(tmp_path):
         want = model.visual(image).numpy()
     got = enc.model.apply({"params": enc.params}, jnp.asarray(image.numpy().transpose(0, 2, 3, 1)))
     assert np.abs(np.asarray(got["embed"]) - want).max() / np.abs(want).max() < 1e-5
+
+
+def test_weight_files_that_cannot_be_read_say_why(tmp_path):
+    import importlib.util
+    import zipfile
+
+    from bevbert_jax.features import encode
+
+    with pytest.raises(DataError, match="not found"):
+        encode.load_state(tmp_path / "missing.pt")
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(DataError, match="not a readable .npz"):
+        encode.load_state(tmp_path / "bad.npz")
+    if importlib.util.find_spec("torch") is None:  # a torch file without torch installed
+        with zipfile.ZipFile(tmp_path / "w.pt", "w") as z:
+            z.writestr("archive/data.pkl", b"")
+        with pytest.raises(DataError, match=r"needs torch"):
+            encode.load_state(tmp_path / "w.pt")
+        with zipfile.ZipFile(tmp_path / "ViT-B-16.pt", "w") as z:
+            z.writestr("archive/constants.pkl", b"")
+        with pytest.raises(DataError, match=r"TorchScript files needs torch"):
+            encode.load_state(tmp_path / "ViT-B-16.pt")

@@ -51,9 +51,16 @@ def load_state(path: str | os.PathLike) -> dict[str, np.ndarray]:
         if not (zipfile.is_zipfile(p) and any(n.endswith("constants.pkl") for n in
                                               zipfile.ZipFile(p).namelist())):  # fmt: skip
             raise
-    import torch  # a TorchScript archive (OpenAI's CLIP releases): its state dict
-
-    sd = torch.jit.load(str(p), map_location="cpu").state_dict()
+    try:
+        import torch  # a TorchScript archive (OpenAI's CLIP releases): its state dict
+    except ImportError:
+        raise DataError(
+            f"{p}: reading TorchScript files needs torch (pip install -e '.[torch]')"
+        ) from None
+    try:
+        sd = torch.jit.load(str(p), map_location="cpu").state_dict()
+    except Exception as e:  # re-raised with the file named
+        raise DataError(f"{p}: torch.jit.load failed ({type(e).__name__}: {e})") from None
     return {k: torch_io.to_numpy(v) for k, v in sd.items()}
 
 
