@@ -150,7 +150,8 @@ def test_the_authors_hdf5_layout_reads_back(extracted, tmp_path, capsys):
         np.testing.assert_array_equal(back["semantics"].get(*k)["semantics"], want)
     capsys.readouterr()
     assert cli.main([*argv, "--hdf5", str(tmp_path)]) == 2
-    assert "pth_vit_base_patch16_224_clip.hdf5 exists" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "pth_vit_base_patch16_224_clip.hdf5 exists" in err and len(err.strip().splitlines()) == 1
     with pytest.raises(DataError, match="exists"):
         observations.write_authors_files(
             ours, tmp_path, {"depth": "depth_14x14.hdf5"}, progress=False

@@ -100,6 +100,11 @@ def run(args) -> int:
         Path(args.semantics).name if args.semantics else None,
     )  # fmt: skip
     attrs["dtype"] = dtype
+    names = _authors_names(view_enc, grid_enc, sem is not None)
+    hdf5 = writable_dir("--hdf5", args.hdf5) if args.hdf5 else None
+    taken = [n for n in names.values() if hdf5 is not None and (hdf5 / n).exists()]
+    if taken:  # before hours of extraction, not after
+        raise DataError(f"--hdf5 {hdf5}: {taken[0]} exists; remove it or give another folder")
     counts = extract.extract_features(
         scans_dir,
         conn,
@@ -115,23 +120,29 @@ def run(args) -> int:
         shard_size=args.shard_size,
         progress=not args.no_progress,
     )
-    if args.hdf5 and jax.process_index() == 0:  # the merged store is complete on process 0
-        family = {"clip": "clip", "timm": "imagenet"}
-        names = {
-            "view_feats": f"pth_vit_base_patch16_224_{family[view_enc.cfg.family]}.hdf5",
-            "grid_feats": f"vit_b16_224_{family[grid_enc.cfg.family]}_patch.hdf5",
-            "depth": "depth_14x14.hdf5",
-        }
-        if sem is not None:
-            names["semantics"] = "semantic_14x14.hdf5"
+    if hdf5 is not None and jax.process_index() == 0:  # the merged store is whole on process 0
         files = observations.write_authors_files(
-            observations.open_store(out), writable_dir("--hdf5", args.hdf5), names,
-            progress=not args.no_progress,
-        )  # fmt: skip
-        print(f"{args.hdf5}: {', '.join(p.name for p in files)}")
+            observations.open_store(out), hdf5, names, progress=not args.no_progress
+        )
+        print(f"{hdf5}: {', '.join(p.name for p in files)}")
     print(
         f"{out}: {counts['written']} viewpoints extracted, {counts['kept']} already there "
         f"(views {view_enc.name} {view_enc.view_dim}-d, grid {grid_enc.name} "
-        f"{grid_enc.cfg.width}-d, {dtype}, {len(jax.local_devices())} device(s))"
+        f"{grid_enc.cfg.width}-d, {dtype}, {len(jax.local_devices())} device(s)); train on it "
+        f"with --config.data.observations={out} --config.model.view_feat_dim="
+        f"{view_enc.view_dim} --config.model.grid_feat_dim={grid_enc.cfg.width}"
     )
     return 0
+
+
+def _authors_names(view_enc, grid_enc, semantics: bool) -> dict[str, str]:
+    """The authors' file names of each field (layout.feature_files reads them back)."""
+    family = {"clip": "clip", "timm": "imagenet"}
+    names = {
+        "view_feats": f"pth_vit_base_patch16_224_{family[view_enc.cfg.family]}.hdf5",
+        "grid_feats": f"vit_b16_224_{family[grid_enc.cfg.family]}_patch.hdf5",
+        "depth": "depth_14x14.hdf5",
+    }
+    if semantics:
+        names["semantics"] = "semantic_14x14.hdf5"
+    return names
