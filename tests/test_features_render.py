@@ -185,3 +185,16 @@ def test_strip_files_round_trip_and_bad_files_say_so(tmp_path):
     skybox.depth_path(tmp_path, "s", "x").write_bytes(b"not a png")
     with pytest.raises(DataError, match="not a readable image"):
         skybox.read_depth(tmp_path, "s", "x")
+
+
+def test_synthetic_poses_have_matterports_camera_axes():
+    from bevbert_jax.world import scenes
+
+    heads = [0.0, math.radians(75.0)]
+    conn = scenes.to_connectivity(["a", "b"], np.zeros((2, 3)) + [1.0, 2.0, 1.5], [(0, 1)],
+                                  headings=heads)  # fmt: skip
+    for h, vp in zip(heads, conn):
+        fr = skybox.face_frames(skybox.pose_rotation(vp["pose"]))
+        np.testing.assert_allclose(fr[1, 2], geometry.direction(h), atol=1e-12)  # face 1: heading h
+        np.testing.assert_allclose(fr[0, 2], [0, 0, 1], atol=1e-12)
+        np.testing.assert_allclose(geometry.position_from_pose(vp["pose"]), [1.0, 2.0, 1.5])
