@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from bevbert_jax import config_lib, parallel
+from bevbert_jax import config_lib
 from bevbert_jax.cli.common import add_config, add_no_progress, positive_int, writable_dir
 from bevbert_jax.errors import DataError
 
@@ -65,6 +65,7 @@ def run(args) -> int:
     import jax  # lazy: start-up
     import jax.numpy as jnp
 
+    from bevbert_jax import parallel
     from bevbert_jax.features import encode, extract, render
     from bevbert_jax.world import observations
     from bevbert_jax.world.inputs import data_paths
