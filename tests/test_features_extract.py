@@ -89,6 +89,9 @@ def test_a_rerun_resumes_and_other_weights_are_refused(extracted, capsys, tmp_pa
     assert "made otherwise (grid, views differ)" in err and len(err.splitlines()) == 1
 
 
+# slow (8 s) for CI's 10 minutes; the merge itself (ArrayStoreWriter.absorb) is tested in
+# test_observations.py
+@pytest.mark.slow
 def test_two_hosts_extract_halves_and_merge_into_the_same_store(extracted, tmp_path):
     from bevbert_jax.features import extract
 

@@ -299,3 +299,34 @@ def test_memory_store():
         m.get("s", "w")
     with pytest.raises(DataError, match="entry"):
         obs.MemoryStore({**d, ("s", "w"): {"depth": np.ones((12, 14), np.float32)}})
+
+
+def test_absorb_moves_another_stores_shards_and_keeps_their_checksums(tmp_path):
+    from bevbert_jax.world.observations import ArrayStore, ArrayStoreWriter
+
+    fields = {"depth": ((2, 2), "float32")}
+    rows = {("s", f"v{i}"): np.full((2, 2), i, np.float32) for i in range(5)}
+    with ArrayStoreWriter(tmp_path / "part", fields, shard_size=2) as w:
+        for (s, v), a in list(rows.items())[2:]:
+            w.add(s, v, depth=a)
+    with ArrayStoreWriter(tmp_path / "main", fields, shard_size=2) as w:
+        for (s, v), a in list(rows.items())[:2]:
+            w.add(s, v, depth=a)
+        assert w.absorb(tmp_path / "part") == 3
+    assert not (tmp_path / "part" / "manifest.json").exists()
+    assert not list((tmp_path / "part").glob("*.npy"))
+    merged = ArrayStore(tmp_path / "main")
+    assert sorted(merged.keys()) == sorted(rows)
+    for (s, v), a in rows.items():
+        np.testing.assert_array_equal(merged.get(s, v)["depth"], a)
+    assert merged.verify() == []
+    with ArrayStoreWriter(tmp_path / "again", fields) as w:
+        w.add("s", "v0", depth=rows[("s", "v0")])
+    with ArrayStoreWriter(tmp_path / "main", fields, mode="a") as w:
+        with pytest.raises(DataError, match="both hold s_v0"):
+            w.absorb(tmp_path / "again")
+    with ArrayStoreWriter(tmp_path / "other", {"depth": ((3,), "float32")}) as w:
+        w.add("s", "x", depth=np.zeros(3, np.float32))
+    with ArrayStoreWriter(tmp_path / "main", fields, mode="a") as w:
+        with pytest.raises(DataError, match="only stores of the same fields merge"):
+            w.absorb(tmp_path / "other")

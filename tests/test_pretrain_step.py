@@ -78,7 +78,11 @@ def test_mesh_and_shardings(run8):
 FALL_STEPS = {"mlm": 20, "hsap": 10, "msi": 10}
 
 
-@pytest.mark.parametrize("task", TASKS)
+# hsap and msi are slow-marked to keep the default suite in CI's 10 minutes: their learning on
+# built maps stays in test_blocks_integration.py (test_builder_output_feeds_the_model_and_it_learns)
+@pytest.mark.parametrize(
+    "task", [t if t == "mlm" else pytest.param(t, marks=pytest.mark.slow) for t in TASKS]
+)
 def test_loss_falls_on_a_fixed_batch(run8, task):
     state = _place(run8, run8["init"])
     batch = jax.device_put(run8["batch"], parallel.batch_sharding(run8["mesh"]))
