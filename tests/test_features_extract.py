@@ -130,7 +130,18 @@ def test_build_maps_takes_the_extracted_store(extracted, tmp_path):
     cfg = config_lib.load_config("tiny", over)
     build.build_maps(cfg, tmp_path / "maps" / "train", split="train", progress=False)
     ds = dataset.open_maps(tmp_path / "maps", split="train")
-    assert len(ds) > 0
+    build.build_maps(config_lib.load_config("tiny", flags), tmp_path / "own" / "train",
+                     split="train", progress=False)  # fmt: skip
+    own = dataset.open_maps(tmp_path / "own", split="train")
+    assert len(ds) == len(own) > 0  # every sample of the world's own store, none dropped
+    agree = []
+    for i in range(len(ds)):
+        a, b = ds[i], own[i]
+        for k in ("txt_ids", "hsap_target", "node_cell", "node_dists"):  # depth moves none
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        assert a["map_feats"].shape[-1] == 64
+        agree.append(np.mean(a["map_mask"] == b["map_mask"]))  # cells observed: from depth
+    assert np.mean(agree) > 0.95, np.mean(agree)
 
 
 def test_the_authors_hdf5_layout_reads_back(extracted, tmp_path, capsys):
@@ -179,6 +190,13 @@ def test_user_errors_are_one_line(extracted, capsys, tmp_path):
     timm = _weights(tmp_path / "timm.npz", family="timm")
     fails(swap("--weights", str(timm)), "no visual.conv1.weight", "not a clip-vit-b16 encoder")
     fails(["make-skyboxes", "--world", str(tmp_path)], "not a synthetic world")
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(world, broken, ignore=shutil.ignore_patterns("scans", "observations", "maps*"))
+    conn = broken / "connectivity" / f"{SCAN}_connectivity.json"
+    conn.write_text(json.dumps(json.loads(conn.read_text())[1:]))
+    fails(["make-skyboxes", "--world", str(broken), "--scan", SCAN], "lacks viewpoint", "damaged")
 
 
 def test_full_size_faces_and_the_encoder_sizes_are_read_as_stored(tmp_path):

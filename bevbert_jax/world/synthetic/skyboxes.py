@@ -79,6 +79,12 @@ def write_skyboxes(
         house = load_floorplan(world_dir, scan)
         entries = json.loads(scenes.connectivity_path(conn, scan).read_text())
         poses = {v["image_id"]: v["pose"] for v in entries}
+        lost = [vp for vp in house.vp_ids if vp not in poses]
+        if lost:
+            raise DataError(
+                f"{scenes.connectivity_path(conn, scan)} lacks viewpoint {lost[0]} of the floor "
+                f"plan: {world_dir} is damaged; make the world again (make-world)"
+            )
         for k, vp in enumerate(house.vp_ids):
             jobs.append((scan, house, k, vp, poses[vp]))
     counts = {"written": 0, "kept": 0}
