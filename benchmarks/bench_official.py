@@ -111,6 +111,10 @@ def main(argv=None) -> int:
         return _ours_child(t, d, args.steps, args.warmup, args.batch_size, args.cache, args.root)
     if not args.official:
         ap.error("--official is required (the authors' runner command)")
+    sys.path.insert(0, str(HERE.parent))
+    from bevbert_jax import cpu  # the standard library only: no jax in this parent
+
+    print(f"CPU: {cpu.describe()}", flush=True)
 
     def env_for(root: Path) -> dict:
         env = dict(os.environ, JAX_PLATFORMS="cpu")
@@ -153,7 +157,8 @@ def main(argv=None) -> int:
         print(f"  {task:5s} {dtype:9s} {who:7s} " + " ".join(f"{x:.2f}" for x in v))
     print(
         f"\nbatch {args.batch_size}; {args.stat} over {args.reps} interleaved rounds of each "
-        f"process's best of {args.steps} steps (after {args.warmup} warm-up)"
+        f"process's best of {args.steps} steps (after {args.warmup} warm-up); CPU: "
+        f"{cpu.describe()}; GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '(unset)')}"
     )
     base = "base" in roots
     head = "| task | dtype | ours s/step |" + (" baseline s/step |" if base else "")

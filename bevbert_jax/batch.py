@@ -7,7 +7,8 @@ fields (builders add the leading batch axis ``B``); the model reads them; tests 
 
 Axis letters (all static, config maxima, padded with masks):
 
-- ``L`` = ``model.max_text_len`` text tokens; ``P`` = ``model.max_mlm_predictions``.
+- ``L`` = ``model.max_text_len`` text tokens; ``P`` = ``model.max_mlm_predictions``;
+  ``Q`` = :func:`msi_slots`, the most cells MSI masks in one map.
 - ``T`` = ``maps.max_steps`` walked panoramas (step 0 = the start); steps are filled from 0.
 - ``V`` = ``maps.max_views`` view tokens per panorama (36 views, the rest padding).
 - ``O`` = ``model.max_objects`` object tokens per panorama when ``model.obj_feat_dim > 0``
@@ -37,6 +38,7 @@ current node itself and the stop node have ``dh = de = 0`` and zero distances, i
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -329,6 +331,16 @@ FIELDS: tuple[Field, ...] = (
 FIELD_BY_NAME = {f.name: f for f in FIELDS}
 
 
+def msi_slots(map_scale: int, mask_prob: float) -> int:
+    """``Q``: the most cells MSI masks in a map (the model scores those only). Six standard
+    deviations above the mean of masking every one of the S * S cells with ``mask_prob``,
+    rounded up to 8: the builder's cap is reached about once in 10^9 maps."""
+    n = int(map_scale) ** 2
+    p = min(max(float(mask_prob), 0.0), 1.0)
+    q = n * p + 6.0 * math.sqrt(n * p * (1.0 - p))
+    return max(1, min(n, 8 * math.ceil(q / 8)))
+
+
 def sizes(config) -> dict[str, int]:
     """The axis sizes of the batch layout for a config (see the module doc)."""
     m, p = config.model, config.maps
@@ -336,6 +348,7 @@ def sizes(config) -> dict[str, int]:
     return dict(
         L=int(m.max_text_len),
         P=int(m.max_mlm_predictions),
+        Q=msi_slots(p.map_scale, config.tasks.msi_mask_prob),
         T=int(p.max_steps),
         V=int(p.max_views),
         O=o,

@@ -181,7 +181,9 @@ def _dummy_targets(s: dict, rng, w: _Walk, out: dict) -> None:
     out["mlm_positions"] = positions
     out["mlm_labels"] = np.where(np.arange(P) < n_mask, w.ids[positions], 0).astype(np.int32)
     out["mlm_weights"] = (np.arange(P) < n_mask).astype(np.float32)
-    out["msi_cells"] = (rng.random((S, S)) < 0.15) & w.map_mask
+    cells = (rng.random((S, S)) < 0.15) & w.map_mask
+    cells.flat[np.flatnonzero(cells)[s["Q"] :]] = False  # the builder's cap
+    out["msi_cells"] = cells
     out["msi_labels"] = ((rng.random((S, S, s["C"])) < 0.1) & w.map_mask[..., None]).astype(
         np.float32
     )

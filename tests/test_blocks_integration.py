@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 jax = pytest.importorskip("jax")
+import flax.linen as nn  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
 
@@ -16,6 +17,7 @@ from bevbert_jax import batch as batch_lib  # noqa: E402
 from bevbert_jax import config_lib, testing  # noqa: E402
 from bevbert_jax.maps import build, dataset  # noqa: E402
 from bevbert_jax.models import bevbert  # noqa: E402
+from bevbert_jax.models.layers import key_bias  # noqa: E402
 from bevbert_jax.pretrain.losses import reduce_loss, task_losses  # noqa: E402
 from bevbert_jax.world import synthetic  # noqa: E402
 
@@ -119,12 +121,29 @@ def test_msi_labels_and_logits_line_up(built):
     layer = params["metric"]["layer_0"]
     for block in ("cross", "visn_attn"):
         layer[block]["out"] = jax.tree_util.tree_map(jnp.zeros_like, layer[block]["out"])
-    f = jax.jit(lambda p, b: model.apply({"params": p}, b, "msi")["msi_logits"])
+
+    def every_cell(mdl, b):  # the MSI forward with the head on every cell (it scores the masked)
+        txt = mdl.encode_text(b["txt_ids"], b["txt_mask"], True)
+        feats = jnp.where(b["msi_cells"][..., None], 0.0, b["map_feats"])
+        cells, mask = mdl._cell_tokens(
+            feats, b["map_nav"], b["map_mask"], b["map_start_loc_fts"], None, None
+        )
+        enc = mdl.metric(txt, key_bias(b["txt_mask"]), cells, mask, True)
+        return mdl.msi_head(enc).reshape(b["map_feats"].shape[:3] + (-1,))
+
+    f = jax.jit(lambda p, b: nn.apply(every_cell, model)({"params": p}, b))
     x = {k: v[:4] for k, v in x.items()}
     x["msi_cells"] = np.zeros_like(x["map_mask"])
     x["msi_cells"][:, 0, 0] = True  # a masked cell: its own features are not read
     ref = np.asarray(f(params, x))
     assert ref.shape == (4, s, s, c)
+    scored = x["map_mask"].copy()  # the model's own MSI forward scores these
+    for one in scored:
+        one.flat[np.flatnonzero(one)[model.msi_slots :]] = False  # as many as it scores
+    assert scored.sum() > 20
+    y = dict(x, msi_cells=scored)
+    got = np.asarray(model.apply({"params": params}, y, "msi")["msi_logits"])
+    np.testing.assert_allclose(got[scored], np.asarray(f(params, y))[scored], rtol=1e-5, atol=1e-5)
     for r, col in ((1, 5), (5, 1), (3, 3), (0, 0)):
         pert = dict(x)
         pert["map_feats"] = x["map_feats"].copy()

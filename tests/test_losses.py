@@ -73,7 +73,7 @@ def _hsap_case():
         "local_logits": loc,
         "fused_logits": f,
         "node_embeds": np.zeros((4, n, 2), np.float32),
-        "cell_embeds": np.zeros((4, 9, 2), np.float32),
+        "node_cell_embeds": np.zeros((4, 9, 2), np.float32),
     }
     batch = {
         "hsap_target": np.array([4, -1, 0, -1], np.int32),
@@ -106,7 +106,7 @@ def test_hsap_sums_global_local_fused_per_sample():
 def test_hsap_map_variants_drop_the_missing_branch():
     out, batch = _hsap_case()
     g, loc, f = out["global_logits"], out["local_logits"], out["fused_logits"]
-    topo = {k: v for k, v in out.items() if k != "cell_embeds"}
+    topo = {k: v for k, v in out.items() if k != "node_cell_embeds"}
     values, weights = run("hsap", topo, batch)
     np.testing.assert_allclose(values[0], np_ce(g[0], 4) + np_ce(f[0], 4), rtol=1e-5)
     np.testing.assert_array_equal(weights, [1, 0, 1, 0])  # sample 1 had only a local target

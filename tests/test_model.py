@@ -569,7 +569,11 @@ def test_full_size_param_counts_and_shapes():
         for t in TASKS
     }
     assert outs["hsap"]["fused_logits"].shape == (2, 44)
-    assert outs["hsap"]["cell_embeds"].shape == (2, 441, 768)
+    assert outs["hsap"]["node_cell_embeds"].shape == (2, 44, 768)
+    every = jax.eval_shape(
+        lambda p, x: model.apply({"params": p}, x, "hsap", all_cells=True), shapes, example
+    )
+    assert every["cell_embeds"].shape == (2, 441, 768)
     assert outs["mlm"]["mlm_logits"].shape == (2, 20, 30522)
     assert outs["msi"]["msi_logits"].shape == (2, 21, 21, 40)
 

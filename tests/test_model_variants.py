@@ -78,7 +78,7 @@ def test_unobserved_cells_get_no_attention(tiny):
     seen = ~hidden.reshape(len(hidden), -1)
     masked = tiny["model"].clone(mask_unobserved_cells=True)
     for task in TASKS:
-        f = _apply(masked, task)
+        f = _apply(masked, task, all_cells=True) if task == "hsap" else _apply(masked, task)
         ref, out = jax.device_get(f(p, b)), jax.device_get(f(p, pert))
         if task == "hsap":
             for k in ("fused_logits", "global_logits", "local_logits", "gate"):
@@ -96,11 +96,11 @@ def test_unobserved_cells_get_no_attention(tiny):
         else:
             np.testing.assert_allclose(out["mlm_logits"], ref["mlm_logits"], rtol=1e-5, atol=1e-5)
     # the default (the reference: every cell is a key) does see them
-    f = _apply(tiny["model"], "hsap")
+    f = _apply(tiny["model"], "hsap", all_cells=True)
     a, c = jax.device_get(f(p, b)), jax.device_get(f(p, pert))
     assert not np.allclose(a["cell_embeds"][seen], c["cell_embeds"][seen], atol=1e-4)
     # and the mask does change the visible cells' encoding of the unchanged batch
-    m = jax.device_get(_apply(masked, "hsap")(p, b))
+    m = jax.device_get(_apply(masked, "hsap", all_cells=True)(p, b))
     assert not np.allclose(m["cell_embeds"][seen], a["cell_embeds"][seen], atol=1e-4)
 
 

@@ -65,7 +65,7 @@ def _hsap_case():
         "local_logits": loc,
         "fused_logits": f,
         "node_embeds": np.zeros((3, 4, 1)),
-        "cell_embeds": np.zeros((3, 9, 1)),
+        "node_cell_embeds": np.zeros((3, 9, 1)),
     }
     batch = {
         "hsap_target": np.array([2, 0, -1], np.int32),
@@ -98,7 +98,7 @@ def test_count_hsap_metric_only_variant_scores_fused_on_the_local_target():
     # fused argmax (2, 0, 3) vs local targets (1, -1, 3): wrong, none, right
     assert (s["fused_acc/num"], s["fused_acc/den"]) == (1.0, 2.0)
     out, _ = _hsap_case()
-    del out["cell_embeds"]
+    del out["node_cell_embeds"]
     assert "local_acc/num" not in _host(E.count_hsap(out, batch))
 
 
@@ -218,7 +218,7 @@ def _random_case(task, rng, b):
             k: rng.standard_normal((b, n)).astype(np.float32)
             for k in ("global_logits", "local_logits", "fused_logits")
         }
-        out.update(node_embeds=np.zeros((b, n, 1)), cell_embeds=np.zeros((b, 9, 1)))
+        out.update(node_embeds=np.zeros((b, n, 1)), node_cell_embeds=np.zeros((b, 9, 1)))
         batch = {
             "hsap_target": rng.integers(-1, n, b).astype(np.int32),
             "hsap_local_target": rng.integers(-1, n, b).astype(np.int32),

@@ -5,10 +5,13 @@ forward per task computes only what that task's loss uses (paper Sec. 3.3, the r
 ``forward_<task>``):
 
 - ``hsap`` (and fine-tuning navigation): both map encoders on the words, node and cell scores,
-  the gate, fused scores (and OG logits when objects are present);
+  the gate, fused scores (and OG logits when objects are present); the metric encoder's last
+  layer runs only on the cells the heads read (``all_cells=True``: on every cell);
 - ``mlm``: the words attend to the *unencoded* map inputs through the language side of every
-  cross-modal layer (topo + metric, summed), decoder only at ``mlm_positions``;
-- ``msi``: masked cells zeroed, the metric encoder only, the 40-way head on every cell;
+  cross-modal layer (topo + metric, summed), its last layer and the decoder only at
+  ``mlm_positions``;
+- ``msi``: masked cells zeroed, the metric encoder only, its last layer and the 40-way head
+  on the masked cells only (at most ``msi_slots``; the other cells' logits are 0);
 - ``mrc`` / ``og`` (REVERIE): the metric encoder with the current step's objects appended.
 
 The three stages the authors run separately are callable alone (eval mode with
@@ -30,9 +33,10 @@ import jax
 import jax.numpy as jnp
 
 from bevbert_jax import batch as batch_lib
-from bevbert_jax import config_checks, registry
+from bevbert_jax import config_checks, cpu, geometry, registry
 from bevbert_jax.errors import ConfigError
-from bevbert_jax.models.heads import MLMHead, hsap_scores
+from bevbert_jax.models import packing
+from bevbert_jax.models.heads import MLMHead, gather_cells, hsap_scores
 from bevbert_jax.models.layers import NEG_INF, ClsHead, Dropout, key_bias, resolve_kernels
 from bevbert_jax.models.metric_encoder import MetricEncoder
 from bevbert_jax.models.pano import PanoEncoder, gather_nodes
@@ -80,6 +84,8 @@ class BEVBert(nn.Module):
     dtype: jnp.dtype = jnp.float32
     kernels: str = "cpu"  # layers.KERNELS (the config's 'auto' is resolved by from_config)
     remat: bool = False
+    data_shards: int = 1  # shards of the batch axis: packing gathers within each shard's rows
+    msi_slots: int = 0  # Q of batch.msi_slots: MSI scores that many masked cells (0: every cell)
 
     # ---- structure ---------------------------------------------------------------------------
     @property
@@ -235,6 +241,7 @@ class BEVBert(nn.Module):
         obj_embeds=None,
         obj_mask=None,
         deterministic: bool = True,
+        all_cells: bool = False,
     ):
         """Stage 3: navigation scores over given node and cell inputs.
 
@@ -248,17 +255,21 @@ class BEVBert(nn.Module):
           map_start_loc_fts [B, 7]: the metric map (features already masked for MSI if any).
           obj_embeds: [B, O, D] the current step's object tokens or None; obj_mask [B, O].
           deterministic: no dropout.
+          all_cells: also return every cell's output (``cell_embeds``); otherwise the metric
+            encoder's last layer runs on the cells the heads read only (the nodes' cells and
+            the centre), with the same scores.
 
         Returns:
           dict with ``global_logits``, ``local_logits``, ``fused_logits`` [B, N] float32
           (NEG_INF where not choosable; see :func:`~bevbert_jax.models.heads.hsap_scores`),
-          ``gate`` [B], plus
-          ``node_embeds`` [B, N, D] / ``cell_embeds`` [B, S*S, D] where computed and
-          ``og_logits`` [B, O] with objects.
+          ``gate`` [B], plus ``node_embeds`` [B, N, D] (topo), ``node_cell_embeds`` [B, N, D]
+          (metric: each node's cell, any value outside the local action space),
+          ``cell_embeds`` [B, S*S, D] with ``all_cells``, and ``og_logits`` [B, O] /
+          ``obj_embeds`` [B, O, D] with objects.
         """
         txt_bias = key_bias(txt_mask)
         out = {}
-        nodes = cells = None
+        nodes = node_cells = centre = None
         if self.has_topo:
             x = self.topo.embed(node_feats, node_step_ids, node_loc_fts)
             nodes = self.topo(txt_embeds, txt_bias, x, node_mask, node_dists, deterministic)
@@ -267,18 +278,32 @@ class BEVBert(nn.Module):
             tokens, tok_mask = self._cell_tokens(
                 map_feats, map_nav, map_mask, map_start_loc_fts, obj_embeds, obj_mask
             )
-            enc = self.metric(txt_embeds, txt_bias, tokens, tok_mask, deterministic)
-            m = map_feats.shape[1] * map_feats.shape[2]
-            cells = enc[:, :m]
-            out["cell_embeds"] = cells
+            s = map_feats.shape[1]
+            m, c = s * s, geometry.centre_index(s)
+            if all_cells:
+                enc = self.metric(txt_embeds, txt_bias, tokens, tok_mask, deterministic)
+                out["cell_embeds"] = enc[:, :m]
+                node_cells, _ = gather_cells(enc[:, :m], node_cell)
+                centre, objs = enc[:, c], enc[:, m:]
+            else:
+                b, n = node_cell.shape
+                read = [jnp.clip(node_cell, 0, m - 1), jnp.full((b, 1), c, node_cell.dtype)]
+                if obj_embeds is not None:
+                    o = obj_embeds.shape[1]
+                    read.append(jnp.broadcast_to(m + jnp.arange(o), (b, o)))
+                rows = jnp.concatenate([r.astype(jnp.int32) for r in read], axis=1)
+                enc = self.metric(txt_embeds, txt_bias, tokens, tok_mask, deterministic, rows)
+                node_cells, centre, objs = enc[:, :n], enc[:, n], enc[:, n + 1 :]
+            out["node_cell_embeds"] = node_cells
             if obj_embeds is not None:
-                og = self.og_head(enc[:, m:])[..., 0]
+                og = self.og_head(objs)[..., 0]
                 out["og_logits"] = jnp.where(obj_mask, og, NEG_INF)
-                out["obj_embeds"] = enc[:, m:]
+                out["obj_embeds"] = objs
         out.update(
             hsap_scores(
                 nodes,
-                cells,
+                node_cells,
+                centre,
                 node_cell,
                 node_mask,
                 node_visited,
@@ -306,17 +331,20 @@ class BEVBert(nn.Module):
             hide = (jnp.arange(t)[None, :, None] == cur[:, None, None]) & zero_cur_objs[:, None]
             obj_feats = jnp.where(hide[..., None], 0.0, obj_feats)
         if need_pano:
-            tokens, _ = self.encode_pano(
-                drop(batch["pano_feats"]),
-                batch["pano_angles"],
-                batch["pano_nav_types"],
-                batch["pano_mask"],
-                drop(obj_feats) if has_obj else None,
-                batch.get("obj_angles") if has_obj else None,
-                batch.get("obj_boxes") if has_obj else None,
-                batch.get("obj_mask") if has_obj else None,
-                deterministic,
+            obs = dict(
+                pano_feats=drop(batch["pano_feats"]),
+                pano_angles=batch["pano_angles"],
+                pano_nav_types=batch["pano_nav_types"],
+                pano_mask=batch["pano_mask"],
             )
+            if has_obj:
+                obs.update(
+                    obj_feats=drop(obj_feats),
+                    obj_angles=batch["obj_angles"],
+                    obj_boxes=batch["obj_boxes"],
+                    obj_mask=batch["obj_mask"],
+                )
+            tokens = self._observed_pano_tokens(obs, deterministic)
             if self.has_topo:
                 prep["node_feats"] = gather_nodes(
                     tokens, batch["node_view_idx"], batch["node_view_w"]
@@ -336,6 +364,53 @@ class BEVBert(nn.Module):
             prep["map_feats"] = drop(feats)
         return prep
 
+    def _pano_tokens(self, obs: dict, deterministic: bool) -> jax.Array:
+        tokens, _ = self.encode_pano(
+            obs["pano_feats"],
+            obs["pano_angles"],
+            obs["pano_nav_types"],
+            obs["pano_mask"],
+            obs.get("obj_feats"),
+            obs.get("obj_angles"),
+            obs.get("obj_boxes"),
+            obs.get("obj_mask"),
+            deterministic,
+        )
+        return tokens
+
+    def _observed_pano_tokens(self, obs: dict, deterministic: bool) -> jax.Array:
+        """:meth:`encode_pano`'s tokens [B, T, V + O, D] of the observed panoramas (a step with
+        a real view or object), zeros elsewhere: the observed ones are packed into chunks of B
+        (:mod:`~bevbert_jax.models.packing`, within each of ``data_shards``) and a chunk with
+        none is skipped, so unobserved steps cost nothing."""
+        if self.is_initializing():  # the same parameters; init needs no packing
+            return self._pano_tokens(obs, deterministic)
+        b, t = obs["pano_mask"].shape[:2]
+        seen = obs["pano_mask"].any(axis=-1)
+        if "obj_mask" in obs:
+            seen = seen | obs["obj_mask"].any(axis=-1)
+        g = self.data_shards if b % self.data_shards == 0 else 1
+        rows = packing.pack_rows(seen, g)
+        xs = dict(
+            obs={k: packing.packed(v, rows, g)[:, :, None] for k, v in obs.items()},
+            active=rows["active"],
+        )
+        n_tok = obs["pano_mask"].shape[2] + (obs["obj_mask"].shape[2] if "obj_mask" in obs else 0)
+        zeros = jnp.zeros((b, n_tok, self.hidden), self.dtype)
+
+        def chunk(mdl, carry, x):  # one chunk of B panoramas [B, 1, V, ...] -> [B, V + O, D]
+            run = lambda m, o: m._pano_tokens(o, deterministic)[:, 0].astype(zeros.dtype)
+            return carry, nn.cond(x["active"], run, lambda m, o: zeros, mdl, x["obs"])
+
+        scan = nn.scan(
+            chunk,
+            variable_broadcast="params",
+            split_rngs={"params": False, "dropout": True},
+            length=t,
+        )
+        _, tok = scan(self, None, xs)  # [T, B, V + O, D] by chunk
+        return jnp.where(seen[..., None, None], packing.unpacked(tok, rows, g), 0)
+
     @staticmethod
     def _cur_step(batch) -> jax.Array:
         """Index of the current step [B]: the current node has the largest visit step."""
@@ -350,7 +425,9 @@ class BEVBert(nn.Module):
         )
 
     # ---- task forwards ------------------------------------------------------------------------
-    def __call__(self, batch: dict, task: str = "hsap", deterministic: bool = True) -> dict:
+    def __call__(
+        self, batch: dict, task: str = "hsap", deterministic: bool = True, all_cells: bool = False
+    ) -> dict:
         """One task's forward over a batch laid out as :mod:`bevbert_jax.batch` says.
 
         Args:
@@ -358,15 +435,16 @@ class BEVBert(nn.Module):
           task: ``hsap`` (also fine-tuning navigation; ``sap``/``nav`` are aliases), ``mlm``,
             ``msi`` (``masksem``), ``mrc``, ``og``.
           deterministic: eval mode (no dropout); training needs a 'dropout' rng.
+          all_cells: hsap: also every cell's output, ``cell_embeds`` (see :meth:`navigate`).
 
         Returns:
           hsap: :meth:`navigate`'s dict; mlm: ``mlm_logits`` [B, P, vocab]; msi:
-          ``msi_logits`` [B, S, S, C]; mrc: ``mrc_logits`` [B, O, C_obj]; og: ``og_logits``
-          [B, O] — all float32.
+          ``msi_logits`` [B, S, S, C] (0 outside ``msi_cells & map_mask``); mrc:
+          ``mrc_logits`` [B, O, C_obj]; og: ``og_logits`` [B, O] — all float32.
         """
         task = registry.canonical_task(task)
         if task == "hsap":
-            return self._forward_hsap(batch, deterministic)
+            return self._forward_hsap(batch, deterministic, all_cells)
         if task == "mlm":
             return self._forward_mlm(batch, deterministic)
         if task == "msi":
@@ -375,7 +453,7 @@ class BEVBert(nn.Module):
             return self._forward_objects(batch, task, deterministic)
         raise ValueError(f"unknown task {task!r}; use one of {registry.TASKS}")
 
-    def _forward_hsap(self, batch, deterministic):
+    def _forward_hsap(self, batch, deterministic, all_cells=False):
         txt = self.encode_text(batch["txt_ids"], batch["txt_mask"], deterministic)
         prep = self._inputs(batch, deterministic)
         b, n = batch["node_mask"].shape
@@ -393,6 +471,7 @@ class BEVBert(nn.Module):
             obj_embeds=prep.get("obj_embeds"),
             obj_mask=prep.get("obj_mask"),
             deterministic=deterministic,
+            all_cells=all_cells,
             **self._map_args(batch, prep),
         )
 
@@ -405,10 +484,11 @@ class BEVBert(nn.Module):
         txt = self.encode_text(batch["txt_ids"], batch["txt_mask"], deterministic)
         txt_bias = key_bias(batch["txt_mask"])
         prep = self._inputs(batch, deterministic)
-        out_txt = jnp.zeros_like(txt)
+        pos = batch["mlm_positions"]  # [B, P]: the last language layer runs on these only
+        h = 0.0
         if self.has_topo:
             x = self.topo.embed(prep["node_feats"], batch["node_step_ids"], batch["node_loc_fts"])
-            out_txt = out_txt + self.topo.lang(txt, txt_bias, x, batch["node_mask"], deterministic)
+            h = h + self.topo.lang(txt, txt_bias, x, batch["node_mask"], deterministic, pos)
         if self.has_metric:
             a = self._map_args(batch, prep)
             tokens, tok_mask = self._cell_tokens(
@@ -419,9 +499,7 @@ class BEVBert(nn.Module):
                 prep.get("obj_embeds"),
                 prep.get("obj_mask"),
             )
-            out_txt = out_txt + self.metric.lang(txt, txt_bias, tokens, tok_mask, deterministic)
-        pos = batch["mlm_positions"]  # [B, P]
-        h = jnp.take_along_axis(out_txt, pos[..., None], axis=1)  # [B, P, D]
+            h = h + self.metric.lang(txt, txt_bias, tokens, tok_mask, deterministic, pos)
         return {"mlm_logits": self.mlm_head(h, self.text.embeddings.attend)}
 
     def _forward_msi(self, batch, deterministic):
@@ -438,10 +516,19 @@ class BEVBert(nn.Module):
             prep.get("obj_embeds"),
             prep.get("obj_mask"),
         )
-        enc = self.metric(txt, key_bias(batch["txt_mask"]), tokens, tok_mask, deterministic)
-        s = batch["map_feats"].shape[1]
-        logits = self.msi_head(enc[:, : s * s])
-        return {"msi_logits": logits.reshape(logits.shape[0], s, s, -1)}
+        b, s = batch["map_feats"].shape[:2]
+        m = s * s
+        q = self.msi_slots or m
+        masked = (batch["msi_cells"] & batch["map_mask"]).reshape(b, m)
+        rows = jnp.argsort(~masked, axis=1, stable=True)[:, :q].astype(jnp.int32)  # masked first
+        enc = self.metric(
+            txt, key_bias(batch["txt_mask"]), tokens, tok_mask, deterministic, rows
+        )  # [B, Q, D]: the last layer and the head on the masked cells only
+        logits = self.msi_head(enc)
+        logits = jnp.where(jnp.take_along_axis(masked, rows, 1)[..., None], logits, 0.0)
+        full = jnp.zeros((b, m, logits.shape[-1]), logits.dtype)
+        full = full.at[jnp.arange(b)[:, None], rows].set(logits)
+        return {"msi_logits": full.reshape(b, s, s, -1)}
 
     def _forward_objects(self, batch, task, deterministic):
         if not (self.has_objects and self.has_metric):
@@ -480,6 +567,9 @@ def from_config(config, tasks: Sequence[str] | None = None, dtype: str | None = 
     problems = config_checks.model_problems(config, tasks)
     if problems:
         raise ConfigError("invalid model config:\n  " + "\n  ".join(problems))
+    bf16 = (dtype or m.dtype) == "bfloat16"
+    if bf16:
+        cpu.warn_slow_bf16(jax.default_backend())
     return BEVBert(
         vocab_size=int(m.vocab_size),
         hidden=int(m.hidden_size),
@@ -510,9 +600,10 @@ def from_config(config, tasks: Sequence[str] | None = None, dtype: str | None = 
         attention_dropout=float(m.attention_dropout),
         feat_dropout=float(m.feat_dropout),
         eps=float(m.layer_norm_eps),
-        dtype=jnp.bfloat16 if (dtype or m.dtype) == "bfloat16" else jnp.float32,
+        dtype=jnp.bfloat16 if bf16 else jnp.float32,
         remat=bool(m.remat),
         kernels=resolve_kernels(str(m.kernels)),
+        msi_slots=batch_lib.sizes(config)["Q"],
     )
 
 

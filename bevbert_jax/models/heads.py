@@ -13,13 +13,10 @@ node's cell on the metric map; stop -> the centre cell).
 
 from __future__ import annotations
 
-import math
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from bevbert_jax import geometry
 from bevbert_jax.models.layers import NEG_INF, Dense, Dtype, gelu, layer_norm
 
 
@@ -114,7 +111,8 @@ def fuse_scores(
 
 def hsap_scores(
     node_embeds,
-    cell_embeds,
+    node_cell_embeds,
+    centre_embed,
     node_cell,
     node_mask,
     node_visited,
@@ -128,7 +126,10 @@ def hsap_scores(
 
     Args:
       node_embeds: [B, N, D] topo-encoder outputs, or None (metric-only variant).
-      cell_embeds: [B, S*S, D] metric-encoder cell outputs, or None (topo-only variant).
+      node_cell_embeds: [B, N, D] the metric-encoder output of each node's cell (any value
+        where ``node_cell`` < 0; :func:`gather_cells`), or None (topo-only variant).
+      centre_embed: [B, D] the centre cell's output (the gate's input), or None with
+        ``node_cell_embeds``.
       node_cell: [B, N] each node's cell (-1 outside the local action space).
       node_mask, node_visited: [B, N] real and visited nodes.
       global_head, local_head: the scorers (``[.., D] -> [.., 1]``); None where the map is absent.
@@ -146,12 +147,11 @@ def hsap_scores(
     s_local = jnp.zeros((b, n), jnp.float32)
     if node_embeds is not None:
         s_global = global_head(node_embeds)[..., 0]
-    if cell_embeds is not None:
-        s_local, _ = gather_cells(local_head(cell_embeds)[..., 0], node_cell)
-    if node_embeds is not None and cell_embeds is not None:
+    if node_cell_embeds is not None:
+        s_local = local_head(node_cell_embeds)[..., 0]
+    if node_embeds is not None and node_cell_embeds is not None:
         if fuse_head is not None:
-            centre = geometry.centre_index(math.isqrt(cell_embeds.shape[1]))
-            state = jnp.concatenate([node_embeds[:, 0], cell_embeds[:, centre]], -1)
+            state = jnp.concatenate([node_embeds[:, 0], centre_embed], -1)
             gate = jax.nn.sigmoid(fuse_head(state)[..., 0])
         else:
             gate = jnp.full((b,), 0.5, jnp.float32)

@@ -506,14 +506,19 @@ class CrossModalLayer(nn.Module):
         visn: jax.Array,
         visn_bias: jax.Array,
         deterministic: bool = True,
+        rows: jax.Array | None = None,
     ) -> jax.Array:
         """Map tokens [B, M, D] attend to words [B, L, D], then to each other; -> [B, M, D].
 
         ``lang_bias`` [B, 1, 1, L] masks padded words; ``visn_bias`` (broadcastable to
-        [B, H, M, M]) masks padded map tokens and carries GASA when used.
+        [B, H, M, M]) masks padded map tokens and carries GASA when used. ``rows`` [B, K]:
+        only those tokens' outputs, [B, K, D] (every token still serves as a key).
         """
         x = self.cross(visn, lang, lang_bias, deterministic)
-        x = self.visn_attn(x, None, visn_bias, deterministic)
+        if rows is None:
+            x = self.visn_attn(x, None, visn_bias, deterministic)
+        else:
+            x = self.visn_attn(take_rows(x, rows), x, query_rows(visn_bias, rows), deterministic)
         return self.visn_ffn(x, deterministic)
 
     def lang(
@@ -523,13 +528,18 @@ class CrossModalLayer(nn.Module):
         visn: jax.Array,
         visn_bias: jax.Array,
         deterministic: bool = True,
+        rows: jax.Array | None = None,
     ) -> jax.Array:
         """Words [B, L, D] attend to map tokens [B, M, D], then to each other; -> [B, L, D].
 
-        ``visn_bias`` [B, 1, 1, M] masks padded map tokens (no GASA on this side).
+        ``visn_bias`` [B, 1, 1, M] masks padded map tokens (no GASA on this side). ``rows``
+        [B, K]: only those words' outputs, [B, K, D].
         """
         x = self.cross(lang, visn, visn_bias, deterministic)
-        x = self.lang_attn(x, None, lang_bias, deterministic)
+        if rows is None:
+            x = self.lang_attn(x, None, lang_bias, deterministic)
+        else:
+            x = self.lang_attn(take_rows(x, rows), x, query_rows(lang_bias, rows), deterministic)
         return self.lang_ffn(x, deterministic)
 
 
@@ -554,20 +564,40 @@ def cross_modal_stack(enc: nn.Module) -> list[CrossModalLayer]:
     ]
 
 
-def run_visn(layers, txt, txt_bias, x, bias, deterministic: bool) -> jax.Array:
-    """Map tokens ``x`` [B, M, D] through every layer's visual direction -> [B, M, D]."""
-    for layer in layers:
-        x = layer.visn(txt, txt_bias, x, bias, deterministic)
+def take_rows(x: jax.Array, rows: jax.Array) -> jax.Array:
+    """``x`` [B, M, ...] at ``rows`` [B, K] (int, in range) -> [B, K, ...]."""
+    idx = rows.reshape(rows.shape + (1,) * (x.ndim - 2))
+    return jnp.take_along_axis(x, idx, axis=1)
+
+
+def query_rows(bias: jax.Array, rows: jax.Array) -> jax.Array:
+    """An attention bias [B|1, H|1, M|1, M] restricted to the query ``rows`` [B, K]."""
+    if bias.shape[-2] == 1:
+        return bias
+    idx = rows[:, None, :, None]  # [B, 1, K, 1] over [B, H, M, M]
+    return jnp.take_along_axis(jnp.broadcast_to(bias, (rows.shape[0],) + bias.shape[1:]), idx, 2)
+
+
+def run_visn(layers, txt, txt_bias, x, bias, deterministic: bool, rows=None) -> jax.Array:
+    """Map tokens ``x`` [B, M, D] through every layer's visual direction -> [B, M, D], or
+    with ``rows`` [B, K] the last layer on those tokens only -> [B, K, D]."""
+    for i, layer in enumerate(layers):
+        last = rows if i == len(layers) - 1 else None
+        x = layer.visn(txt, txt_bias, x, bias, deterministic, last)
     return x
 
 
-def run_lang(layers, txt, txt_bias, tokens, token_mask, deterministic: bool) -> jax.Array:
+def run_lang(
+    layers, txt, txt_bias, tokens, token_mask, deterministic: bool, rows=None
+) -> jax.Array:
     """MLM side: words [B, L, D] through every layer's language direction, attending to the
-    (unencoded) map ``tokens`` [B, M, D] with ``token_mask`` [B, M] -> [B, L, D]."""
+    (unencoded) map ``tokens`` [B, M, D] with ``token_mask`` [B, M] -> [B, L, D], or with
+    ``rows`` [B, K] the last layer on those words only -> [B, K, D]."""
     bias = key_bias(token_mask)
     x = txt
-    for layer in layers:
-        x = layer.lang(x, txt_bias, tokens, bias, deterministic)
+    for i, layer in enumerate(layers):
+        last = rows if i == len(layers) - 1 else None
+        x = layer.lang(x, txt_bias, tokens, bias, deterministic, last)
     return x
 
 

@@ -75,10 +75,12 @@ class MetricEncoder(nn.Module):
         tokens: jax.Array,
         token_mask: jax.Array,
         deterministic: bool = True,
+        rows: jax.Array | None = None,
     ) -> jax.Array:
-        """Encodes cell (+ object) tokens [B, M, D] with the words [B, L, D] -> [B, M, D]."""
+        """Encodes cell (+ object) tokens [B, M, D] with the words [B, L, D] -> [B, M, D]
+        (``rows`` [B, K]: the outputs of those tokens only, [B, K, D])."""
         bias = key_bias(token_mask)
-        return run_visn(self.layers, txt, txt_bias, tokens, bias, deterministic)
+        return run_visn(self.layers, txt, txt_bias, tokens, bias, deterministic, rows)
 
     def lang(
         self,
@@ -87,6 +89,8 @@ class MetricEncoder(nn.Module):
         tokens: jax.Array,
         token_mask: jax.Array,
         deterministic: bool = True,
+        rows: jax.Array | None = None,
     ) -> jax.Array:
-        """MLM side: words [B, L, D] attend to the (unencoded) cell tokens -> [B, L, D]."""
-        return run_lang(self.layers, txt, txt_bias, tokens, token_mask, deterministic)
+        """MLM side: words [B, L, D] attend to the (unencoded) cell tokens -> [B, L, D]
+        (``rows`` [B, K]: those words only, [B, K, D])."""
+        return run_lang(self.layers, txt, txt_bias, tokens, token_mask, deterministic, rows)

@@ -111,6 +111,8 @@ class TopoEncoder(nn.Module):
         node_inputs: jax.Array,
         node_mask: jax.Array,
         deterministic: bool = True,
+        rows: jax.Array | None = None,
     ) -> jax.Array:
-        """MLM side: words [B, L, D] attend to the (unencoded) node inputs -> [B, L, D]."""
-        return run_lang(self.layers, txt, txt_bias, node_inputs, node_mask, deterministic)
+        """MLM side: words [B, L, D] attend to the (unencoded) node inputs -> [B, L, D]
+        (``rows`` [B, K]: those words only, [B, K, D])."""
+        return run_lang(self.layers, txt, txt_bias, node_inputs, node_mask, deterministic, rows)

@@ -99,7 +99,7 @@ def _mlm(out, batch):
 
 def _hsap(out, batch):
     has_topo = "node_embeds" in out
-    has_metric = "cell_embeds" in out
+    has_metric = "node_cell_embeds" in out
     g_tgt, l_tgt = batch["hsap_target"], batch["hsap_local_target"]
     fused_tgt = g_tgt if has_topo else l_tgt
     values, fused_ok = _cross_entropy(out["fused_logits"], fused_tgt)

@@ -98,11 +98,11 @@ def count_hsap(outputs: Mapping, batch: Mapping) -> dict[str, jax.Array]:
     """``global_acc`` (topo map), ``local_acc`` (metric map), ``fused_acc`` and ``loss`` sums.
 
     Which maps the model has is read from the outputs as the loss does: ``node_embeds`` (topo),
-    ``cell_embeds`` (metric).
+    ``node_cell_embeds`` (metric).
     """
     g_tgt, l_tgt = jnp.asarray(batch["hsap_target"]), jnp.asarray(batch["hsap_local_target"])
     valid = _valid(batch, g_tgt.shape[0])
-    has_topo, has_metric = "node_embeds" in outputs, "cell_embeds" in outputs
+    has_topo, has_metric = "node_embeds" in outputs, "node_cell_embeds" in outputs
     out = {}
     if has_topo:
         out.update(_argmax_acc("global_acc", outputs["global_logits"], g_tgt, valid))
@@ -201,6 +201,8 @@ def make_eval_step(
         param_shardings = parallel.tree_shardings(
             mesh, bevbert.param_shapes(model, cfg), parallel.rules_from_config(cfg)
         )
+
+    model = model.clone(data_shards=int(mesh.shape["data"]))  # packing stays on each device
 
     def step(params, batch):
         if on_trace is not None:

@@ -18,7 +18,8 @@ Per task (paper Sec. 3.3 and its appendix; the reference's ``pretrain_src`` data
   ascending order), ``mlm_labels``, ``mlm_weights``. MLM reads the full path sample
   (``t == L - 1``; :func:`eligible_indices`).
 - ``msi``: each observed cell (``map_mask``) is chosen with probability ``tasks.msi_mask_prob``
-  (at least one when the map saw anything) -> ``msi_cells``; their ``map_feats`` are zeroed
+  (at least one when the map saw anything, at most ``Q`` of :func:`bevbert_jax.batch.msi_slots`,
+  a bound met about once in 10^9 maps) -> ``msi_cells``; their ``map_feats`` are zeroed
   (the model zeroes them too, from ``msi_cells``); the targets are the stored multi-hot
   ``msi_labels``. A dataset whose observation store has no ``semantics`` is a
   :class:`~bevbert_jax.errors.DataError` (``eligible_indices(ds, "msi")``), as is a sample
@@ -275,13 +276,20 @@ def mask_tokens(
     return new, positions, labels, weights
 
 
-def choose_masked(valid: np.ndarray, rng: np.random.Generator, prob: float) -> np.ndarray:
-    """Each ``valid`` element chosen with probability ``prob``; at least one if any is valid."""
+def choose_masked(
+    valid: np.ndarray, rng: np.random.Generator, prob: float, most: int | None = None
+) -> np.ndarray:
+    """Each ``valid`` element chosen with probability ``prob``; at least one if any is valid;
+    at most ``most`` (a uniform random subset of the chosen is kept)."""
     valid = np.asarray(valid, bool)
     chosen = valid & (rng.random(valid.shape) < prob)
     if valid.any() and not chosen.any():
         flat = np.flatnonzero(valid)
         chosen.flat[rng.choice(flat)] = True
+    if most is not None and chosen.sum() > most:
+        keep = rng.choice(np.flatnonzero(chosen), most, replace=False)
+        chosen = np.zeros_like(chosen)
+        chosen.flat[keep] = True
     return chosen
 
 
@@ -361,7 +369,7 @@ class ExampleBuilder:
 
     def _msi(self, x: Sample, rng) -> Sample:
         _need(x, "msi_labels", "msi", "the stored semantics of the observation store")
-        cells = choose_masked(_need(x, "map_mask", "msi"), rng, self.msi_prob)
+        cells = choose_masked(_need(x, "map_mask", "msi"), rng, self.msi_prob, self.sizes["Q"])
         feats = np.array(_need(x, "map_feats", "msi"), np.float32)
         feats[cells] = 0.0
         x.update(msi_cells=cells, map_feats=feats)
