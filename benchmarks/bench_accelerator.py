@@ -10,8 +10,8 @@ a CPU, where this runs as the suite's smoke test):
 - ``compile s``: the first call (trace + compile); ``step ms``: the median of ``--steps`` timed
   steps after ``--warmup``; batches are made before the clock starts (dummy batches of the
   layout, :func:`bevbert_jax.testing.dummy_batch`);
-- ``MFU``: the FLOPs the step executes (XLA's cost analysis, the packed panorama scan counted
-  per active chunk: :func:`bench_model.executed_flops`) / step time / the devices' dense peak
+- ``MFU``: the step's FLOPs (XLA's cost analysis of the compiled step, all devices) / step
+  time / the devices' dense peak
   for the dtype (:data:`PEAKS` by device kind, ``--peak-tflops`` to give it; on a CPU the
   measured matmul peak, :func:`bench_model.peak_matmul_flops`);
 - ``peak GiB``: the device's ``peak_bytes_in_use`` (n/a where the backend does not report it,
@@ -146,8 +146,8 @@ def pretrain_row(args, dtype: str, task: str) -> dict:
     state, m = ts(task, state, glob[0], rng)
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
-    cost = bench_model.step_flops(ts.get(task).lower(state, glob[0], rng).compile())
-    flops = bench_model.executed_flops(model, state.params, batches[0], cost)
+    flops = bench_model.step_flops(ts.get(task).lower(state, glob[0], rng).compile())
+    flops *= jax.local_device_count()  # the cost analysis is one device's program
     times = []
     for i in range(args.warmup + args.steps):
         t = time.perf_counter()

@@ -35,7 +35,6 @@ import optax
 
 from bevbert_jax import config_lib, cpu, registry, testing
 from bevbert_jax.models import bevbert as M
-from bevbert_jax.models import packing
 from bevbert_jax.models.layers import keep_mask
 from bevbert_jax.pretrain.losses import reduce_loss, task_losses
 from bevbert_jax.train.optim import make_optimizer
@@ -87,36 +86,6 @@ def step_flops(lowered_or_compiled) -> float:
     if isinstance(cost, (list, tuple)):
         cost = cost[0]
     return float(cost.get("flops", 0.0)) if cost else 0.0
-
-
-def pano_chunk_flops(model, params, batch) -> float:
-    """FLOPs (forward + backward) of encoding one chunk of B panoramas, as the packed pano
-    encoding does per active chunk (0 for a model without a panorama encoder)."""
-    if not (model.has_topo or model.has_objects):
-        return 0.0
-    keys = [k for k in ("pano_feats", "pano_angles", "pano_nav_types", "pano_mask") if k in batch]
-    if model.has_objects and "obj_feats" in batch:
-        keys += ["obj_feats", "obj_angles", "obj_boxes", "obj_mask"]
-    obs = {k: batch[k][:, :1] for k in keys}
-
-    def f(p):
-        tok = model.apply({"params": p}, obs, True, method=M.BEVBert._pano_tokens)
-        return jnp.sum(tok.astype(jnp.float32))
-
-    return step_flops(jax.jit(jax.grad(f)).lower(params))
-
-
-def executed_flops(model, params, batch, cost_flops: float) -> float:
-    """The FLOPs a step executes: XLA's cost analysis counts a loop body once, so the packed
-    panorama scan (one chunk of B panoramas per iteration, skipped where none is observed)
-    is counted for one chunk; this adds the other active chunks of ``batch``."""
-    if not (model.has_topo or model.has_objects):
-        return cost_flops
-    seen = np.asarray(batch["pano_mask"]).any(-1)
-    if model.has_objects and "obj_mask" in batch:
-        seen = seen | np.asarray(batch["obj_mask"]).any(-1)
-    active = int(np.sum(np.asarray(packing.pack_rows(jnp.asarray(seen))["active"])))
-    return cost_flops + max(active - 1, 0) * pano_chunk_flops(model, params, batch)
 
 
 def dropout_mask_table(shape=(8, 12, 441, 441), reps: int = 5) -> None:
@@ -187,14 +156,12 @@ def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0, flops_only
             step_s=float("nan"),
             compile_s=float("nan"),
             params=M.count_params(params),
-            flops=executed_flops(
-                model, params, b, step_flops(jstep.lower(params, opt_state, b, jax.random.key(1)))
-            ),
+            flops=step_flops(jstep.lower(params, opt_state, b, jax.random.key(1))),
         )
     t0 = time.perf_counter()
     compiled = jstep.lower(params, opt_state, b, jax.random.key(1)).compile()
     compile_s = time.perf_counter() - t0
-    flops = executed_flops(model, params, b, step_flops(compiled))
+    flops = step_flops(compiled)
     times = []
     key = jax.random.key(2)
     for i in range(warmup + steps):

@@ -71,9 +71,8 @@ def main(argv=None) -> int:
 
     import bench_rollout
 
-    from bevbert_jax.models.packing import pack_rows
     from bevbert_jax.navigate import agent
-    from bevbert_jax.navigate.policy import IGNORE
+    from bevbert_jax.navigate.policy import IGNORE, pack_rows
     from bevbert_jax.train import start
 
     cfg, env, _, model, params, policy = bench_rollout.setup("synthetic", args.data)

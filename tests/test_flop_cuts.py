@@ -1,8 +1,8 @@
 """The model's FLOP cuts change no output that a head, loss or metric reads.
 
 Each cut is checked against the uncut computation composed here from the model's own stages
-(every panorama encoded, every cell through the metric encoder's last layer and the MSI head,
-every word through the last language layer, then the rows picked), in eval mode and, for the
+(every cell through the metric encoder's last layer and the MSI head, every word through the
+last language layer, then the rows picked), in eval mode and, for the
 gradients, through a whole pre-training loss. The uncut FLOPs are larger (XLA's cost
 analysis), so the cuts are real.
 """
@@ -35,14 +35,12 @@ def tiny():
     return dict(cfg=cfg, model=model, params=params, batch=batch)
 
 
-def _obs(batch):
-    return {k: batch[k] for k in ("pano_feats", "pano_angles", "pano_nav_types", "pano_mask")}
-
-
 def _uncut(mdl: M.BEVBert, batch, task):
     """The forward without any cut, from the model's stages (eval mode)."""
     txt = mdl.encode_text(batch["txt_ids"], batch["txt_mask"], True)
-    tokens = mdl._pano_tokens(_obs(batch), True)  # every panorama, observed or not
+    tokens, _ = mdl.encode_pano(
+        batch["pano_feats"], batch["pano_angles"], batch["pano_nav_types"], batch["pano_mask"]
+    )
     nodes = gather_nodes(tokens, batch["node_view_idx"], batch["node_view_w"])
     if task == "hsap":
         return mdl.navigate(
@@ -83,27 +81,6 @@ def _uncut(mdl: M.BEVBert, batch, task):
 
 def _apply_uncut(model, params, batch, task):
     return nn.apply(lambda mdl, b: _uncut(mdl, b, task), model)({"params": params}, batch)
-
-
-def test_some_panoramas_are_unobserved(tiny):
-    seen = np.asarray(tiny["batch"]["pano_mask"]).any(-1)
-    assert 0 < seen.mean() < 1  # otherwise packing would be checked on nothing
-
-
-def test_observed_panoramas_only_same_tokens_zeros_elsewhere(tiny):
-    model, params, b = tiny["model"], tiny["params"], tiny["batch"]
-    obs = _obs(b)
-    full, packed = nn.apply(
-        lambda mdl, o: (mdl._pano_tokens(o, True), mdl._observed_pano_tokens(o, True)), model
-    )({"params": params}, obs)
-    seen = np.asarray(b["pano_mask"]).any(-1)
-    np.testing.assert_allclose(np.asarray(packed)[seen], np.asarray(full)[seen], **TOL)
-    assert not np.any(np.asarray(packed)[~seen])
-    # two data shards: each shard's rows are packed on their own, with the same tokens
-    two = nn.apply(lambda mdl, o: mdl._observed_pano_tokens(o, True), model.clone(data_shards=2))(
-        {"params": params}, obs
-    )
-    np.testing.assert_allclose(np.asarray(two), np.asarray(packed), **TOL)
 
 
 def test_hsap_reads_the_same_scores_from_the_read_cells_only(tiny):

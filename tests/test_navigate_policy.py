@@ -279,7 +279,7 @@ def test_pack_rows_orders_each_shards_labelled_rows_first():
     come first, in (episode, step) order, then the others; chunk c holds each shard's packed
     rows c * E/G ... (c + 1) * E/G - 1, every row stays in its shard, and a chunk is active
     when it holds a labelled row."""
-    from bevbert_jax.models.packing import pack_rows
+    from bevbert_jax.navigate.policy import pack_rows
 
     rng = np.random.default_rng(0)
     e, t, groups = 6, 5, 2

@@ -35,7 +35,6 @@ import jax.numpy as jnp
 from bevbert_jax import batch as batch_lib
 from bevbert_jax import config_checks, cpu, geometry, registry
 from bevbert_jax.errors import ConfigError
-from bevbert_jax.models import packing
 from bevbert_jax.models.heads import MLMHead, gather_cells, hsap_scores
 from bevbert_jax.models.layers import NEG_INF, ClsHead, Dropout, key_bias, resolve_kernels
 from bevbert_jax.models.metric_encoder import MetricEncoder
@@ -84,7 +83,6 @@ class BEVBert(nn.Module):
     dtype: jnp.dtype = jnp.float32
     kernels: str = "cpu"  # layers.KERNELS (the config's 'auto' is resolved by from_config)
     remat: bool = False
-    data_shards: int = 1  # shards of the batch axis: packing gathers within each shard's rows
     msi_slots: int = 0  # Q of batch.msi_slots: MSI scores that many masked cells (0: every cell)
 
     # ---- structure ---------------------------------------------------------------------------
@@ -331,20 +329,17 @@ class BEVBert(nn.Module):
             hide = (jnp.arange(t)[None, :, None] == cur[:, None, None]) & zero_cur_objs[:, None]
             obj_feats = jnp.where(hide[..., None], 0.0, obj_feats)
         if need_pano:
-            obs = dict(
-                pano_feats=drop(batch["pano_feats"]),
-                pano_angles=batch["pano_angles"],
-                pano_nav_types=batch["pano_nav_types"],
-                pano_mask=batch["pano_mask"],
+            tokens, _ = self.encode_pano(
+                drop(batch["pano_feats"]),
+                batch["pano_angles"],
+                batch["pano_nav_types"],
+                batch["pano_mask"],
+                drop(obj_feats) if has_obj else None,
+                batch.get("obj_angles") if has_obj else None,
+                batch.get("obj_boxes") if has_obj else None,
+                batch.get("obj_mask") if has_obj else None,
+                deterministic,
             )
-            if has_obj:
-                obs.update(
-                    obj_feats=drop(obj_feats),
-                    obj_angles=batch["obj_angles"],
-                    obj_boxes=batch["obj_boxes"],
-                    obj_mask=batch["obj_mask"],
-                )
-            tokens = self._observed_pano_tokens(obs, deterministic)
             if self.has_topo:
                 prep["node_feats"] = gather_nodes(
                     tokens, batch["node_view_idx"], batch["node_view_w"]
@@ -363,53 +358,6 @@ class BEVBert(nn.Module):
                 feats = jnp.where(zero_cells[..., None], 0.0, feats)
             prep["map_feats"] = drop(feats)
         return prep
-
-    def _pano_tokens(self, obs: dict, deterministic: bool) -> jax.Array:
-        tokens, _ = self.encode_pano(
-            obs["pano_feats"],
-            obs["pano_angles"],
-            obs["pano_nav_types"],
-            obs["pano_mask"],
-            obs.get("obj_feats"),
-            obs.get("obj_angles"),
-            obs.get("obj_boxes"),
-            obs.get("obj_mask"),
-            deterministic,
-        )
-        return tokens
-
-    def _observed_pano_tokens(self, obs: dict, deterministic: bool) -> jax.Array:
-        """:meth:`encode_pano`'s tokens [B, T, V + O, D] of the observed panoramas (a step with
-        a real view or object), zeros elsewhere: the observed ones are packed into chunks of B
-        (:mod:`~bevbert_jax.models.packing`, within each of ``data_shards``) and a chunk with
-        none is skipped, so unobserved steps cost nothing."""
-        if self.is_initializing():  # the same parameters; init needs no packing
-            return self._pano_tokens(obs, deterministic)
-        b, t = obs["pano_mask"].shape[:2]
-        seen = obs["pano_mask"].any(axis=-1)
-        if "obj_mask" in obs:
-            seen = seen | obs["obj_mask"].any(axis=-1)
-        g = self.data_shards if b % self.data_shards == 0 else 1
-        rows = packing.pack_rows(seen, g)
-        xs = dict(
-            obs={k: packing.packed(v, rows, g)[:, :, None] for k, v in obs.items()},
-            active=rows["active"],
-        )
-        n_tok = obs["pano_mask"].shape[2] + (obs["obj_mask"].shape[2] if "obj_mask" in obs else 0)
-        zeros = jnp.zeros((b, n_tok, self.hidden), self.dtype)
-
-        def chunk(mdl, carry, x):  # one chunk of B panoramas [B, 1, V, ...] -> [B, V + O, D]
-            run = lambda m, o: m._pano_tokens(o, deterministic)[:, 0].astype(zeros.dtype)
-            return carry, nn.cond(x["active"], run, lambda m, o: zeros, mdl, x["obs"])
-
-        scan = nn.scan(
-            chunk,
-            variable_broadcast="params",
-            split_rngs={"params": False, "dropout": True},
-            length=t,
-        )
-        _, tok = scan(self, None, xs)  # [T, B, V + O, D] by chunk
-        return jnp.where(seen[..., None, None], packing.unpacked(tok, rows, g), 0)
 
     @staticmethod
     def _cur_step(batch) -> jax.Array:

@@ -30,8 +30,8 @@ instruction and every step's panorama are encoded again (with gradients, dropout
 adds the step's cross-entropy. The scan body is rematerialised (``jax.checkpoint``) and the
 panorama encoding too, so the backward pass keeps the recorded inputs and one step's activations
 instead of every step's: memory grows with the inputs, not with the activations of the episode.
-The scan replays only the labelled (episode, step) rows (:mod:`bevbert_jax.models.packing`): T
-chunks of E rows, the labelled rows first within each data shard, and a chunk without one is skipped
+The scan replays only the labelled (episode, step) rows (:func:`pack_rows`): T chunks of E rows,
+the labelled rows first within each data shard, and a chunk without one is skipped
 (``lax.cond``); the panoramas are encoded the same way, only the observed ones. Episodes end at
 different steps (a teacher episode at its path's end, a student one when it stops), so many of
 the E x T rows are padding, which packing skips with the same losses as replaying every step of
@@ -56,7 +56,6 @@ import numpy as np
 from bevbert_jax import batch as batch_lib
 from bevbert_jax import geometry
 from bevbert_jax.maps import metric_jax
-from bevbert_jax.models import packing
 from bevbert_jax.models.layers import NEG_INF
 from bevbert_jax.models.pano import gather_nodes
 from bevbert_jax.train.update import make_update_step
@@ -395,7 +394,7 @@ class Policy:
         rows = None
         if pack:
             labelled = (episodes["target"] != IGNORE) | (episodes["og_target"] != IGNORE)
-            rows = packing.pack_rows(labelled, groups)
+            rows = pack_rows(labelled, groups)
         xs = _replay_inputs(episodes, rows, groups)
         replay = self._replay_chunk(episodes, k_nav, deterministic, pack, groups)
 
@@ -403,7 +402,7 @@ class Policy:
         def body(params, tokens, txt, x):
             if not pack:
                 return replay(params, tokens, txt, x)
-            return packing.if_active(x["active"], lambda: replay(params, tokens, txt, x))
+            return _if_active(x["active"], lambda: replay(params, tokens, txt, x))
 
         def scan_fn(carry, x):
             nav, og, n, logits = body(params, tokens, txt, x)
@@ -413,7 +412,7 @@ class Policy:
             scan_fn, (jnp.zeros(()), jnp.zeros(()), jnp.zeros((), jnp.int32)), xs
         )
         if pack:  # back to [T, E, N] by step and episode
-            logits = jnp.swapaxes(packing.unpacked(logits, rows, groups), 0, 1)
+            logits = jnp.swapaxes(_unpacked(logits, rows, groups), 0, 1)
         norm = float(cfg.batch_size)
         loss = (nav + og) / norm
         return loss, dict(nav_loss=nav / norm, og_loss=og / norm, steps=n, logits=logits)
@@ -436,19 +435,19 @@ class Policy:
 
         if not (pack and (model.has_topo or model.has_objects)):
             return encode(params, obs, key)  # [E, T, K, D]
-        seen = packing.pack_rows(episodes["pano_mask"].any(axis=-1), groups)
+        seen = pack_rows(episodes["pano_mask"].any(axis=-1), groups)
         chunks = dict(
-            obs={k: packing.packed(v, seen, groups)[:, :, None] for k, v in obs.items()},
+            obs={k: _packed(v, seen, groups)[:, :, None] for k, v in obs.items()},
             active=seen["active"],
             chunk=jnp.arange(episodes["target"].shape[1], dtype=jnp.int32),
         )
 
         def encode_chunk(_, x):  # [E, 1, V, ...] -> [E, K, D]
             run = lambda: encode(params, x["obs"], jax.random.fold_in(key, x["chunk"]))
-            return None, packing.if_active(x["active"], run)[:, 0]
+            return None, _if_active(x["active"], run)[:, 0]
 
         _, tok = jax.lax.scan(encode_chunk, None, chunks)  # [T, E, K, D] by chunk
-        return packing.unpacked(tok, seen, groups)
+        return _unpacked(tok, seen, groups)
 
     def _replay_chunk(self, episodes: dict, key, deterministic, pack, groups):
         """``(params, tokens, txt, x) -> (nav loss, og loss, labelled rows, fused logits)`` of
@@ -479,17 +478,24 @@ class Policy:
         return replay
 
 
+def _if_active(active, run):
+    """``run()`` where ``active``, else zeros of its shapes (``lax.cond``: a chunk without a
+    labelled row costs no model time)."""
+    shapes = jax.eval_shape(run)
+    skip = lambda: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    return jax.lax.cond(active, run, skip)
+
+
 def _replay_inputs(episodes: dict, rows: dict | None, groups: int) -> dict:
     """The replay scan's inputs by chunk: each row's step fields and targets, and with packed
-    ``rows`` (:func:`~bevbert_jax.models.packing.pack_rows`) their episode, step and whether the
-    chunk is active."""
+    ``rows`` (:func:`pack_rows`) their episode, step and whether the chunk is active."""
     step_keys = [k for k in MAP_FIELDS if k in episodes]
     if "obj_mask" in episodes:
         step_keys.append("obj_mask")
     if rows is None:  # step by step: chunk t is every episode's step t
         per_row = lambda a: jnp.swapaxes(a, 0, 1)
     else:
-        per_row = lambda a: packing.packed(a, rows, groups)
+        per_row = lambda a: _packed(a, rows, groups)
     xs = dict(
         step={k: per_row(episodes[k]) for k in step_keys},
         target=per_row(episodes["target"]),
@@ -510,8 +516,8 @@ def _row_inputs(cfg, episodes: dict, tokens, txt, weight, x: dict, pack: bool, g
         maps = _metric_map(cfg, episodes["grid"], episodes["depth"], episodes["pos"], step)
         return cur, (txt, episodes["txt_mask"], tokens, weight), maps
     src = x["e"]
-    own = lambda a: packing.take_rows(a, src, groups)
-    at_kappa = lambda a: packing.take_rows(a, src, groups, step["kappa_idx"])
+    own = lambda a: _take_rows(a, src, groups)
+    at_kappa = lambda a: _take_rows(a, src, groups, step["kappa_idx"])
     maps = _kappa_map(
         cfg,
         at_kappa(episodes["grid"]),
@@ -531,6 +537,85 @@ def _row_losses(out: dict, x: dict, weight, og_weight: float):
         oce, _ = cross_entropy(out["og_logits"], x["og_target"])
         og = jnp.sum(oce * weight) * og_weight
     return nav, og, jnp.sum(ok), out["fused_logits"]
+
+
+def pack_rows(labelled, groups: int = 1) -> dict[str, jax.Array]:
+    """The replay's row order: the (episode, step) rows of each of ``groups`` shards of the
+    episodes, labelled rows first (each shard's rows in (episode, step) order otherwise).
+
+    Args:
+      labelled: bool [E, T], E a multiple of ``groups``.
+      groups: shards of the episodes (contiguous, E / groups episodes each).
+
+    Returns:
+      ``e``, ``t`` int32 [T, E]: chunk c's row j replays step ``t[c, j]`` of episode
+      ``e[c, j]`` (of the same shard as row j); ``active`` bool [T]: the chunk holds a labelled
+      row. Chunk c holds the shards' packed rows c * (E / groups) ... (c + 1) * (E / groups) - 1.
+    """
+    e, t = labelled.shape
+    el = e // groups
+    flat = labelled.reshape(groups, el * t)
+    order = jnp.argsort(~flat, axis=1, stable=True)  # [G, El * T]
+    lab = jnp.take_along_axis(flat, order, axis=1)
+    src_e = (order // t + (jnp.arange(groups) * el)[:, None]).astype(jnp.int32)
+    src_t = (order % t).astype(jnp.int32)
+    chunked = lambda a: _chunk_major(a, t)
+    return dict(e=chunked(src_e), t=chunked(src_t), active=chunked(lab).any(axis=1))
+
+
+def _chunk_major(a, t: int):
+    """[G, T * El, ...] (each shard's packed rows) -> [T, G * El, ...] (chunks of rows)."""
+    g, r = a.shape[:2]
+    a = a.reshape((g, t, r // t) + a.shape[2:])
+    a = jnp.moveaxis(a, 1, 0)
+    return a.reshape((t, r // t * g) + a.shape[3:])
+
+
+def _by_shard(a, groups: int):
+    return a.reshape((groups, a.shape[0] // groups) + a.shape[1:])
+
+
+def _take_rows(a, src, groups: int, steps=None):
+    """Each row's episode ``a[src[j]]`` (``a`` [E, ...], ``src`` [E] global indices into the
+    row's own shard), or with ``steps`` [E, K] its steps ``a[src[j], steps[j]]`` [E, K, ...]:
+    gathered shard by shard (a batched gather over the data axis, local to each device)."""
+    ag = _by_shard(a, groups)
+    base = (jnp.arange(groups, dtype=src.dtype) * ag.shape[1])[:, None]
+    ig = _by_shard(src, groups) - base
+    if steps is None:
+        out = jax.vmap(lambda x, i: x[i])(ag, ig)
+    else:
+        out = jax.vmap(lambda x, i, k: x[i[:, None], k])(ag, ig, _by_shard(steps, groups))
+    return out.reshape((a.shape[0],) + out.shape[2:])
+
+
+def _unpacked(a, rows: dict, groups: int):
+    """The inverse of :func:`_packed`: rows [T, E, ...] in the packed order -> [E, T, ...] by
+    (episode, step), scattered shard by shard."""
+    t, e = a.shape[:2]
+    el = e // groups
+    ag = jnp.moveaxis(a.reshape((t, groups, el) + a.shape[2:]), 1, 0)  # [G, T, El, ...]
+    base = (jnp.arange(groups, dtype=jnp.int32) * el)[:, None, None]
+    src_e = jnp.moveaxis(rows["e"].reshape(t, groups, el), 1, 0) - base
+    src_t = jnp.moveaxis(rows["t"].reshape(t, groups, el), 1, 0)
+
+    def one(x, i, j):
+        return jnp.zeros((el, t) + x.shape[2:], x.dtype).at[i, j].set(x)
+
+    out = jax.vmap(one)(ag, src_e, src_t)  # [G, El, T, ...]
+    return out.reshape((e, t) + a.shape[2:])
+
+
+def _packed(a, rows: dict, groups: int):
+    """Per-(episode, step) field ``a`` [E, T, ...] in the packed row order [T, E, ...]."""
+    t = a.shape[1]
+    ag = _by_shard(a, groups)
+    el = ag.shape[1]
+    # rows["e"] / ["t"] are chunk-major [T, E]; back to each shard's packed order [G, T * El]
+    shard = lambda r: jnp.moveaxis(r.reshape(t, groups, el), 1, 0).reshape(groups, t * el)
+    base = (jnp.arange(groups, dtype=jnp.int32) * el)[:, None]
+    out = jax.vmap(lambda x, i, j: x[i, j])(ag, shard(rows["e"]) - base, shard(rows["t"]))
+    return _chunk_major(out, t)
 
 
 def make_train_step(policy: Policy, mesh, tx, shardings, schedule):

@@ -202,8 +202,6 @@ def make_eval_step(
             mesh, bevbert.param_shapes(model, cfg), parallel.rules_from_config(cfg)
         )
 
-    model = model.clone(data_shards=int(mesh.shape["data"]))  # packing stays on each device
-
     def step(params, batch):
         if on_trace is not None:
             on_trace(task)

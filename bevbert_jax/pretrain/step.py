@@ -56,7 +56,6 @@ def make_train_step(
       and ``lr`` (of this update), float32 scalars.
     """
     task = registry.canonical_task(task)
-    model = model.clone(data_shards=int(mesh.shape["data"]))  # packing stays on each device
     tx = make_optimizer(cfg) if tx is None else tx
     if shardings is None:
         shardings = state_shardings(cfg, model, mesh, tx)
