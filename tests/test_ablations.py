@@ -490,6 +490,7 @@ def _probe(workdir, **env):
     return r.stdout
 
 
+@pytest.mark.slow  # 17 s on 2 cores: out of the default suite for CI's 10 minutes
 def test_the_demo_caches_its_compilations_in_the_workdir_unless_a_cache_is_set(tmp_path):
     w = tmp_path / "w"
     assert f"cache {w / 'jax_cache'}" in _probe(w)

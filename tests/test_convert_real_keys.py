@@ -170,6 +170,7 @@ def lxmert_cfg():
     )
 
 
+@pytest.mark.slow  # 13 s on 2 cores: out of the default suite for CI's 10 minutes
 def test_lxmert_real_keys(lxmert_cfg):
     cfg = lxmert_cfg
     sd = _state(
@@ -238,6 +239,7 @@ def test_lxmert_real_keys(lxmert_cfg):
 # XLM-R
 
 
+@pytest.mark.slow  # 13 s on 2 cores: out of the default suite for CI's 10 minutes
 def test_xlmr_base_real_keys():
     cfg = config_lib.load_config(
         "configs/rxr_pretrain.py",

@@ -247,6 +247,7 @@ def test_to_global_shards_the_batch_over_the_data_axis(world):
             assert np.array_equal(np.asarray(shard.data), b.arrays[k][rows]), k
 
 
+@pytest.mark.slow  # 26 s on 2 cores: out of the default suite for CI's 10 minutes
 def test_workers_give_the_batches_of_the_in_process_pipeline(world):
     ref = _take(_pipe(world), 7)
     got = _take(_pipe(world, num_workers=2), 4)

@@ -299,6 +299,7 @@ def test_fsdp_rules_shard_params_and_moments_and_keep_the_losses(run8):
     assert {s.data.shape for s in emb.addressable_shards} == {(30522, 4)}
 
 
+@pytest.mark.slow  # 25 s on 2 cores: out of the default suite for CI's 10 minutes
 def test_fsdp_rules_split_the_full_model_over_8_devices():
     """configs/r2r_pretrain.py:sharding=fsdp at full size, by eval_shape only: the big tables
     and kernels split 8 ways, what stays whole (biases, LayerNorms, small tables) is under
