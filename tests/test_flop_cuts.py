@@ -129,7 +129,8 @@ def test_msi_slots_by_hand_and_the_builders_cap():
     rng = np.random.default_rng(0)
     assert choose_masked(valid, rng, 0.9, most=112).sum() == 112  # ~397 drawn, 112 kept
     kept = choose_masked(valid, np.random.default_rng(1), 0.15, most=112)
-    assert kept.sum() == choose_masked(valid, np.random.default_rng(1), 0.15).sum()  # no cap hit
+    free = choose_masked(valid, np.random.default_rng(1), 0.15)
+    assert 0 < free.sum() <= 112 and np.array_equal(kept, free)  # below the cap: the same draw
 
 
 # hsap and mlm: 34 + 27 s on 2 cores, slow-marked for CI's 10 minutes; msi stays in the default
@@ -162,6 +163,6 @@ def test_the_cuts_are_fewer_flops(tiny):
     for task in ("hsap", "mlm", "msi"):
         cut = jax.jit(lambda p, x, t=task: model.apply({"params": p}, x, t))
         ref = jax.jit(lambda p, x, t=task: _apply_uncut(model, p, x, t))
-        f_cut = cut.lower(params, b).compile().cost_analysis()["flops"]
-        f_ref = ref.lower(params, b).compile().cost_analysis()["flops"]
+        f_cut = cut.lower(params, b).cost_analysis()["flops"]
+        f_ref = ref.lower(params, b).cost_analysis()["flops"]
         assert f_cut < 0.97 * f_ref, (task, f_cut, f_ref)
