@@ -253,7 +253,7 @@ def main(argv=None) -> int:
             rows.append(r)
             print(
                 f"| {dtype} | {task} | {r['batch']} | {r['compile_s']:.1f} | "
-                f"{1e3 * r['step_s']:.1f} | {r['gflop']:.1f} | {100 * r['mfu']:.1f} % | "
+                f"{1e3 * r['step_s']:.1f} | {r['gflop']:.3g} | {100 * r['mfu']:.1f} % | "
                 f"{_fmt(r['peak_gib'], '.2f')} | {_fmt(r['wait_ms'], '.1f')} | "
                 f"{'ok' if r['kernels_ok'] else 'DIFFER'} ({r['kernels_gap']:.1e}) |",
                 flush=True,
