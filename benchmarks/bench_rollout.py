@@ -61,6 +61,7 @@ FULL_WORLD = (
     "world.paths_per_house=4",
     "world.val_paths_per_house=8",
     "world.instructions_per_path=2",
+    "world.val_instructions_per_path=2",
     "world.reverie_paths_per_house=1",
     "world.reverie_val_paths_per_house=1",
 )

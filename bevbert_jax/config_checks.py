@@ -216,6 +216,11 @@ def check_tasks(c, names: Sequence[str] | None = None) -> Iterator[str]:
         )
     if not own:
         return
+    if int(t.get("hsap_text_repeat", 1)) < 1:
+        yield (
+            f"tasks.hsap_text_repeat={t.hsap_text_repeat} must be >= 1 (1: every HSAP "
+            "sample as often)"
+        )
     if len(t.ratios) != len(t.names):
         yield (
             f"tasks.ratios {tuple(t.ratios)} must have one entry per task in tasks.names "
@@ -421,7 +426,7 @@ def check_world(c):
             f"world.path_max_edges={w.path_max_edges} needs more viewpoints than "
             f"world.max_viewpoints={w.max_viewpoints}; lower it"
         )
-    for k in ("paths_per_house", "instructions_per_path"):
+    for k in ("paths_per_house", "instructions_per_path", "val_instructions_per_path"):
         if getattr(w, k) < 1:
             yield f"world.{k}={getattr(w, k)} must be >= 1"
     for k in ("val_paths_per_house", "reverie_paths_per_house", "reverie_val_paths_per_house"):
@@ -547,6 +552,8 @@ def check_eval(c) -> Iterator[str]:
     e = c.eval
     if e.every < 1:
         yield f"eval.every={e.every} must be >= 1 (steps between validations)"
+    if int(e.get("max_samples", 0)) < 0:
+        yield f"eval.max_samples={e.max_samples} must be >= 0 (0: every sample)"
     if not tuple(e.splits):
         yield "eval.splits is empty; name at least one split, e.g. ('val_unseen',)"
     yield from _one_of("eval.best_mode", e.best_mode, BEST_MODES)

@@ -39,6 +39,7 @@ import numpy as np
 
 from bevbert_jax import config_lib, fileio, logs
 from bevbert_jax.errors import ConfigError
+from bevbert_jax.evaluation import stats
 from bevbert_jax.evaluation.submission import Prediction
 from bevbert_jax.navigate import baselines as B
 from bevbert_jax.navigate.env import NavEnv
@@ -184,13 +185,14 @@ def _submission(cfg, run: Path, split: str, sub: Path, logs_file: Path, say) -> 
     agent.write_walk(cfg, got, sub, logs_file)
 
 
-def baselines(cfg, env, splits: dict, seeds: int) -> dict[str, dict[str, list[float]]]:
+def baselines(cfg, env, splits: dict, seeds: int, per: dict | None = None):
     """``{name: {eval/<split>/<metric>: [one value per seed]}}`` of the model-free baselines:
     a random walk of the expert paths' mean number of moves, and the shortest path to a random
-    node of the house."""
+    node of the house. ``per``, a dict, receives ``{name: {split: episode_sr}}`` of seed 0."""
     from bevbert_jax.navigate import agent  # lazy: start-up
 
     out: dict[str, dict[str, list[float]]] = {"random_walk": {}, "random_node": {}}
+    per = {} if per is None else per
     for split, (items, eps) in splits.items():
         moves = int(round(np.mean([len(e.path) - 1 for e in eps])))
         for seed in range(seeds):
@@ -200,10 +202,109 @@ def baselines(cfg, env, splits: dict, seeds: int) -> dict[str, dict[str, list[fl
                 ("random_node", lambda e, rng=rng: B.random_node(env, e, rng)),
             ):
                 preds = [Prediction(e.instr_id, list(walk(e))) for e in eps]
-                agg = agent.score(cfg, env, items, preds, split)
+                agg, items_sr = agent.score_items(cfg, env, items, preds, split)
                 for k, v in agg.items():
                     out[name].setdefault(f"eval/{split}/{k}", []).append(float(v))
+                if seed == 0:
+                    per.setdefault(name, {})[split] = {
+                        str(it["instr_id"]): float(it["sr"] or 0.0) for it in items_sr
+                    }
     return out
+
+
+def episode_sr(cfg, env, items, got: list[dict], split: str) -> dict[str, float]:
+    """``{instr_id: 1.0 | 0.0}``: the scorer's success of each walked episode."""
+    from bevbert_jax.navigate import agent  # lazy: start-up
+
+    if not got:
+        return {}
+    _, per_item = agent.score_items(
+        cfg, env, items, agent.predictions(got, agent.scoring_dataset(cfg)), split
+    )
+    return {str(it["instr_id"]): float(it["sr"] or 0.0) for it in per_item}
+
+
+def walked(cfg, env, splits: dict, run: Path, say) -> dict[str, dict[str, float]]:
+    """``{split: episode_sr}`` of a fine-tuned run's agent: the episodes of the validation
+    that chose ``run/best`` (every episode of the split), else a new greedy walk of it."""
+    from bevbert_jax.navigate import agent, finetune  # lazy: start-up
+
+    out = {}
+    policy = params = None
+    for split, (items, eps) in splits.items():
+        got = finetune.best_episodes(run, split, len(eps))
+        if got is None:
+            if policy is None:
+                policy, params, _ = agent.load_agent(cfg, run / "best")
+            say(f"walking {split} again with {run / 'best'}")
+            got = agent.run_agent(policy, params, env, eps)
+        out[split] = episode_sr(cfg, env, items, got, split)
+    return out
+
+
+def blind_bounds(cfg, env, splits: dict) -> tuple[dict[str, dict[str, float]], dict]:
+    """The blind bound (:func:`~bevbert_jax.navigate.baselines.best_blind_stop`): per split,
+    each episode's success, and ``{eval/<split>/sr_all_pairs: expected SR over every pair
+    the path prior allows in the split's houses}`` (free of which paths were drawn)."""
+    lo, hi = int(cfg.world.path_min_edges), int(cfg.world.path_max_edges)
+    per, expect = {}, {}
+    for split, (items, eps) in splits.items():
+        preds = [Prediction(e.instr_id, list(B.blind_stop(env, e, lo, hi))) for e in eps]
+        got = [dict(instr_id=p.instr_id, trajectory=p.trajectory) for p in preds]
+        per[split] = episode_sr(cfg, env, items, got, split)
+        hits = pairs = 0.0
+        for scan in sorted({e.scan for e in eps}):
+            p, n = B.blind_bound_all_pairs(env.graph(scan), lo, hi)
+            hits, pairs = hits + p * n, pairs + n
+        expect[f"eval/{split}/sr_all_pairs"] = hits / pairs if pairs else float("nan")
+    return per, expect
+
+
+def reader_walks(cfg, env, splits: dict) -> dict[str, dict[str, float]]:
+    """Per split, each episode's success for the scripted reader
+    (:mod:`~bevbert_jax.navigate.reader`) of the text the model reads (the instruction cut at
+    ``model.max_text_len``): what reading this world's instructions is worth."""
+    from bevbert_jax.navigate import reader  # lazy: start-up
+    from bevbert_jax.world.tokenizers import tokenizer_from_config  # lazy: start-up
+
+    rd, tok = reader.from_config(cfg, env), tokenizer_from_config(cfg)
+    out = {}
+    for split, (items, eps) in splits.items():
+        got = [
+            dict(instr_id=e.instr_id, trajectory=rd.trajectory(env, e, reader.model_text(e, tok)))
+            for e in eps
+        ]
+        out[split] = episode_sr(cfg, env, items, got, split)
+    return out
+
+
+def stats_table(
+    rows: list[tuple[str, dict[str, dict[str, float]]]], splits: Sequence[str]
+) -> tuple[str, dict]:
+    """A markdown table of SR with its standard error per split (clustered by path,
+    :mod:`~bevbert_jax.evaluation.stats`) and the first row's SR minus each other row's on the
+    same episodes (paired), and the same numbers as a dict."""
+    head = ["agent"] + [f"{s} SR" for s in splits]
+    head += [f"{s}: {rows[0][0].split(' (')[0]} minus row" for s in splits]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    out: dict[str, dict[str, float]] = {}
+    for k, (name, per) in enumerate(rows):
+        cells, vals = [name], {}
+        for s in splits:
+            ep = per.get(s, {})
+            m, se = stats.clustered_mean(list(ep.values()), [stats.path_of(i) for i in ep])
+            vals[f"{s}/sr"], vals[f"{s}/sr_se"] = m, se
+            cells.append(f"{100 * m:.1f} ± {100 * se:.1f}" if ep else "-")
+        for s in splits:
+            if k == 0 or not per.get(s):
+                cells.append("-")
+                continue
+            d, se, n = stats.paired_difference(rows[0][1].get(s, {}), per[s])
+            vals[f"{s}/paired_diff"], vals[f"{s}/paired_diff_se"] = d, se
+            cells.append(f"{100 * d:+.1f} ± {100 * se:.1f}")
+        out[name] = vals
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines), out
 
 
 def table(rows: list[tuple[str, dict[str, Any]]], splits: Sequence[str]) -> str:
@@ -354,9 +455,25 @@ def run(
     for s in ft.eval.splits:
         items, eps = agent.load_split(ft, s)
         splits[s] = (items[:limit], eps[:limit]) if limit else (items, eps)
-    base = stage("baselines", lambda: baselines(ft, env, splits, seeds))
+    per_base: dict = {}
+    base = stage("baselines", lambda: baselines(ft, env, splits, seeds, per_base))
     results.append((f"random walker ({seeds} seeds)", base["random_walk"]))
     results.append((f"shortest path to a random node ({seeds} seeds)", base["random_node"]))
+    # every agent's episode successes: SR with its standard error and paired margins
+    per_agent = [
+        (label, walked(ft, env, splits, workdir / folder, say)) for _, label, folder in agents
+    ]
+    bound, bound_all = blind_bounds(ft, env, splits)
+    per_agent += [
+        (
+            "scripted reader of the world's grammar (the text the model reads)",
+            reader_walks(ft, env, splits),
+        ),
+        ("blind bound (knows the graph and the path prior, not the text)", bound),
+        ("random walker (seed 0)", per_base["random_walk"]),
+        ("shortest path to a random node (seed 0)", per_base["random_node"]),
+    ]
+    stats_text, stats_vals = stats_table(per_agent, list(splits))
     # the agent's val_unseen submission, episode logs and scores, and a picture of a few
     split = "val_unseen" if "val_unseen" in splits else next(iter(splits))
     ev = workdir / "eval"
@@ -369,23 +486,32 @@ def run(
     )
     text = table(results, list(splits))
     total = time.perf_counter() - t0
+    paths = {s: len({stats.path_of(e.instr_id) for e in splits[s][1]}) for s in splits}
+    all_pairs = ", ".join(f"{s} {100 * bound_all[f'eval/{s}/sr_all_pairs']:.1f} %" for s in splits)
     md = (
         f"# bevbert-jax demo ({workdir})\n\n{text}\n\nSR, SPL, nDTW in %, NE in metres; "
-        f"greedy agents; {', '.join(f'{s}: {len(splits[s][1])} episodes' for s in splits)}. "
-        f"Stage times: "
+        f"greedy agents; "
+        + ", ".join(f"{s}: {len(splits[s][1])} episodes of {paths[s]} paths" for s in splits)
+        + ". Stage times: "
         + ", ".join(f"{k} {v:.0f} s" for k, v in times.items())
         + f"; total {total:.0f} s"
         + (f" (done by an earlier run, not timed here: {', '.join(earlier)})" if earlier else "")
-        + ".\n"
+        + f".\n\n{stats_text}\n\nSR ± its standard error, in %; the episodes of a path "
+        "count as one sample (an agent that ignores the text walks them alike); the margins "
+        "are paired: the first row's SR minus the row's, on the same episodes. The blind "
+        "bound over every pair the path prior allows in the split's houses (not only the "
+        f"drawn paths): {all_pairs}.\n"
     )
     fileio.write_bytes(workdir / "results.md", md.encode())
     payload = {
         "rows": [{"agent": n, **{k: v for k, v in r.items()}} for n, r in results],
+        "sr_stats": stats_vals,
+        "blind_bound_all_pairs": bound_all,
         "seconds": times,
         "total_seconds": total,
         "done_earlier": earlier,
     }
     fileio.write_json(workdir / "results.json", payload, indent=1)
-    say("\n" + text + "\n")
+    say("\n" + text + "\n\n" + stats_text + "\n")
     say(f"wrote {workdir / 'results.md'}, {png} and the submission {sub}")
     return payload

@@ -36,6 +36,7 @@ ONE = [
     "world.reverie_paths_per_house=1",
     "world.reverie_val_paths_per_house=0",
     "world.instructions_per_path=1",
+    "world.val_instructions_per_path=1",
     "model.grid_feat_dim=16",
     "model.view_feat_dim=8",
     "maps.max_cands=16",

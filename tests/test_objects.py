@@ -356,6 +356,7 @@ WORLD = [
     "world.reverie_paths_per_house=3",
     "world.reverie_val_paths_per_house=1",
     "world.instructions_per_path=2",
+    "world.val_instructions_per_path=2",
     "model.grid_feat_dim=16",
     "model.view_feat_dim=8",
     "model.max_objects=24",

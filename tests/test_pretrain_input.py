@@ -393,3 +393,33 @@ def test_eval_hsap_rows_carry_the_instruction_of_the_sample_half_the_split_away(
             seen += 1
     assert seen == n
     assert I.text_partners(np.array([3, 5, 9, 11, 20])) == {3: 9, 5: 11, 9: 20, 11: 3, 20: 5}
+
+
+def test_repeats_make_a_sample_stand_that_many_times_in_each_epoch(world):
+    cfg, ds, builder = world
+    n = len(ds)
+    rep = np.ones(n, np.int64)
+    rep[[2, 5]] = 3  # samples 2 and 5 three times, the rest once
+    batches = _take(_pipe(world, tasks=("hsap",), ratios=(1,), repeats={"hsap": rep}), 7)
+    idx, ep = _stream(batches, "hsap")  # 28 rows: the first epoch has 23 + 4 = 27
+    first = idx[ep == 0]
+    assert len(first) == n + 4
+    counts = np.bincount(first, minlength=n)
+    assert counts[2] == counts[5] == 3 and (np.delete(counts, [2, 5]) == 1).all()
+    # a state written with repeats is refused by a pipeline without them (another order)
+    p = _pipe(world, tasks=("hsap",), ratios=(1,), repeats={"hsap": rep})
+    with pytest.raises(ValueError):
+        _pipe(world, tasks=("hsap",), ratios=(1,)).set_state(p.get_state())
+
+
+def test_eval_max_samples_scores_an_evenly_spaced_fixed_subset(world):
+    cfg, ds, builder = world
+    small = config_lib.from_json_dict(config_lib.to_json_dict(cfg))
+    config_lib.apply_override(small, "eval.max_samples", "5")
+    ev = I.EvalPipeline(
+        small, ds, builder=builder, batch_size=4, num_workers=0, process_index=0, process_count=1
+    )
+    hsap = T.eligible_indices(ds, "hsap")  # 23 samples: 0, 4, 9, 13, 18 (k * 23 // 5)
+    assert ev.eligible["hsap"].tolist() == hsap[[0, 4, 9, 13, 18]].tolist()
+    assert ev.eligible["mlm"].tolist() == T.eligible_indices(ds, "mlm")[[0, 1, 2, 4, 5]].tolist()
+    assert I.evenly_spaced(np.arange(3), 5).tolist() == [0, 1, 2]

@@ -149,8 +149,9 @@ def world_block(r: Refs) -> ml_collections.ConfigDict:
     w = ml_collections.ConfigDict()
     w.seed = 0  # house i depends only on (seed, i)
     w.train_houses = 24
-    w.val_seen_houses = 6  # training houses that also get val_seen paths (new start/goal)
-    w.val_unseen_houses = 6  # new houses
+    # 12 houses x 48 paths a validation split: enough paths to see reading (docs/results.md)
+    w.val_seen_houses = 12  # training houses that also get val_seen paths (new start/goal)
+    w.val_unseen_houses = 12  # new houses
     w.rooms_min = 5  # rooms per house besides the hallway
     w.rooms_max = 8
     w.room_min_size = 2.6  # metres, room width / depth
@@ -164,10 +165,13 @@ def world_block(r: Refs) -> ml_collections.ConfigDict:
     w.feature_noise = 0.1  # per-dimension noise std (signal ~1 per dimension)
     w.feature_dtype = "float16"
     w.paths_per_house = 40  # train R2R paths per house
-    w.val_paths_per_house = 12  # val_seen / val_unseen R2R paths per house
+    w.val_paths_per_house = 48  # val_seen / val_unseen R2R paths per house
     w.path_min_edges = 3
     w.path_max_edges = 7
     w.instructions_per_path = 3
+    # one a validation path: walking more instructions of the same paths costs more than it
+    # tells (an agent that ignores the text walks them alike)
+    w.val_instructions_per_path = 1
     w.reverie_paths_per_house = 12  # train REVERIE targets per house
     w.reverie_val_paths_per_house = 6
     return w
@@ -180,6 +184,9 @@ def tasks_block() -> ml_collections.ConfigDict:
     t.ratios = (5, 5, 1)
     t.mlm_mask_prob = 0.15
     t.msi_mask_prob = 0.15
+    # HSAP draws the samples whose decision a text-free oracle misses this many times as often
+    # (1: every sample alike, as the reference; pretrain/oracle.py)
+    t.hsap_text_repeat = 1
     return t
 
 
@@ -254,6 +261,7 @@ def eval_block() -> ml_collections.ConfigDict:
     )
     e.best_metric = "eval/val_unseen/hsap/fused_acc"
     e.best_mode = "max"
+    e.max_samples = 0  # pre-training: samples scored per task and split (0: all), evenly spaced
     return e
 
 

@@ -49,6 +49,7 @@ TEST_WORLD = (
     "world.reverie_paths_per_house=1",
     "world.reverie_val_paths_per_house=1",
     "world.instructions_per_path=2",
+    "world.val_instructions_per_path=2",
     "model.grid_feat_dim=16",
     "model.view_feat_dim=8",
     "maps.max_cands=16",

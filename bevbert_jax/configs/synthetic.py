@@ -62,6 +62,8 @@ def build(v: common.Variant):
     c.ckpt.every = 500
     c.log.every = 50
     c.eval.every = 500
+    # pre-training scores 2048 evenly spaced samples of each split and task (of ~10k)
+    c.eval.max_samples = 2048
     if v.dataset == "reverie":
         common.synthetic_reverie(c)
     c.data.make_world = True  # the built-in world: made where absent

@@ -188,19 +188,23 @@ class MapsDataset:
                 shard["file"], f"corrupt at record {r} ({_first_line(e)})"
             ) from None
 
-    def meta(self, i: int) -> dict[str, Any]:
-        """Ids of sample ``i``: instruction id, scan, walked viewpoints, t, path length (and
-        with objects the kept object ids per step and the instruction's target object)."""
+    def instr_ids(self) -> list[str]:
+        """The instruction ids, by the instruction index of the samples table's first column."""
         if self._instr_ids is None:
             self._check_side_file("instr_ids.json")
             try:
                 self._instr_ids = json.loads((self.directory / "instr_ids.json").read_text())
             except (json.JSONDecodeError, UnicodeDecodeError) as e:
                 raise self._damaged("instr_ids.json", f"corrupt ({e})") from None
+        return self._instr_ids
+
+    def meta(self, i: int) -> dict[str, Any]:
+        """Ids of sample ``i``: instruction id, scan, walked viewpoints, t, path length (and
+        with objects the kept object ids per step and the instruction's target object)."""
         instr, r, t, n = (int(x) for x in self.samples[i])
         rec = self.record(r)
         return dict(
-            instr_id=self._instr_ids[instr],
+            instr_id=self.instr_ids()[instr],
             scan=rec["scan"],
             vps=list(rec["vps"]),
             t=t,

@@ -24,7 +24,7 @@ import numpy as np
 
 from bevbert_jax.evaluation.metrics import ERROR_MARGIN
 from bevbert_jax.navigate.env import Episode, NavEnv, Trajectory
-from bevbert_jax.world.synthetic.generate import path_ends
+from bevbert_jax.world.scenes import path_ends
 
 
 def _rng(rng) -> np.random.Generator:
@@ -74,7 +74,7 @@ def random_node(env: NavEnv, ep: Episode, rng) -> Trajectory:
 def prior_goals(graph, start: int, min_edges: int, max_edges: int) -> np.ndarray:
     """Node indices a path from ``start`` can end at under the synthetic world's prior: every
     node whose shortest path (by length) from ``start`` has ``min_edges..max_edges`` edges (the
-    generator's own rule, :func:`bevbert_jax.world.synthetic.generate.path_ends`)."""
+    generator's own rule, :func:`bevbert_jax.world.scenes.path_ends`)."""
     return path_ends(graph, start, min_edges, max_edges)
 
 
@@ -90,3 +90,32 @@ def best_blind_stop(
     cover = (graph.distances[:, goals] < radius).mean(axis=1)
     v = int(np.argmax(cover))
     return v, float(cover[v])
+
+
+def blind_stop(env: NavEnv, ep: Episode, min_edges: int, max_edges: int) -> Trajectory:
+    """The blind bound as a trajectory: the shortest path from the start to
+    :func:`best_blind_stop` (the start alone where that is the start)."""
+    g = env.graph(ep.scan)
+    v, _ = best_blind_stop(g, g.node(ep.start), min_edges, max_edges)
+    head = [(ep.start, float(ep.heading), 0.0)]
+    if v == g.node(ep.start):
+        return head
+    return head + env.walk(ep.scan, g.shortest_path(ep.start, g.ids[v]), ep.heading)
+
+
+def blind_bound_all_pairs(
+    graph, min_edges: int, max_edges: int, radius: float = ERROR_MARGIN
+) -> tuple[float, int]:
+    """(expected blind-bound SR, pairs) over every (start, goal) pair the prior allows in a
+    house: the SR a split of uniformly drawn paths of this house expects, free of which
+    paths were drawn. Each start weighs as many pairs as it has goals (the generator draws
+    among the pairs)."""
+    hits, pairs = 0.0, 0
+    for s in range(graph.num_nodes):
+        goals = prior_goals(graph, s, min_edges, max_edges)
+        if not len(goals):
+            continue
+        _, p = best_blind_stop(graph, s, min_edges, max_edges, radius)
+        hits += p * len(goals)
+        pairs += len(goals)
+    return (hits / pairs if pairs else float("nan")), pairs

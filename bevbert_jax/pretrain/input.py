@@ -398,6 +398,8 @@ class TrainPipeline(_Timed):
       prefetch: batches kept ready by the background thread (and per worker).
       process_index, process_count: this process's share (default: jax's).
       state: a :meth:`get_state` dict to start from (default: step 0, every cursor at 0).
+      repeats: ``{task: int [M]}``: how many times each dataset sample stands in that task's
+        epochs (default once; pre-training's ``tasks.hsap_text_repeat``).
 
     ``next(pipeline)`` gives the next :class:`Batch`.
     """
@@ -418,6 +420,7 @@ class TrainPipeline(_Timed):
         process_index: int | None = None,
         process_count: int | None = None,
         state: dict[str, Any] | None = None,
+        repeats: dict[str, np.ndarray] | None = None,
     ):
         super().__init__()
         self._adopt(
@@ -435,6 +438,11 @@ class TrainPipeline(_Timed):
                 process_count,
             )
         )
+        for t, rep in (repeats or {}).items():  # sample i stands rep[i] times in its epochs
+            t = registry.canonical_task(t)
+            if t in self.eligible:
+                idx = self.eligible[t]
+                self.eligible[t] = np.repeat(idx, np.asarray(rep, np.int64)[idx])
         self.ratios = tuple(float(r) for r in (config.tasks.ratios if ratios is None else ratios))
         tasks_lib.task_for_step(self.seed, 0, self.names, self.ratios)  # validates the ratios
         empty = [t for t, r in zip(self.tasks, self.ratios) if r > 0 and not len(self.eligible[t])]
@@ -550,6 +558,15 @@ def text_partners(eligible: np.ndarray) -> dict[int, int]:
     return {int(eligible[k]): int(eligible[(k + n // 2) % n]) for k in range(n)}
 
 
+def evenly_spaced(indices: np.ndarray, most: int) -> np.ndarray:
+    """At most ``most`` of ``indices``, spread evenly over them (all of them when they are
+    fewer): validation subsets that cover every house and path length of a split."""
+    n = len(indices)
+    if n <= most:
+        return indices
+    return indices[(np.arange(most) * n) // most]
+
+
 class _EvalBuilder:
     """Picklable ``(task, number, indices, valid) -> Batch`` of the eval pass. HSAP batches
     also carry ``other_txt_ids`` / ``other_txt_mask``: each row's :func:`text_partners`
@@ -613,6 +630,9 @@ class EvalPipeline(_Timed):
             )
         )
         self.ds, self.prefetch = ds, int(prefetch)
+        most = int(config.eval.get("max_samples", 0))
+        if most > 0:  # an evenly spaced, fixed subset: the same rows at every validation
+            self.eligible = {t: evenly_spaced(idx, most) for t, idx in self.eligible.items()}
 
     def plan(self) -> list[tuple[str, int, np.ndarray, np.ndarray]]:
         """``(task, number, local indices, local valid)`` of every batch of the pass."""

@@ -36,14 +36,16 @@ from typing import Any
 import jax
 import numpy as np
 
-from bevbert_jax import config_lib, logs, parallel, prepare
+from bevbert_jax import config_lib, logs, parallel, prepare, registry
 from bevbert_jax.errors import ConfigError
 from bevbert_jax.models import bevbert
 from bevbert_jax.pretrain import input as input_lib
 from bevbert_jax.pretrain import metrics as metrics_lib
+from bevbert_jax.pretrain import oracle
 from bevbert_jax.pretrain.step import TrainSteps
 from bevbert_jax.train.loop import RunLog, fetch_checked, last_update
 from bevbert_jax.train.start import Start, initial_state
+from bevbert_jax.world import inputs as inputs_lib
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +86,25 @@ def _check_train_splits(cfg) -> None:
         )
 
 
+def hsap_repeats(cfg, ds) -> dict[str, np.ndarray] | None:
+    """``{"hsap": repeats}`` where ``tasks.hsap_text_repeat`` > 1: the samples whose expert
+    decision the text-free oracle misses (:mod:`~bevbert_jax.pretrain.oracle`) stand that many
+    times in HSAP's epochs, the others once; None otherwise."""
+    k = int(cfg.tasks.get("hsap_text_repeat", 1))
+    if k <= 1 or "hsap" not in registry.canonical_tasks(cfg.tasks.names):
+        return None
+    split = str(cfg.data.train_splits[0])
+    graphs: dict = {}
+
+    def graph_of(scan):
+        if scan not in graphs:
+            graphs[scan] = inputs_lib.load_graph(cfg, scan)
+        return graphs[scan]
+
+    hits = oracle.text_free_hits(ds, inputs_lib.load_items(cfg, split), graph_of)
+    return {"hsap": np.where(hits, 1, k).astype(np.int64)}
+
+
 class _Loop:
     """The loop's pipelines and bookkeeping between log steps (see the module doc)."""
 
@@ -91,7 +112,9 @@ class _Loop:
         self.cfg, self.model, self.mesh, self.steps = cfg, model, mesh, steps
         self.start, self.total = begin.step, int(cfg.schedule.total_steps)
         train_ds = datasets[str(cfg.data.train_splits[0])]
-        self.pipe = input_lib.TrainPipeline(cfg, train_ds, state=begin.data_state)
+        self.pipe = input_lib.TrainPipeline(
+            cfg, train_ds, state=begin.data_state, repeats=hsap_repeats(cfg, train_ds)
+        )
         self.evals = {s: input_lib.EvalPipeline(cfg, datasets[s]) for s in cfg.eval.splits}
         self.eval_fns: dict[str, Callable] = {}
         self.log = RunLog(cfg, workdir, self.start, self.total)

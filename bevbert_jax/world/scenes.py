@@ -230,6 +230,20 @@ class NavGraph:
         ]
 
 
+def path_ends(graph: NavGraph, start: int, lo: int, hi: int) -> np.ndarray:
+    """The nodes (ascending) other than ``start`` whose shortest path (by length) from
+    ``start`` has ``lo``..``hi`` edges: where an expert path of that many edges from ``start``
+    can end (the synthetic world draws its paths among them)."""
+    hops = graph.hops[start]
+    near = np.flatnonzero((hops >= lo) & (hops <= hi))
+    ends = [
+        int(j)
+        for j in near
+        if j != start and lo <= len(graph.shortest_path_indices(start, int(j))) - 1 <= hi
+    ]
+    return np.array(ends, dtype=np.int64)
+
+
 def parse_connectivity(data: list, scan: str, source: str = "") -> NavGraph:
     """Builds a NavGraph from the parsed JSON list of a connectivity file."""
     where = source or f"connectivity of {scan}"

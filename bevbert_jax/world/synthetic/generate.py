@@ -135,25 +135,12 @@ def nav_graph(house: House) -> NavGraph:
     )
 
 
-def path_ends(graph: NavGraph, start: int, lo: int, hi: int) -> np.ndarray:
-    """The nodes (ascending) other than ``start`` whose shortest path (by length) from
-    ``start`` has ``lo``..``hi`` edges: where a path of the world from ``start`` can end."""
-    hops = graph.hops[start]
-    near = np.flatnonzero((hops >= lo) & (hops <= hi))
-    ends = [
-        int(j)
-        for j in near
-        if j != start and lo <= len(graph.shortest_path_indices(start, int(j))) - 1 <= hi
-    ]
-    return np.array(ends, dtype=np.int64)
-
-
 def eligible_paths(graph: NavGraph, lo: int, hi: int) -> list[list[int]]:
     """Shortest paths (by length) with ``lo``..``hi`` edges, for every ordered node pair."""
     return [
         graph.shortest_path_indices(i, int(j))
         for i in range(graph.num_nodes)
-        for j in path_ends(graph, i, lo, hi)
+        for j in scenes.path_ends(graph, i, lo, hi)
     ]
 
 
@@ -287,10 +274,11 @@ def _r2r_items(wc, index: int, split: str, house, graph, describer, used_pairs: 
     """A split's R2R items ``(path, heading, metres, [instructions])`` of one house."""
     rng = np.random.default_rng([int(wc.seed), int(index), SPLIT_CODE[split]])
     n = wc.paths_per_house if split == "train" else wc.val_paths_per_house
+    k = wc.instructions_per_path if split == "train" else wc.val_instructions_per_path
     items = []
     for path, heading in _sample_r2r(graph, wc, rng, n, used_pairs) if n else []:
         used_pairs.update({(path[0], path[-1]), (path[-1], path[0])})
-        texts = [describer.describe(path, heading, rng) for _ in range(wc.instructions_per_path)]
+        texts = [describer.describe(path, heading, rng) for _ in range(k)]
         items.append(
             (
                 [house.vp_ids[i] for i in path],
