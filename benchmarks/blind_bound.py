@@ -9,6 +9,9 @@ the node within 3 m of the most of those ends
 - ``blind bound SR``: the share of episodes whose real goal is within 3 m of that node (the
   number to set beside the agents' SR: the instruction-blind agent cannot expect more);
 - ``expected``: the same bound as the mean success probability under the prior;
+- ``all pairs``: the bound's expected SR over every (start, goal) pair the prior allows in
+  the split's houses, free of which paths were drawn
+  (:func:`bevbert_jax.navigate.baselines.blind_bound_all_pairs`);
 - ``random node SR``: the share of a house's nodes within 3 m of the goal, averaged over the
   episodes (what a stop at a uniformly drawn node expects; the demo's 'shortest path to a
   random node' draws among the other reachable nodes).
@@ -65,10 +68,15 @@ def bound(cfg, splits, lo: int, hi: int) -> list[dict]:
             hit.append(g.distances[v, goal] < R)
             expect.append(p)
             near.append(float((g.distances[:, goal] < R).mean()))
+        hits = pairs = 0.0
+        for scan in sorted({ep.scan for ep in eps}):
+            p, n = baselines.blind_bound_all_pairs(env.graph(scan), lo, hi)
+            hits, pairs = hits + p * n, pairs + n
         rows.append(
             dict(
                 split=split,
                 episodes=len(eps),
+                all_pairs=100 * hits / max(pairs, 1),
                 bound=100 * float(np.mean(hit)),
                 expected=100 * float(np.mean(expect)),
                 random_node=100 * float(np.mean(near)),
@@ -94,12 +102,12 @@ def main(argv=None) -> int:
         print(f"blind_bound: {e}", file=sys.stderr)
         return 2
     print(f"paths of {lo}..{hi} edges\n")
-    print("| split | episodes | blind bound SR | expected | random node SR |")
-    print("|---|---:|---:|---:|---:|")
+    print("| split | episodes | blind bound SR | expected | all pairs | random node SR |")
+    print("|---|---:|---:|---:|---:|---:|")
     for r in rows:
         print(
             f"| {r['split']} | {r['episodes']} | {r['bound']:.1f} | {r['expected']:.1f} | "
-            f"{r['random_node']:.1f} |"
+            f"{r['all_pairs']:.1f} | {r['random_node']:.1f} |"
         )
     print("\nSR in %: the best stop of an agent that knows the graph and the path prior, not the")
     print("instruction (benchmarks/blind_bound.py).")

@@ -17,6 +17,7 @@ from pathlib import Path
 import jax
 from jax.experimental import multihost_utils
 
+from bevbert_jax import config_lib
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import build, dataset
 from bevbert_jax.world import inputs as inputs_lib
@@ -63,12 +64,38 @@ def ensure_world(cfg, *, progress: bool = True, say: Callable[[str], None] = pri
         generate.make_world(
             cfg, root, workers=generate.default_workers(houses), progress=progress, log=say
         )
-    elif not root.exists():
+    elif bool(cfg.data.make_world):
+        for line in world_differences(cfg, root):
+            say(line)
+    if not root.exists():
         raise DataError(
             f"data.root={str(root)!r} does not exist; point --config.data.root at "
             "the dataset's folder (see README: where real data goes)"
         )
     ensure_observations(cfg, progress=progress, say=say)
+
+
+def world_differences(cfg, root: Path) -> list[str]:
+    """One note for a synthetic world at ``root`` made with other ``world`` settings than the
+    config's (an older default, e.g. fewer validation paths): the world is used as it was
+    made, and the note says how to make it anew. Nothing where it matches or is unreadable."""
+    try:
+        made = json.loads((root / "world.json").read_text()).get("config", {})
+    except (OSError, ValueError, AttributeError):
+        return []
+    want = config_lib.to_json_dict(cfg.world)
+    diff = [
+        f"world.{k}={made[k]!r} (the config: {v!r})"
+        for k, v in want.items()
+        if k in made and made[k] != v
+    ]
+    if not diff:
+        return []
+    return [
+        f"note: the world at {root} was made with {', '.join(diff)}; it is used as made. "
+        f"To use the config's settings, make it again (bevbert-jax make-world --world {root} "
+        "--overwrite) or run in a new folder"
+    ]
 
 
 def ensure_observations(cfg, *, progress: bool = True, say: Callable[[str], None] = print) -> None:

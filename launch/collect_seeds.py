@@ -51,6 +51,41 @@ def load(run: Path) -> list[dict]:
     return rows
 
 
+def load_stats(run: Path) -> dict:
+    """The ``sr_stats`` of a demo run's results.json (``{}`` for a run from before the demo
+    wrote them): per row, SR's standard error and the paired margin with its error."""
+    try:
+        got = json.loads((run / "results.json").read_text()).get("sr_stats", {})
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return {}
+    return got if isinstance(got, dict) else {}
+
+
+def paired_section(runs: list[Path], split: str) -> str:
+    """The main agent's paired margin over each row of the SR table, run by run (the same
+    episodes; ± its standard error clustered by path), or ``''`` where no run has them."""
+    stats = [load_stats(r) for r in runs]
+    names = [n for n in (stats[0] if stats else {}) if n != MAIN_AGENT]
+    if not names:
+        return ""
+    key = f"{split}/paired_diff"
+    lines = [
+        f"Paired margin of the main agent's {split} SR over each row, on the same episodes, "
+        "in points ± its standard error (clustered by path), run by run:",
+        "",
+        "| row | " + " | ".join(f"run {j + 1}" for j in range(len(runs))) + " |",
+        "|" + "---|" * (len(runs) + 1),
+    ]
+    for name in names:
+        cells = []
+        for st in stats:
+            v = st.get(name, {})
+            ok = key in v and v[key] is not None
+            cells.append(f"{100 * v[key]:+.1f} ± {100 * v[key + '_se']:.1f}" if ok else "-")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def per_run_value(v) -> float:
     """A row's value in one run: the value, or the mean over the row's seeds."""
     return float(np.mean(np.atleast_1d(np.asarray(v, np.float64))))
@@ -117,6 +152,9 @@ def main(argv=None) -> int:
         return 2
     n = len(args.runs)
     md = f"{text}\n\nMean ± std over {n} run(s); SR, SPL, nDTW in %, NE in metres.\n\n{margins}\n"
+    paired = paired_section(args.runs, args.split)
+    if paired:
+        md += f"\n{paired}\n"
     print(md)
     if args.out:
         if args.out.exists() and args.out.is_dir():

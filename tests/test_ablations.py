@@ -409,6 +409,27 @@ def test_collect_seeds_table_and_margins(tmp_path, capsys):
     assert md in capsys.readouterr().out
 
 
+def test_collect_seeds_paired_margins_from_the_runs_stats(tmp_path, capsys):
+    runs = [
+        _seed_run(tmp_path / "s0", 0.30, 0.20, [0.1]),
+        _seed_run(tmp_path / "s1", 0.40, 0.10, [0.1]),
+    ]
+    stats = {seeds.MAIN_AGENT: {}, "instruction-blind agent": {}}
+    for run, (d, se) in zip(runs, [(0.1, 0.02), (0.3, 0.025)]):
+        stats["instruction-blind agent"] = {
+            "val_unseen/paired_diff": d,
+            "val_unseen/paired_diff_se": se,
+        }
+        payload = json.loads((run / "results.json").read_text())
+        payload["sr_stats"] = stats
+        (run / "results.json").write_text(json.dumps(payload))
+    assert seeds.main(["--runs", *map(str, runs)]) == 0
+    out = capsys.readouterr().out
+    assert "| instruction-blind agent | +10.0 ± 2.0 | +30.0 ± 2.5 |" in out
+    # a run from before the demo wrote them has none: the section is left out
+    assert seeds.paired_section([tmp_path / "nope"], "val_unseen") == ""
+
+
 def test_collect_seeds_errors_are_one_line(tmp_path, capsys):
     ok = _seed_run(tmp_path / "ok", 0.3, 0.2, [0.1])
     (tmp_path / "unfinished").mkdir()
