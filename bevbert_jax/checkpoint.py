@@ -63,7 +63,14 @@ ITEMS = ("state", "data", "config")
 # fine-tuning and the demo; model.kernels, whose default 'auto' is the kernel set
 # every earlier run used on CPU): a saved config without them resumes while they keep their
 # defaults.
-ADDED_KEYS: tuple[str, ...] = ("stage", "agent.*", "demo.*", "model.kernels")
+ADDED_KEYS: tuple[str, ...] = (
+    "stage",
+    "agent.*",
+    "demo.*",
+    "model.kernels",
+    "tasks.hsap_text_repeat",
+    "world.val_instructions_per_path",  # read by make-world only: the world is used as made
+)
 
 RESUMABLE_KEYS: tuple[str, ...] = (
     "schedule.total_steps",
@@ -74,6 +81,7 @@ RESUMABLE_KEYS: tuple[str, ...] = (
     "ckpt.resume",
     "log.*",
     "eval.every",
+    "eval.max_samples",
     "mesh.*",
     "model.remat",
 )

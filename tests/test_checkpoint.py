@@ -380,3 +380,18 @@ def test_a_config_saved_before_a_key_existed_still_loads_and_resumes():
     changed = config_lib.load_config("tiny", ["optim.lr=0.125", "agent.blind=True"])
     with pytest.raises(ConfigError, match="agent.blind: <absent> -> true"):
         ck.check_same_config(old, changed)
+
+
+def test_a_run_from_before_the_reading_keys_resumes():
+    """tasks.hsap_text_repeat and world.val_instructions_per_path, added later, at their
+    defaults; eval.max_samples may change on resume (it picks validation rows only)."""
+    cfg = config_lib.load_config("configs/synthetic.py", [])
+    old = config_lib.to_json_dict(cfg)
+    del old["tasks"]["hsap_text_repeat"]
+    del old["world"]["val_instructions_per_path"]
+    del old["eval"]["max_samples"]
+    diffs = ck.check_same_config(old, cfg)
+    assert diffs == [("eval.max_samples", None, 2048)]
+    changed = config_lib.load_config("configs/synthetic.py", ["tasks.hsap_text_repeat=4"])
+    with pytest.raises(ConfigError, match="tasks.hsap_text_repeat: <absent> -> 4"):
+        ck.check_same_config(old, changed)
