@@ -57,6 +57,13 @@ def main(argv=None) -> int:
     ap.add_argument("--data-root", help="data.root (default: the run's)")
     ap.add_argument("--config", default=str(ROOT / "configs/synthetic.py") + ":stage=finetune")
     ap.add_argument("--out", help="PNG to write (default: none)")
+    ap.add_argument("--steps", help="only these checkpoint steps, e.g. 3200,4800 (default: all)")
+    ap.add_argument("--save-rows", help="also write the table's rows to this JSON file")
+    ap.add_argument(
+        "--rows",
+        nargs="+",
+        help="no walking: print and plot the rows of earlier --save-rows files, merged by step",
+    )
     args = ap.parse_args(argv)
 
     from bevbert_jax import checkpoint, config_lib
@@ -66,12 +73,21 @@ def main(argv=None) -> int:
     from bevbert_jax.navigate import agent
 
     run = Path(args.run)
+    if args.rows:
+        merged = {r["step"]: r for f in args.rows for r in json.loads(Path(f).read_text())}
+        show(sorted(merged.values(), key=lambda r: r["step"]), args.split, run, args.out)
+        return 0
     try:
         pre = config_lib.from_json_dict(json.loads((run / "config.json").read_text()))
         root = args.data_root or str(pre.data.root)
         ck = checkpoint.Checkpoints(checkpoint.checkpoint_dir(run))
         steps = sorted(ck.all_steps())
         ck.close()
+        if args.steps:
+            want = {int(x) for x in args.steps.split(",") if x}
+            if want - set(steps):
+                raise ValueError(f"{run} kept no checkpoint of step {sorted(want - set(steps))}")
+            steps = sorted(want)
         evals = run_eval(run)
     except (ConfigError, DataError, OSError, ValueError) as e:
         print(f"learning_curve: {e}", file=sys.stderr)
@@ -105,7 +121,15 @@ def main(argv=None) -> int:
             row["shuffled"] = ev.get(f"eval/{args.split}/hsap/shuffled_text_fused_acc", np.nan)
             rows.append(row)
             print(f"step {step}: SR {100 * row['sr_text']:.1f}", file=sys.stderr)
-    print(f"{args.split}, zero-shot greedy agents of {run}'s checkpoints\n")
+    if args.save_rows:
+        Path(args.save_rows).write_text(json.dumps(rows, indent=1))
+    show(rows, args.split, run, args.out)
+    return 0
+
+
+def show(rows: list[dict], split: str, run: Path, out: str | None) -> None:
+    """Prints the table of ``rows`` and writes their PNG to ``out`` (where given)."""
+    print(f"{split}, zero-shot greedy agents of {run}'s checkpoints\n")
     print(
         "| step | HSAP samples | SR | SR, blank text | margin (paired) | fused acc | "
         "another path's text | gap |"
@@ -118,7 +142,7 @@ def main(argv=None) -> int:
             f"{100 * r['sr_blind_se']:.1f} | {100 * r['margin']:+.1f} ± {100 * r['margin_se']:.1f}"
             f" | {r['fused']:.3f} | {r['shuffled']:.3f} | {r['fused'] - r['shuffled']:+.3f} |"
         )
-    if args.out:
+    if out:
         import matplotlib
 
         matplotlib.use("Agg")
@@ -130,16 +154,15 @@ def main(argv=None) -> int:
             y = np.array([100 * r[f"sr_{key}"] for r in rows])
             e = np.array([100 * r[f"sr_{key}_se"] for r in rows])
             a.errorbar(x, y, yerr=e, marker="o", capsize=3, label=label)
-        a.set(xlabel="HSAP samples seen", ylabel=f"{args.split} SR (%)", title="zero-shot agent")
+        a.set(xlabel="HSAP samples seen", ylabel=f"{split} SR (%)", title="zero-shot agent")
         a.legend()
         b.plot(x, [r["fused"] for r in rows], marker="o", label="own instruction")
         b.plot(x, [r["shuffled"] for r in rows], marker="o", label="another path's")
-        b.set(xlabel="HSAP samples seen", ylabel="HSAP fused accuracy", title=args.split)
+        b.set(xlabel="HSAP samples seen", ylabel="HSAP fused accuracy", title=split)
         b.legend()
         fig.tight_layout()
-        fig.savefig(args.out, dpi=100)
-        print(f"\nwrote {args.out}")
-    return 0
+        fig.savefig(out, dpi=100)
+        print(f"\nwrote {out}")
 
 
 if __name__ == "__main__":
