@@ -64,14 +64,14 @@ def ensure_world(cfg, *, progress: bool = True, say: Callable[[str], None] = pri
         generate.make_world(
             cfg, root, workers=generate.default_workers(houses), progress=progress, log=say
         )
-    elif bool(cfg.data.make_world):
-        for line in world_differences(cfg, root):
-            say(line)
-    if not root.exists():
+    elif not root.exists():
         raise DataError(
             f"data.root={str(root)!r} does not exist; point --config.data.root at "
             "the dataset's folder (see README: where real data goes)"
         )
+    elif bool(cfg.data.make_world):
+        for line in world_differences(cfg, root):
+            say(line)
     ensure_observations(cfg, progress=progress, say=say)
 
 
