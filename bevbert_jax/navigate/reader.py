@@ -423,18 +423,7 @@ class _House:
     def _walk_dir(self, run, hp, pts, steps, node_s):
         """Where the path is first seen in a room's run and which way it walks there: from its
         first to its last viewpoint in the room, else along the step that enters it."""
-        inside = [
-            k
-            for k in range(len(hp))
-            if self.house.vp_room[hp[k]] == run["room"]
-            and run["s0"] - 1e-6 <= node_s[k] <= run["s1"] + 1e-6
-        ]
-        ref = pts[inside[0]] if inside else run["p0"]
-        fwd = pts[inside[-1]] - pts[inside[0]] if len(inside) >= 2 else np.zeros(2)
-        if np.linalg.norm(fwd) < 0.5:
-            k = min(int(np.searchsorted(node_s[1:], run["s0"])), len(steps) - 1)
-            fwd = steps[k]
-        return ref, fwd / max(float(np.linalg.norm(fwd)), 1e-9)
+        return language.walk_in_run(self.house.vp_room, hp, run, pts, steps, node_s)
 
     def _exit(self, runs, h0: float) -> dict:
         """Which door leaves the first room, as seen from the start facing the first step."""

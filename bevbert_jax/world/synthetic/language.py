@@ -451,20 +451,7 @@ class Describer:
             last = i == len(runs) - 1
             nxt = runs[i + 1] if not last else None
             door = self._door_between(room, nxt["room"], nxt["p0"]) if nxt else None
-            # walking direction in the room: from its first to its last viewpoint on the
-            # path, else the step that crosses it
-            inside = [
-                k
-                for k in range(len(path))
-                if self.h.vp_room[path[k]] == room
-                and run["s0"] - 1e-6 <= node_s[k] <= run["s1"] + 1e-6
-            ]
-            ref = pts[inside[0]] if inside else run["p0"]
-            d_run = pts[inside[-1]] - pts[inside[0]] if len(inside) >= 2 else np.zeros(2)
-            if np.linalg.norm(d_run) < 0.5:
-                k = min(int(np.searchsorted(node_s[1:], run["s0"])), len(steps) - 1)
-                d_run = steps[k]
-            d_run = d_run / max(np.linalg.norm(d_run), 1e-9)
+            ref, d_run = walk_in_run(self.h.vp_room, path, run, pts, steps, node_s)
             max_landmarks = 2 if len(runs) <= 2 else 1
             landmark = (
                 self._pass_landmark(run, pts, seen, used, goal=last, rng=rng)
@@ -843,6 +830,23 @@ class Describer:
         if not options:
             return ""
         return options[int(rng.integers(len(options)))]
+
+
+def walk_in_run(vp_room, path, run, pts, steps, node_s) -> tuple[np.ndarray, np.ndarray]:
+    """(where the path is first seen in a room's run, the unit direction it walks there): from
+    its first to its last viewpoint on the path in the room, else along the step that crosses
+    it. The describer words a room's turns and sides by it; the scripted reader reads them so."""
+    inside = [
+        k
+        for k in range(len(path))
+        if vp_room[path[k]] == run["room"] and run["s0"] - 1e-6 <= node_s[k] <= run["s1"] + 1e-6
+    ]
+    ref = pts[inside[0]] if inside else run["p0"]
+    d_run = pts[inside[-1]] - pts[inside[0]] if len(inside) >= 2 else np.zeros(2)
+    if np.linalg.norm(d_run) < 0.5:
+        k = min(int(np.searchsorted(node_s[1:], run["s0"])), len(steps) - 1)
+        d_run = steps[k]
+    return ref, d_run / max(np.linalg.norm(d_run), 1e-9)
 
 
 def _traverse_key(room) -> str:
