@@ -390,6 +390,45 @@ def picture(cfg, logs: list[dict], out: Path, n: int = 4) -> Path:
     return out
 
 
+def sr_stats(cfg, env, splits: dict, runs: list[tuple[str, Path]], per_base: dict, say):
+    """(markdown, values, all-pairs blind bound) of the SR table with standard errors: every
+    fine-tuned run's agent (``runs``: label, workdir), the scripted reader, the blind bound
+    and the random baselines' seed 0 (``per_base``, from :func:`baselines`)."""
+    per_agent = [(label, walked(cfg, env, splits, run, say)) for label, run in runs]
+    bound, bound_all = blind_bounds(cfg, env, splits)
+    per_agent += [
+        (
+            "scripted reader of the world's grammar (the text the model reads)",
+            reader_walks(cfg, env, splits),
+        ),
+        ("blind bound (knows the graph and the path prior, not the text)", bound),
+        ("random walker (seed 0)", per_base["random_walk"]),
+        ("shortest path to a random node (seed 0)", per_base["random_node"]),
+    ]
+    text, vals = stats_table(per_agent, list(splits))
+    return text, vals, bound_all
+
+
+def results_markdown(workdir, text, stats_text, splits, bound_all, times, total, earlier) -> str:
+    """``results.md``: both tables, the splits' sizes, the stage times, the all-pairs bound."""
+    paths = {s: len({stats.path_of(e.instr_id) for e in splits[s][1]}) for s in splits}
+    all_pairs = ", ".join(f"{s} {100 * bound_all[f'eval/{s}/sr_all_pairs']:.1f} %" for s in splits)
+    return (
+        f"# bevbert-jax demo ({workdir})\n\n{text}\n\nSR, SPL, nDTW in %, NE in metres; "
+        f"greedy agents; "
+        + ", ".join(f"{s}: {len(splits[s][1])} episodes of {paths[s]} paths" for s in splits)
+        + ". Stage times: "
+        + ", ".join(f"{k} {v:.0f} s" for k, v in times.items())
+        + f"; total {total:.0f} s"
+        + (f" (done by an earlier run, not timed here: {', '.join(earlier)})" if earlier else "")
+        + f".\n\n{stats_text}\n\nSR ± its standard error, in %; the episodes of a path "
+        "count as one sample (an agent that ignores the text walks them alike); the margins "
+        "are paired: the first row's SR minus the row's, on the same episodes. The blind "
+        "bound over every pair the path prior allows in the split's houses (not only the "
+        f"drawn paths): {all_pairs}.\n"
+    )
+
+
 def run(
     spec: str,
     overrides: Sequence[str],
@@ -459,21 +498,12 @@ def run(
     base = stage("baselines", lambda: baselines(ft, env, splits, seeds, per_base))
     results.append((f"random walker ({seeds} seeds)", base["random_walk"]))
     results.append((f"shortest path to a random node ({seeds} seeds)", base["random_node"]))
-    # every agent's episode successes: SR with its standard error and paired margins
-    per_agent = [
-        (label, walked(ft, env, splits, workdir / folder, say)) for _, label, folder in agents
-    ]
-    bound, bound_all = blind_bounds(ft, env, splits)
-    per_agent += [
-        (
-            "scripted reader of the world's grammar (the text the model reads)",
-            reader_walks(ft, env, splits),
+    stats_text, stats_vals, bound_all = stage(
+        "standard errors",
+        lambda: sr_stats(
+            ft, env, splits, [(lb, workdir / f) for _, lb, f in agents], per_base, say
         ),
-        ("blind bound (knows the graph and the path prior, not the text)", bound),
-        ("random walker (seed 0)", per_base["random_walk"]),
-        ("shortest path to a random node (seed 0)", per_base["random_node"]),
-    ]
-    stats_text, stats_vals = stats_table(per_agent, list(splits))
+    )
     # the agent's val_unseen submission, episode logs and scores, and a picture of a few
     split = "val_unseen" if "val_unseen" in splits else next(iter(splits))
     ev = workdir / "eval"
@@ -486,22 +516,7 @@ def run(
     )
     text = table(results, list(splits))
     total = time.perf_counter() - t0
-    paths = {s: len({stats.path_of(e.instr_id) for e in splits[s][1]}) for s in splits}
-    all_pairs = ", ".join(f"{s} {100 * bound_all[f'eval/{s}/sr_all_pairs']:.1f} %" for s in splits)
-    md = (
-        f"# bevbert-jax demo ({workdir})\n\n{text}\n\nSR, SPL, nDTW in %, NE in metres; "
-        f"greedy agents; "
-        + ", ".join(f"{s}: {len(splits[s][1])} episodes of {paths[s]} paths" for s in splits)
-        + ". Stage times: "
-        + ", ".join(f"{k} {v:.0f} s" for k, v in times.items())
-        + f"; total {total:.0f} s"
-        + (f" (done by an earlier run, not timed here: {', '.join(earlier)})" if earlier else "")
-        + f".\n\n{stats_text}\n\nSR ± its standard error, in %; the episodes of a path "
-        "count as one sample (an agent that ignores the text walks them alike); the margins "
-        "are paired: the first row's SR minus the row's, on the same episodes. The blind "
-        "bound over every pair the path prior allows in the split's houses (not only the "
-        f"drawn paths): {all_pairs}.\n"
-    )
+    md = results_markdown(workdir, text, stats_text, splits, bound_all, times, total, earlier)
     fileio.write_bytes(workdir / "results.md", md.encode())
     payload = {
         "rows": [{"agent": n, **{k: v for k, v in r.items()}} for n, r in results],

@@ -554,15 +554,9 @@ class _House:
                     if first == o and dist[o] < 1.2:
                         got.add(("stop_nearest", (("obj", d.kind[o]),)))
                     break
-        x0, y0, x1, y1 = room.rect
-        c = room.centre
-        if room.type == "hallway":
-            along_x = (x1 - x0) >= (y1 - y0)
-            end = min(g[0] - x0, x1 - g[0]) if along_x else min(g[1] - y0, y1 - g[1])
-            if end < 1.6:
-                out.add(("stop_end", (("room", name),)))
-        elif abs(g[0] - c[0]) < 0.2 * (x1 - x0) and abs(g[1] - c[1]) < 0.2 * (y1 - y0):
-            out.add(("stop_middle", (("room", name),)))
+        place = language.stop_place(room, g)
+        if place:
+            out.add((place, (("room", name),)))
         doors = d.room_doors[room.index]
         if len(runs) > 1 and any(np.linalg.norm(np.array(x.centre) - g) < 1.2 for x in doors):
             out.add(("stop_edge", (("room", name),)))

@@ -698,15 +698,9 @@ class Describer:
                 if min(d_e, key=d_e.get) == o and dist[o] < 1.2:
                     options.append(_pick(rng, T["stop_nearest"]).format(obj=self.kind[o]))
                 break
-        x0, y0, x1, y1 = room.rect
-        c = room.centre
-        if room.type == "hallway":
-            long_x = (x1 - x0) >= (y1 - y0)
-            end_d = min(g[0] - x0, x1 - g[0]) if long_x else min(g[1] - y0, y1 - g[1])
-            if end_d < 1.6:
-                options.append(_pick(rng, T["stop_end"]).format(room=name))
-        elif abs(g[0] - c[0]) < 0.2 * (x1 - x0) and abs(g[1] - c[1]) < 0.2 * (y1 - y0):
-            options.append(_pick(rng, T["stop_middle"]).format(room=name))
+        place = stop_place(room, g)
+        if place:
+            options.append(_pick(rng, T[place]).format(room=name))
         if any(np.linalg.norm(np.array(d.centre) - g) < 1.2 for d in self.room_doors[goal_room]):
             if len(run_rooms) > 1:
                 options.append(_pick(rng, T["stop_edge"]).format(room=name))
@@ -847,6 +841,21 @@ def walk_in_run(vp_room, path, run, pts, steps, node_s) -> tuple[np.ndarray, np.
         k = min(int(np.searchsorted(node_s[1:], run["s0"])), len(steps) - 1)
         d_run = steps[k]
     return ref, d_run / max(np.linalg.norm(d_run), 1e-9)
+
+
+def stop_place(room, g) -> str | None:
+    """``stop_end`` where ``g`` is within 1.6 m of a hallway's end, ``stop_middle`` where it is
+    in the middle fifth of another room each way, else None: the stop clauses a room's shape
+    allows (the describer words them, the scripted reader reads them)."""
+    x0, y0, x1, y1 = room.rect
+    c = room.centre
+    if room.type == "hallway":
+        along_x = (x1 - x0) >= (y1 - y0)
+        end = min(g[0] - x0, x1 - g[0]) if along_x else min(g[1] - y0, y1 - g[1])
+        return "stop_end" if end < 1.6 else None
+    if abs(g[0] - c[0]) < 0.2 * (x1 - x0) and abs(g[1] - c[1]) < 0.2 * (y1 - y0):
+        return "stop_middle"
+    return None
 
 
 def _traverse_key(room) -> str:
