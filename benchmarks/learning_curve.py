@@ -60,6 +60,14 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", help="only these checkpoint steps, e.g. 3200,4800 (default: all)")
     ap.add_argument("--save-rows", help="also write the table's rows to this JSON file")
     ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an agent config override the run was made with, e.g. model.hidden_size=64 "
+        "(repeatable)",
+    )
+    ap.add_argument(
         "--rows",
         nargs="+",
         help="no walking: print and plot the rows of earlier --save-rows files, merged by step",
@@ -102,7 +110,7 @@ def main(argv=None) -> int:
             row = dict(step=step, hsap_samples=hsap_samples(pre, step))
             for blind in (False, True):
                 cfg = agent.agent_config(
-                    exp, args.config, [f"data.root={root}", f"agent.blind={blind}"]
+                    exp, args.config, [f"data.root={root}", *args.set, f"agent.blind={blind}"]
                 )
                 policy, params, env = agent.load_agent(cfg, exp)
                 items, eps = agent.load_split(cfg, args.split)

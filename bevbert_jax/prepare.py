@@ -21,7 +21,7 @@ from bevbert_jax import config_lib
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import build, dataset
 from bevbert_jax.world import inputs as inputs_lib
-from bevbert_jax.world import layout, observations
+from bevbert_jax.world import layout, observations, tokenizers
 from bevbert_jax.world.synthetic import generate
 
 
@@ -72,6 +72,15 @@ def ensure_world(cfg, *, progress: bool = True, say: Callable[[str], None] = pri
     elif bool(cfg.data.make_world):
         for line in world_differences(cfg, root):
             say(line)
+        if (
+            str(cfg.data.vocab) == tokenizers.CORPUS
+            and not (root / tokenizers.CORPUS_VOCAB).exists()
+        ):
+            say(
+                f"writing the world's word pieces to {root / tokenizers.CORPUS_VOCAB} (a world "
+                "made before make-world wrote them)"
+            )
+            generate.write_vocab(root)
     ensure_observations(cfg, progress=progress, say=say)
 
 

@@ -13,6 +13,7 @@ from bevbert_jax import config_lib
 from bevbert_jax.errors import ConfigError, DataError
 from bevbert_jax.main import main
 from bevbert_jax.world import instructions, observations, scenes, synthetic
+from bevbert_jax.world.tokenizers import BertTokenizer
 
 TINY = [
     "world.train_houses=2",
@@ -163,6 +164,7 @@ def test_graphs_connected_edges_in_range(world):
 
 def test_files_in_the_real_formats(world):
     out, manifest = world
+    words = set()
     cat = scenes.Scenes(out / "connectivity")
     assert manifest["splits"]["val_seen"][0] in manifest["splits"]["train"]
     assert not set(manifest["splits"]["val_unseen"]) & set(manifest["splits"]["train"])
@@ -182,13 +184,22 @@ def test_files_in_the_real_formats(world):
         pre = instructions.load_annotations(out, "pretrain_jsonl", split=split)
         assert [i.instr_encoding for i in enc] == [i.instr_encoding for i in pre]
         assert [i.instr_id for i in items] == [i.instr_id for i in pre]
+        # data.vocab='corpus': the _enc ids are those of the world's own vocab.txt, which
+        # holds every piece BERT cuts the world's instructions into and nothing else
+        lines = (out / "vocab.txt").read_text().splitlines()
+        for it in pre:
+            pieces = BertTokenizer().tokenize(it.instruction)
+            assert [lines[i] for i in it.instr_encoding] == ["[CLS]", *pieces, "[SEP]"]
+        words.update(lines[i] for it in pre for i in it.instr_encoding)
     bboxes = instructions.load_bboxes(out / "REVERIE" / "BBoxes.json")
     for split in synthetic.SPLITS:
         rev = instructions.load_annotations(out, "reverie", split=split)
+        words.update(p for it in rev for p in BertTokenizer().tokenize(it.instruction))
         assert rev and not instructions.check_paths(rev, cat)
         for it in rev:
             # the target object is visible from the goal viewpoint
             assert str(it.obj_id) in bboxes[f"{it.scan}_{it.path[-1]}"]
+    assert set((out / "vocab.txt").read_text().splitlines()) == words | {"[PAD]", "[UNK]", "[MASK]"}
     store = observations.open_store(out / "observations")
     assert len(store) == manifest["counts"]["viewpoints"]
     scan = manifest["splits"]["train"][0]

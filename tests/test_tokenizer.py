@@ -181,3 +181,37 @@ def test_sentencepiece_raw_ids_and_errors(spm_model, tmp_path):
     with pytest.raises(DataError, match="broken.model is not a sentencepiece model"):
         SentencePieceTokenizer(bad)
     assert sp.get_piece_size() == 48
+
+
+def test_corpus_vocab_keeps_berts_pieces_with_new_ids(tmp_path):
+    from bevbert_jax.pretrain.tasks import word_id_range
+    from bevbert_jax.world.tokenizers import corpus_vocab
+
+    texts = ["Walk past the bathtub, then stop.", "Stop at the bathtub."]
+    vocab = corpus_vocab(texts)
+    # BERT-uncased cuts "bathtub" into bath ##tub; the specials first, [PAD] = 0
+    assert vocab == [
+        "[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]",
+        ",", ".",
+        "##tub", "at", "bath", "past", "stop", "the", "then", "walk",
+    ]  # fmt: skip
+    path = tmp_path / "vocab.txt"
+    path.write_text("\n".join(vocab) + "\n")
+    tok = BertTokenizer(path)
+    assert (tok.pad_id, tok.cls_id, tok.sep_id, tok.mask_id, tok.vocab_size) == (0, 2, 3, 4, 15)
+    assert tok.encode(texts[1]) == [2, 11, 8, 12, 9, 7, 6, 3]
+    assert tok.tokenize(texts[0]) == BertTokenizer().tokenize(texts[0])
+    # MLM's random replacements: the word pieces after the one-character block
+    assert word_id_range(tok) == (7, 15)
+
+
+def test_corpus_vocab_of_a_data_root(tmp_path):
+    from bevbert_jax import config_lib
+    from bevbert_jax.world.tokenizers import tokenizer_file
+
+    cfg = config_lib.load_config("synthetic", [f"data.root={tmp_path}"])
+    assert str(cfg.data.vocab) == "corpus"
+    with pytest.raises(DataError, match=r"vocab.txt, which does not exist: make-world writes"):
+        tokenizer_file(cfg)
+    (tmp_path / "vocab.txt").write_text("[PAD]\n[UNK]\n[CLS]\n[SEP]\n[MASK]\nwalk\n")
+    assert tokenizer_file(cfg) == tmp_path / "vocab.txt"

@@ -35,6 +35,10 @@ def build(v: common.Variant):
     # cuts the ends of about a quarter of the world's instructions (build-maps says so), and
     # longer texts measured no better and slower (docs/configs.md, "max_text_len")
     m.max_text_len = 48
+    # the world's own word pieces (184 in the default world; make-world writes them) instead
+    # of BERT's 30522: MLM scores 256 words, not 30522 (docs/configs.md, "vocabulary")
+    c.data.vocab = "corpus"
+    m.vocab_size = 256
     m.view_feat_dim = 64
     m.grid_feat_dim = 64
     m.max_action_steps = 32

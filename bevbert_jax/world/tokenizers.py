@@ -32,6 +32,8 @@ import tokenizers as hf
 from bevbert_jax.errors import ConfigError, DataError
 
 BERT_SPECIAL_TOKENS = ("[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]")
+CORPUS = "corpus"  # data.vocab: the dataset's own word pieces, {data.root}/CORPUS_VOCAB
+CORPUS_VOCAB = "vocab.txt"
 
 
 class Tokenizer(Protocol):
@@ -269,8 +271,25 @@ def load_tokenizer(spec: str | os.PathLike | None = None) -> BertTokenizer | Sen
     return BertTokenizer(spec)
 
 
+def corpus_vocab(texts: Sequence[str]) -> list[str]:
+    """A BERT ``vocab.txt``'s lines for the word pieces BERT-uncased cuts ``texts`` into.
+
+    BERT's special tokens come first (``[PAD]`` = 0, as the model's pad id), then the
+    one-character pieces, then the others, sorted: MLM's random replacements draw from the
+    word ids after the one-character block (:func:`bevbert_jax.pretrain.tasks.word_id_range`).
+    WordPiece's longest match over a subset of BERT's pieces that holds every piece BERT gives
+    for these texts cuts them exactly as BERT does, so only the ids change.
+    """
+    base = BertTokenizer()
+    pieces = {p for t in texts for p in base.tokenize(t)}
+    pieces -= set(BERT_SPECIAL_TOKENS)
+    return [*BERT_SPECIAL_TOKENS, *sorted(pieces, key=lambda p: (len(p) > 1, p))]
+
+
 def tokenizer_file(cfg) -> Path:
-    """The tokenizer file a config names: ``data.vocab`` or the packaged BERT-uncased vocab.
+    """The tokenizer file a config names: ``data.vocab`` or the packaged BERT-uncased vocab;
+    ``data.vocab='corpus'`` is the data root's own ``vocab.txt`` (:func:`corpus_vocab`, which
+    make-world writes for the synthetic world).
 
     Raises:
       DataError: ``data.vocab`` names a file that does not exist or is neither a BERT
@@ -279,6 +298,16 @@ def tokenizer_file(cfg) -> Path:
     spec = str(cfg.data.vocab or "")
     if not spec:
         return default_vocab_path()
+    if spec == CORPUS:
+        path = Path(str(cfg.data.root)).expanduser() / CORPUS_VOCAB
+        if not path.is_file():
+            raise DataError(
+                f"data.vocab='corpus' reads the data root's word pieces, {path}, which does "
+                "not exist: make-world writes it (remake an earlier world with bevbert-jax "
+                "make-world --overwrite), or set --config.data.vocab='' and "
+                "--config.model.vocab_size=30522 for BERT's vocabulary"
+            )
+        return path
     path = Path(spec).expanduser()
     if path.suffix not in (".txt", ".model"):
         raise DataError(

@@ -24,6 +24,8 @@ paths read it::
   DIR/REVERIE/REVERIE_{split}.json, REVERIE_{split}_enc.jsonl, BBoxes.json
   DIR/REVERIE/objects.hdf5                object features in the authors' layout
                                           (:mod:`bevbert_jax.world.objects`)
+  DIR/vocab.txt                           the word pieces of every instruction
+                                          (``data.vocab='corpus'``)
 
 The world is written to a temporary sibling folder ``.NAME.partial-PID`` and renamed into
 place, so an interrupted run leaves no half world; the partial folder of a killed run is
@@ -63,7 +65,7 @@ from bevbert_jax.config_lib import to_json_dict
 from bevbert_jax.errors import ConfigError, DataError
 from bevbert_jax.maps import check
 from bevbert_jax.world import objects as objects_lib
-from bevbert_jax.world import scenes
+from bevbert_jax.world import scenes, tokenizers
 from bevbert_jax.world.observations import ArrayStoreWriter
 from bevbert_jax.world.scenes import NavGraph
 from bevbert_jax.world.synthetic import graph as graph_gen
@@ -398,7 +400,10 @@ def make_world(
     fileio.write_json(marker, dict(pid=os.getpid(), host=socket.gethostname(), started=time.time()))
     tasks = house_tasks(wc)
     try:
-        tokenizer = tokenizer_from_config(cfg) if hasattr(cfg, "data") else BertTokenizer()
+        tokenizer = BertTokenizer()
+        if hasattr(cfg, "data"):  # data.vocab='corpus': the world's own, once it has its text
+            corpus = str(cfg.data.vocab) == tokenizers.CORPUS
+            tokenizer = None if corpus else tokenizer_from_config(cfg)
         manifest = _generate_into(tmp, wc, tasks, workers, progress, tokenizer, ArrayStoreWriter)
         manifest["generation_seconds"] = round(time.perf_counter() - t0, 2)
         fileio.write_json(tmp / "world.json", manifest, indent=2)
@@ -435,7 +440,7 @@ def make_world(
 # ---- where a world may be written ------------------------------------------------------------
 
 WORLD_ENTRIES = frozenset(
-    {"world.json", "connectivity", "floorplans", "observations", "R2R", "REVERIE"}
+    {"world.json", "connectivity", "floorplans", "observations", "R2R", "REVERIE", "vocab.txt"}
 )
 OWNER_FILE = ".owner.json"  # pid and host of the make-world writing a partial folder
 LARGE_WORLD = 1_000_000_000  # bytes: say how much disk a world takes before making it
@@ -652,7 +657,10 @@ def _generate_into(root: Path, wc, tasks, workers, progress, tokenizer, writer_c
     bar.close()
     all_scans = sorted({s for v in split_scans.values() for s in v})
     (root / "connectivity" / "scans.txt").write_text("\n".join(all_scans) + "\n")
-    counts = _write_annotations(root, r2r, rev, tokenizer)
+    texts = [t for s in SPLITS for it in r2r[s] for t in it[4]]
+    texts += [t for s in SPLITS for it in rev[s] for t in it[5]]
+    vocab = write_vocab(root, texts)
+    counts = _write_annotations(root, r2r, rev, tokenizer or BertTokenizer(vocab))
     fileio.write_json(root / "REVERIE" / "BBoxes.json", bboxes)
     counts.update(
         houses=len(stats),
@@ -682,6 +690,21 @@ def _generate_into(root: Path, wc, tasks, workers, progress, tokenizer, writer_c
         )
         + ["connectivity/", "floorplans/", "observations/"],
     )
+
+
+def write_vocab(root: Path, texts=None) -> Path:
+    """Writes ``root/vocab.txt``, the word pieces of ``texts`` (default: every R2R and REVERIE
+    instruction of the world at ``root``; :func:`bevbert_jax.world.tokenizers.corpus_vocab`)."""
+    if texts is None:
+        texts = []
+        for name in [f"R2R/R2R_{s}.json" for s in SPLITS] + [
+            f"REVERIE/REVERIE_{s}.json" for s in SPLITS
+        ]:
+            recs = json.loads((root / name).read_text(encoding="utf-8"))
+            texts += [t for rec in recs for t in rec["instructions"]]
+    path = root / tokenizers.CORPUS_VOCAB
+    fileio.write_text(path, "\n".join(tokenizers.corpus_vocab(texts)) + "\n")
+    return path
 
 
 def _write_annotations(root: Path, r2r, rev, tokenizer) -> dict:
