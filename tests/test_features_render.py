@@ -21,33 +21,50 @@ DOWN = np.array([0.0, 0.0, -1.0])
 POSE_R = np.stack([RIGHT, DOWN, FWD], 1)  # columns: the camera axes in the world
 
 
-def _face_pixel_dirs(rotation, size):
-    """Unit world direction through each face pixel centre [6, S, S, 3], from the face names:
-    up/forward/right/behind/left/down of the pose camera, up face's bottom edge on face 1."""
-    right, down, fwd = (rotation[:, i] for i in range(3))
-    frames = [  # (image right, image down, look) in the world
-        (right, fwd, -down),  # up: bottom edge toward forward
-        (right, down, fwd),
-        (-fwd, down, right),
-        (-right, down, -fwd),
-        (fwd, down, -right),
-        (right, -fwd, down),  # down: top edge toward forward
-    ]
+# The Matterport3D Simulator's skybox rendering, written from its source (not from the module
+# under test): src/lib/NavGraph.cpp cuts the strip into slots 0..5 and uploads them, top row
+# first, as the cube map's faces below; OpenGL's cube-map table gives a face pixel's cube
+# direction; src/lib/MatterSim.cpp draws the cube with model matrix R_pose and view
+# rotX(-90 deg + elevation) rotZ(180 deg + heading), so the texel at cube direction v is seen
+# looking along world -R_pose v.
+SLOT_TARGET = {0: "+Y", 1: "+Z", 2: "+X", 3: "-Z", 4: "-X", 5: "-Y"}
+GL_CUBE = {  # target: cube direction of face coordinates (sc along a row, tc down the rows)
+    "+X": lambda sc, tc: (np.ones_like(sc), -tc, -sc),
+    "-X": lambda sc, tc: (-np.ones_like(sc), -tc, sc),
+    "+Y": lambda sc, tc: (sc, np.ones_like(sc), tc),
+    "-Y": lambda sc, tc: (sc, -np.ones_like(sc), -tc),
+    "+Z": lambda sc, tc: (sc, -tc, np.ones_like(sc)),
+    "-Z": lambda sc, tc: (-sc, -tc, -np.ones_like(sc)),
+}
+
+
+def _face_pixel_dirs(rotation, size, slots=SLOT_TARGET):
+    """Unit world direction each skybox face pixel shows [6, S, S, 3], by the simulator's rules."""
     t = (np.arange(size) + 0.5) / size * 2 - 1
+    sc, tc = np.broadcast_arrays(t[None, :], t[:, None])
     out = []
-    for r, d, look in frames:
-        v = look + t[None, :, None] * r + t[:, None, None] * d
-        out.append(v / np.linalg.norm(v, axis=-1, keepdims=True))
+    for slot in range(6):
+        v = np.stack(GL_CUBE[slots[slot]](sc, tc), -1)
+        d = -np.einsum("wc,hkc->hkw", np.asarray(rotation, np.float64), v)
+        out.append(d / np.linalg.norm(d, axis=-1, keepdims=True))
     return np.stack(out)
 
 
-def _pixel_dirs(spec):
-    """Unit world ray of each rendered pixel, from headings/elevations and the pinhole model."""
+def _look(heading, elevation):
+    """The simulator's camera direction: heading clockwise from +y, elevation up."""
+    h, e = np.asarray(heading, np.float64), np.asarray(elevation, np.float64)
+    return np.stack([np.sin(h) * np.cos(e), np.cos(h) * np.cos(e), np.sin(e)], -1)
+
+
+def _pixel_dirs(spec, mirror=False):
+    """Unit world ray of each rendered pixel: view k at heading 30 deg x (k % 12) and elevation
+    30 deg x (k // 12 - 1) (the simulator's 36 discretised views), a pinhole camera."""
     f = (spec.height / 2) / math.tan(math.radians(spec.vfov) / 2)
     out = []
-    for v in spec.views:
-        h, e = geometry.view_heading(v), geometry.view_elevation(v)
-        fwd = geometry.direction(h, e)
+    for k in spec.views:
+        h, e = math.radians(30.0 * (k % 12)), math.radians(30.0 * (k // 12 - 1))
+        h = -h if mirror else h
+        fwd = _look(h, e)
         right = np.array([math.cos(h), -math.sin(h), 0.0])
         up = np.cross(right, fwd)
         xs = (np.arange(spec.width) + 0.5 - spec.width / 2) / f
@@ -57,16 +74,54 @@ def _pixel_dirs(spec):
     return np.stack(out)
 
 
+def _view_errors(faces, rotation, spec, mirror=False):
+    """Angle (degrees) between what each rendered pixel shows and its ray, for faces whose
+    texels hold their own direction."""
+    got = np.asarray(render.render_rgb(faces.astype(np.float32), rotation, spec))
+    got = got / np.linalg.norm(got, axis=-1, keepdims=True)
+    want = _pixel_dirs(spec, mirror)
+    return np.degrees(np.arccos(np.clip((got * want).sum(-1), -1, 1)))
+
+
 def test_face_frames_look_where_the_simulator_puts_them():
     fr = skybox.face_frames(POSE_R)
+    size = 8
+    t = (np.arange(size) + 0.5) / size * 2 - 1
+    mine = fr[:, None, None, 2] + t[None, None, :, None] * fr[:, None, None, 0]
+    mine = mine + t[None, :, None, None] * fr[:, None, None, 1]
+    mine /= np.linalg.norm(mine, axis=-1, keepdims=True)
+    np.testing.assert_allclose(mine, _face_pixel_dirs(POSE_R, size), atol=1e-12)
     np.testing.assert_allclose(fr[0, 2], [0, 0, 1], atol=1e-12)  # up
     np.testing.assert_allclose(fr[5, 2], [0, 0, -1], atol=1e-12)  # down
     heads = np.degrees(geometry.heading_of(fr[1:5, 2]))
-    np.testing.assert_allclose(heads, [40, 130, 220, 310], atol=1e-9)  # turning right
+    # the pose camera looks along heading 40: face 3 looks with it, face 1 behind it
+    np.testing.assert_allclose(heads, [220, 310, 40, 130], atol=1e-9)  # turning right
     for f in range(6):  # each face is a proper photo: right x down = look
         np.testing.assert_allclose(np.cross(fr[f, 0], fr[f, 1]), fr[f, 2], atol=1e-12)
     np.testing.assert_allclose(fr[0, 1], fr[1, 2], atol=1e-12)  # up face's bottom meets face 1
     np.testing.assert_allclose(fr[5, 1], -fr[1, 2], atol=1e-12)  # down face's top meets face 1
+
+
+def test_rendered_views_match_the_simulator_and_the_controls_fail():
+    """Texels that hold their own direction (simulator rules): every view pixel shows its ray;
+    two faces swapped, a face turned, the heading mirrored and the faces turned 180 degrees
+    about the vertical (this module before 2026-12-25) are each caught."""
+    size = 32
+    spec = render.ViewSpec(12, 16, 60.0, tuple(range(36)))
+    faces = _face_pixel_dirs(POSE_R, size)
+    assert _view_errors(faces, POSE_R, spec).max() < 0.6
+
+    def off(err):  # the share of pixels more than 10 degrees off
+        return float((err > 10.0).mean())
+
+    assert off(_view_errors(faces[[0, 3, 2, 1, 4, 5]], POSE_R, spec)) > 0.3  # 1 and 3 swapped
+    turned = faces.copy()
+    turned[2] = np.rot90(turned[2])
+    assert off(_view_errors(turned, POSE_R, spec)) > 0.15
+    assert off(_view_errors(faces, POSE_R, spec, mirror=True)) > 0.5
+    half_turn = np.diag([-1.0, 1.0, -1.0])  # about the pose's y (down) axis
+    old = _face_pixel_dirs(POSE_R @ half_turn, size)
+    assert np.median(_view_errors(old, POSE_R, spec)) > 90
 
 
 @pytest.mark.skipif(
@@ -84,6 +139,51 @@ def test_real_poses_give_level_side_faces():
     deg = np.degrees(np.arccos(np.clip(off, -1, 1)))
     assert len(deg) == 6 * 10_800
     assert np.median(deg) < 2.0 and deg.max() < 25.0
+
+
+@pytest.mark.skipif(
+    not (SHARED_DATA / "matterport" / "connectivity").is_dir(),
+    reason="../shared/data/matterport/connectivity (real poses) is not on this machine",
+)
+def test_real_poses_render_as_the_simulator_does():
+    """Two real poses (the most level and the most tilted camera of a scan): texels that hold
+    their direction (simulator rules) are seen along every view pixel's ray; a swap is caught."""
+    path = sorted((SHARED_DATA / "matterport" / "connectivity").glob("*_connectivity.json"))[0]
+    poses = [skybox.pose_rotation(vp["pose"]) for vp in json.loads(path.read_text())]
+    tilt = [abs(float(r[2, 1])) for r in poses]  # the pose's y axis off the vertical
+    spec = render.ViewSpec(12, 16, 60.0, tuple(range(36)))
+    for rot in (poses[int(np.argmin(tilt))], poses[int(np.argmax(tilt))]):
+        faces = _face_pixel_dirs(rot, 32)
+        assert _view_errors(faces, rot, spec).max() < 0.6
+        assert (_view_errors(faces[[0, 3, 2, 1, 4, 5]], rot, spec) > 10).mean() > 0.3
+
+
+@pytest.mark.parametrize("source", ["small", "full"])
+def test_both_skybox_sources_put_a_marker_where_the_simulator_shows_it(tmp_path, source):
+    """Markers painted by the simulator's rules into _skybox_small.jpg or the six _sami.jpg
+    faces: each at the centre of the view that looks at it, nowhere else."""
+    from PIL import Image
+
+    size = 64
+    dirs = _face_pixel_dirs(POSE_R, size)
+    targets = {5 + 12: (150.0, 0.0), 9: (270.0, -30.0), 2 * 12 + 1: (30.0, 30.0)}  # view: (h, e)
+    faces = np.zeros((6, size, size, 3), np.uint8)
+    for ch, (h, e) in enumerate(targets.values()):
+        near = dirs @ _look(math.radians(h), math.radians(e)) > math.cos(math.radians(6.0))
+        faces[..., ch] = np.where(near, 255, 0)
+    if source == "small":
+        skybox.write_strip(skybox.small_path(tmp_path, "s", "v"), faces)
+    else:
+        for f, p in enumerate(skybox.face_paths(tmp_path, "s", "v")):
+            p.parent.mkdir(parents=True, exist_ok=True)
+            Image.fromarray(faces[f]).save(p, quality=95)
+    back = skybox.read_faces(tmp_path, "s", "v", source=source)
+    got = np.asarray(
+        render.render_rgb(back, POSE_R, render.ViewSpec(32, 32, 60.0, tuple(range(36))))
+    )
+    for ch, view in enumerate(targets):
+        centre = got[:, 14:18, 14:18, ch].mean((1, 2))
+        assert centre[view] > 200 and np.delete(centre, view).max() < 30, (view, centre.round())
 
 
 def test_views_read_the_faces_in_every_direction_and_across_seams():
@@ -106,7 +206,7 @@ def test_views_read_the_faces_in_every_direction_and_across_seams():
 def test_a_marker_appears_in_the_view_that_looks_at_it():
     size = 64
     dirs = _face_pixel_dirs(POSE_R, size)
-    target = geometry.direction(math.radians(150.0), math.radians(30.0))  # view 2 * 12 + 5
+    target = _look(math.radians(150.0), math.radians(30.0))  # view 2 * 12 + 5
     faces = np.where((dirs @ target > math.cos(math.radians(4.0)))[..., None], 255.0, 0.0)
     faces = np.concatenate([faces, np.zeros_like(faces)], -1).astype(np.float32)  # 2 channels
     got = np.asarray(
@@ -195,6 +295,7 @@ def test_synthetic_poses_have_matterports_camera_axes():
                                   headings=heads)  # fmt: skip
     for h, vp in zip(heads, conn):
         fr = skybox.face_frames(skybox.pose_rotation(vp["pose"]))
-        np.testing.assert_allclose(fr[1, 2], geometry.direction(h), atol=1e-12)  # face 1: heading h
+        np.testing.assert_allclose(fr[3, 2], _look(h, 0.0), atol=1e-12)  # pose +z: heading h
+        np.testing.assert_allclose(fr[1, 2], _look(h + math.pi, 0.0), atol=1e-12)
         np.testing.assert_allclose(fr[0, 2], [0, 0, 1], atol=1e-12)
         np.testing.assert_allclose(geometry.position_from_pose(vp["pose"]), [1.0, 2.0, 1.5])

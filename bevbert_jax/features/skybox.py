@@ -1,11 +1,18 @@
 """Matterport skyboxes: where the files are, how to read them, and which way each face looks.
 
 A panorama is six 90-degree cube faces, in the simulator's order: 0 up, 1..4 the horizontal
-faces turning right (1 the pose camera's forward, 2 its right, 3 behind, 4 its left), 5 down.
-The connectivity ``pose`` rotation maps the pose camera's axes (x right, y down, z forward; on
-Matterport's poses y points at the floor) to the world, and face ``f`` of the skybox is a photo
-with axes :data:`FACE_AXES` ``[f]`` in that camera frame: the up face's bottom edge and the
-down face's top edge meet face 1, as the simulator's ``depth_to_skybox.py`` transforms say.
+faces turning right (1 looks along the pose camera's -z, 2 its -x, 3 its +z, 4 its +x), 5 down.
+The connectivity ``pose`` rotation maps the pose camera's axes (x, y, z; on Matterport's poses
+y points at the floor) to the world, and face ``f`` of the skybox is a photo with axes
+:data:`FACE_AXES` ``[f]`` in that camera frame: the up face's bottom edge and the down face's
+top edge meet face 1, as the simulator's ``depth_to_skybox.py`` transforms say.
+
+:data:`FACE_AXES` is the Matterport3D Simulator's rendering, followed step by step
+(docs/features.md, "Which way a face looks"): ``NavGraph.cpp`` uploads strip slots 2, 4, 0, 5,
+1, 3 as the cube map's +X, -X, +Y, -Y, +Z, -Z faces, top row first; OpenGL's cube-map table
+gives each face pixel its cube direction ``v``; ``MatterSim.cpp`` draws the cube with model
+matrix ``R_pose`` and a view in which heading ``h`` looks along world ``(sin h, cos h, 0)``,
+so the texel at ``v`` shows world direction ``-R_pose v``.
 
 Files (``{scan}/matterport_skybox_images/`` under the scans folder):
 ``{vp}_skybox{0..5}_sami.jpg`` (1024 x 1024 faces, Matterport's release), ``{vp}_skybox_small.jpg``
@@ -28,15 +35,16 @@ NUM_FACES = 6
 DEPTH_UNITS_PER_METRE = 4000.0  # Matterport depth: 0.25 mm units
 SKYBOX_DIR = "matterport_skybox_images"
 
-# (right, down, look) of each face's image in the pose-camera frame (x right, y down, z forward)
+# (image right, image down, look) of each face in the pose-camera frame: minus the cube
+# direction of the face's pixel (u, v) under OpenGL's cube-map table (module docstring)
 FACE_AXES = np.array(
     [
-        [[1, 0, 0], [0, 0, 1], [0, -1, 0]],  # 0 up
-        [[1, 0, 0], [0, 1, 0], [0, 0, 1]],  # 1 forward
-        [[0, 0, -1], [0, 1, 0], [1, 0, 0]],  # 2 right
-        [[-1, 0, 0], [0, 1, 0], [0, 0, -1]],  # 3 behind
-        [[0, 0, 1], [0, 1, 0], [-1, 0, 0]],  # 4 left
-        [[1, 0, 0], [0, 0, -1], [0, 1, 0]],  # 5 down
+        [[-1, 0, 0], [0, 0, -1], [0, -1, 0]],  # 0 up: the cube's +Y face
+        [[-1, 0, 0], [0, 1, 0], [0, 0, -1]],  # 1: +Z
+        [[0, 0, 1], [0, 1, 0], [-1, 0, 0]],  # 2: +X
+        [[1, 0, 0], [0, 1, 0], [0, 0, 1]],  # 3: -Z
+        [[0, 0, -1], [0, 1, 0], [1, 0, 0]],  # 4: -X
+        [[-1, 0, 0], [0, 0, 1], [0, 1, 0]],  # 5 down: -Y
     ],
     np.float64,
 )
