@@ -186,6 +186,31 @@ def test_both_skybox_sources_put_a_marker_where_the_simulator_shows_it(tmp_path,
         assert centre[view] > 200 and np.delete(centre, view).max() < 30, (view, centre.round())
 
 
+def test_full_faces_shrink_as_the_simulators_downsize_script(tmp_path):
+    from PIL import Image
+
+    faces = np.zeros((6, 4, 4, 3), np.uint8)
+    faces[2, :2, :2, 0] = [[10, 11], [12, 14]]  # sum 47: 11.75 -> 12
+    faces[2, :2, 2:, 1] = [[1, 2], [2, 5]]  # sum 10: 2.5 -> 3 (half up)
+    faces[4, 2:, 2:, 2] = 255
+    small = skybox.downsize(faces, 2)
+    assert small.shape == (6, 2, 2, 3) and small.dtype == np.uint8
+    assert small[2, 0, 0, 0] == 12 and small[2, 0, 1, 1] == 3 and small[4, 1, 1, 2] == 255
+    assert int(small.sum()) == 12 + 3 + 255
+    assert skybox.downsize(faces, 4) is faces
+    with pytest.raises(DataError, match="do not shrink to 3 by whole blocks"):
+        skybox.downsize(faces, 3)
+    big = np.repeat(
+        np.repeat(np.arange(6, dtype=np.uint8)[:, None, None, None] * 40, 1024, 1), 1024, 2
+    )
+    for f, p in enumerate(skybox.face_paths(tmp_path, "s", "v")):
+        p.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(np.repeat(big[f], 3, -1)).save(p, quality=95)
+    got = skybox.read_faces(tmp_path, "s", "v", source="full")
+    assert got.shape == (6, 512, 512, 3)
+    assert np.abs(got.astype(int) - np.arange(6)[:, None, None, None] * 40).max() <= 1
+
+
 def test_views_read_the_faces_in_every_direction_and_across_seams():
     """Faces painted with their own pixel directions: every rendered pixel shows its ray."""
     size = 48

@@ -32,6 +32,7 @@ from bevbert_jax import fileio
 from bevbert_jax.errors import DataError
 
 NUM_FACES = 6
+SMALL_SIZE = 512  # the simulator's downsize_skybox.py: faces of _skybox_small.jpg
 DEPTH_UNITS_PER_METRE = 4000.0  # Matterport depth: 0.25 mm units
 SKYBOX_DIR = "matterport_skybox_images"
 
@@ -113,12 +114,33 @@ def split_strip(strip: np.ndarray, path) -> np.ndarray:
     return np.stack([strip[:, i * h : (i + 1) * h] for i in range(NUM_FACES)], 0)
 
 
+def downsize(faces: np.ndarray, size: int = SMALL_SIZE) -> np.ndarray:
+    """[6, S, S, C] uint8 faces -> [6, size, size, C]: the mean of each k x k block (S = k x
+    size), rounded half up, as OpenCV's area resize at an integer factor, which the simulator's
+    ``downsize_skybox.py`` applies to the 1024-pixel ``_sami.jpg`` faces. Faces of ``size`` or
+    less are returned as they are."""
+    s = faces.shape[1]
+    if s <= size:
+        return faces
+    if s % size:
+        raise DataError(
+            f"skybox faces of {s} pixels do not shrink to {size} by whole blocks; Matterport's "
+            f"are 1024 (give faces whose side is a multiple of {size})"
+        )
+    k = s // size
+    blocks = faces.reshape(faces.shape[0], size, k, size, k, *faces.shape[3:]).astype(np.int64)
+    total = blocks.sum(axis=(2, 4))
+    return ((total + (k * k) // 2) // (k * k)).astype(np.uint8)
+
+
 def read_faces(scans_dir, scan: str, vp: str, source: str = "small") -> np.ndarray:
     """RGB faces of one viewpoint [6, S, S, 3] uint8.
 
     Args:
       source: ``"small"`` the simulator's ``_skybox_small.jpg`` strip (what it renders from),
-        ``"full"`` the six ``_sami.jpg`` faces.
+        ``"full"`` the six ``_sami.jpg`` faces, shrunk to the strip's 512 pixels as the
+        simulator's ``downsize_skybox.py`` does (:func:`downsize`): the same faces without
+        the simulator's script.
     """
     if source == "small":
         p = small_path(scans_dir, scan, vp)
@@ -131,7 +153,7 @@ def read_faces(scans_dir, scan: str, vp: str, source: str = "small") -> np.ndarr
                 f"{skybox_dir(scans_dir, scan)}: the six faces of {vp} must be square and of "
                 f"one size, got {sorted(shapes)}"
             )
-        return np.stack(faces, 0)
+        return downsize(np.stack(faces, 0))
     raise DataError(f"skybox source must be 'small' or 'full', got {source!r}")
 
 
