@@ -280,7 +280,7 @@ BASE_CONFIG = {
     "world.max_viewpoints": 80,
     "world.path_max_edges": 7,
     "world.path_min_edges": 3,
-    "world.paths_per_house": 40,
+    "world.paths_per_house": 120,
     "world.reverie_paths_per_house": 12,
     "world.reverie_val_paths_per_house": 6,
     "world.room_max_size": 5.0,

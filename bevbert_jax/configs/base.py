@@ -164,7 +164,8 @@ def world_block(r: Refs) -> ml_collections.ConfigDict:
     w.view_feat_dim = r["view_feat_dim"]
     w.feature_noise = 0.1  # per-dimension noise std (signal ~1 per dimension)
     w.feature_dtype = "float16"
-    w.paths_per_house = 40  # train R2R paths per house
+    # train R2R paths per house: 40 overfit by 46k HSAP samples (docs/configs.md, "world")
+    w.paths_per_house = 120
     w.val_paths_per_house = 48  # val_seen / val_unseen R2R paths per house
     w.path_min_edges = 3
     w.path_max_edges = 7

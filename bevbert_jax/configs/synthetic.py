@@ -25,9 +25,11 @@ def build(v: common.Variant):
     """This file's config for a parsed variant, before the variant's presets and overrides."""
     c = common.base_config()
     m = c.model
-    m.hidden_size = 128
-    m.num_heads = 4
-    m.intermediate_size = 256
+    # hidden 64 learns as much a sample as 128 at 0.4x the cost: more samples in the demo's
+    # time (docs/configs.md, "model size")
+    m.hidden_size = 64
+    m.num_heads = 2
+    m.intermediate_size = 128
     m.text_layers = 2
     m.pano_layers = 1
     m.topo_layers = 2
@@ -60,12 +62,15 @@ def build(v: common.Variant):
     m.dropout = 0.0
     m.attention_dropout = 0.0
     c.optim.lr = 1e-3
+    # HSAP, the task the agent walks with, 8 of 11 steps: reads more in as many steps
+    # (docs/configs.md, "task mix"); the paper's 5:5:1 is the ablations' (configs/ablations)
+    c.tasks.ratios = (2, 8, 1)
     # the demo's time budget on a 2-core CPU (docs/configs.md, "schedule")
-    c.schedule.total_steps = 1600
+    c.schedule.total_steps = 6400
     c.schedule.warmup_steps = 100
-    c.ckpt.every = 500
-    c.log.every = 50
-    c.eval.every = 500
+    c.ckpt.every = 1600
+    c.log.every = 100
+    c.eval.every = 1600
     # pre-training scores 2048 evenly spaced samples of each split and task (of ~10k)
     c.eval.max_samples = 2048
     if v.dataset == "reverie":
@@ -110,5 +115,5 @@ def sweep(add):
     for scale in (7, 11, 15):
         add(**{"maps.map_scale": scale})
     # a variant carries the tasks it can run: topo-only has no metric map, hence no MSI
-    add(**{"model.map_variant": "topo", "tasks.names": ("mlm", "hsap"), "tasks.ratios": (5, 5)})
+    add(**{"model.map_variant": "topo", "tasks.names": ("mlm", "hsap"), "tasks.ratios": (2, 8)})
     add(**{"model.map_variant": "metric"})
