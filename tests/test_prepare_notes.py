@@ -2,7 +2,10 @@
 
 import json
 
+import pytest
+
 from bevbert_jax import config_lib, prepare
+from bevbert_jax.errors import DataError
 
 
 def test_a_world_of_other_settings_gets_one_note(tmp_path):
@@ -37,3 +40,8 @@ def test_a_world_made_before_its_vocab_gets_one(tmp_path):
     notes.clear()
     prepare.ensure_world(cfg, progress=False, say=notes.append)
     assert notes == []  # written once
+    (tmp_path / "vocab.txt").unlink()
+    (tmp_path / "REVERIE" / "REVERIE_train.json").write_text("{cut")
+    with pytest.raises(DataError, match=r"REVERIE_train.json: cannot read the world's instr"):
+        prepare.ensure_world(cfg, progress=False, say=notes.append)
+    assert not (tmp_path / "vocab.txt").exists()

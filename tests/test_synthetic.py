@@ -164,7 +164,7 @@ def test_graphs_connected_edges_in_range(world):
 
 def test_files_in_the_real_formats(world):
     out, manifest = world
-    words = set()
+    words, bert = set(), BertTokenizer()
     cat = scenes.Scenes(out / "connectivity")
     assert manifest["splits"]["val_seen"][0] in manifest["splits"]["train"]
     assert not set(manifest["splits"]["val_unseen"]) & set(manifest["splits"]["train"])
@@ -188,13 +188,13 @@ def test_files_in_the_real_formats(world):
         # holds every piece BERT cuts the world's instructions into and nothing else
         lines = (out / "vocab.txt").read_text().splitlines()
         for it in pre:
-            pieces = BertTokenizer().tokenize(it.instruction)
+            pieces = bert.tokenize(it.instruction)
             assert [lines[i] for i in it.instr_encoding] == ["[CLS]", *pieces, "[SEP]"]
         words.update(lines[i] for it in pre for i in it.instr_encoding)
     bboxes = instructions.load_bboxes(out / "REVERIE" / "BBoxes.json")
     for split in synthetic.SPLITS:
         rev = instructions.load_annotations(out, "reverie", split=split)
-        words.update(p for it in rev for p in BertTokenizer().tokenize(it.instruction))
+        words.update(p for it in rev for p in bert.tokenize(it.instruction))
         assert rev and not instructions.check_paths(rev, cat)
         for it in rev:
             # the target object is visible from the goal viewpoint

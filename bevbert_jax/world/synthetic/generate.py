@@ -700,8 +700,14 @@ def write_vocab(root: Path, texts=None) -> Path:
         for name in [f"R2R/R2R_{s}.json" for s in SPLITS] + [
             f"REVERIE/REVERIE_{s}.json" for s in SPLITS
         ]:
-            recs = json.loads((root / name).read_text(encoding="utf-8"))
-            texts += [t for rec in recs for t in rec["instructions"]]
+            try:
+                recs = json.loads((root / name).read_text(encoding="utf-8"))
+                texts += [t for rec in recs for t in rec["instructions"]]
+            except (OSError, ValueError, KeyError, TypeError) as e:
+                raise DataError(
+                    f"{root / name}: cannot read the world's instructions ({e}); make the "
+                    f"world again (bevbert-jax make-world --world {root} --overwrite)"
+                ) from None
     path = root / tokenizers.CORPUS_VOCAB
     fileio.write_text(path, "\n".join(tokenizers.corpus_vocab(texts)) + "\n")
     return path
