@@ -125,8 +125,17 @@ def parse_value(text: str, current: Any) -> Any:
                 f"expected a value like {current!r}"
                 f"{f' (or {example})' if example else ''}, got {text!r}"
             ) from None
-        if isinstance(current, tuple) and isinstance(value, list):
-            value = tuple(value)
+        if isinstance(current, (tuple, list)):
+            if isinstance(value, (int, float, str)) and not isinstance(value, bool):
+                value = [value]  # ratios=1 is the one-entry (1,), as names=hsap is ('hsap',)
+            if not isinstance(value, (tuple, list)):
+                example = ",".join(map(str, current))
+                raise ConfigError(
+                    f"expected a sequence like {current!r} (or {example}), got {text!r}"
+                )
+            return tuple(value) if isinstance(current, tuple) else list(value)
+        if isinstance(current, dict) and not isinstance(value, dict):
+            raise ConfigError(f"expected a mapping like {current!r}, got {text!r}")
         return value
     raise ConfigError(f"cannot override a field of type {type(current).__name__}")
 

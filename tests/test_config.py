@@ -61,6 +61,16 @@ def test_types_are_kept():
         config_lib.load_config("tiny", ["maps.kappa=one"])
 
 
+def test_a_sequence_field_takes_a_sequence_or_one_bare_entry():
+    # one bare entry is the one-entry tuple, as a bare name is
+    c = config_lib.load_config("tiny", ["tasks.names=hsap", "tasks.ratios=3"])
+    assert c.tasks.names == ("hsap",) and c.tasks.ratios == (3,)
+    # a mapping or a boolean is not a sequence: one ConfigError naming the flag (was a TypeError)
+    for bad in ("tasks.names={'a': 1}", "tasks.ratios=True", "tasks.ratios=None"):
+        with pytest.raises(ConfigError, match=r"--config\.tasks\.\w+: expected a sequence"):
+            config_lib.load_config("tiny", [bad])
+
+
 @pytest.mark.parametrize(
     "override,needle",
     [
