@@ -551,6 +551,27 @@ def test_verify_names_every_bad_file(world, maps, capsys):
     assert "is not a maps folder, an array store or a world" in err
 
 
+def test_verify_reports_a_split_without_its_manifest_and_a_split_that_is_gone(
+    world, maps, capsys
+):
+    shutil.copytree(maps / "train", maps / "val_seen")
+    (maps / "train" / "manifest.json").unlink()  # was passed over: verify said ok, exit 0
+    assert main(["verify", str(maps)]) == 1
+    out = capsys.readouterr().out
+    assert "train/manifest.json: missing: the folder holds maps files but no manifest" in out
+    assert "--split train --overwrite" in out
+    assert f"ok   maps {maps / 'val_seen'}" in out and "1 damaged or missing file(s)" in out
+    # a world whose world.json names a split that has no maps folder under maps/
+    shutil.copytree(maps, world / "maps")
+    meta = json.loads((world / "world.json").read_text())
+    meta["splits"]["val_unseen"] = meta["splits"]["train"]
+    (world / "world.json").write_text(json.dumps(meta))
+    assert main(["verify", "--quick", str(world)]) == 1
+    out = capsys.readouterr().out
+    assert "val_unseen/manifest.json: missing: this split's maps folder is not there" in out
+    assert "2 damaged or missing file(s)" in out
+
+
 def test_verify_flags_maps_of_a_regenerated_world(world, maps, capsys):
     make(world, "world.seed=3", overwrite=True)
     assert main(["verify", str(maps / "train")]) == 1

@@ -56,9 +56,27 @@ def _kind(d: Path) -> str | None:
                 else "maps"
             )
         return {MAPS_FORMAT: "maps", STORE_FORMAT: "store"}.get(fmt)
-    if d.is_dir() and any((s / "manifest.json").is_file() for s in d.iterdir() if s.is_dir()):
+    if d.is_dir() and any(_split_folder(s) for s in d.iterdir()):
         return "maps-parent"
     return None
+
+
+def _split_folder(d: Path) -> bool:
+    """Whether ``d`` holds a split's maps, whole or not (a manifest or any file build-maps
+    writes): a split that lost its manifest is checked, not passed over."""
+    from bevbert_jax.maps import check  # lazy: start-up
+
+    return d.is_dir() and any(p.is_file() and check.is_owned(p.name) for p in d.iterdir())
+
+
+def _world_splits(world: Path) -> list[str]:
+    """The splits with houses that a world's world.json names (their maps are expected under
+    maps/)."""
+    try:
+        splits = json.loads((world / "world.json").read_text()).get("splits", {})
+    except (OSError, ValueError, AttributeError):
+        return []
+    return sorted(k for k, v in splits.items() if v) if isinstance(splits, dict) else []
 
 
 def _targets(path: Path) -> list[tuple[str, Path]]:
@@ -72,15 +90,15 @@ def _targets(path: Path) -> list[tuple[str, Path]]:
         )
     if kind == "world":
         out = [("store", path / "observations")]
-        if (path / "maps").is_dir() and _kind(path / "maps") == "maps-parent":
-            out += _targets(path / "maps")
+        maps = path / "maps"
+        if maps.is_dir() and _kind(maps) == "maps-parent":
+            found = _targets(maps)
+            have = {d.name for _, d in found}
+            # a split the world has whose maps folder is gone is reported, not skipped
+            out += found + [("maps", maps / s) for s in _world_splits(path) if s not in have]
         return out
     if kind == "maps-parent":
-        return [
-            ("maps", s)
-            for s in sorted(path.iterdir())
-            if s.is_dir() and (s / "manifest.json").is_file()
-        ]
+        return [("maps", s) for s in sorted(path.iterdir()) if _split_folder(s)]
     return [(kind, path)]
 
 

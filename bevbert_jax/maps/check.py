@@ -102,6 +102,10 @@ def verify_maps(
     except DataError as e:
         return [(MANIFEST, str(e))]
     except FileNotFoundError:
+        if not d.is_dir():
+            return [(MANIFEST, "missing: this split's maps folder is not there")]
+        if any(p.is_file() and is_owned(p.name) for p in d.iterdir()):
+            return [(MANIFEST, "missing: the folder holds maps files but no manifest")]
         return [(MANIFEST, "missing: not a maps folder")]
     out = []
     if not m.get("complete"):
