@@ -518,6 +518,17 @@ def test_show_map_refuses_maps_of_a_regenerated_world(world, maps, capsys):
         dataset.open_maps(maps / "train")[0]
 
 
+def test_build_maps_refuses_an_annotation_file_without_instructions(world, tmp_path):
+    from bevbert_jax.world import inputs as inputs_lib
+
+    ann, _ = inputs_lib.annotation_file(cfg_for(world), "train")
+    ann.write_text("[]")  # was: a 0-sample split that verify accepted
+    out = tmp_path / "empty_maps"
+    with pytest.raises(DataError, match=r"split train: .*R2R_train.* has no instructions"):
+        build_train(world, out)
+    assert not out.exists()  # refused before anything is written
+
+
 def test_build_maps_notices_new_observations_under_the_same_annotations(world, maps):
     make(world, "world.feature_noise=0.3", overwrite=True)  # same paths, other features
     with pytest.raises(DataError, match=r"from another observation store .*regenerated"):

@@ -513,6 +513,12 @@ def build_maps(
     out = Path(out_dir)
     inputs = inputs if inputs is not None else inputs_lib.load_inputs(config, split)
     plan = make_plan(inputs.items)
+    if not plan.records:  # a 0-sample split would pass verify and train on nothing
+        src = inputs.describe.get("annotations", "the inputs given")
+        raise DataError(
+            f"split {split}: {src} has no instructions to build maps from; give a file "
+            "with at least one instruction, or leave the split out (--split)"
+        )
     seen = data_sizes(plan, inputs.scenes)
     check_data_sizes(config, seen, split)  # before anything is written
     chash, phash = config_hash(config, inputs.describe), plan.digest()
