@@ -75,3 +75,20 @@ def test_a_missing_checkpoint_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--torch-checkpoint=" in err and "not found" in err
     assert not (tmp_path / "e").exists()
+
+
+def test_a_checkpoint_of_another_size_is_one_line_naming_file_and_sizes(tmp_path, capsys):
+    big = config_lib.load_config("configs/tiny.py", ["model.hidden_size=48"])
+    shapes = bevbert.param_shapes(bevbert.from_config(big), big)
+    sd = convert.to_torch(jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes), "pretrain")
+    pt = tmp_path / "hidden48.npz"
+    np.savez(pt, **sd)
+    exp = tmp_path / "e"
+    cmd = ["import-checkpoint", "--config", "configs/tiny.py", "--torch-checkpoint", str(pt)]
+    assert main([*cmd, "--export", str(exp), "--checkpoint-fusion-rule", "paper"]) == 2
+    err = capsys.readouterr().err.strip()
+    # was: one line per mismatched tensor, the last naming neither the file nor the sizes
+    assert len(err.splitlines()) == 1, err
+    assert str(pt) in err and "tensors have other shapes" in err
+    assert "size 48 where this config has 32 (model.hidden_size)" in err
+    assert not exp.exists()

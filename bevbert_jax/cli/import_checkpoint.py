@@ -60,6 +60,7 @@ def run(args) -> int:
             tasks=tuple(model.tasks),
             strict=fresh is not None,
             checkpoint_fusion_rule=args.checkpoint_fusion_rule,
+            what=str(args.torch_checkpoint),
         )
 
     params, report = convert_with(None)

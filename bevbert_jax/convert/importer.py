@@ -9,6 +9,7 @@ are refused unless the config fuses HSAP scores the way they were trained
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 from collections.abc import Mapping
@@ -41,6 +42,8 @@ class ConversionReport:
     missing: list[str] = dataclasses.field(default_factory=list)  # ours not in the checkpoint
     unused: list[str] = dataclasses.field(default_factory=list)  # checkpoint keys not used
     mismatched: list[str] = dataclasses.field(default_factory=list)  # 'name: theirs vs ours'
+    # (checkpoint shape, expected shape) of each mismatch, for the size hint
+    mismatch_shapes: list[tuple[tuple, tuple]] = dataclasses.field(default_factory=list)
     notes: list[str] = dataclasses.field(default_factory=list)
 
     @property
@@ -77,6 +80,7 @@ def from_torch(
     tasks=None,
     strict: bool = True,
     checkpoint_fusion_rule: str | None = None,
+    what: str = "the checkpoint",
 ):
     """Maps a PyTorch state dict onto our parameters.
 
@@ -94,6 +98,7 @@ def from_torch(
         ``config.model.hsap_fusion_rule`` differs, a DataError names the switch to set (the
         fused logits would not be the ones the weights were trained for). Pass ``paper`` for
         weights trained here with the paper rule and exported with :func:`to_torch`.
+      what: the checkpoint as the messages name it (e.g. its file).
 
     Returns:
       (params: nested dict of float32 numpy arrays, report: ConversionReport).
@@ -124,11 +129,13 @@ def from_torch(
     _report_unused(canon, origin, used, unused, report)
     _position_note(source, config, report)
     _check_fusion_rule(source, config, report, checkpoint_fusion_rule)
-    if strict and (report.mismatched or (report.missing and flat_init is None)):
+    if strict and report.missing and flat_init is None:
         raise DataError(
-            f"cannot load the {source} checkpoint into this config (pass "
-            "init_params to keep missing params at init, or fix the config):\n" + str(report)
+            f"cannot load {what} ({source}) into this config (pass init_params to keep "
+            "missing params at init, or fix the config):\n" + str(report)
         )
+    if report.mismatched and (strict or flat_init is None):  # nothing to fill them from
+        raise DataError(_mismatch_message(what, source, report, config))
     if not report.ok:
         log.warning("%s", report)
     if len(out) != len(flat_shapes):
@@ -137,6 +144,44 @@ def from_torch(
             f"parameters left unfilled: {['/'.join(p) for p in missing][:10]}; pass init_params"
         )
     return traverse_util.unflatten_dict(out), report
+
+
+# the config sizes a mismatched dimension is most often one of, named in the hint
+_SIZE_KEYS = ("hidden_size", "intermediate_size", "vocab_size", "view_feat_dim", "grid_feat_dim")
+
+
+def _mismatch_message(what: str, source: str, report: ConversionReport, config) -> str:
+    """One line: which file, how many tensors, the size the checkpoint has where the config
+    has another (the most common differing dimension, and the config key it is), examples."""
+    pairs = collections.Counter(
+        (a, b)
+        for theirs, want in report.mismatch_shapes
+        if len(theirs) == len(want)
+        for a, b in zip(theirs, want)
+        if a != b
+    )
+    hint = ""
+    if pairs:
+        (a, b), _ = pairs.most_common(1)[0]
+        keys = [f"model.{k}" for k in _SIZE_KEYS if config.model.get(k) == b]
+        hint = (
+            f"; the checkpoint has size {a} where this config has {b}"
+            f"{' (' + ' / '.join(keys) + ')' if keys else ''}"
+        )
+    n = len(report.mismatched)
+    total = n + len(report.loaded) + len(report.missing)
+    shown = "; ".join(report.mismatched[:3]) + (f" (+{n - 3} more)" if n > 3 else "")
+    unused = (
+        f"; unused checkpoint keys: {', '.join(report.unused[:3])}"
+        f"{f' (+{len(report.unused) - 3} more)' if len(report.unused) > 3 else ''}"
+        if report.unused
+        else ""
+    )
+    return (
+        f"cannot load {what} ({source}) into this config: {n} of {total} tensors have "
+        f"other shapes{hint}; give the config the checkpoint's sizes (or the checkpoint "
+        f"of this config's model). {shown}{unused}"
+    )
 
 
 def _fill(canon, origin, flat_shapes, flat_init, report: ConversionReport):
@@ -160,6 +205,7 @@ def _fill(canon, origin, flat_shapes, flat_init, report: ConversionReport):
                 f"{origin[e.torch_name]}: checkpoint {tuple(theirs.shape)}"
                 f" vs expected {want} for {pname}"
             )
+            report.mismatch_shapes.append((tuple(theirs.shape), tuple(want)))
             if flat_init is not None:
                 out[e.path] = np.asarray(flat_init[e.path], np.float32)
             used.add(e.torch_name)
