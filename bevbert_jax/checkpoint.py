@@ -38,7 +38,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 
-from bevbert_jax import config_lib, fileio
+from bevbert_jax import config_lib, fileio, locks
 from bevbert_jax.configs import base as base_configs
 from bevbert_jax.errors import ConfigError, DataError
 from bevbert_jax.models.bevbert import count_params
@@ -534,74 +534,76 @@ def export(
       ``out_dir``. The folder appears complete or not at all (written beside it, then renamed).
 
     Raises:
-      DataError: no checkpoint in the workdir; ``out_dir`` holds something else.
+      DataError: no checkpoint in the workdir; ``out_dir`` holds something else; another
+        process is writing ``out_dir``.
     """
     out = Path(out_dir).absolute()
-    check_export_out(out, overwrite)
-    if isinstance(source, (str, os.PathLike)):
-        directory = checkpoint_dir(source)
-        if not _finished_steps(directory):
-            raise DataError(
-                f"{source}: no checkpoint to export ({directory} is absent or holds "
-                "no finished step); train first with bevbert-jax pretrain --workdir "
-                f"{source}"
-            )
-        with Checkpoints(directory) as ckpts:
-            params, step = ckpts.restore_params(step)
-            config = ckpts.restore_config(step) if cfg is None else config_lib.to_json_dict(cfg)
-        origin = str(directory / str(step))
-    else:
-        if cfg is None:
-            raise ValueError("export of a train state needs its cfg")
-        params = jax.device_get(params_of(source))
-        if step is None:
-            step = _state_step(source)
-        config, origin = config_lib.to_json_dict(cfg), "train state"
-    params = jax.tree.map(np.asarray, params)
-    if dtype is not None:
-        dt = np.dtype(jnp.dtype(dtype))
-        params = jax.tree.map(
-            lambda x: x.astype(dt) if jnp.issubdtype(x.dtype, jnp.floating) else x, params
-        )
-    manifest = dict(
-        format=EXPORT_FORMAT,
-        format_version=EXPORT_VERSION,
-        step=int(step),
-        param_count=count_params(params),
-        dtype=_float_dtype(params),
-        params=PARAMS_DIR,
-        params_format="orbax StandardSave",
-        source=origin,
-        versions=_versions(),
-    )
-
-    tmp = out.with_name(f".{out.name}.export-tmp")
-    old = out.with_name(f".{out.name}.export-old")
-    for stale in (tmp, old):  # left by an interrupted export: names only export uses
-        shutil.rmtree(stale, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    # an export is written by the one process that calls it (in a multi-host run, process 0 with
-    # gather_params' host copy): orbax must not wait at barriers for the others
-    me = jax.process_index()
-    alone = ocp.options.MultiprocessingOptions(
-        primary_host=me, active_processes={me}, barrier_sync_key_prefix=f"export{me}"
-    )
-    with ocp.StandardCheckpointer(multiprocessing_options=alone) as ckptr:
-        ckptr.save(tmp / PARAMS_DIR, params)
-        ckptr.wait_until_finished()
-    fileio.write_json(
-        tmp / CONFIG_FILE, _json_roundtrip(config, "the config"), indent=2, sort_keys=True
-    )
-    fileio.write_json(tmp / MANIFEST_FILE, manifest, indent=2)  # last: marks it complete
-    if out.exists():
-        if any(out.iterdir()):
-            os.replace(out, old)
+    with locks.hold(out, "export"):
+        check_export_out(out, overwrite)
+        if isinstance(source, (str, os.PathLike)):
+            directory = checkpoint_dir(source)
+            if not _finished_steps(directory):
+                raise DataError(
+                    f"{source}: no checkpoint to export ({directory} is absent or holds "
+                    "no finished step); train first with bevbert-jax pretrain --workdir "
+                    f"{source}"
+                )
+            with Checkpoints(directory) as ckpts:
+                params, step = ckpts.restore_params(step)
+                config = ckpts.restore_config(step) if cfg is None else config_lib.to_json_dict(cfg)
+            origin = str(directory / str(step))
         else:
-            out.rmdir()
-    os.replace(tmp, out)
-    fileio.fsync_dir(out.parent)
-    shutil.rmtree(old, ignore_errors=True)
-    return out
+            if cfg is None:
+                raise ValueError("export of a train state needs its cfg")
+            params = jax.device_get(params_of(source))
+            if step is None:
+                step = _state_step(source)
+            config, origin = config_lib.to_json_dict(cfg), "train state"
+        params = jax.tree.map(np.asarray, params)
+        if dtype is not None:
+            dt = np.dtype(jnp.dtype(dtype))
+            params = jax.tree.map(
+                lambda x: x.astype(dt) if jnp.issubdtype(x.dtype, jnp.floating) else x, params
+            )
+        manifest = dict(
+            format=EXPORT_FORMAT,
+            format_version=EXPORT_VERSION,
+            step=int(step),
+            param_count=count_params(params),
+            dtype=_float_dtype(params),
+            params=PARAMS_DIR,
+            params_format="orbax StandardSave",
+            source=origin,
+            versions=_versions(),
+        )
+
+        tmp = out.with_name(f".{out.name}.export-tmp")
+        old = out.with_name(f".{out.name}.export-old")
+        for stale in (tmp, old):  # left by an interrupted export: names only export uses
+            shutil.rmtree(stale, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        # an export is written by the one process that calls it (in a multi-host run, process 0 with
+        # gather_params' host copy): orbax must not wait at barriers for the others
+        me = jax.process_index()
+        alone = ocp.options.MultiprocessingOptions(
+            primary_host=me, active_processes={me}, barrier_sync_key_prefix=f"export{me}"
+        )
+        with ocp.StandardCheckpointer(multiprocessing_options=alone) as ckptr:
+            ckptr.save(tmp / PARAMS_DIR, params)
+            ckptr.wait_until_finished()
+        fileio.write_json(
+            tmp / CONFIG_FILE, _json_roundtrip(config, "the config"), indent=2, sort_keys=True
+        )
+        fileio.write_json(tmp / MANIFEST_FILE, manifest, indent=2)  # last: marks it complete
+        if out.exists():
+            if any(out.iterdir()):
+                os.replace(out, old)
+            else:
+                out.rmdir()
+        os.replace(tmp, out)
+        fileio.fsync_dir(out.parent)
+        shutil.rmtree(old, ignore_errors=True)
+        return out
 
 
 def load_export(path: str | os.PathLike, target: Any = None):

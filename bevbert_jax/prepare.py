@@ -17,7 +17,7 @@ from pathlib import Path
 import jax
 from jax.experimental import multihost_utils
 
-from bevbert_jax import config_lib
+from bevbert_jax import config_lib, locks
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import build, dataset
 from bevbert_jax.world import inputs as inputs_lib
@@ -150,29 +150,30 @@ def import_features(
             raise DataError(inp.missing())
     found = {f: inp.found for f, inp in sources.items() if inp.found is not None}
     out = Path(out) if out else layout.observations(cfg).candidates[0]
-    if out.exists() and not (out / "manifest.json").is_file() and any(out.iterdir()):
-        raise DataError(
-            f"{out} exists and is not an observation store; pass another folder "
-            "(import-features --observations DIR, then --config.data.observations=DIR)"
+    with locks.hold(out, "import-features", say=say):
+        if out.exists() and not (out / "manifest.json").is_file() and any(out.iterdir()):
+            raise DataError(
+                f"{out} exists and is not an observation store; pass another folder "
+                "(import-features --observations DIR, then --config.data.observations=DIR)"
+            )
+        store = observations.open_store(found, feat_dim=int(cfg.model.view_feat_dim))
+        if (out / "manifest.json").is_file():
+            have = observations.open_store(out, allow_incomplete=True)
+            if set(found) <= set(have.fields) and set(store.keys()) <= set(have.keys()):
+                say(f"{out}: already holds every viewpoint of {', '.join(found)}; nothing to convert")
+                return out
+        try:
+            done = observations.copy_store(store, out, shard_size=shard_size, progress=progress)
+        except PermissionError as e:
+            raise DataError(
+                f"cannot write the observation store {out} ({e.strerror}); convert elsewhere: "
+                "bevbert-jax import-features --observations DIR, then --config.data.observations=DIR"
+            ) from None
+        say(
+            f"{out}: {len(done)} viewpoints of {', '.join(found)} "
+            f"from {', '.join(p.name for p in found.values())}"
         )
-    store = observations.open_store(found, feat_dim=int(cfg.model.view_feat_dim))
-    if (out / "manifest.json").is_file():
-        have = observations.open_store(out, allow_incomplete=True)
-        if set(found) <= set(have.fields) and set(store.keys()) <= set(have.keys()):
-            say(f"{out}: already holds every viewpoint of {', '.join(found)}; nothing to convert")
-            return out
-    try:
-        done = observations.copy_store(store, out, shard_size=shard_size, progress=progress)
-    except PermissionError as e:
-        raise DataError(
-            f"cannot write the observation store {out} ({e.strerror}); convert elsewhere: "
-            "bevbert-jax import-features --observations DIR, then --config.data.observations=DIR"
-        ) from None
-    say(
-        f"{out}: {len(done)} viewpoints of {', '.join(found)} "
-        f"from {', '.join(p.name for p in found.values())}"
-    )
-    return out
+        return out
 
 
 def prepare_maps_once(cfg, lead: bool, say: Callable[[str], None]) -> dict:

@@ -324,7 +324,9 @@ def test_kill_9_leaves_a_partial_folder_the_next_run_removes(tmp_path):
     assert len(partial) == 1 and not out.exists()
     lines = []
     synthetic.make_world(cfg_for(out), out, progress=False, log=lines.append)
-    assert not partial[0].exists() and str(partial[0]) in lines[0]
+    assert not partial[0].exists() and any(str(partial[0]) in ln for ln in lines)
+    # the killed make-world's lock is taken over with a notice naming it
+    assert any(f"took over the lock of bevbert-jax make-world (pid {proc.pid}" in ln for ln in lines)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["w"]
 
 

@@ -26,7 +26,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from bevbert_jax import checksum, geometry
+from bevbert_jax import checksum, geometry, locks
 from bevbert_jax.errors import DataError
 from bevbert_jax.features import render, skybox
 from bevbert_jax.features.encode import Encoder
@@ -180,57 +180,59 @@ def extract_features(
                 f"viewpoints (e.g. {missing[0][0]}_{missing[0][1]})"
             )
     out = Path(out)
-    attrs = json.loads(json.dumps(attrs))  # as the manifest will hold them
-    _check_out(out, attrs)
-    done = set()
-    if (out / "manifest.json").is_file():
-        done = set(ArrayStore(out, allow_incomplete=True).keys())
-    mine = [it for it in items if (it[0], it[1]) not in done][pi::pn]
-    target = out if pn == 1 else out / f"{PART}{pi:03d}-of-{pn:03d}"
-    devices = jax.local_devices()
-    mesh = jax.sharding.Mesh(np.array(devices), ("data",))
-    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
-    step = _step_fn(view_enc, grid_enc, pano, sharding)
-    bsz = batch_per_device * len(devices)
-    counts = {"written": 0, "kept": len(done)}
-    with ArrayStoreWriter(target, fields, shard_size=shard_size, mode="a", attrs=attrs) as w:
-        todo = [it for it in mine if (it[0], it[1]) not in w]
-        counts["kept"] += len(mine) - len(todo)
-        if counts["kept"]:
-            say(f"{out}: {counts['kept']} viewpoints already extracted; {len(todo)} to go")
-        batches = [todo[i : i + bsz] for i in range(0, len(todo), bsz)]
-        bar = tqdm(total=len(todo), desc="extract-features", unit="viewpoint", disable=not progress)
-        with concurrent.futures.ThreadPoolExecutor(max_workers=4) as pool:
-            pending = [pool.map(lambda it: _read(scans_dir, source, it), b) for b in batches[:2]]
-            for i, b in enumerate(batches):
-                loaded = list(pending.pop(0))
-                if i + 2 < len(batches):
-                    pending.append(
-                        pool.map(lambda it: _read(scans_dir, source, it), batches[i + 2])
+    part = f"process {pi} of {pn}" if pn > 1 else ""
+    with locks.hold(out, "extract-features", part=part, say=say):
+        attrs = json.loads(json.dumps(attrs))  # as the manifest will hold them
+        _check_out(out, attrs)
+        done = set()
+        if (out / "manifest.json").is_file():
+            done = set(ArrayStore(out, allow_incomplete=True).keys())
+        mine = [it for it in items if (it[0], it[1]) not in done][pi::pn]
+        target = out if pn == 1 else out / f"{PART}{pi:03d}-of-{pn:03d}"
+        devices = jax.local_devices()
+        mesh = jax.sharding.Mesh(np.array(devices), ("data",))
+        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+        step = _step_fn(view_enc, grid_enc, pano, sharding)
+        bsz = batch_per_device * len(devices)
+        counts = {"written": 0, "kept": len(done)}
+        with ArrayStoreWriter(target, fields, shard_size=shard_size, mode="a", attrs=attrs) as w:
+            todo = [it for it in mine if (it[0], it[1]) not in w]
+            counts["kept"] += len(mine) - len(todo)
+            if counts["kept"]:
+                say(f"{out}: {counts['kept']} viewpoints already extracted; {len(todo)} to go")
+            batches = [todo[i : i + bsz] for i in range(0, len(todo), bsz)]
+            bar = tqdm(total=len(todo), desc="extract-features", unit="viewpoint", disable=not progress)
+            with concurrent.futures.ThreadPoolExecutor(max_workers=4) as pool:
+                pending = [pool.map(lambda it: _read(scans_dir, source, it), b) for b in batches[:2]]
+                for i, b in enumerate(batches):
+                    loaded = list(pending.pop(0))
+                    if i + 2 < len(batches):
+                        pending.append(
+                            pool.map(lambda it: _read(scans_dir, source, it), batches[i + 2])
+                        )
+                    loaded += [loaded[-1]] * (bsz - len(loaded))  # pad the last batch
+                    f, d, r = (np.stack(x) for x in zip(*loaded))
+                    vf, gf, dep = jax.device_get(
+                        step(view_enc.params, grid_enc.params, f, d, r.astype(np.float32))
                     )
-                loaded += [loaded[-1]] * (bsz - len(loaded))  # pad the last batch
-                f, d, r = (np.stack(x) for x in zip(*loaded))
-                vf, gf, dep = jax.device_get(
-                    step(view_enc.params, grid_enc.params, f, d, r.astype(np.float32))
-                )
-                for k, (scan, vp, _) in enumerate(b):
-                    row = dict(view_feats=vf[k], grid_feats=gf[k], depth=dep[k])
-                    if semantics is not None:
-                        row["semantics"] = semantics.get(scan, vp, ["semantics"])["semantics"]
-                    w.add(scan, vp, **row)
-                counts["written"] += len(b)
-                bar.update(len(b))
-        bar.close()
-    if pn > 1:
-        if barrier is None:
-            from jax.experimental import multihost_utils
+                    for k, (scan, vp, _) in enumerate(b):
+                        row = dict(view_feats=vf[k], grid_feats=gf[k], depth=dep[k])
+                        if semantics is not None:
+                            row["semantics"] = semantics.get(scan, vp, ["semantics"])["semantics"]
+                        w.add(scan, vp, **row)
+                    counts["written"] += len(b)
+                    bar.update(len(b))
+            bar.close()
+        if pn > 1:
+            if barrier is None:
+                from jax.experimental import multihost_utils
 
-            multihost_utils.sync_global_devices("extract-features: parts written")
-        else:
-            barrier()
-        if pi == 0:
-            merge_parts(out, fields, shard_size, attrs)
-    return counts
+                multihost_utils.sync_global_devices("extract-features: parts written")
+            else:
+                barrier()
+            if pi == 0:
+                merge_parts(out, fields, shard_size, attrs)
+        return counts
 
 
 def merge_parts(out: Path, fields: dict, shard_size: int, attrs: dict) -> int:

@@ -81,7 +81,7 @@ import numpy as np
 from array_record.python.array_record_module import ArrayRecordWriter
 from tqdm import tqdm
 
-from bevbert_jax import batch, checksum, config_lib, fileio, geometry
+from bevbert_jax import batch, checksum, config_lib, fileio, geometry, locks
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import check, metric
 from bevbert_jax.maps.records import FORMAT, MANIFEST, SHARD_PATTERN, VERSION, encode_record
@@ -509,8 +509,17 @@ def build_maps(
 
     Returns:
       The final manifest.
+
+    Raises:
+      DataError: bad inputs (the message says which and what to do), or another process is
+        writing ``out_dir``.
     """
     out = Path(out_dir)
+    with locks.hold(out, "build-maps", say=log):
+        return _build(config, out, split, inputs, shard_size, overwrite, progress, hook, log)
+
+
+def _build(config, out: Path, split, inputs, shard_size, overwrite, progress, hook, log):
     inputs = inputs if inputs is not None else inputs_lib.load_inputs(config, split)
     plan = make_plan(inputs.items)
     if not plan.records:  # a 0-sample split would pass verify and train on nothing

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 
-from bevbert_jax import config_checks, config_lib, fileio, parallel, prepare
+from bevbert_jax import config_checks, config_lib, fileio, locks, parallel, prepare
 from bevbert_jax.errors import ConfigError, DataError
 from bevbert_jax.evaluation import metrics as M
 from bevbert_jax.evaluation.submission import load_json_or_jsonl
@@ -164,9 +164,16 @@ def finetune(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) ->
     Several processes (``jax.distributed``): each rolls out its ``batch_size / processes``
     episodes of the iteration on its own device, the update is one data-parallel step over all
     of them, and validation episodes are split between the processes.
+
+    Raises:
+      DataError: another process is writing ``workdir`` (:func:`bevbert_jax.locks.hold`).
     """
     _check_stage(cfg)
-    workdir = Path(workdir)
+    with locks.hold(workdir, "finetune", part=locks.process_part(), say=say):
+        return _finetune(cfg, Path(workdir), say)
+
+
+def _finetune(cfg, workdir: Path, say: Callable[[str], None]) -> dict[str, float]:
     _check_train_splits(cfg)
     prepare.ensure_world(cfg, progress=bool(cfg.log.progress), say=say)
     env = NavEnv.from_config(cfg)

@@ -36,7 +36,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from bevbert_jax import config_lib, logs, parallel, prepare, registry
+from bevbert_jax import config_lib, locks, logs, parallel, prepare, registry
 from bevbert_jax.errors import ConfigError
 from bevbert_jax.models import bevbert
 from bevbert_jax.pretrain import input as input_lib
@@ -51,8 +51,16 @@ log = logging.getLogger(__name__)
 
 
 def train(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) -> dict[str, float]:
-    """Runs (or resumes) pre-training in ``workdir``; returns the last logged metrics."""
-    workdir = Path(workdir)
+    """Runs (or resumes) pre-training in ``workdir``; returns the last logged metrics.
+
+    Raises:
+      DataError: another process is writing ``workdir`` (:func:`bevbert_jax.locks.hold`).
+    """
+    with locks.hold(workdir, "pretrain", part=locks.process_part(), say=say):
+        return _train(cfg, Path(workdir), say)
+
+
+def _train(cfg, workdir: Path, say: Callable[[str], None]) -> dict[str, float]:
     _check_train_splits(cfg)
     mesh = parallel.make_mesh(cfg)
     datasets = prepare.prepare_maps_once(cfg, jax.process_index() == 0, say)

@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from bevbert_jax import fileio, geometry
+from bevbert_jax import fileio, geometry, locks
 from bevbert_jax.checksum import human_bytes
 from bevbert_jax.config_checks import check_world
 from bevbert_jax.config_lib import to_json_dict
@@ -366,7 +366,8 @@ def make_world(
       ConfigError: the config cannot make a world (what to change is in the message).
       DataError: ``out`` exists (and is not empty) and ``overwrite`` is False; ``out`` is not
         a world folder; the disk is too small for the world (estimated from the config and
-        checked before starting; a disk that fills up on the way is the same one-line error).
+        checked before starting; a disk that fills up on the way is the same one-line error);
+        another process is writing ``out``.
     """
     t0 = time.perf_counter()
     wc_cfg = cfg.world if hasattr(cfg, "world") else cfg
@@ -375,6 +376,11 @@ def make_world(
     if problems:
         raise ConfigError("invalid config:\n  " + "\n  ".join(f"[world] {m}" for m in problems))
     out = Path(out)
+    with locks.hold(out, "make-world", say=log):
+        return _make(cfg, wc, out, t0, workers, overwrite, progress, log)
+
+
+def _make(cfg, wc, out: Path, t0: float, workers, overwrite, progress, log) -> dict:
     check_world_out(out, overwrite)
     out.parent.mkdir(parents=True, exist_ok=True)
     clean_stale_partials(out, log)
