@@ -549,7 +549,17 @@ def export(
                     f"{source}"
                 )
             with Checkpoints(directory) as ckpts:
-                params, step = ckpts.restore_params(step)
+                try:
+                    params, step = ckpts.restore_params(step)
+                except DataError:
+                    raise
+                except Exception as e:  # orbax / tensorstore: cut or corrupt files
+                    have = ckpts.all_steps()
+                    raise DataError(
+                        f"{directory} step {step or have[-1]} cannot be read "
+                        f"({str(e).strip().splitlines()[0][:300]}): the checkpoint is "
+                        f"damaged; export another step with --step (finished steps: {have})"
+                    ) from None
                 config = ckpts.restore_config(step) if cfg is None else config_lib.to_json_dict(cfg)
             origin = str(directory / str(step))
         else:

@@ -160,14 +160,18 @@ def import_features(
         if (out / "manifest.json").is_file():
             have = observations.open_store(out, allow_incomplete=True)
             if set(found) <= set(have.fields) and set(store.keys()) <= set(have.keys()):
-                say(f"{out}: already holds every viewpoint of {', '.join(found)}; nothing to convert")
+                say(
+                    f"{out}: already holds every viewpoint of {', '.join(found)}; "
+                    "nothing to convert"
+                )
                 return out
         try:
             done = observations.copy_store(store, out, shard_size=shard_size, progress=progress)
         except PermissionError as e:
             raise DataError(
-                f"cannot write the observation store {out} ({e.strerror}); convert elsewhere: "
-                "bevbert-jax import-features --observations DIR, then --config.data.observations=DIR"
+                f"cannot write the observation store {out} ({e.strerror}); convert "
+                "elsewhere: bevbert-jax import-features --observations DIR, then "
+                "--config.data.observations=DIR"
             ) from None
         say(
             f"{out}: {len(done)} viewpoints of {', '.join(found)} "

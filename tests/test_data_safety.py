@@ -326,7 +326,9 @@ def test_kill_9_leaves_a_partial_folder_the_next_run_removes(tmp_path):
     synthetic.make_world(cfg_for(out), out, progress=False, log=lines.append)
     assert not partial[0].exists() and any(str(partial[0]) in ln for ln in lines)
     # the killed make-world's lock is taken over with a notice naming it
-    assert any(f"took over the lock of bevbert-jax make-world (pid {proc.pid}" in ln for ln in lines)
+    assert any(
+        f"took over the lock of bevbert-jax make-world (pid {proc.pid}" in ln for ln in lines
+    )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["w"]
 
 
@@ -564,9 +566,7 @@ def test_verify_names_every_bad_file(world, maps, capsys):
     assert "is not a maps folder, an array store or a world" in err
 
 
-def test_verify_reports_a_split_without_its_manifest_and_a_split_that_is_gone(
-    world, maps, capsys
-):
+def test_verify_reports_a_split_without_its_manifest_and_a_split_that_is_gone(world, maps, capsys):
     shutil.copytree(maps / "train", maps / "val_seen")
     (maps / "train" / "manifest.json").unlink()  # was passed over: verify said ok, exit 0
     assert main(["verify", str(maps)]) == 1

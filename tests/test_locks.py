@@ -62,7 +62,9 @@ def test_a_second_writer_is_refused_and_a_dead_holders_lock_is_taken_over(tmp_pa
     said = []
     with locks.hold(folder, "pretrain", say=said.append):
         pass
-    assert len(said) == 1 and f"took over the lock of bevbert-jax pretrain (pid {child.pid}" in said[0]
+    assert (
+        len(said) == 1 and f"took over the lock of bevbert-jax pretrain (pid {child.pid}" in said[0]
+    )
     said.clear()
     with locks.hold(folder, "pretrain", say=said.append):  # released cleanly: nothing to say
         with locks.hold(folder, "export", say=said.append):  # re-entrant in one process

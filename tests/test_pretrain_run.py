@@ -4,6 +4,7 @@ checkpoints, resumes exactly where it stopped, refuses another config, and expor
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -126,6 +127,33 @@ def test_a_restart_with_another_config_is_refused_naming_the_difference(runs, ca
     err = capsys.readouterr().err
     assert rc == 2 and "optim.lr" in err and "0.001" in err and "0.0005" in err
     assert "Traceback" not in err
+
+
+def test_a_damaged_latest_checkpoint_is_skipped_on_resume_and_refused_by_export(
+    runs, tmp_path, capsys
+):
+    w = tmp_path / "damaged"
+    shutil.copytree(runs["root"] / "whole", w)
+    for f in (w / "checkpoints" / "6" / "state").rglob("*"):
+        if f.is_file() and f.parent.name == "d":  # the arrays' data files, cut short
+            f.write_bytes(f.read_bytes()[:10])
+    capsys.readouterr()
+    assert main(["export", "--workdir", str(w), "--export", str(tmp_path / "e")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "step 6 cannot be read" in err
+    assert "export another step with --step (finished steps: [3, 6])" in err
+    assert not (tmp_path / "e").exists()
+    # the resume falls back to step 3, keeps the damaged step aside, and trains 4-6 again
+    assert main(_args(runs["root"], w, 6)) == 0
+    out = capsys.readouterr().out
+    assert "resumed from" in out and "step 3 (skipped step 6, damaged" in out
+    assert (w / "checkpoints" / "6.damaged").is_dir() and (w / "checkpoints" / "6").is_dir()
+    again = [r for r in logs.read_metrics(w) if "train/" in "".join(r)][-3:]
+    assert [r["step"] for r in again] == [4, 5, 6]
+    killed = runs["killed"]
+    for r in again[:2]:  # steps 4 and 5 retrained from step 3: the killed run's losses
+        task, loss = killed[r["step"]]
+        np.testing.assert_allclose(r[task], loss, rtol=2e-5, err_msg=str(r["step"]))
 
 
 def test_export_writes_params_only(runs, tmp_path):

@@ -201,9 +201,13 @@ def extract_features(
             if counts["kept"]:
                 say(f"{out}: {counts['kept']} viewpoints already extracted; {len(todo)} to go")
             batches = [todo[i : i + bsz] for i in range(0, len(todo), bsz)]
-            bar = tqdm(total=len(todo), desc="extract-features", unit="viewpoint", disable=not progress)
+            bar = tqdm(
+                total=len(todo), desc="extract-features", unit="viewpoint", disable=not progress
+            )
             with concurrent.futures.ThreadPoolExecutor(max_workers=4) as pool:
-                pending = [pool.map(lambda it: _read(scans_dir, source, it), b) for b in batches[:2]]
+                pending = [
+                    pool.map(lambda it: _read(scans_dir, source, it), b) for b in batches[:2]
+                ]
                 for i, b in enumerate(batches):
                     loaded = list(pending.pop(0))
                     if i + 2 < len(batches):

@@ -98,23 +98,71 @@ def initial_state(
 def _resume(src, cfg, abstract, stage: str) -> Start:
     ck = checkpoint.Checkpoints(src.path)
     try:
-        saved = ck.restore_config(src.step)
-        if stage == "finetune" and saved.get("stage", "pretrain") != "finetune":
+        # a workdir's damaged latest checkpoint gives way to the newest one that reads
+        steps = [s for s in ck.all_steps() if s <= src.step] if src.kind == "workdir" else []
+        skipped = []
+        for step in reversed(steps or [src.step]):
+            try:
+                saved = ck.restore_config(step)
+            except Exception as e:  # orbax: a cut or corrupt file of this step
+                skipped.append(_damaged(src, step, e))
+                continue
+            if stage == "finetune" and saved.get("stage", "pretrain") != "finetune":
+                raise DataError(
+                    f"{src.path} holds a pre-training run; fine-tune in another --workdir "
+                    "with --config.ckpt.init=<its export>"
+                )
+            changes = checkpoint.check_same_config(saved, cfg)
+            try:
+                restored = ck.restore(abstract, step)
+                break
+            except Exception as e:  # orbax / tensorstore: a cut or corrupt file
+                skipped.append(_damaged(src, step, e))
+        else:
             raise DataError(
-                f"{src.path} holds a pre-training run; fine-tune in another --workdir "
-                "with --config.ckpt.init=<its export>"
+                f"{src.path}: no checkpoint reads (step {skipped[0][0]}: {skipped[0][1]}); "
+                "move the checkpoints folder away to start afresh in this --workdir"
             )
-        changes = checkpoint.check_same_config(saved, cfg)
-        restored = ck.restore(abstract, src.step)
     finally:
         ck.close()
+    notes = [
+        f"skipped step {s}, damaged ({why}), kept as {_set_aside(src.path, s)}"
+        for s, why in skipped
+    ]
     what = ", ".join(f"{k}: {a} -> {b}" for k, a, b in changes)
+    notes += [f"changed: {what}"] if what else []
     return Start(
         restored.state,
         restored.data_state,
         int(restored.step),
-        f"resumed from {src.path} step {restored.step}" + (f" (changed: {what})" if what else ""),
+        f"resumed from {src.path} step {restored.step}"
+        + (f" ({'; '.join(notes)})" if notes else ""),
     )
+
+
+def _damaged(src, step: int, e: Exception) -> tuple[int, str]:
+    """(step, why) of a checkpoint that does not read; a DataError where no other step may
+    stand in for it (a named ``ckpt.resume``)."""
+    text = str(e).strip().splitlines()
+    why = (text[0] if text else type(e).__name__)[:300]
+    if src.kind != "workdir":
+        raise DataError(
+            f"{src.path} step {step} cannot be read ({why}): the checkpoint is damaged; "
+            "resume from another step or run"
+        ) from None
+    return step, why
+
+
+def _set_aside(directory: Path, step: int) -> Path:
+    """Renames a damaged step folder so that orbax lists it no more and the run can save
+    that step again (process 0 only; nothing is deleted)."""
+    aside = Path(directory) / f"{step}.damaged"
+    if jax.process_index() == 0:
+        n = 1
+        while aside.exists():
+            aside, n = Path(directory) / f"{step}.damaged-{n}", n + 1
+        (Path(directory) / str(step)).rename(aside)
+    return aside
 
 
 def _from_whole_export(path, cfg, model, tx, shardings) -> Start:
