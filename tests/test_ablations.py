@@ -456,10 +456,10 @@ def test_collect_seeds_errors_are_one_line(tmp_path, capsys):
 def test_the_demo_validates_pretraining_once_at_its_end(tmp_path):
     cfg = str(ROOT / "configs" / "synthetic.py")
     pre, ft = demo.configs(cfg, [], tmp_path)
-    assert int(pre.eval.every) == int(pre.schedule.total_steps) == 6400
+    assert int(pre.eval.every) == int(pre.schedule.total_steps) == 19200
     assert int(ft.eval.every) == int(ft.schedule.total_steps) == 40
     pre, _ = demo.configs(cfg, ["eval.every=400"], tmp_path)
-    assert int(pre.eval.every) == 400 and int(pre.schedule.total_steps) == 6400
+    assert int(pre.eval.every) == 400 and int(pre.schedule.total_steps) == 19200
 
 
 def test_demo_overrides_reach_one_stage_with_its_prefix(tmp_path):

@@ -298,7 +298,7 @@ BASE_CONFIG = {
     "world.rooms_max": 8,
     "world.rooms_min": 5,
     "world.seed": 0,
-    "world.train_houses": 24,
+    "world.train_houses": 48,
     "world.val_instructions_per_path": 1,
     "world.val_paths_per_house": 48,
     "world.val_seen_houses": 12,

@@ -179,7 +179,8 @@ def test_disk_estimate_follows_the_config():
     assert 2 * per_vp < small < 80 * per_vp * 1.1  # 1 house of 2..80 viewpoints
     default = generate.estimate_bytes(config_lib.load_config("synthetic", []).world)
     big = generate.estimate_bytes(config_lib.load_config("r2r_pretrain", []).world)
-    assert 200e6 < default < 500e6 and 2.5e9 < big < 5e9
+    # the default world (60 houses) measured 677 MB on disk without its maps
+    assert 500e6 < default < 1e9 and 5e9 < big < 1e10  # 768-d features: about 11.5x
 
 
 def test_too_small_disk_is_refused_before_starting(tmp_path, monkeypatch, capsys):

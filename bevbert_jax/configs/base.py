@@ -148,7 +148,8 @@ def world_block(r: Refs) -> ml_collections.ConfigDict:
     """``world``: the synthetic world (world/synthetic/; ``bevbert-jax make-world``)."""
     w = ml_collections.ConfigDict()
     w.seed = 0  # house i depends only on (seed, i)
-    w.train_houses = 24
+    # 48: the agent reads more in unseen houses after more houses (docs/configs.md, "world")
+    w.train_houses = 48
     # 12 houses x 48 paths a validation split: enough paths to see reading (docs/results.md)
     w.val_seen_houses = 12  # training houses that also get val_seen paths (new start/goal)
     w.val_unseen_houses = 12  # new houses

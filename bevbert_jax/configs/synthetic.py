@@ -31,9 +31,11 @@ def build(v: common.Variant):
     m.num_heads = 2
     m.intermediate_size = 128
     m.text_layers = 2
-    m.pano_layers = 1
+    # no panorama layer and one metric layer: 0.6x the step, and more steps in the demo's
+    # time read more than the layers did (docs/configs.md, "model size")
+    m.pano_layers = 0
     m.topo_layers = 2
-    m.metric_layers = 2
+    m.metric_layers = 1
     # cuts the ends of about a quarter of the world's instructions (build-maps says so), and
     # longer texts measured no better and slower (docs/configs.md, "max_text_len")
     m.max_text_len = 48
@@ -47,11 +49,11 @@ def build(v: common.Variant):
     c.maps.map_scale = 11
     c.maps.cell_size = 0.5
     # Static sizes from the data: world.path_max_edges = 7 gives paths of at most 8 viewpoints
-    # (T); the default world (seed 0, 30 houses) measures at most 31 topo nodes incl. stop on a
-    # full path (R2R train 31, val_seen 28, val_unseen 30; REVERIE 30 / 25 / 29) and 11
-    # candidates of a node. build-maps refuses a world that does not fit, naming the key.
+    # (T); the default world (seed 0, 60 houses) measures at most 34 topo nodes incl. stop on a
+    # full path (R2R train 34, val_seen 30, val_unseen 29) and 11 candidates of a node.
+    # build-maps refuses a world that does not fit, naming the key.
     c.maps.max_steps = 8
-    c.maps.max_nodes = 32
+    c.maps.max_nodes = 36
     c.maps.max_cands = 12
     c.maps.max_kappa_nodes = 6
     c.data.dataset = "synthetic"
@@ -66,11 +68,11 @@ def build(v: common.Variant):
     # (docs/configs.md, "task mix"); the paper's 5:5:1 is the ablations' (configs/ablations)
     c.tasks.ratios = (2, 8, 1)
     # the demo's time budget on a 2-core CPU (docs/configs.md, "schedule")
-    c.schedule.total_steps = 6400
+    c.schedule.total_steps = 19200
     c.schedule.warmup_steps = 100
-    c.ckpt.every = 1600
+    c.ckpt.every = 4800
     c.log.every = 100
-    c.eval.every = 1600
+    c.eval.every = 9600
     # pre-training scores 2048 evenly spaced samples of each split and task (of ~10k)
     c.eval.max_samples = 2048
     if v.dataset == "reverie":
