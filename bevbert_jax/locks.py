@@ -75,9 +75,11 @@ def hold(
     *,
     part: str = "",
     say: Callable[[str], None] | None = None,
+    wait: bool = False,
 ) -> Iterator[Path]:
     """Holds ``folder`` (``part`` of it, e.g. :func:`process_part`) for ``command`` (e.g.
-    ``'pretrain'``) while the block runs.
+    ``'pretrain'``) while the block runs; with ``wait``, a folder another process holds is
+    waited for (with a notice) instead of refused: a run that makes its data finds it made.
 
     Re-entrant within one process (the demo's stages call commands that lock again).
 
@@ -102,12 +104,17 @@ def hold(
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             info = _holder(fd)
-            who = info.get("command", "command")
-            raise DataError(
-                f"{folder} is being written by another bevbert-jax {who} (pid "
-                f"{info.get('pid', '?')}{_since(info)}); wait for it to finish, stop it, or "
-                "use another folder"
-            ) from None
+            busy = (
+                f"{folder} is being written by another bevbert-jax "
+                f"{info.get('command', 'command')} (pid {info.get('pid', '?')}{_since(info)})"
+            )
+            if not wait:
+                raise DataError(
+                    f"{busy}; wait for it to finish, stop it, or use another folder"
+                ) from None
+            if say is not None:
+                say(f"{busy}; waiting for it")
+            fcntl.flock(fd, fcntl.LOCK_EX)
         stale = _holder(fd)
         if stale.get("pid") and say is not None:
             say(

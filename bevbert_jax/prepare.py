@@ -40,11 +40,30 @@ def prepare_maps(cfg, *, progress: bool = True, say: Callable[[str], None] = pri
         done = _complete(folder)
         if not done:
             say(f"building the {split} maps in {folder}")
-        build.build_maps(
-            cfg, folder, split=split, progress=progress and not done, log=say if not done else None
+        build.build_maps(  # waits for another run building them, then has nothing to do
+            cfg,
+            folder,
+            split=split,
+            progress=progress and not done,
+            log=say if not done else None,
+            wait=True,
         )
         out[split] = dataset.open_maps(folder)
     return out
+
+
+def _make_world(cfg, root: Path, progress: bool, say: Callable[[str], None]) -> None:
+    if root.exists() and any(root.iterdir()):
+        raise DataError(
+            f"data.root={str(root)!r} exists but holds no synthetic world "
+            "(no world.json); point --config.data.root at a world, or at a new "
+            "folder where the world is made"
+        )
+    say(f"making the synthetic world in {root} (absent)")
+    houses = len(generate.house_tasks(cfg.world))
+    generate.make_world(
+        cfg, root, workers=generate.default_workers(houses), progress=progress, log=say
+    )
 
 
 def ensure_world(cfg, *, progress: bool = True, say: Callable[[str], None] = print) -> None:
@@ -53,17 +72,10 @@ def ensure_world(cfg, *, progress: bool = True, say: Callable[[str], None] = pri
     Pre-training and fine-tuning share it."""
     root = inputs_lib.data_paths(cfg)["root"]
     if bool(cfg.data.make_world) and not (root / "world.json").is_file():
-        if root.exists() and any(root.iterdir()):
-            raise DataError(
-                f"data.root={str(root)!r} exists but holds no synthetic world "
-                "(no world.json); point --config.data.root at a world, or at a new "
-                "folder where the world is made"
-            )
-        say(f"making the synthetic world in {root} (absent)")
-        houses = len(generate.house_tasks(cfg.world))
-        generate.make_world(
-            cfg, root, workers=generate.default_workers(houses), progress=progress, log=say
-        )
+        # another run making this world is waited for; then there is nothing to make
+        with locks.hold(root, "make-world", say=say, wait=True):
+            if not (root / "world.json").is_file():
+                _make_world(cfg, root, progress, say)
     elif not root.exists():
         raise DataError(
             f"data.root={str(root)!r} does not exist; point --config.data.root at "
@@ -124,7 +136,7 @@ def ensure_observations(cfg, *, progress: bool = True, say: Callable[[str], None
             f"converting the authors' feature files into {out} "
             "(once; bevbert-jax import-features does it alone)"
         )
-        import_features(cfg, progress=progress, say=say)
+        import_features(cfg, progress=progress, say=say, wait=True)
 
 
 def import_features(
@@ -134,10 +146,12 @@ def import_features(
     shard_size: int = 1024,
     progress: bool = True,
     say: Callable[[str], None] = print,
+    wait: bool = False,
 ) -> Path:
     """Converts the authors' feature files (:func:`bevbert_jax.world.layout.feature_files`)
     into an array store at ``out`` (default: the config's observations folder); an interrupted
-    conversion resumes. Returns the store's folder."""
+    conversion resumes; with ``wait``, another process converting into ``out`` is waited for
+    instead of refused. Returns the store's folder."""
     sources = layout.feature_files(cfg)
     if not sources:
         raise DataError(
@@ -150,7 +164,7 @@ def import_features(
             raise DataError(inp.missing())
     found = {f: inp.found for f, inp in sources.items() if inp.found is not None}
     out = Path(out) if out else layout.observations(cfg).candidates[0]
-    with locks.hold(out, "import-features", say=say):
+    with locks.hold(out, "import-features", say=say, wait=wait):
         if out.exists() and not (out / "manifest.json").is_file() and any(out.iterdir()):
             raise DataError(
                 f"{out} exists and is not an observation store; pass another folder "

@@ -24,15 +24,19 @@ def lock_dir(tmp_path, monkeypatch):
     return d
 
 
-def _holder(folder, command, ready):
-    """A child process that takes the lock of ``folder`` and sleeps until killed."""
+def _holder(folder, command, ready, release=None):
+    """A child process that takes the lock of ``folder`` and sleeps until killed (or, given
+    ``release``, until that file exists: then it releases the lock and exits)."""
     code = textwrap.dedent(
         f"""
         import time, pathlib
         from bevbert_jax import locks
         with locks.hold({str(folder)!r}, {command!r}):
             pathlib.Path({str(ready)!r}).write_text("held")
-            time.sleep(600)
+            for _ in range(6000):
+                if {str(release)!r} != "None" and pathlib.Path({str(release)!r}).exists():
+                    break
+                time.sleep(0.1)
         """
     )
     child = subprocess.Popen([sys.executable, "-c", code], env=os.environ.copy())
@@ -107,3 +111,19 @@ def test_a_command_on_a_folder_in_use_is_one_line_and_writes_nothing(tmp_path, c
     assert rc == 2 and len(err.splitlines()) == 1, err
     assert f"is being written by another bevbert-jax pretrain (pid {child.pid}" in err
     assert not folder.exists()
+
+
+def test_a_run_making_its_data_waits_for_another_writer_instead(tmp_path):
+    folder = tmp_path / "maps"
+    child = _holder(folder, "build-maps", tmp_path / "ready", tmp_path / "release")
+    said = []
+
+    def release_soon(line):
+        said.append(line)
+        (tmp_path / "release").write_text("go")  # the other build ends while this one waits
+
+    with locks.hold(folder, "build-maps", say=release_soon, wait=True):
+        pass
+    child.wait()
+    assert len(said) == 1 and said[0].endswith("; waiting for it")
+    assert f"another bevbert-jax build-maps (pid {child.pid}" in said[0]

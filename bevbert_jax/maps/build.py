@@ -491,6 +491,7 @@ def build_maps(
     progress: bool = True,
     hook: Hook | None = None,
     log: Callable[[str], None] | None = None,
+    wait: bool = False,
 ) -> dict[str, Any]:
     """Builds (or resumes building) the maps folder of one split.
 
@@ -506,6 +507,8 @@ def build_maps(
         ``hook('shard', shard, -1)`` after each shard is committed (tests use it to
         interrupt a build).
       log: where to say which damaged or missing shards are rebuilt (None: silent).
+      wait: wait for another process building ``out_dir`` instead of refusing (the builds
+        a run makes for itself: the other build leaves nothing to do).
 
     Returns:
       The final manifest.
@@ -515,7 +518,7 @@ def build_maps(
         writing ``out_dir``.
     """
     out = Path(out_dir)
-    with locks.hold(out, "build-maps", say=log):
+    with locks.hold(out, "build-maps", say=log, wait=wait):
         return _build(config, out, split, inputs, shard_size, overwrite, progress, hook, log)
 
 

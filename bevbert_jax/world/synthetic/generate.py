@@ -345,6 +345,7 @@ def make_world(
     overwrite: bool = False,
     progress: bool = True,
     log: Callable[[str], None] | None = print,
+    wait: bool = False,
 ) -> dict:
     """Generates the synthetic world of ``cfg.world`` into ``out``.
 
@@ -358,6 +359,7 @@ def make_world(
         anything else is refused, see :func:`check_world_out`).
       progress: show a progress bar.
       log: where to print a summary (None: silent).
+      wait: wait for another process writing ``out`` instead of refusing.
 
     Returns:
       The ``world.json`` manifest.
@@ -376,7 +378,7 @@ def make_world(
     if problems:
         raise ConfigError("invalid config:\n  " + "\n  ".join(f"[world] {m}" for m in problems))
     out = Path(out)
-    with locks.hold(out, "make-world", say=log):
+    with locks.hold(out, "make-world", say=log, wait=wait):
         return _make(cfg, wc, out, t0, workers, overwrite, progress, log)
 
 
