@@ -92,6 +92,13 @@ PARAMS_DIR, CONFIG_FILE, MANIFEST_FILE = "params", "config.json", "manifest.json
 _EXPORT_ENTRIES = {PARAMS_DIR, CONFIG_FILE, MANIFEST_FILE}
 
 
+def read_error(e: Exception) -> str:
+    """The first line of an orbax / tensorstore read error (they run to many lines), for a
+    one-line message about a damaged checkpoint."""
+    text = str(e).strip().splitlines()
+    return (text[0] if text else type(e).__name__)[:300]
+
+
 def checkpoint_dir(workdir: str | os.PathLike) -> Path:
     """Where a run in ``workdir`` keeps its checkpoints."""
     return Path(workdir) / CHECKPOINT_DIR
@@ -556,9 +563,9 @@ def export(
                 except Exception as e:  # orbax / tensorstore: cut or corrupt files
                     have = ckpts.all_steps()
                     raise DataError(
-                        f"{directory} step {step or have[-1]} cannot be read "
-                        f"({str(e).strip().splitlines()[0][:300]}): the checkpoint is "
-                        f"damaged; export another step with --step (finished steps: {have})"
+                        f"{directory} step {have[-1] if step is None else step} cannot be "
+                        f"read ({read_error(e)}): the checkpoint is damaged; export another "
+                        f"step with --step (finished steps: {have})"
                     ) from None
                 config = ckpts.restore_config(step) if cfg is None else config_lib.to_json_dict(cfg)
             origin = str(directory / str(step))

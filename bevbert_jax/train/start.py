@@ -143,8 +143,7 @@ def _resume(src, cfg, abstract, stage: str) -> Start:
 def _damaged(src, step: int, e: Exception) -> tuple[int, str]:
     """(step, why) of a checkpoint that does not read; a DataError where no other step may
     stand in for it (a named ``ckpt.resume``)."""
-    text = str(e).strip().splitlines()
-    why = (text[0] if text else type(e).__name__)[:300]
+    why = checkpoint.read_error(e)
     if src.kind != "workdir":
         raise DataError(
             f"{src.path} step {step} cannot be read ({why}): the checkpoint is damaged; "
