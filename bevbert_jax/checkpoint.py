@@ -135,6 +135,7 @@ class Checkpoints:
     def __init__(self, directory: str | os.PathLike, cfg=None):
         self.directory = Path(directory).absolute()
         self._config = None if cfg is None else config_lib.to_json_dict(cfg)
+        self._bytes: int | None = None  # the last saved state's, for a full disk's line
         self._every = 1
         if cfg is None:
             options = ocp.CheckpointManagerOptions(create=False)  # save() refuses (no cfg)
@@ -191,7 +192,10 @@ class Checkpoints:
         data_state = _json_roundtrip(dict(data_state), "the data iterator state")
         if not (force or self.should_save(step)):
             return False
-        return self._mgr.save(
+        self._bytes = tree_bytes(state)
+        fileio.check_room(self.directory, "a checkpoint", self._bytes)
+        return self._no_space_is_one_line(
+            self._mgr.save,
             int(step),
             force=True,
             args=ocp.args.Composite(
@@ -200,6 +204,18 @@ class Checkpoints:
                 config=ocp.args.JsonSave(self._config),
             ),
         )
+
+    def _no_space_is_one_line(self, fn, *args, **kw):
+        """``fn(*args, **kw)``; a full disk there (or in an earlier asynchronous save, which
+        orbax reports at the next call) is :func:`fileio.out_of_space`'s line. orbax never
+        lists the unfinished step, so a later run resumes from the last finished one."""
+        try:
+            return fn(*args, **kw)
+        except Exception as e:
+            full = fileio.out_of_space(e, self.directory, "a checkpoint", self._bytes)
+            if full is None:
+                raise
+            raise full from None
 
     def _step(self, step: int | None) -> int:
         steps = self.all_steps()
@@ -262,11 +278,11 @@ class Checkpoints:
 
     def wait_until_finished(self) -> None:
         """Blocks until every started save is on disk."""
-        self._mgr.wait_until_finished()
+        self._no_space_is_one_line(self._mgr.wait_until_finished)
 
     def close(self) -> None:
         """Waits for pending saves and releases the manager."""
-        self._mgr.wait_until_finished()
+        self.wait_until_finished()
         self._mgr.close()
 
 
@@ -516,6 +532,11 @@ def check_export_out(out: Path, overwrite: bool) -> None:
         )
 
 
+def tree_bytes(tree: Any) -> int:
+    """The bytes of a pytree's arrays (what a checkpoint or an export of it writes)."""
+    return int(sum(getattr(x, "nbytes", 0) for x in jax.tree.leaves(tree)))
+
+
 def export(
     source: Any,
     out_dir: str | os.PathLike,
@@ -598,6 +619,7 @@ def export(
         old = out.with_name(f".{out.name}.export-old")
         for stale in (tmp, old):  # left by an interrupted export: names only export uses
             shutil.rmtree(stale, ignore_errors=True)
+        fileio.check_room(out.parent, f"the export {out.name}", tree_bytes(params))
         tmp.mkdir(parents=True)
         # an export is written by the one process that calls it (in a multi-host run, process 0 with
         # gather_params' host copy): orbax must not wait at barriers for the others
@@ -605,13 +627,20 @@ def export(
         alone = ocp.options.MultiprocessingOptions(
             primary_host=me, active_processes={me}, barrier_sync_key_prefix=f"export{me}"
         )
-        with ocp.StandardCheckpointer(multiprocessing_options=alone) as ckptr:
-            ckptr.save(tmp / PARAMS_DIR, params)
-            ckptr.wait_until_finished()
-        fileio.write_json(
-            tmp / CONFIG_FILE, _json_roundtrip(config, "the config"), indent=2, sort_keys=True
-        )
-        fileio.write_json(tmp / MANIFEST_FILE, manifest, indent=2)  # last: marks it complete
+        try:
+            with ocp.StandardCheckpointer(multiprocessing_options=alone) as ckptr:
+                ckptr.save(tmp / PARAMS_DIR, params)
+                ckptr.wait_until_finished()
+            fileio.write_json(
+                tmp / CONFIG_FILE, _json_roundtrip(config, "the config"), indent=2, sort_keys=True
+            )
+            fileio.write_json(tmp / MANIFEST_FILE, manifest, indent=2)  # last: marks it complete
+        except Exception as e:
+            full = fileio.out_of_space(e, out.parent, f"the export {out.name}", tree_bytes(params))
+            if full is None:
+                raise
+            shutil.rmtree(tmp, ignore_errors=True)  # our own half: frees its space
+            raise full from None
         if out.exists():
             if any(out.iterdir()):
                 os.replace(out, old)

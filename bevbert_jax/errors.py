@@ -8,6 +8,16 @@ message names the file or item and says what to do. The CLI prints it as one lin
 
 from __future__ import annotations
 
+import errno
+import os
+
+# a full disk, a quota or a file-size limit (ulimit -f): the errnos, and their texts, which
+# array_record, tensorstore and orbax pass on inside RuntimeError / ValueError messages
+NO_SPACE_ERRNOS = frozenset(
+    getattr(errno, n) for n in ("ENOSPC", "EFBIG", "EDQUOT") if hasattr(errno, n)
+)
+NO_SPACE_TEXTS = tuple(os.strerror(n) for n in sorted(NO_SPACE_ERRNOS))
+
 
 class DataError(ValueError):
     """Bad input data; the message names the offending file/item and the fix."""

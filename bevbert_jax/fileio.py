@@ -9,11 +9,15 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+
+from bevbert_jax.checksum import human_bytes
+from bevbert_jax.errors import NO_SPACE_ERRNOS, NO_SPACE_TEXTS, DataError
 
 
 def fsync_dir(directory: str | os.PathLike) -> None:
@@ -90,3 +94,63 @@ def write_jsonl(path: str | os.PathLike, rows) -> Path:
 def write_npy(path: str | os.PathLike, array: np.ndarray) -> Path:
     """Writes ``array`` in ``.npy`` format to ``path`` atomically."""
     return atomic_write(path, lambda f: np.save(f, array))
+
+
+def no_space(e: BaseException) -> str | None:
+    """The reason (``'No space left on device'``, ``'File too large'``, ...) where ``e``, or an
+    exception it was raised from, is a full disk or a file-size limit; else None."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, OSError) and e.errno in NO_SPACE_ERRNOS:
+            return os.strerror(e.errno)
+        text = str(e)
+        for reason in NO_SPACE_TEXTS:
+            if reason in text:
+                return reason
+        e = e.__cause__ or e.__context__
+    return None
+
+
+def out_of_space(
+    e: BaseException, folder: str | os.PathLike, what: str, needed: int | None
+) -> DataError | None:
+    """One line for a write that ran out of space (None where ``e`` is something else): the
+    folder, the bytes the write needed (``needed``: None where unknown) and what is free."""
+    reason = no_space(e)
+    if reason is None:
+        return None
+    where = Path(folder).absolute()
+    need = f"it needs about {human_bytes(needed)}, " if needed else ""
+    return _no_room(f"{reason} while writing {what} to {where}: {need}{_free(where)} is free")
+
+
+def check_room(folder: str | os.PathLike, what: str, needed: int) -> None:
+    """Refuses, before anything is written, a write of ``needed`` bytes that the free space or
+    the file-size limit (``ulimit -f``) cannot hold: the line :func:`out_of_space` gives after
+    the fact, without the writers' own error logs (orbax logs one per thread)."""
+    import resource  # lazy: POSIX only
+
+    where = Path(folder).absolute()
+    head = f"{what} to {where} needs about {human_bytes(needed)}"
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if limit != resource.RLIM_INFINITY and needed > limit:
+        raise _no_room(f"{head}, more than the file-size limit (ulimit -f) of {human_bytes(limit)}")
+    free = shutil.disk_usage(_existing(where)).free
+    if needed > free:
+        raise _no_room(f"{head}, more than the {human_bytes(free)} free")
+
+
+def _existing(where: Path) -> Path:
+    return next((p for p in (where, *where.parents) if p.exists()), Path("/"))
+
+
+def _free(where: Path) -> str:
+    return human_bytes(shutil.disk_usage(_existing(where)).free)
+
+
+def _no_room(head: str) -> DataError:
+    return DataError(
+        f"{head}; nothing half-written is taken as complete: free some space (or raise "
+        "ulimit -f) or write elsewhere, then run the command again"
+    )

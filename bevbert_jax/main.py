@@ -12,12 +12,13 @@ from __future__ import annotations
 import argparse
 import errno
 import importlib
+import logging
 import os
 import sys
 from collections.abc import Sequence
 
 from bevbert_jax import config_lib, hugepages
-from bevbert_jax.errors import ConfigError, DataError, LaunchError
+from bevbert_jax.errors import NO_SPACE_ERRNOS, NO_SPACE_TEXTS, ConfigError, DataError, LaunchError
 
 # name -> (module, one-line help). A subcommand is listed here once it works end to end.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -145,6 +146,24 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+class _NoSpaceNoise(logging.Filter):
+    """Drops the records of a full disk that orbax and asyncio log from every writer thread
+    (hundreds of lines): the command's own error says it in one line."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        text = record.getMessage()
+        if record.exc_info and record.exc_info[1] is not None:
+            text += str(record.exc_info[1])
+        return not any(t in text for t in NO_SPACE_TEXTS)
+
+
+def _quiet_no_space_logs() -> None:
+    for name in ("absl", "asyncio"):
+        log = logging.getLogger(name)
+        if not any(isinstance(f, _NoSpaceNoise) for f in log.filters):
+            log.addFilter(_NoSpaceNoise())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     if argv is None:  # the command itself (not a call from Python)
         hugepages.restart_with_hugepages()
@@ -165,6 +184,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     args.config_overrides = overrides
     module = importlib.import_module(args._module)
+    _quiet_no_space_logs()
     name = f"bevbert-jax {args.command}"
     try:
         code = int(module.run(args) or 0)
@@ -181,8 +201,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as e:
         if os.environ.get("BEVBERT_JAX_TRACEBACK"):
             raise
-        if e.errno == errno.ENOSPC:  # a full disk, with or without a file name
-            what = describe_os_error(e) if e.filename else "No space left on device"
+        if e.errno in NO_SPACE_ERRNOS:  # a full disk or ulimit -f, with or without a file name
+            what = describe_os_error(e) if e.filename else os.strerror(e.errno)
             print(
                 f"{name}: error: {what}; free some space or write elsewhere (--out), then run "
                 "the command again",

@@ -15,9 +15,10 @@ from collections.abc import Callable
 from pathlib import Path
 
 import jax
+import numpy as np
 from jax.experimental import multihost_utils
 
-from bevbert_jax import config_lib, locks
+from bevbert_jax import config_lib, fileio, locks
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import build, dataset
 from bevbert_jax.world import inputs as inputs_lib
@@ -171,6 +172,7 @@ def import_features(
                 "(import-features --observations DIR, then --config.data.observations=DIR)"
             )
         store = observations.open_store(found, feat_dim=int(cfg.model.view_feat_dim))
+        _check_feature_files(cfg, found)
         if (out / "manifest.json").is_file():
             have = observations.open_store(out, allow_incomplete=True)
             if set(found) <= set(have.fields) and set(store.keys()) <= set(have.keys()):
@@ -187,11 +189,38 @@ def import_features(
                 "elsewhere: bevbert-jax import-features --observations DIR, then "
                 "--config.data.observations=DIR"
             ) from None
+        except Exception as e:  # a full disk: the store stays incomplete, a rerun continues it
+            full = fileio.out_of_space(e, out, "the observation store", _store_bytes(store))
+            if full is None:
+                raise
+            raise full from None
         say(
             f"{out}: {len(done)} viewpoints of {', '.join(found)} "
             f"from {', '.join(p.name for p in found.values())}"
         )
         return out
+
+
+def _store_bytes(store) -> int:
+    """The bytes of every viewpoint of ``store``'s fields, as stored."""
+    row = sum(int(np.prod(shape)) * np.dtype(dt).itemsize for shape, dt in store.fields.values())
+    return row * len(store.keys())
+
+
+def _check_feature_files(cfg, found: dict) -> None:
+    """Refuses feature files that check-data calls unusable (a width other than the model's,
+    viewpoints the annotations walk absent), naming the file, before anything is written."""
+    from bevbert_jax.world import survey  # lazy: reads every annotation file
+
+    wanted = survey.walked_viewpoints(cfg)
+    for f, path in found.items():
+        with observations.open_store(path, field=f, feat_dim=int(cfg.model.view_feat_dim)) as one:
+            problem = survey.store_problem(one, (f,), wanted, cfg)
+        if problem:
+            raise DataError(
+                f"{path}: {problem}; import-features converts nothing from it (check-data "
+                "lists every input the config needs)"
+            )
 
 
 def prepare_maps_once(cfg, lead: bool, say: Callable[[str], None]) -> dict:

@@ -57,6 +57,24 @@ def build_train(root, maps, *extra, **kw):
     )
 
 
+def build_maps_args(world, maps) -> list[str]:
+    """``bevbert-jax build-maps`` of the train split in 4-record shards (``build_train``'s)."""
+    return [
+        "build-maps",
+        "--config",
+        "configs/synthetic.py",
+        "--maps",
+        str(maps),
+        "--split",
+        "train",
+        "--shard-size",
+        "4",
+        "--no-progress",
+        *(f"--config.{o}" for o in ONE),
+        f"--config.data.root={world}",
+    ]
+
+
 def one_line_error(capsys, *args) -> str:
     assert main(list(args)) == 2
     err = capsys.readouterr().err.strip()
@@ -226,9 +244,53 @@ def test_disk_full_while_writing_is_one_line_and_leaves_nothing(tmp_path, monkey
         "1",
         *(f"--config.{o}" for o in ONE),
     )
-    assert "disk full while writing the world" in err and "needs about" in err
+    assert "No space left on device while writing the world" in err and "needs about" in err
     assert "partial world was removed" in err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_full_disk_in_build_maps_is_one_line_and_a_rerun_finishes(world, tmp_path, capsys):
+    good = tmp_path / "good"
+    build_train(world, good)
+    real = build.ArrayRecordWriter
+    opened = []
+
+    class FillsUp:  # the third shard meets a full disk, as array_record reports it
+        def __init__(self, path, options):
+            self.w, self.path = real(path, options), path
+            opened.append(path)
+
+        def write(self, data):
+            self.w.write(data)
+
+        def close(self):
+            self.w.close()
+            if len(opened) == 3:
+                raise RuntimeError(f"write() failed: File too large; writing {self.path}")
+
+    build.ArrayRecordWriter = FillsUp
+    try:
+        err = one_line_error(capsys, *build_maps_args(world, tmp_path / "maps"))
+    finally:
+        build.ArrayRecordWriter = real
+    train = tmp_path / "maps" / "train"
+    assert f"File too large while writing the train maps to {train}" in err
+    per = (
+        sum(
+            s["bytes"]
+            for s in json.loads((good / "train" / "manifest.json").read_text())["shards"][:2]
+        )
+        / 8
+    )  # the two finished shards' bytes a record, for the 6 records left
+    need = err.split("it needs about ")[1].split(" KB")[0]
+    assert float(need) == pytest.approx(per * 6 / 1000, abs=0.051)
+    assert not list(train.glob("*.tmp"))  # the shard being written is gone, not left to fill
+    assert not json.loads((train / "manifest.json").read_text())["complete"]
+    assert main(["verify", str(tmp_path / "maps")]) != 0
+    capsys.readouterr()
+    build_train(world, tmp_path / "maps")  # the rerun writes the missing shards only
+    now, want = snapshot(train), snapshot(good / "train")
+    assert all(now[k] == want[k] for k in want if k != "manifest.json")
 
 
 class _OsWith:
@@ -381,25 +443,7 @@ def test_rebuild_repairs_exactly_the_bad_shards(world, maps, damage, capsys):
 
 def test_build_maps_cli_says_what_it_repaired(world, maps, capsys):
     (maps / "train" / "records-00001.array_record").unlink()
-    assert (
-        main(
-            [
-                "build-maps",
-                "--config",
-                "configs/synthetic.py",
-                "--maps",
-                str(maps),
-                "--split",
-                "train",
-                "--shard-size",
-                "4",
-                "--no-progress",
-                *(f"--config.{o}" for o in ONE),
-                f"--config.data.root={world}",
-            ]
-        )
-        == 0
-    )
+    assert main(build_maps_args(world, maps)) == 0
     out = capsys.readouterr().out
     assert "records-00001.array_record missing" in out and "train: " in out
     assert (maps / "train" / "records-00001.array_record").is_file()
@@ -436,10 +480,25 @@ def test_reader_errors_name_the_file_and_the_fix(world, maps):
     ds.record(0)  # shard 0 is fine
     with pytest.raises(
         DataError,
-        match=r"records-00001.array_record is corrupt .*Riegeli.*"
+        match=r"records-00001.array_record is corrupt \(its checksum differs.*"
         r"run bevbert-jax build-maps .* again",
     ):
-        ds.record(4)  # shard 1 (4 records a shard)
+        ds.record(4)  # shard 1 (4 records a shard): checked once, on its first read
+    # a byte flipped where Riegeli's own hash does not look (the padding): the checksum sees it
+    pad = bytearray(shard.read_bytes())
+    pad[200:216] = bytes(b ^ 0xFF for b in pad[200:216])
+    pad[-10:] = bytes(b ^ 0xFF for b in pad[-10:])
+    shard.write_bytes(bytes(pad))
+    with pytest.raises(DataError, match=r"records-00001.array_record is corrupt \(its checksum"):
+        dataset.open_maps(train).record(4)
+    shard.write_bytes(bytes(data))
+    # a manifest without checksums (older builds): Riegeli's own error, as one line
+    m = json.loads((train / "manifest.json").read_text())
+    for sh in m["shards"]:
+        sh.pop("sha256")
+    (train / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DataError, match=r"records-00001.array_record is corrupt .*Riegeli"):
+        dataset.open_maps(train).record(4)
     shard.write_bytes(bytes(data[:-1000]))
     with pytest.raises(DataError, match=r"records-00001.array_record is truncated"):
         dataset.open_maps(train).record(4)
@@ -465,20 +524,7 @@ def test_corrupt_manifest_from_every_command_and_the_way_out(world, maps, capsys
         capsys, "show-map", "--maps", str(maps), "--split", "train", "--out", str(png)
     )
     assert "manifest.json is corrupt" in err and "--overwrite" in err
-    args = [
-        "build-maps",
-        "--config",
-        "configs/synthetic.py",
-        "--maps",
-        str(maps),
-        "--split",
-        "train",
-        "--shard-size",
-        "4",
-        "--no-progress",
-        *(f"--config.{o}" for o in ONE),
-        f"--config.data.root={world}",
-    ]
+    args = build_maps_args(world, maps)
     err = one_line_error(capsys, *args)
     assert "manifest.json is corrupt" in err and "--overwrite" in err
     assert main([*args, "--overwrite"]) == 0
@@ -492,7 +538,13 @@ def test_store_reader_names_a_damaged_shard(world):
     assert rec["bytes"]["grid_feats"] == shard.stat().st_size
     assert len(rec["sha256"]["grid_feats"]) == 64
     key = tuple(rec["keys"][0])
-    shard.write_bytes(shard.read_bytes()[:-1000])
+    good = shard.read_bytes()
+    flipped = bytearray(good)
+    flipped[-3:] = bytes(b ^ 0xFF for b in flipped[-3:])  # same size, values changed
+    shard.write_bytes(bytes(flipped))
+    with pytest.raises(DataError, match=r"shard-00000.grid_feats.npy is corrupt \(its checksum"):
+        observations.open_store(world / "observations").get(*key)
+    shard.write_bytes(good[:-1000])
     store = observations.open_store(world / "observations")
     with pytest.raises(
         DataError,
@@ -500,7 +552,7 @@ def test_store_reader_names_a_damaged_shard(world):
         r"--world .* --overwrite",
     ):
         store.get(*key)
-    del rec["bytes"]  # an older manifest: numpy's mmap ValueError becomes a DataError
+    del rec["bytes"], rec["sha256"]  # an older manifest: numpy's mmap error, as a DataError
     (world / "observations" / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(DataError, match=r"shard-00000.grid_feats.npy cannot be read"):
         observations.open_store(world / "observations").get(*key)

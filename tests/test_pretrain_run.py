@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -154,6 +156,72 @@ def test_a_damaged_latest_checkpoint_is_skipped_on_resume_and_refused_by_export(
     for r in again[:2]:  # steps 4 and 5 retrained from step 3: the killed run's losses
         task, loss = killed[r["step"]]
         np.testing.assert_allclose(r[task], loss, rtol=2e-5, err_msg=str(r["step"]))
+
+
+def test_an_export_past_the_file_size_limit_is_one_line_and_leaves_nothing(runs, tmp_path):
+    # a real limit (ulimit -f): the write would fail in orbax's threads; refused before it
+    code = (
+        "import resource, signal, sys\n"
+        "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+        "resource.setrlimit(resource.RLIMIT_FSIZE, (20000, resource.RLIM_INFINITY))\n"
+        "from bevbert_jax.main import main\n"
+        "sys.exit(main(sys.argv[1:]))\n"
+    )
+    w, out = runs["root"] / "whole", tmp_path / "e"
+    p = subprocess.run(
+        [sys.executable, "-c", code, "export", "--workdir", str(w), "--export", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert p.returncode == 2, p.stderr
+    err = p.stderr.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert f"the export e to {tmp_path} needs about" in err
+    assert "more than the file-size limit (ulimit -f) of 20.0 KB" in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_disk_that_fills_during_an_export_is_one_line(runs, tmp_path, monkeypatch, capsys):
+    import orbax.checkpoint as ocp
+
+    def fills(self, *a, **k):  # tensorstore's error, as orbax passes it on
+        raise ValueError(
+            'OUT_OF_RANGE: Error writing "global_sap.dense.bias/0" in OCDBT database: Failed '
+            "to write 71132 bytes to file 28: File too large [os_error_code='27']"
+        )
+
+    monkeypatch.setattr(ocp.StandardCheckpointer, "save", fills)
+    w, out = runs["root"] / "whole", tmp_path / "e"
+    assert main(["export", "--workdir", str(w), "--export", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert f"File too large while writing the export e to {tmp_path}: it needs about" in err
+    assert list(tmp_path.iterdir()) == []  # its half is removed, nothing else touched
+
+
+def test_a_checkpoint_the_disk_cannot_hold_stops_the_run_keeping_the_last(
+    runs, tmp_path, monkeypatch, capsys
+):
+    import resource
+    import shutil as sh
+
+    w = tmp_path / "full"
+    sh.copytree(runs["root"] / "whole", w)
+    usage = sh.disk_usage(tmp_path)
+    monkeypatch.setattr("bevbert_jax.fileio.shutil.disk_usage", lambda p: usage._replace(free=1000))
+    capsys.readouterr()
+    assert main(_args(runs["root"], w, 9)) == 2  # resumes at 6; the save at 9 does not fit
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert f"a checkpoint to {w / 'checkpoints'} needs about" in err
+    assert "more than the 1.0 KB free" in err
+    steps = sorted(p.name for p in (w / "checkpoints").iterdir())
+    assert steps == ["3", "6"]  # nothing half-written beside them
+    monkeypatch.undo()
+    assert resource.getrlimit(resource.RLIMIT_FSIZE)[0] == resource.RLIM_INFINITY
+    assert main(_args(runs["root"], w, 9)) == 0  # with room, it resumes and finishes
+    assert "9" in {p.name for p in (w / "checkpoints").iterdir()}
 
 
 def test_export_writes_params_only(runs, tmp_path):

@@ -162,6 +162,12 @@ def test_a_viewpoint_missing_from_a_feature_file(tmp_path, capsys):
     out = capsys.readouterr().out
     assert f"lacks 1 viewpoints of the annotations, e.g. {scan}_{vps[3]}" in out
     assert "1 required input(s) missing or unusable: depth" in out
+    # import-features refuses it the same way, naming the file, and writes nothing
+    assert main(["import-features", *args(root), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert f"error: {root / rel}: lacks 1 viewpoints of the annotations" in err
+    assert not (root / "observations" / "manifest.json").exists()
 
 
 def test_missing_annotations_are_one_line_naming_the_file_and_check_data(tmp_path, capsys):
@@ -182,10 +188,33 @@ def test_wrong_feature_width_is_named(tmp_path, capsys):
     assert main(["check-data", *args(root), *over]) == 1
     out = capsys.readouterr().out
     assert f"bad: grid_feats are {GRID} wide, model.grid_feat_dim is {2 * GRID}" in out
+    assert main(["import-features", *args(root), *over, "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert f"vit_b16_224_clip_patch.hdf5: grid_feats are {GRID} wide" in err
+    assert not (root / "observations" / "manifest.json").exists()
     # 768-d views are the ImageNet file, which this root does not hold: missing, named
     assert main(["check-data", *args(root), "--config.model.view_feat_dim=768"]) == 1
     out = capsys.readouterr().out
     assert "view features" in out and "pth_vit_base_patch16_224_imagenet.hdf5" in out
+
+
+def test_view_features_stored_as_byte_strings_are_refused(tmp_path, capsys):
+    root = write_authors_root(tmp_path / "d")
+    rel = root / "datasets/R2R/features/pth_vit_base_patch16_224_clip.hdf5"
+    with h5py.File(rel, "a") as f:  # every dataset rewritten as the text of its numbers
+        for k in list(f.keys()):
+            text = np.char.mod("%.4f", f[k][...]).astype("S8")
+            del f[k]
+            f.create_dataset(k, data=text)
+    assert main(["check-data", *args(root)]) == 1
+    out = capsys.readouterr().out
+    assert "holds |S8 values, not numbers" in out
+    assert main(["import-features", *args(root), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert "pth_vit_base_patch16_224_clip.hdf5" in err and "not numbers" in err
+    assert not (root / "observations" / "manifest.json").exists()
 
 
 def test_import_features_then_build_maps(authors_root, capsys):

@@ -26,7 +26,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from bevbert_jax import checksum, geometry, locks
+from bevbert_jax import checksum, fileio, geometry, locks
 from bevbert_jax.errors import DataError
 from bevbert_jax.features import render, skybox
 from bevbert_jax.features.encode import Encoder
@@ -195,38 +195,48 @@ def extract_features(
         step = _step_fn(view_enc, grid_enc, pano, sharding)
         bsz = batch_per_device * len(devices)
         counts = {"written": 0, "kept": len(done)}
-        with ArrayStoreWriter(target, fields, shard_size=shard_size, mode="a", attrs=attrs) as w:
-            todo = [it for it in mine if (it[0], it[1]) not in w]
-            counts["kept"] += len(mine) - len(todo)
-            if counts["kept"]:
-                say(f"{out}: {counts['kept']} viewpoints already extracted; {len(todo)} to go")
-            batches = [todo[i : i + bsz] for i in range(0, len(todo), bsz)]
-            bar = tqdm(
-                total=len(todo), desc="extract-features", unit="viewpoint", disable=not progress
-            )
-            with concurrent.futures.ThreadPoolExecutor(max_workers=4) as pool:
-                pending = [
-                    pool.map(lambda it: _read(scans_dir, source, it), b) for b in batches[:2]
-                ]
-                for i, b in enumerate(batches):
-                    loaded = list(pending.pop(0))
-                    if i + 2 < len(batches):
-                        pending.append(
-                            pool.map(lambda it: _read(scans_dir, source, it), batches[i + 2])
+        try:
+            with ArrayStoreWriter(
+                target, fields, shard_size=shard_size, mode="a", attrs=attrs
+            ) as w:
+                todo = [it for it in mine if (it[0], it[1]) not in w]
+                counts["kept"] += len(mine) - len(todo)
+                if counts["kept"]:
+                    say(f"{out}: {counts['kept']} viewpoints already extracted; {len(todo)} to go")
+                batches = [todo[i : i + bsz] for i in range(0, len(todo), bsz)]
+                bar = tqdm(
+                    total=len(todo), desc="extract-features", unit="viewpoint", disable=not progress
+                )
+                with concurrent.futures.ThreadPoolExecutor(max_workers=4) as pool:
+                    pending = [
+                        pool.map(lambda it: _read(scans_dir, source, it), b) for b in batches[:2]
+                    ]
+                    for i, b in enumerate(batches):
+                        loaded = list(pending.pop(0))
+                        if i + 2 < len(batches):
+                            pending.append(
+                                pool.map(lambda it: _read(scans_dir, source, it), batches[i + 2])
+                            )
+                        loaded += [loaded[-1]] * (bsz - len(loaded))  # pad the last batch
+                        f, d, r = (np.stack(x) for x in zip(*loaded))
+                        vf, gf, dep = jax.device_get(
+                            step(view_enc.params, grid_enc.params, f, d, r.astype(np.float32))
                         )
-                    loaded += [loaded[-1]] * (bsz - len(loaded))  # pad the last batch
-                    f, d, r = (np.stack(x) for x in zip(*loaded))
-                    vf, gf, dep = jax.device_get(
-                        step(view_enc.params, grid_enc.params, f, d, r.astype(np.float32))
-                    )
-                    for k, (scan, vp, _) in enumerate(b):
-                        row = dict(view_feats=vf[k], grid_feats=gf[k], depth=dep[k])
-                        if semantics is not None:
-                            row["semantics"] = semantics.get(scan, vp, ["semantics"])["semantics"]
-                        w.add(scan, vp, **row)
-                    counts["written"] += len(b)
-                    bar.update(len(b))
-            bar.close()
+                        for k, (scan, vp, _) in enumerate(b):
+                            row = dict(view_feats=vf[k], grid_feats=gf[k], depth=dep[k])
+                            if semantics is not None:
+                                row["semantics"] = semantics.get(scan, vp, ["semantics"])[
+                                    "semantics"
+                                ]
+                            w.add(scan, vp, **row)
+                        counts["written"] += len(b)
+                        bar.update(len(b))
+                bar.close()
+        except Exception as e:  # a full disk: the store stays incomplete, a rerun continues it
+            full = fileio.out_of_space(e, target, "the features", _row_bytes(fields) * len(mine))
+            if full is None:
+                raise
+            raise full from None
         if pn > 1:
             if barrier is None:
                 from jax.experimental import multihost_utils
@@ -237,6 +247,10 @@ def extract_features(
             if pi == 0:
                 merge_parts(out, fields, shard_size, attrs)
         return counts
+
+
+def _row_bytes(fields: dict) -> int:
+    return sum(int(np.prod(shape)) * np.dtype(dt).itemsize for shape, dt in fields.values())
 
 
 def merge_parts(out: Path, fields: dict, shard_size: int, attrs: dict) -> int:

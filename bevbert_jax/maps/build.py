@@ -570,7 +570,15 @@ def _build(config, out: Path, split, inputs, shard_size, overwrite, progress, ho
         complete=False,
     )
     _write_manifest(out, manifest)
-    _write_shards(out, config, inputs, plan, manifest, done, split, progress, hook)
+    try:
+        _write_shards(out, config, inputs, plan, manifest, done, split, progress, hook)
+    except Exception as e:
+        full = fileio.out_of_space(e, out, f"the {split} maps", _bytes_left(done, plan))
+        if full is None:
+            raise
+        for f in out.glob("*.tmp"):  # the shard being written: frees its space, never read
+            f.unlink(missing_ok=True)
+        raise full from None
     manifest["complete"] = True
     manifest["total_bytes"] = int(sum(s["bytes"] for s in done.values()))
     _write_manifest(out, manifest)
@@ -683,6 +691,16 @@ def _write_side_files(out: Path, config, plan: Plan, items, text, lengths) -> di
             fileio.write_npy(out / check.OBJ_TARGETS, targets)
         )
     return files
+
+
+def _bytes_left(done: dict, plan) -> int | None:
+    """The bytes the shards not yet written need, at the finished shards' bytes a record
+    (None before the first shard is finished)."""
+    recs = sum(int(s["num_records"]) for s in done.values())
+    if not recs:
+        return None
+    per = sum(int(s["bytes"]) for s in done.values()) / recs
+    return int(per * (len(plan.records) - recs))
 
 
 def _write_shards(out, config, inputs, plan, manifest, done, split, progress, hook) -> None:

@@ -173,7 +173,8 @@ class MapsDataset:
         shard = self._shards[k]
         reader = self._readers.get(k)
         if reader is None:
-            problem = check.shard_problem(self.directory, shard, full=False)
+            # the checksum once per shard and process: a flipped byte is refused, not trained on
+            problem = check.shard_problem(self.directory, shard)
             if problem:
                 raise self._damaged(shard["file"], problem)
             try:

@@ -69,6 +69,20 @@ def survey(cfg, *, with_test: bool = True) -> list[Row]:
             r.note = "bad: no {scan}_connectivity.json in it"
     rows.append(r)
 
+    ann_rows, wanted = _annotation_rows(cfg, graphs, with_test)
+    rows += ann_rows
+    rows += _observation_rows(cfg, wanted)
+    if batch.sizes(cfg)["O"]:
+        rows.append(objects_row(cfg))
+    if layout.dataset_of(cfg) == "reverie":
+        rows.append(_row(layout.bboxes(cfg)))
+    return rows
+
+
+def _annotation_rows(cfg, graphs, with_test: bool) -> tuple[list[Row], dict[str, set]]:
+    """The annotation files' rows, and every viewpoint of each scan they walk (the maps read
+    every viewpoint of a walked scan, not only the paths')."""
+    rows: list[Row] = []
     wanted: dict[str, set] = {}  # scan -> viewpoints the annotations walk or start at
     tests = ["test"] if with_test else []
     for split in splits_of(cfg) + [t for t in tests if t not in splits_of(cfg)]:
@@ -83,15 +97,40 @@ def survey(cfg, *, with_test: bool = True) -> list[Row]:
         if aug.found is not None:
             _look_at_annotations(r, aug, graphs, wanted)
         rows.append(r)
-
-    if graphs is not None:  # the maps read every viewpoint of a walked scan, not only the paths'
+    if graphs is not None:
         wanted = {s: set(graphs[s].ids) for s in wanted if s in graphs}
-    rows += _observation_rows(cfg, wanted)
-    if batch.sizes(cfg)["O"]:
-        rows.append(objects_row(cfg))
-    if layout.dataset_of(cfg) == "reverie":
-        rows.append(_row(layout.bboxes(cfg)))
-    return rows
+    return rows, wanted
+
+
+def walked_viewpoints(cfg) -> dict[str, set]:
+    """scan -> every viewpoint of the scans the config's annotations (the test split's too,
+    where present) walk: the viewpoints the features must cover."""
+    conn = layout.connectivity(cfg)
+    graphs = scenes.Scenes(conn.found) if conn.found is not None else None
+    return _annotation_rows(cfg, graphs, with_test=True)[1]
+
+
+def store_problem(store, need, wanted: dict, cfg) -> str:
+    """What makes an opened observation store unusable for ``cfg`` ('' when nothing): a
+    required field absent, a feature width other than the model's, viewpoints of ``wanted``
+    absent. Raises DataError where the store cannot be read."""
+    spec = store.fields
+    lacking = [f for f in need if f not in spec]
+    if lacking:
+        return f"no {', '.join(lacking)}"
+    widths = {
+        "view_feats": int(cfg.model.view_feat_dim),
+        "grid_feats": int(cfg.model.grid_feat_dim),
+    }
+    for f, want in widths.items():
+        if f in spec and (spec[f][0][-1] < want if f == "view_feats" else spec[f][0][-1] != want):
+            return f"{f} are {spec[f][0][-1]} wide, model.{f[:4]}_feat_dim is {want}"
+    keys = set(store.keys())
+    gaps = sorted((s, v) for s, vps in wanted.items() for v in vps if (s, v) not in keys)
+    if gaps:
+        s, v = gaps[0]
+        return f"lacks {len(gaps)} viewpoints of the annotations, e.g. {s}_{v}"
+    return ""
 
 
 def objects_row(cfg) -> Row:
@@ -162,28 +201,14 @@ def _store_row(r: Row, path: Path, need, wanted: dict, cfg, field: str | None = 
     try:
         store = observations.open_store(path, **({"field": field} if field else {}))
         spec = store.fields
-        keys = set(store.keys())
+        r.holds = f"{len(store.keys())} viewpoints; " + ", ".join(
+            f"{f} {list(s)} {str(d)}" for f, (s, d) in spec.items()
+        )
+        problem = store_problem(store, need, wanted, cfg)
     except DataError as e:
-        r.note = f"bad: {e}"
-        return r
-    shapes = ", ".join(f"{f} {list(s)} {str(d)}" for f, (s, d) in spec.items())
-    r.holds = f"{len(keys)} viewpoints; {shapes}"
-    lacking = [f for f in need if f not in spec]
-    if lacking:
-        r.note = f"bad: no {', '.join(lacking)}"
-        return r
-    widths = {
-        "view_feats": int(cfg.model.view_feat_dim),
-        "grid_feats": int(cfg.model.grid_feat_dim),
-    }
-    for f, want in widths.items():
-        if f in spec and (spec[f][0][-1] < want if f == "view_feats" else spec[f][0][-1] != want):
-            r.note = f"bad: {f} are {spec[f][0][-1]} wide, model.{f[:4]}_feat_dim is {want}"
-            return r
-    gaps = sorted((s, v) for s, vps in wanted.items() for v in vps if (s, v) not in keys)
-    if gaps:
-        s, v = gaps[0]
-        r.note = f"bad: lacks {len(gaps)} viewpoints of the annotations, e.g. {s}_{v}"
+        problem = str(e)
+    if problem:
+        r.note = f"bad: {problem}"
     return r
 
 

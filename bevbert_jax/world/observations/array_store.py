@@ -459,7 +459,10 @@ class ArrayStore(ObservationStore):
         if mm is None:
             p = _shard_file(self.directory, shard, field)
             rec = self._shard_meta.get(shard, {})
-            problem = checksum.check_file(p, rec.get("bytes", {}).get(field), None, full=False)
+            # the checksum once per shard file and process: a flipped byte is refused, not read
+            problem = checksum.check_file(
+                p, rec.get("bytes", {}).get(field), rec.get("sha256", {}).get(field)
+            )
             if problem:
                 raise DataError(
                     f"array store {self.directory}: shard file {p.name} is {problem}; {self.fix}"

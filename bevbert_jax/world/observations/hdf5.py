@@ -97,6 +97,11 @@ class H5Store(ObservationStore):
     def _convert(self, raw: np.ndarray, key: str) -> np.ndarray:
         f = self.field
         where = f"HDF5 store {self.file}: dataset {key}"
+        if raw.dtype.kind not in "fiub":  # byte strings or objects parse later, deep in a loader
+            raise DataError(
+                f"{where} holds {raw.dtype} values, not numbers; write the features as "
+                "float arrays (e.g. h5py create_dataset(key, data=np.float32 array))"
+            )
         if f == "view_feats":
             if raw.ndim != 2 or raw.shape[0] != 36:
                 raise DataError(

@@ -39,7 +39,6 @@ memory map.
 
 from __future__ import annotations
 
-import errno
 import json
 import logging
 import math
@@ -426,14 +425,9 @@ def _make(cfg, wc, out: Path, t0: float, workers, overwrite, progress, log) -> d
         fileio.fsync_dir(out.parent)
     except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)
-        if isinstance(e, OSError) and e.errno == errno.ENOSPC:
-            free = shutil.disk_usage(out.parent).free
-            raise DataError(
-                f"disk full while writing the world to {out}: it needs about "
-                f"{human_bytes(need)} and {human_bytes(free)} is free (the partial "
-                "world was removed); free some space or choose another --out, "
-                "then run make-world again"
-            ) from None
+        full = fileio.out_of_space(e, out, "the world (the partial world was removed)", need)
+        if full is not None:
+            raise full from None
         raise
     if log:
         c = manifest["counts"]
