@@ -14,6 +14,7 @@ import dataclasses
 import difflib
 import importlib.util
 import json
+import math
 import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -100,14 +101,17 @@ def parse_value(text: str, current: Any) -> Any:
                 f = float(text)
             except ValueError:
                 raise ConfigError(f"expected an integer, got {text!r}") from None
-            if f != int(f):
+            if not math.isfinite(f) or f != int(f):
                 raise ConfigError(f"expected an integer, got {text!r}") from None
             return int(f)
     if isinstance(current, float):
         try:
-            return float(text)
+            value = float(text)
         except ValueError:
             raise ConfigError(f"expected a number, got {text!r}") from None
+        if not math.isfinite(value):  # lr=inf or nan trains on NaNs from the first step
+            raise ConfigError(f"expected a finite number, got {text!r}")
+        return value
     if isinstance(current, str):
         return text
     if current is None or isinstance(current, (tuple, list, dict)):
