@@ -194,28 +194,22 @@ class Checkpoints:
             return False
         self._bytes = tree_bytes(state)
         fileio.check_room(self.directory, "a checkpoint", self._bytes)
-        return self._no_space_is_one_line(
-            self._mgr.save,
-            int(step),
-            force=True,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(state),
-                data=ocp.args.JsonSave(data_state),
-                config=ocp.args.JsonSave(self._config),
-            ),
-        )
+        with self._no_space_is_one_line():
+            return self._mgr.save(
+                int(step),
+                force=True,
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardSave(state),
+                    data=ocp.args.JsonSave(data_state),
+                    config=ocp.args.JsonSave(self._config),
+                ),
+            )
 
-    def _no_space_is_one_line(self, fn, *args, **kw):
-        """``fn(*args, **kw)``; a full disk there (or in an earlier asynchronous save, which
-        orbax reports at the next call) is :func:`fileio.out_of_space`'s line. orbax never
-        lists the unfinished step, so a later run resumes from the last finished one."""
-        try:
-            return fn(*args, **kw)
-        except Exception as e:
-            full = fileio.out_of_space(e, self.directory, "a checkpoint", self._bytes)
-            if full is None:
-                raise
-            raise full from None
+    def _no_space_is_one_line(self):
+        """A full disk in a save (or in an earlier asynchronous one, which orbax reports at the
+        next call) as one line; orbax never lists the unfinished step, so a later run
+        resumes from the last finished one."""
+        return fileio.no_space_is_one_line(self.directory, "a checkpoint", lambda: self._bytes)
 
     def _step(self, step: int | None) -> int:
         steps = self.all_steps()
@@ -278,7 +272,8 @@ class Checkpoints:
 
     def wait_until_finished(self) -> None:
         """Blocks until every started save is on disk."""
-        self._no_space_is_one_line(self._mgr.wait_until_finished)
+        with self._no_space_is_one_line():
+            self._mgr.wait_until_finished()
 
     def close(self) -> None:
         """Waits for pending saves and releases the manager."""
@@ -619,7 +614,8 @@ def export(
         old = out.with_name(f".{out.name}.export-old")
         for stale in (tmp, old):  # left by an interrupted export: names only export uses
             shutil.rmtree(stale, ignore_errors=True)
-        fileio.check_room(out.parent, f"the export {out.name}", tree_bytes(params))
+        what, need = f"the export {out.name}", tree_bytes(params)
+        fileio.check_room(out.parent, what, need)
         tmp.mkdir(parents=True)
         # an export is written by the one process that calls it (in a multi-host run, process 0 with
         # gather_params' host copy): orbax must not wait at barriers for the others
@@ -627,7 +623,8 @@ def export(
         alone = ocp.options.MultiprocessingOptions(
             primary_host=me, active_processes={me}, barrier_sync_key_prefix=f"export{me}"
         )
-        try:
+        half = lambda: shutil.rmtree(tmp, ignore_errors=True)  # noqa: E731 (frees its space)
+        with fileio.no_space_is_one_line(out.parent, what, need, half):
             with ocp.StandardCheckpointer(multiprocessing_options=alone) as ckptr:
                 ckptr.save(tmp / PARAMS_DIR, params)
                 ckptr.wait_until_finished()
@@ -635,12 +632,6 @@ def export(
                 tmp / CONFIG_FILE, _json_roundtrip(config, "the config"), indent=2, sort_keys=True
             )
             fileio.write_json(tmp / MANIFEST_FILE, manifest, indent=2)  # last: marks it complete
-        except Exception as e:
-            full = fileio.out_of_space(e, out.parent, f"the export {out.name}", tree_bytes(params))
-            if full is None:
-                raise
-            shutil.rmtree(tmp, ignore_errors=True)  # our own half: frees its space
-            raise full from None
         if out.exists():
             if any(out.iterdir()):
                 os.replace(out, old)

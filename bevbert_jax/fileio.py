@@ -7,6 +7,7 @@ rename it over ``NAME``, then fsync the folder so the rename itself survives a c
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -123,6 +124,27 @@ def out_of_space(
     where = Path(folder).absolute()
     need = f"it needs about {human_bytes(needed)}, " if needed else ""
     return _no_room(f"{reason} while writing {what} to {where}: {need}{_free(where)} is free")
+
+
+@contextlib.contextmanager
+def no_space_is_one_line(
+    folder: str | os.PathLike,
+    what: str,
+    needed: int | Callable[[], int | None] | None = None,
+    cleanup: Callable[[], None] | None = None,
+):
+    """Turns a full disk inside the block into :func:`out_of_space`'s DataError (``needed``:
+    bytes, or a function giving them at that point), after ``cleanup`` (removing the write's own
+    half, to free its space); any other error passes unchanged."""
+    try:
+        yield
+    except Exception as e:
+        full = out_of_space(e, folder, what, needed() if callable(needed) else needed)
+        if full is None:
+            raise
+        if cleanup is not None:
+            cleanup()
+        raise full from None
 
 
 def check_room(folder: str | os.PathLike, what: str, needed: int) -> None:

@@ -15,7 +15,6 @@ from collections.abc import Callable
 from pathlib import Path
 
 import jax
-import numpy as np
 from jax.experimental import multihost_utils
 
 from bevbert_jax import config_lib, fileio, locks
@@ -181,30 +180,21 @@ def import_features(
                     "nothing to convert"
                 )
                 return out
+        need = observations.viewpoint_bytes(store.fields) * len(store.keys())
         try:
-            done = observations.copy_store(store, out, shard_size=shard_size, progress=progress)
+            with fileio.no_space_is_one_line(out, "the observation store", need):
+                done = observations.copy_store(store, out, shard_size=shard_size, progress=progress)
         except PermissionError as e:
             raise DataError(
                 f"cannot write the observation store {out} ({e.strerror}); convert "
                 "elsewhere: bevbert-jax import-features --observations DIR, then "
                 "--config.data.observations=DIR"
             ) from None
-        except Exception as e:  # a full disk: the store stays incomplete, a rerun continues it
-            full = fileio.out_of_space(e, out, "the observation store", _store_bytes(store))
-            if full is None:
-                raise
-            raise full from None
         say(
             f"{out}: {len(done)} viewpoints of {', '.join(found)} "
             f"from {', '.join(p.name for p in found.values())}"
         )
         return out
-
-
-def _store_bytes(store) -> int:
-    """The bytes of every viewpoint of ``store``'s fields, as stored."""
-    row = sum(int(np.prod(shape)) * np.dtype(dt).itemsize for shape, dt in store.fields.values())
-    return row * len(store.keys())
 
 
 def _check_feature_files(cfg, found: dict) -> None:

@@ -414,3 +414,19 @@ def test_config_modules_import_one_way():
                 mod = node.module.removeprefix("bevbert_jax").lstrip(".")
                 found |= {f"{mod}.{a.name}".lstrip(".") for a in node.names} | {mod}
         assert not found & set(order[i + 1 :]), (name, sorted(found & set(order[i + 1 :])))
+
+
+@pytest.mark.parametrize(
+    "override, needle",
+    [
+        ("optim.lr=inf", "expected a finite number, got 'inf'"),
+        ("optim.lr=nan", "expected a finite number, got 'nan'"),
+        ("optim.lr=-1e999", "expected a finite number"),
+        ("batch_size=1e999", "expected an integer, got '1e999'"),
+        ("batch_size=nan", "expected an integer, got 'nan'"),
+    ],
+)
+def test_non_finite_numbers_are_refused(override, needle):
+    with pytest.raises(ConfigError, match=needle):
+        config_lib.load_config("synthetic", [override])
+    assert float(config_lib.load_config("synthetic", ["optim.lr=2.5e-4"]).optim.lr) == 2.5e-4

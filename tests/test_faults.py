@@ -323,3 +323,22 @@ def _flat(tree) -> dict:
     from flax import traverse_util
 
     return traverse_util.flatten_dict(tree, sep="/")
+
+
+@pytest.mark.slow
+def test_two_pretrain_runs_on_one_workdir_one_is_refused_the_other_unharmed(tmp_path):
+    from bevbert_jax import testing
+
+    over = [*testing.TINY_WORLD, *PRETRAIN, f"data.root={tmp_path / 'world'}"]
+    w = tmp_path / "run"
+    argv = [sys.executable, "-m", "bevbert_jax.main", "pretrain", "--config", "tiny"]
+    argv += ["--workdir", str(w), *_flags(over)]
+    ps = [subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)]
+    ps.append(subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    outs = [p.communicate(timeout=900) for p in ps]
+    codes = sorted(p.returncode for p in ps)
+    assert codes == [0, 2], outs
+    err = next(e for p, (_, e) in zip(ps, outs) if p.returncode == 2).strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err and str(w) in err
+    steps = sorted(int(p.name) for p in (w / "checkpoints").iterdir() if p.name.isdigit())
+    assert steps[-1] == 8 and not list((w / "checkpoints").glob("*tmp*"))

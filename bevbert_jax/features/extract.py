@@ -31,7 +31,12 @@ from bevbert_jax.errors import DataError
 from bevbert_jax.features import render, skybox
 from bevbert_jax.features.encode import Encoder
 from bevbert_jax.world import scenes
-from bevbert_jax.world.observations import ArrayStore, ArrayStoreWriter, ObservationStore
+from bevbert_jax.world.observations import (
+    ArrayStore,
+    ArrayStoreWriter,
+    ObservationStore,
+    viewpoint_bytes,
+)
 
 Key = tuple[str, str]
 
@@ -195,7 +200,9 @@ def extract_features(
         step = _step_fn(view_enc, grid_enc, pano, sharding)
         bsz = batch_per_device * len(devices)
         counts = {"written": 0, "kept": len(done)}
-        try:
+        need = viewpoint_bytes(fields) * len(mine)
+        # a full disk: the store stays incomplete, a rerun continues it
+        with fileio.no_space_is_one_line(target, "the features", need):
             with ArrayStoreWriter(
                 target, fields, shard_size=shard_size, mode="a", attrs=attrs
             ) as w:
@@ -232,11 +239,6 @@ def extract_features(
                         counts["written"] += len(b)
                         bar.update(len(b))
                 bar.close()
-        except Exception as e:  # a full disk: the store stays incomplete, a rerun continues it
-            full = fileio.out_of_space(e, target, "the features", _row_bytes(fields) * len(mine))
-            if full is None:
-                raise
-            raise full from None
         if pn > 1:
             if barrier is None:
                 from jax.experimental import multihost_utils
@@ -247,10 +249,6 @@ def extract_features(
             if pi == 0:
                 merge_parts(out, fields, shard_size, attrs)
         return counts
-
-
-def _row_bytes(fields: dict) -> int:
-    return sum(int(np.prod(shape)) * np.dtype(dt).itemsize for shape, dt in fields.values())
 
 
 def merge_parts(out: Path, fields: dict, shard_size: int, attrs: dict) -> int:

@@ -570,15 +570,14 @@ def _build(config, out: Path, split, inputs, shard_size, overwrite, progress, ho
         complete=False,
     )
     _write_manifest(out, manifest)
-    try:
-        _write_shards(out, config, inputs, plan, manifest, done, split, progress, hook)
-    except Exception as e:
-        full = fileio.out_of_space(e, out, f"the {split} maps", _bytes_left(done, plan))
-        if full is None:
-            raise
-        for f in out.glob("*.tmp"):  # the shard being written: frees its space, never read
+
+    def drop_tmp():  # the shard being written: frees its space, never read
+        for f in out.glob("*.tmp"):
             f.unlink(missing_ok=True)
-        raise full from None
+
+    left = lambda: _bytes_left(done, plan)  # noqa: E731 (what the unwritten shards need)
+    with fileio.no_space_is_one_line(out, f"the {split} maps", left, drop_tmp):
+        _write_shards(out, config, inputs, plan, manifest, done, split, progress, hook)
     manifest["complete"] = True
     manifest["total_bytes"] = int(sum(s["bytes"] for s in done.values()))
     _write_manifest(out, manifest)

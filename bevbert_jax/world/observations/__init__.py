@@ -45,7 +45,11 @@ The authors' HDF5 layouts (MarSaKi/VLN-BEVBert ``precompute_features/*.py`` writ
   same 40-class targets up to the order of the labels (misc is our label 39, their label 0).
 """
 
-from bevbert_jax.world.observations.array_store import ArrayStore, ArrayStoreWriter
+from bevbert_jax.world.observations.array_store import (
+    ArrayStore,
+    ArrayStoreWriter,
+    viewpoint_bytes,
+)
 from bevbert_jax.world.observations.base import (
     DEFAULT_DTYPES,
     DEPTH_SCALE,
@@ -68,5 +72,6 @@ __all__ = [
     "ObservationStore",
     "copy_store",
     "open_store",
+    "viewpoint_bytes",
     "write_authors_files",
 ]

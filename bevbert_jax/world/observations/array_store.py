@@ -34,6 +34,11 @@ def _row_bytes(shape: tuple[int, ...], dtype: np.dtype) -> int:
     return int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
 
 
+def viewpoint_bytes(fields) -> int:
+    """The bytes one viewpoint of ``fields`` (``{name: (shape, dtype)}``) takes in a store."""
+    return sum(_row_bytes(tuple(shape), np.dtype(dt)) for shape, dt in fields.values())
+
+
 def _npy_header(shape: tuple[int, ...], dtype: np.dtype) -> bytes:
     """The ``.npy`` (version 1.0) header of a C-ordered array (what ``np.save`` writes)."""
     buf = io.BytesIO()
