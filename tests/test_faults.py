@@ -342,3 +342,45 @@ def test_two_pretrain_runs_on_one_workdir_one_is_refused_the_other_unharmed(tmp_
     assert len(err.splitlines()) == 1 and "Traceback" not in err and str(w) in err
     steps = sorted(int(p.name) for p in (w / "checkpoints").iterdir() if p.name.isdigit())
     assert steps[-1] == 8 and not list((w / "checkpoints").glob("*tmp*"))
+
+
+@pytest.mark.slow
+def test_finetune_killed_after_a_checkpoint_resumes_to_the_same_parameters(tmp_path):
+    """kill -9 of a fine-tuning run between its checkpoints: the rerun resumes from the last
+    finished one and ends with the parameters of a run never interrupted."""
+    import numpy as np
+
+    from bevbert_jax import testing
+    from bevbert_jax.checkpoint import Checkpoints, checkpoint_dir
+
+    over = [
+        *testing.TINY_WORLD,
+        f"data.root={tmp_path / 'world'}",
+        "log.progress=False",
+        "batch_size=8",
+        "eval.splits=('val_unseen',)",
+        "agent.eval_episodes=4",
+        "ckpt.init=",
+        "schedule.total_steps=4",
+        "ckpt.every=1",
+        "eval.every=100",
+    ]
+
+    def args(w):
+        return ["finetune", "--config", "configs/tiny.py", "--workdir", str(w), *_flags(over)]
+
+    _run(args(tmp_path / "whole"))
+    ck = checkpoint_dir(tmp_path / "killed")
+
+    def after_two() -> bool:
+        return (ck / "2").is_dir() and not any(ck.glob("*orbax-checkpoint-tmp*"))
+
+    assert _run(args(tmp_path / "killed"), kill_when=after_two)
+    _run(args(tmp_path / "killed"))
+    with Checkpoints(ck) as a, Checkpoints(checkpoint_dir(tmp_path / "whole")) as b:
+        (got, s1), (want, s2) = a.restore_params(), b.restore_params()
+    assert s1 == s2 == 4
+    flat_got, flat_want = _flat(got), _flat(want)
+    assert flat_got.keys() == flat_want.keys()
+    for k in flat_want:
+        np.testing.assert_allclose(flat_got[k], flat_want[k], rtol=1e-5, atol=1e-7, err_msg=k)
