@@ -232,3 +232,35 @@ def test_preprocess_resizes_as_pil_and_crops_as_torchvision():
     err = np.abs(got - ref) * np.asarray(cfg.std) * 255.0  # in 8-bit levels
     assert got.shape == (224, 224, 3)
     assert np.median(err) <= 1.0 and np.quantile(err, 0.99) <= 3.0
+
+
+@pytest.mark.slow
+def test_extract_features_killed_mid_shard_resumes_to_the_same_store(extracted, tmp_path):
+    """kill -9 while a shard is being written (one finished, the next's ``.partial`` there):
+    the rerun's store holds the shard files of an uninterrupted extraction, byte for byte."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    argv = extracted[2]
+    i = argv.index("--observations") + 1
+
+    def cmd(out):
+        return [sys.executable, "-m", "bevbert_jax.main", *argv[:i], str(out), *argv[i + 1 :]]
+
+    more = ["--shard-size", "2"]
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    assert subprocess.run([*cmd(whole), *more], capture_output=True).returncode == 0
+    p = subprocess.Popen([*cmd(killed), *more], stdout=subprocess.DEVNULL)
+    while p.poll() is None:
+        if list(killed.glob("shard-00001.*.npy")) and list(killed.glob("*.partial")):
+            p.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.001)
+    assert p.wait() == -signal.SIGKILL, "the extraction ended before it could be killed"
+    assert subprocess.run([*cmd(killed), *more], capture_output=True).returncode == 0
+    files = sorted(f.name for f in whole.glob("shard-*.npy"))
+    assert files == sorted(f.name for f in killed.glob("shard-*.npy")) and len(files) >= 8
+    for name in files:
+        assert (killed / name).read_bytes() == (whole / name).read_bytes(), name
