@@ -85,3 +85,42 @@ def shared_path(*parts: str) -> Path:
 def shared_data():
     """Callable fixture: ``shared_data('R2R', 'R2R_train.json')`` -> Path or skip."""
     return shared_path
+
+
+def run_cli(args: list[str], kill_when=None) -> bool:
+    """Runs ``bevbert-jax ARGS`` in a process; with ``kill_when`` (a predicate polled every
+    millisecond) SIGKILLs it as soon as that holds. Returns whether it was killed (a run not
+    killed must succeed). The fault tests' kill -9 at a chosen point of a write."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    p = subprocess.Popen(
+        [sys.executable, "-m", "bevbert_jax.main", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    while kill_when is not None and p.poll() is None:
+        if kill_when():
+            p.send_signal(signal.SIGKILL)
+            return p.wait() == -signal.SIGKILL  # not when it ended on its own just before
+        time.sleep(0.001)
+    _, err = p.communicate(timeout=600)
+    assert p.returncode == 0, err
+    return False
+
+
+def mid_shard(store: Path) -> bool:
+    """An array store being written past its first shard: shard 1 committed, the next one's
+    ``.partial`` files there (the kill point of the store writers' kill tests)."""
+    return bool(list(store.glob("shard-00001.*.npy")) and list(store.glob("*.partial")))
+
+
+def assert_same_shards(got: Path, want: Path) -> None:
+    """Every shard file of the array store ``want`` is in ``got``, byte for byte, and no other."""
+    names = sorted(f.name for f in want.glob("shard-*.npy"))
+    assert names == sorted(f.name for f in got.glob("shard-*.npy")) and len(names) >= 8
+    for name in names:
+        assert (got / name).read_bytes() == (want / name).read_bytes(), name

@@ -10,36 +10,21 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import signal
+import shutil
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import pytest
+from conftest import run_cli
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_data_safety import ONE, build_maps_args
 
 from bevbert_jax import config_lib
 from bevbert_jax.main import build_parser, main
 
-ONE = [
-    "world.train_houses=1",
-    "world.val_seen_houses=0",
-    "world.val_unseen_houses=0",
-    "world.rooms_min=3",
-    "world.rooms_max=5",
-    "world.paths_per_house=3",
-    "world.val_paths_per_house=1",
-    "world.reverie_paths_per_house=1",
-    "world.reverie_val_paths_per_house=0",
-    "world.instructions_per_path=1",
-    "world.val_instructions_per_path=1",
-    "model.grid_feat_dim=16",
-    "model.view_feat_dim=8",
-    "maps.max_cands=16",
-]
 FAST = settings(
     max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
@@ -140,93 +125,53 @@ def test_an_unknown_key_is_one_line_and_writes_nothing(command, key, capsys):
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     root = tmp_path_factory.mktemp("faults") / "world"
-    assert main(["make-world", "--world", str(root), "--no-progress", *_over()]) == 0
+    assert main(["make-world", "--world", str(root), "--no-progress", *_flags(ONE)]) == 0
     return root
 
 
-def _over(*extra: str) -> list[str]:
-    return [f"--config.{o}" for o in (*ONE, *extra)]
-
-
-def _build_maps(world: Path, maps: Path) -> list[str]:
-    return [
-        "build-maps",
-        "--config",
-        "synthetic",
-        "--maps",
-        str(maps),
-        "--split",
-        "train",
-        "--no-progress",
-        *_over(f"data.root={world}"),
-    ]
+@contextlib.contextmanager
+def _cut(path: Path, fraction: float):
+    """``path`` cut to ``fraction`` of its bytes inside the block, whole again after it."""
+    whole = path.read_bytes()
+    try:
+        path.write_bytes(whole[: int(len(whole) * fraction)])
+        yield
+    finally:
+        path.write_bytes(whole)
 
 
 @FAST
 @given(cut=st.floats(min_value=0.0, max_value=0.98))
 def test_a_cut_annotation_file_is_one_line_naming_it(world, cut, capsys):
-    ann = world / "R2R" / "R2R_train.json"
-    whole = ann.read_bytes()
-    try:
-        ann.write_bytes(whole[: int(len(whole) * cut)])
-        with tempfile.TemporaryDirectory() as d:
-            assert main(_build_maps(world, Path(d) / "maps")) == 2
-            err = _one_line(capsys)
-            assert "R2R_train.json" in err
-            assert not (Path(d) / "maps" / "train" / "manifest.json").exists()
-    finally:
-        ann.write_bytes(whole)
+    with _cut(world / "R2R" / "R2R_train.json", cut), tempfile.TemporaryDirectory() as d:
+        assert main(build_maps_args(world, Path(d) / "maps")) == 2
+        err = _one_line(capsys)
+        assert "R2R_train.json" in err
+        assert not (Path(d) / "maps" / "train" / "manifest.json").exists()
 
 
 @pytest.fixture(scope="module")
 def maps(world):
     out = world.parent / "maps"
-    assert main(_build_maps(world, out)) == 0
+    assert main(build_maps_args(world, out)) == 0
     return out
 
 
 @FAST
 @given(cut=st.floats(min_value=0.0, max_value=0.98))
 def test_a_cut_maps_manifest_is_refused_by_every_reader(maps, cut, capsys):
-    manifest = maps / "train" / "manifest.json"
-    whole = manifest.read_bytes()
-    try:
-        manifest.write_bytes(whole[: int(len(whole) * cut)])
-        with tempfile.TemporaryDirectory() as d:
-            png = Path(d) / "m.png"
-            show = ["show-map", "--maps", str(maps), "--split", "train", "--out", str(png)]
-            capsys.readouterr()
-            assert main(show) == 2
-            err = _one_line(capsys)
-            assert "manifest.json" in err and not png.exists()
+    with _cut(maps / "train" / "manifest.json", cut), tempfile.TemporaryDirectory() as d:
+        png = Path(d) / "m.png"
+        show = ["show-map", "--maps", str(maps), "--split", "train", "--out", str(png)]
+        capsys.readouterr()
+        assert main(show) == 2
+        err = _one_line(capsys)
+        assert "manifest.json" in err and not png.exists()
         assert main(["verify", str(maps)]) != 0
         assert "Traceback" not in capsys.readouterr().err
-    finally:
-        manifest.write_bytes(whole)
 
 
 # ---- kill -9 at a random point: the rerun equals an uninterrupted run -----------------------
-def _run(args: list[str], kill_when=None) -> bool:
-    """Runs ``bevbert-jax ARGS`` in a process; with ``kill_when`` (a predicate polled every
-    millisecond) SIGKILLs it as soon as that holds. Returns whether it was killed (a run not
-    killed must succeed)."""
-    p = subprocess.Popen(
-        [sys.executable, "-m", "bevbert_jax.main", *args],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    while kill_when is not None and p.poll() is None:
-        if kill_when():
-            p.send_signal(signal.SIGKILL)
-            p.wait()
-            return True
-        time.sleep(0.001)
-    _, err = p.communicate(timeout=600)
-    assert p.returncode == 0, err
-    return False
-
-
 def _files(folder: Path) -> dict[str, bytes]:
     return {
         str(p.relative_to(folder)): p.read_bytes()
@@ -242,7 +187,7 @@ def test_build_maps_killed_mid_build_resumes_to_the_same_shards(world, tmp_path,
     finished; -1: while the side files are), the rerun finishes the build with every file
     equal to an uninterrupted one's."""
     whole, killed = tmp_path / "whole", tmp_path / "killed"
-    _run([*_build_maps(world, whole), "--shard-size", "1"])
+    run_cli([*build_maps_args(world, whole), "--shard-size", "1"])
     train = killed / "train"
 
     def mid_write() -> bool:
@@ -251,11 +196,17 @@ def test_build_maps_killed_mid_build_resumes_to_the_same_shards(world, tmp_path,
         done = len(list(train.glob("records-*.array_record")))
         return done >= after and any(train.glob("records-*.tmp"))
 
-    assert _run([*_build_maps(world, killed), "--shard-size", "1"], kill_when=mid_write)
+    # the side files take milliseconds: a loaded box may finish them before the kill lands
+    for _ in range(5):
+        shutil.rmtree(killed, ignore_errors=True)
+        if run_cli([*build_maps_args(world, killed), "--shard-size", "1"], kill_when=mid_write):
+            break
+    else:
+        raise AssertionError("build-maps finished before it could be killed, 5 times")
     manifest = train / "manifest.json"
     assert not manifest.exists() or not json.loads(manifest.read_text())["complete"]
     assert main(["verify", str(killed)]) != 0  # nothing half-written passes for complete
-    _run([*_build_maps(world, killed), "--shard-size", "1"])
+    run_cli([*build_maps_args(world, killed), "--shard-size", "1"])
     assert _files(train) == _files(whole / "train")
     assert json.loads(manifest.read_text())["complete"]
 
@@ -292,7 +243,7 @@ def test_pretrain_killed_anywhere_resumes_to_the_same_parameters(tmp_path, durin
     def args(w):
         return ["pretrain", "--config", "tiny", "--workdir", str(w), *_flags(over)]
 
-    _run(args(tmp_path / "whole"))  # makes the world and its maps too
+    run_cli(args(tmp_path / "whole"))  # makes the world and its maps too
     ck = tmp_path / "killed" / "checkpoints"
 
     def finished() -> list[int]:
@@ -303,9 +254,9 @@ def test_pretrain_killed_anywhere_resumes_to_the_same_parameters(tmp_path, durin
             return any(ck.glob("*orbax-checkpoint-tmp*")) and 2 in finished()
         return 4 in finished() and not any(ck.glob("*orbax-checkpoint-tmp*"))
 
-    assert _run(args(tmp_path / "killed"), kill_when=now)
+    assert run_cli(args(tmp_path / "killed"), kill_when=now)
     assert 8 not in finished()
-    _run(args(tmp_path / "killed"))
+    run_cli(args(tmp_path / "killed"))
     got, _, m1 = load_export(tmp_path / "killed" / "best")
     want, _, m2 = load_export(tmp_path / "whole" / "best")
     assert m1["step"] == m2["step"] == 8
@@ -369,14 +320,14 @@ def test_finetune_killed_after_a_checkpoint_resumes_to_the_same_parameters(tmp_p
     def args(w):
         return ["finetune", "--config", "configs/tiny.py", "--workdir", str(w), *_flags(over)]
 
-    _run(args(tmp_path / "whole"))
+    run_cli(args(tmp_path / "whole"))
     ck = checkpoint_dir(tmp_path / "killed")
 
     def after_two() -> bool:
         return (ck / "2").is_dir() and not any(ck.glob("*orbax-checkpoint-tmp*"))
 
-    assert _run(args(tmp_path / "killed"), kill_when=after_two)
-    _run(args(tmp_path / "killed"))
+    assert run_cli(args(tmp_path / "killed"), kill_when=after_two)
+    run_cli(args(tmp_path / "killed"))
     with Checkpoints(ck) as a, Checkpoints(checkpoint_dir(tmp_path / "whole")) as b:
         (got, s1), (want, s2) = a.restore_params(), b.restore_params()
     assert s1 == s2 == 4

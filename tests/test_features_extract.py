@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import assert_same_shards, mid_shard, run_cli
 
 from bevbert_jax import config_lib, testing
 from bevbert_jax import main as cli
@@ -238,29 +239,14 @@ def test_preprocess_resizes_as_pil_and_crops_as_torchvision():
 def test_extract_features_killed_mid_shard_resumes_to_the_same_store(extracted, tmp_path):
     """kill -9 while a shard is being written (one finished, the next's ``.partial`` there):
     the rerun's store holds the shard files of an uninterrupted extraction, byte for byte."""
-    import signal
-    import subprocess
-    import sys
-    import time
-
     argv = extracted[2]
     i = argv.index("--observations") + 1
 
     def cmd(out):
-        return [sys.executable, "-m", "bevbert_jax.main", *argv[:i], str(out), *argv[i + 1 :]]
+        return [*argv[:i], str(out), *argv[i + 1 :], "--shard-size", "2"]
 
-    more = ["--shard-size", "2"]
     whole, killed = tmp_path / "whole", tmp_path / "killed"
-    assert subprocess.run([*cmd(whole), *more], capture_output=True).returncode == 0
-    p = subprocess.Popen([*cmd(killed), *more], stdout=subprocess.DEVNULL)
-    while p.poll() is None:
-        if list(killed.glob("shard-00001.*.npy")) and list(killed.glob("*.partial")):
-            p.send_signal(signal.SIGKILL)
-            break
-        time.sleep(0.001)
-    assert p.wait() == -signal.SIGKILL, "the extraction ended before it could be killed"
-    assert subprocess.run([*cmd(killed), *more], capture_output=True).returncode == 0
-    files = sorted(f.name for f in whole.glob("shard-*.npy"))
-    assert files == sorted(f.name for f in killed.glob("shard-*.npy")) and len(files) >= 8
-    for name in files:
-        assert (killed / name).read_bytes() == (whole / name).read_bytes(), name
+    run_cli(cmd(whole))
+    assert run_cli(cmd(killed), kill_when=lambda: mid_shard(killed)), "it ended unkilled"
+    run_cli(cmd(killed))
+    assert_same_shards(killed, whole)

@@ -15,7 +15,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from conftest import shared_path
+from conftest import assert_same_shards, mid_shard, run_cli, shared_path
 
 from bevbert_jax.main import main
 from bevbert_jax.world import layout
@@ -371,28 +371,15 @@ def test_prevalent_augmentation_is_appended_to_the_training_split(tmp_path):
 def test_import_features_killed_mid_shard_resumes_to_the_same_store(tmp_path):
     """kill -9 while a shard is being written (its ``.partial`` files there, one shard
     finished): the rerun completes a store whose shard files equal an uninterrupted run's."""
-    import signal
-    import subprocess
-    import sys
-    import time
-
     root = write_authors_root(tmp_path / "d")
-    cmd = [sys.executable, "-m", "bevbert_jax.main", "import-features", *args(root)]
-    cmd += ["--no-progress", "--shard-size", "16"]
     whole, killed = tmp_path / "whole", tmp_path / "killed"
-    assert subprocess.run([*cmd, "--observations", str(whole)], capture_output=True).returncode == 0
-    p = subprocess.Popen([*cmd, "--observations", str(killed)], stdout=subprocess.DEVNULL)
-    while p.poll() is None:
-        if list(killed.glob("shard-00001.*.npy")) and list(killed.glob("*.partial")):
-            p.send_signal(signal.SIGKILL)
-            break
-        time.sleep(0.001)
-    assert p.wait() == -signal.SIGKILL, "the import ended before it could be killed mid-shard"
+
+    def cmd(out):
+        return ["import-features", *args(root), "--no-progress", "--shard-size", "16",
+                "--observations", str(out)]  # fmt: skip
+
+    run_cli(cmd(whole))
+    assert run_cli(cmd(killed), kill_when=lambda: mid_shard(killed)), "it ended unkilled"
     assert not json.loads((killed / "manifest.json").read_text()).get("complete")
-    assert (
-        subprocess.run([*cmd, "--observations", str(killed)], capture_output=True).returncode == 0
-    )
-    files = sorted(f.name for f in whole.glob("shard-*.npy"))
-    assert files == sorted(f.name for f in killed.glob("shard-*.npy")) and len(files) > 8
-    for name in files:
-        assert (killed / name).read_bytes() == (whole / name).read_bytes(), name
+    run_cli(cmd(killed))
+    assert_same_shards(killed, whole)

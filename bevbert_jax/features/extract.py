@@ -162,7 +162,6 @@ def extract_features(
     ``barrier`` (default: every process reaching it) process 0 moves the parts' shards into
     ``out``.
     """
-    from tqdm import tqdm
 
     if grid_enc.cfg.grid != geometry.GRID:
         raise DataError(
@@ -194,11 +193,6 @@ def extract_features(
             done = set(ArrayStore(out, allow_incomplete=True).keys())
         mine = [it for it in items if (it[0], it[1]) not in done][pi::pn]
         target = out if pn == 1 else out / f"{PART}{pi:03d}-of-{pn:03d}"
-        devices = jax.local_devices()
-        mesh = jax.sharding.Mesh(np.array(devices), ("data",))
-        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
-        step = _step_fn(view_enc, grid_enc, pano, sharding)
-        bsz = batch_per_device * len(devices)
         counts = {"written": 0, "kept": len(done)}
         need = viewpoint_bytes(fields) * len(mine)
         # a full disk: the store stays incomplete, a rerun continues it
@@ -210,35 +204,10 @@ def extract_features(
                 counts["kept"] += len(mine) - len(todo)
                 if counts["kept"]:
                     say(f"{out}: {counts['kept']} viewpoints already extracted; {len(todo)} to go")
-                batches = [todo[i : i + bsz] for i in range(0, len(todo), bsz)]
-                bar = tqdm(
-                    total=len(todo), desc="extract-features", unit="viewpoint", disable=not progress
-                )
-                with concurrent.futures.ThreadPoolExecutor(max_workers=4) as pool:
-                    pending = [
-                        pool.map(lambda it: _read(scans_dir, source, it), b) for b in batches[:2]
-                    ]
-                    for i, b in enumerate(batches):
-                        loaded = list(pending.pop(0))
-                        if i + 2 < len(batches):
-                            pending.append(
-                                pool.map(lambda it: _read(scans_dir, source, it), batches[i + 2])
-                            )
-                        loaded += [loaded[-1]] * (bsz - len(loaded))  # pad the last batch
-                        f, d, r = (np.stack(x) for x in zip(*loaded))
-                        vf, gf, dep = jax.device_get(
-                            step(view_enc.params, grid_enc.params, f, d, r.astype(np.float32))
-                        )
-                        for k, (scan, vp, _) in enumerate(b):
-                            row = dict(view_feats=vf[k], grid_feats=gf[k], depth=dep[k])
-                            if semantics is not None:
-                                row["semantics"] = semantics.get(scan, vp, ["semantics"])[
-                                    "semantics"
-                                ]
-                            w.add(scan, vp, **row)
-                        counts["written"] += len(b)
-                        bar.update(len(b))
-                bar.close()
+                counts["written"] = _write_features(
+                    w, todo, scans_dir, source, view_enc, grid_enc, pano, semantics,
+                    batch_per_device, progress,
+                )  # fmt: skip
         if pn > 1:
             if barrier is None:
                 from jax.experimental import multihost_utils
@@ -249,6 +218,43 @@ def extract_features(
             if pi == 0:
                 merge_parts(out, fields, shard_size, attrs)
         return counts
+
+
+def _write_features(
+    w, todo, scans_dir, source, view_enc, grid_enc, pano, semantics, batch_per_device, progress
+) -> int:
+    """Encodes ``todo``'s viewpoints on the local devices in batches (reading two batches
+    ahead) into the store writer ``w``; returns how many it wrote."""
+    from tqdm import tqdm
+
+    devices = jax.local_devices()
+    mesh = jax.sharding.Mesh(np.array(devices), ("data",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+    step = _step_fn(view_enc, grid_enc, pano, sharding)
+    bsz = batch_per_device * len(devices)
+    batches = [todo[i : i + bsz] for i in range(0, len(todo), bsz)]
+    bar = tqdm(total=len(todo), desc="extract-features", unit="viewpoint", disable=not progress)
+    written = 0
+    with concurrent.futures.ThreadPoolExecutor(max_workers=4) as pool:
+        pending = [pool.map(lambda it: _read(scans_dir, source, it), b) for b in batches[:2]]
+        for i, b in enumerate(batches):
+            loaded = list(pending.pop(0))
+            if i + 2 < len(batches):
+                pending.append(pool.map(lambda it: _read(scans_dir, source, it), batches[i + 2]))
+            loaded += [loaded[-1]] * (bsz - len(loaded))  # pad the last batch
+            f, d, r = (np.stack(x) for x in zip(*loaded))
+            vf, gf, dep = jax.device_get(
+                step(view_enc.params, grid_enc.params, f, d, r.astype(np.float32))
+            )
+            for k, (scan, vp, _) in enumerate(b):
+                row = dict(view_feats=vf[k], grid_feats=gf[k], depth=dep[k])
+                if semantics is not None:
+                    row["semantics"] = semantics.get(scan, vp, ["semantics"])["semantics"]
+                w.add(scan, vp, **row)
+            written += len(b)
+            bar.update(len(b))
+    bar.close()
+    return written
 
 
 def merge_parts(out: Path, fields: dict, shard_size: int, attrs: dict) -> int:
