@@ -250,3 +250,140 @@ def test_extract_features_killed_mid_shard_resumes_to_the_same_store(extracted, 
     assert run_cli(cmd(killed), kill_when=lambda: mid_shard(killed)), "it ended unkilled"
     run_cli(cmd(killed))
     assert_same_shards(killed, whole)
+
+
+def test_a_bad_pose_and_a_skybox_of_another_size_are_one_line(extracted, capsys, tmp_path):
+    """Each names its file; the other viewpoints are extracted, and a rerun after the odd
+    skybox is remade adds it: the store an undisturbed run writes."""
+    import shutil
+
+    from PIL import Image
+
+    world, store, argv, _ = extracted
+    copy = tmp_path / "world"
+    shutil.copytree(world, copy, ignore=shutil.ignore_patterns("maps*"))
+    args = [a.replace(str(world), str(copy)) for a in argv]
+    i = args.index("--observations") + 1
+    out = tmp_path / "feat"
+    args[i] = str(out)
+    args += ["--shard-size", "2"]
+    conn = copy / "connectivity" / f"{SCAN}_connectivity.json"
+    vps = json.loads(conn.read_text())
+    odd = skybox.small_path(copy / "scans", SCAN, vps[3]["image_id"])
+    good = odd.read_bytes()
+    Image.fromarray(np.zeros((32, 6 * 32, 3), np.uint8)).save(odd)
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert f"another size than the other viewpoints', e.g. {odd} (faces of 32 pixels" in err
+    assert "the others' 64)" in err
+    assert "the other 6 viewpoints are written" in err
+    kept = observations.open_store(out, allow_incomplete=True)
+    assert len(kept.keys()) == 6 and (SCAN, vps[3]["image_id"]) not in kept.keys()
+    odd.write_bytes(good)
+    assert cli.main(args) == 0
+    assert "6 viewpoints already extracted; 1 to go" in capsys.readouterr().out
+    a, b = observations.open_store(out), observations.open_store(store)
+    assert sorted(a.keys()) == sorted(b.keys())
+    for key in b.keys():
+        x, y = a.get(*key), b.get(*key)
+        assert all(np.array_equal(x[f], y[f]) for f in y)
+
+    bent = json.loads(conn.read_text())
+    bent[2]["pose"] = [2 * v for v in bent[2]["pose"][:12]] + bent[2]["pose"][12:]
+    conn.write_text(json.dumps(bent))
+    args[i] = str(tmp_path / "feat2")
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(conn) in err, err
+    assert f"viewpoint {bent[2]['image_id']}" in err and "is not a rotation" in err
+    bent[2]["pose"] = bent[2]["pose"][:15]
+    conn.write_text(json.dumps(bent))
+    assert cli.main(args) == 2
+    assert "16 finite numbers" in capsys.readouterr().err
+
+
+def _undistorted_from_faces(scans, scan, vp, pose_rot, depth_faces, size=(64, 80)):
+    """Matterport's 18 undistorted depth images of a viewpoint (3 pitches x 6 yaws, 90 x 75
+    degrees, planar 0.25 mm units) sampled nearest from its depth faces, and their .conf lines."""
+    from PIL import Image
+
+    from bevbert_jax.features import camera_depth
+
+    h, w = size
+    fx, fy, cx, cy = w / 2, (h / 2) / np.tan(np.radians(37.5)), w / 2 - 0.5, h / 2 - 0.5
+    xs, ys = np.meshgrid(np.arange(w), np.arange(h))
+    cam = np.stack([(xs - cx) / fx, -(ys - cy) / fy, -np.ones((h, w))], -1)
+    r15 = pose_rot @ camera_depth.I15_TO_POSE
+    s = depth_faces.shape[1]
+    lines = []
+    for c, pitch in enumerate((50.0, 0.0, -50.0)):
+        lines.append(f"intrinsics_matrix {fx} 0 {cx} 0 {fy} {cy} 0 0 1")
+        for a in range(6):
+            y, p = np.radians(60.0 * (a - 5)), np.radians(pitch)  # yaw about the camera's up
+            ry = np.array([[np.cos(y), 0, np.sin(y)], [0, 1, 0], [-np.sin(y), 0, np.cos(y)]])
+            rx = np.array([[1, 0, 0], [0, np.cos(p), -np.sin(p)], [0, np.sin(p), np.cos(p)]])
+            rot = r15 @ ry @ rx
+            pose_dirs = cam @ (pose_rot.T @ rot).T  # the rays in the skybox pose frame
+            proj = np.einsum("hwk,fak->hwfa", pose_dirs, skybox.FACE_AXES)
+            f = proj[..., 2].argmax(-1)
+            sel = np.take_along_axis(proj, f[..., None, None], -2)[..., 0, :]
+            u = np.clip(np.round((sel[..., 0] / sel[..., 2] + 1) * s / 2 - 0.5), 0, s - 1)
+            v = np.clip(np.round((sel[..., 1] / sel[..., 2] + 1) * s / 2 - 0.5), 0, s - 1)
+            euclid = depth_faces[f, v.astype(int), u.astype(int)]
+            planar = euclid / np.linalg.norm(cam, axis=-1)
+            png = scans / scan / camera_depth.DEPTH_DIR / f"{vp}_d{c}_{a}.png"
+            png.parent.mkdir(parents=True, exist_ok=True)
+            Image.fromarray(np.round(planar * 4000).astype(np.uint16)).save(png)
+            t = np.eye(4)
+            t[:3, :3] = rot
+            nums = " ".join(f"{x:.9f}" for x in t.reshape(-1))
+            lines.append(f"scan {png.name} {vp}_i{c}_{a}.jpg {nums}")
+    return lines
+
+
+def test_from_matterports_files_alone_to_the_authors_four_files(extracted, tmp_path):
+    """Only the _sami.jpg faces, the undistorted depth images and the camera parameters (no
+    simulator script's strips): extract-features --hdf5, with its defaults, writes the authors'
+    four files, with the depth of the depth skyboxes they were made from."""
+    import shutil
+
+    from PIL import Image
+
+    from bevbert_jax.features import camera_depth
+
+    world, store, argv, _ = extracted
+    scans = tmp_path / "scans"
+    vps = json.loads((world / "connectivity" / f"{SCAN}_connectivity.json").read_text())
+    lines = []
+    for v in vps:
+        vp = v["image_id"]
+        faces = skybox.read_faces(world / "scans", SCAN, vp)
+        for k, p in enumerate(skybox.face_paths(scans, SCAN, vp)):
+            p.parent.mkdir(parents=True, exist_ok=True)
+            Image.fromarray(faces[k]).save(p, quality=95)
+        depth = skybox.read_depth(world / "scans", SCAN, vp)
+        rot = skybox.pose_rotation(v["pose"])
+        lines += _undistorted_from_faces(scans, SCAN, vp, rot, depth)
+    conf = camera_depth.conf_path(scans, SCAN)
+    conf.parent.mkdir(parents=True)
+    conf.write_text("dataset matterport\n" + "\n".join(lines) + "\n")
+    assert not list(scans.rglob("*_small.*"))  # no strip of the simulator's scripts
+    args = list(argv)
+    args[args.index("--scans") + 1] = str(scans)
+    args[args.index("--observations") + 1] = str(tmp_path / "feat")
+    out = tmp_path / "authors"
+    assert cli.main([*args, "--hdf5", str(out)]) == 0  # --skybox auto: the six faces here
+    names = ["depth_14x14.hdf5", "pth_vit_base_patch16_224_clip.hdf5", "semantic_14x14.hdf5",
+             "vit_b16_224_clip_patch.hdf5"]  # fmt: skip
+    assert sorted(p.name for p in out.iterdir()) == names
+    made = observations.H5Store(out / "depth_14x14.hdf5", field="depth")
+    ref = observations.open_store(store)
+    rel = []
+    for scan, vp in ref.keys():
+        a = made.get(scan, vp)["depth"]  # metres again (their file: / 10, clipped at 1)
+        b = np.minimum(ref.get(scan, vp)["depth"], 10.0)
+        rel.append(np.abs(a - b) / b)
+    rel = np.concatenate([r.ravel() for r in rel])
+    assert np.median(rel) < 0.005 and np.quantile(rel, 0.9) < 0.02
+    shutil.rmtree(out)

@@ -186,6 +186,31 @@ REVERIE = [
 ]
 
 
+def test_reverie_pretraining_lines_name_the_object_in_the_instr_id(tmp_path):
+    """The authors' pretrain/REVERIE_{split}_enc.jsonl: no objId key, the target is the middle
+    of instr_id (pretrain_src/data/dataset.py splits it so)."""
+    line = dict(scan="sA", path=["a", "b"], heading=1.0, instr_encoding=[101, 7, 102])
+    rows = [{**line, "instr_id": "4634_215_0", "pos_vps": ["b"]}, {**line, "instr_id": "4634_9_1"}]
+    items = ins.load_annotations(_write_jsonl(tmp_path / "r.jsonl", rows), "reverie_jsonl")
+    assert [(it.instr_id, it.path_id, it.obj_id) for it in items] == [
+        ("4634_215_0", "4634", 215),
+        ("4634_9_1", "4634", 9),
+    ]
+    assert items[0].extra == {"pos_vps": ["b"]}
+    for bad, why in (("4634_0", "4634_0"), ("4634_x_0", "4634_x_0")):
+        with pytest.raises(
+            DataError, match=rf"r2\.jsonl: record 0.*{{path_id}}_{{objId}}_{{k}}.*'{why}'"
+        ):
+            ins.load_annotations(
+                _write_jsonl(tmp_path / "r2.jsonl", [{**line, "instr_id": bad}]), "reverie_jsonl"
+            )
+    with pytest.raises(DataError, match="'objId' must be an integer, got 'x'"):
+        ins.load_annotations(
+            _write_jsonl(tmp_path / "r3.jsonl", [{**line, "instr_id": "1_2", "objId": "x"}]),
+            "pretrain_jsonl",
+        )
+
+
 def test_reverie_ids_and_objects(tmp_path):
     items = ins.load_annotations(_write_json(tmp_path / "REVERIE_v.json", REVERIE), "reverie")
     assert [it.instr_id for it in items] == ["1357_66_0", "1357_66_1", "1357_70_0"]

@@ -78,9 +78,29 @@ def write_authors_root(root: Path, drop: tuple[str, str] | None = None) -> Path:
             (ann / "pretrain_map" / f"R2R_{split}_enc.jsonl").write_text(
                 "".join(json.dumps(x) + "\n" for x in lines)
             )
+    write_features(root, conn, scans, rng, drop)
+    return root
+
+
+def write_features(
+    root: Path,
+    conn: Path,
+    scans,
+    rng,
+    drop: tuple[str, str] | None = None,
+    views: str = "clip",
+    grids: str = "clip",
+) -> None:
+    """The authors' four feature files (random values, their keys, dtypes and compression) for
+    every viewpoint of ``scans``; ``views`` / ``grids`` the encoder in the names (REVERIE's
+    configs read the 768-wide ``imagenet`` views); ``drop`` leaves one (file, scan_vp) out."""
     feats = {
-        "datasets/R2R/features/pth_vit_base_patch16_224_clip.hdf5": ((36, 512), np.float32, None),
-        "img_features/vit_b16_224_clip_patch.hdf5": ((12, 196, GRID), np.float16, "gzip"),
+        f"datasets/R2R/features/pth_vit_base_patch16_224_{views}.hdf5": (
+            (36, 512 if views == "clip" else 768),
+            np.float32,
+            None,
+        ),
+        f"img_features/vit_b16_224_{grids}_patch.hdf5": ((12, 196, GRID), np.float16, "gzip"),
         "img_features/depth_14x14.hdf5": ((12, 14, 14), np.float32, None),
         "img_features/semantic_14x14.hdf5": ((12, 14, 14), np.uint8, "gzip"),
     }
@@ -96,7 +116,6 @@ def write_authors_root(root: Path, drop: tuple[str, str] | None = None) -> Path:
                     else:
                         x = rng.random(shape).astype(dtype)
                     f.create_dataset(f"{s}_{vp}", data=x, compression=comp)
-    return root
 
 
 @pytest.fixture(scope="module")
@@ -246,94 +265,56 @@ def test_import_features_then_build_maps(authors_root, capsys):
     assert (authors_root / "maps" / "val_unseen" / "manifest.json").is_file()
 
 
+def run_the_stages(root: Path, tmp_path: Path, capsys, pre: str, ft: str, small) -> dict:
+    """check-data -> pretrain (builds the maps, converting the features first) -> finetune ->
+    evaluate on val_unseen (scored) and on test (a submission, no scores), each from
+    ``--config.data.root`` alone; returns val_unseen's aggregate scores and both submissions."""
+
+    def cli(*argv) -> None:
+        assert main(list(argv)) == 0, capsys.readouterr()
+
+    def cfg(config: str) -> list[str]:
+        return ["--config", config, f"--config.data.root={root}", *(f"--config.{o}" for o in small)]
+
+    cli("check-data", *cfg(pre))
+    short = ["schedule.total_steps=2", "schedule.warmup_steps=1", "eval.every=2", "log.every=1"]
+    flags = [f"--config.{o}" for o in [*short, "ckpt.every=2"]]
+    cli("pretrain", *cfg(pre), "--workdir", str(tmp_path / "pt"), "--no-progress", *flags)
+    assert (root / "observations" / "manifest.json").is_file()  # converted once, by pretrain
+    one = ["schedule.total_steps=1", "eval.every=1", "log.every=1", "ckpt.every=1"]
+    flags = [f"--config.{o}" for o in [*one, "agent.eval_episodes=6"]]
+    init = f"--config.ckpt.init={tmp_path / 'pt' / 'best'}"
+    cli("finetune", *cfg(ft), "--workdir", str(tmp_path / "ft"), "--no-progress", init, *flags)
+    capsys.readouterr()
+    out = tmp_path / "eval"
+    ev = ["evaluate", "--export", str(tmp_path / "ft" / "best"), "--no-progress"]
+    cli(*ev, "--split", "val_unseen", "--out", str(out / "scores.json"))
+    cli(*ev, "--split", "test", "--out", str(out / "test_scores.json"))
+    said = capsys.readouterr().out
+    assert "has no expert paths" in said and not (out / "test_scores.json").exists()
+    return dict(
+        scores=json.loads((out / "scores.json").read_text())["aggregate"],
+        val=json.loads((out / "submission_val_unseen.json").read_text()),
+        test=json.loads((out / "submission_test.json").read_text()),
+    )
+
+
 @pytest.mark.slow
 def test_from_the_authors_downloads_to_a_test_submission(tmp_path, capsys):
-    """check-data -> pretrain (builds the maps, converting the features first) -> finetune ->
-    evaluate on val_unseen (scored) and on test (a submission, no scores), on real graphs."""
+    """The stages on R2R (:func:`run_the_stages`), on real graphs."""
     root = write_authors_root(tmp_path / "D")
-    assert main(["check-data", *args(root)]) == 0
-    pre = tmp_path / "pt"
-    short = ["schedule.total_steps=2", "schedule.warmup_steps=1", "eval.every=2", "log.every=1"]
-    rc = main(
-        [
-            "pretrain",
-            *args(root),
-            "--workdir",
-            str(pre),
-            "--no-progress",
-            *(f"--config.{o}" for o in [*short, "ckpt.every=2"]),
-        ]
+    got = run_the_stages(
+        root, tmp_path, capsys, "configs/r2r_pretrain.py", "configs/r2r_finetune.py", SMALL
     )
-    assert rc == 0
-    assert (root / "observations" / "manifest.json").is_file()  # converted once, by pretrain
-    assert (pre / "best").is_dir()
-    ft = tmp_path / "ft"
-    rc = main(
-        [
-            "finetune",
-            *args(root, "configs/r2r_finetune.py"),
-            "--workdir",
-            str(ft),
-            "--no-progress",
-            f"--config.ckpt.init={pre / 'best'}",
-            *(
-                f"--config.{o}"
-                for o in [
-                    "schedule.total_steps=1",
-                    "eval.every=1",
-                    "log.every=1",
-                    "ckpt.every=1",
-                    "agent.eval_episodes=6",
-                ]
-            ),
-        ]
-    )
-    assert rc == 0
-    capsys.readouterr()
-    out = tmp_path / "eval" / "scores.json"
-    assert (
-        main(
-            [
-                "evaluate",
-                "--export",
-                str(ft / "best"),
-                "--split",
-                "val_unseen",
-                "--out",
-                str(out),
-                "--no-progress",
-            ]
-        )
-        == 0
-    )
-    scores = json.loads(out.read_text())
-    assert scores["split"] == "val_unseen" and 0.0 <= scores["aggregate"]["sr"] <= 1.0
-    sub = json.loads((out.parent / "submission_val_unseen.json").read_text())
-    assert len(sub) == 45  # every val_unseen instruction of the scan
-    test_out = tmp_path / "eval" / "test_scores.json"
-    assert (
-        main(
-            [
-                "evaluate",
-                "--export",
-                str(ft / "best"),
-                "--split",
-                "test",
-                "--out",
-                str(test_out),
-                "--no-progress",
-            ]
-        )
-        == 0
-    )
-    said = capsys.readouterr().out
-    assert "has no expert paths" in said and not test_out.exists()
-    test_sub = json.loads((test_out.parent / "submission_test.json").read_text())
+    assert 0.0 <= got["scores"]["sr"] <= 1.0
+    assert len(got["val"]) == 45  # every val_unseen instruction of the scan
     recs = json.loads((root / "datasets/R2R/annotations/R2R_test_enc.json").read_text())
-    assert {e["instr_id"] for e in test_sub} == {
+    assert {e["instr_id"] for e in got["test"]} == {
         f"{r['path_id']}_{k}" for r in recs for k in range(len(r["instructions"]))
     }
-    for e in test_sub:  # the leaderboard's format: [viewpoint, heading, elevation] from the start
+    for e in got[
+        "test"
+    ]:  # the leaderboard's format: [viewpoint, heading, elevation] from the start
         assert all(len(step) == 3 for step in e["trajectory"])
 
 

@@ -5,7 +5,7 @@
     bevbert-jax extract-features --weights ViT-B-16.pt [--encoder clip-vit-b16]
         [--grid-weights FILE --grid-encoder NAME] [--scans DIR] [--connectivity DIR]
         [--observations DIR] [--semantics FILE_OR_STORE] [--scan ID ...] [--batch 2]
-        [--view-size 480x640] [--view-vfov 60] [--skybox small|full] [--dtype auto]
+        [--view-size 480x640] [--view-vfov 60] [--skybox auto|small|full] [--dtype auto]
         [--shard-size 1024] [--hdf5 DIR] [--no-progress] [--config CONFIG]
 
 ``--scans`` is the folder of Matterport's scans (``{scan}/matterport_skybox_images/``; default
@@ -42,7 +42,13 @@ def add_arguments(p) -> None:
     p.add_argument("--batch", type=positive_int, default=2, help="viewpoints per device per step")
     p.add_argument("--view-size", default="480x640", help="HxW of the 36 views (480x640)")
     p.add_argument("--view-vfov", type=float, default=60.0, help="vertical FOV of the 36 views")
-    p.add_argument("--skybox", default="small", choices=("small", "full"))
+    p.add_argument(
+        "--skybox",
+        default="auto",
+        choices=("auto", "small", "full"),
+        help="the simulator's _skybox_small.jpg strips (small), Matterport's six _sami.jpg "
+        "faces (full), or the strip where there is one (auto)",
+    )
     p.add_argument("--dtype", default="auto", choices=("auto", "float32", "bfloat16"))
     p.add_argument("--shard-size", type=positive_int, default=1024, help="viewpoints per shard")
     p.add_argument(

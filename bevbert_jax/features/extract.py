@@ -16,6 +16,7 @@ stopped run resumes where it stopped; a store made with other encoders or settin
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import functools
 import json
@@ -28,7 +29,7 @@ import numpy as np
 
 from bevbert_jax import checksum, fileio, geometry, locks
 from bevbert_jax.errors import DataError
-from bevbert_jax.features import render, skybox
+from bevbert_jax.features import camera_depth, render, skybox
 from bevbert_jax.features.encode import Encoder
 from bevbert_jax.world import scenes
 from bevbert_jax.world.observations import (
@@ -57,19 +58,37 @@ def viewpoints(connectivity_dir: str | os.PathLike, scans: Sequence[str] | None 
             entries = json.loads(p.read_text())
         except json.JSONDecodeError as e:
             raise DataError(f"{p} is not valid JSON ({e}); download it again") from None
-        for v in entries:
+        for k, v in enumerate(entries):
+            if not isinstance(v, dict) or "image_id" not in v or "pose" not in v:
+                raise DataError(f"{p}: entry {k} has no image_id and pose; download it again")
             if v.get("included", True):
-                out.append((scan, v["image_id"], skybox.pose_rotation(v["pose"])))
+                where = f"{p}, viewpoint {v['image_id']}"
+                out.append((scan, v["image_id"], skybox.pose_rotation(v["pose"], where)))
     return out
 
 
 def _read(scans_dir, source: str, item):
     scan, vp, rot = item
-    return (
-        skybox.read_faces(scans_dir, scan, vp, source),
-        skybox.read_depth(scans_dir, scan, vp),
-        rot,
+    faces = skybox.read_faces(scans_dir, scan, vp, source)
+    return faces, _depth(scans_dir, scan, vp, faces), rot
+
+
+def _depth(scans_dir, scan: str, vp: str, faces: np.ndarray) -> np.ndarray:
+    """The depth skybox where the simulator's script made one, else made from Matterport's
+    undistorted depth images and camera parameters at the faces' size."""
+    if skybox.depth_path(scans_dir, scan, vp).is_file() or not camera_depth.has_cameras(
+        scans_dir, scan
+    ):
+        return skybox.read_depth(scans_dir, scan, vp)
+    cams = _cameras(str(scans_dir), scan)
+    return camera_depth.depth_faces(
+        scans_dir, scan, vp, size=faces.shape[1], cameras=cams, guide=faces
     )
+
+
+@functools.lru_cache(maxsize=2)  # a scan's viewpoints are read one after another
+def _cameras(scans_dir: str, scan: str) -> dict:
+    return camera_depth.read_cameras(scans_dir, scan)
 
 
 def grid_spec(grid_enc: Encoder) -> render.ViewSpec:
@@ -148,7 +167,7 @@ def extract_features(
     semantics: ObservationStore | None = None,
     batch_per_device: int = 1,
     pano: render.ViewSpec = render.PANO_VIEWS,
-    source: str = "small",
+    source: str = "auto",
     shard_size: int = 1024,
     progress: bool = True,
     say: Callable[[str], None] = print,
@@ -234,13 +253,24 @@ def _write_features(
     bsz = batch_per_device * len(devices)
     batches = [todo[i : i + bsz] for i in range(0, len(todo), bsz)]
     bar = tqdm(total=len(todo), desc="extract-features", unit="viewpoint", disable=not progress)
-    written = 0
+    written, sizes, odd = 0, None, []
     with concurrent.futures.ThreadPoolExecutor(max_workers=4) as pool:
         pending = [pool.map(lambda it: _read(scans_dir, source, it), b) for b in batches[:2]]
         for i, b in enumerate(batches):
             loaded = list(pending.pop(0))
             if i + 2 < len(batches):
                 pending.append(pool.map(lambda it: _read(scans_dir, source, it), batches[i + 2]))
+            sizes = sizes or collections.Counter(map(_sizes, loaded)).most_common(1)[0][0]
+            fits = [_sizes(x) == sizes for x in loaded]
+            odd += [
+                _odd_size(it, x, sizes, scans_dir, source)
+                for it, x, f in zip(b, loaded, fits)
+                if not f
+            ]
+            b = [it for it, f in zip(b, fits) if f]
+            loaded = [x for x, f in zip(loaded, fits) if f]
+            if not b:
+                continue
             loaded += [loaded[-1]] * (bsz - len(loaded))  # pad the last batch
             f, d, r = (np.stack(x) for x in zip(*loaded))
             vf, gf, dep = jax.device_get(
@@ -254,7 +284,34 @@ def _write_features(
             written += len(b)
             bar.update(len(b))
     bar.close()
+    if odd:
+        raise DataError(
+            f"{len(odd)} skyboxes of another size than the other viewpoints', e.g. {odd[0]}; "
+            f"the other {written} viewpoints are written: remake those skyboxes at that size "
+            "and rerun to add them"
+        )
     return written
+
+
+def _sizes(loaded) -> tuple[int, int]:
+    return int(loaded[0].shape[1]), int(loaded[1].shape[1])
+
+
+def _odd_size(item, loaded, sizes: tuple[int, int], scans_dir, source: str) -> str:
+    """What is wrong with a viewpoint whose faces are not ``sizes`` (they are encoded in
+    batches, so every viewpoint's faces have one size): its file, its size, the others'."""
+    scan, vp, _ = item
+    got = _sizes(loaded)
+    if got[0] != sizes[0]:
+        what, i = "faces", 0
+        path = (
+            skybox.small_path(scans_dir, scan, vp)
+            if skybox.faces_source(scans_dir, scan, vp, source) == "small"
+            else (skybox.face_paths(scans_dir, scan, vp)[0])
+        )
+    else:
+        what, i, path = "depth faces", 1, skybox.depth_path(scans_dir, scan, vp)
+    return f"{path} ({what} of {got[i]} pixels, the others' {sizes[i]})"
 
 
 def merge_parts(out: Path, fields: dict, shard_size: int, attrs: dict) -> int:

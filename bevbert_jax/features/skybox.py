@@ -51,12 +51,31 @@ FACE_AXES = np.array(
 )
 
 
-def pose_rotation(pose) -> np.ndarray:
-    """The 3 x 3 camera-to-world rotation of a row-major 4 x 4 connectivity pose."""
-    p = np.asarray(pose, np.float64).reshape(-1)
-    if p.size != 16:
-        raise DataError(f"a pose has 16 numbers (row-major 4 x 4), got {p.size}")
-    return p.reshape(4, 4)[:3, :3].copy()
+ROTATION_TOLERANCE = 1e-3  # real poses are orthonormal within 6e-6 (all 10,800)
+
+
+def pose_rotation(pose, where: str = "a pose") -> np.ndarray:
+    """The 3 x 3 camera-to-world rotation of a row-major 4 x 4 connectivity pose; DataError
+    (naming ``where``) for a pose that is not 16 finite numbers or whose 3 x 3 block is not a
+    rotation (orthonormal, determinant +1, within :data:`ROTATION_TOLERANCE`)."""
+    try:
+        p = np.asarray(pose, np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise DataError(f"{where}: a pose is 16 numbers (row-major 4 x 4), got {pose!r}") from None
+    if p.size != 16 or not np.isfinite(p).all():
+        raise DataError(
+            f"{where}: a pose is 16 finite numbers (row-major 4 x 4), got {p.size}"
+            + ("" if p.size != 16 else " with non-finite ones")
+        )
+    r = p.reshape(4, 4)[:3, :3].copy()
+    off = float(np.abs(r @ r.T - np.eye(3)).max())
+    if off > ROTATION_TOLERANCE or np.linalg.det(r) < 0:
+        raise DataError(
+            f"{where}: the pose's 3 x 3 block is not a rotation (R R^T is {off:.3g} from the "
+            f"identity, determinant {np.linalg.det(r):.3g}); the connectivity file is damaged: "
+            "download it again"
+        )
+    return r
 
 
 def face_frames(rotation) -> np.ndarray:
@@ -97,9 +116,9 @@ def _open_image(path: Path):
 
 def _download_hint() -> str:
     return (
-        "the skyboxes come from Matterport's download (matterport_skybox_images), the small "
-        "strips and depth from the simulator's scripts/downsize_skybox.py and depth_to_skybox.py "
-        "(docs/features.md)"
+        "the skyboxes come from Matterport's download (matterport_skybox_images: --skybox full "
+        "reads its _sami.jpg faces), depth from its undistorted_depth_images and "
+        "undistorted_camera_parameters, or the simulator's scripts (docs/features.md)"
     )
 
 
@@ -133,15 +152,27 @@ def downsize(faces: np.ndarray, size: int = SMALL_SIZE) -> np.ndarray:
     return ((total + (k * k) // 2) // (k * k)).astype(np.uint8)
 
 
-def read_faces(scans_dir, scan: str, vp: str, source: str = "small") -> np.ndarray:
+SOURCES = ("auto", "small", "full")
+
+
+def faces_source(scans_dir, scan: str, vp: str, source: str = "auto") -> str:
+    """``"small"`` or ``"full"``: ``auto`` is the strip where the simulator's script made one,
+    else Matterport's six faces."""
+    if source != "auto":
+        return source
+    return "small" if small_path(scans_dir, scan, vp).is_file() else "full"
+
+
+def read_faces(scans_dir, scan: str, vp: str, source: str = "auto") -> np.ndarray:
     """RGB faces of one viewpoint [6, S, S, 3] uint8.
 
     Args:
       source: ``"small"`` the simulator's ``_skybox_small.jpg`` strip (what it renders from),
         ``"full"`` the six ``_sami.jpg`` faces, shrunk to the strip's 512 pixels as the
         simulator's ``downsize_skybox.py`` does (:func:`downsize`): the same faces without
-        the simulator's script.
+        the simulator's script; ``"auto"`` (:func:`faces_source`) the strip where it is there.
     """
+    source = faces_source(scans_dir, scan, vp, source) if source in SOURCES else source
     if source == "small":
         p = small_path(scans_dir, scan, vp)
         return split_strip(np.asarray(_open_image(p).convert("RGB")), p)
@@ -154,7 +185,7 @@ def read_faces(scans_dir, scan: str, vp: str, source: str = "small") -> np.ndarr
                 f"one size, got {sorted(shapes)}"
             )
         return downsize(np.stack(faces, 0))
-    raise DataError(f"skybox source must be 'small' or 'full', got {source!r}")
+    raise DataError(f"skybox source must be one of {', '.join(SOURCES)}, got {source!r}")
 
 
 def read_depth(scans_dir, scan: str, vp: str) -> np.ndarray:

@@ -8,6 +8,9 @@ Every reader returns one :class:`InstrItem` per instruction, with a stable ``ins
 - ``prevalent``: R2R-like augmentation JSON with ``instr_encodings`` or ``instructions``.
 - ``pretrain_jsonl``: JSON lines ``{instr_id, scan, path, heading, instr_encoding}`` (the
   authors' pre-training ``*_enc.jsonl``); ``instr_id`` is the file's.
+- ``reverie_jsonl``: the same for REVERIE (``pretrain/REVERIE_{split}_enc.jsonl``, with
+  ``pos_vps``): ``instr_id`` is ``{path_id}_{objId}_{k}`` and names the target object, as the
+  authors' ``pretrain_src/data/dataset.py`` reads it.
 - ``rxr``: RxR guide JSON lines ``{instruction_id, path_id, scan, path, heading, instruction,
   language, ...[, instr_encoding]}``; ``instr_id = {path_id}_{instruction_id}``.
 - ``reverie``: JSON list of ``{id, path_id, scan, path, heading, instructions, objId}``;
@@ -78,7 +81,7 @@ __all__ = [
     "truncate",
 ]
 
-DATASETS = ("r2r", "r2r_enc", "pretrain_jsonl", "rxr", "reverie", "prevalent")
+DATASETS = ("r2r", "r2r_enc", "pretrain_jsonl", "reverie_jsonl", "rxr", "reverie", "prevalent")
 
 
 @dataclass
@@ -470,13 +473,16 @@ def read_reverie(
 _PRETRAIN_KEYS = ("instr_id", "scan", "path", "heading", "instr_encoding")
 
 
-def read_pretrain_jsonl(path: str | os.PathLike, max_len: int | None = 80) -> list[InstrItem]:
+def read_pretrain_jsonl(
+    path: str | os.PathLike, max_len: int | None = 80, objects: bool = False
+) -> list[InstrItem]:
     """Reads pre-training JSON lines (``{instr_id, scan, path, heading, instr_encoding}`` per
     line, as the authors' ``*_enc.jsonl``).
 
     ``path_id`` is the record's ``path_id`` if any, else ``instr_id`` without its last
-    ``_k``; ``objId`` (REVERIE pre-training) becomes ``obj_id``; other keys (``pos_vps``, ...)
-    go to ``extra``.
+    ``_k``; ``objId`` becomes ``obj_id``; other keys (``pos_vps``, ...) go to ``extra``.
+    ``objects`` (REVERIE): ``instr_id`` is ``{path_id}_{objId}_{k}``, the target object's id
+    its middle part where the record has no ``objId``, ``path_id`` its first.
     """
     p = _check_file(path)
     data = _read_jsonl(p, "pretrain_jsonl")
@@ -487,6 +493,22 @@ def read_pretrain_jsonl(path: str | os.PathLike, max_len: int | None = 80) -> li
         instr_id = str(rec["instr_id"])
         path_id = str(rec.get("path_id", instr_id.rsplit("_", 1)[0]))
         obj = rec.get("objId")
+        if objects:
+            parts = instr_id.split("_")
+            if len(parts) != 3 or not parts[1].isdigit():
+                raise DataError(
+                    f"{_where(p, k, rec)}: a REVERIE pre-training instr_id is "
+                    f"{{path_id}}_{{objId}}_{{k}} (the target object's id in the middle), "
+                    f"got {instr_id!r}"
+                )
+            path_id = str(rec.get("path_id", parts[0]))
+            obj = parts[1] if obj is None else obj
+        try:
+            obj_id = int(obj) if obj is not None else None
+        except (TypeError, ValueError):
+            raise DataError(
+                f"{_where(p, k, rec)}: 'objId' must be an integer, got {obj!r}"
+            ) from None
         extra = {
             key: v
             for key, v in rec.items()
@@ -502,7 +524,7 @@ def read_pretrain_jsonl(path: str | os.PathLike, max_len: int | None = 80) -> li
                 instruction=str(rec.get("instruction", "")),
                 instr_encoding=_encoding(p, k, rec, rec["instr_encoding"], max_len),
                 distance=_distance(rec),
-                obj_id=int(obj) if obj is not None else None,
+                obj_id=obj_id,
                 extra=extra,
             )
         )
@@ -662,8 +684,8 @@ def load_annotations(
         return read_r2r_enc(path, max_len)
     if dataset == "prevalent":
         return read_prevalent(path, tokenizer, max_len)
-    if dataset == "pretrain_jsonl":
-        return read_pretrain_jsonl(path, max_len)
+    if dataset in ("pretrain_jsonl", "reverie_jsonl"):
+        return read_pretrain_jsonl(path, max_len, objects=dataset == "reverie_jsonl")
     if dataset == "rxr":
         return read_rxr(path, tokenizer, max_len, languages)
     return read_reverie(path, tokenizer, max_len)

@@ -28,6 +28,7 @@ from bevbert_jax.errors import DataError
 AUTHORS_MARKERS = ("datasets", "img_features")
 AUTHORS_README = "the BEVBert README's download steps (github.com/MarSaKi/VLN-BEVBert)"
 CHECK = "bevbert-jax check-data --config CONFIG lists every input"
+XLMR_VOCAB = "bert_config/xlm-roberta-base/sentencepiece.bpe.model"  # in the authors' repository
 OBJECTS_FILE = "REVERIE/features/obj.avg.top3.min80_vit_base_patch16_224_imagenet.hdf5"
 SYNTHETIC_OBJECTS = "REVERIE/objects.hdf5"  # what make-world writes
 
@@ -86,6 +87,8 @@ def _stage(cfg) -> str:
 def reader_for(path: str | Path, dataset: str) -> str:
     """The instruction reader of a file the config names (R2R's come in three forms)."""
     name = Path(path).name
+    if dataset == "reverie" and name.endswith((".jsonl", ".jsonl.gz")):
+        return "reverie_jsonl"
     if dataset != "r2r":
         return dataset
     if name.endswith((".jsonl", ".jsonl.gz")):
@@ -129,6 +132,11 @@ _AUTHORS = {  # (pattern, reader) by dataset and stage, first found wins
         ("datasets/R2R/annotations/R2R_{split}.json", "r2r"),
     ),
     ("reverie", "pretrain"): (
+        ("datasets/REVERIE/annotations/pretrain/REVERIE_{split}_enc.jsonl", "reverie_jsonl"),
+        ("datasets/REVERIE/annotations/REVERIE_{split}_enc.json", "reverie"),
+        ("datasets/REVERIE/annotations/REVERIE_{split}.json", "reverie"),
+    ),
+    ("reverie", "finetune"): (
         ("datasets/REVERIE/annotations/REVERIE_{split}_enc.json", "reverie"),
         ("datasets/REVERIE/annotations/REVERIE_{split}.json", "reverie"),
     ),
@@ -142,7 +150,6 @@ _AUTHORS = {  # (pattern, reader) by dataset and stage, first found wins
         ("datasets/RxR/annotations/rxr_{split}_guide.jsonl.gz", "rxr"),
     ),
 }
-_AUTHORS[("reverie", "finetune")] = _AUTHORS[("reverie", "pretrain")]
 _AUGMENTATION = {  # data.augmentation=prevalent in the authors' layout
     ("r2r", "pretrain"): "datasets/R2R/annotations/pretrain_map/R2R_prevalent_aug_train_enc.jsonl",
     ("r2r", "finetune"): "datasets/R2R/annotations/prevalent_aug_train_enc.json",
@@ -223,6 +230,37 @@ def bboxes(cfg) -> Input:
         paths = tuple(root / "REVERIE" / n for n in names)
         makes = "REVERIE's release (docs/real-data.md)"
     return Input("REVERIE object boxes", paths, "data.root", makes)
+
+
+def vocabulary(cfg) -> Input | None:
+    """RxR's XLM-R sentencepiece model when ``data.vocab`` names none (the authors keep it in
+    their repository, which holds ``datasets/`` and ``img_features/``); None for the datasets
+    whose default is the packaged BERT-uncased vocabulary."""
+    if dataset_of(cfg) != "rxr":
+        return None
+    root = Path(cfg.data.root)
+    return Input(
+        "RxR vocabulary (XLM-R's sentencepiece model)",
+        (root / XLMR_VOCAB, root / "RxR" / Path(XLMR_VOCAB).name),
+        "data.vocab",
+        "RxR's encodings are XLM-R ids: set --config.data.vocab to XLM-R base's "
+        f"sentencepiece.bpe.model (the authors' repository has it as {XLMR_VOCAB})",
+    )
+
+
+def candidate_angles(cfg) -> Input:
+    """The authors' ``scanvp_candview_relangles.json`` (optional: the candidates' directions
+    come from the graphs; check-data compares the two, :mod:`bevbert_jax.world.relangles`)."""
+    root = Path(cfg.data.root)
+    name = "scanvp_candview_relangles.json"
+    paths = (
+        (root / "datasets/R2R/annotations" / name,)
+        if is_authors(root)
+        else (root / "R2R" / name, root / "R2R/annotations" / name)
+    )
+    return Input(
+        "candidate directions", paths, "data.root", f"optional, the authors': {AUTHORS_README}"
+    )
 
 
 # ---- graphs, observations, objects ------------------------------------------------------------

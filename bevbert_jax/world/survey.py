@@ -11,7 +11,7 @@ from pathlib import Path
 
 from bevbert_jax import batch
 from bevbert_jax.errors import DataError
-from bevbert_jax.world import instructions, layout, observations, scenes
+from bevbert_jax.world import instructions, layout, observations, relangles, scenes
 from bevbert_jax.world import objects as objects_lib
 
 
@@ -76,7 +76,31 @@ def survey(cfg, *, with_test: bool = True) -> list[Row]:
         rows.append(objects_row(cfg))
     if layout.dataset_of(cfg) == "reverie":
         rows.append(_row(layout.bboxes(cfg)))
+    angles = layout.candidate_angles(cfg)
+    if angles.found is not None:
+        rows.append(_angles_row(angles, graphs))
     return rows
+
+
+def _angles_row(inp: layout.Input, graphs) -> Row:
+    """The authors' candidate directions against the graphs' (read, not used: they agree)."""
+    r = _row(inp, required=False)
+    try:
+        table = relangles.read(inp.found)
+    except DataError as e:
+        r.note = f"bad: {e}"
+        return r
+    if graphs is None:
+        r.holds = f"{len(table)} viewpoints (no graphs to compare with)"
+        return r
+    a = relangles.compare(table, graphs)
+    r.holds = a.summary()
+    if a.pairs and a.same_view < a.pairs:
+        r.note = (
+            "the stages use the graphs' directions; the file differs from them where it "
+            "says (docs/real-data.md)"
+        )
+    return r
 
 
 def _annotation_rows(cfg, graphs, with_test: bool) -> tuple[list[Row], dict[str, set]]:

@@ -30,6 +30,7 @@ from typing import Protocol
 import tokenizers as hf
 
 from bevbert_jax.errors import ConfigError, DataError
+from bevbert_jax.world import layout
 
 BERT_SPECIAL_TOKENS = ("[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]")
 CORPUS = "corpus"  # data.vocab: the dataset's own word pieces, {data.root}/CORPUS_VOCAB
@@ -289,7 +290,8 @@ def corpus_vocab(texts: Sequence[str]) -> list[str]:
 def tokenizer_file(cfg) -> Path:
     """The tokenizer file a config names: ``data.vocab`` or the packaged BERT-uncased vocab;
     ``data.vocab='corpus'`` is the data root's own ``vocab.txt`` (:func:`corpus_vocab`, which
-    make-world writes for the synthetic world).
+    make-world writes for the synthetic world); RxR's default is XLM-R's sentencepiece model
+    where the data root holds it (:func:`bevbert_jax.world.layout.vocabulary`).
 
     Raises:
       DataError: ``data.vocab`` names a file that does not exist or is neither a BERT
@@ -297,7 +299,8 @@ def tokenizer_file(cfg) -> Path:
     """
     spec = str(cfg.data.vocab or "")
     if not spec:
-        return default_vocab_path()
+        xlmr = layout.vocabulary(cfg)
+        return default_vocab_path() if xlmr is None else xlmr.get()
     if spec == CORPUS:
         path = Path(str(cfg.data.root)).expanduser() / CORPUS_VOCAB
         if not path.is_file():
