@@ -99,13 +99,14 @@ def make_config(name: str, dtype: str, batch: int | None, kernels: str, maps: st
 
 def kernels_gap(cfg_cpu, cfg_acc, task: str, params, batch) -> float:
     """max |accelerator - cpu| / max |cpu| over the task's float outputs (eval mode)."""
-    from bevbert_jax.models import bevbert
+    from bevbert_jax.models import bevbert, ops
 
     outs = []
     for cfg in (cfg_cpu, cfg_acc):
         model = bevbert.from_config(cfg)
         f = jax.jit(lambda p, b, m=model: m.apply({"params": p}, b, task, True))
-        outs.append(jax.device_get(f(params, batch)))
+        with ops.using(cfg.model.kernels):  # traced under the config's kernel set
+            outs.append(jax.device_get(f(params, batch)))
     gap, scale = 0.0, 0.0
     for k, ref in outs[0].items():
         ref = np.asarray(ref, np.float32)
@@ -128,12 +129,13 @@ def pretrain_row(args, dtype: str, task: str) -> dict:
     import bench_model
 
     from bevbert_jax import parallel, testing
-    from bevbert_jax.models import bevbert
+    from bevbert_jax.models import bevbert, ops
     from bevbert_jax.pretrain import input as input_lib
     from bevbert_jax.pretrain.step import TrainSteps
 
     kernels = "accelerator" if jax.default_backend() != "cpu" else args.kernels
     cfg = make_config(args.config, dtype, args.batch_size, kernels, args.maps)
+    ops.select(kernels)  # this row's run
     mesh = parallel.make_mesh(cfg)
     model = bevbert.from_config(cfg)
     ts = TrainSteps(cfg, model, mesh)

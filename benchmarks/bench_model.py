@@ -8,7 +8,7 @@ machine for the same dtype (a large square jitted matmul). The 'weighted' row mi
 tasks 5:5:1 (MLM:HSAP:MSI) like the paper's pre-training.
 
 It first prints the cost of one full-size dropout keep-mask per generator (JAX's bernoulli with
-threefry or rbg keys against :func:`bevbert_jax.models.layers.keep_mask`, which the model uses).
+threefry or rbg keys against :func:`bevbert_jax.models.cpu_ops.keep_mask`, which the model uses).
 
 The default ``anchor`` shapes are those of the PyTorch speed anchors in DESIGN.md (text 80
 tokens, 5 panoramas x 37 views, 21 topo nodes, 21 x 21 map, batch 8, dropout 0.1).
@@ -35,7 +35,7 @@ import optax
 
 from bevbert_jax import config_lib, cpu, registry, testing
 from bevbert_jax.models import bevbert as M
-from bevbert_jax.models.layers import keep_mask
+from bevbert_jax.models.cpu_ops import keep_mask
 from bevbert_jax.pretrain.losses import reduce_loss, task_losses
 from bevbert_jax.train.optim import make_optimizer
 
@@ -99,7 +99,7 @@ def dropout_mask_table(shape=(8, 12, 441, 441), reps: int = 5) -> None:
             jax.random.key(0, impl="rbg"),
             lambda k: jax.random.bernoulli(k, 0.9, shape),
         ),
-        "layers.keep_mask (counter hash, ours)": (
+        "cpu_ops.keep_mask (counter hash, ours)": (
             jax.random.key(0),
             lambda k: keep_mask(k, shape, 0.9),
         ),

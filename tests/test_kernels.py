@@ -1,12 +1,17 @@
-"""model.kernels: the XLA:CPU tricks and the accelerators' kernels compute the same model.
+"""The two kernel sets of models.ops compute the same model.
 
 'cpu' uses hand-written mixed-precision einsums and the counter-hash dropout; 'accelerator'
 uses plain dot_generals, bernoulli dropout and jax.nn.dot_product_attention. The two are
 independent implementations of the same formulas, so with dropout off each checks the other.
+The set is the process's (ops.select at a run's start, by the backend otherwise); ops.using
+scopes one for a traced function.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,26 +20,40 @@ import pytest
 from bevbert_jax import checkpoint, config_lib, testing
 from bevbert_jax.errors import ConfigError
 from bevbert_jax.models import bevbert as M
-from bevbert_jax.models import layers
+from bevbert_jax.models import cpu_ops, layers, ops
 from bevbert_jax.pretrain.losses import reduce_loss, task_losses
 
 TASKS = ("mlm", "hsap", "msi")
 
 
+class _Under:
+    """The model with every call traced afresh under one kernel set (a jitted function keeps
+    the set it was traced under)."""
+
+    def __init__(self, model, kernels: str):
+        self.model, self.kernels = model, kernels
+
+    def apply(self, *args, **kwargs):
+        with ops.using(self.kernels):
+            return self.model.apply(*args, **kwargs)
+
+
 def _models(dtype: str):
     cfg = config_lib.load_config("tiny")
     config_lib.apply_override(cfg, "model.dtype", dtype)
-    out = {}
-    for k in layers.KERNELS:
-        config_lib.apply_override(cfg, "model.kernels", k)
-        out[k] = M.from_config(cfg, tasks=TASKS)
-    return cfg, out
+    model = M.from_config(cfg, tasks=TASKS)
+    return cfg, {k: _Under(model, k) for k in ops.KERNELS}
+
+
+def _jit(f):
+    """jit with no cache shared between kernel sets: a new function object per call site."""
+    return jax.jit(lambda *a: f(*a))
 
 
 @pytest.fixture(scope="module")
 def fp32():
     cfg, models = _models("float32")
-    params = jax.jit(lambda k: M.init_params(models["cpu"], cfg, k))(jax.random.key(0))
+    params = jax.jit(lambda k: M.init_params(models["cpu"].model, cfg, k))(jax.random.key(0))
     batch = {k: jnp.asarray(v) for k, v in testing.dummy_batch(cfg, 2, 0, tasks=TASKS).items()}
     return cfg, models, params, batch
 
@@ -46,15 +65,24 @@ def _leaves(tree):
     }
 
 
-def test_from_config_resolves_auto_to_the_backend_and_keeps_explicit_values():
+def test_the_set_is_the_backends_unless_a_run_selects_one(monkeypatch):
     cfg = config_lib.load_config("tiny")
     assert cfg.model.kernels == "auto"
-    assert M.from_config(cfg).kernels == "cpu"  # the tests run on the CPU backend
-    assert layers.resolve_kernels("auto", backend="gpu") == "accelerator"
-    assert layers.resolve_kernels("auto", backend="tpu") == "accelerator"
-    assert layers.resolve_kernels("accelerator", backend="cpu") == "accelerator"
+    monkeypatch.setattr(ops, "_chosen", None)
+    assert ops.active() == "cpu"  # the tests run on the CPU backend
+    assert ops.resolve("auto", backend="gpu") == "accelerator"
+    assert ops.resolve("auto", backend="tpu") == "accelerator"
+    assert ops.resolve("accelerator", backend="cpu") == "accelerator"
     with pytest.raises(ValueError, match="model.kernels='gpu'; use one of auto, cpu"):
-        layers.resolve_kernels("gpu")
+        ops.resolve("gpu")
+    with ops.using("accelerator"):
+        assert ops.active() == "accelerator"
+        assert isinstance(ops.dense(3), nn.Dense)
+    assert ops.active() == "cpu" and isinstance(ops.dense(3), cpu_ops.CpuDense)
+    ops.select("accelerator")
+    assert ops.active() == "accelerator"  # monkeypatch restores the process's choice
+    # no module carries a kernel set: a BEVBert built directly computes with the process's
+    assert "kernels" not in {f.name for f in dataclasses.fields(M.BEVBert)}
 
 
 def test_unknown_kernels_value_is_refused_by_the_config_checks():
@@ -76,8 +104,8 @@ def test_a_saved_config_without_the_key_loads_and_resumes():
 @pytest.mark.parametrize("task", TASKS)
 def test_fp32_forward_outputs_agree(fp32, task):
     _, models, params, batch = fp32
-    a = jax.jit(lambda p, b: models["cpu"].apply({"params": p}, b, task))(params, batch)
-    b_ = jax.jit(lambda p, b: models["accelerator"].apply({"params": p}, b, task))(params, batch)
+    a = _jit(lambda p, b: models["cpu"].apply({"params": p}, b, task))(params, batch)
+    b_ = _jit(lambda p, b: models["accelerator"].apply({"params": p}, b, task))(params, batch)
     la, lb = _leaves(a), _leaves(b_)
     assert la.keys() == lb.keys() and la
     for k in la:
@@ -93,7 +121,7 @@ def test_fp32_gradients_agree(fp32, task):
             out = model.apply({"params": p}, batch, task)
             return reduce_loss(*task_losses(task, out, batch))
 
-        return jax.jit(jax.value_and_grad(f))(params)
+        return _jit(jax.value_and_grad(f))(params)
 
     (va, ga), (vb, gb) = loss(models["cpu"]), loss(models["accelerator"])
     np.testing.assert_allclose(float(va), float(vb), rtol=1e-5)
@@ -105,10 +133,10 @@ def test_fp32_gradients_agree(fp32, task):
 
 def test_bf16_forward_outputs_agree_loosely():
     cfg, models = _models("bfloat16")
-    params = jax.jit(lambda k: M.init_params(models["cpu"], cfg, k))(jax.random.key(0))
+    params = jax.jit(lambda k: M.init_params(models["cpu"].model, cfg, k))(jax.random.key(0))
     batch = {k: jnp.asarray(v) for k, v in testing.dummy_batch(cfg, 2, 0, tasks=TASKS).items()}
     outs = [
-        _leaves(jax.jit(lambda p, m=m: m.apply({"params": p}, batch, "hsap"))(params))
+        _leaves(_jit(lambda p, m=m: m.apply({"params": p}, batch, "hsap"))(params))
         for m in (models["cpu"], models["accelerator"])
     ]
     for k in outs[0]:
@@ -130,14 +158,16 @@ def test_attention_kernels_agree_with_a_float64_reference():
     logits = qh @ kh.transpose(0, 1, 3, 2) / np.sqrt(dh) + bias
     p = np.exp(logits - logits.max(-1, keepdims=True))
     want = ((p / p.sum(-1, keepdims=True)) @ vh).transpose(0, 2, 1, 3).reshape(b, lq, h * dh)
-    for kern in layers.KERNELS:
-        got = layers.attention(q, k, v, jnp.asarray(bias), h, 0.1, True, None, kern)
+    for kern in ops.KERNELS:
+        with ops.using(kern):
+            got = ops.attention(q, k, v, jnp.asarray(bias), h, 0.1, True, None)
         np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-5, err_msg=kern)
 
 
 def test_accelerator_dropout_rate():
     x = jnp.ones((200, 500), jnp.float32)
-    y = np.asarray(layers.dropout(x, 0.25, jax.random.key(3), "accelerator"))
+    with ops.using("accelerator"):
+        y = np.asarray(ops.dropout(x, 0.25, jax.random.key(3)))
     kept = y != 0
     assert abs(kept.mean() - 0.75) < 0.01
     np.testing.assert_allclose(y[kept], 1 / 0.75, rtol=1e-6)
@@ -150,10 +180,10 @@ def test_add_bias_forward_and_bias_gradient_match_numpy(dtype):
     b = rng.standard_normal(7).astype(np.float32)
     w = rng.standard_normal((3, 5, 7)).astype(np.float32)
     yj, bj = jnp.asarray(y, dtype), jnp.asarray(b, dtype)
-    out = layers.add_bias(yj, bj)
+    out = cpu_ops.add_bias(yj, bj)
     np.testing.assert_array_equal(np.asarray(out), np.asarray(yj + bj))
     gy, gb = jax.grad(
-        lambda y_, b_: jnp.sum(layers.add_bias(y_, b_).astype(jnp.float32) * w), argnums=(0, 1)
+        lambda y_, b_: jnp.sum(cpu_ops.add_bias(y_, b_).astype(jnp.float32) * w), argnums=(0, 1)
     )(yj, bj)
     tol = 1e-5 if dtype == jnp.float32 else 3e-2
     np.testing.assert_allclose(np.asarray(gy, np.float32), w, rtol=tol, atol=tol)
@@ -163,8 +193,10 @@ def test_add_bias_forward_and_bias_gradient_match_numpy(dtype):
 
 def test_cpu_dense_has_nn_dense_params_and_outputs():
     x = jax.random.normal(jax.random.key(0), (2, 3, 6))
-    ours = layers.Dense(4, kernels="cpu")
-    flax_dense = layers.Dense(4, kernels="accelerator")
+    with ops.using("cpu"):
+        ours = ops.dense(4)
+    with ops.using("accelerator"):
+        flax_dense = ops.dense(4)
     p = ours.init(jax.random.key(1), x)
     q = flax_dense.init(jax.random.key(1), x)
     assert jax.tree_util.tree_structure(p) == jax.tree_util.tree_structure(q)

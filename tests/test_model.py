@@ -14,7 +14,7 @@ import pytest
 from bevbert_jax import batch as batch_lib
 from bevbert_jax import config_lib, registry, testing
 from bevbert_jax.models import bevbert as M
-from bevbert_jax.models import heads, layers, metric_encoder, pano, text, topo_encoder
+from bevbert_jax.models import cpu_ops, heads, layers, metric_encoder, ops, pano, text, topo_encoder
 
 TASKS = ("mlm", "hsap", "msi")
 
@@ -95,14 +95,14 @@ def test_gasa_bias_changes_attention_as_the_formula_says():
     mask = np.array([[True, True, True, False]])
     w, b = -2.5, 0.7
     bias = topo_encoder.gasa_bias(jnp.asarray(dists), jnp.asarray(mask), lambda x: w * x + b, 30.0)
-    out = layers.attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v), bias, 1, 0.0, True, None)
+    out = ops.attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v), bias, 1, 0.0, True, None)
     logits = q[0] @ k[0].T / math.sqrt(d) + w * dists[0] / 30.0 + b
     logits[:, ~mask[0]] = -np.inf
     probs = np.exp(logits - logits.max(-1, keepdims=True))
     probs /= probs.sum(-1, keepdims=True)
     np.testing.assert_allclose(np.asarray(out)[0], probs @ v[0], rtol=1e-5, atol=1e-6)
     # without GASA the same attention differs (the bias matters)
-    plain = layers.attention(
+    plain = ops.attention(
         jnp.asarray(q),
         jnp.asarray(k),
         jnp.asarray(v),
@@ -372,10 +372,10 @@ def test_mixed_einsum_matches_float32_einsum_and_its_gradients(spec, sa, sb):
     b = jnp.asarray(rng.normal(size=sb), jnp.bfloat16)
     w = jnp.asarray(rng.normal(size=jnp.einsum(spec, a, b).shape), jnp.float32)
     a32, b32 = a.astype(jnp.float32), b.astype(jnp.float32)
-    out = layers.mixed_einsum(spec, a, b)
+    out = cpu_ops.mixed_einsum(spec, a, b)
     assert out.dtype == jnp.float32  # bf16 x bf16 products are exact in f32
     np.testing.assert_allclose(out, jnp.einsum(spec, a32, b32), rtol=1e-5, atol=1e-5)
-    da, db = jax.grad(lambda x, y: jnp.sum(layers.mixed_einsum(spec, x, y) * w), argnums=(0, 1))(
+    da, db = jax.grad(lambda x, y: jnp.sum(cpu_ops.mixed_einsum(spec, x, y) * w), argnums=(0, 1))(
         a, b
     )
     ra, rb = jax.grad(lambda x, y: jnp.sum(jnp.einsum(spec, x, y) * w), argnums=(0, 1))(a32, b32)
@@ -388,24 +388,24 @@ def test_keep_mask_rates_and_independence():
     shape = (16, 256, 257)  # odd last axis: strides are not powers of two
     key = jax.random.key(7)
     for p in (0.1, 0.5, 0.9):
-        m = np.asarray(layers.keep_mask(key, shape, p))
+        m = np.asarray(cpu_ops.keep_mask(key, shape, p))
         assert abs(m.mean() - p) < 2e-3, (p, m.mean())
-    m = np.asarray(layers.keep_mask(key, shape, 0.9)).reshape(-1)
+    m = np.asarray(cpu_ops.keep_mask(key, shape, 0.9)).reshape(-1)
     # neighbours (consecutive counters) and rows are independent: pair rates are p * p
     assert abs(np.mean(m[1:] & m[:-1]) - 0.81) < 3e-3
     assert abs(np.mean(m[257:] & m[:-257]) - 0.81) < 3e-3
-    other = np.asarray(layers.keep_mask(jax.random.key(8), shape, 0.9)).reshape(-1)
+    other = np.asarray(cpu_ops.keep_mask(jax.random.key(8), shape, 0.9)).reshape(-1)
     assert abs(np.mean(m & other) - 0.81) < 3e-3  # another key: an independent mask
     # any key kind works, the same key gives the same mask, and jit changes nothing
-    again = jax.jit(lambda k: layers.keep_mask(k, shape, 0.9))(key)
+    again = jax.jit(lambda k: cpu_ops.keep_mask(k, shape, 0.9))(key)
     np.testing.assert_array_equal(np.asarray(again).reshape(-1), m)
-    rbg = np.asarray(layers.keep_mask(jax.random.key(7, impl="rbg"), shape, 0.9))
+    rbg = np.asarray(cpu_ops.keep_mask(jax.random.key(7, impl="rbg"), shape, 0.9))
     assert abs(rbg.mean() - 0.9) < 2e-3
 
 
 def test_dropout_scales_kept_values_and_is_reproducible(tiny):
     x = jnp.ones((64, 128), jnp.float32)
-    y = np.asarray(layers.dropout(x, 0.25, jax.random.key(0)))
+    y = np.asarray(ops.dropout(x, 0.25, jax.random.key(0)))
     assert set(np.unique(y).tolist()) <= {0.0, float(np.float32(1.0 / 0.75))}
     assert abs(y.mean() - 1.0) < 0.03  # inverted dropout keeps the expectation
     b, p = tiny["batch"], tiny["params"]

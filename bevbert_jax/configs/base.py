@@ -88,7 +88,7 @@ def model_block(r: Refs) -> ml_collections.ConfigDict:
     m.remat = False  # rematerialise each transformer layer
     # auto | cpu | accelerator: XLA:CPU tricks (mixed-precision bf16 einsums, counter-hash
     # dropout) or plain einsums, bernoulli dropout and jax.nn.dot_product_attention for
-    # GPU/TPU; auto picks cpu on the CPU backend (models.layers.resolve_kernels)
+    # GPU/TPU; auto picks cpu on the CPU backend (models.ops.resolve)
     m.kernels = "auto"
     m.layer_norm_eps = 1e-12
     m.max_objects = 20  # REVERIE object tokens per step (used only when obj_feat_dim > 0)

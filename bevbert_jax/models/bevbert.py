@@ -36,7 +36,7 @@ from bevbert_jax import batch as batch_lib
 from bevbert_jax import config_checks, cpu, geometry, registry
 from bevbert_jax.errors import ConfigError
 from bevbert_jax.models.heads import MLMHead, gather_cells, hsap_scores
-from bevbert_jax.models.layers import NEG_INF, ClsHead, Dropout, key_bias, resolve_kernels
+from bevbert_jax.models.layers import NEG_INF, ClsHead, Dropout, key_bias
 from bevbert_jax.models.metric_encoder import MetricEncoder
 from bevbert_jax.models.pano import PanoEncoder, gather_nodes
 from bevbert_jax.models.text import TextEncoder
@@ -81,7 +81,6 @@ class BEVBert(nn.Module):
     feat_dropout: float = 0.0
     eps: float = 1e-12
     dtype: jnp.dtype = jnp.float32
-    kernels: str = "cpu"  # layers.KERNELS (the config's 'auto' is resolved by from_config)
     remat: bool = False
     msi_slots: int = 0  # Q of batch.msi_slots: MSI scores that many masked cells (0: every cell)
 
@@ -116,7 +115,6 @@ class BEVBert(nn.Module):
             dropout=self.dropout,
             eps=self.eps,
             dtype=self.dtype,
-            kernels=self.kernels,
             remat=self.remat,
         )
         self.text = TextEncoder(
@@ -145,7 +143,7 @@ class BEVBert(nn.Module):
                 attention_dropout=self.attention_dropout,
                 **common,
             )
-            self.global_sap = ClsHead(self.hidden, 1, self.dtype, self.kernels)
+            self.global_sap = ClsHead(self.hidden, 1, self.dtype)
         if self.has_metric:
             self.metric = MetricEncoder(
                 num_layers=self.metric_layers,
@@ -154,22 +152,18 @@ class BEVBert(nn.Module):
                 attention_dropout=self.attention_dropout,
                 **common,
             )
-            self.local_sap = ClsHead(self.hidden, 1, self.dtype, self.kernels)
+            self.local_sap = ClsHead(self.hidden, 1, self.dtype)
             if "msi" in tasks:
-                self.msi_head = ClsHead(self.hidden, self.num_sem_classes, self.dtype, self.kernels)
+                self.msi_head = ClsHead(self.hidden, self.num_sem_classes, self.dtype)
             if self.has_objects:
-                self.og_head = ClsHead(self.hidden, 1, self.dtype, self.kernels)
+                self.og_head = ClsHead(self.hidden, 1, self.dtype)
                 if "mrc" in tasks:
-                    self.mrc_head = ClsHead(
-                        self.hidden, self.obj_prob_size, self.dtype, self.kernels
-                    )
+                    self.mrc_head = ClsHead(self.hidden, self.obj_prob_size, self.dtype)
         if self.has_topo and self.has_metric and self.fusion == "dynamic":
-            self.sap_fuse = ClsHead(self.hidden, 1, self.dtype, self.kernels)
+            self.sap_fuse = ClsHead(self.hidden, 1, self.dtype)
         if lang_side:
-            self.mlm_head = MLMHead(
-                self.hidden, self.vocab_size, self.eps, self.dtype, self.kernels
-            )
-        self.feat_drop = Dropout(self.feat_dropout, self.kernels)
+            self.mlm_head = MLMHead(self.hidden, self.vocab_size, self.eps, self.dtype)
+        self.feat_drop = Dropout(self.feat_dropout)
 
     # ---- stages ------------------------------------------------------------------------------
     def encode_text(
@@ -550,7 +544,6 @@ def from_config(config, tasks: Sequence[str] | None = None, dtype: str | None = 
         eps=float(m.layer_norm_eps),
         dtype=jnp.bfloat16 if bf16 else jnp.float32,
         remat=bool(m.remat),
-        kernels=resolve_kernels(str(m.kernels)),
         msi_slots=batch_lib.sizes(config)["Q"],
     )
 

@@ -17,7 +17,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from bevbert_jax.models.layers import NEG_INF, Dense, Dtype, gelu, layer_norm
+from bevbert_jax.models import ops
+from bevbert_jax.models.layers import NEG_INF, Dtype, gelu, layer_norm
 
 
 class MLMHead(nn.Module):
@@ -31,7 +32,6 @@ class MLMHead(nn.Module):
     vocab_size: int
     eps: float = 1e-12
     dtype: Dtype = jnp.float32
-    kernels: str = "cpu"  # layers.KERNELS
 
     @nn.compact
     def __call__(self, h: jax.Array, attend, vocab_ids: jax.Array | None = None) -> jax.Array:
@@ -40,7 +40,7 @@ class MLMHead(nn.Module):
         ``vocab_ids`` [K]: the logits of those tokens only, [..., K] (``attend`` then maps to
         those K, e.g. the word embeddings' rows ``vocab_ids``): a corpus's word pieces.
         """
-        h = gelu(Dense(self.hidden, self.dtype, name="transform", kernels=self.kernels)(h))
+        h = gelu(ops.dense(self.hidden, self.dtype, name="transform")(h))
         h = layer_norm(self.eps, self.dtype, "ln")(h)
         bias = self.param("bias", nn.initializers.zeros, (self.vocab_size,), jnp.float32)
         if vocab_ids is not None:

@@ -39,12 +39,11 @@ class MetricEncoder(nn.Module):
     attention_dropout: float = 0.1
     eps: float = 1e-12
     dtype: Dtype = jnp.float32
-    kernels: str = "cpu"  # layers.KERNELS
     remat: bool = False
 
     def setup(self):
-        self.fts_embed = EmbedLN(self.hidden, self.eps, self.dtype, self.kernels)
-        self.pos_embed = EmbedLN(self.hidden, self.eps, self.dtype, self.kernels)
+        self.fts_embed = EmbedLN(self.hidden, self.eps, self.dtype)
+        self.pos_embed = EmbedLN(self.hidden, self.eps, self.dtype)
         self.nav_embeddings = embed(2, self.hidden, self.dtype, "nav_embeddings")
         self.layers = cross_modal_stack(self)
 

@@ -41,17 +41,16 @@ class PanoEncoder(nn.Module):
     dropout: float = 0.1
     eps: float = 1e-12
     dtype: Dtype = jnp.float32
-    kernels: str = "cpu"  # layers.KERNELS
     remat: bool = False
 
     def setup(self):
-        self.img_embed = EmbedLN(self.hidden, self.eps, self.dtype, self.kernels)
+        self.img_embed = EmbedLN(self.hidden, self.eps, self.dtype)
         if self.use_objects and self.obj_separate_linear:
-            self.obj_embed = EmbedLN(self.hidden, self.eps, self.dtype, self.kernels)
-        self.loc_embed = EmbedLN(self.hidden, self.eps, self.dtype, self.kernels)
+            self.obj_embed = EmbedLN(self.hidden, self.eps, self.dtype)
+        self.loc_embed = EmbedLN(self.hidden, self.eps, self.dtype)
         self.nav_type_embeddings = embed(3, self.hidden, self.dtype, "nav_type_embeddings")
         self.ln = layer_norm(self.eps, self.dtype, "ln")
-        self.drop = Dropout(self.dropout, self.kernels)
+        self.drop = Dropout(self.dropout)
         layer = maybe_remat(PreLNLayer, self.remat, 3)
         self.layers = [
             layer(
@@ -60,7 +59,6 @@ class PanoEncoder(nn.Module):
                 self.intermediate,
                 self.dropout,
                 dtype=self.dtype,
-                kernels=self.kernels,
                 name=f"layer_{i}",
             )
             for i in range(self.num_layers)

@@ -11,11 +11,11 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from bevbert_jax.models.init import dense_init
 from bevbert_jax.models.layers import (
     Dropout,
     Dtype,
     TransformerLayer,
-    dense_init,
     key_bias,
     layer_norm,
     maybe_remat,
@@ -45,7 +45,6 @@ class TextEmbeddings(nn.Module):
     dropout: float = 0.1
     eps: float = 1e-12
     dtype: Dtype = jnp.float32
-    kernels: str = "cpu"  # layers.KERNELS
 
     def setup(self):
         self.word_embeddings = embed(self.vocab_size, self.hidden, self.dtype, "word_embeddings")
@@ -56,7 +55,7 @@ class TextEmbeddings(nn.Module):
             self.type_vocab_size, self.hidden, self.dtype, "token_type_embeddings"
         )
         self.ln = layer_norm(self.eps, self.dtype, "ln")
-        self.drop = Dropout(self.dropout, self.kernels)
+        self.drop = Dropout(self.dropout)
 
     def __call__(self, ids: jax.Array, deterministic: bool = True) -> jax.Array:
         """Token ids [B, L] int32 -> embeddings [B, L, D] (token type 0, positions from 0)."""
@@ -92,7 +91,6 @@ class TextEncoder(nn.Module):
     attention_dropout: float = 0.1
     eps: float = 1e-12
     dtype: Dtype = jnp.float32
-    kernels: str = "cpu"  # layers.KERNELS
     remat: bool = False
 
     def setup(self):
@@ -105,7 +103,6 @@ class TextEncoder(nn.Module):
             self.dropout,
             self.eps,
             self.dtype,
-            self.kernels,
         )
         layer = maybe_remat(TransformerLayer, self.remat, 3)
         self.layers = [
@@ -117,7 +114,6 @@ class TextEncoder(nn.Module):
                 self.attention_dropout,
                 self.eps,
                 self.dtype,
-                self.kernels,
                 name=f"layer_{i}",
             )
             for i in range(self.num_layers)

@@ -61,11 +61,10 @@ class TopoEncoder(nn.Module):
     attention_dropout: float = 0.1
     eps: float = 1e-12
     dtype: Dtype = jnp.float32
-    kernels: str = "cpu"  # layers.KERNELS
     remat: bool = False
 
     def setup(self):
-        self.pos_embed = EmbedLN(self.hidden, self.eps, self.dtype, self.kernels)
+        self.pos_embed = EmbedLN(self.hidden, self.eps, self.dtype)
         self.step_embeddings = embed(
             self.max_action_steps, self.hidden, self.dtype, "step_embeddings"
         )

@@ -23,7 +23,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from bevbert_jax.models.layers import Dtype, attention, layer_norm
+from bevbert_jax.models import ops
+from bevbert_jax.models.layers import Dtype, layer_norm
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,7 +89,7 @@ class Block(nn.Module):
         dense = lambda n, name: nn.Dense(n, dtype=self.dtype, param_dtype=jnp.float32, name=name)  # noqa: E731
         h = layer_norm(c.ln_eps, self.dtype, "ln1")(x)
         q, k, v = jnp.split(dense(3 * c.width, "qkv")(h), 3, axis=-1)
-        a = attention(q, k, v, None, c.heads, 0.0, True, self, kernels="accelerator")
+        a = ops.attention(q, k, v, None, c.heads, 0.0, True, self, fused=True)
         x = x + dense(c.width, "out")(a)
         h = layer_norm(c.ln_eps, self.dtype, "ln2")(x)
         return x + dense(c.width, "fc2")(_act(c.act)(dense(c.mlp, "fc1")(h)))

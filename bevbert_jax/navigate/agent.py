@@ -16,7 +16,7 @@ from bevbert_jax import checkpoint, config_lib, fileio, logs
 from bevbert_jax.errors import DataError
 from bevbert_jax.evaluation import evaluate as evaluate_lib
 from bevbert_jax.evaluation import submission
-from bevbert_jax.models import bevbert
+from bevbert_jax.models import bevbert, ops
 from bevbert_jax.navigate.env import NavEnv, episodes_from_items
 from bevbert_jax.navigate.policy import Policy
 from bevbert_jax.navigate.rollout import rollout
@@ -134,6 +134,7 @@ def load_agent(cfg, export_path):
     """(policy, params, env) of an export run with ``cfg`` (the export's own config, or one it
     fits: :func:`bevbert_jax.train.start.check_fits`). Every parameter the agent needs must be
     in the export."""
+    ops.select(cfg.model.kernels)  # the run's kernel set, before anything is traced
     model = bevbert.from_config(cfg)
     abstract = bevbert.param_shapes(model, cfg)
     picked, missing, _ = params_from_export(export_path, cfg, abstract)

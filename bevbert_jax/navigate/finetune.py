@@ -40,7 +40,7 @@ from bevbert_jax import config_checks, config_lib, fileio, locks, parallel, prep
 from bevbert_jax.errors import ConfigError, DataError
 from bevbert_jax.evaluation import metrics as M
 from bevbert_jax.evaluation.submission import load_json_or_jsonl
-from bevbert_jax.models import bevbert
+from bevbert_jax.models import bevbert, ops
 from bevbert_jax.navigate import agent as agent_lib
 from bevbert_jax.navigate.env import NavEnv
 from bevbert_jax.navigate.policy import make_train_step
@@ -179,6 +179,7 @@ def _finetune(cfg, workdir: Path, say: Callable[[str], None]) -> dict[str, float
     env = NavEnv.from_config(cfg)
     train_eps, evals = _splits(cfg)
     mesh = parallel.make_mesh(cfg)
+    ops.select(cfg.model.kernels)  # the run's kernel set, before anything is traced
     model = bevbert.from_config(cfg)
     tx = make_optimizer(cfg)
     shardings = state_shardings(cfg, model, mesh, tx)

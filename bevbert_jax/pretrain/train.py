@@ -38,7 +38,7 @@ import numpy as np
 
 from bevbert_jax import config_lib, locks, logs, parallel, prepare, registry
 from bevbert_jax.errors import ConfigError
-from bevbert_jax.models import bevbert
+from bevbert_jax.models import bevbert, ops
 from bevbert_jax.pretrain import input as input_lib
 from bevbert_jax.pretrain import metrics as metrics_lib
 from bevbert_jax.pretrain import oracle
@@ -64,6 +64,7 @@ def _train(cfg, workdir: Path, say: Callable[[str], None]) -> dict[str, float]:
     _check_train_splits(cfg)
     mesh = parallel.make_mesh(cfg)
     datasets = prepare.prepare_maps_once(cfg, jax.process_index() == 0, say)
+    ops.select(cfg.model.kernels)  # the run's kernel set, before anything is traced
     model = bevbert.from_config(cfg)
     steps = TrainSteps(cfg, model, mesh)
     rng = jax.random.key(int(cfg.seed))
