@@ -40,14 +40,14 @@ def main(argv=None) -> int:
     from bevbert_jax.models import bevbert
     from bevbert_jax.pretrain import input as input_lib
     from bevbert_jax.pretrain.tasks import ExampleBuilder, collate, eligible_indices
-    from bevbert_jax.world import inputs
+    from bevbert_jax.world import layout
 
     try:
         params, cfg, _ = checkpoint.load_export(args.export)
         if args.data_root:
             cfg = config_lib.from_json_dict(config_lib.to_json_dict(cfg))
             config_lib.apply_override(cfg, "data.root", args.data_root)
-        ds = open_maps(inputs.data_paths(cfg)["maps"] / args.split)
+        ds = open_maps(layout.data_paths(cfg)["maps"] / args.split)
     except (DataError, ConfigError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -56,14 +56,14 @@ def main(argv=None) -> int:
     from bevbert_jax.maps.dataset import open_maps
     from bevbert_jax.models import bevbert
     from bevbert_jax.pretrain.tasks import ExampleBuilder, mask_tokens
-    from bevbert_jax.world import inputs
+    from bevbert_jax.world import layout
 
     try:
         cfg = config_lib.load_config(args.config, {"data.root": args.data_root, "seed": args.seed})
         out = Path(args.out).absolute()
         if out.exists() and any(out.iterdir()):
             raise DataError(f"{out} is not empty; choose another --out (nothing was written)")
-        ds = open_maps(inputs.data_paths(cfg)["maps"] / "train")
+        ds = open_maps(layout.data_paths(cfg)["maps"] / "train")
     except (DataError, ConfigError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -97,17 +97,30 @@ def angle_features(heading, elevation, dim: int = 4) -> np.ndarray:
     return np.tile(base, dim // 4).astype(np.float32)
 
 
-def grid_rays(grid: int = GRID) -> np.ndarray:
-    """Camera-frame ray (x right, y down, z forward) with z = 1 for each grid cell [grid, grid, 3].
+def camera_rays(height: int, width: int, vfov: float) -> np.ndarray:
+    """Camera-frame ray (x right, y down, z forward) with z = 1 through each pixel centre of an
+    image [height, width, 3] with vertical field of view ``vfov`` radians (square pixels).
 
     Multiplying by planar depth gives the camera-frame point.
     """
-    focal = grid / (2.0 * math.tan(HFOV / 2))
-    centre = grid / 2.0
-    c = (np.arange(grid) + 0.5 - centre) / focal
-    x = np.broadcast_to(c[None, :], (grid, grid))
-    y = np.broadcast_to(c[:, None], (grid, grid))
-    return np.stack([x, y, np.ones((grid, grid))], axis=-1)
+    focal = (height / 2.0) / math.tan(vfov / 2.0)
+    x = (np.arange(width) + 0.5 - width / 2.0) / focal
+    y = (np.arange(height) + 0.5 - height / 2.0) / focal
+    return np.stack(np.broadcast_arrays(x[None, :], y[:, None], np.ones((1, 1))), axis=-1)
+
+
+def grid_rays(grid: int = GRID) -> np.ndarray:
+    """:func:`camera_rays` of a grid view's cells [grid, grid, 3] (the 90-degree views)."""
+    return camera_rays(grid, grid, HFOV)
+
+
+def view_rays(height: int, width: int, vfov: float, views=None) -> np.ndarray:
+    """World-frame ray (camera z = 1 scale) of every pixel of panorama ``views`` (default all
+    36) [V, height, width, 3]: :func:`camera_rays` turned by each view's :func:`camera_axes`."""
+    idx = np.arange(NUM_VIEWS) if views is None else np.asarray(views)
+    right, down, fwd = camera_axes(view_heading(idx), view_elevation(idx))
+    axes = np.stack([right, down, fwd], 1)  # [V, 3 camera axis, 3 world]
+    return np.einsum("hwc,vcj->vhwj", camera_rays(height, width, vfov), axes)
 
 
 def camera_axes(heading, elevation=0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -20,7 +20,6 @@ from jax.experimental import multihost_utils
 from bevbert_jax import config_lib, fileio, locks
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import build, dataset
-from bevbert_jax.world import inputs as inputs_lib
 from bevbert_jax.world import layout, observations, tokenizers
 from bevbert_jax.world.synthetic import generate
 
@@ -31,7 +30,7 @@ def prepare_maps(cfg, *, progress: bool = True, say: Callable[[str], None] = pri
     Returns:
       ``{split: MapsDataset}`` for ``data.train_splits + eval.splits``.
     """
-    paths = inputs_lib.data_paths(cfg)
+    paths = layout.data_paths(cfg)
     ensure_world(cfg, progress=progress, say=say)
     out = {}
     splits = list(dict.fromkeys(list(cfg.data.train_splits) + list(cfg.eval.splits)))
@@ -70,7 +69,7 @@ def ensure_world(cfg, *, progress: bool = True, say: Callable[[str], None] = pri
     """Makes the synthetic world at ``data.root`` when the config asks for it (``data.make_world``)
     and it is absent; refuses a missing data root, or a folder there that holds something else.
     Pre-training and fine-tuning share it."""
-    root = inputs_lib.data_paths(cfg)["root"]
+    root = layout.data_paths(cfg)["root"]
     if bool(cfg.data.make_world) and not (root / "world.json").is_file():
         # another run making this world is waited for; then there is nothing to make
         with locks.hold(root, "make-world", say=say, wait=True):

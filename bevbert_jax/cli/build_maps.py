@@ -51,7 +51,7 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from bevbert_jax import prepare  # lazy: start-up
     from bevbert_jax.maps import build  # lazy: start-up
-    from bevbert_jax.world.inputs import check_data_root, data_paths  # lazy: start-up
+    from bevbert_jax.world.layout import check_data_root, data_paths  # lazy: start-up
 
     cfg = config_lib.load_config(args.config, args.config_overrides)
     d = cfg.data

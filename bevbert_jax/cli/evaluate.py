@@ -183,7 +183,7 @@ def _references(args, cfg, dataset: str, from_root: str, notes: list[str]) -> Pa
     """The annotation file: ``--annotations``, else ``data.annotations`` (a file), else the
     ``--split``'s file under ``data.annotations`` (a folder) or the data root."""
     from bevbert_jax.world import instructions  # lazy: start-up
-    from bevbert_jax.world.inputs import check_data_root  # lazy: start-up
+    from bevbert_jax.world.layout import check_data_root  # lazy: start-up
 
     root = Path(cfg.data.root)
     if args.annotations:

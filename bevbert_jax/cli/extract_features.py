@@ -74,7 +74,7 @@ def run(args) -> int:
     from bevbert_jax import parallel
     from bevbert_jax.features import encode, extract, render
     from bevbert_jax.world import observations
-    from bevbert_jax.world.inputs import data_paths
+    from bevbert_jax.world.layout import data_paths
 
     parallel.initialize_distributed()  # several hosts: before anything touches a device
     cfg = config_lib.load_config(args.config, args.config_overrides)

@@ -42,16 +42,9 @@ GRID_VIEWS = ViewSpec(224, 224, 90.0, tuple(int(v) for v in geometry.HORIZON_VIE
 @functools.lru_cache(maxsize=8)
 def view_rays(spec: ViewSpec) -> np.ndarray:
     """World-frame ray of every pixel [V, H, W, 3], scaled so the camera z component is 1."""
-    f = (spec.height / 2.0) / math.tan(math.radians(spec.vfov) / 2.0)
-    x = (np.arange(spec.width) + 0.5 - spec.width / 2.0) / f
-    y = (np.arange(spec.height) + 0.5 - spec.height / 2.0) / f
-    cam = np.stack(np.broadcast_arrays(x[None, :], y[:, None], np.ones((1, 1))), -1)  # [H, W, 3]
-    idx = np.asarray(spec.views)
-    right, down, fwd = geometry.camera_axes(
-        geometry.view_heading(idx), geometry.view_elevation(idx)
+    return geometry.view_rays(spec.height, spec.width, math.radians(spec.vfov), spec.views).astype(
+        np.float32
     )
-    axes = np.stack([right, down, fwd], 1)  # [V, 3 camera axis, 3 world]
-    return np.einsum("hwc,vcj->vhwj", cam, axes).astype(np.float32)
 
 
 def _face_of(c: jax.Array):

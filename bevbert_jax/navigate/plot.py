@@ -32,7 +32,7 @@ from bevbert_jax import fileio
 from bevbert_jax.errors import DataError
 from bevbert_jax.evaluation.metrics import ERROR_MARGIN
 from bevbert_jax.world import inputs as inputs_lib
-from bevbert_jax.world import synthetic
+from bevbert_jax.world import layout, synthetic
 from bevbert_jax.world.synthetic.plot import draw_house
 
 if TYPE_CHECKING:
@@ -388,5 +388,5 @@ def render_episode(cfg, episode: dict, out, *, dpi: int = 120) -> Path:
       The written image's path.
     """
     graph = inputs_lib.load_graph(cfg, episode["scan"])
-    house = find_house(inputs_lib.data_paths(cfg)["root"], episode["scan"], graph)
+    house = find_house(layout.data_paths(cfg)["root"], episode["scan"], graph)
     return draw_episode(episode, graph, out, house=house, dpi=dpi)

@@ -21,6 +21,7 @@ A config key that names a file (``data.annotations``, ``data.connectivity_dir``,
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
 from bevbert_jax.errors import DataError
@@ -374,3 +375,44 @@ def objects(cfg) -> Input:
         "data.root",
         "REVERIE's object features (docs/real-data.md)",
     )
+
+
+# ---- the data root and its folders ----------------------------------------------------------
+def data_paths(config) -> dict[str, Path]:
+    """The data folders a config points at (``data.*``, else where this module puts them under
+    the root)."""
+    d = config.data
+    root = Path(d.root)
+    return dict(
+        root=root,
+        connectivity=connectivity(config).candidates[0],
+        observations=observations(config).candidates[0],
+        maps=Path(d.maps_dir) if d.maps_dir else root / default_maps_name(d.dataset),
+    )
+
+
+def default_maps_name(dataset: str) -> str:
+    """The maps folder's name under the data root: ``maps`` for R2R-style instructions (the
+    synthetic world's default, R2R), ``maps_<dataset>`` for the others, so that one world's
+    REVERIE and R2R maps do not collide."""
+    return "maps" if str(dataset) in ("synthetic", "r2r") else f"maps_{dataset}"
+
+
+def data_root_hint(root: str | os.PathLike) -> str:
+    """What to do about a data root that does not exist (for error messages)."""
+    root = Path(root)
+    where = "" if root.is_absolute() else f" (relative to the current folder {Path.cwd()})"
+    state = "is a file, not a folder" if root.exists() else "does not exist"
+    return (
+        f"data root {root}{where} {state}; point at one with "
+        "--config.data.root=DIR, or make the synthetic world there with "
+        f"bevbert-jax make-world --world {root}"
+    )
+
+
+def check_data_root(root: str | os.PathLike) -> Path:
+    """``root`` as a Path if it is a folder; else DataError with :func:`data_root_hint`."""
+    root = Path(root)
+    if not root.is_dir():
+        raise DataError(data_root_hint(root))
+    return root

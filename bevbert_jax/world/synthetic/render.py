@@ -38,13 +38,7 @@ IMAGE_SIZE = 224  # bbox2d pixel units: a 224 x 224 image, 16 pixels per grid ce
 @functools.lru_cache(maxsize=1)
 def view_rays() -> np.ndarray:
     """World-frame ray of every cell of every view [36, 14, 14, 3] (planar-depth scale)."""
-    cam = geometry.grid_rays()  # [14, 14, 3]
-    idx = np.arange(geometry.NUM_VIEWS)
-    right, down, fwd = geometry.camera_axes(
-        geometry.view_heading(idx), geometry.view_elevation(idx)
-    )
-    axes = np.stack([right, down, fwd], 1)  # [36, 3 (cam axis), 3 (world)]
-    return np.einsum("rcj,vjw->vrcw", cam, axes)
+    return geometry.view_rays(geometry.GRID, geometry.GRID, geometry.HFOV)
 
 
 class Primitives:
