@@ -302,15 +302,12 @@ def _odd_size(item, loaded, sizes: tuple[int, int], scans_dir, source: str) -> s
     batches, so every viewpoint's faces have one size): its file, its size, the others'."""
     scan, vp, _ = item
     got = _sizes(loaded)
-    if got[0] != sizes[0]:
-        what, i = "faces", 0
-        path = (
-            skybox.small_path(scans_dir, scan, vp)
-            if skybox.faces_source(scans_dir, scan, vp, source) == "small"
-            else (skybox.face_paths(scans_dir, scan, vp)[0])
-        )
-    else:
+    if got[0] == sizes[0]:
         what, i, path = "depth faces", 1, skybox.depth_path(scans_dir, scan, vp)
+    elif skybox.faces_source(scans_dir, scan, vp, source) == "small":
+        what, i, path = "faces", 0, skybox.small_path(scans_dir, scan, vp)
+    else:
+        what, i, path = "faces", 0, skybox.face_paths(scans_dir, scan, vp)[0]
     return f"{path} ({what} of {got[i]} pixels, the others' {sizes[i]})"
 
 

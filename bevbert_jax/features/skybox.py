@@ -68,12 +68,12 @@ def pose_rotation(pose, where: str = "a pose") -> np.ndarray:
             + ("" if p.size != 16 else " with non-finite ones")
         )
     r = p.reshape(4, 4)[:3, :3].copy()
-    off = float(np.abs(r @ r.T - np.eye(3)).max())
-    if off > ROTATION_TOLERANCE or np.linalg.det(r) < 0:
+    off, det = float(np.abs(r @ r.T - np.eye(3)).max()), float(np.linalg.det(r))
+    if off > ROTATION_TOLERANCE or det < 0:
         raise DataError(
             f"{where}: the pose's 3 x 3 block is not a rotation (R R^T is {off:.3g} from the "
-            f"identity, determinant {np.linalg.det(r):.3g}); the connectivity file is damaged: "
-            "download it again"
+            f"identity, determinant {det:.3g}); the connectivity file is damaged: download it "
+            "again"
         )
     return r
 
@@ -172,7 +172,7 @@ def read_faces(scans_dir, scan: str, vp: str, source: str = "auto") -> np.ndarra
         simulator's ``downsize_skybox.py`` does (:func:`downsize`): the same faces without
         the simulator's script; ``"auto"`` (:func:`faces_source`) the strip where it is there.
     """
-    source = faces_source(scans_dir, scan, vp, source) if source in SOURCES else source
+    source = faces_source(scans_dir, scan, vp, source)
     if source == "small":
         p = small_path(scans_dir, scan, vp)
         return split_strip(np.asarray(_open_image(p).convert("RGB")), p)
