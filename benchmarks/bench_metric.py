@@ -1,4 +1,4 @@
-"""Metric-map throughput: numpy builder and jitted batched jax, beside the memory-bandwidth floor.
+"""Metric-map throughput: a map as build-maps makes it and the jitted batch, beside the floor.
 
 For each map scale and kappa (K = 1 + 2 kappa integrated nodes, the nodes before and after the
 current one on a path) the inputs are the 12 horizon views of K nodes in a box-shaped room
@@ -7,7 +7,7 @@ and high walls are dropped, the far room partly falls outside small maps). Featu
 
 The floor is the bytes one map must read (features + depth; headings and poses are negligible)
 divided by the copy bandwidth of this machine, measured in the same run for every row, between
-its numpy and jax measurements (``np.copyto`` of a 256 MiB float32 array, best of 5: bytes
+its two measurements (``np.copyto`` of a 256 MiB float32 array, best of 5: bytes
 copied per second, one thread; per row because the machine is shared and its bandwidth varies).
 ``kept`` is the fraction of grid points that land in the map. Inputs cycle through a pool larger
 than the last-level cache so that every map reads its features from DRAM, as in a real build.
@@ -17,8 +17,11 @@ Usage::
     python benchmarks/bench_metric.py                         # D=768, kappa 0/1/2, scale 11/21/31
     python benchmarks/bench_metric.py --dtype float16 --devices 2
 
-``--devices N`` (default: the CPU count) fakes N XLA CPU devices; the "jax xN" column shards
-the batch over them (one thread each), the "jax" column runs on one device.
+The "build" column is one map as build-maps makes it (the jitted splat of one record in float64,
+then the host average of the kept features, ``metric.mean_by_cell``); the "jax" column is
+``metric.build_metric_maps`` on batches of maps (the fine-tuning path). ``--devices N``
+(default: the CPU count) fakes N XLA CPU devices; the "jax xN" column shards the batch over them
+(one thread each), the "jax" column runs on one device.
 """
 
 from __future__ import annotations
@@ -63,7 +66,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 from bevbert_jax import geometry  # noqa: E402
-from bevbert_jax.maps import metric, metric_jax  # noqa: E402
+from bevbert_jax.maps import metric  # noqa: E402
 
 V, G = metric.NUM_MAP_VIEWS, geometry.GRID
 
@@ -144,7 +147,7 @@ def main() -> int:
     head = (
         f"{'scale':>5} {'kappa':>5} {'K':>2} {'MB/map':>7} {'kept':>5} {'GB/s':>5} "
         f"{'floor/s':>8} "
-        f"{'numpy/s':>8} {'xfloor':>6} {'jax/s':>8} {'xfloor':>6}"
+        f"{'build/s':>8} {'xfloor':>6} {'jax/s':>8} {'xfloor':>6}"
     )
     if mesh is not None:
         head += f" {'jax x' + str(len(devices)) + '/s':>9} {'xfloor':>6}"
@@ -157,24 +160,29 @@ def main() -> int:
             map_bytes = one["grid_feats"].nbytes + one["depth"].nbytes
             n_pool = max(2, math.ceil(a.pool_mb * 2**20 / map_bytes))
             pool = [one] + [room_sample(rng, k, a.dim, dtype) for _ in range(n_pool - 1)]
-            sem_kw = (lambda s: dict(semantics=s["semantics"])) if a.semantics else (lambda s: {})
             kw = dict(map_scale=scale, cell_size=a.cell_size)
 
-            def run_np(i, pool=pool, kw=kw, sem_kw=sem_kw):
+            def run_build(i, pool=pool, kw=kw, k=k, m=scale**2):
                 s = pool[i % len(pool)]
-                return metric.build_metric_map(
-                    s["grid_feats"],
-                    s["depth"],
-                    s["view_headings"],
-                    s["positions"],
-                    s["agent_position"],
-                    float(s["agent_heading"]),
-                    **kw,
-                    **sem_kw(s),
-                )
+                one = lambda x: np.asarray(x, np.float64)[None]
+                with jax.enable_x64(True):
+                    cells = metric.point_cells(
+                        one(s["depth"]),
+                        one(s["view_headings"]),
+                        one(s["positions"]),
+                        one(s["agent_position"]),
+                        one(s["agent_heading"]).reshape(1),
+                        np.ones((1, k), bool),
+                        **kw,
+                    )
+                flat = np.asarray(cells).reshape(-1)
+                out = metric.mean_by_cell(s["grid_feats"].reshape(flat.size, -1), flat, m)
+                if a.semantics:
+                    out += (metric.semantic_labels(s["semantics"], flat, m),)
+                return out
 
-            kept = run_np(0)[1].sum() / (k * V * G * G)
-            np_rate = timed(run_np, 1, a.seconds)
+            kept = run_build(0)[1].sum() / (k * V * G * G)
+            np_rate = timed(run_build, 1, a.seconds)
 
             n_batches = max(2, math.ceil(n_pool / a.batch))
             stacked = []
@@ -201,7 +209,7 @@ def main() -> int:
                 def run_jax(i, dev=dev, kw=kw):
                     b = dev[i % len(dev)]
                     return jax.block_until_ready(
-                        metric_jax.build_metric_maps_jax(
+                        metric.build_metric_maps(
                             b["grid_feats"],
                             b["depth"],
                             b["view_headings"],

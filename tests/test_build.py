@@ -16,6 +16,7 @@ from bevbert_jax import batch, config_lib, geometry
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import build, dataset, metric
 from bevbert_jax.maps.topo import TopoMap, topo_kwargs
+from bevbert_jax.navigate.env import NavEnv
 from bevbert_jax.world import inputs as inputs_lib
 from bevbert_jax.world import observations, scenes
 from bevbert_jax.world.instructions import InstrItem
@@ -292,12 +293,20 @@ def test_interrupt_and_resume_gives_identical_shards(built, world, tmp_path):
 
 
 def _expect_clean_failure(cfg, out, inputs, match):
-    with pytest.raises(DataError, match=match):
+    with pytest.raises(DataError, match=match) as err:
         build.build_maps(cfg, out, inputs=inputs, shard_size=2, progress=False)
     assert not list(out.glob("*.tmp"))
     m = json.loads((out / "manifest.json").read_text())
     assert not m["complete"]
     assert {p.name for p in out.glob("records-*")} == {s["file"] for s in m["shards"]}
+    return str(err.value)
+
+
+def _online_error(inputs, vp) -> str:
+    """What the fine-tuning environment says when it observes ``vp`` of the toy scan."""
+    with pytest.raises(DataError) as err:
+        NavEnv(inputs.scenes, inputs.store).observe("toy", vp, 0.0)
+    return str(err.value)
 
 
 def test_bad_inputs_name_scan_and_viewpoint(world, tmp_path):
@@ -305,12 +314,11 @@ def test_bad_inputs_name_scan_and_viewpoint(world, tmp_path):
     obs = {k: dict(v) for k, v in world["obs"].items()}
     obs[("toy", "C")]["depth"] = obs[("toy", "C")]["depth"].copy()
     obs[("toy", "C")]["depth"][2, 5, 5] = np.nan
-    _expect_clean_failure(
-        cfg,
-        tmp_path / "nan",
-        _inputs(world, observations.MemoryStore(obs)),
-        r"scan toy viewpoint C: depth has 1 non-finite.*pano view 14",
+    bad = _inputs(world, observations.MemoryStore(obs))
+    said = _expect_clean_failure(
+        cfg, tmp_path / "nan", bad, r"scan toy viewpoint C: depth has 1 non-finite.*pano view 14"
     )
+    assert _online_error(bad, "C") == said  # the same line offline and online
     del obs[("toy", "C")]
     _expect_clean_failure(
         cfg,
@@ -328,12 +336,15 @@ def test_bad_inputs_name_scan_and_viewpoint(world, tmp_path):
     obs = {k: dict(v) for k, v in world["obs"].items()}
     obs[("toy", "B")]["grid_feats"] = obs[("toy", "B")]["grid_feats"].copy()
     obs[("toy", "B")]["grid_feats"][0, 10, 3, 0] = np.inf  # lands on the map at C
-    _expect_clean_failure(
+    bad = _inputs(world, observations.MemoryStore(obs))
+    said = _expect_clean_failure(
         cfg,
         tmp_path / "inf",
-        _inputs(world, observations.MemoryStore(obs)),
-        r"scan toy: grid_feats of viewpoints .*B.* hold non-finite values",
+        bad,
+        r"scan toy viewpoint B: grid_feats has 1 non-finite values \(first at horizon view 0, "
+        r"grid cell \(10, 3\)\)",
     )
+    assert _online_error(bad, "B") == said
     for arrays in obs.values():
         arrays["grid_feats"] = np.zeros((12, 14, 14, D + 1), np.float16)
     _expect_clean_failure(

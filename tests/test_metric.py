@@ -1,8 +1,10 @@
-"""Metric map (maps/metric.py): hand-computed cases, a brute-force loop, numpy == jax."""
+"""Metric map (maps/metric.py): hand-computed cases, a brute-force loop, golden maps of an
+independent loop (tests/data/make_metric_golden.py)."""
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -10,7 +12,7 @@ import pytest
 
 from bevbert_jax import geometry as g
 from bevbert_jax.errors import DataError
-from bevbert_jax.maps import metric, metric_jax
+from bevbert_jax.maps import metric
 
 G = 14
 V = 12
@@ -22,7 +24,7 @@ def map_jax(feats, depth, hd, pos, agent, heading, node_mask=None, semantics=Non
     if node_mask is None:
         node_mask = np.ones(len(feats), bool)
     one = lambda x: None if x is None else np.asarray(x)[None]
-    out = metric_jax.build_metric_maps_jax(
+    out = metric.build_metric_maps(
         one(feats),
         one(depth),
         one(hd),
@@ -124,12 +126,10 @@ def test_lift_hand_values():
     depth[0, 0, 7, 7] = 2.0
     depth[0, 3, 0, 0] = 1.0
     hd = (np.arange(V) * g.HEADING_STEP)[None]
-    pts = metric.lift(depth, hd, [[1.0, 2.0, 3.0]])
-    np.testing.assert_allclose(pts[0, 0, 7, 7], [1 + 2 * RAY, 2 + 2.0, 3 - 2 * RAY])
+    pts = np.asarray(metric.lift(depth, hd, [[1.0, 2.0, 3.0]]))
+    np.testing.assert_allclose(pts[0, 0, 7, 7], [1 + 2 * RAY, 2 + 2.0, 3 - 2 * RAY], rtol=1e-6)
     # view 3 looks east: camera right is south (-y), up is +z; cell (0, 0) is top-left
-    np.testing.assert_allclose(pts[0, 3, 0, 0], [1 + 1.0, 2 + 6.5 / 7, 3 + 6.5 / 7])
-    ptsj = metric_jax.lift_jax(depth, hd, [[1.0, 2.0, 3.0]])
-    np.testing.assert_allclose(np.asarray(ptsj), pts, atol=1e-5)
+    np.testing.assert_allclose(pts[0, 3, 0, 0], [1 + 1.0, 2 + 6.5 / 7, 3 + 6.5 / 7], rtol=1e-6)
 
 
 def test_rotating_the_agent_rotates_the_map():
@@ -213,124 +213,115 @@ def test_semantic_labels_multi_hot():
     np.testing.assert_array_equal(np.asarray(labj), lab)
 
 
-# ---- numpy == jax --------------------------------------------------------------------------
+# ---- golden maps ---------------------------------------------------------------------------
+
+GOLDEN = Path(__file__).parent / "data" / "metric_golden.npz"
 
 
-def _random_batch(rng, b, k, d, s, cell, dtype=np.float32):
-    """Random maps whose points keep away from cell borders and the height threshold, so float32
-    (jax) and float64 (numpy) rounding cannot disagree."""
-    feats = rng.standard_normal((b, k, V, G, G, d)).astype(dtype)
-    depth = rng.uniform(0.0, 4.0, (b, k, V, G, G))
-    depth[rng.random(depth.shape) < 0.05] = 0.0
-    hd = rng.uniform(0, 2 * np.pi, (b, k, 1)) + np.arange(V) * g.HEADING_STEP
-    pos = np.concatenate(
-        [rng.uniform(-1.5, 1.5, (b, k, 2)) + [30.0, -20.0], rng.uniform(1.2, 1.8, (b, k, 1))],
-        axis=-1,
+@pytest.fixture(scope="module")
+def golden():
+    z = dict(np.load(GOLDEN))
+    z["labels"] = np.unpackbits(z["labels"], axis=-1)[..., :40].astype(bool)
+    z["kw"] = dict(
+        map_scale=int(z["map_scale"]),
+        cell_size=float(z["cell_size"]),
+        height_threshold=float(z["height_threshold"]),
     )
-    heading = rng.uniform(0, 2 * np.pi, b)
-    sem = rng.integers(0, 42, (b, k, V, G, G))
-    mask = np.ones((b, k), bool)
-    mask[0, -1] = False
-    depth[0, -1, 0, 0, 0] = np.nan  # garbage in a masked node is ignored by both
-    for i in range(b):
-        pts = metric.lift(np.nan_to_num(depth[i]), hd[i], pos[i])
-        fwd, right, up = g.egocentric(pts, pos[i, 0], heading[i])
-        near = lambda x: np.abs((x / cell + 0.5) % 1.0 - 0.5) > 0.5 - 1e-4
-        bad = near(fwd) | near(right) | (np.abs(up - 0.5) < 1e-4)
-        depth[i][bad] = 0.0
-    return feats, depth, hd, pos, heading, sem, mask
+    return z
+
+
+def _golden_maps(z, dtype=np.float32, fn=None):
+    fn = fn or metric.build_metric_maps
+    return jax.device_get(
+        fn(
+            z["feats"].astype(dtype),
+            z["depth"],
+            z["view_headings"],
+            z["positions"],
+            z["positions"][:, 0],
+            z["agent_heading"],
+            z["node_mask"],
+            semantics=z["semantics"],
+            **z["kw"],
+        )
+    )
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float16])
-def test_numpy_and_batched_jax_agree(dtype):
-    rng = np.random.default_rng(11)
-    b, k, d, s, cell = 3, 3, 16, 11, 0.5
-    feats, depth, hd, pos, heading, sem, mask = _random_batch(rng, b, k, d, s, cell, dtype)
-    fj, cj, lj = jax.device_get(
-        metric_jax.build_metric_maps_jax(
-            feats,
-            depth,
-            hd,
-            pos,
-            pos[:, 0],
-            heading,
-            mask,
-            map_scale=s,
-            cell_size=cell,
-            semantics=sem,
-        )
-    )
-    assert fj.shape == (b, s, s, d) and cj.shape == (b, s, s) and lj.shape == (b, s, s, 40)
-    for i in range(b):
+def test_batched_maps_equal_the_golden_loop(golden, dtype):
+    # the online path: float32 points, a masked node holding NaN depth, float16 features
+    f, c, lab = _golden_maps(golden, dtype)
+    assert c.sum() > 2000 and lab.any()
+    np.testing.assert_array_equal(c, golden["counts"])
+    np.testing.assert_array_equal(lab, golden["labels"])
+    np.testing.assert_allclose(f, golden["means"], atol=1e-6)
+
+
+def test_host_one_map_equals_the_golden_loop(golden):
+    z = golden
+    for b in range(2):
         f, c, lab = metric.build_metric_map(
-            feats[i],
-            depth[i],
-            hd[i],
-            pos[i],
-            pos[i, 0],
-            heading[i],
-            map_scale=s,
-            cell_size=cell,
-            semantics=sem[i],
-            node_mask=mask[i],
+            z["feats"][b].astype(np.float32),
+            z["depth"][b],
+            z["view_headings"][b],
+            z["positions"][b],
+            z["positions"][b, 0],
+            float(z["agent_heading"][b]),
+            semantics=z["semantics"][b],
+            node_mask=z["node_mask"][b],
+            **z["kw"],
         )
-        assert c.sum() > 1000
-        np.testing.assert_array_equal(cj[i], c)
-        np.testing.assert_array_equal(lj[i], lab)
-        np.testing.assert_allclose(fj[i], f, atol=2e-6)
-    # Masking a node equals leaving it out.
-    f2, c2 = metric.build_metric_map(
-        feats[0, :-1],
-        depth[0, :-1],
-        hd[0, :-1],
-        pos[0, :-1],
-        pos[0, 0],
-        heading[0],
-        map_scale=s,
-        cell_size=cell,
-    )
-    np.testing.assert_array_equal(c2, cj[0])
-    np.testing.assert_allclose(f2, fj[0], atol=2e-6)
+        np.testing.assert_array_equal(c, z["counts"][b])
+        np.testing.assert_array_equal(lab, z["labels"][b])
+        np.testing.assert_allclose(f, z["means"][b], atol=1e-6)
 
 
-def test_chunked_cpu_scatter_agrees(monkeypatch):
-    # Small chunks (100 rows, not a divisor of the 2 x 2 x 2352 points) exercise the CPU loop
-    # and its remainder; the tests' small D otherwise fits one chunk.
-    monkeypatch.setattr(metric_jax, "_CPU_CHUNK_FLOATS", 1600)
-    rng = np.random.default_rng(13)
-    b, k, d, s, cell = 2, 2, 16, 11, 0.5
-    feats, depth, hd, pos, heading, _, mask = _random_batch(rng, b, k, d, s, cell)
+def test_float64_cells_equal_the_golden_loop(golden):
+    # the offline builder's call: the splat alone under x64, on float64 inputs
+    z = golden
+    with jax.enable_x64(True):
+        cells = metric.point_cells(
+            z["depth"].astype(np.float64),
+            z["view_headings"].astype(np.float64),
+            z["positions"].astype(np.float64),
+            z["positions"][:, 0].astype(np.float64),
+            z["agent_heading"].astype(np.float64),
+            z["node_mask"],
+            **z["kw"],
+        )
+    assert cells.dtype == np.int32
+    np.testing.assert_array_equal(np.asarray(cells), z["cells"])
+
+
+def test_chunked_cpu_scatter_equals_the_golden_loop(golden, monkeypatch):
+    # Small chunks (100 rows, not a divisor of the 3 x 2352 points) exercise the CPU loop and its
+    # remainder; the golden maps' small D otherwise fits one chunk.
+    monkeypatch.setattr(metric, "_CPU_CHUNK_FLOATS", 600)
     fresh = jax.jit(  # its own cache: traced anew with the small chunks
-        metric_jax.build_metric_maps_jax.__wrapped__, static_argnames=("map_scale", "cell_size")
+        metric.build_metric_maps.__wrapped__,
+        static_argnames=("map_scale", "cell_size", "height_threshold"),
     )
-    fj, cj = jax.device_get(
-        fresh(feats, depth, hd, pos, pos[:, 0], heading, mask, map_scale=s, cell_size=cell)
-    )
-    for i in range(b):
-        f, c = metric.build_metric_map(
-            feats[i],
-            depth[i],
-            hd[i],
-            pos[i],
-            pos[i, 0],
-            heading[i],
-            map_scale=s,
-            cell_size=cell,
-            node_mask=mask[i],
-        )
-        np.testing.assert_array_equal(cj[i], c)
-        np.testing.assert_allclose(fj[i], f, atol=2e-6)
+    f, c, _ = _golden_maps(golden, fn=fresh)
+    np.testing.assert_array_equal(c, golden["counts"])
+    np.testing.assert_allclose(f, golden["means"], atol=1e-6)
 
 
-def test_batched_jax_compiles_once_per_shape():
-    rng = np.random.default_rng(5)
-    feats, depth, hd, pos, heading, _, mask = _random_batch(rng, 2, 2, 4, 7, 1.0)
-    before = metric_jax.build_metric_maps_jax._cache_size()
+def test_batched_maps_compile_once_per_shape(golden):
+    z = golden
+    before = metric.build_metric_maps._cache_size()
     for h in (0.1, 2.0):
-        metric_jax.build_metric_maps_jax(
-            feats, depth, hd, pos, pos[:, 0], heading + h, mask, map_scale=7, cell_size=1.0
+        metric.build_metric_maps(
+            z["feats"].astype(np.float32),
+            z["depth"],
+            z["view_headings"],
+            z["positions"],
+            z["positions"][:, 0],
+            z["agent_heading"] + h,
+            z["node_mask"],
+            map_scale=7,
+            cell_size=1.0,
         )
-    assert metric_jax.build_metric_maps_jax._cache_size() - before == 1
+    assert metric.build_metric_maps._cache_size() - before == 1
 
 
 # ---- kappa-order integration ---------------------------------------------------------------

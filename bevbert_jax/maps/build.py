@@ -77,6 +77,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 from array_record.python.array_record_module import ArrayRecordWriter
 from tqdm import tqdm
@@ -93,7 +94,7 @@ from bevbert_jax.world import tokenizers
 
 DEFAULT_SHARD_SIZE = 512
 RIGID_TOL = 1e-3  # |R^T R - I| and |det R - 1| tolerance of a camera-to-world pose
-POINT_CACHE = 1024  # lifted viewpoints kept (56 KB each)
+DEPTH_CACHE = 1024  # checked viewpoints kept (19 KB each)
 
 
 # ---- the plan ---------------------------------------------------------------------------------
@@ -178,8 +179,8 @@ class RecordBuilder:
         self.finish_map = bool(p.get("metric_in_records", True))
         self.grid_dim = int(batch.sizes(config)["Dg"])
         self.scenes, self.store, self.store_name = scenes, store, store_name
-        # LRU of lifted points: a path's prefixes and neighbouring paths reuse nodes
-        self._points: OrderedDict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        # LRU of checked depth: a path's prefixes and neighbouring paths reuse nodes
+        self._depths: OrderedDict[tuple[str, str], np.ndarray] = OrderedDict()
         self._views_ok: set[tuple[str, str]] = set()
         self._poses: dict[str, dict[str, list]] = {}
 
@@ -212,35 +213,59 @@ class RecordBuilder:
             )
         return np.asarray(self.store.get(scan, vp, fields=(field,))[field])
 
-    def points(self, scan: str, vp: str, position) -> tuple[np.ndarray, np.ndarray]:
-        """World points [12, G, G, 3] and their validity of a node's horizon views (cached)."""
+    def depth(self, scan: str, vp: str) -> np.ndarray:
+        """A node's checked horizon-view depth [12, G, G] (cached; its grid features are
+        checked with it)."""
         key = (scan, vp)
-        hit = self._points.get(key)
+        hit = self._depths.get(key)
         if hit is not None:
-            self._points.move_to_end(key)
+            self._depths.move_to_end(key)
             return hit
         pose = self._scan_poses(scan).get(vp)
         if pose is not None:
             _check_pose(scan, vp, pose)
         depth = self._get(scan, vp, "depth").astype(np.float64)
-        if (
-            depth.ndim != 3
-            or depth.shape[0] != geometry.NUM_HEADINGS
-            or depth.shape[1] != depth.shape[2]
-        ):
-            raise DataError(
-                f"scan {scan} viewpoint {vp}: depth has shape {depth.shape}, "
-                "expected [12, G, G] (the horizon views)"
+        metric.check_observation(
+            depth, self._get(scan, vp, "grid_feats"), f"scan {scan} viewpoint {vp}"
+        )
+        self._depths[key] = depth
+        if len(self._depths) > DEPTH_CACHE:
+            self._depths.popitem(last=False)
+        return depth
+
+    def point_cells(self, scan: str, kvps: Sequence[str], position, heading: float) -> np.ndarray:
+        """Cells int16 [k, 12, G, G] of the kappa-order nodes' points around the agent: the
+        jitted splat over the record's ``max_kappa_nodes`` node slots, in float64."""
+        graph = self.scenes[scan]
+        k = len(kvps)
+        first = self.depth(scan, kvps[0])
+        depth = np.zeros((self.max_kappa,) + first.shape)
+        pos = np.zeros((self.max_kappa, 3))
+        for i, vp in enumerate(kvps):
+            d = self.depth(scan, vp)
+            if d.shape != first.shape:
+                raise DataError(
+                    f"scan {scan}: depth of viewpoint {vp} has shape {d.shape}, of {kvps[0]} "
+                    f"{first.shape}; every viewpoint's features need the same grid"
+                )
+            depth[i] = d
+            pos[i] = graph.position(vp)
+        headings = np.broadcast_to(
+            geometry.MAP_VIEW_HEADINGS, (self.max_kappa, metric.NUM_MAP_VIEWS)
+        )
+        with jax.enable_x64(True):
+            cells = metric.point_cells(
+                depth[None],
+                headings[None],
+                pos[None],
+                np.asarray(position, np.float64)[None],
+                np.array([heading], np.float64),
+                (np.arange(self.max_kappa) < k)[None],
+                map_scale=self.map_scale,
+                cell_size=self.cell_size,
+                height_threshold=self.height,
             )
-        metric.check_depth(depth[None], f"scan {scan} viewpoint {vp}")
-        valid = depth > 0
-        pts = metric.lift(
-            depth[None], geometry.MAP_VIEW_HEADINGS[None], np.asarray(position)[None]
-        )[0]
-        self._points[key] = (pts, valid)
-        if len(self._points) > POINT_CACHE:
-            self._points.popitem(last=False)
-        return pts, valid
+        return np.asarray(cells)[0, :k].astype(np.int16)
 
     def metric_map(self, scan: str, kvps: Sequence[str], cells: np.ndarray) -> dict[str, Any]:
         """The finished metric map of a record, occupied cells only (module doc)."""
@@ -259,15 +284,9 @@ class RecordBuilder:
         flat = np.asarray(cells).reshape(-1).astype(np.int64)
         means, counts = metric.mean_by_cell(np.concatenate(grids), flat, s * s)
         occupied = np.flatnonzero(counts > 0)
-        feats = means[occupied]
-        if not np.isfinite(feats).all():
-            raise DataError(
-                f"scan {scan}: grid_feats of viewpoints {', '.join(kvps)} hold non-finite "
-                "values that reach the metric map; fix the feature file"
-            )
-        out = {
+        out = {  # the grids are finite: self.depth checked them
             "map_cells": occupied.astype(np.int16),
-            "map_cell_feats": feats,  # float32: exactly the means the loader used to compute
+            "map_cell_feats": means[occupied],  # float32: the means the loader used to compute
         }
         if sems:
             labels = metric.semantic_labels(np.concatenate(sems), flat, s * s)
@@ -322,16 +341,7 @@ class RecordBuilder:
         for vp in walked:
             self._check_views(key.scan, vp)
         kvps = topo.kappa_nodes(self.kappa, self.max_kappa)
-        pts, valid = zip(*(self.points(key.scan, vp, graph.position(vp)) for vp in kvps))
-        cells = metric.point_cells(
-            np.stack(pts),
-            topo.positions[topo.current],
-            topo.heading,
-            map_scale=self.map_scale,
-            cell_size=self.cell_size,
-            height_threshold=self.height,
-            valid=np.stack(valid),
-        )
+        cells = self.point_cells(key.scan, kvps, topo.positions[topo.current], topo.heading)
         finished = self.metric_map(key.scan, kvps, cells) if self.finish_map else {}
         h, e, nav = topo.pano_directions()
         if t + 1 < len(key.path):
@@ -365,7 +375,7 @@ class RecordBuilder:
             "node_positions": np.stack(topo.positions).astype(np.float32),
             "edges": np.array(sorted(topo.edges), np.int16).reshape(-1, 2),
             "map_start_loc_fts": a["map_start_loc_fts"],
-            "point_cells": cells.astype(np.int16),
+            "point_cells": cells,
             "hsap_target": int(target),
             "hsap_local_target": int(local),
         }

@@ -1,31 +1,42 @@
-"""The egocentric metric map of BEVBert (paper Sec. 3.1 "Metric Mapping"), in numpy.
+"""The egocentric metric map of BEVBert (paper Sec. 3.1 "Metric Mapping"): one lift-splat, in JAX.
 
 A metric map is an ``S x S`` grid of ``cell_size`` metre cells around the agent (``S`` odd, the
 agent in the centre cell), forward "up" (smaller row) and right a larger column, as fixed in
 ``bevbert_jax.geometry``. Each cell holds the mean of the grid features that project into it.
 
-Pipeline (numpy, for the offline builder; the ``build_metric_maps_jax`` twin for the device is in
-:mod:`bevbert_jax.maps.metric_jax`, and tests prove they agree):
+Pipeline (:func:`build_metric_maps`, jitted, over a leading batch axis):
 
 1. **lift** -- planar depth ``[K, 12, G, G]`` of the 12 horizon views of ``K`` nodes, the camera
    rays of ``geometry.grid_rays`` and the pose (node position = camera position, view heading,
-   elevation 0) give a world point for every grid cell ``[K, 12, G, G, 3]``.
-2. **splat** -- world points -> egocentric cell index (``geometry.egocentric`` then
-   ``geometry.cell_of``: nearest cell centre). A point is dropped (sent to the "dump" bin
-   ``S * S``) when its depth is zero or non-finite, it lies more than ``height_threshold`` metres
-   above the *agent's* camera, or it falls outside the map.
-3. **average** -- features of the points in a cell are averaged (collisions averaged; float32
-   accumulation whatever the input dtype); empty cells are zero and have count 0.
+   elevation 0) give a point for every grid cell, relative to the agent ``[K, 12, G, G, 3]``.
+2. **splat** (:func:`splat`; jitted alone: :func:`point_cells`) -- points -> egocentric cell
+   index (nearest cell centre, as ``geometry.cell_of``). A point is dropped (sent to the "dump"
+   bin ``S * S``) when its depth is zero or non-finite, its node is masked, it lies more than
+   ``height_threshold`` metres above the *agent's* camera, or it falls outside the map.
+3. **average** -- features of the points in a cell are averaged (float32 accumulation whatever
+   the input dtype); empty cells are zero and have count 0.
 4. **semantics** (optional) -- the same splat of a ``[K, 12, G, G]`` mpcat40 class map gives
    multi-hot MSI labels ``[S, S, 40]``: class ``c`` in 1..40 sets label ``c - 1``; 0 (void) and
-   41 (unlabeled) set none. Features, counts and labels come from one pass.
+   41 (unlabeled) set none.
 
-``build_metric_map(...)`` returns ``(features f32 [S, S, D], counts int32 [S, S])``, plus
-``labels bool [S, S, 40]`` when ``semantics=`` is given. View headings are absolute (radians,
-Matterport convention); for a panorama they are ``geometry.view_heading(12..23)`` plus the
-panorama's base heading, if any.
+View headings are absolute (radians, Matterport convention); for a panorama they are
+``geometry.view_heading(12..23)`` plus the panorama's base heading, if any.
 
-Helpers around it:
+Where it runs
+  * online, in the fine-tuning policy's jitted step: :func:`build_metric_maps` in float32 on the
+    buffered observations (node masks instead of variable node lists);
+  * offline, in build-maps: :func:`point_cells` jitted over a record's node batch (its
+    ``max_kappa_nodes`` slots, padded with a node mask) under ``jax.enable_x64``, so records hold
+    float64 cells; the builder averages the kept features on the host with
+    :func:`mean_by_cell`, as the loader does for records without the map;
+  * one map from host arrays: :func:`build_metric_map` (checks, then a batch of one).
+
+Jitted code cannot raise, so the checks run on the host where observations enter: the offline
+builder and the fine-tuning environment both call :func:`check_observation` on every viewpoint
+they read (the same one-line ``DataError``), and :func:`build_metric_map` checks its inputs with
+:func:`check_inputs`. Bad points that reach the jitted code anyway are dropped.
+
+Host helpers (numpy):
 
 * kappa-order integration: :func:`kappa_nodes` (the node subset within ``kappa`` hops of the
   current node on the topo map, current node first) and :func:`kappa_node_mask` (the
@@ -35,34 +46,18 @@ Helpers around it:
   ``row * S + col``; the agent's (stop) cell is :func:`centre_index` ``= (S * S) // 2`` (220 at
   ``S = 21``), so ``features.reshape(S * S, D)`` is in flat-index order.
 * :func:`navigability` ``[S, S]``: 1 for the centre cell and the cells of current candidates.
+* :func:`mean_by_cell` and :func:`semantic_labels`: a map from stored point cells.
 
-Typical use (offline builder; ``hops`` [N] from the topo map, ``grid``, ``depth``,
-``headings``, ``pos``, ``sem`` per-node arrays [N, ...])::
-
-    nodes = metric.kappa_nodes(hops, kappa, visited=visited)        # current node first
-    feats, counts, labels = metric.build_metric_map(
-        grid[nodes], depth[nodes], headings[nodes], pos[nodes], pos[nodes[0]], agent_heading,
-        map_scale=21, cell_size=0.5, semantics=sem[nodes], where=f"{scan}/{viewpoint}")
-    cand = metric.node_cell_index(cand_pos, pos[nodes[0]], agent_heading, map_scale=21,
-                                  cell_size=0.5)                     # [C] flat indices
-    nav = metric.navigability(cand, 21)                              # [S, S]
-
-Online (on device, static shapes, :mod:`bevbert_jax.maps.metric_jax`): gather
-``max_kappa_nodes`` nodes with a node mask and call ``build_metric_maps_jax`` (batched,
-jitted). The polar cell embedding is :func:`bevbert_jax.geometry.polar_cell_features`.
-
-Only the numpy entry points validate values (they raise ``DataError`` naming what is wrong,
-prefixed with ``where``); the jax twins cannot raise under jit and silently drop bad points.
-
-Speed: numpy's float16 -> float32 cast is scalar, so with float16 features the numpy path is
-cast-bound: prefer the jax twin (it runs on CPU too) for float16 (measurements:
-docs/performance.md).
+The polar cell embedding is :func:`bevbert_jax.geometry.polar_cell_features`.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import scipy.sparse
 
@@ -72,10 +67,13 @@ from bevbert_jax.geometry import centre_index, flat_index
 from bevbert_jax.world.classes import NUM_CLASSES, UNLABELED
 
 NUM_MAP_VIEWS = geometry.NUM_HEADINGS  # the 12 horizon views
+# float32 elements per scatter step on CPU, over the whole batch (~2.4 MB): XLA's CPU scatter
+# reads its update rows slowly from DRAM, so the features are streamed through cache chunk by
+# chunk instead (measurements: docs/performance.md). Other backends do one scatter.
+_CPU_CHUNK_FLOATS = 600_000
 
 
-# ---------------------------------------------------------------------------------------------
-# Conventions shared by both implementations.
+# ---- host-side checks -------------------------------------------------------------------------
 
 
 def check_map_params(map_scale: int, cell_size: float, height_threshold: float = 0.5) -> None:
@@ -96,134 +94,8 @@ def check_map_params(map_scale: int, cell_size: float, height_threshold: float =
         raise ValueError(f"height_threshold must be finite, got {height_threshold!r}")
 
 
-# ---------------------------------------------------------------------------------------------
-# numpy implementation (offline builder).
-
-
 def _prefix(where: str | None) -> str:
     return f"{where}: " if where else ""
-
-
-def lift(depth, view_headings, positions) -> np.ndarray:
-    """World point of every grid cell of every horizon view (numpy, float64).
-
-    Args:
-      depth: planar depth in metres [K, V, G, G] (V = 12 horizon views).
-      view_headings: absolute view headings (radians, Matterport convention) [K, V].
-      positions: camera (= node) positions [K, 3].
-
-    Returns:
-      world points [K, V, G, G, 3]; invalid depths give invalid points (filtered by the splat).
-    """
-    depth = np.asarray(depth, dtype=np.float64)  # [K, V, G, G]
-    grid = depth.shape[-1]
-    rays = geometry.grid_rays(grid)  # [G, G, 3] camera frame, z = 1
-    right, down, fwd = geometry.camera_axes(np.asarray(view_headings, np.float64))  # [K, V, 3]
-    x = depth * rays[..., 0]  # [K, V, G, G] camera-frame coordinates
-    y = depth * rays[..., 1]
-    pos = np.asarray(positions, np.float64)  # [K, 3]
-    world = np.empty(depth.shape + (3,))  # [K, V, G, G, 3]
-    for w in range(3):  # per world axis: faster than one [..., 3] broadcast
-        world[..., w] = (
-            x * right[:, :, None, None, w]
-            + y * down[:, :, None, None, w]
-            + depth * fwd[:, :, None, None, w]
-            + pos[:, None, None, None, w]
-        )
-    return world
-
-
-def point_cells(
-    points,
-    agent_position,
-    agent_heading: float,
-    *,
-    map_scale: int,
-    cell_size: float,
-    height_threshold: float = 0.5,
-    valid=None,
-) -> np.ndarray:
-    """Flat egocentric cell index of world points; ``S * S`` (the dump bin) for dropped ones.
-
-    Args:
-      points: world points [..., 3].
-      agent_position: the agent's camera position [3].
-      agent_heading: the agent's heading (radians).
-      map_scale: cells per side ``S`` (odd).
-      cell_size: metres per cell.
-      height_threshold: points more than this many metres above the agent's camera are dropped.
-      valid: optional bool [...]; False drops the point (e.g. zero depth, padded node).
-
-    Returns:
-      int64 [...] in ``[0, S * S]``.
-    """
-    s = map_scale
-    fwd, right, up = geometry.egocentric(points, agent_position, agent_heading)
-    ok = np.isfinite(fwd) & np.isfinite(right) & np.isfinite(up) & (up <= height_threshold)
-    if valid is not None:
-        ok &= np.asarray(valid, bool)
-    # Clipping keeps far or garbage points outside the map without int overflow in cell_of.
-    lim = (s + 2) * cell_size
-    fwd = np.clip(np.where(ok, fwd, 0.0), -lim, lim)
-    right = np.clip(np.where(ok, right, 0.0), -lim, lim)
-    row, col = geometry.cell_of(fwd, right, s, cell_size)
-    ok &= (row >= 0) & (row < s) & (col >= 0) & (col < s)
-    return np.where(ok, row * s + col, s * s).astype(np.int64)
-
-
-def mean_by_cell(feats, cells, num_cells: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-cell mean of point features (numpy, float32 accumulation).
-
-    A sparse averaging matrix (CSR, one row per cell holding ``1 / count`` at its points)
-    times the features: every kept feature row is read once, dropped rows are never read, and
-    each cell's accumulator stays in cache. Non-float32 inputs have only their kept rows cast.
-
-    Args:
-      feats: point features [P, D] (any float dtype, e.g. float16).
-      cells: cell index per point [P] in ``[0, num_cells]``; ``num_cells`` drops the point.
-      num_cells: number of cells ``M``.
-
-    Returns:
-      (means float32 [M, D], counts int32 [M]); empty cells are zero.
-    """
-    cells = np.asarray(cells).reshape(-1)
-    keep = np.flatnonzero(cells < num_cells)  # [Q]
-    kept_cells = cells[keep]
-    order = np.argsort(kept_cells, kind="stable")
-    points = keep[order]  # kept point ids grouped by cell
-    counts = np.bincount(kept_cells, minlength=num_cells).astype(np.int32)  # [M]
-    indptr = np.zeros(num_cells + 1, np.int64)
-    np.cumsum(counts, out=indptr[1:])
-    weights = (1.0 / np.maximum(counts, 1)).astype(np.float32)[kept_cells[order]]
-    if feats.dtype == np.float32:
-        mat = scipy.sparse.csr_array((weights, points, indptr), shape=(num_cells, feats.shape[0]))
-        means = mat @ feats
-    else:
-        rows = feats[points].astype(np.float32)  # [Q, D] only the kept rows are cast
-        mat = scipy.sparse.csr_array(
-            (weights, np.arange(points.size), indptr), shape=(num_cells, points.size)
-        )
-        means = mat @ rows
-    return np.asarray(means, np.float32), counts
-
-
-def semantic_labels(semantics, cells, num_cells: int) -> np.ndarray:
-    """Multi-hot MSI labels per cell from per-point mpcat40 classes (numpy).
-
-    Args:
-      semantics: mpcat40 class per point [P] (1..40 labelled; 0 void and 41 unlabeled ignored).
-      cells: cell index per point [P] in ``[0, num_cells]`` (``num_cells`` = dropped).
-      num_cells: number of cells ``M``.
-
-    Returns:
-      bool [M, 40].
-    """
-    cls = np.asarray(semantics).reshape(-1).astype(np.int64)
-    cells = np.asarray(cells).reshape(-1)
-    ok = (cells < num_cells) & (cls >= 1) & (cls <= NUM_CLASSES)
-    flat = np.zeros(num_cells * NUM_CLASSES, bool)
-    flat[cells[ok] * NUM_CLASSES + cls[ok] - 1] = True
-    return flat.reshape(num_cells, NUM_CLASSES)
 
 
 def check_depth(depth, where: str | None = None, *, node_mask=None) -> None:
@@ -256,18 +128,56 @@ def check_depth(depth, where: str | None = None, *, node_mask=None) -> None:
         )
 
 
-def _check_inputs(
+def check_observation(depth, grid_feats=None, where: str | None = None) -> None:
+    """What one viewpoint gives the map, checked where it is read (builder and environment).
+
+    Args:
+      depth: planar depth ``[12, G, G]`` of the horizon views.
+      grid_feats: optional ``[12, G, G, D]`` grid features of the same views.
+      where: prefix of the message (e.g. ``"scan S viewpoint V"``).
+
+    Raises:
+      DataError: depth not ``[12, G, G]``, non-finite or negative; features of another grid or
+        non-finite (they would reach the map's cell means).
+    """
+    p = _prefix(where)
+    depth = np.asarray(depth)
+    if depth.ndim != 3 or depth.shape[0] != NUM_MAP_VIEWS or depth.shape[1] != depth.shape[2]:
+        raise DataError(
+            f"{p}depth has shape {depth.shape}, expected [12, G, G] (the horizon views)"
+        )
+    check_depth(depth[None], where)
+    if grid_feats is None:
+        return
+    grid_feats = np.asarray(grid_feats)
+    if grid_feats.shape[:3] != depth.shape:
+        raise DataError(
+            f"{p}grid_feats has shape {grid_feats.shape}, expected {depth.shape + ('D',)} "
+            "(the depth's horizon views and grid)"
+        )
+    bad = ~np.isfinite(grid_feats)
+    if bad.any():
+        view, r, c, _ = (int(i[0]) for i in np.nonzero(bad))
+        raise DataError(
+            f"{p}grid_feats has {int(bad.sum())} non-finite values (first at horizon view "
+            f"{view}, grid cell ({r}, {c})); fix the feature file"
+        )
+
+
+def check_inputs(
     grid_feats,
     depth,
     view_headings,
     positions,
     agent_position,
     agent_heading,
-    semantics,
-    node_mask,
-    where,
+    semantics=None,
+    node_mask=None,
+    where: str | None = None,
 ):
-    """Shape and value checks of build_metric_map's inputs; returns them as arrays."""
+    """Shape and value checks of one map's inputs (:func:`build_metric_map`); returns them as
+    arrays: ``(grid_feats, depth, headings, positions, agent_position, agent_heading,
+    semantics, node_mask)``."""
     p = _prefix(where)
     grid_feats = np.asarray(grid_feats)
     depth = np.asarray(depth)
@@ -348,6 +258,180 @@ def _check_inputs(
     )
 
 
+# ---- the lift-splat (jax) ---------------------------------------------------------------------
+
+
+def _real(x):
+    """float64 where x64 is on and the input is float64 (the offline builder), else float32."""
+    x = jnp.asarray(x)
+    return x.astype(jnp.float64 if x.dtype == jnp.float64 else jnp.float32)
+
+
+def _lift_xyz(depth, view_headings, positions):
+    """:func:`lift`'s world axes as three arrays [..., K, V, G, G] (XLA fuses them; a stacked
+    minor axis of 3 it does not)."""
+    depth = _real(depth)
+    ft = depth.dtype
+    rays = geometry.grid_rays(depth.shape[-1])  # [G, G, 3]
+    h = jnp.asarray(view_headings, ft)[..., None, None]  # [..., K, V, 1, 1]
+    pos = jnp.asarray(positions, ft)[..., :, None, None, None, :]  # [..., K, 1, 1, 1, 3]
+    x = depth * jnp.asarray(rays[..., 0], ft)  # camera right
+    y = depth * jnp.asarray(rays[..., 1], ft)  # camera down
+    z = depth  # camera forward (planar depth)
+    sin, cos = jnp.sin(h), jnp.cos(h)
+    # Elevation 0: right = (cos h, -sin h, 0), down = (0, 0, -1), forward = (sin h, cos h, 0).
+    return (x * cos + z * sin + pos[..., 0], z * cos - x * sin + pos[..., 1], pos[..., 2] - y)
+
+
+def lift(depth, view_headings, positions):
+    """Point of every grid cell of every horizon view [..., K, V, G, G, 3].
+
+    Args:
+      depth: planar depth in metres [..., K, V, G, G] (V = 12 horizon views).
+      view_headings: absolute view headings (radians, Matterport convention) [..., K, V].
+      positions: camera (= node) positions [..., K, 3], in any frame (the points come out in it).
+    """
+    return jnp.stack(_lift_xyz(depth, view_headings, positions), axis=-1)
+
+
+def splat(
+    depth,
+    view_headings,
+    positions,
+    agent_position,
+    agent_heading,
+    node_mask,
+    *,
+    map_scale: int = 21,
+    cell_size: float = 0.5,
+    height_threshold: float = 0.5,
+):
+    """The splat: flat egocentric cell of every grid point, ``S * S`` = dropped.
+
+    Args:
+      depth: [B, K, 12, G, G]; view_headings [B, K, 12]; positions [B, K, 3];
+        agent_position [B, 3]; agent_heading [B]; node_mask bool [B, K].
+
+    Returns:
+      int32 [B, K, 12, G, G] in ``[0, S * S]``.
+    """
+    depth = _real(depth)
+    ft = depth.dtype
+    valid = jnp.asarray(node_mask, bool)[:, :, None, None, None] & (depth > 0) & jnp.isfinite(depth)
+    # relative positions: the points stay near zero, where float32 is precise
+    rel = jnp.asarray(positions, ft) - jnp.asarray(agent_position, ft)[:, None, :]
+    px, py, pz = _lift_xyz(jnp.where(valid, depth, 0.0), view_headings, rel)
+    ok = valid & jnp.isfinite(px) & jnp.isfinite(py) & jnp.isfinite(pz)
+    h = jnp.asarray(agent_heading, ft)[:, None, None, None, None]
+    sin, cos = jnp.sin(h), jnp.cos(h)
+    s, c = map_scale, map_scale // 2
+    fr = jnp.floor((px * sin + py * cos) / cell_size + 0.5)  # cells ahead
+    fc = jnp.floor((px * cos - py * sin) / cell_size + 0.5)  # cells right
+    ok &= (pz <= height_threshold) & (jnp.abs(fr) <= c) & (jnp.abs(fc) <= c)
+    row = c - jnp.where(ok, fr, 0.0).astype(jnp.int32)
+    col = c + jnp.where(ok, fc, 0.0).astype(jnp.int32)
+    return jnp.where(ok, row * s + col, s * s)
+
+
+# the splat alone, jitted (build-maps' call)
+point_cells = jax.jit(splat, static_argnames=("map_scale", "cell_size", "height_threshold"))
+
+
+def _sum_rows(feats, ids, num_segments: int):
+    """float32 segment sums per map: rows [B, N, D] by ``ids`` [B, N] in ``[0, num_segments)``.
+
+    The batch axis is never sliced, so a batch sharded over devices stays local to each device.
+    """
+    b, n, d = feats.shape
+
+    def scatter(acc, rows, idx):  # [B, M, D] += rows [B, T, D] at idx [B, T]
+        return jax.vmap(
+            lambda a, r, i: a.at[i].add(r.astype(jnp.float32), mode="promise_in_bounds")
+        )(acc, rows, idx)
+
+    def one_scatter(feats, ids):
+        return scatter(jnp.zeros((b, num_segments, d), jnp.float32), feats, ids)
+
+    def chunked(feats, ids):
+        t = max(32, _CPU_CHUNK_FLOATS // (d * b))
+        steps = n // t
+
+        def body(i, acc):
+            return scatter(
+                acc,
+                jax.lax.dynamic_slice_in_dim(feats, i * t, t, axis=1),
+                jax.lax.dynamic_slice_in_dim(ids, i * t, t, axis=1),
+            )
+
+        acc = jnp.zeros((b, num_segments, d), jnp.float32)
+        if steps:
+            acc = jax.lax.fori_loop(0, steps, body, acc)
+        if steps * t < n:
+            acc = scatter(acc, feats[:, steps * t :], ids[:, steps * t :])
+        return acc
+
+    return jax.lax.platform_dependent(feats, ids, cpu=chunked, default=one_scatter)
+
+
+@functools.partial(jax.jit, static_argnames=("map_scale", "cell_size", "height_threshold"))
+def build_metric_maps(
+    grid_feats,
+    depth,
+    view_headings,
+    positions,
+    agent_position,
+    agent_heading,
+    node_mask,
+    *,
+    map_scale: int = 21,
+    cell_size: float = 0.5,
+    height_threshold: float = 0.5,
+    semantics=None,
+):
+    """Metric maps of a batch, jitted (one scatter for the whole batch).
+
+    Args:
+      grid_feats: [B, K, 12, G, G, D]; depth [B, K, 12, G, G]; view_headings [B, K, 12];
+        positions [B, K, 3]; agent_position [B, 3]; agent_heading [B]; node_mask bool [B, K];
+        semantics optional int [B, K, 12, G, G]. K = max_kappa_nodes (static).
+
+    Returns:
+      ``(features f32 [B, S, S, D], counts int32 [B, S, S])`` (+ ``labels bool [B, S, S, 40]``).
+    """
+    s = map_scale
+    m = s * s
+    b = grid_feats.shape[0]
+    d = grid_feats.shape[-1]
+    cells = splat(
+        depth,
+        view_headings,
+        positions,
+        agent_position,
+        agent_heading,
+        node_mask,
+        map_scale=s,
+        cell_size=cell_size,
+        height_threshold=height_threshold,
+    ).reshape(b, -1)  # [B, P] in [0, m]
+    sums = _sum_rows(jnp.asarray(grid_feats).reshape(b, -1, d), cells, m + 1)[:, :m]
+    counts = jax.vmap(
+        lambda c: jnp.zeros((m + 1,), jnp.int32).at[c].add(1, mode="promise_in_bounds")
+    )(cells)[:, :m]
+    means = sums / jnp.maximum(counts, 1).astype(jnp.float32)[..., None]
+    out = (means.reshape(b, s, s, d), counts.reshape(b, s, s))
+    if semantics is not None:
+        cls = jnp.asarray(semantics).reshape(b, -1).astype(jnp.int32)
+        ok = (cells < m) & (cls >= 1) & (cls <= NUM_CLASSES)
+        bins = jnp.where(ok, cells * NUM_CLASSES + cls - 1, m * NUM_CLASSES)  # [B, P]
+        labels = jax.vmap(
+            lambda i: (
+                jnp.zeros((m * NUM_CLASSES + 1,), bool).at[i].set(True, mode="promise_in_bounds")
+            )
+        )(bins)
+        out += (labels[:, :-1].reshape(b, s, s, NUM_CLASSES),)
+    return out
+
+
 def build_metric_map(
     grid_feats,
     depth,
@@ -363,7 +447,8 @@ def build_metric_map(
     node_mask=None,
     where: str | None = None,
 ):
-    """Builds one egocentric metric map from the horizon views of K nodes (numpy).
+    """One egocentric metric map from host arrays of K nodes: checked, then
+    :func:`build_metric_maps` on a batch of one (float32).
 
     Args:
       grid_feats: grid features of the 12 horizon views [K, 12, G, G, D] (G = 14; any float
@@ -390,50 +475,103 @@ def build_metric_map(
       ValueError: bad map_scale / cell_size / height_threshold.
     """
     check_map_params(map_scale, cell_size, height_threshold)
-    (
-        grid_feats,
-        depth,
-        headings,
-        positions,
-        agent_position,
-        agent_heading,
-        semantics,
-        node_mask,
-    ) = _check_inputs(
-        grid_feats,
-        depth,
-        view_headings,
-        positions,
-        agent_position,
-        agent_heading,
-        semantics,
-        node_mask,
-        where,
+    grid_feats, depth, headings, positions, agent_position, agent_heading, semantics, node_mask = (
+        check_inputs(
+            grid_feats,
+            depth,
+            view_headings,
+            positions,
+            agent_position,
+            agent_heading,
+            semantics,
+            node_mask,
+            where,
+        )
     )
-    s = map_scale
-    d = grid_feats.shape[-1]
-    valid = (depth > 0) & node_mask[:, None, None, None]  # [K, V, G, G]
-    points = lift(np.where(valid, depth, 0.0), headings, positions)  # [K, V, G, G, 3]
-    cells = point_cells(
-        points,
-        agent_position,
-        agent_heading,
-        map_scale=s,
-        cell_size=cell_size,
-        height_threshold=height_threshold,
-        valid=valid,
-    ).reshape(-1)  # [P]
-    means, counts = mean_by_cell(grid_feats.reshape(-1, d), cells, s * s)
-    if not np.isfinite(means).all():
-        cell = int(np.nonzero(~np.isfinite(means).all(axis=1))[0][0])
+    # relative to the agent on the host (float64): the map never sees large world coordinates
+    rel = positions - agent_position
+    one = lambda x: None if x is None else np.asarray(x)[None]
+    out = jax.device_get(
+        build_metric_maps(
+            one(grid_feats),
+            one(np.where(node_mask[:, None, None, None], depth, 0.0).astype(np.float32)),
+            one(headings.astype(np.float32)),
+            one(rel.astype(np.float32)),
+            np.zeros((1, 3), np.float32),
+            np.asarray([agent_heading], np.float32),
+            one(node_mask),
+            map_scale=map_scale,
+            cell_size=float(cell_size),
+            height_threshold=float(height_threshold),
+            semantics=one(semantics),
+        )
+    )
+    out = tuple(np.asarray(o[0]) for o in out)
+    if not np.isfinite(out[0]).all():
+        cell = int(np.nonzero(~np.isfinite(out[0]).reshape(-1, out[0].shape[-1]).all(axis=1))[0][0])
         raise DataError(
             f"{_prefix(where)}grid_feats has non-finite values that reach the map "
             f"(first in cell {cell}); fix the feature file"
         )
-    out = (means.reshape(s, s, d), counts.reshape(s, s))
-    if semantics is not None:
-        out += (semantic_labels(semantics, cells, s * s).reshape(s, s, NUM_CLASSES),)
     return out
+
+
+# ---- host helpers (numpy) ---------------------------------------------------------------------
+
+
+def mean_by_cell(feats, cells, num_cells: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-cell mean of point features (numpy, float32 accumulation).
+
+    A sparse averaging matrix (CSR, one row per cell holding ``1 / count`` at its points)
+    times the features: every kept feature row is read once, dropped rows are never read, and
+    each cell's accumulator stays in cache. Non-float32 inputs have only their kept rows cast.
+
+    Args:
+      feats: point features [P, D] (any float dtype, e.g. float16).
+      cells: cell index per point [P] in ``[0, num_cells]``; ``num_cells`` drops the point.
+      num_cells: number of cells ``M``.
+
+    Returns:
+      (means float32 [M, D], counts int32 [M]); empty cells are zero.
+    """
+    cells = np.asarray(cells).reshape(-1)
+    keep = np.flatnonzero(cells < num_cells)  # [Q]
+    kept_cells = cells[keep]
+    order = np.argsort(kept_cells, kind="stable")
+    points = keep[order]  # kept point ids grouped by cell
+    counts = np.bincount(kept_cells, minlength=num_cells).astype(np.int32)  # [M]
+    indptr = np.zeros(num_cells + 1, np.int64)
+    np.cumsum(counts, out=indptr[1:])
+    weights = (1.0 / np.maximum(counts, 1)).astype(np.float32)[kept_cells[order]]
+    if feats.dtype == np.float32:
+        mat = scipy.sparse.csr_array((weights, points, indptr), shape=(num_cells, feats.shape[0]))
+        means = mat @ feats
+    else:
+        rows = feats[points].astype(np.float32)  # [Q, D] only the kept rows are cast
+        mat = scipy.sparse.csr_array(
+            (weights, np.arange(points.size), indptr), shape=(num_cells, points.size)
+        )
+        means = mat @ rows
+    return np.asarray(means, np.float32), counts
+
+
+def semantic_labels(semantics, cells, num_cells: int) -> np.ndarray:
+    """Multi-hot MSI labels per cell from per-point mpcat40 classes (numpy).
+
+    Args:
+      semantics: mpcat40 class per point [P] (1..40 labelled; 0 void and 41 unlabeled ignored).
+      cells: cell index per point [P] in ``[0, num_cells]`` (``num_cells`` = dropped).
+      num_cells: number of cells ``M``.
+
+    Returns:
+      bool [M, 40].
+    """
+    cls = np.asarray(semantics).reshape(-1).astype(np.int64)
+    cells = np.asarray(cells).reshape(-1)
+    ok = (cells < num_cells) & (cls >= 1) & (cls <= NUM_CLASSES)
+    flat = np.zeros(num_cells * NUM_CLASSES, bool)
+    flat[cells[ok] * NUM_CLASSES + cls[ok] - 1] = True
+    return flat.reshape(num_cells, NUM_CLASSES)
 
 
 def kappa_nodes(hops, kappa: int, *, visited=None, where: str | None = None) -> np.ndarray:

@@ -29,6 +29,7 @@ import numpy as np
 
 from bevbert_jax import batch, geometry
 from bevbert_jax.errors import DataError
+from bevbert_jax.maps import metric
 from bevbert_jax.world import layout
 from bevbert_jax.world import objects as objects_lib
 from bevbert_jax.world import scenes as scenes_lib
@@ -322,6 +323,8 @@ class NavEnv:
         where = f"observation store {self.store.path}, scan {scan} viewpoint {vp}"
         for f in ("view_feats", "grid_feats"):
             self._check_shape(f, tuple(got[f].shape), where)
+        # the jitted map step cannot raise: its inputs are checked here, as build-maps does
+        metric.check_observation(got["depth"], got["grid_feats"], f"scan {scan} viewpoint {vp}")
         out = {
             "view_feats": np.asarray(got["view_feats"], np.float32),
             "grid_feats": np.asarray(got["grid_feats"]),

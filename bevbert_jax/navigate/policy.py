@@ -55,7 +55,7 @@ import numpy as np
 
 from bevbert_jax import batch as batch_lib
 from bevbert_jax import geometry
-from bevbert_jax.maps import metric_jax
+from bevbert_jax.maps import metric
 from bevbert_jax.models.layers import NEG_INF
 from bevbert_jax.models.pano import gather_nodes
 from bevbert_jax.train.update import make_update_step
@@ -213,7 +213,7 @@ def _kappa_map(cfg, grid, depth, pos, step: dict):
         jnp.asarray(geometry.MAP_VIEW_HEADINGS, jnp.float32),
         (b, k, len(geometry.MAP_VIEW_HEADINGS)),
     )
-    feats, counts = metric_jax.build_metric_maps_jax(
+    feats, counts = metric.build_metric_maps(
         grid,
         depth,
         headings,
