@@ -37,6 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
+from orbax.checkpoint.checkpoint_managers import preservation_policy as keep_policy
+from orbax.checkpoint.checkpoint_managers import save_decision_policy as save_policy
 
 from bevbert_jax import config_lib, fileio, locks
 from bevbert_jax.configs import base as base_configs
@@ -136,15 +138,21 @@ class Checkpoints:
         self.directory = Path(directory).absolute()
         self._config = None if cfg is None else config_lib.to_json_dict(cfg)
         self._bytes: int | None = None  # the last saved state's, for a full disk's line
-        self._every = 1
         if cfg is None:
             options = ocp.CheckpointManagerOptions(create=False)  # save() refuses (no cfg)
         else:
             keep = int(cfg.ckpt.max_to_keep)
-            self._every = max(1, int(cfg.ckpt.every))
-            # should_save is ours: orbax's would also save the first step whatever it is
+            # no InitialSavePolicy: a run's first step is saved only when ckpt.every says so
             options = ocp.CheckpointManagerOptions(
-                max_to_keep=keep if keep > 0 else None,
+                save_decision_policy=save_policy.AnySavePolicy(
+                    [
+                        save_policy.FixedIntervalPolicy(max(1, int(cfg.ckpt.every))),
+                        save_policy.PreemptionCheckpointingPolicy(),
+                    ]
+                ),
+                preservation_policy=(
+                    keep_policy.LatestN(keep) if keep > 0 else keep_policy.PreserveAll()
+                ),
                 enable_async_checkpointing=bool(cfg.ckpt.async_save),
             )
         # handlers named up front so that metadata can be read before anything is restored
@@ -172,9 +180,14 @@ class Checkpoints:
         return self._mgr.latest_step()
 
     def should_save(self, step: int) -> bool:
-        """Whether ``step`` is a multiple of ``ckpt.every`` after the latest checkpoint."""
-        latest = self.latest_step()
-        return step % self._every == 0 and (latest is None or step > latest)
+        """Whether orbax's policies save ``step``: a multiple of ``ckpt.every`` or a
+        preemption, after the latest checkpoint."""
+        return self._mgr.should_save(int(step))
+
+    def reached_preemption(self, step: int) -> bool:
+        """Whether the hosts agreed to stop at ``step`` (the coordination service caught a
+        preemption signal); the policies saved it."""
+        return bool(self._mgr.reached_preemption(int(step)))
 
     def save(
         self, step: int, state: Any, data_state: Mapping[str, Any], *, force: bool = False

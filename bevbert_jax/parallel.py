@@ -33,7 +33,7 @@ from collections.abc import Mapping, Sequence
 
 import jax
 import numpy as np
-from jax.sharding import Mesh, NamedSharding
+from jax.sharding import AxisType, Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from bevbert_jax import config_checks
@@ -181,7 +181,8 @@ def make_mesh(cfg, devices: Sequence[jax.Device] | None = None) -> Mesh:
     if problems:
         raise ConfigError("invalid mesh:\n  " + "\n  ".join(problems))
     shape = config_checks.mesh_shape(cfg, len(devices))
-    return Mesh(np.asarray(devices, dtype=object).reshape(shape), AXES)
+    # Auto axes: the shardings are given per array (jax.make_mesh's default is Explicit)
+    return jax.make_mesh(shape, AXES, (AxisType.Auto,) * len(AXES), devices=devices)
 
 
 def batch_sharding(mesh: Mesh) -> NamedSharding:

@@ -69,3 +69,90 @@ def test_log_and_eval_steps():
     assert [d for d in range(1, 8) if loop.log_due(d, 3, 7)] == [3, 6, 7]
     assert [d for d in range(1, 8) if loop.eval_due(d, 3, 7)] == [3, 6, 7]
     assert not any(loop.eval_due(d, 0, 7) for d in range(1, 8))  # eval.every=0: never
+
+
+class _CountingStage:
+    """A stage whose state counts its updates; its loss after ``d`` updates is ``1 / d`` and a
+    validation scores ``d``; it keeps what the loop asked of it."""
+
+    def __init__(self):
+        self.calls: list[tuple] = []
+
+    def step(self, state, s, window):
+        self.calls.append(("step", s))
+        w = state["params"]["w"] + 1.0
+        m = {"loss": 1.0 / w, "grad_norm": w, "lr": jnp.float32(0.1)}
+        window.pending.append((s + 1, "count", m, ()))
+        return {"params": {"w": w}, "step": state["step"] + 1}
+
+    def log_values(self, window, fetched):
+        self.calls.append(("log", [d for d, *_ in window.pending]))
+        values = {"train/loss": float(np.mean([m["loss"] for m in fetched]))}
+        return values, {"loss": values["train/loss"]}
+
+    def evaluate(self, state, done):
+        self.calls.append(("eval", done))
+        return {"eval/val/count": float(done)}, None, None
+
+    def summary(self, done, scores):
+        return f"validated {done}"
+
+    def data_state(self, done):
+        return {"done": done}
+
+
+def _run_counting(tmp_path, total, start=0, **overrides):
+    from bevbert_jax import checkpoint, config_lib
+
+    cfg = config_lib.load_config(
+        "tiny",
+        {
+            "schedule.total_steps": total,
+            "log.every": 2,
+            "eval.every": 3,
+            "ckpt.every": 4,
+            "ckpt.max_to_keep": 0,
+            "ckpt.async_save": False,
+            "log.progress": False,
+            **overrides,
+        },
+    )
+    stage, said = _CountingStage(), []
+    log = loop.RunLog(cfg, tmp_path, start, total)
+    state = {"params": {"w": jnp.float32(start)}, "step": jnp.int32(start)}
+    try:
+        state = loop.run(stage, log, state, start, said.append)
+    finally:
+        log.close()
+    with checkpoint.Checkpoints(checkpoint.checkpoint_dir(tmp_path)) as c:
+        steps = c.all_steps()
+    return stage, said, log, state, steps
+
+
+def test_the_loop_logs_validates_and_saves_on_its_cadence(tmp_path):
+    stage, said, log, state, steps = _run_counting(tmp_path, 7)
+    assert float(state["params"]["w"]) == 7.0
+    logs_ = [c[1] for c in stage.calls if c[0] == "log"]
+    assert logs_ == [[1, 2], [3, 4], [5, 6], [7]]  # every 2 and the last
+    assert [c[1] for c in stage.calls if c[0] == "eval"] == [3, 6, 7]
+    assert said == ["validated 3", "validated 6", "validated 7"]
+    assert steps == [4, 7]  # every 4, then the end
+    assert math.isclose(log.last["train/loss"], 1 / 7, rel_tol=1e-6)
+    assert log.last["eval/val/count"] == 7.0
+    assert log.done_line("step").startswith("done: step 7;")
+    rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    # the window of steps 5-6: mean of 1/5 and 1/6
+    assert any(
+        r.get("step") == 6 and abs(r["train/loss"] - (1 / 5 + 1 / 6) / 2) < 1e-6 for r in rows
+    )
+
+
+def test_a_preemption_stops_the_loop_after_its_save(tmp_path, monkeypatch):
+    from orbax.checkpoint import utils as orbax_utils
+
+    # the hosts agree to stop at step 3 (the coordination service caught a signal)
+    monkeypatch.setattr(orbax_utils, "reached_preemption", lambda step: step == 3)
+    stage, _, log, state, steps = _run_counting(tmp_path, 7)
+    assert float(state["params"]["w"]) == 3.0 and log.preempted == 3
+    assert steps == [3]  # saved there although ckpt.every is 4; nothing after
+    assert "preempted: stopped after step 3 of 7" in log.done_line("step")

@@ -29,7 +29,6 @@ import logging
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -46,10 +45,11 @@ from bevbert_jax.navigate.env import NavEnv
 from bevbert_jax.navigate.policy import make_train_step
 from bevbert_jax.navigate.rollout import rollout
 from bevbert_jax.pretrain.input import to_global
+from bevbert_jax.train import loop
 from bevbert_jax.train.best import BEST_FILE
-from bevbert_jax.train.loop import RunLog, fetch_checked, last_update
+from bevbert_jax.train.loop import RunLog, Window, last_update
 from bevbert_jax.train.optim import lr_schedule, make_optimizer
-from bevbert_jax.train.start import Start, initial_state
+from bevbert_jax.train.start import initial_state
 from bevbert_jax.train.state import state_shardings
 
 log = logging.getLogger(__name__)
@@ -84,7 +84,7 @@ def batch_indices(seed: int, iteration: int, batch_size: int, n: int) -> np.ndar
 
 
 def evaluate_splits(
-    cfg, policy, params, env, splits: dict, say=print, walked: dict | None = None
+    cfg, policy, params, env, splits: dict, walked: dict | None = None
 ) -> dict[str, float]:
     """``eval/<split>/<metric>`` of greedy rollouts on the validation splits. With several
     processes each walks its share of the episodes and the metrics' sums are combined.
@@ -195,13 +195,14 @@ def _finetune(cfg, workdir: Path, say: Callable[[str], None]) -> dict[str, float
     )
     if jax.process_index() == 0:
         config_lib.write_config(cfg, workdir)
-    loop = _Loop(cfg, workdir, model, mesh, env, (tx, shardings), (train_eps, evals), begin)
+    stage = _Finetune(cfg, workdir, model, mesh, env, (tx, shardings), (train_eps, evals), rng)
+    run_log = RunLog(cfg, workdir, begin.step, int(cfg.schedule.total_steps))
     try:
-        loop.run(begin.state, rng, say)
+        loop.run(stage, run_log, begin.state, begin.step, say)
     finally:
-        loop.close()
-    say(loop.log.done_line("iteration"))
-    return loop.log.last
+        run_log.close()
+    say(run_log.done_line("iteration"))
+    return run_log.last
 
 
 def _check_train_splits(cfg) -> None:
@@ -239,37 +240,20 @@ def _check_processes(cfg) -> None:
         )
 
 
-class _Loop:
-    """The loop's policy, episodes and bookkeeping between log steps (see the module doc)."""
+class _Finetune:
+    """Fine-tuning as a :class:`~bevbert_jax.train.loop.Stage`: the policy, the episodes, the
+    rollouts of an iteration and the validation walks (see the module doc)."""
 
-    def __init__(self, cfg, workdir: Path, model, mesh, env, optim, episodes, begin: Start):
+    def __init__(self, cfg, workdir: Path, model, mesh, env, optim, episodes, rng):
         tx, shardings = optim
-        self.cfg, self.workdir, self.mesh, self.env = cfg, Path(workdir), mesh, env
+        self.cfg, self.workdir, self.mesh, self.env, self.rng = cfg, Path(workdir), mesh, env, rng
         self.train_eps, self.evals = episodes
-        self.start, self.total = begin.step, int(cfg.schedule.total_steps)
         self.b_local = int(cfg.batch_size) // jax.process_count()
         self.policy = agent_lib.make_policy(cfg, model, env)
         self.train_step = make_train_step(self.policy, mesh, tx, shardings, lr_schedule(cfg))
-        self.log = RunLog(cfg, workdir, self.start, self.total)
-        self._new_window()
-
-    def _new_window(self) -> None:
-        """Starts the metrics and timings of the iterations up to the next log step."""
-        self.pending: list[tuple[int, str, Any, tuple]] = []
         self.rollouts: list[tuple[float, float]] = []  # (rollout seconds, student SR)
-        self.t_log = time.perf_counter()
 
-    def run(self, state, rng, say: Callable[[str], None]) -> None:
-        for it in range(self.start, self.total):
-            state = self.iteration(state, rng, it)
-            done = it + 1
-            self.log_step(done)
-            if self.log.eval_due(done):
-                self.validate(state, done, say)
-            self.log.save(done, state, {"iteration": done})
-        self.log.save_last(state, {"iteration": self.total})
-
-    def iteration(self, state, rng, it: int):
+    def step(self, state, it: int, window: Window):
         """Iteration ``it``: this process's episodes rolled out (teacher, then student) and
         one update on every process's."""
         cfg, b, me = self.cfg, int(self.cfg.batch_size), jax.process_index()
@@ -289,59 +273,45 @@ class _Loop:
         got, rec = rollout(self.policy, params, self.env, eps, mode=student, rng=np_rng, **kw)
         parts.append(rec.episodes(1.0))
         t_roll = time.perf_counter() - t0
-        state, m = self.train_step(state, _to_train_input(parts, self.mesh), rng)
+        state, m = self.train_step(state, _to_train_input(parts, self.mesh), self.rng)
         jax.block_until_ready(m)  # the next rollout waits for the update anyway
         sr = float(np.mean([_success(self.env, e) for e in got]))
-        self.pending.append((it + 1, "finetune", m, ()))
+        window.pending.append((it + 1, "finetune", m, ()))
         self.rollouts.append((t_roll, sr))
         return state
 
-    def log_step(self, done: int) -> None:
-        if not self.log.log_due(done):
-            self.log.bar.update(done)
-            return
-        self.log.last = self.flush()
-        self._new_window()
-        self.log.bar.update(done, loss=self.log.last.get("train/loss"))
-
-    def flush(self) -> dict[str, float]:
-        """Fetches the metrics of the iterations since the last log step, checks and writes
-        them."""
-        dt = max(time.perf_counter() - self.t_log, 1e-9)
-        fetched = fetch_checked(self.pending)
+    def log_values(self, window: Window, fetched: list[dict]) -> tuple[dict, dict]:
+        dt = window.seconds()
         out = {
             "train/loss": float(np.mean([float(m["loss"]) for m in fetched])),
             "train/nav_loss": float(np.mean([float(m["nav_loss"]) for m in fetched])),
             **last_update(fetched),
             "train/student_sr": float(np.nanmean([sr for _, sr in self.rollouts])),
-            "perf/episodes_per_sec": len(self.pending) * int(self.cfg.batch_size) / dt,
+            "perf/episodes_per_sec": len(window.pending) * int(self.cfg.batch_size) / dt,
             "perf/rollout_share": float(sum(t for t, _ in self.rollouts)) / dt,
         }
         if any(float(m["og_loss"]) for m in fetched):
             out["train/og_loss"] = float(np.mean([float(m["og_loss"]) for m in fetched]))
-        self.log.writer.write(self.pending[-1][0], out)
-        return out
+        self.rollouts = []
+        return out, dict(loss=out["train/loss"])
 
-    def validate(self, state, done: int, say: Callable[[str], None]) -> None:
-        """Walks the validation splits, logs the scores and keeps the best parameters (and,
-        in one process, the best validation's episodes)."""
-        cfg = self.cfg
-        t_eval = time.perf_counter()
+    def evaluate(self, state, done: int):
+        """Walks the validation splits; with one process, a new best also keeps the walked
+        episodes."""
         walked: dict[str, list] = {}
         scores = evaluate_splits(
-            cfg, self.policy, local_params(state.params), self.env, self.evals, say, walked
+            self.cfg, self.policy, local_params(state.params), self.env, self.evals, walked=walked
         )
-        seconds = time.perf_counter() - t_eval
-        self.t_log += seconds
-        self.log.record_eval(done, scores, seconds)
-        say(summary(done, scores, cfg))
         also = None
         if jax.process_count() == 1:  # with several, each process walked only its share
             also = lambda: write_best_episodes(self.workdir, walked, done)
-        self.log.best.offer(best_value(cfg, scores), state, cfg, done, also=also)
+        return scores, best_value(self.cfg, scores), also
 
-    def close(self) -> None:
-        self.log.close()
+    def summary(self, done: int, scores: dict) -> str:
+        return summary(done, scores, self.cfg)
+
+    def data_state(self, done: int) -> dict:
+        return {"iteration": done}
 
 
 def _success(env, e: dict) -> float:

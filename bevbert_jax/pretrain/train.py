@@ -31,7 +31,6 @@ import logging
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import jax
 import numpy as np
@@ -43,7 +42,8 @@ from bevbert_jax.pretrain import input as input_lib
 from bevbert_jax.pretrain import metrics as metrics_lib
 from bevbert_jax.pretrain import oracle
 from bevbert_jax.pretrain.step import TrainSteps
-from bevbert_jax.train.loop import RunLog, fetch_checked, last_update
+from bevbert_jax.train import loop
+from bevbert_jax.train.loop import RunLog, Window, last_update
 from bevbert_jax.train.start import Start, initial_state
 from bevbert_jax.world import inputs as inputs_lib
 
@@ -78,13 +78,15 @@ def _train(cfg, workdir: Path, say: Callable[[str], None]) -> dict[str, float]:
     )
     if jax.process_index() == 0:
         config_lib.write_config(cfg, workdir)
-    loop = _Loop(cfg, workdir, model, mesh, steps, datasets, begin)
+    stage = _Pretrain(cfg, model, mesh, steps, datasets, begin, rng)
+    run_log = RunLog(cfg, workdir, begin.step, total)
+    stage.compiles = logs.CompileLog(run_log.writer)
     try:
-        loop.run(begin.state, rng, say)
+        loop.run(stage, run_log, begin.state, begin.step, say)
     finally:
-        loop.close()
-    say(loop.log.done_line("step"))
-    return loop.log.last
+        run_log.close(stage.pipe)
+    say(run_log.done_line("step"))
+    return run_log.last
 
 
 def _check_train_splits(cfg) -> None:
@@ -114,39 +116,23 @@ def hsap_repeats(cfg, ds) -> dict[str, np.ndarray] | None:
     return {"hsap": np.where(hits, 1, k).astype(np.int64)}
 
 
-class _Loop:
-    """The loop's pipelines and bookkeeping between log steps (see the module doc)."""
+class _Pretrain:
+    """Pre-training as a :class:`~bevbert_jax.train.loop.Stage`: its pipelines, jitted steps
+    and validation (see the module doc)."""
 
-    def __init__(self, cfg, workdir: Path, model, mesh, steps: TrainSteps, datasets, begin: Start):
-        self.cfg, self.model, self.mesh, self.steps = cfg, model, mesh, steps
-        self.start, self.total = begin.step, int(cfg.schedule.total_steps)
+    def __init__(self, cfg, model, mesh, steps: TrainSteps, datasets, begin: Start, rng):
+        self.cfg, self.model, self.mesh, self.steps, self.rng = cfg, model, mesh, steps, rng
         train_ds = datasets[str(cfg.data.train_splits[0])]
         self.pipe = input_lib.TrainPipeline(
             cfg, train_ds, state=begin.data_state, repeats=hsap_repeats(cfg, train_ds)
         )
         self.evals = {s: input_lib.EvalPipeline(cfg, datasets[s]) for s in cfg.eval.splits}
         self.eval_fns: dict[str, Callable] = {}
-        self.log = RunLog(cfg, workdir, self.start, self.total)
-        self.compiles = logs.CompileLog(self.log.writer)
+        self.compiles: logs.CompileLog | None = None  # set with the run's metrics writer
         self.compiled: set[str] = set()
-        self._new_window()
+        self.wait0 = self.pipe.wait_seconds
 
-    def _new_window(self) -> None:
-        """Starts the metrics and timings of the steps up to the next log step."""
-        self.pending: list[tuple[int, str, Any, np.ndarray]] = []
-        self.t_log, self.n_log, self.wait0 = time.perf_counter(), 0, self.pipe.wait_seconds
-
-    def run(self, state, rng, say: Callable[[str], None]) -> None:
-        for s in range(self.start, self.total):
-            state, task = self.train_step(state, rng, s)
-            done = s + 1
-            self.log_step(done, task)
-            if self.log.eval_due(done):
-                self.validate(state, done, say)
-            self.log.save(done, state, self.pipe.get_state())
-        self.log.save_last(state, self.pipe.get_state())
-
-    def train_step(self, state, rng, s: int):
+    def step(self, state, s: int, window: Window):
         """Step ``s``: the pipeline's batch through its task's jitted step."""
         batch = next(self.pipe)
         if batch.step != s:
@@ -158,57 +144,40 @@ class _Loop:
             self.steps.get(batch.task),
             state,
             input_lib.to_global(batch, self.mesh),
-            rng,
+            self.rng,
             step=s + 1,
         )
         if first:  # compile time is logged on its own, not counted in examples/s
             self.compiled.add(batch.task)
-            self.t_log += time.perf_counter() - t_call
-        self.pending.append((s + 1, batch.task, m, batch.indices))
-        self.n_log += int(self.cfg.batch_size)
-        return state, batch.task
+            window.skip(time.perf_counter() - t_call)
+        window.pending.append((s + 1, batch.task, m, batch.indices))
+        return state
 
-    def log_step(self, done: int, task: str) -> None:
-        if not self.log.log_due(done):
-            self.log.bar.update(done)
-            return
-        last = self.flush()
-        self.log.last = last
-        self.log.bar.update(
-            done,
-            examples_per_sec=last.get("perf/examples_per_sec"),
-            loss=last.get(f"train/{task}/loss"),
-        )
-        self._new_window()
-
-    def flush(self) -> dict[str, float]:
-        """Fetches the metrics of the steps since the last log step, checks and writes them."""
-        fetched = fetch_checked(self.pending)
+    def log_values(self, window: Window, fetched: list[dict]) -> tuple[dict, dict]:
         per_task: dict[str, list[float]] = {}
-        for (_, task, _, _), m in zip(self.pending, fetched):
+        for (_, task, _, _), m in zip(window.pending, fetched):
             per_task.setdefault(task, []).append(float(m["loss"]))
-        dt = max(time.perf_counter() - self.t_log, 1e-9)
+        dt = window.seconds()
         out = {f"train/{t}/loss": float(np.mean(v)) for t, v in per_task.items()}
         out.update(last_update(fetched))
-        out["perf/examples_per_sec"] = self.n_log / dt
+        out["perf/examples_per_sec"] = len(window.pending) * int(self.cfg.batch_size) / dt
         out["perf/data_wait_share"] = min(1.0, (self.pipe.wait_seconds - self.wait0) / dt)
-        self.log.writer.write(self.pending[-1][0], out)
-        return out
+        self.wait0 = self.pipe.wait_seconds
+        task = window.pending[-1][1]
+        bar = dict(examples_per_sec=out["perf/examples_per_sec"], loss=out[f"train/{task}/loss"])
+        return out, bar
 
-    def validate(self, state, done: int, say: Callable[[str], None]) -> None:
-        """Scores the validation splits, logs them and keeps the best parameters."""
-        t_eval = time.perf_counter()
+    def evaluate(self, state, done: int):
         scores = evaluate(
             self.cfg, self.model, self.mesh, state.params, self.evals, self.eval_fns, self.steps
         )
-        seconds = time.perf_counter() - t_eval
-        self.t_log += seconds  # not training time
-        self.log.record_eval(done, scores, seconds)
-        say(summary(done, scores))
-        self.log.best.offer(scores.get(self.log.best.name), state, self.cfg, done)
+        return scores, scores.get(str(self.cfg.eval.best_metric)), None
 
-    def close(self) -> None:
-        self.log.close(self.pipe)
+    def summary(self, done: int, scores: dict) -> str:
+        return summary(done, scores)
+
+    def data_state(self, done: int) -> dict:
+        return self.pipe.get_state()
 
 
 def evaluate(cfg, model, mesh, params, evals: dict, fns: dict, steps) -> dict[str, float]:

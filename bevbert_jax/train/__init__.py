@@ -7,5 +7,6 @@ and evaluation):
 - :mod:`~bevbert_jax.train.optim`: the optimiser and its learning-rate schedule;
 - :mod:`~bevbert_jax.train.update`: the jitted update step built from a stage's loss;
 - :mod:`~bevbert_jax.train.best`: the best parameters so far (``W/best``, ``W/best.json``);
-- :mod:`~bevbert_jax.train.loop`: the loops' bookkeeping (log steps, metrics, checkpoints).
+- :mod:`~bevbert_jax.train.loop`: the one loop (step, log, evaluate, checkpoint, best) over a
+  stage that pre-training and fine-tuning implement.
 """
