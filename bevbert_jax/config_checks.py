@@ -20,6 +20,7 @@ import ml_collections
 
 from bevbert_jax import registry
 from bevbert_jax.configs import base
+from bevbert_jax.errors import ConfigError
 
 Check = Callable[[object], Iterable[str]]
 
@@ -238,6 +239,18 @@ def check_tasks(c, names: Sequence[str] | None = None) -> Iterator[str]:
 # ---- data, optimiser ----------------------------------------------------------------------------
 def check_data(c) -> Iterator[str]:
     yield from _one_of("data.dataset", c.data.dataset, registry.DATASETS)
+
+
+def one_train_split(c, doing: str) -> str:
+    """The one split of ``data.train_splits`` that a training stage reads (``doing``: which).
+
+    Raises:
+      ConfigError: there are none or several.
+    """
+    splits = tuple(c.data.train_splits)
+    if len(splits) != 1:
+        raise ConfigError(f"data.train_splits={splits}: {doing} reads one training split; give one")
+    return str(splits[0])
 
 
 def check_optim(c) -> Iterator[str]:

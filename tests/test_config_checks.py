@@ -198,3 +198,12 @@ def test_runnable_tasks_match_the_model(variant, objects):
                 jax.eval_shape(run, shapes, example)
     for alias, task in registry.TASK_ALIASES.items():
         assert registry.canonical_task(alias) == task
+
+
+def test_a_training_stage_reads_one_train_split():
+    cfg = config_lib.load_config("tiny")
+    assert config_checks.one_train_split(cfg, "pre-training") == str(cfg.data.train_splits[0])
+    for splits in ((), ("train", "aug")):
+        cfg.data.train_splits = splits
+        with pytest.raises(ConfigError, match=r"train_splits=.*fine-tuning reads one training"):
+            config_checks.one_train_split(cfg, "fine-tuning")

@@ -174,7 +174,7 @@ def finetune(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) ->
 
 
 def _finetune(cfg, workdir: Path, say: Callable[[str], None]) -> dict[str, float]:
-    _check_train_splits(cfg)
+    config_checks.one_train_split(cfg, "fine-tuning")
     prepare.ensure_world(cfg, progress=bool(cfg.log.progress), say=say)
     env = NavEnv.from_config(cfg)
     train_eps, evals = _splits(cfg)
@@ -203,14 +203,6 @@ def _finetune(cfg, workdir: Path, say: Callable[[str], None]) -> dict[str, float
         run_log.close()
     say(run_log.done_line("iteration"))
     return run_log.last
-
-
-def _check_train_splits(cfg) -> None:
-    if len(cfg.data.train_splits) != 1:
-        raise ConfigError(
-            f"data.train_splits={tuple(cfg.data.train_splits)}: fine-tuning reads one "
-            "training split; give one"
-        )
 
 
 def _splits(cfg) -> tuple[list, dict]:

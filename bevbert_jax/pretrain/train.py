@@ -35,8 +35,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from bevbert_jax import config_lib, locks, logs, parallel, prepare, registry
-from bevbert_jax.errors import ConfigError
+from bevbert_jax import config_checks, config_lib, locks, logs, parallel, prepare, registry
 from bevbert_jax.models import bevbert, ops
 from bevbert_jax.pretrain import input as input_lib
 from bevbert_jax.pretrain import metrics as metrics_lib
@@ -61,7 +60,7 @@ def train(cfg, workdir: str | Path, *, say: Callable[[str], None] = print) -> di
 
 
 def _train(cfg, workdir: Path, say: Callable[[str], None]) -> dict[str, float]:
-    _check_train_splits(cfg)
+    config_checks.one_train_split(cfg, "pre-training")
     mesh = parallel.make_mesh(cfg)
     datasets = prepare.prepare_maps_once(cfg, jax.process_index() == 0, say)
     ops.select(cfg.model.kernels)  # the run's kernel set, before anything is traced
@@ -87,14 +86,6 @@ def _train(cfg, workdir: Path, say: Callable[[str], None]) -> dict[str, float]:
         run_log.close(stage.pipe)
     say(run_log.done_line("step"))
     return run_log.last
-
-
-def _check_train_splits(cfg) -> None:
-    if len(cfg.data.train_splits) != 1:
-        raise ConfigError(
-            f"data.train_splits={tuple(cfg.data.train_splits)}: "
-            "pre-training reads one training split; give one"
-        )
 
 
 def hsap_repeats(cfg, ds) -> dict[str, np.ndarray] | None:
