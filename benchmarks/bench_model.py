@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from bevbert_jax import config_lib, cpu, registry, testing
+from bevbert_jax import config_lib, cpu, registry, testing, trees
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.models.cpu_ops import keep_mask
 from bevbert_jax.pretrain.losses import reduce_loss, task_losses
@@ -155,7 +155,7 @@ def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0, flops_only
         return dict(
             step_s=float("nan"),
             compile_s=float("nan"),
-            params=M.count_params(params),
+            params=trees.count_params(params),
             flops=step_flops(jstep.lower(params, opt_state, b, jax.random.key(1))),
         )
     t0 = time.perf_counter()
@@ -175,7 +175,10 @@ def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0, flops_only
         raise RuntimeError(f"non-finite loss in {task}")
     # best of the timed steps: on a shared machine the minimum is the least noisy estimate
     return dict(
-        step_s=float(np.min(times)), flops=flops, compile_s=compile_s, params=M.count_params(params)
+        step_s=float(np.min(times)),
+        flops=flops,
+        compile_s=compile_s,
+        params=trees.count_params(params),
     )
 
 

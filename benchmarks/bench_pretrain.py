@@ -127,6 +127,7 @@ def run_row(
     from bevbert_jax.pretrain import input as input_lib
     from bevbert_jax.pretrain import tasks as tasks_lib
     from bevbert_jax.pretrain.step import TrainSteps
+    from bevbert_jax.trees import count_params
 
     jax.config.update("jax_compilation_cache_dir", str(data / "jax-cache"))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
@@ -247,7 +248,7 @@ def run_row(
         compile_s=compile_s,
         mix={t: mix.count(t) for t in live},
         traces=dict(ts.traces),
-        params=int(bevbert.count_params(state.params)),
+        params=int(count_params(state.params)),
     )
 
 

@@ -64,7 +64,7 @@ def state_bytes_per_device(state_shapes, shardings) -> tuple[int, int]:
 def measure(config: str, rules: str, task: str | None, batch_per_device: int, overrides) -> dict:
     import jax
 
-    from bevbert_jax import config_lib, parallel
+    from bevbert_jax import config_lib, parallel, trees
     from bevbert_jax.models import bevbert
     from bevbert_jax.pretrain import step as S
     from bevbert_jax.train import state as state_lib
@@ -80,7 +80,7 @@ def measure(config: str, rules: str, task: str | None, batch_per_device: int, ov
     row = dict(
         rules=rules,
         devices=n,
-        params=bevbert.count_params(shapes.params),
+        params=trees.count_params(shapes.params),
         state_per_device=per,
         state_total=whole,
     )

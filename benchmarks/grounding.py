@@ -34,7 +34,8 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-size", type=int, default=64)
     args = ap.parse_args(argv)
 
-    from bevbert_jax import checkpoint, config_lib
+    from bevbert_jax import config_lib
+    from bevbert_jax import export as export_lib
     from bevbert_jax.errors import ConfigError, DataError
     from bevbert_jax.maps.dataset import open_maps
     from bevbert_jax.models import bevbert
@@ -43,7 +44,7 @@ def main(argv=None) -> int:
     from bevbert_jax.world import layout
 
     try:
-        params, cfg, _ = checkpoint.load_export(args.export)
+        params, cfg, _ = export_lib.load_export(args.export)
         if args.data_root:
             cfg = config_lib.from_json_dict(config_lib.to_json_dict(cfg))
             config_lib.apply_override(cfg, "data.root", args.data_root)

@@ -75,6 +75,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from bevbert_jax import checkpoint, config_lib
+    from bevbert_jax import export as export_lib
     from bevbert_jax.demo import episode_sr
     from bevbert_jax.errors import ConfigError, DataError
     from bevbert_jax.evaluation import stats
@@ -106,7 +107,7 @@ def main(argv=None) -> int:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for step in steps:
-            exp = checkpoint.export(run, Path(tmp) / str(step), step=step)
+            exp = export_lib.export(run, Path(tmp) / str(step), step=step)
             row = dict(step=step, hsap_samples=hsap_samples(pre, step))
             for blind in (False, True):
                 cfg = agent.agent_config(

@@ -51,7 +51,8 @@ def main(argv=None) -> int:
     import numpy as np
     import optax
 
-    from bevbert_jax import checkpoint, config_lib
+    from bevbert_jax import config_lib
+    from bevbert_jax import export as export_lib
     from bevbert_jax.errors import ConfigError, DataError
     from bevbert_jax.maps.dataset import open_maps
     from bevbert_jax.models import bevbert
@@ -140,7 +141,7 @@ def main(argv=None) -> int:
                 f"{time.time() - t0:.0f} s",
                 flush=True,
             )
-    out = checkpoint.export(types.SimpleNamespace(params=params), out, cfg, step=args.steps)
+    out = export_lib.export(types.SimpleNamespace(params=params), out, cfg, step=args.steps)
     print(f"{args.steps} steps in {time.time() - t0:.0f} s; export -> {out}")
     return 0
 

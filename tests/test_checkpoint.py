@@ -16,8 +16,10 @@ from jax.sharding import PartitionSpec as P
 
 from bevbert_jax import checkpoint as ck
 from bevbert_jax import config_lib
+from bevbert_jax import export as export_lib
 from bevbert_jax import main as cli
 from bevbert_jax.errors import ConfigError, DataError
+from bevbert_jax.train import start
 
 # hand-counted: dense kernel 4*3 + bias 3 + emb 16*2
 STATE_PARAM_COUNT = 12 + 3 + 32
@@ -188,49 +190,49 @@ def test_resume_order(tmp_path, mesh):
     export_dir, state_dict = tmp_path / "export", tmp_path / "lxmert.npz"
     np.savez(state_dict, w=np.zeros(2))
     cfg0 = make_cfg()
-    ck.export(state, export_dir, cfg0)
+    export_lib.export(state, export_dir, cfg0)
 
     # 4. scratch
-    assert ck.resume_source(workdir, cfg0) == ck.ResumeSource("scratch")
+    assert start.resume_source(workdir, cfg0) == start.ResumeSource("scratch")
     # 3. params-only init: an export, or a state-dict file
-    src = ck.resume_source(workdir, make_cfg(**{"ckpt.init": str(export_dir)}))
+    src = start.resume_source(workdir, make_cfg(**{"ckpt.init": str(export_dir)}))
     assert (src.kind, src.path, src.format) == ("init", export_dir, "export")
-    src = ck.resume_source(workdir, make_cfg(**{"ckpt.init": str(state_dict)}))
+    src = start.resume_source(workdir, make_cfg(**{"ckpt.init": str(state_dict)}))
     assert (src.kind, src.path, src.format) == ("init", state_dict, "state_dict")
     # 2. a named full checkpoint beats the init
     save(other, cfg0, state, [4, 8])
     both = make_cfg(**{"ckpt.init": str(export_dir), "ckpt.resume": str(other)})
-    src = ck.resume_source(workdir, both)
+    src = start.resume_source(workdir, both)
     assert (src.kind, src.path, src.step) == ("checkpoint", ck.checkpoint_dir(other), 8)
     one_step = make_cfg(**{"ckpt.resume": str(ck.checkpoint_dir(other) / "4")})
-    assert ck.resume_source(workdir, one_step).step == 4
+    assert start.resume_source(workdir, one_step).step == 4
     # 1. the workdir's own latest checkpoint beats everything
     save(workdir, cfg0, state, [2, 3])
-    src = ck.resume_source(workdir, both)
+    src = start.resume_source(workdir, both)
     assert (src.kind, src.path, src.step) == ("workdir", ck.checkpoint_dir(workdir), 3)
 
 
 def test_named_sources_that_do_not_exist_are_errors(tmp_path):
     with pytest.raises(DataError, match="ckpt.resume"):
-        ck.resume_source(tmp_path / "w", make_cfg(**{"ckpt.resume": str(tmp_path / "nope")}))
+        start.resume_source(tmp_path / "w", make_cfg(**{"ckpt.resume": str(tmp_path / "nope")}))
     with pytest.raises(DataError, match="ckpt.init"):
-        ck.resume_source(tmp_path / "w", make_cfg(**{"ckpt.init": str(tmp_path / "x.pth")}))
+        start.resume_source(tmp_path / "w", make_cfg(**{"ckpt.init": str(tmp_path / "x.pth")}))
     (tmp_path / "folder").mkdir()
     with pytest.raises(DataError, match="manifest.json"):
-        ck.resume_source(tmp_path / "w", make_cfg(**{"ckpt.init": str(tmp_path / "folder")}))
+        start.resume_source(tmp_path / "w", make_cfg(**{"ckpt.init": str(tmp_path / "folder")}))
 
 
 def test_export_params_only_fp32_round_trip(tmp_path, mesh):
     cfg = make_cfg()
     state = make_state(mesh, step=9)
-    out = ck.export(state, tmp_path / "e", cfg)
+    out = export_lib.export(state, tmp_path / "e", cfg)
     assert sorted(os.listdir(out)) == ["config.json", "manifest.json", "params"]
-    params, cfg2, manifest = ck.load_export(out)
+    params, cfg2, manifest = export_lib.load_export(out)
     assert jax.tree.structure(params) == jax.tree.structure(jax.device_get(state["params"]))
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(state["params"])):
         assert isinstance(a, np.ndarray) and a.dtype == np.float32
         np.testing.assert_array_equal(a, np.asarray(b))
-    assert manifest["format"] == ck.EXPORT_FORMAT
+    assert manifest["format"] == export_lib.EXPORT_FORMAT
     assert (manifest["step"], manifest["dtype"]) == (9, "float32")
     assert manifest["param_count"] == STATE_PARAM_COUNT
     assert set(manifest["versions"]) >= {"jax", "flax", "orbax-checkpoint", "numpy", "bevbert-jax"}
@@ -238,15 +240,15 @@ def test_export_params_only_fp32_round_trip(tmp_path, mesh):
 
     # restored straight into a sharded target
     target = abstract_of(mesh, state)["params"]
-    sharded, _, _ = ck.load_export(out, target=target)
+    sharded, _, _ = export_lib.load_export(out, target=target)
     assert sharded["emb"].sharding == NamedSharding(mesh, P("data"))
     np.testing.assert_array_equal(np.asarray(sharded["emb"]), params["emb"])
 
 
 def test_export_bf16_within_rounding(tmp_path, mesh):
     state = make_state(mesh)
-    out = ck.export(state, tmp_path / "e", make_cfg(), dtype="bfloat16")
-    params, _, manifest = ck.load_export(out)
+    out = export_lib.export(state, tmp_path / "e", make_cfg(), dtype="bfloat16")
+    params, _, manifest = export_lib.load_export(out)
     assert manifest["dtype"] == "bfloat16"
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(state["params"])):
         assert a.dtype == ml_dtypes.bfloat16
@@ -276,8 +278,8 @@ def test_export_from_workdir_tiny_model_params_only(tmp_path, mesh):
         rep,
     )
     save(tmp_path / "w", cfg, state, [3])
-    out = ck.export(str(tmp_path / "w"), tmp_path / "e")
-    loaded, _, manifest = ck.load_export(out)
+    out = export_lib.export(str(tmp_path / "w"), tmp_path / "e")
+    loaded, _, manifest = export_lib.load_export(out)
     expected = sum(math.prod(v.shape) for v in traverse_util.flatten_dict(params).values())
     assert manifest["param_count"] == expected
     assert manifest["step"] == 3 and manifest["source"].endswith(os.path.join("checkpoints", "3"))
@@ -295,10 +297,10 @@ def test_an_export_loads_from_a_relative_path(tmp_path, mesh, monkeypatch):
 
     # the demo's default workdir is relative (workdirs/demo); orbax alone finds no metadata there
     save(tmp_path / "w", make_cfg(), make_state(mesh), [3])
-    out = ck.export(str(tmp_path / "w"), tmp_path / "e")
+    out = export_lib.export(str(tmp_path / "w"), tmp_path / "e")
     monkeypatch.chdir(tmp_path)
-    loaded, _, _ = ck.load_export("e")
-    ref, _, _ = ck.load_export(out)
+    loaded, _, _ = export_lib.load_export("e")
+    ref, _, _ = export_lib.load_export(out)
     a, b = traverse_util.flatten_dict(loaded), traverse_util.flatten_dict(ref)
     assert set(a) == set(b) and all(np.array_equal(a[k], b[k]) for k in a)
 
@@ -309,18 +311,18 @@ def test_export_refuses_a_folder_it_did_not_write(tmp_path, mesh):
     out.mkdir()
     (out / "notes.txt").write_text("mine")
     with pytest.raises(DataError, match="not written by bevbert-jax export"):
-        ck.export(state, out, make_cfg())
+        export_lib.export(state, out, make_cfg())
     with pytest.raises(DataError, match="not written by bevbert-jax export"):
-        ck.export(state, out, make_cfg(), overwrite=True)
+        export_lib.export(state, out, make_cfg(), overwrite=True)
     assert os.listdir(out) == ["notes.txt"] and (out / "notes.txt").read_text() == "mine"
 
     # an earlier export: refused without overwrite, replaced with it
     (tmp_path / "e2").mkdir()  # empty folder: fine
-    ck.export(make_state(mesh, step=1), tmp_path / "e2", make_cfg())
+    export_lib.export(make_state(mesh, step=1), tmp_path / "e2", make_cfg())
     with pytest.raises(DataError, match="--overwrite"):
-        ck.export(make_state(mesh, step=2), tmp_path / "e2", make_cfg())
-    ck.export(make_state(mesh, seed=3, step=2), tmp_path / "e2", make_cfg(), overwrite=True)
-    params, _, manifest = ck.load_export(tmp_path / "e2")
+        export_lib.export(make_state(mesh, step=2), tmp_path / "e2", make_cfg())
+    export_lib.export(make_state(mesh, seed=3, step=2), tmp_path / "e2", make_cfg(), overwrite=True)
+    params, _, manifest = export_lib.load_export(tmp_path / "e2")
     assert manifest["step"] == 2
     np.testing.assert_array_equal(
         params["emb"], np.asarray(make_state(mesh, seed=3)["params"]["emb"])
@@ -329,24 +331,24 @@ def test_export_refuses_a_folder_it_did_not_write(tmp_path, mesh):
 
 
 def test_load_export_errors_name_the_file(tmp_path, mesh):
-    out = ck.export(make_state(mesh), tmp_path / "e", make_cfg())
+    out = export_lib.export(make_state(mesh), tmp_path / "e", make_cfg())
     with pytest.raises(DataError, match="not found"):
-        ck.load_export(tmp_path / "missing")
+        export_lib.load_export(tmp_path / "missing")
     m = out / "manifest.json"
     good = m.read_text()
     m.write_text("{not json")
     with pytest.raises(DataError, match=f"{m}.*corrupt"):
-        ck.load_export(out)
+        export_lib.load_export(out)
     m.write_text(json.dumps({**json.loads(good), "param_count": 1}))
     with pytest.raises(DataError, match=r"holds 47 parameters but .* says 1"):
-        ck.load_export(out)
+        export_lib.load_export(out)
     m.write_text(good)
     (out / "config.json").write_text("")
     with pytest.raises(DataError, match="config.json"):
-        ck.load_export(out)
+        export_lib.load_export(out)
     m.unlink()
     with pytest.raises(DataError, match=f"{m} is missing"):
-        ck.load_export(out)
+        export_lib.load_export(out)
 
 
 def test_cli_export(tmp_path, mesh, capsys):
@@ -362,7 +364,7 @@ def test_cli_export(tmp_path, mesh, capsys):
     )
     assert rc == 0, capsys.readouterr().err
     assert "exported step 4" in capsys.readouterr().out
-    params, _, manifest = ck.load_export(tmp_path / "e")
+    params, _, manifest = export_lib.load_export(tmp_path / "e")
     assert manifest["dtype"] == "bfloat16" and params["emb"].dtype == ml_dtypes.bfloat16
 
 

@@ -9,7 +9,8 @@ import jax
 import numpy as np
 from flax import traverse_util
 
-from bevbert_jax import checkpoint, config_lib, convert
+from bevbert_jax import config_lib, convert
+from bevbert_jax import export as export_lib
 from bevbert_jax.main import main
 from bevbert_jax.models import bevbert
 
@@ -40,7 +41,7 @@ def test_round_trip_through_the_cli(tmp_path, capsys):
     assert main([*cmd, "--export", str(exp)]) == 0
     said = capsys.readouterr().out
     assert "0 from the fresh init, 0 checkpoint keys unused" in said
-    got, got_cfg, manifest = checkpoint.load_export(exp)
+    got, got_cfg, manifest = export_lib.load_export(exp)
     assert manifest["step"] == 0 and got_cfg.model.hidden_size == cfg.model.hidden_size
     flat_in = traverse_util.flatten_dict(params)
     flat_out = traverse_util.flatten_dict(got)

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from flax import traverse_util
 
-from bevbert_jax import config_lib, convert
+from bevbert_jax import config_lib, convert, trees
 from bevbert_jax.errors import DataError
 from bevbert_jax.models import bevbert as M
 
@@ -296,7 +296,7 @@ def test_official_bevbert_r2r_pretrain_real_keys():
     _, shapes = _zeros_like_shapes(cfg, None)
     # the same size our model-info reports, counted from the frozen list (decoder tied)
     n = sum(math.prod(v.shape) for k, v in sd.items() if k != "mlm_head.predictions.decoder.weight")
-    assert n == M.count_params(shapes)
+    assert n == trees.count_params(shapes)
     out, report = convert.from_torch(sd, cfg, source="auto")
     assert report.source == "bevbert" and report.ok, str(report)
     flat = _flat(out)

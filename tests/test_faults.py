@@ -235,7 +235,7 @@ def test_pretrain_killed_anywhere_resumes_to_the_same_parameters(tmp_path, durin
     import numpy as np
 
     from bevbert_jax import testing
-    from bevbert_jax.checkpoint import load_export
+    from bevbert_jax.export import load_export
 
     world = tmp_path / "world"
     over = [*testing.TINY_WORLD, *PRETRAIN, f"data.root={world}"]

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from bevbert_jax import checkpoint, logs, testing
+from bevbert_jax import export as export_lib
 from bevbert_jax.main import main
 from bevbert_jax.navigate import agent, finetune
 from bevbert_jax.world import scenes
@@ -76,7 +77,7 @@ def _pretraining_export(root):
         lambda s: (0.02 * rng.standard_normal(s.shape) + SHIFT).astype(s.dtype),
         bevbert.param_shapes(model, cfg),
     )
-    checkpoint.export({"params": params}, root / "export", cfg, step=0)
+    export_lib.export({"params": params}, root / "export", cfg, step=0)
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +139,7 @@ def test_finetune_leaves_metrics_best_and_checkpoints(runs):
         assert 0.0 <= r["eval/val_unseen/sr"] <= 1.0 and 0.0 <= r["eval/val_unseen/spl"] <= 1.0
         assert r["eval/val_unseen/spl"] <= r["eval/val_unseen/sr"] + 1e-9  # SPL <= SR
     assert all(np.isfinite(rows[s]["train/loss"]) and rows[s]["train/loss"] > 0 for s in (1, 2))
-    _, ecfg, manifest = checkpoint.load_export(w / "best")
+    _, ecfg, manifest = export_lib.load_export(w / "best")
     assert str(ecfg.stage) == "finetune" and manifest["step"] == 2
     best = json.loads((w / "best.json").read_text())
     at = rows[best["step"]]
@@ -148,7 +149,7 @@ def test_finetune_leaves_metrics_best_and_checkpoints(runs):
 
 
 def test_finetune_starts_from_the_pretraining_export(runs):
-    params, ecfg, _ = checkpoint.load_export(runs["root"] / "export")
+    params, ecfg, _ = export_lib.load_export(runs["root"] / "export")
     assert str(ecfg.get("stage", "pretrain")) == "pretrain"
     exported = dict(_flat(params))
     initial = runs["initial"]

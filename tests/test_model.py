@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from bevbert_jax import batch as batch_lib
-from bevbert_jax import config_lib, registry, testing
+from bevbert_jax import config_lib, registry, testing, trees
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.models import cpu_ops, heads, layers, metric_encoder, ops, pano, text, topo_encoder
 
@@ -556,7 +556,7 @@ def test_full_size_param_counts_and_shapes():
         cfg = config_lib.load_config(spec)
         model = M.from_config(cfg)
         shapes = M.param_shapes(model, cfg)
-        assert M.count_params(shapes) == want, spec
+        assert trees.count_params(shapes) == want, spec
     # DESIGN.md's count of the authors' R2R pre-training model (GlocalTextPathCMTPreTraining)
     assert finetune + lang + mlm + msi == 238_831_719
     assert abs(finetune / 1e6 - 181) < 0.5

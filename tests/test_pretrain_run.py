@@ -236,11 +236,12 @@ def test_export_writes_params_only(runs, tmp_path):
 def test_an_export_converts_to_the_authors_layout_and_back(runs, tmp_path):
     from flax import traverse_util
 
-    from bevbert_jax import checkpoint, convert
+    from bevbert_jax import convert
+    from bevbert_jax import export as export_lib
 
     out = tmp_path / "export"
     assert main(["export", "--workdir", str(runs["root"] / "whole"), "--export", str(out)]) == 0
-    params, cfg, _ = checkpoint.load_export(out)
+    params, cfg, _ = export_lib.load_export(out)
     sd = convert.to_torch(params, layout="pretrain")
     assert "bert.embeddings.word_embeddings.weight" in sd and "global_sap_head.net.0.weight" in sd
     back, report = convert.from_torch(sd, cfg, source="bevbert", checkpoint_fusion_rule="paper")

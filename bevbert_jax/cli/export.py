@@ -36,16 +36,16 @@ def run(args) -> int:
             "export takes no --config overrides: the export carries the config "
             "its checkpoint was saved with"
         )
-    from bevbert_jax import checkpoint  # lazy: start-up
+    from bevbert_jax import export as export_lib  # lazy: start-up
 
-    out = checkpoint.export(
+    out = export_lib.export(
         args.workdir,
         args.export,
         dtype="bfloat16" if args.bf16 else None,
         step=args.step,
         overwrite=args.overwrite,
     )
-    manifest = json.loads((out / checkpoint.MANIFEST_FILE).read_text())
+    manifest = json.loads((out / export_lib.MANIFEST_FILE).read_text())
     print(
         f"exported step {manifest['step']} of {args.workdir}: {manifest['param_count']} params "
         f"({manifest['dtype']}) to {out}"

@@ -28,14 +28,15 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     import numpy as np  # lazy: start-up
 
-    from bevbert_jax import checkpoint, convert, fileio  # lazy: start-up
+    from bevbert_jax import convert, fileio  # lazy: start-up
+    from bevbert_jax import export as export_lib  # lazy: start-up
 
     out = writable_file("--out", args.out, "model.npz")
     if out.suffix not in (".npz", ".pt", ".pth"):
         raise DataError(f"--out {out}: give a .npz, .pt or .pth file name")
     if out.exists():
         raise DataError(f"--out {out} exists; remove it or give another name")
-    params, cfg, _ = checkpoint.load_export(args.export)
+    params, cfg, _ = export_lib.load_export(args.export)
     layout = args.layout or ("finetune" if cfg.get("stage") == "finetune" else "pretrain")
     sd = convert.to_torch(params, layout=layout)
     tmp = out.with_name(f".{out.name}.tmp")

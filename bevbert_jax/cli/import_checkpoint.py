@@ -42,12 +42,13 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     import jax  # lazy: start-up
 
-    from bevbert_jax import checkpoint, convert  # lazy: start-up
+    from bevbert_jax import convert  # lazy: start-up
+    from bevbert_jax import export as export_lib  # lazy: start-up
     from bevbert_jax.models import bevbert  # lazy: start-up
     from bevbert_jax.train.state import load_state_dict  # lazy: start-up
 
     cfg = config_lib.load_config(args.config, args.config_overrides)
-    checkpoint.check_export_out(Path(args.export).absolute(), args.overwrite)  # before any work
+    export_lib.check_export_out(Path(args.export).absolute(), args.overwrite)  # before any work
     sd = load_state_dict(args.torch_checkpoint, what="--torch-checkpoint")
     model = bevbert.from_config(cfg)
 
@@ -67,7 +68,7 @@ def run(args) -> int:
     if report.missing or report.mismatched:  # the fresh init fills the rest (and names a misfit)
         init = jax.jit(lambda rng: bevbert.init_params(model, cfg, rng))
         params, report = convert_with(jax.device_get(init(jax.random.key(int(cfg.seed)))))
-    out = checkpoint.export({"params": params}, args.export, cfg, step=0, overwrite=args.overwrite)
+    out = export_lib.export({"params": params}, args.export, cfg, step=0, overwrite=args.overwrite)
     print(
         f"{report.source}: {len(report.loaded)} parameters from {args.torch_checkpoint}, "
         f"{len(report.missing)} from the fresh init, {len(report.unused)} checkpoint keys unused"

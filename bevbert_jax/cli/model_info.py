@@ -25,7 +25,7 @@ def add_arguments(p) -> None:
 
 def lang_side_params(shapes) -> int:
     """Parameters of the cross-modal layers' language side (present only with MLM)."""
-    from bevbert_jax.models.bevbert import count_params  # lazy: start-up
+    from bevbert_jax.trees import count_params  # lazy: start-up (jax)
 
     total = 0
     for enc in ("topo", "metric"):
@@ -55,10 +55,11 @@ def forward_flops(model, config, task: str, batch_size: int = 1) -> float | None
 def run(args) -> int:
     cfg = config_lib.load_config(args.config, args.config_overrides)
     from bevbert_jax.models import bevbert  # lazy: start-up
+    from bevbert_jax.trees import count_params  # lazy: start-up (jax)
 
     model = bevbert.from_config(cfg)
     shapes = bevbert.param_shapes(model, cfg)
-    n = bevbert.count_params(shapes)
+    n = count_params(shapes)
     print(f"{n} params ({n / 1e6:.2f}M)")
     print(
         f"config {args.config}: variant={model.map_variant}, tasks={tuple(model.tasks)}, "
@@ -67,10 +68,10 @@ def run(args) -> int:
         f"vocab={model.vocab_size}"
     )
     for k in sorted(shapes):
-        print(f"  {k:12s} {bevbert.count_params(shapes[k]) / 1e6:9.2f}M")
+        print(f"  {k:12s} {count_params(shapes[k]) / 1e6:9.2f}M")
     lang = lang_side_params(shapes)
     heads = sum(
-        bevbert.count_params(shapes[k]) for k in ("mlm_head", "msi_head", "mrc_head") if k in shapes
+        count_params(shapes[k]) for k in ("mlm_head", "msi_head", "mrc_head") if k in shapes
     )
     if lang or heads:
         print(
@@ -78,7 +79,7 @@ def run(args) -> int:
             f" + MLM/MSI/MRC heads {heads / 1e6:.2f}M = {(lang + heads) / 1e6:.2f}M; the "
             f"fine-tuning model without them has {(n - lang - heads) / 1e6:.2f}M"
         )
-    emb = bevbert.count_params(shapes["text"]["embeddings"])
+    emb = count_params(shapes["text"]["embeddings"])
     print(
         f"text embeddings {emb / 1e6:.2f}M (vocab {model.vocab_size} x {model.hidden} + "
         "positions + types)"

@@ -233,7 +233,7 @@ def mesh_block() -> ml_collections.ConfigDict:
 
 
 def ckpt_block() -> ml_collections.ConfigDict:
-    """``ckpt``: saving, and where a run starts from (resume order in checkpoint.py).
+    """``ckpt``: saving, and where a run starts from (resume order in train/start.py).
 
     ``resume``: a full checkpoint to start from when the workdir has none (another run's
     workdir, its checkpoints folder or one step folder): params, optimiser state and step.

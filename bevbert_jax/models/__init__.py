@@ -7,11 +7,10 @@
 
 from bevbert_jax.models.bevbert import (
     BEVBert,
-    count_params,
     from_config,
     init_batch,
     init_params,
     param_shapes,
 )
 
-__all__ = ["BEVBert", "count_params", "from_config", "init_batch", "init_params", "param_shapes"]
+__all__ = ["BEVBert", "from_config", "init_batch", "init_params", "param_shapes"]

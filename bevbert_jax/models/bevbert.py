@@ -25,7 +25,6 @@ Map variants (``map_variant``): ``hybrid`` (both), ``topo`` (no metric encoder; 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import flax.linen as nn
@@ -587,8 +586,3 @@ def _init_tasks(module: BEVBert) -> list[str]:
 def param_shapes(model: BEVBert, config):
     """Parameter ShapeDtypeStructs via ``jax.eval_shape`` (no allocation, no FLOPs)."""
     return jax.eval_shape(lambda k: init_params(model, config, k), jax.random.key(0))
-
-
-def count_params(tree) -> int:
-    """Number of scalars in a parameter tree (arrays or ShapeDtypeStructs)."""
-    return int(sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(tree)))

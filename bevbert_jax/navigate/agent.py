@@ -12,7 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from bevbert_jax import checkpoint, config_lib, fileio, logs
+from bevbert_jax import config_lib, fileio, logs
+from bevbert_jax import export as export_lib
 from bevbert_jax.errors import DataError
 from bevbert_jax.evaluation import evaluate as evaluate_lib
 from bevbert_jax.evaluation import submission
@@ -110,7 +111,7 @@ def agent_config(export_path, spec: str | None = None, overrides=()):
     ``key=value`` overrides applied."""
     if spec:
         return config_lib.load_config(spec, overrides, stage="finetune")
-    _, ecfg, _ = checkpoint.load_export(export_path)
+    _, ecfg, _ = export_lib.load_export(export_path)
     cfg = config_lib.from_json_dict(config_lib.to_json_dict(ecfg))
     if str(cfg.get("stage", "pretrain")) != "finetune":
         raise DataError(

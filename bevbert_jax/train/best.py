@@ -14,7 +14,8 @@ from pathlib import Path
 
 import jax
 
-from bevbert_jax import checkpoint, config_checks, fileio
+from bevbert_jax import config_checks, fileio
+from bevbert_jax import export as export_lib
 
 BEST_DIR = "best"  # W/best: the export of the best parameters
 BEST_FILE = "best.json"
@@ -76,9 +77,9 @@ class Best:
         if value is None or not is_better(value, self.value, self.mode):
             return False
         self.value = value
-        params = checkpoint.gather_params(state)  # every process takes part
+        params = export_lib.gather_params(state)  # every process takes part
         if jax.process_index() == 0:
-            checkpoint.export(
+            export_lib.export(
                 {"params": params}, self.workdir / BEST_DIR, cfg, step=step, overwrite=True
             )
             if also is not None:

@@ -1,6 +1,6 @@
 """Where a run starts from, for both stages, and fitting an export's parameters to a model.
 
-The order is :func:`bevbert_jax.checkpoint.resume_source`'s (the first that applies wins):
+The order is :func:`resume_source`'s (the first that applies wins):
   1. the workdir's latest checkpoint: state, optimiser, step and input-pipeline state restored;
      the config must be the saved one except for :data:`~bevbert_jax.checkpoint.RESUMABLE_KEYS`;
   2. a named full checkpoint (``ckpt.resume``): state, optimiser and step;
@@ -10,12 +10,15 @@ The order is :func:`bevbert_jax.checkpoint.resume_source`'s (the first that appl
      pre-training export); or a state dict in the authors' LXMERT layout, converted on top of
      a fresh init (:func:`bevbert_jax.train.state.init_train_state`);
   4. scratch: the fresh init.
+
+A named source (2 or 3) that does not exist is an error, never a silent fall to scratch.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +27,7 @@ import numpy as np
 from flax import traverse_util
 
 from bevbert_jax import checkpoint
+from bevbert_jax import export as export_lib
 from bevbert_jax.errors import DataError
 from bevbert_jax.train import state as state_lib
 
@@ -56,6 +60,67 @@ SCRATCH_NOTES = {"finetune": " (no ckpt.init: the agent starts untrained)"}
 
 
 @dataclasses.dataclass(frozen=True)
+class ResumeSource:
+    """Where a run starts: ``kind`` is ``workdir``, ``checkpoint``, ``init`` or ``scratch``.
+
+    ``path`` is the checkpoint folder (workdir/checkpoint), the export folder or state-dict
+    file (init), or None (scratch); ``step`` the checkpoint step; ``format`` ``orbax``,
+    ``export`` or ``state_dict``.
+    """
+
+    kind: str
+    path: Path | None = None
+    step: int | None = None
+    format: str | None = None
+
+
+def locate_checkpoint(path: str | os.PathLike) -> tuple[Path, int]:
+    """A named full checkpoint -> ``(checkpoint folder, step)``.
+
+    ``path`` is a workdir, its ``checkpoints`` folder (latest step) or one step folder.
+    """
+    p = Path(path)
+    for directory in (checkpoint.checkpoint_dir(p), p):
+        steps = checkpoint.finished_steps(directory)
+        if steps:
+            return directory, steps[-1]
+    if p.name.isdigit() and int(p.name) in checkpoint.finished_steps(p.parent):
+        return p.parent, int(p.name)
+    raise DataError(
+        f"ckpt.resume={str(path)!r}: no finished checkpoint there; give a workdir, "
+        "its checkpoints folder or one of its step folders, or '' for none"
+    )
+
+
+def resume_source(workdir: str | os.PathLike, cfg) -> ResumeSource:
+    """Which source a run in ``workdir`` with ``cfg`` starts from (the order above)."""
+    steps = checkpoint.finished_steps(checkpoint.checkpoint_dir(workdir))
+    if steps:
+        where = checkpoint.checkpoint_dir(workdir).absolute()
+        return ResumeSource("workdir", where, steps[-1], "orbax")
+    if str(cfg.ckpt.resume):
+        directory, step = locate_checkpoint(cfg.ckpt.resume)
+        return ResumeSource("checkpoint", directory.absolute(), step, "orbax")
+    init = str(cfg.ckpt.init)
+    if init:
+        p = Path(init)
+        if p.is_dir():
+            if not (p / export_lib.MANIFEST_FILE).is_file():
+                raise DataError(
+                    f"ckpt.init={init!r} is a folder without {export_lib.MANIFEST_FILE}: not an "
+                    "export; give a bevbert-jax export folder or a state-dict file"
+                )
+            return ResumeSource("init", p.absolute(), None, "export")
+        if not p.is_file():
+            raise DataError(
+                f"ckpt.init={init!r}: not found; give an export folder, a .pth/.pt/"
+                ".npz state dict, or '' to start from scratch"
+            )
+        return ResumeSource("init", p.absolute(), None, "state_dict")
+    return ResumeSource("scratch")
+
+
+@dataclasses.dataclass(frozen=True)
 class Start:
     """A run's first state: ``state``, the input pipeline's saved state (``data_state``, None
     unless resumed), the ``step`` it starts at, and ``where``, a sentence saying where from."""
@@ -82,7 +147,7 @@ def initial_state(
     Raises:
       DataError: a named source is missing or does not fit.
     """
-    src = checkpoint.resume_source(workdir, cfg)
+    src = resume_source(workdir, cfg)
     if src.kind in ("workdir", "checkpoint"):
         return _resume(src, cfg, state_lib.abstract_state(cfg, model, tx, shardings), stage)
     if src.kind == "init" and src.format == "export":
@@ -167,7 +232,7 @@ def _set_aside(directory: Path, step: int) -> Path:
 def _from_whole_export(path, cfg, model, tx, shardings) -> Start:
     """Every parameter from the export, restored straight into the model's shardings."""
     abstract = state_lib.abstract_state(cfg, model, tx, shardings)
-    params, _, manifest = checkpoint.load_export(path, target=abstract.params)
+    params, _, manifest = export_lib.load_export(path, target=abstract.params)
     state = state_lib.state_from_params(params, tx, shardings)
     return Start(state, None, 0, f"initialised from the export {path} (step {manifest['step']})")
 
@@ -213,9 +278,9 @@ def check_fits(cfg, other, what: str) -> None:
 
 def check_export_fits(cfg, path: Path) -> None:
     """:func:`check_fits` on an export's config file alone (cheap; an unreadable file is left
-    to :func:`checkpoint.load_export`, which names it)."""
+    to :func:`export_lib.load_export`, which names it)."""
     try:
-        ecfg = json.loads((Path(path) / checkpoint.CONFIG_FILE).read_text())
+        ecfg = json.loads((Path(path) / export_lib.CONFIG_FILE).read_text())
     except (OSError, ValueError):
         return
     if isinstance(ecfg, dict):
@@ -233,7 +298,7 @@ def params_from_export(path, cfg, abstract_params) -> tuple[Any, list[str], Any]
     Raises:
       DataError: the export's config differs on a :data:`FIT_KEYS` key, or a shape differs.
     """
-    params, ecfg, _ = checkpoint.load_export(path)
+    params, ecfg, _ = export_lib.load_export(path)
     check_fits(cfg, ecfg, f"the export {path}")
     flat = traverse_util.flatten_dict(params, sep="/")
     missing: list[str] = []
