@@ -24,9 +24,6 @@ import ml_collections
 
 from bevbert_jax import config_checks
 from bevbert_jax.configs import base
-
-# ConfigError is defined in errors.py; ``config_lib.ConfigError`` (this import) keeps working
-# for one release for code outside the package that catches it by its old name.
 from bevbert_jax.errors import ConfigError
 
 PACKAGED_CONFIG_DIR = Path(__file__).resolve().parent / "configs"

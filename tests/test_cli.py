@@ -35,7 +35,7 @@ def test_console_script_runs():
 
 
 # ---- the flag convention (bevbert_jax/cli/common.py, docs/cli.md) ----------------------------
-RENAMED = [  # (command, the other arguments, old spelling, new spelling, dest)
+SPELLINGS = [  # (command, the other arguments, the 0.1 spelling now refused, the flag, dest)
     ("make-world", [], ["--out", "W"], ["--world", "W"], "world"),
     ("build-maps", [], ["--out", "M"], ["--maps", "M"], "maps"),
     ("export", ["--workdir", "R"], ["--out", "E"], ["--export", "E"], "export"),
@@ -49,34 +49,23 @@ def _parse(command, argv):
     return cli.build_parser(only=command).parse_args([command, *argv])
 
 
-@pytest.mark.parametrize("command,rest,old,new,dest", RENAMED, ids=[r[0] for r in RENAMED])
-def test_a_renamed_flag_works_under_both_names_and_the_old_one_says_so(
-    command, rest, old, new, dest, capsys
-):
+@pytest.mark.parametrize("command,rest,old,new,dest", SPELLINGS, ids=[r[0] for r in SPELLINGS])
+def test_the_flag_works_and_the_old_spelling_is_refused(command, rest, old, new, dest, capsys):
     args = _parse(command, [*rest, *new])
     assert getattr(args, dest) == new[-1]
     assert capsys.readouterr().err == ""
-    args = _parse(command, [*rest, *old])
-    assert getattr(args, dest) == old[-1]
-    err = capsys.readouterr().err
-    shown = old[0] if old[0].startswith("--") else "the positional WORLD"
-    assert err == (
-        f"bevbert-jax {command}: {shown} is now {new[0]}"
-        f"{' WORLD' if shown.startswith('the') else ''}; the old name goes in the next release\n"
-    )
+    with pytest.raises(SystemExit) as e:
+        _parse(command, [*rest, *old])
+    assert e.value.code == 2
+    err = capsys.readouterr().err  # argparse's own line: unknown, or the flag is missing
+    assert (
+        ("unrecognized arguments" in err and old[0] in err)
+        or f"required: {new[0]}" in err
+        or (f"{new[0]} is required" in err)
+    ), err
 
 
-def test_old_names_are_hidden_from_help(capsys):
-    for command, _, old, new, _ in RENAMED:
-        with pytest.raises(SystemExit):
-            _parse(command, ["--help"])
-        out = capsys.readouterr().out
-        shown = [line.split()[0] for line in out.splitlines() if line.strip().startswith("-")]
-        assert old[0] not in shown and "[WORLD]" not in out, (command, out)
-        assert new[0] in out
-
-
-def test_a_required_renamed_flag_is_required_under_either_name(capsys):
+def test_a_required_flag_is_required(capsys):
     with pytest.raises(SystemExit):
         _parse("export", ["--workdir", "R"])
     assert "--export" in capsys.readouterr().err
@@ -126,14 +115,3 @@ def test_help_imports_no_jax():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
-
-
-def test_an_old_spelling_runs_the_command_after_its_notice(tmp_path, capsys):
-    afile = tmp_path / "afile"
-    afile.write_text("not a folder")
-    assert cli.main(["make-world", "--out", str(afile)]) == 2
-    notice, error = capsys.readouterr().err.splitlines()
-    assert notice == (
-        "bevbert-jax make-world: --out is now --world; the old name goes in the next release"
-    )
-    assert error.startswith("bevbert-jax make-world: error: --world ") and "not a folder" in error

@@ -106,8 +106,6 @@ def check_line(line: str) -> list[str]:
         action = sub._option_string_actions.get(flag)
         if action is None:
             problems.append(f"{line!r}: {command} has no flag {flag}")
-        elif isinstance(action, common._OldName):
-            problems.append(f"{line!r}: {flag} is an old name; show {action.new}")
     spec = rest[rest.index("--config") + 1] if "--config" in rest[:-1] else common.DEFAULT_CONFIG
     if overrides:
         cfg = _config(spec)
@@ -149,7 +147,7 @@ def test_the_check_fails_on_what_does_not_exist():
     assert "no flag --made-up-flag" in got[0][0] and len(got[0]) == 1
     assert "no subcommand 'make-up'" in got[1][0]
     assert "--config.optim.no_such_key is not a key" in got[2][0] and len(got[2]) == 1
-    assert "--checkpoint is an old name; show --export" in got[3][0]
+    assert "evaluate has no flag --checkpoint" in got[3][0]
     assert got[4] == []
 
 

@@ -18,7 +18,6 @@ from bevbert_jax import config_lib
 from bevbert_jax.cli.common import (
     add_config,
     add_no_progress,
-    add_renamed,
     positive_int,
     writable_dir,
 )
@@ -26,10 +25,8 @@ from bevbert_jax.cli.common import (
 
 def add_arguments(p) -> None:
     add_config(p)
-    add_renamed(
-        p,
+    p.add_argument(
         "--maps",
-        "--out",
         default=None,
         help="maps folder (one subfolder per split; default: data.maps_dir or {data.root}/maps)",
     )

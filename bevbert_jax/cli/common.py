@@ -11,8 +11,6 @@ The convention (also in docs/cli.md), the same in every command:
 - ``--config`` defaults to ``synthetic`` (the built-in synthetic world) wherever a command
   loads one; where an ``--export`` is given, the export's own config is the default;
 - every long command takes ``--no-progress`` (:func:`add_no_progress`);
-- a renamed flag keeps working for one release and prints a one-line notice on stderr
-  (:func:`add_renamed`, :func:`add_renamed_positional`).
 
 Every path check raises :class:`bevbert_jax.errors.DataError` (or ``argparse.ArgumentTypeError``)
 with a message that names the flag and the path, so :mod:`bevbert_jax.main` prints it as one line.
@@ -22,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
 from pathlib import Path
 
@@ -35,61 +32,6 @@ DEFAULT_CONFIG = "synthetic"  # the one default of --config (see the module docs
 
 
 # ---- the flag convention ----------------------------------------------------------------------
-
-
-def renamed_notice(prog: str, old: str, new: str) -> None:
-    """The one-line notice a renamed flag prints on stderr when its old name is used."""
-    print(f"{prog}: {old} is now {new}; the old name goes in the next release", file=sys.stderr)
-
-
-class _OldName(argparse.Action):
-    """Stores into the new flag's ``dest`` (``target``) and prints :func:`renamed_notice`."""
-
-    def __init__(self, option_strings, dest, new: str = "", target: str = "", **kwargs):
-        super().__init__(option_strings, dest, **kwargs)
-        self.new, self.target = new, target or dest
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        if values is None:  # an optional positional that was not given
-            return
-        renamed_notice(parser.prog, option_string or f"the positional {self.metavar}", self.new)
-        setattr(namespace, self.target, values)
-
-
-def add_renamed(container, new: str, old: str, **kwargs) -> argparse.Action:
-    """Adds the flag ``new`` (``add_argument`` keywords) and, hidden from ``--help``, its old
-    name ``old`` for one release: the same value, plus :func:`renamed_notice`. ``container`` is
-    a parser, an argument group or a mutually exclusive group; ``required=True`` asks for one
-    of the two names."""
-    if kwargs.pop("required", False):
-        container = container.add_mutually_exclusive_group(required=True)
-    action = container.add_argument(new, **kwargs)
-    container.add_argument(
-        old,
-        dest=action.dest,
-        action=_OldName,
-        new=new,
-        metavar=action.metavar,
-        type=kwargs.get("type"),
-        default=argparse.SUPPRESS,
-        help=argparse.SUPPRESS,
-    )
-    return action
-
-
-def add_renamed_positional(p, new: str, dest: str, metavar: str) -> None:
-    """The old positional ``metavar`` of a command whose input is now the flag ``new`` (into
-    ``dest``): still accepted for one release, hidden from ``--help``, with the notice."""
-    p.add_argument(
-        f"_old_{dest}",
-        nargs="?",
-        metavar=metavar,
-        action=_OldName,
-        new=f"{new} {metavar}",
-        target=dest,
-        default=None,
-        help=argparse.SUPPRESS,
-    )
 
 
 def add_no_progress(p) -> None:

@@ -25,7 +25,6 @@ from bevbert_jax import config_lib, fileio
 from bevbert_jax.cli.common import (
     DEFAULT_CONFIG,
     add_no_progress,
-    add_renamed,
     progress_overrides,
     writable_file,
 )
@@ -47,10 +46,8 @@ _ALT_GLOBS = (
 def add_arguments(p) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--predictions", help="submission JSON (or JSONL) file to score")
-    add_renamed(
-        src,
+    src.add_argument(
         "--export",
-        "--checkpoint",
         help="an export folder (W/best of a finetune run, or bevbert-jax export): run the "
         "agent on --split, write the submission, then score it",
     )

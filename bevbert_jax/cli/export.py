@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import json
 
-from bevbert_jax.cli.common import add_no_progress, add_renamed
+from bevbert_jax.cli.common import add_no_progress
 from bevbert_jax.errors import ConfigError
 
 
 def add_arguments(p) -> None:
     p.add_argument("--workdir", required=True, help="training workdir (holds checkpoints/)")
-    add_renamed(p, "--export", "--out", required=True, help="export folder to write")
+    p.add_argument("--export", required=True, help="export folder to write")
     p.add_argument("--bf16", action="store_true", help="cast floating parameters to bfloat16")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
     p.add_argument(

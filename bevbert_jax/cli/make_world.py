@@ -10,7 +10,6 @@ from bevbert_jax import config_lib
 from bevbert_jax.cli.common import (
     add_config,
     add_no_progress,
-    add_renamed,
     positive_int,
     writable_dir,
 )
@@ -19,9 +18,7 @@ from bevbert_jax.world.synthetic.generate import default_workers
 
 def add_arguments(p) -> None:
     add_config(p, "config file[:variant] with a world group")
-    add_renamed(
-        p, "--world", "--out", default=None, help="world folder to create (default: data.root)"
-    )
+    p.add_argument("--world", default=None, help="world folder to create (default: data.root)")
     p.add_argument(
         "--workers",
         type=positive_int,

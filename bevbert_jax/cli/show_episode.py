@@ -34,7 +34,6 @@ from bevbert_jax import config_lib
 from bevbert_jax.cli.common import (
     DEFAULT_CONFIG,
     add_no_progress,
-    add_renamed,
     image_out,
     nonnegative_int,
     positive_int,
@@ -51,10 +50,8 @@ def add_arguments(p) -> None:
     src.add_argument(
         "--episodes", default=None, help="episode log (JSONL, one episode per line) to draw from"
     )
-    add_renamed(
-        src,
+    src.add_argument(
         "--export",
-        "--checkpoint",
         default=None,
         help="or an export (a fine-tuned agent): run it on the episode of --split first",
     )

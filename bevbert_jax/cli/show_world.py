@@ -13,7 +13,6 @@ from pathlib import Path
 
 from bevbert_jax import fileio
 from bevbert_jax.cli.common import (
-    add_renamed_positional,
     image_out,
     nonnegative_int,
     positive_int,
@@ -25,7 +24,6 @@ SPLITS = ("train", "val_seen", "val_unseen")
 
 def add_arguments(p) -> None:
     p.add_argument("--world", default=None, help="a world folder, written by make-world")
-    add_renamed_positional(p, "--world", "world", "WORLD")
     p.add_argument("--scan", required=True, help="scan id, e.g. syn0000")
     p.add_argument(
         "--out",
