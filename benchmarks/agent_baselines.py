@@ -43,7 +43,6 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-sys.path.insert(0, str(ROOT))  # this checkout's bevbert_jax, not another editable install
 
 DEFAULT_CONFIG = str(ROOT / "configs/synthetic.py")
 R2R_COLUMNS = ("sr", "spl", "ndtw", "tl", "ne")

@@ -47,7 +47,6 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))  # bench_model / bench_rollout, imported (not copied)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

@@ -64,7 +64,6 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 from bevbert_jax import geometry  # noqa: E402
 from bevbert_jax.maps import metric  # noqa: E402
 

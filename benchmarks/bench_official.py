@@ -34,6 +34,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import shlex
@@ -51,13 +52,15 @@ MARK = "BENCH_OFFICIAL_JSON "
 def _ours_child(
     task: str, dtype: str, steps: int, warmup: int, batch: int, cache: str, root: Path
 ) -> int:
-    sys.path[:0] = [str(root / "benchmarks"), str(root)]
-    import jax
+    import jax  # the checkout's bevbert_jax comes first: env_for's PYTHONPATH
 
     if cache:
         jax.config.update("jax_compilation_cache_dir", cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    import bench_model
+    # that checkout's bench_model (its own configs), not this file's sibling
+    spec = importlib.util.spec_from_file_location("bench_model", root / "benchmarks/bench_model.py")
+    bench_model = sys.modules["bench_model"] = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench_model)
 
     cfg = bench_model.make_config("full", batch, "anchor", False, dtype)
     r = bench_model.bench_one(cfg, task, steps, warmup)
@@ -111,7 +114,6 @@ def main(argv=None) -> int:
         return _ours_child(t, d, args.steps, args.warmup, args.batch_size, args.cache, args.root)
     if not args.official:
         ap.error("--official is required (the authors' runner command)")
-    sys.path.insert(0, str(HERE.parent))
     from bevbert_jax import cpu  # the standard library only: no jax in this parent
 
     print(f"CPU: {cpu.describe()}", flush=True)

@@ -54,7 +54,6 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))  # bench_model, imported (not copied) for peak and FLOP counting
 
 from bevbert_jax import testing  # noqa: E402 - numpy only: jax starts later, per subprocess
 

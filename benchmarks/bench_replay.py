@@ -35,7 +35,6 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-sys.path.insert(0, str(ROOT))  # this checkout's bevbert_jax, not another editable install
 
 
 def record(cfg, policy, params, env, eps, batches: int, seed: int) -> list[dict]:

@@ -47,7 +47,6 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-sys.path.insert(0, str(ROOT))  # this checkout's bevbert_jax, not another editable install
 
 # a small synthetic world with the full config's feature sizes (3 houses, 16 episodes a split)
 FULL_WORLD = (

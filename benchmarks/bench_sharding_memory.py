@@ -28,13 +28,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-sys.path.insert(0, str(ROOT))  # this checkout's bevbert_jax, not another editable install
 RULE_SETS = ("replicate", "fsdp")
 
 

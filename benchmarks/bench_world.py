@@ -25,7 +25,6 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 from bevbert_jax import config_lib  # noqa: E402
 from bevbert_jax.world import scenes, synthetic  # noqa: E402

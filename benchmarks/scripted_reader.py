@@ -34,8 +34,6 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-sys.path.insert(0, str(ROOT))  # this checkout's bevbert_jax, not another editable install
-sys.path.insert(0, str(HERE))  # blind_bound's path_prior, imported (not copied)
 
 
 def measure(cfg, splits, lo: int, hi: int) -> list[dict]:

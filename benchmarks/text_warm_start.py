@@ -23,7 +23,6 @@ import types
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))  # this checkout's bevbert_jax, not another editable install
 
 
 def main(argv=None) -> int:
