@@ -53,7 +53,7 @@ RATES = ("sr", "spl", "ndtw", "rgs", "rgspl")
 
 
 def load_config(args):
-    from bevbert_jax import config_lib
+    from bevbert_jax.config import load as config_lib
     from bevbert_jax.navigate import agent as agent_lib
 
     over = list(args.override)

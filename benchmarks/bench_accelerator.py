@@ -86,7 +86,7 @@ def device_peak(dtype: str, given: float | None) -> tuple[float, str]:
 def make_config(name: str, dtype: str, batch: int | None, kernels: str, maps: str | None):
     import bench_model
 
-    from bevbert_jax import config_lib
+    from bevbert_jax.config import load as config_lib
 
     per_dev = batch or (8 if name == "full" else 4)
     cfg = bench_model.make_config(name, per_dev * jax.device_count(), "anchor", False, dtype)

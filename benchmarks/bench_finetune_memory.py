@@ -44,7 +44,7 @@ TARGET = 2.0
 
 
 def make_config(steps: int, batch_size: int, overrides=()):
-    from bevbert_jax import config_lib
+    from bevbert_jax.config import load as config_lib
 
     return config_lib.load_config(
         str(ROOT / "configs/r2r_finetune.py"),

@@ -38,7 +38,8 @@ def child(world: str, steps: int, warmup: int, cache: str) -> None:
 
     import jax
 
-    from bevbert_jax import config_lib, parallel, prepare
+    from bevbert_jax import parallel, prepare
+    from bevbert_jax.config import load as config_lib
     from bevbert_jax.models import bevbert
     from bevbert_jax.pretrain import input as input_lib
     from bevbert_jax.pretrain.step import TrainSteps

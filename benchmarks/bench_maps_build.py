@@ -28,7 +28,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from bevbert_jax import config_lib  # noqa: E402
+from bevbert_jax.config import load as config_lib  # noqa: E402
 from bevbert_jax.maps import build, dataset  # noqa: E402
 from bevbert_jax.world import inputs as inputs_lib  # noqa: E402
 from bevbert_jax.world import observations, scenes  # noqa: E402

@@ -33,7 +33,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from bevbert_jax import config_lib, cpu, registry, testing, trees
+from bevbert_jax import cpu, testing, trees
+from bevbert_jax.config import load as config_lib
+from bevbert_jax.config import names as registry
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.models.cpu_ops import keep_mask
 from bevbert_jax.pretrain.losses import reduce_loss, task_losses

@@ -80,7 +80,7 @@ MARK = "BENCH_PRETRAIN_RESULT "
 
 def make_config(name: str, devices: int, dtype: str, data: Path, full_per_device: int):
     """The experiment config of a benchmark row (``name`` in CONFIGS)."""
-    from bevbert_jax import config_lib
+    from bevbert_jax.config import load as config_lib
 
     cfg = config_lib.load_config(str(HERE.parent / CONFIGS[name]))
     over = [f"model.dtype={dtype}"]
@@ -120,8 +120,9 @@ def run_row(
     import jax
     import numpy as np
 
-    from bevbert_jax import parallel, registry, testing
+    from bevbert_jax import parallel, testing
     from bevbert_jax import prepare as prepare_lib
+    from bevbert_jax.config import names as registry
     from bevbert_jax.models import bevbert
     from bevbert_jax.pretrain import input as input_lib
     from bevbert_jax.pretrain import tasks as tasks_lib

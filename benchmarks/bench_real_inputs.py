@@ -45,8 +45,9 @@ from pathlib import Path  # noqa: E402
 import h5py  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bevbert_jax import config_lib, prepare  # noqa: E402
+from bevbert_jax import prepare  # noqa: E402
 from bevbert_jax.cli.model_info import forward_flops  # noqa: E402
+from bevbert_jax.config import load as config_lib  # noqa: E402
 from bevbert_jax.maps import build, dataset  # noqa: E402
 from bevbert_jax.models import bevbert  # noqa: E402
 from bevbert_jax.world import inputs as inputs_lib  # noqa: E402

@@ -73,7 +73,7 @@ PASSES = {"synthetic": (2, 2), "full": (1, 1)}
 
 def make_config(name: str, data: Path, overrides=()):
     """The fine-tuning config of a benchmark row, its world under ``data / name``."""
-    from bevbert_jax import config_lib
+    from bevbert_jax.config import load as config_lib
 
     root = [f"data.root={data / name}"]
     if name == "synthetic":

@@ -62,7 +62,8 @@ def state_bytes_per_device(state_shapes, shardings) -> tuple[int, int]:
 def measure(config: str, rules: str, task: str | None, batch_per_device: int, overrides) -> dict:
     import jax
 
-    from bevbert_jax import config_lib, parallel, trees
+    from bevbert_jax import parallel, trees
+    from bevbert_jax.config import load as config_lib
     from bevbert_jax.models import bevbert
     from bevbert_jax.pretrain import step as S
     from bevbert_jax.train import state as state_lib

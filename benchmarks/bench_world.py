@@ -26,10 +26,11 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 
-from bevbert_jax import config_lib  # noqa: E402
-from bevbert_jax.world import scenes, synthetic  # noqa: E402
+from bevbert_jax import synthetic  # noqa: E402
+from bevbert_jax.config import load as config_lib  # noqa: E402
+from bevbert_jax.synthetic.language import has_numerical, has_spatial  # noqa: E402
+from bevbert_jax.world import scenes  # noqa: E402
 from bevbert_jax.world.instructions import BertTokenizer  # noqa: E402
-from bevbert_jax.world.synthetic.language import has_numerical, has_spatial  # noqa: E402
 
 SHARED = (REPO / ".." / "shared" / "data").resolve()
 

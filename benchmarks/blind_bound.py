@@ -90,7 +90,7 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default=str(ROOT / "configs/synthetic.py"))
     ap.add_argument("--splits", default="val_seen,val_unseen")
     args = ap.parse_args(argv)
-    from bevbert_jax import config_lib
+    from bevbert_jax.config import load as config_lib
     from bevbert_jax.errors import ConfigError, DataError
 
     try:

@@ -34,8 +34,8 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-size", type=int, default=64)
     args = ap.parse_args(argv)
 
-    from bevbert_jax import config_lib
     from bevbert_jax import export as export_lib
+    from bevbert_jax.config import load as config_lib
     from bevbert_jax.errors import ConfigError, DataError
     from bevbert_jax.maps.dataset import open_maps
     from bevbert_jax.models import bevbert

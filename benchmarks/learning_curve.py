@@ -73,8 +73,9 @@ def main(argv=None) -> int:
     )
     args = ap.parse_args(argv)
 
-    from bevbert_jax import checkpoint, config_lib
+    from bevbert_jax import checkpoint
     from bevbert_jax import export as export_lib
+    from bevbert_jax.config import load as config_lib
     from bevbert_jax.demo import episode_sr
     from bevbert_jax.errors import ConfigError, DataError
     from bevbert_jax.evaluation import stats

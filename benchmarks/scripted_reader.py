@@ -105,7 +105,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from blind_bound import path_prior
 
-    from bevbert_jax import config_lib
+    from bevbert_jax.config import load as config_lib
     from bevbert_jax.errors import ConfigError, DataError
 
     try:

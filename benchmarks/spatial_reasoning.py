@@ -19,7 +19,7 @@ Tokens (``--tokens``):
 - ``paper`` (default): the paper's templates (appendix "Spatial and Numerical Tokens", 25
   spatial phrases such as "on your left", "next to", "front of", and 24 numerical tokens,
   "first".."eighth", "one".."eight", "1".."8"), the same lists the synthetic instructions are
-  generated with (``bevbert_jax.world.synthetic.language``);
+  generated with (``bevbert_jax.synthetic.language``);
 - ``words``: a broader list of single spatial / numerical words (:data:`WORDS`: left, right,
   front, behind, past, through, toward(s), around, between, across, up, down, straight,
   forward, back, the ordinals and the numbers one..eight).
@@ -43,8 +43,8 @@ import sys
 from pathlib import Path
 
 # the paper's appendix table "Templates of spatial and numerical tokens", which the synthetic
-# instructions are written from: one list, in bevbert_jax/world/synthetic/language.py
-from bevbert_jax.world.synthetic.language import NUMERICAL_TOKENS, SPATIAL_TOKENS
+# instructions are written from: one list, in bevbert_jax/synthetic/language.py
+from bevbert_jax.synthetic.language import NUMERICAL_TOKENS, SPATIAL_TOKENS
 
 _ORDINALS = ("first", "second", "third", "fourth", "fifth", "sixth", "seventh", "eighth")
 _NUMBERS = ("one", "two", "three", "four", "five", "six", "seven", "eight")

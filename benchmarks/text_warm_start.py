@@ -50,8 +50,8 @@ def main(argv=None) -> int:
     import numpy as np
     import optax
 
-    from bevbert_jax import config_lib
     from bevbert_jax import export as export_lib
+    from bevbert_jax.config import load as config_lib
     from bevbert_jax.errors import ConfigError, DataError
     from bevbert_jax.maps.dataset import open_maps
     from bevbert_jax.models import bevbert

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from bevbert_jax import registry
+from bevbert_jax.config import names as registry
 
 MAX_DIST = 30.0  # metres: distance normaliser of the 7-d location feature (reference)
 MAX_HOPS = 10.0  # hop-count normaliser of the 7-d location feature (reference)

@@ -33,8 +33,9 @@ import orbax.checkpoint as ocp
 from orbax.checkpoint.checkpoint_managers import preservation_policy as keep_policy
 from orbax.checkpoint.checkpoint_managers import save_decision_policy as save_policy
 
-from bevbert_jax import config_lib, fileio
-from bevbert_jax.configs import base as base_configs
+from bevbert_jax import fileio
+from bevbert_jax.config import defaults as base_configs
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import ConfigError, DataError
 from bevbert_jax.trees import tree_bytes
 

@@ -37,7 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from bevbert_jax import config_lib, fileio, logs
+from bevbert_jax import fileio, logs
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import ConfigError
 from bevbert_jax.evaluation import stats
 from bevbert_jax.evaluation.submission import Prediction

@@ -23,7 +23,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 
-from bevbert_jax import config_lib, fileio, locks
+from bevbert_jax import fileio, locks
 from bevbert_jax.checkpoint import (
     Checkpoints,
     checkpoint_dir,
@@ -31,6 +31,7 @@ from bevbert_jax.checkpoint import (
     json_roundtrip,
     read_error,
 )
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import DataError
 from bevbert_jax.trees import count_params, tree_bytes
 

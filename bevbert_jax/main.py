@@ -17,7 +17,8 @@ import os
 import sys
 from collections.abc import Sequence
 
-from bevbert_jax import config_lib, hugepages
+from bevbert_jax import hugepages
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import NO_SPACE_ERRNOS, NO_SPACE_TEXTS, ConfigError, DataError, LaunchError
 
 # name -> (module, one-line help). A subcommand is listed here once it works end to end.

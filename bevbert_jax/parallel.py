@@ -36,8 +36,8 @@ import numpy as np
 from jax.sharding import AxisType, Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from bevbert_jax import config_checks
-from bevbert_jax.configs import common
+from bevbert_jax.config import checks as config_checks
+from bevbert_jax.config import overlays as common
 from bevbert_jax.errors import ConfigError, LaunchError
 
 # ---- multi-host start ------------------------------------------------------------------------

@@ -17,11 +17,12 @@ from pathlib import Path
 import jax
 from jax.experimental import multihost_utils
 
-from bevbert_jax import config_lib, fileio, locks
+from bevbert_jax import fileio, locks
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import build, dataset
+from bevbert_jax.synthetic import generate
 from bevbert_jax.world import layout, observations, tokenizers
-from bevbert_jax.world.synthetic import generate
 
 
 def prepare_maps(cfg, *, progress: bool = True, say: Callable[[str], None] = print) -> dict:

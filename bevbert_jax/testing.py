@@ -12,7 +12,7 @@ import numpy as np
 
 from bevbert_jax import geometry
 from bevbert_jax.batch import batch_spec, location_feature, sizes
-from bevbert_jax.configs import common
+from bevbert_jax.config import overlays as common
 from bevbert_jax.maps import metric
 
 
@@ -251,5 +251,5 @@ def dummy_batch(
     return out
 
 
-# the test world's overrides, owned by configs/common.py (``CONFIG:world=test`` applies them)
+# the test world's overrides, owned by config/overlays.py (``CONFIG:world=test`` applies them)
 TINY_WORLD = common.TEST_WORLD

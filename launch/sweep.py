@@ -23,7 +23,7 @@ from pathlib import Path
 def _load(config: str, overrides: list[str], command: str, workdir: Path) -> None:
     """Loads and validates a run's config as its command will: for ``demo`` both of its stages
     (so ``pretrain.KEY`` / ``finetune.KEY`` overrides, which reach one stage, are understood)."""
-    from bevbert_jax import config_lib
+    from bevbert_jax.config import load as config_lib
 
     if command == "demo":
         from bevbert_jax import demo
@@ -50,7 +50,7 @@ def expand(config: str, command: str, workdir: str, extra: list[str]) -> list[li
     validated here, before anything runs (for ``demo``, both of its stages, as the demo loads
     them); a ConfigError names each run that fails.
     """
-    from bevbert_jax import config_lib
+    from bevbert_jax.config import load as config_lib
     from bevbert_jax.errors import ConfigError
 
     module, _ = config_lib.load_module(config)
@@ -107,7 +107,7 @@ def _text(v) -> str:
 
 
 def main(argv=None) -> int:
-    from bevbert_jax import config_lib
+    from bevbert_jax.config import load as config_lib
     from bevbert_jax.errors import ConfigError
 
     rest, extra = config_lib.split_config_args(sys.argv[1:] if argv is None else argv)

@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bevbert_jax import config_lib, demo
+from bevbert_jax import demo
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import ConfigError
 from bevbert_jax.world import scenes
 

@@ -14,12 +14,12 @@ import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
 
 from bevbert_jax import batch as batch_lib  # noqa: E402
-from bevbert_jax import config_lib, testing  # noqa: E402
+from bevbert_jax import synthetic, testing  # noqa: E402
+from bevbert_jax.config import load as config_lib  # noqa: E402
 from bevbert_jax.maps import build, dataset  # noqa: E402
 from bevbert_jax.models import bevbert  # noqa: E402
 from bevbert_jax.models.layers import key_bias  # noqa: E402
 from bevbert_jax.pretrain.losses import reduce_loss, task_losses  # noqa: E402
-from bevbert_jax.world import synthetic  # noqa: E402
 
 WORLD = list(testing.TINY_WORLD)
 
@@ -94,7 +94,7 @@ def test_msi_labels_and_logits_line_up(built):
     without the builder's code. Model side: with the attention outputs zeroed, cells do not
     mix, so changing one cell's features changes the MSI logits of that cell only.
     """
-    from bevbert_jax.world.synthetic import render as synthetic_render
+    from bevbert_jax.synthetic import render as synthetic_render
 
     cfg, ds = built
     spec = batch_lib.batch_spec(cfg, tasks=("hsap", "msi"))

@@ -12,7 +12,8 @@ import pickle
 import numpy as np
 import pytest
 
-from bevbert_jax import batch, config_lib, geometry
+from bevbert_jax import batch, geometry
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import build, dataset, metric
 from bevbert_jax.maps.topo import TopoMap, topo_kwargs
@@ -535,7 +536,7 @@ def test_build_maps_cli_says_how_many_instructions_it_cuts(world, tmp_path, caps
 
 
 def test_synthetic_world_end_to_end(tmp_path):
-    from bevbert_jax.world import synthetic
+    from bevbert_jax import synthetic
 
     cfg = config_lib.load_config("synthetic:world=test", [f"data.root={tmp_path / 'world'}"])
     synthetic.make_world(cfg, tmp_path / "world", progress=False, log=None)

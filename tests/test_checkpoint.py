@@ -15,9 +15,9 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from bevbert_jax import checkpoint as ck
-from bevbert_jax import config_lib
 from bevbert_jax import export as export_lib
 from bevbert_jax import main as cli
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import ConfigError, DataError
 from bevbert_jax.train import start
 

@@ -9,8 +9,9 @@ import jax
 import numpy as np
 from flax import traverse_util
 
-from bevbert_jax import config_lib, convert
+from bevbert_jax import convert
 from bevbert_jax import export as export_lib
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.main import main
 from bevbert_jax.models import bevbert
 

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from bevbert_jax import config_lib
 from bevbert_jax import main as cli
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -59,8 +59,8 @@ def fails(capsys, argv, *needles) -> str:
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     """(world root, maps folder with train / val_seen / val_unseen) of a tiny synthetic world."""
+    from bevbert_jax import synthetic
     from bevbert_jax.maps import build
-    from bevbert_jax.world import synthetic
 
     base = tmp_path_factory.mktemp("errors")
     root = base / "world"
@@ -359,8 +359,8 @@ def test_candidates_beyond_the_window_are_drawn_there_not_on_its_edge(tmp_path, 
     matplotlib.use("Agg")
     from matplotlib.figure import Figure
 
+    from bevbert_jax import synthetic
     from bevbert_jax.maps import build, dataset, plot
-    from bevbert_jax.world import synthetic
 
     base = tmp_path
     cfg = config_lib.load_config(
@@ -474,7 +474,7 @@ def test_a_user_config_without_groups_is_one_line(tmp_path, capsys):
     )
     nodata = tmp_path / "nodata.py"
     nodata.write_text(
-        "from bevbert_jax.configs import common\n\ndef get_config(arg=None):\n"
+        "from bevbert_jax.config import overlays as common\n\ndef get_config(arg=None):\n"
         "    c = common.base_config()\n    del c['data']\n    return c\n"
     )
     for cmd in (["config"], ["model-info", "--no-flops"], ["make-world"]):

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from bevbert_jax import config_lib, testing
+from bevbert_jax import testing
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import ConfigError
 from bevbert_jax.main import main
 
@@ -167,7 +168,7 @@ def test_every_finetune_config_has_the_references_finetuning_settings(name):
 
 # ---- the default config, written down: base_config's blocks must give exactly these ----------
 
-# every key of configs/base.py's base_config() and its default, as to_json_dict gives them
+# every key of config/defaults.py's base_config() and its default, as to_json_dict gives them
 BASE_CONFIG = {
     "agent.blind": False,
     "agent.eval_episodes": 0,
@@ -326,7 +327,7 @@ def _flat(d, prefix=""):
 
 
 def test_base_config_keys_defaults_and_ties():
-    from bevbert_jax.configs import base
+    from bevbert_jax.config import defaults as base
 
     c = base.base_config()
     assert dict(_flat(config_lib.to_json_dict(c))) == BASE_CONFIG
@@ -401,11 +402,18 @@ def test_synthetic_and_tiny_share_the_finetuning_and_reverie_overlays():
 
 
 def test_config_modules_import_one_way():
-    """errors <- configs/base <- config_checks <- config_lib <- configs/common, function-local
-    imports counted: no module imports one to its right."""
+    """errors <- config/names <- config/defaults <- config/checks <- config/load <-
+    config/overlays, function-local imports counted: no module imports one to its right."""
     import ast
 
-    order = ["errors", "configs.base", "config_checks", "config_lib", "configs.common"]
+    order = [
+        "errors",
+        "config.names",
+        "config.defaults",
+        "config.checks",
+        "config.load",
+        "config.overlays",
+    ]
     for i, name in enumerate(order):
         path = ROOT / "bevbert_jax" / f"{name.replace('.', '/')}.py"
         found = set()

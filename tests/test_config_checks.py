@@ -10,7 +10,9 @@ from pathlib import Path
 import jax
 import pytest
 
-from bevbert_jax import config_checks, config_lib, registry
+from bevbert_jax.config import checks as config_checks
+from bevbert_jax.config import load as config_lib
+from bevbert_jax.config import names as registry
 from bevbert_jax.errors import ConfigError
 from bevbert_jax.main import main
 

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from flax import traverse_util
 
-from bevbert_jax import config_lib, convert
+from bevbert_jax import convert
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.convert import torch_io
 from bevbert_jax.errors import DataError
 from bevbert_jax.models import bevbert as M

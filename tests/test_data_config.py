@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bevbert_jax import config_lib
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import ConfigError, DataError
 from bevbert_jax.maps import build
 from bevbert_jax.world import inputs as inputs_lib
@@ -157,7 +157,7 @@ def test_build_maps_reports_and_refuses_sizes(tmp_path, data_root, capsys):
         "--split",
         "train",
         "--no-progress",
-        f"--out={tmp_path / 'cli'}",
+        f"--maps={tmp_path / 'cli'}",
         f"--config.data.root={data_root}",
         "--config.data.dataset=r2r",
     ]

@@ -17,13 +17,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bevbert_jax import config_lib
+from bevbert_jax import synthetic
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import DataError
 from bevbert_jax.main import main
 from bevbert_jax.maps import build, dataset
-from bevbert_jax.world import observations, synthetic
+from bevbert_jax.synthetic import generate
+from bevbert_jax.world import observations
 from bevbert_jax.world.observations import array_store
-from bevbert_jax.world.synthetic import generate
 
 ONE = [
     "world.train_houses=1",

@@ -19,9 +19,9 @@ from pathlib import Path
 
 import pytest
 
-from bevbert_jax import config_lib
 from bevbert_jax import main as cli
 from bevbert_jax.cli import common
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]

@@ -22,7 +22,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_data_safety import ONE, build_maps_args
 
-from bevbert_jax import config_lib
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.main import build_parser, main
 
 FAST = settings(

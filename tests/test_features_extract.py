@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from conftest import assert_same_shards, mid_shard, run_cli
 
-from bevbert_jax import config_lib, testing
 from bevbert_jax import main as cli
+from bevbert_jax import testing
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import DataError
 from bevbert_jax.features import encode, skybox
 from bevbert_jax.models import vit
@@ -37,7 +38,7 @@ def _weights(path, seed=0, family="clip"):
 
 @pytest.fixture(scope="module")
 def extracted(tmp_path_factory):
-    from bevbert_jax.world import synthetic
+    from bevbert_jax import synthetic
 
     base = tmp_path_factory.mktemp("extract")
     world = base / "world"

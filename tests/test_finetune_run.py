@@ -65,7 +65,7 @@ def _pretraining_export(root):
     :data:`SHIFT`, so that no fresh initialisation can match them by chance."""
     import jax
 
-    from bevbert_jax import config_lib
+    from bevbert_jax.config import load as config_lib
     from bevbert_jax.models import bevbert
 
     cfg = config_lib.load_config(
@@ -82,8 +82,8 @@ def _pretraining_export(root):
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    from bevbert_jax import config_lib
-    from bevbert_jax.world import synthetic
+    from bevbert_jax import synthetic
+    from bevbert_jax.config import load as config_lib
 
     root = tmp_path_factory.mktemp("finetune")
     cfg = config_lib.load_config(
@@ -253,7 +253,7 @@ def test_evaluate_checkpoint_writes_a_valid_submission(runs, evaluated):
 
 
 def _finetune_cfg(root):
-    from bevbert_jax import config_lib
+    from bevbert_jax.config import load as config_lib
 
     cfg = config_lib.load_config(
         "tiny", [*testing.TINY_WORLD, f"data.root={root / 'world'}"], stage="finetune"

@@ -15,7 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bevbert_jax import config_lib, testing
+from bevbert_jax import testing
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.models.heads import gather_cells
 from bevbert_jax.models.layers import key_bias

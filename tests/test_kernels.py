@@ -17,7 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bevbert_jax import checkpoint, config_lib, testing
+from bevbert_jax import checkpoint, testing
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import ConfigError
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.models import cpu_ops, layers, ops

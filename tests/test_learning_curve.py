@@ -5,7 +5,7 @@ import json
 import sys
 from pathlib import Path
 
-from bevbert_jax import config_lib
+from bevbert_jax.config import load as config_lib
 
 ROOT = Path(__file__).resolve().parents[1]
 spec = importlib.util.spec_from_file_location("_lc", ROOT / "benchmarks/learning_curve.py")

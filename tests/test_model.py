@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 
 from bevbert_jax import batch as batch_lib
-from bevbert_jax import config_lib, registry, testing, trees
+from bevbert_jax import testing, trees
+from bevbert_jax.config import load as config_lib
+from bevbert_jax.config import names as registry
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.models import cpu_ops, heads, layers, metric_encoder, ops, pano, text, topo_encoder
 

@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bevbert_jax import config_lib, testing
+from bevbert_jax import testing
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.models import layers
 

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 from test_pretrain_run import WORLD
 
-from bevbert_jax import config_lib, logs, parallel
+from bevbert_jax import logs, parallel
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import LaunchError
 
 REPO = Path(__file__).resolve().parents[1]

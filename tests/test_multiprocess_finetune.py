@@ -39,8 +39,8 @@ def _start(name, root, workdir, env):
 
 @pytest.mark.slow  # three processes compile the agent cold: ~2-4 min on 2 cores; -m slow
 def test_two_processes_finetune_like_one(tmp_path):
-    from bevbert_jax import config_lib
-    from bevbert_jax.world import synthetic
+    from bevbert_jax import synthetic
+    from bevbert_jax.config import load as config_lib
 
     root = tmp_path
     cfg = config_lib.load_config("tiny", [*RUN, f"data.root={root / 'world'}"])

@@ -9,7 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from bevbert_jax import config_lib, testing
+from bevbert_jax import testing
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps.topo import TopoMap
 from bevbert_jax.navigate import baselines
@@ -33,7 +34,7 @@ def _config(root, *extra, spec="tiny"):
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-    from bevbert_jax.world import synthetic
+    from bevbert_jax import synthetic
 
     root = tmp_path_factory.mktemp("navworld") / "world"
     cfg = _config(root)

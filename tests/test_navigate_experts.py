@@ -9,7 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from bevbert_jax import config_lib, testing
+from bevbert_jax import testing
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.maps.topo import STOP, TopoMap
 from bevbert_jax.navigate.env import NavEnv
 from bevbert_jax.navigate.experts import fidelity_target, goal_target, ndtw, path_target
@@ -132,7 +133,7 @@ def test_path_target_by_hand(grid):
 # ---- followed on the synthetic world ----------------------------------------------------------
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    from bevbert_jax.world import synthetic
+    from bevbert_jax import synthetic
 
     root = tmp_path_factory.mktemp("expertworld") / "world"
     cfg = config_lib.load_config(

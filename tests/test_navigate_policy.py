@@ -23,7 +23,8 @@ import numpy as np
 import pytest
 
 from bevbert_jax import batch as batch_lib
-from bevbert_jax import config_lib, geometry, testing
+from bevbert_jax import geometry, testing
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import metric
 from bevbert_jax.models import bevbert
@@ -36,7 +37,7 @@ from bevbert_jax.world import observations, scenes
 
 def _agent(root, spec: str = "tiny") -> dict:
     """A tiny world made at ``root``, its train episodes and a random-parameter agent on it."""
-    from bevbert_jax.world import synthetic
+    from bevbert_jax import synthetic
 
     cfg = config_lib.load_config(spec, [*testing.TINY_WORLD, f"data.root={root}"], stage="finetune")
     synthetic.make_world(cfg, root, progress=False, log=None)

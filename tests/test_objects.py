@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from bevbert_jax import batch as batch_lib
-from bevbert_jax import config_lib, geometry
+from bevbert_jax import geometry
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import build, dataset
 from bevbert_jax.pretrain import tasks as T
@@ -97,7 +98,7 @@ def test_h5_reader_refuses_another_layout(tmp_path):
 
 
 def test_check_data_reads_the_object_file_with_the_models_widths(tmp_path):
-    from bevbert_jax import config_lib
+    from bevbert_jax.config import load as config_lib
     from bevbert_jax.world import survey
 
     path = _write_authors_file(tmp_path / "obj.hdf5")  # 4 feature + 3 class columns
@@ -154,9 +155,9 @@ def test_select_keeps_the_largest_boxes_first():
 
 
 def test_synthetic_objects_of_a_hand_made_room():
-    from bevbert_jax.world.synthetic import house as L
-    from bevbert_jax.world.synthetic import layout
-    from bevbert_jax.world.synthetic import render as R
+    from bevbert_jax.synthetic import house as L
+    from bevbert_jax.synthetic import layout
+    from bevbert_jax.synthetic import render as R
 
     rooms = [L.Room(0, "bedroom", (-2.0, -2.0, 2.0, 2.0))]
     cabinet = L.Obj(0, "cabinet", 0, boxes=[(-0.5, 1.0, 0.0, 0.5, 1.4, 1.0)])  # ahead, low
@@ -371,9 +372,9 @@ WORLD = [
 @pytest.mark.slow  # a world, its REVERIE maps, the object model: ~35-60 s; -m slow
 def test_synthetic_reverie_round_trip(tmp_path):
     jax = pytest.importorskip("jax")
+    from bevbert_jax import synthetic
     from bevbert_jax.models import bevbert
     from bevbert_jax.pretrain.losses import reduce_loss, task_losses
-    from bevbert_jax.world import synthetic
 
     cfg = config_lib.load_config(
         "tiny:dataset=reverie", [*WORLD, f"data.root={tmp_path / 'world'}"]

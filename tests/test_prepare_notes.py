@@ -4,7 +4,8 @@ import json
 
 import pytest
 
-from bevbert_jax import config_lib, prepare
+from bevbert_jax import prepare
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import DataError
 
 

@@ -11,7 +11,9 @@ import jax
 import numpy as np
 import pytest
 
-from bevbert_jax import config_checks, config_lib, parallel, testing
+from bevbert_jax import parallel, testing
+from bevbert_jax.config import checks as config_checks
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import ConfigError
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.pretrain import metrics as E

@@ -10,8 +10,8 @@ import optax
 import pytest
 from flax import traverse_util
 
-from bevbert_jax import config_lib
-from bevbert_jax.configs import common
+from bevbert_jax.config import load as config_lib
+from bevbert_jax.config import overlays as common
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.train import optim
 

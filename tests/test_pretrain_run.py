@@ -11,7 +11,8 @@ import sys
 import numpy as np
 import pytest
 
-from bevbert_jax import config_lib, logs, testing
+from bevbert_jax import logs, testing
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.main import main
 
 WORLD = [

@@ -12,7 +12,9 @@ import pytest
 from flax import traverse_util
 from jax.sharding import PartitionSpec as P
 
-from bevbert_jax import config_checks, config_lib, convert, parallel, testing
+from bevbert_jax import convert, parallel, testing
+from bevbert_jax.config import checks as config_checks
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import ConfigError, DataError
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.pretrain import step as S

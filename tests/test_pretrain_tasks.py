@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from bevbert_jax import batch as batch_lib
-from bevbert_jax import config_lib, testing
+from bevbert_jax import testing
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import DataError
 from bevbert_jax.pretrain import tasks as T
 from bevbert_jax.world import inputs as inputs_lib

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bevbert_jax import config_lib
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.navigate import agent, baselines, reader
 from bevbert_jax.navigate.env import NavEnv
 from bevbert_jax.world.tokenizers import tokenizer_from_config
@@ -100,7 +100,7 @@ def test_the_opening_turn_rule(angle, said):
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     """(config, env, episodes of every split) of the test world with more paths per house."""
-    from bevbert_jax.world import synthetic
+    from bevbert_jax import synthetic
 
     root = tmp_path_factory.mktemp("reader") / "world"
     over = [*MORE_PATHS, f"data.root={root}"]

@@ -134,7 +134,7 @@ def args(root: Path, config: str = "configs/r2r_pretrain.py", *extra: str) -> li
 
 
 def test_the_layout_names_the_authors_files(authors_root):
-    from bevbert_jax import config_lib
+    from bevbert_jax.config import load as config_lib
 
     pre = config_lib.load_config("configs/r2r_pretrain.py", [f"data.root={authors_root}"])
     ft = config_lib.load_config("configs/r2r_finetune.py", [f"data.root={authors_root}"])
@@ -319,7 +319,7 @@ def test_from_the_authors_downloads_to_a_test_submission(tmp_path, capsys):
 
 
 def test_prevalent_augmentation_is_appended_to_the_training_split(tmp_path):
-    from bevbert_jax import config_lib
+    from bevbert_jax.config import load as config_lib
     from bevbert_jax.errors import DataError
     from bevbert_jax.world import inputs
 

@@ -209,7 +209,7 @@ def test_from_the_authors_downloads_to_a_test_submission(dataset, tmp_path, caps
 def test_the_layout_names_reverie_and_rxr_files(tmp_path):
     """Pre-training reads the authors' pre-training lines, fine-tuning their _enc files; RxR's
     vocabulary is XLM-R's sentencepiece model where their repository keeps it."""
-    from bevbert_jax import config_lib
+    from bevbert_jax.config import load as config_lib
     from bevbert_jax.world import tokenizers
 
     root = tmp_path / "D"

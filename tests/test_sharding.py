@@ -12,7 +12,8 @@ import pytest
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from bevbert_jax import config_lib, testing
+from bevbert_jax import testing
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.models import bevbert as M
 
 TASKS = ("mlm", "hsap", "msi")

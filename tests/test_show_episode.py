@@ -10,9 +10,10 @@ import json
 import numpy as np
 import pytest
 
-from bevbert_jax import config_lib, testing
 from bevbert_jax import main as cli
+from bevbert_jax import testing
 from bevbert_jax.cli import show_episode
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import DataError
 from bevbert_jax.navigate import plot
 from bevbert_jax.world import scenes
@@ -57,7 +58,7 @@ def episode_log(graph: scenes.NavGraph, rec: dict, k: int = 0) -> dict:
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     """(data root, config, graph, R2R records, episodes.jsonl) of a tiny synthetic world."""
-    from bevbert_jax.world import synthetic
+    from bevbert_jax import synthetic
 
     base = tmp_path_factory.mktemp("show_episode")
     root = base / "world"

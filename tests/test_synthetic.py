@@ -9,10 +9,11 @@ import pytest
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
-from bevbert_jax import config_lib
+from bevbert_jax import synthetic
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import ConfigError, DataError
 from bevbert_jax.main import main
-from bevbert_jax.world import instructions, observations, scenes, synthetic
+from bevbert_jax.world import instructions, observations, scenes
 from bevbert_jax.world.tokenizers import BertTokenizer
 
 TINY = [
@@ -262,7 +263,7 @@ def test_cli_make_and_show_world(tmp_path):
         "make-world",
         "--config",
         "configs/synthetic.py",
-        "--out",
+        "--world",
         str(out),
         "--workers",
         "1",

@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from bevbert_jax import config_lib
-from bevbert_jax.world import synthetic
+from bevbert_jax import synthetic
+from bevbert_jax.config import load as config_lib
+from bevbert_jax.synthetic import house as L
+from bevbert_jax.synthetic import language as S
+from bevbert_jax.synthetic import layout
 from bevbert_jax.world.instructions import BertTokenizer
-from bevbert_jax.world.synthetic import house as L
-from bevbert_jax.world.synthetic import language as S
-from bevbert_jax.world.synthetic import layout
 
 
 @pytest.fixture(scope="module")

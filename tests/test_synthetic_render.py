@@ -5,11 +5,12 @@ import math
 import numpy as np
 import pytest
 
-from bevbert_jax import config_lib, geometry
-from bevbert_jax.world import classes, synthetic
-from bevbert_jax.world.synthetic import house as L
-from bevbert_jax.world.synthetic import layout
-from bevbert_jax.world.synthetic import render as R
+from bevbert_jax import geometry, synthetic
+from bevbert_jax.config import load as config_lib
+from bevbert_jax.synthetic import house as L
+from bevbert_jax.synthetic import layout
+from bevbert_jax.synthetic import render as R
+from bevbert_jax.world import classes
 
 CEIL = 2.5
 CAM = 1.5

@@ -206,7 +206,7 @@ def test_corpus_vocab_keeps_berts_pieces_with_new_ids(tmp_path):
 
 
 def test_corpus_vocab_of_a_data_root(tmp_path):
-    from bevbert_jax import config_lib
+    from bevbert_jax.config import load as config_lib
     from bevbert_jax.world.tokenizers import tokenizer_file
 
     cfg = config_lib.load_config("synthetic", [f"data.root={tmp_path}"])

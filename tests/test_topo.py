@@ -237,7 +237,8 @@ def test_limits_and_bad_paths(graph):
 
 
 def test_arrays_follow_the_batch_spec(graph):
-    from bevbert_jax import batch, config_lib
+    from bevbert_jax import batch
+    from bevbert_jax.config import load as config_lib
 
     cfg = config_lib.load_config("tiny")
     spec = batch.batch_spec(cfg, targets=False)

@@ -102,7 +102,8 @@ class _CountingStage:
 
 
 def _run_counting(tmp_path, total, start=0, **overrides):
-    from bevbert_jax import checkpoint, config_lib
+    from bevbert_jax import checkpoint
+    from bevbert_jax.config import load as config_lib
 
     cfg = config_lib.load_config(
         "tiny",

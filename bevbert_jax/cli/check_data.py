@@ -14,8 +14,8 @@ width, scans without connectivity), else 0.
 
 from __future__ import annotations
 
-from bevbert_jax import config_lib
 from bevbert_jax.cli.common import add_config
+from bevbert_jax.config import load as config_lib
 
 
 def add_arguments(p) -> None:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 
-from bevbert_jax import config_lib
 from bevbert_jax.cli.common import add_config, writable_dir
+from bevbert_jax.config import load as config_lib
 
 
 def add_arguments(p) -> None:

@@ -21,13 +21,14 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from bevbert_jax import config_lib, fileio
+from bevbert_jax import fileio
 from bevbert_jax.cli.common import (
     DEFAULT_CONFIG,
     add_no_progress,
     progress_overrides,
     writable_file,
 )
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import DataError
 from bevbert_jax.evaluation import evaluate as E
 from bevbert_jax.evaluation import submission

@@ -19,8 +19,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from bevbert_jax import config_lib
 from bevbert_jax.cli.common import add_config, add_no_progress, positive_int, writable_dir
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import DataError
 
 ENCODER_NAMES = ("clip-vit-b16", "open-clip-vit-b16", "imagenet-vit-b16")  # models.vit.ENCODERS

@@ -18,8 +18,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from bevbert_jax import config_lib
 from bevbert_jax.cli.common import add_config, add_no_progress
+from bevbert_jax.config import load as config_lib
 
 SOURCES = ("auto", "lxmert", "bevbert", "xlmr")
 

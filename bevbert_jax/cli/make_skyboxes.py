@@ -26,7 +26,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from bevbert_jax.world.synthetic import skyboxes  # lazy: start-up
+    from bevbert_jax.synthetic import skyboxes  # lazy: start-up
 
     world = Path(args.world)
     if not (world / "world.json").is_file():

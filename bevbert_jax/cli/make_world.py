@@ -1,4 +1,4 @@
-"""``bevbert-jax make-world``: generate the synthetic world (:mod:`bevbert_jax.world.synthetic`).
+"""``bevbert-jax make-world``: generate the synthetic world (:mod:`bevbert_jax.synthetic`).
 
 Example: ``bevbert-jax make-world --config configs/synthetic.py --world workdirs/world``; the
 world group is overridden like any config field (``--config.world.train_houses=100``).
@@ -6,14 +6,14 @@ world group is overridden like any config field (``--config.world.train_houses=1
 
 from __future__ import annotations
 
-from bevbert_jax import config_lib
 from bevbert_jax.cli.common import (
     add_config,
     add_no_progress,
     positive_int,
     writable_dir,
 )
-from bevbert_jax.world.synthetic.generate import default_workers
+from bevbert_jax.config import load as config_lib
+from bevbert_jax.synthetic.generate import default_workers
 
 
 def add_arguments(p) -> None:
@@ -35,7 +35,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from bevbert_jax.world import synthetic  # lazy: start-up
+    from bevbert_jax import synthetic  # lazy: start-up
 
     cfg = config_lib.load_config(args.config, args.config_overrides)
     out = writable_dir("--world", args.world or cfg.data.root)

@@ -8,8 +8,8 @@ on the first line, then a per-module breakdown and what separates a pre-training
 
 from __future__ import annotations
 
-from bevbert_jax import config_lib
 from bevbert_jax.cli.common import add_config, positive_int
+from bevbert_jax.config import load as config_lib
 
 
 def add_arguments(p) -> None:

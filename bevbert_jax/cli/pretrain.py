@@ -22,8 +22,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from bevbert_jax import config_lib
 from bevbert_jax.cli.common import add_config, add_no_progress, progress_overrides, writable_dir
+from bevbert_jax.config import load as config_lib
 
 
 def add_arguments(p) -> None:

@@ -30,7 +30,6 @@ import re
 from pathlib import Path
 from typing import Any
 
-from bevbert_jax import config_lib
 from bevbert_jax.cli.common import (
     DEFAULT_CONFIG,
     add_no_progress,
@@ -39,6 +38,7 @@ from bevbert_jax.cli.common import (
     positive_int,
     progress_overrides,
 )
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import DataError
 
 REQUIRED = ("instr_id", "scan", "trajectory")

@@ -55,8 +55,8 @@ def run(args) -> int:
     import matplotlib  # lazy: start-up
 
     matplotlib.use("Agg")
-    from bevbert_jax.world import synthetic  # lazy: start-up
-    from bevbert_jax.world.synthetic import plot as synthetic_plot  # lazy: start-up
+    from bevbert_jax import synthetic  # lazy: start-up
+    from bevbert_jax.synthetic import plot as synthetic_plot  # lazy: start-up
 
     if args.world is None:
         raise DataError("say which world to draw: --world DIR (a folder make-world wrote)")

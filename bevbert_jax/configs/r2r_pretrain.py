@@ -5,7 +5,7 @@ parameters and AdamW moments over the data axis (``common.PARAM_RULES``), which 
 needs to fit 8 devices (docs/configs.md, "Sharding").
 """
 
-from bevbert_jax.configs import common
+from bevbert_jax.config import overlays as common
 
 
 def get_config(arg=None):

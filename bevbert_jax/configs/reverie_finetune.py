@@ -4,7 +4,7 @@
 Usage: ``--config configs/reverie_finetune.py --config.ckpt.init=PRETRAINED_EXPORT``.
 """
 
-from bevbert_jax.configs import common
+from bevbert_jax.config import overlays as common
 
 
 def get_config(arg=None):

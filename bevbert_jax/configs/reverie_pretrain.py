@@ -5,7 +5,7 @@ MRC classes) per panorama.
 Usage: ``--config configs/reverie_pretrain.py:map_scale=11``.
 """
 
-from bevbert_jax.configs import common
+from bevbert_jax.config import overlays as common
 
 
 def get_config(arg=None):

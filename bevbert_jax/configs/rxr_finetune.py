@@ -5,7 +5,7 @@ Usage: ``--config configs/rxr_finetune.py --config.ckpt.init=PRETRAINED_EXPORT``
 ``rxr_pretrain.py`` for the text-encoder settings (vocabulary, positions, padding).
 """
 
-from bevbert_jax.configs import common
+from bevbert_jax.config import overlays as common
 
 
 def get_config(arg=None):

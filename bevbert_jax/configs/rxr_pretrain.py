@@ -10,7 +10,7 @@ at padding_idx + 1 = 2, hence ``text_position_offset=2`` (the authors used 0: se
 Usage: ``--config configs/rxr_pretrain.py:map_scale=11,kappa=2``.
 """
 
-from bevbert_jax.configs import common
+from bevbert_jax.config import overlays as common
 
 
 def get_config(arg=None):

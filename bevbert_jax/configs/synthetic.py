@@ -2,13 +2,13 @@
 
 Usage: ``--config configs/synthetic.py`` or ``configs/synthetic.py:kappa=2,map_scale=11``;
 ``configs/synthetic.py:dataset=reverie`` pre-trains on the world's REVERIE instructions and
-objects with MLM, MRC, HSAP and OG (:func:`bevbert_jax.configs.common.synthetic_reverie`);
+objects with MLM, MRC, HSAP and OG (:func:`bevbert_jax.config.overlays.synthetic_reverie`);
 ``stage=finetune`` is the online fine-tuning (``bevbert-jax finetune`` asks for it itself);
-``world=test`` the two-house test world (:data:`bevbert_jax.configs.common.TEST_WORLD`).
+``world=test`` the two-house test world (:data:`bevbert_jax.config.overlays.TEST_WORLD`).
 The measurements behind the numbers below are in docs/configs.md.
 """
 
-from bevbert_jax.configs import common
+from bevbert_jax.config import overlays as common
 
 # `bevbert-jax finetune` asks for stage=finetune, `pretrain` for stage=pretrain
 STAGES = ("pretrain", "finetune")

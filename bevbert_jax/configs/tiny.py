@@ -3,10 +3,10 @@
 Usage: ``--config configs/tiny.py`` (variants: ``configs/tiny.py:kappa=2,map_scale=5``;
 ``configs/tiny.py:dataset=reverie``: the synthetic world's REVERIE objects, 3 per panorama;
 ``stage=finetune``, ``sharding=fsdp``, ``world=test`` as in every file, see
-:func:`bevbert_jax.configs.common.parse_variant`).
+:func:`bevbert_jax.config.overlays.parse_variant`).
 """
 
-from bevbert_jax.configs import common
+from bevbert_jax.config import overlays as common
 
 STAGES = ("pretrain", "finetune")  # see configs/synthetic.py
 WORDS = dict(datasets=("synthetic", "reverie"), stages=STAGES, worlds=tuple(common.WORLDS))

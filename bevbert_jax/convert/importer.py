@@ -18,11 +18,11 @@ from typing import Any
 import numpy as np
 from flax import traverse_util
 
+from bevbert_jax.config.names import FUSION_RULES
 from bevbert_jax.convert import mapping
 from bevbert_jax.convert.sources import SOURCES, canonicalise, detect_source
 from bevbert_jax.errors import DataError
 from bevbert_jax.models import bevbert
-from bevbert_jax.registry import FUSION_RULES
 
 log = logging.getLogger(__name__)
 

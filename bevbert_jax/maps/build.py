@@ -82,7 +82,8 @@ import numpy as np
 from array_record.python.array_record_module import ArrayRecordWriter
 from tqdm import tqdm
 
-from bevbert_jax import batch, checksum, config_lib, fileio, geometry, locks
+from bevbert_jax import batch, checksum, fileio, geometry, locks
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import check, metric
 from bevbert_jax.maps.records import FORMAT, MANIFEST, SHARD_PATTERN, VERSION, encode_record

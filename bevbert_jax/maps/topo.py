@@ -64,7 +64,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bevbert_jax import batch, geometry, registry
+from bevbert_jax import batch, geometry
+from bevbert_jax.config import names as registry
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps import metric
 from bevbert_jax.world.scenes import Candidate, NavGraph, all_pairs_shortest_paths

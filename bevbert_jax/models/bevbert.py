@@ -32,7 +32,9 @@ import jax
 import jax.numpy as jnp
 
 from bevbert_jax import batch as batch_lib
-from bevbert_jax import config_checks, cpu, geometry, registry
+from bevbert_jax import cpu, geometry
+from bevbert_jax.config import checks as config_checks
+from bevbert_jax.config import names as registry
 from bevbert_jax.errors import ConfigError
 from bevbert_jax.models.heads import MLMHead, gather_cells, hsap_scores
 from bevbert_jax.models.layers import NEG_INF, ClsHead, Dropout, key_bias

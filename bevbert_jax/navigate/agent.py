@@ -12,8 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from bevbert_jax import config_lib, fileio, logs
 from bevbert_jax import export as export_lib
+from bevbert_jax import fileio, logs
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import DataError
 from bevbert_jax.evaluation import evaluate as evaluate_lib
 from bevbert_jax.evaluation import submission

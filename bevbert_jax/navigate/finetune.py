@@ -35,7 +35,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 
-from bevbert_jax import config_checks, config_lib, fileio, locks, parallel, prepare
+from bevbert_jax import fileio, locks, parallel, prepare
+from bevbert_jax.config import checks as config_checks
+from bevbert_jax.config import load as config_lib
 from bevbert_jax.errors import ConfigError, DataError
 from bevbert_jax.evaluation import metrics as M
 from bevbert_jax.evaluation.submission import load_json_or_jsonl

@@ -28,16 +28,16 @@ from matplotlib.collections import LineCollection
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
 
-from bevbert_jax import fileio
+from bevbert_jax import fileio, synthetic
 from bevbert_jax.errors import DataError
 from bevbert_jax.evaluation.metrics import ERROR_MARGIN
+from bevbert_jax.synthetic.plot import draw_house
 from bevbert_jax.world import inputs as inputs_lib
-from bevbert_jax.world import layout, synthetic
-from bevbert_jax.world.synthetic.plot import draw_house
+from bevbert_jax.world import layout
 
 if TYPE_CHECKING:
+    from bevbert_jax.synthetic.house import House
     from bevbert_jax.world.scenes import NavGraph
-    from bevbert_jax.world.synthetic.house import House
 
 FIGSIZE = (10.0, 10.0)  # inches; fixed so that the image is FIGSIZE * dpi pixels
 TITLE_WIDTH = 110  # characters per title line

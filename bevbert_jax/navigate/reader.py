@@ -1,7 +1,7 @@
 """A scripted reader of the synthetic world's R2R instructions: a text-using baseline.
 
 The synthetic world writes its instructions from a template grammar
-(:mod:`bevbert_jax.world.synthetic.language`) grounded in the floor plan, and draws its paths
+(:mod:`bevbert_jax.synthetic.language`) grounded in the floor plan, and draws its paths
 uniformly among the shortest paths of ``world.path_min_edges..path_max_edges`` edges. An agent
 that knows the graph and that prior but not the text can at best stop where most of a start's
 possible goals lie (:func:`bevbert_jax.navigate.baselines.best_blind_stop`). This reader adds
@@ -54,10 +54,10 @@ from bevbert_jax import geometry
 from bevbert_jax.evaluation.metrics import ERROR_MARGIN
 from bevbert_jax.navigate.baselines import prior_goals
 from bevbert_jax.navigate.env import Episode, Trajectory
+from bevbert_jax.synthetic import language
+from bevbert_jax.synthetic.generate import load_floorplan
+from bevbert_jax.synthetic.house import KIND_NAMES, KINDS, ROOM_TYPE_NAMES
 from bevbert_jax.world.scenes import NavGraph
-from bevbert_jax.world.synthetic import language
-from bevbert_jax.world.synthetic.generate import load_floorplan
-from bevbert_jax.world.synthetic.house import KIND_NAMES, KINDS, ROOM_TYPE_NAMES
 
 TURNS = ("around", "left", "right", "slight_left", "slight_right", "ahead")
 LANDMARK_KEYS = ("pass", "pass_plain", "pass_many", "behind", "front", "between")

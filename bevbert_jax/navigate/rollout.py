@@ -28,7 +28,8 @@ from typing import Any
 import numpy as np
 
 from bevbert_jax import batch as batch_lib
-from bevbert_jax import geometry, registry
+from bevbert_jax import geometry
+from bevbert_jax.config import names as registry
 from bevbert_jax.errors import DataError
 from bevbert_jax.maps.topo import STOP, TopoMap, pano_fields, topo_kwargs
 from bevbert_jax.navigate import experts

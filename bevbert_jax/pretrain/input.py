@@ -58,7 +58,7 @@ from typing import Any
 
 import numpy as np
 
-from bevbert_jax import registry
+from bevbert_jax.config import names as registry
 from bevbert_jax.pretrain import tasks as tasks_lib
 
 STATE_VERSION = 1

@@ -37,7 +37,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from bevbert_jax.registry import TASKS, canonical_task
+from bevbert_jax.config.names import TASKS, canonical_task
 
 
 def reduce_loss(values: jax.Array, weights: jax.Array) -> jax.Array:

@@ -10,7 +10,7 @@ counting is in pure functions (:func:`count_mlm`, ..., :func:`count_task`) of th
 outputs and the batch, testable on hand-made logits.
 
 Metrics per task (``eval/<split>/<task>/<metric>``; the names are
-:data:`bevbert_jax.config_checks.EVAL_METRICS`):
+:data:`bevbert_jax.config.checks.EVAL_METRICS`):
 
 - ``mlm``: ``acc`` = argmax of ``mlm_logits`` == ``mlm_labels`` over the masked tokens
   (``mlm_weights``, label >= 0); ``loss`` = the mean cross-entropy.
@@ -42,7 +42,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bevbert_jax import config_checks, parallel, registry
+from bevbert_jax import parallel
+from bevbert_jax.config import checks as config_checks
+from bevbert_jax.config import names as registry
 from bevbert_jax.models import bevbert
 from bevbert_jax.pretrain.losses import task_losses
 

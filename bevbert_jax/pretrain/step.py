@@ -19,7 +19,7 @@ from collections.abc import Callable
 
 import jax
 
-from bevbert_jax import registry
+from bevbert_jax.config import names as registry
 from bevbert_jax.pretrain.losses import reduce_loss, task_losses
 from bevbert_jax.train.optim import lr_schedule, make_optimizer
 from bevbert_jax.train.state import TrainState, init_train_state, state_shardings

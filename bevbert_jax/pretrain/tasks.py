@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from bevbert_jax import batch as batch_lib
-from bevbert_jax import registry
+from bevbert_jax.config import names as registry
 from bevbert_jax.errors import DataError
 from bevbert_jax.world.tokenizers import tokenizer_from_config
 

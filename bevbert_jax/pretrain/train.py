@@ -35,7 +35,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from bevbert_jax import config_checks, config_lib, locks, logs, parallel, prepare, registry
+from bevbert_jax import locks, logs, parallel, prepare
+from bevbert_jax.config import checks as config_checks
+from bevbert_jax.config import load as config_lib
+from bevbert_jax.config import names as registry
 from bevbert_jax.models import bevbert, ops
 from bevbert_jax.pretrain import input as input_lib
 from bevbert_jax.pretrain import metrics as metrics_lib

@@ -14,8 +14,9 @@ from pathlib import Path
 
 import jax
 
-from bevbert_jax import config_checks, fileio
 from bevbert_jax import export as export_lib
+from bevbert_jax import fileio
+from bevbert_jax.config import checks as config_checks
 
 BEST_DIR = "best"  # W/best: the export of the best parameters
 BEST_FILE = "best.json"
@@ -24,7 +25,7 @@ BEST_FILE = "best.json"
 def best_metric(cfg) -> tuple[str, str]:
     """``(eval.best_metric, eval.best_mode)``: the metric name that picks the best checkpoint
     and whether larger (``max``) or smaller (``min``) is better (checked by
-    :func:`bevbert_jax.config_checks.check_eval`)."""
+    :func:`bevbert_jax.config.checks.check_eval`)."""
     return str(cfg.eval.best_metric), str(cfg.eval.best_mode)
 
 

@@ -10,7 +10,8 @@ kappa = 0 builds the metric map from the current node's panorama only; kappa = k
 visited nodes within k hops (``maps.max_kappa_nodes`` = 6 of configs/synthetic.py holds them).
 """
 
-from bevbert_jax.configs import common, synthetic
+from bevbert_jax.config import overlays as common
+from bevbert_jax.configs import synthetic
 
 STAGES = ("pretrain", "finetune")  # `bevbert-jax demo` loads both stages from this file
 

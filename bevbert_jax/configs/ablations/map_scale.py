@@ -13,7 +13,8 @@ The paper sweeps 11 x 11 cells of 0.5 m and 1.0 m, and 21 and 31 cells of 0.5 m 
 Scales are odd so that the agent sits at the centre cell (config_checks refuses even ones).
 """
 
-from bevbert_jax.configs import common, synthetic
+from bevbert_jax.config import overlays as common
+from bevbert_jax.configs import synthetic
 
 STAGES = ("pretrain", "finetune")  # `bevbert-jax demo` loads both stages from this file
 

@@ -15,7 +15,8 @@ world's rendered depth. The hybrid and topo-only agents side by side (paper Fig.
         runs/map_variant/map_variant=topo_names=mlm,hsap_ratios=5,5
 """
 
-from bevbert_jax.configs import common, synthetic
+from bevbert_jax.config import overlays as common
+from bevbert_jax.configs import synthetic
 
 STAGES = ("pretrain", "finetune")  # `bevbert-jax demo` loads both stages from this file
 

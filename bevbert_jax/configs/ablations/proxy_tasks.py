@@ -17,7 +17,8 @@ rows train; configs/synthetic.py's own choice, HSAP fused accuracy, does not exi
 row), so the fine-tuned agents start from checkpoints picked the same way.
 """
 
-from bevbert_jax.configs import common, synthetic
+from bevbert_jax.config import overlays as common
+from bevbert_jax.configs import synthetic
 
 STAGES = ("pretrain", "finetune")  # `bevbert-jax demo` loads both stages from this file
 

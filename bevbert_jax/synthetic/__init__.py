@@ -6,7 +6,7 @@ and seeded features), :mod:`.language` (grounded instructions), :mod:`.generate`
 (``make_world``: the whole world on disk) and :mod:`.plot` (floor-plan pictures).
 """
 
-from bevbert_jax.world.synthetic.generate import (
+from bevbert_jax.synthetic.generate import (
     FORMAT,
     SPLITS,
     build_house,

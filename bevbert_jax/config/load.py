@@ -22,11 +22,11 @@ from typing import Any
 
 import ml_collections
 
-from bevbert_jax import config_checks
-from bevbert_jax.configs import base
+from bevbert_jax.config import checks as config_checks
+from bevbert_jax.config import defaults as base
 from bevbert_jax.errors import ConfigError
 
-PACKAGED_CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+PACKAGED_CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
 
 def resolve_config_path(name: str) -> Path:
@@ -328,7 +328,7 @@ def load_config(
 
 
 # ---------------------------------------------------------------------------------------------
-# validation: every check lives in bevbert_jax.config_checks.
+# validation: every check lives in bevbert_jax.config.checks.
 
 
 def validate(cfg: ml_collections.ConfigDict) -> ml_collections.ConfigDict:

@@ -7,7 +7,7 @@
 
 This module imports only ml_collections: ``config_lib`` (defaults of old saved configs, the
 variant short names) and ``config_checks`` (every key present) read it, and the experiment
-files compose it through ``configs/common.py``.
+files compose it through ``bevbert_jax/config/overlays.py``.
 """
 
 from __future__ import annotations
@@ -145,7 +145,7 @@ def data_block(r: Refs) -> ml_collections.ConfigDict:
 
 
 def world_block(r: Refs) -> ml_collections.ConfigDict:
-    """``world``: the synthetic world (world/synthetic/; ``bevbert-jax make-world``)."""
+    """``world``: the synthetic world (synthetic/; ``bevbert-jax make-world``)."""
     w = ml_collections.ConfigDict()
     w.seed = 0  # house i depends only on (seed, i)
     # 48: the agent reads more in unseen houses after more houses (docs/configs.md, "world")

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from bevbert_jax import geometry
-from bevbert_jax.world.synthetic.house import KINDS, ROOM_TYPE_NAMES, House
+from bevbert_jax.synthetic.house import KINDS, ROOM_TYPE_NAMES, House
 
 SPATIAL_TOKENS = (
     "on the left",

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bevbert_jax.world.synthetic.house import (
+from bevbert_jax.synthetic.house import (
     DOOR_TOP,
     DOOR_ZONE,
     KINDS,

@@ -11,7 +11,7 @@ from importlib import resources
 import numpy as np
 from matplotlib.patches import Circle, Rectangle
 
-from bevbert_jax.world.synthetic.house import House
+from bevbert_jax.synthetic.house import House
 
 ROOM_COLOURS = {
     "hallway": "#eeeeee",

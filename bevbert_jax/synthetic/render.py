@@ -23,8 +23,8 @@ import math
 import numpy as np
 
 from bevbert_jax import geometry
+from bevbert_jax.synthetic.house import KIND_NAMES, ROOM_TYPE_NAMES, STRUCTURE, House
 from bevbert_jax.world import classes
-from bevbert_jax.world.synthetic.house import KIND_NAMES, ROOM_TYPE_NAMES, STRUCTURE, House
 
 FLOOR_CLS = classes.class_index("floor")
 CEILING_CLS = classes.class_index("ceiling")

@@ -18,8 +18,8 @@ import numpy as np
 
 from bevbert_jax.errors import DataError
 from bevbert_jax.features import skybox
-from bevbert_jax.world.synthetic import render
-from bevbert_jax.world.synthetic.generate import load_floorplan
+from bevbert_jax.synthetic import render
+from bevbert_jax.synthetic.generate import load_floorplan
 
 PALETTE = np.random.default_rng(0x5C1B0).integers(40, 256, (len(render.KIND_INDEX), 3))
 

@@ -1,6 +1,6 @@
 """Overlays and the variant grammar that the experiment files in this folder compose.
 
-The defaults, one block per consumer, are in :mod:`bevbert_jax.configs.base`; its
+The defaults, one block per consumer, are in :mod:`bevbert_jax.config.defaults`; its
 ``base_config``, ``FULL``, ``PARAM_RULES``, ``FSDP_*`` and ``ALIASES`` are importable from here
 too, for config files that start from them. An overlay changes a config in place and returns it
 (``finetune``, ``clip_views``, ``rxr_text``, ``synthetic_reverie``, ``synthetic_finetune``,
@@ -22,8 +22,8 @@ from pathlib import Path
 
 import ml_collections
 
-from bevbert_jax import config_lib
-from bevbert_jax.configs.base import (  # noqa: F401 - re-exported for config files
+from bevbert_jax.config import load as config_lib
+from bevbert_jax.config.defaults import (  # noqa: F401 - re-exported for config files
     ALIASES,
     FSDP_MIN_SIZE,
     FSDP_SPEC,
@@ -33,7 +33,7 @@ from bevbert_jax.configs.base import (  # noqa: F401 - re-exported for config fi
 )
 from bevbert_jax.errors import ConfigError
 
-CONFIG_DIR = Path(__file__).resolve().parent
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"  # the experiment files
 
 # A two-house synthetic world (plus one val_seen and one val_unseen house) and the map sizes
 # that fit it, as overrides: ``world=test`` applies them last (after the file's own settings);
@@ -223,7 +223,7 @@ def synthetic_reverie(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict
     as the authors' REVERIE pre-training.
     """
     # start-up time: the world package pulls in its generator, which a config load never needs
-    from bevbert_jax.world.synthetic.house import KIND_NAMES
+    from bevbert_jax.synthetic.house import KIND_NAMES
 
     c.data.dataset = "reverie"
     c.model.obj_feat_dim = c.model.get_ref("view_feat_dim")

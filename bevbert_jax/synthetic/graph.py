@@ -18,7 +18,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
-from bevbert_jax.world.synthetic.house import House
+from bevbert_jax.synthetic.house import House
 
 AGENT_RADIUS = 0.15  # an edge clears obstacles by this much (m)
 VP_CLEARANCE = 0.35  # a viewpoint keeps this far from walls and furniture (m)

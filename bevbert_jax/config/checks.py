@@ -1,13 +1,13 @@
 """Every config check, in one place, with messages that say what to change.
 
 :func:`problems` runs them all: first the structure (every group and key of
-:func:`bevbert_jax.configs.common.base_config` must be present; a missing group is one message),
+:func:`bevbert_jax.config.overlays.base_config` must be present; a missing group is one message),
 then one check per group (:data:`CHECKS`). A check that raises is a bug in the check and is not
-caught. :func:`bevbert_jax.config_lib.validate` raises them as one ConfigError;
+caught. :func:`bevbert_jax.config.load.validate` raises them as one ConfigError;
 :func:`model_problems` is the subset :func:`bevbert_jax.models.bevbert.from_config` needs, so
 ``bevbert-jax config`` rejects everything ``model-info`` rejects.
 
-Enumerated values (tasks, variants, GASA modes, ...) come from :mod:`bevbert_jax.registry`.
+Enumerated values (tasks, variants, GASA modes, ...) come from :mod:`bevbert_jax.config.names`.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 
 import ml_collections
 
-from bevbert_jax import registry
-from bevbert_jax.configs import base
+from bevbert_jax.config import defaults as base
+from bevbert_jax.config import names as registry
 from bevbert_jax.errors import ConfigError
 
 Check = Callable[[object], Iterable[str]]
@@ -64,7 +64,7 @@ def check_structure(c) -> Iterator[str]:
         )
         yield (
             f"the config has no {what}; build configs from "
-            "bevbert_jax.configs.common.base_config() (it defines every group)"
+            "bevbert_jax.config.overlays.base_config() (it defines every group)"
         )
     for group, value in defaults.items():
         if group not in c:
@@ -371,7 +371,7 @@ def mesh_problems(c, n_devices: int) -> list[str]:
     return found
 
 
-# ---- the synthetic world (world/synthetic.py; also run by make_world on a bare world group) ----
+# ---- the synthetic world (bevbert_jax/synthetic; also run by make_world on a bare world) ----
 def check_world(c):
     """Impossible world configs, with what to change."""
     w = c.world

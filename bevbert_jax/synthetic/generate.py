@@ -3,13 +3,13 @@
 ``make_world(cfg, out)`` builds, deterministically from ``cfg.world.seed``:
 
 - houses of typed rooms joined by doors and furnished with mpcat40 objects
-  (:mod:`~bevbert_jax.world.synthetic.layout`), viewpoints on walkable floor and a navigation
-  graph (:mod:`~bevbert_jax.world.synthetic.graph`);
+  (:mod:`~bevbert_jax.synthetic.layout`), viewpoints on walkable floor and a navigation
+  graph (:mod:`~bevbert_jax.synthetic.graph`);
 - observations rendered from the floor plan by ray casting, with grid and pano features from a
-  fixed seeded encoder (:mod:`~bevbert_jax.world.synthetic.render`);
+  fixed seeded encoder (:mod:`~bevbert_jax.synthetic.render`);
 - expert paths (shortest paths of ``path_min_edges``..``path_max_edges`` edges) with R2R-style
   instructions and REVERIE-style goal instructions with a target object
-  (:mod:`~bevbert_jax.world.synthetic.language`).
+  (:mod:`~bevbert_jax.synthetic.language`).
 
 House ``i`` depends only on ``(seed, i)``: adding houses never changes the existing ones. The
 ``val_seen`` split puts new paths in the first ``val_seen_houses`` training houses;
@@ -59,17 +59,17 @@ from tqdm import tqdm
 
 from bevbert_jax import fileio, geometry, locks
 from bevbert_jax.checksum import human_bytes
-from bevbert_jax.config_checks import check_world
-from bevbert_jax.config_lib import to_json_dict
+from bevbert_jax.config.checks import check_world
+from bevbert_jax.config.load import to_json_dict
 from bevbert_jax.errors import ConfigError, DataError
 from bevbert_jax.maps import check
+from bevbert_jax.synthetic import graph as graph_gen
+from bevbert_jax.synthetic import language, layout, render
+from bevbert_jax.synthetic.house import House
 from bevbert_jax.world import objects as objects_lib
 from bevbert_jax.world import scenes, tokenizers
 from bevbert_jax.world.observations import ArrayStoreWriter
 from bevbert_jax.world.scenes import NavGraph
-from bevbert_jax.world.synthetic import graph as graph_gen
-from bevbert_jax.world.synthetic import language, layout, render
-from bevbert_jax.world.synthetic.house import House
 from bevbert_jax.world.tokenizers import BertTokenizer, tokenizer_from_config
 
 logger = logging.getLogger(__name__)
@@ -796,7 +796,7 @@ def _write_annotations(root: Path, r2r, rev, tokenizer) -> dict:
 
 
 def load_floorplan(world_dir: str | os.PathLike, scan: str) -> House:
-    """The :class:`~bevbert_jax.world.synthetic.house.House` of ``scan`` in a written world."""
+    """The :class:`~bevbert_jax.synthetic.house.House` of ``scan`` in a written world."""
     p = Path(world_dir) / "floorplans" / f"{scan}.json"
     if not p.is_file():
         known = sorted(q.stem for q in (Path(world_dir) / "floorplans").glob("*.json"))

@@ -2,8 +2,8 @@
 
 Rooms are laid out along a hallway, typed, walled and rotated by a multiple of 90 degrees;
 furniture comes from the mpcat40 classes, placed by room type at plausible places
-(:mod:`~bevbert_jax.world.synthetic.furniture`); viewpoints and the navigation graph are made by
-:mod:`~bevbert_jax.world.synthetic.graph`. All randomness comes from the
+(:mod:`~bevbert_jax.synthetic.furniture`); viewpoints and the navigation graph are made by
+:mod:`~bevbert_jax.synthetic.graph`. All randomness comes from the
 ``numpy.random.Generator`` passed in, so a house is a pure function of its seed and the config.
 """
 
@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from bevbert_jax.world.synthetic.furniture import furnish
-from bevbert_jax.world.synthetic.house import (
+from bevbert_jax.synthetic.furniture import furnish
+from bevbert_jax.synthetic.house import (
     DOOR_TOP,
     WALL_T,
     Door,
