@@ -39,7 +39,7 @@ from bevbert_jax.config import names as registry
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.models.cpu_ops import keep_mask
 from bevbert_jax.pretrain.losses import reduce_loss, task_losses
-from bevbert_jax.train.optim import make_optimizer
+from bevbert_jax.train.optim import OptimSpec, make_optimizer
 
 WEIGHTS = {"mlm": 5, "hsap": 5, "msi": 1}
 # the dataset configs whose own shapes --shipped measures
@@ -139,7 +139,8 @@ def make_config(name: str, batch_size: int, shapes: str, remat: bool, dtype: str
 def bench_one(cfg, task: str, steps: int, warmup: int, seed: int = 0, flops_only: bool = False):
     model = M.from_config(cfg)
     params = jax.jit(lambda k: M.init_params(model, cfg, k))(jax.random.key(seed))
-    opt = make_optimizer(cfg)  # the reference's AdamW, clip and schedule, as in training
+    # the reference's AdamW, clip and schedule, as in training
+    opt = make_optimizer(OptimSpec.from_config(cfg))
     opt_state = opt.init(params)
     b = {k: jnp.asarray(v) for k, v in testing.dummy_batch(cfg, int(cfg.batch_size), seed).items()}
 

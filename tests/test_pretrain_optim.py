@@ -16,8 +16,24 @@ from bevbert_jax.models import bevbert as M
 from bevbert_jax.train import optim
 
 
-def _cfg(*overrides):
-    return config_lib.load_config("tiny", list(overrides))
+def test_the_spec_reads_the_optim_and_schedule_groups():
+    cfg = config_lib.load_config(
+        "tiny", ["optim.lr=0.003", "schedule.warmup_steps=7", "schedule.decay=cosine"]
+    )
+    spec = optim.OptimSpec.from_config(cfg)
+    assert (spec.lr, spec.warmup_steps, spec.decay) == (0.003, 7, "cosine")
+    assert spec.total_steps == int(cfg.schedule.total_steps)
+    assert (spec.b1, spec.b2, spec.eps, spec.weight_decay, spec.grad_clip) == (
+        0.9,
+        0.98,
+        1e-6,
+        0.01,
+        5.0,
+    )
+    with pytest.raises(ValueError, match="schedule.decay='step'"):
+        optim.OptimSpec(lr=1e-3, total_steps=10, decay="step")
+    with pytest.raises(ValueError, match="only adamw"):
+        optim.OptimSpec(lr=1e-3, total_steps=10, name="sgd")
 
 
 def test_base_config_has_the_reference_values():
@@ -26,9 +42,7 @@ def test_base_config_has_the_reference_values():
 
 
 def test_linear_schedule_at_hand_computed_steps():
-    sched = optim.lr_schedule(
-        _cfg("optim.lr=0.001", "schedule.warmup_steps=4", "schedule.total_steps=10")
-    )
+    sched = optim.lr_schedule(optim.OptimSpec(lr=0.001, warmup_steps=4, total_steps=10))
     # update k uses the reference's global_step s = k + 1: s / 4 up to s = 4, then (10 - s) / 6
     want = {
         0: 0.25e-3,
@@ -49,17 +63,10 @@ def test_linear_schedule_at_hand_computed_steps():
 
 def test_cosine_and_no_warmup():
     sched = optim.lr_schedule(
-        _cfg(
-            "optim.lr=0.001",
-            "schedule.warmup_steps=4",
-            "schedule.total_steps=10",
-            "schedule.decay=cosine",
-        )
+        optim.OptimSpec(lr=0.001, warmup_steps=4, total_steps=10, decay="cosine")
     )
     assert float(sched(4)) == pytest.approx(1e-3 * 0.5 * (1 + np.cos(np.pi / 6)))
-    flat = optim.lr_schedule(
-        _cfg("optim.lr=0.001", "schedule.warmup_steps=0", "schedule.total_steps=10")
-    )
+    flat = optim.lr_schedule(optim.OptimSpec(lr=0.001, warmup_steps=0, total_steps=10))
     assert float(flat(0)) == pytest.approx(0.9e-3) and float(flat(4)) == pytest.approx(0.5e-3)
 
 
@@ -97,7 +104,7 @@ def test_decay_mask_by_param_path():
         "pano/final_ln/scale": False,
         "emb/embedding": True,
     }
-    cfg = _cfg()
+    cfg = config_lib.load_config("tiny")
     shapes = M.param_shapes(M.from_config(cfg), cfg)
     flat = traverse_util.flatten_dict(optim.decay_mask(shapes), sep="/")
     no_decay = sorted(k for k, d in flat.items() if not d)
@@ -116,13 +123,7 @@ def test_decay_mask_by_param_path():
 def test_two_adamw_steps_match_the_hand_computed_update():
     """Weight decay on the kernel and embedding, none on biases and LayerNorm scales; the
     second step makes b2 (0.98) and the bias corrections count."""
-    cfg = _cfg(
-        "optim.lr=0.01",
-        "schedule.warmup_steps=0",
-        "schedule.total_steps=10",
-        "optim.weight_decay=0.1",
-    )
-    tx = optim.make_optimizer(cfg)
+    tx = optim.make_optimizer(optim.OptimSpec(lr=0.01, total_steps=10, weight_decay=0.1))
     params = _toy()
     g1 = jax.tree.map(
         lambda x: (
@@ -155,13 +156,7 @@ def test_two_adamw_steps_match_the_hand_computed_update():
 
 
 def test_gradients_clipped_to_global_norm_5():
-    cfg = _cfg(
-        "optim.lr=0.01",
-        "schedule.warmup_steps=0",
-        "schedule.total_steps=10",
-        "optim.weight_decay=0.0",
-    )
-    tx = optim.make_optimizer(cfg)
+    tx = optim.make_optimizer(optim.OptimSpec(lr=0.01, total_steps=10, weight_decay=0.0))
     params = {"w": jnp.zeros(2), "u": {"kernel": jnp.zeros((1, 1))}}
     big = {"w": jnp.array([6.0, 0.0]), "u": {"kernel": jnp.array([[8.0]])}}  # norm 10
     state = tx.init(params)
@@ -179,11 +174,8 @@ def test_gradients_clipped_to_global_norm_5():
 def test_constant_schedule_is_the_rate_after_warmup():
     """schedule.decay='constant' (the reference's fine-tuning): lr / W ramps up over the
     warm-up, then lr itself at every later step, the last one included."""
-    cfg = config_lib.load_config(
-        "tiny", ["schedule.decay=constant", "schedule.warmup_steps=4", "schedule.total_steps=10"]
-    )
-    f = optim.lr_schedule(cfg)
-    lr = float(cfg.optim.lr)
+    lr = 2e-4
+    f = optim.lr_schedule(optim.OptimSpec(lr=lr, warmup_steps=4, total_steps=10, decay="constant"))
     got = [float(f(k)) for k in range(12)]
     want = [lr * (k + 1) / 4 for k in range(3)] + [lr] * 9
     np.testing.assert_allclose(got, want, rtol=1e-6)

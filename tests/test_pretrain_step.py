@@ -19,7 +19,7 @@ from bevbert_jax.errors import ConfigError, DataError
 from bevbert_jax.models import bevbert as M
 from bevbert_jax.pretrain import step as S
 from bevbert_jax.train import state as state_lib
-from bevbert_jax.train.optim import lr_schedule
+from bevbert_jax.train.optim import OptimSpec, lr_schedule
 
 TASKS = ("mlm", "hsap", "msi")
 DATA = Path(__file__).parent / "data"
@@ -98,7 +98,7 @@ def test_loss_falls_on_a_fixed_batch(run8, task):
         losses.append(float(m["loss"]))
         lrs.append(float(m["lr"]))
     assert int(state.step) == n
-    sched = lr_schedule(run8["cfg"])
+    sched = lr_schedule(OptimSpec.from_config(run8["cfg"]))
     np.testing.assert_allclose(lrs, [float(sched(k)) for k in range(n)], rtol=1e-5)
     # seen: mlm 10.3 (chance ln 30522 = 10.33) -> 8.0 in 20 steps
     first, last = np.mean(losses[:2]), np.mean(losses[-3:])

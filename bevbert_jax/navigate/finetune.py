@@ -50,7 +50,7 @@ from bevbert_jax.pretrain.input import to_global
 from bevbert_jax.train import loop
 from bevbert_jax.train.best import BEST_FILE
 from bevbert_jax.train.loop import RunLog, Window, last_update
-from bevbert_jax.train.optim import lr_schedule, make_optimizer
+from bevbert_jax.train.optim import OptimSpec, lr_schedule, make_optimizer
 from bevbert_jax.train.start import initial_state
 from bevbert_jax.train.state import state_shardings
 
@@ -183,7 +183,8 @@ def _finetune(cfg, workdir: Path, say: Callable[[str], None]) -> dict[str, float
     mesh = parallel.make_mesh(cfg)
     ops.select(cfg.model.kernels)  # the run's kernel set, before anything is traced
     model = bevbert.from_config(cfg)
-    tx = make_optimizer(cfg)
+    spec = OptimSpec.from_config(cfg)
+    tx = make_optimizer(spec)
     shardings = state_shardings(cfg, model, mesh, tx)
     rng = jax.random.key(int(cfg.seed))
     begin = initial_state(
@@ -197,7 +198,8 @@ def _finetune(cfg, workdir: Path, say: Callable[[str], None]) -> dict[str, float
     )
     if jax.process_index() == 0:
         config_lib.write_config(cfg, workdir)
-    stage = _Finetune(cfg, workdir, model, mesh, env, (tx, shardings), (train_eps, evals), rng)
+    optim = (tx, shardings, lr_schedule(spec))
+    stage = _Finetune(cfg, workdir, model, mesh, env, optim, (train_eps, evals), rng)
     run_log = RunLog(cfg, workdir, begin.step, int(cfg.schedule.total_steps))
     try:
         loop.run(stage, run_log, begin.state, begin.step, say)
@@ -239,12 +241,12 @@ class _Finetune:
     rollouts of an iteration and the validation walks (see the module doc)."""
 
     def __init__(self, cfg, workdir: Path, model, mesh, env, optim, episodes, rng):
-        tx, shardings = optim
+        tx, shardings, schedule = optim
         self.cfg, self.workdir, self.mesh, self.env, self.rng = cfg, Path(workdir), mesh, env, rng
         self.train_eps, self.evals = episodes
         self.b_local = int(cfg.batch_size) // jax.process_count()
         self.policy = agent_lib.make_policy(cfg, model, env)
-        self.train_step = make_train_step(self.policy, mesh, tx, shardings, lr_schedule(cfg))
+        self.train_step = make_train_step(self.policy, mesh, tx, shardings, schedule)
         self.rollouts: list[tuple[float, float]] = []  # (rollout seconds, student SR)
 
     def step(self, state, it: int, window: Window):

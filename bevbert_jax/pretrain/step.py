@@ -21,7 +21,7 @@ import jax
 
 from bevbert_jax.config import names as registry
 from bevbert_jax.pretrain.losses import reduce_loss, task_losses
-from bevbert_jax.train.optim import lr_schedule, make_optimizer
+from bevbert_jax.train.optim import OptimSpec, lr_schedule, make_optimizer
 from bevbert_jax.train.state import TrainState, init_train_state, state_shardings
 from bevbert_jax.train.update import make_update_step
 
@@ -56,10 +56,11 @@ def make_train_step(
       and ``lr`` (of this update), float32 scalars.
     """
     task = registry.canonical_task(task)
-    tx = make_optimizer(cfg) if tx is None else tx
+    spec = OptimSpec.from_config(cfg)
+    tx = make_optimizer(spec) if tx is None else tx
     if shardings is None:
         shardings = state_shardings(cfg, model, mesh, tx)
-    schedule = lr_schedule(cfg)
+    schedule = lr_schedule(spec)
     trace = None if on_trace is None else functools.partial(on_trace, task)
     return make_update_step(
         functools.partial(task_loss, model, task), tx, schedule, mesh, shardings, on_trace=trace
@@ -75,7 +76,7 @@ class TrainSteps:
 
     def __init__(self, cfg, model, mesh, tx=None):
         self.cfg, self.model, self.mesh = cfg, model, mesh
-        self.tx = make_optimizer(cfg) if tx is None else tx
+        self.tx = make_optimizer(OptimSpec.from_config(cfg)) if tx is None else tx
         self.shardings = state_shardings(cfg, model, mesh, self.tx)
         self.traces: collections.Counter[str] = collections.Counter()
         self._fns: dict[str, Callable] = {}

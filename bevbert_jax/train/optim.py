@@ -21,6 +21,7 @@ the schedule reaches 0; we do not (the last update is the only one affected).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 from collections.abc import Callable
@@ -45,13 +46,50 @@ def decay_mask(params):
     )
 
 
-def lr_schedule(cfg) -> Callable[[jax.Array], jax.Array]:
+@dataclasses.dataclass(frozen=True)
+class OptimSpec:
+    """What the optimiser and its schedule read (the ``optim`` and ``schedule`` groups), built
+    once where a stage starts (:meth:`from_config`); the defaults are the reference's."""
+
+    lr: float
+    total_steps: int
+    warmup_steps: int = 0
+    decay: str = "linear"  # linear | cosine | constant
+    b1: float = 0.9
+    b2: float = 0.98
+    eps: float = 1e-6
+    weight_decay: float = 0.01
+    grad_clip: float = 5.0  # global norm; <= 0: no clipping
+    name: str = "adamw"
+
+    def __post_init__(self):
+        if self.decay not in ("linear", "cosine", "constant"):
+            raise ValueError(f"schedule.decay={self.decay!r}; use linear, cosine or constant")
+        if self.name != "adamw":
+            raise ValueError(
+                f"optim.name={self.name!r}; only adamw (the reference's) is implemented"
+            )
+
+    @classmethod
+    def from_config(cls, cfg) -> OptimSpec:
+        o, s = cfg.optim, cfg.schedule
+        return cls(
+            lr=float(o.lr),
+            total_steps=int(s.total_steps),
+            warmup_steps=int(s.warmup_steps),
+            decay=str(s.decay),
+            b1=float(o.b1),
+            b2=float(o.b2),
+            eps=float(o.eps),
+            weight_decay=float(o.weight_decay),
+            grad_clip=float(o.grad_clip),
+            name=str(o.name),
+        )
+
+
+def lr_schedule(spec: OptimSpec) -> Callable[[jax.Array], jax.Array]:
     """The learning rate of update ``k`` (0-based, = the train state's step before it)."""
-    lr = float(cfg.optim.lr)
-    warmup, total = int(cfg.schedule.warmup_steps), int(cfg.schedule.total_steps)
-    kind = str(cfg.schedule.decay)
-    if kind not in ("linear", "cosine", "constant"):
-        raise ValueError(f"schedule.decay={kind!r}; use linear, cosine or constant")
+    lr, warmup, total, kind = spec.lr, spec.warmup_steps, spec.total_steps, spec.decay
 
     def schedule(k):
         s = jnp.asarray(k, jnp.float32) + 1.0  # the reference's global_step
@@ -67,21 +105,18 @@ def lr_schedule(cfg) -> Callable[[jax.Array], jax.Array]:
     return schedule
 
 
-def make_optimizer(cfg) -> optax.GradientTransformation:
+def make_optimizer(spec: OptimSpec) -> optax.GradientTransformation:
     """Global-norm clipping, then AdamW with the decay mask, on :func:`lr_schedule`."""
-    o = cfg.optim
-    if str(o.name) != "adamw":
-        raise ValueError(f"optim.name={o.name!r}; only adamw (the reference's) is implemented")
     parts = []
-    if float(o.grad_clip) > 0:
-        parts.append(optax.clip_by_global_norm(float(o.grad_clip)))
+    if spec.grad_clip > 0:
+        parts.append(optax.clip_by_global_norm(spec.grad_clip))
     parts.append(
         optax.adamw(
-            lr_schedule(cfg),
-            b1=float(o.b1),
-            b2=float(o.b2),
-            eps=float(o.eps),
-            weight_decay=float(o.weight_decay),
+            lr_schedule(spec),
+            b1=spec.b1,
+            b2=spec.b2,
+            eps=spec.eps,
+            weight_decay=spec.weight_decay,
             mask=decay_mask,
         )
     )

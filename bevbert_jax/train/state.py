@@ -20,7 +20,7 @@ import numpy as np
 from bevbert_jax import convert, parallel
 from bevbert_jax.errors import DataError
 from bevbert_jax.models import bevbert
-from bevbert_jax.train.optim import make_optimizer
+from bevbert_jax.train.optim import OptimSpec, make_optimizer
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +51,7 @@ def init_fn(cfg, model, tx):
 def state_shapes(cfg, model, tx=None) -> TrainState:
     """The train state's ShapeDtypeStructs, from ``jax.eval_shape`` of its init (no
     allocation, no FLOPs)."""
-    tx = make_optimizer(cfg) if tx is None else tx
+    tx = make_optimizer(OptimSpec.from_config(cfg)) if tx is None else tx
     return jax.eval_shape(init_fn(cfg, model, tx), jax.random.key(0))
 
 
@@ -104,7 +104,7 @@ def init_train_state(
     Raises:
       DataError: ``ckpt.init`` is missing, unreadable or does not fit the config.
     """
-    tx = make_optimizer(cfg) if tx is None else tx
+    tx = make_optimizer(OptimSpec.from_config(cfg)) if tx is None else tx
     path = str(cfg.ckpt.init)
     state_dict = load_state_dict(path) if path else None  # a bad path fails before any work
     if shardings is None:
