@@ -468,3 +468,17 @@ def test_bad_input_raises_data_error_naming_the_field():
         )
     with pytest.raises(DataError, match="node_positions"):
         metric.node_cells([0.0, 0.0], agent, 0.0, map_scale=21, cell_size=0.5)
+
+
+def test_map_geometry_reads_the_maps_group_and_checks_it():
+    from bevbert_jax.config import load as config_lib
+
+    cfg = config_lib.load_config(
+        "tiny", ["maps.map_scale=11", "model.map_scale=11", "maps.cell_size=0.25", "maps.kappa=2"]
+    )
+    geo = metric.MapGeometry.from_config(cfg)
+    assert (geo.map_scale, geo.cell_size, geo.kappa) == (11, 0.25, 2)
+    assert geo.max_kappa_nodes == int(cfg.maps.max_kappa_nodes)
+    assert geo.splat_kwargs() == dict(map_scale=11, cell_size=0.25, height_threshold=0.5)
+    with pytest.raises(ValueError, match="odd"):
+        metric.MapGeometry(map_scale=20)

@@ -173,11 +173,8 @@ class RecordBuilder:
         self.config = config
         self.max_objects = batch.sizes(config)["O"]
         self.objects = objects
-        p = config.maps
-        self.map_scale, self.cell_size = int(p.map_scale), float(p.cell_size)
-        self.height = float(p.height_threshold)
-        self.kappa, self.max_kappa = int(p.kappa), int(p.max_kappa_nodes)
-        self.finish_map = bool(p.get("metric_in_records", True))
+        self.geo = metric.MapGeometry.from_config(config)
+        self.finish_map = bool(config.maps.get("metric_in_records", True))
         self.grid_dim = int(batch.sizes(config)["Dg"])
         self.scenes, self.store, self.store_name = scenes, store, store_name
         # LRU of checked depth: a path's prefixes and neighbouring paths reuse nodes
@@ -240,8 +237,8 @@ class RecordBuilder:
         graph = self.scenes[scan]
         k = len(kvps)
         first = self.depth(scan, kvps[0])
-        depth = np.zeros((self.max_kappa,) + first.shape)
-        pos = np.zeros((self.max_kappa, 3))
+        depth = np.zeros((self.geo.max_kappa_nodes,) + first.shape)
+        pos = np.zeros((self.geo.max_kappa_nodes, 3))
         for i, vp in enumerate(kvps):
             d = self.depth(scan, vp)
             if d.shape != first.shape:
@@ -252,7 +249,7 @@ class RecordBuilder:
             depth[i] = d
             pos[i] = graph.position(vp)
         headings = np.broadcast_to(
-            geometry.MAP_VIEW_HEADINGS, (self.max_kappa, metric.NUM_MAP_VIEWS)
+            geometry.MAP_VIEW_HEADINGS, (self.geo.max_kappa_nodes, metric.NUM_MAP_VIEWS)
         )
         with jax.enable_x64(True):
             cells = metric.point_cells(
@@ -261,16 +258,14 @@ class RecordBuilder:
                 pos[None],
                 np.asarray(position, np.float64)[None],
                 np.array([heading], np.float64),
-                (np.arange(self.max_kappa) < k)[None],
-                map_scale=self.map_scale,
-                cell_size=self.cell_size,
-                height_threshold=self.height,
+                (np.arange(self.geo.max_kappa_nodes) < k)[None],
+                **self.geo.splat_kwargs(),
             )
         return np.asarray(cells)[0, :k].astype(np.int16)
 
     def metric_map(self, scan: str, kvps: Sequence[str], cells: np.ndarray) -> dict[str, Any]:
         """The finished metric map of a record, occupied cells only (module doc)."""
-        s = self.map_scale
+        s = self.geo.map_scale
         grids, sems = [], []
         for vp in kvps:
             g = self._get(scan, vp, "grid_feats")
@@ -341,7 +336,7 @@ class RecordBuilder:
         walked = [st.viewpoint for st in topo.steps]
         for vp in walked:
             self._check_views(key.scan, vp)
-        kvps = topo.kappa_nodes(self.kappa, self.max_kappa)
+        kvps = topo.kappa_nodes(self.geo.kappa, self.geo.max_kappa_nodes)
         cells = self.point_cells(key.scan, kvps, topo.positions[topo.current], topo.heading)
         finished = self.metric_map(key.scan, kvps, cells) if self.finish_map else {}
         h, e, nav = topo.pano_directions()

@@ -53,6 +53,7 @@ The polar cell embedding is :func:`bevbert_jax.geometry.polar_cell_features`.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -71,6 +72,40 @@ NUM_MAP_VIEWS = geometry.NUM_HEADINGS  # the 12 horizon views
 # reads its update rows slowly from DRAM, so the features are streamed through cache chunk by
 # chunk instead (measurements: docs/performance.md). Other backends do one scatter.
 _CPU_CHUNK_FLOATS = 600_000
+
+
+@dataclasses.dataclass(frozen=True)
+class MapGeometry:
+    """What the metric map of one config reads (the ``maps`` group's geometry), built once
+    where a stage starts (:meth:`from_config`)."""
+
+    map_scale: int = 21  # cells per side S (odd)
+    cell_size: float = 0.5  # metres per cell
+    height_threshold: float = 0.5  # metres above the agent's camera beyond which points drop
+    kappa: int = 1  # integration order: nodes within kappa hops of the current one
+    max_kappa_nodes: int = 6  # the node slots of one map (static)
+
+    def __post_init__(self):
+        check_map_params(self.map_scale, self.cell_size, self.height_threshold)
+
+    @classmethod
+    def from_config(cls, cfg) -> MapGeometry:
+        m = cfg.maps
+        return cls(
+            map_scale=int(m.map_scale),
+            cell_size=float(m.cell_size),
+            height_threshold=float(m.height_threshold),
+            kappa=int(m.kappa),
+            max_kappa_nodes=int(m.max_kappa_nodes),
+        )
+
+    def splat_kwargs(self) -> dict:
+        """The static arguments of :func:`point_cells` and :func:`build_metric_maps`."""
+        return dict(
+            map_scale=self.map_scale,
+            cell_size=self.cell_size,
+            height_threshold=self.height_threshold,
+        )
 
 
 # ---- host-side checks -------------------------------------------------------------------------

@@ -197,15 +197,15 @@ def _navigate(module, txt, txt_mask, tokens, cur, step: dict, map_feats, map_mas
     )
 
 
-def _metric_map(cfg, grid, depth, pos, step: dict):
+def _metric_map(geo: metric.MapGeometry, grid, depth, pos, step: dict):
     """The kappa-order metric map [b, S, S, Dg] and its observed cells [b, S, S] of one step,
     from the rows' buffered observations (grid [b, T, 12, G, G, Dg], depth, pos [b, T, 3])."""
     idx = step["kappa_idx"]  # [b, Kk] buffer steps of the kappa-order nodes
     take = lambda a: jnp.take_along_axis(a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), axis=1)
-    return _kappa_map(cfg, take(grid), take(depth), take(pos), step)
+    return _kappa_map(geo, take(grid), take(depth), take(pos), step)
 
 
-def _kappa_map(cfg, grid, depth, pos, step: dict):
+def _kappa_map(geo: metric.MapGeometry, grid, depth, pos, step: dict):
     """:func:`_metric_map` from the kappa-order nodes' observations (grid [b, Kk, 12, G, G, Dg],
     depth [b, Kk, 12, G, G], pos [b, Kk, 3]), already gathered."""
     b, k = step["kappa_idx"].shape
@@ -221,9 +221,7 @@ def _kappa_map(cfg, grid, depth, pos, step: dict):
         step["agent_pos"],
         step["agent_heading"],
         step["kappa_mask"],
-        map_scale=int(cfg.maps.map_scale),
-        cell_size=float(cfg.maps.cell_size),
-        height_threshold=float(cfg.maps.height_threshold),
+        **geo.splat_kwargs(),
     )
     return jax.lax.stop_gradient(feats), counts > 0
 
@@ -257,6 +255,7 @@ class Policy:
 
     def __init__(self, cfg, model, grid_dtype=np.float16, grid_size: int = geometry.GRID):
         self.cfg, self.model = cfg, model
+        self.geometry = metric.MapGeometry.from_config(cfg)
         self.sizes = batch_lib.sizes(cfg)
         self.grid_dtype = np.dtype(grid_dtype)
         self.spec = step_spec(cfg, self.grid_dtype, grid_size)
@@ -304,7 +303,7 @@ class Policy:
 
     def _step_fn(self, params, bufs, txt, txt_mask, rows, t, step):
         self.traces[f"step/{rows.shape[0]}"] += 1
-        model, cfg = self.model, self.cfg
+        model = self.model
         b_all = bufs["tokens"].shape[0]
         p = {"params": params}
         obs = {k: v[:, None] for k, v in _split(step).items()}  # [b, 1, ...]
@@ -317,7 +316,9 @@ class Policy:
             new[k] = bufs[k].at[rows, t].set(step[src].astype(bufs[k].dtype), mode="drop")
         r = jnp.clip(rows, 0, b_all - 1)
         tokens = new["tokens"][r]
-        map_feats, map_mask = _metric_map(cfg, new["grid"][r], new["depth"][r], new["pos"][r], step)
+        map_feats, map_mask = _metric_map(
+            self.geometry, new["grid"][r], new["depth"][r], new["pos"][r], step
+        )
         out = model.apply(
             p, txt[r], txt_mask[r], tokens, t, step, map_feats, map_mask, True, method=_navigate
         )
@@ -458,7 +459,7 @@ class Policy:
 
         def replay(params, tokens, txt, x):
             cur, (r_txt, r_mask, r_tok, r_w), (map_feats, map_mask) = _row_inputs(
-                cfg, episodes, tokens, txt, weight, x, pack, groups
+                self.geometry, episodes, tokens, txt, weight, x, pack, groups
             )
             out = model.apply(
                 {"params": params},
@@ -507,19 +508,19 @@ def _replay_inputs(episodes: dict, rows: dict | None, groups: int) -> dict:
     return xs
 
 
-def _row_inputs(cfg, episodes: dict, tokens, txt, weight, x: dict, pack: bool, groups: int):
+def _row_inputs(geo, episodes: dict, tokens, txt, weight, x: dict, pack: bool, groups: int):
     """A chunk's rows' step index [E], (text, text mask, tokens, loss weight) and metric map
     (features, observed cells): with ``pack`` each row's own episode's, gathered."""
     step = x["step"]
     if not pack:
         cur = jnp.full((episodes["target"].shape[0],), x["chunk"], jnp.int32)
-        maps = _metric_map(cfg, episodes["grid"], episodes["depth"], episodes["pos"], step)
+        maps = _metric_map(geo, episodes["grid"], episodes["depth"], episodes["pos"], step)
         return cur, (txt, episodes["txt_mask"], tokens, weight), maps
     src = x["e"]
     own = lambda a: _take_rows(a, src, groups)
     at_kappa = lambda a: _take_rows(a, src, groups, step["kappa_idx"])
     maps = _kappa_map(
-        cfg,
+        geo,
         at_kappa(episodes["grid"]),
         at_kappa(episodes["depth"]),
         at_kappa(episodes["pos"]),
