@@ -170,12 +170,12 @@ class RecordBuilder:
     def __init__(
         self, config, scenes, store, store_name: str = "the observation store", objects=None
     ):
-        self.config = config
-        self.max_objects = batch.sizes(config)["O"]
+        sizes = batch.sizes(config)  # the config is read here, once
+        self.topo_kw = topo_kwargs(config)
+        self.max_objects, self.grid_dim = int(sizes["O"]), int(sizes["Dg"])
         self.objects = objects
         self.geo = metric.MapGeometry.from_config(config)
         self.finish_map = bool(config.maps.get("metric_in_records", True))
-        self.grid_dim = int(batch.sizes(config)["Dg"])
         self.scenes, self.store, self.store_name = scenes, store, store_name
         # LRU of checked depth: a path's prefixes and neighbouring paths reuse nodes
         self._depths: OrderedDict[tuple[str, str], np.ndarray] = OrderedDict()
@@ -328,7 +328,7 @@ class RecordBuilder:
             key.path,
             t,
             key.heading,
-            **topo_kwargs(self.config),
+            **self.topo_kw,
             num_objects=obj["obj_count"] if obj else None,
         )
         a = topo.arrays()
