@@ -292,8 +292,10 @@ def test_fsdp_rules_shard_params_and_moments_and_keep_the_losses(run8):
     kernel = state.params["text"]["layer_0"]["ffn"]["inter"]["kernel"]
     assert kernel.sharding.spec == P(None, "data") and not kernel.sharding.is_fully_replicated
     got, exp = _flat(jax.device_get(state.params)), _flat(jax.device_get(ref.params))
+    # Adam divides by sqrt(v): where a gradient is ~0 the other reduction order can move a
+    # parameter by a few 1e-6 (seen: 3 of 1,024 in one kernel); 1e-5 is 1/300 of one step's lr
     for k in exp:
-        np.testing.assert_allclose(got[k], exp[k], rtol=1e-4, atol=1e-6, err_msg=k)
+        np.testing.assert_allclose(got[k], exp[k], rtol=1e-4, atol=1e-5, err_msg=k)
     # a fresh sharded init places its params by the same rules
     fresh = steps.init(jax.random.key(0))
     emb = fresh.params["text"]["embeddings"]["word_embeddings"]["embedding"]
