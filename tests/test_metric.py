@@ -482,3 +482,23 @@ def test_map_geometry_reads_the_maps_group_and_checks_it():
     assert geo.splat_kwargs() == dict(map_scale=11, cell_size=0.25, height_threshold=0.5)
     with pytest.raises(ValueError, match="odd"):
         metric.MapGeometry(map_scale=20)
+
+
+@pytest.mark.parametrize("dtype", [np.float16, np.float32, np.float64, "bfloat16"])
+def test_all_finite_on_the_exponent_bits(dtype):
+    import ml_dtypes
+
+    dt = np.dtype(ml_dtypes.bfloat16) if dtype == "bfloat16" else np.dtype(dtype)
+    a = np.linspace(-3, 3, 2 * 12 * 7 * 5).reshape(2, 12, 7, 5).astype(dt)
+    assert metric.all_finite(a)
+    info = ml_dtypes.finfo(dt)
+    for ok in (info.max, -info.max, info.smallest_subnormal, 0.0, -0.0):
+        b = a.copy()
+        b[1, 3, 2, 4] = ok
+        assert metric.all_finite(b), ok
+    for bad in (np.nan, np.inf, -np.inf):
+        b = a.copy()
+        b[1, 3, 2, 4] = bad
+        assert not metric.all_finite(b), bad
+        assert not metric.all_finite(b[1:, 1::2, 2:])  # a strided view (the fallback) holding it
+        assert metric.all_finite(b[:, ::2])  # one without it

@@ -163,6 +163,20 @@ def check_depth(depth, where: str | None = None, *, node_mask=None) -> None:
         )
 
 
+# IEEE exponent bits per float width: all set = inf or NaN
+_EXPONENT = {2: (np.uint16, 0x7C00), 4: (np.uint32, 0x7F800000), 8: (np.uint64, 0x7FF << 52)}
+
+
+def all_finite(a) -> bool:
+    """Whether every value of a float array is finite; on the exponent bits for IEEE floats
+    (numpy's float16 isfinite is scalar: ~10x slower on a viewpoint's grid)."""
+    a = np.asarray(a)
+    if a.dtype.kind == "f" and a.dtype.itemsize in _EXPONENT and a.flags.c_contiguous:
+        kind, mask = _EXPONENT[a.dtype.itemsize]
+        return not np.any((a.view(kind) & kind(mask)) == kind(mask))
+    return bool(np.isfinite(a).all())
+
+
 def check_observation(depth, grid_feats=None, where: str | None = None) -> None:
     """What one viewpoint gives the map, checked where it is read (builder and environment).
 
@@ -190,8 +204,8 @@ def check_observation(depth, grid_feats=None, where: str | None = None) -> None:
             f"{p}grid_feats has shape {grid_feats.shape}, expected {depth.shape + ('D',)} "
             "(the depth's horizon views and grid)"
         )
-    bad = ~np.isfinite(grid_feats)
-    if bad.any():
+    if not all_finite(grid_feats):
+        bad = ~np.isfinite(grid_feats)
         view, r, c, _ = (int(i[0]) for i in np.nonzero(bad))
         raise DataError(
             f"{p}grid_feats has {int(bad.sum())} non-finite values (first at horizon view "
