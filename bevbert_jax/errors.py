@@ -30,3 +30,8 @@ class ConfigError(ValueError):
 class LaunchError(RuntimeError):
     """A multi-process run that cannot start (bad ``BEVBERT_*`` launch variables, an
     unreachable coordinator); the CLI prints it as one line and exits 2."""
+
+
+class Preempted(RuntimeError):
+    """A run that a preemption stopped after its checkpoint was saved; the message says how to
+    resume. The CLI prints it as one line and exits 75 (EX_TEMPFAIL: run it again)."""

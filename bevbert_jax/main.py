@@ -19,7 +19,14 @@ from collections.abc import Sequence
 
 from bevbert_jax import hugepages
 from bevbert_jax.config import load as config_lib
-from bevbert_jax.errors import NO_SPACE_ERRNOS, NO_SPACE_TEXTS, ConfigError, DataError, LaunchError
+from bevbert_jax.errors import (
+    NO_SPACE_ERRNOS,
+    NO_SPACE_TEXTS,
+    ConfigError,
+    DataError,
+    LaunchError,
+    Preempted,
+)
 
 # name -> (module, one-line help). A subcommand is listed here once it works end to end.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -77,6 +84,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
 }
 
+PREEMPTED_EXIT = 75  # EX_TEMPFAIL (sysexits.h): stopped early and saved; run it again
 
 # OSErrors that are the user's input or machine (a path that cannot be written, a full disk),
 # printed as one line; any other OSError is a bug and keeps its traceback. BEVBERT_JAX_TRACEBACK=1
@@ -199,6 +207,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (DataError, LaunchError) as e:
         print(f"bevbert-jax {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except Preempted as e:
+        print(f"bevbert-jax {args.command}: {e}", file=sys.stderr)
+        return PREEMPTED_EXIT
     except OSError as e:
         if os.environ.get("BEVBERT_JAX_TRACEBACK"):
             raise

@@ -157,3 +157,20 @@ def test_a_preemption_stops_the_loop_after_its_save(tmp_path, monkeypatch):
     assert float(state["params"]["w"]) == 3.0 and log.preempted == 3
     assert steps == [3]  # saved there although ckpt.every is 4; nothing after
     assert "preempted: stopped after step 3 of 7" in log.done_line("step")
+
+
+def test_a_preempted_command_exits_75_with_its_line(monkeypatch, capsys):
+    from bevbert_jax import main
+    from bevbert_jax.cli import pretrain as pretrain_cli
+    from bevbert_jax.errors import Preempted
+
+    def stopped(args):
+        raise Preempted("preempted: stopped after step 3 of 7, saved; run the same command")
+
+    monkeypatch.setattr(pretrain_cli, "run", stopped)
+    assert main.main(["pretrain", "--config", "tiny", "--workdir", "W"]) == 75
+    err = capsys.readouterr().err.strip()
+    assert (
+        err
+        == "bevbert-jax pretrain: preempted: stopped after step 3 of 7, saved; run the same command"
+    )
