@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import pytest
 from jax.sharding import Mesh
 
 from bevbert_jax import parallel
@@ -174,3 +175,27 @@ def test_a_preempted_command_exits_75_with_its_line(monkeypatch, capsys):
         err
         == "bevbert-jax pretrain: preempted: stopped after step 3 of 7, saved; run the same command"
     )
+
+
+def test_run_stage_says_done_or_raises_preempted(tmp_path, monkeypatch):
+    from orbax.checkpoint import utils as orbax_utils
+
+    from bevbert_jax.config import load as config_lib
+    from bevbert_jax.errors import Preempted
+
+    over = {"schedule.total_steps": 4, "log.every": 2, "eval.every": 4, "ckpt.every": 2}
+    over.update({"ckpt.async_save": False, "log.progress": False})
+    cfg = config_lib.load_config("tiny", over)
+    state = {"params": {"w": jnp.float32(0)}, "step": jnp.int32(0)}
+    said = []
+    last = loop.run_stage(
+        _CountingStage(), loop.RunLog(cfg, tmp_path / "a", 0, 4), state, 0, said.append, "step"
+    )
+    assert said[-1].startswith("done: step 4;") and math.isclose(
+        last["train/loss"], (1 / 3 + 1 / 4) / 2, rel_tol=1e-6
+    )
+    monkeypatch.setattr(orbax_utils, "reached_preemption", lambda step: step == 1)
+    with pytest.raises(Preempted, match="stopped after step 1 of 4, saved"):
+        loop.run_stage(
+            _CountingStage(), loop.RunLog(cfg, tmp_path / "b", 0, 4), state, 0, said.append, "step"
+        )

@@ -38,7 +38,7 @@ from jax.experimental import multihost_utils
 from bevbert_jax import fileio, locks, parallel, prepare
 from bevbert_jax.config import checks as config_checks
 from bevbert_jax.config import load as config_lib
-from bevbert_jax.errors import ConfigError, DataError, Preempted
+from bevbert_jax.errors import ConfigError, DataError
 from bevbert_jax.evaluation import metrics as M
 from bevbert_jax.evaluation.submission import load_json_or_jsonl
 from bevbert_jax.models import bevbert, ops
@@ -201,14 +201,7 @@ def _finetune(cfg, workdir: Path, say: Callable[[str], None]) -> dict[str, float
     optim = (tx, shardings, lr_schedule(spec))
     stage = _Finetune(cfg, workdir, model, mesh, env, optim, (train_eps, evals), rng)
     run_log = RunLog(cfg, workdir, begin.step, int(cfg.schedule.total_steps))
-    try:
-        loop.run(stage, run_log, begin.state, begin.step, say)
-    finally:
-        run_log.close()
-    if run_log.preempted is not None:  # not done: whatever runs next must not go on
-        raise Preempted(run_log.done_line("iteration"))
-    say(run_log.done_line("iteration"))
-    return run_log.last
+    return loop.run_stage(stage, run_log, begin.state, begin.step, say, "iteration")
 
 
 def _splits(cfg) -> tuple[list, dict]:

@@ -39,7 +39,6 @@ from bevbert_jax import locks, logs, parallel, prepare
 from bevbert_jax.config import checks as config_checks
 from bevbert_jax.config import load as config_lib
 from bevbert_jax.config import names as registry
-from bevbert_jax.errors import Preempted
 from bevbert_jax.models import bevbert, ops
 from bevbert_jax.pretrain import input as input_lib
 from bevbert_jax.pretrain import metrics as metrics_lib
@@ -84,14 +83,9 @@ def _train(cfg, workdir: Path, say: Callable[[str], None]) -> dict[str, float]:
     stage = _Pretrain(cfg, model, mesh, steps, datasets, begin, rng)
     run_log = RunLog(cfg, workdir, begin.step, total)
     stage.compiles = logs.CompileLog(run_log.writer)
-    try:
-        loop.run(stage, run_log, begin.state, begin.step, say)
-    finally:
-        run_log.close(stage.pipe)
-    if run_log.preempted is not None:  # not done: whatever runs next must not go on
-        raise Preempted(run_log.done_line("step"))
-    say(run_log.done_line("step"))
-    return run_log.last
+    return loop.run_stage(
+        stage, run_log, begin.state, begin.step, say, "step", closing=(stage.pipe,)
+    )
 
 
 def hsap_repeats(cfg, ds) -> dict[str, np.ndarray] | None:

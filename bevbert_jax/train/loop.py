@@ -19,6 +19,7 @@ from typing import Any, Protocol
 import jax
 
 from bevbert_jax import checkpoint, logs
+from bevbert_jax.errors import Preempted
 from bevbert_jax.train.best import Best, best_metric
 
 
@@ -171,3 +172,20 @@ def run(stage: Stage, log: RunLog, state, start: int, say: Callable[[str], None]
     if log.ckpts.latest_step() != log.total:
         log.ckpts.save(log.total, state, stage.data_state(log.total), force=True)
     return state
+
+
+def run_stage(stage: Stage, log: RunLog, state, start: int, say, unit: str, closing=()) -> dict:
+    """:func:`run`, then the logs closed (and ``closing``, e.g. the input pipeline); returns the
+    last logged metrics and says the done line.
+
+    Raises:
+      Preempted: a preemption stopped the run after its save (nothing after it may go on).
+    """
+    try:
+        run(stage, log, state, start, say)
+    finally:
+        log.close(*closing)
+    if log.preempted is not None:
+        raise Preempted(log.done_line(unit))
+    say(log.done_line(unit))
+    return log.last
